@@ -1,0 +1,1 @@
+//! Simulated low-rigidity arm (filled in by the foundation work).

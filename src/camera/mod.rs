@@ -1,0 +1,82 @@
+//! Cameras: one trait for the webcam, HTTP cameras and the simulated camera.
+
+pub mod sim;
+
+use std::sync::Arc;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+/// Errors a camera reports.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CameraError {
+    #[error("camera is offline: {0}")]
+    Offline(String),
+    #[error("camera gave no frame within {0} ms")]
+    Timeout(u64),
+    #[error("camera sent a frame that could not be decoded: {0}")]
+    Decode(String),
+}
+
+/// Whether the camera can be used now.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "state", content = "detail")]
+pub enum CameraStatus {
+    Online,
+    Offline(String),
+}
+
+/// What the simulator knows about a frame it rendered: which object each pixel shows and
+/// the scene-wide conditions. Only the simulator's oracle vision-language model reads it;
+/// the learner and the controller never see it.
+#[derive(Debug, Clone)]
+pub struct SimView {
+    pub width: u32,
+    pub height: u32,
+    /// Per pixel, row-major: 0 = background, k + 1 = `objects[k]`.
+    pub ids: Vec<u16>,
+    /// Canonical names of the objects the ids refer to.
+    pub objects: Arc<Vec<String>>,
+    /// Light level of the scene (1 = bright daylight).
+    pub light: f32,
+    /// Whether a person is in the scene.
+    pub person: bool,
+}
+
+impl SimView {
+    /// Share of the image each object covers (objects with none are left out).
+    pub fn shares(&self) -> Vec<(String, f32)> {
+        let mut counts = vec![0u32; self.objects.len() + 1];
+        for &id in &self.ids {
+            counts[id as usize] += 1;
+        }
+        let n = self.ids.len().max(1) as f32;
+        self.objects
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| counts[k + 1] > 0)
+            .map(|(k, name)| (name.clone(), counts[k + 1] as f32 / n))
+            .collect()
+    }
+}
+
+/// One camera frame.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub image: Arc<RgbImage>,
+    /// Capture time, seconds since the Unix epoch (or since the simulation's start).
+    pub timestamp: f64,
+    /// Increasing frame counter of the camera that took it.
+    pub seq: u64,
+    /// Present only for simulated frames.
+    pub sim: Option<Arc<SimView>>,
+}
+
+/// One camera backend. `capture` blocks until a frame is ready (bounded by the
+/// backend's timeout); the camera task runs it off the async runtime.
+pub trait Camera: Send {
+    fn name(&self) -> String;
+    fn capture(&mut self) -> Result<Frame, CameraError>;
+    fn status(&self) -> CameraStatus;
+}

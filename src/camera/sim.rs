@@ -1,0 +1,1 @@
+//! Simulated camera (filled in by the foundation work).

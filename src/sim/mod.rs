@@ -1,0 +1,1 @@
+//! The simulator: scenes, the arm physics, the renderer.
