@@ -7,6 +7,8 @@
 
 pub mod arm;
 pub mod camera;
+pub mod cli;
+pub mod config;
 pub mod kinematics;
 pub mod sim;
 pub mod vlm;
