@@ -2,6 +2,7 @@
 //! low-rigidity arm, the driver against the firmware emulator), and the joint limits
 //! that every motion passes through.
 
+pub mod mycobot;
 pub mod sim;
 
 use serde::{Deserialize, Serialize};

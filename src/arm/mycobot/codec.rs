@@ -1,0 +1,758 @@
+//! The MyCobot 280 serial protocol: frames, the commands the driver uses, their replies,
+//! and a streaming decoder that finds frames in a noisy byte stream.
+//!
+//! Frame: `FE FE LEN CMD payload… FA`, LEN = len(payload) + 2, no checksum (see
+//! `shared/docs/mycobot-280.md`). Encoding is byte-exact with pymycobot 4.0.7: angles go
+//! out as `trunc(deg × 100)`, positions as `trunc(mm × 10)`, both as big-endian i16.
+
+use std::fmt;
+
+/// First two bytes of every frame.
+pub const HEADER: u8 = 0xFE;
+/// Last byte of every frame.
+pub const FOOTER: u8 = 0xFA;
+/// Largest LEN byte pymycobot accepts; longer frames are noise.
+pub const MAX_LEN: u8 = 30;
+/// Smallest meaningful LEN byte (CMD and footer, no payload).
+pub const MIN_LEN: u8 = 2;
+/// Largest payload a frame can carry.
+pub const MAX_PAYLOAD: usize = (MAX_LEN - 2) as usize;
+
+/// Command bytes (the CMD field).
+pub mod cmd {
+    pub const GET_SYSTEM_VERSION: u8 = 0x02;
+    pub const GET_ERROR_INFORMATION: u8 = 0x07;
+    pub const POWER_ON: u8 = 0x10;
+    pub const POWER_OFF: u8 = 0x11;
+    pub const IS_POWER_ON: u8 = 0x12;
+    pub const RELEASE_ALL_SERVOS: u8 = 0x13;
+    pub const SET_FRESH_MODE: u8 = 0x16;
+    pub const GET_ANGLES: u8 = 0x20;
+    pub const SEND_ANGLE: u8 = 0x21;
+    pub const SEND_ANGLES: u8 = 0x22;
+    pub const GET_COORDS: u8 = 0x23;
+    pub const SEND_COORDS: u8 = 0x25;
+    pub const STOP: u8 = 0x29;
+    pub const IS_IN_POSITION: u8 = 0x2A;
+    pub const IS_MOVING: u8 = 0x2B;
+    pub const GET_ENCODERS: u8 = 0x3D;
+    pub const FOCUS_ALL_SERVOS: u8 = 0x57;
+    pub const SET_COLOR: u8 = 0x6A;
+}
+
+/// Errors building or parsing a frame's contents.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CodecError {
+    #[error("payload of {0} bytes does not fit in a frame (at most {MAX_PAYLOAD})")]
+    PayloadTooLong(usize),
+    #[error("{what} {value} does not fit the wire format (signed 16-bit after scaling)")]
+    OutOfWireRange { what: &'static str, value: f64 },
+    #[error("speed {0} is outside 0–100")]
+    Speed(u8),
+    #[error("joint id {0} is outside 1–6")]
+    JointId(u8),
+    #[error("unknown command byte {0:#04x}")]
+    UnknownCommand(u8),
+    #[error("command {cmd:#04x} expects a {expected}-byte payload, got {got}")]
+    PayloadLength { cmd: u8, expected: usize, got: usize },
+    #[error("command {cmd:#04x}: field value {value} is not allowed")]
+    BadField { cmd: u8, value: u8 },
+}
+
+/// One frame: a command byte and its payload.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Frame {
+    pub cmd: u8,
+    pub payload: Vec<u8>,
+}
+
+impl fmt::Debug for Frame {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Frame({:#04x}, [{}])", self.cmd, hex(&self.payload))
+    }
+}
+
+/// Bytes as lower-case hex separated by spaces, as in `mycobot-280.md`.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect::<Vec<_>>().join(" ")
+}
+
+impl Frame {
+    /// A frame; fails if the payload cannot fit the LEN byte's range.
+    pub fn new(cmd: u8, payload: Vec<u8>) -> Result<Frame, CodecError> {
+        if payload.len() > MAX_PAYLOAD {
+            return Err(CodecError::PayloadTooLong(payload.len()));
+        }
+        Ok(Frame { cmd, payload })
+    }
+
+    /// Wire bytes: `FE FE LEN CMD payload… FA`.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.payload.len() + 5);
+        out.extend_from_slice(&[HEADER, HEADER, (self.payload.len() + 2) as u8, self.cmd]);
+        out.extend_from_slice(&self.payload);
+        out.push(FOOTER);
+        out
+    }
+}
+
+/// Angle in degrees to wire units, truncated toward zero like pymycobot's `int(deg * 100)`.
+pub fn angle_to_wire(deg: f64) -> Result<i16, CodecError> {
+    scale(deg, 100.0, "angle")
+}
+
+/// Position in millimetres to wire units, truncated toward zero like `int(mm * 10)`.
+pub fn position_to_wire(mm: f64) -> Result<i16, CodecError> {
+    scale(mm, 10.0, "position")
+}
+
+fn scale(v: f64, k: f64, what: &'static str) -> Result<i16, CodecError> {
+    let s = (v * k).trunc();
+    if !s.is_finite() || s < i16::MIN as f64 || s > i16::MAX as f64 {
+        return Err(CodecError::OutOfWireRange { what, value: v });
+    }
+    Ok(s as i16)
+}
+
+/// Wire units to degrees.
+pub fn wire_to_angle(v: i16) -> f64 {
+    v as f64 / 100.0
+}
+
+/// Wire units to millimetres.
+pub fn wire_to_position(v: i16) -> f64 {
+    v as f64 / 10.0
+}
+
+/// Six coordinates (x, y, z mm; rx, ry, rz degrees) to wire units.
+pub fn coords_to_wire(c: &[f64; 6]) -> Result<[i16; 6], CodecError> {
+    Ok([
+        position_to_wire(c[0])?,
+        position_to_wire(c[1])?,
+        position_to_wire(c[2])?,
+        angle_to_wire(c[3])?,
+        angle_to_wire(c[4])?,
+        angle_to_wire(c[5])?,
+    ])
+}
+
+/// Six wire values of a coordinate list back to mm and degrees.
+pub fn wire_to_coords(w: &[i16; 6]) -> [f64; 6] {
+    [
+        wire_to_position(w[0]),
+        wire_to_position(w[1]),
+        wire_to_position(w[2]),
+        wire_to_angle(w[3]),
+        wire_to_angle(w[4]),
+        wire_to_angle(w[5]),
+    ]
+}
+
+/// Six angles in degrees to wire units.
+pub fn angles_to_wire(a: &[f64; 6]) -> Result<[i16; 6], CodecError> {
+    let mut out = [0i16; 6];
+    for (o, &v) in out.iter_mut().zip(a) {
+        *o = angle_to_wire(v)?;
+    }
+    Ok(out)
+}
+
+fn push_i16s(out: &mut Vec<u8>, v: &[i16; 6]) {
+    for x in v {
+        out.extend_from_slice(&x.to_be_bytes());
+    }
+}
+
+fn read_i16s(b: &[u8]) -> [i16; 6] {
+    let mut out = [0i16; 6];
+    for (k, o) in out.iter_mut().enumerate() {
+        *o = i16::from_be_bytes([b[2 * k], b[2 * k + 1]]);
+    }
+    out
+}
+
+/// A request the driver (or a test) sends to the arm. Values are held in wire units so
+/// that encoding and parsing are exact inverses; the `*_deg` constructors do the scaling.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Command {
+    GetSystemVersion,
+    GetErrorInformation,
+    PowerOn,
+    PowerOff,
+    IsPowerOn,
+    ReleaseAllServos,
+    /// `true`: the latest command wins; `false`: commands queue.
+    SetFreshMode(bool),
+    GetAngles,
+    /// Joint id 1–6, angle in centidegrees, speed 0–100.
+    SendAngle { joint: u8, angle: i16, speed: u8 },
+    /// Six angles in centidegrees, speed 0–100.
+    SendAngles { angles: [i16; 6], speed: u8 },
+    GetCoords,
+    /// x, y, z in 0.1 mm, rx, ry, rz in centidegrees; speed 0–100; mode (0 angular, 1 linear).
+    SendCoords { coords: [i16; 6], speed: u8, mode: u8 },
+    Stop,
+    /// Six values (angles, or coordinates when `coords`), in wire units.
+    IsInPosition { values: [i16; 6], coords: bool },
+    IsMoving,
+    GetEncoders,
+    FocusAllServos,
+    SetColor { r: u8, g: u8, b: u8 },
+}
+
+/// What a command's reply carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReplyShape {
+    /// The firmware sends nothing the driver needs to wait for.
+    None,
+    /// One byte (status, flag or version × 10).
+    Byte,
+    /// Six big-endian i16 values.
+    Six,
+}
+
+/// The reply shape of a command byte, `None` for bytes this codec does not know.
+pub fn reply_shape(cmd: u8) -> Option<ReplyShape> {
+    use cmd::*;
+    Some(match cmd {
+        GET_SYSTEM_VERSION | GET_ERROR_INFORMATION | POWER_ON | POWER_OFF | IS_POWER_ON | RELEASE_ALL_SERVOS
+        | SET_FRESH_MODE | STOP | IS_IN_POSITION | IS_MOVING | FOCUS_ALL_SERVOS => ReplyShape::Byte,
+        GET_ANGLES | GET_COORDS | GET_ENCODERS => ReplyShape::Six,
+        SEND_ANGLE | SEND_ANGLES | SEND_COORDS | SET_COLOR => ReplyShape::None,
+        _ => return None,
+    })
+}
+
+fn check_speed(speed: u8) -> Result<u8, CodecError> {
+    if speed > 100 {
+        Err(CodecError::Speed(speed))
+    } else {
+        Ok(speed)
+    }
+}
+
+impl Command {
+    /// `send_angles` from degrees (pymycobot's `int(deg * 100)`).
+    pub fn send_angles_deg(angles: &[f64; 6], speed: u8) -> Result<Command, CodecError> {
+        Ok(Command::SendAngles { angles: angles_to_wire(angles)?, speed: check_speed(speed)? })
+    }
+
+    /// `send_angle` for one joint (1–6) from degrees.
+    pub fn send_angle_deg(joint: u8, angle: f64, speed: u8) -> Result<Command, CodecError> {
+        if !(1..=6).contains(&joint) {
+            return Err(CodecError::JointId(joint));
+        }
+        Ok(Command::SendAngle { joint, angle: angle_to_wire(angle)?, speed: check_speed(speed)? })
+    }
+
+    /// `send_coords` from mm and degrees.
+    pub fn send_coords_mm(coords: &[f64; 6], speed: u8, mode: u8) -> Result<Command, CodecError> {
+        Ok(Command::SendCoords { coords: coords_to_wire(coords)?, speed: check_speed(speed)?, mode })
+    }
+
+    /// `is_in_position` for six angles (degrees) or six coordinates (mm, degrees).
+    pub fn is_in_position(values: &[f64; 6], coords: bool) -> Result<Command, CodecError> {
+        let values = if coords { coords_to_wire(values)? } else { angles_to_wire(values)? };
+        Ok(Command::IsInPosition { values, coords })
+    }
+
+    /// The command byte.
+    pub fn code(&self) -> u8 {
+        use Command::*;
+        match self {
+            GetSystemVersion => cmd::GET_SYSTEM_VERSION,
+            GetErrorInformation => cmd::GET_ERROR_INFORMATION,
+            PowerOn => cmd::POWER_ON,
+            PowerOff => cmd::POWER_OFF,
+            IsPowerOn => cmd::IS_POWER_ON,
+            ReleaseAllServos => cmd::RELEASE_ALL_SERVOS,
+            SetFreshMode(_) => cmd::SET_FRESH_MODE,
+            GetAngles => cmd::GET_ANGLES,
+            SendAngle { .. } => cmd::SEND_ANGLE,
+            SendAngles { .. } => cmd::SEND_ANGLES,
+            GetCoords => cmd::GET_COORDS,
+            SendCoords { .. } => cmd::SEND_COORDS,
+            Stop => cmd::STOP,
+            IsInPosition { .. } => cmd::IS_IN_POSITION,
+            IsMoving => cmd::IS_MOVING,
+            GetEncoders => cmd::GET_ENCODERS,
+            FocusAllServos => cmd::FOCUS_ALL_SERVOS,
+            SetColor { .. } => cmd::SET_COLOR,
+        }
+    }
+
+    /// pymycobot's method name, for messages.
+    pub fn name(&self) -> &'static str {
+        command_name(self.code())
+    }
+
+    /// What the reply carries.
+    pub fn reply_shape(&self) -> ReplyShape {
+        reply_shape(self.code()).unwrap_or(ReplyShape::None)
+    }
+
+    /// The frame to write.
+    pub fn to_frame(&self) -> Frame {
+        use Command::*;
+        let mut p = Vec::with_capacity(14);
+        match self {
+            SetFreshMode(latest) => p.push(*latest as u8),
+            SendAngle { joint, angle, speed } => {
+                p.push(*joint);
+                p.extend_from_slice(&angle.to_be_bytes());
+                p.push(*speed);
+            }
+            SendAngles { angles, speed } => {
+                push_i16s(&mut p, angles);
+                p.push(*speed);
+            }
+            SendCoords { coords, speed, mode } => {
+                push_i16s(&mut p, coords);
+                p.push(*speed);
+                p.push(*mode);
+            }
+            IsInPosition { values, coords } => {
+                push_i16s(&mut p, values);
+                p.push(*coords as u8);
+            }
+            FocusAllServos => p.push(0),
+            SetColor { r, g, b } => p.extend_from_slice(&[*r, *g, *b]),
+            GetSystemVersion | GetErrorInformation | PowerOn | PowerOff | IsPowerOn | ReleaseAllServos | GetAngles
+            | GetCoords | Stop | IsMoving | GetEncoders => {}
+        }
+        Frame { cmd: self.code(), payload: p }
+    }
+
+    /// Wire bytes of this command.
+    pub fn encode(&self) -> Vec<u8> {
+        self.to_frame().encode()
+    }
+
+    /// Parses a request frame (what the firmware, or the emulator, receives).
+    pub fn parse(frame: &Frame) -> Result<Command, CodecError> {
+        use Command::*;
+        let p = &frame.payload;
+        let want = |n: usize| {
+            if p.len() == n {
+                Ok(())
+            } else {
+                Err(CodecError::PayloadLength { cmd: frame.cmd, expected: n, got: p.len() })
+            }
+        };
+        let flag = |b: u8| match b {
+            0 => Ok(false),
+            1 => Ok(true),
+            v => Err(CodecError::BadField { cmd: frame.cmd, value: v }),
+        };
+        let plain = |c: Command| want(0).map(|_| c);
+        match frame.cmd {
+            cmd::GET_SYSTEM_VERSION => plain(GetSystemVersion),
+            cmd::GET_ERROR_INFORMATION => plain(GetErrorInformation),
+            cmd::POWER_ON => plain(PowerOn),
+            cmd::POWER_OFF => plain(PowerOff),
+            cmd::IS_POWER_ON => plain(IsPowerOn),
+            cmd::RELEASE_ALL_SERVOS => plain(ReleaseAllServos),
+            cmd::GET_ANGLES => plain(GetAngles),
+            cmd::GET_COORDS => plain(GetCoords),
+            cmd::STOP => plain(Stop),
+            cmd::IS_MOVING => plain(IsMoving),
+            cmd::GET_ENCODERS => plain(GetEncoders),
+            cmd::SET_FRESH_MODE => {
+                want(1)?;
+                Ok(SetFreshMode(flag(p[0])?))
+            }
+            cmd::SEND_ANGLE => {
+                want(4)?;
+                if !(1..=6).contains(&p[0]) {
+                    return Err(CodecError::JointId(p[0]));
+                }
+                Ok(SendAngle { joint: p[0], angle: i16::from_be_bytes([p[1], p[2]]), speed: check_speed(p[3])? })
+            }
+            cmd::SEND_ANGLES => {
+                want(13)?;
+                Ok(SendAngles { angles: read_i16s(p), speed: check_speed(p[12])? })
+            }
+            cmd::SEND_COORDS => {
+                want(14)?;
+                Ok(SendCoords { coords: read_i16s(p), speed: check_speed(p[12])?, mode: p[13] })
+            }
+            cmd::IS_IN_POSITION => {
+                want(13)?;
+                Ok(IsInPosition { values: read_i16s(p), coords: flag(p[12])? })
+            }
+            cmd::FOCUS_ALL_SERVOS => {
+                want(1)?;
+                if p[0] != 0 {
+                    return Err(CodecError::BadField { cmd: frame.cmd, value: p[0] });
+                }
+                Ok(FocusAllServos)
+            }
+            cmd::SET_COLOR => {
+                want(3)?;
+                Ok(SetColor { r: p[0], g: p[1], b: p[2] })
+            }
+            c => Err(CodecError::UnknownCommand(c)),
+        }
+    }
+}
+
+/// pymycobot's method name for a command byte.
+pub fn command_name(code: u8) -> &'static str {
+    match code {
+        cmd::GET_SYSTEM_VERSION => "get_system_version",
+        cmd::GET_ERROR_INFORMATION => "get_error_information",
+        cmd::POWER_ON => "power_on",
+        cmd::POWER_OFF => "power_off",
+        cmd::IS_POWER_ON => "is_power_on",
+        cmd::RELEASE_ALL_SERVOS => "release_all_servos",
+        cmd::SET_FRESH_MODE => "set_fresh_mode",
+        cmd::GET_ANGLES => "get_angles",
+        cmd::SEND_ANGLE => "send_angle",
+        cmd::SEND_ANGLES => "send_angles",
+        cmd::GET_COORDS => "get_coords",
+        cmd::SEND_COORDS => "send_coords",
+        cmd::STOP => "stop",
+        cmd::IS_IN_POSITION => "is_in_position",
+        cmd::IS_MOVING => "is_moving",
+        cmd::GET_ENCODERS => "get_encoders",
+        cmd::FOCUS_ALL_SERVOS => "focus_all_servos",
+        cmd::SET_COLOR => "set_color",
+        _ => "unknown command",
+    }
+}
+
+/// A reply's contents, in wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reply {
+    /// One byte: a status, a flag, or the firmware version × 10.
+    Byte(u8),
+    /// Six i16: angles (centidegrees), coordinates or encoder counts.
+    Six([i16; 6]),
+}
+
+/// Why a reply frame was not accepted as the answer to a request.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ReplyError {
+    #[error("reply is for {got} (cmd {got_code:#04x}), not {expected}")]
+    OtherCommand { expected: &'static str, got: &'static str, got_code: u8 },
+    #[error("{command} takes no reply")]
+    NoReplyExpected { command: &'static str },
+    #[error("{command} reply has {got} payload bytes, expected {expected}")]
+    Length { command: &'static str, expected: usize, got: usize },
+}
+
+impl Reply {
+    /// Decodes `frame` as the reply to command byte `expected`. The shape (payload length)
+    /// must match exactly; pymycobot's length-driven guessing is what let mixed-up frames
+    /// through as positions.
+    pub fn decode(expected: u8, frame: &Frame) -> Result<Reply, ReplyError> {
+        let command = command_name(expected);
+        if frame.cmd != expected {
+            return Err(ReplyError::OtherCommand { expected: command, got: command_name(frame.cmd), got_code: frame.cmd });
+        }
+        let got = frame.payload.len();
+        match reply_shape(expected).unwrap_or(ReplyShape::None) {
+            ReplyShape::None => Err(ReplyError::NoReplyExpected { command }),
+            ReplyShape::Byte if got == 1 => Ok(Reply::Byte(frame.payload[0])),
+            ReplyShape::Byte => Err(ReplyError::Length { command, expected: 1, got }),
+            ReplyShape::Six if got == 12 => Ok(Reply::Six(read_i16s(&frame.payload))),
+            ReplyShape::Six => Err(ReplyError::Length { command, expected: 12, got }),
+        }
+    }
+
+    /// The reply frame for command byte `cmd` (what the firmware, or the emulator, writes).
+    pub fn to_frame(&self, cmd: u8) -> Frame {
+        let payload = match self {
+            Reply::Byte(b) => vec![*b],
+            Reply::Six(v) => {
+                let mut p = Vec::with_capacity(12);
+                push_i16s(&mut p, v);
+                p
+            }
+        };
+        Frame { cmd, payload }
+    }
+}
+
+/// Why the decoder dropped bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipReason {
+    /// Bytes before any `FE FE` header.
+    NoHeader,
+    /// A header whose LEN byte (read as signed, like pymycobot) is outside 2–30.
+    BadLength(i8),
+    /// A header whose frame does not end in `FA` where LEN says: a truncated frame or noise.
+    NoFooter,
+    /// A complete frame that overlaps a later complete frame starting inside it: most
+    /// likely a truncated frame followed by a whole one, so neither reading is trusted
+    /// for the outer one.
+    Ambiguous,
+}
+
+/// What the decoder found next in the stream.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Event {
+    Frame(Frame),
+    Skipped { bytes: usize, reason: SkipReason },
+}
+
+/// Counts of what a decoder has seen, for diagnostics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DecoderStats {
+    pub frames: u64,
+    pub skipped_bytes: u64,
+    pub skip_events: u64,
+}
+
+/// Streaming frame decoder: push bytes as they arrive, pull events. Holds at most one
+/// incomplete candidate frame (≤ 33 bytes) plus whatever was pushed and not yet pulled.
+#[derive(Debug, Default, Clone)]
+pub struct Decoder {
+    buf: Vec<u8>,
+    stats: DecoderStats,
+}
+
+impl Decoder {
+    pub fn new() -> Decoder {
+        Decoder::default()
+    }
+
+    /// Appends received bytes.
+    pub fn push(&mut self, bytes: &[u8]) {
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// Drops everything buffered (after flushing the port before a request).
+    pub fn clear(&mut self) {
+        self.buf.clear();
+    }
+
+    /// Bytes buffered and not yet returned as events.
+    pub fn pending(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Running counts.
+    pub fn stats(&self) -> DecoderStats {
+        self.stats
+    }
+
+    fn skip(&mut self, bytes: usize, reason: SkipReason) -> Option<Event> {
+        self.buf.drain(..bytes);
+        self.stats.skipped_bytes += bytes as u64;
+        self.stats.skip_events += 1;
+        Some(Event::Skipped { bytes, reason })
+    }
+
+    /// The next frame or skipped run, or `None` when more bytes are needed.
+    pub fn next_event(&mut self) -> Option<Event> {
+        let b = &self.buf;
+        if b.is_empty() {
+            return None;
+        }
+        let start = b.windows(2).position(|w| w == [HEADER, HEADER]);
+        let start = match start {
+            Some(s) => s,
+            // Keep a trailing lone FE: it may be the first half of a header.
+            None => {
+                let keep = usize::from(b.last() == Some(&HEADER));
+                let drop = b.len() - keep;
+                return if drop > 0 { self.skip(drop, SkipReason::NoHeader) } else { None };
+            }
+        };
+        if start > 0 {
+            return self.skip(start, SkipReason::NoHeader);
+        }
+        if b.len() < 3 {
+            return None;
+        }
+        let len = b[2] as i8;
+        if len < MIN_LEN as i8 || len > MAX_LEN as i8 {
+            return self.skip(1, SkipReason::BadLength(len));
+        }
+        let total = len as usize + 3;
+        if b.len() < total {
+            return None;
+        }
+        if b[total - 1] != FOOTER {
+            return self.skip(1, SkipReason::NoFooter);
+        }
+        if overlaps_later_frame(b, total) {
+            return self.skip(1, SkipReason::Ambiguous);
+        }
+        let frame = Frame { cmd: b[3], payload: b[4..total - 1].to_vec() };
+        self.buf.drain(..total);
+        self.stats.frames += 1;
+        Some(Event::Frame(frame))
+    }
+
+    /// The next whole frame, dropping skipped bytes; `None` when more bytes are needed.
+    pub fn next_frame(&mut self) -> Option<Frame> {
+        loop {
+            match self.next_event()? {
+                Event::Frame(f) => return Some(f),
+                Event::Skipped { .. } => continue,
+            }
+        }
+    }
+}
+
+/// Whether a complete, well-formed frame starts inside the candidate `b[..total]` (after
+/// its LEN byte) and ends beyond it. That is the signature of a truncated frame followed
+/// by a whole one whose byte happens to sit where the truncated frame's footer belongs.
+fn overlaps_later_frame(b: &[u8], total: usize) -> bool {
+    (3..total - 1).any(|j| {
+        if b[j] != HEADER || b.get(j + 1) != Some(&HEADER) {
+            return false;
+        }
+        let Some(&l) = b.get(j + 2) else { return false };
+        let l = l as i8;
+        if !(MIN_LEN as i8..=MAX_LEN as i8).contains(&l) {
+            return false;
+        }
+        let end = j + l as usize + 3;
+        end > total && b.get(end - 1) == Some(&FOOTER)
+    })
+}
+
+/// Decodes every complete frame in `bytes` (convenience for tests and recordings).
+pub fn decode_all(bytes: &[u8]) -> Vec<Frame> {
+    let mut d = Decoder::new();
+    d.push(bytes);
+    std::iter::from_fn(|| d.next_frame()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unhex(s: &str) -> Vec<u8> {
+        s.split_whitespace().map(|h| u8::from_str_radix(h, 16).unwrap()).collect()
+    }
+
+    #[test]
+    fn reference_vectors_from_pymycobot() {
+        assert_eq!(hex(&Command::PowerOn.encode()), "fe fe 02 10 fa");
+        assert_eq!(hex(&Command::GetAngles.encode()), "fe fe 02 20 fa");
+        assert_eq!(hex(&Command::GetSystemVersion.encode()), "fe fe 02 02 fa");
+        assert_eq!(
+            hex(&Command::send_angles_deg(&[10.0, 20.0, -5.0, 0.0, 0.0, 0.0], 50).unwrap().encode()),
+            "fe fe 0f 22 03 e8 07 d0 fe 0c 00 00 00 00 00 00 32 fa"
+        );
+        assert_eq!(hex(&Command::send_angle_deg(1, -45.5, 30).unwrap().encode()), "fe fe 06 21 01 ee 3a 1e fa");
+        assert_eq!(hex(&Command::SetColor { r: 255, g: 0, b: 128 }.encode()), "fe fe 05 6a ff 00 80 fa");
+    }
+
+    #[test]
+    fn reference_replies_decode() {
+        let frames = decode_all(&unhex("fe fe 0e 20 03 e8 07 d0 fe 0c 00 00 00 00 00 00 fa"));
+        assert_eq!(frames.len(), 1);
+        let Reply::Six(v) = Reply::decode(cmd::GET_ANGLES, &frames[0]).unwrap() else { panic!("shape") };
+        assert_eq!(v.map(wire_to_angle), [10.0, 20.0, -5.0, 0.0, 0.0, 0.0]);
+        let frames = decode_all(&unhex("fe fe 03 02 24 fa"));
+        assert_eq!(Reply::decode(cmd::GET_SYSTEM_VERSION, &frames[0]).unwrap(), Reply::Byte(0x24));
+    }
+
+    #[test]
+    fn truncation_toward_zero_matches_python_int() {
+        assert_eq!(angle_to_wire(0.29).unwrap(), 28);
+        assert_eq!(angle_to_wire(-0.29).unwrap(), -28);
+        assert_eq!(angle_to_wire(-45.5).unwrap(), -4550);
+        assert_eq!(position_to_wire(412.67).unwrap(), 4126);
+        assert!(angle_to_wire(400.0).is_err());
+        assert!(angle_to_wire(f64::NAN).is_err());
+    }
+
+    #[test]
+    fn other_commands_follow_the_rules() {
+        assert_eq!(hex(&Command::PowerOff.encode()), "fe fe 02 11 fa");
+        assert_eq!(hex(&Command::IsPowerOn.encode()), "fe fe 02 12 fa");
+        assert_eq!(hex(&Command::ReleaseAllServos.encode()), "fe fe 02 13 fa");
+        assert_eq!(hex(&Command::SetFreshMode(true).encode()), "fe fe 03 16 01 fa");
+        assert_eq!(hex(&Command::GetCoords.encode()), "fe fe 02 23 fa");
+        assert_eq!(hex(&Command::Stop.encode()), "fe fe 02 29 fa");
+        assert_eq!(hex(&Command::IsMoving.encode()), "fe fe 02 2b fa");
+        assert_eq!(hex(&Command::GetEncoders.encode()), "fe fe 02 3d fa");
+        assert_eq!(hex(&Command::FocusAllServos.encode()), "fe fe 03 57 00 fa");
+        assert_eq!(hex(&Command::GetErrorInformation.encode()), "fe fe 02 07 fa");
+        // send_coords([45.6, -63.4, 412.67, -90, 0, -90], 20, 1): x×10, angles×100.
+        assert_eq!(
+            hex(&Command::send_coords_mm(&[45.6, -63.4, 412.67, -90.0, 0.0, -90.0], 20, 1).unwrap().encode()),
+            "fe fe 10 25 01 c8 fd 86 10 1e dc d8 00 00 dc d8 14 01 fa"
+        );
+        assert_eq!(
+            hex(&Command::is_in_position(&[10.0, 20.0, -5.0, 0.0, 0.0, 0.0], false).unwrap().encode()),
+            "fe fe 0f 2a 03 e8 07 d0 fe 0c 00 00 00 00 00 00 00 fa"
+        );
+    }
+
+    #[test]
+    fn decoder_handles_garbage_fe_inside_payloads_and_split_input() {
+        let reply = unhex("fe fe 0e 20 03 e8 07 d0 fe 0c 00 00 00 00 00 00 fa");
+        let mut stream = unhex("00 fe 13 fe fa fa fe fe 7f fe fe 01");
+        stream.extend_from_slice(&reply);
+        let mut d = Decoder::new();
+        let mut frames = vec![];
+        for chunk in stream.chunks(3) {
+            d.push(chunk);
+            while let Some(f) = d.next_frame() {
+                frames.push(f);
+            }
+        }
+        assert_eq!(frames, vec![Frame { cmd: 0x20, payload: reply[4..16].to_vec() }]);
+    }
+
+    #[test]
+    fn bad_len_is_skipped_and_reported() {
+        let mut d = Decoder::new();
+        d.push(&unhex("fe fe 1f 20 fa fe fe 02 10 fa"));
+        assert_eq!(d.next_event(), Some(Event::Skipped { bytes: 1, reason: SkipReason::BadLength(31) }));
+        assert_eq!(d.next_frame(), Some(Frame { cmd: 0x10, payload: vec![] }));
+        let mut d = Decoder::new();
+        d.push(&unhex("fe fe 80 fe fe 03 02 24 fa"));
+        assert_eq!(d.next_event(), Some(Event::Skipped { bytes: 1, reason: SkipReason::BadLength(-128) }));
+        assert_eq!(d.next_frame(), Some(Frame { cmd: 0x02, payload: vec![0x24] }));
+    }
+
+    #[test]
+    fn truncated_frame_then_whole_frame_yields_only_the_whole_one() {
+        let whole = unhex("fe fe 0e 20 03 e8 07 d0 fe 0c 00 00 00 00 00 00 fa");
+        for cut in 3..whole.len() - 1 {
+            let mut s = whole[..cut].to_vec();
+            s.extend_from_slice(&whole);
+            let frames = decode_all(&s);
+            assert_eq!(frames, vec![Frame { cmd: 0x20, payload: whole[4..16].to_vec() }], "cut {cut}");
+        }
+    }
+
+    #[test]
+    fn truncated_frame_whose_footer_slot_holds_fa_is_not_trusted() {
+        // Reply for angles [10, 2.5 …]: its 9th byte is FA. Truncated after 7 bytes, then
+        // whole: the footer slot of the truncated one lands on that FA.
+        let whole = Reply::Six([1000, 250, 0, 0, 0, 0]).to_frame(cmd::GET_ANGLES).encode();
+        let mut s = whole[..7].to_vec();
+        s.extend_from_slice(&whole);
+        assert_eq!(s[16], FOOTER, "test premise: coincidental footer");
+        let frames = decode_all(&s);
+        assert_eq!(frames, vec![Frame { cmd: 0x20, payload: whole[4..16].to_vec() }]);
+    }
+
+    #[test]
+    fn reply_for_another_command_or_wrong_length_is_refused() {
+        let f = Frame { cmd: cmd::IS_MOVING, payload: vec![1] };
+        assert!(matches!(Reply::decode(cmd::GET_ANGLES, &f), Err(ReplyError::OtherCommand { .. })));
+        let f = Frame { cmd: cmd::GET_ANGLES, payload: vec![1, 2] };
+        assert!(matches!(Reply::decode(cmd::GET_ANGLES, &f), Err(ReplyError::Length { expected: 12, got: 2, .. })));
+    }
+
+    #[test]
+    fn parse_rejects_malformed_requests() {
+        assert_eq!(
+            Command::parse(&Frame { cmd: 0x21, payload: vec![7, 0, 0, 10] }),
+            Err(CodecError::JointId(7))
+        );
+        assert_eq!(Command::parse(&Frame { cmd: 0x22, payload: vec![0; 13].into_iter().chain([101]).skip(1).collect() }), Err(CodecError::Speed(101)));
+        assert_eq!(Command::parse(&Frame { cmd: 0x99, payload: vec![] }), Err(CodecError::UnknownCommand(0x99)));
+        assert!(Frame::new(0x22, vec![0; 29]).is_err());
+    }
+}
