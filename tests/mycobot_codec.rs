@@ -19,10 +19,7 @@ const PYMYCOBOT: &[(&str, &str)] = &[
     ("set_fresh_mode(1)", "fe fe 03 16 01 fa"),
     ("set_fresh_mode(0)", "fe fe 03 16 00 fa"),
     ("send_angle(6,179.99,100)", "fe fe 06 21 06 46 4f 64 fa"),
-    (
-        "send_angles([0.29,-0.29,-22.5,-22.5,12.34,-179.99],1)",
-        "fe fe 0f 22 00 1c ff e4 f7 36 f7 36 04 d2 b9 b1 01 fa",
-    ),
+    ("send_angles([0.29,-0.29,-22.5,-22.5,12.34,-179.99],1)", "fe fe 0f 22 00 1c ff e4 f7 36 f7 36 04 d2 b9 b1 01 fa"),
     ("get_coords", "fe fe 02 23 fa"),
     ("send_coords([45.6,-63.4,412.67,-90,0,-90],20,1)", "fe fe 10 25 01 c8 fd 86 10 1e dc d8 00 00 dc d8 14 01 fa"),
     (

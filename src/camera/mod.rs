@@ -1,6 +1,8 @@
 //! Cameras: one trait for the webcam, HTTP cameras and the simulated camera.
 
+pub mod http;
 pub mod sim;
+pub mod v4l;
 
 use std::sync::Arc;
 

@@ -185,19 +185,37 @@ pub enum Command {
     SetFreshMode(bool),
     GetAngles,
     /// Joint id 1–6, angle in centidegrees, speed 0–100.
-    SendAngle { joint: u8, angle: i16, speed: u8 },
+    SendAngle {
+        joint: u8,
+        angle: i16,
+        speed: u8,
+    },
     /// Six angles in centidegrees, speed 0–100.
-    SendAngles { angles: [i16; 6], speed: u8 },
+    SendAngles {
+        angles: [i16; 6],
+        speed: u8,
+    },
     GetCoords,
     /// x, y, z in 0.1 mm, rx, ry, rz in centidegrees; speed 0–100; mode (0 angular, 1 linear).
-    SendCoords { coords: [i16; 6], speed: u8, mode: u8 },
+    SendCoords {
+        coords: [i16; 6],
+        speed: u8,
+        mode: u8,
+    },
     Stop,
     /// Six values (angles, or coordinates when `coords`), in wire units.
-    IsInPosition { values: [i16; 6], coords: bool },
+    IsInPosition {
+        values: [i16; 6],
+        coords: bool,
+    },
     IsMoving,
     GetEncoders,
     FocusAllServos,
-    SetColor { r: u8, g: u8, b: u8 },
+    SetColor {
+        r: u8,
+        g: u8,
+        b: u8,
+    },
 }
 
 /// What a command's reply carries.
@@ -215,8 +233,17 @@ pub enum ReplyShape {
 pub fn reply_shape(cmd: u8) -> Option<ReplyShape> {
     use cmd::*;
     Some(match cmd {
-        GET_SYSTEM_VERSION | GET_ERROR_INFORMATION | POWER_ON | POWER_OFF | IS_POWER_ON | RELEASE_ALL_SERVOS
-        | SET_FRESH_MODE | STOP | IS_IN_POSITION | IS_MOVING | FOCUS_ALL_SERVOS => ReplyShape::Byte,
+        GET_SYSTEM_VERSION
+        | GET_ERROR_INFORMATION
+        | POWER_ON
+        | POWER_OFF
+        | IS_POWER_ON
+        | RELEASE_ALL_SERVOS
+        | SET_FRESH_MODE
+        | STOP
+        | IS_IN_POSITION
+        | IS_MOVING
+        | FOCUS_ALL_SERVOS => ReplyShape::Byte,
         GET_ANGLES | GET_COORDS | GET_ENCODERS => ReplyShape::Six,
         SEND_ANGLE | SEND_ANGLES | SEND_COORDS | SET_COLOR => ReplyShape::None,
         _ => return None,
@@ -448,7 +475,11 @@ impl Reply {
     pub fn decode(expected: u8, frame: &Frame) -> Result<Reply, ReplyError> {
         let command = command_name(expected);
         if frame.cmd != expected {
-            return Err(ReplyError::OtherCommand { expected: command, got: command_name(frame.cmd), got_code: frame.cmd });
+            return Err(ReplyError::OtherCommand {
+                expected: command,
+                got: command_name(frame.cmd),
+                got_code: frame.cmd,
+            });
         }
         let got = frame.payload.len();
         match reply_shape(expected).unwrap_or(ReplyShape::None) {
@@ -747,11 +778,11 @@ mod tests {
 
     #[test]
     fn parse_rejects_malformed_requests() {
+        assert_eq!(Command::parse(&Frame { cmd: 0x21, payload: vec![7, 0, 0, 10] }), Err(CodecError::JointId(7)));
         assert_eq!(
-            Command::parse(&Frame { cmd: 0x21, payload: vec![7, 0, 0, 10] }),
-            Err(CodecError::JointId(7))
+            Command::parse(&Frame { cmd: 0x22, payload: vec![0; 13].into_iter().chain([101]).skip(1).collect() }),
+            Err(CodecError::Speed(101))
         );
-        assert_eq!(Command::parse(&Frame { cmd: 0x22, payload: vec![0; 13].into_iter().chain([101]).skip(1).collect() }), Err(CodecError::Speed(101)));
         assert_eq!(Command::parse(&Frame { cmd: 0x99, payload: vec![] }), Err(CodecError::UnknownCommand(0x99)));
         assert!(Frame::new(0x22, vec![0; 29]).is_err());
     }

@@ -48,8 +48,14 @@ pub fn reply_policy(c: &Command) -> ReplyPolicy {
     match c {
         SendAngle { .. } | SendAngles { .. } | SendCoords { .. } | SetColor { .. } | Stop => ReplyPolicy::FireAndForget,
         PowerOn | PowerOff | ReleaseAllServos | FocusAllServos | SetFreshMode(_) => ReplyPolicy::Ack,
-        GetSystemVersion | GetErrorInformation | IsPowerOn | GetAngles | GetCoords | IsInPosition { .. }
-        | IsMoving | GetEncoders => ReplyPolicy::Read,
+        GetSystemVersion
+        | GetErrorInformation
+        | IsPowerOn
+        | GetAngles
+        | GetCoords
+        | IsInPosition { .. }
+        | IsMoving
+        | GetEncoders => ReplyPolicy::Read,
     }
 }
 
@@ -419,7 +425,9 @@ pub fn frame_within_limits(limits: &JointLimits, c: &Command) -> bool {
             *speed <= 100 && angles.iter().zip(&ranges).all(|(&w, r)| r.contains(codec::wire_to_angle(w)))
         }
         Command::SendAngle { joint, angle, speed } => {
-            (1..=6).contains(joint) && *speed <= 100 && ranges[*joint as usize - 1].contains(codec::wire_to_angle(*angle))
+            (1..=6).contains(joint)
+                && *speed <= 100
+                && ranges[*joint as usize - 1].contains(codec::wire_to_angle(*angle))
         }
         // Cartesian moves would need the firmware's inverse kinematics to check.
         Command::SendCoords { .. } => false,
@@ -595,7 +603,12 @@ impl Link {
                 self.stats.bad_replies += 1;
                 return Err(ArmError::BadReply {
                     command: "get_angles",
-                    detail: format!("joint {} reads {v}°, outside what it can reach [{}, {}]", j + 1, hard.min, hard.max),
+                    detail: format!(
+                        "joint {} reads {v}°, outside what it can reach [{}, {}]",
+                        j + 1,
+                        hard.min,
+                        hard.max
+                    ),
                 });
             }
         }
@@ -704,10 +717,9 @@ impl Worker {
                 Err(e) => self.down(e.to_string()),
             },
             Conn::Settling { until, .. } if now >= *until => {
-                let Conn::Settling { link, .. } = std::mem::replace(
-                    &mut self.conn,
-                    Conn::Down { retry_at: now, reason: String::new() },
-                ) else {
+                let Conn::Settling { link, .. } =
+                    std::mem::replace(&mut self.conn, Conn::Down { retry_at: now, reason: String::new() })
+                else {
                     unreachable!()
                 };
                 self.handshake(link);
@@ -859,7 +871,9 @@ impl Worker {
                 self.write_checked(c)
             }
             Op::Angles => self.exchange(|l| l.read_angles()).map(Answer::Angles),
-            Op::Coords => self.exchange(|l| l.read_six(Command::GetCoords)).map(|w| Answer::Angles(codec::wire_to_coords(&w))),
+            Op::Coords => {
+                self.exchange(|l| l.read_six(Command::GetCoords)).map(|w| Answer::Angles(codec::wire_to_coords(&w)))
+            }
             Op::Encoders => self
                 .exchange(|l| {
                     let c = l.read_six(Command::GetEncoders)?;
@@ -905,9 +919,9 @@ impl Worker {
         if !frame_within_limits(&self.cfg.limits, &c) {
             self.shared.stats(|s| s.refused_targets += 1);
             let detail = match &c {
-                Command::SendAngles { angles, .. } => target_to_wire(&self.cfg.limits, &angles.map(codec::wire_to_angle))
-                    .err()
-                    .map(|e| e.to_string()),
+                Command::SendAngles { angles, .. } => {
+                    target_to_wire(&self.cfg.limits, &angles.map(codec::wire_to_angle)).err().map(|e| e.to_string())
+                }
                 _ => None,
             };
             return Err(ArmError::Offline(format!(

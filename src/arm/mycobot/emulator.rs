@@ -612,8 +612,8 @@ pub fn run_emulator_cli(args: EmulateArgs) -> anyhow::Result<()> {
         },
         ..EmulatorOptions::default()
     };
-    let (emu, path) = Emulator::spawn(opts)
-        .map_err(|e| anyhow::anyhow!("cannot open a pseudo-terminal for the emulator: {e}"))?;
+    let (emu, path) =
+        Emulator::spawn(opts).map_err(|e| anyhow::anyhow!("cannot open a pseudo-terminal for the emulator: {e}"))?;
     let ctl = emu.control();
     println!("MyCobot 280 emulator listening on {}", path.display());
     println!(
