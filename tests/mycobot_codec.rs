@@ -177,7 +177,7 @@ proptest! {
                 }
             }
             // Only an incomplete candidate frame may stay buffered.
-            prop_assert!(d.pending() <= 33);
+            prop_assert!(d.pending() <= codec::MAX_PENDING);
         }
         prop_assert_eq!(consumed + d.pending(), stream.len());
     }
@@ -219,6 +219,32 @@ proptest! {
                 prop_assert_eq!(got, r);
             }
         }
+    }
+
+    #[test]
+    fn truncated_reply_then_other_frames_never_yields_a_wrong_value(
+        (c, r) in arb_reply(), (c2, r2) in arb_reply(), cut in 3usize..16, fe in any::<bool>(), chunk in 1usize..8,
+    ) {
+        let whole = r.to_frame(c).encode();
+        let cut = cut.min(whole.len() - 1);
+        let mut s = whole[..cut].to_vec();
+        s.extend_from_slice(&r2.to_frame(c2).encode());
+        if fe {
+            s.push(0xFE);
+        }
+        s.extend_from_slice(&whole);
+        let mut d = Decoder::new();
+        let mut got_whole = false;
+        for part in s.chunks(chunk) {
+            d.push(part);
+            while let Some(f) = d.next_frame() {
+                if let Ok(got) = Reply::decode(c, &f) {
+                    prop_assert!(got == r || (c2 == c && got == r2), "wrong value {:?}", got);
+                    got_whole |= got == r;
+                }
+            }
+        }
+        prop_assert!(got_whole, "the whole reply was lost");
     }
 
     #[test]

@@ -43,7 +43,7 @@ fuzz_target!(|data: &[u8]| {
                 }
             }
         }
-        assert!(d.pending() <= 33, "decoder buffered {} bytes", d.pending());
+        assert!(d.pending() <= codec::MAX_PENDING, "decoder buffered {} bytes", d.pending());
     }
     assert_eq!(accounted + d.pending(), stream.len());
 });

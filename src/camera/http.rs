@@ -426,12 +426,20 @@ pub fn multipart_boundary(content_type: &str) -> Option<String> {
 
 /// Reads one part of a multipart stream: skips to the boundary line, reads the part
 /// headers, then the body by `Content-Length` or up to the next boundary.
-pub fn read_mjpeg_part<R: BufRead>(r: &mut R, boundary: &str, max_bytes: usize) -> std::io::Result<Vec<u8>> {
+///
+/// `pending_boundary` carries state between calls: a part without `Content-Length` ends
+/// by reading the next boundary line, so the next call must not look for it again.
+pub fn read_mjpeg_part<R: BufRead>(
+    r: &mut R,
+    boundary: &str,
+    max_bytes: usize,
+    pending_boundary: &mut bool,
+) -> std::io::Result<Vec<u8>> {
     use std::io::{Error, ErrorKind};
     let delim = format!("--{boundary}");
     let mut line = Vec::new();
     let mut skipped = 0usize;
-    loop {
+    while !std::mem::take(pending_boundary) {
         line.clear();
         if r.read_until(b'\n', &mut line)? == 0 {
             return Err(Error::new(ErrorKind::UnexpectedEof, "stream ended"));
@@ -469,33 +477,28 @@ pub fn read_mjpeg_part<R: BufRead>(r: &mut R, boundary: &str, max_bytes: usize) 
         r.read_exact(&mut body)?;
         return Ok(body);
     }
-    // No length: the body runs to the CRLF before the next boundary line, which is left
-    // for the next call to find.
+    // No length: the body runs to the CRLF before the next boundary line. A boundary
+    // always starts a line, so whole lines are read and checked; the boundary line is
+    // consumed here and `pending_boundary` tells the next call it already passed it.
     let mut body = Vec::new();
     loop {
-        let buf = r.fill_buf()?;
-        if buf.is_empty() {
+        line.clear();
+        if r.read_until(b'\n', &mut line)? == 0 {
             return Err(Error::new(ErrorKind::UnexpectedEof, "stream ended in a part"));
         }
+        if line.starts_with(delim.as_bytes()) {
+            if body.ends_with(b"\r\n") {
+                body.truncate(body.len() - 2);
+            } else if body.ends_with(b"\n") {
+                body.truncate(body.len() - 1);
+            }
+            *pending_boundary = true;
+            return Ok(body);
+        }
+        body.extend_from_slice(&line);
         if body.len() > max_bytes {
             return Err(Error::new(ErrorKind::InvalidData, format!("part exceeds {max_bytes} bytes")));
         }
-        // A boundary starts a line; look for it at the start of what is buffered when the
-        // body so far ends a line.
-        if body.ends_with(b"\n") && buf.len() >= delim.len() && buf.starts_with(delim.as_bytes()) {
-            let trim = if body.ends_with(b"\r\n") { 2 } else { 1 };
-            body.truncate(body.len() - trim);
-            return Ok(body);
-        }
-        if body.ends_with(b"\n") && buf.len() < delim.len() && delim.as_bytes().starts_with(buf) {
-            // Too few bytes buffered to tell; take one and look again.
-            body.push(buf[0]);
-            r.consume(1);
-            continue;
-        }
-        let n = buf.iter().position(|&b| b == b'\n').map(|i| i + 1).unwrap_or(buf.len());
-        body.extend_from_slice(&buf[..n]);
-        r.consume(n);
     }
 }
 
@@ -507,6 +510,7 @@ fn stream_loop(
 ) {
     let mut backoff = Backoff::new(&cfg.retry);
     while !slot.stop.load(Ordering::SeqCst) {
+        let mut pending_boundary = false;
         let (mut reader, boundary) = match opened.take() {
             Some(o) => o,
             None => match open_stream(&cfg, &agent) {
@@ -524,7 +528,7 @@ fn stream_loop(
             if slot.stop.load(Ordering::SeqCst) {
                 return;
             }
-            match read_mjpeg_part(&mut reader, &boundary, cfg.max_bytes) {
+            match read_mjpeg_part(&mut reader, &boundary, cfg.max_bytes, &mut pending_boundary) {
                 Ok(bytes) => match decode_image(&bytes) {
                     Ok(img) => {
                         backoff.reset();
@@ -582,15 +586,18 @@ mod tests {
     fn parts_with_and_without_length() {
         let s = b"--b\r\nContent-Type: image/jpeg\r\nContent-Length: 4\r\n\r\nAB\nC\r\n--b\r\nContent-Type: image/jpeg\r\n\r\nX\r\nY--bZ\r\n--b\r\n";
         let mut r = BufReader::with_capacity(3, &s[..]);
-        assert_eq!(read_mjpeg_part(&mut r, "b", 1000).unwrap(), b"AB\nC");
-        assert_eq!(read_mjpeg_part(&mut r, "b", 1000).unwrap(), b"X\r\nY--bZ");
-        assert!(read_mjpeg_part(&mut r, "b", 1000).is_err());
+        let mut pending = false;
+        assert_eq!(read_mjpeg_part(&mut r, "b", 1000, &mut pending).unwrap(), b"AB\nC");
+        assert_eq!(read_mjpeg_part(&mut r, "b", 1000, &mut pending).unwrap(), b"X\r\nY--bZ");
+        assert!(pending);
+        // The third part starts right after the boundary already read, then the stream ends.
+        assert!(read_mjpeg_part(&mut r, "b", 1000, &mut pending).is_err());
     }
 
     #[test]
     fn oversized_parts_are_refused() {
         let s = b"--b\r\nContent-Length: 5000\r\n\r\n";
-        assert!(read_mjpeg_part(&mut &s[..], "b", 1000).is_err());
+        assert!(read_mjpeg_part(&mut &s[..], "b", 1000, &mut false).is_err());
     }
 
     #[test]

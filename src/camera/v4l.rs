@@ -428,7 +428,7 @@ mod tests {
     #[cfg(not(feature = "v4l"))]
     #[test]
     fn without_the_feature_the_error_says_how_to_get_it() {
-        let Err(e) = V4lCamera::new(V4lConfig::default()) else { panic!("no webcam support expected") };
+        let e = V4lCamera::new(V4lConfig::default()).err().expect("no webcam support in this build");
         assert!(e.to_string().contains("--features v4l"), "{e}");
     }
 }

@@ -17,6 +17,8 @@ pub const MAX_LEN: u8 = 30;
 pub const MIN_LEN: u8 = 2;
 /// Largest payload a frame can carry.
 pub const MAX_PAYLOAD: usize = (MAX_LEN - 2) as usize;
+/// Most bytes a drained [`Decoder`] keeps: a candidate frame and an overlapping one.
+pub const MAX_PENDING: usize = 2 * (MAX_LEN as usize + 3);
 
 /// Command bytes (the CMD field).
 pub mod cmd {
@@ -514,9 +516,10 @@ pub enum SkipReason {
     BadLength(i8),
     /// A header whose frame does not end in `FA` where LEN says: a truncated frame or noise.
     NoFooter,
-    /// A complete frame that overlaps a later complete frame starting inside it: most
-    /// likely a truncated frame followed by a whole one, so neither reading is trusted
-    /// for the outer one.
+    /// A frame-shaped run with a whole frame starting inside it: most likely a truncated
+    /// frame followed by a whole one. Without a checksum the outer reading cannot be
+    /// trusted, so it is dropped (a legitimate frame whose payload happens to contain a
+    /// whole frame is lost too: a retry, never a wrong value).
     Ambiguous,
 }
 
@@ -535,8 +538,9 @@ pub struct DecoderStats {
     pub skip_events: u64,
 }
 
-/// Streaming frame decoder: push bytes as they arrive, pull events. Holds at most one
-/// incomplete candidate frame (≤ 33 bytes) plus whatever was pushed and not yet pulled.
+/// Streaming frame decoder: push bytes as they arrive, pull events. Once the events are
+/// drained it holds at most [`MAX_PENDING`] bytes: one incomplete candidate frame, or a
+/// candidate and the start of a frame overlapping it that decides whether it is trusted.
 #[derive(Debug, Default, Clone)]
 pub struct Decoder {
     buf: Vec<u8>,
@@ -608,8 +612,10 @@ impl Decoder {
         if b[total - 1] != FOOTER {
             return self.skip(1, SkipReason::NoFooter);
         }
-        if overlaps_later_frame(b, total) {
-            return self.skip(1, SkipReason::Ambiguous);
+        match inner_frames(b, total) {
+            Inner::Frame => return self.skip(1, SkipReason::Ambiguous),
+            Inner::Undecided => return None,
+            Inner::Clean => {}
         }
         let frame = Frame { cmd: b[3], payload: b[4..total - 1].to_vec() };
         self.buf.drain(..total);
@@ -628,22 +634,41 @@ impl Decoder {
     }
 }
 
-/// Whether a complete, well-formed frame starts inside the candidate `b[..total]` (after
-/// its LEN byte) and ends beyond it. That is the signature of a truncated frame followed
-/// by a whole one whose byte happens to sit where the truncated frame's footer belongs.
-fn overlaps_later_frame(b: &[u8], total: usize) -> bool {
-    (3..total - 1).any(|j| {
-        if b[j] != HEADER || b.get(j + 1) != Some(&HEADER) {
-            return false;
+/// What lies inside a candidate frame `b[..total]` after its LEN byte.
+enum Inner {
+    /// No header of a possible frame.
+    Clean,
+    /// A whole well-formed frame starts inside the candidate: the signature of a truncated
+    /// frame followed by another one (whose byte happens to sit where the truncated one's
+    /// footer belongs). The candidate is not trusted.
+    Frame,
+    /// A header starts inside whose frame would end past the bytes buffered so far:
+    /// undecidable until more bytes come.
+    Undecided,
+}
+
+fn inner_frames(b: &[u8], total: usize) -> Inner {
+    let mut undecided = false;
+    for j in 3..total - 1 {
+        if b[j] != HEADER || b[j + 1] != HEADER {
+            continue;
         }
-        let Some(&l) = b.get(j + 2) else { return false };
-        let l = l as i8;
+        // j ≤ total − 3 here (b[total − 1] is the footer), so the LEN byte is buffered.
+        let l = b[j + 2] as i8;
         if !(MIN_LEN as i8..=MAX_LEN as i8).contains(&l) {
-            return false;
+            continue;
         }
-        let end = j + l as usize + 3;
-        end > total && b.get(end - 1) == Some(&FOOTER)
-    })
+        match b.get(j + l as usize + 2) {
+            Some(&FOOTER) => return Inner::Frame,
+            Some(_) => {}
+            None => undecided = true,
+        }
+    }
+    if undecided {
+        Inner::Undecided
+    } else {
+        Inner::Clean
+    }
 }
 
 /// Decodes every complete frame in `bytes` (convenience for tests and recordings).
@@ -758,9 +783,9 @@ mod tests {
 
     #[test]
     fn truncated_frame_whose_footer_slot_holds_fa_is_not_trusted() {
-        // Reply for angles [10, 2.5 …]: its 9th byte is FA. Truncated after 7 bytes, then
-        // whole: the footer slot of the truncated one lands on that FA.
-        let whole = Reply::Six([1000, 250, 0, 0, 0, 0]).to_frame(cmd::GET_ANGLES).encode();
+        // Reply for angles [10, 0, 2.5, …]: its byte 9 is FA. Truncated after 7 bytes,
+        // then whole: the footer slot of the truncated one lands on that FA.
+        let whole = Reply::Six([1000, 0, 250, 0, 0, 0]).to_frame(cmd::GET_ANGLES).encode();
         let mut s = whole[..7].to_vec();
         s.extend_from_slice(&whole);
         assert_eq!(s[16], FOOTER, "test premise: coincidental footer");
