@@ -14,7 +14,7 @@ use image::{Rgb, RgbImage};
 
 /// A JPEG whose colour encodes `k`, so tests can tell frames apart.
 fn jpeg(k: u8) -> Vec<u8> {
-    let img = RgbImage::from_pixel(48, 32, Rgb([k, 255 - k, 60]));
+    let img = RgbImage::from_pixel(48, 32, Rgb([k.wrapping_mul(50), 128, 60]));
     let mut out = std::io::Cursor::new(Vec::new());
     image::DynamicImage::ImageRgb8(img).write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
     out.into_inner()

@@ -127,12 +127,15 @@ pub(crate) struct SlotState {
     pub(crate) latest: Option<Frame>,
     pub(crate) status: CameraStatus,
     pub(crate) seq: u64,
+    /// Set once the capture thread has failed: from then on an offline camera fails
+    /// captures at once, while before its first attempt they wait for it.
+    pub(crate) failed: bool,
 }
 
 impl FrameSlot {
     pub(crate) fn new(initial: CameraStatus) -> Arc<FrameSlot> {
         Arc::new(FrameSlot {
-            state: Mutex::new(SlotState { latest: None, status: initial, seq: 0 }),
+            state: Mutex::new(SlotState { latest: None, status: initial, seq: 0, failed: false }),
             fresh: Condvar::new(),
             stop: AtomicBool::new(false),
         })
@@ -155,13 +158,14 @@ impl FrameSlot {
         self.fresh.notify_all();
     }
 
-    /// Marks the camera offline; waiting captures fail at once with the reason.
+    /// Marks the camera offline after a failure; waiting captures fail at once with the reason.
     pub(crate) fn offline(&self, reason: String) {
         let mut s = self.lock();
         if s.status != CameraStatus::Offline(reason.clone()) {
             tracing::warn!("camera offline: {reason}");
         }
         s.status = CameraStatus::Offline(reason);
+        s.failed = true;
         drop(s);
         self.fresh.notify_all();
     }
@@ -171,7 +175,7 @@ impl FrameSlot {
     }
 
     /// The first frame newer than `after`, waiting up to `timeout`. Fails at once while
-    /// offline, so callers get the reason instead of a long wait.
+    /// offline after a failure, so callers get the reason instead of a long wait.
     pub(crate) fn next_after(&self, after: u64, timeout: Duration) -> Result<Frame, CameraError> {
         let end = Instant::now() + timeout;
         let mut s = self.lock();
@@ -181,7 +185,7 @@ impl FrameSlot {
                     return Ok(f.clone());
                 }
             }
-            if let CameraStatus::Offline(r) = &s.status {
+            if let (CameraStatus::Offline(r), true) = (&s.status, s.failed) {
                 return Err(CameraError::Offline(r.clone()));
             }
             let now = Instant::now();
