@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::http::RetryConfig;
 #[cfg(feature = "v4l")]
-use super::http::{Backoff, FrameSlot};
+use super::http::FrameSlot;
 use super::CameraError;
 #[cfg(feature = "v4l")]
 use super::{Camera, CameraStatus, Frame};
