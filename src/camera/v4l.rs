@@ -18,9 +18,9 @@ use std::time::Duration;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use super::http::RetryConfig;
 #[cfg(feature = "v4l")]
 use super::http::FrameSlot;
+use super::http::RetryConfig;
 use super::CameraError;
 #[cfg(feature = "v4l")]
 use super::{Camera, CameraStatus, Frame};

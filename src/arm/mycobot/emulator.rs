@@ -612,6 +612,13 @@ pub fn run_emulator_cli(args: EmulateArgs) -> anyhow::Result<()> {
         },
         ..EmulatorOptions::default()
     };
+    // Before the device path exists, so that whoever waits for it can already stop us.
+    let action = SigAction::new(SigHandler::Handler(on_signal), SaFlags::empty(), SigSet::empty());
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        sigaction(Signal::SIGINT, &action)?;
+        sigaction(Signal::SIGTERM, &action)?;
+    }
     let (emu, path) =
         Emulator::spawn(opts).map_err(|e| anyhow::anyhow!("cannot open a pseudo-terminal for the emulator: {e}"))?;
     let ctl = emu.control();
@@ -621,12 +628,6 @@ pub fn run_emulator_cli(args: EmulateArgs) -> anyhow::Result<()> {
         ctl.pty_name().map(|p| p.display().to_string()).unwrap_or_default(),
         path.display()
     );
-    let action = SigAction::new(SigHandler::Handler(on_signal), SaFlags::empty(), SigSet::empty());
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        sigaction(Signal::SIGINT, &action)?;
-        sigaction(Signal::SIGTERM, &action)?;
-    }
     let mut next_flap = args.flap_s.map(|s| Instant::now() + Duration::from_secs_f64(s));
     while !INTERRUPTED.load(Ordering::SeqCst) {
         thread::sleep(Duration::from_millis(50));
