@@ -29,6 +29,15 @@ pub enum Command {
     /// The simulator.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Firmware emulators, for trying the drivers without hardware.
+    #[command(subcommand)]
+    Emulate(EmulateCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EmulateCommand {
+    /// Emulates a MyCobot 280's firmware on a pseudo-terminal and prints its device path.
+    Mycobot(crate::arm::mycobot::EmulateArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -71,9 +80,9 @@ pub fn load_config(path: Option<&PathBuf>) -> Result<Config> {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
-    let cfg = load_config(cli.config.as_ref())?;
     match cli.command {
-        Command::Sim(SimCommand::Render(args)) => sim_render(cfg, args),
+        Command::Sim(SimCommand::Render(args)) => sim_render(load_config(cli.config.as_ref())?, args),
+        Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }
 
