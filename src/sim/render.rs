@@ -81,6 +81,9 @@ pub struct Renderer {
     rays: Vec<[f32; 2]>,
     /// Standard-normal samples for sensor noise.
     noise: Vec<f32>,
+    /// `noise` scaled by the last frame's σ, as integers.
+    noise_i16: Vec<i16>,
+    noise_i16_sigma: f32,
     frame: u64,
 }
 
@@ -111,7 +114,7 @@ impl Renderer {
             noise.push((r * (std::f64::consts::TAU * b).cos()) as f32);
             noise.push((r * (std::f64::consts::TAU * b).sin()) as f32);
         }
-        Renderer { intr, rays, noise, frame: 0 }
+        Renderer { intr, rays, noise, noise_i16: Vec::new(), noise_i16_sigma: f32::NAN, frame: 0 }
     }
 
     pub fn intrinsics(&self) -> Intrinsics {
@@ -275,15 +278,28 @@ impl Renderer {
                     (vmax.ceil().max(0.0) as usize + 1).min(h),
                 )
             };
+            // Along a pixel row everything is linear in the ray's image coordinates
+            // (rx, ry): d = fwd + rx·right + ry·down. So the plane's denominator n·d and the
+            // texture coordinates' numerators are three affine forms, and each pixel costs
+            // one division.
             let num = dot(n, sub(c, o));
+            let oc = sub(o, c);
+            let (oc1, oc2) = (dot(oc, e1), dot(oc, e2));
+            let lin = |a: V3| (dot(a, fwd), dot(a, right), dot(a, down));
+            let (n0, nr, nd) = lin(n);
+            let (a0, ar, ad) = lin(e1);
+            let (b0, br, bd) = lin(e2);
             let (tw, th) = (tex.width() as f32, tex.height() as f32);
+            let (tw_u, th_u) = (tex.width(), tex.height());
+            let texels = tex.as_raw();
             let tint_o = spec.tint;
             let id = placed.index as u16 + 1;
+            let (inv_w, inv_h) = (1.0 / (2.0 * hw), 1.0 / (2.0 * hh));
             for v in v0..v1 {
                 for u in u0..u1 {
                     let i = v * w + u;
-                    let d = world(self.rays[i]);
-                    let den = dot(n, d);
+                    let [rx, ry] = self.rays[i];
+                    let den = n0 + rx * nr + ry * nd;
                     if den.abs() < 1e-6 {
                         continue;
                     }
@@ -291,13 +307,14 @@ impl Renderer {
                     if t <= 0.0 || t >= depth[i] {
                         continue;
                     }
-                    let hp = [o[0] + t * d[0] - c[0], o[1] + t * d[1] - c[1], o[2] + t * d[2] - c[2]];
-                    let s = 0.5 + dot(hp, e1) / (2.0 * hw);
-                    let r = 0.5 - dot(hp, e2) / (2.0 * hh);
+                    let s = 0.5 + (oc1 + t * (a0 + rx * ar + ry * ad)) * inv_w;
+                    let r = 0.5 - (oc2 + t * (b0 + rx * br + ry * bd)) * inv_h;
                     if !(0.0..1.0).contains(&s) || !(0.0..1.0).contains(&r) {
                         continue;
                     }
-                    let px = tex.get_pixel((s * tw) as u32, (r * th) as u32).0;
+                    let (tx, ty) = (((s * tw) as u32).min(tw_u - 1), ((r * th) as u32).min(th_u - 1));
+                    let k = 4 * (ty * tw_u + tx) as usize;
+                    let px = &texels[k..k + 4];
                     if px[3] < 128 {
                         continue;
                     }
@@ -312,10 +329,22 @@ impl Renderer {
 
         // Sensor noise: stronger when the room is dark (the webcam raises its gain).
         let sigma = 2.0 + 6.0 * (1.0 - light).clamp(0.0, 1.0);
-        let mut k = (noise_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
-        for b in rgb.iter_mut() {
-            k = (k + 1) & (NOISE_LEN - 1);
-            *b = (*b as f32 + sigma * self.noise[k]).clamp(0.0, 255.0) as u8;
+        if self.noise_i16_sigma != sigma {
+            self.noise_i16 = self.noise.iter().map(|n| (sigma * n).round().clamp(-255.0, 255.0) as i16).collect();
+            self.noise_i16_sigma = sigma;
+        }
+        // Chunks of 1024 bytes each read an aligned block of the table chosen by the seed.
+        let table = &self.noise_i16;
+        let blocks = NOISE_LEN / 1024;
+        let mut mix = noise_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        for chunk in rgb.chunks_mut(1024) {
+            mix ^= mix >> 29;
+            mix = mix.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            let k = ((mix >> 40) as usize % blocks) * 1024;
+            let n = chunk.len();
+            for (b, z) in chunk.iter_mut().zip(&table[k..k + n]) {
+                *b = (*b as i16 + z).clamp(0, 255) as u8;
+            }
         }
         self.frame += 1;
         Rendered { image: RgbImage::from_raw(w as u32, h as u32, rgb).expect("buffer size matches"), ids }
