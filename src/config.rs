@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::arm::JointLimits;
 use crate::sim::SimConfig;
+use crate::vlm::oracle::OracleConfig;
 
 /// Which arm backend drives the camera.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -43,6 +44,145 @@ impl Default for ArmConfig {
 pub struct Config {
     pub arm: ArmConfig,
     pub sim: SimConfig,
+    pub server: ServerConfig,
+    pub vlm: VlmConfig,
+    pub model: ModelConfig,
+    pub service: ServiceConfig,
+}
+
+/// `[server]`: where the daemon listens and what it lets a request do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Address to listen on. Anything beyond loopback needs `token`.
+    pub bind: String,
+    /// Bearer token required by every endpoint that moves the arm or changes state
+    /// (set it with `GAZE_SERVER__TOKEN` rather than in a committed file).
+    pub token: Option<String>,
+    /// Whether read-only endpoints (state, snapshots, streams, metrics) need the token too.
+    /// `/healthz` never does.
+    pub protect_reads: bool,
+    /// Largest request body accepted, bytes.
+    pub body_limit_bytes: usize,
+    /// Time limit of one request (streams and the WebSocket excepted), seconds.
+    pub request_timeout_s: f64,
+    /// Rate of the state messages on the WebSocket, Hz.
+    pub ws_state_hz: f64,
+    /// Most WebSocket clients at once.
+    pub max_ws_clients: usize,
+    /// Most MJPEG stream clients at once.
+    pub max_stream_clients: usize,
+    /// Frame rate of the MJPEG stream, Hz.
+    pub stream_fps: f64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            bind: "127.0.0.1:8080".into(),
+            token: None,
+            protect_reads: false,
+            body_limit_bytes: 16 * 1024,
+            request_timeout_s: 60.0,
+            ws_state_hz: 5.0,
+            max_ws_clients: 16,
+            max_stream_clients: 8,
+            stream_fps: 10.0,
+        }
+    }
+}
+
+/// Which vision-language model embeds frames and instructions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum VlmKind {
+    /// The simulator's oracle (reads the renderer's object map; simulator only).
+    #[default]
+    Oracle,
+    /// CLIP ViT-B/32 through tch.
+    Clip,
+}
+
+/// `[vlm]`: the vision-language model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VlmConfig {
+    pub kind: VlmKind,
+    /// Instructions whose text embedding is kept.
+    pub text_cache: usize,
+    pub oracle: OracleConfig,
+}
+
+impl Default for VlmConfig {
+    fn default() -> Self {
+        VlmConfig { kind: VlmKind::Oracle, text_cache: 1024, oracle: OracleConfig::default() }
+    }
+}
+
+/// `[model]`: where SPNPB models live and which one the daemon starts with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Folder of trained models and the dataset.
+    pub dir: std::path::PathBuf,
+    /// Model to activate at start; the most recent one when unset.
+    pub name: Option<String>,
+    /// Record trials and train a model on first start when none exists.
+    pub train_on_start: bool,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { dir: "models".into(), name: None, train_on_start: true }
+    }
+}
+
+/// `[service]`: timing and bounds of the daemon's tasks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceConfig {
+    /// Wait after the arm reports it stopped, before a frame counts as settled, ms
+    /// (the low-rigidity links ring for a while after the servos stop).
+    pub settle_ms: u64,
+    /// Longest a single motion may take before it counts as failed, seconds.
+    pub move_timeout_s: f64,
+    /// Motion requests (`/look`, `/pose`) that may wait behind the running one; one more
+    /// answers 429.
+    pub motion_queue: usize,
+    /// Rate of the collector while the arm moves or explores, Hz (the paper's 10 Hz).
+    pub collect_hz: f64,
+    /// Rate the camera task captures at, Hz.
+    pub camera_fps: f64,
+    /// Rate the arm actor reads the joints at, Hz.
+    pub arm_poll_hz: f64,
+    /// JPEG quality of snapshots and the stream, 1–100.
+    pub jpeg_quality: u8,
+    /// Longest instruction accepted, characters.
+    pub max_instruction_chars: usize,
+    /// Longest exploration or trial one request may ask for, seconds.
+    pub max_explore_s: f64,
+    /// Snapshots of recent looks kept for their snapshot URLs.
+    pub keep_snapshots: usize,
+    /// Finished jobs kept for `GET /jobs/{id}`.
+    pub keep_jobs: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            settle_ms: 600,
+            move_timeout_s: 20.0,
+            motion_queue: 4,
+            collect_hz: 10.0,
+            camera_fps: 15.0,
+            arm_poll_hz: 50.0,
+            jpeg_quality: 85,
+            max_instruction_chars: 200,
+            max_explore_s: 600.0,
+            keep_snapshots: 32,
+            keep_jobs: 256,
+        }
+    }
 }
 
 /// Errors reading the configuration.
@@ -76,6 +216,59 @@ impl Config {
             return Err(ConfigError::Invalid(format!("arm.speed {} must be within 1–100", self.arm.speed)));
         }
         self.sim.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.validate_service()?;
+        Ok(())
+    }
+}
+
+impl Config {
+    /// Checks `[server]` and `[service]`: rates, limits and sizes a daemon can run with.
+    fn validate_service(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        let s = &self.server;
+        if s.bind.parse::<std::net::SocketAddr>().is_err() {
+            return bad(format!("server.bind \"{}\" is not an address like 127.0.0.1:8080", s.bind));
+        }
+        if s.token.as_deref().is_some_and(|t| t.trim().len() < 8) {
+            return bad("server.token must be at least 8 characters".into());
+        }
+        if !(256..=16 * 1024 * 1024).contains(&s.body_limit_bytes) {
+            return bad(format!("server.body_limit_bytes {} must be within 256–16777216", s.body_limit_bytes));
+        }
+        for (name, v, lo, hi) in [
+            ("server.request_timeout_s", s.request_timeout_s, 1.0, 3600.0),
+            ("server.ws_state_hz", s.ws_state_hz, 0.1, 50.0),
+            ("server.stream_fps", s.stream_fps, 0.1, 60.0),
+            ("service.move_timeout_s", self.service.move_timeout_s, 0.1, 600.0),
+            ("service.collect_hz", self.service.collect_hz, 0.1, 100.0),
+            ("service.camera_fps", self.service.camera_fps, 0.1, 120.0),
+            ("service.arm_poll_hz", self.service.arm_poll_hz, 1.0, 1000.0),
+            ("service.max_explore_s", self.service.max_explore_s, 1.0, 86400.0),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return bad(format!("{name} {v} must be within {lo}–{hi}"));
+            }
+        }
+        let sv = &self.service;
+        for (name, v, lo, hi) in [
+            ("server.max_ws_clients", s.max_ws_clients, 1, 1024),
+            ("server.max_stream_clients", s.max_stream_clients, 1, 1024),
+            ("service.motion_queue", sv.motion_queue, 0, 64),
+            ("service.max_instruction_chars", sv.max_instruction_chars, 1, 10_000),
+            ("service.keep_snapshots", sv.keep_snapshots, 1, 10_000),
+            ("service.keep_jobs", sv.keep_jobs, 1, 100_000),
+            ("vlm.text_cache", self.vlm.text_cache, 1, 1_000_000),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return bad(format!("{name} {v} must be within {lo}–{hi}"));
+            }
+        }
+        if !(1..=100).contains(&sv.jpeg_quality) {
+            return bad(format!("service.jpeg_quality {} must be within 1–100", sv.jpeg_quality));
+        }
+        if sv.settle_ms > 60_000 {
+            return bad(format!("service.settle_ms {} must be at most 60000", sv.settle_ms));
+        }
         Ok(())
     }
 }

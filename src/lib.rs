@@ -10,5 +10,6 @@ pub mod camera;
 pub mod cli;
 pub mod config;
 pub mod kinematics;
+pub mod service;
 pub mod sim;
 pub mod vlm;

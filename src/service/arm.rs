@@ -1,0 +1,296 @@
+//! The arm actor: one dedicated thread owns the `Box<dyn Arm>` (serial I/O and the
+//! simulator's integration block), polls the joints and publishes an [`ArmSnapshot`] on a
+//! `watch`. Commands arrive on a bounded channel, each with a oneshot for its reply.
+//! Joint limits are enforced here, whatever the caller.
+
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{oneshot, watch};
+
+use super::events::{Event, Events};
+use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, LimitError, N_CONTROLLED};
+
+/// What the arm actor last saw.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmSnapshot {
+    /// Last target sent (joints 1–4), if any.
+    pub commanded: Option<[f64; N_CONTROLLED]>,
+    /// Last encoder reading of all six joints.
+    pub measured: Option<[f64; 6]>,
+    pub moving: bool,
+    /// Counts the targets sent; a waiter knows its motion by this number.
+    pub motion_id: u64,
+    pub status: ArmStatus,
+    /// When this snapshot was taken.
+    pub at: Instant,
+    pub name: String,
+}
+
+impl ArmSnapshot {
+    /// Whether the arm is online.
+    pub fn online(&self) -> bool {
+        self.status == ArmStatus::Online
+    }
+}
+
+/// Errors of arm commands.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum ArmCommandError {
+    #[error(transparent)]
+    Limit(#[from] LimitError),
+    #[error("arm is offline: {0}")]
+    Offline(String),
+    #[error("the arm's command queue is full; try again shortly")]
+    Busy,
+    #[error("arm did not reach its target within {0:.1} s")]
+    Timeout(f64),
+    #[error("arm failed: {0}")]
+    Failed(String),
+}
+
+impl From<ArmError> for ArmCommandError {
+    fn from(e: ArmError) -> Self {
+        match e {
+            ArmError::Limit(l) => ArmCommandError::Limit(l),
+            ArmError::Offline(s) => ArmCommandError::Offline(s),
+            ArmError::PoweredOff => ArmCommandError::Offline("the servos are powered off".into()),
+            other => ArmCommandError::Failed(other.to_string()),
+        }
+    }
+}
+
+enum ArmCommand {
+    Move { u: [f64; N_CONTROLLED], speed: u8, reply: oneshot::Sender<Result<u64, ArmCommandError>> },
+    Stop { reply: oneshot::Sender<Result<(), ArmCommandError>> },
+    Shutdown,
+}
+
+/// Commands waiting for the arm thread beyond this answer busy.
+const ARM_QUEUE: usize = 8;
+
+/// Cheap, cloneable handle to the arm actor.
+#[derive(Clone)]
+pub struct ArmHandle {
+    tx: mpsc::SyncSender<ArmCommand>,
+    state: watch::Receiver<ArmSnapshot>,
+    limits: JointLimits,
+}
+
+/// Where a finished motion ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MotionReport {
+    pub commanded: [f64; N_CONTROLLED],
+    pub measured: [f64; 6],
+    /// Seconds from sending the target to the arm having settled.
+    pub seconds: f64,
+    pub started: Instant,
+    pub finished: Instant,
+}
+
+impl ArmHandle {
+    /// Starts the arm actor on its own thread.
+    pub fn spawn(
+        arm: Box<dyn Arm>,
+        limits: JointLimits,
+        poll_hz: f64,
+        events: Events,
+    ) -> (ArmHandle, JoinHandle<()>) {
+        let (tx, rx) = mpsc::sync_channel(ARM_QUEUE);
+        let snap = ArmSnapshot {
+            commanded: None,
+            measured: None,
+            moving: false,
+            motion_id: 0,
+            status: arm.status(),
+            at: Instant::now(),
+            name: arm.name(),
+        };
+        let (state_tx, state) = watch::channel(snap);
+        let actor = ArmActor { arm, limits: limits.clone(), state: state_tx, events };
+        let period = Duration::from_secs_f64(1.0 / poll_hz);
+        let thread = std::thread::Builder::new()
+            .name("arm".into())
+            .spawn(move || actor.run(rx, period))
+            .expect("spawning the arm thread");
+        (ArmHandle { tx, state, limits }, thread)
+    }
+
+    /// The joint limits every target is checked against.
+    pub fn limits(&self) -> &JointLimits {
+        &self.limits
+    }
+
+    /// The latest snapshot.
+    pub fn snapshot(&self) -> ArmSnapshot {
+        self.state.borrow().clone()
+    }
+
+    /// Subscribes to snapshots.
+    pub fn watch(&self) -> watch::Receiver<ArmSnapshot> {
+        self.state.clone()
+    }
+
+    fn send(&self, cmd: ArmCommand) -> Result<(), ArmCommandError> {
+        self.tx.try_send(cmd).map_err(|e| match e {
+            mpsc::TrySendError::Full(_) => ArmCommandError::Busy,
+            mpsc::TrySendError::Disconnected(_) => ArmCommandError::Offline("the arm actor has stopped".into()),
+        })
+    }
+
+    /// Sends a target (checked against the limits first) and returns its motion id.
+    pub async fn send_target(&self, u: [f64; N_CONTROLLED], speed: u8) -> Result<u64, ArmCommandError> {
+        self.limits.check(&u)?;
+        let (reply, rx) = oneshot::channel();
+        self.send(ArmCommand::Move { u, speed, reply })?;
+        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+    }
+
+    /// Waits until motion `id` has finished (the arm reports it is not moving), bounded by
+    /// `timeout`.
+    pub async fn wait_stopped(&self, id: u64, timeout: Duration) -> Result<ArmSnapshot, ArmCommandError> {
+        let mut rx = self.state.clone();
+        let r = tokio::time::timeout(timeout, rx.wait_for(|s| s.motion_id > id || (s.motion_id == id && !s.moving)))
+            .await
+            .map_err(|_| ArmCommandError::Timeout(timeout.as_secs_f64()))?;
+        let snap = r.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?.clone();
+        if let ArmStatus::Offline(d) = &snap.status {
+            return Err(ArmCommandError::Offline(d.clone()));
+        }
+        Ok(snap)
+    }
+
+    /// Moves to `u`, waits until the arm stops, then waits `settle` more for the links to
+    /// ring down. Returns where the arm ended.
+    pub async fn move_and_settle(
+        &self,
+        u: [f64; N_CONTROLLED],
+        speed: u8,
+        timeout: Duration,
+        settle: Duration,
+    ) -> Result<MotionReport, ArmCommandError> {
+        let started = Instant::now();
+        let id = self.send_target(u, speed).await?;
+        self.wait_stopped(id, timeout).await?;
+        tokio::time::sleep(settle).await;
+        // The next poll after the settle delay is the settled reading.
+        let mut rx = self.state.clone();
+        let after = Instant::now();
+        let snap = tokio::time::timeout(Duration::from_secs(2), rx.wait_for(|s| s.at >= after))
+            .await
+            .map_err(|_| ArmCommandError::Timeout(2.0))?
+            .map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+            .clone();
+        let measured = snap.measured.ok_or_else(|| ArmCommandError::Offline("no joint reading".into()))?;
+        let finished = Instant::now();
+        Ok(MotionReport { commanded: u, measured, seconds: (finished - started).as_secs_f64(), started, finished })
+    }
+
+    /// Stops any motion where the arm is.
+    pub async fn stop(&self) -> Result<(), ArmCommandError> {
+        let (reply, rx) = oneshot::channel();
+        self.send(ArmCommand::Stop { reply })?;
+        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+    }
+
+    /// Stops the arm and ends the actor (blocking send: used at shutdown).
+    pub fn shutdown(&self) {
+        let _ = self.tx.send(ArmCommand::Shutdown);
+    }
+}
+
+struct ArmActor {
+    arm: Box<dyn Arm>,
+    limits: JointLimits,
+    state: watch::Sender<ArmSnapshot>,
+    events: Events,
+}
+
+impl ArmActor {
+    fn run(mut self, rx: mpsc::Receiver<ArmCommand>, period: Duration) {
+        let mut next_poll = Instant::now();
+        loop {
+            let wait = next_poll.saturating_duration_since(Instant::now());
+            match rx.recv_timeout(wait) {
+                Ok(ArmCommand::Move { u, speed, reply }) => {
+                    let r = self.move_to(u, speed);
+                    let _ = reply.send(r);
+                }
+                Ok(ArmCommand::Stop { reply }) => {
+                    let r = self.arm.stop().map_err(ArmCommandError::from);
+                    self.poll();
+                    let _ = reply.send(r);
+                }
+                Ok(ArmCommand::Shutdown) | Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    if let Err(e) = self.arm.stop() {
+                        tracing::warn!("stopping the arm at shutdown: {e}");
+                    }
+                    return;
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    self.poll();
+                    next_poll = Instant::now() + period;
+                }
+            }
+        }
+    }
+
+    fn move_to(&mut self, u: [f64; N_CONTROLLED], speed: u8) -> Result<u64, ArmCommandError> {
+        let target = self.limits.target(&u)?;
+        self.arm.send_target(&target, speed).map_err(|e| self.fail(e))?;
+        let mut id = 0;
+        self.state.send_modify(|s| {
+            s.motion_id += 1;
+            id = s.motion_id;
+            s.commanded = Some(u);
+            // Moving until a poll says otherwise, so a waiter never sees the old "stopped".
+            s.moving = true;
+        });
+        self.poll();
+        Ok(id)
+    }
+
+    /// Records an error; offline errors change the published status.
+    fn fail(&mut self, e: ArmError) -> ArmCommandError {
+        if let ArmError::Offline(d) = &e {
+            self.set_status(ArmStatus::Offline(d.clone()));
+        }
+        ArmCommandError::from(e)
+    }
+
+    fn set_status(&mut self, status: ArmStatus) {
+        let old = self.state.borrow().status.clone();
+        if old != status {
+            match &status {
+                ArmStatus::Online => self.events.send(Event::ArmOnline),
+                ArmStatus::Offline(d) => self.events.send(Event::ArmOffline { detail: d.clone() }),
+            }
+            self.state.send_modify(|s| s.status = status);
+        }
+    }
+
+    fn poll(&mut self) {
+        let angles = self.arm.read_angles();
+        let moving = self.arm.is_moving();
+        match (angles, moving) {
+            (Ok(a), Ok(m)) => {
+                let status = self.arm.status();
+                self.set_status(status);
+                self.state.send_modify(|s| {
+                    s.measured = Some(a);
+                    s.moving = m;
+                    s.at = Instant::now();
+                });
+            }
+            (Err(e), _) | (_, Err(e)) => {
+                let detail = match e {
+                    ArmError::Offline(d) => d,
+                    other => other.to_string(),
+                };
+                self.set_status(ArmStatus::Offline(detail));
+                self.state.send_modify(|s| s.at = Instant::now());
+            }
+        }
+    }
+}

@@ -1,0 +1,400 @@
+//! The brain: the one thread that owns the SPNPB model (tch tensors are `Send` but not
+//! `Sync`, so one thread owns them) and the dataset store it trains from.
+//!
+//! The service talks to it only through the [`Brain`] trait, on its own thread, through
+//! a [`BrainHandle`]. Read-mostly state (current p, trajectory, trained p_k, trials, model
+//! names) is republished after every call as a [`BrainView`], so that reads never wait for
+//! a long call such as training.
+//!
+//! [`make_brain`] is the one place the product builds its brain.
+
+use std::collections::BTreeMap;
+use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::{oneshot, watch};
+use utoipa::ToSchema;
+
+use crate::arm::N_CONTROLLED;
+use crate::config::Config;
+
+/// Errors the brain reports.
+#[derive(Debug, Clone, thiserror::Error)]
+#[non_exhaustive]
+pub enum BrainError {
+    /// No model is loaded: train one (`POST /train`) or activate one.
+    #[error("no model is active; train one (POST /api/v1/train) or activate one (POST /api/v1/models/{{name}}/activate)")]
+    NoModel,
+    #[error("unknown model '{name}'; known models: {known}")]
+    UnknownModel { name: String, known: String },
+    #[error("unknown trial '{name}'; recorded trials: {known}")]
+    UnknownTrial { name: String, known: String },
+    #[error("a trial named '{0}' exists already; choose another name")]
+    TrialExists(String),
+    #[error("trial '{0}' is being recorded; wait for it to finish")]
+    TrialInProgress(String),
+    #[error("no trial is being recorded")]
+    NoTrial,
+    #[error("invalid input: {0}")]
+    Invalid(String),
+    #[error("training was cancelled")]
+    Cancelled,
+    /// The brain cannot work in this build or setup (the message says why).
+    #[error("{0}")]
+    Unavailable(String),
+    #[error("the model failed: {0}")]
+    Failed(String),
+}
+
+/// One sample of the collector: what was commanded, what the joints and the camera
+/// measured, at one instant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Sample {
+    /// Seconds since the service started.
+    pub t: f64,
+    /// Commanded target of joints 1–4 (the control input u), deg.
+    pub u: [f64; N_CONTROLLED],
+    /// Measured angles of joints 1–4, deg.
+    pub theta: [f64; N_CONTROLLED],
+    /// Gravity-compensation torques of joints 1–4 at the measured angles (N·m), from the
+    /// arm's nominal geometric model.
+    pub tau: [f64; N_CONTROLLED],
+    /// Image embedding of the frame (L2-normalized).
+    pub v: Vec<f32>,
+}
+
+/// Time the brain spent on a view plan.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+pub struct PlanTimings {
+    /// Optimizing u for the instruction, ms.
+    pub optimization_ms: f64,
+}
+
+/// The brain's answer to "where should the camera look for q?".
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewPlan {
+    /// Joints 1–4, deg, within the limits the brain was built with.
+    pub u: [f64; N_CONTROLLED],
+    /// Predicted score q·v̂ at u.
+    pub score: f64,
+    /// Predicted standard deviation of the score (from the network's variance output).
+    pub sigma: f64,
+    /// Final control loss L_control at u.
+    pub loss: f64,
+    /// The parametric bias p the plan used.
+    pub p: Vec<f32>,
+    /// Which optimization ran (e.g. "best of 30000 + 2 line-search epochs").
+    pub method: String,
+    pub timings: PlanTimings,
+}
+
+/// A new parametric bias from the online updater.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PbUpdate {
+    pub p: Vec<f32>,
+    /// Loss over the buffer after the update.
+    pub loss: f64,
+    /// Samples in the buffer the update used.
+    pub samples: usize,
+    /// Time the update took, ms.
+    pub duration_ms: f64,
+}
+
+/// The online parametric bias: the current p, where it has been, the buffer behind it.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+pub struct PbState {
+    pub p: Vec<f32>,
+    /// Past values of p, oldest first (bounded by the brain).
+    pub trajectory: Vec<Vec<f32>>,
+    /// Samples in the PB updater's ring buffer.
+    pub buffer_len: usize,
+    /// Size of the ring buffer (the paper's N_max = 200).
+    pub buffer_capacity: usize,
+    /// Updates run since the last reset.
+    pub updates: u64,
+}
+
+/// What `reset_pb` resets p to.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PbReset {
+    /// p = 0, the paper's starting point.
+    Zero,
+    /// p = p_k of a trial the active model was trained on.
+    Trial(String),
+}
+
+/// One trial's trained parametric bias p_k.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrainedPb {
+    pub trial: String,
+    pub labels: BTreeMap<String, String>,
+    pub p: Vec<f32>,
+}
+
+/// A trial to record: random motion under one condition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialSpec {
+    pub name: String,
+    /// Free-form labels (e.g. env = E0, body = B1). Training never sees them; they name
+    /// the p_k in plots.
+    pub labels: BTreeMap<String, String>,
+    /// Planned length, seconds.
+    pub seconds: f64,
+    /// Sampling rate, Hz.
+    pub hz: f64,
+}
+
+/// A recorded (or recording) trial.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrialInfo {
+    pub name: String,
+    pub labels: BTreeMap<String, String>,
+    pub samples: usize,
+    /// Time span the samples cover, seconds.
+    pub seconds: f64,
+    /// Whether it is still being recorded.
+    pub recording: bool,
+}
+
+/// A training run: a new model from recorded trials.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainRequest {
+    /// Name of the new model.
+    pub name: String,
+    /// Trials to train on; all recorded trials when empty.
+    pub trials: Vec<String>,
+    /// Epochs; the brain's default when unset.
+    pub epochs: Option<u32>,
+}
+
+/// Progress of a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrainProgress {
+    pub epoch: u32,
+    pub epochs: u32,
+    pub loss: f64,
+}
+
+/// The outcome of a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrainedModel {
+    pub name: String,
+    pub trials: Vec<String>,
+    pub final_loss: f64,
+    pub duration_s: f64,
+}
+
+/// The operations the service needs from SPNPB, its PB updater, view controller and
+/// dataset store. Calls block (tch work, disk I/O); the service makes them only on the
+/// brain thread.
+pub trait Brain: Send {
+    /// Name of the active model, `None` when none is loaded.
+    fn model_name(&self) -> Option<String>;
+    /// Names of the models that can be activated.
+    fn models(&self) -> Vec<String>;
+    /// Loads a model by name and makes it the active one (p restarts at 0).
+    fn activate(&mut self, name: &str) -> Result<(), BrainError>;
+    /// Plans a view for a text embedding `q` with the current p.
+    fn plan_view(&mut self, q: &[f32]) -> Result<ViewPlan, BrainError>;
+    /// Pushes a sample into the PB updater's ring buffer (200 samples) and runs an update
+    /// when one is due; returns the new p when it ran.
+    fn push_sample(&mut self, sample: &Sample) -> Result<Option<PbUpdate>, BrainError>;
+    /// The current p, its trajectory and the buffer's fill.
+    fn pb(&self) -> PbState;
+    /// Resets p (and empties the buffer); returns the new p.
+    fn reset_pb(&mut self, to: &PbReset) -> Result<Vec<f32>, BrainError>;
+    /// The active model's trained p_k, one per training trial.
+    fn trained_pbs(&self) -> Vec<TrainedPb>;
+    /// Starts recording a trial; samples follow through [`Brain::record_sample`].
+    fn start_trial(&mut self, spec: &TrialSpec) -> Result<(), BrainError>;
+    /// Appends a sample to the trial being recorded.
+    fn record_sample(&mut self, sample: &Sample) -> Result<(), BrainError>;
+    /// Ends the trial being recorded and writes it to the store.
+    fn finish_trial(&mut self) -> Result<TrialInfo, BrainError>;
+    /// Every recorded trial.
+    fn trials(&self) -> Vec<TrialInfo>;
+    /// Trains a new model from recorded trials. `progress` is called as training goes
+    /// on; when it returns `Break`, training stops with [`BrainError::Cancelled`].
+    fn train(
+        &mut self,
+        req: &TrainRequest,
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
+    ) -> Result<TrainedModel, BrainError>;
+    /// Writes anything pending to disk (called at shutdown).
+    fn flush(&mut self) -> Result<(), BrainError>;
+}
+
+/// Builds the product's brain from the configuration.
+///
+/// SPNPB (network, training, PB updater, view controller, dataset store) is not part of
+/// this build yet, so this refuses with a clear message; the integration replaces the
+/// body with the real SPNPB brain.
+pub fn make_brain(cfg: &Config) -> Result<Box<dyn Brain>, BrainError> {
+    let _ = cfg;
+    Err(BrainError::Unavailable(
+        "SPNPB not available in this build: the daemon needs the SPNPB brain (network, PB updater, view \
+         controller, dataset store), which this build does not include yet"
+            .into(),
+    ))
+}
+
+/// What the rest of the service can read about the brain without waiting for it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct BrainView {
+    pub model: Option<String>,
+    pub models: Vec<String>,
+    pub pb: PbState,
+    pub trained: Vec<TrainedPb>,
+    pub trials: Vec<TrialInfo>,
+}
+
+impl BrainView {
+    fn of(b: &dyn Brain) -> BrainView {
+        BrainView { model: b.model_name(), models: b.models(), pb: b.pb(), trained: b.trained_pbs(), trials: b.trials() }
+    }
+}
+
+type BrainJob = Box<dyn FnOnce(&mut dyn Brain) + Send>;
+
+/// Why a call could not reach the brain.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum BrainCallError {
+    #[error("the brain is busy ({0}); try again shortly")]
+    Busy(String),
+    #[error("the brain has stopped")]
+    Stopped,
+}
+
+/// Cheap, cloneable handle to the brain thread.
+#[derive(Clone)]
+pub struct BrainHandle {
+    tx: mpsc::SyncSender<BrainJob>,
+    view: watch::Receiver<BrainView>,
+    training: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+}
+
+/// Calls waiting for the brain beyond this answer "busy" rather than piling up.
+const BRAIN_QUEUE: usize = 32;
+
+impl BrainHandle {
+    /// Starts the brain thread; it ends at [`BrainHandle::shutdown`] or when every handle
+    /// is dropped, and flushes the brain on its way out.
+    pub fn spawn(brain: Box<dyn Brain>) -> (BrainHandle, JoinHandle<()>) {
+        let (tx, rx) = mpsc::sync_channel::<BrainJob>(BRAIN_QUEUE);
+        let (view_tx, view) = watch::channel(BrainView::of(brain.as_ref()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let stopping = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("brain".into())
+            .spawn(move || {
+                let mut brain = brain;
+                while let Ok(job) = rx.recv() {
+                    if stopping.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    job(brain.as_mut());
+                    let v = BrainView::of(brain.as_ref());
+                    view_tx.send_if_modified(|old| {
+                        let changed = *old != v;
+                        *old = v;
+                        changed
+                    });
+                }
+                if let Err(e) = brain.flush() {
+                    tracing::error!("flushing the brain at shutdown: {e}");
+                }
+            })
+            .expect("spawning the brain thread");
+        (BrainHandle { tx, view, training: Arc::new(AtomicBool::new(false)), stop }, thread)
+    }
+
+    /// Tells the brain thread to flush and end after the call it is running; a training
+    /// run sees it at its next progress report and stops.
+    pub fn shutdown(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+        // Wakes the thread if it is idle; if the queue is full it wakes on the next job.
+        let _ = self.tx.try_send(Box::new(|_| {}));
+    }
+
+    /// Whether [`BrainHandle::shutdown`] was called.
+    pub fn stopping(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+    }
+
+    /// Runs `f` on the brain thread and returns its result.
+    pub async fn call<R: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut dyn Brain) -> R + Send + 'static,
+    ) -> Result<R, BrainCallError> {
+        if self.is_training() {
+            return Err(BrainCallError::Busy("training a model".into()));
+        }
+        self.call_anyway(f).await
+    }
+
+    async fn call_anyway<R: Send + 'static>(
+        &self,
+        f: impl FnOnce(&mut dyn Brain) -> R + Send + 'static,
+    ) -> Result<R, BrainCallError> {
+        let (tx, rx) = oneshot::channel();
+        let job: BrainJob = Box::new(move |b| {
+            let _ = tx.send(f(b));
+        });
+        self.tx.try_send(job).map_err(|e| match e {
+            mpsc::TrySendError::Full(_) => BrainCallError::Busy(format!("{BRAIN_QUEUE} calls are waiting")),
+            mpsc::TrySendError::Disconnected(_) => BrainCallError::Stopped,
+        })?;
+        rx.await.map_err(|_| BrainCallError::Stopped)
+    }
+
+    /// Trains on the brain thread. Only one training runs at a time; while it runs, other
+    /// calls answer busy and reads see the last published [`BrainView`].
+    pub async fn train(
+        &self,
+        req: TrainRequest,
+        mut progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
+    ) -> Result<Result<TrainedModel, BrainError>, BrainCallError> {
+        if self.training.swap(true, Ordering::SeqCst) {
+            return Err(BrainCallError::Busy("training a model".into()));
+        }
+        let flag = self.training.clone();
+        let stop = self.stop.clone();
+        let r = self
+            .call_anyway(move |b| {
+                let mut report = |p: &TrainProgress| {
+                    if stop.load(Ordering::SeqCst) {
+                        ControlFlow::Break(())
+                    } else {
+                        progress(p)
+                    }
+                };
+                let r = b.train(&req, &mut report);
+                flag.store(false, Ordering::SeqCst);
+                r
+            })
+            .await;
+        if r.is_err() {
+            self.training.store(false, Ordering::SeqCst);
+        }
+        r
+    }
+
+    /// Whether a training run is going on.
+    pub fn is_training(&self) -> bool {
+        self.training.load(Ordering::SeqCst)
+    }
+
+    /// The brain's state as of its last call.
+    pub fn view(&self) -> BrainView {
+        self.view.borrow().clone()
+    }
+
+    /// Subscribes to changes of the brain's state.
+    pub fn watch(&self) -> watch::Receiver<BrainView> {
+        self.view.clone()
+    }
+}

@@ -1,0 +1,154 @@
+//! The camera task: one dedicated thread owns the `Box<dyn Camera>`, captures at a steady
+//! rate, encodes each frame to JPEG once (snapshots and the MJPEG stream share it) and
+//! publishes the latest on a `watch`.
+
+use std::io::Cursor;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use axum::body::Bytes;
+use image::codecs::jpeg::JpegEncoder;
+use tokio::sync::watch;
+
+use super::events::{Event, Events};
+use crate::camera::{Camera, CameraStatus, Frame};
+
+/// A captured frame and its JPEG.
+#[derive(Debug, Clone)]
+pub struct Captured {
+    pub frame: Frame,
+    pub jpeg: Bytes,
+    /// When the capture began (a frame counts as taken after a motion only if its capture
+    /// began after the motion settled).
+    pub requested: Instant,
+}
+
+/// What the camera task publishes.
+#[derive(Debug, Clone)]
+pub struct CameraState {
+    pub latest: Option<Arc<Captured>>,
+    pub status: CameraStatus,
+    pub name: String,
+}
+
+/// Errors waiting for a frame.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum CaptureError {
+    #[error("camera is offline: {0}")]
+    Offline(String),
+    #[error("camera gave no fresh frame within {0:.1} s")]
+    Timeout(f64),
+}
+
+/// Cheap, cloneable handle to the camera task.
+#[derive(Clone)]
+pub struct CameraHandle {
+    state: watch::Receiver<CameraState>,
+    stop: Arc<AtomicBool>,
+}
+
+/// Encodes an RGB image as JPEG.
+pub fn encode_jpeg(img: &image::RgbImage, quality: u8) -> Result<Bytes, image::ImageError> {
+    let mut buf = Cursor::new(Vec::with_capacity(32 * 1024));
+    JpegEncoder::new_with_quality(&mut buf, quality).encode_image(img)?;
+    Ok(Bytes::from(buf.into_inner()))
+}
+
+impl CameraHandle {
+    /// Starts the camera thread, capturing at `fps`.
+    pub fn spawn(camera: Box<dyn Camera>, fps: f64, quality: u8, events: Events) -> (CameraHandle, JoinHandle<()>) {
+        let (tx, state) =
+            watch::channel(CameraState { latest: None, status: camera.status(), name: camera.name() });
+        let stop = Arc::new(AtomicBool::new(false));
+        let stopping = stop.clone();
+        let period = Duration::from_secs_f64(1.0 / fps);
+        let thread = std::thread::Builder::new()
+            .name("camera".into())
+            .spawn(move || run(camera, period, quality, tx, events, stopping))
+            .expect("spawning the camera thread");
+        (CameraHandle { state, stop }, thread)
+    }
+
+    /// The latest frame, if any.
+    pub fn latest(&self) -> Option<Arc<Captured>> {
+        self.state.borrow().latest.clone()
+    }
+
+    /// Status and name.
+    pub fn status(&self) -> (CameraStatus, String) {
+        let s = self.state.borrow();
+        (s.status.clone(), s.name.clone())
+    }
+
+    /// Subscribes to new frames.
+    pub fn watch(&self) -> watch::Receiver<CameraState> {
+        self.state.clone()
+    }
+
+    /// Waits for a frame whose capture began at or after `after`.
+    pub async fn frame_after(&self, after: Instant, timeout: Duration) -> Result<Arc<Captured>, CaptureError> {
+        let mut rx = self.state.clone();
+        let r = tokio::time::timeout(
+            timeout,
+            rx.wait_for(|s| {
+                matches!(s.status, CameraStatus::Offline(_)) || s.latest.as_ref().is_some_and(|c| c.requested >= after)
+            }),
+        )
+        .await
+        .map_err(|_| CaptureError::Timeout(timeout.as_secs_f64()))?
+        .map_err(|_| CaptureError::Offline("the camera task has stopped".into()))?;
+        match (&r.status, &r.latest) {
+            (CameraStatus::Offline(d), _) => Err(CaptureError::Offline(d.clone())),
+            (_, Some(c)) => Ok(c.clone()),
+            (_, None) => Err(CaptureError::Offline("no frame".into())),
+        }
+    }
+
+    /// Ends the camera thread after its current capture.
+    pub fn shutdown(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+fn run(
+    mut camera: Box<dyn Camera>,
+    period: Duration,
+    quality: u8,
+    tx: watch::Sender<CameraState>,
+    events: Events,
+    stop: Arc<AtomicBool>,
+) {
+    let mut online = matches!(camera.status(), CameraStatus::Online);
+    while !stop.load(Ordering::SeqCst) {
+        let requested = Instant::now();
+        let result = camera.capture().map_err(|e| e.to_string()).and_then(|frame| {
+            let jpeg = encode_jpeg(&frame.image, quality).map_err(|e| format!("encoding JPEG: {e}"))?;
+            Ok(Captured { frame, jpeg, requested })
+        });
+        match result {
+            Ok(c) => {
+                if !online {
+                    events.send(Event::CameraOnline);
+                    online = true;
+                }
+                tx.send_modify(|s| {
+                    s.latest = Some(Arc::new(c));
+                    s.status = CameraStatus::Online;
+                });
+            }
+            Err(detail) => {
+                if online {
+                    tracing::warn!("camera: {detail}");
+                    events.send(Event::CameraOffline { detail: detail.clone() });
+                    online = false;
+                }
+                tx.send_modify(|s| s.status = CameraStatus::Offline(detail));
+            }
+        }
+        // A failing camera is retried once a second rather than at full rate.
+        let pause = if online { period } else { period.max(Duration::from_secs(1)) };
+        std::thread::sleep(pause.saturating_sub(requested.elapsed()));
+    }
+}

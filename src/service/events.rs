@@ -1,0 +1,60 @@
+//! Events the service publishes to WebSocket clients (and to anything else that
+//! subscribes): one `broadcast` channel, so a slow client loses old events rather than
+//! holding the service up.
+
+use serde::Serialize;
+use tokio::sync::broadcast;
+use utoipa::ToSchema;
+
+use super::brain::TrialInfo;
+
+/// Something that happened in the service.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Event {
+    LookStarted { id: u64, instruction: String },
+    LookDone { id: u64, joints: [f64; 4], score: f64, sigma: f64 },
+    LookFailed { id: u64, code: String, message: String },
+    PoseDone { id: u64, joints: [f64; 4] },
+    PbUpdated { p: Vec<f32>, loss: f64, samples: usize, duration_ms: f64 },
+    PbReset { p: Vec<f32> },
+    ExploreStarted { job: u64, seconds: f64 },
+    ExploreDone { job: u64, targets: usize, samples: u64 },
+    TrialProgress { job: u64, trial: String, samples: usize, elapsed_s: f64, seconds: f64 },
+    TrialDone { job: u64, trial: TrialInfo },
+    TrainingProgress { job: u64, model: String, epoch: u32, epochs: u32, loss: f64 },
+    TrainingDone { job: u64, model: String, final_loss: f64 },
+    TrainingFailed { job: u64, model: String, message: String },
+    ModelActivated { model: String },
+    ArmOnline,
+    ArmOffline { detail: String },
+    CameraOnline,
+    CameraOffline { detail: String },
+    MotionStopped,
+}
+
+/// Events kept for a subscriber that falls behind.
+pub const EVENT_BACKLOG: usize = 256;
+
+/// The sending side; cloning it is cheap.
+#[derive(Clone)]
+pub struct Events(broadcast::Sender<Event>);
+
+impl Events {
+    pub fn new() -> Events {
+        Events(broadcast::channel(EVENT_BACKLOG).0)
+    }
+    /// Publishes an event (dropped when nobody listens).
+    pub fn send(&self, e: Event) {
+        let _ = self.0.send(e);
+    }
+    pub fn subscribe(&self) -> broadcast::Receiver<Event> {
+        self.0.subscribe()
+    }
+}
+
+impl Default for Events {
+    fn default() -> Self {
+        Self::new()
+    }
+}

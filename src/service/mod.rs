@@ -1,0 +1,364 @@
+//! The daemon's tasks, as the design sketch draws them: the arm actor, the camera task,
+//! the vision-language thread, the brain thread (SPNPB), the collector, the motion worker
+//! (looks, poses, explorations and trials, one at a time) and the job table. The API
+//! (`crate::api`) is a thin layer over [`Core`].
+//!
+//! Nothing here blocks the async runtime: the arm, the camera, the VLM and the brain each
+//! own a dedicated thread and are reached through bounded channels.
+
+pub mod arm;
+pub mod brain;
+pub mod camera;
+pub mod collector;
+pub mod events;
+pub mod jobs;
+pub mod metrics;
+pub mod motion;
+pub mod vlm;
+
+use std::collections::VecDeque;
+use std::sync::atomic::AtomicUsize;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use tokio::sync::watch;
+
+use crate::arm::{Arm, ArmStatus, LimitError};
+use crate::camera::{Camera, CameraStatus};
+use crate::config::{ArmKind, Config, VlmKind};
+use crate::kinematics::ArmModel;
+use crate::vlm::{VisionLanguage, VlmError};
+use arm::{ArmCommandError, ArmHandle};
+use brain::{Brain, BrainCallError, BrainError, BrainHandle};
+use camera::{CameraHandle, CaptureError};
+use events::Events;
+use jobs::Jobs;
+use metrics::{Gauges, Metrics};
+use motion::MotionQueue;
+use vlm::{EmbedError, VlmHandle};
+
+/// Errors of service operations; each has a stable code the API reports.
+#[derive(Debug, Clone, thiserror::Error)]
+#[non_exhaustive]
+pub enum ServiceError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error(transparent)]
+    Limit(#[from] LimitError),
+    #[error("{0}")]
+    UnknownConcept(String),
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    Busy(String),
+    #[error("{waiting} motion request(s) are already waiting (the queue holds {capacity}); try again when the arm is free")]
+    QueueFull { waiting: usize, capacity: usize },
+    #[error("arm is offline: {0}")]
+    ArmOffline(String),
+    #[error("camera is offline: {0}")]
+    CameraOffline(String),
+    #[error("{0}")]
+    Timeout(String),
+    #[error(transparent)]
+    Brain(#[from] BrainError),
+    #[error("the service is shutting down")]
+    ShuttingDown,
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    /// The stable, machine-readable code of the error.
+    pub fn code(&self) -> &'static str {
+        match self {
+            ServiceError::Invalid(_) => "invalid_request",
+            ServiceError::Limit(_) => "out_of_range",
+            ServiceError::UnknownConcept(_) => "unknown_concept",
+            ServiceError::NotFound(_) => "not_found",
+            ServiceError::Busy(_) => "busy",
+            ServiceError::QueueFull { .. } => "queue_full",
+            ServiceError::ArmOffline(_) => "arm_offline",
+            ServiceError::CameraOffline(_) => "camera_offline",
+            ServiceError::Timeout(_) => "timeout",
+            ServiceError::Brain(b) => match b {
+                BrainError::NoModel => "no_model",
+                BrainError::UnknownModel { .. } => "unknown_model",
+                BrainError::UnknownTrial { .. } => "unknown_trial",
+                BrainError::TrialExists(_) => "trial_exists",
+                BrainError::TrialInProgress(_) => "busy",
+                BrainError::NoTrial => "no_trial",
+                BrainError::Invalid(_) => "invalid_request",
+                BrainError::Cancelled => "cancelled",
+                BrainError::Unavailable(_) => "brain_unavailable",
+                BrainError::Failed(_) => "brain_failed",
+            },
+            ServiceError::ShuttingDown => "shutting_down",
+            ServiceError::Internal(_) => "internal",
+        }
+    }
+}
+
+impl From<ArmCommandError> for ServiceError {
+    fn from(e: ArmCommandError) -> Self {
+        match e {
+            ArmCommandError::Limit(l) => ServiceError::Limit(l),
+            ArmCommandError::Offline(d) => ServiceError::ArmOffline(d),
+            ArmCommandError::Busy => ServiceError::Busy(e.to_string()),
+            ArmCommandError::Timeout(_) => ServiceError::Timeout(e.to_string()),
+            ArmCommandError::Failed(d) => ServiceError::ArmOffline(d),
+        }
+    }
+}
+
+impl From<CaptureError> for ServiceError {
+    fn from(e: CaptureError) -> Self {
+        match e {
+            CaptureError::Offline(d) => ServiceError::CameraOffline(d),
+            CaptureError::Timeout(_) => ServiceError::Timeout(e.to_string()),
+        }
+    }
+}
+
+impl From<EmbedError> for ServiceError {
+    fn from(e: EmbedError) -> Self {
+        match e {
+            EmbedError::Model(m) => match m.as_ref() {
+                VlmError::UnknownConcept(s) => ServiceError::UnknownConcept(s.clone()),
+                VlmError::UnsupportedFrame(s) => ServiceError::CameraOffline(s.clone()),
+                other => ServiceError::Internal(other.to_string()),
+            },
+            EmbedError::Busy => ServiceError::Busy(e.to_string()),
+            EmbedError::Stopped => ServiceError::ShuttingDown,
+        }
+    }
+}
+
+impl From<BrainCallError> for ServiceError {
+    fn from(e: BrainCallError) -> Self {
+        match e {
+            BrainCallError::Busy(_) => ServiceError::Busy(e.to_string()),
+            BrainCallError::Stopped => ServiceError::ShuttingDown,
+        }
+    }
+}
+
+/// The parts a service runs: the hardware (or the simulator's faces of it), the
+/// vision-language model, the brain, and the nominal geometric model τ is computed with.
+pub struct ServiceParts {
+    pub arm: Box<dyn Arm>,
+    pub camera: Box<dyn Camera>,
+    pub vlm: Box<dyn VisionLanguage>,
+    pub brain: Box<dyn Brain>,
+    /// The arm's nominal geometric model (gravity torques of the measured angles). It is
+    /// the model the learner is allowed to know: the true body state stays hidden.
+    pub arm_model: ArmModel,
+}
+
+/// Errors setting the service up.
+#[derive(Debug, thiserror::Error)]
+pub enum SetupError {
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    #[error(transparent)]
+    Vlm(#[from] VlmError),
+    #[error(transparent)]
+    Brain(#[from] BrainError),
+    #[error("{0}")]
+    Unsupported(String),
+}
+
+/// Builds the parts the configuration names: the simulator's arm and camera on the wall
+/// clock, the oracle VLM, and the brain from [`brain::make_brain`].
+pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
+    let (arm, camera, scene): (Box<dyn Arm>, Box<dyn Camera>, _) = match cfg.arm.kind {
+        ArmKind::Sim => {
+            let clock = Arc::new(crate::sim::clock::WallClock::new());
+            let world = crate::sim::SimWorld::new(&cfg.sim, clock)?;
+            let scene = world.scene.clone();
+            let world = world.shared();
+            (
+                Box::new(crate::arm::sim::SimArm::new(world.clone(), cfg.arm.limits.clone())),
+                Box::new(crate::camera::sim::SimCamera::new(world)),
+                Some(scene),
+            )
+        }
+        ArmKind::Mycobot => {
+            return Err(SetupError::Unsupported(
+                "arm.kind = \"mycobot\": the MyCobot serial driver is not part of this build yet; use \
+                 arm.kind = \"sim\" (config/default.toml) for now"
+                    .into(),
+            ))
+        }
+    };
+    let vlm: Box<dyn VisionLanguage> = match (cfg.vlm.kind, scene) {
+        (VlmKind::Oracle, Some(scene)) => Box::new(crate::vlm::oracle::OracleVlm::new(&scene, cfg.vlm.oracle.clone())?),
+        (VlmKind::Oracle, None) => {
+            return Err(SetupError::Unsupported(
+                "vlm.kind = \"oracle\" reads the simulator's object map and works only with arm.kind = \"sim\"; \
+                 use vlm.kind = \"clip\" with a real camera"
+                    .into(),
+            ))
+        }
+        (VlmKind::Clip, _) => {
+            return Err(SetupError::Unsupported(
+                "vlm.kind = \"clip\": CLIP is not part of this build yet; use vlm.kind = \"oracle\" with the \
+                 simulator"
+                    .into(),
+            ))
+        }
+    };
+    let brain = brain::make_brain(cfg)?;
+    Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default() })
+}
+
+/// JPEG snapshots of recent looks, for their snapshot URLs. Bounded.
+#[derive(Debug)]
+pub struct Snapshots {
+    inner: Mutex<VecDeque<(u64, Bytes)>>,
+    keep: usize,
+}
+
+impl Snapshots {
+    pub fn new(keep: usize) -> Snapshots {
+        Snapshots { inner: Mutex::new(VecDeque::new()), keep: keep.max(1) }
+    }
+    pub fn put(&self, id: u64, jpeg: Bytes) {
+        let mut g = self.inner.lock().expect("snapshots");
+        g.push_back((id, jpeg));
+        while g.len() > self.keep {
+            g.pop_front();
+        }
+    }
+    pub fn get(&self, id: u64) -> Option<Bytes> {
+        self.inner.lock().expect("snapshots").iter().find(|(i, _)| *i == id).map(|(_, b)| b.clone())
+    }
+}
+
+/// Everything the API reaches: the handles of every task and the shared tables.
+pub struct Core {
+    pub cfg: Config,
+    pub arm: ArmHandle,
+    pub camera: CameraHandle,
+    pub vlm: VlmHandle,
+    pub brain: BrainHandle,
+    pub events: Events,
+    pub metrics: Metrics,
+    pub jobs: Jobs,
+    pub snapshots: Snapshots,
+    pub motion: MotionQueue,
+    /// When the service started; sample and motion times count from here.
+    pub started: Instant,
+    /// Turns true once at shutdown; streams and tasks end on it.
+    pub shutdown: watch::Receiver<bool>,
+    pub ws_clients: AtomicUsize,
+    pub stream_clients: AtomicUsize,
+}
+
+impl Core {
+    /// Seconds since the service started.
+    pub fn uptime(&self, at: Instant) -> f64 {
+        at.saturating_duration_since(self.started).as_secs_f64()
+    }
+
+    /// The gauges `GET /metrics` shows.
+    pub fn gauges(&self) -> Gauges {
+        let arm = self.arm.snapshot();
+        let view = self.brain.view();
+        Gauges {
+            arm_up: arm.status == ArmStatus::Online,
+            camera_up: self.camera.status().0 == CameraStatus::Online,
+            arm_moving: arm.moving,
+            pb_buffer_len: view.pb.buffer_len,
+            pb_updates: view.pb.updates,
+            model_loaded: view.model.is_some(),
+            motion_queue: self.motion.waiting(),
+            ws_clients: self.ws_clients.load(std::sync::atomic::Ordering::Relaxed),
+            stream_clients: self.stream_clients.load(std::sync::atomic::Ordering::Relaxed),
+        }
+    }
+}
+
+/// A running service: the core and the tasks and threads behind it.
+pub struct Service {
+    core: Arc<Core>,
+    shutdown_tx: watch::Sender<bool>,
+    threads: Vec<(&'static str, JoinHandle<()>)>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Service {
+    /// Starts every task. Must be called inside a tokio runtime.
+    pub fn start(cfg: Config, parts: ServiceParts) -> Service {
+        let events = Events::new();
+        let (shutdown_tx, shutdown) = watch::channel(false);
+        let (arm, arm_thread) =
+            ArmHandle::spawn(parts.arm, cfg.arm.limits.clone(), cfg.service.arm_poll_hz, events.clone());
+        let (camera, camera_thread) =
+            CameraHandle::spawn(parts.camera, cfg.service.camera_fps, cfg.service.jpeg_quality, events.clone());
+        let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache);
+        let (brain, brain_thread) = BrainHandle::spawn(parts.brain);
+        let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
+        let core = Arc::new(Core {
+            jobs: Jobs::new(cfg.service.keep_jobs),
+            snapshots: Snapshots::new(cfg.service.keep_snapshots),
+            cfg,
+            arm,
+            camera,
+            vlm,
+            brain,
+            events,
+            metrics: Metrics::default(),
+            motion,
+            started: Instant::now(),
+            shutdown,
+            ws_clients: AtomicUsize::new(0),
+            stream_clients: AtomicUsize::new(0),
+        });
+        let tasks = vec![
+            tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
+            tokio::spawn(collector::run(core.clone(), parts.arm_model)),
+        ];
+        Service {
+            core,
+            shutdown_tx,
+            threads: vec![("arm", arm_thread), ("camera", camera_thread), ("brain", brain_thread)],
+            tasks,
+        }
+    }
+
+    /// The handles the API works with.
+    pub fn core(&self) -> Arc<Core> {
+        self.core.clone()
+    }
+
+    /// A receiver that turns true when shutdown begins.
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.shutdown_tx.subscribe()
+    }
+
+    /// Stops motion, ends explorations and training, flushes the brain (and its store)
+    /// and joins every thread.
+    pub async fn shutdown(self) {
+        let _ = self.shutdown_tx.send(true);
+        self.core.motion.cancel_long();
+        for t in self.tasks {
+            let _ = t.await;
+        }
+        self.core.arm.shutdown();
+        self.core.camera.shutdown();
+        self.core.brain.shutdown();
+        let threads = self.threads;
+        let joined = tokio::task::spawn_blocking(move || {
+            for (name, t) in threads {
+                if t.join().is_err() {
+                    tracing::error!("the {name} thread panicked");
+                }
+            }
+        });
+        if let Err(e) = joined.await {
+            tracing::error!("joining the service threads: {e}");
+        }
+    }
+}

@@ -1,0 +1,563 @@
+//! The motion worker: every request that moves the arm goes through one FIFO queue and
+//! runs to its end before the next starts, so motions never interleave.
+//!
+//! Policy (reported in each `/look` reply's `queue`): a `/look` or `/pose` that arrives
+//! while the arm is busy with another look or pose waits in a bounded FIFO queue
+//! (`service.motion_queue` places); when the queue is full the request answers 429. An
+//! exploration or trial occupies the arm for seconds to minutes, so while one runs (or
+//! waits) other motion requests answer 409 instead of queueing, and an exploration is
+//! only accepted when the arm is idle. `POST /stop` ends an exploration early.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use base64::Engine;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use tokio::sync::{mpsc, oneshot, watch};
+use utoipa::ToSchema;
+
+use super::brain::{TrialInfo, TrialSpec};
+use super::events::Event;
+use super::jobs::{JobKind, JobStatus};
+use super::{Core, ServiceError};
+use crate::arm::N_CONTROLLED;
+
+/// Largest queue the configuration may ask for (channel capacity).
+const MAX_QUEUE: usize = 64;
+
+/// How a look's request was queued.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct QueueInfo {
+    /// Always "fifo": requests wait in a bounded first-in-first-out queue.
+    pub policy: String,
+    /// Motion requests ahead of this one when it arrived (0: it ran at once).
+    pub position: usize,
+    /// Places in the queue.
+    pub capacity: usize,
+    /// Time spent waiting for the arm, ms.
+    pub waited_ms: f64,
+}
+
+/// How long each step of a look took, ms.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, ToSchema)]
+pub struct LookTimings {
+    pub text_embedding_ms: f64,
+    pub queue_ms: f64,
+    pub optimization_ms: f64,
+    /// Moving and settling.
+    pub motion_ms: f64,
+    /// Waiting for a frame taken after the arm settled.
+    pub capture_ms: f64,
+    pub total_ms: f64,
+}
+
+/// Commanded and measured joints.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct Joints {
+    /// Joints 1–4 sent to the arm, deg.
+    pub commanded: [f64; N_CONTROLLED],
+    /// All six joints as measured after settling, deg.
+    pub measured: [f64; 6],
+}
+
+/// The prediction behind a look.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct Predicted {
+    /// Predicted score q·v̂.
+    pub score: f64,
+    /// Predicted standard deviation of the score.
+    pub sigma: f64,
+    /// Final control loss.
+    pub loss: f64,
+}
+
+/// When a motion ran, seconds since the service started.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct MotionWindow {
+    pub started_s: f64,
+    pub finished_s: f64,
+}
+
+/// The result of a look (`POST /look`).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct LookResult {
+    pub id: u64,
+    pub instruction: String,
+    pub joints: Joints,
+    pub predicted: Predicted,
+    /// The parametric bias p the plan used.
+    pub pb: Vec<f32>,
+    pub model: Option<String>,
+    /// Which optimization the brain ran.
+    pub method: String,
+    /// The frame taken after the arm settled.
+    pub snapshot_url: String,
+    /// The same frame inline, when asked for (`inline_jpeg`).
+    pub jpeg_base64: Option<String>,
+    pub queue: QueueInfo,
+    pub timings: LookTimings,
+    pub motion: MotionWindow,
+}
+
+/// The result of a pose (`POST /pose`).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct PoseResult {
+    pub id: u64,
+    pub joints: Joints,
+    pub queue: QueueInfo,
+    pub motion: MotionWindow,
+    pub motion_ms: f64,
+}
+
+/// The result of an exploration or trial.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct ExploreResult {
+    pub id: u64,
+    /// Random targets the arm went to.
+    pub targets: usize,
+    /// Samples collected meanwhile.
+    pub samples: u64,
+    pub seconds: f64,
+    /// Whether it ended early (`POST /stop` or shutdown).
+    pub stopped_early: bool,
+    /// The recorded trial, for `POST /trials`.
+    pub trial: Option<TrialInfo>,
+}
+
+/// A reply that the worker sends when the job ends.
+type Reply<T> = Option<oneshot::Sender<Result<T, ServiceError>>>;
+
+/// One request for the arm.
+pub enum MotionJob {
+    Look {
+        id: u64,
+        instruction: String,
+        q: Vec<f32>,
+        text_embedding_ms: f64,
+        inline_jpeg: bool,
+        submitted: Instant,
+        position: usize,
+        reply: Reply<LookResult>,
+    },
+    Pose {
+        id: u64,
+        u: [f64; N_CONTROLLED],
+        submitted: Instant,
+        position: usize,
+        reply: Reply<PoseResult>,
+    },
+    Explore {
+        id: u64,
+        seconds: f64,
+        trial: Option<TrialSpec>,
+    },
+}
+
+/// What the collector should do now.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CollectMode {
+    /// An exploration or trial is moving the arm.
+    pub exploring: bool,
+    /// The trial being recorded, if any.
+    pub trial: Option<String>,
+}
+
+#[derive(Debug, Default)]
+struct QueueState {
+    /// Looks and poses sent and not yet started.
+    waiting: usize,
+    /// A look or pose is running.
+    running: bool,
+    /// The exploration or trial holding the arm: job id and planned end.
+    long: Option<(u64, JobKind, Instant)>,
+}
+
+/// The submitting side of the motion queue.
+pub struct MotionQueue {
+    tx: mpsc::Sender<MotionJob>,
+    state: Mutex<QueueState>,
+    capacity: usize,
+    cancel: AtomicBool,
+    mode_tx: watch::Sender<CollectMode>,
+}
+
+impl MotionQueue {
+    /// A queue with `capacity` waiting places, and its receiving end for the worker.
+    pub fn new(capacity: usize) -> (MotionQueue, mpsc::Receiver<MotionJob>) {
+        let (tx, rx) = mpsc::channel(MAX_QUEUE + 2);
+        let (mode_tx, _) = watch::channel(CollectMode::default());
+        (
+            MotionQueue {
+                tx,
+                state: Mutex::new(QueueState::default()),
+                capacity: capacity.min(MAX_QUEUE),
+                cancel: AtomicBool::new(false),
+                mode_tx,
+            },
+            rx,
+        )
+    }
+
+    /// Places in the queue.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Requests waiting.
+    pub fn waiting(&self) -> usize {
+        self.state.lock().expect("motion queue").waiting
+    }
+
+    /// Whether anything is moving the arm or waiting to.
+    pub fn busy(&self) -> bool {
+        let s = self.state.lock().expect("motion queue");
+        s.running || s.waiting > 0 || s.long.is_some()
+    }
+
+    /// What the collector should do.
+    pub fn mode(&self) -> watch::Receiver<CollectMode> {
+        self.mode_tx.subscribe()
+    }
+
+    fn busy_long(long: &(u64, JobKind, Instant)) -> ServiceError {
+        let left = long.2.saturating_duration_since(Instant::now()).as_secs_f64();
+        let what = if long.1 == JobKind::Trial { "recording a trial" } else { "exploring" };
+        ServiceError::Busy(format!(
+            "the arm is {what} (job {}) for another {left:.0} s; wait for it (GET /api/v1/jobs/{}) or end it \
+             with POST /api/v1/stop",
+            long.0, long.0
+        ))
+    }
+
+    /// Queues a look or pose. Returns how many requests were ahead of it.
+    pub fn submit(&self, make: impl FnOnce(usize) -> MotionJob) -> Result<usize, ServiceError> {
+        let mut s = self.state.lock().expect("motion queue");
+        if let Some(long) = &s.long {
+            return Err(Self::busy_long(long));
+        }
+        let ahead = s.waiting + usize::from(s.running);
+        // The arm idle: run at once; otherwise wait if a place is free.
+        if ahead > 0 && s.waiting >= self.capacity {
+            return Err(ServiceError::QueueFull { waiting: s.waiting, capacity: self.capacity });
+        }
+        self.tx.try_send(make(ahead)).map_err(|_| ServiceError::ShuttingDown)?;
+        s.waiting += 1;
+        Ok(ahead)
+    }
+
+    /// Queues an exploration or trial; only accepted while the arm is idle.
+    pub fn submit_long(&self, id: u64, kind: JobKind, seconds: f64, job: MotionJob) -> Result<(), ServiceError> {
+        let mut s = self.state.lock().expect("motion queue");
+        if let Some(long) = &s.long {
+            return Err(Self::busy_long(long));
+        }
+        if s.running || s.waiting > 0 {
+            return Err(ServiceError::Busy(
+                "the arm is busy with looks or poses; start the exploration when it is idle".into(),
+            ));
+        }
+        self.tx.try_send(job).map_err(|_| ServiceError::ShuttingDown)?;
+        self.cancel.store(false, Ordering::SeqCst);
+        s.long = Some((id, kind, Instant::now() + Duration::from_secs_f64(seconds)));
+        Ok(())
+    }
+
+    /// Ends a running exploration or trial early. Returns whether one was running.
+    pub fn cancel_long(&self) -> bool {
+        let running = self.state.lock().expect("motion queue").long.is_some();
+        self.cancel.store(true, Ordering::SeqCst);
+        running
+    }
+
+    fn started(&self) {
+        let mut s = self.state.lock().expect("motion queue");
+        s.waiting = s.waiting.saturating_sub(1);
+        s.running = true;
+    }
+
+    fn finished(&self) {
+        self.state.lock().expect("motion queue").running = false;
+    }
+
+    fn finished_long(&self) {
+        self.state.lock().expect("motion queue").long = None;
+    }
+}
+
+/// The worker: runs motion jobs one after the other until shutdown.
+pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
+    let mut shutdown = core.shutdown.clone();
+    loop {
+        let job = tokio::select! {
+            j = rx.recv() => match j { Some(j) => j, None => break },
+            _ = shutdown.wait_for(|s| *s) => break,
+        };
+        match job {
+            MotionJob::Look { id, instruction, q, text_embedding_ms, inline_jpeg, submitted, position, reply } => {
+                core.motion.started();
+                let r = tokio::select! {
+                    r = look(&core, id, &instruction, q, text_embedding_ms, inline_jpeg, submitted, position) => r,
+                    _ = shutdown.wait_for(|s| *s) => Err(ServiceError::ShuttingDown),
+                };
+                core.motion.finished();
+                finish(&core, id, r, reply, |r| Event::LookDone {
+                    id,
+                    joints: r.joints.commanded,
+                    score: r.predicted.score,
+                    sigma: r.predicted.sigma,
+                });
+            }
+            MotionJob::Pose { id, u, submitted, position, reply } => {
+                core.motion.started();
+                let r = tokio::select! {
+                    r = pose(&core, id, u, submitted, position) => r,
+                    _ = shutdown.wait_for(|s| *s) => Err(ServiceError::ShuttingDown),
+                };
+                core.motion.finished();
+                finish(&core, id, r, reply, |r| Event::PoseDone { id, joints: r.joints.commanded });
+            }
+            MotionJob::Explore { id, seconds, trial } => {
+                let kind = if trial.is_some() { JobKind::Trial } else { JobKind::Explore };
+                let r = explore(&core, id, seconds, trial).await;
+                core.motion.finished_long();
+                let _ = core.motion.mode_tx.send(CollectMode::default());
+                finish(&core, id, r, None, |r| match (&r.trial, kind) {
+                    (Some(t), _) => Event::TrialDone { job: id, trial: t.clone() },
+                    _ => Event::ExploreDone { job: id, targets: r.targets, samples: r.samples },
+                });
+            }
+        }
+    }
+    // Whatever was queued ends with the service.
+    rx.close();
+    while let Ok(job) = rx.try_recv() {
+        match job {
+            MotionJob::Look { id, reply, .. } => finish::<LookResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!()),
+            MotionJob::Pose { id, reply, .. } => finish::<PoseResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!()),
+            MotionJob::Explore { id, .. } => core.jobs.failed(id, "shutting_down", "the service shut down"),
+        }
+    }
+}
+
+/// Records a job's outcome in the job table, the events and the metrics, and replies.
+fn finish<T: Serialize>(
+    core: &Core,
+    id: u64,
+    r: Result<T, ServiceError>,
+    reply: Reply<T>,
+    event: impl FnOnce(&T) -> Event,
+) {
+    match &r {
+        Ok(v) => {
+            core.events.send(event(v));
+            core.jobs.done(id, serde_json::to_value(v).unwrap_or(serde_json::Value::Null));
+        }
+        Err(e) => {
+            if core.jobs.get(id).is_some_and(|j| j.kind == JobKind::Look) {
+                core.metrics.looks_failed.fetch_add(1, Ordering::Relaxed);
+                core.events.send(Event::LookFailed { id, code: e.code().into(), message: e.to_string() });
+            }
+            core.jobs.failed(id, e.code(), e.to_string());
+        }
+    }
+    if let Some(tx) = reply {
+        let _ = tx.send(r);
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn look(
+    core: &Core,
+    id: u64,
+    instruction: &str,
+    q: Vec<f32>,
+    text_embedding_ms: f64,
+    inline_jpeg: bool,
+    submitted: Instant,
+    position: usize,
+) -> Result<LookResult, ServiceError> {
+    let start = Instant::now();
+    core.jobs.running(id, "planning the view");
+    core.events.send(Event::LookStarted { id, instruction: instruction.to_string() });
+    let plan = core.brain.call(move |b| b.plan_view(&q)).await??;
+    core.metrics.control(plan.timings.optimization_ms / 1e3);
+    let planned = Instant::now();
+    core.jobs.running(id, "moving");
+    let svc = &core.cfg.service;
+    let report = core
+        .arm
+        .move_and_settle(
+            plan.u,
+            core.cfg.arm.speed,
+            Duration::from_secs_f64(svc.move_timeout_s),
+            Duration::from_millis(svc.settle_ms),
+        )
+        .await?;
+    core.metrics.motion(report.seconds);
+    core.jobs.running(id, "capturing");
+    let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
+    let captured = Instant::now();
+    core.snapshots.put(id, shot.jpeg.clone());
+    core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
+    let model = core.brain.view().model;
+    Ok(LookResult {
+        id,
+        instruction: instruction.to_string(),
+        joints: Joints { commanded: report.commanded, measured: report.measured },
+        predicted: Predicted { score: plan.score, sigma: plan.sigma, loss: plan.loss },
+        pb: plan.p,
+        model,
+        method: plan.method,
+        snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
+        queue: QueueInfo {
+            policy: "fifo".into(),
+            position,
+            capacity: core.motion.capacity(),
+            waited_ms: ms(start - submitted),
+        },
+        timings: LookTimings {
+            text_embedding_ms,
+            queue_ms: ms(start - submitted),
+            optimization_ms: ms(planned - start),
+            motion_ms: report.seconds * 1e3,
+            capture_ms: ms(captured - report.finished),
+            total_ms: ms(captured - submitted) + text_embedding_ms,
+        },
+        motion: MotionWindow { started_s: core.uptime(report.started), finished_s: core.uptime(report.finished) },
+    })
+}
+
+async fn pose(
+    core: &Core,
+    id: u64,
+    u: [f64; N_CONTROLLED],
+    submitted: Instant,
+    position: usize,
+) -> Result<PoseResult, ServiceError> {
+    let start = Instant::now();
+    core.jobs.running(id, "moving");
+    let svc = &core.cfg.service;
+    let report = core
+        .arm
+        .move_and_settle(
+            u,
+            core.cfg.arm.speed,
+            Duration::from_secs_f64(svc.move_timeout_s),
+            Duration::from_millis(svc.settle_ms),
+        )
+        .await?;
+    core.metrics.motion(report.seconds);
+    Ok(PoseResult {
+        id,
+        joints: Joints { commanded: report.commanded, measured: report.measured },
+        queue: QueueInfo {
+            policy: "fifo".into(),
+            position,
+            capacity: core.motion.capacity(),
+            waited_ms: ms(start - submitted),
+        },
+        motion: MotionWindow { started_s: core.uptime(report.started), finished_s: core.uptime(report.finished) },
+        motion_ms: report.seconds * 1e3,
+    })
+}
+
+/// A uniformly random target within the working range.
+pub fn random_target(limits: &crate::arm::JointLimits, rng: &mut impl Rng) -> [f64; N_CONTROLLED] {
+    std::array::from_fn(|j| {
+        let r = limits.working[j];
+        if r.span() > 0.0 {
+            rng.gen_range(r.min..=r.max)
+        } else {
+            r.min
+        }
+    })
+}
+
+/// Random motion for `seconds` (recording a trial when `trial` is given), ending early on
+/// `POST /stop` or shutdown.
+async fn explore(
+    core: &Core,
+    id: u64,
+    seconds: f64,
+    trial: Option<TrialSpec>,
+) -> Result<ExploreResult, ServiceError> {
+    let trial_name = trial.as_ref().map(|t| t.name.clone());
+    let samples_before = core.metrics.samples.load(Ordering::Relaxed);
+    if let Some(spec) = trial {
+        core.brain.call(move |b| b.start_trial(&spec)).await??;
+    }
+    core.jobs.running(id, "exploring");
+    core.events.send(Event::ExploreStarted { job: id, seconds });
+    let _ = core.motion.mode_tx.send(CollectMode { exploring: true, trial: trial_name.clone() });
+    let start = Instant::now();
+    let deadline = start + Duration::from_secs_f64(seconds);
+    let mut rng = rand_chacha::ChaCha8Rng::from_entropy();
+    let mut targets = 0;
+    let mut last_report = start;
+    let mut failure = None;
+    while Instant::now() < deadline && !core.motion.cancel.load(Ordering::SeqCst) && !*core.shutdown.borrow() {
+        let u = random_target(core.arm.limits(), &mut rng);
+        let moved = match core.arm.send_target(u, core.cfg.arm.speed).await {
+            Ok(motion) => {
+                targets += 1;
+                // Wait for this target (or the deadline), checking for a stop every 100 ms.
+                loop {
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() || core.motion.cancel.load(Ordering::SeqCst) || *core.shutdown.borrow() {
+                        break Ok(());
+                    }
+                    match core.arm.wait_stopped(motion, left.min(Duration::from_millis(100))).await {
+                        Ok(_) => break Ok(()),
+                        Err(super::arm::ArmCommandError::Timeout(_)) => {}
+                        Err(e) => break Err(e),
+                    }
+                }
+            }
+            Err(e) => Err(e),
+        };
+        if let Err(e) = moved {
+            failure = Some(ServiceError::from(e));
+            break;
+        }
+        if last_report.elapsed() >= Duration::from_millis(500) {
+            last_report = Instant::now();
+            let elapsed = start.elapsed().as_secs_f64();
+            core.jobs.update(id, |j| {
+                j.progress = (elapsed / seconds).min(1.0);
+                j.status = JobStatus::Running;
+            });
+            if let Some(name) = &trial_name {
+                let samples =
+                    core.brain.view().trials.iter().find(|t| &t.name == name).map(|t| t.samples).unwrap_or(0);
+                core.events.send(Event::TrialProgress { job: id, trial: name.clone(), samples, elapsed_s: elapsed, seconds });
+            }
+        }
+    }
+    let stopped_early = Instant::now() < deadline;
+    if let Err(e) = core.arm.stop().await {
+        tracing::warn!("stopping the arm after exploring: {e}");
+    }
+    let _ = core.motion.mode_tx.send(CollectMode::default());
+    let trial = match trial_name {
+        Some(_) => Some(core.brain.call(|b| b.finish_trial()).await??),
+        None => None,
+    };
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    Ok(ExploreResult {
+        id,
+        targets,
+        samples: core.metrics.samples.load(Ordering::Relaxed) - samples_before,
+        seconds: start.elapsed().as_secs_f64(),
+        stopped_early,
+        trial,
+    })
+}
