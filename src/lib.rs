@@ -5,6 +5,7 @@
 //! the joints will carry for a commanded pose, under a parametric bias that adapts online.
 //! See `docs/ARCHITECTURE.md` for the map of this crate.
 
+pub mod api;
 pub mod arm;
 pub mod camera;
 pub mod cli;

@@ -26,7 +26,7 @@ pub async fn run(core: Arc<Core>, model: ArmModel) {
     loop {
         tokio::select! {
             _ = tick.tick() => {}
-            _ = shutdown.wait_for(|s| *s) => return,
+            _ = crate::service::stopped(&mut shutdown) => return,
         }
         let m = mode.borrow().clone();
         let arm = core.arm.snapshot();

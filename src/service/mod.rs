@@ -154,6 +154,8 @@ pub struct ServiceParts {
     /// The arm's nominal geometric model (gravity torques of the measured angles). It is
     /// the model the learner is allowed to know: the true body state stays hidden.
     pub arm_model: ArmModel,
+    /// The simulated world behind a simulated arm and camera, for `POST /sim/state`.
+    pub sim: Option<crate::sim::SharedWorld>,
 }
 
 /// Errors setting the service up.
@@ -172,12 +174,14 @@ pub enum SetupError {
 /// Builds the parts the configuration names: the simulator's arm and camera on the wall
 /// clock, the oracle VLM, and the brain from [`brain::make_brain`].
 pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
+    let sim;
     let (arm, camera, scene): (Box<dyn Arm>, Box<dyn Camera>, _) = match cfg.arm.kind {
         ArmKind::Sim => {
             let clock = Arc::new(crate::sim::clock::WallClock::new());
             let world = crate::sim::SimWorld::new(&cfg.sim, clock)?;
             let scene = world.scene.clone();
             let world = world.shared();
+            sim = Some(world.clone());
             (
                 Box::new(crate::arm::sim::SimArm::new(world.clone(), cfg.arm.limits.clone())),
                 Box::new(crate::camera::sim::SimCamera::new(world)),
@@ -210,7 +214,7 @@ pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
         }
     };
     let brain = brain::make_brain(cfg)?;
-    Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default() })
+    Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })
 }
 
 /// JPEG snapshots of recent looks, for their snapshot URLs. Bounded.
@@ -254,6 +258,8 @@ pub struct Core {
     pub shutdown: watch::Receiver<bool>,
     pub ws_clients: AtomicUsize,
     pub stream_clients: AtomicUsize,
+    /// The simulated world, when the arm and camera are simulated.
+    pub sim: Option<crate::sim::SharedWorld>,
 }
 
 impl Core {
@@ -283,7 +289,7 @@ impl Core {
 /// A running service: the core and the tasks and threads behind it.
 pub struct Service {
     core: Arc<Core>,
-    shutdown_tx: watch::Sender<bool>,
+    shutdown_tx: Arc<watch::Sender<bool>>,
     threads: Vec<(&'static str, JoinHandle<()>)>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
@@ -315,6 +321,7 @@ impl Service {
             shutdown,
             ws_clients: AtomicUsize::new(0),
             stream_clients: AtomicUsize::new(0),
+            sim: parts.sim,
         });
         let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
@@ -322,7 +329,7 @@ impl Service {
         ];
         Service {
             core,
-            shutdown_tx,
+            shutdown_tx: Arc::new(shutdown_tx),
             threads: vec![("arm", arm_thread), ("camera", camera_thread), ("brain", brain_thread)],
             tasks,
         }
@@ -336,6 +343,17 @@ impl Service {
     /// A receiver that turns true when shutdown begins.
     pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
         self.shutdown_tx.subscribe()
+    }
+
+    /// A function that begins shutdown: streams, WebSockets, the motion worker and the
+    /// collector end; call [`Service::shutdown`] afterwards to stop the arm and join.
+    pub fn shutdown_trigger(&self) -> impl Fn() + Send + Sync + 'static {
+        let tx = self.shutdown_tx.clone();
+        let core = self.core.clone();
+        move || {
+            let _ = tx.send(true);
+            core.motion.cancel_long();
+        }
     }
 
     /// Stops motion, ends explorations and training, flushes the brain (and its store)
@@ -361,4 +379,9 @@ impl Service {
             tracing::error!("joining the service threads: {e}");
         }
     }
+}
+
+/// Resolves once the shutdown signal has turned true (or its sender is gone).
+pub async fn stopped(rx: &mut watch::Receiver<bool>) {
+    let _ = rx.wait_for(|s| *s).await;
 }

@@ -292,14 +292,14 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     loop {
         let job = tokio::select! {
             j = rx.recv() => match j { Some(j) => j, None => break },
-            _ = shutdown.wait_for(|s| *s) => break,
+            _ = crate::service::stopped(&mut shutdown) => break,
         };
         match job {
             MotionJob::Look { id, instruction, q, text_embedding_ms, inline_jpeg, submitted, position, reply } => {
                 core.motion.started();
                 let r = tokio::select! {
                     r = look(&core, id, &instruction, q, text_embedding_ms, inline_jpeg, submitted, position) => r,
-                    _ = shutdown.wait_for(|s| *s) => Err(ServiceError::ShuttingDown),
+                    _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
                 finish(&core, id, r, reply, |r| Event::LookDone {
@@ -313,7 +313,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.started();
                 let r = tokio::select! {
                     r = pose(&core, id, u, submitted, position) => r,
-                    _ = shutdown.wait_for(|s| *s) => Err(ServiceError::ShuttingDown),
+                    _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
                 finish(&core, id, r, reply, |r| Event::PoseDone { id, joints: r.joints.commanded });

@@ -1,0 +1,231 @@
+//! The HTTP API: an axum router over the service's [`Core`], versioned under `/api/v1`,
+//! with its OpenAPI document generated from the handlers (`/api/v1/openapi.json`), the
+//! control page at `/`, and the middleware every request passes: metrics, bearer-token
+//! auth, body limit and per-request timeout.
+
+pub mod error;
+pub mod routes;
+pub mod stream;
+pub mod types;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{Html, IntoResponse, Response};
+use axum::{Json, Router};
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::service::Core;
+use error::ApiError;
+
+/// The API's version prefix.
+pub const PREFIX: &str = "/api/v1";
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "gaze", description = "Points a camera on a low-cost, low-rigidity robot arm where a sentence says."),
+    components(schemas(error::ErrorBody, crate::service::events::Event)),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "view", description = "Open-vocabulary view control"),
+        (name = "arm", description = "Direct motion"),
+        (name = "camera", description = "Frames"),
+        (name = "pb", description = "The parametric bias"),
+        (name = "training", description = "Trials, training and models"),
+        (name = "jobs", description = "Background work"),
+        (name = "state", description = "State, health, metrics, events"),
+        (name = "simulator", description = "Only when the arm is simulated"),
+    )
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = doc.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// Routes that a per-request timeout applies to (everything but the streams).
+fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
+    OpenApiRouter::new()
+        .routes(routes!(routes::look))
+        .routes(routes!(routes::pose))
+        .routes(routes!(routes::explore))
+        .routes(routes!(routes::stop))
+        .routes(routes!(routes::state))
+        .routes(routes!(routes::snapshot))
+        .routes(routes!(routes::look_snapshot))
+        .routes(routes!(routes::pb))
+        .routes(routes!(routes::pb_reset))
+        .routes(routes!(routes::start_trial, routes::trials))
+        .routes(routes!(routes::train))
+        .routes(routes!(routes::job))
+        .routes(routes!(routes::models))
+        .routes(routes!(routes::activate))
+        .routes(routes!(routes::healthz))
+        .routes(routes!(routes::metrics))
+        .routes(routes!(routes::sim_state, routes::set_sim_state))
+}
+
+fn stream_routes() -> OpenApiRouter<Arc<Core>> {
+    OpenApiRouter::new().routes(routes!(stream::mjpeg)).routes(routes!(stream::ws))
+}
+
+/// The OpenAPI document of every route under `/api/v1`.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    let (_, doc) = OpenApiRouter::<Arc<Core>>::with_openapi(ApiDoc::openapi())
+        .nest(PREFIX, bounded_routes().merge(stream_routes()))
+        .split_for_parts();
+    doc
+}
+
+/// The whole app: `/api/v1/…`, the OpenAPI document, and the control page at `/`.
+pub fn router(core: Arc<Core>) -> Router {
+    let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
+    let bounded = bounded_routes().layer(middleware::from_fn_with_state(timeout, timeout_layer));
+    let (api, doc) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .nest(PREFIX, bounded.merge(stream_routes()))
+        .split_for_parts();
+    let doc = Arc::new(doc);
+    Router::new()
+        .merge(api)
+        .route(&format!("{PREFIX}/openapi.json"), axum::routing::get(move || async move { Json(doc.as_ref().clone()) }))
+        .route("/", axum::routing::get(index))
+        .route("/index.html", axum::routing::get(index))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(core.clone(), auth_layer))
+        .layer(DefaultBodyLimit::max(core.cfg.server.body_limit_bytes))
+        .layer(middleware::from_fn_with_state(core.clone(), metrics_layer))
+        .with_state(core)
+}
+
+/// The control page, built into the binary.
+async fn index() -> Html<&'static str> {
+    Html(include_str!("../../web/index.html"))
+}
+
+async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {
+    ApiError::not_found(format!("no route {method} {}; the API is described at {PREFIX}/openapi.json", uri.path()))
+}
+
+async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("{} does not take {method}; see {PREFIX}/openapi.json", uri.path()),
+    )
+}
+
+async fn timeout_layer(State(limit): State<Duration>, req: Request, next: Next) -> Response {
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "request_timeout",
+            format!("the request took longer than {:.0} s", limit.as_secs_f64()),
+        )
+        .into_response(),
+    }
+}
+
+async fn metrics_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
+    let method = req.method().to_string();
+    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let start = Instant::now();
+    let resp = next.run(req).await;
+    core.metrics.request(&method, &route, resp.status().as_u16(), start.elapsed().as_secs_f64());
+    resp
+}
+
+/// Compares two strings in time independent of where they differ.
+fn same_secret(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// With a token configured, every request that changes state needs it (and reads too
+/// when `server.protect_reads`); `/healthz` and the page itself never do. GET requests may
+/// pass it as `?access_token=` for clients that cannot set headers (an `<img>` tag).
+async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
+    let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
+    let path = req.uri().path();
+    let read = matches!(*req.method(), Method::GET | Method::HEAD);
+    let public = path == format!("{PREFIX}/healthz") || path == "/" || path == "/index.html";
+    if public || (read && !core.cfg.server.protect_reads) {
+        return next.run(req).await;
+    }
+    let header_token = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
+    let query_token = if read {
+        req.uri().query().and_then(|q| {
+            q.split('&').find_map(|kv| kv.strip_prefix("access_token=").map(str::to_string))
+        })
+    } else {
+        None
+    };
+    match header_token.or(query_token) {
+        Some(t) if same_secret(&t, token) => next.run(req).await,
+        Some(_) => ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong").into_response(),
+        None => ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "this endpoint needs the daemon's token: send Authorization: Bearer <token>",
+        )
+        .into_response(),
+    }
+}
+
+/// Errors starting the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("refusing to listen on {0} without a token: anyone on the network could move the arm. Set server.token (GAZE_SERVER__TOKEN) or bind to 127.0.0.1")]
+    NoToken(SocketAddr),
+    #[error("server.bind \"{0}\" is not an address like 127.0.0.1:8080")]
+    BadAddress(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("server failed: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// The address to bind, refusing a non-loopback address without a token.
+pub fn checked_bind(cfg: &crate::config::ServerConfig) -> Result<SocketAddr, ServeError> {
+    let addr: SocketAddr = cfg.bind.parse().map_err(|_| ServeError::BadAddress(cfg.bind.clone()))?;
+    if !addr.ip().is_loopback() && cfg.token.is_none() {
+        return Err(ServeError::NoToken(addr));
+    }
+    Ok(addr)
+}
+
+/// Binds the configured address (after [`checked_bind`]).
+pub async fn bind(cfg: &crate::config::ServerConfig) -> Result<tokio::net::TcpListener, ServeError> {
+    let addr = checked_bind(cfg)?;
+    tokio::net::TcpListener::bind(addr).await.map_err(|source| ServeError::Bind { addr, source })
+}
+
+/// Serves the app on `listener` until `shutdown` resolves, then lets open requests finish
+/// (streams and WebSockets end on the service's shutdown signal).
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    core: Arc<Core>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    axum::serve(listener, router(core)).with_graceful_shutdown(shutdown).await?;
+    Ok(())
+}

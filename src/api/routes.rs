@@ -1,0 +1,504 @@
+//! The handlers of `/api/v1`. Each one validates its input, calls the service and shapes
+//! the reply; the OpenAPI document is generated from their `#[utoipa::path]` attributes.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::{Path, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use tokio::sync::oneshot;
+
+use super::error::{ApiError, AppJson, ErrorBody, OptionalJson};
+use super::types::*;
+use crate::arm::ArmStatus;
+use crate::camera::CameraStatus;
+use crate::service::brain::{PbReset, TrainRequest, TrialSpec};
+use crate::service::events::Event;
+use crate::service::jobs::{Job, JobKind};
+use crate::service::motion::{LookResult, MotionJob, PoseResult};
+use crate::service::{Core, ServiceError};
+
+type S = State<Arc<Core>>;
+
+fn device(online: bool, detail: Option<String>) -> DeviceStatus {
+    DeviceStatus { online, detail }
+}
+
+fn arm_ready(core: &Core) -> Result<(), ApiError> {
+    match core.arm.snapshot().status {
+        ArmStatus::Online => Ok(()),
+        ArmStatus::Offline(d) => Err(ServiceError::ArmOffline(d).into()),
+    }
+}
+
+fn camera_ready(core: &Core) -> Result<(), ApiError> {
+    match core.camera.status().0 {
+        CameraStatus::Online => Ok(()),
+        CameraStatus::Offline(d) => Err(ServiceError::CameraOffline(d).into()),
+    }
+}
+
+/// How long a waiting request waits before it hands the client a job to follow instead
+/// (a little under the request timeout, so the client gets an answer, not a timeout).
+fn wait_budget(core: &Core) -> Duration {
+    Duration::from_secs_f64((core.cfg.server.request_timeout_s - 1.0).max(0.5))
+}
+
+async fn wait_or_accept<T: serde::Serialize>(
+    core: &Core,
+    id: u64,
+    kind: JobKind,
+    position: usize,
+    rx: oneshot::Receiver<Result<T, ServiceError>>,
+) -> Result<Response, ApiError> {
+    match tokio::time::timeout(wait_budget(core), rx).await {
+        Ok(Ok(Ok(r))) => Ok(Json(r).into_response()),
+        Ok(Ok(Err(e))) => Err(e.into()),
+        Ok(Err(_)) => Err(ServiceError::ShuttingDown.into()),
+        Err(_) => Ok((
+            StatusCode::ACCEPTED,
+            Json(JobAccepted::new(id, kind, Some(position), "still running; follow the job at status_url")),
+        )
+            .into_response()),
+    }
+}
+
+/// Points the camera where the instruction says.
+#[utoipa::path(post, path = "/look", tag = "view",
+    request_body = LookRequest,
+    responses(
+        (status = 200, description = "The arm looks there now", body = LookResult),
+        (status = 202, description = "Accepted (wait = false, or still running): follow the job", body = JobAccepted),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 409, description = "The arm is exploring, or no model is active", body = ErrorBody),
+        (status = 413, description = "Body too large", body = ErrorBody),
+        (status = 422, description = "Invalid instruction or fields", body = ErrorBody),
+        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 503, description = "Arm or camera offline", body = ErrorBody),
+    ))]
+pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<Response, ApiError> {
+    let instruction = check_instruction(&req.instruction, core.cfg.service.max_instruction_chars)?;
+    arm_ready(&core)?;
+    camera_ready(&core)?;
+    if core.brain.view().model.is_none() {
+        return Err(ServiceError::Brain(crate::service::brain::BrainError::NoModel).into());
+    }
+    let t0 = Instant::now();
+    let q = core.vlm.embed_text(&instruction).await.map_err(ServiceError::from)?;
+    let text_embedding_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let id = core.jobs.create(JobKind::Look, format!("look: {instruction}"));
+    let (tx, rx) = oneshot::channel();
+    let submitted = Instant::now();
+    let inline_jpeg = req.inline_jpeg;
+    let position = core
+        .motion
+        .submit(|position| MotionJob::Look {
+            id,
+            instruction,
+            q,
+            text_embedding_ms,
+            inline_jpeg,
+            submitted,
+            position,
+            reply: Some(tx),
+        })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    if !req.wait {
+        return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response());
+    }
+    wait_or_accept(&core, id, JobKind::Look, position, rx).await
+}
+
+/// Moves the arm to joint angles.
+#[utoipa::path(post, path = "/pose", tag = "arm",
+    request_body = PoseRequest,
+    responses(
+        (status = 200, description = "The arm is there", body = PoseResult),
+        (status = 202, description = "Accepted: follow the job", body = JobAccepted),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 409, description = "The arm is exploring", body = ErrorBody),
+        (status = 422, description = "Angles out of range or not numbers", body = ErrorBody),
+        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<Response, ApiError> {
+    core.arm.limits().check(&req.joints).map_err(ServiceError::from)?;
+    arm_ready(&core)?;
+    let id = core.jobs.create(JobKind::Pose, format!("pose {:?}", req.joints));
+    let (tx, rx) = oneshot::channel();
+    let submitted = Instant::now();
+    let position = core
+        .motion
+        .submit(|position| MotionJob::Pose { id, u: req.joints, submitted, position, reply: Some(tx) })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    if !req.wait {
+        return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Pose, Some(position), "queued"))).into_response());
+    }
+    wait_or_accept(&core, id, JobKind::Pose, position, rx).await
+}
+
+/// Moves at random for a while; the samples feed the PB updater.
+#[utoipa::path(post, path = "/explore", tag = "arm",
+    request_body = ExploreRequest,
+    responses(
+        (status = 202, description = "Exploring: follow the job", body = JobAccepted),
+        (status = 409, description = "The arm is busy", body = ErrorBody),
+        (status = 422, description = "seconds out of range", body = ErrorBody),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> Result<Response, ApiError> {
+    check_seconds(req.seconds, core.cfg.service.max_explore_s)?;
+    arm_ready(&core)?;
+    let id = core.jobs.create(JobKind::Explore, format!("explore for {} s", req.seconds));
+    core.motion
+        .submit_long(id, JobKind::Explore, req.seconds, MotionJob::Explore { id, seconds: req.seconds, trial: None })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Explore, None, "exploring"))).into_response())
+}
+
+/// Ends an exploration or trial and stops the arm where it is.
+#[utoipa::path(post, path = "/stop", tag = "arm",
+    responses(
+        (status = 200, description = "Stopped", body = StopResponse),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn stop(State(core): S) -> Result<Json<StopResponse>, ApiError> {
+    let ended = core.motion.cancel_long();
+    core.arm.stop().await.map_err(ServiceError::from)?;
+    core.events.send(Event::MotionStopped);
+    Ok(Json(StopResponse { ended_exploration: ended }))
+}
+
+/// Joints, arm and camera status, current p, buffer fill, model name.
+#[utoipa::path(get, path = "/state", tag = "state", responses((status = 200, body = StateResponse)))]
+pub async fn state(State(core): S) -> Json<StateResponse> {
+    Json(state_of(&core))
+}
+
+/// The state as `GET /state` and the WebSocket show it.
+pub fn state_of(core: &Core) -> StateResponse {
+    let arm = core.arm.snapshot();
+    let (cam_status, cam_name) = core.camera.status();
+    let latest = core.camera.latest();
+    let view = core.brain.view();
+    let mode = core.motion.mode().borrow().clone();
+    let (online, detail) = match &arm.status {
+        ArmStatus::Online => (true, None),
+        ArmStatus::Offline(d) => (false, Some(d.clone())),
+    };
+    let (cam_online, cam_detail) = match cam_status {
+        CameraStatus::Online => (true, None),
+        CameraStatus::Offline(d) => (false, Some(d)),
+    };
+    StateResponse {
+        arm: ArmState {
+            name: arm.name.clone(),
+            status: device(online, detail),
+            moving: arm.moving,
+            commanded: arm.commanded,
+            measured: arm.measured,
+            limits: core.arm.limits().into(),
+        },
+        camera: CameraStateOut {
+            name: cam_name,
+            status: device(cam_online, cam_detail),
+            frame_seq: latest.as_ref().map(|c| c.frame.seq),
+            frame_age_ms: latest.as_ref().map(|c| c.requested.elapsed().as_secs_f64() * 1e3),
+        },
+        brain: BrainStateOut {
+            model: view.model,
+            training: core.brain.is_training(),
+            pb: view.pb.p,
+            buffer_len: view.pb.buffer_len,
+            buffer_capacity: view.pb.buffer_capacity,
+            vlm: core.vlm.name().to_string(),
+        },
+        motion: MotionStateOut {
+            busy: core.motion.busy(),
+            waiting: core.motion.waiting(),
+            capacity: core.motion.capacity(),
+            exploring: mode.exploring,
+            recording_trial: mode.trial,
+        },
+        uptime_s: core.uptime(Instant::now()),
+    }
+}
+
+fn jpeg(bytes: axum::body::Bytes) -> Response {
+    ([(header::CONTENT_TYPE, "image/jpeg"), (header::CACHE_CONTROL, "no-store")], bytes).into_response()
+}
+
+/// The camera's latest frame.
+#[utoipa::path(get, path = "/snapshot.jpg", tag = "camera",
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg", body = Vec<u8>),
+        (status = 503, description = "No frame: camera offline", body = ErrorBody),
+    ))]
+pub async fn snapshot(State(core): S) -> Result<Response, ApiError> {
+    camera_ready(&core)?;
+    let shot = core.camera.latest().ok_or_else(|| ServiceError::CameraOffline("no frame yet".into()))?;
+    Ok(jpeg(shot.jpeg.clone()))
+}
+
+/// The frame a look took after the arm settled.
+#[utoipa::path(get, path = "/looks/{id}/snapshot.jpg", tag = "view",
+    params(("id" = u64, Path, description = "The look's id")),
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg", body = Vec<u8>),
+        (status = 404, description = "No such look (or it is too old)", body = ErrorBody),
+    ))]
+pub async fn look_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("look id \"{id}\" is not a number")))?;
+    let bytes = core.snapshots.get(n).ok_or_else(|| {
+        ApiError::not_found(format!(
+            "no snapshot of look {n}: it does not exist, has not finished, or is older than the last {} looks",
+            core.cfg.service.keep_snapshots
+        ))
+    })?;
+    Ok(jpeg(bytes))
+}
+
+/// Resets p to 0 (empty body) or to a training trial's p_k.
+#[utoipa::path(post, path = "/pb/reset", tag = "pb",
+    request_body(content = PbResetRequest, description = "Optional"),
+    responses(
+        (status = 200, body = PbResetResponse),
+        (status = 404, description = "Unknown trial", body = ErrorBody),
+        (status = 409, description = "Training or no model", body = ErrorBody),
+    ))]
+pub async fn pb_reset(State(core): S, OptionalJson(req): OptionalJson<PbResetRequest>) -> Result<Json<PbResetResponse>, ApiError> {
+    let to = match req.trial {
+        Some(t) => PbReset::Trial(t),
+        None => PbReset::Zero,
+    };
+    let p = core.brain.call(move |b| b.reset_pb(&to)).await.map_err(ServiceError::from)?.map_err(ServiceError::from)?;
+    core.events.send(Event::PbReset { p: p.clone() });
+    Ok(Json(PbResetResponse { p }))
+}
+
+/// Trained p_k with trial names, current p and its trajectory.
+#[utoipa::path(get, path = "/pb", tag = "pb", responses((status = 200, body = PbResponse)))]
+pub async fn pb(State(core): S) -> Json<PbResponse> {
+    let v = core.brain.view();
+    Json(PbResponse { model: v.model, trained: v.trained, online: v.pb })
+}
+
+/// Starts recording a trial: random motion for `seconds` at the collector's rate.
+#[utoipa::path(post, path = "/trials", tag = "training",
+    request_body = TrialRequest,
+    responses(
+        (status = 202, description = "Recording: follow the job", body = JobAccepted),
+        (status = 409, description = "The arm is busy or the name is taken", body = ErrorBody),
+        (status = 422, description = "Invalid name, labels or seconds", body = ErrorBody),
+        (status = 503, description = "Arm or camera offline", body = ErrorBody),
+    ))]
+pub async fn start_trial(State(core): S, AppJson(req): AppJson<TrialRequest>) -> Result<Response, ApiError> {
+    check_name("trial", &req.name)?;
+    check_labels(&req.labels)?;
+    check_seconds(req.seconds, core.cfg.service.max_explore_s)?;
+    arm_ready(&core)?;
+    camera_ready(&core)?;
+    if core.brain.view().trials.iter().any(|t| t.name == req.name) {
+        return Err(ServiceError::Brain(crate::service::brain::BrainError::TrialExists(req.name)).into());
+    }
+    let id = core.jobs.create(JobKind::Trial, format!("trial {}", req.name));
+    let spec = TrialSpec { name: req.name, labels: req.labels, seconds: req.seconds, hz: core.cfg.service.collect_hz };
+    core.motion
+        .submit_long(id, JobKind::Trial, req.seconds, MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec) })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Trial, None, "recording"))).into_response())
+}
+
+/// Every recorded trial.
+#[utoipa::path(get, path = "/trials", tag = "training", responses((status = 200, body = TrialsResponse)))]
+pub async fn trials(State(core): S) -> Json<TrialsResponse> {
+    Json(TrialsResponse { trials: core.brain.view().trials })
+}
+
+/// Trains a new model from recorded trials, in the background.
+#[utoipa::path(post, path = "/train", tag = "training",
+    request_body = TrainBody,
+    responses(
+        (status = 202, description = "Training: follow the job", body = JobAccepted),
+        (status = 404, description = "Unknown trial", body = ErrorBody),
+        (status = 409, description = "Already training", body = ErrorBody),
+        (status = 422, description = "Invalid name or epochs", body = ErrorBody),
+    ))]
+pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<Response, ApiError> {
+    check_name("model", &req.name)?;
+    for t in &req.trials {
+        check_name("trial", t)?;
+    }
+    if req.trials.len() > 10_000 {
+        return Err(ApiError::invalid("invalid_field", "at most 10000 trials per training run"));
+    }
+    if req.epochs.is_some_and(|e| !(1..=100_000).contains(&e)) {
+        return Err(ApiError::invalid("out_of_range", "epochs must be within 1–100000"));
+    }
+    let view = core.brain.view();
+    let known: Vec<&str> = view.trials.iter().filter(|t| !t.recording).map(|t| t.name.as_str()).collect();
+    if let Some(missing) = req.trials.iter().find(|t| !known.contains(&t.as_str())) {
+        return Err(ServiceError::Brain(crate::service::brain::BrainError::UnknownTrial {
+            name: missing.clone(),
+            known: if known.is_empty() { "none (record one with POST /api/v1/trials)".into() } else { known.join(", ") },
+        })
+        .into());
+    }
+    if known.is_empty() {
+        return Err(ServiceError::Brain(crate::service::brain::BrainError::NoTrial).into());
+    }
+    if core.brain.is_training() {
+        return Err(ServiceError::Busy("a model is being trained already; wait for its job to finish".into()).into());
+    }
+    let id = core.jobs.create(JobKind::Train, format!("train {}", req.name));
+    let name = req.name.clone();
+    let request = TrainRequest { name: req.name, trials: req.trials, epochs: req.epochs };
+    let task_core = core.clone();
+    tokio::spawn(async move {
+        let core = task_core;
+        core.jobs.running(id, "training");
+        let progress_core = core.clone();
+        let model = name.clone();
+        let r = core
+            .brain
+            .train(request, move |p| {
+                let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
+                progress_core.jobs.update(id, |j| {
+                    j.progress = frac.clamp(0.0, 1.0);
+                    j.detail = format!("epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+                });
+                progress_core.events.send(Event::TrainingProgress {
+                    job: id,
+                    model: model.clone(),
+                    epoch: p.epoch,
+                    epochs: p.epochs,
+                    loss: p.loss,
+                });
+                std::ops::ControlFlow::Continue(())
+            })
+            .await;
+        match r {
+            Ok(Ok(m)) => {
+                core.events.send(Event::TrainingDone { job: id, model: m.name.clone(), final_loss: m.final_loss });
+                core.jobs.done(id, serde_json::to_value(&m).unwrap_or_default());
+            }
+            Ok(Err(e)) => {
+                let e = ServiceError::from(e);
+                core.events.send(Event::TrainingFailed { job: id, model: name, message: e.to_string() });
+                core.jobs.failed(id, e.code(), e.to_string());
+            }
+            Err(e) => {
+                let e = ServiceError::from(e);
+                core.events.send(Event::TrainingFailed { job: id, model: name, message: e.to_string() });
+                core.jobs.failed(id, e.code(), e.to_string());
+            }
+        }
+    });
+    Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Train, None, "training"))).into_response())
+}
+
+/// A job and its progress.
+#[utoipa::path(get, path = "/jobs/{id}", tag = "jobs",
+    params(("id" = u64, Path, description = "The job's id")),
+    responses((status = 200, body = Job), (status = 404, description = "No such job", body = ErrorBody)))]
+pub async fn job(State(core): S, Path(id): Path<String>) -> Result<Json<Job>, ApiError> {
+    let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("job id \"{id}\" is not a number")))?;
+    core.jobs.get(n).map(Json).ok_or_else(|| {
+        ApiError::not_found(format!("no job {n}: it never existed or is older than the last {} jobs", core.cfg.service.keep_jobs))
+    })
+}
+
+/// The models that can be activated.
+#[utoipa::path(get, path = "/models", tag = "training", responses((status = 200, body = ModelsResponse)))]
+pub async fn models(State(core): S) -> Json<ModelsResponse> {
+    let v = core.brain.view();
+    Json(ModelsResponse { active: v.model, models: v.models })
+}
+
+/// Makes a trained model the active one (p restarts at 0).
+#[utoipa::path(post, path = "/models/{name}/activate", tag = "training",
+    params(("name" = String, Path, description = "Model name")),
+    responses(
+        (status = 200, body = ActivateResponse),
+        (status = 404, description = "Unknown model", body = ErrorBody),
+        (status = 409, description = "Training", body = ErrorBody),
+    ))]
+pub async fn activate(State(core): S, Path(name): Path<String>) -> Result<Json<ActivateResponse>, ApiError> {
+    check_name("model", &name).map_err(|e| ApiError::not_found(e.message))?;
+    let n = name.clone();
+    core.brain.call(move |b| b.activate(&n)).await.map_err(ServiceError::from)?.map_err(ServiceError::from)?;
+    core.events.send(Event::ModelActivated { model: name.clone() });
+    Ok(Json(ActivateResponse { model: name }))
+}
+
+/// Liveness and readiness in one: 200 whenever the daemon runs.
+#[utoipa::path(get, path = "/healthz", tag = "state", responses((status = 200, body = Health)))]
+pub async fn healthz(State(core): S) -> Json<Health> {
+    let arm_online = core.arm.snapshot().online();
+    let camera_online = core.camera.status().0 == CameraStatus::Online;
+    let model = core.brain.view().model;
+    let ok = arm_online && camera_online && model.is_some();
+    Json(Health {
+        status: if ok { "ok" } else { "degraded" }.into(),
+        arm_online,
+        camera_online,
+        model,
+        version: env!("CARGO_PKG_VERSION").into(),
+    })
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "state",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+pub async fn metrics(State(core): S) -> Response {
+    let text = core.metrics.render(&core.gauges());
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+}
+
+/// The simulated room and body (simulator only).
+#[utoipa::path(get, path = "/sim/state", tag = "simulator",
+    responses((status = 200, body = SimStateResponse), (status = 404, description = "Not simulated", body = ErrorBody)))]
+pub async fn sim_state(State(core): S) -> Result<Json<SimStateResponse>, ApiError> {
+    sim_state_of(&core).map(Json)
+}
+
+fn sim_state_of(core: &Core) -> Result<SimStateResponse, ApiError> {
+    let world = core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
+    let w = world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
+    Ok(SimStateResponse {
+        scene: w.scene.spec.name.clone(),
+        env: w.env.env.clone(),
+        body: w.body.clone(),
+        envs: w.scene.env_names(),
+        bodies: core.cfg.sim.bodies.keys().cloned().collect(),
+    })
+}
+
+/// Changes the simulated room (environment state) or body state, as the paper's trials do.
+#[utoipa::path(post, path = "/sim/state", tag = "simulator",
+    request_body = SimStateRequest,
+    responses(
+        (status = 200, body = SimStateResponse),
+        (status = 404, description = "Not simulated", body = ErrorBody),
+        (status = 422, description = "Unknown env or body", body = ErrorBody),
+    ))]
+pub async fn set_sim_state(State(core): S, AppJson(req): AppJson<SimStateRequest>) -> Result<Json<SimStateResponse>, ApiError> {
+    let world = core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
+    {
+        let mut w = world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
+        let body = match &req.body {
+            Some(b) => Some(core.cfg.sim.body_state(b).map_err(|e| ApiError::invalid("invalid_field", e.to_string()))?),
+            None => None,
+        };
+        if let Some(env) = &req.env {
+            w.set_env(env).map_err(|e| ApiError::invalid("invalid_field", e.to_string()))?;
+        }
+        if let (Some(name), Some(b)) = (&req.body, body) {
+            w.sync();
+            w.set_body(name, b);
+        }
+    }
+    sim_state_of(&core).map(Json)
+}

@@ -1,0 +1,186 @@
+//! Long-lived responses: the MJPEG stream and the WebSocket. Both are bounded in number,
+//! rate-limited, and end when the service shuts down.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use tokio::sync::broadcast::error::RecvError;
+use tokio::time::MissedTickBehavior;
+
+use super::error::{ApiError, ErrorBody};
+use super::routes::state_of;
+use super::types::StateResponse;
+use crate::service::events::Event;
+use crate::service::Core;
+
+/// Counts a client for as long as it is connected.
+struct ClientSlot<'a>(&'a AtomicUsize);
+
+impl Drop for ClientSlot<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Takes a slot of `counter` if fewer than `max` are taken.
+fn take_slot(counter: &AtomicUsize, max: usize, what: &str) -> Result<(), ApiError> {
+    counter
+        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
+        .map(|_| ())
+        .map_err(|_| {
+            ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too_many_clients",
+                format!("{max} {what} clients are connected already (the limit); close one and retry"),
+            )
+        })
+}
+
+const BOUNDARY: &str = "gazeframe";
+
+/// Live MJPEG (multipart/x-mixed-replace), as browsers and Home Assistant's MJPEG camera
+/// read it.
+#[utoipa::path(get, path = "/stream.mjpg", tag = "camera",
+    responses(
+        (status = 200, description = "multipart/x-mixed-replace; boundary=gazeframe, one JPEG per part",
+            content_type = "multipart/x-mixed-replace", body = Vec<u8>),
+        (status = 429, description = "Too many stream clients", body = ErrorBody),
+    ))]
+pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> {
+    take_slot(&core.stream_clients, core.cfg.server.max_stream_clients, "stream")?;
+    let period = Duration::from_secs_f64(1.0 / core.cfg.server.stream_fps);
+    let frames = core.camera.watch();
+    let shutdown = core.shutdown.clone();
+    struct St {
+        frames: tokio::sync::watch::Receiver<crate::service::camera::CameraState>,
+        shutdown: tokio::sync::watch::Receiver<bool>,
+        tick: tokio::time::Interval,
+        last_seq: Option<u64>,
+        // Dropped with the stream (client gone, or shutdown): gives the slot back.
+        _slot: OwnedSlot,
+    }
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let st = St { frames, shutdown, tick, last_seq: None, _slot: OwnedSlot(core.clone()) };
+    let stream = futures_util::stream::unfold(st, |mut st| async move {
+        loop {
+            tokio::select! {
+                _ = st.tick.tick() => {}
+                _ = crate::service::stopped(&mut st.shutdown) => return None,
+            }
+            let latest = st.frames.borrow_and_update().latest.clone();
+            let Some(c) = latest else { continue };
+            if st.last_seq == Some(c.frame.seq) {
+                // No new frame yet: wait for one rather than resend.
+                tokio::select! {
+                    r = st.frames.changed() => if r.is_err() { return None },
+                    _ = crate::service::stopped(&mut st.shutdown) => return None,
+                }
+                continue;
+            }
+            st.last_seq = Some(c.frame.seq);
+            let head = format!(
+                "--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
+                c.jpeg.len()
+            );
+            let mut part = Vec::with_capacity(head.len() + c.jpeg.len() + 2);
+            part.extend_from_slice(head.as_bytes());
+            part.extend_from_slice(&c.jpeg);
+            part.extend_from_slice(b"\r\n");
+            return Some((Ok::<_, std::io::Error>(Bytes::from(part)), st));
+        }
+    });
+    Ok((
+        [
+            (header::CONTENT_TYPE, format!("multipart/x-mixed-replace; boundary={BOUNDARY}")),
+            (header::CACHE_CONTROL, "no-store".to_string()),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}
+
+/// A stream client's slot, released when the stream is dropped.
+struct OwnedSlot(Arc<Core>);
+
+impl Drop for OwnedSlot {
+    fn drop(&mut self) {
+        self.0.stream_clients.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// What the WebSocket sends: the state at a steady rate, and every event.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum WsMessage {
+    State { state: Box<StateResponse> },
+    Event { event: Event },
+    /// The client fell behind and missed this many events.
+    Lagged { missed: u64 },
+}
+
+/// WebSocket: `{"type":"state",...}` at `server.ws_state_hz` and `{"type":"event",...}`
+/// for looks, PB updates, trials, training and devices going offline or online.
+#[utoipa::path(get, path = "/ws", tag = "state",
+    responses(
+        (status = 101, description = "Switching to the WebSocket protocol; messages are WsMessage JSON", body = WsMessage),
+        (status = 400, description = "Not a WebSocket request", body = ErrorBody),
+        (status = 429, description = "Too many WebSocket clients", body = ErrorBody),
+    ))]
+pub async fn ws(
+    State(core): State<Arc<Core>>,
+    upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    let upgrade = upgrade.map_err(|e| {
+        ApiError::new(StatusCode::BAD_REQUEST, "websocket_required", format!("connect with a WebSocket client: {e}"))
+    })?;
+    take_slot(&core.ws_clients, core.cfg.server.max_ws_clients, "WebSocket")?;
+    Ok(upgrade.max_message_size(64 * 1024).on_upgrade(move |socket| async move {
+        let slot_core = core.clone();
+        let _slot = ClientSlot(&slot_core.ws_clients);
+        session(core, socket).await;
+    }))
+}
+
+async fn send(socket: &mut WebSocket, m: &WsMessage) -> bool {
+    match serde_json::to_string(m) {
+        Ok(text) => socket.send(Message::Text(text.into())).await.is_ok(),
+        Err(_) => true,
+    }
+}
+
+async fn session(core: Arc<Core>, mut socket: WebSocket) {
+    let mut events = core.events.subscribe();
+    let mut shutdown = core.shutdown.clone();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / core.cfg.server.ws_state_hz));
+    tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    loop {
+        let ok = tokio::select! {
+            _ = tick.tick() => send(&mut socket, &WsMessage::State { state: Box::new(state_of(&core)) }).await,
+            e = events.recv() => match e {
+                Ok(event) => send(&mut socket, &WsMessage::Event { event }).await,
+                Err(RecvError::Lagged(missed)) => send(&mut socket, &WsMessage::Lagged { missed }).await,
+                Err(RecvError::Closed) => false,
+            },
+            m = socket.recv() => match m {
+                // Clients only listen; anything they send other than a close is ignored.
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => false,
+                Some(Ok(_)) => true,
+            },
+            _ = crate::service::stopped(&mut shutdown) => {
+                let _ = socket.send(Message::Close(None)).await;
+                false
+            }
+        };
+        if !ok {
+            return;
+        }
+    }
+}

@@ -1,0 +1,316 @@
+//! Request and response bodies of the API. Requests refuse unknown fields; the
+//! validating constructors turn them into values the service can trust.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::error::ApiError;
+use crate::arm::{JointLimits, N_CONTROLLED};
+use crate::service::brain::{PbState, TrainedPb, TrialInfo};
+use crate::service::jobs::JobKind;
+
+fn yes() -> bool {
+    true
+}
+
+/// `POST /look`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LookRequest {
+    /// What to look at, e.g. "find the mug" (1 to `service.max_instruction_chars` characters).
+    pub instruction: String,
+    /// Wait for the arm to get there (default); `false` answers 202 with a job to follow.
+    #[serde(default = "yes")]
+    pub wait: bool,
+    /// Also return the snapshot inline, base64 JPEG.
+    #[serde(default)]
+    pub inline_jpeg: bool,
+}
+
+/// `POST /pose`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PoseRequest {
+    /// Joints 1–4, degrees, within the configured working range.
+    pub joints: [f64; N_CONTROLLED],
+    /// Wait for the arm to get there (default); `false` answers 202 with a job.
+    #[serde(default = "yes")]
+    pub wait: bool,
+}
+
+/// `POST /explore`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExploreRequest {
+    /// How long to move at random, seconds (0 < seconds ≤ `service.max_explore_s`).
+    pub seconds: f64,
+}
+
+/// `POST /trials`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrialRequest {
+    /// Trial name: 1–64 letters, digits, '.', '_' or '-'.
+    pub name: String,
+    /// Labels of the condition (e.g. {"env": "E0", "body": "B1"}), at most 16.
+    #[serde(default)]
+    pub labels: BTreeMap<String, String>,
+    /// Length of the random motion, seconds (the paper: 100).
+    pub seconds: f64,
+}
+
+/// `POST /train`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrainBody {
+    /// Name of the new model: 1–64 letters, digits, '.', '_' or '-'.
+    pub name: String,
+    /// Trials to train on (all when empty or left out).
+    #[serde(default)]
+    pub trials: Vec<String>,
+    /// Epochs (the brain's default when left out), 1–100000.
+    #[serde(default)]
+    pub epochs: Option<u32>,
+}
+
+/// `POST /pb/reset`. An empty body resets p to 0.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PbResetRequest {
+    /// Reset to this training trial's p_k instead of 0.
+    #[serde(default)]
+    pub trial: Option<String>,
+}
+
+/// `POST /sim/state`: change the simulated room or body (simulator only).
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SimStateRequest {
+    /// Environment state of the scene, e.g. "E1".
+    #[serde(default)]
+    pub env: Option<String>,
+    /// Body state, e.g. "B1".
+    #[serde(default)]
+    pub body: Option<String>,
+}
+
+/// The simulator's present state.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SimStateResponse {
+    pub scene: String,
+    pub env: String,
+    pub body: String,
+    pub envs: Vec<String>,
+    pub bodies: Vec<String>,
+}
+
+/// A job was accepted (202): follow it at `status_url`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JobAccepted {
+    pub job: u64,
+    pub kind: JobKind,
+    pub status_url: String,
+    /// For motion requests: how many were ahead in the queue.
+    pub queue_position: Option<usize>,
+    pub message: String,
+}
+
+impl JobAccepted {
+    pub fn new(job: u64, kind: JobKind, queue_position: Option<usize>, message: impl Into<String>) -> JobAccepted {
+        JobAccepted { job, kind, status_url: format!("/api/v1/jobs/{job}"), queue_position, message: message.into() }
+    }
+}
+
+/// Online or offline, with the reason.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct DeviceStatus {
+    pub online: bool,
+    pub detail: Option<String>,
+}
+
+/// The arm's part of `GET /state`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ArmState {
+    pub name: String,
+    pub status: DeviceStatus,
+    pub moving: bool,
+    /// Last target of joints 1–4, deg.
+    pub commanded: Option<[f64; N_CONTROLLED]>,
+    /// Last reading of all six joints, deg.
+    pub measured: Option<[f64; 6]>,
+    pub limits: JointLimitsOut,
+}
+
+/// The working range of joints 1–4.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JointLimitsOut {
+    /// [min, max] per joint, deg.
+    pub working: Vec<[f64; 2]>,
+}
+
+impl From<&JointLimits> for JointLimitsOut {
+    fn from(l: &JointLimits) -> Self {
+        JointLimitsOut { working: l.working.iter().map(|r| [r.min, r.max]).collect() }
+    }
+}
+
+/// The camera's part of `GET /state`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct CameraStateOut {
+    pub name: String,
+    pub status: DeviceStatus,
+    /// Counter of the latest frame.
+    pub frame_seq: Option<u64>,
+    /// Age of the latest frame, ms.
+    pub frame_age_ms: Option<f64>,
+}
+
+/// The brain's part of `GET /state`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct BrainStateOut {
+    pub model: Option<String>,
+    pub training: bool,
+    /// Current parametric bias.
+    pub pb: Vec<f32>,
+    pub buffer_len: usize,
+    pub buffer_capacity: usize,
+    pub vlm: String,
+}
+
+/// The motion queue's part of `GET /state`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct MotionStateOut {
+    pub busy: bool,
+    pub waiting: usize,
+    pub capacity: usize,
+    pub exploring: bool,
+    pub recording_trial: Option<String>,
+}
+
+/// `GET /state`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StateResponse {
+    pub arm: ArmState,
+    pub camera: CameraStateOut,
+    pub brain: BrainStateOut,
+    pub motion: MotionStateOut,
+    pub uptime_s: f64,
+}
+
+/// `GET /pb`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PbResponse {
+    pub model: Option<String>,
+    /// The trained p_k of the active model, with their trial names and labels.
+    pub trained: Vec<TrainedPb>,
+    #[serde(flatten)]
+    pub online: PbState,
+}
+
+/// `POST /pb/reset`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PbResetResponse {
+    pub p: Vec<f32>,
+}
+
+/// `GET /trials`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct TrialsResponse {
+    pub trials: Vec<TrialInfo>,
+}
+
+/// `GET /models`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ModelsResponse {
+    pub active: Option<String>,
+    pub models: Vec<String>,
+}
+
+/// `POST /models/{name}/activate`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ActivateResponse {
+    pub model: String,
+}
+
+/// `POST /stop`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StopResponse {
+    /// Whether an exploration or trial was ended.
+    pub ended_exploration: bool,
+}
+
+/// `GET /healthz`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Health {
+    /// "ok", or "degraded" when the arm or camera is offline or no model is active.
+    pub status: String,
+    pub arm_online: bool,
+    pub camera_online: bool,
+    pub model: Option<String>,
+    pub version: String,
+}
+
+/// A name the store can use as a file name: 1–64 of `[A-Za-z0-9._-]`, not starting with '.'.
+pub fn check_name(what: &str, name: &str) -> Result<(), ApiError> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with('.')
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(ApiError::invalid(
+            "invalid_name",
+            format!("{what} name \"{name}\" is not allowed: use 1–64 letters, digits, '.', '_' or '-' (not starting with '.')"),
+        ))
+    }
+}
+
+/// A duration in seconds within (0, max].
+pub fn check_seconds(seconds: f64, max: f64) -> Result<(), ApiError> {
+    if seconds.is_finite() && seconds > 0.0 && seconds <= max {
+        Ok(())
+    } else {
+        Err(ApiError::invalid("out_of_range", format!("seconds {seconds} must be a number in (0, {max}]")))
+    }
+}
+
+/// Labels: at most 16, keys and values 1–64 characters.
+pub fn check_labels(labels: &BTreeMap<String, String>) -> Result<(), ApiError> {
+    if labels.len() > 16 {
+        return Err(ApiError::invalid("invalid_field", format!("{} labels given; at most 16 are allowed", labels.len())));
+    }
+    for (k, v) in labels {
+        if k.is_empty() || k.chars().count() > 64 || v.chars().count() > 64 {
+            return Err(ApiError::invalid(
+                "invalid_field",
+                format!("label \"{k}\": keys must be 1–64 characters and values at most 64"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A trimmed instruction of 1..=max characters.
+pub fn check_instruction(text: &str, max: usize) -> Result<String, ApiError> {
+    let t = text.trim();
+    let n = t.chars().count();
+    if n == 0 {
+        return Err(ApiError::invalid(
+            "invalid_instruction",
+            format!("the instruction is empty; say what to look at, e.g. \"find the mug\" (1–{max} characters)"),
+        ));
+    }
+    if n > max {
+        return Err(ApiError::invalid(
+            "invalid_instruction",
+            format!("the instruction has {n} characters; at most {max} are allowed"),
+        ));
+    }
+    if t.chars().any(|c| c.is_control()) {
+        return Err(ApiError::invalid("invalid_instruction", "the instruction contains control characters; send plain text"));
+    }
+    Ok(t.to_string())
+}
