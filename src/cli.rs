@@ -29,6 +29,39 @@ pub enum Command {
     /// The simulator.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Runs the daemon: the arm, camera, model and the HTTP/WebSocket API.
+    Serve(ServeArgs),
+    /// Asks a running daemon to look where a sentence says, prints the result and saves the
+    /// snapshot.
+    Look(LookArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on (overrides server.bind / GAZE_SERVER__BIND).
+    #[arg(long)]
+    pub bind: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct LookArgs {
+    /// What to look at, e.g. "find the mug".
+    pub instruction: String,
+    /// The daemon's base URL.
+    #[arg(long, env = "GAZE_URL", default_value = "http://127.0.0.1:8080")]
+    pub url: String,
+    /// Bearer token, when the daemon requires one.
+    #[arg(long, env = "GAZE_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Where to save the snapshot (JPEG).
+    #[arg(short, long, default_value = "look.jpg")]
+    pub output: PathBuf,
+    /// Print the daemon's whole JSON reply.
+    #[arg(long)]
+    pub json: bool,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 120.0)]
+    pub timeout: f64,
 }
 
 #[derive(Debug, Subcommand)]
@@ -74,7 +107,66 @@ pub fn run(cli: Cli) -> Result<()> {
     let cfg = load_config(cli.config.as_ref())?;
     match cli.command {
         Command::Sim(SimCommand::Render(args)) => sim_render(cfg, args),
+        Command::Serve(args) => serve(cfg, args),
+        Command::Look(args) => look(args),
     }
+}
+
+fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {
+    if let Some(b) = args.bind {
+        cfg.server.bind = b;
+        cfg.validate()?;
+    }
+    // Refuse an unsafe address before anything starts moving.
+    crate::api::checked_bind(&cfg.server)?;
+    let parts = crate::service::build_parts(&cfg).context("setting up the daemon")?;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the runtime")?;
+    rt.block_on(async move {
+        let daemon = crate::api::daemon::Daemon::start(cfg, parts).await?;
+        println!("gaze is listening on {}  (API: {}/api/v1, OpenAPI: {}/api/v1/openapi.json)", daemon.url(), daemon.url(), daemon.url());
+        crate::api::daemon::termination().await;
+        tracing::info!("stopping: motion, streams, brain");
+        daemon.stop().await?;
+        anyhow::Ok(())
+    })?;
+    Ok(())
+}
+
+fn look(args: LookArgs) -> Result<()> {
+    if !(args.timeout.is_finite() && args.timeout > 0.0) {
+        bail!("--timeout must be a positive number of seconds");
+    }
+    let client = crate::api::client::Client::new(&args.url, args.token, std::time::Duration::from_secs_f64(args.timeout));
+    let r = client.look(&args.instruction)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.2}")).unwrap_or_else(|| "?".into());
+        let joints = r["joints"]["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default();
+        println!("looking at \"{}\": joints [{joints}]°", r["instruction"].as_str().unwrap_or(&args.instruction));
+        println!(
+            "predicted score {} ± {}, model {}, p {}",
+            f(&r["predicted"]["score"]),
+            f(&r["predicted"]["sigma"]),
+            r["model"].as_str().unwrap_or("?"),
+            r["pb"]
+        );
+        let t = &r["timings"];
+        println!(
+            "took {} ms (text {} ms, optimization {} ms, motion {} ms, capture {} ms)",
+            f(&t["total_ms"]),
+            f(&t["text_embedding_ms"]),
+            f(&t["optimization_ms"]),
+            f(&t["motion_ms"]),
+            f(&t["capture_ms"])
+        );
+    }
+    if let Some(url) = r["snapshot_url"].as_str() {
+        let jpeg = client.get_bytes(url)?;
+        std::fs::write(&args.output, jpeg).with_context(|| format!("writing {}", args.output.display()))?;
+        println!("snapshot saved to {}", args.output.display());
+    }
+    Ok(())
 }
 
 fn sim_render(mut cfg: Config, args: RenderArgs) -> Result<()> {

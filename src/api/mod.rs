@@ -3,6 +3,8 @@
 //! control page at `/`, and the middleware every request passes: metrics, bearer-token
 //! auth, body limit and per-request timeout.
 
+pub mod client;
+pub mod daemon;
 pub mod error;
 pub mod routes;
 pub mod stream;

@@ -1,0 +1,81 @@
+//! The daemon as a whole: the service's tasks plus the HTTP server on one address, with
+//! an orderly stop (streams end, motion stops, the brain flushes, threads are joined).
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use tokio::sync::oneshot;
+
+use super::{bind, serve, ServeError};
+use crate::config::Config;
+use crate::service::{Core, Service, ServiceParts};
+
+/// A running daemon.
+pub struct Daemon {
+    /// The address it listens on (the real port when the configuration said 0).
+    pub addr: SocketAddr,
+    service: Service,
+    stop_tx: oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), ServeError>>,
+}
+
+impl Daemon {
+    /// Binds `cfg.server.bind` (refusing a non-loopback address without a token), starts
+    /// the service on `parts` and serves the API. Must be called inside a tokio runtime.
+    pub async fn start(cfg: Config, parts: ServiceParts) -> Result<Daemon, ServeError> {
+        let listener = bind(&cfg.server).await?;
+        let addr = listener.local_addr()?;
+        let service = Service::start(cfg, parts);
+        let trigger = service.shutdown_trigger();
+        let (stop_tx, stop_rx) = oneshot::channel::<()>();
+        let server = tokio::spawn(serve(listener, service.core(), async move {
+            let _ = stop_rx.await;
+            // Streams and WebSockets end on the service's signal, so the server can drain.
+            trigger();
+        }));
+        Ok(Daemon { addr, service, stop_tx, server })
+    }
+
+    /// The service's handles.
+    pub fn core(&self) -> Arc<Core> {
+        self.service.core()
+    }
+
+    /// The base URL, e.g. `http://127.0.0.1:8080`.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Stops serving, stops the arm, flushes the brain and joins every task.
+    pub async fn stop(self) -> Result<(), ServeError> {
+        let _ = self.stop_tx.send(());
+        let served = match self.server.await {
+            Ok(r) => r,
+            Err(e) => Err(ServeError::Io(std::io::Error::other(e.to_string()))),
+        };
+        self.service.shutdown().await;
+        served
+    }
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn termination() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

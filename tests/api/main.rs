@@ -1,0 +1,8 @@
+//! The daemon over real HTTP on a free loopback port, the simulator behind it and a brain
+//! test double (see `support::DoubleBrain`) in place of SPNPB.
+
+mod errors;
+mod look;
+mod streams;
+mod support;
+mod training;
