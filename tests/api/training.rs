@@ -1,0 +1,164 @@
+//! Exploration feeding the PB updater, trials → train → activate, PB reset, shutdown.
+
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+
+use crate::support::*;
+
+fn eager_updates() -> Options {
+    Options {
+        brain: Some(Box::new(|w, cfg| {
+            let mut b = DoubleBrain::new(kinematic_planner(w, cfg));
+            b.update_threshold = 5;
+            b
+        })),
+        ..Options::default()
+    }
+}
+
+#[test]
+fn exploring_feeds_the_pb_updater_and_holds_other_motion_off() {
+    let app = spawn_with(eager_updates());
+    let r = app.post("/api/v1/explore", &json!({ "seconds": 2.0 }));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let job = r.json()["job"].as_u64().unwrap();
+    // While it explores, looks and other explorations are refused with a reason.
+    let busy = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
+    assert_eq!(busy.status, 409);
+    assert_eq!(busy.code(), "busy");
+    assert!(busy.json()["error"]["message"].as_str().unwrap().contains("/api/v1/stop"));
+    assert_eq!(app.post("/api/v1/explore", &json!({ "seconds": 1.0 })).status, 409);
+    let st = app.get("/api/v1/state").json();
+    assert_eq!(st["motion"]["exploring"], true);
+    let done = app.wait_job(job, Duration::from_secs(15));
+    assert_eq!(done["status"], "done", "{done}");
+    let res = &done["result"];
+    assert!(res["targets"].as_u64().unwrap() >= 2, "{res}");
+    // 10 Hz for 2 s.
+    let samples = res["samples"].as_u64().unwrap();
+    assert!((10..=25).contains(&samples), "{samples} samples in 2 s at 10 Hz");
+    let pb = app.get("/api/v1/pb").json();
+    assert!(pb["buffer_len"].as_u64().unwrap() >= 10, "{pb}");
+    assert!(pb["updates"].as_u64().unwrap() >= 1, "{pb}");
+    assert!(pb["trajectory"].as_array().unwrap().len() >= 2, "{pb}");
+    assert_ne!(pb["p"], json!([0.0, 0.0]), "p moved");
+    // The samples pair the commanded target with torques from the measured angles.
+    let m = String::from_utf8(app.get("/api/v1/metrics").body).unwrap();
+    assert!(m.contains("gaze_pb_update_seconds_count"));
+    // After it, the arm is free again.
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
+    // Reset goes back to 0 and empties the buffer.
+    let r = app.post("/api/v1/pb/reset", &json!({}));
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json()["p"], json!([0.0, 0.0]));
+    let pb = app.get("/api/v1/pb").json();
+    assert_eq!(pb["updates"], 0);
+}
+
+#[test]
+fn stop_ends_an_exploration_early() {
+    let app = spawn_app();
+    let r = app.post("/api/v1/explore", &json!({ "seconds": 30.0 }));
+    assert_eq!(r.status, 202);
+    let job = r.json()["job"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    let t = Instant::now();
+    let s = app.post("/api/v1/stop", &json!({}));
+    assert_eq!(s.status, 200);
+    assert_eq!(s.json()["ended_exploration"], true);
+    let done = app.wait_job(job, Duration::from_secs(5));
+    assert!(t.elapsed() < Duration::from_secs(5));
+    assert_eq!(done["result"]["stopped_early"], true, "{done}");
+    app.wait_until("the arm to stop", Duration::from_secs(5), || app.get("/api/v1/state").json()["arm"]["moving"] == false);
+}
+
+#[test]
+fn trials_then_training_then_activation() {
+    let app = spawn_app();
+    let mut ws = tungstenite::connect(format!("ws://{}/api/v1/ws", app.addr)).unwrap().0;
+    // Two conditions of the simulated room, as the paper's E0 and E1.
+    for (env, name) in [("E0", "E0-B0"), ("E1", "E1-B0")] {
+        let r = app.post("/api/v1/sim/state", &json!({ "env": env }));
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        assert_eq!(r.json()["env"], env);
+        let r = app.post("/api/v1/trials", &json!({ "name": name, "labels": { "env": env, "body": "B0" }, "seconds": 1.5 }));
+        assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+        let job = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(15));
+        assert_eq!(job["status"], "done", "{job}");
+        assert_eq!(job["result"]["trial"]["name"], name);
+    }
+    let trials = app.get("/api/v1/trials").json();
+    let list = trials["trials"].as_array().unwrap();
+    assert_eq!(list.len(), 2);
+    for t in list {
+        assert_eq!(t["recording"], false);
+        assert!(t["samples"].as_u64().unwrap() >= 8, "~15 samples in 1.5 s: {t}");
+        assert_eq!(t["labels"]["body"], "B0");
+    }
+    // Names are checked, duplicates refused.
+    let r = app.post("/api/v1/trials", &json!({ "name": "E0-B0", "seconds": 1.0 }));
+    assert_eq!((r.status, r.code()), (409, "trial_exists".to_string()));
+    let r = app.post("/api/v1/trials", &json!({ "name": "../etc", "seconds": 1.0 }));
+    assert_eq!((r.status, r.code()), (422, "invalid_name".to_string()));
+    let r = app.post("/api/v1/train", &json!({ "name": "m1", "trials": ["E9-B9"] }));
+    assert_eq!((r.status, r.code()), (404, "unknown_trial".to_string()));
+
+    let r = app.post("/api/v1/train", &json!({ "name": "m1", "epochs": 4 }));
+    assert_eq!(r.status, 202);
+    let job = r.json()["job"].as_u64().unwrap();
+    let done = app.wait_job(job, Duration::from_secs(15));
+    assert_eq!(done["status"], "done", "{done}");
+    assert_eq!(done["result"]["trials"], json!(["E0-B0", "E1-B0"]));
+    // Progress went out on the WebSocket.
+    let mut progress = 0;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        assert!(Instant::now() < deadline, "no training_done event");
+        let tungstenite::Message::Text(t) = ws.read().unwrap() else { continue };
+        let m: serde_json::Value = serde_json::from_str(&t).unwrap();
+        match m["event"]["type"].as_str() {
+            Some("training_progress") => progress += 1,
+            Some("training_done") => break,
+            _ => {}
+        }
+    }
+    assert_eq!(progress, 4, "one progress event per epoch");
+
+    assert_eq!(app.get("/api/v1/models").json()["models"], json!(["double", "m1"]));
+    let r = app.post("/api/v1/models/m1/activate", &json!({}));
+    assert_eq!(r.status, 200);
+    assert_eq!(app.get("/api/v1/state").json()["brain"]["model"], "m1");
+    let pb = app.get("/api/v1/pb").json();
+    assert_eq!(pb["model"], "m1");
+    let trained = pb["trained"].as_array().unwrap();
+    assert_eq!(trained.len(), 2);
+    assert_eq!(trained[1]["trial"], "E1-B0");
+    // p can start from a trial's p_k.
+    let r = app.post("/api/v1/pb/reset", &json!({ "trial": "E1-B0" }));
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json()["p"], trained[1]["p"]);
+    // And the new model looks.
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
+}
+
+#[test]
+fn shutdown_stops_the_arm_and_flushes_the_brain() {
+    let app = spawn_app();
+    let r = app.post("/api/v1/explore", &json!({ "seconds": 30.0 }));
+    assert_eq!(r.status, 202);
+    std::thread::sleep(Duration::from_millis(300));
+    let flushed = app.flushed.clone();
+    let world = app.world.clone();
+    let addr = app.addr;
+    let t = Instant::now();
+    app.stop().expect("orderly stop");
+    assert!(t.elapsed() < Duration::from_secs(10), "stopping took {:?}", t.elapsed());
+    assert!(flushed.load(Ordering::SeqCst), "the brain was flushed");
+    let mut w = world.lock().unwrap();
+    w.sync();
+    assert!(!w.joints.is_moving(), "the arm was stopped");
+    drop(w);
+    assert!(std::net::TcpStream::connect(addr).is_err(), "the port is closed");
+}
