@@ -123,7 +123,12 @@ fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the runtime")?;
     rt.block_on(async move {
         let daemon = crate::api::daemon::Daemon::start(cfg, parts).await?;
-        println!("gaze is listening on {}  (API: {}/api/v1, OpenAPI: {}/api/v1/openapi.json)", daemon.url(), daemon.url(), daemon.url());
+        println!(
+            "gaze is listening on {}  (API: {}/api/v1, OpenAPI: {}/api/v1/openapi.json)",
+            daemon.url(),
+            daemon.url(),
+            daemon.url()
+        );
         crate::api::daemon::termination().await;
         tracing::info!("stopping: motion, streams, brain");
         daemon.stop().await?;
@@ -136,13 +141,17 @@ fn look(args: LookArgs) -> Result<()> {
     if !(args.timeout.is_finite() && args.timeout > 0.0) {
         bail!("--timeout must be a positive number of seconds");
     }
-    let client = crate::api::client::Client::new(&args.url, args.token, std::time::Duration::from_secs_f64(args.timeout));
+    let client =
+        crate::api::client::Client::new(&args.url, args.token, std::time::Duration::from_secs_f64(args.timeout));
     let r = client.look(&args.instruction)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.2}")).unwrap_or_else(|| "?".into());
-        let joints = r["joints"]["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default();
+        let joints = r["joints"]["commanded"]
+            .as_array()
+            .map(|a| a.iter().map(f).collect::<Vec<_>>().join(", "))
+            .unwrap_or_default();
         println!("looking at \"{}\": joints [{joints}]°", r["instruction"].as_str().unwrap_or(&args.instruction));
         println!(
             "predicted score {} ± {}, model {}, p {}",

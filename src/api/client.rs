@@ -38,7 +38,10 @@ impl Client {
         ClientError::Unreachable { url: self.base.clone(), detail: e.to_string() }
     }
 
-    fn check(&self, mut resp: ureq::http::Response<ureq::Body>) -> Result<ureq::http::Response<ureq::Body>, ClientError> {
+    fn check(
+        &self,
+        mut resp: ureq::http::Response<ureq::Body>,
+    ) -> Result<ureq::http::Response<ureq::Body>, ClientError> {
         let status = resp.status().as_u16();
         if status < 400 {
             return Ok(resp);
@@ -72,7 +75,8 @@ impl Client {
 
     /// Polls a job until it ends; returns its result.
     fn follow(&self, accepted: &Value) -> Result<Value, ClientError> {
-        let url = accepted["status_url"].as_str().ok_or_else(|| ClientError::BadReply("202 without status_url".into()))?;
+        let url =
+            accepted["status_url"].as_str().ok_or_else(|| ClientError::BadReply("202 without status_url".into()))?;
         loop {
             let job = self.get_json(url)?;
             match job["status"].as_str() {

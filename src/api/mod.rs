@@ -98,9 +98,8 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 pub fn router(core: Arc<Core>) -> Router {
     let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
     let bounded = bounded_routes().layer(middleware::from_fn_with_state(timeout, timeout_layer));
-    let (api, doc) = OpenApiRouter::with_openapi(ApiDoc::openapi())
-        .nest(PREFIX, bounded.merge(stream_routes()))
-        .split_for_parts();
+    let (api, doc) =
+        OpenApiRouter::with_openapi(ApiDoc::openapi()).nest(PREFIX, bounded.merge(stream_routes())).split_for_parts();
     let doc = Arc::new(doc);
     Router::new()
         .merge(api)
@@ -146,7 +145,8 @@ async fn timeout_layer(State(limit): State<Duration>, req: Request, next: Next) 
 
 async fn metrics_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
     let method = req.method().to_string();
-    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let route =
+        req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
     let start = Instant::now();
     let resp = next.run(req).await;
     core.metrics.request(&method, &route, resp.status().as_u16(), start.elapsed().as_secs_f64());
@@ -175,9 +175,7 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
     let query_token = if read {
-        req.uri().query().and_then(|q| {
-            q.split('&').find_map(|kv| kv.strip_prefix("access_token=").map(str::to_string))
-        })
+        req.uri().query().and_then(|q| q.split('&').find_map(|kv| kv.strip_prefix("access_token=").map(str::to_string)))
     } else {
         None
     };

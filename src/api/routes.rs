@@ -106,7 +106,9 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
         })
         .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
     if !req.wait {
-        return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response());
+        return Ok(
+            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
+        );
     }
     wait_or_accept(&core, id, JobKind::Look, position, rx).await
 }
@@ -134,7 +136,9 @@ pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<
         .submit(|position| MotionJob::Pose { id, u: req.joints, submitted, position, reply: Some(tx) })
         .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
     if !req.wait {
-        return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Pose, Some(position), "queued"))).into_response());
+        return Ok(
+            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Pose, Some(position), "queued"))).into_response()
+        );
     }
     wait_or_accept(&core, id, JobKind::Pose, position, rx).await
 }
@@ -268,7 +272,10 @@ pub async fn look_snapshot(State(core): S, Path(id): Path<String>) -> Result<Res
         (status = 404, description = "Unknown trial", body = ErrorBody),
         (status = 409, description = "Training or no model", body = ErrorBody),
     ))]
-pub async fn pb_reset(State(core): S, OptionalJson(req): OptionalJson<PbResetRequest>) -> Result<Json<PbResetResponse>, ApiError> {
+pub async fn pb_reset(
+    State(core): S,
+    OptionalJson(req): OptionalJson<PbResetRequest>,
+) -> Result<Json<PbResetResponse>, ApiError> {
     let to = match req.trial {
         Some(t) => PbReset::Trial(t),
         None => PbReset::Zero,
@@ -306,7 +313,12 @@ pub async fn start_trial(State(core): S, AppJson(req): AppJson<TrialRequest>) ->
     let id = core.jobs.create(JobKind::Trial, format!("trial {}", req.name));
     let spec = TrialSpec { name: req.name, labels: req.labels, seconds: req.seconds, hz: core.cfg.service.collect_hz };
     core.motion
-        .submit_long(id, JobKind::Trial, req.seconds, MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec) })
+        .submit_long(
+            id,
+            JobKind::Trial,
+            req.seconds,
+            MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec) },
+        )
         .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Trial, None, "recording"))).into_response())
 }
@@ -342,7 +354,11 @@ pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<R
     if let Some(missing) = req.trials.iter().find(|t| !known.contains(&t.as_str())) {
         return Err(ServiceError::Brain(crate::service::brain::BrainError::UnknownTrial {
             name: missing.clone(),
-            known: if known.is_empty() { "none (record one with POST /api/v1/trials)".into() } else { known.join(", ") },
+            known: if known.is_empty() {
+                "none (record one with POST /api/v1/trials)".into()
+            } else {
+                known.join(", ")
+            },
         })
         .into());
     }
@@ -406,7 +422,10 @@ pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<R
 pub async fn job(State(core): S, Path(id): Path<String>) -> Result<Json<Job>, ApiError> {
     let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("job id \"{id}\" is not a number")))?;
     core.jobs.get(n).map(Json).ok_or_else(|| {
-        ApiError::not_found(format!("no job {n}: it never existed or is older than the last {} jobs", core.cfg.service.keep_jobs))
+        ApiError::not_found(format!(
+            "no job {n}: it never existed or is older than the last {} jobs",
+            core.cfg.service.keep_jobs
+        ))
     })
 }
 
@@ -465,8 +484,10 @@ pub async fn sim_state(State(core): S) -> Result<Json<SimStateResponse>, ApiErro
 }
 
 fn sim_state_of(core: &Core) -> Result<SimStateResponse, ApiError> {
-    let world = core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
-    let w = world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
+    let world =
+        core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
+    let w =
+        world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
     Ok(SimStateResponse {
         scene: w.scene.spec.name.clone(),
         env: w.env.env.clone(),
@@ -484,10 +505,16 @@ fn sim_state_of(core: &Core) -> Result<SimStateResponse, ApiError> {
         (status = 404, description = "Not simulated", body = ErrorBody),
         (status = 422, description = "Unknown env or body", body = ErrorBody),
     ))]
-pub async fn set_sim_state(State(core): S, AppJson(req): AppJson<SimStateRequest>) -> Result<Json<SimStateResponse>, ApiError> {
-    let world = core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
+pub async fn set_sim_state(
+    State(core): S,
+    AppJson(req): AppJson<SimStateRequest>,
+) -> Result<Json<SimStateResponse>, ApiError> {
+    let world =
+        core.sim.as_ref().ok_or_else(|| ApiError::not_found("the arm is not simulated; /sim is the simulator's"))?;
     {
-        let mut w = world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
+        let mut w = world
+            .lock()
+            .map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
         let body = match &req.body {
             Some(b) => Some(core.cfg.sim.body_state(b).map_err(|e| ApiError::invalid("invalid_field", e.to_string()))?),
             None => None,

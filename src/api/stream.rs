@@ -31,16 +31,13 @@ impl Drop for ClientSlot<'_> {
 
 /// Takes a slot of `counter` if fewer than `max` are taken.
 fn take_slot(counter: &AtomicUsize, max: usize, what: &str) -> Result<(), ApiError> {
-    counter
-        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
-        .map(|_| ())
-        .map_err(|_| {
-            ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "too_many_clients",
-                format!("{max} {what} clients are connected already (the limit); close one and retry"),
-            )
-        })
+    counter.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1)).map(|_| ()).map_err(|_| {
+        ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too_many_clients",
+            format!("{max} {what} clients are connected already (the limit); close one and retry"),
+        )
+    })
 }
 
 const BOUNDARY: &str = "gazeframe";
@@ -86,10 +83,7 @@ pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> 
                 continue;
             }
             st.last_seq = Some(c.frame.seq);
-            let head = format!(
-                "--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n",
-                c.jpeg.len()
-            );
+            let head = format!("--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n", c.jpeg.len());
             let mut part = Vec::with_capacity(head.len() + c.jpeg.len() + 2);
             part.extend_from_slice(head.as_bytes());
             part.extend_from_slice(&c.jpeg);
@@ -120,10 +114,16 @@ impl Drop for OwnedSlot {
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum WsMessage {
-    State { state: Box<StateResponse> },
-    Event { event: Event },
+    State {
+        state: Box<StateResponse>,
+    },
+    Event {
+        event: Event,
+    },
     /// The client fell behind and missed this many events.
-    Lagged { missed: u64 },
+    Lagged {
+        missed: u64,
+    },
 }
 
 /// WebSocket: `{"type":"state",...}` at `server.ws_state_hz` and `{"type":"event",...}`

@@ -280,7 +280,10 @@ pub fn check_seconds(seconds: f64, max: f64) -> Result<(), ApiError> {
 /// Labels: at most 16, keys and values 1–64 characters.
 pub fn check_labels(labels: &BTreeMap<String, String>) -> Result<(), ApiError> {
     if labels.len() > 16 {
-        return Err(ApiError::invalid("invalid_field", format!("{} labels given; at most 16 are allowed", labels.len())));
+        return Err(ApiError::invalid(
+            "invalid_field",
+            format!("{} labels given; at most 16 are allowed", labels.len()),
+        ));
     }
     for (k, v) in labels {
         if k.is_empty() || k.chars().count() > 64 || v.chars().count() > 64 {
@@ -310,7 +313,10 @@ pub fn check_instruction(text: &str, max: usize) -> Result<String, ApiError> {
         ));
     }
     if t.chars().any(|c| c.is_control()) {
-        return Err(ApiError::invalid("invalid_instruction", "the instruction contains control characters; send plain text"));
+        return Err(ApiError::invalid(
+            "invalid_instruction",
+            "the instruction contains control characters; send plain text",
+        ));
     }
     Ok(t.to_string())
 }

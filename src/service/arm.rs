@@ -91,12 +91,7 @@ pub struct MotionReport {
 
 impl ArmHandle {
     /// Starts the arm actor on its own thread.
-    pub fn spawn(
-        arm: Box<dyn Arm>,
-        limits: JointLimits,
-        poll_hz: f64,
-        events: Events,
-    ) -> (ArmHandle, JoinHandle<()>) {
+    pub fn spawn(arm: Box<dyn Arm>, limits: JointLimits, poll_hz: f64, events: Events) -> (ArmHandle, JoinHandle<()>) {
         let (tx, rx) = mpsc::sync_channel(ARM_QUEUE);
         let snap = ArmSnapshot {
             commanded: None,

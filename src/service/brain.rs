@@ -26,7 +26,9 @@ use crate::config::Config;
 #[non_exhaustive]
 pub enum BrainError {
     /// No model is loaded: train one (`POST /train`) or activate one.
-    #[error("no model is active; train one (POST /api/v1/train) or activate one (POST /api/v1/models/{{name}}/activate)")]
+    #[error(
+        "no model is active; train one (POST /api/v1/train) or activate one (POST /api/v1/models/{{name}}/activate)"
+    )]
     NoModel,
     #[error("unknown model '{name}'; known models: {known}")]
     UnknownModel { name: String, known: String },
@@ -253,7 +255,13 @@ pub struct BrainView {
 
 impl BrainView {
     fn of(b: &dyn Brain) -> BrainView {
-        BrainView { model: b.model_name(), models: b.models(), pb: b.pb(), trained: b.trained_pbs(), trials: b.trials() }
+        BrainView {
+            model: b.model_name(),
+            models: b.models(),
+            pb: b.pb(),
+            trained: b.trained_pbs(),
+            trials: b.trials(),
+        }
     }
 }
 

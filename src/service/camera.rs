@@ -59,8 +59,7 @@ pub fn encode_jpeg(img: &image::RgbImage, quality: u8) -> Result<Bytes, image::I
 impl CameraHandle {
     /// Starts the camera thread, capturing at `fps`.
     pub fn spawn(camera: Box<dyn Camera>, fps: f64, quality: u8, events: Events) -> (CameraHandle, JoinHandle<()>) {
-        let (tx, state) =
-            watch::channel(CameraState { latest: None, status: camera.status(), name: camera.name() });
+        let (tx, state) = watch::channel(CameraState { latest: None, status: camera.status(), name: camera.name() });
         let stop = Arc::new(AtomicBool::new(false));
         let stopping = stop.clone();
         let period = Duration::from_secs_f64(1.0 / fps);

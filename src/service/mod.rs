@@ -53,7 +53,9 @@ pub enum ServiceError {
     NotFound(String),
     #[error("{0}")]
     Busy(String),
-    #[error("{waiting} motion request(s) are already waiting (the queue holds {capacity}); try again when the arm is free")]
+    #[error(
+        "{waiting} motion request(s) are already waiting (the queue holds {capacity}); try again when the arm is free"
+    )]
     QueueFull { waiting: usize, capacity: usize },
     #[error("arm is offline: {0}")]
     ArmOffline(String),

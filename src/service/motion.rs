@@ -334,8 +334,12 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     rx.close();
     while let Ok(job) = rx.try_recv() {
         match job {
-            MotionJob::Look { id, reply, .. } => finish::<LookResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!()),
-            MotionJob::Pose { id, reply, .. } => finish::<PoseResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!()),
+            MotionJob::Look { id, reply, .. } => {
+                finish::<LookResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!())
+            }
+            MotionJob::Pose { id, reply, .. } => {
+                finish::<PoseResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!())
+            }
             MotionJob::Explore { id, .. } => core.jobs.failed(id, "shutting_down", "the service shut down"),
         }
     }
@@ -482,12 +486,7 @@ pub fn random_target(limits: &crate::arm::JointLimits, rng: &mut impl Rng) -> [f
 
 /// Random motion for `seconds` (recording a trial when `trial` is given), ending early on
 /// `POST /stop` or shutdown.
-async fn explore(
-    core: &Core,
-    id: u64,
-    seconds: f64,
-    trial: Option<TrialSpec>,
-) -> Result<ExploreResult, ServiceError> {
+async fn explore(core: &Core, id: u64, seconds: f64, trial: Option<TrialSpec>) -> Result<ExploreResult, ServiceError> {
     let trial_name = trial.as_ref().map(|t| t.name.clone());
     let samples_before = core.metrics.samples.load(Ordering::Relaxed);
     if let Some(spec) = trial {
@@ -534,9 +533,14 @@ async fn explore(
                 j.status = JobStatus::Running;
             });
             if let Some(name) = &trial_name {
-                let samples =
-                    core.brain.view().trials.iter().find(|t| &t.name == name).map(|t| t.samples).unwrap_or(0);
-                core.events.send(Event::TrialProgress { job: id, trial: name.clone(), samples, elapsed_s: elapsed, seconds });
+                let samples = core.brain.view().trials.iter().find(|t| &t.name == name).map(|t| t.samples).unwrap_or(0);
+                core.events.send(Event::TrialProgress {
+                    job: id,
+                    trial: name.clone(),
+                    samples,
+                    elapsed_s: elapsed,
+                    seconds,
+                });
             }
         }
     }

@@ -25,7 +25,11 @@ fn malformed_bodies_get_the_apps_error_format() {
     assert!(m.contains("string"), "{m}");
     let m = assert_error(&app.post("/api/v1/look", &json!({})), 422, "invalid_field");
     assert!(m.contains("instruction"), "{m}");
-    let m = assert_error(&app.post("/api/v1/look", &json!({ "instruction": "find the mug", "hurry": true })), 422, "invalid_field");
+    let m = assert_error(
+        &app.post("/api/v1/look", &json!({ "instruction": "find the mug", "hurry": true })),
+        422,
+        "invalid_field",
+    );
     assert!(m.contains("hurry") && m.contains("inline_jpeg"), "names the allowed fields: {m}");
     let m = assert_error(&app.post_raw("/api/v1/look", "text/plain", b"{}", &[]), 415, "unsupported_media_type");
     assert!(m.contains("application/json"), "{m}");
@@ -40,14 +44,16 @@ fn instructions_must_be_present_short_and_known() {
     let m = assert_error(&app.post("/api/v1/look", &json!({ "instruction": long })), 422, "invalid_instruction");
     assert!(m.contains("at most 200"), "{m}");
     // The oracle knows only the scene's objects and says which.
-    let m = assert_error(&app.post("/api/v1/look", &json!({ "instruction": "find the elephant" })), 422, "unknown_concept");
+    let m =
+        assert_error(&app.post("/api/v1/look", &json!({ "instruction": "find the elephant" })), 422, "unknown_concept");
     assert!(m.contains("mug"), "{m}");
 }
 
 #[test]
 fn angles_must_be_finite_and_within_the_limits() {
     let app = spawn_app();
-    let m = assert_error(&app.post("/api/v1/pose", &json!({ "joints": [0.0, 50.0, -10.0, -10.0] })), 422, "out_of_range");
+    let m =
+        assert_error(&app.post("/api/v1/pose", &json!({ "joints": [0.0, 50.0, -10.0, -10.0] })), 422, "out_of_range");
     assert!(m.contains("joint 2") && m.contains("-45") && m.contains("45"), "says the range: {m}");
     let m = assert_error(&app.post("/api/v1/pose", &json!({ "joints": [0.0, 0.0, 5.0, 0.0] })), 422, "out_of_range");
     assert!(m.contains("joint 3"), "{m}");
@@ -133,7 +139,11 @@ fn a_token_guards_every_state_change() {
     let body = serde_json::to_vec(&look).unwrap();
     let j = "application/json";
     assert_error(&app.post("/api/v1/look", &look), 401, "unauthorized");
-    assert_error(&app.post_raw("/api/v1/look", j, &body, &[("authorization", "Bearer wrong-token")]), 401, "unauthorized");
+    assert_error(
+        &app.post_raw("/api/v1/look", j, &body, &[("authorization", "Bearer wrong-token")]),
+        401,
+        "unauthorized",
+    );
     assert_error(&app.post("/api/v1/pb/reset", &json!({})), 401, "unauthorized");
     assert_eq!(app.post_raw("/api/v1/look", j, &body, &[("authorization", "Bearer s3cret-token")]).status, 200);
     // Reads stay open unless protect_reads.

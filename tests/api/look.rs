@@ -9,7 +9,9 @@ use crate::support::*;
 #[test]
 fn look_points_the_camera_at_the_named_object() {
     let app = spawn_app();
-    for (instruction, object) in [("find the mug", "mug"), ("Where are the headphones?", "headphones"), ("Check the clock.", "clock")] {
+    for (instruction, object) in
+        [("find the mug", "mug"), ("Where are the headphones?", "headphones"), ("Check the clock.", "clock")]
+    {
         let r = app.post("/api/v1/look", &json!({ "instruction": instruction }));
         assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
         let v = r.json();
@@ -161,7 +163,7 @@ fn a_full_motion_queue_answers_429() {
     let ok: Vec<_> = replies.iter().filter(|(_, s)| *s == 200).collect();
     let full: Vec<_> = replies.iter().filter(|(_, s)| *s == 429).collect();
     assert_eq!(ok.len() + full.len(), 5, "only 200 or 429: {replies:?}");
-    assert!(!full.is_empty() && ok.len() >= 1, "{replies:?}");
+    assert!(!full.is_empty() && !ok.is_empty(), "{replies:?}");
     assert!(ok.len() <= 2 + 1, "one running and one queued at a time (plus one that arrived after): {replies:?}");
     for (v, _) in &full {
         assert_eq!(v["error"]["code"], "queue_full");

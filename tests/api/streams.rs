@@ -254,5 +254,8 @@ fn openapi_document_covers_every_route() {
     let page = app.get("/");
     assert_eq!(page.status, 200);
     let html = String::from_utf8_lossy(&page.body);
-    assert!(html.contains("id=\"instruction\"") && html.contains("/stream.mjpg") && html.contains("/pb"), "the control page");
+    assert!(
+        html.contains("id=\"instruction\"") && html.contains("/stream.mjpg") && html.contains("/pb"),
+        "the control page"
+    );
 }

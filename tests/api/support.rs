@@ -4,12 +4,12 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gaze::api::daemon::Daemon;
 use gaze::arm::sim::SimArm;
-use gaze::arm::{Arm, ArmError, ArmStatus, JointLimits, JointTarget};
+use gaze::arm::{Arm, ArmError, ArmStatus, JointTarget};
 use gaze::camera::sim::SimCamera;
 use gaze::camera::{Camera, CameraError, CameraStatus, Frame};
 use gaze::config::Config;
@@ -31,7 +31,7 @@ pub const BASIC_OBJECTS: [&str; 5] = ["mug", "headphones", "bottle", "tissue box
 /// body. Its "PB update" is a plain moving average, so that the service's plumbing (ring
 /// buffer fill, updates, trajectory, resets, trials, training progress) can be tested.
 pub struct DoubleBrain {
-    planner: Box<dyn FnMut(&[f32]) -> Result<[f64; 4], BrainError> + Send>,
+    planner: Box<Planner>,
     model: Option<String>,
     models: BTreeMap<String, Vec<TrainedPb>>,
     p: Vec<f32>,
@@ -47,6 +47,12 @@ pub struct DoubleBrain {
     /// Set when the service flushed the brain (shutdown).
     pub flushed: Arc<AtomicBool>,
 }
+
+/// Maps a text embedding q to joints 1–4.
+pub type Planner = dyn FnMut(&[f32]) -> Result<[f64; 4], BrainError> + Send;
+
+/// Builds the brain double for a world.
+pub type MakeBrain = Box<dyn FnOnce(SharedWorld, &Config) -> DoubleBrain>;
 
 /// Buffer size of the double, as SPNPB's.
 pub const BUFFER: usize = 200;
@@ -125,7 +131,12 @@ impl Brain for DoubleBrain {
         self.p = vec![mean(0), mean(1)];
         self.trajectory.push(self.p.clone());
         self.updates += 1;
-        Ok(Some(PbUpdate { p: self.p.clone(), loss: 1.0 / (1.0 + self.updates as f64), samples: self.buffer.len(), duration_ms: 0.1 }))
+        Ok(Some(PbUpdate {
+            p: self.p.clone(),
+            loss: 1.0 / (1.0 + self.updates as f64),
+            samples: self.buffer.len(),
+            duration_ms: 0.1,
+        }))
     }
     fn pb(&self) -> PbState {
         PbState {
@@ -141,9 +152,11 @@ impl Brain for DoubleBrain {
             PbReset::Zero => vec![0.0, 0.0],
             PbReset::Trial(name) => {
                 let trained = self.trained_pbs();
-                trained.iter().find(|t| &t.trial == name).map(|t| t.p.clone()).ok_or_else(|| BrainError::UnknownTrial {
-                    name: name.clone(),
-                    known: trained.iter().map(|t| t.trial.clone()).collect::<Vec<_>>().join(", "),
+                trained.iter().find(|t| &t.trial == name).map(|t| t.p.clone()).ok_or_else(|| {
+                    BrainError::UnknownTrial {
+                        name: name.clone(),
+                        known: trained.iter().map(|t| t.trial.clone()).collect::<Vec<_>>().join(", "),
+                    }
                 })?
             }
         };
@@ -163,7 +176,13 @@ impl Brain for DoubleBrain {
             return Err(BrainError::TrialExists(spec.name.clone()));
         }
         self.trials.push((
-            TrialInfo { name: spec.name.clone(), labels: spec.labels.clone(), samples: 0, seconds: 0.0, recording: true },
+            TrialInfo {
+                name: spec.name.clone(),
+                labels: spec.labels.clone(),
+                samples: 0,
+                seconds: 0.0,
+                recording: true,
+            },
             vec![],
         ));
         self.recording = Some(self.trials.len() - 1);
@@ -211,11 +230,20 @@ impl Brain for DoubleBrain {
         let pbs: Vec<TrainedPb> = chosen
             .iter()
             .enumerate()
-            .map(|(k, (t, s))| TrainedPb { trial: t.name.clone(), labels: t.labels.clone(), p: vec![k as f32, s.len() as f32 / 1000.0] })
+            .map(|(k, (t, s))| TrainedPb {
+                trial: t.name.clone(),
+                labels: t.labels.clone(),
+                p: vec![k as f32, s.len() as f32 / 1000.0],
+            })
             .collect();
         let names = pbs.iter().map(|p| p.trial.clone()).collect();
         self.models.insert(req.name.clone(), pbs);
-        Ok(TrainedModel { name: req.name.clone(), trials: names, final_loss: loss, duration_s: start.elapsed().as_secs_f64() })
+        Ok(TrainedModel {
+            name: req.name.clone(),
+            trials: names,
+            final_loss: loss,
+            duration_s: start.elapsed().as_secs_f64(),
+        })
     }
     fn flush(&mut self) -> Result<(), BrainError> {
         self.flushed.store(true, Ordering::SeqCst);
@@ -229,7 +257,10 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// A planner for the double: the object whose name's text embedding is closest to q,
 /// aimed at by kinematics in the world's present state.
-pub fn kinematic_planner(world: SharedWorld, cfg: &Config) -> impl FnMut(&[f32]) -> Result<[f64; 4], BrainError> + Send {
+pub fn kinematic_planner(
+    world: SharedWorld,
+    cfg: &Config,
+) -> impl FnMut(&[f32]) -> Result<[f64; 4], BrainError> + Send {
     let scene = world.lock().unwrap().scene.clone();
     let mut vlm = OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap();
     let names = scene.object_names();
@@ -239,7 +270,9 @@ pub fn kinematic_planner(world: SharedWorld, cfg: &Config) -> impl FnMut(&[f32])
     move |q| {
         let best = (0..names.len()).max_by(|&a, &b| dot(q, &embeddings[a]).total_cmp(&dot(q, &embeddings[b]))).unwrap();
         let w = world.lock().unwrap();
-        let center = w.object_center(&names[best]).ok_or_else(|| BrainError::Failed(format!("{} is not in the room", names[best])))?;
+        let center = w
+            .object_center(&names[best])
+            .ok_or_else(|| BrainError::Failed(format!("{} is not in the room", names[best])))?;
         Ok(aim_at(&w.model, &limits, &center).0)
     }
 }
@@ -327,7 +360,7 @@ pub fn test_config() -> Config {
 /// Options of a test daemon.
 pub struct Options {
     pub cfg: Config,
-    pub brain: Option<Box<dyn FnOnce(SharedWorld, &Config) -> DoubleBrain>>,
+    pub brain: Option<MakeBrain>,
 }
 
 impl Default for Options {
@@ -368,7 +401,10 @@ pub fn spawn_with(opts: Options) -> App {
     };
     let flushed = brain.flushed.clone();
     let parts = ServiceParts {
-        arm: Box::new(SwitchableArm { inner: SimArm::new(world.clone(), cfg.arm.limits.clone()), offline: arm_offline.clone() }),
+        arm: Box::new(SwitchableArm {
+            inner: SimArm::new(world.clone(), cfg.arm.limits.clone()),
+            offline: arm_offline.clone(),
+        }),
         camera: Box::new(SwitchableCamera { inner: SimCamera::new(world.clone()), offline: camera_offline.clone() }),
         vlm: Box::new(OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap()),
         brain: Box::new(brain),
@@ -427,8 +463,7 @@ impl App {
     fn reply(resp: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Reply {
         let mut resp = resp.expect("request reaches the daemon");
         let status = resp.status().as_u16();
-        let content_type =
-            resp.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+        let content_type = resp.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
         let body = resp.body_mut().with_config().limit(64 * 1024 * 1024).read_to_vec().unwrap();
         Reply { status, content_type, body }
     }
@@ -509,9 +544,4 @@ impl Drop for App {
             rt.shutdown_timeout(Duration::from_secs(5));
         }
     }
-}
-
-/// A fresh set of joint limits (the default working range).
-pub fn limits() -> JointLimits {
-    JointLimits::default()
 }

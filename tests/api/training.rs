@@ -71,7 +71,9 @@ fn stop_ends_an_exploration_early() {
     let done = app.wait_job(job, Duration::from_secs(5));
     assert!(t.elapsed() < Duration::from_secs(5));
     assert_eq!(done["result"]["stopped_early"], true, "{done}");
-    app.wait_until("the arm to stop", Duration::from_secs(5), || app.get("/api/v1/state").json()["arm"]["moving"] == false);
+    app.wait_until("the arm to stop", Duration::from_secs(5), || {
+        app.get("/api/v1/state").json()["arm"]["moving"] == false
+    });
 }
 
 #[test]
@@ -83,7 +85,8 @@ fn trials_then_training_then_activation() {
         let r = app.post("/api/v1/sim/state", &json!({ "env": env }));
         assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
         assert_eq!(r.json()["env"], env);
-        let r = app.post("/api/v1/trials", &json!({ "name": name, "labels": { "env": env, "body": "B0" }, "seconds": 1.5 }));
+        let r = app
+            .post("/api/v1/trials", &json!({ "name": name, "labels": { "env": env, "body": "B0" }, "seconds": 1.5 }));
         assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
         let job = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(15));
         assert_eq!(job["status"], "done", "{job}");
