@@ -174,3 +174,53 @@ fn a_full_motion_queue_answers_429() {
         .collect();
     assert_serialized(&mut windows);
 }
+
+#[test]
+fn gaze_look_cli_prints_the_result_and_saves_the_snapshot() {
+    let app = spawn_app();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mug.jpg");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
+        .args(["look", "find the mug", "--url", &app.base, "-o"])
+        .env_remove("GAZE_SERVER__BIND")
+        .env_remove("GAZE_SERVICE__SETTLE_MS")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&run.stderr));
+    assert!(stdout.contains("looking at \"find the mug\": joints ["), "{stdout}");
+    assert!(stdout.contains("predicted score"), "{stdout}");
+    assert!(image::open(&out).is_ok(), "the snapshot is a JPEG");
+    let d = app.sight_distances();
+    assert_eq!(d.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0, "mug");
+    // Errors come back as the daemon's message, and a failing exit status.
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
+        .args(["look", "find the elephant", "--url", &app.base])
+        .env_remove("GAZE_SERVER__BIND")
+        .env_remove("GAZE_SERVICE__SETTLE_MS")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(stderr.contains("422 unknown_concept"), "{stderr}");
+}
+
+#[test]
+fn config_file_environment_and_defaults_layer() {
+    let cfg = gaze::config::Config::load(Some(std::path::Path::new("config/default.toml"))).unwrap();
+    assert_eq!(cfg.server.bind, "127.0.0.1:8080", "loopback by default");
+    assert_eq!(cfg.service.motion_queue, 4);
+    assert_eq!(cfg.vlm.kind, gaze::config::VlmKind::Oracle);
+    // Only this test sets GAZE_ variables; the other tests build their config in code.
+    std::env::set_var("GAZE_SERVICE__SETTLE_MS", "250");
+    std::env::set_var("GAZE_SERVER__BIND", "nonsense");
+    let e = gaze::config::Config::load(Some(std::path::Path::new("config/default.toml"))).unwrap_err().to_string();
+    assert!(e.contains("server.bind") && e.contains("nonsense"), "{e}");
+    std::env::set_var("GAZE_SERVER__BIND", "127.0.0.1:9090");
+    let cfg = gaze::config::Config::load(Some(std::path::Path::new("config/default.toml"))).unwrap();
+    std::env::remove_var("GAZE_SERVICE__SETTLE_MS");
+    std::env::remove_var("GAZE_SERVER__BIND");
+    assert_eq!(cfg.server.bind, "127.0.0.1:9090");
+    assert_eq!(cfg.service.settle_ms, 250);
+}
