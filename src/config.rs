@@ -127,13 +127,25 @@ pub struct ModelConfig {
     pub dir: std::path::PathBuf,
     /// Model to activate at start; the most recent one when unset.
     pub name: Option<String>,
-    /// Record trials and train a model on first start when none exists.
+    /// On a first start with no model: record trials (in the simulator, one per
+    /// environment × body state) and train a model named `bootstrap_name`.
     pub train_on_start: bool,
+    /// Length of each bootstrap trial, seconds (the paper records 100 s; the default keeps
+    /// a fresh machine's first `/look` within about a minute).
+    pub bootstrap_trial_s: f64,
+    /// Name of the model the bootstrap trains.
+    pub bootstrap_name: String,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { dir: "models".into(), name: None, train_on_start: true }
+        ModelConfig {
+            dir: "models".into(),
+            name: None,
+            train_on_start: true,
+            bootstrap_trial_s: 6.0,
+            bootstrap_name: "bootstrap".into(),
+        }
     }
 }
 
@@ -244,6 +256,7 @@ impl Config {
             ("service.camera_fps", self.service.camera_fps, 0.1, 120.0),
             ("service.arm_poll_hz", self.service.arm_poll_hz, 1.0, 1000.0),
             ("service.max_explore_s", self.service.max_explore_s, 1.0, 86400.0),
+            ("model.bootstrap_trial_s", self.model.bootstrap_trial_s, 0.1, 3600.0),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return bad(format!("{name} {v} must be within {lo}–{hi}"));

@@ -26,6 +26,12 @@ impl Daemon {
         let listener = bind(&cfg.server).await?;
         let addr = listener.local_addr()?;
         let service = Service::start(cfg, parts);
+        let core = service.core();
+        tokio::spawn(async move {
+            if let Err(e) = crate::service::bootstrap::ensure_model(core).await {
+                tracing::error!("could not get a model ready: {e}");
+            }
+        });
         let trigger = service.shutdown_trigger();
         let (stop_tx, stop_rx) = oneshot::channel::<()>();
         let server = tokio::spawn(serve(listener, service.core(), async move {

@@ -7,6 +7,7 @@
 //! own a dedicated thread and are reached through bounded channels.
 
 pub mod arm;
+pub mod bootstrap;
 pub mod brain;
 pub mod camera;
 pub mod collector;

@@ -354,6 +354,7 @@ pub fn test_config() -> Config {
     cfg.service.camera_fps = 10.0;
     cfg.server.stream_fps = 10.0;
     cfg.server.ws_state_hz = 10.0;
+    cfg.model.train_on_start = false;
     cfg
 }
 

@@ -165,3 +165,31 @@ fn shutdown_stops_the_arm_and_flushes_the_brain() {
     drop(w);
     assert!(std::net::TcpStream::connect(addr).is_err(), "the port is closed");
 }
+
+#[test]
+fn a_first_start_without_a_model_records_trials_and_trains_one() {
+    let mut opts = Options {
+        brain: Some(Box::new(|w, cfg| DoubleBrain::new(kinematic_planner(w, cfg)).without_model())),
+        ..Options::default()
+    };
+    opts.cfg.model.train_on_start = true;
+    opts.cfg.model.bootstrap_trial_s = 0.5;
+    let app = spawn_with(opts);
+    // Meanwhile a look is refused with what to do.
+    let r = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
+    assert_eq!((r.status, r.code()), (409, "no_model".to_string()));
+    app.wait_until("the bootstrap model", Duration::from_secs(30), || {
+        app.get("/api/v1/state").json()["brain"]["model"] == "bootstrap"
+    });
+    // One trial per environment (E0–E2) × body (B0, B1) state of the basic scene.
+    let trials = app.get("/api/v1/trials").json();
+    let mut names: Vec<String> =
+        trials["trials"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap().to_string()).collect();
+    names.sort();
+    assert_eq!(names, ["E0-B0", "E0-B1", "E1-B0", "E1-B1", "E2-B0", "E2-B1"]);
+    assert_eq!(app.get("/api/v1/pb").json()["trained"].as_array().unwrap().len(), 6);
+    // The room is back in its configured state, and the model looks.
+    let sim = app.get("/api/v1/sim/state").json();
+    assert_eq!((sim["env"].as_str(), sim["body"].as_str()), (Some("E0"), Some("B0")));
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
+}

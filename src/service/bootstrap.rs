@@ -1,0 +1,161 @@
+//! The first start: make sure a model is active. Activate the configured one, else the
+//! newest known one, else (with `model.train_on_start`) record trials and train one: in the
+//! simulator one trial per environment × body state of the scene, as the paper's basic
+//! experiment does; with real hardware, one trial in whatever condition the room is in.
+//! Progress goes to the log, the job table and the WebSocket like any trial or training.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::brain::{BrainError, TrainRequest, TrialSpec};
+use super::events::Event;
+use super::jobs::{JobKind, JobStatus};
+use super::motion::MotionJob;
+use super::{Core, ServiceError};
+
+/// Waits for a job to end; its error becomes the result's.
+async fn wait_job(core: &Core, id: u64) -> Result<(), ServiceError> {
+    let mut shutdown = core.shutdown.clone();
+    loop {
+        if *shutdown.borrow() {
+            return Err(ServiceError::ShuttingDown);
+        }
+        match core.jobs.get(id) {
+            Some(j) if j.status == JobStatus::Done => return Ok(()),
+            Some(j) if j.status.finished() => {
+                return Err(ServiceError::Internal(j.error.map(|e| e.message).unwrap_or_else(|| j.detail.clone())))
+            }
+            None => return Err(ServiceError::Internal(format!("job {id} vanished"))),
+            _ => {}
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+            _ = super::stopped(&mut shutdown) => return Err(ServiceError::ShuttingDown),
+        }
+    }
+}
+
+/// The conditions to record: (trial name, env, body); env and body only in the simulator.
+fn conditions(core: &Core) -> Vec<(String, Option<String>, Option<String>)> {
+    let Some(world) = &core.sim else { return vec![("bootstrap-0".into(), None, None)] };
+    let envs = world.lock().map(|w| w.scene.env_names()).unwrap_or_default();
+    let bodies: Vec<String> = core.cfg.sim.bodies.keys().cloned().collect();
+    let mut out = vec![];
+    for e in &envs {
+        for b in &bodies {
+            out.push((format!("{e}-{b}"), Some(e.clone()), Some(b.clone())));
+        }
+    }
+    out
+}
+
+/// Switches the simulated room and body.
+fn set_condition(core: &Core, env: &Option<String>, body: &Option<String>) -> Result<(), ServiceError> {
+    let Some(world) = &core.sim else { return Ok(()) };
+    let mut w = world.lock().map_err(|_| ServiceError::Internal("sim world poisoned".into()))?;
+    if let Some(e) = env {
+        w.set_env(e).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+    }
+    if let Some(b) = body {
+        let state = core.cfg.sim.body_state(b).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+        w.sync();
+        w.set_body(b, state);
+    }
+    Ok(())
+}
+
+/// Makes sure a model is active (see the module docs). Returns the active model's name.
+pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceError> {
+    let view = core.brain.view();
+    if let Some(m) = view.model {
+        return Ok(Some(m));
+    }
+    let pick = core.cfg.model.name.clone().or_else(|| view.models.last().cloned());
+    if let Some(name) = pick {
+        let n = name.clone();
+        core.brain.call(move |b| b.activate(&n)).await??;
+        core.events.send(Event::ModelActivated { model: name.clone() });
+        tracing::info!("activated model {name}");
+        return Ok(Some(name));
+    }
+    if !core.cfg.model.train_on_start {
+        tracing::warn!("no model is active and model.train_on_start is off: record trials and POST /api/v1/train");
+        return Ok(None);
+    }
+    let seconds = core.cfg.model.bootstrap_trial_s;
+    let recorded: Vec<String> = view.trials.iter().filter(|t| !t.recording).map(|t| t.name.clone()).collect();
+    let todo: Vec<_> = conditions(&core).into_iter().filter(|(n, _, _)| !recorded.contains(n)).collect();
+    let (env0, body0) = core
+        .sim
+        .as_ref()
+        .map(|w| w.lock().map(|w| (w.env.env.clone(), w.body.clone())))
+        .transpose()
+        .ok()
+        .flatten()
+        .unzip();
+    tracing::info!("no model yet: recording {} trial(s) of {seconds} s, then training", todo.len());
+    for (k, (name, env, body)) in todo.iter().enumerate() {
+        set_condition(&core, env, body)?;
+        tracing::info!("bootstrap trial {}/{}: {name}", k + 1, todo.len());
+        let mut labels = std::collections::BTreeMap::new();
+        if let Some(e) = env {
+            labels.insert("env".to_string(), e.clone());
+        }
+        if let Some(b) = body {
+            labels.insert("body".to_string(), b.clone());
+        }
+        let id = core.jobs.create(JobKind::Trial, format!("bootstrap trial {name}"));
+        let spec = TrialSpec { name: name.clone(), labels, seconds, hz: core.cfg.service.collect_hz };
+        // The arm may be busy with a request that arrived first: retry until it is free.
+        loop {
+            let job = MotionJob::Explore { id, seconds, trial: Some(spec.clone()) };
+            match core.motion.submit_long(id, JobKind::Trial, seconds, job) {
+                Ok(()) => break,
+                Err(ServiceError::Busy(_)) => tokio::time::sleep(Duration::from_millis(200)).await,
+                Err(e) => return Err(e),
+            }
+        }
+        wait_job(&core, id).await?;
+    }
+    set_condition(&core, &env0, &body0)?;
+    let name = core.cfg.model.bootstrap_name.clone();
+    let id = core.jobs.create(JobKind::Train, format!("train {name} (bootstrap)"));
+    core.jobs.running(id, "training");
+    let progress_core = core.clone();
+    let model = name.clone();
+    let r = core
+        .brain
+        .train(TrainRequest { name: name.clone(), trials: vec![], epochs: None }, move |p| {
+            tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+            let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
+            progress_core.jobs.update(id, |j| j.progress = frac.clamp(0.0, 1.0));
+            progress_core.events.send(Event::TrainingProgress {
+                job: id,
+                model: model.clone(),
+                epoch: p.epoch,
+                epochs: p.epochs,
+                loss: p.loss,
+            });
+            std::ops::ControlFlow::Continue(())
+        })
+        .await;
+    let trained = match r {
+        Ok(Ok(m)) => m,
+        Ok(Err(e)) => {
+            core.jobs.failed(id, ServiceError::from(e.clone()).code(), e.to_string());
+            return Err(e.into());
+        }
+        Err(e) => {
+            let e = ServiceError::from(e);
+            core.jobs.failed(id, e.code(), e.to_string());
+            return Err(e);
+        }
+    };
+    core.events.send(Event::TrainingDone { job: id, model: trained.name.clone(), final_loss: trained.final_loss });
+    core.jobs.done(id, serde_json::to_value(&trained).unwrap_or_default());
+    let n = trained.name.clone();
+    core.brain.call(move |b| b.activate(&n)).await?.map_err(|e: BrainError| ServiceError::from(e))?;
+    core.events.send(Event::ModelActivated { model: trained.name.clone() });
+    tracing::info!("model {} trained on {} trial(s) and active", trained.name, trained.trials.len());
+    Ok(Some(trained.name))
+}
