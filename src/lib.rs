@@ -9,4 +9,6 @@ pub mod arm;
 pub mod camera;
 pub mod kinematics;
 pub mod sim;
+pub mod spnpb;
+pub mod store;
 pub mod vlm;

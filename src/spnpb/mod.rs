@@ -1,0 +1,1 @@
+//! SPNPB (placeholder while building).
