@@ -1,0 +1,80 @@
+//! One owner of the model, the PB updater and the view controller, for the thread that
+//! owns the tch state.
+
+use super::{ControlConfig, ControlResult, PbConfig, PbUpdater, Spnpb, SpnpbError, UpdateReport, ViewController};
+use crate::arm::JointLimits;
+use crate::store::Sample;
+
+/// The model with its online PB updater and view controller. Not `Sync` (tch tensors are
+/// not): keep it on one thread and send it requests.
+pub struct Brain {
+    model: Spnpb,
+    pb_cfg: PbConfig,
+    updater: Option<PbUpdater>,
+    controller: ViewController,
+}
+
+impl Brain {
+    /// Builds the updater (PB models only; p starts at 0) and the controller.
+    pub fn new(model: Spnpb, pb: PbConfig, control: ControlConfig, limits: JointLimits) -> Result<Brain, SpnpbError> {
+        let updater = if model.net_config().parametric_bias { Some(PbUpdater::new(&model, pb.clone())?) } else { None };
+        Ok(Brain { model, pb_cfg: pb, updater, controller: ViewController::new(control, limits)? })
+    }
+
+    pub fn model(&self) -> &Spnpb {
+        &self.model
+    }
+    /// The PB updater (`None` for a model without parametric bias).
+    pub fn updater(&self) -> Option<&PbUpdater> {
+        self.updater.as_ref()
+    }
+    pub fn updater_mut(&mut self) -> Option<&mut PbUpdater> {
+        self.updater.as_mut()
+    }
+    pub fn controller(&self) -> &ViewController {
+        &self.controller
+    }
+
+    /// The current p (empty without parametric bias).
+    pub fn p(&self) -> Vec<f32> {
+        self.updater.as_ref().map(PbUpdater::p).unwrap_or_default()
+    }
+
+    /// Buffers a sample and, once the buffer holds more than N_thre, updates p.
+    pub fn observe(&mut self, sample: &Sample) -> Result<Option<UpdateReport>, SpnpbError> {
+        match &mut self.updater {
+            Some(u) => {
+                u.push(&self.model, sample)?;
+                u.update(&self.model)
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// Sets p to 0.
+    pub fn reset_pb(&mut self) -> Result<(), SpnpbError> {
+        self.updater.as_mut().ok_or(SpnpbError::NoParametricBias("resetting p"))?.reset_zero();
+        Ok(())
+    }
+
+    /// Sets p to the learned p_k of a training trial.
+    pub fn reset_pb_to_trial(&mut self, trial: &str) -> Result<(), SpnpbError> {
+        let u = self.updater.as_mut().ok_or(SpnpbError::NoParametricBias("resetting p"))?;
+        u.reset_to_trial(&self.model, trial)
+    }
+
+    /// Chooses a view for the instruction embedding `q` under the current p.
+    pub fn look(&mut self, q: &[f32]) -> Result<ControlResult, SpnpbError> {
+        let p = self.p();
+        self.controller.look(&self.model, q, &p)
+    }
+
+    /// Swaps in a new model (e.g. after retraining); p restarts at 0 with an empty buffer.
+    pub fn replace_model(&mut self, model: Spnpb) -> Result<(), SpnpbError> {
+        self.updater =
+            if model.net_config().parametric_bias { Some(PbUpdater::new(&model, self.pb_cfg.clone())?) } else { None };
+        self.model = model;
+        self.controller.invalidate();
+        Ok(())
+    }
+}

@@ -1,0 +1,143 @@
+//! `gaze train`: trains a model on a dataset store and writes a checkpoint.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::{train, TrainConfig};
+use crate::store::Store;
+
+/// Arguments of `gaze train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Dataset store folder (made by the collector, or by `Store::create`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoint to write, e.g. models/basic.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Train on these trials only (comma-separated names); default: every trial.
+    #[arg(long, value_delimiter = ',')]
+    pub trials: Vec<String>,
+    /// Training configuration (TOML with the fields of `TrainConfig`; `[net]` for the
+    /// network). Flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Ablation variant: pb+st (SPNPB), st, pb or none.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// Upper bound on epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Random seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Torch intra-op threads (default: torch's choice).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print nothing but errors.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Builds the training configuration from `--config` and the flags.
+pub fn config_from_args(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("{} is not a valid training configuration", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(v) = &args.variant {
+        let (pbias, st) = match v.to_ascii_lowercase().as_str() {
+            "pb+st" | "spnpb" => (true, true),
+            "st" => (false, true),
+            "pb" => (true, false),
+            "none" => (false, false),
+            other => anyhow::bail!("unknown variant {other:?}; use pb+st, st, pb or none"),
+        };
+        cfg.net.parametric_bias = pbias;
+        cfg.net.stochastic = st;
+    }
+    if let Some(e) = args.epochs {
+        cfg.max_epochs = e;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Runs `gaze train`: loads the store, trains with a progress bar and a loss line per
+/// epoch, prints the learned p_k per trial, writes the checkpoint.
+pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
+    let cfg = config_from_args(&args)?;
+    if let Some(t) = args.threads {
+        tch::set_num_threads(t as i32);
+    }
+    let (store, report) =
+        Store::open(&args.data).with_context(|| format!("cannot open the dataset store {}", args.data.display()))?;
+    for t in &report.torn {
+        eprintln!(
+            "warning: trial {}: skipped a torn tail of {} bytes at byte {} ({})",
+            t.trial, t.bytes, t.offset, t.reason
+        );
+    }
+    for (p, why) in &report.skipped {
+        eprintln!("warning: skipped {}: {why}", p.display());
+    }
+    let data = if args.trials.is_empty() {
+        store.dataset()
+    } else {
+        let names: Vec<&str> = args.trials.iter().map(String::as_str).collect();
+        store.select(&names)?
+    };
+    if !args.quiet {
+        println!(
+            "training {} on {} samples in {} trials (N_v = {}), up to {} epochs",
+            cfg.net.variant(),
+            data.len(),
+            data.trials.len(),
+            data.n_v,
+            cfg.max_epochs
+        );
+    }
+    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(cfg.max_epochs as u64) };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} epochs  {elapsed_precise}  {msg}").expect("valid template"),
+    );
+    let trained = train(&data, &cfg, |r| {
+        let val = r.val_loss.map_or(String::new(), |v| format!("  held-out {v:.5}"));
+        bar.println(format!("epoch {:4}  train {:.5}{val}", r.epoch, r.train_loss));
+        bar.set_position(r.epoch as u64);
+        bar.set_message(format!("loss {:.4}", r.train_loss));
+    })?;
+    bar.finish_and_clear();
+    let m = &trained.model;
+    if !args.quiet {
+        println!(
+            "done in {:.1} s: {} epochs, kept epoch {}{}",
+            trained.elapsed.as_secs_f64(),
+            trained.history.len(),
+            trained.best_epoch,
+            if trained.stopped_early { " (early stop)" } else { "" }
+        );
+        if m.n_p() > 0 {
+            println!("learned parametric bias per trial:");
+            for (name, p) in m.pb_table().names.iter().zip(&m.pb_table().values) {
+                let labels =
+                    data.trials.iter().find(|t| &t.name == name).map(|t| t.labels.join(" ")).unwrap_or_default();
+                let ps: Vec<String> = p.iter().map(|x| format!("{x:+.4}")).collect();
+                println!("  {name:<24} p = [{}]  {labels}", ps.join(", "));
+            }
+        }
+    }
+    m.save(&args.out).with_context(|| format!("cannot write the checkpoint {}", args.out.display()))?;
+    if !args.quiet {
+        println!("wrote {}", args.out.display());
+    }
+    Ok(())
+}

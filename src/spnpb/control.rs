@@ -1,0 +1,490 @@
+//! Open-vocabulary view control: `u = argmin L`, `L = −q·v̂ + C_τ‖τ̂‖₂`, by back-propagation
+//! to the input.
+//!
+//! Decisions the paper leaves open:
+//! - **Units.** v̂ and τ̂ are de-normalized (embedding space, N·m) before the loss, so `q·v̂`
+//!   is in the units of the VLM's image–text similarity and C_τ multiplies N·m. q is
+//!   L2-normalized here (a no-op for CLIP and the oracle, which already are); v̂ is not
+//!   re-normalized, which keeps `q·v̂` linear in the network output.
+//! - **Where u lives.** The search runs on normalized u (the network's input units), so
+//!   γ_max = 0.1 is a step in standard deviations of the training data's u. After every
+//!   step u is **clamped** to the joint ranges — for a box that is the Euclidean projection.
+//!   The returned u is de-normalized, clamped again (rounding) and checked with
+//!   [`JointLimits::check`] before it is returned.
+//! - **Rates.** `n_rates` learning rates log-spaced over [γ_min, γ_max]; the current u is
+//!   kept when no step improves it, so the loss never increases.
+//! - **Reading.** `top_k = 1` is reading (a) of `method.md`: the best of the N_init random u,
+//!   then N_epoch line-search steps. `top_k = K > 1` runs the line search from the K best
+//!   initial u and keeps the best; `top_k = N_init` is reading (b).
+//!
+//! Two implementations of the same procedure ([`ControlMethod`]):
+//! - `Plain`: the whole network on all N_init candidates, autograd for the gradient: the
+//!   reference.
+//! - `Fast` (default): the hidden activations of the N_init candidates depend only on p, so
+//!   they are computed once per p (in bf16 by default) and cached; per instruction the output
+//!   layer folds into a H→5 projection (1 column for q·v̂, 4 for τ̂). The `screen_keep` best
+//!   candidates of that screening pass are re-scored exactly in fp32, and the line search
+//!   runs in fp32 from the best of those, so the result does not depend on the reduced
+//!   precision unless the true best candidate is not among the `screen_keep` screened best.
+
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use super::{Spnpb, SpnpbError};
+use crate::arm::{JointLimits, N_CONTROLLED};
+use crate::store::{N_TAU, N_U};
+
+/// Which implementation of the control procedure runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlMethod {
+    /// The whole network on every candidate; autograd. The reference.
+    Plain,
+    /// Cached hidden activations, folded output layer, reduced-precision screening.
+    Fast,
+}
+
+/// Precision of the fast method's screening pass over the N_init candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScreenPrecision {
+    Bf16,
+    F32,
+}
+
+/// Which reading of the paper a result used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reading {
+    /// Best random u, then the line search from it.
+    A,
+    /// Line search from the K best random u.
+    TopK(usize),
+    /// Line search from every random u.
+    B,
+}
+
+/// Settings of the view controller. Defaults: the paper's schedule, reading (a).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Random initial u, N_init. Paper: 30000.
+    pub n_init: usize,
+    /// Learning rates tried per step, N_batch. Paper: 100.
+    pub n_rates: usize,
+    /// Largest learning rate γ_max. Paper: 0.1.
+    pub gamma_max: f64,
+    /// Smallest learning rate (the paper says only "log-spaced in (0, γ_max]"). Default 1e-4.
+    pub gamma_min: f64,
+    /// Line-search steps, N_epoch. Paper: 2.
+    pub n_epoch: usize,
+    /// Torque weight C_τ (per N·m). Paper: 1e-4.
+    pub c_tau: f64,
+    /// Line searches from the K best initial u: 1 = reading (a) (default), N_init = (b).
+    pub top_k: usize,
+    /// Implementation. Default `fast`.
+    pub method: ControlMethod,
+    /// Precision of the fast method's screening pass. Default `bf16`.
+    pub screen: ScreenPrecision,
+    /// Candidates the fast method re-scores exactly after screening. Default 256.
+    pub screen_keep: usize,
+    /// Seed of the N_init random initial u (drawn once per controller). Default 0.
+    pub seed: u64,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            n_init: 30_000,
+            n_rates: 100,
+            gamma_max: 0.1,
+            gamma_min: 1e-4,
+            n_epoch: 2,
+            c_tau: 1e-4,
+            top_k: 1,
+            method: ControlMethod::Fast,
+            screen: ScreenPrecision::Bf16,
+            screen_keep: 256,
+            seed: 0,
+        }
+    }
+}
+
+impl ControlConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), SpnpbError> {
+        let bad = |m: &str| Err(SpnpbError::Config(format!("control: {m}")));
+        if self.n_init == 0 || self.n_rates == 0 {
+            return bad("n_init and n_rates must be at least 1");
+        }
+        if !(self.gamma_min > 0.0 && self.gamma_min <= self.gamma_max) {
+            return bad("need 0 < gamma_min ≤ gamma_max");
+        }
+        if !(self.c_tau >= 0.0 && self.c_tau.is_finite()) {
+            return bad("c_tau must be a finite non-negative number");
+        }
+        if self.top_k == 0 || self.top_k > self.n_init {
+            return bad("top_k must be in 1..=n_init");
+        }
+        if self.screen_keep < self.top_k {
+            return bad("screen_keep must be at least top_k");
+        }
+        Ok(())
+    }
+    /// The reading this configuration runs.
+    pub fn reading(&self) -> Reading {
+        match self.top_k {
+            1 => Reading::A,
+            k if k >= self.n_init => Reading::B,
+            k => Reading::TopK(k),
+        }
+    }
+}
+
+/// The controller's answer for one instruction.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ControlResult {
+    /// Target angles of joints 1–4, degrees; inside the joint ranges.
+    pub u: [f64; N_CONTROLLED],
+    /// `L = −q·v̂ + C_τ‖τ̂‖₂` at `u` (de-normalized units; see the module docs).
+    pub loss: f64,
+    /// Predicted score `q·v̂` at `u`.
+    pub score: f64,
+    /// Predicted standard deviation of the score, `sqrt(Σ q_d² σ̂_d)` (independent
+    /// dimensions); `None` for a non-stochastic model.
+    pub score_std: Option<f64>,
+    /// Predicted torques τ̂ at `u`, N·m.
+    pub tau: [f64; N_TAU],
+    /// Predicted standard deviations of τ, N·m.
+    pub tau_std: Option<[f64; N_TAU]>,
+    /// Mean predicted standard deviation over all sensor dimensions, in normalized units
+    /// (1 = the spread of the training data): one number for "how sure".
+    pub sigma_mean: Option<f64>,
+    pub method: ControlMethod,
+    pub reading: Reading,
+    /// Whether the fast method reused the cached hidden activations of the candidates.
+    pub cache_hit: bool,
+    /// Time spent in `look`.
+    pub elapsed: Duration,
+}
+
+/// The fast method's per-p cache of the candidates' last hidden activations.
+struct Cache {
+    model_id: u64,
+    p: Vec<f32>,
+    precision: ScreenPrecision,
+    h_last: Tensor,
+}
+
+/// Model-specific state: candidates and bounds in normalized units, reduced-precision
+/// weights.
+struct ModelState {
+    model_id: u64,
+    /// The N_init random initial u, normalized [N, 4].
+    u0: Tensor,
+    lo: Tensor,
+    hi: Tensor,
+    /// bf16 copies of the hidden layers after the first, `(W [in, out], b)`.
+    hidden_bf16: Vec<(Tensor, Tensor)>,
+}
+
+/// The output layer folded for one instruction: `r = h·w` [B, 5], column 0 the score
+/// (minus its offset), columns 1–4 τ̂ (minus their offsets).
+struct Folded {
+    w: Tensor,
+    score0: f64,
+    tau0: Tensor,
+    c_tau: f64,
+}
+
+impl Folded {
+    fn loss(&self, h: &Tensor) -> Tensor {
+        let r = h.mm(&self.w);
+        let score = r.narrow(1, 0, 1).squeeze_dim(1) + self.score0;
+        let tau = r.narrow(1, 1, N_TAU as i64) + &self.tau0;
+        let tn = (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
+        tn * self.c_tau - score
+    }
+}
+
+/// The view controller. Holds the random initial u and the fast method's cache; call
+/// [`ViewController::look`] with the model, the instruction's text embedding and the
+/// current p.
+pub struct ViewController {
+    cfg: ControlConfig,
+    limits: JointLimits,
+    state: Option<ModelState>,
+    cache: Option<Cache>,
+}
+
+impl ViewController {
+    /// A controller over the joint ranges `limits.working`.
+    pub fn new(cfg: ControlConfig, limits: JointLimits) -> Result<ViewController, SpnpbError> {
+        cfg.validate()?;
+        limits.validate().map_err(SpnpbError::Config)?;
+        Ok(ViewController { cfg, limits, state: None, cache: None })
+    }
+
+    pub fn config(&self) -> &ControlConfig {
+        &self.cfg
+    }
+    pub fn limits(&self) -> &JointLimits {
+        &self.limits
+    }
+
+    /// Drops the cached hidden activations (they are also dropped whenever p or the model
+    /// changes).
+    pub fn invalidate(&mut self) {
+        self.cache = None;
+    }
+
+    fn state(&mut self, model: &Spnpb) -> &ModelState {
+        if self.state.as_ref().is_none_or(|s| s.model_id != model.id()) {
+            self.cache = None;
+            let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
+            let w = &self.limits.working;
+            let mut u = Vec::with_capacity(self.cfg.n_init * N_U);
+            for _ in 0..self.cfg.n_init {
+                u.extend(w.iter().map(|r| rng.gen_range(r.min..=r.max) as f32));
+            }
+            let _g = tch::no_grad_guard();
+            let u0 = model.normalize_u(&Tensor::from_slice(&u).view([self.cfg.n_init as i64, N_U as i64]));
+            let bound = |f: fn(&crate::arm::Range) -> f64| {
+                let v: Vec<f32> = w.iter().map(|r| f(r) as f32).collect();
+                model.normalize_u(&Tensor::from_slice(&v))
+            };
+            let fz = model.frozen();
+            let hidden_bf16 =
+                fz.hidden.iter().map(|(w, b)| (w.to_kind(Kind::BFloat16), b.to_kind(Kind::BFloat16))).collect();
+            self.state =
+                Some(ModelState { model_id: model.id(), u0, lo: bound(|r| r.min), hi: bound(|r| r.max), hidden_bf16 });
+        }
+        self.state.as_ref().expect("just built")
+    }
+
+    /// Chooses u for the instruction embedding `q` (N_v values) under PB `p`.
+    pub fn look(&mut self, model: &Spnpb, q: &[f32], p: &[f32]) -> Result<ControlResult, SpnpbError> {
+        let start = Instant::now();
+        model.check_p(p)?;
+        if q.len() != model.n_v() {
+            return Err(SpnpbError::Input(format!(
+                "instruction embedding has {} values, the model's embedding dimension is {}",
+                q.len(),
+                model.n_v()
+            )));
+        }
+        let norm = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if !norm.is_finite() || norm == 0.0 {
+            return Err(SpnpbError::Input("instruction embedding is zero or not finite".into()));
+        }
+        let qn: Vec<f32> = q.iter().map(|x| x / norm).collect();
+        let _ = self.state(model);
+        let (u_norm, cache_hit) = {
+            let _g = tch::no_grad_guard();
+            let qt = Tensor::from_slice(&qn);
+            let pt = Tensor::from_slice(p);
+            match self.cfg.method {
+                ControlMethod::Plain => (self.plain(model, &qt, &pt), false),
+                ControlMethod::Fast => self.fast(model, &qt, &pt, p),
+            }
+        };
+        self.finish(model, &qn, p, &u_norm, cache_hit, start)
+    }
+
+    /// The loss of full network outputs `out` [B, n_out] (normalized), de-normalized.
+    fn full_loss(&self, model: &Spnpb, out: &Tensor, q: &Tensor) -> Tensor {
+        let nt = model.norm_t();
+        let n_v = model.n_v() as i64;
+        let mean = out.narrow(1, 0, n_v + N_TAU as i64) * &nt.s_std + &nt.s_mean;
+        let score = mean.narrow(1, 0, n_v).mv(q);
+        let tau = mean.narrow(1, n_v, N_TAU as i64);
+        let tn = (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
+        tn * self.cfg.c_tau - score
+    }
+
+    fn plain_input(model: &Spnpb, u: &Tensor, p: &Tensor) -> Tensor {
+        if model.n_p() > 0 {
+            let n = u.size()[0];
+            Tensor::cat(&[u.shallow_clone(), p.view([1, -1]).expand([n, -1], false)], 1)
+        } else {
+            u.shallow_clone()
+        }
+    }
+
+    fn gammas(&self) -> Tensor {
+        Tensor::logspace(
+            self.cfg.gamma_min.log10(),
+            self.cfg.gamma_max.log10(),
+            self.cfg.n_rates as i64,
+            10.0,
+            (Kind::Float, Device::Cpu),
+        )
+    }
+
+    /// N_epoch line-search steps from `starts` [K, 4] (normalized) with `loss_of` [B] over
+    /// candidates [B, 4]; returns the best final u [1, 4].
+    fn line_search(&self, starts: Tensor, start_loss: Tensor, loss_of: impl Fn(&Tensor) -> Tensor) -> Tensor {
+        let st = self.state.as_ref().expect("state built");
+        let gam = self.gammas();
+        let k = starts.size()[0];
+        let r = self.cfg.n_rates as i64;
+        let (mut u, mut lu) = (starts, start_loss);
+        for _ in 0..self.cfg.n_epoch {
+            let g = tch::with_grad(|| {
+                let x = u.detach().set_requires_grad(true);
+                let l = loss_of(&x).sum(Kind::Float);
+                Tensor::run_backward(&[l], &[&x], false, false).pop().expect("one gradient")
+            });
+            // [K, R, 4] candidates u − γ·g, clamped to the joint box.
+            let cand = (u.unsqueeze(1) - gam.view([1, r, 1]) * g.unsqueeze(1)).clamp_tensor(Some(&st.lo), Some(&st.hi));
+            let lc = loss_of(&cand.view([k * r, N_U as i64])).view([k, r]);
+            // Keep the current u when no rate improves it.
+            let all_l = Tensor::cat(&[lu.view([k, 1]), lc], 1);
+            let all_u = Tensor::cat(&[u.unsqueeze(1), cand], 1);
+            let best = all_l.argmin(1, false);
+            u = all_u.gather(1, &best.view([k, 1, 1]).expand([k, 1, N_U as i64], false), false).squeeze_dim(1);
+            lu = all_l.gather(1, &best.view([k, 1]), false).squeeze_dim(1);
+        }
+        let i = lu.argmin(0, false).int64_value(&[]);
+        u.narrow(0, i, 1)
+    }
+
+    /// The reference: the whole network on every candidate.
+    fn plain(&self, model: &Spnpb, q: &Tensor, p: &Tensor) -> Tensor {
+        let st = self.state.as_ref().expect("state built");
+        let net = model.net();
+        let loss_of = |u: &Tensor| self.full_loss(model, &net.forward(&Self::plain_input(model, u, p)), q);
+        let l0 = loss_of(&st.u0);
+        let (lk, ik) = l0.topk(self.cfg.top_k as i64, 0, false, true);
+        self.line_search(st.u0.index_select(0, &ik), lk, loss_of)
+    }
+
+    fn folded(&self, model: &Spnpb, q: &Tensor) -> Folded {
+        let fz = model.frozen();
+        let nt = model.norm_t();
+        let n_v = model.n_v() as i64;
+        let sd_v = nt.s_std.narrow(0, 0, n_v);
+        let sd_t = nt.s_std.narrow(0, n_v, N_TAU as i64);
+        let qs = q * &sd_v;
+        let w_v = fz.w_out.narrow(1, 0, n_v);
+        let w_t = fz.w_out.narrow(1, n_v, N_TAU as i64) * &sd_t;
+        let w = Tensor::cat(&[w_v.mv(&qs).unsqueeze(1), w_t], 1).contiguous();
+        let score0 = (fz.b_out.narrow(0, 0, n_v).dot(&qs) + nt.s_mean.narrow(0, 0, n_v).dot(q)).double_value(&[]);
+        let tau0 = fz.b_out.narrow(0, n_v, N_TAU as i64) * &sd_t + nt.s_mean.narrow(0, n_v, N_TAU as i64);
+        Folded { w, score0, tau0, c_tau: self.cfg.c_tau }
+    }
+
+    /// Cached hidden activations, folded output layer, screening, fp32 refinement.
+    fn fast(&mut self, model: &Spnpb, q: &Tensor, pt: &Tensor, p: &[f32]) -> (Tensor, bool) {
+        let precision = self.cfg.screen;
+        let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p && c.precision == precision);
+        if !hit {
+            self.cache = None;
+            let h_last = self.candidate_activations(model, pt, precision);
+            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, h_last });
+        }
+        let st = self.state.as_ref().expect("state built");
+        let cache = self.cache.as_ref().expect("cache built");
+        let fz = model.frozen();
+        let folded = self.folded(model, q);
+        let b1p = fz.bias1(pt);
+        let exact = |u: &Tensor| {
+            let hs = fz.hidden_activations(u, &b1p);
+            folded.loss(hs.last().expect("hidden layers"))
+        };
+
+        // Screening pass over every candidate from the cache.
+        let screened = match precision {
+            ScreenPrecision::F32 => folded.loss(&cache.h_last),
+            ScreenPrecision::Bf16 => {
+                let w = folded.w.to_kind(Kind::BFloat16);
+                let r = cache.h_last.mm(&w).to_kind(Kind::Float);
+                let score = r.narrow(1, 0, 1).squeeze_dim(1) + folded.score0;
+                let tau = r.narrow(1, 1, N_TAU as i64) + &folded.tau0;
+                (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt() * folded.c_tau - score
+            }
+        };
+        let keep = (self.cfg.screen_keep.min(self.cfg.n_init)) as i64;
+        let (_, idx) = screened.topk(keep, 0, false, true);
+        // Exact fp32 scores of the survivors; the K best start the line search.
+        let u_keep = st.u0.index_select(0, &idx);
+        let l_keep = exact(&u_keep);
+        let (lk, ik) = l_keep.topk(self.cfg.top_k as i64, 0, false, true);
+        (self.line_search(u_keep.index_select(0, &ik), lk, exact), hit)
+    }
+
+    /// Last hidden activations of all N_init candidates at `p`, in `precision`.
+    fn candidate_activations(&self, model: &Spnpb, pt: &Tensor, precision: ScreenPrecision) -> Tensor {
+        let st = self.state.as_ref().expect("state built");
+        let fz = model.frozen();
+        let b1p = fz.bias1(pt);
+        let mut h = b1p.addmm(&st.u0, &fz.w1u).tanh_();
+        match precision {
+            ScreenPrecision::F32 => {
+                for (w, b) in &fz.hidden {
+                    h = b.addmm(&h, w).tanh_();
+                }
+            }
+            ScreenPrecision::Bf16 => {
+                h = h.to_kind(Kind::BFloat16);
+                for (w, b) in &st.hidden_bf16 {
+                    h = b.addmm(&h, w).tanh_();
+                }
+            }
+        }
+        h
+    }
+
+    /// De-normalizes, clamps and checks u, and predicts score, torques and σ there.
+    fn finish(
+        &self,
+        model: &Spnpb,
+        q: &[f32],
+        p: &[f32],
+        u_norm: &Tensor,
+        cache_hit: bool,
+        start: Instant,
+    ) -> Result<ControlResult, SpnpbError> {
+        let nt = model.norm_t();
+        let u_deg: Vec<f32> =
+            Vec::try_from((u_norm.detach().view([-1]) * &nt.u_std + &nt.u_mean).to_kind(Kind::Float))?;
+        let mut u = [0f64; N_CONTROLLED];
+        for (i, r) in self.limits.working.iter().enumerate() {
+            // De-normalizing can land a rounding error outside a bound the search sat on.
+            u[i] = (u_deg[i] as f64).clamp(r.min, r.max);
+        }
+        self.limits.check(&u)?;
+        let u32s = [u[0] as f32, u[1] as f32, u[2] as f32, u[3] as f32];
+        let pred = model.predict(&[u32s], p)?.pop().expect("one prediction");
+        let score: f64 = pred.v.iter().zip(q).map(|(a, b)| (*a as f64) * (*b as f64)).sum();
+        let tau = pred.tau.map(|x| x as f64);
+        let loss = -score + self.cfg.c_tau * tau.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let score_std = pred
+            .v_var
+            .as_ref()
+            .map(|var| var.iter().zip(q).map(|(v, qd)| (*v as f64) * (*qd as f64).powi(2)).sum::<f64>().sqrt());
+        let tau_std = pred.tau_var.map(|v| v.map(|x| (x as f64).sqrt()));
+        let sigma_mean = pred.v_var.as_ref().zip(pred.tau_var.as_ref()).map(|(vv, tv)| {
+            let sd = &model.normalization().s_std;
+            let all = vv.iter().chain(tv.iter());
+            all.zip(sd).map(|(v, s)| (*v as f64).sqrt() / *s as f64).sum::<f64>() / sd.len() as f64
+        });
+        Ok(ControlResult {
+            u,
+            loss,
+            score,
+            score_std,
+            tau,
+            tau_std,
+            sigma_mean,
+            method: self.cfg.method,
+            reading: self.cfg.reading(),
+            cache_hit,
+            elapsed: start.elapsed(),
+        })
+    }
+}

@@ -1,0 +1,342 @@
+//! The online PB updater: W frozen, only p changes, from the last N_max samples.
+//!
+//! The forward and backward passes are written out by hand over detached weight copies
+//! ([`super::net::Frozen`]): W takes part in no autograd graph, so its gradients are never
+//! computed, let alone applied; the backward pass stops at the p part of the first layer.
+
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use super::net::LN_2PI;
+use super::{Spnpb, SpnpbError};
+use crate::store::{Sample, N_TAU, N_U};
+
+/// Settings of the online PB update. Paper: N_max = 200, N_thre = 100, 3 epochs, momentum
+/// SGD; it gives neither the learning rate nor the momentum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PbConfig {
+    /// Ring-buffer size N_max: older samples are dropped. Default 200.
+    pub n_max: usize,
+    /// Updates run once the buffer holds more than N_thre samples. Default 100.
+    pub n_thre: usize,
+    /// Gradient steps per update, each over the whole buffer. Default 3.
+    pub epochs: usize,
+    /// SGD learning rate on p (loss = mean NLL over samples and sensor dimensions).
+    /// Default 0.5 (our choice: moves p across the spread of trained p_k in a few dozen
+    /// updates on the simulator's data).
+    pub learning_rate: f64,
+    /// Momentum (PyTorch semantics: `b ← μ·b + g`, `p ← p − lr·b`), kept across updates
+    /// and cleared by a reset. Default 0.9.
+    pub momentum: f64,
+    /// How many trajectory points are kept (oldest dropped). Default 10000.
+    pub max_trajectory: usize,
+}
+
+impl Default for PbConfig {
+    fn default() -> Self {
+        PbConfig { n_max: 200, n_thre: 100, epochs: 3, learning_rate: 0.5, momentum: 0.9, max_trajectory: 10_000 }
+    }
+}
+
+impl PbConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), SpnpbError> {
+        let bad = |m: &str| Err(SpnpbError::Config(m.to_string()));
+        if self.n_max == 0 || self.n_thre >= self.n_max {
+            return bad("pb: need 0 ≤ n_thre < n_max and n_max ≥ 1");
+        }
+        if self.epochs == 0 {
+            return bad("pb: epochs must be at least 1");
+        }
+        if !(self.learning_rate > 0.0 && (0.0..1.0).contains(&self.momentum)) {
+            return bad("pb: learning_rate must be positive and momentum in [0, 1)");
+        }
+        Ok(())
+    }
+}
+
+/// Why a trajectory point was recorded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PbEvent {
+    Update,
+    Reset,
+}
+
+/// p at one moment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PbPoint {
+    /// Timestamp of the newest buffered sample at that moment (the collector's clock).
+    pub t: f64,
+    pub p: Vec<f32>,
+    pub event: PbEvent,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UpdateReport {
+    pub t: f64,
+    /// p after the update.
+    pub p: Vec<f32>,
+    /// Loss at the first and at the last epoch (before its step).
+    pub loss_first: f64,
+    pub loss_last: f64,
+    /// Samples in the batch.
+    pub n_data: usize,
+    pub elapsed: Duration,
+}
+
+/// The online PB updater for one model.
+pub struct PbUpdater {
+    cfg: PbConfig,
+    model_id: u64,
+    n_s: usize,
+    u_buf: Tensor,
+    s_buf: Tensor,
+    len: usize,
+    head: usize,
+    p: Tensor,
+    velocity: Tensor,
+    last_t: f64,
+    trajectory: std::collections::VecDeque<PbPoint>,
+}
+
+impl PbUpdater {
+    /// An updater with p = 0 and an empty buffer. Fails for a model without PB.
+    pub fn new(model: &Spnpb, cfg: PbConfig) -> Result<PbUpdater, SpnpbError> {
+        cfg.validate()?;
+        if !model.net_config().parametric_bias {
+            return Err(SpnpbError::NoParametricBias("the PB updater"));
+        }
+        let n_s = model.n_s();
+        let n_p = model.n_p() as i64;
+        Ok(PbUpdater {
+            u_buf: Tensor::zeros([cfg.n_max as i64, N_U as i64], (Kind::Float, tch::Device::Cpu)),
+            s_buf: Tensor::zeros([cfg.n_max as i64, n_s as i64], (Kind::Float, tch::Device::Cpu)),
+            cfg,
+            model_id: model.id(),
+            n_s,
+            len: 0,
+            head: 0,
+            p: Tensor::zeros([n_p], (Kind::Float, tch::Device::Cpu)),
+            velocity: Tensor::zeros([n_p], (Kind::Float, tch::Device::Cpu)),
+            last_t: f64::NAN,
+            trajectory: Default::default(),
+        })
+    }
+
+    fn check_model(&self, model: &Spnpb) -> Result<(), SpnpbError> {
+        if model.id() != self.model_id {
+            return Err(SpnpbError::Input("this PB updater was built for another model; build a new one".into()));
+        }
+        Ok(())
+    }
+
+    pub fn config(&self) -> &PbConfig {
+        &self.cfg
+    }
+    /// Samples in the buffer.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Whether the buffer holds enough samples (more than N_thre) to update.
+    pub fn ready(&self) -> bool {
+        self.len > self.cfg.n_thre
+    }
+    /// The current p.
+    pub fn p(&self) -> Vec<f32> {
+        Vec::try_from(&self.p).expect("p is a float vector")
+    }
+    /// p after every update and reset, oldest first.
+    pub fn trajectory(&self) -> impl ExactSizeIterator<Item = &PbPoint> {
+        self.trajectory.iter()
+    }
+
+    fn record(&mut self, event: PbEvent) {
+        if self.trajectory.len() >= self.cfg.max_trajectory.max(1) {
+            self.trajectory.pop_front();
+        }
+        let p = self.p();
+        self.trajectory.push_back(PbPoint { t: self.last_t, p, event });
+    }
+
+    /// Adds a sample to the ring buffer (dropping the oldest beyond N_max).
+    pub fn push(&mut self, model: &Spnpb, s: &Sample) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        if s.v.len() + N_TAU != self.n_s {
+            return Err(SpnpbError::Input(format!(
+                "sample embedding has {} values, the model expects {}",
+                s.v.len(),
+                self.n_s - N_TAU
+            )));
+        }
+        let n = model.normalization();
+        let u: Vec<f32> = s.u.iter().zip(n.u_mean.iter().zip(&n.u_std)).map(|(x, (m, d))| (x - m) / d).collect();
+        let sv: Vec<f32> =
+            s.v.iter().chain(&s.tau).zip(n.s_mean.iter().zip(&n.s_std)).map(|(x, (m, d))| (x - m) / d).collect();
+        if u.iter().chain(&sv).any(|x| !x.is_finite()) {
+            return Err(SpnpbError::Input("sample has a non-finite value".into()));
+        }
+        let row = self.head as i64;
+        self.u_buf.get(row).copy_(&Tensor::from_slice(&u));
+        self.s_buf.get(row).copy_(&Tensor::from_slice(&sv));
+        self.head = (self.head + 1) % self.cfg.n_max;
+        self.len = (self.len + 1).min(self.cfg.n_max);
+        self.last_t = s.t;
+        Ok(())
+    }
+
+    /// Empties the buffer (p is kept).
+    pub fn clear_buffer(&mut self) {
+        self.len = 0;
+        self.head = 0;
+    }
+
+    /// Sets p to 0 and clears the momentum.
+    pub fn reset_zero(&mut self) {
+        let _ = self.p.zero_();
+        let _ = self.velocity.zero_();
+        self.record(PbEvent::Reset);
+    }
+
+    /// Sets p to the learned p_k of a training trial and clears the momentum.
+    pub fn reset_to_trial(&mut self, model: &Spnpb, trial: &str) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        let pk = model.pb_table().get(trial).ok_or_else(|| SpnpbError::NoSuchTrial(trial.to_string()))?;
+        self.p.copy_(&Tensor::from_slice(pk));
+        let _ = self.velocity.zero_();
+        self.record(PbEvent::Reset);
+        Ok(())
+    }
+
+    /// Sets p to any value and clears the momentum.
+    pub fn set_p(&mut self, model: &Spnpb, p: &[f32]) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        model.check_p(p)?;
+        self.p.copy_(&Tensor::from_slice(p));
+        let _ = self.velocity.zero_();
+        self.record(PbEvent::Reset);
+        Ok(())
+    }
+
+    /// Runs one update (batch = the whole buffer, `epochs` momentum-SGD steps on p) if the
+    /// buffer holds more than N_thre samples; `Ok(None)` otherwise.
+    pub fn update(&mut self, model: &Spnpb) -> Result<Option<UpdateReport>, SpnpbError> {
+        self.check_model(model)?;
+        if !self.ready() {
+            return Ok(None);
+        }
+        let start = Instant::now();
+        let _g = tch::no_grad_guard();
+        let n = self.len as i64;
+        let u = self.u_buf.narrow(0, 0, n);
+        let s = self.s_buf.narrow(0, 0, n);
+        let (mut first, mut last) = (f64::NAN, f64::NAN);
+        for e in 0..self.cfg.epochs {
+            let (loss, g) = loss_and_grad_p(model, &u, &s, &self.p);
+            if e == 0 {
+                first = loss;
+            }
+            last = loss;
+            // b ← μ·b + g;  p ← p − lr·b
+            let _ = self.velocity.g_mul_scalar_(self.cfg.momentum).g_add_(&g);
+            let _ = self.p.g_sub_(&(&self.velocity * self.cfg.learning_rate));
+        }
+        if !self.p().iter().all(|x| x.is_finite()) {
+            return Err(SpnpbError::Input("the PB update diverged (p is not finite); lower pb.learning_rate".into()));
+        }
+        self.record(PbEvent::Update);
+        Ok(Some(UpdateReport {
+            t: self.last_t,
+            p: self.p(),
+            loss_first: first,
+            loss_last: last,
+            n_data: self.len,
+            elapsed: start.elapsed(),
+        }))
+    }
+}
+
+/// The training loss (mean NLL or mean squared error) of `(u, s)` (normalized) at `p`, and
+/// its gradient with respect to p, by a hand-written backward pass over frozen weights.
+pub(crate) fn loss_and_grad_p(model: &Spnpb, u: &Tensor, s: &Tensor, p: &Tensor) -> (f64, Tensor) {
+    let fz = model.frozen();
+    let cfg = model.net_config();
+    let w1p = fz.w1p.as_ref().expect("PB model");
+    let hs = fz.hidden_activations(u, &fz.bias1(p));
+    let h_last = hs.last().expect("at least one hidden layer");
+    let out = fz.b_out.addmm(h_last, &fz.w_out);
+    let n_s = s.size()[1];
+    let count = (s.size()[0] * n_s) as f64;
+    let (loss, g_out) = if cfg.stochastic {
+        let mean = out.narrow(1, 0, n_s);
+        let raw_lv = out.narrow(1, n_s, n_s);
+        let lv = raw_lv.clamp(cfg.log_var_min, cfg.log_var_max);
+        let r = &mean - s;
+        let inv = (-&lv).exp();
+        let r2i = &r * &r * &inv;
+        let loss = ((&lv + LN_2PI).sum(Kind::Float) + r2i.sum(Kind::Float)).double_value(&[]) * 0.5 / count;
+        let g_mean = (&r * &inv) / count;
+        // The clamp passes no gradient where it is active.
+        let inside = raw_lv.ge(cfg.log_var_min).logical_and(&raw_lv.le(cfg.log_var_max));
+        let g_lv = ((1.0 - r2i) * (0.5 / count)) * inside;
+        (loss, Tensor::cat(&[g_mean, g_lv], 1))
+    } else {
+        let r = &out - s;
+        let loss = (&r * &r).sum(Kind::Float).double_value(&[]) / count;
+        (loss, r * (2.0 / count))
+    };
+    // Back through the output layer and every tanh: g ← (g·Wᵀ) ⊙ (1 − h²).
+    let mut g = g_out.mm(&fz.w_out_t);
+    for (i, h) in hs.iter().enumerate().rev() {
+        g *= 1.0 - h * h;
+        if i > 0 {
+            g = g.mm(&fz.hidden_t[i - 1]);
+        }
+    }
+    // z1 = u·W1u + b1 + p·W1p for every row, so dL/dp = (Σ_rows g1)·W1pᵀ.
+    let gp = g.sum_dim_intlist(0, false, Kind::Float).unsqueeze(0).mm(&w1p.tr()).squeeze_dim(0);
+    (loss, gp)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spnpb::synthetic::SyntheticWorld;
+    use crate::spnpb::{net, train, TrainConfig};
+
+    /// The hand-written backward pass agrees with autograd through the trainable network.
+    #[test]
+    fn manual_gradient_matches_autograd() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(6);
+        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 60, 2);
+        for stochastic in [true, false] {
+            let mut cfg = TrainConfig { max_epochs: 2, batch_size: 30, ..TrainConfig::default() };
+            cfg.net.stochastic = stochastic;
+            let m = train(&data, &cfg, |_| {}).unwrap().model;
+            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+            for s in &data.trials[1].samples[..50] {
+                up.push(&m, s).unwrap();
+            }
+            let (u, s) = (up.u_buf.narrow(0, 0, 50), up.s_buf.narrow(0, 0, 50));
+            let p = Tensor::from_slice(&[0.3f32, -0.7]);
+            let (loss, g) = tch::no_grad(|| loss_and_grad_p(&m, &u, &s, &p));
+            let pv = p.detach().set_requires_grad(true);
+            let x = Tensor::cat(&[u.shallow_clone(), pv.view([1, 2]).expand([50, 2], false)], 1);
+            let l = net::loss(m.net_config(), &m.net().forward(&x), &s);
+            let ga = Tensor::run_backward(&[&l], &[&pv], false, false).pop().unwrap();
+            assert!((l.double_value(&[]) - loss).abs() < 1e-5 * loss.abs().max(1.0), "{loss} vs {l:?}");
+            let (gm, ga): (Vec<f32>, Vec<f32>) = (Vec::try_from(&g).unwrap(), Vec::try_from(&ga).unwrap());
+            for (a, b) in gm.iter().zip(&ga) {
+                assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-3), "manual {gm:?} vs autograd {ga:?}");
+            }
+        }
+    }
+}

@@ -1,0 +1,290 @@
+//! Training: W and every trial's p_k (initialized at 0) optimized together with Adam on
+//! the Gaussian NLL (or the squared error, for the non-stochastic ablations).
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+
+use super::{net, NetConfig, Normalization, PbTable, Spnpb, SpnpbError};
+use crate::store::{Dataset, N_TAU, N_U};
+
+/// Training settings. The paper gives only the network and the loss; every other value
+/// here is our choice, documented at its field.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Network shape and ablation switches.
+    pub net: NetConfig,
+    /// Upper bound on epochs. Default 400 (6000 samples converge in ~100–250).
+    pub max_epochs: usize,
+    /// Mini-batch size. Default 200.
+    pub batch_size: usize,
+    /// Adam learning rate of the weights W. Default 1e-3.
+    pub learning_rate: f64,
+    /// Adam learning rate of the PB table p_k. Default 1e-2: each p_k sees only its own
+    /// trial's samples, so it gets a larger step than the shared weights.
+    pub pb_learning_rate: f64,
+    /// Fraction of every trial held out for early stopping. Default 0.1; 0 disables early
+    /// stopping (all `max_epochs` run).
+    pub val_fraction: f64,
+    /// Stop after this many epochs without a held-out improvement of `min_delta`; the best
+    /// epoch's weights and PB are kept. Default 30.
+    pub patience: usize,
+    /// Smallest held-out loss decrease that counts as an improvement. Default 1e-4.
+    pub min_delta: f64,
+    /// Seed of weight initialization, the held-out split and shuffling. Default 0.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            net: NetConfig::default(),
+            max_epochs: 400,
+            batch_size: 200,
+            learning_rate: 1e-3,
+            pb_learning_rate: 1e-2,
+            val_fraction: 0.1,
+            patience: 30,
+            min_delta: 1e-4,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), SpnpbError> {
+        self.net.validate()?;
+        let bad = |m: &str| Err(SpnpbError::Config(m.to_string()));
+        if self.max_epochs == 0 {
+            return bad("max_epochs must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be at least 1");
+        }
+        if !(self.learning_rate > 0.0 && self.pb_learning_rate > 0.0) {
+            return bad("learning_rate and pb_learning_rate must be positive");
+        }
+        if !(0.0..0.9).contains(&self.val_fraction) {
+            return bad("val_fraction must be in [0, 0.9)");
+        }
+        Ok(())
+    }
+}
+
+/// What one epoch did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpochReport {
+    /// 1-based epoch number.
+    pub epoch: usize,
+    pub max_epochs: usize,
+    /// Mean training loss over the epoch's batches.
+    pub train_loss: f64,
+    /// Held-out loss after the epoch (`None` without a held-out split).
+    pub val_loss: Option<f64>,
+    /// Best held-out loss so far.
+    pub best_val_loss: Option<f64>,
+    /// Time since training started.
+    pub elapsed: Duration,
+}
+
+/// The result of [`train`].
+#[derive(Debug)]
+pub struct TrainedModel {
+    pub model: Spnpb,
+    pub history: Vec<EpochReport>,
+    /// The epoch whose weights were kept (the last one without early stopping).
+    pub best_epoch: usize,
+    /// Whether training stopped before `max_epochs`.
+    pub stopped_early: bool,
+    pub elapsed: Duration,
+}
+
+/// A fresh network (VarStore holding only the weights, under `net`).
+pub(crate) fn fresh_net(cfg: &NetConfig, n_s: usize) -> (nn::VarStore, net::Net) {
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = net::Net::new(&(vs.root() / "net"), cfg.n_in(), &cfg.hidden, cfg.n_out(n_s));
+    (vs, net)
+}
+
+struct Tensors {
+    u: Tensor,
+    s: Tensor,
+    trial: Tensor,
+}
+
+fn gather(data: &Dataset, norm: &Normalization, rows: &[(usize, usize)]) -> Tensors {
+    let n_s = data.n_v + N_TAU;
+    let mut u = Vec::with_capacity(rows.len() * N_U);
+    let mut s = Vec::with_capacity(rows.len() * n_s);
+    let mut k = Vec::with_capacity(rows.len());
+    for &(ti, si) in rows {
+        let smp = &data.trials[ti].samples[si];
+        u.extend(smp.u.iter().zip(norm.u_mean.iter().zip(&norm.u_std)).map(|(x, (m, sd))| (x - m) / sd));
+        let sv = smp.v.iter().chain(&smp.tau);
+        s.extend(sv.zip(norm.s_mean.iter().zip(&norm.s_std)).map(|(x, (m, sd))| (x - m) / sd));
+        k.push(ti as i64);
+    }
+    let n = rows.len() as i64;
+    Tensors {
+        u: Tensor::from_slice(&u).view([n, N_U as i64]),
+        s: Tensor::from_slice(&s).view([n, n_s as i64]),
+        trial: Tensor::from_slice(&k),
+    }
+}
+
+fn input(cfg: &NetConfig, u: &Tensor, pb: Option<&Tensor>, trial: &Tensor) -> Tensor {
+    match (cfg.parametric_bias, pb) {
+        (true, Some(pb)) => Tensor::cat(&[u.shallow_clone(), pb.index_select(0, trial)], 1),
+        _ => u.shallow_clone(),
+    }
+}
+
+/// Computes the normalization statistics of u and s over every sample of `data`.
+pub fn normalization(data: &Dataset) -> Normalization {
+    let all = data.trials.iter().flat_map(|t| &t.samples);
+    let u: Vec<f32> = all.clone().flat_map(|s| s.u).collect();
+    let s: Vec<f32> = all.flat_map(|s| s.v.iter().chain(&s.tau).copied()).collect();
+    let (u_mean, u_std) = Normalization::stats(&u, N_U);
+    let (s_mean, s_std) = Normalization::stats(&s, data.n_v + N_TAU);
+    Normalization { u_mean, u_std, s_mean, s_std }
+}
+
+/// Trains a model on every trial of `data` (each trial gets its own p_k); `progress` is
+/// called after every epoch.
+pub fn train(
+    data: &Dataset,
+    cfg: &TrainConfig,
+    mut progress: impl FnMut(EpochReport),
+) -> Result<TrainedModel, SpnpbError> {
+    cfg.validate()?;
+    data.validate()?;
+    if data.n_v == 0 {
+        return Err(SpnpbError::Data("the dataset's embedding dimension is 0".into()));
+    }
+    if let Some(t) = data.trials.iter().find(|t| t.samples.is_empty()) {
+        return Err(SpnpbError::Data(format!("trial {:?} has no samples; record some or leave it out", t.name)));
+    }
+    if data.trials.is_empty() {
+        return Err(SpnpbError::Data("the dataset has no trials".into()));
+    }
+    let start = Instant::now();
+    let n_s = data.n_v + N_TAU;
+    let norm = normalization(data);
+
+    // Held-out split per trial, so that every p_k has training samples.
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let (mut train_rows, mut val_rows) = (Vec::new(), Vec::new());
+    for (ti, t) in data.trials.iter().enumerate() {
+        let mut idx: Vec<usize> = (0..t.samples.len()).collect();
+        idx.shuffle(&mut rng);
+        let n_val = ((t.samples.len() as f64 * cfg.val_fraction).floor() as usize).min(t.samples.len() - 1);
+        val_rows.extend(idx[..n_val].iter().map(|&i| (ti, i)));
+        train_rows.extend(idx[n_val..].iter().map(|&i| (ti, i)));
+    }
+    let tr = gather(data, &norm, &train_rows);
+    let va = (!val_rows.is_empty()).then(|| gather(data, &norm, &val_rows));
+
+    tch::manual_seed(cfg.seed as i64);
+    let (vs, net) = fresh_net(&cfg.net, n_s);
+    let pb = cfg
+        .net
+        .parametric_bias
+        .then(|| (vs.root() / "pb").set_group(1).zeros("table", &[data.trials.len() as i64, cfg.net.n_p as i64]));
+    let mut opt = nn::Adam::default().build(&vs, cfg.learning_rate)?;
+    if pb.is_some() {
+        opt.set_lr_group(1, cfg.pb_learning_rate);
+    }
+
+    let n_train = train_rows.len();
+    let mut order: Vec<i64> = (0..n_train as i64).collect();
+    let mut history = Vec::new();
+    let mut best: Option<(f64, usize, HashMap<String, Tensor>)> = None;
+    let mut stopped_early = false;
+    for epoch in 1..=cfg.max_epochs {
+        order.shuffle(&mut rng);
+        let perm = Tensor::from_slice(&order);
+        let (mut sum, mut batches) = (0.0, 0usize);
+        for b0 in (0..n_train).step_by(cfg.batch_size) {
+            let len = cfg.batch_size.min(n_train - b0) as i64;
+            let idx = perm.narrow(0, b0 as i64, len);
+            let x = input(&cfg.net, &tr.u.index_select(0, &idx), pb.as_ref(), &tr.trial.index_select(0, &idx));
+            let loss = net::loss(&cfg.net, &net.forward(&x), &tr.s.index_select(0, &idx));
+            opt.backward_step(&loss);
+            sum += loss.double_value(&[]);
+            batches += 1;
+        }
+        let train_loss = sum / batches as f64;
+        if !train_loss.is_finite() {
+            return Err(SpnpbError::Data(format!(
+                "training diverged at epoch {epoch} (loss {train_loss}); lower learning_rate"
+            )));
+        }
+        let val_loss = va.as_ref().map(|va| {
+            let _g = tch::no_grad_guard();
+            let x = input(&cfg.net, &va.u, pb.as_ref(), &va.trial);
+            net::loss(&cfg.net, &net.forward(&x), &va.s).double_value(&[])
+        });
+        let mut stop = false;
+        if let Some(vl) = val_loss {
+            let improved = best.as_ref().is_none_or(|(b, _, _)| vl < b - cfg.min_delta);
+            if improved {
+                let snap = vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect();
+                best = Some((vl, epoch, snap));
+            } else if epoch - best.as_ref().map_or(0, |b| b.1) >= cfg.patience {
+                stop = true;
+            }
+        }
+        let report = EpochReport {
+            epoch,
+            max_epochs: cfg.max_epochs,
+            train_loss,
+            val_loss,
+            best_val_loss: best.as_ref().map(|b| b.0),
+            elapsed: start.elapsed(),
+        };
+        history.push(report.clone());
+        progress(report);
+        if stop {
+            stopped_early = epoch < cfg.max_epochs;
+            break;
+        }
+    }
+    let best_epoch = match &best {
+        Some((_, e, snap)) => {
+            let _g = tch::no_grad_guard();
+            for (k, mut v) in vs.variables() {
+                v.copy_(&snap[&k]);
+            }
+            *e
+        }
+        None => history.len(),
+    };
+
+    let values = match &pb {
+        Some(pb) => {
+            let flat: Vec<f32> = Vec::try_from(pb.detach().to_kind(Kind::Float).reshape([-1]))?;
+            flat.chunks(cfg.net.n_p).map(<[f32]>::to_vec).collect()
+        }
+        None => vec![Vec::new(); data.trials.len()],
+    };
+    let table = PbTable { names: data.trials.iter().map(|t| t.name.clone()).collect(), values };
+
+    // The model keeps a VarStore with only the network's weights.
+    let (vs2, net2) = fresh_net(&cfg.net, n_s);
+    {
+        let _g = tch::no_grad_guard();
+        let src = vs.variables();
+        for (k, mut v) in vs2.variables() {
+            v.copy_(&src[&k]);
+        }
+    }
+    let model = Spnpb::assemble(data.n_v, cfg.net.clone(), cfg.clone(), vs2, net2, table, norm);
+    Ok(TrainedModel { model, history, best_epoch, stopped_early, elapsed: start.elapsed() })
+}

@@ -1,0 +1,257 @@
+//! SPNPB: loss, training with PB, the online PB updater, checkpoints, the view controller.
+
+use gaze::arm::JointLimits;
+use gaze::spnpb::synthetic::SyntheticWorld;
+use gaze::spnpb::{
+    gaussian_nll, train, ControlConfig, ControlMethod, PbConfig, PbUpdater, ScreenPrecision, Spnpb, TrainConfig,
+    ViewController,
+};
+use rand::SeedableRng;
+use std::sync::OnceLock;
+use tch::Tensor;
+
+const N_V: usize = 8;
+
+fn world() -> SyntheticWorld {
+    // One torch thread: cargo runs tests in parallel, and OpenMP threads spinning against
+    // each other on a 2-core machine slow small matrices down by 20x or more.
+    tch::set_num_threads(1);
+    SyntheticWorld::new(N_V)
+}
+
+fn quick_cfg() -> TrainConfig {
+    TrainConfig { max_epochs: 150, batch_size: 100, patience: 20, ..TrainConfig::default() }
+}
+
+/// One PB+ST model on two conditions, trained once per test binary; each test loads its
+/// own copy from the checkpoint (tch models are not `Sync`).
+fn two_trial_model() -> Spnpb {
+    tch::set_num_threads(1);
+    static CKPT: OnceLock<(tempfile::TempDir, std::path::PathBuf)> = OnceLock::new();
+    let (_, path) = CKPT.get_or_init(|| {
+        let data = world().dataset(&[("c-neg", -1.0), ("c-pos", 1.0)], 400, 1);
+        let m = train(&data, &quick_cfg(), |_| {}).unwrap().model;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("two.safetensors");
+        m.save(&path).unwrap();
+        (dir, path)
+    });
+    Spnpb::load(path).unwrap()
+}
+
+#[test]
+fn nll_matches_the_closed_form() {
+    tch::set_num_threads(1);
+    // mean 1, target 0, variance 2: ½·ln(2π·2) + 1²/(2·2) = ½·ln(4π) + ¼.
+    // mean 0.5, target 2, variance e⁻¹: ½·ln(2π/e) + 1.5²·e/2.
+    let mean = Tensor::from_slice(&[1.0f64, 0.5]);
+    let target = Tensor::from_slice(&[0.0f64, 2.0]);
+    let log_var = Tensor::from_slice(&[2f64.ln(), -1.0]);
+    let got: Vec<f64> = Vec::try_from(gaussian_nll(&mean, &log_var, &target)).unwrap();
+    let want = [
+        1.265_512_123_484_645_4 + 0.25,
+        0.5 * (2.0 * std::f64::consts::PI / std::f64::consts::E).ln() + 1.125 * std::f64::consts::E,
+    ];
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 1e-12, "{g} vs {w}");
+    }
+    // And against the density itself: −ln(1/√(2πσ) · exp(−r²/(2σ))).
+    let (r, var) = (1.5f64, (-1.0f64).exp());
+    let p = (1.0 / (2.0 * std::f64::consts::PI * var).sqrt()) * (-r * r / (2.0 * var)).exp();
+    assert!((got[1] + p.ln()).abs() < 1e-12);
+}
+
+#[test]
+fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
+    let m = &two_trial_model();
+    let t = m.pb_table();
+    let (a, b) = (&t.values[0], &t.values[1]);
+    let dist = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt();
+    assert!(dist > 0.2, "p_k too close: {a:?} vs {b:?}");
+
+    let w = world();
+    for (k, (name, c)) in [("c-neg", -1.0f32), ("c-pos", 1.0)].into_iter().enumerate() {
+        let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + k as u64);
+        let mut updates = 0;
+        for i in 0..150 {
+            up.push(m, &w.sample(c, i as f64 * 0.1, &mut rng)).unwrap();
+            if up.update(m).unwrap().is_some() {
+                updates += 1;
+            }
+        }
+        assert_eq!(updates, 50, "updates start once the buffer holds more than 100");
+        let p = up.p();
+        let (nearest, d) = t.nearest(&p).unwrap();
+        assert_eq!(nearest, name, "p = {p:?} is nearest to {nearest} (d = {d}); table {t:?}");
+        assert_eq!(up.trajectory().len(), 50);
+    }
+}
+
+#[test]
+fn pb_updater_leaves_the_weights_bit_identical() {
+    let m = &two_trial_model();
+    let before: Vec<(String, Vec<f32>)> = {
+        let mut v: Vec<_> = m.var_store().variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v.into_iter().map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().reshape([-1])).unwrap())).collect()
+    };
+    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let w = world();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for i in 0..130 {
+        up.push(m, &w.sample(0.3, i as f64, &mut rng)).unwrap();
+        let _ = up.update(m).unwrap();
+    }
+    assert_ne!(up.p(), vec![0.0, 0.0], "p did not move, the test would prove nothing");
+    for (k, t) in before {
+        let now = Vec::<f32>::try_from(m.var_store().variables()[&k].detach().reshape([-1])).unwrap();
+        assert!(now.iter().zip(&t).all(|(a, b)| a.to_bits() == b.to_bits()), "{k} changed");
+        let g = m.var_store().variables()[&k].grad();
+        assert!(!g.defined() || g.abs().sum(tch::Kind::Float).double_value(&[]) == 0.0, "{k} received a gradient");
+    }
+}
+
+#[test]
+fn pb_updater_reset_and_errors() {
+    let m = &two_trial_model();
+    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    up.reset_to_trial(m, "c-pos").unwrap();
+    assert_eq!(up.p(), m.pb_table().get("c-pos").unwrap());
+    up.reset_zero();
+    assert_eq!(up.p(), vec![0.0, 0.0]);
+    assert!(up.reset_to_trial(m, "nope").unwrap_err().to_string().contains("no trial named \"nope\""));
+    assert!(up.update(m).unwrap().is_none(), "no update with an empty buffer");
+    let bad = PbConfig { n_thre: 300, ..PbConfig::default() };
+    assert!(PbUpdater::new(m, bad).is_err());
+}
+
+#[test]
+fn checkpoint_round_trip_and_clear_errors() {
+    let m = &two_trial_model();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("models/m.safetensors");
+    m.save(&path).unwrap();
+    let l = Spnpb::load(&path).unwrap();
+    assert_eq!(l.pb_table(), m.pb_table());
+    assert_eq!(l.normalization(), m.normalization());
+    assert_eq!(l.train_config(), m.train_config());
+    let u = [[10.0f32, -5.0, -3.0, -20.0]];
+    let p = m.pb_table().values[0].clone();
+    assert_eq!(l.predict(&u, &p).unwrap(), m.predict(&u, &p).unwrap());
+
+    // A file whose tensors do not fit its configuration.
+    let bytes = std::fs::read(&path).unwrap();
+    let text =
+        String::from_utf8_lossy(&bytes[8..8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize]).to_string();
+    let tampered = text.replace("\\\"hidden\\\":[100,300,500]", "\\\"hidden\\\":[100,300,400]");
+    assert_ne!(tampered, text, "test needs the config in the header");
+    let err = Spnpb::load(write_with_header(dir.path(), "shape", &bytes, &tampered)).unwrap_err().to_string();
+    assert!(err.contains("has shape") && err.contains("needs"), "{err}");
+
+    let wrong_version = text.replace("\"model_version\":\"1\"", "\"model_version\":\"7\"");
+    assert_ne!(wrong_version, text);
+    let err = Spnpb::load(write_with_header(dir.path(), "ver", &bytes, &wrong_version)).unwrap_err().to_string();
+    assert!(err.contains("model version 7") && err.contains("retrain"), "{err}");
+
+    std::fs::write(dir.path().join("junk"), b"not a model").unwrap();
+    assert!(Spnpb::load(dir.path().join("junk")).is_err());
+}
+
+/// The checkpoint with its JSON header replaced (padded to the same length so the data
+/// offsets stay valid).
+fn write_with_header(dir: &std::path::Path, name: &str, bytes: &[u8], header: &str) -> std::path::PathBuf {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut h = header.as_bytes().to_vec();
+    assert!(h.len() <= n);
+    h.resize(n, b' ');
+    let mut out = bytes[..8].to_vec();
+    out.extend(h);
+    out.extend(&bytes[8 + n..]);
+    let p = dir.join(name);
+    std::fs::write(&p, out).unwrap();
+    p
+}
+
+#[test]
+fn four_variants_train_from_the_same_data_and_seed() {
+    let data = world().dataset(&[("a", -1.0), ("b", 1.0)], 100, 3);
+    let cfg = TrainConfig { max_epochs: 3, batch_size: 50, ..TrainConfig::default() };
+    let mut names = Vec::new();
+    for (pb, st) in [(true, true), (false, true), (true, false), (false, false)] {
+        let mut c = cfg.clone();
+        c.net.parametric_bias = pb;
+        c.net.stochastic = st;
+        let m1 = train(&data, &c, |_| {}).unwrap().model;
+        let m2 = train(&data, &c, |_| {}).unwrap().model;
+        let u = [[0.0f32, 0.0, -10.0, -10.0]];
+        let p = vec![0.0; m1.n_p()];
+        let (a, b) = (m1.predict(&u, &p).unwrap(), m2.predict(&u, &p).unwrap());
+        assert_eq!(a, b, "{} is not reproducible with the same seed", c.net.variant());
+        assert_eq!(a[0].v_var.is_some(), st);
+        assert_eq!(m1.n_p(), if pb { 2 } else { 0 });
+        names.push(c.net.variant());
+        if !pb {
+            assert!(PbUpdater::new(&m1, PbConfig::default()).is_err());
+        }
+    }
+    assert_eq!(names, ["PB+ST", "ST", "PB", "None"]);
+}
+
+#[test]
+fn controller_stays_in_range_and_fast_matches_plain() {
+    let m = &two_trial_model();
+    let limits = JointLimits::default();
+    let small = ControlConfig { n_init: 3000, ..ControlConfig::default() };
+    let mut plain =
+        ViewController::new(ControlConfig { method: ControlMethod::Plain, ..small.clone() }, limits.clone()).unwrap();
+    let mut fast = ViewController::new(small.clone(), limits.clone()).unwrap();
+    let mut fast32 =
+        ViewController::new(ControlConfig { screen: ScreenPrecision::F32, ..small.clone() }, limits.clone()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    use rand::Rng;
+    for trial in 0..12 {
+        let q: Vec<f32> = (0..N_V).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // Include p far outside the trained ones: the search then hugs the bounds.
+        let scale = if trial % 3 == 0 { 50.0 } else { 1.0 };
+        let p: Vec<f32> = (0..2).map(|_| rng.gen_range(-1.0..1.0) * scale).collect();
+        let a = plain.look(m, &q, &p).unwrap();
+        let b = fast.look(m, &q, &p).unwrap();
+        let c = fast32.look(m, &q, &p).unwrap();
+        for r in [&a, &b, &c] {
+            limits.check(&r.u).unwrap();
+            assert!(r.score_std.unwrap() > 0.0);
+        }
+        assert!(b.loss <= a.loss + 1e-5, "fast {} worse than plain {} (q {q:?}, p {p:?})", b.loss, a.loss);
+        assert!(c.loss <= a.loss + 1e-5, "fast f32 {} worse than plain {}", c.loss, a.loss);
+        // The result really is the minimum of the loss among the random candidates' region.
+        assert!(a.loss < 0.0 || scale > 1.0, "score should be positive for some view: {a:?}");
+    }
+    // Same p again: the cache is reused.
+    let q: Vec<f32> = (0..N_V).map(|i| i as f32).collect();
+    let p = [0.1f32, -0.2];
+    assert!(!fast.look(m, &q, &p).unwrap().cache_hit);
+    assert!(fast.look(m, &q, &p).unwrap().cache_hit);
+    assert!(!fast.look(m, &q, &[0.1, -0.3]).unwrap().cache_hit);
+
+    let err = fast.look(m, &q[..3], &p).unwrap_err().to_string();
+    assert!(err.contains("embedding dimension is 8"), "{err}");
+    assert!(fast.look(m, &q, &[0.0]).is_err());
+}
+
+#[test]
+fn controller_respects_narrow_custom_ranges() {
+    let m = &two_trial_model();
+    let mut limits = JointLimits::default();
+    limits.working[0] = gaze::arm::Range::new(10.0, 12.0);
+    limits.working[1] = gaze::arm::Range::new(-1.0, 1.0);
+    for method in [ControlMethod::Plain, ControlMethod::Fast] {
+        let cfg = ControlConfig { n_init: 500, method, gamma_max: 0.1, ..ControlConfig::default() };
+        let mut vc = ViewController::new(cfg, limits.clone()).unwrap();
+        for s in 0..5 {
+            let q: Vec<f32> = (0..N_V).map(|i| ((i + s) as f32).sin()).collect();
+            let r = vc.look(m, &q, &[3.0 * s as f32, -2.0]).unwrap();
+            limits.check(&r.u).unwrap();
+        }
+    }
+}
