@@ -34,7 +34,7 @@ pub use checkpoint::MODEL_VERSION;
 pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Reading, ScreenPrecision, ViewController};
 pub use net::{gaussian_nll, LN_2PI};
-pub use pb::{PbConfig, PbPoint, PbUpdater, UpdateReport};
+pub use pb::{PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
 pub use train::{train, EpochReport, TrainConfig, TrainedModel};
 
 use crate::store::{N_TAU, N_U};
@@ -331,8 +331,26 @@ impl Spnpb {
     }
 
     /// Normalizes commanded angles (degrees) [B, 4] → network units.
-    pub(crate) fn normalize_u(&self, u_deg: &Tensor) -> Tensor {
+    pub fn normalize_u(&self, u_deg: &Tensor) -> Tensor {
         (u_deg - &self.norm_t.u_mean) / &self.norm_t.u_std
+    }
+
+    /// The raw network output [B, n_out] (normalized units: mean, then log-variance when
+    /// stochastic) for inputs `x` = [normalized u, p] [B, n_in]. Autograd flows through it;
+    /// for baselines, tests and tools that need the network itself.
+    pub fn forward_normalized(&self, x: &Tensor) -> Tensor {
+        self.net.forward(x)
+    }
+
+    /// The training loss (mean NLL, or mean squared error) of a raw output against
+    /// normalized targets [B, N_s].
+    pub fn training_loss(&self, out: &Tensor, target: &Tensor) -> Tensor {
+        net::loss(&self.net_cfg, out, target)
+    }
+
+    /// Normalizes rows of `s = (v, τ)` [B, N_s] (physical units) → network units.
+    pub fn normalize_s(&self, s: &Tensor) -> Tensor {
+        (s - &self.norm_t.s_mean) / &self.norm_t.s_std
     }
 
     /// Predicts (v̂, τ̂) and their variances at commanded angles `u` (degrees) and PB `p`.

@@ -1,0 +1,62 @@
+//! `gaze train` end to end on a small store: checkpoint written, loadable, PB per trial.
+
+use gaze::spnpb::synthetic::SyntheticWorld;
+use gaze::spnpb::{train_cli, Spnpb, TrainArgs};
+use gaze::store::Store;
+
+fn args(data: &std::path::Path, out: &std::path::Path) -> TrainArgs {
+    TrainArgs {
+        data: data.to_path_buf(),
+        out: out.to_path_buf(),
+        trials: vec![],
+        config: None,
+        variant: None,
+        epochs: Some(3),
+        seed: None,
+        threads: Some(1),
+        quiet: true,
+    }
+}
+
+#[test]
+fn train_cli_writes_a_loadable_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = Store::create(dir.path().join("data"), 8).unwrap();
+    store.import(&SyntheticWorld::new(8).dataset(&[("E0-B0", -1.0), ("E1-B0", 0.0), ("E2-B1", 1.0)], 60, 1)).unwrap();
+    drop(store);
+    let out = dir.path().join("models/basic.safetensors");
+    train_cli(args(&dir.path().join("data"), &out)).unwrap();
+    let m = Spnpb::load(&out).unwrap();
+    assert_eq!(m.pb_table().names, ["E0-B0", "E1-B0", "E2-B1"]);
+    assert_eq!(m.net_config().variant(), "PB+ST");
+
+    let mut a = args(&dir.path().join("data"), &dir.path().join("st.safetensors"));
+    a.variant = Some("st".into());
+    a.trials = vec!["E0-B0".into(), "E2-B1".into()];
+    train_cli(a).unwrap();
+    let m = Spnpb::load(dir.path().join("st.safetensors")).unwrap();
+    assert_eq!((m.n_p(), m.pb_table().names.len()), (0, 2));
+}
+
+#[test]
+fn train_cli_user_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.safetensors");
+    let err = format!("{:#}", train_cli(args(&dir.path().join("missing"), &out)).unwrap_err());
+    assert!(err.contains("not a gaze dataset store"), "{err}");
+
+    Store::create(dir.path().join("empty"), 8).unwrap();
+    let err = format!("{:#}", train_cli(args(&dir.path().join("empty"), &out)).unwrap_err());
+    assert!(err.contains("no trials"), "{err}");
+
+    let mut a = args(&dir.path().join("empty"), &out);
+    a.variant = Some("bogus".into());
+    assert!(format!("{:#}", train_cli(a).unwrap_err()).contains("unknown variant"));
+
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(&cfg, "max_epochs = 5\nlearning_rat = 0.1\n").unwrap();
+    let mut a = args(&dir.path().join("empty"), &out);
+    a.config = Some(cfg);
+    let err = format!("{:#}", train_cli(a).unwrap_err());
+    assert!(err.contains("learning_rat"), "{err}");
+}
