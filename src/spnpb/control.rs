@@ -170,6 +170,36 @@ pub struct ControlResult {
     pub cache_hit: bool,
     /// Time spent in `look`.
     pub elapsed: Duration,
+    /// Time per step of the procedure.
+    pub phases: Vec<Phase>,
+}
+
+/// Time one step of `look` took.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Phase {
+    /// `candidates` (the fast method's per-p cache; absent on a cache hit), `screen`,
+    /// `rescore`, `line_search`, `finish`; `initial` and `line_search` for plain.
+    pub name: &'static str,
+    pub elapsed: Duration,
+}
+
+/// Collects phase timings.
+#[derive(Default)]
+struct Clock {
+    phases: Vec<Phase>,
+    last: Option<Instant>,
+}
+
+impl Clock {
+    fn start() -> Self {
+        Clock { phases: Vec::new(), last: Some(Instant::now()) }
+    }
+    fn lap(&mut self, name: &'static str) {
+        let now = Instant::now();
+        let elapsed = now - self.last.unwrap_or(now);
+        self.phases.push(Phase { name, elapsed });
+        self.last = Some(now);
+    }
 }
 
 /// The fast method's per-p cache of the candidates' last hidden activations.
@@ -177,7 +207,15 @@ struct Cache {
     model_id: u64,
     p: Vec<f32>,
     precision: ScreenPrecision,
-    h_last: Tensor,
+    /// Activations of every layer, reused as buffers when p changes; the last one is what
+    /// the screening pass reads.
+    layers: Vec<Tensor>,
+}
+
+impl Cache {
+    fn h_last(&self) -> &Tensor {
+        self.layers.last().expect("hidden layers")
+    }
 }
 
 /// Model-specific state: candidates and bounds in normalized units, reduced-precision
@@ -189,7 +227,7 @@ struct ModelState {
     lo: Tensor,
     hi: Tensor,
     /// bf16 copies of the hidden layers after the first, `(W [in, out], b)`.
-    hidden_bf16: Vec<(Tensor, Tensor)>,
+    hidden_bf16: Vec<(Tensor, Vec<f32>)>,
 }
 
 /// The output layer folded for one instruction: `r = h·w` [B, 5], column 0 the score
@@ -258,8 +296,11 @@ impl ViewController {
                 model.normalize_u(&Tensor::from_slice(&v))
             };
             let fz = model.frozen();
-            let hidden_bf16 =
-                fz.hidden.iter().map(|(w, b)| (w.to_kind(Kind::BFloat16), b.to_kind(Kind::BFloat16))).collect();
+            let hidden_bf16 = fz
+                .hidden
+                .iter()
+                .map(|(w, b)| (w.to_kind(Kind::BFloat16), Vec::<f32>::try_from(b).expect("float bias")))
+                .collect();
             self.state =
                 Some(ModelState { model_id: model.id(), u0, lo: bound(|r| r.min), hi: bound(|r| r.max), hidden_bf16 });
         }
@@ -283,16 +324,21 @@ impl ViewController {
         }
         let qn: Vec<f32> = q.iter().map(|x| x / norm).collect();
         let _ = self.state(model);
+        let mut clock = Clock::start();
         let (u_norm, cache_hit) = {
             let _g = tch::no_grad_guard();
             let qt = Tensor::from_slice(&qn);
             let pt = Tensor::from_slice(p);
             match self.cfg.method {
-                ControlMethod::Plain => (self.plain(model, &qt, &pt), false),
-                ControlMethod::Fast => self.fast(model, &qt, &pt, p),
+                ControlMethod::Plain => (self.plain(model, &qt, &pt, &mut clock), false),
+                ControlMethod::Fast => self.fast(model, &qt, &pt, p, &mut clock),
             }
         };
-        self.finish(model, &qn, p, &u_norm, cache_hit, start)
+        let mut r = self.finish(model, &qn, p, &u_norm, cache_hit, start)?;
+        clock.lap("finish");
+        r.phases = clock.phases;
+        r.elapsed = start.elapsed();
+        Ok(r)
     }
 
     /// The loss of full network outputs `out` [B, n_out] (normalized), de-normalized.
@@ -354,13 +400,16 @@ impl ViewController {
     }
 
     /// The reference: the whole network on every candidate.
-    fn plain(&self, model: &Spnpb, q: &Tensor, p: &Tensor) -> Tensor {
+    fn plain(&self, model: &Spnpb, q: &Tensor, p: &Tensor, clock: &mut Clock) -> Tensor {
         let st = self.state.as_ref().expect("state built");
         let net = model.net();
         let loss_of = |u: &Tensor| self.full_loss(model, &net.forward(&Self::plain_input(model, u, p)), q);
         let l0 = loss_of(&st.u0);
         let (lk, ik) = l0.topk(self.cfg.top_k as i64, 0, false, true);
-        self.line_search(st.u0.index_select(0, &ik), lk, loss_of)
+        clock.lap("initial");
+        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of);
+        clock.lap("line_search");
+        u
     }
 
     fn folded(&self, model: &Spnpb, q: &Tensor) -> Folded {
@@ -379,13 +428,15 @@ impl ViewController {
     }
 
     /// Cached hidden activations, folded output layer, screening, fp32 refinement.
-    fn fast(&mut self, model: &Spnpb, q: &Tensor, pt: &Tensor, p: &[f32]) -> (Tensor, bool) {
+    fn fast(&mut self, model: &Spnpb, q: &Tensor, pt: &Tensor, p: &[f32], clock: &mut Clock) -> (Tensor, bool) {
         let precision = self.cfg.screen;
         let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p && c.precision == precision);
         if !hit {
-            self.cache = None;
-            let h_last = self.candidate_activations(model, pt, precision);
-            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, h_last });
+            // Reuse the buffers of the previous p where they fit.
+            let buffers = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
+            let layers = self.candidate_activations(model, pt, precision, buffers.map(|c| c.layers));
+            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers });
+            clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
         let cache = self.cache.as_ref().expect("cache built");
@@ -399,10 +450,10 @@ impl ViewController {
 
         // Screening pass over every candidate from the cache.
         let screened = match precision {
-            ScreenPrecision::F32 => folded.loss(&cache.h_last),
+            ScreenPrecision::F32 => folded.loss(cache.h_last()),
             ScreenPrecision::Bf16 => {
                 let w = folded.w.to_kind(Kind::BFloat16);
-                let r = cache.h_last.mm(&w).to_kind(Kind::Float);
+                let r = cache.h_last().mm(&w).to_kind(Kind::Float);
                 let score = r.narrow(1, 0, 1).squeeze_dim(1) + folded.score0;
                 let tau = r.narrow(1, 1, N_TAU as i64) + &folded.tau0;
                 (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt() * folded.c_tau - score
@@ -410,33 +461,60 @@ impl ViewController {
         };
         let keep = (self.cfg.screen_keep.min(self.cfg.n_init)) as i64;
         let (_, idx) = screened.topk(keep, 0, false, true);
+        clock.lap("screen");
         // Exact fp32 scores of the survivors; the K best start the line search.
         let u_keep = st.u0.index_select(0, &idx);
         let l_keep = exact(&u_keep);
         let (lk, ik) = l_keep.topk(self.cfg.top_k as i64, 0, false, true);
-        (self.line_search(u_keep.index_select(0, &ik), lk, exact), hit)
+        clock.lap("rescore");
+        let u = self.line_search(u_keep.index_select(0, &ik), lk, exact);
+        clock.lap("line_search");
+        (u, hit)
     }
 
-    /// Last hidden activations of all N_init candidates at `p`, in `precision`.
-    fn candidate_activations(&self, model: &Spnpb, pt: &Tensor, precision: ScreenPrecision) -> Tensor {
+    /// Activations of every hidden layer for all N_init candidates at `p`, in `precision`,
+    /// written into `buffers` when given (same shapes and kinds as a previous call).
+    fn candidate_activations(
+        &self,
+        model: &Spnpb,
+        pt: &Tensor,
+        precision: ScreenPrecision,
+        buffers: Option<Vec<Tensor>>,
+    ) -> Vec<Tensor> {
         let st = self.state.as_ref().expect("state built");
         let fz = model.frozen();
+        let n = st.u0.size()[0];
+        let kind = match precision {
+            ScreenPrecision::F32 => Kind::Float,
+            ScreenPrecision::Bf16 => Kind::BFloat16,
+        };
+        let widths: Vec<i64> =
+            std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
+        let mut bufs =
+            buffers.unwrap_or_else(|| widths.iter().map(|&h| Tensor::empty([n, h], (kind, Device::Cpu))).collect());
         let b1p = fz.bias1(pt);
-        let mut h = b1p.addmm(&st.u0, &fz.w1u).tanh_();
-        match precision {
-            ScreenPrecision::F32 => {
-                for (w, b) in &fz.hidden {
-                    h = b.addmm(&h, w).tanh_();
+        // The first layer (N_u + N_p inputs) is cheap: fp32, then stored in `kind`.
+        let h1 = b1p.addmm(&st.u0, &fz.w1u).tanh_();
+        bufs[0].copy_(&h1);
+        drop(h1);
+        let threads = tch::get_num_threads().max(1) as usize;
+        for i in 0..fz.hidden.len() {
+            let (done, rest) = bufs.split_at_mut(i + 1);
+            let (prev, out) = (&done[i], &mut rest[0]);
+            match precision {
+                ScreenPrecision::F32 => {
+                    let (w, b) = &fz.hidden[i];
+                    let _ = b.addmm_out(out, prev, w);
+                    let _ = out.tanh_();
                 }
-            }
-            ScreenPrecision::Bf16 => {
-                h = h.to_kind(Kind::BFloat16);
-                for (w, b) in &st.hidden_bf16 {
-                    h = b.addmm(&h, w).tanh_();
+                ScreenPrecision::Bf16 => {
+                    let (w, b) = &st.hidden_bf16[i];
+                    let _ = prev.mm_out(out, w);
+                    super::kernels::bias_tanh_bf16_(out, b, threads);
                 }
             }
         }
-        h
+        bufs
     }
 
     /// De-normalizes, clamps and checks u, and predicts score, torques and σ there.
@@ -485,6 +563,7 @@ impl ViewController {
             reading: self.cfg.reading(),
             cache_hit,
             elapsed: start.elapsed(),
+            phases: Vec::new(),
         })
     }
 }
