@@ -4,7 +4,8 @@
 //! fast on the same seed printed side by side.
 //!
 //! Shapes are the paper's: N_v = 512, N_p = 2, {6, 100, 300, 500, 1032}, 6000 samples.
-//! Run with `cargo bench --bench spnpb`. Torch runs 2 intra-op threads; unless
+//! Run with `cargo bench --bench spnpb`. PB update and control run at 1 and 2 torch threads
+//! (`/1t`, `/2t`); training at 2. Unless
 //! `OMP_WAIT_POLICY` is set, the bench re-runs itself with `OMP_WAIT_POLICY=PASSIVE`,
 //! because spinning OpenMP threads on a shared 2-core machine distort every figure.
 //! `GAZE_BENCH_CONVERGE=0` skips the (1–2 minute) training run to convergence.
@@ -111,9 +112,15 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
         vel: Tensor::zeros([2], (Kind::Float, tch::Device::Cpu)),
     };
     let mut g = c.benchmark_group("pb_update_cycle_200x3");
-    g.bench_function("hand_written_bf16", |b| b.iter(|| black_box(up.update(m).unwrap())));
-    g.bench_function("hand_written_f32", |b| b.iter(|| black_box(up32.update(m).unwrap())));
-    g.bench_function("plain_autograd", |b| b.iter(|| plain.cycle(m, cfg.learning_rate, cfg.momentum)));
+    for threads in [1, 2] {
+        tch::set_num_threads(threads);
+        g.bench_function(format!("fused_bf16/{threads}t"), |b| b.iter(|| black_box(up.update(m).unwrap())));
+        g.bench_function(format!("hand_written_f32/{threads}t"), |b| b.iter(|| black_box(up32.update(m).unwrap())));
+        g.bench_function(format!("plain_autograd_f32/{threads}t"), |b| {
+            b.iter(|| plain.cycle(m, cfg.learning_rate, cfg.momentum))
+        });
+    }
+    tch::set_num_threads(2);
     g.finish();
 }
 
@@ -167,34 +174,38 @@ fn bench_control(c: &mut Criterion, m: &Spnpb) {
         |method| ViewController::new(ControlConfig { method, ..ControlConfig::default() }, limits.clone()).unwrap();
     let mut g = c.benchmark_group("control_30000x100x2");
     g.sample_size(20).measurement_time(Duration::from_secs(8));
-    let mut plain = mk(ControlMethod::Plain);
     let mut i = 0usize;
-    g.bench_function("plain", |b| {
-        b.iter(|| {
-            i += 1;
-            black_box(plain.look(m, &qs[i % qs.len()], &p0).unwrap())
-        })
-    });
-    let mut fast = mk(ControlMethod::Fast);
-    let mut flip = false;
-    g.bench_function("fast_first_after_p_change", |b| {
-        b.iter(|| {
-            flip = !flip;
-            i += 1;
-            let r = fast.look(m, &qs[i % qs.len()], if flip { &p0 } else { &p1 }).unwrap();
-            assert!(!r.cache_hit);
-            black_box(r)
-        })
-    });
-    let _ = fast.look(m, &qs[0], &p0).unwrap();
-    g.bench_function("fast_same_p", |b| {
-        b.iter(|| {
-            i += 1;
-            let r = fast.look(m, &qs[i % qs.len()], &p0).unwrap();
-            assert!(r.cache_hit);
-            black_box(r)
-        })
-    });
+    for threads in [1, 2] {
+        tch::set_num_threads(threads);
+        let mut plain = mk(ControlMethod::Plain);
+        g.bench_function(format!("plain/{threads}t"), |b| {
+            b.iter(|| {
+                i += 1;
+                black_box(plain.look(m, &qs[i % qs.len()], &p0).unwrap())
+            })
+        });
+        let mut fast = mk(ControlMethod::Fast);
+        let mut flip = false;
+        g.bench_function(format!("fast_first_after_p_change/{threads}t"), |b| {
+            b.iter(|| {
+                flip = !flip;
+                i += 1;
+                let r = fast.look(m, &qs[i % qs.len()], if flip { &p0 } else { &p1 }).unwrap();
+                assert!(!r.cache_hit);
+                black_box(r)
+            })
+        });
+        let _ = fast.look(m, &qs[0], &p0).unwrap();
+        g.bench_function(format!("fast_same_p/{threads}t"), |b| {
+            b.iter(|| {
+                i += 1;
+                let r = fast.look(m, &qs[i % qs.len()], &p0).unwrap();
+                assert!(r.cache_hit);
+                black_box(r)
+            })
+        });
+    }
+    tch::set_num_threads(2);
     g.finish();
 }
 

@@ -18,7 +18,7 @@ fn sample(i: usize) -> Sample {
         joints: [f + 0.1, 1.0, 2.0, 3.0, 4.0, 5.0],
         tau: [0.0, 0.01 * f, 0.02, 0.03],
         v: (0..N_V).map(|d| (d as f32 + f).sin()).collect(),
-        meta: if i % 3 == 0 { Some(serde_json::json!({"i": i, "scene": "basic"})) } else { None },
+        meta: if i.is_multiple_of(3) { Some(serde_json::json!({"i": i, "scene": "basic"})) } else { None },
     }
 }
 

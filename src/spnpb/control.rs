@@ -90,7 +90,7 @@ pub struct ControlConfig {
     pub method: ControlMethod,
     /// Precision of the fast method's screening pass. Default `bf16`.
     pub screen: ScreenPrecision,
-    /// Candidates the fast method re-scores exactly after screening. Default 256.
+    /// Candidates the fast method re-scores exactly after screening. Default 128.
     pub screen_keep: usize,
     /// Seed of the N_init random initial u (drawn once per controller). Default 0.
     pub seed: u64,
@@ -108,7 +108,7 @@ impl Default for ControlConfig {
             top_k: 1,
             method: ControlMethod::Fast,
             screen: ScreenPrecision::Bf16,
-            screen_keep: 256,
+            screen_keep: 128,
             seed: 0,
         }
     }
@@ -210,6 +210,9 @@ struct Cache {
     /// Activations of every layer, reused as buffers when p changes; the last one is what
     /// the screening pass reads.
     layers: Vec<Tensor>,
+    /// ‖τ̂‖₂ (N·m) of every candidate: τ̂ depends on p but not on the instruction (bf16
+    /// screening only).
+    tau_norm: Vec<f32>,
 }
 
 impl Cache {
@@ -435,7 +438,19 @@ impl ViewController {
             // Reuse the buffers of the previous p where they fit.
             let buffers = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
             let layers = self.candidate_activations(model, pt, precision, buffers.map(|c| c.layers));
-            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers });
+            let tau_norm = match precision {
+                ScreenPrecision::F32 => Vec::new(),
+                ScreenPrecision::Bf16 => {
+                    let f = self.folded(model, q);
+                    let tau = layers
+                        .last()
+                        .expect("hidden layers")
+                        .mm(&f.w.narrow(1, 1, N_TAU as i64).to_kind(Kind::BFloat16));
+                    let tau = tau.to_kind(Kind::Float) + &f.tau0;
+                    Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms")
+                }
+            };
+            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm });
             clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
@@ -449,18 +464,29 @@ impl ViewController {
         };
 
         // Screening pass over every candidate from the cache.
-        let screened = match precision {
-            ScreenPrecision::F32 => folded.loss(cache.h_last()),
+        let keep = self.cfg.screen_keep.min(self.cfg.n_init);
+        let idx = match precision {
+            ScreenPrecision::F32 => folded.loss(cache.h_last()).topk(keep as i64, 0, false, true).1,
             ScreenPrecision::Bf16 => {
-                let w = folded.w.to_kind(Kind::BFloat16);
-                let r = cache.h_last().mm(&w).to_kind(Kind::Float);
-                let score = r.narrow(1, 0, 1).squeeze_dim(1) + folded.score0;
-                let tau = r.narrow(1, 1, N_TAU as i64) + &folded.tau0;
-                (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt() * folded.c_tau - score
+                // Only q·v̂ depends on the instruction: one dot product per candidate over
+                // the cached bf16 activations, plus the cached ‖τ̂‖.
+                let w_q: Vec<f32> = Vec::try_from(folded.w.narrow(1, 0, 1).reshape([-1])).expect("float weights");
+                let n = cache.tau_norm.len();
+                let mut score = vec![0f32; n];
+                // SAFETY: the cache's bf16 activations are contiguous and only read here.
+                let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
+                let threads = tch::get_num_threads().max(1) as usize;
+                super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, threads);
+                let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
+                let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
+                let mut ix: Vec<i64> = (0..n as i64).collect();
+                if keep < n {
+                    ix.select_nth_unstable_by(keep - 1, |a, b| loss[*a as usize].total_cmp(&loss[*b as usize]));
+                    ix.truncate(keep);
+                }
+                Tensor::from_slice(&ix)
             }
         };
-        let keep = (self.cfg.screen_keep.min(self.cfg.n_init)) as i64;
-        let (_, idx) = screened.topk(keep, 0, false, true);
         clock.lap("screen");
         // Exact fp32 scores of the survivors; the K best start the line search.
         let u_keep = st.u0.index_select(0, &idx);

@@ -1,10 +1,12 @@
-//! A fused bias + tanh over bf16 activations, for the view controller's screening pass.
+//! Fused elementwise passes over bf16 and fp32 buffers, for the bf16 hot paths (the view
+//! controller's screening pass and the PB update).
 //!
-//! libtorch's bf16 `tanh_` on 15M values takes longer than the bf16 matrix product that
-//! produced them (it converts element by element); this pass reads each bf16 value once,
-//! adds the bias and applies a rational tanh in fp32 (Eigen's `generic_fast_tanh_float`,
-//! error < 1e-6, far below bf16's 4e-3 resolution), rounds back to bf16, and runs on
-//! `threads` threads.
+//! libtorch's bf16 elementwise ops convert element by element (its bf16 `tanh_` on 15M values
+//! takes longer than the bf16 matrix product that produced them), and every small op costs
+//! a dispatch. These passes read each value once and do the arithmetic in fp32: a rational
+//! tanh (Eigen's `generic_fast_tanh_float`, error < 2e-6, far below bf16's 4e-3 resolution)
+//! and a polynomial exp (relative error < 3e-7). They are compiled for AVX-512 and AVX2 and
+//! picked at run time.
 
 use tch::{Kind, Tensor};
 
@@ -15,22 +17,42 @@ const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-
 
 /// tanh by a rational function, accurate to about 1e-6 (fp32).
 #[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp`'s argument check is not free in a vector loop
 pub fn fast_tanh(x: f32) -> f32 {
-    let x = x.clamp(-CLAMP, CLAMP);
+    let x = x.max(-CLAMP).min(CLAMP);
     let x2 = x * x;
     let p = ((((((A[6] * x2 + A[5]) * x2 + A[4]) * x2 + A[3]) * x2 + A[2]) * x2 + A[1]) * x2 + A[0]) * x;
     let q = ((B[3] * x2 + B[2]) * x2 + B[1]) * x2 + B[0];
     p / q
 }
 
+/// e^x by range reduction to 2^n·e^r, |r| ≤ ln2/2, and a degree-6 polynomial; for
+/// x in [−87, 88] (callers clamp), relative error < 3e-7.
 #[inline(always)]
-fn bf16_to_f32(b: u16) -> f32 {
+#[allow(clippy::manual_clamp)] // as in `fast_tanh`
+pub fn fast_exp(x: f32) -> f32 {
+    let x = x.max(-87.0).min(88.0);
+    // Round to nearest by the 1.5·2²³ trick (`f32::round` is a libm call that blocks
+    // vectorization); the integer n is then in the low mantissa bits of `t`.
+    const MAGIC: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let ni = t.to_bits() as i32 - MAGIC.to_bits() as i32;
+    // Cody–Waite: ln2 split in a part exact in fp32 and the rest.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p =
+        1.0 + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (8.333_452e-3 + r * 1.388_94e-3)))));
+    p * f32::from_bits(((ni + 127) as u32) << 23)
+}
+
+#[inline(always)]
+pub fn bf16_to_f32(b: u16) -> f32 {
     f32::from_bits((b as u32) << 16)
 }
 
 /// Round to nearest even (inputs are finite here: tanh output lies in [−1, 1]).
 #[inline(always)]
-fn f32_to_bf16(x: f32) -> u16 {
+pub fn f32_to_bf16(x: f32) -> u16 {
     let b = x.to_bits();
     ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
@@ -69,6 +91,261 @@ fn rows(data: &mut [u16], bias: &[f32]) {
         }
     }
     rows_generic(data, bias)
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Defines `pub fn $name` whose body is compiled twice, plain and for AVX-512, and picks
+/// the AVX-512 build when the CPU has it.
+macro_rules! kernel {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+            unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
+                body($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if has_avx512() {
+                // SAFETY: the CPU has the features `avx512` was compiled for.
+                return unsafe { avx512($($arg),*) };
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+/// Lane width of the explicit accumulators (one AVX-512 register of fp32).
+const L: usize = 16;
+
+kernel! {
+    /// Forward through one tanh layer: `t = tanh(z + bias)` row by row (`z` bf16 [N, H]);
+    /// writes `t` as bf16 for the next product and `1 − t²` (fp32) for the backward pass.
+    fn tanh_fwd_bf16(z: &[u16], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+        let w = bias.len();
+        for ((zr, hr), dr) in z.chunks_exact(w).zip(h.chunks_exact_mut(w)).zip(d.chunks_exact_mut(w)) {
+            for (((zv, b), hv), dv) in zr.iter().zip(bias).zip(hr.iter_mut()).zip(dr.iter_mut()) {
+                let t = fast_tanh(bf16_to_f32(*zv) + b);
+                *hv = f32_to_bf16(t);
+                *dv = 1.0 - t * t;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// The first layer from its inputs: `t = tanh(bias + x·W)` for `x` [N, K] and `w`
+    /// [K, H] (fp32, K small: the N_u = 4 commanded angles); writes `t` as bf16 and `1 − t²`.
+    fn first_layer_fwd(x: &[f32], w: &[f32], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+        let hw = bias.len();
+        let kk = w.len() / hw;
+        let mut z = vec![0f32; hw];
+        for ((xr, hr), dr) in x.chunks_exact(kk).zip(h.chunks_exact_mut(hw)).zip(d.chunks_exact_mut(hw)) {
+            z.copy_from_slice(bias);
+            for (xv, wr) in xr.iter().zip(w.chunks_exact(hw)) {
+                z.iter_mut().zip(wr).for_each(|(zv, wv)| *zv += xv * wv);
+            }
+            for ((zv, hv), dv) in z.iter().zip(hr.iter_mut()).zip(dr.iter_mut()) {
+                let t = fast_tanh(*zv);
+                *hv = f32_to_bf16(t);
+                *dv = 1.0 - t * t;
+            }
+        }
+    }
+}
+
+kernel! {
+    /// Backward through a tanh: `g_out = bf16(g · (1 − t²))`.
+    fn mul_d_bf16(g: &[u16], d: &[f32], g_out: &mut [u16]) {
+        for ((gv, dv), ov) in g.iter().zip(d).zip(g_out.iter_mut()) {
+            *ov = f32_to_bf16(bf16_to_f32(*gv) * dv);
+        }
+    }
+}
+
+kernel! {
+    /// Backward through the first tanh, summed over rows: `Σ_rows g · (1 − t²)` [H].
+    fn mul_d_colsum(g: &[u16], d: &[f32], out: &mut [f64]) {
+        let w = out.len();
+        let mut acc = vec![0f32; w];
+        for (gr, dr) in g.chunks_exact(w).zip(d.chunks_exact(w)) {
+            for ((a, gv), dv) in acc.iter_mut().zip(gr).zip(dr) {
+                *a += bf16_to_f32(*gv) * dv;
+            }
+        }
+        out.iter_mut().zip(&acc).for_each(|(o, a)| *o = *a as f64);
+    }
+}
+
+kernel! {
+    /// Gaussian NLL of raw outputs `out` (bf16 [N, 2·S]: mean, log-variance; plus `bias`)
+    /// against `s` (fp32 [N, S]), log-variance clamped to [lv_min, lv_max]. Writes the
+    /// gradient of the mean loss (÷ N·S) as bf16 into `g` [N, 2·S] (zero where the clamp
+    /// is active) and returns the mean loss.
+    fn nll_grad(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, g: &mut [u16]) -> f64 {
+        let ns = bias.len() / 2;
+        let rows = s.len() / ns;
+        let ic = 1.0 / (rows * ns) as f32;
+        let (bm, bl) = bias.split_at(ns);
+        let mut total = 0f64;
+        for ((orow, srow), grow) in out.chunks_exact(2 * ns).zip(s.chunks_exact(ns)).zip(g.chunks_exact_mut(2 * ns)) {
+            let (om, ol) = orow.split_at(ns);
+            let (gm, gl) = grow.split_at_mut(ns);
+            let mut acc = [0f32; L];
+            // Zipped chunks, no indexing: bounds checks would block vectorization.
+            let mean_parts = om.chunks(L).zip(bm.chunks(L)).zip(gm.chunks_mut(L));
+            let lv_parts = ol.chunks(L).zip(bl.chunks(L)).zip(gl.chunks_mut(L));
+            for ((((omc, bmc), gmc), ((olc, blc), glc)), sc) in mean_parts.zip(lv_parts).zip(srow.chunks(L)) {
+                let means = omc.iter().zip(bmc).zip(gmc.iter_mut());
+                let lvs = olc.iter().zip(blc).zip(glc.iter_mut());
+                for ((((om_v, bm_v), gm_v), ((ol_v, bl_v), gl_v)), (sv, a)) in means.zip(lvs).zip(sc.iter().zip(acc.iter_mut())) {
+                    let mu = bf16_to_f32(*om_v) + bm_v;
+                    let raw = bf16_to_f32(*ol_v) + bl_v;
+                    let lv = raw.max(lv_min).min(lv_max);
+                    let inv = fast_exp(-lv);
+                    let r = mu - sv;
+                    let r2i = r * r * inv;
+                    *a += lv + r2i;
+                    *gm_v = f32_to_bf16(r * inv * ic);
+                    let inside = raw >= lv_min && raw <= lv_max;
+                    *gl_v = f32_to_bf16(if inside { 0.5 * (1.0 - r2i) * ic } else { 0.0 });
+                }
+            }
+            total += acc.iter().map(|&a| a as f64).sum::<f64>();
+        }
+        0.5 * (total / (rows * ns) as f64 + super::net::LN_2PI)
+    }
+}
+
+kernel! {
+    /// Mean squared error of raw outputs `out` (bf16 [N, S], plus `bias`) against `s`; the
+    /// gradient (÷ N·S) as bf16 into `g`; returns the mean loss.
+    fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], g: &mut [u16]) -> f64 {
+        let ns = bias.len();
+        let rows = s.len() / ns;
+        let ic = 1.0 / (rows * ns) as f32;
+        let mut total = 0f64;
+        for ((orow, srow), grow) in out.chunks_exact(ns).zip(s.chunks_exact(ns)).zip(g.chunks_exact_mut(ns)) {
+            let mut acc = [0f32; L];
+            for (((oc, bc), sc), gc) in orow.chunks(L).zip(bias.chunks(L)).zip(srow.chunks(L)).zip(grow.chunks_mut(L)) {
+                for ((((o, b), sv), g), a) in oc.iter().zip(bc).zip(sc).zip(gc.iter_mut()).zip(acc.iter_mut()) {
+                    let r = bf16_to_f32(*o) + b - sv;
+                    *a += r * r;
+                    *g = f32_to_bf16(2.0 * r * ic);
+                }
+            }
+            total += acc.iter().map(|&a| a as f64).sum::<f64>();
+        }
+        total / (rows * ns) as f64
+    }
+}
+
+/// `out[i] = Σ_j bf16(h[i, j]) · w[j]` for a row-major bf16 matrix `h` [N, w.len()].
+pub fn dot_rows_bf16(h: &[u16], w: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F/BW (checked), and the function reads within the
+        // slices it is given.
+        return unsafe { dot_rows_bf16_avx512(h, w, out) };
+    }
+    let k = w.len();
+    for (row, o) in h.chunks_exact(k).zip(out.iter_mut()) {
+        *o = row.iter().zip(w).map(|(hv, wv)| bf16_to_f32(*hv) * wv).sum();
+    }
+}
+
+/// Explicit AVX-512: the compiler's auto-vectorization of this reduction spills its
+/// accumulators and runs several times slower.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn dot_rows_bf16_avx512(h: &[u16], w: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let k = w.len();
+    let wp = w.as_ptr();
+    // bf16 → fp32: widen 16 u16 to u32 lanes and shift into the high half.
+    let load = |p: *const u16| {
+        _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm256_loadu_si256(p as *const __m256i))))
+    };
+    for (row, o) in h.chunks_exact(k).zip(out.iter_mut()) {
+        let rp = row.as_ptr();
+        let (mut a0, mut a1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let mut j = 0;
+        while j + 32 <= k {
+            a0 = _mm512_fmadd_ps(load(rp.add(j)), _mm512_loadu_ps(wp.add(j)), a0);
+            a1 = _mm512_fmadd_ps(load(rp.add(j + 16)), _mm512_loadu_ps(wp.add(j + 16)), a1);
+            j += 32;
+        }
+        if j + 16 <= k {
+            a0 = _mm512_fmadd_ps(load(rp.add(j)), _mm512_loadu_ps(wp.add(j)), a0);
+            j += 16;
+        }
+        let mut sum = _mm512_reduce_add_ps(_mm512_add_ps(a0, a1));
+        for (hv, wv) in row[j..].iter().zip(&w[j..]) {
+            sum += bf16_to_f32(*hv) * wv;
+        }
+        *o = sum;
+    }
+}
+
+/// [`dot_rows_bf16`] split over `threads` threads by rows.
+pub fn dot_rows_bf16_par(h: &[u16], w: &[f32], out: &mut [f32], threads: usize) {
+    let n = out.len();
+    if threads <= 1 || n < 4096 {
+        return dot_rows_bf16(h, w, out);
+    }
+    let per = n.div_ceil(threads);
+    std::thread::scope(|s| {
+        for (hc, oc) in h.chunks(per * w.len()).zip(out.chunks_mut(per)) {
+            s.spawn(move || dot_rows_bf16(hc, w, oc));
+        }
+    });
+}
+
+/// The storage of a contiguous CPU tensor of `kind` as a slice of `T`.
+///
+/// # Safety
+/// `T` must match `kind` in size and layout, and nothing may write the tensor's storage
+/// while the slice lives.
+pub unsafe fn slice_of<T>(t: &Tensor, kind: Kind) -> &[T] {
+    assert!(
+        t.kind() == kind && t.is_contiguous() && t.device() == tch::Device::Cpu,
+        "need a contiguous CPU {kind:?} tensor"
+    );
+    let n = t.numel();
+    if n == 0 {
+        return &[];
+    }
+    std::slice::from_raw_parts(t.data_ptr() as *const T, n)
+}
+
+/// The storage of a contiguous CPU tensor of `kind` as a mutable slice of `T`.
+///
+/// # Safety
+/// As [`slice_of`], and nothing else may read or write the storage while the slice lives
+/// (the `&mut` only borrows this handle; views sharing the storage are the caller's duty).
+#[allow(clippy::mut_from_ref)]
+pub unsafe fn slice_of_mut<T>(t: &mut Tensor, kind: Kind) -> &mut [T] {
+    assert!(
+        t.kind() == kind && t.is_contiguous() && t.device() == tch::Device::Cpu,
+        "need a contiguous CPU {kind:?} tensor"
+    );
+    let n = t.numel();
+    if n == 0 {
+        return &mut [];
+    }
+    std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n)
 }
 
 /// `x ← bf16(tanh(x + bias))` in place for a contiguous bf16 CPU matrix `x` [N, H] and an
@@ -112,6 +389,30 @@ mod tests {
         assert!(worst < 2e-6, "max error {worst}");
         assert_eq!(fast_tanh(50.0), fast_tanh(CLAMP));
         assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 1e-3;
+            let (a, b) = (fast_exp(x), x.exp());
+            assert!(((a - b) / b).abs() < 3e-7, "exp({x}) = {a}, want {b}");
+        }
+    }
+
+    #[test]
+    fn dot_rows_matches_torch() {
+        let h = Tensor::randn([5000, 37], (Kind::Float, tch::Device::Cpu)).to_kind(Kind::BFloat16);
+        let w = Tensor::randn([37], (Kind::Float, tch::Device::Cpu));
+        let want = h.to_kind(Kind::Float).mv(&w);
+        let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
+        let wv = Vec::<f32>::try_from(&w).unwrap();
+        for threads in [1, 2] {
+            let mut out = vec![0f32; 5000];
+            dot_rows_bf16_par(hs, &wv, &mut out, threads);
+            let err = (Tensor::from_slice(&out) - &want).abs().max().double_value(&[]);
+            assert!(err < 1e-4, "{err}");
+        }
     }
 
     #[test]

@@ -110,11 +110,12 @@ pub struct PbUpdater {
     s_buf: Tensor,
     len: usize,
     head: usize,
-    p: Tensor,
-    velocity: Tensor,
+    p: Vec<f32>,
+    velocity: Vec<f32>,
     last_t: f64,
     trajectory: std::collections::VecDeque<PbPoint>,
     weights: PassWeights,
+    fused: Option<FusedBf16>,
 }
 
 impl PbUpdater {
@@ -126,9 +127,11 @@ impl PbUpdater {
         }
         let n_s = model.n_s();
         let n_p = model.n_p() as i64;
-        let weights = PassWeights::new(model, cfg.precision);
+        let weights = PassWeights::new(model, PbPrecision::F32);
+        let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max));
         Ok(PbUpdater {
             weights,
+            fused,
             u_buf: Tensor::zeros([cfg.n_max as i64, N_U as i64], (Kind::Float, tch::Device::Cpu)),
             s_buf: Tensor::zeros([cfg.n_max as i64, n_s as i64], (Kind::Float, tch::Device::Cpu)),
             cfg,
@@ -136,8 +139,8 @@ impl PbUpdater {
             n_s,
             len: 0,
             head: 0,
-            p: Tensor::zeros([n_p], (Kind::Float, tch::Device::Cpu)),
-            velocity: Tensor::zeros([n_p], (Kind::Float, tch::Device::Cpu)),
+            p: vec![0.0; n_p as usize],
+            velocity: vec![0.0; n_p as usize],
             last_t: f64::NAN,
             trajectory: Default::default(),
         })
@@ -166,7 +169,7 @@ impl PbUpdater {
     }
     /// The current p.
     pub fn p(&self) -> Vec<f32> {
-        Vec::try_from(&self.p).expect("p is a float vector")
+        self.p.clone()
     }
     /// p after every update and reset, oldest first.
     pub fn trajectory(&self) -> impl ExactSizeIterator<Item = &PbPoint> {
@@ -215,8 +218,8 @@ impl PbUpdater {
 
     /// Sets p to 0 and clears the momentum.
     pub fn reset_zero(&mut self) {
-        let _ = self.p.zero_();
-        let _ = self.velocity.zero_();
+        self.p.fill(0.0);
+        self.velocity.fill(0.0);
         self.record(PbEvent::Reset);
     }
 
@@ -224,8 +227,8 @@ impl PbUpdater {
     pub fn reset_to_trial(&mut self, model: &Spnpb, trial: &str) -> Result<(), SpnpbError> {
         self.check_model(model)?;
         let pk = model.pb_table().get(trial).ok_or_else(|| SpnpbError::NoSuchTrial(trial.to_string()))?;
-        self.p.copy_(&Tensor::from_slice(pk));
-        let _ = self.velocity.zero_();
+        self.p = pk.to_vec();
+        self.velocity.fill(0.0);
         self.record(PbEvent::Reset);
         Ok(())
     }
@@ -234,8 +237,8 @@ impl PbUpdater {
     pub fn set_p(&mut self, model: &Spnpb, p: &[f32]) -> Result<(), SpnpbError> {
         self.check_model(model)?;
         model.check_p(p)?;
-        self.p.copy_(&Tensor::from_slice(p));
-        let _ = self.velocity.zero_();
+        self.p = p.to_vec();
+        self.velocity.fill(0.0);
         self.record(PbEvent::Reset);
         Ok(())
     }
@@ -254,14 +257,22 @@ impl PbUpdater {
         let s = self.s_buf.narrow(0, 0, n);
         let (mut first, mut last) = (f64::NAN, f64::NAN);
         for e in 0..self.cfg.epochs {
-            let (loss, g) = loss_and_grad_p(model, &self.weights, &u, &s, &self.p);
+            let (loss, g) = match &mut self.fused {
+                Some(f) => f.loss_and_grad(model, &u, &s, &self.p),
+                None => {
+                    let (loss, g) = loss_and_grad_p(model, &self.weights, &u, &s, &Tensor::from_slice(&self.p));
+                    (loss, Vec::try_from(&g).expect("float gradient"))
+                }
+            };
             if e == 0 {
                 first = loss;
             }
             last = loss;
             // b ← μ·b + g;  p ← p − lr·b
-            let _ = self.velocity.g_mul_scalar_(self.cfg.momentum).g_add_(&g);
-            let _ = self.p.g_sub_(&(&self.velocity * self.cfg.learning_rate));
+            for ((p, b), g) in self.p.iter_mut().zip(&mut self.velocity).zip(&g) {
+                *b = self.cfg.momentum as f32 * *b + g;
+                *p -= self.cfg.learning_rate as f32 * *b;
+            }
         }
         if !self.p().iter().all(|x| x.is_finite()) {
             return Err(SpnpbError::Input("the PB update diverged (p is not finite); lower pb.learning_rate".into()));
@@ -323,6 +334,142 @@ impl PassWeights {
             x.mm(w)
         } else {
             x.to_kind(self.kind).mm(w).to_kind(Kind::Float)
+        }
+    }
+}
+
+/// The bf16 update pass: bf16 matrix products into preallocated buffers, every
+/// elementwise step fused into one pass (`kernels`); activations' derivatives and the loss
+/// in fp32. Same maths as [`loss_and_grad_p`].
+pub(crate) struct FusedBf16 {
+    /// First layer, u part, row-major [N_u, h1].
+    w1u: Vec<f32>,
+    b1: Vec<f32>,
+    w1p: Vec<f32>,
+    hidden: Vec<(Tensor, Vec<f32>)>,
+    hidden_t: Vec<Tensor>,
+    w_out: Tensor,
+    b_out: Vec<f32>,
+    w_out_t: Tensor,
+    /// Per hidden layer (widths h1, h2, …): activations (bf16), 1 − t² (fp32), backward
+    /// products and backward products × (1 − t²) (bf16).
+    h: Vec<Tensor>,
+    d: Vec<Vec<f32>>,
+    gz: Vec<Tensor>,
+    gb: Vec<Tensor>,
+    /// Forward products of the hidden layers after the first, and of the output layer.
+    z: Vec<Tensor>,
+    out: Tensor,
+    g_out: Tensor,
+}
+
+impl FusedBf16 {
+    fn new(model: &Spnpb, n_max: usize) -> Self {
+        let fz = model.frozen();
+        let bf = |t: &Tensor| t.to_kind(Kind::BFloat16).contiguous();
+        let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor");
+        let widths: Vec<i64> =
+            std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
+        let n = n_max as i64;
+        let buf = |w: i64| Tensor::zeros([n, w], (Kind::BFloat16, tch::Device::Cpu));
+        let n_out = fz.w_out.size()[1];
+        FusedBf16 {
+            w1u: v(&fz.w1u),
+            b1: v(&fz.b1),
+            w1p: v(fz.w1p.as_ref().expect("PB model")),
+            hidden: fz.hidden.iter().map(|(w, b)| (bf(w), v(b))).collect(),
+            hidden_t: fz.hidden_t.iter().map(bf).collect(),
+            w_out: bf(&fz.w_out),
+            b_out: v(&fz.b_out),
+            w_out_t: bf(&fz.w_out_t),
+            h: widths.iter().map(|&w| buf(w)).collect(),
+            d: widths.iter().map(|&w| vec![0.0; (n * w) as usize]).collect(),
+            gz: widths.iter().map(|&w| buf(w)).collect(),
+            gb: widths.iter().map(|&w| buf(w)).collect(),
+            z: widths[1..].iter().map(|&w| buf(w)).collect(),
+            out: buf(n_out),
+            g_out: buf(n_out),
+        }
+    }
+
+    /// Loss and dL/dp for the first `u.size()[0]` rows (`u`, `s` normalized, fp32).
+    fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
+        use super::kernels as k;
+        let cfg = model.net_config();
+        let n = u.size()[0];
+        let h1 = self.b1.len();
+        let rows = |t: &Tensor| t.narrow(0, 0, n);
+        let b1p: Vec<f32> = (0..h1)
+            .map(|j| self.b1[j] + p.iter().enumerate().map(|(i, pi)| pi * self.w1p[i * h1 + j]).sum::<f32>())
+            .collect();
+        let m = n as usize;
+        // SAFETY (all slices below): every tensor is a contiguous CPU buffer of the stated
+        // kind owned by this struct (or a fresh product), and each is either only read or
+        // only written while its slice lives; no two slices alias.
+        unsafe {
+            let mut h0 = rows(&self.h[0]);
+            k::first_layer_fwd(
+                k::slice_of(u, Kind::Float),
+                &self.w1u,
+                &b1p,
+                k::slice_of_mut(&mut h0, Kind::BFloat16),
+                &mut self.d[0][..m * h1],
+            );
+            for (l, (w, b)) in self.hidden.iter().enumerate() {
+                let z = rows(&self.z[l]);
+                let _ = rows(&self.h[l]).mm_out(&z, w);
+                let mut h = rows(&self.h[l + 1]);
+                let len = m * b.len();
+                k::tanh_fwd_bf16(
+                    k::slice_of(&z, Kind::BFloat16),
+                    b,
+                    k::slice_of_mut(&mut h, Kind::BFloat16),
+                    &mut self.d[l + 1][..len],
+                );
+            }
+            let last = self.h.len() - 1;
+            let out = rows(&self.out);
+            let _ = rows(&self.h[last]).mm_out(&out, &self.w_out);
+            let mut g_out = rows(&self.g_out);
+            let sv = k::slice_of::<f32>(s, Kind::Float);
+            let loss = if cfg.stochastic {
+                k::nll_grad(
+                    k::slice_of(&out, Kind::BFloat16),
+                    &self.b_out,
+                    sv,
+                    cfg.log_var_min as f32,
+                    cfg.log_var_max as f32,
+                    k::slice_of_mut(&mut g_out, Kind::BFloat16),
+                )
+            } else {
+                k::mse_grad(
+                    k::slice_of(&out, Kind::BFloat16),
+                    &self.b_out,
+                    sv,
+                    k::slice_of_mut(&mut g_out, Kind::BFloat16),
+                )
+            };
+            let _ = g_out.mm_out(&rows(&self.gz[last]), &self.w_out_t);
+            let mut colsum = vec![0f64; h1];
+            for i in (0..=last).rev() {
+                let gz = rows(&self.gz[i]);
+                let len = gz.numel();
+                if i == 0 {
+                    k::mul_d_colsum(k::slice_of(&gz, Kind::BFloat16), &self.d[0][..len], &mut colsum);
+                } else {
+                    let mut gb = rows(&self.gb[i]);
+                    k::mul_d_bf16(
+                        k::slice_of(&gz, Kind::BFloat16),
+                        &self.d[i][..len],
+                        k::slice_of_mut(&mut gb, Kind::BFloat16),
+                    );
+                    let _ = gb.mm_out(&rows(&self.gz[i - 1]), &self.hidden_t[i - 1]);
+                }
+            }
+            let gp = (0..p.len())
+                .map(|i| colsum.iter().enumerate().map(|(j, c)| c * self.w1p[i * h1 + j] as f64).sum::<f64>() as f32)
+                .collect();
+            (loss, gp)
         }
     }
 }
@@ -409,26 +556,37 @@ mod tests {
         }
     }
 
-    /// The bf16 pass gives nearly the fp32 loss and gradient (model of the paper's size).
+    /// The fused bf16 pass gives nearly the fp32 loss and gradient, for both losses, on
+    /// a model of the paper's size trained until its variances are small.
     #[test]
     fn bf16_gradient_is_close_to_f32() {
         tch::set_num_threads(1);
         let world = SyntheticWorld::new(64);
-        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 200, 4);
-        let m = train(&data, &TrainConfig { max_epochs: 5, ..TrainConfig::default() }, |_| {}).unwrap().model;
-        let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
-        for s in &data.trials[0].samples {
-            up.push(&m, s).unwrap();
+        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 300, 4);
+        for stochastic in [true, false] {
+            let mut cfg = TrainConfig { max_epochs: 40, val_fraction: 0.0, ..TrainConfig::default() };
+            cfg.net.stochastic = stochastic;
+            let m = train(&data, &cfg, |_| {}).unwrap().model;
+            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+            for s in &data.trials[0].samples[..150] {
+                up.push(&m, s).unwrap();
+            }
+            let (u, s) = (up.u_buf.narrow(0, 0, 150), up.s_buf.narrow(0, 0, 150));
+            let _g = tch::no_grad_guard();
+            for p in [[0.0f32, 0.0], [0.5, 0.2], [-1.0, 2.0]] {
+                let pt = Tensor::from_slice(&p);
+                let (l32, g32) = loss_and_grad_p(&m, &PassWeights::new(&m, PbPrecision::F32), &u, &s, &pt);
+                let (l16, b) = up.fused.as_mut().unwrap().loss_and_grad(&m, &u, &s, &p);
+                assert!((l32 - l16).abs() < 5e-3 * l32.abs().max(1.0), "{l32} vs {l16}");
+                let a: Vec<f32> = Vec::try_from(&g32).unwrap();
+                let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+                let (na, nb) =
+                    (a.iter().map(|x| x * x).sum::<f32>().sqrt(), b.iter().map(|x| x * x).sum::<f32>().sqrt());
+                assert!(
+                    dot / (na * nb) > 0.99 && (na - nb).abs() < 0.05 * na,
+                    "stochastic {stochastic}, p {p:?}: f32 {a:?} vs bf16 {b:?}"
+                );
+            }
         }
-        let (u, s) = (up.u_buf.narrow(0, 0, 200), up.s_buf.narrow(0, 0, 200));
-        let p = Tensor::from_slice(&[0.5f32, 0.2]);
-        let _g = tch::no_grad_guard();
-        let (l32, g32) = loss_and_grad_p(&m, &PassWeights::new(&m, PbPrecision::F32), &u, &s, &p);
-        let (l16, g16) = loss_and_grad_p(&m, &PassWeights::new(&m, PbPrecision::Bf16), &u, &s, &p);
-        assert!((l32 - l16).abs() < 5e-3 * l32.abs().max(1.0), "{l32} vs {l16}");
-        let (a, b): (Vec<f32>, Vec<f32>) = (Vec::try_from(&g32).unwrap(), Vec::try_from(&g16).unwrap());
-        let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
-        let (na, nb) = (a.iter().map(|x| x * x).sum::<f32>().sqrt(), b.iter().map(|x| x * x).sum::<f32>().sqrt());
-        assert!(dot / (na * nb) > 0.99 && (na - nb).abs() < 0.05 * na, "f32 {a:?} vs bf16 {b:?}");
     }
 }
