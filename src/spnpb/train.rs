@@ -20,7 +20,9 @@ use crate::store::{Dataset, N_TAU, N_U};
 pub struct TrainConfig {
     /// Network shape and ablation switches.
     pub net: NetConfig,
-    /// Upper bound on epochs. Default 400 (6000 samples converge in ~100–250).
+    /// Upper bound on epochs. Default 400 (on the bench's 6000 synthetic samples the held-out
+    /// loss still creeps down at 400; a learning rate of 3e-3 stops early near 220 epochs with
+    /// a worse loss).
     pub max_epochs: usize,
     /// Mini-batch size. Default 200.
     pub batch_size: usize,
