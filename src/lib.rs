@@ -13,4 +13,6 @@ pub mod config;
 pub mod kinematics;
 pub mod service;
 pub mod sim;
+pub mod spnpb;
+pub mod store;
 pub mod vlm;

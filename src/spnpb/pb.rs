@@ -1,0 +1,592 @@
+//! The online PB updater: W frozen, only p changes, from the last N_max samples.
+//!
+//! The forward and backward passes are written out by hand over detached weight copies
+//! ([`super::net::Frozen`]): W takes part in no autograd graph, so its gradients are never
+//! computed, let alone applied; the backward pass stops at the p part of the first layer.
+
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use super::net::LN_2PI;
+use super::{Spnpb, SpnpbError};
+use crate::store::{Sample, N_TAU, N_U};
+
+/// Settings of the online PB update. Paper: N_max = 200, N_thre = 100, 3 epochs, momentum
+/// SGD; it gives neither the learning rate nor the momentum.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PbConfig {
+    /// Ring-buffer size N_max: older samples are dropped. Default 200.
+    pub n_max: usize,
+    /// Updates run once the buffer holds more than N_thre samples. Default 100.
+    pub n_thre: usize,
+    /// Gradient steps per update, each over the whole buffer. Default 3.
+    pub epochs: usize,
+    /// SGD learning rate on p (loss = mean NLL over samples and sensor dimensions).
+    /// Default 0.5 (our choice: moves p across the spread of trained p_k in a few dozen
+    /// updates on the simulator's data).
+    pub learning_rate: f64,
+    /// Momentum (PyTorch semantics: `b ← μ·b + g`, `p ← p − lr·b`), kept across updates
+    /// and cleared by a reset. Default 0.9.
+    pub momentum: f64,
+    /// How many trajectory points are kept (oldest dropped). Default 10000.
+    pub max_trajectory: usize,
+    /// Precision of the matrix products. Default `bf16`: on CPUs with AMX it is several
+    /// times faster, and its gradient agrees with fp32 to within a few per mille
+    /// (`tests::bf16_gradient_is_close_to_f32`); use `f32` on CPUs without bf16 support.
+    pub precision: PbPrecision,
+}
+
+impl Default for PbConfig {
+    fn default() -> Self {
+        PbConfig {
+            n_max: 200,
+            n_thre: 100,
+            epochs: 3,
+            learning_rate: 0.5,
+            momentum: 0.9,
+            max_trajectory: 10_000,
+            precision: PbPrecision::Bf16,
+        }
+    }
+}
+
+impl PbConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), SpnpbError> {
+        let bad = |m: &str| Err(SpnpbError::Config(m.to_string()));
+        if self.n_max == 0 || self.n_thre >= self.n_max {
+            return bad("pb: need 0 ≤ n_thre < n_max and n_max ≥ 1");
+        }
+        if self.epochs == 0 {
+            return bad("pb: epochs must be at least 1");
+        }
+        if !(self.learning_rate > 0.0 && (0.0..1.0).contains(&self.momentum)) {
+            return bad("pb: learning_rate must be positive and momentum in [0, 1)");
+        }
+        Ok(())
+    }
+}
+
+/// Why a trajectory point was recorded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PbEvent {
+    Update,
+    Reset,
+}
+
+/// p at one moment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PbPoint {
+    /// Timestamp of the newest buffered sample at that moment (the collector's clock).
+    pub t: f64,
+    pub p: Vec<f32>,
+    pub event: PbEvent,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UpdateReport {
+    pub t: f64,
+    /// p after the update.
+    pub p: Vec<f32>,
+    /// Loss at the first and at the last epoch (before its step).
+    pub loss_first: f64,
+    pub loss_last: f64,
+    /// Samples in the batch.
+    pub n_data: usize,
+    pub elapsed: Duration,
+}
+
+/// The online PB updater for one model.
+pub struct PbUpdater {
+    cfg: PbConfig,
+    model_id: u64,
+    n_s: usize,
+    u_buf: Tensor,
+    s_buf: Tensor,
+    len: usize,
+    head: usize,
+    p: Vec<f32>,
+    velocity: Vec<f32>,
+    last_t: f64,
+    trajectory: std::collections::VecDeque<PbPoint>,
+    weights: PassWeights,
+    fused: Option<FusedBf16>,
+}
+
+impl PbUpdater {
+    /// An updater with p = 0 and an empty buffer. Fails for a model without PB.
+    pub fn new(model: &Spnpb, cfg: PbConfig) -> Result<PbUpdater, SpnpbError> {
+        cfg.validate()?;
+        if !model.net_config().parametric_bias {
+            return Err(SpnpbError::NoParametricBias("the PB updater"));
+        }
+        let n_s = model.n_s();
+        let n_p = model.n_p() as i64;
+        let weights = PassWeights::new(model, PbPrecision::F32);
+        let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max));
+        Ok(PbUpdater {
+            weights,
+            fused,
+            u_buf: Tensor::zeros([cfg.n_max as i64, N_U as i64], (Kind::Float, tch::Device::Cpu)),
+            s_buf: Tensor::zeros([cfg.n_max as i64, n_s as i64], (Kind::Float, tch::Device::Cpu)),
+            cfg,
+            model_id: model.id(),
+            n_s,
+            len: 0,
+            head: 0,
+            p: vec![0.0; n_p as usize],
+            velocity: vec![0.0; n_p as usize],
+            last_t: f64::NAN,
+            trajectory: Default::default(),
+        })
+    }
+
+    fn check_model(&self, model: &Spnpb) -> Result<(), SpnpbError> {
+        if model.id() != self.model_id {
+            return Err(SpnpbError::Input("this PB updater was built for another model; build a new one".into()));
+        }
+        Ok(())
+    }
+
+    pub fn config(&self) -> &PbConfig {
+        &self.cfg
+    }
+    /// Samples in the buffer.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Whether the buffer holds enough samples (more than N_thre) to update.
+    pub fn ready(&self) -> bool {
+        self.len > self.cfg.n_thre
+    }
+    /// The current p.
+    pub fn p(&self) -> Vec<f32> {
+        self.p.clone()
+    }
+    /// p after every update and reset, oldest first.
+    pub fn trajectory(&self) -> impl ExactSizeIterator<Item = &PbPoint> {
+        self.trajectory.iter()
+    }
+
+    fn record(&mut self, event: PbEvent) {
+        if self.trajectory.len() >= self.cfg.max_trajectory.max(1) {
+            self.trajectory.pop_front();
+        }
+        let p = self.p();
+        self.trajectory.push_back(PbPoint { t: self.last_t, p, event });
+    }
+
+    /// Adds a sample to the ring buffer (dropping the oldest beyond N_max).
+    pub fn push(&mut self, model: &Spnpb, s: &Sample) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        if s.v.len() + N_TAU != self.n_s {
+            return Err(SpnpbError::Input(format!(
+                "sample embedding has {} values, the model expects {}",
+                s.v.len(),
+                self.n_s - N_TAU
+            )));
+        }
+        let n = model.normalization();
+        let u: Vec<f32> = s.u.iter().zip(n.u_mean.iter().zip(&n.u_std)).map(|(x, (m, d))| (x - m) / d).collect();
+        let sv: Vec<f32> =
+            s.v.iter().chain(&s.tau).zip(n.s_mean.iter().zip(&n.s_std)).map(|(x, (m, d))| (x - m) / d).collect();
+        if u.iter().chain(&sv).any(|x| !x.is_finite()) {
+            return Err(SpnpbError::Input("sample has a non-finite value".into()));
+        }
+        let row = self.head as i64;
+        self.u_buf.get(row).copy_(&Tensor::from_slice(&u));
+        self.s_buf.get(row).copy_(&Tensor::from_slice(&sv));
+        self.head = (self.head + 1) % self.cfg.n_max;
+        self.len = (self.len + 1).min(self.cfg.n_max);
+        self.last_t = s.t;
+        Ok(())
+    }
+
+    /// Empties the buffer (p is kept).
+    pub fn clear_buffer(&mut self) {
+        self.len = 0;
+        self.head = 0;
+    }
+
+    /// Sets p to 0 and clears the momentum.
+    pub fn reset_zero(&mut self) {
+        self.p.fill(0.0);
+        self.velocity.fill(0.0);
+        self.record(PbEvent::Reset);
+    }
+
+    /// Sets p to the learned p_k of a training trial and clears the momentum.
+    pub fn reset_to_trial(&mut self, model: &Spnpb, trial: &str) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        let pk = model.pb_table().get(trial).ok_or_else(|| SpnpbError::NoSuchTrial(trial.to_string()))?;
+        self.p = pk.to_vec();
+        self.velocity.fill(0.0);
+        self.record(PbEvent::Reset);
+        Ok(())
+    }
+
+    /// Sets p to any value and clears the momentum.
+    pub fn set_p(&mut self, model: &Spnpb, p: &[f32]) -> Result<(), SpnpbError> {
+        self.check_model(model)?;
+        model.check_p(p)?;
+        self.p = p.to_vec();
+        self.velocity.fill(0.0);
+        self.record(PbEvent::Reset);
+        Ok(())
+    }
+
+    /// Runs one update (batch = the whole buffer, `epochs` momentum-SGD steps on p) if the
+    /// buffer holds more than N_thre samples; `Ok(None)` otherwise.
+    pub fn update(&mut self, model: &Spnpb) -> Result<Option<UpdateReport>, SpnpbError> {
+        self.check_model(model)?;
+        if !self.ready() {
+            return Ok(None);
+        }
+        let start = Instant::now();
+        let _g = tch::no_grad_guard();
+        let n = self.len as i64;
+        let u = self.u_buf.narrow(0, 0, n);
+        let s = self.s_buf.narrow(0, 0, n);
+        let (mut first, mut last) = (f64::NAN, f64::NAN);
+        for e in 0..self.cfg.epochs {
+            let (loss, g) = match &mut self.fused {
+                Some(f) => f.loss_and_grad(model, &u, &s, &self.p),
+                None => {
+                    let (loss, g) = loss_and_grad_p(model, &self.weights, &u, &s, &Tensor::from_slice(&self.p));
+                    (loss, Vec::try_from(&g).expect("float gradient"))
+                }
+            };
+            if e == 0 {
+                first = loss;
+            }
+            last = loss;
+            // b ← μ·b + g;  p ← p − lr·b
+            for ((p, b), g) in self.p.iter_mut().zip(&mut self.velocity).zip(&g) {
+                *b = self.cfg.momentum as f32 * *b + g;
+                *p -= self.cfg.learning_rate as f32 * *b;
+            }
+        }
+        if !self.p().iter().all(|x| x.is_finite()) {
+            return Err(SpnpbError::Input("the PB update diverged (p is not finite); lower pb.learning_rate".into()));
+        }
+        self.record(PbEvent::Update);
+        Ok(Some(UpdateReport {
+            t: self.last_t,
+            p: self.p(),
+            loss_first: first,
+            loss_last: last,
+            n_data: self.len,
+            elapsed: start.elapsed(),
+        }))
+    }
+}
+
+/// Precision of the PB update's matrix products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PbPrecision {
+    /// fp32 throughout.
+    F32,
+    /// bf16 inputs to the matrix products (fp32 accumulation, AMX where the CPU has it);
+    /// activations, loss and gradient arithmetic stay fp32.
+    Bf16,
+}
+
+/// The weights one pass uses, in the matmul precision.
+pub(crate) struct PassWeights {
+    kind: Kind,
+    hidden: Vec<(Tensor, Tensor)>,
+    hidden_t: Vec<Tensor>,
+    w_out: Tensor,
+    b_out: Tensor,
+    w_out_t: Tensor,
+}
+
+impl PassWeights {
+    pub(crate) fn new(model: &Spnpb, precision: PbPrecision) -> Self {
+        let fz = model.frozen();
+        let kind = match precision {
+            PbPrecision::F32 => Kind::Float,
+            PbPrecision::Bf16 => Kind::BFloat16,
+        };
+        let cv = |t: &Tensor| if kind == Kind::Float { t.shallow_clone() } else { t.to_kind(kind).contiguous() };
+        PassWeights {
+            kind,
+            hidden: fz.hidden.iter().map(|(w, b)| (cv(w), b.shallow_clone())).collect(),
+            hidden_t: fz.hidden_t.iter().map(cv).collect(),
+            w_out: cv(&fz.w_out),
+            b_out: fz.b_out.shallow_clone(),
+            w_out_t: cv(&fz.w_out_t),
+        }
+    }
+
+    /// `x @ w` with fp32 in and out, the product in this pass's precision.
+    fn mm(&self, x: &Tensor, w: &Tensor) -> Tensor {
+        if self.kind == Kind::Float {
+            x.mm(w)
+        } else {
+            x.to_kind(self.kind).mm(w).to_kind(Kind::Float)
+        }
+    }
+}
+
+/// The bf16 update pass: bf16 matrix products into preallocated buffers, every
+/// elementwise step fused into one pass (`kernels`); activations' derivatives and the loss
+/// in fp32. Same maths as [`loss_and_grad_p`].
+pub(crate) struct FusedBf16 {
+    /// First layer, u part, row-major [N_u, h1].
+    w1u: Vec<f32>,
+    b1: Vec<f32>,
+    w1p: Vec<f32>,
+    hidden: Vec<(Tensor, Vec<f32>)>,
+    hidden_t: Vec<Tensor>,
+    w_out: Tensor,
+    b_out: Vec<f32>,
+    w_out_t: Tensor,
+    /// Per hidden layer (widths h1, h2, …): activations (bf16), 1 − t² (fp32), backward
+    /// products and backward products × (1 − t²) (bf16).
+    h: Vec<Tensor>,
+    d: Vec<Vec<f32>>,
+    gz: Vec<Tensor>,
+    gb: Vec<Tensor>,
+    /// Forward products of the hidden layers after the first, and of the output layer.
+    z: Vec<Tensor>,
+    out: Tensor,
+    g_out: Tensor,
+}
+
+impl FusedBf16 {
+    fn new(model: &Spnpb, n_max: usize) -> Self {
+        let fz = model.frozen();
+        let bf = |t: &Tensor| t.to_kind(Kind::BFloat16).contiguous();
+        let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor");
+        let widths: Vec<i64> =
+            std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
+        let n = n_max as i64;
+        let buf = |w: i64| Tensor::zeros([n, w], (Kind::BFloat16, tch::Device::Cpu));
+        let n_out = fz.w_out.size()[1];
+        FusedBf16 {
+            w1u: v(&fz.w1u),
+            b1: v(&fz.b1),
+            w1p: v(fz.w1p.as_ref().expect("PB model")),
+            hidden: fz.hidden.iter().map(|(w, b)| (bf(w), v(b))).collect(),
+            hidden_t: fz.hidden_t.iter().map(bf).collect(),
+            w_out: bf(&fz.w_out),
+            b_out: v(&fz.b_out),
+            w_out_t: bf(&fz.w_out_t),
+            h: widths.iter().map(|&w| buf(w)).collect(),
+            d: widths.iter().map(|&w| vec![0.0; (n * w) as usize]).collect(),
+            gz: widths.iter().map(|&w| buf(w)).collect(),
+            gb: widths.iter().map(|&w| buf(w)).collect(),
+            z: widths[1..].iter().map(|&w| buf(w)).collect(),
+            out: buf(n_out),
+            g_out: buf(n_out),
+        }
+    }
+
+    /// Loss and dL/dp for the first `u.size()[0]` rows (`u`, `s` normalized, fp32).
+    fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
+        use super::kernels as k;
+        let cfg = model.net_config();
+        let n = u.size()[0];
+        let h1 = self.b1.len();
+        let rows = |t: &Tensor| t.narrow(0, 0, n);
+        let b1p: Vec<f32> = (0..h1)
+            .map(|j| self.b1[j] + p.iter().enumerate().map(|(i, pi)| pi * self.w1p[i * h1 + j]).sum::<f32>())
+            .collect();
+        let m = n as usize;
+        // SAFETY (all slices below): every tensor is a contiguous CPU buffer of the stated
+        // kind owned by this struct (or a fresh product), and each is either only read or
+        // only written while its slice lives; no two slices alias.
+        unsafe {
+            let mut h0 = rows(&self.h[0]);
+            k::first_layer_fwd(
+                k::slice_of(u, Kind::Float),
+                &self.w1u,
+                &b1p,
+                k::slice_of_mut(&mut h0, Kind::BFloat16),
+                &mut self.d[0][..m * h1],
+            );
+            for (l, (w, b)) in self.hidden.iter().enumerate() {
+                let z = rows(&self.z[l]);
+                let _ = rows(&self.h[l]).mm_out(&z, w);
+                let mut h = rows(&self.h[l + 1]);
+                let len = m * b.len();
+                k::tanh_fwd_bf16(
+                    k::slice_of(&z, Kind::BFloat16),
+                    b,
+                    k::slice_of_mut(&mut h, Kind::BFloat16),
+                    &mut self.d[l + 1][..len],
+                );
+            }
+            let last = self.h.len() - 1;
+            let out = rows(&self.out);
+            let _ = rows(&self.h[last]).mm_out(&out, &self.w_out);
+            let mut g_out = rows(&self.g_out);
+            let sv = k::slice_of::<f32>(s, Kind::Float);
+            let loss = if cfg.stochastic {
+                k::nll_grad(
+                    k::slice_of(&out, Kind::BFloat16),
+                    &self.b_out,
+                    sv,
+                    cfg.log_var_min as f32,
+                    cfg.log_var_max as f32,
+                    k::slice_of_mut(&mut g_out, Kind::BFloat16),
+                )
+            } else {
+                k::mse_grad(
+                    k::slice_of(&out, Kind::BFloat16),
+                    &self.b_out,
+                    sv,
+                    k::slice_of_mut(&mut g_out, Kind::BFloat16),
+                )
+            };
+            let _ = g_out.mm_out(&rows(&self.gz[last]), &self.w_out_t);
+            let mut colsum = vec![0f64; h1];
+            for i in (0..=last).rev() {
+                let gz = rows(&self.gz[i]);
+                let len = gz.numel();
+                if i == 0 {
+                    k::mul_d_colsum(k::slice_of(&gz, Kind::BFloat16), &self.d[0][..len], &mut colsum);
+                } else {
+                    let mut gb = rows(&self.gb[i]);
+                    k::mul_d_bf16(
+                        k::slice_of(&gz, Kind::BFloat16),
+                        &self.d[i][..len],
+                        k::slice_of_mut(&mut gb, Kind::BFloat16),
+                    );
+                    let _ = gb.mm_out(&rows(&self.gz[i - 1]), &self.hidden_t[i - 1]);
+                }
+            }
+            let gp = (0..p.len())
+                .map(|i| colsum.iter().enumerate().map(|(j, c)| c * self.w1p[i * h1 + j] as f64).sum::<f64>() as f32)
+                .collect();
+            (loss, gp)
+        }
+    }
+}
+
+/// The training loss (mean NLL or mean squared error) of `(u, s)` (normalized) at `p`, and
+/// its gradient with respect to p, by a hand-written backward pass over frozen weights.
+pub(crate) fn loss_and_grad_p(model: &Spnpb, pw: &PassWeights, u: &Tensor, s: &Tensor, p: &Tensor) -> (f64, Tensor) {
+    let fz = model.frozen();
+    let cfg = model.net_config();
+    let w1p = fz.w1p.as_ref().expect("PB model");
+    let mut hs = Vec::with_capacity(pw.hidden.len() + 1);
+    hs.push(fz.bias1(p).addmm(u, &fz.w1u).tanh_());
+    for (w, b) in &pw.hidden {
+        let h = (pw.mm(hs.last().expect("first layer"), w) + b).tanh_();
+        hs.push(h);
+    }
+    let out = pw.mm(hs.last().expect("hidden layers"), &pw.w_out) + &pw.b_out;
+    let n_s = s.size()[1];
+    let count = (s.size()[0] * n_s) as f64;
+    let (loss, g_out) = if cfg.stochastic {
+        let mean = out.narrow(1, 0, n_s);
+        let raw_lv = out.narrow(1, n_s, n_s);
+        let lv = raw_lv.clamp(cfg.log_var_min, cfg.log_var_max);
+        let r = &mean - s;
+        let inv = (-&lv).exp();
+        let r2i = &r * &r * &inv;
+        let loss = ((&lv + LN_2PI).sum(Kind::Float) + r2i.sum(Kind::Float)).double_value(&[]) * 0.5 / count;
+        let g_mean = (&r * &inv) / count;
+        // The clamp passes no gradient where it is active.
+        let inside = raw_lv.ge(cfg.log_var_min).logical_and(&raw_lv.le(cfg.log_var_max));
+        let g_lv = ((1.0 - r2i) * (0.5 / count)) * inside;
+        (loss, Tensor::cat(&[g_mean, g_lv], 1))
+    } else {
+        let r = &out - s;
+        let loss = (&r * &r).sum(Kind::Float).double_value(&[]) / count;
+        (loss, r * (2.0 / count))
+    };
+    // Back through the output layer and every tanh: g ← (g·Wᵀ) ⊙ (1 − h²).
+    let mut g = pw.mm(&g_out, &pw.w_out_t);
+    for (i, h) in hs.iter().enumerate().rev() {
+        g *= 1.0 - h * h;
+        if i > 0 {
+            g = pw.mm(&g, &pw.hidden_t[i - 1]);
+        }
+    }
+    // z1 = u·W1u + b1 + p·W1p for every row, so dL/dp = (Σ_rows g1)·W1pᵀ.
+    let gp = g.sum_dim_intlist(0, false, Kind::Float).unsqueeze(0).mm(&w1p.tr()).squeeze_dim(0);
+    (loss, gp)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spnpb::synthetic::SyntheticWorld;
+    use crate::spnpb::{net, train, TrainConfig};
+
+    /// The hand-written backward pass agrees with autograd through the trainable network.
+    #[test]
+    fn manual_gradient_matches_autograd() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(6);
+        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 60, 2);
+        for stochastic in [true, false] {
+            let mut cfg = TrainConfig { max_epochs: 2, batch_size: 30, ..TrainConfig::default() };
+            cfg.net.stochastic = stochastic;
+            let m = train(&data, &cfg, |_| {}).unwrap().model;
+            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+            for s in &data.trials[1].samples[..50] {
+                up.push(&m, s).unwrap();
+            }
+            let (u, s) = (up.u_buf.narrow(0, 0, 50), up.s_buf.narrow(0, 0, 50));
+            let p = Tensor::from_slice(&[0.3f32, -0.7]);
+            let pw = PassWeights::new(&m, PbPrecision::F32);
+            let (loss, g) = tch::no_grad(|| loss_and_grad_p(&m, &pw, &u, &s, &p));
+            let pv = p.detach().set_requires_grad(true);
+            let x = Tensor::cat(&[u.shallow_clone(), pv.view([1, 2]).expand([50, 2], false)], 1);
+            let l = net::loss(m.net_config(), &m.net().forward(&x), &s);
+            let ga = Tensor::run_backward(&[&l], &[&pv], false, false).pop().unwrap();
+            assert!((l.double_value(&[]) - loss).abs() < 1e-5 * loss.abs().max(1.0), "{loss} vs {l:?}");
+            let (gm, ga): (Vec<f32>, Vec<f32>) = (Vec::try_from(&g).unwrap(), Vec::try_from(&ga).unwrap());
+            for (a, b) in gm.iter().zip(&ga) {
+                assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-3), "manual {gm:?} vs autograd {ga:?}");
+            }
+        }
+    }
+
+    /// The fused bf16 pass gives nearly the fp32 loss and gradient, for both losses, on
+    /// a model of the paper's size trained until its variances are small.
+    #[test]
+    fn bf16_gradient_is_close_to_f32() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(64);
+        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 300, 4);
+        for stochastic in [true, false] {
+            let mut cfg = TrainConfig { max_epochs: 40, val_fraction: 0.0, ..TrainConfig::default() };
+            cfg.net.stochastic = stochastic;
+            let m = train(&data, &cfg, |_| {}).unwrap().model;
+            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+            for s in &data.trials[0].samples[..150] {
+                up.push(&m, s).unwrap();
+            }
+            let (u, s) = (up.u_buf.narrow(0, 0, 150), up.s_buf.narrow(0, 0, 150));
+            let _g = tch::no_grad_guard();
+            for p in [[0.0f32, 0.0], [0.5, 0.2], [-1.0, 2.0]] {
+                let pt = Tensor::from_slice(&p);
+                let (l32, g32) = loss_and_grad_p(&m, &PassWeights::new(&m, PbPrecision::F32), &u, &s, &pt);
+                let (l16, b) = up.fused.as_mut().unwrap().loss_and_grad(&m, &u, &s, &p);
+                assert!((l32 - l16).abs() < 5e-3 * l32.abs().max(1.0), "{l32} vs {l16}");
+                let a: Vec<f32> = Vec::try_from(&g32).unwrap();
+                let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+                let (na, nb) =
+                    (a.iter().map(|x| x * x).sum::<f32>().sqrt(), b.iter().map(|x| x * x).sum::<f32>().sqrt());
+                assert!(
+                    dot / (na * nb) > 0.99 && (na - nb).abs() < 0.05 * na,
+                    "stochastic {stochastic}, p {p:?}: f32 {a:?} vs bf16 {b:?}"
+                );
+            }
+        }
+    }
+}
