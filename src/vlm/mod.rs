@@ -1,6 +1,8 @@
 //! Vision-language models: CLIP, and the simulator's oracle. Both map camera frames and
 //! instructions into one embedding space, L2-normalized.
 
+pub mod clip;
+
 use std::collections::HashMap;
 
 use crate::camera::Frame;
