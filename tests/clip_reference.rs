@@ -90,8 +90,9 @@ fn image_embeddings_match_on_reference_pixels() {
     let refs: Vec<&RgbImage> = imgs.iter().collect();
     let pixels = clip.preprocess().batch(&refs).unwrap();
     for (i, im) in r.images.iter().enumerate() {
-        // 150528 values each within ~1e-7 of the reference's (f32 rounding): the sums
-        // agree to ~1e-2, while one pixel off by one level would move it by ~0.015 x 255.
+        // A check of layout and normalization (channel order, mean/std), not of single
+        // pixels: those are compared exactly in the preprocessing test. The 150528 values
+        // each differ from the reference's by f32 rounding only, so the sums agree to ~1e-2.
         let sum = pixels.get(i as i64).sum(tch::Kind::Double).double_value(&[]);
         assert!((sum - im.pixel_sum).abs() < 0.1, "{}: pixel sum {sum} vs {}", im.file, im.pixel_sum);
     }
