@@ -198,6 +198,19 @@ mod tests {
     }
 
     #[test]
+    fn openai_vit_b32_config_json_parses_to_its_shapes() {
+        // config.json of openai/clip-vit-base-patch32 as written before transformers' PR
+        // #24773 (bos 0, eos 2), trimmed of its generation keys; reproduced from memory,
+        // as the hub cannot be reached here.
+        let c = ClipConfig::from_json(include_str!("../../../tests/fixtures/clip-tiny/vit-b32-config.json")).unwrap();
+        let want = ClipConfig {
+            text_config: TextConfig { bos_token_id: 0, eos_token_id: 2, ..TextConfig::default() },
+            ..ClipConfig::vit_b32()
+        };
+        assert_eq!(c, want);
+    }
+
+    #[test]
     fn activations_parse_by_their_hf_names() {
         for (name, act) in [
             ("quick_gelu", Activation::QuickGelu),
