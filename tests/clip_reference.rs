@@ -50,6 +50,15 @@ fn reference() -> Reference {
     serde_json::from_str(&std::fs::read_to_string(dir().join("reference.json")).unwrap()).unwrap()
 }
 
+/// The fixture model in f32 (the default, `Auto`, may pick bf16 on this CPU).
+fn exact() -> Clip {
+    Clip::load_with(&dir(), f32_options()).unwrap()
+}
+
+fn f32_options() -> ClipOptions {
+    ClipOptions { precision: Precision::F32, ..Default::default() }
+}
+
 fn load_image(name: &str) -> RgbImage {
     image::open(dir().join(name)).unwrap().to_rgb8()
 }
@@ -84,7 +93,7 @@ fn token_ids_are_openais_exactly() {
 #[test]
 fn image_embeddings_match_on_reference_pixels() {
     let r = reference();
-    let clip = Clip::load(&dir()).unwrap();
+    let clip = exact();
     // The reference's own 224x224 preprocessed images: resampling plays no part here.
     let imgs: Vec<RgbImage> = r.images.iter().map(|i| load_image(&i.preprocessed)).collect();
     let refs: Vec<&RgbImage> = imgs.iter().collect();
@@ -131,7 +140,7 @@ fn preprocessing_reproduces_pillow_bicubic_and_crop() {
 #[test]
 fn image_embeddings_match_through_the_full_path() {
     let r = reference();
-    let clip = Clip::load(&dir()).unwrap();
+    let clip = exact();
     let imgs: Vec<RgbImage> = r.images.iter().map(|i| load_image(&i.file)).collect();
     let refs: Vec<&RgbImage> = imgs.iter().collect();
     let got = clip.encode_images(&refs).unwrap();
@@ -148,7 +157,7 @@ fn image_embeddings_match_through_the_full_path() {
 #[test]
 fn text_embeddings_match_from_strings() {
     let r = reference();
-    let clip = Clip::load(&dir()).unwrap();
+    let clip = exact();
     let texts: Vec<&str> = r.texts.iter().map(|t| t.text.as_str()).collect();
     let want: Vec<&[f32]> = r.texts.iter().map(|t| t.embedding.as_slice()).collect();
     let got = clip.encode_texts(&texts).unwrap();
@@ -166,8 +175,8 @@ fn text_embeddings_match_from_strings() {
 #[test]
 fn running_the_full_context_changes_nothing() {
     let r = reference();
-    let short = Clip::load(&dir()).unwrap();
-    let full = Clip::load_with(&dir(), ClipOptions { full_context: true, ..Default::default() }).unwrap();
+    let short = exact();
+    let full = Clip::load_with(&dir(), ClipOptions { full_context: true, ..f32_options() }).unwrap();
     let texts: Vec<&str> = r.texts.iter().map(|t| t.text.as_str()).take(6).collect();
     let a = short.encode_texts(&texts).unwrap();
     let b = full.encode_texts(&texts).unwrap();
@@ -186,7 +195,7 @@ fn other_activations_and_legacy_eos_follow_config() {
         &dir().join("model.safetensors"),
         ClipTokenizer::committed().unwrap(),
         Preprocess::clip(224),
-        ClipOptions::default(),
+        f32_options(),
         "variant".into(),
     )
     .unwrap();
@@ -207,17 +216,18 @@ fn other_activations_and_legacy_eos_follow_config() {
 #[test]
 fn bf16_stays_close_to_f32() {
     let r = reference();
-    let f32m = Clip::load(&dir()).unwrap();
+    let f32m = exact();
     let bf16 = Clip::load_with(&dir(), ClipOptions { precision: Precision::Bf16, ..Default::default() }).unwrap();
+    assert_eq!(bf16.options().precision, Precision::Bf16);
     let texts: Vec<&str> = r.texts.iter().map(|t| t.text.as_str()).collect();
-    let a = f32m.encode_texts(&texts).unwrap();
-    let b = bf16.encode_texts(&texts).unwrap();
-    let worst = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| 1.0 - x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>())
-        .fold(0.0, f32::max);
-    eprintln!("tiny model, bf16 vs f32 text embeddings: max cosine distance {worst:.2e}");
-    assert!(worst < 1e-2, "{worst}");
-    assert!(worst > 0.0, "bf16 path did not change anything: is it in use?");
+    let worst = |a: Vec<Vec<f32>>, b: Vec<Vec<f32>>| {
+        a.iter().zip(&b).map(|(x, y)| 1.0 - x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>()).fold(0.0, f32::max)
+    };
+    let t = worst(f32m.encode_texts(&texts).unwrap(), bf16.encode_texts(&texts).unwrap());
+    let imgs: Vec<RgbImage> = r.images.iter().map(|i| load_image(&i.file)).collect();
+    let refs: Vec<&RgbImage> = imgs.iter().collect();
+    let i = worst(f32m.encode_images(&refs).unwrap(), bf16.encode_images(&refs).unwrap());
+    eprintln!("tiny model, bf16 vs f32: max cosine distance texts {t:.2e}, images {i:.2e}");
+    assert!(t < 1e-2 && i < 1e-2, "texts {t}, images {i}");
+    assert!(t > 0.0 && i > 0.0, "bf16 path did not change anything: is it in use?");
 }

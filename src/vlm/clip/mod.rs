@@ -78,7 +78,9 @@ pub enum ClipError {
 /// How to run a loaded model.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ClipOptions {
-    /// Precision of the transformers' matrix products.
+    /// Precision of the transformers' matrix products. The default, `Auto`, is bf16 on CPUs
+    /// with native bf16 (measured here: cosine distance to f32 below 1e-4 on ViT-B/32
+    /// shapes, about twice as fast); ask for `F32` to match `transformers` to 1e-6.
     pub precision: Precision,
     /// Run every text over the whole context (77 tokens) instead of stopping at the last
     /// end-of-text token of the batch. Same results, slower; the benchmark's baseline.
@@ -195,6 +197,7 @@ impl Clip {
         // The model now holds (shallow copies of) every tensor it uses; the store's
         // unfused q/k/v projections go with it.
         drop(vs);
+        let options = ClipOptions { precision: options.precision.resolve(), ..options };
         Ok(Clip { model, config, tokenizer, preprocess, options, name })
     }
 
@@ -213,7 +216,7 @@ impl Clip {
         &self.preprocess
     }
 
-    /// The options the model runs with.
+    /// The options the model runs with (`precision` resolved: never `Auto`).
     pub fn options(&self) -> &ClipOptions {
         &self.options
     }

@@ -14,8 +14,11 @@ use super::config::{Activation, ClipConfig, TextConfig, VisionConfig};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Precision {
-    /// f32 throughout: matches the reference to about 1e-6.
+    /// `Bf16` on CPUs with native bfloat16 arithmetic (AVX512-BF16, which AMX CPUs have),
+    /// `F32` elsewhere, where bfloat16 would be emulated and slow.
     #[default]
+    Auto,
+    /// f32 throughout: matches the reference to about 1e-6.
     F32,
     /// bfloat16 weights and activations inside the blocks (AMX / AVX-512-BF16 on CPUs that
     /// have them), f32 layer norms and residual stream. Faster; embeddings move by a small
@@ -24,11 +27,31 @@ pub enum Precision {
 }
 
 impl Precision {
-    fn kind(self) -> Kind {
+    /// What `Auto` means on this machine; the others stay as they are.
+    pub fn resolve(self) -> Precision {
         match self {
-            Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
+            Precision::Auto if native_bf16() => Precision::Bf16,
+            Precision::Auto => Precision::F32,
+            p => p,
         }
+    }
+
+    fn kind(self) -> Kind {
+        match self.resolve() {
+            Precision::Bf16 => Kind::BFloat16,
+            _ => Kind::Float,
+        }
+    }
+}
+
+fn native_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -182,6 +205,11 @@ struct VisionTransformer {
     class_embedding: Tensor,
     patch_embedding: nn::Conv2D,
     position_embedding: nn::Embedding,
+    /// The patch convolution's weight as a `[D, C * P * P]` matrix in the compute kind,
+    /// made by `prepare`: a stride-P convolution is one matrix product over the patches,
+    /// and as such avoids oneDNN's per-call weight reordering.
+    patch_matrix: Option<Tensor>,
+    patch_size: i64,
     pre_layrnorm: nn::LayerNorm,
     encoder: Encoder,
     post_layernorm: nn::LayerNorm,
@@ -202,6 +230,8 @@ impl VisionTransformer {
                 d,
                 nn::EmbeddingConfig { ws_init: randn(0.02), ..Default::default() },
             ),
+            patch_matrix: None,
+            patch_size: c.patch_size,
             pre_layrnorm: layer_norm(&p / "pre_layrnorm", d, c.layer_norm_eps),
             encoder: Encoder::new(
                 &p / "encoder",
@@ -216,10 +246,36 @@ impl VisionTransformer {
         }
     }
 
+    fn prepare(&mut self, kind: Kind) {
+        let w = &self.patch_embedding.ws;
+        self.patch_matrix = Some(w.reshape([w.size()[0], -1]).to_kind(kind));
+        for l in &mut self.encoder.layers {
+            l.prepare(kind);
+        }
+    }
+
+    /// `[B, C, H, W]` -> `[B, patches, D]`, patches in row-major order as the conv's output.
+    fn embed_patches(&self, pixels: &Tensor) -> Tensor {
+        let Some(m) = &self.patch_matrix else {
+            return pixels.apply(&self.patch_embedding).flatten(2, -1).transpose(1, 2);
+        };
+        let (b, c, h, w) = pixels.size4().expect("pixels are [batch, channels, height, width]");
+        let p = self.patch_size;
+        let (gh, gw) = (h / p, w / p);
+        // [B, C, gh, P, gw, P] -> [B, gh, gw, C, P, P]: each patch flattened in the
+        // weight's (channel, row, column) order.
+        let patches = pixels
+            .view([b, c, gh, p, gw, p])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b, gh * gw, c * p * p])
+            .to_kind(m.kind());
+        patches.matmul(&m.tr()).to_kind(Kind::Float)
+    }
+
     /// `pixels`: `[B, C, H, W]` f32 normalized -> pooled `[B, D]`.
     fn forward(&self, pixels: &Tensor) -> Tensor {
         let b = pixels.size()[0];
-        let patches = pixels.apply(&self.patch_embedding).flatten(2, -1).transpose(1, 2); // [B, P, D]
+        let patches = self.embed_patches(pixels); // [B, P, D]
         let d = self.class_embedding.size()[0];
         let cls = self.class_embedding.view([1, 1, d]).expand([b, 1, d], false);
         let x = Tensor::cat(&[cls, patches], 1) + self.position_embedding.ws.unsqueeze(0);
@@ -294,10 +350,10 @@ impl ClipModel {
     /// Readies the loaded weights for inference (fused q/k/v, matrix weights in `precision`).
     pub(crate) fn prepare(&mut self, precision: Precision) {
         let kind = precision.kind();
-        let layers = self.text_model.encoder.layers.iter_mut().chain(self.vision_model.encoder.layers.iter_mut());
-        for l in layers {
+        for l in &mut self.text_model.encoder.layers {
             l.prepare(kind);
         }
+        self.vision_model.prepare(kind);
     }
 
     /// Image features, not normalized: `[B, C, H, W]` -> `[B, projection_dim]`.
