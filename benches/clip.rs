@@ -7,7 +7,7 @@
 //!
 //! `cargo bench --bench clip` (set GAZE_BENCH_THREADS to change the thread count).
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use criterion::{black_box, Criterion};
 use gaze::vlm::clip::{Clip, ClipConfig, ClipOptions, Precision};
@@ -68,17 +68,41 @@ fn report_bf16_drift(f32m: &Clip, bf16: &Clip) {
     );
 }
 
+/// Min and median of `n` timed runs, printed before criterion's figures: on a shared
+/// 2-core machine other processes stall OpenMP's barriers, which inflates criterion's mean,
+/// while the minimum shows what the code costs when it has the cores.
+fn min_median(name: &str, n: usize, mut f: impl FnMut()) {
+    f();
+    let mut t: Vec<f64> = (0..n)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    eprintln!("{name:<36} min {:7.2} ms   median {:7.2} ms   ({n} runs)", t[0], t[n / 2]);
+}
+
 fn main() {
     let threads = std::env::var("GAZE_BENCH_THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(2);
     tch::set_num_threads(threads);
     let config = ClipConfig::from_json(include_str!("../tests/fixtures/clip-tiny/vit-b32-config.json")).unwrap();
     let make = |options| Clip::random(config.clone(), 7, options).unwrap();
-    let f32_full = make(ClipOptions { full_context: true, ..Default::default() });
-    let f32m = make(ClipOptions::default());
+    let f32_full = make(ClipOptions { precision: Precision::F32, full_context: true });
+    let f32m = make(ClipOptions { precision: Precision::F32, ..Default::default() });
     let bf16 = make(ClipOptions { precision: Precision::Bf16, ..Default::default() });
     let ids = f32m.tokenizer().encode(INSTRUCTION).unwrap();
     eprintln!("{threads} threads; instruction {INSTRUCTION:?} is {} tokens with start/end", ids.len());
     report_bf16_drift(&f32m, &bf16);
+
+    let img = frame(42);
+    let runs = 30;
+    min_median("image f32 (baseline)", runs, || drop(f32m.encode_images(&[&img]).unwrap()));
+    min_median("image bf16", runs, || drop(bf16.encode_images(&[&img]).unwrap()));
+    min_median("text f32, full 77 tokens (baseline)", runs, || drop(f32_full.encode_texts(&[INSTRUCTION]).unwrap()));
+    min_median("text f32, up to end-of-text", runs, || drop(f32m.encode_texts(&[INSTRUCTION]).unwrap()));
+    min_median("text bf16, up to end-of-text", runs, || drop(bf16.encode_texts(&[INSTRUCTION]).unwrap()));
 
     let mut c = Criterion::default()
         .configure_from_args()
@@ -86,7 +110,6 @@ fn main() {
         .warm_up_time(Duration::from_secs(2))
         .measurement_time(Duration::from_secs(6));
 
-    let img = frame(42);
     let mut g = c.benchmark_group("clip_image_640x480");
     g.bench_function("preprocess_only", |b| b.iter(|| black_box(f32m.preprocess().pixels(&img).unwrap())));
     g.bench_function("f32_baseline", |b| b.iter(|| black_box(f32m.encode_images(&[&img]).unwrap())));

@@ -43,7 +43,10 @@ fn missing_tensor_is_named_with_its_expected_shape() {
     let dir = model_dir(|t| t.retain(|(n, _)| n != name), |_| {});
     let e = load_err(&dir);
     let msg = e.to_string();
-    assert!(matches!(&e, ClipError::MissingTensor { name: n, expected, .. } if n == name && expected == &[12, 12]), "{msg}");
+    assert!(
+        matches!(&e, ClipError::MissingTensor { name: n, expected, .. } if n == name && expected == &[12, 12]),
+        "{msg}"
+    );
     eprintln!("{msg}");
     assert!(msg.contains(name) && msg.contains("[12, 12]"), "{msg}");
 }

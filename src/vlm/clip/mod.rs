@@ -101,7 +101,11 @@ pub struct Clip {
 
 impl std::fmt::Debug for Clip {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Clip").field("name", &self.name).field("config", &self.config).field("options", &self.options).finish()
+        f.debug_struct("Clip")
+            .field("name", &self.name)
+            .field("config", &self.config)
+            .field("options", &self.options)
+            .finish()
     }
 }
 

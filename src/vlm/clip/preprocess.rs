@@ -19,6 +19,8 @@ use super::ClipError;
 /// CLIP's per-channel mean (RGB), as in OpenAI's code and `preprocessor_config.json`.
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 /// CLIP's per-channel standard deviation (RGB).
+// OpenAI's published digits, kept for recognisability; they round to the same f32.
+#[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
 /// How images are turned into pixel tensors.
@@ -61,7 +63,10 @@ impl Preprocess {
         let hf: Hf = serde_json::from_str(&text)
             .map_err(|e| ClipError::Config(format!("{}: not a CLIP preprocessor config: {e}", path.display())))?;
         let unsupported = |what: String| {
-            ClipError::Config(format!("{}: {what} is not supported (CLIP uses bicubic resize + centre crop)", path.display()))
+            ClipError::Config(format!(
+                "{}: {what} is not supported (CLIP uses bicubic resize + centre crop)",
+                path.display()
+            ))
         };
         if let Some(r) = hf.resample.filter(|&r| r != 3) {
             return Err(unsupported(format!("resample = {r}")));
@@ -198,7 +203,13 @@ fn coeffs(in_size: u32, out_size: u32) -> Coeffs {
             ww += *wx;
         }
         for x in 0..ksize {
-            let v = if x < xmax && ww != 0.0 { w[x] / ww } else if x < xmax { w[x] } else { 0.0 };
+            let v = if x < xmax && ww != 0.0 {
+                w[x] / ww
+            } else if x < xmax {
+                w[x]
+            } else {
+                0.0
+            };
             let f = v * f64::from(1u32 << PRECISION_BITS);
             k[xx * ksize + x] = if v < 0.0 { (-0.5 + f) as i32 } else { (0.5 + f) as i32 };
         }

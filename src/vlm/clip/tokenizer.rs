@@ -49,18 +49,22 @@ impl ClipTokenizer {
     /// A `tokenizer.json` (e.g. the one in a model directory from the hub).
     pub fn from_file(path: &Path, context: usize) -> Result<Self, ClipError> {
         let json = std::fs::read(path).map_err(|e| ClipError::Io { path: path.to_path_buf(), source: e })?;
-        Self::from_json_bytes(&json, context)
-            .map_err(|e| ClipError::Tokenizer(format!("{}: {}", path.display(), e.to_string().trim_start_matches("tokenizer: "))))
+        Self::from_json_bytes(&json, context).map_err(|e| {
+            ClipError::Tokenizer(format!("{}: {}", path.display(), e.to_string().trim_start_matches("tokenizer: ")))
+        })
     }
 
     fn from_json_bytes(json: &[u8], context: usize) -> Result<Self, ClipError> {
-        let mut inner = Tokenizer::from_bytes(json).map_err(|e| ClipError::Tokenizer(format!("not a tokenizer.json: {e}")))?;
+        let mut inner =
+            Tokenizer::from_bytes(json).map_err(|e| ClipError::Tokenizer(format!("not a tokenizer.json: {e}")))?;
         let id = |t: &str| {
             inner.token_to_id(t).ok_or_else(|| ClipError::Tokenizer(format!("the vocabulary lacks CLIP's {t} token")))
         };
         let (sot, eot) = (id("<|startoftext|>")?, id("<|endoftext|>")?);
         if context < 2 {
-            return Err(ClipError::Tokenizer(format!("context length {context} leaves no room for the start and end tokens")));
+            return Err(ClipError::Tokenizer(format!(
+                "context length {context} leaves no room for the start and end tokens"
+            )));
         }
         inner
             .with_truncation(Some(TruncationParams {
@@ -196,9 +200,9 @@ const LIGATURES: [(char, &str); 23] = [
 /// `fix_c1_controls` map those code points to).
 fn cp1252(c: u32) -> Option<char> {
     const T: [u32; 32] = [
-        0x20ac, 0x81, 0x201a, 0x192, 0x201e, 0x2026, 0x2020, 0x2021, 0x2c6, 0x2030, 0x160, 0x2039, 0x152, 0x8d,
-        0x17d, 0x8f, 0x90, 0x2018, 0x2019, 0x201c, 0x201d, 0x2022, 0x2013, 0x2014, 0x2dc, 0x2122, 0x161, 0x203a,
-        0x153, 0x9d, 0x17e, 0x178,
+        0x20ac, 0x81, 0x201a, 0x192, 0x201e, 0x2026, 0x2020, 0x2021, 0x2c6, 0x2030, 0x160, 0x2039, 0x152, 0x8d, 0x17d,
+        0x8f, 0x90, 0x2018, 0x2019, 0x201c, 0x201d, 0x2022, 0x2013, 0x2014, 0x2dc, 0x2122, 0x161, 0x203a, 0x153, 0x9d,
+        0x17e, 0x178,
     ];
     (0x80..=0x9f).contains(&c).then(|| char::from_u32(T[(c - 0x80) as usize])).flatten()
 }
