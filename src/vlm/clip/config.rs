@@ -23,6 +23,9 @@ pub enum Activation {
     GeluTanh,
     #[serde(rename = "relu")]
     Relu,
+    /// `x * sigmoid(x)`.
+    #[serde(rename = "silu", alias = "swish")]
+    Silu,
 }
 
 /// The text transformer's shapes (`text_config`).
@@ -218,12 +221,13 @@ mod tests {
             ("gelu_new", Activation::GeluTanh),
             ("gelu_pytorch_tanh", Activation::GeluTanh),
             ("relu", Activation::Relu),
+            ("silu", Activation::Silu),
         ] {
             let c = ClipConfig::from_json(&format!(r#"{{"vision_config": {{"hidden_act": "{name}"}}}}"#)).unwrap();
             assert_eq!(c.vision_config.hidden_act, act);
         }
-        let e = ClipConfig::from_json(r#"{"vision_config": {"hidden_act": "swish"}}"#).unwrap_err();
-        assert!(e.to_string().contains("swish"), "{e}");
+        let e = ClipConfig::from_json(r#"{"vision_config": {"hidden_act": "mish"}}"#).unwrap_err();
+        assert!(e.to_string().contains("mish"), "{e}");
     }
 
     #[test]

@@ -70,9 +70,12 @@ fn layer_norm(p: nn::Path, dim: i64, eps: f64) -> nn::LayerNorm {
     nn::layer_norm(p, vec![dim], nn::LayerNormConfig { eps, ..Default::default() })
 }
 
+const QUICK_GELU: f64 = 1.702;
+
 fn activate(x: &Tensor, act: Activation) -> Tensor {
     match act {
-        Activation::QuickGelu => x * (x * 1.702).sigmoid(),
+        Activation::QuickGelu => x * (x * QUICK_GELU).sigmoid(),
+        Activation::Silu => x.silu(),
         Activation::Gelu => x.gelu("none"),
         Activation::GeluTanh => x.gelu("tanh"),
         Activation::Relu => x.relu(),
@@ -166,6 +169,17 @@ impl EncoderLayer {
 
     fn prepare(&mut self, kind: Kind) {
         self.self_attn.prepare(kind);
+        if self.act == Activation::QuickGelu {
+            // x sigmoid(1.702 x) = silu(1.702 x) / 1.702: with fc1 scaled by 1.702 and fc2's
+            // weight by 1 / 1.702 the activation is one fused kernel instead of three.
+            let scale = |l: &nn::Linear, f: f64, bias: bool| nn::Linear {
+                ws: &l.ws * f,
+                bs: l.bs.as_ref().map(|b| if bias { b * f } else { b.shallow_clone() }),
+            };
+            self.fc1 = scale(&self.fc1, QUICK_GELU, true);
+            self.fc2 = scale(&self.fc2, 1.0 / QUICK_GELU, false);
+            self.act = Activation::Silu;
+        }
         self.fc1 = cast_linear(&self.fc1, kind);
         self.fc2 = cast_linear(&self.fc2, kind);
         self.kind = kind;
