@@ -97,7 +97,7 @@ fn main() {
     report_bf16_drift(&f32m, &bf16);
 
     let img = frame(42);
-    let runs = 30;
+    let runs = 40;
     min_median("image f32 (baseline)", runs, || drop(f32m.encode_images(&[&img]).unwrap()));
     min_median("image bf16", runs, || drop(bf16.encode_images(&[&img]).unwrap()));
     min_median("text f32, full 77 tokens (baseline)", runs, || drop(f32_full.encode_texts(&[INSTRUCTION]).unwrap()));
@@ -106,7 +106,7 @@ fn main() {
 
     let mut c = Criterion::default()
         .configure_from_args()
-        .sample_size(20)
+        .sample_size(10)
         .warm_up_time(Duration::from_secs(2))
         .measurement_time(Duration::from_secs(6));
 
