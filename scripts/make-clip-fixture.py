@@ -171,9 +171,12 @@ def to_list(t):
 def main():
     torch.manual_seed(SEED)
     rng = np.random.default_rng(SEED)
-    if FIXTURE.exists():
-        shutil.rmtree(FIXTURE)
-    FIXTURE.mkdir(parents=True)
+    # vit-b32-config.json (openai/clip-vit-base-patch32's config, for the benchmark) is
+    # written by hand, not by this script: keep it.
+    FIXTURE.mkdir(parents=True, exist_ok=True)
+    for p in FIXTURE.iterdir():
+        if p.name != "vit-b32-config.json":
+            p.unlink()
     tmp = Path(tempfile.mkdtemp())
 
     hf_tok = build_tokenizer(tmp)
