@@ -2,6 +2,7 @@
 //! instructions into one embedding space, L2-normalized.
 
 pub mod oracle;
+pub mod clip;
 
 use std::collections::HashMap;
 
