@@ -1,11 +1,7 @@
 #!/usr/bin/env bash
-# What `make run` does until the daemon lands: shows the simulator by rendering the
-# camera's view toward each object of the basic scene.
+# What `make run` does: starts the daemon on the simulator (config/default.toml).
+# On a first start it records trials in a simulated copy of the room and trains a model
+# (about half a minute), then serves http://127.0.0.1:8080.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-mkdir -p reports/sim
-bin=target/release/gaze
-for j in "-140,-30,-20,-10" "-70,-30,-20,-10" "0,-30,-20,-10" "70,-30,-20,-10" "140,-30,-20,-10"; do
-  "$bin" sim render --scene basic --env E0 --joints="$j" -o "reports/sim/view_${j//,/_}.png"
-done
-echo "views written to reports/sim/"
+exec target/release/gaze serve "$@"

@@ -29,6 +29,8 @@ pub enum Command {
     /// The simulator.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Trains an SPNPB model from recorded trials.
+    Train(crate::spnpb::TrainArgs),
     /// Firmware emulators, for trying the drivers without hardware.
     #[command(subcommand)]
     Emulate(EmulateCommand),
@@ -117,6 +119,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sim(SimCommand::Render(args)) => sim_render(load_config(cli.config.as_ref())?, args),
         Command::Serve(args) => serve(load_config(cli.config.as_ref())?, args),
         Command::Look(args) => look(args),
+        Command::Train(args) => crate::spnpb::train_cli(args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }

@@ -27,14 +27,23 @@ pub enum ArmKind {
 #[serde(deny_unknown_fields, default)]
 pub struct ArmConfig {
     pub kind: ArmKind,
+    /// Limits of every motion; the MyCobot driver enforces the same limits again.
     pub limits: JointLimits,
     /// Speed of motions, 1–100.
     pub speed: u8,
+    /// The serial driver (`kind = "mycobot"`); its own `limits` key is replaced by
+    /// `arm.limits`, so there is one place to set them.
+    pub mycobot: crate::arm::mycobot::MyCobotConfig,
 }
 
 impl Default for ArmConfig {
     fn default() -> Self {
-        ArmConfig { kind: ArmKind::Sim, limits: JointLimits::default(), speed: 60 }
+        ArmConfig {
+            kind: ArmKind::Sim,
+            limits: JointLimits::default(),
+            speed: 60,
+            mycobot: crate::arm::mycobot::MyCobotConfig::default(),
+        }
     }
 }
 
@@ -48,6 +57,47 @@ pub struct Config {
     pub vlm: VlmConfig,
     pub model: ModelConfig,
     pub service: ServiceConfig,
+    pub spnpb: SpnpbConfig,
+    pub camera: CameraConfig,
+}
+
+/// Which camera the daemon uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraKind {
+    /// The simulated camera (needs `arm.kind = "sim"`).
+    #[default]
+    Sim,
+    /// A V4L2 webcam (`[camera.v4l]`; build with `--features v4l`).
+    V4l,
+    /// A still-image or MJPEG URL (`[camera.http]`).
+    Http,
+}
+
+/// `[camera]`: the camera backend.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub kind: CameraKind,
+    pub v4l: crate::camera::v4l::V4lConfig,
+    pub http: Option<crate::camera::http::HttpCameraConfig>,
+}
+
+/// `[spnpb]`: training, the online PB updater and the view controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SpnpbConfig {
+    pub train: crate::spnpb::TrainConfig,
+    pub pb: crate::spnpb::PbConfig,
+    pub control: crate::spnpb::ControlConfig,
+    /// Torch threads of the brain thread (1 is best on a shared 2-core machine).
+    pub threads: i32,
+}
+
+impl Default for SpnpbConfig {
+    fn default() -> Self {
+        SpnpbConfig { train: Default::default(), pb: Default::default(), control: Default::default(), threads: 1 }
+    }
 }
 
 /// `[server]`: where the daemon listens and what it lets a request do.
@@ -111,11 +161,18 @@ pub struct VlmConfig {
     /// Instructions whose text embedding is kept.
     pub text_cache: usize,
     pub oracle: OracleConfig,
+    /// Folder with CLIP's `model.safetensors` and `config.json` (`scripts/fetch-clip.sh`).
+    pub clip_dir: std::path::PathBuf,
 }
 
 impl Default for VlmConfig {
     fn default() -> Self {
-        VlmConfig { kind: VlmKind::Oracle, text_cache: 1024, oracle: OracleConfig::default() }
+        VlmConfig {
+            kind: VlmKind::Oracle,
+            text_cache: 1024,
+            oracle: OracleConfig::default(),
+            clip_dir: "models/clip-vit-base-patch32".into(),
+        }
     }
 }
 
@@ -135,6 +192,8 @@ pub struct ModelConfig {
     pub bootstrap_trial_s: f64,
     /// Name of the model the bootstrap trains.
     pub bootstrap_name: String,
+    /// Most epochs of the bootstrap training (early stopping usually ends it sooner).
+    pub bootstrap_epochs: u32,
 }
 
 impl Default for ModelConfig {
@@ -143,8 +202,9 @@ impl Default for ModelConfig {
             dir: "models".into(),
             name: None,
             train_on_start: true,
-            bootstrap_trial_s: 6.0,
+            bootstrap_trial_s: 60.0,
             bootstrap_name: "bootstrap".into(),
+            bootstrap_epochs: 400,
         }
     }
 }
@@ -228,6 +288,28 @@ impl Config {
             return Err(ConfigError::Invalid(format!("arm.speed {} must be within 1–100", self.arm.speed)));
         }
         self.sim.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        if self.arm.kind == ArmKind::Mycobot {
+            self.arm.mycobot.validate().map_err(|e| ConfigError::Invalid(format!("arm.mycobot: {e}")))?;
+        }
+        match (self.arm.kind, self.camera.kind) {
+            (ArmKind::Sim, CameraKind::Sim) | (ArmKind::Mycobot, CameraKind::V4l | CameraKind::Http) => {}
+            (ArmKind::Sim, _) => {
+                return Err(ConfigError::Invalid(
+                    "camera.kind must be \"sim\" with arm.kind = \"sim\" (the simulated camera renders the simulated arm's view)".into(),
+                ))
+            }
+            (ArmKind::Mycobot, CameraKind::Sim) => {
+                return Err(ConfigError::Invalid(
+                    "camera.kind = \"sim\" needs arm.kind = \"sim\"; with a real arm use \"v4l\" or \"http\"".into(),
+                ))
+            }
+        }
+        if self.camera.kind == CameraKind::Http && self.camera.http.is_none() {
+            return Err(ConfigError::Invalid("camera.kind = \"http\" needs a [camera.http] table with a url".into()));
+        }
+        if self.spnpb.threads < 1 || self.spnpb.threads > 64 {
+            return Err(ConfigError::Invalid(format!("spnpb.threads {} must be within 1–64", self.spnpb.threads)));
+        }
         self.validate_service()?;
         Ok(())
     }

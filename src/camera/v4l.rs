@@ -192,6 +192,20 @@ impl V4lCamera {
     }
 }
 
+// Without the feature no V4lCamera can exist (`new` always fails), so this is never called.
+#[cfg(not(feature = "v4l"))]
+impl super::Camera for V4lCamera {
+    fn name(&self) -> String {
+        match self._never {}
+    }
+    fn capture(&mut self) -> Result<super::Frame, CameraError> {
+        match self._never {}
+    }
+    fn status(&self) -> super::CameraStatus {
+        match self._never {}
+    }
+}
+
 #[cfg(feature = "v4l")]
 impl V4lCamera {
     /// Validates `cfg` and starts the capture thread; the camera is offline until the
@@ -216,7 +230,7 @@ impl Drop for V4lCamera {
 }
 
 #[cfg(feature = "v4l")]
-impl Camera for V4lCamera {
+impl super::Camera for V4lCamera {
     fn name(&self) -> String {
         format!("v4l {}", self.cfg.device)
     }

@@ -94,7 +94,38 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         .flatten()
         .unzip();
     tracing::info!("no model yet: recording {} trial(s) of {seconds} s, then training", todo.len());
-    for (k, (name, env, body)) in todo.iter().enumerate() {
+    let fast = core.sim.is_some() && core.cfg.vlm.kind == crate::config::VlmKind::Oracle;
+    for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| fast) {
+        tracing::info!("bootstrap trial {}/{}: {name} (simulated time, faster than real time)", k + 1, todo.len());
+        let id = core.jobs.create(JobKind::Trial, format!("bootstrap trial {name}"));
+        core.jobs.running(id, "recording in a simulated copy of the room");
+        let samples = {
+            let (cfg, name, env, body) = (core.cfg.clone(), name.clone(), env.clone(), body.clone());
+            tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
+                .await
+                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))??
+        };
+        let mut labels = std::collections::BTreeMap::new();
+        if let Some(e) = env {
+            labels.insert("env".to_string(), e.clone());
+        }
+        if let Some(b) = body {
+            labels.insert("body".to_string(), b.clone());
+        }
+        let spec = TrialSpec { name: name.clone(), labels, seconds, hz: core.cfg.service.collect_hz };
+        let info = core
+            .brain
+            .call(move |b| -> Result<_, BrainError> {
+                b.start_trial(&spec)?;
+                for s in &samples {
+                    b.record_sample(s)?;
+                }
+                b.finish_trial()
+            })
+            .await??;
+        core.jobs.done(id, serde_json::to_value(&info).unwrap_or_default());
+    }
+    for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| !fast) {
         set_condition(&core, env, body)?;
         tracing::info!("bootstrap trial {}/{}: {name}", k + 1, todo.len());
         let mut labels = std::collections::BTreeMap::new();
@@ -125,19 +156,22 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     let model = name.clone();
     let r = core
         .brain
-        .train(TrainRequest { name: name.clone(), trials: vec![], epochs: None }, move |p| {
-            tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
-            let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
-            progress_core.jobs.update(id, |j| j.progress = frac.clamp(0.0, 1.0));
-            progress_core.events.send(Event::TrainingProgress {
-                job: id,
-                model: model.clone(),
-                epoch: p.epoch,
-                epochs: p.epochs,
-                loss: p.loss,
-            });
-            std::ops::ControlFlow::Continue(())
-        })
+        .train(
+            TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) },
+            move |p| {
+                tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+                let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
+                progress_core.jobs.update(id, |j| j.progress = frac.clamp(0.0, 1.0));
+                progress_core.events.send(Event::TrainingProgress {
+                    job: id,
+                    model: model.clone(),
+                    epoch: p.epoch,
+                    epochs: p.epochs,
+                    loss: p.loss,
+                });
+                std::ops::ControlFlow::Continue(())
+            },
+        )
         .await;
     let trained = match r {
         Ok(Ok(m)) => m,
@@ -157,5 +191,62 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     core.brain.call(move |b| b.activate(&n)).await?.map_err(|e: BrainError| ServiceError::from(e))?;
     core.events.send(Event::ModelActivated { model: trained.name.clone() });
     tracing::info!("model {} trained on {} trial(s) and active", trained.name, trained.trials.len());
+    // The simulator's room is in a condition the bootstrap recorded: start p at that
+    // trial's p_k rather than at 0 (the online updater refines it as the arm moves).
+    if let (Some(e), Some(b)) = (&env0, &body0) {
+        let trial = format!("{e}-{b}");
+        if trained.trials.contains(&trial) {
+            let t = trial.clone();
+            match core.brain.call(move |b| b.reset_pb(&super::brain::PbReset::Trial(t))).await? {
+                Ok(p) => tracing::info!("p starts at the p_k of trial {trial}: {p:?}"),
+                Err(e) => tracing::warn!("could not start p at trial {trial}'s p_k: {e}"),
+            }
+        }
+    }
     Ok(Some(trained.name))
+}
+
+/// Records one bootstrap trial of random motion in a simulated copy of the room on a
+/// manual clock (the same physics, scene and oracle as the live simulator, but not tied
+/// to the wall clock), so that a first start needs seconds, not minutes.
+fn fast_trial(
+    cfg: &crate::config::Config,
+    name: &str,
+    env: Option<String>,
+    body: Option<String>,
+    seconds: f64,
+    k: u64,
+) -> Result<Vec<super::brain::Sample>, ServiceError> {
+    let mut sim = cfg.sim.clone();
+    if let Some(e) = env {
+        sim.env = e;
+    }
+    if let Some(b) = body {
+        sim.body = b;
+    }
+    sim.seed = sim.seed.wrapping_add(1000 + k);
+    let clock = Arc::new(crate::sim::clock::ManualClock::new());
+    let world = crate::sim::SimWorld::new(&sim, clock.clone()).map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let mut vlm = crate::vlm::oracle::OracleVlm::new(&world.scene, cfg.vlm.oracle.clone())
+        .map_err(|e| ServiceError::Internal(e.to_string()))?;
+    let shared = world.shared();
+    let collect = crate::eval::collect::CollectConfig {
+        seconds,
+        hz: cfg.service.collect_hz,
+        speed: cfg.arm.speed,
+        seed: sim.seed,
+        ..Default::default()
+    };
+    let samples = crate::eval::collect::collect_random_motion(&shared, &clock, &mut vlm, &cfg.arm.limits, &collect)
+        .map_err(|e| ServiceError::Internal(format!("bootstrap trial {name}: {e}")))?;
+    Ok(samples
+        .into_iter()
+        .map(|s| super::brain::Sample {
+            t: s.t,
+            u: s.u.map(f64::from),
+            theta: [s.joints[0], s.joints[1], s.joints[2], s.joints[3]].map(f64::from),
+            tau: s.tau.map(f64::from),
+            v: s.v,
+        })
+        .collect())
 }

@@ -229,18 +229,13 @@ pub trait Brain: Send {
     fn flush(&mut self) -> Result<(), BrainError>;
 }
 
-/// Builds the product's brain from the configuration.
-///
-/// SPNPB (network, training, PB updater, view controller, dataset store) is not part of
-/// this build yet, so this refuses with a clear message; the integration replaces the
-/// body with the real SPNPB brain.
-pub fn make_brain(cfg: &Config) -> Result<Box<dyn Brain>, BrainError> {
-    let _ = cfg;
-    Err(BrainError::Unavailable(
-        "SPNPB not available in this build: the daemon needs the SPNPB brain (network, PB updater, view \
-         controller, dataset store), which this build does not include yet"
-            .into(),
-    ))
+/// Builds the product's brain from the configuration: SPNPB with its dataset store under
+/// `model.dir`, for embeddings of size `n_v`.
+pub fn make_brain(cfg: &Config, n_v: usize) -> Result<Box<dyn Brain>, BrainError> {
+    // tch's thread pool is process-wide; the brain is its main user.
+    tch::set_num_threads(cfg.spnpb.threads);
+    let brain = super::spnpb_brain::SpnpbBrain::open(&cfg.model.dir, n_v, cfg.spnpb.clone(), cfg.arm.limits.clone())?;
+    Ok(Box::new(brain))
 }
 
 /// What the rest of the service can read about the brain without waiting for it.

@@ -15,6 +15,7 @@ pub mod events;
 pub mod jobs;
 pub mod metrics;
 pub mod motion;
+pub mod spnpb_brain;
 pub mod vlm;
 
 use std::collections::VecDeque;
@@ -28,7 +29,7 @@ use tokio::sync::watch;
 
 use crate::arm::{Arm, ArmStatus, LimitError};
 use crate::camera::{Camera, CameraStatus};
-use crate::config::{ArmKind, Config, VlmKind};
+use crate::config::{ArmKind, CameraKind, Config, VlmKind};
 use crate::kinematics::ArmModel;
 use crate::vlm::{VisionLanguage, VlmError};
 use arm::{ArmCommandError, ArmHandle};
@@ -170,6 +171,10 @@ pub enum SetupError {
     Vlm(#[from] VlmError),
     #[error(transparent)]
     Brain(#[from] BrainError),
+    #[error(transparent)]
+    Arm(#[from] crate::arm::ArmError),
+    #[error(transparent)]
+    Camera(#[from] crate::camera::CameraError),
     #[error("{0}")]
     Unsupported(String),
 }
@@ -192,11 +197,23 @@ pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
             )
         }
         ArmKind::Mycobot => {
-            return Err(SetupError::Unsupported(
-                "arm.kind = \"mycobot\": the MyCobot serial driver is not part of this build yet; use \
-                 arm.kind = \"sim\" (config/default.toml) for now"
-                    .into(),
-            ))
+            let mut mc = cfg.arm.mycobot.clone();
+            mc.limits = cfg.arm.limits.clone();
+            let driver = crate::arm::mycobot::MyCobotDriver::spawn(mc)?;
+            let camera: Box<dyn Camera> = match cfg.camera.kind {
+                CameraKind::V4l => Box::new(crate::camera::v4l::V4lCamera::new(cfg.camera.v4l.clone())?),
+                CameraKind::Http => {
+                    let http = cfg.camera.http.clone().ok_or_else(|| {
+                        SetupError::Unsupported("camera.kind = \"http\" needs a [camera.http] table".into())
+                    })?;
+                    Box::new(crate::camera::http::HttpCamera::new(http)?)
+                }
+                CameraKind::Sim => {
+                    return Err(SetupError::Unsupported("camera.kind = \"sim\" needs arm.kind = \"sim\"".into()))
+                }
+            };
+            sim = None;
+            (Box::new(driver), camera, None)
         }
     };
     let vlm: Box<dyn VisionLanguage> = match (cfg.vlm.kind, scene) {
@@ -208,15 +225,12 @@ pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
                     .into(),
             ))
         }
-        (VlmKind::Clip, _) => {
-            return Err(SetupError::Unsupported(
-                "vlm.kind = \"clip\": CLIP is not part of this build yet; use vlm.kind = \"oracle\" with the \
-                 simulator"
-                    .into(),
-            ))
-        }
+        (VlmKind::Clip, _) => Box::new(
+            crate::vlm::clip::Clip::load(&cfg.vlm.clip_dir)
+                .map_err(|e| SetupError::Vlm(VlmError::Model(e.to_string())))?,
+        ),
     };
-    let brain = brain::make_brain(cfg)?;
+    let brain = brain::make_brain(cfg, vlm.dim())?;
     Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })
 }
 

@@ -1,8 +1,8 @@
 //! Vision-language models: CLIP, and the simulator's oracle. Both map camera frames and
 //! instructions into one embedding space, L2-normalized.
 
-pub mod oracle;
 pub mod clip;
+pub mod oracle;
 
 use std::collections::HashMap;
 

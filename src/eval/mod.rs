@@ -1,0 +1,3 @@
+//! Experiments in the simulator: data collection, and the paper's evaluations.
+
+pub mod collect;
