@@ -177,7 +177,8 @@ impl Renderer {
                     (tz, ceiling)
                 } else {
                     // Floor tiles, 400 mm.
-                    let odd = (((p[0] / 400.0).floor() as i32) + ((p[1] / 400.0).floor() as i32)) & 1;
+                    // In floats, so that a ray grazing the floor (a huge hit point) cannot overflow.
+                    let odd = (((p[0] / 400.0).floor() + (p[1] / 400.0).floor()) as i64) & 1;
                     let s = if odd == 1 { 0.85 } else { 1.0 };
                     (tz, [floor[0] * s, floor[1] * s, floor[2] * s])
                 }
@@ -273,9 +274,9 @@ impl Renderer {
                 }
                 (
                     umin.max(0.0) as usize,
-                    (umax.ceil().max(0.0) as usize + 1).min(w),
+                    (umax.ceil().clamp(0.0, w as f32) as usize + 1).min(w),
                     vmin.max(0.0) as usize,
-                    (vmax.ceil().max(0.0) as usize + 1).min(h),
+                    (vmax.ceil().clamp(0.0, h as f32) as usize + 1).min(h),
                 )
             };
             // Along a pixel row everything is linear in the ray's image coordinates

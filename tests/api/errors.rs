@@ -172,9 +172,3 @@ fn binding_beyond_loopback_needs_a_token() {
     cfg.server.token = None;
     assert!(gaze::api::checked_bind(&cfg.server).is_ok());
 }
-
-#[test]
-fn the_product_brain_factory_says_spnpb_is_missing() {
-    let e = gaze::service::brain::make_brain(&gaze::config::Config::default()).err().expect("no SPNPB in this build");
-    assert!(e.to_string().contains("SPNPB not available in this build"), "{e}");
-}

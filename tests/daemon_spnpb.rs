@@ -1,0 +1,74 @@
+//! The daemon with the product's own parts (`build_parts`: simulator, oracle, SPNPB brain):
+//! a first start trains a model by itself, and `/look` then points the simulated camera
+//! at the named object.
+
+use std::time::{Duration, Instant};
+
+use gaze::api::daemon::Daemon;
+use gaze::config::Config;
+use serde_json::{json, Value};
+
+#[test]
+fn first_start_trains_a_model_and_look_finds_the_mug() {
+    let _ = tracing_subscriber::fmt().with_test_writer().with_env_filter("info").try_init();
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = Config::default();
+    cfg.server.bind = "127.0.0.1:0".into();
+    cfg.model.dir = dir.path().join("models");
+    cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
+    let parts = gaze::service::build_parts(&cfg).expect("the default configuration builds");
+    let world = parts.sim.clone().expect("the default arm is the simulator");
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let daemon = rt.block_on(Daemon::start(cfg, parts)).expect("daemon starts");
+    let base = daemon.url();
+    let http: ureq::Agent = ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(120)))
+        .build()
+        .into();
+    let get =
+        |path: &str| -> Value { http.get(&format!("{base}{path}")).call().unwrap().body_mut().read_json().unwrap() };
+
+    // The bootstrap records six trials in a simulated copy of the room and trains.
+    let start = Instant::now();
+    loop {
+        let pb = get("/api/v1/pb");
+        if pb["model"].is_string() && pb["trained"].as_array().is_some_and(|t| t.len() == 6) {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(240), "no model after {:?}: {pb}", start.elapsed());
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let trials = get("/api/v1/trials");
+    assert_eq!(trials["trials"].as_array().map(Vec::len), Some(6), "{trials}");
+
+    let mut r = http
+        .post(&format!("{base}/api/v1/look"))
+        .header("content-type", "application/json")
+        .send_json(json!({"instruction": "find the mug"}))
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: Value = r.body_mut().read_json().unwrap();
+    assert_eq!(body["model"], "bootstrap", "{body}");
+    let snapshot = body["snapshot_url"].as_str().expect("a snapshot url").to_string();
+
+    let distances: Vec<(String, f64)> = {
+        let mut w = world.lock().unwrap();
+        w.sync();
+        let pose = w.actual_camera_pose();
+        w.scene
+            .object_names()
+            .into_iter()
+            .filter_map(|n| w.object_center(&n).map(|c| (n, pose.line_of_sight_distance(&c))))
+            .collect()
+    };
+    let nearest = distances.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    assert_eq!(nearest.0, "mug", "the camera's line of sight passes nearest the mug: {distances:?} ({body})");
+    eprintln!("line-of-sight distances after \"find the mug\": {distances:?}");
+
+    let mut jpeg = http.get(&format!("{base}{snapshot}")).call().unwrap();
+    assert_eq!(jpeg.headers().get("content-type").unwrap(), "image/jpeg");
+    let bytes = jpeg.body_mut().read_to_vec().unwrap();
+    assert!(image::load_from_memory(&bytes).is_ok());
+    rt.block_on(daemon.stop()).expect("orderly stop");
+}
