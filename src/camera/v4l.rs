@@ -72,7 +72,12 @@ impl V4lConfig {
         if self.device.is_empty() {
             return Err("camera.v4l.device must name a device such as /dev/video0".into());
         }
-        if self.width == 0 || self.height == 0 || self.width > 8192 || self.height > 8192 || !self.width.is_multiple_of(2) {
+        if self.width == 0
+            || self.height == 0
+            || self.width > 8192
+            || self.height > 8192
+            || !self.width.is_multiple_of(2)
+        {
             return Err(format!(
                 "camera.v4l size {}×{} must be even in width and within 2–8192 pixels",
                 self.width, self.height
