@@ -31,6 +31,9 @@ pub enum Command {
     Sim(SimCommand),
     /// Trains an SPNPB model from recorded trials.
     Train(crate::spnpb::TrainArgs),
+    /// Checks the configuration against this machine (arm port, camera, CLIP weights,
+    /// model folder) without moving the arm.
+    Doctor,
     /// Firmware emulators, for trying the drivers without hardware.
     #[command(subcommand)]
     Emulate(EmulateCommand),
@@ -120,6 +123,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => serve(load_config(cli.config.as_ref())?, args),
         Command::Look(args) => look(args),
         Command::Train(args) => crate::spnpb::train_cli(args),
+        Command::Doctor => doctor(load_config(cli.config.as_ref())?),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }
@@ -187,6 +191,19 @@ fn look(args: LookArgs) -> Result<()> {
         std::fs::write(&args.output, jpeg).with_context(|| format!("writing {}", args.output.display()))?;
         println!("snapshot saved to {}", args.output.display());
     }
+    Ok(())
+}
+
+fn doctor(cfg: Config) -> Result<()> {
+    let checks = crate::doctor::run(&cfg);
+    for c in &checks {
+        println!("{} {:<22} {}", if c.ok { "ok  " } else { "FAIL" }, c.what, c.detail);
+    }
+    let failed = checks.iter().filter(|c| !c.ok).count();
+    if failed > 0 {
+        bail!("{failed} check(s) failed");
+    }
+    println!("everything the configuration needs is in place");
     Ok(())
 }
 

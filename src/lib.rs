@@ -10,6 +10,7 @@ pub mod arm;
 pub mod camera;
 pub mod cli;
 pub mod config;
+pub mod doctor;
 pub mod eval;
 pub mod kinematics;
 pub mod service;
