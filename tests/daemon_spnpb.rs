@@ -52,16 +52,7 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     assert_eq!(body["model"], "bootstrap", "{body}");
     let snapshot = body["snapshot_url"].as_str().expect("a snapshot url").to_string();
 
-    let distances: Vec<(String, f64)> = {
-        let mut w = world.lock().unwrap();
-        w.sync();
-        let pose = w.actual_camera_pose();
-        w.scene
-            .object_names()
-            .into_iter()
-            .filter_map(|n| w.object_center(&n).map(|c| (n, pose.line_of_sight_distance(&c))))
-            .collect()
-    };
+    let distances = world.lock().unwrap().sight_distances();
     let nearest = distances.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
     assert_eq!(nearest.0, "mug", "the camera's line of sight passes nearest the mug: {distances:?} ({body})");
     eprintln!("line-of-sight distances after \"find the mug\": {distances:?}");

@@ -380,18 +380,7 @@ pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<R
         let r = core
             .brain
             .train(request, move |p| {
-                let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
-                progress_core.jobs.update(id, |j| {
-                    j.progress = frac.clamp(0.0, 1.0);
-                    j.detail = format!("epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
-                });
-                progress_core.events.send(Event::TrainingProgress {
-                    job: id,
-                    model: model.clone(),
-                    epoch: p.epoch,
-                    epochs: p.epochs,
-                    loss: p.loss,
-                });
+                progress_core.report_training(id, &model, p);
                 std::ops::ControlFlow::Continue(())
             })
             .await;

@@ -160,15 +160,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) },
             move |p| {
                 tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
-                let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
-                progress_core.jobs.update(id, |j| j.progress = frac.clamp(0.0, 1.0));
-                progress_core.events.send(Event::TrainingProgress {
-                    job: id,
-                    model: model.clone(),
-                    epoch: p.epoch,
-                    epochs: p.epochs,
-                    loss: p.loss,
-                });
+                progress_core.report_training(id, &model, p);
                 std::ops::ControlFlow::Continue(())
             },
         )

@@ -280,6 +280,22 @@ pub struct Core {
 }
 
 impl Core {
+    /// Reports one epoch of a training job: its progress in the job table, and an event.
+    pub fn report_training(&self, id: u64, model: &str, p: &brain::TrainProgress) {
+        let frac = if p.epochs > 0 { f64::from(p.epoch) / f64::from(p.epochs) } else { 0.0 };
+        self.jobs.update(id, |j| {
+            j.progress = frac.clamp(0.0, 1.0);
+            j.detail = format!("epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+        });
+        self.events.send(events::Event::TrainingProgress {
+            job: id,
+            model: model.to_string(),
+            epoch: p.epoch,
+            epochs: p.epochs,
+            loss: p.loss,
+        });
+    }
+
     /// Seconds since the service started.
     pub fn uptime(&self, at: Instant) -> f64 {
         at.saturating_duration_since(self.started).as_secs_f64()

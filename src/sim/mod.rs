@@ -241,6 +241,17 @@ impl SimWorld {
         self.env.objects.iter().find(|o| self.scene.spec.objects[o.index].name == name).map(|o| o.center)
     }
 
+    /// Distance (mm) from each object's centre to the actual camera's line of sight, now.
+    pub fn sight_distances(&mut self) -> Vec<(String, f64)> {
+        self.sync();
+        let pose = self.actual_camera_pose();
+        self.env
+            .objects
+            .iter()
+            .map(|o| (self.scene.spec.objects[o.index].name.clone(), pose.line_of_sight_distance(&o.center)))
+            .collect()
+    }
+
     /// The present simulation time, s.
     pub fn now(&self) -> f64 {
         self.clock.now()

@@ -518,14 +518,7 @@ impl App {
     /// Distance (mm) from an object's centre to the actual camera's line of sight, and the
     /// same for every object of the scene.
     pub fn sight_distances(&self) -> Vec<(String, f64)> {
-        let mut w = self.world.lock().unwrap();
-        w.sync();
-        let pose = w.actual_camera_pose();
-        w.scene
-            .object_names()
-            .into_iter()
-            .filter_map(|n| w.object_center(&n).map(|c| (n, pose.line_of_sight_distance(&c))))
-            .collect()
+        self.world.lock().unwrap().sight_distances()
     }
 
     /// Stops the daemon and reports whether the stop was orderly.
