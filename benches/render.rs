@@ -1,5 +1,5 @@
 //! Rendering speed of the simulated camera (target: ≤ 2 ms per 224×224 frame, RGB + id
-//! map, on one core), against a baseline of just filling the image with the room.
+//! map, on one core), for the basic scene and the cluttered advanced one.
 
 use std::sync::Arc;
 
