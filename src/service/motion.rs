@@ -393,16 +393,7 @@ async fn look(
     core.metrics.control(plan.timings.optimization_ms / 1e3);
     let planned = Instant::now();
     core.jobs.running(id, "moving");
-    let svc = &core.cfg.service;
-    let report = core
-        .arm
-        .move_and_settle(
-            plan.u,
-            core.cfg.arm.speed,
-            Duration::from_secs_f64(svc.move_timeout_s),
-            Duration::from_millis(svc.settle_ms),
-        )
-        .await?;
+    let report = move_with_service_timing(core, plan.u).await?;
     core.metrics.motion(report.seconds);
     core.jobs.running(id, "capturing");
     let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
@@ -438,6 +429,23 @@ async fn look(
     })
 }
 
+/// Moves to `u` at the configured speed, with the service's move timeout and settle time.
+async fn move_with_service_timing(
+    core: &Core,
+    u: [f64; N_CONTROLLED],
+) -> Result<super::arm::MotionReport, ServiceError> {
+    let svc = &core.cfg.service;
+    Ok(core
+        .arm
+        .move_and_settle(
+            u,
+            core.cfg.arm.speed,
+            Duration::from_secs_f64(svc.move_timeout_s),
+            Duration::from_millis(svc.settle_ms),
+        )
+        .await?)
+}
+
 async fn pose(
     core: &Core,
     id: u64,
@@ -447,16 +455,7 @@ async fn pose(
 ) -> Result<PoseResult, ServiceError> {
     let start = Instant::now();
     core.jobs.running(id, "moving");
-    let svc = &core.cfg.service;
-    let report = core
-        .arm
-        .move_and_settle(
-            u,
-            core.cfg.arm.speed,
-            Duration::from_secs_f64(svc.move_timeout_s),
-            Duration::from_millis(svc.settle_ms),
-        )
-        .await?;
+    let report = move_with_service_timing(core, u).await?;
     core.metrics.motion(report.seconds);
     Ok(PoseResult {
         id,
