@@ -5,7 +5,7 @@
 //!
 //! Shapes are the paper's: N_v = 512, N_p = 2, {6, 100, 300, 500, 1032}, 6000 samples.
 //! Run with `cargo bench --bench spnpb`. PB update and control run at 1 and 2 torch threads
-//! (`/1t`, `/2t`); training at 2. Unless
+//! (`/1t`, `/2t`), training epochs too, in fp32 and bf16; the run to convergence at 1. Unless
 //! `OMP_WAIT_POLICY` is set, the bench re-runs itself with `OMP_WAIT_POLICY=PASSIVE`,
 //! because spinning OpenMP threads on a shared 2-core machine distort every figure.
 //! `GAZE_BENCH_CONVERGE=0` skips the (1–2 minute) training run to convergence.
@@ -40,8 +40,16 @@ fn bench_train(c: &mut Criterion, data: &Dataset) {
     let mut g = c.benchmark_group("train");
     g.sample_size(10).measurement_time(Duration::from_secs(10));
     // One epoch over 6000 samples at batch 200 (0.9·6000 train + 600 held-out evaluated).
-    let cfg = TrainConfig { max_epochs: 1, ..TrainConfig::default() };
-    g.bench_function("epoch_6000_batch200", |b| b.iter(|| black_box(train(data, &cfg, |_| {}).unwrap())));
+    for precision in [PbPrecision::F32, PbPrecision::Bf16] {
+        let cfg = TrainConfig { max_epochs: 1, precision, ..TrainConfig::default() };
+        for threads in [1, 2] {
+            tch::set_num_threads(threads);
+            g.bench_function(format!("epoch_6000_batch200/{precision:?}/{threads}t").to_lowercase(), |b| {
+                b.iter(|| black_box(train(data, &cfg, |_| {}).unwrap()))
+            });
+        }
+    }
+    tch::set_num_threads(2);
     g.finish();
 }
 
@@ -49,22 +57,28 @@ fn converge(data: &Dataset) {
     if std::env::var("GAZE_BENCH_CONVERGE").is_ok_and(|v| v == "0") {
         return;
     }
-    let t = Instant::now();
-    let m = train(data, &TrainConfig::default(), |_| {}).expect("training");
-    let last = m.history.last().unwrap();
-    println!(
-        "train_to_convergence: {} samples, {:.1} s, {} epochs (kept {}{}), train loss {:.4}, held-out {:.4}",
-        data.len(),
-        t.elapsed().as_secs_f64(),
-        m.history.len(),
-        m.best_epoch,
-        if m.stopped_early { ", early stop" } else { ", hit max_epochs" },
-        last.train_loss,
-        last.best_val_loss.unwrap_or(f64::NAN)
-    );
-    for (n, p) in m.model.pb_table().names.iter().zip(&m.model.pb_table().values) {
-        println!("  p[{n}] = {p:?}");
+    // One thread: on the 2-core reference machine it trains faster than two.
+    tch::set_num_threads(1);
+    for precision in [PbPrecision::F32, PbPrecision::Bf16] {
+        let t = Instant::now();
+        let m = train(data, &TrainConfig { precision, ..TrainConfig::default() }, |_| {}).expect("training");
+        let last = m.history.last().unwrap();
+        println!(
+            "train_to_convergence/{precision:?}/1t: {} samples, {:.1} s, {} epochs (kept {}{}), train loss {:.4}, \
+             held-out {:.4}",
+            data.len(),
+            t.elapsed().as_secs_f64(),
+            m.history.len(),
+            m.best_epoch,
+            if m.stopped_early { ", early stop" } else { ", hit max_epochs" },
+            last.train_loss,
+            last.best_val_loss.unwrap_or(f64::NAN)
+        );
+        for (n, p) in m.model.pb_table().names.iter().zip(&m.model.pb_table().values) {
+            println!("  p[{n}] = {p:?}");
+        }
     }
+    tch::set_num_threads(2);
 }
 
 /// The same update cycle as `PbUpdater::update`, written plainly with autograd (the

@@ -42,6 +42,9 @@ pub enum Command {
     /// Asks a running daemon to look where a sentence says, prints the result and saves the
     /// snapshot.
     Look(LookArgs),
+    /// Reproduces the paper's experiments in the simulator (data, training of the four
+    /// variants, PB map, online update, view control), with tables and figures.
+    Eval(crate::eval::EvalArgs),
 }
 
 #[derive(Debug, Args)]
@@ -122,6 +125,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sim(SimCommand::Render(args)) => sim_render(load_config(cli.config.as_ref())?, args),
         Command::Serve(args) => serve(load_config(cli.config.as_ref())?, args),
         Command::Look(args) => look(args),
+        Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
         Command::Train(args) => crate::spnpb::train_cli(args),
         Command::Doctor => doctor(load_config(cli.config.as_ref())?),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),

@@ -6,7 +6,8 @@
 //! random `hold_s`; samples are taken at `hz` while the arm holds a target, from
 //! `settle_s` after it arrived (u is the commanded target, so a sample taken in transit
 //! would pair u with a view from somewhere else on the way). A trial ends when it holds
-//! `seconds × hz` samples.
+//! `seconds × hz` samples: the paper's count (1000 for 100 s at 10 Hz), taken over more
+//! simulated time than that, since the arm spends most of it moving.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -29,7 +30,10 @@ pub struct CollectConfig {
     pub hz: f64,
     /// Motion speed, 1–100.
     pub speed: u8,
-    /// Hold time at each target, seconds (uniform in this range).
+    /// Hold time at each target after settling, seconds (uniform in this range). Default
+    /// 0.1–0.3 s: one to three samples per pose. Longer holds give the same number of
+    /// samples from fewer poses (at 1–2 s, about 15 samples each and some 70 poses per 1000
+    /// samples), and the model then memorizes poses instead of learning the room.
     pub hold_s: [f64; 2],
     /// Wait after the servos arrive before sampling, seconds (the links ring).
     pub settle_s: f64,
@@ -38,7 +42,7 @@ pub struct CollectConfig {
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        CollectConfig { seconds: 100.0, hz: 10.0, speed: 80, hold_s: [1.0, 2.0], settle_s: 0.4, seed: 0 }
+        CollectConfig { seconds: 100.0, hz: 10.0, speed: 80, hold_s: [0.1, 0.3], settle_s: 0.4, seed: 0 }
     }
 }
 

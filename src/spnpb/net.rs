@@ -43,6 +43,29 @@ impl Net {
         }
         h
     }
+
+    /// The same forward pass with the matrix products in `kind` (bf16: AMX where the CPU
+    /// has it) on fp32 inputs and weights: each layer's input and weights are cast to
+    /// `kind`, the product comes back as fp32, and bias, tanh and everything after stay
+    /// fp32. Autograd flows through the casts, so the fp32 weights get fp32 gradients (the
+    /// usual mixed-precision recipe).
+    pub fn forward_mixed(&self, x: &Tensor, kind: Kind) -> Tensor {
+        if kind == Kind::Float {
+            return self.forward(x);
+        }
+        let last = self.layers.len() - 1;
+        let mut h = x.shallow_clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = h.to_kind(kind).mm(&l.ws.to_kind(kind).tr()).to_kind(Kind::Float);
+            if let Some(b) = &l.bs {
+                h += b;
+            }
+            if i < last {
+                h = h.tanh();
+            }
+        }
+        h
+    }
 }
 
 /// Elementwise Gaussian negative log-likelihood with variance `exp(log_var)`:

@@ -31,8 +31,8 @@ pub struct TrainConfig {
     /// Adam learning rate of the PB table p_k. Default 1e-2: each p_k sees only its own
     /// trial's samples, so it gets a larger step than the shared weights.
     pub pb_learning_rate: f64,
-    /// Fraction of every trial held out for early stopping. Default 0.1; 0 disables early
-    /// stopping (all `max_epochs` run).
+    /// Fraction of every trial held out for early stopping: its last samples in time.
+    /// Default 0.1; 0 disables early stopping (all `max_epochs` run).
     pub val_fraction: f64,
     /// Stop after this many epochs without a held-out improvement of `min_delta`; the best
     /// epoch's weights and PB are kept. Default 30.
@@ -41,6 +41,12 @@ pub struct TrainConfig {
     pub min_delta: f64,
     /// Seed of weight initialization, the held-out split and shuffling. Default 0.
     pub seed: u64,
+    /// Precision of the training batches' matrix products (weights, gradients and the
+    /// optimizer stay fp32; the held-out loss is always evaluated in fp32). Default
+    /// `bf16`: several times faster on CPUs with AMX, and the held-out loss it reaches
+    /// matches fp32's (`cargo bench --bench spnpb`, "train_to_convergence"). Use `f32` on
+    /// CPUs without bf16 support.
+    pub precision: super::PbPrecision,
 }
 
 impl Default for TrainConfig {
@@ -55,6 +61,7 @@ impl Default for TrainConfig {
             patience: 30,
             min_delta: 1e-4,
             seed: 0,
+            precision: super::PbPrecision::Bf16,
         }
     }
 }
@@ -180,15 +187,19 @@ pub fn train(
     let n_s = data.n_v + N_TAU;
     let norm = normalization(data);
 
-    // Held-out split per trial, so that every p_k has training samples.
+    // Held-out split per trial (so that every p_k has training samples): the last samples
+    // of each trial in time, not a random subset. Consecutive samples come from the same
+    // held pose, so a random subset would have near-copies in the training rows and early
+    // stopping would never see the model memorize poses.
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let (mut train_rows, mut val_rows) = (Vec::new(), Vec::new());
     for (ti, t) in data.trials.iter().enumerate() {
         let mut idx: Vec<usize> = (0..t.samples.len()).collect();
-        idx.shuffle(&mut rng);
+        idx.sort_by(|&a, &b| t.samples[a].t.total_cmp(&t.samples[b].t));
         let n_val = ((t.samples.len() as f64 * cfg.val_fraction).floor() as usize).min(t.samples.len() - 1);
-        val_rows.extend(idx[..n_val].iter().map(|&i| (ti, i)));
-        train_rows.extend(idx[n_val..].iter().map(|&i| (ti, i)));
+        let split = t.samples.len() - n_val;
+        train_rows.extend(idx[..split].iter().map(|&i| (ti, i)));
+        val_rows.extend(idx[split..].iter().map(|&i| (ti, i)));
     }
     let tr = gather(data, &norm, &train_rows);
     let va = (!val_rows.is_empty()).then(|| gather(data, &norm, &val_rows));
@@ -204,6 +215,10 @@ pub fn train(
         opt.set_lr_group(1, cfg.pb_learning_rate);
     }
 
+    let kind = match cfg.precision {
+        super::PbPrecision::F32 => Kind::Float,
+        super::PbPrecision::Bf16 => Kind::BFloat16,
+    };
     let n_train = train_rows.len();
     let mut order: Vec<i64> = (0..n_train as i64).collect();
     let mut history = Vec::new();
@@ -217,7 +232,7 @@ pub fn train(
             let len = cfg.batch_size.min(n_train - b0) as i64;
             let idx = perm.narrow(0, b0 as i64, len);
             let x = input(&cfg.net, &tr.u.index_select(0, &idx), pb.as_ref(), &tr.trial.index_select(0, &idx));
-            let loss = net::loss(&cfg.net, &net.forward(&x), &tr.s.index_select(0, &idx));
+            let loss = net::loss(&cfg.net, &net.forward_mixed(&x, kind), &tr.s.index_select(0, &idx));
             opt.backward_step(&loss);
             sum += loss.double_value(&[]);
             batches += 1;

@@ -1,0 +1,90 @@
+//! Diagnostic for the PB experiments (not part of the daemon): for a `gaze eval` output
+//! folder, the NLL of a 200-sample buffer at every trained p_k, both for each training
+//! trial's own last samples and for fresh random motion in the same state; with `SWEEP=1`
+//! also where online updates from p = 0 end for a grid of learning rates and momenta.
+//! `cargo run --release --example pb_landscape -- reports/basic [pb-st]`. See
+//! `docs/results.md` ("Why the first runs failed").
+use gaze::spnpb::{PbConfig, PbUpdater, Spnpb};
+use gaze::store::Dataset;
+
+fn main() {
+    let dir = std::env::args().nth(1).expect("report dir");
+    let model = std::env::args().nth(2).unwrap_or("pb-st".into());
+    let m = Spnpb::load(format!("{dir}/models/{model}.safetensors")).unwrap();
+    let data = Dataset::read_safetensors(format!("{dir}/dataset.safetensors")).unwrap();
+    let tab = m.pb_table().clone();
+    for t in &data.trials {
+        let buf: Vec<_> = t.samples.iter().rev().take(200).collect();
+        let mut row = vec![];
+        for (name, pk) in tab.names.iter().zip(&tab.values) {
+            let mut up = PbUpdater::new(&m, PbConfig { learning_rate: 1e-9, ..PbConfig::default() }).unwrap();
+            up.set_p(&m, pk).unwrap();
+            for s in &buf {
+                up.push(&m, s).unwrap();
+            }
+            let r = up.update(&m).unwrap().unwrap();
+            row.push(format!("{name}:{:.4}", r.loss_first));
+        }
+        println!("{} buffer → {}", t.name, row.join("  "));
+    }
+    if std::env::var("SWEEP").is_ok() {
+        sweep(&m, &data);
+    }
+    // Fresh data in each state, as the eval's online step collects it.
+    let cfg = gaze::config::Config::load(Some(std::path::Path::new("config/default.toml"))).unwrap();
+    for (k, t) in data.trials.iter().enumerate() {
+        let (env, body) = t.name.split_once('-').unwrap();
+        let mut sim = cfg.sim.clone();
+        sim.env = env.into();
+        sim.body = body.into();
+        sim.seed = 777 + k as u64;
+        let clock = std::sync::Arc::new(gaze::sim::clock::ManualClock::new());
+        let world = gaze::sim::SimWorld::new(&sim, clock.clone()).unwrap();
+        let mut ocfg = cfg.vlm.oracle.clone();
+        ocfg.noise_seed += 777 + k as u64;
+        let mut vlm = gaze::vlm::oracle::OracleVlm::new(&world.scene, ocfg).unwrap();
+        let w = world.shared();
+        let c =
+            gaze::eval::collect::CollectConfig { seconds: 60.0, seed: 777 + k as u64, speed: 60, ..Default::default() };
+        let fresh = gaze::eval::collect::collect_random_motion(&w, &clock, &mut vlm, &cfg.arm.limits, &c).unwrap();
+        let buf: Vec<_> = fresh.iter().rev().take(200).collect();
+        let mut row = vec![];
+        for (name, pk) in tab.names.iter().zip(&tab.values) {
+            let mut up = PbUpdater::new(&m, PbConfig { learning_rate: 1e-9, ..PbConfig::default() }).unwrap();
+            up.set_p(&m, pk).unwrap();
+            for s in &buf {
+                up.push(&m, s).unwrap();
+            }
+            let r = up.update(&m).unwrap().unwrap();
+            row.push(format!("{name}:{:.4}", r.loss_first));
+        }
+        println!("fresh {} buffer → {}", t.name, row.join("  "));
+    }
+}
+
+/// Where online updates from p = 0 end on each trial's sample stream, for a grid of
+/// learning rates and momenta: the fraction of trials whose nearest trained p_k is their own.
+#[allow(dead_code)]
+pub fn sweep(m: &Spnpb, data: &Dataset) {
+    let tab = m.pb_table().clone();
+    for lr in [0.02, 0.05, 0.1, 0.2, 0.5, 1.0] {
+        for mom in [0.0, 0.5, 0.9] {
+            let mut right = 0;
+            let mut ends = vec![];
+            for t in &data.trials {
+                let mut up =
+                    PbUpdater::new(m, PbConfig { learning_rate: lr, momentum: mom, ..PbConfig::default() }).unwrap();
+                for s in t.samples.iter().take(600) {
+                    up.push(m, s).unwrap();
+                    let _ = up.update(m);
+                }
+                let (near, _) = tab.nearest(&up.p()).unwrap();
+                if near == t.name {
+                    right += 1;
+                }
+                ends.push(format!("{}→{}", t.name, near));
+            }
+            println!("lr {lr} μ {mom}: {right}/{} right  {}", data.trials.len(), ends.join(" "));
+        }
+    }
+}
