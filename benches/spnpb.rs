@@ -111,10 +111,12 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let samples: Vec<_> = (0..200).map(|i| world.sample(0.6, i as f64, &mut rng)).collect();
     let cfg = PbConfig::default();
-    let mut up = PbUpdater::new(m, cfg.clone()).unwrap();
+    // The fused update's threads are its own (row lanes, single-threaded products each).
+    let mut fused: Vec<PbUpdater> =
+        [1, 2].iter().map(|&threads| PbUpdater::new(m, PbConfig { threads, ..cfg.clone() }).unwrap()).collect();
     let mut up32 = PbUpdater::new(m, PbConfig { precision: PbPrecision::F32, ..cfg.clone() }).unwrap();
     for s in &samples {
-        up.push(m, s).unwrap();
+        fused.iter_mut().for_each(|up| up.push(m, s).unwrap());
         up32.push(m, s).unwrap();
     }
     let u: Vec<f32> = samples.iter().flat_map(|s| s.u).collect();
@@ -127,8 +129,10 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
     };
     let mut g = c.benchmark_group("pb_update_cycle_200x3");
     for threads in [1, 2] {
-        tch::set_num_threads(threads);
+        tch::set_num_threads(1);
+        let up = &mut fused[threads - 1];
         g.bench_function(format!("fused_bf16/{threads}t"), |b| b.iter(|| black_box(up.update(m).unwrap())));
+        tch::set_num_threads(threads as i32);
         g.bench_function(format!("hand_written_f32/{threads}t"), |b| b.iter(|| black_box(up32.update(m).unwrap())));
         g.bench_function(format!("plain_autograd_f32/{threads}t"), |b| {
             b.iter(|| plain.cycle(m, cfg.learning_rate, cfg.momentum))

@@ -192,12 +192,11 @@ kernel! {
 kernel! {
     /// Gaussian NLL of raw outputs `out` (bf16 [N, 2·S]: mean, log-variance; plus `bias`)
     /// against `s` (fp32 [N, S]), log-variance clamped to [lv_min, lv_max]. Writes the
-    /// gradient of the mean loss (÷ N·S) as bf16 into `g` [N, 2·S] (zero where the clamp
-    /// is active) and returns the mean loss.
-    fn nll_grad(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, g: &mut [u16]) -> f64 {
+    /// gradient of the loss sum scaled by `ic` (1 / the element count of the whole batch,
+    /// for the mean) as bf16 into `g` [N, 2·S] (zero where the clamp is active) and returns
+    /// Σ (log σ̂² + r²/σ̂²); the mean NLL is ½·(that / count + ln 2π).
+    fn nll_grad(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, ic: f32, g: &mut [u16]) -> f64 {
         let ns = bias.len() / 2;
-        let rows = s.len() / ns;
-        let ic = 1.0 / (rows * ns) as f32;
         let (bm, bl) = bias.split_at(ns);
         let mut total = 0f64;
         for ((orow, srow), grow) in out.chunks_exact(2 * ns).zip(s.chunks_exact(ns)).zip(g.chunks_exact_mut(2 * ns)) {
@@ -225,17 +224,15 @@ kernel! {
             }
             total += acc.iter().map(|&a| a as f64).sum::<f64>();
         }
-        0.5 * (total / (rows * ns) as f64 + super::net::LN_2PI)
+        total
     }
 }
 
 kernel! {
-    /// Mean squared error of raw outputs `out` (bf16 [N, S], plus `bias`) against `s`; the
-    /// gradient (÷ N·S) as bf16 into `g`; returns the mean loss.
-    fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], g: &mut [u16]) -> f64 {
+    /// Squared error of raw outputs `out` (bf16 [N, S], plus `bias`) against `s`; the
+    /// gradient of the sum scaled by `ic` as bf16 into `g`; returns the sum of squares.
+    fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u16]) -> f64 {
         let ns = bias.len();
-        let rows = s.len() / ns;
-        let ic = 1.0 / (rows * ns) as f32;
         let mut total = 0f64;
         for ((orow, srow), grow) in out.chunks_exact(ns).zip(s.chunks_exact(ns)).zip(g.chunks_exact_mut(ns)) {
             let mut acc = [0f32; L];
@@ -248,7 +245,7 @@ kernel! {
             }
             total += acc.iter().map(|&a| a as f64).sum::<f64>();
         }
-        total / (rows * ns) as f64
+        total
     }
 }
 

@@ -37,6 +37,10 @@ pub struct PbConfig {
     /// times faster, and its gradient agrees with fp32 to within a few per mille
     /// (`tests::bf16_gradient_is_close_to_f32`); use `f32` on CPUs without bf16 support.
     pub precision: PbPrecision,
+    /// Threads of the bf16 update: the buffer's rows are split between them (each thread
+    /// runs single-threaded products on its share). Default 2, the reference machine's
+    /// cores; with fewer than ~100 buffered rows one thread does all.
+    pub threads: usize,
 }
 
 impl Default for PbConfig {
@@ -49,6 +53,7 @@ impl Default for PbConfig {
             momentum: 0.9,
             max_trajectory: 10_000,
             precision: PbPrecision::Bf16,
+            threads: 2,
         }
     }
 }
@@ -62,6 +67,9 @@ impl PbConfig {
         }
         if self.epochs == 0 {
             return bad("pb: epochs must be at least 1");
+        }
+        if !(1..=8).contains(&self.threads) {
+            return bad("pb: threads must be within 1–8");
         }
         if !(self.learning_rate > 0.0 && (0.0..1.0).contains(&self.momentum)) {
             return bad("pb: learning_rate must be positive and momentum in [0, 1)");
@@ -128,7 +136,7 @@ impl PbUpdater {
         let n_s = model.n_s();
         let n_p = model.n_p() as i64;
         let weights = PassWeights::new(model, PbPrecision::F32);
-        let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max));
+        let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max, cfg.threads));
         Ok(PbUpdater {
             weights,
             fused,
@@ -340,12 +348,98 @@ impl PassWeights {
 
 /// The bf16 update pass: bf16 matrix products into preallocated buffers, every
 /// elementwise step fused into one pass (`kernels`); activations' derivatives and the loss
-/// in fp32. Same maths as [`loss_and_grad_p`].
+/// in fp32. Same maths as [`loss_and_grad_p`]. The buffer's rows are split into `lanes`
+/// that run on their own threads (the first on the caller's), each with its own buffers
+/// and its own handles on the shared weights; their loss sums and first-layer column sums
+/// are added up.
 pub(crate) struct FusedBf16 {
+    b1: Vec<f32>,
+    /// First layer, p part, row-major [N_p, h1].
+    w1p: Vec<f32>,
+    /// The caller's lane.
+    lane: Lane,
+    /// The other lanes, each on a thread of its own that lives as long as this pass (a
+    /// thread per call would pay libtorch's per-thread set-up every time: measured slower
+    /// than one lane).
+    workers: Vec<LaneWorker>,
+    /// Rows per lane at most.
+    lane_rows: usize,
+}
+
+/// One lane's job: row blocks of the caller's buffers, read-only, and the pass's constants.
+struct LaneJob {
+    u: (*const f32, usize),
+    s: (*const f32, usize),
+    b1p: Vec<f32>,
+    ic: f32,
+    loss: (f32, f32, bool),
+}
+
+// SAFETY: the pointers are row blocks of tensors the caller owns and does not write; the
+// caller blocks until every lane has answered, so they outlive the job.
+unsafe impl Send for LaneJob {}
+
+struct LaneWorker {
+    jobs: Option<std::sync::mpsc::Sender<LaneJob>>,
+    results: std::sync::mpsc::Receiver<(f64, Vec<f64>)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl LaneWorker {
+    fn start(mut lane: Lane) -> LaneWorker {
+        let (jtx, jrx) = std::sync::mpsc::channel::<LaneJob>();
+        let (rtx, rrx) = std::sync::mpsc::channel();
+        let thread = std::thread::Builder::new()
+            .name("gaze-pb-lane".into())
+            .spawn(move || {
+                // A new thread starts with libtorch's default thread count; the lanes are
+                // the parallelism, so each multiplies on its own.
+                tch::set_num_threads(1);
+                let _g = tch::no_grad_guard();
+                while let Some(job) = spin_recv(&jrx) {
+                    // SAFETY: see `LaneJob`.
+                    let (u, s) = unsafe {
+                        (std::slice::from_raw_parts(job.u.0, job.u.1), std::slice::from_raw_parts(job.s.0, job.s.1))
+                    };
+                    if rtx.send(lane.pass(u, s, &job.b1p, job.ic, job.loss)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("start a PB lane thread");
+        LaneWorker { jobs: Some(jtx), results: rrx, thread: Some(thread) }
+    }
+}
+
+/// Receives, spinning for a moment first: an update's epochs follow each other within
+/// microseconds, and waking a sleeping thread costs more than that (measured on the
+/// 2-core reference machine: 3.40 ms per update cycle with blocking hand-offs, 3.07 ms
+/// with this spin).
+fn spin_recv<T>(rx: &std::sync::mpsc::Receiver<T>) -> Option<T> {
+    let start = std::time::Instant::now();
+    while start.elapsed() < std::time::Duration::from_micros(200) {
+        match rx.try_recv() {
+            Ok(v) => return Some(v),
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => return None,
+            Err(std::sync::mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+        }
+    }
+    rx.recv().ok()
+}
+
+impl Drop for LaneWorker {
+    fn drop(&mut self) {
+        self.jobs.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// One thread's share of the pass.
+struct Lane {
     /// First layer, u part, row-major [N_u, h1].
     w1u: Vec<f32>,
-    b1: Vec<f32>,
-    w1p: Vec<f32>,
     hidden: Vec<(Tensor, Vec<f32>)>,
     hidden_t: Vec<Tensor>,
     w_out: Tensor,
@@ -363,25 +457,32 @@ pub(crate) struct FusedBf16 {
     g_out: Tensor,
 }
 
+/// Rows below which a second lane costs more (thread start, a second set of small
+/// products) than it saves.
+const MIN_LANE_ROWS: usize = 48;
+
 impl FusedBf16 {
-    fn new(model: &Spnpb, n_max: usize) -> Self {
+    fn new(model: &Spnpb, n_max: usize, threads: usize) -> Self {
         let fz = model.frozen();
-        let bf = |t: &Tensor| t.to_kind(Kind::BFloat16).contiguous();
         let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor");
+        let lanes_n = threads.clamp(1, 8);
+        let lane_rows = n_max.div_ceil(lanes_n);
+        let bf16 = |t: &Tensor| t.to_kind(Kind::BFloat16).contiguous();
+        let hidden: Vec<(Tensor, Vec<f32>)> = fz.hidden.iter().map(|(w, b)| (bf16(w), v(b))).collect();
+        let hidden_t: Vec<Tensor> = fz.hidden_t.iter().map(bf16).collect();
+        let (w_out, w_out_t) = (bf16(&fz.w_out), bf16(&fz.w_out_t));
         let widths: Vec<i64> =
             std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
-        let n = n_max as i64;
+        let n = lane_rows as i64;
         let buf = |w: i64| Tensor::zeros([n, w], (Kind::BFloat16, tch::Device::Cpu));
         let n_out = fz.w_out.size()[1];
-        FusedBf16 {
+        let mut lanes = (0..lanes_n).map(|_| Lane {
             w1u: v(&fz.w1u),
-            b1: v(&fz.b1),
-            w1p: v(fz.w1p.as_ref().expect("PB model")),
-            hidden: fz.hidden.iter().map(|(w, b)| (bf(w), v(b))).collect(),
-            hidden_t: fz.hidden_t.iter().map(bf).collect(),
-            w_out: bf(&fz.w_out),
+            hidden: hidden.iter().map(|(w, b)| (w.shallow_clone(), b.clone())).collect(),
+            hidden_t: hidden_t.iter().map(Tensor::shallow_clone).collect(),
+            w_out: w_out.shallow_clone(),
             b_out: v(&fz.b_out),
-            w_out_t: bf(&fz.w_out_t),
+            w_out_t: w_out_t.shallow_clone(),
             h: widths.iter().map(|&w| buf(w)).collect(),
             d: widths.iter().map(|&w| vec![0.0; (n * w) as usize]).collect(),
             gz: widths.iter().map(|&w| buf(w)).collect(),
@@ -389,32 +490,93 @@ impl FusedBf16 {
             z: widths[1..].iter().map(|&w| buf(w)).collect(),
             out: buf(n_out),
             g_out: buf(n_out),
-        }
+        });
+        let lane = lanes.next().expect("one lane at least");
+        let workers = lanes.map(LaneWorker::start).collect();
+        FusedBf16 { b1: v(&fz.b1), w1p: v(fz.w1p.as_ref().expect("PB model")), lane, workers, lane_rows }
     }
 
     /// Loss and dL/dp for the first `u.size()[0]` rows (`u`, `s` normalized, fp32).
     fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
-        use super::kernels as k;
         let cfg = model.net_config();
-        let n = u.size()[0];
+        let n = u.size()[0] as usize;
+        let n_s = s.size()[1] as usize;
         let h1 = self.b1.len();
-        let rows = |t: &Tensor| t.narrow(0, 0, n);
         let b1p: Vec<f32> = (0..h1)
             .map(|j| self.b1[j] + p.iter().enumerate().map(|(i, pi)| pi * self.w1p[i * h1 + j]).sum::<f32>())
             .collect();
+        // SAFETY: `u` and `s` are contiguous fp32 CPU buffers only read while these live.
+        let (uv, sv) = unsafe {
+            (super::kernels::slice_of::<f32>(u, Kind::Float), super::kernels::slice_of::<f32>(s, Kind::Float))
+        };
+        let count = (n * n_s) as f64;
+        let ic = (1.0 / count) as f32;
+        let wanted = n.div_ceil(MIN_LANE_ROWS).clamp(1, self.workers.len() + 1);
+        let per = n.div_ceil(wanted).min(self.lane_rows);
+        let parts = n.div_ceil(per);
+        let loss_kind = (cfg.log_var_min as f32, cfg.log_var_max as f32, cfg.stochastic);
+        let stochastic = cfg.stochastic;
+        let block = |k: usize| (k * per, ((k + 1) * per).min(n));
+        let mut sent = 0;
+        for (k, w) in self.workers.iter().enumerate().take(parts - 1) {
+            let (r0, r1) = block(k + 1);
+            let (us, ss) = (&uv[r0 * N_U..r1 * N_U], &sv[r0 * n_s..r1 * n_s]);
+            let job = LaneJob {
+                u: (us.as_ptr(), us.len()),
+                s: (ss.as_ptr(), ss.len()),
+                b1p: b1p.clone(),
+                ic,
+                loss: loss_kind,
+            };
+            if !w.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok()) {
+                break;
+            }
+            sent += 1;
+        }
+        let (r0, r1) = block(0);
+        let mut results = vec![self.lane.pass(&uv[r0 * N_U..r1 * N_U], &sv[r0 * n_s..r1 * n_s], &b1p, ic, loss_kind)];
+        // Every job's answer is awaited before `u` and `s` can be touched again.
+        for w in &self.workers[..sent] {
+            results.push(spin_recv(&w.results).expect("a PB lane thread has stopped"));
+        }
+        assert_eq!(sent, parts - 1, "a PB lane thread has stopped");
+        let mut total = 0.0;
+        let mut colsum = vec![0f64; h1];
+        for (t, c) in &results {
+            total += t;
+            colsum.iter_mut().zip(c).for_each(|(a, b)| *a += b);
+        }
+        let loss = if stochastic { 0.5 * (total / count + super::net::LN_2PI) } else { total / count };
+        let gp = (0..p.len())
+            .map(|i| colsum.iter().enumerate().map(|(j, c)| c * self.w1p[i * h1 + j] as f64).sum::<f64>() as f32)
+            .collect();
+        (loss, gp)
+    }
+}
+
+impl Lane {
+    /// Forward and backward over `rows = u.len() / N_U` rows: returns the loss sum (NLL:
+    /// Σ (log σ̂² + r²/σ̂²); MSE: Σ r²) and Σ_rows ∂L/∂z₁ (gradients scaled by `ic`).
+    fn pass(
+        &mut self,
+        u: &[f32],
+        s: &[f32],
+        b1p: &[f32],
+        ic: f32,
+        (lv_min, lv_max, stochastic): (f32, f32, bool),
+    ) -> (f64, Vec<f64>) {
+        use super::kernels as k;
+        let n = (u.len() / N_U) as i64;
         let m = n as usize;
+        let h1 = b1p.len();
+        let rows = |t: &Tensor| t.narrow(0, 0, n);
+        let mut colsum = vec![0f64; h1];
         // SAFETY (all slices below): every tensor is a contiguous CPU buffer of the stated
-        // kind owned by this struct (or a fresh product), and each is either only read or
-        // only written while its slice lives; no two slices alias.
-        unsafe {
+        // kind owned by this lane (row blocks of its own buffers), and each is either only
+        // read or only written while its slice lives; no two slices alias.
+        let total = unsafe {
             let mut h0 = rows(&self.h[0]);
-            k::first_layer_fwd(
-                k::slice_of(u, Kind::Float),
-                &self.w1u,
-                &b1p,
-                k::slice_of_mut(&mut h0, Kind::BFloat16),
-                &mut self.d[0][..m * h1],
-            );
+            k::first_layer_fwd(u, &self.w1u, b1p, k::slice_of_mut(&mut h0, Kind::BFloat16), &mut self.d[0][..m * h1]);
             for (l, (w, b)) in self.hidden.iter().enumerate() {
                 let z = rows(&self.z[l]);
                 let _ = rows(&self.h[l]).mm_out(&z, w);
@@ -431,26 +593,26 @@ impl FusedBf16 {
             let out = rows(&self.out);
             let _ = rows(&self.h[last]).mm_out(&out, &self.w_out);
             let mut g_out = rows(&self.g_out);
-            let sv = k::slice_of::<f32>(s, Kind::Float);
-            let loss = if cfg.stochastic {
+            let total = if stochastic {
                 k::nll_grad(
                     k::slice_of(&out, Kind::BFloat16),
                     &self.b_out,
-                    sv,
-                    cfg.log_var_min as f32,
-                    cfg.log_var_max as f32,
+                    s,
+                    lv_min,
+                    lv_max,
+                    ic,
                     k::slice_of_mut(&mut g_out, Kind::BFloat16),
                 )
             } else {
                 k::mse_grad(
                     k::slice_of(&out, Kind::BFloat16),
                     &self.b_out,
-                    sv,
+                    s,
+                    ic,
                     k::slice_of_mut(&mut g_out, Kind::BFloat16),
                 )
             };
             let _ = g_out.mm_out(&rows(&self.gz[last]), &self.w_out_t);
-            let mut colsum = vec![0f64; h1];
             for i in (0..=last).rev() {
                 let gz = rows(&self.gz[i]);
                 let len = gz.numel();
@@ -466,11 +628,9 @@ impl FusedBf16 {
                     let _ = gb.mm_out(&rows(&self.gz[i - 1]), &self.hidden_t[i - 1]);
                 }
             }
-            let gp = (0..p.len())
-                .map(|i| colsum.iter().enumerate().map(|(j, c)| c * self.w1p[i * h1 + j] as f64).sum::<f64>() as f32)
-                .collect();
-            (loss, gp)
-        }
+            total
+        };
+        (total, colsum)
     }
 }
 
@@ -588,5 +748,31 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Splitting the buffer's rows over lanes (threads) changes only the order of sums
+    /// (and the blocking of the products): loss and p agree with one lane's to ~1e-5.
+    #[test]
+    fn lanes_agree_with_one_lane() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(64);
+        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 300, 5);
+        let cfg = TrainConfig { max_epochs: 10, val_fraction: 0.0, ..TrainConfig::default() };
+        let m = train(&data, &cfg, |_| {}).unwrap().model;
+        let mut ups: Vec<PbUpdater> = [1, 2, 3]
+            .iter()
+            .map(|&threads| PbUpdater::new(&m, PbConfig { threads, ..PbConfig::default() }).unwrap())
+            .collect();
+        for s in &data.trials[1].samples[..200] {
+            ups.iter_mut().for_each(|u| u.push(&m, s).unwrap());
+        }
+        let reports: Vec<UpdateReport> = ups.iter_mut().map(|u| u.update(&m).unwrap().unwrap()).collect();
+        for r in &reports[1..] {
+            assert!((r.loss_first - reports[0].loss_first).abs() < 1e-6 * reports[0].loss_first.abs().max(1.0));
+            for (a, b) in r.p.iter().zip(&reports[0].p) {
+                assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-3), "{:?} vs {:?}", r.p, reports[0].p);
+            }
+        }
+        assert!(reports[0].p.iter().any(|x| *x != 0.0), "the update moved p");
     }
 }
