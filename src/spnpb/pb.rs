@@ -528,7 +528,7 @@ impl FusedBf16 {
                 ic,
                 loss: loss_kind,
             };
-            if !w.jobs.as_ref().is_some_and(|tx| tx.send(job).is_ok()) {
+            if w.jobs.as_ref().is_none_or(|tx| tx.send(job).is_err()) {
                 break;
             }
             sent += 1;
