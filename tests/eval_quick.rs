@@ -44,7 +44,7 @@ fn eval_basic_quick_runs_and_passes_its_checks() {
         assert_eq!(s["n"], 25, "{s}");
         assert!(s["mean_mm"].as_f64().unwrap().is_finite());
     }
-    assert_eq!(summary.len(), 3 * 6, "3 states × (4 variants + 2 references)");
+    assert_eq!(summary.len(), 3 * 7, "3 states × (4 variants + PB+ST at trained p_k + 2 references)");
     assert_eq!(r["sequence"].as_array().unwrap().len(), 5);
     assert_eq!(r["reading"], "a");
     let checks = r["checks"].as_array().unwrap();

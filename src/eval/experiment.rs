@@ -43,8 +43,11 @@ pub struct Experiment {
     pub scene: String,
     /// One training trial per state.
     pub train: Vec<State>,
-    /// States whose online PB update (p from 0, fresh random motion) is traced.
+    /// States whose online PB update (p from 0, fresh random motion) is traced, each with
+    /// the trained states whose p_k the paper says it approaches (itself, for a trained
+    /// state; E0/E2/E3 for the new Human/Bright period E8, E7 for the new None/Dark E9).
     pub online: Vec<State>,
+    pub online_expect: Vec<Vec<String>>,
     /// States where every variant tries `instructions` (after the online update).
     pub control: Vec<State>,
     pub instructions: Vec<Instruction>,
@@ -73,6 +76,7 @@ impl Experiment {
             name: "basic".into(),
             scene: "basic".into(),
             train,
+            online_expect: ablation.iter().map(|s| vec![s.name.clone()]).collect(),
             online: ablation.clone(),
             control: ablation,
             instructions,
@@ -106,6 +110,7 @@ impl Experiment {
             scene: "advanced".into(),
             train: (0..8).map(|k| st(&format!("E{k}"))).collect(),
             online: vec![st("E8"), st("E9")],
+            online_expect: vec![vec!["E0".into(), "E2".into(), "E3".into()], vec!["E7".into()]],
             control: vec![st("E8")],
             instructions: seven.clone(),
             sequence_state: st("E8"),
@@ -142,6 +147,9 @@ mod tests {
         let e = Experiment::advanced();
         assert_eq!(e.train.len(), 8);
         assert!(e.online.iter().all(|s| !e.train.contains(s)));
+        assert_eq!(e.online_expect.len(), e.online.len());
+        let names: Vec<&str> = e.train.iter().map(|s| s.name.as_str()).collect();
+        assert!(e.online_expect.iter().flatten().all(|n| names.contains(&n.as_str())));
         assert_eq!(e.sequence.len(), 7);
     }
 }

@@ -89,19 +89,20 @@ pub fn markdown(r: &EvalReport) -> String {
         let _ = writeln!(s, "\n## Online PB update (p from 0)\n");
         let _ = writeln!(
             s,
-            "| state | variant | updates | ms/update | final p | |p − p_k(same)| start → end | nearest trained p_k at the end |"
+            "| state | variant | updates | ms/update | final p | expected p_k | distance to it: start → end | nearest trained p_k at the end |"
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
         for o in &r.online {
             let p = o.trajectory.last().map(|(_, p)| fmt_p(p)).unwrap_or_else(|| "(no update)".into());
-            let own = match (o.own_distance_start, o.own_distance_end) {
+            let own = match (o.expected_distance_start, o.expected_distance_end) {
                 (Some(a), Some(b)) => format!("{a:.3} → {b:.3}"),
-                _ => "– (new state)".into(),
+                _ => "–".into(),
             };
+            let expected = format!("{}{}", o.expected.join("/"), if o.ends_near_expected { " ✓" } else { " ✗" });
             let near: Vec<String> = o.end_distances.iter().take(3).map(|(n, d)| format!("{n} ({d:.3})")).collect();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {:.2} | {p} | {own} | {} |",
+                "| {} | {} | {} | {:.2} | {p} | {expected} | {own} | {} |",
                 o.state,
                 o.variant,
                 o.updates,
@@ -116,9 +117,12 @@ pub fn markdown(r: &EvalReport) -> String {
         "\n## View control\n\nError: distance from the object's centre to the line of sight of the camera at its \
          actual pose after the motion settled (nearest target for instructions naming several). \
          `{}` and `{}` are references, not learned: uniformly random joint targets, and aiming with the \
-         rigid arm's kinematics knowing where the object is.\n",
+         rigid arm's kinematics knowing where the object is. `{}` (trained states only) is SPNPB with \
+         the p_k learned for the state instead of the online p: the model's error without the online \
+         update's.\n",
         super::run::RANDOM,
-        super::run::RIGID_IK
+        super::run::RIGID_IK,
+        super::run::TRAINED_PK
     );
     let _ =
         writeln!(s, "| state | variant | n | mean [mm] | variance [mm²] | std [mm] | nearest object is the target |");

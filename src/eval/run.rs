@@ -9,7 +9,8 @@
 //!    the online-updated one; the error is the distance from the object's true centre to
 //!    the line of sight of the camera at its actual (sagging, ringing) pose after the
 //!    motion settled. Two references that are not learned: uniformly random joint targets
-//!    (chance), and aiming by the rigid-arm kinematics knowing where the object is.
+//!    (chance), and aiming by the rigid-arm kinematics knowing where the object is; and,
+//!    in states that were trained, PB+ST with the trained p_k instead of the online p.
 //! 6. The instruction sequence with SPNPB, as a contact sheet of the camera's images.
 //!
 //! Seeds: everything derives from one `seed` (see [`seed_of`]); the simulator's physics
@@ -49,6 +50,8 @@ pub const VARIANTS: [(bool, bool); 4] = [(true, true), (false, true), (true, fal
 pub const RANDOM: &str = "random u";
 /// Name of the kinematic reference: rigid-arm aiming that knows the object's position.
 pub const RIGID_IK: &str = "rigid IK";
+/// Name of the diagnostic run of PB+ST with the state's trained p_k (trained states only).
+pub const TRAINED_PK: &str = "PB+ST at trained p_k";
 
 /// How one run is sized. [`EvalSettings::full`] is the paper's; [`EvalSettings::quick`]
 /// is the reduced run for CI.
@@ -198,12 +201,16 @@ pub struct OnlineInfo {
     pub updates: usize,
     /// Time since the first sample, s, and p after each update.
     pub trajectory: Vec<(f64, Vec<f32>)>,
-    /// Distance from p to the same state's trained p_k after each update (when the state
+    /// The trained states whose p_k the update should approach (the state itself when it
     /// was trained).
-    pub own_distance: Vec<(f64, f64)>,
-    /// Distance from p = 0 to the same state's trained p_k.
-    pub own_distance_start: Option<f64>,
-    pub own_distance_end: Option<f64>,
+    pub expected: Vec<String>,
+    /// Distance from p to the nearest expected p_k after each update.
+    pub expected_distance: Vec<(f64, f64)>,
+    /// That distance from p = 0, and at the end.
+    pub expected_distance_start: Option<f64>,
+    pub expected_distance_end: Option<f64>,
+    /// Whether the nearest trained p_k at the end is an expected one.
+    pub ends_near_expected: bool,
     /// Distance from the final p to every trained p_k, nearest first.
     pub end_distances: Vec<(String, f64)>,
     /// Mean time of one update, ms.
@@ -604,11 +611,14 @@ pub fn run(
     let fresh = collect_all(cfg, exp, st, &exp.online, 2, st.online_s)?;
     let mut online = Vec::new();
     let mut online_p: BTreeMap<(String, String), Vec<f32>> = BTreeMap::new();
-    for (state, samples) in exp.online.iter().zip(&fresh) {
+    for ((state, expected), samples) in exp.online.iter().zip(&exp.online_expect).zip(&fresh) {
         for (variant, model) in models.iter().filter(|(_, m)| m.net_config().parametric_bias) {
             let mut up = PbUpdater::new(model, st.pb.clone())?;
             up.reset_zero();
-            let own = model.pb_table().get(&state.name).map(|p| p.to_vec());
+            let targets: Vec<Vec<f32>> =
+                expected.iter().filter_map(|n| model.pb_table().get(n).map(|p| p.to_vec())).collect();
+            let near = |p: &[f32]| targets.iter().map(|t| dist(p, t)).fold(f64::INFINITY, f64::min);
+            let own = (!targets.is_empty()).then_some(());
             let t0 = samples.first().map(|s| s.t).unwrap_or(0.0);
             let (mut trajectory, mut own_distance) = (Vec::new(), Vec::new());
             let mut spent = 0.0;
@@ -616,8 +626,8 @@ pub fn run(
                 up.push(model, s)?;
                 if let Some(rep) = up.update(model)? {
                     spent += rep.elapsed.as_secs_f64();
-                    if let Some(o) = &own {
-                        own_distance.push((s.t - t0, dist(&rep.p, o)));
+                    if own.is_some() {
+                        own_distance.push((s.t - t0, near(&rep.p)));
                     }
                     trajectory.push((s.t - t0, rep.p));
                 }
@@ -641,10 +651,12 @@ pub fn run(
                 samples: samples.len(),
                 updates: trajectory.len(),
                 update_ms: if trajectory.is_empty() { 0.0 } else { spent * 1e3 / trajectory.len() as f64 },
-                own_distance_start: own.as_ref().map(|o| dist(&zero, o)),
-                own_distance_end: own.as_ref().map(|o| dist(&p, o)),
+                expected_distance_start: own.map(|_| near(&zero)),
+                expected_distance_end: own.map(|_| near(&p)),
+                ends_near_expected: end_distances.first().is_some_and(|(n, _)| expected.contains(n)),
+                expected: expected.clone(),
                 trajectory,
-                own_distance,
+                expected_distance: own_distance,
                 end_distances,
             });
             online_p.insert((state.name.clone(), variant.clone()), p);
@@ -667,6 +679,15 @@ pub fn run(
             let mut policy = Policy::Model { model, p, controller };
             control.extend(view_control(cfg, exp, st, state, seed, variant, &mut policy, &exp.instructions, None)?);
         }
+        // Where the state was trained: SPNPB with that trial's p_k instead of the online p,
+        // which separates the model's error from the online update's.
+        if let Some(pk) = models[0].1.pb_table().get(&state.name) {
+            let (model, p) = (&models[0].1, pk.to_vec());
+            let controller = ViewController::new(st.control.clone(), cfg.arm.limits.clone())?;
+            let mut policy = Policy::Model { model, p, controller };
+            let name = TRAINED_PK;
+            control.extend(view_control(cfg, exp, st, state, seed, name, &mut policy, &exp.instructions, None)?);
+        }
         let mut policy = Policy::Random(ChaCha8Rng::seed_from_u64(seed_of(st.seed, 4, k)));
         control.extend(view_control(cfg, exp, st, state, seed, RANDOM, &mut policy, &exp.instructions, None)?);
         control.extend(view_control(
@@ -680,7 +701,7 @@ pub fn run(
             &exp.instructions,
             None,
         )?);
-        log(&format!("view control in {}: {} runs", state.name, exp.instructions.len() * (models.len() + 2)));
+        log(&format!("view control in {}: done", state.name));
     }
     let summary = summarize(&control);
     timings.insert("control_s".into(), t.elapsed().as_secs_f64());
@@ -773,13 +794,13 @@ fn figures(r: &EvalReport, out: &Path) -> Result<Vec<String>> {
     let series: Vec<(String, Vec<(f64, f64)>)> = r
         .online
         .iter()
-        .filter(|o| !o.own_distance.is_empty())
-        .map(|o| (format!("{} in {}", o.variant, o.state), o.own_distance.clone()))
+        .filter(|o| !o.expected_distance.is_empty())
+        .map(|o| (format!("{} in {} (to {})", o.variant, o.state, o.expected.join("/")), o.expected_distance.clone()))
         .collect();
     if !series.is_empty() {
         plot::line_chart_png(
             &out.join("pb_distance.png"),
-            "Online update: distance from p to the same state's trained p_k",
+            "Online update: distance from p to the expected trained p_k",
             ["time since the first sample [s]", "|p - p_k|"],
             &series,
         )?;
@@ -860,14 +881,14 @@ fn checks(r: &EvalReport) -> Vec<Check> {
         detail: format!("mean error PB {pb:.0} mm, None {none:.0} mm"),
     });
     let moved: Vec<&OnlineInfo> =
-        r.online.iter().filter(|o| o.variant == "PB+ST" && o.own_distance_end.is_some()).collect();
+        r.online.iter().filter(|o| o.variant == "PB+ST" && o.expected_distance_end.is_some()).collect();
     if !moved.is_empty() {
-        let closer = moved.iter().filter(|o| o.own_distance_end < o.own_distance_start).count();
+        let closer = moved.iter().filter(|o| o.expected_distance_end < o.expected_distance_start).count();
         out.push(Check {
-            name: "online updates approach the same state's p_k".into(),
+            name: "online updates approach the expected p_k".into(),
             passed: 2 * closer > moved.len(),
             detail: format!(
-                "{closer} of {} PB+ST online runs end nearer to their state's p_k than p = 0 is",
+                "{closer} of {} PB+ST online runs end nearer to their expected p_k than p = 0 is",
                 moved.len()
             ),
         });

@@ -31,6 +31,14 @@ pub struct PbConfig {
     /// Momentum (PyTorch semantics: `b ← μ·b + g`, `p ← p − lr·b`), kept across updates
     /// and cleared by a reset. Default 0.9.
     pub momentum: f64,
+    /// How far p may go beyond the trained p_k, per dimension, as a fraction of their
+    /// spread (at least 0.1): after each step p is projected into
+    /// `[min_k p_k − m·spread, max_k p_k + m·spread]` and the momentum of a clamped
+    /// dimension is cleared. Not in the paper: outside the trained PB the network only
+    /// extrapolates, and in a new room the gradient can keep pushing p outward without end
+    /// (measured in the advanced experiment without the bound: p reached (−53, +52) while
+    /// every trained |p_k| < 0.6). Default 0.5; `inf` disables it.
+    pub bound_margin: f64,
     /// How many trajectory points are kept (oldest dropped). Default 10000.
     pub max_trajectory: usize,
     /// Precision of the matrix products. Default `bf16`: on CPUs with AMX it is several
@@ -51,6 +59,7 @@ impl Default for PbConfig {
             epochs: 3,
             learning_rate: 0.5,
             momentum: 0.9,
+            bound_margin: 0.5,
             max_trajectory: 10_000,
             precision: PbPrecision::Bf16,
             threads: 2,
@@ -67,6 +76,9 @@ impl PbConfig {
         }
         if self.epochs == 0 {
             return bad("pb: epochs must be at least 1");
+        }
+        if self.bound_margin.is_nan() || self.bound_margin < 0.0 {
+            return bad("pb: bound_margin must be ≥ 0 (inf disables the bound)");
         }
         if !(1..=8).contains(&self.threads) {
             return bad("pb: threads must be within 1–8");
@@ -124,6 +136,8 @@ pub struct PbUpdater {
     trajectory: std::collections::VecDeque<PbPoint>,
     weights: PassWeights,
     fused: Option<FusedBf16>,
+    /// Per dimension of p, the box of `bound_margin`.
+    bounds: Vec<(f32, f32)>,
 }
 
 impl PbUpdater {
@@ -137,9 +151,22 @@ impl PbUpdater {
         let n_p = model.n_p() as i64;
         let weights = PassWeights::new(model, PbPrecision::F32);
         let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max, cfg.threads));
+        let table = &model.pb_table().values;
+        let bounds = (0..n_p as usize)
+            .map(|d| {
+                let (lo, hi) =
+                    table.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| (a.min(p[d]), b.max(p[d])));
+                if !(lo.is_finite() && hi.is_finite()) || cfg.bound_margin.is_infinite() {
+                    return (f32::NEG_INFINITY, f32::INFINITY);
+                }
+                let m = (cfg.bound_margin * f64::from(hi - lo).max(0.1)) as f32;
+                (lo - m, hi + m)
+            })
+            .collect();
         Ok(PbUpdater {
             weights,
             fused,
+            bounds,
             u_buf: Tensor::zeros([cfg.n_max as i64, N_U as i64], (Kind::Float, tch::Device::Cpu)),
             s_buf: Tensor::zeros([cfg.n_max as i64, n_s as i64], (Kind::Float, tch::Device::Cpu)),
             cfg,
@@ -277,9 +304,13 @@ impl PbUpdater {
             }
             last = loss;
             // b ← μ·b + g;  p ← p − lr·b
-            for ((p, b), g) in self.p.iter_mut().zip(&mut self.velocity).zip(&g) {
+            for (((p, b), g), (lo, hi)) in self.p.iter_mut().zip(&mut self.velocity).zip(&g).zip(&self.bounds) {
                 *b = self.cfg.momentum as f32 * *b + g;
                 *p -= self.cfg.learning_rate as f32 * *b;
+                if *p < *lo || *p > *hi {
+                    *p = p.clamp(*lo, *hi);
+                    *b = 0.0;
+                }
             }
         }
         if !self.p().iter().all(|x| x.is_finite()) {
@@ -774,5 +805,29 @@ mod tests {
             }
         }
         assert!(reports[0].p.iter().any(|x| *x != 0.0), "the update moved p");
+    }
+
+    /// However hard the data pushes, p stays in the box around the trained p_k.
+    #[test]
+    fn p_stays_within_the_bound() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(64);
+        let data = world.dataset(&[("a", -0.5), ("b", 0.5)], 200, 6);
+        let cfg = TrainConfig { max_epochs: 10, val_fraction: 0.0, ..TrainConfig::default() };
+        let m = train(&data, &cfg, |_| {}).unwrap().model;
+        let pb = PbConfig { learning_rate: 50.0, bound_margin: 0.5, ..PbConfig::default() };
+        let mut up = PbUpdater::new(&m, pb).unwrap();
+        let far = world.dataset(&[("far", 8.0)], 300, 7);
+        let t = m.pb_table();
+        for s in &far.trials[0].samples {
+            up.push(&m, s).unwrap();
+            if let Some(r) = up.update(&m).unwrap() {
+                for (d, x) in r.p.iter().enumerate() {
+                    let (lo, hi) = (t.values[0][d].min(t.values[1][d]), t.values[0][d].max(t.values[1][d]));
+                    let m = 0.5 * (hi - lo).max(0.1) + 1e-6;
+                    assert!(*x >= lo - m && *x <= hi + m, "p {:?} left the box of {:?}", r.p, t.values);
+                }
+            }
+        }
     }
 }
