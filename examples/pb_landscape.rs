@@ -63,28 +63,36 @@ fn main() {
 }
 
 /// Where online updates from p = 0 end on each trial's sample stream, for a grid of
-/// learning rates and momenta: the fraction of trials whose nearest trained p_k is their own.
-#[allow(dead_code)]
+/// learning rates and momenta: how many trials end nearest their own trained p_k, and the
+/// path length of p over the last 250 updates (how much it still jitters).
 pub fn sweep(m: &Spnpb, data: &Dataset) {
     let tab = m.pb_table().clone();
-    for lr in [0.02, 0.05, 0.1, 0.2, 0.5, 1.0] {
-        for mom in [0.0, 0.5, 0.9] {
+    for lr in [0.05, 0.1, 0.2, 0.5] {
+        for mom in [0.5, 0.9] {
             let mut right = 0;
             let mut ends = vec![];
+            let mut path = 0.0f32;
             for t in &data.trials {
-                let mut up =
-                    PbUpdater::new(m, PbConfig { learning_rate: lr, momentum: mom, ..PbConfig::default() }).unwrap();
-                for s in t.samples.iter().take(600) {
+                let cfg = PbConfig { learning_rate: lr, momentum: mom, ..PbConfig::default() };
+                let mut up = PbUpdater::new(m, cfg).unwrap();
+                let mut last: Option<Vec<f32>> = None;
+                for (i, s) in t.samples.iter().take(600).enumerate() {
                     up.push(m, s).unwrap();
                     let _ = up.update(m);
+                    let p = up.p();
+                    if let (Some(l), true) = (&last, i >= 350) {
+                        path += l.iter().zip(&p).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+                    }
+                    last = Some(p);
                 }
                 let (near, _) = tab.nearest(&up.p()).unwrap();
                 if near == t.name {
                     right += 1;
                 }
-                ends.push(format!("{}→{}", t.name, near));
+                ends.push(format!("{}->{}", t.name, near));
             }
-            println!("lr {lr} μ {mom}: {right}/{} right  {}", data.trials.len(), ends.join(" "));
+            let n = data.trials.len();
+            println!("lr {lr} mom {mom}: {right}/{n} right, path {:.2} per trial  {}", path / n as f32, ends.join(" "));
         }
     }
 }

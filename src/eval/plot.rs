@@ -163,7 +163,10 @@ pub fn pb_map_png(
         for (i, segments) in traj_segments.iter().enumerate() {
             let c = color(i);
             for seg in segments {
-                chart.draw_series(LineSeries::new(seg.iter().copied(), c.stroke_width(2)))?;
+                // Segment by segment: plotters joins a thick polyline's segments with
+                // unlimited miters, which shoot far out of the chart at sharp turns (an
+                // oscillating trajectory has many).
+                chart.draw_series(seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], c.stroke_width(2))))?;
             }
             let first = segments.first().and_then(|s| s.first());
             let last = segments.last().and_then(|s| s.last());
@@ -375,7 +378,10 @@ pub fn line_chart_png(
             let c = color(i);
             let n: usize = segments.iter().map(Vec::len).sum();
             for seg in segments {
-                chart.draw_series(LineSeries::new(seg.iter().copied(), c.stroke_width(2)))?;
+                // Segment by segment: plotters joins a thick polyline's segments with
+                // unlimited miters, which shoot far out of the chart at sharp turns (an
+                // oscillating trajectory has many).
+                chart.draw_series(seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], c.stroke_width(2))))?;
                 if n <= 40 {
                     chart.draw_series(seg.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
                 }
@@ -1229,5 +1235,26 @@ mod tests {
         let pts = [(0.0, 0.0), (1.0, f64::NAN), (2.0, 2.0), (3.0, 3.0), (f64::INFINITY, 0.0)];
         assert_eq!(finite_runs(pts.into_iter()), vec![vec![(0.0, 0.0)], vec![(2.0, 2.0), (3.0, 3.0)]]);
         assert!(finite_runs(std::iter::empty()).is_empty());
+    }
+
+    /// A sharply zigzagging trajectory (an oscillating online update) stays inside the
+    /// plot: no pixel of its colour in the left margin, where the y-axis labels are.
+    #[test]
+    fn zigzag_trajectory_stays_inside_the_plot() {
+        let dir = out_dir("zigzag");
+        let path = dir.join("zig.png");
+        let zig: Vec<[f64; 2]> = (0..300)
+            .map(|i| if i % 2 == 0 { [0.0, 0.0 + 1e-4 * i as f64] } else { [1.0, 1.0 - 1e-4 * i as f64] })
+            .collect();
+        let traj = [Trajectory { label: "zig".into(), points: zig }];
+        pb_map_png(&path, "zigzag", ["x", "y"], &sample_points()[..1], &traj).unwrap();
+        let img = load(&path);
+        let c = PALETTE[0];
+        let outside = (0..img.height())
+            .flat_map(|y| (0..40).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0 == [c.0, c.1, c.2])
+            .count();
+        assert_eq!(outside, 0, "the trajectory was drawn into the left margin");
+        assert!(count_colour(&img, c) > 100, "the trajectory is drawn");
     }
 }

@@ -25,8 +25,10 @@ pub struct PbConfig {
     /// Gradient steps per update, each over the whole buffer. Default 3.
     pub epochs: usize,
     /// SGD learning rate on p (loss = mean NLL over samples and sensor dimensions).
-    /// Default 0.5 (our choice: moves p across the spread of trained p_k in a few dozen
-    /// updates on the simulator's data).
+    /// Default 0.05, our choice: the largest of {0.05, 0.1, 0.2, 0.5} with which updates
+    /// from p = 0 on every training trial's own samples stay steady and end at that trial's
+    /// p_k, for the models of both simulated experiments (`examples/pb_landscape.rs`; at 0.5
+    /// the advanced model's p jumps about and 7 of 8 trials end elsewhere).
     pub learning_rate: f64,
     /// Momentum (PyTorch semantics: `b ← μ·b + g`, `p ← p − lr·b`), kept across updates
     /// and cleared by a reset. Default 0.9.
@@ -57,7 +59,7 @@ impl Default for PbConfig {
             n_max: 200,
             n_thre: 100,
             epochs: 3,
-            learning_rate: 0.5,
+            learning_rate: 0.05,
             momentum: 0.9,
             bound_margin: 0.5,
             max_trajectory: 10_000,
