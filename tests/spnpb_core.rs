@@ -23,13 +23,21 @@ fn quick_cfg() -> TrainConfig {
     TrainConfig { max_epochs: 150, batch_size: 100, patience: 20, ..TrainConfig::default() }
 }
 
+/// The two conditions. The synthetic world shifts each embedding dimension's phase by
+/// c·b (|b| ≤ 2), so at c = ±1 the two trials differ by up to 4 rad and the sines wrap:
+/// no p between the two p_k means anything, and an update from p = 0 wanders off (it
+/// then ended 1.6 from the right p_k, "nearest" to it only by luck). ±0.3 keeps the
+/// conditions distinct (the test below asserts it) and their difference smooth, as a
+/// change of light or room is for the PB.
+const TWO: [(&str, f32); 2] = [("c-neg", -0.3), ("c-pos", 0.3)];
+
 /// One PB+ST model on two conditions, trained once per test binary; each test loads its
 /// own copy from the checkpoint (tch models are not `Sync`).
 fn two_trial_model() -> Spnpb {
     tch::set_num_threads(1);
     static CKPT: OnceLock<(tempfile::TempDir, std::path::PathBuf)> = OnceLock::new();
     let (_, path) = CKPT.get_or_init(|| {
-        let data = world().dataset(&[("c-neg", -1.0), ("c-pos", 1.0)], 400, 1);
+        let data = world().dataset(&TWO, 400, 1);
         let m = train(&data, &quick_cfg(), |_| {}).unwrap().model;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("two.safetensors");
@@ -70,7 +78,7 @@ fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
     assert!(dist > 0.2, "p_k too close: {a:?} vs {b:?}");
 
     let w = world();
-    for (k, (name, c)) in [("c-neg", -1.0f32), ("c-pos", 1.0)].into_iter().enumerate() {
+    for (k, (name, c)) in TWO.into_iter().enumerate() {
         let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + k as u64);
         let mut updates = 0;
@@ -84,6 +92,7 @@ fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
         let p = up.p();
         let (nearest, d) = t.nearest(&p).unwrap();
         assert_eq!(nearest, name, "p = {p:?} is nearest to {nearest} (d = {d}); table {t:?}");
+        assert!(d < 0.25 * dist, "p = {p:?} is {d} from {name}'s p_k, the two p_k are {dist} apart");
         assert_eq!(up.trajectory().len(), 50);
     }
 }
