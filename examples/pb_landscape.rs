@@ -5,27 +5,16 @@
 //! `cargo run --release --example pb_landscape -- reports/basic [pb-st]`. See
 //! `docs/results.md` ("Why the first runs failed").
 use gaze::spnpb::{PbConfig, PbUpdater, Spnpb};
-use gaze::store::Dataset;
+use gaze::store::{Dataset, Sample};
 
 fn main() {
-    let dir = std::env::args().nth(1).expect("report dir");
+    let dir = std::env::args().nth(1).expect("usage: pb_landscape <gaze eval output folder> [model]");
     let model = std::env::args().nth(2).unwrap_or("pb-st".into());
     let m = Spnpb::load(format!("{dir}/models/{model}.safetensors")).unwrap();
     let data = Dataset::read_safetensors(format!("{dir}/dataset.safetensors")).unwrap();
-    let tab = m.pb_table().clone();
     for t in &data.trials {
-        let buf: Vec<_> = t.samples.iter().rev().take(200).collect();
-        let mut row = vec![];
-        for (name, pk) in tab.names.iter().zip(&tab.values) {
-            let mut up = PbUpdater::new(&m, PbConfig { learning_rate: 1e-9, ..PbConfig::default() }).unwrap();
-            up.set_p(&m, pk).unwrap();
-            for s in &buf {
-                up.push(&m, s).unwrap();
-            }
-            let r = up.update(&m).unwrap().unwrap();
-            row.push(format!("{name}:{:.4}", r.loss_first));
-        }
-        println!("{} buffer → {}", t.name, row.join("  "));
+        let buf: Vec<&Sample> = t.samples.iter().rev().take(200).collect();
+        println!("{} buffer → {}", t.name, nll_row(&m, &buf));
     }
     if std::env::var("SWEEP").is_ok() {
         sweep(&m, &data);
@@ -33,10 +22,11 @@ fn main() {
     // Fresh data in each state, as the eval's online step collects it.
     let cfg = gaze::config::Config::load(Some(std::path::Path::new("config/default.toml"))).unwrap();
     for (k, t) in data.trials.iter().enumerate() {
-        let (env, body) = t.name.split_once('-').unwrap();
+        let label = |key: &str| t.labels.iter().find_map(|l| l.strip_prefix(&format!("{key}="))).map(str::to_string);
         let mut sim = cfg.sim.clone();
-        sim.env = env.into();
-        sim.body = body.into();
+        sim.scene = label("scene").unwrap_or(sim.scene);
+        sim.env = label("env").expect("trial has an env label");
+        sim.body = label("body").expect("trial has a body label");
         sim.seed = 777 + k as u64;
         let clock = std::sync::Arc::new(gaze::sim::clock::ManualClock::new());
         let world = gaze::sim::SimWorld::new(&sim, clock.clone()).unwrap();
@@ -47,19 +37,25 @@ fn main() {
         let c =
             gaze::eval::collect::CollectConfig { seconds: 60.0, seed: 777 + k as u64, speed: 60, ..Default::default() };
         let fresh = gaze::eval::collect::collect_random_motion(&w, &clock, &mut vlm, &cfg.arm.limits, &c).unwrap();
-        let buf: Vec<_> = fresh.iter().rev().take(200).collect();
-        let mut row = vec![];
-        for (name, pk) in tab.names.iter().zip(&tab.values) {
-            let mut up = PbUpdater::new(&m, PbConfig { learning_rate: 1e-9, ..PbConfig::default() }).unwrap();
-            up.set_p(&m, pk).unwrap();
-            for s in &buf {
-                up.push(&m, s).unwrap();
-            }
-            let r = up.update(&m).unwrap().unwrap();
-            row.push(format!("{name}:{:.4}", r.loss_first));
-        }
-        println!("fresh {} buffer → {}", t.name, row.join("  "));
+        let buf: Vec<&Sample> = fresh.iter().rev().take(200).collect();
+        println!("fresh {} buffer → {}", t.name, nll_row(&m, &buf));
     }
+}
+
+/// The NLL of `buf` at every trained p_k (an update with a vanishing step reports it).
+fn nll_row(m: &Spnpb, buf: &[&Sample]) -> String {
+    let tab = m.pb_table();
+    let mut row = vec![];
+    for (name, pk) in tab.names.iter().zip(&tab.values) {
+        let mut up = PbUpdater::new(m, PbConfig { learning_rate: 1e-9, ..PbConfig::default() }).unwrap();
+        up.set_p(m, pk).unwrap();
+        for s in buf {
+            up.push(m, s).unwrap();
+        }
+        let r = up.update(m).unwrap().unwrap();
+        row.push(format!("{name}:{:.4}", r.loss_first));
+    }
+    row.join("  ")
 }
 
 /// Where online updates from p = 0 end on each trial's sample stream, for a grid of

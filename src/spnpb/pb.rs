@@ -41,6 +41,13 @@ pub struct PbConfig {
     /// (measured in the advanced experiment without the bound: p reached (−53, +52) while
     /// every trained |p_k| < 0.6). Default 0.5; `inf` disables it.
     pub bound_margin: f64,
+    /// Largest gradient norm a step uses (a longer gradient is scaled down to it). Not in
+    /// the paper: the NLL's gradient in p grows as the learned variances shrink, and on a
+    /// model that fits its data tightly the first steps from p = 0 overshoot into a wrong
+    /// basin (measured on the two-trial synthetic model of `tests/spnpb_core.rs`: without
+    /// the clip p ended 0.84 from its trial's p_k, with it 0.04). Default 1; `inf`
+    /// disables it.
+    pub max_grad_norm: f64,
     /// How many trajectory points are kept (oldest dropped). Default 10000.
     pub max_trajectory: usize,
     /// Precision of the matrix products. Default `bf16`: on CPUs with AMX it is several
@@ -62,6 +69,7 @@ impl Default for PbConfig {
             learning_rate: 0.05,
             momentum: 0.9,
             bound_margin: 0.5,
+            max_grad_norm: 1.0,
             max_trajectory: 10_000,
             precision: PbPrecision::Bf16,
             threads: 2,
@@ -78,6 +86,9 @@ impl PbConfig {
         }
         if self.epochs == 0 {
             return bad("pb: epochs must be at least 1");
+        }
+        if self.max_grad_norm.is_nan() || self.max_grad_norm <= 0.0 {
+            return bad("pb: max_grad_norm must be positive (inf disables the clip)");
         }
         if self.bound_margin.is_nan() || self.bound_margin < 0.0 {
             return bad("pb: bound_margin must be ≥ 0 (inf disables the bound)");
@@ -306,6 +317,9 @@ impl PbUpdater {
             }
             last = loss;
             // b ← μ·b + g;  p ← p − lr·b
+            let norm = g.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+            let scale = if norm > self.cfg.max_grad_norm { (self.cfg.max_grad_norm / norm) as f32 } else { 1.0 };
+            let g: Vec<f32> = g.iter().map(|x| x * scale).collect();
             for (((p, b), g), (lo, hi)) in self.p.iter_mut().zip(&mut self.velocity).zip(&g).zip(&self.bounds) {
                 *b = self.cfg.momentum as f32 * *b + g;
                 *p -= self.cfg.learning_rate as f32 * *b;
