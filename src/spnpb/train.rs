@@ -43,9 +43,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Precision of the training batches' matrix products (weights, gradients and the
     /// optimizer stay fp32; the held-out loss is always evaluated in fp32). Default
-    /// `bf16`: several times faster on CPUs with AMX, and the held-out loss it reaches
-    /// matches fp32's (`cargo bench --bench spnpb`, "train_to_convergence"). Use `f32` on
-    /// CPUs without bf16 support.
+    /// `bf16`: on the 2-core reference machine (AMX) an epoch of 6000 samples takes 277 ms
+    /// against 367 ms in fp32 at 1 thread, and 400 epochs reach a held-out loss of −1.473
+    /// against fp32's −1.470 (`cargo bench --bench spnpb`). Use `f32` on CPUs without bf16
+    /// support.
     pub precision: super::PbPrecision,
 }
 
