@@ -152,21 +152,12 @@ pub fn pb_map_png(
 
     render_png(path, CHART_SIZE, |root| {
         let plot_area = draw_header(root, title, &legend)?;
-        let mut chart = ChartBuilder::on(&plot_area)
-            .margin(12)
-            .margin_right(24)
-            .x_label_area_size(44)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)?;
-        configure_mesh(&mut chart, axes[0], axes[1])?;
+        let mut chart = xy_chart(&plot_area, x_range, y_range, axes)?;
 
         for (i, segments) in traj_segments.iter().enumerate() {
             let c = color(i);
             for seg in segments {
-                // Segment by segment: plotters joins a thick polyline's segments with
-                // unlimited miters, which shoot far out of the chart at sharp turns (an
-                // oscillating trajectory has many).
-                chart.draw_series(seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], c.stroke_width(2))))?;
+                draw_polyline(&mut chart, seg, c)?;
             }
             let first = segments.first().and_then(|s| s.first());
             let last = segments.last().and_then(|s| s.last());
@@ -367,21 +358,12 @@ pub fn line_chart_png(
 
     render_png(path, CHART_SIZE, |root| {
         let plot_area = draw_header(root, title, &legend)?;
-        let mut chart = ChartBuilder::on(&plot_area)
-            .margin(12)
-            .margin_right(24)
-            .x_label_area_size(44)
-            .y_label_area_size(64)
-            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)?;
-        configure_mesh(&mut chart, axes[0], axes[1])?;
+        let mut chart = xy_chart(&plot_area, x_range, y_range, axes)?;
         for (i, segments) in runs.iter().enumerate() {
             let c = color(i);
             let n: usize = segments.iter().map(Vec::len).sum();
             for seg in segments {
-                // Segment by segment: plotters joins a thick polyline's segments with
-                // unlimited miters, which shoot far out of the chart at sharp turns (an
-                // oscillating trajectory has many).
-                chart.draw_series(seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], c.stroke_width(2))))?;
+                draw_polyline(&mut chart, seg, c)?;
                 if n <= 40 {
                     chart.draw_series(seg.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
                 }
@@ -714,15 +696,40 @@ fn pixel_bounds<DB: DrawingBackend, CT: CoordTranslate>(area: &DrawingArea<DB, C
     Rect { x0: xr.start, y0: yr.start, x1: xr.end, y1: yr.end }
 }
 
-fn configure_mesh(
-    chart: &mut ChartContext<
-        '_,
-        Canvas<'_>,
-        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
-    >,
-    x_desc: &str,
-    y_desc: &str,
-) -> Result<(), DrawErr> {
+/// A chart with two continuous axes on the shared canvas.
+type XyChart<'a, 'b> = ChartContext<
+    'a,
+    Canvas<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The x–y chart both the PB map and the line chart draw on: the same margins, label
+/// areas and mesh.
+fn xy_chart<'a, 'b>(
+    area: &'a Area<'b>,
+    x: (f64, f64),
+    y: (f64, f64),
+    axes: [&str; 2],
+) -> Result<XyChart<'a, 'b>, DrawErr> {
+    let mut chart = ChartBuilder::on(area)
+        .margin(12)
+        .margin_right(24)
+        .x_label_area_size(44)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)?;
+    configure_mesh(&mut chart, axes[0], axes[1])?;
+    Ok(chart)
+}
+
+/// A thick polyline drawn segment by segment: plotters joins a thick polyline's segments
+/// with unlimited miters, which shoot far out of the chart at sharp turns (an oscillating
+/// trajectory has many).
+fn draw_polyline(chart: &mut XyChart<'_, '_>, points: &[(f64, f64)], c: RGBColor) -> Result<(), DrawErr> {
+    chart.draw_series(points.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], c.stroke_width(2))))?;
+    Ok(())
+}
+
+fn configure_mesh(chart: &mut XyChart<'_, '_>, x_desc: &str, y_desc: &str) -> Result<(), DrawErr> {
     chart
         .configure_mesh()
         .x_desc(x_desc)

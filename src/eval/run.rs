@@ -618,16 +618,16 @@ pub fn run(
             let targets: Vec<Vec<f32>> =
                 expected.iter().filter_map(|n| model.pb_table().get(n).map(|p| p.to_vec())).collect();
             let near = |p: &[f32]| targets.iter().map(|t| dist(p, t)).fold(f64::INFINITY, f64::min);
-            let own = (!targets.is_empty()).then_some(());
+            let has_targets = !targets.is_empty();
             let t0 = samples.first().map(|s| s.t).unwrap_or(0.0);
-            let (mut trajectory, mut own_distance) = (Vec::new(), Vec::new());
+            let (mut trajectory, mut expected_distance) = (Vec::new(), Vec::new());
             let mut spent = 0.0;
             for s in samples {
                 up.push(model, s)?;
                 if let Some(rep) = up.update(model)? {
                     spent += rep.elapsed.as_secs_f64();
-                    if own.is_some() {
-                        own_distance.push((s.t - t0, near(&rep.p)));
+                    if has_targets {
+                        expected_distance.push((s.t - t0, near(&rep.p)));
                     }
                     trajectory.push((s.t - t0, rep.p));
                 }
@@ -651,12 +651,12 @@ pub fn run(
                 samples: samples.len(),
                 updates: trajectory.len(),
                 update_ms: if trajectory.is_empty() { 0.0 } else { spent * 1e3 / trajectory.len() as f64 },
-                expected_distance_start: own.map(|_| near(&zero)),
-                expected_distance_end: own.map(|_| near(&p)),
+                expected_distance_start: has_targets.then(|| near(&zero)),
+                expected_distance_end: has_targets.then(|| near(&p)),
                 ends_near_expected: end_distances.first().is_some_and(|(n, _)| expected.contains(n)),
                 expected: expected.clone(),
                 trajectory,
-                expected_distance: own_distance,
+                expected_distance,
                 end_distances,
             });
             online_p.insert((state.name.clone(), variant.clone()), p);

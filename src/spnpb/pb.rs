@@ -797,15 +797,22 @@ mod tests {
         }
     }
 
+    /// A PB+ST model (N_v = 64) briefly trained on two synthetic trials at c = ±`c`, with
+    /// its world and data.
+    fn two_trial_model(c: f32, n: usize, seed: u64) -> (SyntheticWorld, crate::store::Dataset, Spnpb) {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(64);
+        let data = world.dataset(&[("a", -c), ("b", c)], n, seed);
+        let cfg = TrainConfig { max_epochs: 10, val_fraction: 0.0, ..TrainConfig::default() };
+        let m = train(&data, &cfg, |_| {}).unwrap().model;
+        (world, data, m)
+    }
+
     /// Splitting the buffer's rows over lanes (threads) changes only the order of sums
     /// (and the blocking of the products): loss and p agree with one lane's to ~1e-5.
     #[test]
     fn lanes_agree_with_one_lane() {
-        tch::set_num_threads(1);
-        let world = SyntheticWorld::new(64);
-        let data = world.dataset(&[("a", -1.0), ("b", 1.0)], 300, 5);
-        let cfg = TrainConfig { max_epochs: 10, val_fraction: 0.0, ..TrainConfig::default() };
-        let m = train(&data, &cfg, |_| {}).unwrap().model;
+        let (_, data, m) = two_trial_model(1.0, 300, 5);
         let mut ups: Vec<PbUpdater> = [1, 2, 3]
             .iter()
             .map(|&threads| PbUpdater::new(&m, PbConfig { threads, ..PbConfig::default() }).unwrap())
@@ -826,11 +833,7 @@ mod tests {
     /// However hard the data pushes, p stays in the box around the trained p_k.
     #[test]
     fn p_stays_within_the_bound() {
-        tch::set_num_threads(1);
-        let world = SyntheticWorld::new(64);
-        let data = world.dataset(&[("a", -0.5), ("b", 0.5)], 200, 6);
-        let cfg = TrainConfig { max_epochs: 10, val_fraction: 0.0, ..TrainConfig::default() };
-        let m = train(&data, &cfg, |_| {}).unwrap().model;
+        let (world, _, m) = two_trial_model(0.5, 200, 6);
         let pb = PbConfig { learning_rate: 50.0, bound_margin: 0.5, ..PbConfig::default() };
         let mut up = PbUpdater::new(&m, pb).unwrap();
         let far = world.dataset(&[("far", 8.0)], 300, 7);
