@@ -5,10 +5,14 @@
 //! takes longer than the bf16 matrix product that produced them), and every small op costs
 //! a dispatch. These passes read each value once and do the arithmetic in fp32: a rational
 //! tanh (Eigen's `generic_fast_tanh_float`, error < 2e-6, far below bf16's 4e-3 resolution)
-//! and a polynomial exp (relative error < 3e-7). They are compiled for AVX-512 and AVX2 and
-//! picked at run time.
+//! and a polynomial exp (relative error < 3e-7). The screening pass is compiled for
+//! AVX-512 and AVX2 and picked at run time; the PB update's passes have hand-written
+//! AVX-512 versions (`avx512`), with the portable code as the fallback.
 
 use tch::{Kind, Tensor};
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 const CLAMP: f32 = 7.905_311;
 const A: [f32; 7] =
@@ -104,26 +108,24 @@ fn has_avx512() -> bool {
     }
 }
 
-/// Defines `pub fn $name` whose body is compiled twice, plain and for AVX-512, and picks
-/// the AVX-512 build when the CPU has it.
+/// Defines `pub fn $name` with the generic body given here, which calls the hand-written
+/// AVX-512 version of the same name in [`avx512`] instead when the CPU has AVX-512F/BW.
 macro_rules! kernel {
-    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+    ($(#[$doc:meta])* fn $name:ident / $generic:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$doc])*
         pub fn $name($($arg: $ty),*) $(-> $ret)? {
-            #[inline(always)]
-            fn body($($arg: $ty),*) $(-> $ret)? $body
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
-            unsafe fn avx512($($arg: $ty),*) $(-> $ret)? {
-                body($($arg),*)
-            }
             #[cfg(target_arch = "x86_64")]
             if has_avx512() {
-                // SAFETY: the CPU has the features `avx512` was compiled for.
-                return unsafe { avx512($($arg),*) };
+                // SAFETY: the CPU has the features the AVX-512 version was compiled for,
+                // and it reads and writes only within the slices it is given.
+                return unsafe { avx512::$name($($arg),*) };
             }
-            body($($arg),*)
+            $generic($($arg),*)
         }
+
+        /// The portable version (what runs without AVX-512).
+        #[allow(dead_code)] // called directly only by the tests on AVX-512 machines
+        fn $generic($($arg: $ty),*) $(-> $ret)? $body
     };
 }
 
@@ -133,7 +135,7 @@ const L: usize = 16;
 kernel! {
     /// Forward through one tanh layer: `t = tanh(z + bias)` row by row (`z` bf16 [N, H]);
     /// writes `t` as bf16 for the next product and `1 − t²` (fp32) for the backward pass.
-    fn tanh_fwd_bf16(z: &[u16], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+    fn tanh_fwd_bf16 / tanh_fwd_bf16_generic(z: &[u16], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
         let w = bias.len();
         for ((zr, hr), dr) in z.chunks_exact(w).zip(h.chunks_exact_mut(w)).zip(d.chunks_exact_mut(w)) {
             for (((zv, b), hv), dv) in zr.iter().zip(bias).zip(hr.iter_mut()).zip(dr.iter_mut()) {
@@ -148,7 +150,7 @@ kernel! {
 kernel! {
     /// The first layer from its inputs: `t = tanh(bias + x·W)` for `x` [N, K] and `w`
     /// [K, H] (fp32, K small: the N_u = 4 commanded angles); writes `t` as bf16 and `1 − t²`.
-    fn first_layer_fwd(x: &[f32], w: &[f32], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+    fn first_layer_fwd / first_layer_fwd_generic(x: &[f32], w: &[f32], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
         let hw = bias.len();
         let kk = w.len() / hw;
         let mut z = vec![0f32; hw];
@@ -168,7 +170,7 @@ kernel! {
 
 kernel! {
     /// Backward through a tanh: `g_out = bf16(g · (1 − t²))`.
-    fn mul_d_bf16(g: &[u16], d: &[f32], g_out: &mut [u16]) {
+    fn mul_d_bf16 / mul_d_bf16_generic(g: &[u16], d: &[f32], g_out: &mut [u16]) {
         for ((gv, dv), ov) in g.iter().zip(d).zip(g_out.iter_mut()) {
             *ov = f32_to_bf16(bf16_to_f32(*gv) * dv);
         }
@@ -177,7 +179,7 @@ kernel! {
 
 kernel! {
     /// Backward through the first tanh, summed over rows: `Σ_rows g · (1 − t²)` [H].
-    fn mul_d_colsum(g: &[u16], d: &[f32], out: &mut [f64]) {
+    fn mul_d_colsum / mul_d_colsum_generic(g: &[u16], d: &[f32], out: &mut [f64]) {
         let w = out.len();
         let mut acc = vec![0f32; w];
         for (gr, dr) in g.chunks_exact(w).zip(d.chunks_exact(w)) {
@@ -195,7 +197,7 @@ kernel! {
     /// gradient of the loss sum scaled by `ic` (1 / the element count of the whole batch,
     /// for the mean) as bf16 into `g` [N, 2·S] (zero where the clamp is active) and returns
     /// Σ (log σ̂² + r²/σ̂²); the mean NLL is ½·(that / count + ln 2π).
-    fn nll_grad(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, ic: f32, g: &mut [u16]) -> f64 {
+    fn nll_grad / nll_grad_generic(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, ic: f32, g: &mut [u16]) -> f64 {
         let ns = bias.len() / 2;
         let (bm, bl) = bias.split_at(ns);
         let mut total = 0f64;
@@ -231,7 +233,7 @@ kernel! {
 kernel! {
     /// Squared error of raw outputs `out` (bf16 [N, S], plus `bias`) against `s`; the
     /// gradient of the sum scaled by `ic` as bf16 into `g`; returns the sum of squares.
-    fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u16]) -> f64 {
+    fn mse_grad / mse_grad_generic(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u16]) -> f64 {
         let ns = bias.len();
         let mut total = 0f64;
         for ((orow, srow), grow) in out.chunks_exact(ns).zip(s.chunks_exact(ns)).zip(g.chunks_exact_mut(ns)) {
@@ -423,6 +425,87 @@ mod tests {
             let err = (xb.to_kind(Kind::Float) - &want).abs().max().double_value(&[]);
             // bf16 input rounding (≤ 2⁻⁸ relative, through tanh' ≤ 1) plus output rounding.
             assert!(err < 0.03, "threads {threads}: max error {err}");
+        }
+    }
+
+    /// Deterministic pseudo-random values in [−a, a].
+    fn noise(n: usize, a: f32, seed: u32) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..n)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x as f32 / u32::MAX as f32 * 2.0 - 1.0) * a
+            })
+            .collect()
+    }
+
+    fn bf16s(v: &[f32]) -> Vec<u16> {
+        v.iter().map(|x| f32_to_bf16(*x)).collect()
+    }
+
+    /// Largest difference of two bf16 buffers, in fp32.
+    fn bf16_diff(a: &[u16], b: &[u16]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (bf16_to_f32(*x) - bf16_to_f32(*y)).abs()).fold(0.0, f32::max)
+    }
+
+    fn f32_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    /// The dispatching kernels (AVX-512 where the CPU has it) agree with the portable ones,
+    /// at widths that leave row tails (100, 300 and 516 are not multiples of 16).
+    #[test]
+    fn kernels_agree_with_portable_versions() {
+        let rows = 37;
+        for (seed, w) in [(1u32, 100usize), (2, 300), (3, 516), (4, 7)] {
+            let z = bf16s(&noise(rows * w, 4.0, seed));
+            let bias = noise(w, 0.5, seed + 10);
+            let (mut h1, mut h2) = (vec![0u16; rows * w], vec![0u16; rows * w]);
+            let (mut d1, mut d2) = (vec![0f32; rows * w], vec![0f32; rows * w]);
+            tanh_fwd_bf16(&z, &bias, &mut h1, &mut d1);
+            tanh_fwd_bf16_generic(&z, &bias, &mut h2, &mut d2);
+            // One bf16 step at most (≤ 2⁻⁸ relative), from the reciprocal's last bits.
+            assert!(bf16_diff(&h1, &h2) <= 2f32.powi(-8), "tanh w {w}");
+            assert!(f32_diff(&d1, &d2) < 1e-5, "1 − t² w {w}");
+
+            let x = noise(rows * 4, 1.5, seed + 20);
+            let wt = noise(4 * w, 0.7, seed + 30);
+            first_layer_fwd(&x, &wt, &bias, &mut h1, &mut d1);
+            first_layer_fwd_generic(&x, &wt, &bias, &mut h2, &mut d2);
+            assert!(bf16_diff(&h1, &h2) <= 2f32.powi(-8), "first layer w {w}");
+            assert!(f32_diff(&d1, &d2) < 1e-5, "first layer 1 − t² w {w}");
+
+            let (mut g1, mut g2) = (vec![0u16; rows * w], vec![0u16; rows * w]);
+            mul_d_bf16(&z, &d1, &mut g1);
+            mul_d_bf16_generic(&z, &d1, &mut g2);
+            assert_eq!(g1, g2, "mul_d w {w}");
+            let (mut c1, mut c2) = (vec![0f64; w], vec![0f64; w]);
+            mul_d_colsum(&z, &d1, &mut c1);
+            mul_d_colsum_generic(&z, &d1, &mut c2);
+            assert!(c1.iter().zip(&c2).all(|(a, b)| (a - b).abs() < 1e-4 * (1.0 + b.abs())), "colsum w {w}");
+
+            let out = bf16s(&noise(rows * 2 * w, 3.0, seed + 40));
+            let ob = noise(2 * w, 0.3, seed + 50);
+            let sv = noise(rows * w, 2.0, seed + 60);
+            let ic = 1.0 / (rows * w) as f32;
+            let (mut n1, mut n2) = (vec![0u16; rows * 2 * w], vec![0u16; rows * 2 * w]);
+            let t1 = nll_grad(&out, &ob, &sv, -2.0, 2.0, ic, &mut n1);
+            let t2 = nll_grad_generic(&out, &ob, &sv, -2.0, 2.0, ic, &mut n2);
+            assert!((t1 - t2).abs() < 1e-5 * t2.abs(), "nll sum w {w}: {t1} vs {t2}");
+            // Gradients: one bf16 step of their own size.
+            let worst = n1
+                .iter()
+                .zip(&n2)
+                .map(|(a, b)| (bf16_to_f32(*a) - bf16_to_f32(*b)).abs() / bf16_to_f32(*b).abs().max(1e-12))
+                .fold(0.0, f32::max);
+            assert!(worst <= 2f32.powi(-7), "nll gradient w {w}: {worst}");
+            let (mut m1, mut m2) = (vec![0u16; rows * w], vec![0u16; rows * w]);
+            let t1 = mse_grad(&out[..rows * w], &bias, &sv, ic, &mut m1);
+            let t2 = mse_grad_generic(&out[..rows * w], &bias, &sv, ic, &mut m2);
+            assert!((t1 - t2).abs() < 1e-5 * t2.abs(), "mse sum w {w}");
+            assert!(bf16_diff(&m1, &m2) <= 1e-6, "mse gradient w {w}");
         }
     }
 }

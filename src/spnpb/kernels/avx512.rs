@@ -1,0 +1,240 @@
+//! The fused passes written out in AVX-512 (F and BW) for the PB update's hot loop. The
+//! compiler's auto-vectorization of the generic versions leaves the bf16 widening and
+//! narrowing, the row tails and the reductions scalar-ish: measured 3–8× slower on the
+//! 2-core reference machine. Same arithmetic as the generic code (same polynomials, same
+//! round-to-nearest-even), except that the rational tanh divides by a refined reciprocal
+//! (`rcp14` and one Newton step, relative error ~1e-7) instead of a full-precision division.
+//!
+//! Every function here requires a CPU with AVX-512F and AVX-512BW; callers check.
+
+use std::arch::x86_64::*;
+
+use super::{A, B, CLAMP};
+
+/// Lanes per vector.
+const W: usize = 16;
+
+/// Mask of the first `n` (≤ 16) lanes.
+#[inline(always)]
+fn mask(n: usize) -> __mmask16 {
+    if n >= W {
+        0xffff
+    } else {
+        ((1u32 << n) - 1) as __mmask16
+    }
+}
+
+/// `n` bf16 values from `p` widened to fp32 (lanes past `n` are 0).
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn load_bf16(p: *const u16, n: usize) -> __m512 {
+    let raw = _mm256_maskz_loadu_epi16(mask(n), p as *const i16);
+    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(raw)))
+}
+
+/// `n` fp32 values from `p` (lanes past `n` are 0).
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn load_f32(p: *const f32, n: usize) -> __m512 {
+    _mm512_maskz_loadu_ps(mask(n), p)
+}
+
+/// Rounds to bf16 (nearest even; inputs finite) and stores the first `n` lanes at `p`.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn store_bf16(p: *mut u16, x: __m512, n: usize) {
+    let b = _mm512_castps_si512(x);
+    let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+    let r = _mm512_srli_epi32::<16>(_mm512_add_epi32(b, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff))));
+    _mm256_mask_storeu_epi16(p as *mut i16, mask(n), _mm512_cvtepi32_epi16(r));
+}
+
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_f32(p: *mut f32, x: __m512, n: usize) {
+    _mm512_mask_storeu_ps(p, mask(n), x)
+}
+
+/// `super::fast_tanh` on 16 lanes.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn tanh(x: __m512) -> __m512 {
+    let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-CLAMP)), _mm512_set1_ps(CLAMP));
+    let x2 = _mm512_mul_ps(x, x);
+    let c = |v: f32| _mm512_set1_ps(v);
+    let mut p = _mm512_fmadd_ps(c(A[6]), x2, c(A[5]));
+    p = _mm512_fmadd_ps(p, x2, c(A[4]));
+    p = _mm512_fmadd_ps(p, x2, c(A[3]));
+    p = _mm512_fmadd_ps(p, x2, c(A[2]));
+    p = _mm512_fmadd_ps(p, x2, c(A[1]));
+    p = _mm512_fmadd_ps(p, x2, c(A[0]));
+    p = _mm512_mul_ps(p, x);
+    let mut q = _mm512_fmadd_ps(c(B[3]), x2, c(B[2]));
+    q = _mm512_fmadd_ps(q, x2, c(B[1]));
+    q = _mm512_fmadd_ps(q, x2, c(B[0]));
+    // 1/q by rcp14 and one Newton step: r·(2 − q·r).
+    let r = _mm512_rcp14_ps(q);
+    let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, c(2.0)));
+    _mm512_mul_ps(p, r)
+}
+
+/// `super::fast_exp` on 16 lanes (x clamped to [−87, 88]).
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp(x: __m512) -> __m512 {
+    let c = |v: f32| _mm512_set1_ps(v);
+    let x = _mm512_min_ps(_mm512_max_ps(x, c(-87.0)), c(88.0));
+    const MAGIC: f32 = 12_582_912.0;
+    let t = _mm512_fmadd_ps(x, c(std::f32::consts::LOG2_E), c(MAGIC));
+    let n = _mm512_sub_ps(t, c(MAGIC));
+    let ni = _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(MAGIC.to_bits() as i32));
+    let r = _mm512_fnmadd_ps(n, c(1.428_606_8e-6), _mm512_fnmadd_ps(n, c(0.693_145_75), x));
+    let mut p = _mm512_fmadd_ps(c(1.388_94e-3), r, c(8.333_452e-3));
+    p = _mm512_fmadd_ps(p, r, c(0.041_666_668));
+    p = _mm512_fmadd_ps(p, r, c(0.166_666_67));
+    p = _mm512_fmadd_ps(p, r, c(0.5));
+    p = _mm512_fmadd_ps(p, r, c(1.0));
+    p = _mm512_fmadd_ps(p, r, c(1.0));
+    let scale = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_add_epi32(ni, _mm512_set1_epi32(127))));
+    _mm512_mul_ps(p, scale)
+}
+
+/// See `super::tanh_fwd_bf16`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn tanh_fwd_bf16(z: &[u16], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+    let w = bias.len();
+    let rows = z.len() / w;
+    assert!(h.len() >= rows * w && d.len() >= rows * w);
+    let one = _mm512_set1_ps(1.0);
+    for r in 0..rows {
+        let o = r * w;
+        let mut j = 0;
+        while j < w {
+            let n = (w - j).min(W);
+            let t = tanh(_mm512_add_ps(load_bf16(z.as_ptr().add(o + j), n), load_f32(bias.as_ptr().add(j), n)));
+            store_bf16(h.as_mut_ptr().add(o + j), t, n);
+            store_f32(d.as_mut_ptr().add(o + j), _mm512_fnmadd_ps(t, t, one), n);
+            j += W;
+        }
+    }
+}
+
+/// See `super::first_layer_fwd`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn first_layer_fwd(x: &[f32], w: &[f32], bias: &[f32], h: &mut [u16], d: &mut [f32]) {
+    let hw = bias.len();
+    let kk = w.len() / hw;
+    let rows = x.len() / kk;
+    assert!(h.len() >= rows * hw && d.len() >= rows * hw);
+    let one = _mm512_set1_ps(1.0);
+    for r in 0..rows {
+        let o = r * hw;
+        let xr = &x[r * kk..(r + 1) * kk];
+        let mut j = 0;
+        while j < hw {
+            let n = (hw - j).min(W);
+            let mut z = load_f32(bias.as_ptr().add(j), n);
+            for (k, xv) in xr.iter().enumerate() {
+                z = _mm512_fmadd_ps(_mm512_set1_ps(*xv), load_f32(w.as_ptr().add(k * hw + j), n), z);
+            }
+            let t = tanh(z);
+            store_bf16(h.as_mut_ptr().add(o + j), t, n);
+            store_f32(d.as_mut_ptr().add(o + j), _mm512_fnmadd_ps(t, t, one), n);
+            j += W;
+        }
+    }
+}
+
+/// See `super::mul_d_bf16`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mul_d_bf16(g: &[u16], d: &[f32], g_out: &mut [u16]) {
+    let len = g.len().min(d.len()).min(g_out.len());
+    let mut i = 0;
+    while i < len {
+        let n = (len - i).min(W);
+        let v = _mm512_mul_ps(load_bf16(g.as_ptr().add(i), n), load_f32(d.as_ptr().add(i), n));
+        store_bf16(g_out.as_mut_ptr().add(i), v, n);
+        i += W;
+    }
+}
+
+/// See `super::mul_d_colsum`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mul_d_colsum(g: &[u16], d: &[f32], out: &mut [f64]) {
+    let w = out.len();
+    let rows = g.len().min(d.len()) / w;
+    let mut acc = vec![0f32; w];
+    for r in 0..rows {
+        let o = r * w;
+        let mut j = 0;
+        while j < w {
+            let n = (w - j).min(W);
+            let a = load_f32(acc.as_ptr().add(j), n);
+            let v = _mm512_fmadd_ps(load_bf16(g.as_ptr().add(o + j), n), load_f32(d.as_ptr().add(o + j), n), a);
+            store_f32(acc.as_mut_ptr().add(j), v, n);
+            j += W;
+        }
+    }
+    out.iter_mut().zip(&acc).for_each(|(o, a)| *o = f64::from(*a));
+}
+
+/// See `super::nll_grad`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn nll_grad(out: &[u16], bias: &[f32], s: &[f32], lv_min: f32, lv_max: f32, ic: f32, g: &mut [u16]) -> f64 {
+    let ns = bias.len() / 2;
+    let rows = s.len() / ns;
+    assert!(out.len() >= rows * 2 * ns && g.len() >= rows * 2 * ns);
+    let (lo, hi) = (_mm512_set1_ps(lv_min), _mm512_set1_ps(lv_max));
+    let (icv, half_ic, zero) = (_mm512_set1_ps(ic), _mm512_set1_ps(0.5 * ic), _mm512_setzero_ps());
+    let mut total = 0f64;
+    for r in 0..rows {
+        let (om, ol) = (out.as_ptr().add(r * 2 * ns), out.as_ptr().add(r * 2 * ns + ns));
+        let (gm, gl) = (g.as_mut_ptr().add(r * 2 * ns), g.as_mut_ptr().add(r * 2 * ns + ns));
+        let sr = s.as_ptr().add(r * ns);
+        let mut acc = _mm512_setzero_ps();
+        let mut j = 0;
+        while j < ns {
+            let n = (ns - j).min(W);
+            let m = mask(n);
+            let mu = _mm512_add_ps(load_bf16(om.add(j), n), load_f32(bias.as_ptr().add(j), n));
+            let raw = _mm512_add_ps(load_bf16(ol.add(j), n), load_f32(bias.as_ptr().add(ns + j), n));
+            let lv = _mm512_min_ps(_mm512_max_ps(raw, lo), hi);
+            let inv = exp(_mm512_sub_ps(zero, lv));
+            let res = _mm512_sub_ps(mu, load_f32(sr.add(j), n));
+            let r2i = _mm512_mul_ps(_mm512_mul_ps(res, res), inv);
+            acc = _mm512_mask_add_ps(acc, m, acc, _mm512_add_ps(lv, r2i));
+            store_bf16(gm.add(j), _mm512_mul_ps(_mm512_mul_ps(res, inv), icv), n);
+            let inside = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(raw, lo) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(raw, hi);
+            let gv = _mm512_maskz_mul_ps(inside, _mm512_sub_ps(_mm512_set1_ps(1.0), r2i), half_ic);
+            store_bf16(gl.add(j), gv, n);
+            j += W;
+        }
+        total += f64::from(_mm512_reduce_add_ps(acc));
+    }
+    total
+}
+
+/// See `super::mse_grad`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u16]) -> f64 {
+    let ns = bias.len();
+    let rows = s.len() / ns;
+    assert!(out.len() >= rows * ns && g.len() >= rows * ns);
+    let two_ic = _mm512_set1_ps(2.0 * ic);
+    let mut total = 0f64;
+    for r in 0..rows {
+        let o = r * ns;
+        let mut acc = _mm512_setzero_ps();
+        let mut j = 0;
+        while j < ns {
+            let n = (ns - j).min(W);
+            let mu = _mm512_add_ps(load_bf16(out.as_ptr().add(o + j), n), load_f32(bias.as_ptr().add(j), n));
+            let res = _mm512_sub_ps(mu, load_f32(s.as_ptr().add(o + j), n));
+            acc = _mm512_fmadd_ps(res, res, acc);
+            store_bf16(g.as_mut_ptr().add(o + j), _mm512_mul_ps(res, two_ic), n);
+            j += W;
+        }
+        total += f64::from(_mm512_reduce_add_ps(acc));
+    }
+    total
+}
