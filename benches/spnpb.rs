@@ -8,7 +8,8 @@
 //! (`/1t`, `/2t`), training epochs too, in fp32 and bf16; the run to convergence at 1. Unless
 //! `OMP_WAIT_POLICY` is set, the bench re-runs itself with `OMP_WAIT_POLICY=PASSIVE`,
 //! because spinning OpenMP threads on a shared 2-core machine distort every figure.
-//! `GAZE_BENCH_CONVERGE=0` skips the (1–2 minute) training run to convergence.
+//! `GAZE_BENCH_CONVERGE=0` skips the (1–2 minute) training runs to convergence, which run
+//! only without a filter unless `GAZE_BENCH_CONVERGE=1`.
 
 use std::time::{Duration, Instant};
 
@@ -240,7 +241,7 @@ fn main() {
     let data = dataset();
     let mut c = Criterion::default().configure_from_args();
     let filter_all = std::env::args().skip(1).all(|a| a.starts_with('-') || a == "spnpb");
-    if filter_all {
+    if filter_all || std::env::var("GAZE_BENCH_CONVERGE").is_ok_and(|v| v == "1") {
         converge(&data);
     }
     let t = Instant::now();

@@ -15,6 +15,7 @@
 //! training data (stored with the model); every public input and output is in physical
 //! units (degrees, embedding space, N·m).
 
+mod adam;
 mod brain;
 mod checkpoint;
 mod cli;

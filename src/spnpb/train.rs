@@ -8,7 +8,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
+use tch::{nn, Device, Kind, Tensor};
 
 use super::{net, NetConfig, Normalization, PbTable, Spnpb, SpnpbError};
 use crate::store::{Dataset, N_TAU, N_U};
@@ -211,10 +211,12 @@ pub fn train(
         .net
         .parametric_bias
         .then(|| (vs.root() / "pb").set_group(1).zeros("table", &[data.trials.len() as i64, cfg.net.n_p as i64]));
-    let mut opt = nn::Adam::default().build(&vs, cfg.learning_rate)?;
-    if pb.is_some() {
-        opt.set_lr_group(1, cfg.pb_learning_rate);
-    }
+    let params = vs
+        .variables()
+        .into_iter()
+        .map(|(name, t)| (t, if name.starts_with("pb.") { cfg.pb_learning_rate } else { cfg.learning_rate }))
+        .collect();
+    let mut opt = super::adam::Adam::new(params);
 
     let kind = match cfg.precision {
         super::PbPrecision::F32 => Kind::Float,
