@@ -20,7 +20,11 @@ fn world() -> SyntheticWorld {
 }
 
 fn quick_cfg() -> TrainConfig {
-    TrainConfig { max_epochs: 150, batch_size: 100, patience: 20, ..TrainConfig::default() }
+    // Patience 40: with 20, early stopping sometimes kept an under-trained model (held-out
+    // NLL −0.39 to −0.59 against −0.69 to −0.76) whose landscape led the update from p = 0
+    // to the box's edge: measured over training seeds 0–7 × both trials, 1 recovery in 16
+    // missed with patience 20, none with 40.
+    TrainConfig { max_epochs: 150, batch_size: 100, patience: 40, ..TrainConfig::default() }
 }
 
 /// The two conditions. The synthetic world shifts each embedding dimension's phase by

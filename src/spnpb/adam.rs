@@ -83,19 +83,25 @@ mod tests {
     use super::*;
     use tch::nn::OptimizerConfig;
 
-    /// The same steps as libtorch's Adam, to float rounding, with two learning rates.
+    /// The same steps as libtorch's Adam, to float rounding, with two learning rates. The
+    /// loss keeps every gradient well away from 0 (where Adam's step m/√v flips sign with
+    /// rounding, and any two implementations part).
     #[test]
     fn matches_libtorch_adam() {
+        let cpu = (Kind::Float, tch::Device::Cpu);
         let vs = tch::nn::VarStore::new(tch::Device::Cpu);
-        let a = vs.root().randn("a", &[300, 7], 0.0, 1.0);
-        let b = (vs.root() / "g1").set_group(1).randn("b", &[5], 0.0, 1.0);
+        let a0 = Tensor::arange(2100, cpu).view([300, 7]).sin();
+        let b0 = Tensor::arange(5, cpu) * 0.3;
+        let a = vs.root().var_copy("a", &a0);
+        let b = (vs.root() / "g1").set_group(1).var_copy("b", &b0);
         let mut theirs = tch::nn::Adam::default().build(&vs, 1e-2).unwrap();
         theirs.set_lr_group(1, 5e-2);
-        let (a2, b2) = (a.detach().copy().set_requires_grad(true), b.detach().copy().set_requires_grad(true));
-        let start = a.detach().copy();
+        let (a2, b2) = (a0.copy().set_requires_grad(true), b0.copy().set_requires_grad(true));
         let mut ours = Adam::new(vec![(a2.shallow_clone(), 1e-2), (b2.shallow_clone(), 5e-2)]);
-        let x = Tensor::randn([7], (Kind::Float, tch::Device::Cpu));
-        let loss = |a: &Tensor, b: &Tensor| (a.mv(&x).tanh().sum(Kind::Float) * b.sum(Kind::Float)).square();
+        // |a − (a0 + 1)| ≥ 1 − 20 steps · 1e-2 and |b − (b0 − 2)| ≥ 2 − 20 · 5e-2.
+        let (ta, tb) = (&a0 + 1.0, &b0 - 2.0);
+        let loss =
+            |a: &Tensor, b: &Tensor| (a - &ta).square().sum(Kind::Float) + (b - &tb).square().sum(Kind::Float) * 3.0;
         for _ in 0..20 {
             theirs.backward_step(&loss(&a, &b));
             ours.backward_step(&loss(&a2, &b2));
@@ -103,7 +109,8 @@ mod tests {
         let diff = |x: &Tensor, y: &Tensor| (x - y).abs().max().double_value(&[]);
         assert!(diff(&a, &a2) < 1e-5, "a differs by {}", diff(&a, &a2));
         assert!(diff(&b, &b2) < 1e-5, "b differs by {}", diff(&b, &b2));
-        // And the weights moved: the test is not comparing two copies of the start.
-        assert!(diff(&a2, &start) > 1e-2, "a moved by {}", diff(&a2, &start));
+        // And the weights moved by Adam's steps (lr per step while m/√v ≈ 1).
+        assert!((diff(&a2, &a0) - 0.2).abs() < 0.01, "a moved by {}", diff(&a2, &a0));
+        assert!((diff(&b2, &b0) - 1.0).abs() < 0.05, "b moved by {}", diff(&b2, &b0));
     }
 }

@@ -23,6 +23,8 @@ mod control;
 mod kernels;
 pub(crate) mod net;
 mod pb;
+#[cfg(target_arch = "x86_64")]
+mod pb_amx;
 pub mod synthetic;
 mod train;
 

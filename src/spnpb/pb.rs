@@ -163,7 +163,8 @@ impl PbUpdater {
         let n_s = model.n_s();
         let n_p = model.n_p() as i64;
         let weights = PassWeights::new(model, PbPrecision::F32);
-        let fused = (cfg.precision == PbPrecision::Bf16).then(|| FusedBf16::new(model, cfg.n_max, cfg.threads));
+        let fused = (cfg.precision == PbPrecision::Bf16)
+            .then(|| FusedBf16::new(model, cfg.n_max, cfg.threads, amx_available()));
         let table = &model.pb_table().values;
         let bounds = (0..n_p as usize)
             .map(|d| {
@@ -404,7 +405,7 @@ pub(crate) struct FusedBf16 {
     /// First layer, p part, row-major [N_p, h1].
     w1p: Vec<f32>,
     /// The caller's lane.
-    lane: Lane,
+    lane: AnyLane,
     /// The other lanes, each on a thread of its own that lives as long as this pass (a
     /// thread per call would pay libtorch's per-thread set-up every time: measured slower
     /// than one lane).
@@ -433,7 +434,7 @@ struct LaneWorker {
 }
 
 impl LaneWorker {
-    fn start(mut lane: Lane) -> LaneWorker {
+    fn start(mut lane: AnyLane) -> LaneWorker {
         let (jtx, jrx) = std::sync::mpsc::channel::<LaneJob>();
         let (rtx, rrx) = std::sync::mpsc::channel();
         let thread = std::thread::Builder::new()
@@ -483,7 +484,37 @@ impl Drop for LaneWorker {
     }
 }
 
-/// One thread's share of the pass.
+/// Whether the PB update can run on AMX tiles here.
+fn amx_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        super::kernels::amx::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One thread's share of the pass: on AMX tiles where the CPU has them, else through
+/// libtorch's products.
+enum AnyLane {
+    Torch(Box<Lane>),
+    #[cfg(target_arch = "x86_64")]
+    Amx(Box<super::pb_amx::AmxLane>),
+}
+
+impl AnyLane {
+    fn pass(&mut self, u: &[f32], s: &[f32], b1p: &[f32], ic: f32, loss: (f32, f32, bool)) -> (f64, Vec<f64>) {
+        match self {
+            AnyLane::Torch(l) => l.pass(u, s, b1p, ic, loss),
+            #[cfg(target_arch = "x86_64")]
+            AnyLane::Amx(l) => l.pass(u, s, b1p, ic, loss),
+        }
+    }
+}
+
+/// One thread's share of the pass through libtorch's products.
 struct Lane {
     /// First layer, u part, row-major [N_u, h1].
     w1u: Vec<f32>,
@@ -509,7 +540,10 @@ struct Lane {
 const MIN_LANE_ROWS: usize = 48;
 
 impl FusedBf16 {
-    fn new(model: &Spnpb, n_max: usize, threads: usize) -> Self {
+    /// `use_amx`: run the lanes on AMX tiles (only where [`amx_available`]).
+    fn new(model: &Spnpb, n_max: usize, threads: usize, use_amx: bool) -> Self {
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = use_amx;
         let fz = model.frozen();
         let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor");
         let lanes_n = threads.clamp(1, 8);
@@ -523,20 +557,26 @@ impl FusedBf16 {
         let n = lane_rows as i64;
         let buf = |w: i64| Tensor::zeros([n, w], (Kind::BFloat16, tch::Device::Cpu));
         let n_out = fz.w_out.size()[1];
-        let mut lanes = (0..lanes_n).map(|_| Lane {
-            w1u: v(&fz.w1u),
-            hidden: hidden.iter().map(|(w, b)| (w.shallow_clone(), b.clone())).collect(),
-            hidden_t: hidden_t.iter().map(Tensor::shallow_clone).collect(),
-            w_out: w_out.shallow_clone(),
-            b_out: v(&fz.b_out),
-            w_out_t: w_out_t.shallow_clone(),
-            h: widths.iter().map(|&w| buf(w)).collect(),
-            d: widths.iter().map(|&w| vec![0.0; (n * w) as usize]).collect(),
-            gz: widths.iter().map(|&w| buf(w)).collect(),
-            gb: widths.iter().map(|&w| buf(w)).collect(),
-            z: widths[1..].iter().map(|&w| buf(w)).collect(),
-            out: buf(n_out),
-            g_out: buf(n_out),
+        let mut lanes = (0..lanes_n).map(|_| {
+            #[cfg(target_arch = "x86_64")]
+            if use_amx {
+                return AnyLane::Amx(Box::new(super::pb_amx::AmxLane::new(model, lane_rows)));
+            }
+            AnyLane::Torch(Box::new(Lane {
+                w1u: v(&fz.w1u),
+                hidden: hidden.iter().map(|(w, b)| (w.shallow_clone(), b.clone())).collect(),
+                hidden_t: hidden_t.iter().map(Tensor::shallow_clone).collect(),
+                w_out: w_out.shallow_clone(),
+                b_out: v(&fz.b_out),
+                w_out_t: w_out_t.shallow_clone(),
+                h: widths.iter().map(|&w| buf(w)).collect(),
+                d: widths.iter().map(|&w| vec![0.0; (n * w) as usize]).collect(),
+                gz: widths.iter().map(|&w| buf(w)).collect(),
+                gb: widths.iter().map(|&w| buf(w)).collect(),
+                z: widths[1..].iter().map(|&w| buf(w)).collect(),
+                out: buf(n_out),
+                g_out: buf(n_out),
+            }))
         });
         let lane = lanes.next().expect("one lane at least");
         let workers = lanes.map(LaneWorker::start).collect();
@@ -810,6 +850,45 @@ mod tests {
 
     /// Splitting the buffer's rows over lanes (threads) changes only the order of sums
     /// (and the blocking of the products): loss and p agree with one lane's to ~1e-5.
+    #[test]
+    fn amx_lanes_agree_with_libtorch_lanes() {
+        if !amx_available() {
+            eprintln!("no AMX on this CPU: skipped");
+            return;
+        }
+        for stochastic in [true, false] {
+            tch::set_num_threads(1);
+            let world = SyntheticWorld::new(64);
+            let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 300, 5);
+            let mut cfg = TrainConfig { max_epochs: 5, val_fraction: 0.0, ..TrainConfig::default() };
+            cfg.net.stochastic = stochastic;
+            let m = train(&data, &cfg, |_| {}).unwrap().model;
+            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+            for s in &data.trials[1].samples[..200] {
+                up.push(&m, s).unwrap();
+            }
+            for (rows, threads) in [(200, 1), (200, 2), (137, 2), (101, 1)] {
+                let (u, s) = (up.u_buf.narrow(0, 0, rows), up.s_buf.narrow(0, 0, rows));
+                let p = [0.2f32, -0.1];
+                let mut torch = FusedBf16::new(&m, 200, threads, false);
+                let mut amx = FusedBf16::new(&m, 200, threads, true);
+                let (l1, g1) = torch.loss_and_grad(&m, &u, &s, &p);
+                let (l2, g2) = amx.loss_and_grad(&m, &u, &s, &p);
+                // Both round to bf16 at the products' inputs; the AMX pass keeps the
+                // pre-activations in fp32, so they differ by bf16 rounding, not more.
+                assert!((l1 - l2).abs() < 2e-4 * l1.abs().max(1.0), "loss {l1} vs {l2} ({rows} rows)");
+                let norm = g1.iter().map(|x| x * x).sum::<f32>().sqrt();
+                assert!(norm > 0.0);
+                for (a, b) in g1.iter().zip(&g2) {
+                    assert!(
+                        (a - b).abs() < 0.01 * norm,
+                        "gradient {g1:?} vs {g2:?} ({rows} rows, stochastic {stochastic})"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn lanes_agree_with_one_lane() {
         let (_, data, m) = two_trial_model(1.0, 300, 5);

@@ -238,3 +238,151 @@ pub unsafe fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u
     }
     total
 }
+
+// Epilogues of the AMX products (`super::amx::gemm`): each takes one 32×32 block of fp32
+// results (row-major, stride 32) whose first `rows` rows are real, for output columns
+// `col0..col0 + 32`, and writes its results at row 0 of the pointers it is given (the
+// caller offsets them to the block's first row). Bias and `d` rows are padded to whole
+// blocks, so no column mask is needed except against `s`, the unpadded targets.
+
+/// Forward through a tanh layer: `t = tanh(c + bias)`; `h ← bf16(t)` (row stride `ldh`),
+/// `d ← 1 − t²` (row stride `ldd`).
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn tanh_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    bias: &[f32],
+    h: *mut u16,
+    ldh: usize,
+    d: *mut f32,
+    ldd: usize,
+) {
+    assert!(bias.len() >= col0 + 32);
+    let one = _mm512_set1_ps(1.0);
+    for r in 0..rows {
+        for half in [0, 16] {
+            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
+            let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(col0 + half))));
+            store_bf16(h.add(r * ldh + col0 + half), t, W);
+            _mm512_storeu_ps(d.add(r * ldd + col0 + half), _mm512_fnmadd_ps(t, t, one));
+        }
+    }
+}
+
+/// Backward through a tanh: `g ← bf16(c · d)`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mul_d_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    d: *const f32,
+    ldd: usize,
+    g: *mut u16,
+    ldg: usize,
+) {
+    for r in 0..rows {
+        for half in [0, 16] {
+            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
+            let v = _mm512_mul_ps(c, _mm512_loadu_ps(d.add(r * ldd + col0 + half)));
+            store_bf16(g.add(r * ldg + col0 + half), v, W);
+        }
+    }
+}
+
+/// Backward through the first tanh, summed over rows: `acc[col] += Σ_rows c · d`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mul_d_colsum_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    d: *const f32,
+    ldd: usize,
+    acc: &mut [f32],
+) {
+    assert!(acc.len() >= col0 + 32);
+    for half in [0, 16] {
+        let mut a = _mm512_loadu_ps(acc.as_ptr().add(col0 + half));
+        for r in 0..rows {
+            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
+            a = _mm512_fmadd_ps(c, _mm512_loadu_ps(d.add(r * ldd + col0 + half)), a);
+        }
+        _mm512_storeu_ps(acc.as_mut_ptr().add(col0 + half), a);
+    }
+}
+
+/// The NLL of an output block whose left half holds the means and right half the
+/// log-variances of target dimensions `dim0..dim0 + 16` (`dim0 = col0 / 2`; the output
+/// columns are packed that way). `bias_m`, `bias_l`: the output bias of the means and
+/// log-variances, padded to a multiple of 16; `s`: targets, row stride `ns`. Writes the
+/// gradients (scaled by `ic`, zero past `ns` and where the clamp is active) to `g` (row
+/// stride `ldg`) and returns Σ (log σ̂² + r²/σ̂²) over real rows and dimensions.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn nll_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    (bias_m, bias_l): (&[f32], &[f32]),
+    s: *const f32,
+    ns: usize,
+    (lv_min, lv_max, ic): (f32, f32, f32),
+    g: *mut u16,
+    ldg: usize,
+) -> f64 {
+    let dim0 = col0 / 2;
+    let n = ns.saturating_sub(dim0).min(W);
+    let m = mask(n);
+    let (lo, hi) = (_mm512_set1_ps(lv_min), _mm512_set1_ps(lv_max));
+    let (icv, half_ic) = (_mm512_set1_ps(ic), _mm512_set1_ps(0.5 * ic));
+    let (bm, bl) = (_mm512_loadu_ps(bias_m.as_ptr().add(dim0)), _mm512_loadu_ps(bias_l.as_ptr().add(dim0)));
+    let mut acc = _mm512_setzero_ps();
+    for r in 0..rows {
+        let mu = _mm512_add_ps(_mm512_loadu_ps(blk.as_ptr().add(r * 32)), bm);
+        let raw = _mm512_add_ps(_mm512_loadu_ps(blk.as_ptr().add(r * 32 + 16)), bl);
+        let lv = _mm512_min_ps(_mm512_max_ps(raw, lo), hi);
+        let inv = exp(_mm512_sub_ps(_mm512_setzero_ps(), lv));
+        let res = _mm512_sub_ps(mu, load_f32(s.wrapping_add(r * ns + dim0), n));
+        let r2i = _mm512_mul_ps(_mm512_mul_ps(res, res), inv);
+        acc = _mm512_mask_add_ps(acc, m, acc, _mm512_add_ps(lv, r2i));
+        let gm = _mm512_maskz_mul_ps(m, _mm512_mul_ps(res, inv), icv);
+        store_bf16(g.add(r * ldg + col0), gm, W);
+        let inside = m & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(raw, lo) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(raw, hi);
+        let gl = _mm512_maskz_mul_ps(inside, _mm512_sub_ps(_mm512_set1_ps(1.0), r2i), half_ic);
+        store_bf16(g.add(r * ldg + col0 + 16), gl, W);
+    }
+    f64::from(_mm512_reduce_add_ps(acc))
+}
+
+/// The squared error of an output block (columns `col0..col0 + 32` are target dimensions;
+/// `bias` padded to whole blocks, `s` row stride `ns`). Writes `2·r·ic` (zero past `ns`)
+/// to `g` and returns Σ r² over real rows and dimensions.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn mse_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    bias: &[f32],
+    s: *const f32,
+    ns: usize,
+    ic: f32,
+    g: *mut u16,
+    ldg: usize,
+) -> f64 {
+    let two_ic = _mm512_set1_ps(2.0 * ic);
+    let mut acc = _mm512_setzero_ps();
+    for half in [0, 16] {
+        let n = ns.saturating_sub(col0 + half).min(W);
+        let m = mask(n);
+        let b = _mm512_loadu_ps(bias.as_ptr().add(col0 + half));
+        for r in 0..rows {
+            let mu = _mm512_add_ps(_mm512_loadu_ps(blk.as_ptr().add(r * 32 + half)), b);
+            let res = _mm512_maskz_sub_ps(m, mu, load_f32(s.wrapping_add(r * ns + col0 + half), n));
+            acc = _mm512_fmadd_ps(res, res, acc);
+            store_bf16(g.add(r * ldg + col0 + half), _mm512_mul_ps(res, two_ic), W);
+        }
+    }
+    f64::from(_mm512_reduce_add_ps(acc))
+}

@@ -12,7 +12,9 @@
 use tch::{Kind, Tensor};
 
 #[cfg(target_arch = "x86_64")]
-mod avx512;
+pub(crate) mod amx;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512;
 
 const CLAMP: f32 = 7.905_311;
 const A: [f32; 7] =
@@ -97,7 +99,7 @@ fn rows(data: &mut [u16], bias: &[f32]) {
     rows_generic(data, bias)
 }
 
-fn has_avx512() -> bool {
+pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw")
