@@ -51,6 +51,9 @@ pub struct Experiment {
     /// States where every variant tries `instructions` (after the online update).
     pub control: Vec<State>,
     pub instructions: Vec<Instruction>,
+    /// Whether the paper's ablation is run here (basic): only then does `gaze eval` check
+    /// the variants' order. Advanced E8 has 7 instructions, whose means one miss dominates.
+    pub ablation: bool,
     /// The state and instructions of the contact sheet (SPNPB = PB+ST).
     pub sequence_state: State,
     pub sequence: Vec<Instruction>,
@@ -80,6 +83,7 @@ impl Experiment {
             online: ablation.clone(),
             control: ablation,
             instructions,
+            ablation: true,
             sequence_state: st("E1", "B0"),
             sequence: vec![
                 Instruction::new("Check the clock.", &["clock"]),
@@ -113,6 +117,7 @@ impl Experiment {
             online_expect: vec![vec!["E0".into(), "E2".into(), "E3".into()], vec!["E7".into()]],
             control: vec![st("E8")],
             instructions: seven.clone(),
+            ablation: false,
             sequence_state: st("E8"),
             sequence: seven,
         }

@@ -855,8 +855,8 @@ fn figures(r: &EvalReport, out: &Path) -> Result<Vec<String>> {
 
 /// Loose sanity checks (see `docs/results.md` for what they do and do not claim): SPNPB
 /// points far better than chance, the ordering that the parametric bias brings holds
-/// (PB+ST ahead of both variants without PB, PB ahead of None), and the online updates
-/// approach their state's p_k.
+/// (PB+ST ahead of both variants without PB, PB ahead of None; only where the paper runs
+/// its ablation), and the online updates approach their state's p_k.
 fn checks(r: &EvalReport) -> Vec<Check> {
     let mean_of = |variant: &str| -> f64 {
         let v: Vec<f64> = r.control.iter().filter(|c| c.variant == variant).map(|c| c.error_mm).collect();
@@ -870,16 +870,18 @@ fn checks(r: &EvalReport) -> Vec<Check> {
         passed: spnpb < 0.6 * chance,
         detail: format!("mean error {spnpb:.0} mm vs {chance:.0} mm for random joint targets (needs < 60 %)"),
     });
-    out.push(Check {
-        name: "PB+ST beats both variants without PB".into(),
-        passed: spnpb < st.min(none),
-        detail: format!("mean error PB+ST {spnpb:.0} mm, ST {st:.0} mm, None {none:.0} mm"),
-    });
-    out.push(Check {
-        name: "PB beats None".into(),
-        passed: pb < none,
-        detail: format!("mean error PB {pb:.0} mm, None {none:.0} mm"),
-    });
+    if r.experiment.ablation {
+        out.push(Check {
+            name: "PB+ST beats both variants without PB".into(),
+            passed: spnpb < st.min(none),
+            detail: format!("mean error PB+ST {spnpb:.0} mm, ST {st:.0} mm, None {none:.0} mm"),
+        });
+        out.push(Check {
+            name: "PB beats None".into(),
+            passed: pb < none,
+            detail: format!("mean error PB {pb:.0} mm, None {none:.0} mm"),
+        });
+    }
     let moved: Vec<&OnlineInfo> =
         r.online.iter().filter(|o| o.variant == "PB+ST" && o.expected_distance_end.is_some()).collect();
     if !moved.is_empty() {

@@ -1,6 +1,6 @@
 //! The network `(ŝ, log σ̂) = h(u, p)` and its losses.
 //!
-//! Two forms of the same weights: [`Net`], the trainable tch module (autograd, Adam), and
+//! Two forms of the same weights: [`Net`], the trainable tch module (autograd, `adam`), and
 //! [`Frozen`], detached copies laid out for hand-written forward/backward passes (the PB
 //! updater and the view controller), which never build an autograd graph over W.
 

@@ -396,7 +396,8 @@ impl PassWeights {
 
 /// The bf16 update pass: bf16 matrix products into preallocated buffers, every
 /// elementwise step fused into one pass (`kernels`); activations' derivatives and the loss
-/// in fp32. Same maths as [`loss_and_grad_p`]. The buffer's rows are split into `lanes`
+/// in fp32. Same maths as [`loss_and_grad_p`]. Each lane runs either on AMX tiles
+/// (`pb_amx`, where the CPU has them) or through libtorch's products. The buffer's rows are split into `lanes`
 /// that run on their own threads (the first on the caller's), each with its own buffers
 /// and its own handles on the shared weights; their loss sums and first-layer column sums
 /// are added up.
@@ -461,8 +462,8 @@ impl LaneWorker {
 
 /// Receives, spinning for a moment first: an update's epochs follow each other within
 /// microseconds, and waking a sleeping thread costs more than that (measured on the
-/// 2-core reference machine: 3.40 ms per update cycle with blocking hand-offs, 3.07 ms
-/// with this spin).
+/// 2-core reference machine with libtorch lanes: 3.40 ms per update cycle with blocking
+/// hand-offs, 3.07 ms with this spin).
 fn spin_recv<T>(rx: &std::sync::mpsc::Receiver<T>) -> Option<T> {
     let start = std::time::Instant::now();
     while start.elapsed() < std::time::Duration::from_micros(200) {
