@@ -43,9 +43,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Precision of the training batches' matrix products (weights, gradients and the
     /// optimizer stay fp32; the held-out loss is always evaluated in fp32). Default
-    /// `bf16`: on the 2-core reference machine (AMX) an epoch of 6000 samples takes 277 ms
-    /// against 367 ms in fp32 at 1 thread, and 400 epochs reach a held-out loss of −1.473
-    /// against fp32's −1.470 (`cargo bench --bench spnpb`). Use `f32` on CPUs without bf16
+    /// `bf16`: on the 2-core reference machine (AMX) an epoch of 6000 samples takes 246 ms
+    /// against 326 ms in fp32 at 1 thread, and 400 epochs take 88 s (held-out loss −1.460)
+    /// against fp32's 115 s for 391 epochs to an early stop (−1.466) (`cargo bench --bench
+    /// spnpb`, session 3). Use `f32` on CPUs without bf16
     /// support.
     pub precision: super::PbPrecision,
 }
