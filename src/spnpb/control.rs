@@ -475,7 +475,11 @@ impl ViewController {
                 let mut score = vec![0f32; n];
                 // SAFETY: the cache's bf16 activations are contiguous and only read here.
                 let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
-                let threads = tch::get_num_threads().max(1) as usize;
+                // Reading the 30 MB of activations is what this costs, and two cores read
+                // faster than one whatever torch's thread count (measured on the 2-core
+                // reference machine: 2.66 ms with one thread, 1.58 ms with two).
+                let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+                let threads = (tch::get_num_threads().max(1) as usize).max(cores.min(2));
                 super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, threads);
                 let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
                 let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
