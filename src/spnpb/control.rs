@@ -250,6 +250,29 @@ impl Folded {
         let tn = (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
         tn * self.c_tau - score
     }
+    /// ∂loss/∂h of [`Folded::loss`], row by row.
+    fn grad_h(&self, h: &Tensor) -> Tensor {
+        let r = h.mm(&self.w);
+        let tau = r.narrow(1, 1, N_TAU as i64) + &self.tau0;
+        let tn = (tau.square().sum_dim_intlist(1, true, Kind::Float) + 1e-12).sqrt();
+        let d_score = Tensor::full([h.size()[0], 1], -1.0, (Kind::Float, tch::Device::Cpu));
+        let dr = Tensor::cat(&[d_score, tau * self.c_tau / tn], 1);
+        dr.mm(&self.w.tr())
+    }
+}
+
+/// ∂L/∂u of the fast method's exact loss `folded.loss(hidden_activations(u))`, by hand:
+/// for the line search's few rows, building and running autograd's graph cost more than
+/// the arithmetic (on the 2-core reference machine a repeated instruction took 5.16 ms
+/// with autograd, 4.89 ms with this).
+fn exact_grad(fz: &super::net::Frozen, folded: &Folded, b1p: &Tensor, u: &Tensor) -> Tensor {
+    let hs = fz.hidden_activations(u, b1p);
+    let mut g = folded.grad_h(hs.last().expect("hidden layers"));
+    for (i, h) in hs.iter().enumerate().rev() {
+        let dz: Tensor = &g * (h * h * -1.0 + 1.0);
+        g = dz.mm(if i == 0 { &fz.w1u_t } else { &fz.hidden_t[i - 1] });
+    }
+    g
 }
 
 /// The view controller. Holds the random initial u and the fast method's cache; call
@@ -376,18 +399,27 @@ impl ViewController {
 
     /// N_epoch line-search steps from `starts` [K, 4] (normalized) with `loss_of` [B] over
     /// candidates [B, 4]; returns the best final u [1, 4].
-    fn line_search(&self, starts: Tensor, start_loss: Tensor, loss_of: impl Fn(&Tensor) -> Tensor) -> Tensor {
+    fn line_search(
+        &self,
+        starts: Tensor,
+        start_loss: Tensor,
+        loss_of: impl Fn(&Tensor) -> Tensor,
+        grad_of: Option<&dyn Fn(&Tensor) -> Tensor>,
+    ) -> Tensor {
         let st = self.state.as_ref().expect("state built");
         let gam = self.gammas();
         let k = starts.size()[0];
         let r = self.cfg.n_rates as i64;
         let (mut u, mut lu) = (starts, start_loss);
         for _ in 0..self.cfg.n_epoch {
-            let g = tch::with_grad(|| {
-                let x = u.detach().set_requires_grad(true);
-                let l = loss_of(&x).sum(Kind::Float);
-                Tensor::run_backward(&[l], &[&x], false, false).pop().expect("one gradient")
-            });
+            let g = match grad_of {
+                Some(grad_of) => grad_of(&u),
+                None => tch::with_grad(|| {
+                    let x = u.detach().set_requires_grad(true);
+                    let l = loss_of(&x).sum(Kind::Float);
+                    Tensor::run_backward(&[l], &[&x], false, false).pop().expect("one gradient")
+                }),
+            };
             // [K, R, 4] candidates u − γ·g, clamped to the joint box.
             let cand = (u.unsqueeze(1) - gam.view([1, r, 1]) * g.unsqueeze(1)).clamp_tensor(Some(&st.lo), Some(&st.hi));
             let lc = loss_of(&cand.view([k * r, N_U as i64])).view([k, r]);
@@ -410,7 +442,7 @@ impl ViewController {
         let l0 = loss_of(&st.u0);
         let (lk, ik) = l0.topk(self.cfg.top_k as i64, 0, false, true);
         clock.lap("initial");
-        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of);
+        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of, None);
         clock.lap("line_search");
         u
     }
@@ -462,6 +494,7 @@ impl ViewController {
             let hs = fz.hidden_activations(u, &b1p);
             folded.loss(hs.last().expect("hidden layers"))
         };
+        let grad = |u: &Tensor| exact_grad(fz, &folded, &b1p, u);
 
         // Screening pass over every candidate from the cache.
         let keep = self.cfg.screen_keep.min(self.cfg.n_init);
@@ -497,7 +530,7 @@ impl ViewController {
         let l_keep = exact(&u_keep);
         let (lk, ik) = l_keep.topk(self.cfg.top_k as i64, 0, false, true);
         clock.lap("rescore");
-        let u = self.line_search(u_keep.index_select(0, &ik), lk, exact);
+        let u = self.line_search(u_keep.index_select(0, &ik), lk, exact, Some(&grad));
         clock.lap("line_search");
         (u, hit)
     }
@@ -595,5 +628,38 @@ impl ViewController {
             elapsed: start.elapsed(),
             phases: Vec::new(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spnpb::synthetic::SyntheticWorld;
+    use crate::spnpb::{train, TrainConfig};
+
+    #[test]
+    fn hand_written_gradient_matches_autograd() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(8);
+        let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 100, 3);
+        let m = train(&data, &TrainConfig { max_epochs: 3, val_fraction: 0.0, ..TrainConfig::default() }, |_| {})
+            .unwrap()
+            .model;
+        let vc = ViewController::new(ControlConfig::default(), JointLimits::default()).unwrap();
+        let q = Tensor::from_slice(&[0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1]);
+        let folded = vc.folded(&m, &(&q / q.norm().double_value(&[])));
+        let fz = m.frozen();
+        let b1p = fz.bias1(&Tensor::from_slice(&[0.1f32, -0.2]));
+        let u = Tensor::randn([5, N_U as i64], (Kind::Float, Device::Cpu));
+        let want = tch::with_grad(|| {
+            let x = u.detach().set_requires_grad(true);
+            let l = folded.loss(fz.hidden_activations(&x, &b1p).last().unwrap()).sum(Kind::Float);
+            Tensor::run_backward(&[l], &[&x], false, false).pop().unwrap()
+        });
+        let got = exact_grad(fz, &folded, &b1p, &u);
+        let scale = want.abs().max().double_value(&[]);
+        assert!(scale > 1e-6, "a gradient to compare");
+        let err = (&got - &want).abs().max().double_value(&[]);
+        assert!(err < 1e-5 * scale, "hand-written {got} vs autograd {want}");
     }
 }

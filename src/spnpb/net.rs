@@ -101,8 +101,9 @@ pub fn loss(cfg: &NetConfig, out: &Tensor, target: &Tensor) -> Tensor {
 /// split into its u and p parts. Built once per model; nothing here requires grad.
 #[derive(Debug)]
 pub struct Frozen {
-    /// First layer, u part [N_u, h1].
+    /// First layer, u part [N_u, h1], and its transpose [h1, N_u].
     pub w1u: Tensor,
+    pub w1u_t: Tensor,
     /// First layer, p part [N_p, h1] (absent without parametric bias).
     pub w1p: Option<Tensor>,
     pub b1: Tensor,
@@ -133,6 +134,7 @@ impl Frozen {
         let hidden_t = net.layers[1..n - 1].iter().map(|l| cp(&l.ws)).collect();
         let last = &net.layers[n - 1];
         Frozen {
+            w1u_t: w1u.tr().contiguous(),
             w1u,
             w1p,
             b1: cp(first.bs.as_ref().expect("linear has a bias")),
