@@ -261,6 +261,15 @@ impl Folded {
     }
 }
 
+/// Threads for the fast method's own passes over all candidates (the screening dot products
+/// and the fused bias + tanh): at least two where the machine has them, whatever torch's
+/// thread count, because these passes are bound by memory and two cores read faster than
+/// one, while torch's small ops run best on one thread.
+fn pass_threads() -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    (tch::get_num_threads().max(1) as usize).max(cores.min(2))
+}
+
 /// ∂L/∂u of the fast method's exact loss `folded.loss(hidden_activations(u))`, by hand:
 /// for the line search's few rows, building and running autograd's graph cost more than
 /// the arithmetic (on the 2-core reference machine a repeated instruction took 5.16 ms
@@ -508,12 +517,9 @@ impl ViewController {
                 let mut score = vec![0f32; n];
                 // SAFETY: the cache's bf16 activations are contiguous and only read here.
                 let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
-                // Reading the 30 MB of activations is what this costs, and two cores read
-                // faster than one whatever torch's thread count (measured on the 2-core
-                // reference machine: 2.66 ms with one thread, 1.58 ms with two).
-                let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-                let threads = (tch::get_num_threads().max(1) as usize).max(cores.min(2));
-                super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, threads);
+                // Reading the 30 MB of activations is what this costs (2.66 ms with one
+                // thread, 1.58 ms with two on the 2-core reference machine).
+                super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
                 let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
                 let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
                 let mut ix: Vec<i64> = (0..n as i64).collect();
@@ -560,7 +566,7 @@ impl ViewController {
         let h1 = b1p.addmm(&st.u0, &fz.w1u).tanh_();
         bufs[0].copy_(&h1);
         drop(h1);
-        let threads = tch::get_num_threads().max(1) as usize;
+        let threads = pass_threads();
         for i in 0..fz.hidden.len() {
             let (done, rest) = bufs.split_at_mut(i + 1);
             let (prev, out) = (&done[i], &mut rest[0]);
