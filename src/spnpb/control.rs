@@ -263,8 +263,9 @@ impl Folded {
 
 /// Threads for the fast method's own passes over all candidates (the screening dot products
 /// and the fused bias + tanh): at least two where the machine has them, whatever torch's
-/// thread count, because these passes are bound by memory and two cores read faster than
-/// one, while torch's small ops run best on one thread.
+/// thread count. Two cores get through these large passes faster than one (the dot
+/// products over 30000 × 500 bf16: 2.66 against 1.58 ms; the first instruction after a p
+/// change: 59.6 against 48.1 ms), while torch's small ops run best on one thread.
 fn pass_threads() -> usize {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     (tch::get_num_threads().max(1) as usize).max(cores.min(2))
@@ -517,8 +518,6 @@ impl ViewController {
                 let mut score = vec![0f32; n];
                 // SAFETY: the cache's bf16 activations are contiguous and only read here.
                 let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
-                // Reading the 30 MB of activations is what this costs (2.66 ms with one
-                // thread, 1.58 ms with two on the 2-core reference machine).
                 super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
                 let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
                 let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
