@@ -267,7 +267,10 @@ impl Folded {
 /// products over 30000 × 500 bf16: 2.66 against 1.58 ms; the first instruction after a p
 /// change: 59.6 against 48.1 ms), while torch's small ops run best on one thread.
 fn pass_threads() -> usize {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // Looked up once: on Linux it reads the affinity mask and cgroup quota, not free on an
+    // instruction's path.
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     (tch::get_num_threads().max(1) as usize).max(cores.min(2))
 }
 

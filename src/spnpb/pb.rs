@@ -397,10 +397,10 @@ impl PassWeights {
 /// The bf16 update pass: bf16 matrix products into preallocated buffers, every
 /// elementwise step fused into one pass (`kernels`); activations' derivatives and the loss
 /// in fp32. Same maths as [`loss_and_grad_p`]. Each lane runs either on AMX tiles
-/// (`pb_amx`, where the CPU has them) or through libtorch's products. The buffer's rows are split into `lanes`
-/// that run on their own threads (the first on the caller's), each with its own buffers
-/// and its own handles on the shared weights; their loss sums and first-layer column sums
-/// are added up.
+/// (`pb_amx`, where the CPU has them) or through libtorch's products. The buffer's rows
+/// are split into `lanes` that run on their own threads (the first on the caller's), each
+/// with its own buffers and its own handles on the shared weights; their loss sums and
+/// first-layer column sums are added up.
 pub(crate) struct FusedBf16 {
     b1: Vec<f32>,
     /// First layer, p part, row-major [N_p, h1].
@@ -543,26 +543,32 @@ const MIN_LANE_ROWS: usize = 48;
 impl FusedBf16 {
     /// `use_amx`: run the lanes on AMX tiles (only where [`amx_available`]).
     fn new(model: &Spnpb, n_max: usize, threads: usize, use_amx: bool) -> Self {
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = use_amx;
+        let use_amx = use_amx && cfg!(target_arch = "x86_64");
         let fz = model.frozen();
         let v = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor");
         let lanes_n = threads.clamp(1, 8);
         let lane_rows = n_max.div_ceil(lanes_n);
+        // The libtorch lanes' bf16 weights (hidden, their transposes, output and its
+        // transpose), shared by those lanes; not needed on AMX.
         let bf16 = |t: &Tensor| t.to_kind(Kind::BFloat16).contiguous();
-        let hidden: Vec<(Tensor, Vec<f32>)> = fz.hidden.iter().map(|(w, b)| (bf16(w), v(b))).collect();
-        let hidden_t: Vec<Tensor> = fz.hidden_t.iter().map(bf16).collect();
-        let (w_out, w_out_t) = (bf16(&fz.w_out), bf16(&fz.w_out_t));
+        let torch = (!use_amx).then(|| {
+            let hidden: Vec<(Tensor, Vec<f32>)> = fz.hidden.iter().map(|(w, b)| (bf16(w), v(b))).collect();
+            let hidden_t: Vec<Tensor> = fz.hidden_t.iter().map(bf16).collect();
+            (hidden, hidden_t, bf16(&fz.w_out), bf16(&fz.w_out_t))
+        });
         let widths: Vec<i64> =
             std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
         let n = lane_rows as i64;
         let buf = |w: i64| Tensor::zeros([n, w], (Kind::BFloat16, tch::Device::Cpu));
         let n_out = fz.w_out.size()[1];
+        #[cfg(target_arch = "x86_64")]
+        let amx = use_amx.then(|| std::sync::Arc::new(super::pb_amx::AmxWeights::new(model)));
         let mut lanes = (0..lanes_n).map(|_| {
             #[cfg(target_arch = "x86_64")]
-            if use_amx {
-                return AnyLane::Amx(Box::new(super::pb_amx::AmxLane::new(model, lane_rows)));
+            if let Some(w) = &amx {
+                return AnyLane::Amx(Box::new(super::pb_amx::AmxLane::new(w.clone(), lane_rows)));
             }
+            let (hidden, hidden_t, w_out, w_out_t) = torch.as_ref().expect("libtorch weights when not on AMX");
             AnyLane::Torch(Box::new(Lane {
                 w1u: v(&fz.w1u),
                 hidden: hidden.iter().map(|(w, b)| (w.shallow_clone(), b.clone())).collect(),
@@ -783,11 +789,7 @@ mod tests {
         for stochastic in [true, false] {
             let mut cfg = TrainConfig { max_epochs: 2, batch_size: 30, ..TrainConfig::default() };
             cfg.net.stochastic = stochastic;
-            let m = train(&data, &cfg, |_| {}).unwrap().model;
-            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
-            for s in &data.trials[1].samples[..50] {
-                up.push(&m, s).unwrap();
-            }
+            let (m, up) = model_and_buffer(&data, &cfg, 1, 50);
             let (u, s) = (up.u_buf.narrow(0, 0, 50), up.s_buf.narrow(0, 0, 50));
             let p = Tensor::from_slice(&[0.3f32, -0.7]);
             let pw = PassWeights::new(&m, PbPrecision::F32);
@@ -814,11 +816,7 @@ mod tests {
         for stochastic in [true, false] {
             let mut cfg = TrainConfig { max_epochs: 40, val_fraction: 0.0, ..TrainConfig::default() };
             cfg.net.stochastic = stochastic;
-            let m = train(&data, &cfg, |_| {}).unwrap().model;
-            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
-            for s in &data.trials[0].samples[..150] {
-                up.push(&m, s).unwrap();
-            }
+            let (m, mut up) = model_and_buffer(&data, &cfg, 0, 150);
             let (u, s) = (up.u_buf.narrow(0, 0, 150), up.s_buf.narrow(0, 0, 150));
             let _g = tch::no_grad_guard();
             for p in [[0.0f32, 0.0], [0.5, 0.2], [-1.0, 2.0]] {
@@ -840,6 +838,22 @@ mod tests {
 
     /// A PB+ST model (N_v = 64) briefly trained on two synthetic trials at c = ±`c`, with
     /// its world and data.
+    /// A model trained with `cfg` on `data`, and an updater holding the first `rows`
+    /// samples of trial `trial`.
+    fn model_and_buffer(
+        data: &crate::store::Dataset,
+        cfg: &TrainConfig,
+        trial: usize,
+        rows: usize,
+    ) -> (Spnpb, PbUpdater) {
+        let m = train(data, cfg, |_| {}).unwrap().model;
+        let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
+        for s in &data.trials[trial].samples[..rows] {
+            up.push(&m, s).unwrap();
+        }
+        (m, up)
+    }
+
     fn two_trial_model(c: f32, n: usize, seed: u64) -> (SyntheticWorld, crate::store::Dataset, Spnpb) {
         tch::set_num_threads(1);
         let world = SyntheticWorld::new(64);
@@ -863,11 +877,7 @@ mod tests {
             let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 300, 5);
             let mut cfg = TrainConfig { max_epochs: 5, val_fraction: 0.0, ..TrainConfig::default() };
             cfg.net.stochastic = stochastic;
-            let m = train(&data, &cfg, |_| {}).unwrap().model;
-            let mut up = PbUpdater::new(&m, PbConfig::default()).unwrap();
-            for s in &data.trials[1].samples[..200] {
-                up.push(&m, s).unwrap();
-            }
+            let (m, up) = model_and_buffer(&data, &cfg, 1, 200);
             for (rows, threads) in [(200, 1), (200, 2), (137, 2), (101, 1)] {
                 let (u, s) = (up.u_buf.narrow(0, 0, rows), up.s_buf.narrow(0, 0, rows));
                 let p = [0.2f32, -0.1];

@@ -22,7 +22,8 @@ struct Layer {
     bias: Vec<f32>,
 }
 
-pub(super) struct AmxLane {
+/// The packed weights, built once per updater and shared by its lanes.
+pub(super) struct AmxWeights {
     /// First layer, u part, row-major [N_u, h1].
     w1u: Vec<f32>,
     h1: usize,
@@ -35,13 +36,17 @@ pub(super) struct AmxLane {
     bias_m: Vec<f32>,
     bias_l: Vec<f32>,
     stochastic: bool,
+    /// Widths of the hidden layers, padded to whole blocks (np).
+    np: Vec<usize>,
+}
+
+pub(super) struct AmxLane {
+    w: std::sync::Arc<AmxWeights>,
     /// Per hidden layer: activations (bf16, row stride `a_stride(np)`), 1 − t² (row stride
     /// np), and backward products × (1 − t²) (bf16, as activations).
     h: Vec<Aligned>,
     d: Vec<Vec<f32>>,
     gb: Vec<Aligned>,
-    /// Padded widths np of the hidden layers.
-    np: Vec<usize>,
     g_out: Aligned,
     max_rows: usize,
 }
@@ -50,9 +55,9 @@ fn to_vec(t: &Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(t.reshape([-1])).expect("float tensor")
 }
 
-impl AmxLane {
-    /// For up to `max_rows` rows. Needs `amx::available()`.
-    pub(super) fn new(model: &Spnpb, max_rows: usize) -> AmxLane {
+impl AmxWeights {
+    /// Packs `model`'s weights. Needs `amx::available()` to be used.
+    pub(super) fn new(model: &Spnpb) -> AmxWeights {
         let fz = model.frozen();
         let cfg = model.net_config();
         let w1u = to_vec(&fz.w1u);
@@ -107,23 +112,22 @@ impl AmxLane {
             m.resize(out_fwd.np, 0.0);
             (m, vec![])
         };
+        let np = widths.iter().map(|&w| round_up(w, 32)).collect();
+        AmxWeights { w1u, h1, layers, out_fwd, out_bwd, bias_m, bias_l, stochastic, np }
+    }
+}
+
+impl AmxLane {
+    /// A lane for up to `max_rows` rows over the shared weights `w`.
+    pub(super) fn new(w: std::sync::Arc<AmxWeights>, max_rows: usize) -> AmxLane {
         let rp = round_up(max_rows.max(1), 32);
-        let np: Vec<usize> = widths.iter().map(|&w| round_up(w, 32)).collect();
-        let act = |w: usize| Aligned::zeros(rp * a_stride(w));
+        let act = |width: usize| Aligned::zeros(rp * a_stride(width));
         AmxLane {
-            w1u,
-            h1,
-            h: np.iter().map(|&w| act(w)).collect(),
-            d: np.iter().map(|&w| vec![0.0; rp * w]).collect(),
-            gb: np.iter().map(|&w| act(w)).collect(),
-            g_out: act(out_fwd.np),
-            np,
-            layers,
-            out_fwd,
-            out_bwd,
-            bias_m,
-            bias_l,
-            stochastic,
+            h: w.np.iter().map(|&n| act(n)).collect(),
+            d: w.np.iter().map(|&n| vec![0.0; rp * n]).collect(),
+            gb: w.np.iter().map(|&n| act(n)).collect(),
+            g_out: act(w.out_fwd.np),
+            w,
             max_rows,
         }
     }
@@ -141,76 +145,67 @@ impl AmxLane {
         let rows = u.len() / N_U;
         assert!(rows <= self.max_rows, "{rows} rows in a lane built for {}", self.max_rows);
         let ns = s.len() / rows.max(1);
-        let h1 = self.h1;
+        let w = &*self.w;
+        let h1 = w.h1;
         let valid = |r0: usize| rows.saturating_sub(r0).min(32);
         // First layer: K = N_u is too small for tiles.
         {
-            let (ld, np) = (a_stride(self.np[0]), self.np[0]);
+            let (ld, np) = (a_stride(w.np[0]), w.np[0]);
             let (h, d) = (self.h[0].as_mut_slice(), &mut self.d[0]);
             for r in 0..rows {
                 super::kernels::first_layer_fwd(
                     &u[r * N_U..(r + 1) * N_U],
-                    &self.w1u,
+                    &w.w1u,
                     b1p,
                     &mut h[r * ld..r * ld + h1],
                     &mut d[r * np..r * np + h1],
                 );
             }
         }
-        let last = self.layers.len();
+        let last = w.layers.len();
         let mut total = 0.0;
-        let mut acc = vec![0f32; self.np[0]];
+        let mut acc = vec![0f32; w.np[0]];
         // SAFETY (the products and epilogues below): AMX is available (the caller built
         // this lane only then); every A operand is one of this lane's buffers, padded to
         // whole blocks of rows and tiles of K with finite values; each epilogue writes rows
         // r0.. r0 + 32 of a buffer other than the one being read, within its padded size.
         unsafe {
-            for (l, layer) in self.layers.iter().enumerate() {
+            for (l, layer) in w.layers.iter().enumerate() {
                 let (src, dst) = self.h.split_at_mut(l + 1);
-                let (a, ld_a) = (src[l].as_slice(), a_stride(self.np[l]));
-                let (hp, ld_h) = (dst[0].as_mut_slice().as_mut_ptr(), a_stride(self.np[l + 1]));
-                let (dp, ld_d) = (self.d[l + 1].as_mut_ptr(), self.np[l + 1]);
+                let (a, ld_a) = (src[l].as_slice(), a_stride(w.np[l]));
+                let (hp, ld_h) = (dst[0].as_mut_slice().as_mut_ptr(), a_stride(w.np[l + 1]));
+                let (dp, ld_d) = (self.d[l + 1].as_mut_ptr(), w.np[l + 1]);
                 amx::gemm(a, ld_a, rows, &layer.fwd, |r0, c0, blk| {
                     k::tanh_block(blk, valid(r0), c0, &layer.bias, hp.add(r0 * ld_h), ld_h, dp.add(r0 * ld_d), ld_d)
                 });
             }
-            let ld_g = a_stride(self.out_fwd.np);
+            let ld_g = a_stride(w.out_fwd.np);
             let gp = self.g_out.as_mut_slice().as_mut_ptr();
-            let (a, ld_a) = (self.h[last].as_slice(), a_stride(self.np[last]));
+            let (a, ld_a) = (self.h[last].as_slice(), a_stride(w.np[last]));
             let sp = s.as_ptr();
-            amx::gemm(a, ld_a, rows, &self.out_fwd, |r0, c0, blk| {
+            amx::gemm(a, ld_a, rows, &w.out_fwd, |r0, c0, blk| {
                 let (sr, gr) = (sp.wrapping_add(r0 * ns), gp.add(r0 * ld_g));
-                total += if self.stochastic {
-                    k::nll_block(
-                        blk,
-                        valid(r0),
-                        c0,
-                        (&self.bias_m, &self.bias_l),
-                        sr,
-                        ns,
-                        (lv_min, lv_max, ic),
-                        gr,
-                        ld_g,
-                    )
+                total += if w.stochastic {
+                    k::nll_block(blk, valid(r0), c0, (&w.bias_m, &w.bias_l), sr, ns, (lv_min, lv_max, ic), gr, ld_g)
                 } else {
-                    k::mse_block(blk, valid(r0), c0, &self.bias_m, sr, ns, ic, gr, ld_g)
+                    k::mse_block(blk, valid(r0), c0, &w.bias_m, sr, ns, ic, gr, ld_g)
                 };
             });
             // Backward: from the output down to the first layer's pre-activation.
             for i in (0..=last).rev() {
                 let (lower, upper) = self.gb.split_at_mut(i + 1);
                 let (a, ld_a, b) = if i == last {
-                    (self.g_out.as_slice(), ld_g, &self.out_bwd)
+                    (self.g_out.as_slice(), ld_g, &w.out_bwd)
                 } else {
-                    (upper[0].as_slice(), a_stride(self.np[i + 1]), &self.layers[i].bwd)
+                    (upper[0].as_slice(), a_stride(w.np[i + 1]), &w.layers[i].bwd)
                 };
-                let (dp, ld_d) = (self.d[i].as_ptr(), self.np[i]);
+                let (dp, ld_d) = (self.d[i].as_ptr(), w.np[i]);
                 if i == 0 {
                     amx::gemm(a, ld_a, rows, b, |r0, c0, blk| {
                         k::mul_d_colsum_block(blk, valid(r0), c0, dp.add(r0 * ld_d), ld_d, &mut acc)
                     });
                 } else {
-                    let (gbp, ld_gb) = (lower[i].as_mut_slice().as_mut_ptr(), a_stride(self.np[i]));
+                    let (gbp, ld_gb) = (lower[i].as_mut_slice().as_mut_ptr(), a_stride(w.np[i]));
                     amx::gemm(a, ld_a, rows, b, |r0, c0, blk| {
                         k::mul_d_block(blk, valid(r0), c0, dp.add(r0 * ld_d), ld_d, gbp.add(r0 * ld_gb), ld_gb)
                     });
