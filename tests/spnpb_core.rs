@@ -221,6 +221,9 @@ fn controller_stays_in_range_and_fast_matches_plain() {
     let mut fast = ViewController::new(small.clone(), limits.clone()).unwrap();
     let mut fast32 =
         ViewController::new(ControlConfig { screen: ScreenPrecision::F32, ..small.clone() }, limits.clone()).unwrap();
+    let mut fast16 =
+        ViewController::new(ControlConfig { screen: ScreenPrecision::Bf16, ..small.clone() }, limits.clone()).unwrap();
+    assert_eq!(small.screen, ScreenPrecision::Int8, "the default screen reads bytes");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
     use rand::Rng;
     for trial in 0..12 {
@@ -231,12 +234,14 @@ fn controller_stays_in_range_and_fast_matches_plain() {
         let a = plain.look(m, &q, &p).unwrap();
         let b = fast.look(m, &q, &p).unwrap();
         let c = fast32.look(m, &q, &p).unwrap();
-        for r in [&a, &b, &c] {
+        let d = fast16.look(m, &q, &p).unwrap();
+        for r in [&a, &b, &c, &d] {
             limits.check(&r.u).unwrap();
             assert!(r.score_std.unwrap() > 0.0);
         }
         assert!(b.loss <= a.loss + 1e-5, "fast {} worse than plain {} (q {q:?}, p {p:?})", b.loss, a.loss);
         assert!(c.loss <= a.loss + 1e-5, "fast f32 {} worse than plain {}", c.loss, a.loss);
+        assert!(d.loss <= a.loss + 1e-5, "fast bf16 {} worse than plain {}", d.loss, a.loss);
         // The result really is the minimum of the loss among the random candidates' region.
         assert!(a.loss < 0.0 || scale > 1.0, "score should be positive for some view: {a:?}");
     }

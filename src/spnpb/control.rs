@@ -21,11 +21,14 @@
 //! - `Plain`: the whole network on all N_init candidates, autograd for the gradient: the
 //!   reference.
 //! - `Fast` (default): the hidden activations of the N_init candidates depend only on p, so
-//!   they are computed once per p (in bf16 by default) and cached; per instruction the output
-//!   layer folds into a H→5 projection (1 column for q·v̂, 4 for τ̂). The `screen_keep` best
-//!   candidates of that screening pass are re-scored exactly in fp32, and the line search
-//!   runs in fp32 from the best of those, so the result does not depend on the reduced
-//!   precision unless the true best candidate is not among the `screen_keep` screened best.
+//!   they are computed once per p (in bf16, and by default stored as one byte per value,
+//!   [`ScreenPrecision`]) and cached; per instruction the output layer folds into a H→5
+//!   projection (1 column for q·v̂, 4 for τ̂). The `screen_keep` best candidates of that
+//!   screening pass are re-scored exactly in fp32, and the line search runs in fp32 from the
+//!   best of those, so the result does not depend on the reduced precision unless the true
+//!   best candidate is not among the `screen_keep` screened best. The per-instruction passes
+//!   (screening dot products, re-scoring, the line search's candidates) split their rows
+//!   over the calling thread and one persistent helper thread (`pool`).
 
 use std::time::{Duration, Instant};
 
@@ -34,7 +37,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::{Spnpb, SpnpbError};
+use super::{pool, Spnpb, SpnpbError};
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::store::{N_TAU, N_U};
 
@@ -52,7 +55,13 @@ pub enum ControlMethod {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScreenPrecision {
+    /// Activations computed in bf16, then stored as one byte each (`round(127·h)`, step
+    /// 1/127 over tanh's [−1, 1]); the dot products run on AVX-512 VNNI where the CPU has
+    /// it. Half the bytes of `bf16` per screening pass.
+    Int8,
+    /// Activations computed and read in bf16.
     Bf16,
+    /// Activations computed and read in fp32.
     F32,
 }
 
@@ -88,7 +97,7 @@ pub struct ControlConfig {
     pub top_k: usize,
     /// Implementation. Default `fast`.
     pub method: ControlMethod,
-    /// Precision of the fast method's screening pass. Default `bf16`.
+    /// Precision of the fast method's screening pass. Default `int8`.
     pub screen: ScreenPrecision,
     /// Candidates the fast method re-scores exactly after screening. Default 128.
     pub screen_keep: usize,
@@ -107,7 +116,7 @@ impl Default for ControlConfig {
             c_tau: 1e-4,
             top_k: 1,
             method: ControlMethod::Fast,
-            screen: ScreenPrecision::Bf16,
+            screen: ScreenPrecision::Int8,
             screen_keep: 128,
             seed: 0,
         }
@@ -211,8 +220,11 @@ struct Cache {
     /// the screening pass reads.
     layers: Vec<Tensor>,
     /// ‖τ̂‖₂ (N·m) of every candidate: τ̂ depends on p but not on the instruction (bf16
-    /// screening only).
+    /// and int8 screening).
     tau_norm: Vec<f32>,
+    /// The last layer's activations as bytes ([`super::kernels::quantize_u8`]; int8
+    /// screening only).
+    h8: Vec<u8>,
 }
 
 impl Cache {
@@ -250,15 +262,6 @@ impl Folded {
         let tn = (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
         tn * self.c_tau - score
     }
-    /// ∂loss/∂h of [`Folded::loss`], row by row.
-    fn grad_h(&self, h: &Tensor) -> Tensor {
-        let r = h.mm(&self.w);
-        let tau = r.narrow(1, 1, N_TAU as i64) + &self.tau0;
-        let tn = (tau.square().sum_dim_intlist(1, true, Kind::Float) + 1e-12).sqrt();
-        let d_score = Tensor::full([h.size()[0], 1], -1.0, (Kind::Float, tch::Device::Cpu));
-        let dr = Tensor::cat(&[d_score, tau * self.c_tau / tn], 1);
-        dr.mm(&self.w.tr())
-    }
 }
 
 /// Threads for the fast method's own passes over all candidates (the screening dot products
@@ -274,18 +277,122 @@ fn pass_threads() -> usize {
     (tch::get_num_threads().max(1) as usize).max(cores.min(2))
 }
 
-/// ∂L/∂u of the fast method's exact loss `folded.loss(hidden_activations(u))`, by hand:
-/// for the line search's few rows, building and running autograd's graph cost more than
-/// the arithmetic (on the 2-core reference machine a repeated instruction took 5.16 ms
-/// with autograd, 4.89 ms with this).
-fn exact_grad(fz: &super::net::Frozen, folded: &Folded, b1p: &Tensor, u: &Tensor) -> Tensor {
-    let hs = fz.hidden_activations(u, b1p);
-    let mut g = folded.grad_h(hs.last().expect("hidden layers"));
-    for (i, h) in hs.iter().enumerate().rev() {
-        let dz: Tensor = &g * (h * h * -1.0 + 1.0);
-        g = dz.mm(if i == 0 { &fz.w1u_t } else { &fz.hidden_t[i - 1] });
+/// The fast method's exact fp32 evaluation: hidden layers from u at a fixed p, the folded
+/// output layer and the loss. Holds its own handles (shallow copies) of the weights, so
+/// that half of a batch can run on the helper thread ([`pool::join`]).
+struct Exact {
+    w1u: Tensor,
+    b1p: Tensor,
+    hidden: Vec<(Tensor, Tensor)>,
+    /// The folded output layer [H_last, 5] (see [`Folded`]).
+    w_fold: Tensor,
+    score0: f32,
+    tau0: [f32; N_TAU],
+    c_tau: f32,
+}
+
+/// The storage of a contiguous fp32 CPU tensor that nothing writes while the slice lives.
+fn f32s(t: &Tensor) -> &[f32] {
+    // SAFETY: `slice_of` checks kind, contiguity and device; the tensors passed here are
+    // results or weights that are only read from here on.
+    unsafe { super::kernels::slice_of::<f32>(t, Kind::Float) }
+}
+
+impl Exact {
+    fn new(fz: &super::net::Frozen, folded: &Folded, b1p: &Tensor) -> Exact {
+        let mut tau0 = [0f32; N_TAU];
+        tau0.copy_from_slice(f32s(&folded.tau0));
+        let base = Exact {
+            w1u: fz.w1u.shallow_clone(),
+            b1p: b1p.shallow_clone(),
+            hidden: Vec::new(),
+            w_fold: folded.w.shallow_clone(),
+            score0: folded.score0 as f32,
+            tau0,
+            c_tau: folded.c_tau as f32,
+        };
+        Exact { hidden: fz.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(), ..base }
     }
-    g
+
+    fn shallow(&self) -> Exact {
+        Exact {
+            w1u: self.w1u.shallow_clone(),
+            b1p: self.b1p.shallow_clone(),
+            hidden: self.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(),
+            w_fold: self.w_fold.shallow_clone(),
+            ..*self
+        }
+    }
+
+    /// Activations of every hidden layer for normalized `u` [B, N_u].
+    fn hidden(&self, u: &Tensor) -> Vec<Tensor> {
+        let mut hs = Vec::with_capacity(self.hidden.len() + 1);
+        hs.push(self.b1p.addmm(u, &self.w1u).tanh_());
+        for (w, b) in &self.hidden {
+            let next = b.addmm(hs.last().expect("first layer"), w).tanh_();
+            hs.push(next);
+        }
+        hs
+    }
+
+    /// The losses of `u` [B, N_u] (call without grad): [`Folded::loss`]'s arithmetic, with
+    /// the last few steps per row in plain Rust instead of small tensor ops.
+    fn losses(&self, u: &Tensor) -> Vec<f32> {
+        let r = self.hidden(u).last().expect("hidden layers").mm(&self.w_fold);
+        f32s(&r)
+            .chunks_exact(1 + N_TAU)
+            .map(|r| {
+                let tn = (r[1..].iter().zip(&self.tau0).map(|(x, t)| (x + t) * (x + t)).sum::<f32>() + 1e-12).sqrt();
+                tn * self.c_tau - (r[0] + self.score0)
+            })
+            .collect()
+    }
+
+    /// [`Exact::losses`], split over this thread and the helper for larger batches.
+    fn losses_split(&self, u: &Tensor) -> Vec<f32> {
+        let n = u.size()[0];
+        if n < 32 || pass_threads() < 2 {
+            return self.losses(u);
+        }
+        let h = n / 2;
+        let (ua, ub) = (u.narrow(0, 0, h), u.narrow(0, h, n - h));
+        let other = self.shallow();
+        let (mut a, b) = pool::join(
+            || self.losses(&ua),
+            move || {
+                // Grad mode is per thread; the caller's no-grad guard does not reach here.
+                let _g = tch::no_grad_guard();
+                other.losses(&ub)
+            },
+        );
+        a.extend(b);
+        a
+    }
+
+    /// ∂loss/∂u at the rows `u` [K, N_u], by hand: autograd's graph costs more than the
+    /// arithmetic for the line search's few rows. The products have the shapes autograd
+    /// uses in the plain procedure (a forward pass of these rows, then `grad · W` layer by
+    /// layer with `fz`'s [out, in] copies), so the steps round as the plain procedure's do.
+    fn grad(&self, fz: &super::net::Frozen, u: &Tensor) -> Tensor {
+        let hs = self.hidden(u);
+        let h = hs.last().expect("hidden layers");
+        let tau = h.mm(&self.w_fold).narrow(1, 1, N_TAU as i64) + Tensor::from_slice(&self.tau0);
+        let tn = (tau.square().sum_dim_intlist(1, true, Kind::Float) + 1e-12).sqrt();
+        let d_score = Tensor::full([h.size()[0], 1], -1.0, (Kind::Float, Device::Cpu));
+        let dr = Tensor::cat(&[d_score, tau * self.c_tau as f64 / tn], 1);
+        let mut g = dr.mm(&self.w_fold.tr());
+        for (i, h) in hs.iter().enumerate().rev() {
+            let dz: Tensor = &g * (h * h * -1.0 + 1.0);
+            g = dz.mm(if i == 0 { &fz.w1u_t } else { &fz.hidden_t[i - 1] });
+        }
+        g
+    }
+}
+
+/// One start of the fast method's line search: u (normalized) and its loss.
+struct Start {
+    u: [f32; N_U],
+    loss: f32,
 }
 
 /// The view controller. Holds the random initial u and the fast method's cache; call
@@ -296,6 +403,8 @@ pub struct ViewController {
     limits: JointLimits,
     state: Option<ModelState>,
     cache: Option<Cache>,
+    /// The line search's learning rates, log-spaced over [γ_min, γ_max].
+    gammas: Vec<f32>,
 }
 
 impl ViewController {
@@ -303,7 +412,15 @@ impl ViewController {
     pub fn new(cfg: ControlConfig, limits: JointLimits) -> Result<ViewController, SpnpbError> {
         cfg.validate()?;
         limits.validate().map_err(SpnpbError::Config)?;
-        Ok(ViewController { cfg, limits, state: None, cache: None })
+        let gammas = Tensor::logspace(
+            cfg.gamma_min.log10(),
+            cfg.gamma_max.log10(),
+            cfg.n_rates as i64,
+            10.0,
+            (Kind::Float, Device::Cpu),
+        );
+        let gammas = Vec::<f32>::try_from(gammas).expect("float rates");
+        Ok(ViewController { cfg, limits, state: None, cache: None, gammas })
     }
 
     pub fn config(&self) -> &ControlConfig {
@@ -362,6 +479,11 @@ impl ViewController {
             return Err(SpnpbError::Input("instruction embedding is zero or not finite".into()));
         }
         let qn: Vec<f32> = q.iter().map(|x| x / norm).collect();
+        if self.cfg.method == ControlMethod::Fast {
+            // The fast method's passes split over the helper thread: wake it now, while the
+            // instruction is being prepared, instead of at the first pass.
+            pool::warm();
+        }
         let _ = self.state(model);
         let mut clock = Clock::start();
         let (u_norm, cache_hit) = {
@@ -401,38 +523,23 @@ impl ViewController {
     }
 
     fn gammas(&self) -> Tensor {
-        Tensor::logspace(
-            self.cfg.gamma_min.log10(),
-            self.cfg.gamma_max.log10(),
-            self.cfg.n_rates as i64,
-            10.0,
-            (Kind::Float, Device::Cpu),
-        )
+        Tensor::from_slice(&self.gammas)
     }
 
     /// N_epoch line-search steps from `starts` [K, 4] (normalized) with `loss_of` [B] over
     /// candidates [B, 4]; returns the best final u [1, 4].
-    fn line_search(
-        &self,
-        starts: Tensor,
-        start_loss: Tensor,
-        loss_of: impl Fn(&Tensor) -> Tensor,
-        grad_of: Option<&dyn Fn(&Tensor) -> Tensor>,
-    ) -> Tensor {
+    fn line_search(&self, starts: Tensor, start_loss: Tensor, loss_of: impl Fn(&Tensor) -> Tensor) -> Tensor {
         let st = self.state.as_ref().expect("state built");
         let gam = self.gammas();
         let k = starts.size()[0];
         let r = self.cfg.n_rates as i64;
         let (mut u, mut lu) = (starts, start_loss);
         for _ in 0..self.cfg.n_epoch {
-            let g = match grad_of {
-                Some(grad_of) => grad_of(&u),
-                None => tch::with_grad(|| {
-                    let x = u.detach().set_requires_grad(true);
-                    let l = loss_of(&x).sum(Kind::Float);
-                    Tensor::run_backward(&[l], &[&x], false, false).pop().expect("one gradient")
-                }),
-            };
+            let g = tch::with_grad(|| {
+                let x = u.detach().set_requires_grad(true);
+                let l = loss_of(&x).sum(Kind::Float);
+                Tensor::run_backward(&[l], &[&x], false, false).pop().expect("one gradient")
+            });
             // [K, R, 4] candidates u − γ·g, clamped to the joint box.
             let cand = (u.unsqueeze(1) - gam.view([1, r, 1]) * g.unsqueeze(1)).clamp_tensor(Some(&st.lo), Some(&st.hi));
             let lc = loss_of(&cand.view([k * r, N_U as i64])).view([k, r]);
@@ -455,7 +562,7 @@ impl ViewController {
         let l0 = loss_of(&st.u0);
         let (lk, ik) = l0.topk(self.cfg.top_k as i64, 0, false, true);
         clock.lap("initial");
-        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of, None);
+        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of);
         clock.lap("line_search");
         u
     }
@@ -482,10 +589,14 @@ impl ViewController {
         if !hit {
             // Reuse the buffers of the previous p where they fit.
             let buffers = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
-            let layers = self.candidate_activations(model, pt, precision, buffers.map(|c| c.layers));
+            let (layers, h8) = match buffers {
+                Some(c) => (Some(c.layers), c.h8),
+                None => (None, Vec::new()),
+            };
+            let layers = self.candidate_activations(model, pt, precision, layers);
             let tau_norm = match precision {
                 ScreenPrecision::F32 => Vec::new(),
-                ScreenPrecision::Bf16 => {
+                ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
                     let f = self.folded(model, q);
                     let tau = layers
                         .last()
@@ -495,33 +606,42 @@ impl ViewController {
                     Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms")
                 }
             };
-            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm });
+            let mut h8 = h8;
+            if precision == ScreenPrecision::Int8 {
+                // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
+                let h =
+                    unsafe { super::kernels::slice_of::<u16>(layers.last().expect("hidden layers"), Kind::BFloat16) };
+                h8.resize(h.len(), 0);
+                super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
+            } else {
+                h8 = Vec::new();
+            }
+            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm, h8 });
             clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
         let cache = self.cache.as_ref().expect("cache built");
         let fz = model.frozen();
         let folded = self.folded(model, q);
-        let b1p = fz.bias1(pt);
-        let exact = |u: &Tensor| {
-            let hs = fz.hidden_activations(u, &b1p);
-            folded.loss(hs.last().expect("hidden layers"))
-        };
-        let grad = |u: &Tensor| exact_grad(fz, &folded, &b1p, u);
+        let exact = Exact::new(fz, &folded, &fz.bias1(pt));
 
         // Screening pass over every candidate from the cache.
         let keep = self.cfg.screen_keep.min(self.cfg.n_init);
         let idx = match precision {
             ScreenPrecision::F32 => folded.loss(cache.h_last()).topk(keep as i64, 0, false, true).1,
-            ScreenPrecision::Bf16 => {
+            ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
                 // Only q·v̂ depends on the instruction: one dot product per candidate over
-                // the cached bf16 activations, plus the cached ‖τ̂‖.
+                // the cached activations, plus the cached ‖τ̂‖.
                 let w_q: Vec<f32> = Vec::try_from(folded.w.narrow(1, 0, 1).reshape([-1])).expect("float weights");
                 let n = cache.tau_norm.len();
                 let mut score = vec![0f32; n];
-                // SAFETY: the cache's bf16 activations are contiguous and only read here.
-                let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
-                super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
+                if precision == ScreenPrecision::Int8 {
+                    super::kernels::U8Dot::new(&w_q).rows_par(&cache.h8, &mut score, pass_threads());
+                } else {
+                    // SAFETY: the cache's bf16 activations are contiguous and only read here.
+                    let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
+                    super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
+                }
                 let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
                 let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
                 let mut ix: Vec<i64> = (0..n as i64).collect();
@@ -535,12 +655,64 @@ impl ViewController {
         clock.lap("screen");
         // Exact fp32 scores of the survivors; the K best start the line search.
         let u_keep = st.u0.index_select(0, &idx);
-        let l_keep = exact(&u_keep);
-        let (lk, ik) = l_keep.topk(self.cfg.top_k as i64, 0, false, true);
+        let loss = exact.losses_split(&u_keep);
+        let mut order: Vec<usize> = (0..loss.len()).collect();
+        order.sort_by(|a, b| loss[*a].total_cmp(&loss[*b]));
+        let u_rows = f32s(&u_keep);
+        let starts: Vec<Start> = order[..self.cfg.top_k.min(order.len())]
+            .iter()
+            .map(|&i| {
+                let mut u = [0f32; N_U];
+                u.copy_from_slice(&u_rows[i * N_U..(i + 1) * N_U]);
+                Start { u, loss: loss[i] }
+            })
+            .collect();
         clock.lap("rescore");
-        let u = self.line_search(u_keep.index_select(0, &ik), lk, exact, Some(&grad));
+        let u = self.refine(fz, &exact, starts);
         clock.lap("line_search");
         (u, hit)
+    }
+
+    /// The fast method's line search: the same steps as [`ViewController::line_search`]
+    /// (N_epoch steps, every rate tried, the current u kept when no rate improves it), with
+    /// the bookkeeping in plain Rust instead of small tensor ops.
+    fn refine(&self, fz: &super::net::Frozen, exact: &Exact, mut starts: Vec<Start>) -> Tensor {
+        let st = self.state.as_ref().expect("state built");
+        let gam = &self.gammas;
+        let (lo, hi) = (f32s(&st.lo), f32s(&st.hi));
+        let r = gam.len();
+        for _ in 0..self.cfg.n_epoch {
+            // Candidates u − γ·g, clamped to the joint box, [K·R, 4].
+            let u: Vec<f32> = starts.iter().flat_map(|s| s.u).collect();
+            let g = exact.grad(fz, &Tensor::from_slice(&u).view([starts.len() as i64, N_U as i64]));
+            let g = f32s(&g);
+            let mut cand = Vec::with_capacity(starts.len() * r * N_U);
+            for (s, g) in starts.iter().zip(g.chunks_exact(N_U)) {
+                for gm in gam {
+                    for c in 0..N_U {
+                        cand.push((s.u[c] - gm * g[c]).max(lo[c]).min(hi[c]));
+                    }
+                }
+            }
+            let loss = exact.losses_split(&Tensor::from_slice(&cand).view([(starts.len() * r) as i64, N_U as i64]));
+            for (k, s) in starts.iter_mut().enumerate() {
+                // The first of the best: the current u wins ties.
+                for j in 0..r {
+                    let row = k * r + j;
+                    if loss[row] < s.loss {
+                        s.loss = loss[row];
+                        s.u.copy_from_slice(&cand[row * N_U..(row + 1) * N_U]);
+                    }
+                }
+            }
+        }
+        let mut best = &starts[0];
+        for s in &starts[1..] {
+            if s.loss < best.loss {
+                best = s;
+            }
+        }
+        Tensor::from_slice(&best.u).view([1, N_U as i64])
     }
 
     /// Activations of every hidden layer for all N_init candidates at `p`, in `precision`,
@@ -557,7 +729,7 @@ impl ViewController {
         let n = st.u0.size()[0];
         let kind = match precision {
             ScreenPrecision::F32 => Kind::Float,
-            ScreenPrecision::Bf16 => Kind::BFloat16,
+            ScreenPrecision::Bf16 | ScreenPrecision::Int8 => Kind::BFloat16,
         };
         let widths: Vec<i64> =
             std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
@@ -578,7 +750,7 @@ impl ViewController {
                     let _ = b.addmm_out(out, prev, w);
                     let _ = out.tanh_();
                 }
-                ScreenPrecision::Bf16 => {
+                ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
                     let (w, b) = &st.hidden_bf16[i];
                     let _ = prev.mm_out(out, w);
                     super::kernels::bias_tanh_bf16_(out, b, threads);
@@ -657,17 +829,25 @@ mod tests {
         let q = Tensor::from_slice(&[0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1]);
         let folded = vc.folded(&m, &(&q / q.norm().double_value(&[])));
         let fz = m.frozen();
-        let b1p = fz.bias1(&Tensor::from_slice(&[0.1f32, -0.2]));
-        let u = Tensor::randn([5, N_U as i64], (Kind::Float, Device::Cpu));
+        let exact = Exact::new(fz, &folded, &fz.bias1(&Tensor::from_slice(&[0.1f32, -0.2])));
+        let u = Tensor::randn([40, N_U as i64], (Kind::Float, Device::Cpu));
         let want = tch::with_grad(|| {
             let x = u.detach().set_requires_grad(true);
-            let l = folded.loss(fz.hidden_activations(&x, &b1p).last().unwrap()).sum(Kind::Float);
+            let l = folded.loss(exact.hidden(&x).last().unwrap()).sum(Kind::Float);
             Tensor::run_backward(&[l], &[&x], false, false).pop().unwrap()
         });
-        let got = exact_grad(fz, &folded, &b1p, &u);
+        let _g = tch::no_grad_guard();
+        let got = exact.grad(fz, &u);
         let scale = want.abs().max().double_value(&[]);
         assert!(scale > 1e-6, "a gradient to compare");
         let err = (&got - &want).abs().max().double_value(&[]);
         assert!(err < 1e-5 * scale, "hand-written {got} vs autograd {want}");
+        // The batch's losses, split over two threads, are the folded loss of the same rows.
+        let l = Vec::<f32>::try_from(folded.loss(exact.hidden(&u).last().unwrap())).unwrap();
+        let got = exact.losses_split(&u);
+        assert_eq!(got.len(), l.len());
+        for (a, b) in got.iter().zip(&l) {
+            assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{a} vs {b}");
+        }
     }
 }

@@ -25,6 +25,7 @@ pub(crate) mod net;
 mod pb;
 #[cfg(target_arch = "x86_64")]
 mod pb_amx;
+mod pool;
 pub mod synthetic;
 mod train;
 

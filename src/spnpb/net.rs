@@ -153,17 +153,4 @@ impl Frozen {
             None => self.b1.shallow_clone(),
         }
     }
-
-    /// Activations of every hidden layer for normalized inputs `u` [B, N_u] at bias `b1p`.
-    pub fn hidden_activations(&self, u: &Tensor, b1p: &Tensor) -> Vec<Tensor> {
-        let mut hs = Vec::with_capacity(self.hidden.len() + 1);
-        let mut h = b1p.addmm(u, &self.w1u).tanh_();
-        for (w, b) in &self.hidden {
-            let next = b.addmm(&h, w).tanh_();
-            hs.push(h);
-            h = next;
-        }
-        hs.push(h);
-        hs
-    }
 }

@@ -386,3 +386,51 @@ pub unsafe fn mse_block(
     }
     f64::from(_mm512_reduce_add_ps(acc))
 }
+
+/// Mask of the first `n` (≤ 64) bytes.
+#[inline(always)]
+fn mask64(n: usize) -> __mmask64 {
+    if n >= 64 {
+        !0
+    } else {
+        (1u64 << n) - 1
+    }
+}
+
+/// Integer row sums `Σ_j h[i, j] · (256·hi[j] + lo[j])` for u8 rows of `k` values; `hi` and
+/// `lo` are zero-padded to a multiple of 64. Exact (no rounding): the same values as the
+/// portable version.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+pub unsafe fn dot_rows_u8(h: &[u8], k: usize, hi: &[i8], lo: &[i8], out: &mut [i64]) {
+    let chunks = k.div_ceil(64);
+    debug_assert!(hi.len() >= chunks * 64 && lo.len() >= chunks * 64);
+    let (hp, lp) = (hi.as_ptr(), lo.as_ptr());
+    for (row, o) in h.chunks_exact(k).zip(out.iter_mut()) {
+        let rp = row.as_ptr();
+        let (mut ah, mut al) = (_mm512_setzero_si512(), _mm512_setzero_si512());
+        for c in 0..chunks {
+            let j = c * 64;
+            let x = _mm512_maskz_loadu_epi8(mask64(k - j), rp.add(j) as *const i8);
+            ah = _mm512_dpbusd_epi32(ah, x, _mm512_loadu_si512(hp.add(j) as *const _));
+            al = _mm512_dpbusd_epi32(al, x, _mm512_loadu_si512(lp.add(j) as *const _));
+        }
+        *o = 256 * _mm512_reduce_add_epi32(ah) as i64 + _mm512_reduce_add_epi32(al) as i64;
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn quantize_u8(h: &[u16], scale: f32, out: &mut [u8]) {
+    let n = h.len().min(out.len());
+    let s = _mm512_set1_ps(scale);
+    let (lo, hi) = (_mm512_set1_epi32(-127), _mm512_set1_epi32(127));
+    let off = _mm_set1_epi8(-128);
+    let mut j = 0;
+    while j < n {
+        let m = (n - j).min(W);
+        // Round to nearest even (the default MXCSR mode), clamp to ±127, offset by 128.
+        let q = _mm512_cvtps_epi32(_mm512_mul_ps(load_bf16(h.as_ptr().add(j), m), s));
+        let q = _mm512_cvtepi32_epi8(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi));
+        _mm_mask_storeu_epi8(out.as_mut_ptr().add(j) as *mut i8, mask(m), _mm_xor_si128(q, off));
+        j += m;
+    }
+}

@@ -7,7 +7,9 @@
 //! tanh (Eigen's `generic_fast_tanh_float`, error < 2e-6, far below bf16's 4e-3 resolution)
 //! and a polynomial exp (relative error < 3e-7). The screening pass is compiled for
 //! AVX-512 and AVX2 and picked at run time; the PB update's passes have hand-written
-//! AVX-512 versions (`avx512`), with the portable code as the fallback.
+//! AVX-512 versions (`avx512`), with the portable code as the fallback. The view
+//! controller's default screen reads one byte per activation ([`quantize_u8`], [`U8Dot`]):
+//! exact integer dot products on AVX-512 VNNI, half the memory traffic of bf16.
 
 use tch::{Kind, Tensor};
 
@@ -300,18 +302,142 @@ unsafe fn dot_rows_bf16_avx512(h: &[u16], w: &[f32], out: &mut [f32]) {
     }
 }
 
-/// [`dot_rows_bf16`] split over `threads` threads by rows.
+/// [`dot_rows_bf16`], its rows split in halves over this thread and the persistent helper
+/// ([`super::pool::join`]) when `threads` ≥ 2.
 pub fn dot_rows_bf16_par(h: &[u16], w: &[f32], out: &mut [f32], threads: usize) {
     let n = out.len();
     if threads <= 1 || n < 4096 {
         return dot_rows_bf16(h, w, out);
     }
-    let per = n.div_ceil(threads);
+    let (ha, hb) = h.split_at(n / 2 * w.len());
+    let (oa, ob) = out.split_at_mut(n / 2);
+    super::pool::join(|| dot_rows_bf16(ha, w, oa), || dot_rows_bf16(hb, w, ob));
+}
+
+/// Scale of the 8-bit copy of tanh activations: `h ≈ (c − 128) / H8_SCALE` for the stored
+/// byte `c = round(h · 127) + 128`. For values in [−1, 1] the step is 1/127 (error
+/// ≤ 0.004, about twice bf16's worst case near ±1).
+pub const H8_SCALE: f32 = 127.0;
+
+fn has_vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has_avx512() && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `c = round(bf16(h) · H8_SCALE)` clamped to ±127, stored offset by 128 as a byte.
+pub fn quantize_u8(h: &[u16], out: &mut [u8]) {
+    assert_eq!(h.len(), out.len(), "quantize_u8: lengths differ");
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() && is_x86_feature_detected!("avx512vl") {
+        // SAFETY: the CPU has the features (checked); reads and writes stay in the slices.
+        return unsafe { avx512::quantize_u8(h, H8_SCALE, out) };
+    }
+    quantize_u8_generic(h, out)
+}
+
+fn quantize_u8_generic(h: &[u16], out: &mut [u8]) {
+    for (o, x) in out.iter_mut().zip(h) {
+        let q = (bf16_to_f32(*x) * H8_SCALE).round_ties_even().clamp(-127.0, 127.0) as i32;
+        *o = (q + 128) as u8;
+    }
+}
+
+/// [`quantize_u8`] split over `threads` threads.
+pub fn quantize_u8_par(h: &[u16], out: &mut [u8], threads: usize) {
+    assert_eq!(h.len(), out.len(), "quantize_u8_par: lengths differ");
+    if threads <= 1 || h.len() < 1 << 16 {
+        return quantize_u8(h, out);
+    }
+    let per = h.len().div_ceil(threads);
     std::thread::scope(|s| {
-        for (hc, oc) in h.chunks(per * w.len()).zip(out.chunks_mut(per)) {
-            s.spawn(move || dot_rows_bf16(hc, w, oc));
+        for (hc, oc) in h.chunks(per).zip(out.chunks_mut(per)) {
+            s.spawn(move || quantize_u8(hc, oc));
         }
     });
+}
+
+/// An fp32 vector quantized for dot products with the bytes of [`quantize_u8`]: 16-bit
+/// fixed point (step 1/32000 of its largest magnitude) split into two signed bytes,
+/// `w16 = 256·hi + lo`, so that AVX-512 VNNI multiplies bytes by bytes exactly.
+pub struct U8Dot {
+    k: usize,
+    hi: Vec<i8>,
+    lo: Vec<i8>,
+    /// Σ w16, to take out the stored bytes' offset of 128.
+    sum: i64,
+    /// fp32 value of one unit of `Σ (c − 128) · w16`.
+    unit: f64,
+}
+
+impl U8Dot {
+    pub fn new(w: &[f32]) -> U8Dot {
+        let k = w.len();
+        // 32-bit lanes sum k/16 products of at most 255 · 128 each.
+        assert!(k < 1 << 16, "U8Dot: rows of {k} values are too long for 32-bit sums");
+        let max = w.iter().fold(0f32, |m, x| m.max(x.abs()));
+        // |w16| ≤ 32000 keeps hi = ⌊(w16 + 128) / 256⌋ within ±125 and lo = w16 − 256·hi
+        // within [−128, 127].
+        let step = if max > 0.0 && max.is_finite() { max as f64 / 32000.0 } else { 1.0 };
+        let padded = k.div_ceil(64) * 64;
+        let (mut hi, mut lo) = (vec![0i8; padded], vec![0i8; padded]);
+        let mut sum = 0i64;
+        for (j, x) in w.iter().enumerate() {
+            let q = ((*x as f64 / step).round() as i64).clamp(-32000, 32000);
+            let h = (q + 128).div_euclid(256);
+            hi[j] = h as i8;
+            lo[j] = (q - 256 * h) as i8;
+            sum += q;
+        }
+        U8Dot { k, hi, lo, sum, unit: step / H8_SCALE as f64 }
+    }
+
+    /// `out[i] ≈ Σ_j h[i, j] · w[j]` for the quantized rows `h` [N, k] (bytes of [`quantize_u8`]).
+    pub fn rows(&self, h: &[u8], out: &mut [f32]) {
+        let mut acc = vec![0i64; out.len()];
+        self.raw(h, &mut acc);
+        for (o, a) in out.iter_mut().zip(&acc) {
+            *o = ((*a - 128 * self.sum) as f64 * self.unit) as f32;
+        }
+    }
+
+    /// [`U8Dot::rows`], its rows split in halves over this thread and the persistent helper
+    /// ([`super::pool::join`]) when `threads` ≥ 2.
+    pub fn rows_par(&self, h: &[u8], out: &mut [f32], threads: usize) {
+        let n = out.len();
+        if threads <= 1 || n < 4096 {
+            return self.rows(h, out);
+        }
+        let (ha, hb) = h.split_at(n / 2 * self.k);
+        let (oa, ob) = out.split_at_mut(n / 2);
+        super::pool::join(|| self.rows(ha, oa), || self.rows(hb, ob));
+    }
+
+    fn raw(&self, h: &[u8], out: &mut [i64]) {
+        assert!(h.len() >= out.len() * self.k, "U8Dot: {} bytes for {} rows of {}", h.len(), out.len(), self.k);
+        #[cfg(target_arch = "x86_64")]
+        if has_vnni() {
+            // SAFETY: the CPU has AVX-512 VNNI (checked); `hi` and `lo` are padded to whole
+            // 64-byte chunks and the rows are read with masked loads.
+            return unsafe { avx512::dot_rows_u8(h, self.k, &self.hi, &self.lo, out) };
+        }
+        self.raw_generic(h, out)
+    }
+
+    fn raw_generic(&self, h: &[u8], out: &mut [i64]) {
+        for (row, o) in h.chunks_exact(self.k).zip(out.iter_mut()) {
+            *o = row
+                .iter()
+                .zip(self.hi.iter().zip(&self.lo))
+                .map(|(c, (a, b))| *c as i64 * (256 * *a as i64 + *b as i64))
+                .sum();
+        }
+    }
 }
 
 /// The storage of a contiguous CPU tensor of `kind` as a slice of `T`.
@@ -399,6 +525,58 @@ mod tests {
             let (a, b) = (fast_exp(x), x.exp());
             assert!(((a - b) / b).abs() < 3e-7, "exp({x}) = {a}, want {b}");
         }
+    }
+
+    #[test]
+    fn u8_dot_matches_float_within_the_quantization_step() {
+        let (n, k) = (5000usize, 500usize);
+        let h =
+            (Tensor::rand([n as i64, k as i64], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0).to_kind(Kind::BFloat16);
+        let w = Tensor::randn([k as i64], (Kind::Float, tch::Device::Cpu)) * 0.05;
+        let want = Vec::<f32>::try_from(h.to_kind(Kind::Float).mv(&w)).unwrap();
+        let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
+        let wv = Vec::<f32>::try_from(&w).unwrap();
+        let mut q = vec![0u8; n * k];
+        quantize_u8_par(hs, &mut q, 2);
+        let mut q1 = vec![0u8; n * k];
+        quantize_u8_generic(hs, &mut q1);
+        assert_eq!(q, q1, "the fast quantization rounds as the portable one");
+        let dot = U8Dot::new(&wv);
+        for threads in [1, 2] {
+            let mut got = vec![0f32; n];
+            dot.rows_par(&q, &mut got, threads);
+            // Each value moves by at most half a step (1/254) and each weight by 1/64000 of
+            // the largest: the bound of the sum, with a margin for fp32 rounding.
+            let wmax = wv.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let bound = wv.iter().map(|x| x.abs()).sum::<f32>() / 254.0 + k as f32 * wmax / 64000.0 + 1e-5;
+            let err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(err <= bound, "{threads} threads: {err} > {bound}");
+            assert!(err > 0.0, "quantized, so not exact");
+        }
+        // Integer sums: the AVX-512 VNNI path and the portable one agree exactly, also at
+        // row lengths that leave a partial 64-byte chunk.
+        for k in [1usize, 63, 64, 65, 300, 500] {
+            let w: Vec<f32> = noise(k, 0.3, 7);
+            let h: Vec<u8> = (0..37 * k).map(|i| (i * 131 % 256) as u8).collect();
+            let d = U8Dot::new(&w);
+            let (mut a, mut b) = (vec![0i64; 37], vec![0i64; 37]);
+            d.raw(&h, &mut a);
+            d.raw_generic(&h, &mut b);
+            assert_eq!(a, b, "k = {k}");
+        }
+    }
+
+    #[test]
+    fn u8_quantization_rounds_and_saturates() {
+        let x = [0.0f32, 1.0, -1.0, 1.5, -3.0, 0.5 / 127.0, 1.5 / 127.0, -0.3];
+        let h: Vec<u16> = x.iter().map(|v| f32_to_bf16(*v)).collect();
+        let mut q = vec![0u8; x.len()];
+        quantize_u8(&h, &mut q);
+        let back: Vec<i32> = q.iter().map(|c| *c as i32 - 128).collect();
+        let want: Vec<i32> =
+            h.iter().map(|b| (bf16_to_f32(*b) * 127.0).round_ties_even().clamp(-127.0, 127.0) as i32).collect();
+        assert_eq!(back, want);
+        assert_eq!(&back[..5], &[0, 127, -127, 127, -127]);
     }
 
     #[test]
