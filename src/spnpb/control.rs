@@ -225,6 +225,8 @@ struct Cache {
     /// The last layer's activations as bytes ([`super::kernels::quantize_u8`]; int8
     /// screening only).
     h8: Vec<u8>,
+    /// The AMX builder's activation buffers (int8 screening on AMX; `layers` is then empty).
+    amx: Option<super::control_amx::CandidateBufs>,
 }
 
 impl Cache {
@@ -243,6 +245,10 @@ struct ModelState {
     hi: Tensor,
     /// bf16 copies of the hidden layers after the first, `(W [in, out], b)`.
     hidden_bf16: Vec<(Tensor, Vec<f32>)>,
+    /// The int8 screen's cache builder on AMX (absent without AMX).
+    amx_net: Option<Box<super::control_amx::CandidateNet>>,
+    /// The line search's learning rates, log-spaced over [γ_min, γ_max].
+    gammas: Vec<f32>,
 }
 
 /// The output layer folded for one instruction: `r = h·w` [B, 5], column 0 the score
@@ -262,6 +268,18 @@ impl Folded {
         let tn = (tau.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
         tn * self.c_tau - score
     }
+}
+
+/// The τ̂ part of the folded output layer, which does not depend on the instruction:
+/// de-normalized columns `w_t` [H_last, 4] and offsets `tau0` [4], so that τ̂ = h·w_t + tau0.
+fn fold_tau(model: &Spnpb) -> (Tensor, Tensor) {
+    let fz = model.frozen();
+    let nt = model.norm_t();
+    let n_v = model.n_v() as i64;
+    let sd_t = nt.s_std.narrow(0, n_v, N_TAU as i64);
+    let w_t = fz.w_out.narrow(1, n_v, N_TAU as i64) * &sd_t;
+    let tau0 = fz.b_out.narrow(0, n_v, N_TAU as i64) * &sd_t + nt.s_mean.narrow(0, n_v, N_TAU as i64);
+    (w_t.contiguous(), tau0)
 }
 
 /// Threads for the fast method's own passes over all candidates (the screening dot products
@@ -403,8 +421,6 @@ pub struct ViewController {
     limits: JointLimits,
     state: Option<ModelState>,
     cache: Option<Cache>,
-    /// The line search's learning rates, log-spaced over [γ_min, γ_max].
-    gammas: Vec<f32>,
 }
 
 impl ViewController {
@@ -412,15 +428,7 @@ impl ViewController {
     pub fn new(cfg: ControlConfig, limits: JointLimits) -> Result<ViewController, SpnpbError> {
         cfg.validate()?;
         limits.validate().map_err(SpnpbError::Config)?;
-        let gammas = Tensor::logspace(
-            cfg.gamma_min.log10(),
-            cfg.gamma_max.log10(),
-            cfg.n_rates as i64,
-            10.0,
-            (Kind::Float, Device::Cpu),
-        );
-        let gammas = Vec::<f32>::try_from(gammas).expect("float rates");
-        Ok(ViewController { cfg, limits, state: None, cache: None, gammas })
+        Ok(ViewController { cfg, limits, state: None, cache: None })
     }
 
     pub fn config(&self) -> &ControlConfig {
@@ -457,8 +465,29 @@ impl ViewController {
                 .iter()
                 .map(|(w, b)| (w.to_kind(Kind::BFloat16), Vec::<f32>::try_from(b).expect("float bias")))
                 .collect();
-            self.state =
-                Some(ModelState { model_id: model.id(), u0, lo: bound(|r| r.min), hi: bound(|r| r.max), hidden_bf16 });
+            let amx_net = (self.cfg.method == ControlMethod::Fast && self.cfg.screen == ScreenPrecision::Int8)
+                .then(|| {
+                    let (w_tau, tau0) = fold_tau(model);
+                    super::control_amx::CandidateNet::new(fz, &w_tau, &tau0).map(Box::new)
+                })
+                .flatten();
+            let gammas = Tensor::logspace(
+                self.cfg.gamma_min.log10(),
+                self.cfg.gamma_max.log10(),
+                self.cfg.n_rates as i64,
+                10.0,
+                (Kind::Float, Device::Cpu),
+            );
+            let gammas = Vec::<f32>::try_from(gammas).expect("float rates");
+            self.state = Some(ModelState {
+                gammas,
+                model_id: model.id(),
+                u0,
+                lo: bound(|r| r.min),
+                hi: bound(|r| r.max),
+                hidden_bf16,
+                amx_net,
+            });
         }
         self.state.as_ref().expect("just built")
     }
@@ -523,7 +552,7 @@ impl ViewController {
     }
 
     fn gammas(&self) -> Tensor {
-        Tensor::from_slice(&self.gammas)
+        Tensor::from_slice(&self.state.as_ref().expect("state built").gammas)
     }
 
     /// N_epoch line-search steps from `starts` [K, 4] (normalized) with `loss_of` [B] over
@@ -572,13 +601,11 @@ impl ViewController {
         let nt = model.norm_t();
         let n_v = model.n_v() as i64;
         let sd_v = nt.s_std.narrow(0, 0, n_v);
-        let sd_t = nt.s_std.narrow(0, n_v, N_TAU as i64);
         let qs = q * &sd_v;
         let w_v = fz.w_out.narrow(1, 0, n_v);
-        let w_t = fz.w_out.narrow(1, n_v, N_TAU as i64) * &sd_t;
+        let (w_t, tau0) = fold_tau(model);
         let w = Tensor::cat(&[w_v.mv(&qs).unsqueeze(1), w_t], 1).contiguous();
         let score0 = (fz.b_out.narrow(0, 0, n_v).dot(&qs) + nt.s_mean.narrow(0, 0, n_v).dot(q)).double_value(&[]);
-        let tau0 = fz.b_out.narrow(0, n_v, N_TAU as i64) * &sd_t + nt.s_mean.narrow(0, n_v, N_TAU as i64);
         Folded { w, score0, tau0, c_tau: self.cfg.c_tau }
     }
 
@@ -588,35 +615,46 @@ impl ViewController {
         let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p && c.precision == precision);
         if !hit {
             // Reuse the buffers of the previous p where they fit.
-            let buffers = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
-            let (layers, h8) = match buffers {
-                Some(c) => (Some(c.layers), c.h8),
-                None => (None, Vec::new()),
+            let old = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
+            let (layers, mut h8, mut tau_norm, mut amx_bufs) = match old {
+                Some(c) => (Some(c.layers), c.h8, c.tau_norm, c.amx),
+                None => (None, Vec::new(), Vec::new(), None),
             };
-            let layers = self.candidate_activations(model, pt, precision, layers);
-            let tau_norm = match precision {
-                ScreenPrecision::F32 => Vec::new(),
-                ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
-                    let f = self.folded(model, q);
-                    let tau = layers
-                        .last()
-                        .expect("hidden layers")
-                        .mm(&f.w.narrow(1, 1, N_TAU as i64).to_kind(Kind::BFloat16));
-                    let tau = tau.to_kind(Kind::Float) + &f.tau0;
-                    Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms")
+            let st = self.state.as_ref().expect("state built");
+            let layers = match (&st.amx_net, precision) {
+                (Some(net), ScreenPrecision::Int8) => {
+                    let b1p = Vec::<f32>::try_from(model.frozen().bias1(pt)).expect("float bias");
+                    net.build(f32s(&st.u0), &b1p, &mut amx_bufs, &mut h8, &mut tau_norm, pass_threads() >= 2);
+                    Vec::new()
+                }
+                _ => {
+                    let layers = self.candidate_activations(model, pt, precision, layers);
+                    tau_norm = match precision {
+                        ScreenPrecision::F32 => Vec::new(),
+                        ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
+                            let (w_t, tau0) = fold_tau(model);
+                            let tau = layers.last().expect("hidden layers").mm(&w_t.to_kind(Kind::BFloat16));
+                            let tau = tau.to_kind(Kind::Float) + tau0;
+                            Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt())
+                                .expect("float norms")
+                        }
+                    };
+                    if precision == ScreenPrecision::Int8 {
+                        // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
+                        let h = unsafe {
+                            super::kernels::slice_of::<u16>(layers.last().expect("hidden layers"), Kind::BFloat16)
+                        };
+                        h8.resize(h.len(), 0);
+                        super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
+                    } else {
+                        h8 = Vec::new();
+                    }
+                    amx_bufs = None;
+                    layers
                 }
             };
-            let mut h8 = h8;
-            if precision == ScreenPrecision::Int8 {
-                // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
-                let h =
-                    unsafe { super::kernels::slice_of::<u16>(layers.last().expect("hidden layers"), Kind::BFloat16) };
-                h8.resize(h.len(), 0);
-                super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
-            } else {
-                h8 = Vec::new();
-            }
-            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm, h8 });
+            self.cache =
+                Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm, h8, amx: amx_bufs });
             clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
@@ -678,7 +716,7 @@ impl ViewController {
     /// the bookkeeping in plain Rust instead of small tensor ops.
     fn refine(&self, fz: &super::net::Frozen, exact: &Exact, mut starts: Vec<Start>) -> Tensor {
         let st = self.state.as_ref().expect("state built");
-        let gam = &self.gammas;
+        let gam = &st.gammas;
         let (lo, hi) = (f32s(&st.lo), f32s(&st.hi));
         let r = gam.len();
         for _ in 0..self.cfg.n_epoch {
@@ -848,6 +886,66 @@ mod tests {
         assert_eq!(got.len(), l.len());
         for (a, b) in got.iter().zip(&l) {
             assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn int8_cache_on_amx_matches_the_libtorch_build() {
+        tch::set_num_threads(1);
+        let world = SyntheticWorld::new(8);
+        let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 100, 3);
+        let m = train(&data, &TrainConfig { max_epochs: 5, val_fraction: 0.0, ..TrainConfig::default() }, |_| {})
+            .unwrap()
+            .model;
+        // 1000 candidates: the two threads' parts of 512 and 488 rows leave partial blocks.
+        let cfg = ControlConfig { n_init: 1000, ..ControlConfig::default() };
+        let mut amx = ViewController::new(cfg.clone(), JointLimits::default()).unwrap();
+        let _ = amx.state(&m);
+        if amx.state.as_ref().unwrap().amx_net.is_none() {
+            eprintln!("no AMX on this CPU: only the libtorch build runs");
+            return;
+        }
+        let mut torch = ViewController::new(cfg, JointLimits::default()).unwrap();
+        let _ = torch.state(&m);
+        torch.state.as_mut().unwrap().amx_net = None;
+        let q = [0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1];
+        for p in [[0.1f32, -0.2], [0.6, 0.4]] {
+            let (a, b) = (amx.look(&m, &q, &p).unwrap(), torch.look(&m, &q, &p).unwrap());
+            let (ca, cb) = (amx.cache.as_ref().unwrap(), torch.cache.as_ref().unwrap());
+            assert!(ca.amx.is_some() && ca.layers.is_empty() && cb.amx.is_none());
+            assert_eq!(ca.h8.len(), 1000 * 500);
+            assert_eq!(ca.h8.len(), cb.h8.len());
+            // Both round bf16 products; the codes (step 1/127) differ by a step at most here
+            // and there.
+            let diffs: Vec<i32> = ca.h8.iter().zip(&cb.h8).map(|(x, y)| (*x as i32 - *y as i32).abs()).collect();
+            let max = *diffs.iter().max().unwrap();
+            let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+            assert!(max <= 2 && mean < 0.25, "codes differ by up to {max}, {mean} on average");
+            // ‖τ̂‖ against fp32 activations: both builds carry bf16 rounding from the earlier
+            // layers (measured: ~1 % at most, where ‖τ̂‖ is small against its terms).
+            let st = amx.state.as_ref().unwrap();
+            let fz = m.frozen();
+            let (w_t, tau0) = fold_tau(&m);
+            let h = {
+                let _g = tch::no_grad_guard();
+                let b1p = fz.bias1(&Tensor::from_slice(&p));
+                let mut h = b1p.addmm(&st.u0, &fz.w1u).tanh_();
+                for (w, b) in &fz.hidden {
+                    h = b.addmm(&h, w).tanh_();
+                }
+                h
+            };
+            let tau = h.mm(&w_t) + tau0;
+            let want = Vec::<f32>::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).unwrap();
+            let rel = |got: &[f32]| {
+                got.iter().zip(&want).map(|(x, y)| (x - y).abs() / y.abs().max(1e-3)).fold(0f32, f32::max)
+            };
+            let (ea, eb) = (rel(&ca.tau_norm), rel(&cb.tau_norm));
+            assert!(ea < 3e-2 && eb < 3e-2, "‖τ̂‖ relative errors: AMX {ea}, libtorch {eb}");
+            eprintln!("‖τ̂‖ relative errors: AMX {ea}, libtorch {eb}; codes differ by {max} at most, {mean} on average");
+            // The screen only picks which candidates are re-scored exactly.
+            assert_eq!(a.u, b.u, "p {p:?}");
+            assert_eq!(a.loss, b.loss);
         }
     }
 }

@@ -20,6 +20,8 @@ mod brain;
 mod checkpoint;
 mod cli;
 mod control;
+#[cfg(target_arch = "x86_64")]
+mod control_amx;
 mod kernels;
 pub(crate) mod net;
 mod pb;

@@ -434,3 +434,104 @@ pub unsafe fn quantize_u8(h: &[u16], scale: f32, out: &mut [u8]) {
         j += m;
     }
 }
+
+/// The view controller's first layer for its candidates: `h[r] = bf16(tanh(bias + u[r]·w))`
+/// for `rows` rows of `nu` inputs (`w` [nu, np] and `bias` [np], zero in the padding
+/// columns, which therefore come out 0); rows of `h` have stride `ldh` ≥ np.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn first_layer_bf16(u: &[f32], nu: usize, w: &[f32], bias: &[f32], h: &mut [u16], ldh: usize) {
+    let np = bias.len();
+    let rows = u.len() / nu;
+    assert!(np.is_multiple_of(W) && w.len() >= nu * np && ldh >= np && h.len() >= rows.saturating_sub(1) * ldh + np);
+    for r in 0..rows {
+        let ur = &u[r * nu..(r + 1) * nu];
+        for j in (0..np).step_by(W) {
+            let mut z = _mm512_loadu_ps(bias.as_ptr().add(j));
+            for (k, x) in ur.iter().enumerate() {
+                z = _mm512_fmadd_ps(_mm512_set1_ps(*x), _mm512_loadu_ps(w.as_ptr().add(k * np + j)), z);
+            }
+            store_bf16(h.as_mut_ptr().add(r * ldh + j), tanh(z), W);
+        }
+    }
+}
+
+/// Epilogue of a candidate layer: `h ← bf16(tanh(c + bias))` for the first `rows` rows of
+/// the block (row stride `ldh`).
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn tanh_bf16_block(
+    blk: &super::amx::Block,
+    rows: usize,
+    col0: usize,
+    bias: &[f32],
+    h: *mut u16,
+    ldh: usize,
+) {
+    assert!(bias.len() >= col0 + 32);
+    for r in 0..rows {
+        for half in [0, 16] {
+            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
+            let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(col0 + half))));
+            store_bf16(h.add(r * ldh + col0 + half), t, W);
+        }
+    }
+}
+
+/// What the last candidate layer's epilogue writes: the activations as bytes
+/// (`super::quantize_u8`'s code, `n` per row) and ‖τ̂‖ per row.
+pub struct LastLayerOut {
+    /// Real width of the layer (the bytes per row).
+    pub n: usize,
+    /// Bytes of the block's first row.
+    pub h8: *mut u8,
+    /// The folded τ̂ columns, `wt[c·np + j]` for output column j (zero past `n`), and the
+    /// offsets of τ̂.
+    pub wt: *const f32,
+    pub np: usize,
+    pub tau0: [f32; 4],
+    /// Per row of the block, 4 × 16 lanes of partial τ̂ sums over the column blocks so far.
+    pub acc: *mut f32,
+    /// ‖τ̂‖ of the block's first row (written after the last column block).
+    pub tau_norm: *mut f32,
+}
+
+/// Epilogue of the last candidate layer: `t = tanh(c + bias)`, stored as bytes
+/// `round(127·t) + 128` (saturated to ±127 first), and τ̂ = t·wt accumulated per row; the
+/// block at the last columns writes ‖τ̂ + τ₀‖.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+pub unsafe fn last_u8_block(blk: &super::amx::Block, rows: usize, col0: usize, bias: &[f32], o: &LastLayerOut) {
+    assert!(bias.len() >= col0 + 32 && col0 + 32 <= o.np);
+    let s = _mm512_set1_ps(super::H8_SCALE);
+    let (lo, hi) = (_mm512_set1_epi32(-127), _mm512_set1_epi32(127));
+    let off = _mm_set1_epi8(-128);
+    let last = col0 + 32 == o.np;
+    for r in 0..rows {
+        let acc = o.acc.add(r * 64);
+        if col0 == 0 {
+            for c in 0..4 {
+                _mm512_storeu_ps(acc.add(16 * c), _mm512_setzero_ps());
+            }
+        }
+        for half in [0, 16] {
+            let j = col0 + half;
+            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
+            let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(j))));
+            if j < o.n {
+                let q = _mm512_cvtps_epi32(_mm512_mul_ps(t, s));
+                let q = _mm512_cvtepi32_epi8(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi));
+                _mm_mask_storeu_epi8(o.h8.add(r * o.n + j) as *mut i8, mask(o.n - j), _mm_xor_si128(q, off));
+            }
+            for c in 0..4 {
+                let a = _mm512_loadu_ps(acc.add(16 * c));
+                _mm512_storeu_ps(acc.add(16 * c), _mm512_fmadd_ps(t, _mm512_loadu_ps(o.wt.add(c * o.np + j)), a));
+            }
+        }
+        if last {
+            let mut sq = 0f32;
+            for c in 0..4 {
+                let tau = _mm512_reduce_add_ps(_mm512_loadu_ps(acc.add(16 * c))) + o.tau0[c];
+                sq += tau * tau;
+            }
+            *o.tau_norm.add(r) = sq.sqrt();
+        }
+    }
+}
