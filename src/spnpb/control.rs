@@ -55,9 +55,10 @@ pub enum ControlMethod {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScreenPrecision {
-    /// Activations computed in bf16, then stored as one byte each (`round(127·h)`, step
-    /// 1/127 over tanh's [−1, 1]); the dot products run on AVX-512 VNNI where the CPU has
-    /// it. Half the bytes of `bf16` per screening pass.
+    /// Activations computed in bf16 (on AMX tiles where the CPU has them), then stored as
+    /// one byte each (`round(127·h)`, step 1/127 over tanh's [−1, 1]): half the bytes of
+    /// `bf16` per screening pass. The dot products are exact integer sums on AVX-512 VNNI;
+    /// without VNNI they run portable code, about 4× slower, and `bf16` may be faster.
     Int8,
     /// Activations computed and read in bf16.
     Bf16,

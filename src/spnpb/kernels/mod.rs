@@ -378,7 +378,7 @@ pub struct U8Dot {
 impl U8Dot {
     pub fn new(w: &[f32]) -> U8Dot {
         let k = w.len();
-        // 32-bit lanes sum k/16 products of at most 255 · 128 each.
+        // Row sums of k products of at most 255 · 128 each must fit 32 bits.
         assert!(k < 1 << 16, "U8Dot: rows of {k} values are too long for 32-bit sums");
         let max = w.iter().fold(0f32, |m, x| m.max(x.abs()));
         // |w16| ≤ 32000 keeps hi = ⌊(w16 + 128) / 256⌋ within ±125 and lo = w16 − 256·hi
@@ -430,12 +430,11 @@ impl U8Dot {
     }
 
     fn raw_generic(&self, h: &[u8], out: &mut [i64]) {
+        // Two 32-bit sums per row (|c · hi|, |c · lo| ≤ 255 · 128 per value, k < 2¹⁶
+        // values), which the compiler vectorizes, combined in 64 bits.
         for (row, o) in h.chunks_exact(self.k).zip(out.iter_mut()) {
-            *o = row
-                .iter()
-                .zip(self.hi.iter().zip(&self.lo))
-                .map(|(c, (a, b))| *c as i64 * (256 * *a as i64 + *b as i64))
-                .sum();
+            let dot = |w: &[i8]| row.iter().zip(w).map(|(c, x)| *c as i32 * *x as i32).sum::<i32>() as i64;
+            *o = 256 * dot(&self.hi) + dot(&self.lo);
         }
     }
 }
