@@ -283,11 +283,13 @@ fn fold_tau(model: &Spnpb) -> (Tensor, Tensor) {
     (w_t.contiguous(), tau0)
 }
 
-/// Threads for the fast method's own passes over all candidates (the screening dot products
-/// and the fused bias + tanh): at least two where the machine has them, whatever torch's
-/// thread count. Two cores get through these large passes faster than one (the dot
-/// products over 30000 × 500 bf16: 2.66 against 1.58 ms; the first instruction after a p
-/// change: 59.6 against 48.1 ms), while torch's small ops run best on one thread.
+/// Threads for the fast method's own passes: the per-p cache build, the screening dot
+/// products, and the fp32 re-scoring and line-search batches, which split their rows over
+/// the calling thread and the helper (`pool`) when this is 2 or more. At least two where
+/// the machine has them, whatever torch's thread count: two cores get through these passes
+/// faster than one (session 3, the dot products over 30000 × 500 bf16: 2.66 against
+/// 1.58 ms; the first instruction after a p change: 59.6 against 48.1 ms), while torch's own
+/// small ops run best on one thread.
 fn pass_threads() -> usize {
     // Looked up once: on Linux it reads the affinity mask and cgroup quota, not free on an
     // instruction's path.
@@ -297,8 +299,9 @@ fn pass_threads() -> usize {
 }
 
 /// The fast method's exact fp32 evaluation: hidden layers from u at a fixed p, the folded
-/// output layer and the loss. Holds its own handles (shallow copies) of the weights, so
-/// that half of a batch can run on the helper thread ([`pool::join`]).
+/// output layer and the loss. Holds handles (shallow copies) of the weights, movable to the
+/// helper thread ([`pool::join`]) for half of a batch: both threads then read the same
+/// tensors, which libtorch allows; nothing writes them while a controller lives.
 struct Exact {
     w1u: Tensor,
     b1p: Tensor,
@@ -509,7 +512,7 @@ impl ViewController {
             return Err(SpnpbError::Input("instruction embedding is zero or not finite".into()));
         }
         let qn: Vec<f32> = q.iter().map(|x| x / norm).collect();
-        if self.cfg.method == ControlMethod::Fast {
+        if self.cfg.method == ControlMethod::Fast && pass_threads() >= 2 {
             // The fast method's passes split over the helper thread: wake it now, while the
             // instruction is being prepared, instead of at the first pass.
             pool::warm();
@@ -618,7 +621,7 @@ impl ViewController {
             // Reuse the buffers of the previous p where they fit.
             let old = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
             let (layers, mut h8, mut tau_norm, mut amx_bufs) = match old {
-                Some(c) => (Some(c.layers), c.h8, c.tau_norm, c.amx),
+                Some(c) => (Some(c.layers).filter(|l| !l.is_empty()), c.h8, c.tau_norm, c.amx),
                 None => (None, Vec::new(), Vec::new(), None),
             };
             let st = self.state.as_ref().expect("state built");

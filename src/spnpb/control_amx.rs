@@ -2,8 +2,10 @@
 //! candidates at a new p, in bf16 products on tiles (`kernels::amx`, weights packed once
 //! per model), with bias + tanh fused into each output block, and the last layer going
 //! straight from the accumulators into what the screening pass reads: one byte per
-//! activation (the code of `kernels::quantize_u8`) and ‖τ̂‖ per candidate. Nothing of the
-//! last layer is stored in bf16, and no elementwise pass re-reads an activation matrix.
+//! activation (the code of `kernels::quantize_u8`, from the fp32 tanh instead of its bf16
+//! rounding, so a code can differ by one step from the libtorch build's) and ‖τ̂‖ per
+//! candidate. Nothing of the last layer is stored in bf16, and no elementwise pass re-reads
+//! an activation matrix.
 //!
 //! Used for the default int8 screen where the CPU has AMX-BF16; elsewhere the controller
 //! builds the same cache with libtorch's products and the portable passes.
@@ -125,8 +127,8 @@ impl CandidateNet {
     }
 
     /// [`CandidateNet::build`] for one range of rows: `h` are that range's rows of the
-    /// activation buffers, padded rows after it readable (zero, or the next range's rows
-    /// only where this range's count is a multiple of 32 and so they are never read).
+    /// activation buffers, with at least `round_up(rows, 32)` rows each (the padding rows
+    /// zero).
     fn part(&self, u: &[f32], b1p: &[f32], mut h: Vec<&mut [u16]>, h8: &mut [u8], tau_norm: &mut [f32]) {
         let rows = u.len() / self.nu;
         let valid = |r0: usize| rows.saturating_sub(r0).min(32);

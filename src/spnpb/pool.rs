@@ -55,6 +55,8 @@ impl Helper {
                 let task = {
                     let mut st = self.lock();
                     self.posted.store(false, Ordering::Relaxed);
+                    // A `warm` while spinning or working needs no extra round of spinning.
+                    st.nudge = false;
                     st.task.take()
                 };
                 let panic = task.and_then(|t| catch_unwind(AssertUnwindSafe(t)).err());
@@ -121,6 +123,16 @@ pub fn warm() {
 /// panic of its own half, so that the task never outlives what it borrows.
 struct Wait(&'static Helper);
 
+impl Wait {
+    /// Waits for the task and frees the helper; returns the task's panic, if any.
+    fn finish(self) -> Option<Box<dyn Any + Send>> {
+        let panic = self.0.wait_finished();
+        self.0.busy.store(false, Ordering::Release);
+        std::mem::forget(self);
+        panic
+    }
+}
+
 impl Drop for Wait {
     fn drop(&mut self) {
         let _ = self.0.wait_finished();
@@ -131,7 +143,7 @@ impl Drop for Wait {
 /// Runs `a` on this thread and `b` on the helper thread at the same time, and returns both
 /// results. Where the helper is busy (another caller's pass) or could not be started, both
 /// run here, one after the other. A panic in either half is re-raised here after both have
-/// finished.
+/// finished (where both halves panic, `a`'s).
 pub fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
 where
     A: FnOnce() -> RA,
@@ -160,11 +172,9 @@ where
             h.wake.notify_one();
         }
         let ra = a();
-        if let Some(p) = h.wait_finished() {
-            drop(wait);
+        if let Some(p) = wait.finish() {
             resume_unwind(p);
         }
-        drop(wait);
         ra
     };
     (ra, rb.expect("the helper ran the task"))

@@ -27,6 +27,7 @@ pub fn available() -> bool {
         #[allow(unused_unsafe)]
         let leaf7 = unsafe { std::arch::x86_64::__cpuid_count(7, 0) };
         let (bf16, tile) = ((leaf7.edx >> 22) & 1 == 1, (leaf7.edx >> 24) & 1 == 1);
+        // The epilogues are AVX-512 (F, BW, VL) code.
         if !(bf16 && tile && super::has_avx512()) {
             return false;
         }

@@ -1,11 +1,13 @@
-//! The fused passes written out in AVX-512 (F and BW) for the PB update's hot loop. The
+//! The fused passes written out in AVX-512 for the PB update's hot loop and the view
+//! controller's candidate cache and screen. The
 //! compiler's auto-vectorization of the generic versions leaves the bf16 widening and
 //! narrowing, the row tails and the reductions scalar-ish: measured 3–8× slower on the
 //! 2-core reference machine. Same arithmetic as the generic code (same polynomials, same
 //! round-to-nearest-even), except that the rational tanh divides by a refined reciprocal
 //! (`rcp14` and one Newton step, relative error ~1e-7) instead of a full-precision division.
 //!
-//! Every function here requires a CPU with AVX-512F and AVX-512BW; callers check.
+//! Every function here requires a CPU with AVX-512 F, BW and VL (`super::has_avx512`), and
+//! `dot_rows_u8` also VNNI; callers check.
 
 use std::arch::x86_64::*;
 
@@ -403,7 +405,7 @@ fn mask64(n: usize) -> __mmask64 {
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
 pub unsafe fn dot_rows_u8(h: &[u8], k: usize, hi: &[i8], lo: &[i8], out: &mut [i64]) {
     let chunks = k.div_ceil(64);
-    debug_assert!(hi.len() >= chunks * 64 && lo.len() >= chunks * 64);
+    assert!(hi.len() >= chunks * 64 && lo.len() >= chunks * 64, "weights not padded to 64-byte chunks");
     let (hp, lp) = (hi.as_ptr(), lo.as_ptr());
     for (row, o) in h.chunks_exact(k).zip(out.iter_mut()) {
         let rp = row.as_ptr();
@@ -418,18 +420,19 @@ pub unsafe fn dot_rows_u8(h: &[u8], k: usize, hi: &[i8], lo: &[i8], out: &mut [i
     }
 }
 
+/// See `super::quantize_u8` (finite inputs).
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 pub unsafe fn quantize_u8(h: &[u16], scale: f32, out: &mut [u8]) {
     let n = h.len().min(out.len());
     let s = _mm512_set1_ps(scale);
-    let (lo, hi) = (_mm512_set1_epi32(-127), _mm512_set1_epi32(127));
+    let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
     let off = _mm_set1_epi8(-128);
     let mut j = 0;
     while j < n {
         let m = (n - j).min(W);
-        // Round to nearest even (the default MXCSR mode), clamp to ±127, offset by 128.
-        let q = _mm512_cvtps_epi32(_mm512_mul_ps(load_bf16(h.as_ptr().add(j), m), s));
-        let q = _mm512_cvtepi32_epi8(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi));
+        // Clamp to ±127, round to nearest even (the default MXCSR mode), offset by 128.
+        let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(load_bf16(h.as_ptr().add(j), m), s), lo), hi);
+        let q = _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(x));
         _mm_mask_storeu_epi8(out.as_mut_ptr().add(j) as *mut i8, mask(m), _mm_xor_si128(q, off));
         j += m;
     }
@@ -488,20 +491,21 @@ pub struct LastLayerOut {
     pub wt: *const f32,
     pub np: usize,
     pub tau0: [f32; 4],
-    /// Per row of the block, 4 × 16 lanes of partial τ̂ sums over the column blocks so far.
+    /// Per row of the block, 4 × 16 lanes of partial τ̂ sums over the column blocks so far
+    /// (32 × 64 values, private to one thread).
     pub acc: *mut f32,
     /// ‖τ̂‖ of the block's first row (written after the last column block).
     pub tau_norm: *mut f32,
 }
 
 /// Epilogue of the last candidate layer: `t = tanh(c + bias)`, stored as bytes
-/// `round(127·t) + 128` (saturated to ±127 first), and τ̂ = t·wt accumulated per row; the
+/// `round(127·t) + 128` (clamped to ±127 first), and τ̂ = t·wt accumulated per row; the
 /// block at the last columns writes ‖τ̂ + τ₀‖.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 pub unsafe fn last_u8_block(blk: &super::amx::Block, rows: usize, col0: usize, bias: &[f32], o: &LastLayerOut) {
     assert!(bias.len() >= col0 + 32 && col0 + 32 <= o.np);
     let s = _mm512_set1_ps(super::H8_SCALE);
-    let (lo, hi) = (_mm512_set1_epi32(-127), _mm512_set1_epi32(127));
+    let (lo, hi) = (_mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
     let off = _mm_set1_epi8(-128);
     let last = col0 + 32 == o.np;
     for r in 0..rows {
@@ -516,8 +520,8 @@ pub unsafe fn last_u8_block(blk: &super::amx::Block, rows: usize, col0: usize, b
             let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
             let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(j))));
             if j < o.n {
-                let q = _mm512_cvtps_epi32(_mm512_mul_ps(t, s));
-                let q = _mm512_cvtepi32_epi8(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi));
+                let x = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(t, s), lo), hi);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvtps_epi32(x));
                 _mm_mask_storeu_epi8(o.h8.add(r * o.n + j) as *mut i8, mask(o.n - j), _mm_xor_si128(q, off));
             }
             for c in 0..4 {

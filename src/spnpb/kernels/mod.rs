@@ -89,7 +89,7 @@ unsafe fn rows_avx2(data: &mut [u16], bias: &[f32]) {
 fn rows(data: &mut [u16], bias: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+        if has_avx512() && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the function was compiled for.
             return unsafe { rows_avx512(data, bias) };
         }
@@ -101,10 +101,13 @@ fn rows(data: &mut [u16], bias: &[f32]) {
     rows_generic(data, bias)
 }
 
+/// AVX-512 F, BW and VL: what every hand-written AVX-512 function here is compiled for.
 pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw")
+        is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vl")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -322,7 +325,7 @@ pub const H8_SCALE: f32 = 127.0;
 fn has_vnni() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        has_avx512() && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512vnni")
+        has_avx512() && is_x86_feature_detected!("avx512vnni")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -330,11 +333,12 @@ fn has_vnni() -> bool {
     }
 }
 
-/// `c = round(bf16(h) · H8_SCALE)` clamped to ±127, stored offset by 128 as a byte.
+/// `c = round(bf16(h) · H8_SCALE)` clamped to ±127, stored offset by 128 as a byte
+/// (for finite values; tanh outputs are).
 pub fn quantize_u8(h: &[u16], out: &mut [u8]) {
     assert_eq!(h.len(), out.len(), "quantize_u8: lengths differ");
     #[cfg(target_arch = "x86_64")]
-    if has_avx512() && is_x86_feature_detected!("avx512vl") {
+    if has_avx512() {
         // SAFETY: the CPU has the features (checked); reads and writes stay in the slices.
         return unsafe { avx512::quantize_u8(h, H8_SCALE, out) };
     }
@@ -379,6 +383,7 @@ impl U8Dot {
     pub fn new(w: &[f32]) -> U8Dot {
         let k = w.len();
         // Row sums of k products of at most 255 · 128 each must fit 32 bits.
+        assert!(k > 0, "U8Dot: an empty vector");
         assert!(k < 1 << 16, "U8Dot: rows of {k} values are too long for 32-bit sums");
         let max = w.iter().fold(0f32, |m, x| m.max(x.abs()));
         // |w16| ≤ 32000 keeps hi = ⌊(w16 + 128) / 256⌋ within ±125 and lo = w16 − 256·hi
@@ -567,7 +572,7 @@ mod tests {
 
     #[test]
     fn u8_quantization_rounds_and_saturates() {
-        let x = [0.0f32, 1.0, -1.0, 1.5, -3.0, 0.5 / 127.0, 1.5 / 127.0, -0.3];
+        let x = [0.0f32, 1.0, -1.0, 1.5, -3.0, 0.5 / 127.0, 1.5 / 127.0, -0.3, f32::INFINITY, -1e30];
         let h: Vec<u16> = x.iter().map(|v| f32_to_bf16(*v)).collect();
         let mut q = vec![0u8; x.len()];
         quantize_u8(&h, &mut q);
