@@ -324,16 +324,15 @@ impl Exact {
     fn new(fz: &super::net::Frozen, folded: &Folded, b1p: &Tensor) -> Exact {
         let mut tau0 = [0f32; N_TAU];
         tau0.copy_from_slice(f32s(&folded.tau0));
-        let base = Exact {
+        Exact {
             w1u: fz.w1u.shallow_clone(),
             b1p: b1p.shallow_clone(),
-            hidden: Vec::new(),
+            hidden: fz.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(),
             w_fold: folded.w.shallow_clone(),
             score0: folded.score0 as f32,
             tau0,
             c_tau: folded.c_tau as f32,
-        };
-        Exact { hidden: fz.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(), ..base }
+        }
     }
 
     fn shallow(&self) -> Exact {
@@ -620,45 +619,7 @@ impl ViewController {
         if !hit {
             // Reuse the buffers of the previous p where they fit.
             let old = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
-            let (layers, mut h8, mut tau_norm, mut amx_bufs) = match old {
-                Some(c) => (Some(c.layers).filter(|l| !l.is_empty()), c.h8, c.tau_norm, c.amx),
-                None => (None, Vec::new(), Vec::new(), None),
-            };
-            let st = self.state.as_ref().expect("state built");
-            let layers = match (&st.amx_net, precision) {
-                (Some(net), ScreenPrecision::Int8) => {
-                    let b1p = Vec::<f32>::try_from(model.frozen().bias1(pt)).expect("float bias");
-                    net.build(f32s(&st.u0), &b1p, &mut amx_bufs, &mut h8, &mut tau_norm, pass_threads() >= 2);
-                    Vec::new()
-                }
-                _ => {
-                    let layers = self.candidate_activations(model, pt, precision, layers);
-                    tau_norm = match precision {
-                        ScreenPrecision::F32 => Vec::new(),
-                        ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
-                            let (w_t, tau0) = fold_tau(model);
-                            let tau = layers.last().expect("hidden layers").mm(&w_t.to_kind(Kind::BFloat16));
-                            let tau = tau.to_kind(Kind::Float) + tau0;
-                            Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt())
-                                .expect("float norms")
-                        }
-                    };
-                    if precision == ScreenPrecision::Int8 {
-                        // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
-                        let h = unsafe {
-                            super::kernels::slice_of::<u16>(layers.last().expect("hidden layers"), Kind::BFloat16)
-                        };
-                        h8.resize(h.len(), 0);
-                        super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
-                    } else {
-                        h8 = Vec::new();
-                    }
-                    amx_bufs = None;
-                    layers
-                }
-            };
-            self.cache =
-                Some(Cache { model_id: model.id(), p: p.to_vec(), precision, layers, tau_norm, h8, amx: amx_bufs });
+            self.cache = Some(self.build_cache(model, pt, p, old));
             clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
@@ -713,6 +674,48 @@ impl ViewController {
         let u = self.refine(fz, &exact, starts);
         clock.lap("line_search");
         (u, hit)
+    }
+
+    /// The per-p cache for `p` in the configured precision, in `old`'s buffers where given:
+    /// on AMX for the int8 screen where the CPU has it, else with libtorch's products.
+    fn build_cache(&self, model: &Spnpb, pt: &Tensor, p: &[f32], old: Option<Cache>) -> Cache {
+        let precision = self.cfg.screen;
+        let st = self.state.as_ref().expect("state built");
+        let (layers, mut h8, mut tau_norm, mut amx) = match old {
+            Some(c) => (Some(c.layers).filter(|l| !l.is_empty()), c.h8, c.tau_norm, c.amx),
+            None => (None, Vec::new(), Vec::new(), None),
+        };
+        let cache = |layers, tau_norm, h8, amx| Cache {
+            model_id: model.id(),
+            p: p.to_vec(),
+            precision,
+            layers,
+            tau_norm,
+            h8,
+            amx,
+        };
+        if let (Some(net), ScreenPrecision::Int8) = (&st.amx_net, precision) {
+            let b1p = Vec::<f32>::try_from(model.frozen().bias1(pt)).expect("float bias");
+            net.build(f32s(&st.u0), &b1p, &mut amx, &mut h8, &mut tau_norm, pass_threads() >= 2);
+            return cache(Vec::new(), tau_norm, h8, amx);
+        }
+        let layers = self.candidate_activations(model, pt, precision, layers);
+        if precision == ScreenPrecision::F32 {
+            return cache(layers, Vec::new(), Vec::new(), None);
+        }
+        let last = layers.last().expect("hidden layers");
+        let (w_t, tau0) = fold_tau(model);
+        let tau = last.mm(&w_t.to_kind(Kind::BFloat16)).to_kind(Kind::Float) + tau0;
+        let tau_norm = Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
+        if precision == ScreenPrecision::Int8 {
+            // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
+            let h = unsafe { super::kernels::slice_of::<u16>(last, Kind::BFloat16) };
+            h8.resize(h.len(), 0);
+            super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
+        } else {
+            h8 = Vec::new();
+        }
+        cache(layers, tau_norm, h8, None)
     }
 
     /// The fast method's line search: the same steps as [`ViewController::line_search`]
@@ -859,14 +862,18 @@ mod tests {
     use crate::spnpb::synthetic::SyntheticWorld;
     use crate::spnpb::{train, TrainConfig};
 
+    /// A model of 8-dimensional views, two trials, trained for a few epochs.
+    fn small_model(epochs: usize) -> Spnpb {
+        let data = SyntheticWorld::new(8).dataset(&[("a", -0.3), ("b", 0.3)], 100, 3);
+        train(&data, &TrainConfig { max_epochs: epochs, val_fraction: 0.0, ..TrainConfig::default() }, |_| {})
+            .unwrap()
+            .model
+    }
+
     #[test]
     fn hand_written_gradient_matches_autograd() {
         tch::set_num_threads(1);
-        let world = SyntheticWorld::new(8);
-        let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 100, 3);
-        let m = train(&data, &TrainConfig { max_epochs: 3, val_fraction: 0.0, ..TrainConfig::default() }, |_| {})
-            .unwrap()
-            .model;
+        let m = small_model(3);
         let vc = ViewController::new(ControlConfig::default(), JointLimits::default()).unwrap();
         let q = Tensor::from_slice(&[0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1]);
         let folded = vc.folded(&m, &(&q / q.norm().double_value(&[])));
@@ -896,11 +903,7 @@ mod tests {
     #[test]
     fn int8_cache_on_amx_matches_the_libtorch_build() {
         tch::set_num_threads(1);
-        let world = SyntheticWorld::new(8);
-        let data = world.dataset(&[("a", -0.3), ("b", 0.3)], 100, 3);
-        let m = train(&data, &TrainConfig { max_epochs: 5, val_fraction: 0.0, ..TrainConfig::default() }, |_| {})
-            .unwrap()
-            .model;
+        let m = small_model(5);
         // 1000 candidates: the two threads' parts of 512 and 488 rows leave partial blocks.
         let cfg = ControlConfig { n_init: 1000, ..ControlConfig::default() };
         let mut amx = ViewController::new(cfg.clone(), JointLimits::default()).unwrap();

@@ -146,7 +146,7 @@ impl CandidateNet {
                 if l < last {
                     let (hp, ldh) = (dst[0].as_mut_ptr(), a_stride(self.np[l + 1]));
                     amx::gemm(a, lda, rows, w, |r0, c0, blk| {
-                        k::tanh_bf16_block(blk, valid(r0), c0, bias, hp.add(r0 * ldh), ldh)
+                        k::tanh_block(blk, valid(r0), c0, bias, hp.add(r0 * ldh), ldh, None)
                     });
                 } else {
                     let (h8p, tp, ap) = (h8.as_mut_ptr(), tau_norm.as_mut_ptr(), acc.as_mut_ptr());

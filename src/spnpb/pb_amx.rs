@@ -176,7 +176,15 @@ impl AmxLane {
                 let (hp, ld_h) = (dst[0].as_mut_slice().as_mut_ptr(), a_stride(w.np[l + 1]));
                 let (dp, ld_d) = (self.d[l + 1].as_mut_ptr(), w.np[l + 1]);
                 amx::gemm(a, ld_a, rows, &layer.fwd, |r0, c0, blk| {
-                    k::tanh_block(blk, valid(r0), c0, &layer.bias, hp.add(r0 * ld_h), ld_h, dp.add(r0 * ld_d), ld_d)
+                    k::tanh_block(
+                        blk,
+                        valid(r0),
+                        c0,
+                        &layer.bias,
+                        hp.add(r0 * ld_h),
+                        ld_h,
+                        Some((dp.add(r0 * ld_d), ld_d)),
+                    )
                 });
             }
             let ld_g = a_stride(w.out_fwd.np);

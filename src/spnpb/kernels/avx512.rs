@@ -248,8 +248,7 @@ pub unsafe fn mse_grad(out: &[u16], bias: &[f32], s: &[f32], ic: f32, g: &mut [u
 // blocks, so no column mask is needed except against `s`, the unpadded targets.
 
 /// Forward through a tanh layer: `t = tanh(c + bias)`; `h ← bf16(t)` (row stride `ldh`),
-/// `d ← 1 − t²` (row stride `ldd`).
-#[allow(clippy::too_many_arguments)]
+/// and where `d` is given (pointer, row stride), `d ← 1 − t²` for the backward pass.
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 pub unsafe fn tanh_block(
     blk: &super::amx::Block,
@@ -258,8 +257,7 @@ pub unsafe fn tanh_block(
     bias: &[f32],
     h: *mut u16,
     ldh: usize,
-    d: *mut f32,
-    ldd: usize,
+    d: Option<(*mut f32, usize)>,
 ) {
     assert!(bias.len() >= col0 + 32);
     let one = _mm512_set1_ps(1.0);
@@ -268,7 +266,9 @@ pub unsafe fn tanh_block(
             let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
             let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(col0 + half))));
             store_bf16(h.add(r * ldh + col0 + half), t, W);
-            _mm512_storeu_ps(d.add(r * ldd + col0 + half), _mm512_fnmadd_ps(t, t, one));
+            if let Some((d, ldd)) = d {
+                _mm512_storeu_ps(d.add(r * ldd + col0 + half), _mm512_fnmadd_ps(t, t, one));
+            }
         }
     }
 }
@@ -454,27 +454,6 @@ pub unsafe fn first_layer_bf16(u: &[f32], nu: usize, w: &[f32], bias: &[f32], h:
                 z = _mm512_fmadd_ps(_mm512_set1_ps(*x), _mm512_loadu_ps(w.as_ptr().add(k * np + j)), z);
             }
             store_bf16(h.as_mut_ptr().add(r * ldh + j), tanh(z), W);
-        }
-    }
-}
-
-/// Epilogue of a candidate layer: `h ← bf16(tanh(c + bias))` for the first `rows` rows of
-/// the block (row stride `ldh`).
-#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-pub unsafe fn tanh_bf16_block(
-    blk: &super::amx::Block,
-    rows: usize,
-    col0: usize,
-    bias: &[f32],
-    h: *mut u16,
-    ldh: usize,
-) {
-    assert!(bias.len() >= col0 + 32);
-    for r in 0..rows {
-        for half in [0, 16] {
-            let c = _mm512_loadu_ps(blk.as_ptr().add(r * 32 + half));
-            let t = tanh(_mm512_add_ps(c, _mm512_loadu_ps(bias.as_ptr().add(col0 + half))));
-            store_bf16(h.add(r * ldh + col0 + half), t, W);
         }
     }
 }
