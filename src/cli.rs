@@ -173,6 +173,12 @@ fn look(args: LookArgs) -> Result<()> {
             .map(|a| a.iter().map(f).collect::<Vec<_>>().join(", "))
             .unwrap_or_default();
         println!("looking at \"{}\": joints [{joints}]°", r["instruction"].as_str().unwrap_or(&args.instruction));
+        let attempts = r["attempts"].as_array().map(Vec::len).unwrap_or(0);
+        println!(
+            "{} (confidence {}, {attempts} view(s) tried)",
+            if r["found"] == true { "found it" } else { "not found: the best view seen is shown" },
+            f(&r["confidence"])
+        );
         println!(
             "predicted score {} ± {}, model {}, p {}",
             f(&r["predicted"]["score"]),
@@ -257,6 +263,7 @@ fn sim_render(mut cfg: Config, args: RenderArgs) -> Result<()> {
         objects: names.clone(),
         light: world.env.light,
         person: world.env.person,
+        sight_mm: world.sight_distances(),
     };
     let mut shares = view.shares();
     shares.sort_by(|a, b| b.1.total_cmp(&a.1));

@@ -187,13 +187,17 @@ pub struct ModelConfig {
     /// On a first start with no model: record trials (in the simulator, one per
     /// environment × body state) and train a model named `bootstrap_name`.
     pub train_on_start: bool,
-    /// Length of each bootstrap trial, seconds (the paper records 100 s; the default keeps
-    /// a fresh machine's first `/look` within about a minute).
+    /// Length of each bootstrap trial, seconds. Default 100, the paper's (see
+    /// `docs/results.md`, "The daemon itself", for what shorter trials cost).
     pub bootstrap_trial_s: f64,
     /// Name of the model the bootstrap trains.
     pub bootstrap_name: String,
     /// Most epochs of the bootstrap training (early stopping usually ends it sooner).
     pub bootstrap_epochs: u32,
+    /// At a start with no p stored for the active model, the arm explores this many random
+    /// poses so that p can be estimated from what the camera sees (the PB updater's evidence
+    /// rule). Default 8 (the evidence window's 24 samples at 3 per pose); 0: p starts at 0.
+    pub estimate_poses: usize,
 }
 
 impl Default for ModelConfig {
@@ -202,9 +206,10 @@ impl Default for ModelConfig {
             dir: "models".into(),
             name: None,
             train_on_start: true,
-            bootstrap_trial_s: 60.0,
+            bootstrap_trial_s: 100.0,
             bootstrap_name: "bootstrap".into(),
             bootstrap_epochs: 400,
+            estimate_poses: 8,
         }
     }
 }
@@ -221,8 +226,12 @@ pub struct ServiceConfig {
     /// Motion requests (`/look`, `/pose`) that may wait behind the running one; one more
     /// answers 429.
     pub motion_queue: usize,
-    /// Rate of the collector while the arm moves or explores, Hz (the paper's 10 Hz).
+    /// Rate of the collector, Hz (the paper's 10 Hz). It samples only while the arm holds a
+    /// target, settled (`service::collector`).
     pub collect_hz: f64,
+    /// Samples the collector takes at most per target the arm holds. Default 3, as the
+    /// training collection's one to three per pose.
+    pub samples_per_pose: usize,
     /// Rate the camera task captures at, Hz.
     pub camera_fps: f64,
     /// Rate the arm actor reads the joints at, Hz.
@@ -246,6 +255,7 @@ impl Default for ServiceConfig {
             move_timeout_s: 20.0,
             motion_queue: 4,
             collect_hz: 10.0,
+            samples_per_pose: 3,
             camera_fps: 15.0,
             arm_poll_hz: 50.0,
             jpeg_quality: 85,
@@ -352,6 +362,7 @@ impl Config {
             ("service.max_instruction_chars", sv.max_instruction_chars, 1, 10_000),
             ("service.keep_snapshots", sv.keep_snapshots, 1, 10_000),
             ("service.keep_jobs", sv.keep_jobs, 1, 100_000),
+            ("service.samples_per_pose", sv.samples_per_pose, 1, 1000),
             ("vlm.text_cache", self.vlm.text_cache, 1, 1_000_000),
         ] {
             if !(lo..=hi).contains(&v) {

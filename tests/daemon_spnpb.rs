@@ -1,6 +1,8 @@
 //! The daemon with the product's own parts (`build_parts`: simulator, oracle, SPNPB brain):
 //! a first start trains a model by itself, and `/look` then points the simulated camera
-//! at the named object.
+//! at the named object; samples recorded live mean what the training samples mean; p is
+//! stored with its model and comes back at the next start, and nothing sets it from the
+//! simulator's room.
 
 use std::time::{Duration, Instant};
 
@@ -19,7 +21,7 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     let parts = gaze::service::build_parts(&cfg).expect("the default configuration builds");
     let world = parts.sim.clone().expect("the default arm is the simulator");
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let daemon = rt.block_on(Daemon::start(cfg, parts)).expect("daemon starts");
+    let daemon = rt.block_on(Daemon::start(cfg.clone(), parts)).expect("daemon starts");
     let base = daemon.url();
     let http: ureq::Agent = ureq::Agent::config_builder()
         .http_status_as_error(false)
@@ -61,5 +63,155 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     assert_eq!(jpeg.headers().get("content-type").unwrap(), "image/jpeg");
     let bytes = jpeg.body_mut().read_to_vec().unwrap();
     assert!(image::load_from_memory(&bytes).is_ok());
+    // The reply says whether the view seen shows it, and lists the views tried.
+    assert_eq!(body["found"], true, "{body}");
+    assert!(body["confidence"].as_f64().unwrap() >= 0.5, "{body}");
+    let attempts = body["attempts"].as_array().unwrap();
+    assert!((1..=3).contains(&attempts.len()), "{body}");
+
+    // Closed loop: with a deliberately wrong p (another room's p_k) the first view may
+    // miss; further attempts look elsewhere, and `found` says honestly what the camera saw.
+    let post = |path: &str, body: Value| -> (u16, Value) {
+        let mut r =
+            http.post(&format!("{base}{path}")).header("content-type", "application/json").send_json(body).unwrap();
+        (r.status().as_u16(), r.body_mut().read_json().unwrap_or(Value::Null))
+    };
+    let (mut missed_first, mut rescued) = (0, 0);
+    for object in ["mug", "headphones", "bottle", "tissue box", "clock"] {
+        let (status, _) = post("/api/v1/pb/reset", json!({"trial": "E2-B1"}));
+        assert_eq!(status, 200);
+        let (status, body) = post("/api/v1/look", json!({"instruction": format!("find the {object}")}));
+        assert_eq!(status, 200, "{body}");
+        let d = world.lock().unwrap().sight_distances();
+        let nearest = d.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0.clone();
+        let attempts = body["attempts"].as_array().unwrap();
+        assert!(attempts.len() <= 3, "{body}");
+        if body["found"] == true {
+            assert_eq!(nearest, object, "found: true, but the camera's line of sight is nearest the {nearest}: {body}");
+        }
+        if attempts[0]["seen"]["found"] == false {
+            missed_first += 1;
+            if body["found"] == true {
+                rescued += 1;
+            }
+        }
+    }
+    eprintln!("wrong p: {missed_first} first views missed, {rescued} of them found by a further attempt");
+    assert!(missed_first >= 1, "with another room's p no first view missed: the test shows nothing");
+    assert!(rescued >= 1, "no further attempt found what the first view missed");
+
+    // A trial recorded live pairs each u with the view u produced, as the training
+    // collection does: |u − θ| distributed like the bootstrap trials'.
+    let r = http
+        .post(&format!("{base}/api/v1/trials"))
+        .header("content-type", "application/json")
+        .send_json(json!({"name": "live", "seconds": 12.0}))
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let start = Instant::now();
+    while !get("/api/v1/trials")["trials"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|t| t["name"] == "live" && t["recording"] == false)
+    {
+        assert!(start.elapsed() < Duration::from_secs(60), "the trial did not end");
+        std::thread::sleep(Duration::from_millis(300));
+    }
     rt.block_on(daemon.stop()).expect("orderly stop");
+
+    let (store, _) = gaze::store::Store::open(cfg.model.dir.join("dataset")).unwrap();
+    let gap = |name: &str| -> Vec<f32> {
+        let mut g: Vec<f32> = store
+            .trial(name)
+            .unwrap()
+            .samples
+            .iter()
+            .map(|s| (0..4).map(|j| (s.u[j] - s.joints[j]).abs()).fold(0.0, f32::max))
+            .collect();
+        g.sort_by(f32::total_cmp);
+        g
+    };
+    let (live, trained) = (gap("live"), gap("E0-B0"));
+    assert!(live.len() >= 5, "{} live samples", live.len());
+    let q = |g: &[f32], f: f32| g[((g.len() - 1) as f32 * f) as usize];
+    for f in [0.5, 0.9] {
+        let (a, b) = (q(&live, f), q(&trained, f));
+        eprintln!("|u − θ| at {f}: live {a:.3}°, training {b:.3}°");
+        assert!(a <= 2.0 * b + 0.5 && b <= 2.0 * a + 0.5, "|u − θ| at quantile {f}: live {a}°, training {b}°");
+    }
+    assert!(q(&live, 1.0) < 5.0, "a live sample {}° off its target: taken in transit", q(&live, 1.0));
+
+    // p is stored beside the model and comes back at the next start.
+    let stored: Value =
+        serde_json::from_slice(&std::fs::read(cfg.model.dir.join("bootstrap.pb.json")).unwrap()).unwrap();
+    assert_eq!(stored["model"], "bootstrap", "{stored}");
+    let p_at_start = |env: &str, body: &str, estimate: usize, drop_stored: bool| -> Value {
+        if drop_stored {
+            let _ = std::fs::remove_file(cfg.model.dir.join("bootstrap.pb.json"));
+        }
+        let mut c = cfg.clone();
+        c.sim.env = env.into();
+        c.sim.body = body.into();
+        c.model.estimate_poses = estimate;
+        let parts = gaze::service::build_parts(&c).unwrap();
+        let d = rt.block_on(Daemon::start(c, parts)).unwrap();
+        let url = d.url();
+        let start = Instant::now();
+        let pb = loop {
+            let pb: Value = http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json().unwrap();
+            if pb["model"].is_string() {
+                break pb;
+            }
+            assert!(start.elapsed() < Duration::from_secs(30), "no model after a restart: {pb}");
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        rt.block_on(d.stop()).unwrap();
+        pb
+    };
+    let restored = p_at_start("E0", "B0", 0, false);
+    assert_eq!(restored["p"], stored["p"], "{restored}");
+    assert_eq!(restored["source"], "restored", "{restored}");
+    // Nothing reads the simulator's room to set p: without a stored p and without the
+    // exploration that estimates it, p starts at the same value in E0-B0 and in E2-B1.
+    let a = p_at_start("E0", "B0", 0, true);
+    let b = p_at_start("E2", "B1", 0, true);
+    assert_eq!(a["p"], b["p"], "E0-B0: {a}; E2-B1: {b}");
+    assert_eq!(a["source"], "default", "{a}");
+
+    // With one attempt and another room's p, a view that misses is reported as a miss.
+    let mut c = cfg.clone();
+    c.spnpb.control.max_attempts = 1;
+    c.model.estimate_poses = 0;
+    let parts = gaze::service::build_parts(&c).unwrap();
+    let world = parts.sim.clone().unwrap();
+    let d = rt.block_on(Daemon::start(c, parts)).unwrap();
+    let url = d.url();
+    let start = Instant::now();
+    while !http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json::<Value>().unwrap()["model"]
+        .is_string()
+    {
+        assert!(start.elapsed() < Duration::from_secs(30));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let post = |path: &str, body: Value| -> Value {
+        let mut r =
+            http.post(&format!("{url}{path}")).header("content-type", "application/json").send_json(body).unwrap();
+        assert_eq!(r.status(), 200);
+        r.body_mut().read_json().unwrap()
+    };
+    let mut misses = 0;
+    for object in ["mug", "headphones", "bottle", "tissue box", "clock"] {
+        post("/api/v1/pb/reset", json!({"trial": "E2-B1"}));
+        let body = post("/api/v1/look", json!({"instruction": format!("find the {object}")}));
+        let dists = world.lock().unwrap().sight_distances();
+        let nearest = dists.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0.clone();
+        assert_eq!(body["attempts"].as_array().unwrap().len(), 1, "{body}");
+        if nearest != object {
+            misses += 1;
+            assert_eq!(body["found"], false, "the view shows the {nearest}, yet the reply says found: {body}");
+        }
+    }
+    assert!(misses >= 1, "no look missed with another room's p: the honesty check saw no miss");
+    rt.block_on(d.stop()).unwrap();
 }

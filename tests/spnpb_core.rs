@@ -83,7 +83,7 @@ fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
 
     let w = world();
     for (k, (name, c)) in TWO.into_iter().enumerate() {
-        let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+        let mut up = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + k as u64);
         let mut updates = 0;
         for i in 0..150 {
@@ -109,7 +109,7 @@ fn pb_updater_leaves_the_weights_bit_identical() {
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v.into_iter().map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().reshape([-1])).unwrap())).collect()
     };
-    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let mut up = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
     let w = world();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for i in 0..130 {
@@ -272,4 +272,120 @@ fn controller_respects_narrow_custom_ranges() {
             limits.check(&r.u).unwrap();
         }
     }
+}
+
+/// The daemon's guards of the online update (`PbConfig::default`, against the paper's
+/// plain ring buffer): a resting arm's one view cannot fill the buffer, no update runs on
+/// too few poses, and a step that does not lower the buffer's loss is not kept.
+#[test]
+fn a_resting_pose_does_not_fill_the_buffer_or_move_p() {
+    let m = &two_trial_model();
+    let w = world();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let start = m.pb_table().get("c-pos").unwrap().to_vec();
+    let rest = [40.0, 10.0, -5.0, -5.0];
+    let mut guarded = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let mut paper = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
+    guarded.set_p(m, &start).unwrap();
+    paper.set_p(m, &start).unwrap();
+    // 40 poses of the right condition, then the arm rests at one view for a long time.
+    for i in 0..40 {
+        let s = w.sample(0.3, i as f64, &mut rng);
+        for _ in 0..3 {
+            guarded.push(m, &s).unwrap();
+            paper.push(m, &s).unwrap();
+        }
+    }
+    for i in 0..400 {
+        let s = w.sample_at(rest, 0.3, 40.0 + i as f64 * 0.1, &mut rng);
+        guarded.push(m, &s).unwrap();
+        paper.push(m, &s).unwrap();
+        let _ = guarded.update(m).unwrap();
+        let _ = paper.update(m).unwrap();
+    }
+    assert_eq!(guarded.len(), 120 + 3, "40 poses × 3, then the resting pose at most 3 times");
+    assert_eq!(guarded.distinct_poses(), 41);
+    assert_eq!(paper.len(), 200);
+    assert_eq!(paper.distinct_poses(), 1, "the paper's ring buffer holds only the resting view");
+
+    // Too few distinct poses: no update at all, whatever the sample count.
+    let mut few = PbUpdater::new(m, PbConfig { n_thre: 10, ..PbConfig::default() }).unwrap();
+    for i in 0..60 {
+        let u = [(i % 10) as f32 * 20.0 - 90.0, 0.0, -5.0, -5.0];
+        few.push(m, &w.sample_at(u, 0.3, i as f64, &mut rng)).unwrap();
+    }
+    assert_eq!(few.distinct_poses(), 10);
+    assert!(few.update(m).unwrap().is_none(), "10 poses < min_poses 30: no update");
+}
+
+#[test]
+fn an_update_that_does_not_lower_the_loss_is_not_kept() {
+    let m = &two_trial_model();
+    let w = world();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    // Huge steps overshoot: the loss after them is higher, so p stays.
+    let cfg = PbConfig {
+        learning_rate: 50.0,
+        max_grad_norm: f64::INFINITY,
+        bound_margin: f64::INFINITY,
+        ..PbConfig::default()
+    };
+    let mut up = PbUpdater::new(m, cfg).unwrap();
+    let pk = m.pb_table().get("c-neg").unwrap().to_vec();
+    up.set_p(m, &pk).unwrap();
+    for i in 0..150 {
+        up.push(m, &w.sample(-0.3, i as f64, &mut rng)).unwrap();
+    }
+    let before = up.p();
+    let r = up.update(m).unwrap().expect("the buffer is ready");
+    assert!(!r.accepted, "{r:?}");
+    assert_eq!(up.p(), before, "a rejected step leaves p where it was");
+    assert!(r.loss_after <= r.loss_first + 1e-9);
+    // A sane step from a wrong p is kept and lowers the loss.
+    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    up.set_p(m, m.pb_table().get("c-pos").unwrap()).unwrap();
+    for i in 0..150 {
+        up.push(m, &w.sample(-0.3, i as f64, &mut rng)).unwrap();
+    }
+    let r = up.update(m).unwrap().expect("the buffer is ready");
+    assert!(r.accepted && r.loss_after < r.loss_first, "{r:?}");
+}
+
+/// The evidence rule: samples of the other condition make p jump to that condition's p_k
+/// and drop the older samples; samples of the present condition leave p where it is.
+#[test]
+fn evidence_moves_p_to_the_trained_state_that_explains_the_newest_samples() {
+    let m = &two_trial_model();
+    let w = world();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+    let t = m.pb_table();
+    let (neg, pos) = (t.get("c-neg").unwrap().to_vec(), t.get("c-pos").unwrap().to_vec());
+    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    up.set_p(m, &neg).unwrap();
+    let mut jumps = vec![];
+    for i in 0..60 {
+        let r = up.observe(m, &w.sample(-0.3, i as f64, &mut rng)).unwrap();
+        jumps.extend(r.evidence);
+    }
+    assert!(jumps.is_empty(), "no jump away from the right p_k: {jumps:?}");
+    // The room changes to the other condition.
+    let mut first = None;
+    for i in 0..60 {
+        let r = up.observe(m, &w.sample(0.3, 60.0 + i as f64, &mut rng)).unwrap();
+        if let Some(e) = r.evidence {
+            first.get_or_insert((i, e));
+        }
+    }
+    let (after, e) = first.expect("the other condition's samples make p jump");
+    assert_eq!(e.trial, "c-pos");
+    assert_eq!(e.p, pos);
+    assert!(after < 24 + 6, "jumped after {after} samples of the new condition");
+    assert!(e.loss_after < e.loss_before);
+    // From p = 0 (no p stored), a short exploration's samples pick the right p_k.
+    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    for i in 0..24 {
+        up.push(m, &w.sample(0.3, i as f64, &mut rng)).unwrap();
+    }
+    let e = up.adopt_best_trained(m).unwrap().unwrap();
+    assert_eq!((e.trial.as_str(), up.p()), ("c-pos", pos));
 }

@@ -2,7 +2,7 @@
 //! the reply; the OpenAPI document is generated from their `#[utoipa::path]` attributes.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use axum::extract::{Path, State};
 use axum::http::{header, StatusCode};
@@ -80,31 +80,8 @@ async fn wait_or_accept<T: serde::Serialize>(
     ))]
 pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<Response, ApiError> {
     let instruction = check_instruction(&req.instruction, core.cfg.service.max_instruction_chars)?;
-    arm_ready(&core)?;
-    camera_ready(&core)?;
-    if core.brain.view().model.is_none() {
-        return Err(ServiceError::Brain(crate::service::brain::BrainError::NoModel).into());
-    }
-    let t0 = Instant::now();
-    let q = core.vlm.embed_text(&instruction).await.map_err(ServiceError::from)?;
-    let text_embedding_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let id = core.jobs.create(JobKind::Look, format!("look: {instruction}"));
-    let (tx, rx) = oneshot::channel();
-    let submitted = Instant::now();
-    let inline_jpeg = req.inline_jpeg;
-    let position = core
-        .motion
-        .submit(|position| MotionJob::Look {
-            id,
-            instruction,
-            q,
-            text_embedding_ms,
-            inline_jpeg,
-            submitted,
-            position,
-            reply: Some(tx),
-        })
-        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    let crate::service::motion::SubmittedLook { id, position, result: rx } =
+        crate::service::motion::submit_look(&core, instruction, req.inline_jpeg).await?;
     if !req.wait {
         return Ok(
             (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
@@ -130,7 +107,7 @@ pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<
     arm_ready(&core)?;
     let id = core.jobs.create(JobKind::Pose, format!("pose {:?}", req.joints));
     let (tx, rx) = oneshot::channel();
-    let submitted = Instant::now();
+    let submitted = tokio::time::Instant::now();
     let position = core
         .motion
         .submit(|position| MotionJob::Pose { id, u: req.joints, submitted, position, reply: Some(tx) })
@@ -157,7 +134,12 @@ pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> R
     arm_ready(&core)?;
     let id = core.jobs.create(JobKind::Explore, format!("explore for {} s", req.seconds));
     core.motion
-        .submit_long(id, JobKind::Explore, req.seconds, MotionJob::Explore { id, seconds: req.seconds, trial: None })
+        .submit_long(
+            id,
+            JobKind::Explore,
+            req.seconds,
+            MotionJob::Explore { id, seconds: req.seconds, trial: None, max_targets: None },
+        )
         .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Explore, None, "exploring"))).into_response())
 }
@@ -226,7 +208,7 @@ pub fn state_of(core: &Core) -> StateResponse {
             exploring: mode.exploring,
             recording_trial: mode.trial,
         },
-        uptime_s: core.uptime(Instant::now()),
+        uptime_s: core.uptime(tokio::time::Instant::now()),
     }
 }
 
@@ -317,7 +299,7 @@ pub async fn start_trial(State(core): S, AppJson(req): AppJson<TrialRequest>) ->
             id,
             JobKind::Trial,
             req.seconds,
-            MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec) },
+            MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec), max_targets: None },
         )
         .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Trial, None, "recording"))).into_response())
@@ -368,39 +350,9 @@ pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<R
     if core.brain.is_training() {
         return Err(ServiceError::Busy("a model is being trained already; wait for its job to finish".into()).into());
     }
-    let id = core.jobs.create(JobKind::Train, format!("train {}", req.name));
-    let name = req.name.clone();
+    let id = crate::service::training::create_job(&core, format!("train {}", req.name));
     let request = TrainRequest { name: req.name, trials: req.trials, epochs: req.epochs };
-    let task_core = core.clone();
-    tokio::spawn(async move {
-        let core = task_core;
-        core.jobs.running(id, "training");
-        let progress_core = core.clone();
-        let model = name.clone();
-        let r = core
-            .brain
-            .train(request, move |p| {
-                progress_core.report_training(id, &model, p);
-                std::ops::ControlFlow::Continue(())
-            })
-            .await;
-        match r {
-            Ok(Ok(m)) => {
-                core.events.send(Event::TrainingDone { job: id, model: m.name.clone(), final_loss: m.final_loss });
-                core.jobs.done(id, serde_json::to_value(&m).unwrap_or_default());
-            }
-            Ok(Err(e)) => {
-                let e = ServiceError::from(e);
-                core.events.send(Event::TrainingFailed { job: id, model: name, message: e.to_string() });
-                core.jobs.failed(id, e.code(), e.to_string());
-            }
-            Err(e) => {
-                let e = ServiceError::from(e);
-                core.events.send(Event::TrainingFailed { job: id, model: name, message: e.to_string() });
-                core.jobs.failed(id, e.code(), e.to_string());
-            }
-        }
-    });
+    crate::service::training::spawn(core.clone(), id, request);
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Train, None, "training"))).into_response())
 }
 

@@ -44,6 +44,9 @@ pub struct SimView {
     pub light: f32,
     /// Whether a person is in the scene.
     pub person: bool,
+    /// Distance (mm) from each object present to the camera's actual line of sight when
+    /// the frame was rendered: the ground truth experiments judge a view by.
+    pub sight_mm: Vec<(String, f64)>,
 }
 
 impl SimView {

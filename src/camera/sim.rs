@@ -27,8 +27,15 @@ impl Camera for SimCamera {
         let r = w.render();
         self.seq += 1;
         let (width, height) = r.image.dimensions();
-        let sim =
-            SimView { width, height, ids: r.ids, objects: w.object_names(), light: w.env.light, person: w.env.person };
+        let sim = SimView {
+            width,
+            height,
+            ids: r.ids,
+            objects: w.object_names(),
+            light: w.env.light,
+            person: w.env.person,
+            sight_mm: w.sight_distances(),
+        };
         Ok(Frame { image: Arc::new(r.image), timestamp: w.now(), seq: self.seq, sim: Some(Arc::new(sim)) })
     }
 

@@ -90,7 +90,8 @@ impl EvalSettings {
             settle_s: 1.0,
             threads: 1,
             train: TrainConfig { seed, ..cfg.spnpb.train.clone() },
-            pb: cfg.spnpb.pb.clone(),
+            // The paper's update: the daemon's guards for a resting arm stay off here.
+            pb: cfg.spnpb.pb.clone().paper(),
             control: ControlConfig { seed, ..cfg.spnpb.control.clone() },
         }
     }
@@ -143,7 +144,7 @@ pub struct Machine {
 }
 
 impl Machine {
-    fn this() -> Machine {
+    pub fn this() -> Machine {
         let cpu = std::fs::read_to_string("/proc/cpuinfo")
             .ok()
             .and_then(|s| {

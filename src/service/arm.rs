@@ -1,13 +1,16 @@
 //! The arm actor: one dedicated thread owns the `Box<dyn Arm>` (serial I/O and the
 //! simulator's integration block), polls the joints and publishes an [`ArmSnapshot`] on a
 //! `watch`. Commands arrive on a bounded channel, each with a oneshot for its reply.
-//! Joint limits are enforced here, whatever the caller.
+//! Joint limits are enforced here, whatever the caller. With [`Timing::Virtual`] the actor
+//! is a task of the service's runtime instead of a thread (see `timing`).
 
-use std::sync::mpsc;
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use tokio::sync::{oneshot, watch};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::time::Instant;
+
+use super::timing::Timing;
 
 use super::events::{Event, Events};
 use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, LimitError, N_CONTROLLED};
@@ -25,6 +28,9 @@ pub struct ArmSnapshot {
     pub status: ArmStatus,
     /// When this snapshot was taken.
     pub at: Instant,
+    /// Since when the arm has held still at its last target: the first poll after a
+    /// motion that found it stopped (`None` while it moves or before any target).
+    pub still_since: Option<Instant>,
     pub name: String,
 }
 
@@ -73,9 +79,10 @@ const ARM_QUEUE: usize = 8;
 /// Cheap, cloneable handle to the arm actor.
 #[derive(Clone)]
 pub struct ArmHandle {
-    tx: mpsc::SyncSender<ArmCommand>,
+    tx: mpsc::Sender<ArmCommand>,
     state: watch::Receiver<ArmSnapshot>,
     limits: JointLimits,
+    timing: Timing,
 }
 
 /// Where a finished motion ended.
@@ -89,10 +96,56 @@ pub struct MotionReport {
     pub finished: Instant,
 }
 
+/// Where the arm actor runs: its own thread, or (virtual timing) a task.
+pub enum ActorRun {
+    Thread(JoinHandle<()>),
+    Task(tokio::task::JoinHandle<()>),
+}
+
+impl ActorRun {
+    /// Starts `actor` on a thread of its own (with a small runtime for its timers), or as a
+    /// task of the present runtime for virtual timing.
+    pub(crate) fn start<F>(name: &str, timing: Timing, actor: impl FnOnce() -> F + Send + 'static) -> ActorRun
+    where
+        F: std::future::Future<Output = ()> + Send + 'static,
+    {
+        match timing {
+            Timing::Virtual => ActorRun::Task(tokio::spawn(async move { actor().await })),
+            Timing::Real => {
+                let thread = std::thread::Builder::new()
+                    .name(name.into())
+                    .spawn(move || {
+                        let rt = tokio::runtime::Builder::new_current_thread()
+                            .enable_time()
+                            .build()
+                            .expect("a runtime for the actor's timers");
+                        rt.block_on(actor());
+                    })
+                    .unwrap_or_else(|e| panic!("spawning the {name} thread: {e}"));
+                ActorRun::Thread(thread)
+            }
+        }
+    }
+
+    /// Waits for the actor to end; false if it panicked.
+    pub async fn join(self) -> bool {
+        match self {
+            ActorRun::Thread(t) => tokio::task::spawn_blocking(move || t.join().is_ok()).await.unwrap_or(false),
+            ActorRun::Task(t) => t.await.is_ok(),
+        }
+    }
+}
+
 impl ArmHandle {
-    /// Starts the arm actor on its own thread.
-    pub fn spawn(arm: Box<dyn Arm>, limits: JointLimits, poll_hz: f64, events: Events) -> (ArmHandle, JoinHandle<()>) {
-        let (tx, rx) = mpsc::sync_channel(ARM_QUEUE);
+    /// Starts the arm actor (a thread of its own, or a task for virtual timing).
+    pub fn spawn(
+        arm: Box<dyn Arm>,
+        limits: JointLimits,
+        poll_hz: f64,
+        events: Events,
+        timing: Timing,
+    ) -> (ArmHandle, ActorRun) {
+        let (tx, rx) = mpsc::channel(ARM_QUEUE);
         let snap = ArmSnapshot {
             commanded: None,
             measured: None,
@@ -100,16 +153,14 @@ impl ArmHandle {
             motion_id: 0,
             status: arm.status(),
             at: Instant::now(),
+            still_since: None,
             name: arm.name(),
         };
         let (state_tx, state) = watch::channel(snap);
         let actor = ArmActor { arm, limits: limits.clone(), state: state_tx, events };
         let period = Duration::from_secs_f64(1.0 / poll_hz);
-        let thread = std::thread::Builder::new()
-            .name("arm".into())
-            .spawn(move || actor.run(rx, period))
-            .expect("spawning the arm thread");
-        (ArmHandle { tx, state, limits }, thread)
+        let run = ActorRun::start("arm", timing, move || actor.run(rx, period));
+        (ArmHandle { tx, state, limits, timing }, run)
     }
 
     /// The joint limits every target is checked against.
@@ -129,8 +180,8 @@ impl ArmHandle {
 
     fn send(&self, cmd: ArmCommand) -> Result<(), ArmCommandError> {
         self.tx.try_send(cmd).map_err(|e| match e {
-            mpsc::TrySendError::Full(_) => ArmCommandError::Busy,
-            mpsc::TrySendError::Disconnected(_) => ArmCommandError::Offline("the arm actor has stopped".into()),
+            mpsc::error::TrySendError::Full(_) => ArmCommandError::Busy,
+            mpsc::error::TrySendError::Closed(_) => ArmCommandError::Offline("the arm actor has stopped".into()),
         })
     }
 
@@ -139,7 +190,7 @@ impl ArmHandle {
         self.limits.check(&u)?;
         let (reply, rx) = oneshot::channel();
         self.send(ArmCommand::Move { u, speed, reply })?;
-        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+        self.timing.reply(rx).await.ok_or_else(|| ArmCommandError::Offline("the arm actor has stopped".into()))?
     }
 
     /// Waits until motion `id` has finished (the arm reports it is not moving), bounded by
@@ -186,12 +237,12 @@ impl ArmHandle {
     pub async fn stop(&self) -> Result<(), ArmCommandError> {
         let (reply, rx) = oneshot::channel();
         self.send(ArmCommand::Stop { reply })?;
-        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+        self.timing.reply(rx).await.ok_or_else(|| ArmCommandError::Offline("the arm actor has stopped".into()))?
     }
 
-    /// Stops the arm and ends the actor (blocking send: used at shutdown).
-    pub fn shutdown(&self) {
-        let _ = self.tx.send(ArmCommand::Shutdown);
+    /// Stops the arm and ends the actor (used at shutdown).
+    pub async fn shutdown(&self) {
+        let _ = self.tx.send(ArmCommand::Shutdown).await;
     }
 }
 
@@ -203,29 +254,33 @@ struct ArmActor {
 }
 
 impl ArmActor {
-    fn run(mut self, rx: mpsc::Receiver<ArmCommand>, period: Duration) {
+    async fn run(mut self, mut rx: mpsc::Receiver<ArmCommand>, period: Duration) {
         let mut next_poll = Instant::now();
         loop {
-            let wait = next_poll.saturating_duration_since(Instant::now());
-            match rx.recv_timeout(wait) {
-                Ok(ArmCommand::Move { u, speed, reply }) => {
+            let cmd = tokio::select! {
+                biased;
+                c = rx.recv() => c,
+                _ = tokio::time::sleep_until(next_poll) => {
+                    self.poll();
+                    next_poll = Instant::now() + period;
+                    continue;
+                }
+            };
+            match cmd {
+                Some(ArmCommand::Move { u, speed, reply }) => {
                     let r = self.move_to(u, speed);
                     let _ = reply.send(r);
                 }
-                Ok(ArmCommand::Stop { reply }) => {
+                Some(ArmCommand::Stop { reply }) => {
                     let r = self.arm.stop().map_err(ArmCommandError::from);
                     self.poll();
                     let _ = reply.send(r);
                 }
-                Ok(ArmCommand::Shutdown) | Err(mpsc::RecvTimeoutError::Disconnected) => {
+                Some(ArmCommand::Shutdown) | None => {
                     if let Err(e) = self.arm.stop() {
                         tracing::warn!("stopping the arm at shutdown: {e}");
                     }
                     return;
-                }
-                Err(mpsc::RecvTimeoutError::Timeout) => {
-                    self.poll();
-                    next_poll = Instant::now() + period;
                 }
             }
         }
@@ -241,6 +296,7 @@ impl ArmActor {
             s.commanded = Some(u);
             // Moving until a poll says otherwise, so a waiter never sees the old "stopped".
             s.moving = true;
+            s.still_since = None;
         });
         self.poll();
         Ok(id)
@@ -272,10 +328,16 @@ impl ArmActor {
             (Ok(a), Ok(m)) => {
                 let status = self.arm.status();
                 self.set_status(status);
+                let now = Instant::now();
                 self.state.send_modify(|s| {
                     s.measured = Some(a);
                     s.moving = m;
-                    s.at = Instant::now();
+                    s.at = now;
+                    s.still_since = match (m, s.still_since) {
+                        (true, _) => None,
+                        (false, Some(t)) => Some(t),
+                        (false, None) => s.commanded.map(|_| now),
+                    };
                 });
             }
             (Err(e), _) | (_, Err(e)) => {

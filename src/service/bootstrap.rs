@@ -76,6 +76,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         core.brain.call(move |b| b.activate(&n)).await??;
         core.events.send(Event::ModelActivated { model: name.clone() });
         tracing::info!("activated model {name}");
+        estimate_p(&core).await;
         return Ok(Some(name));
     }
     if !core.cfg.model.train_on_start {
@@ -139,7 +140,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         let spec = TrialSpec { name: name.clone(), labels, seconds, hz: core.cfg.service.collect_hz };
         // The arm may be busy with a request that arrived first: retry until it is free.
         loop {
-            let job = MotionJob::Explore { id, seconds, trial: Some(spec.clone()) };
+            let job = MotionJob::Explore { id, seconds, trial: Some(spec.clone()), max_targets: None };
             match core.motion.submit_long(id, JobKind::Trial, seconds, job) {
                 Ok(()) => break,
                 Err(ServiceError::Busy(_)) => tokio::time::sleep(Duration::from_millis(200)).await,
@@ -150,52 +151,57 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     }
     set_condition(&core, &env0, &body0)?;
     let name = core.cfg.model.bootstrap_name.clone();
-    let id = core.jobs.create(JobKind::Train, format!("train {name} (bootstrap)"));
-    core.jobs.running(id, "training");
-    let progress_core = core.clone();
-    let model = name.clone();
-    let r = core
-        .brain
-        .train(
-            TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) },
-            move |p| {
-                tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
-                progress_core.report_training(id, &model, p);
-                std::ops::ControlFlow::Continue(())
-            },
-        )
-        .await;
-    let trained = match r {
-        Ok(Ok(m)) => m,
-        Ok(Err(e)) => {
-            core.jobs.failed(id, ServiceError::from(e.clone()).code(), e.to_string());
-            return Err(e.into());
-        }
-        Err(e) => {
-            let e = ServiceError::from(e);
-            core.jobs.failed(id, e.code(), e.to_string());
-            return Err(e);
-        }
-    };
-    core.events.send(Event::TrainingDone { job: id, model: trained.name.clone(), final_loss: trained.final_loss });
-    core.jobs.done(id, serde_json::to_value(&trained).unwrap_or_default());
+    let id = super::training::create_job(&core, format!("train {name} (bootstrap)"));
+    let req = TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) };
+    let trained = super::training::run(&core, id, req).await?;
     let n = trained.name.clone();
     core.brain.call(move |b| b.activate(&n)).await?.map_err(|e: BrainError| ServiceError::from(e))?;
     core.events.send(Event::ModelActivated { model: trained.name.clone() });
     tracing::info!("model {} trained on {} trial(s) and active", trained.name, trained.trials.len());
-    // The simulator's room is in a condition the bootstrap recorded: start p at that
-    // trial's p_k rather than at 0 (the online updater refines it as the arm moves).
-    if let (Some(e), Some(b)) = (&env0, &body0) {
-        let trial = format!("{e}-{b}");
-        if trained.trials.contains(&trial) {
-            let t = trial.clone();
-            match core.brain.call(move |b| b.reset_pb(&super::brain::PbReset::Trial(t))).await? {
-                Ok(p) => tracing::info!("p starts at the p_k of trial {trial}: {p:?}"),
-                Err(e) => tracing::warn!("could not start p at trial {trial}'s p_k: {e}"),
+    // Nothing here reads the simulator's room to set p: p is found from what the camera
+    // sees, as on a real arm.
+    estimate_p(&core).await;
+    Ok(Some(trained.name))
+}
+
+/// With no p stored for the active model, p is estimated from a short exploration: the
+/// PB updater's evidence rule jumps to the trained p_k that explains the views best, and
+/// the normal update goes on from there (`model.estimate_poses` poses; 0 skips it).
+async fn estimate_p(core: &Arc<Core>) {
+    let poses = core.cfg.model.estimate_poses;
+    let view = core.brain.view();
+    if poses == 0 || view.pb.source != "default" || view.pb.p.is_empty() {
+        return;
+    }
+    tracing::info!("no p is stored for model {:?}: exploring {poses} poses to estimate it", view.model);
+    let id = core.jobs.create(JobKind::Explore, format!("estimate p from {poses} poses"));
+    let seconds = core.cfg.service.max_explore_s.min(10.0 * poses as f64);
+    loop {
+        let job = MotionJob::Explore { id, seconds, trial: None, max_targets: Some(poses) };
+        // It gives way to the first look: that look's views are evidence too.
+        match core.motion.submit_yielding(id, seconds, job) {
+            Ok(()) => break,
+            Err(ServiceError::Busy(_)) => tokio::time::sleep(Duration::from_millis(200)).await,
+            Err(e) => {
+                tracing::warn!("could not explore to estimate p: {e}");
+                core.jobs.failed(id, e.code(), e.to_string());
+                return;
             }
         }
     }
-    Ok(Some(trained.name))
+    if let Err(e) = wait_job(core, id).await {
+        tracing::warn!("exploring to estimate p: {e}");
+        return;
+    }
+    match core.brain.call(|b| b.estimate_pb()).await {
+        Ok(Ok(Some(j))) => {
+            tracing::info!("p estimated from {poses} poses: the p_k of trial {} ({:?})", j.trial, j.p);
+            core.events.send(Event::PbJumped { trial: j.trial, p: j.p, loss: j.loss_after });
+        }
+        Ok(Ok(None)) => tracing::warn!("no samples from the exploration: p stays at {:?}", core.brain.view().pb.p),
+        Ok(Err(e)) => tracing::warn!("estimating p: {e}"),
+        Err(e) => tracing::warn!("estimating p: {e}"),
+    }
 }
 
 /// Records one bootstrap trial of random motion in a simulated copy of the room on a

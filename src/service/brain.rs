@@ -90,6 +90,8 @@ pub struct ViewPlan {
     pub p: Vec<f32>,
     /// Which optimization ran (e.g. "best of 30000 + 2 line-search epochs").
     pub method: String,
+    /// When planned under a room hypothesis: the training trial whose p_k it assumed.
+    pub hypothesis: Option<String>,
     pub timings: PlanTimings,
 }
 
@@ -101,8 +103,46 @@ pub struct PbUpdate {
     pub loss: f64,
     /// Samples in the buffer the update used.
     pub samples: usize,
+    /// Whether the step was kept (a step that does not lower the loss is not).
+    pub accepted: bool,
     /// Time the update took, ms.
     pub duration_ms: f64,
+}
+
+/// A jump of p to a trained p_k: the newest samples were explained clearly better by it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PbJump {
+    /// The training trial whose p_k it is.
+    pub trial: String,
+    pub p: Vec<f32>,
+    /// Mean NLL of the newest samples at the previous p and at p_k.
+    pub loss_before: f64,
+    pub loss_after: f64,
+}
+
+/// What the PB updater did with one sample.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct PbStep {
+    pub jump: Option<PbJump>,
+    pub update: Option<PbUpdate>,
+}
+
+/// How well a view seen shows what an instruction asks for, against a calibration: the
+/// scores of the instruction against the views of the recorded trials, most of which do
+/// not show it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Confirmation {
+    /// Similarity q·v of the instruction and the view seen.
+    pub score: f64,
+    /// Estimated probability that the view shows what was asked for (see
+    /// `spnpb_brain::Calibration`).
+    pub confidence: f64,
+    /// `confidence` ≥ 0.5.
+    pub found: bool,
+    /// How far above the typical view's score, in that spread's units.
+    pub z: f64,
+    /// Recorded views the calibration used.
+    pub views: usize,
 }
 
 /// The online parametric bias: the current p, where it has been, the buffer behind it.
@@ -115,8 +155,13 @@ pub struct PbState {
     pub buffer_len: usize,
     /// Size of the ring buffer (the paper's N_max = 200).
     pub buffer_capacity: usize,
-    /// Updates run since the last reset.
+    /// Distinct commanded poses among the buffered samples.
+    pub buffer_poses: usize,
+    /// Updates kept since the last reset.
     pub updates: u64,
+    /// Where p came from: "default" (p = 0, nothing stored), "restored" (stored with the
+    /// model), "reset", "evidence:<trial>" (jumped to a trained p_k) or "update".
+    pub source: String,
 }
 
 /// What `reset_pb` resets p to.
@@ -199,11 +244,29 @@ pub trait Brain: Send {
     fn models(&self) -> Vec<String>;
     /// Loads a model by name and makes it the active one (p restarts at 0).
     fn activate(&mut self, name: &str) -> Result<(), BrainError>;
-    /// Plans a view for a text embedding `q` with the current p.
-    fn plan_view(&mut self, q: &[f32]) -> Result<ViewPlan, BrainError>;
-    /// Pushes a sample into the PB updater's ring buffer (200 samples) and runs an update
-    /// when one is due; returns the new p when it ran.
-    fn push_sample(&mut self, sample: &Sample) -> Result<Option<PbUpdate>, BrainError>;
+    /// Plans a view for a text embedding `q` with the current p, away from the views
+    /// `exclude` already tried for it (see `control.attempt_separation_deg`). With
+    /// `hypotheses` (a further attempt of a look; the room hypotheses tried so far), the
+    /// plan may assume another trained p_k instead, when the newest samples favour it: the
+    /// room may have changed since p was last right.
+    fn plan_view(
+        &mut self,
+        q: &[f32],
+        exclude: &[[f64; N_CONTROLLED]],
+        hypotheses: Option<&[String]>,
+    ) -> Result<ViewPlan, BrainError>;
+    /// A view planned under room hypothesis `trial` showed what was asked for: p becomes
+    /// that p_k and the samples older than `since_t` (the look's start) are dropped.
+    fn adopt_hypothesis(&mut self, trial: &str, since_t: f64) -> Result<PbJump, BrainError>;
+    /// Pushes a sample into the PB updater's buffer (200 samples) and runs the evidence
+    /// rule and an update when one is due.
+    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError>;
+    /// Sets p to the trained p_k that explains the buffered samples best (the estimate of
+    /// p after a short exploration at a start with no p stored). `None`: nothing buffered,
+    /// or a model without PB.
+    fn estimate_pb(&mut self) -> Result<Option<PbJump>, BrainError>;
+    /// Scores the image embedding `v` of a view seen against the instruction `q`.
+    fn confirm(&mut self, q: &[f32], v: &[f32]) -> Result<Confirmation, BrainError>;
     /// The current p, its trajectory and the buffer's fill.
     fn pb(&self) -> PbState;
     /// Resets p (and empties the buffer); returns the new p.
@@ -218,16 +281,21 @@ pub trait Brain: Send {
     fn finish_trial(&mut self) -> Result<TrialInfo, BrainError>;
     /// Every recorded trial.
     fn trials(&self) -> Vec<TrialInfo>;
-    /// Trains a new model from recorded trials. `progress` is called as training goes
-    /// on; when it returns `Break`, training stops with [`BrainError::Cancelled`].
-    fn train(
-        &mut self,
-        req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
-    ) -> Result<TrainedModel, BrainError>;
+    /// Prepares a training run from recorded trials: checks the request and copies the
+    /// data out. The run itself goes on another thread, beside the active model.
+    fn prepare_training(&mut self, req: &TrainRequest) -> Result<TrainingRun, BrainError>;
+    /// Takes note of a model a training run wrote.
+    fn trained(&mut self, model: &TrainedModel) -> Result<(), BrainError>;
     /// Writes anything pending to disk (called at shutdown).
     fn flush(&mut self) -> Result<(), BrainError>;
 }
+
+/// Progress callback of a training run; `Break` stops it with [`BrainError::Cancelled`].
+pub type Progress<'a> = &'a mut dyn FnMut(&TrainProgress) -> ControlFlow<()>;
+
+/// A training run prepared by [`Brain::prepare_training`]: it owns its data and writes the
+/// new checkpoint itself, so it runs on a thread of its own.
+pub type TrainingRun = Box<dyn FnOnce(Progress<'_>) -> Result<TrainedModel, BrainError> + Send>;
 
 /// Builds the product's brain from the configuration: SPNPB with its dataset store under
 /// `model.dir`, for embeddings of size `n_v`.
@@ -260,7 +328,10 @@ impl BrainView {
     }
 }
 
-type BrainJob = Box<dyn FnOnce(&mut dyn Brain) + Send>;
+/// A call for the brain thread: it runs on the brain and returns the delivery of its
+/// reply, which the thread makes after republishing the [`BrainView`] (so a caller that has
+/// its answer never reads an older view).
+type BrainJob = Box<dyn FnOnce(&mut dyn Brain) -> Box<dyn FnOnce() + Send> + Send>;
 
 /// Why a call could not reach the brain.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -275,6 +346,7 @@ pub enum BrainCallError {
 #[derive(Clone)]
 pub struct BrainHandle {
     tx: mpsc::SyncSender<BrainJob>,
+    timing: super::timing::Timing,
     view: watch::Receiver<BrainView>,
     training: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
@@ -286,7 +358,7 @@ const BRAIN_QUEUE: usize = 32;
 impl BrainHandle {
     /// Starts the brain thread; it ends at [`BrainHandle::shutdown`] or when every handle
     /// is dropped, and flushes the brain on its way out.
-    pub fn spawn(brain: Box<dyn Brain>) -> (BrainHandle, JoinHandle<()>) {
+    pub fn spawn(brain: Box<dyn Brain>, timing: super::timing::Timing) -> (BrainHandle, JoinHandle<()>) {
         let (tx, rx) = mpsc::sync_channel::<BrainJob>(BRAIN_QUEUE);
         let (view_tx, view) = watch::channel(BrainView::of(brain.as_ref()));
         let stop = Arc::new(AtomicBool::new(false));
@@ -299,20 +371,21 @@ impl BrainHandle {
                     if stopping.load(Ordering::SeqCst) {
                         break;
                     }
-                    job(brain.as_mut());
+                    let deliver = job(brain.as_mut());
                     let v = BrainView::of(brain.as_ref());
                     view_tx.send_if_modified(|old| {
                         let changed = *old != v;
                         *old = v;
                         changed
                     });
+                    deliver();
                 }
                 if let Err(e) = brain.flush() {
                     tracing::error!("flushing the brain at shutdown: {e}");
                 }
             })
             .expect("spawning the brain thread");
-        (BrainHandle { tx, view, training: Arc::new(AtomicBool::new(false)), stop }, thread)
+        (BrainHandle { tx, timing, view, training: Arc::new(AtomicBool::new(false)), stop }, thread)
     }
 
     /// Tells the brain thread to flush and end after the call it is running; a training
@@ -320,7 +393,7 @@ impl BrainHandle {
     pub fn shutdown(&self) {
         self.stop.store(true, Ordering::SeqCst);
         // Wakes the thread if it is idle; if the queue is full it wakes on the next job.
-        let _ = self.tx.try_send(Box::new(|_| {}));
+        let _ = self.tx.try_send(Box::new(|_| Box::new(|| {})));
     }
 
     /// Whether [`BrainHandle::shutdown`] was called.
@@ -333,57 +406,66 @@ impl BrainHandle {
         &self,
         f: impl FnOnce(&mut dyn Brain) -> R + Send + 'static,
     ) -> Result<R, BrainCallError> {
-        if self.is_training() {
-            return Err(BrainCallError::Busy("training a model".into()));
-        }
-        self.call_anyway(f).await
-    }
-
-    async fn call_anyway<R: Send + 'static>(
-        &self,
-        f: impl FnOnce(&mut dyn Brain) -> R + Send + 'static,
-    ) -> Result<R, BrainCallError> {
         let (tx, rx) = oneshot::channel();
         let job: BrainJob = Box::new(move |b| {
-            let _ = tx.send(f(b));
+            let r = f(b);
+            Box::new(move || {
+                let _ = tx.send(r);
+            })
         });
         self.tx.try_send(job).map_err(|e| match e {
             mpsc::TrySendError::Full(_) => BrainCallError::Busy(format!("{BRAIN_QUEUE} calls are waiting")),
             mpsc::TrySendError::Disconnected(_) => BrainCallError::Stopped,
         })?;
-        rx.await.map_err(|_| BrainCallError::Stopped)
+        self.timing.reply(rx).await.ok_or(BrainCallError::Stopped)
     }
 
-    /// Trains on the brain thread. Only one training runs at a time; while it runs, other
-    /// calls answer busy and reads see the last published [`BrainView`].
+    /// Trains a new model on a thread of its own, beside the active model: looks, samples
+    /// and trials go on meanwhile. Only one training runs at a time.
     pub async fn train(
+        &self,
+        req: TrainRequest,
+        progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
+    ) -> Result<Result<TrainedModel, BrainError>, BrainCallError> {
+        if self.training.swap(true, Ordering::SeqCst) {
+            return Err(BrainCallError::Busy("a model is being trained already".into()));
+        }
+        let r = self.train_beside(req, progress).await;
+        self.training.store(false, Ordering::SeqCst);
+        r
+    }
+
+    async fn train_beside(
         &self,
         req: TrainRequest,
         mut progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
     ) -> Result<Result<TrainedModel, BrainError>, BrainCallError> {
-        if self.training.swap(true, Ordering::SeqCst) {
-            return Err(BrainCallError::Busy("training a model".into()));
-        }
-        let flag = self.training.clone();
+        let run = match self.call(move |b| b.prepare_training(&req)).await? {
+            Ok(run) => run,
+            Err(e) => return Ok(Err(e)),
+        };
+        let (tx, rx) = oneshot::channel();
         let stop = self.stop.clone();
-        let r = self
-            .call_anyway(move |b| {
-                let mut report = |p: &TrainProgress| {
-                    if stop.load(Ordering::SeqCst) {
-                        ControlFlow::Break(())
-                    } else {
-                        progress(p)
-                    }
-                };
-                let r = b.train(&req, &mut report);
-                flag.store(false, Ordering::SeqCst);
-                r
-            })
-            .await;
-        if r.is_err() {
-            self.training.store(false, Ordering::SeqCst);
+        let spawned = std::thread::Builder::new().name("train".into()).spawn(move || {
+            let mut report = |p: &TrainProgress| {
+                if stop.load(Ordering::SeqCst) {
+                    ControlFlow::Break(())
+                } else {
+                    progress(p)
+                }
+            };
+            let _ = tx.send(run(&mut report));
+        });
+        if let Err(e) = spawned {
+            return Ok(Err(BrainError::Unavailable(format!("cannot start a training thread: {e}"))));
         }
-        r
+        let trained = match self.timing.reply(rx).await {
+            Some(Ok(m)) => m,
+            Some(Err(e)) => return Ok(Err(e)),
+            None => return Ok(Err(BrainError::Failed("the training thread ended without an answer".into()))),
+        };
+        let m = trained.clone();
+        Ok(self.call(move |b| b.trained(&m)).await?.map(|()| trained))
     }
 
     /// Whether a training run is going on.

@@ -1,18 +1,22 @@
 //! The camera task: one dedicated thread owns the `Box<dyn Camera>`, captures at a steady
 //! rate, encodes each frame to JPEG once (snapshots and the MJPEG stream share it) and
-//! publishes the latest on a `watch`.
+//! publishes the latest on a `watch`. With [`Timing::Virtual`] it is a task of the
+//! service's runtime instead (see `timing`).
 
 use std::io::Cursor;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use axum::body::Bytes;
 use image::codecs::jpeg::JpegEncoder;
 use tokio::sync::watch;
 
+use super::arm::ActorRun;
 use super::events::{Event, Events};
+use super::timing::Timing;
 use crate::camera::{Camera, CameraStatus, Frame};
 
 /// A captured frame and its JPEG.
@@ -57,17 +61,21 @@ pub fn encode_jpeg(img: &image::RgbImage, quality: u8) -> Result<Bytes, image::I
 }
 
 impl CameraHandle {
-    /// Starts the camera thread, capturing at `fps`.
-    pub fn spawn(camera: Box<dyn Camera>, fps: f64, quality: u8, events: Events) -> (CameraHandle, JoinHandle<()>) {
+    /// Starts the camera loop (a thread of its own, or a task for virtual timing),
+    /// capturing at `fps`.
+    pub fn spawn(
+        camera: Box<dyn Camera>,
+        fps: f64,
+        quality: u8,
+        events: Events,
+        timing: Timing,
+    ) -> (CameraHandle, ActorRun) {
         let (tx, state) = watch::channel(CameraState { latest: None, status: camera.status(), name: camera.name() });
         let stop = Arc::new(AtomicBool::new(false));
         let stopping = stop.clone();
         let period = Duration::from_secs_f64(1.0 / fps);
-        let thread = std::thread::Builder::new()
-            .name("camera".into())
-            .spawn(move || run(camera, period, quality, tx, events, stopping))
-            .expect("spawning the camera thread");
-        (CameraHandle { state, stop }, thread)
+        let run = ActorRun::start("camera", timing, move || run(camera, period, quality, tx, events, stopping));
+        (CameraHandle { state, stop }, run)
     }
 
     /// The latest frame, if any.
@@ -111,7 +119,7 @@ impl CameraHandle {
     }
 }
 
-fn run(
+async fn run(
     mut camera: Box<dyn Camera>,
     period: Duration,
     quality: u8,
@@ -148,6 +156,6 @@ fn run(
         }
         // A failing camera is retried once a second rather than at full rate.
         let pause = if online { period } else { period.max(Duration::from_secs(1)) };
-        std::thread::sleep(pause.saturating_sub(requested.elapsed()));
+        tokio::time::sleep_until(requested + pause).await;
     }
 }

@@ -16,13 +16,16 @@ pub mod jobs;
 pub mod metrics;
 pub mod motion;
 pub mod spnpb_brain;
+pub mod timing;
+pub mod training;
 pub mod vlm;
 
 use std::collections::VecDeque;
 use std::sync::atomic::AtomicUsize;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Instant;
+
+use tokio::time::Instant;
 
 use axum::body::Bytes;
 use tokio::sync::watch;
@@ -32,13 +35,14 @@ use crate::camera::{Camera, CameraStatus};
 use crate::config::{ArmKind, CameraKind, Config, VlmKind};
 use crate::kinematics::ArmModel;
 use crate::vlm::{VisionLanguage, VlmError};
-use arm::{ArmCommandError, ArmHandle};
+use arm::{ActorRun, ArmCommandError, ArmHandle};
 use brain::{Brain, BrainCallError, BrainError, BrainHandle};
 use camera::{CameraHandle, CaptureError};
 use events::Events;
 use jobs::Jobs;
 use metrics::{Gauges, Metrics};
 use motion::MotionQueue;
+use timing::Timing;
 use vlm::{EmbedError, VlmHandle};
 
 /// Errors of service operations; each has a stable code the API reports.
@@ -182,10 +186,15 @@ pub enum SetupError {
 /// Builds the parts the configuration names: the simulator's arm and camera on the wall
 /// clock, the oracle VLM, and the brain from [`brain::make_brain`].
 pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
+    build_parts_on(cfg, Arc::new(crate::sim::clock::WallClock::new()))
+}
+
+/// [`build_parts`] with the simulator on `clock` (`gaze eval live` runs it on the service's
+/// virtual clock, [`timing::TokioClock`]); real hardware ignores it.
+pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) -> Result<ServiceParts, SetupError> {
     let sim;
     let (arm, camera, scene): (Box<dyn Arm>, Box<dyn Camera>, _) = match cfg.arm.kind {
         ArmKind::Sim => {
-            let clock = Arc::new(crate::sim::clock::WallClock::new());
             let world = crate::sim::SimWorld::new(&cfg.sim, clock)?;
             let scene = world.scene.clone();
             let world = world.shared();
@@ -271,6 +280,10 @@ pub struct Core {
     pub motion: MotionQueue,
     /// When the service started; sample and motion times count from here.
     pub started: Instant,
+    /// The clock the tasks wait on.
+    pub timing: Timing,
+    /// The arm's nominal geometric model: τ of a sample is its gravity torques at θ.
+    pub arm_model: ArmModel,
     /// Turns true once at shutdown; streams and tasks end on it.
     pub shutdown: watch::Receiver<bool>,
     pub ws_clients: AtomicUsize,
@@ -324,20 +337,27 @@ pub struct Service {
     core: Arc<Core>,
     shutdown_tx: Arc<watch::Sender<bool>>,
     threads: Vec<(&'static str, JoinHandle<()>)>,
+    actors: Vec<(&'static str, ActorRun)>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
 
 impl Service {
-    /// Starts every task. Must be called inside a tokio runtime.
+    /// Starts every task on the wall clock. Must be called inside a tokio runtime.
     pub fn start(cfg: Config, parts: ServiceParts) -> Service {
+        Service::start_with(cfg, parts, Timing::Real)
+    }
+
+    /// Starts every task on the given clock ([`Timing::Virtual`] needs a current-thread
+    /// runtime with its clock paused, and simulated parts).
+    pub fn start_with(cfg: Config, parts: ServiceParts, timing: Timing) -> Service {
         let events = Events::new();
         let (shutdown_tx, shutdown) = watch::channel(false);
-        let (arm, arm_thread) =
-            ArmHandle::spawn(parts.arm, cfg.arm.limits.clone(), cfg.service.arm_poll_hz, events.clone());
-        let (camera, camera_thread) =
-            CameraHandle::spawn(parts.camera, cfg.service.camera_fps, cfg.service.jpeg_quality, events.clone());
-        let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache);
-        let (brain, brain_thread) = BrainHandle::spawn(parts.brain);
+        let (arm, arm_run) =
+            ArmHandle::spawn(parts.arm, cfg.arm.limits.clone(), cfg.service.arm_poll_hz, events.clone(), timing);
+        let (camera, camera_run) =
+            CameraHandle::spawn(parts.camera, cfg.service.camera_fps, cfg.service.jpeg_quality, events.clone(), timing);
+        let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache, timing);
+        let (brain, brain_thread) = BrainHandle::spawn(parts.brain, timing);
         let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
         let core = Arc::new(Core {
             jobs: Jobs::new(cfg.service.keep_jobs),
@@ -351,19 +371,20 @@ impl Service {
             metrics: Metrics::default(),
             motion,
             started: Instant::now(),
+            timing,
+            arm_model: parts.arm_model,
             shutdown,
             ws_clients: AtomicUsize::new(0),
             stream_clients: AtomicUsize::new(0),
             sim: parts.sim,
         });
-        let tasks = vec![
-            tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
-            tokio::spawn(collector::run(core.clone(), parts.arm_model)),
-        ];
+        let tasks =
+            vec![tokio::spawn(motion::run_worker(core.clone(), motion_rx)), tokio::spawn(collector::run(core.clone()))];
         Service {
             core,
             shutdown_tx: Arc::new(shutdown_tx),
-            threads: vec![("arm", arm_thread), ("camera", camera_thread), ("brain", brain_thread)],
+            threads: vec![("brain", brain_thread)],
+            actors: vec![("arm", arm_run), ("camera", camera_run)],
             tasks,
         }
     }
@@ -397,9 +418,14 @@ impl Service {
         for t in self.tasks {
             let _ = t.await;
         }
-        self.core.arm.shutdown();
+        self.core.arm.shutdown().await;
         self.core.camera.shutdown();
         self.core.brain.shutdown();
+        for (name, a) in self.actors {
+            if !a.join().await {
+                tracing::error!("the {name} actor panicked");
+            }
+        }
         let threads = self.threads;
         let joined = tokio::task::spawn_blocking(move || {
             for (name, t) in threads {

@@ -10,7 +10,9 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use base64::Engine;
 use rand::{Rng, SeedableRng};
@@ -18,7 +20,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use utoipa::ToSchema;
 
-use super::brain::{TrialInfo, TrialSpec};
+use super::brain::{Confirmation, PbStep, Sample, TrialInfo, TrialSpec};
 use super::events::Event;
 use super::jobs::{JobKind, JobStatus};
 use super::{Core, ServiceError};
@@ -80,11 +82,43 @@ pub struct MotionWindow {
     pub finished_s: f64,
 }
 
+/// One view tried for a look.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct Attempt {
+    /// Joints 1–4 sent, deg.
+    pub commanded: [f64; N_CONTROLLED],
+    pub predicted: Predicted,
+    /// The view seen there, scored against the instruction.
+    pub seen: Confirmation,
+    /// The parametric bias p the plan used.
+    pub pb: Vec<f32>,
+    /// When the plan assumed the room had changed: the training trial whose p_k it used.
+    pub hypothesis: Option<String>,
+    /// When the view was seen (its frame's capture began), seconds since the service
+    /// started.
+    pub seen_at_s: f64,
+    /// Planning this attempt, ms (compute).
+    pub optimization_ms: f64,
+    /// Moving and settling, ms.
+    pub motion_ms: f64,
+}
+
 /// The result of a look (`POST /look`).
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct LookResult {
     pub id: u64,
     pub instruction: String,
+    /// Whether the view the camera was left at shows what was asked for, by the
+    /// calibrated confidence of the view actually seen (not the prediction).
+    pub found: bool,
+    /// Estimated probability that it does.
+    pub confidence: f64,
+    /// Every view tried, in order: the first is the open-loop plan; further ones (up to
+    /// `spnpb.control.max_attempts`) follow when a view did not show it. The camera is
+    /// left at the best one seen.
+    pub attempts: Vec<Attempt>,
+    /// Which attempt the camera was left at (0-based).
+    pub chosen: usize,
     pub joints: Joints,
     pub predicted: Predicted,
     /// The parametric bias p the plan used.
@@ -152,6 +186,8 @@ pub enum MotionJob {
         id: u64,
         seconds: f64,
         trial: Option<TrialSpec>,
+        /// Ends after this many targets, when given.
+        max_targets: Option<usize>,
     },
 }
 
@@ -172,6 +208,8 @@ struct QueueState {
     running: bool,
     /// The exploration or trial holding the arm: job id and planned end.
     long: Option<(u64, JobKind, Instant)>,
+    /// Whether it gives way to a look or pose (ends early; the request waits for that).
+    yields: bool,
 }
 
 /// The submitting side of the motion queue.
@@ -235,9 +273,12 @@ impl MotionQueue {
     pub fn submit(&self, make: impl FnOnce(usize) -> MotionJob) -> Result<usize, ServiceError> {
         let mut s = self.state.lock().expect("motion queue");
         if let Some(long) = &s.long {
-            return Err(Self::busy_long(long));
+            if !s.yields {
+                return Err(Self::busy_long(long));
+            }
+            self.cancel.store(true, Ordering::SeqCst);
         }
-        let ahead = s.waiting + usize::from(s.running);
+        let ahead = s.waiting + usize::from(s.running || s.long.is_some());
         // The arm idle: run at once; otherwise wait if a place is free.
         if ahead > 0 && s.waiting >= self.capacity {
             return Err(ServiceError::QueueFull { waiting: s.waiting, capacity: self.capacity });
@@ -249,6 +290,23 @@ impl MotionQueue {
 
     /// Queues an exploration or trial; only accepted while the arm is idle.
     pub fn submit_long(&self, id: u64, kind: JobKind, seconds: f64, job: MotionJob) -> Result<(), ServiceError> {
+        self.submit_long_with(id, kind, seconds, job, false)
+    }
+
+    /// Queues an exploration that gives way to the first look or pose that arrives (the
+    /// short exploration that estimates p at a start).
+    pub fn submit_yielding(&self, id: u64, seconds: f64, job: MotionJob) -> Result<(), ServiceError> {
+        self.submit_long_with(id, JobKind::Explore, seconds, job, true)
+    }
+
+    fn submit_long_with(
+        &self,
+        id: u64,
+        kind: JobKind,
+        seconds: f64,
+        job: MotionJob,
+        yields: bool,
+    ) -> Result<(), ServiceError> {
         let mut s = self.state.lock().expect("motion queue");
         if let Some(long) = &s.long {
             return Err(Self::busy_long(long));
@@ -261,6 +319,7 @@ impl MotionQueue {
         self.tx.try_send(job).map_err(|_| ServiceError::ShuttingDown)?;
         self.cancel.store(false, Ordering::SeqCst);
         s.long = Some((id, kind, Instant::now() + Duration::from_secs_f64(seconds)));
+        s.yields = yields;
         Ok(())
     }
 
@@ -286,6 +345,49 @@ impl MotionQueue {
     }
 }
 
+/// A look submitted to the motion queue: its job id, how many motion requests were ahead
+/// of it, and where its result arrives.
+pub struct SubmittedLook {
+    pub id: u64,
+    pub position: usize,
+    pub result: oneshot::Receiver<Result<LookResult, ServiceError>>,
+}
+
+/// Submits a look for an instruction (already checked for length and characters): the
+/// one path of `POST /look` and every other interface. Refuses at once when the arm or the
+/// camera is offline or no model is active.
+pub async fn submit_look(core: &Core, instruction: String, inline_jpeg: bool) -> Result<SubmittedLook, ServiceError> {
+    if let crate::arm::ArmStatus::Offline(d) = core.arm.snapshot().status {
+        return Err(ServiceError::ArmOffline(d));
+    }
+    if let crate::camera::CameraStatus::Offline(d) = core.camera.status().0 {
+        return Err(ServiceError::CameraOffline(d));
+    }
+    if core.brain.view().model.is_none() {
+        return Err(ServiceError::Brain(super::brain::BrainError::NoModel));
+    }
+    let t0 = std::time::Instant::now();
+    let q = core.vlm.embed_text(&instruction).await?;
+    let text_embedding_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let id = core.jobs.create(JobKind::Look, format!("look: {instruction}"));
+    let (tx, rx) = oneshot::channel();
+    let submitted = Instant::now();
+    let position = core
+        .motion
+        .submit(|position| MotionJob::Look {
+            id,
+            instruction,
+            q,
+            text_embedding_ms,
+            inline_jpeg,
+            submitted,
+            position,
+            reply: Some(tx),
+        })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    Ok(SubmittedLook { id, position, result: rx })
+}
+
 /// The worker: runs motion jobs one after the other until shutdown.
 pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     let mut shutdown = core.shutdown.clone();
@@ -307,6 +409,9 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                     joints: r.joints.commanded,
                     score: r.predicted.score,
                     sigma: r.predicted.sigma,
+                    found: r.found,
+                    confidence: r.confidence,
+                    attempts: r.attempts.len(),
                 });
             }
             MotionJob::Pose { id, u, submitted, position, reply } => {
@@ -318,9 +423,9 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.finished();
                 finish(&core, id, r, reply, |r| Event::PoseDone { id, joints: r.joints.commanded });
             }
-            MotionJob::Explore { id, seconds, trial } => {
+            MotionJob::Explore { id, seconds, trial, max_targets } => {
                 let kind = if trial.is_some() { JobKind::Trial } else { JobKind::Explore };
-                let r = explore(&core, id, seconds, trial).await;
+                let r = explore(&core, id, seconds, trial, max_targets).await;
                 core.motion.finished_long();
                 let _ = core.motion.mode_tx.send(CollectMode::default());
                 finish(&core, id, r, None, |r| match (&r.trial, kind) {
@@ -375,6 +480,90 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// Reports what the PB updater did with a sample: metrics and events.
+pub(crate) fn report_pb_step(core: &Core, step: &PbStep) {
+    if let Some(j) = &step.jump {
+        tracing::info!(
+            "p jumped to the p_k of trial {} (mean NLL of the newest samples {:.3} → {:.3})",
+            j.trial,
+            j.loss_before,
+            j.loss_after
+        );
+        core.events.send(Event::PbJumped { trial: j.trial.clone(), p: j.p.clone(), loss: j.loss_after });
+    }
+    if let Some(up) = &step.update {
+        core.metrics.pb_update(up.duration_ms / 1e3);
+        if up.accepted {
+            core.events.send(Event::PbUpdated {
+                p: up.p.clone(),
+                loss: up.loss,
+                samples: up.samples,
+                duration_ms: up.duration_ms,
+            });
+        }
+    }
+}
+
+/// The sample of a settled view: u commanded, θ measured, τ of the nominal model at θ.
+fn settled_sample(core: &Core, report: &super::arm::MotionReport, at: Instant, v: Vec<f32>) -> Sample {
+    let m = report.measured;
+    let q = m.map(f64::to_radians);
+    Sample {
+        t: core.uptime(at),
+        u: report.commanded,
+        theta: [m[0], m[1], m[2], m[3]],
+        tau: core.arm_model.gravity_torques(&q),
+        v,
+    }
+}
+
+/// One attempt: plan away from the views tried, move, settle, look, feed the PB buffer
+/// with what was seen, score it.
+async fn attempt(
+    core: &Core,
+    q: &[f32],
+    tried: &[[f64; N_CONTROLLED]],
+    hypotheses: Option<Vec<String>>,
+) -> Result<(Attempt, String, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>), ServiceError> {
+    let (qq, ex) = (q.to_vec(), tried.to_vec());
+    let plan = core.brain.call(move |b| b.plan_view(&qq, &ex, hypotheses.as_deref())).await??;
+    core.metrics.control(plan.timings.optimization_ms / 1e3);
+    let (report, shot, seen) = visit(core, q, plan.u).await?;
+    let a = Attempt {
+        commanded: plan.u,
+        predicted: Predicted { score: plan.score, sigma: plan.sigma, loss: plan.loss },
+        seen,
+        pb: plan.p,
+        hypothesis: plan.hypothesis,
+        seen_at_s: core.uptime(shot.requested),
+        optimization_ms: plan.timings.optimization_ms,
+        motion_ms: report.seconds * 1e3,
+    };
+    Ok((a, plan.method, report, shot))
+}
+
+/// Moves to `u`, waits for a frame taken after the arm settled, embeds it, feeds it to the
+/// PB buffer and scores it against `q`.
+async fn visit(
+    core: &Core,
+    q: &[f32],
+    u: [f64; N_CONTROLLED],
+) -> Result<(super::arm::MotionReport, std::sync::Arc<super::camera::Captured>, Confirmation), ServiceError> {
+    let report = move_with_service_timing(core, u).await?;
+    core.metrics.motion(report.seconds);
+    let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
+    let v = core.vlm.embed_frame(shot.frame.clone()).await?;
+    let sample = settled_sample(core, &report, shot.requested, v.clone());
+    core.metrics.samples.fetch_add(1, Ordering::Relaxed);
+    let qq = q.to_vec();
+    let (step, seen) = core.brain.call(move |b| (b.push_sample(&sample), b.confirm(&qq, &v))).await?;
+    match step {
+        Ok(step) => report_pb_step(core, &step),
+        Err(e) => tracing::debug!("PB update: {e}"),
+    }
+    Ok((report, shot, seen?))
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn look(
     core: &Core,
@@ -387,28 +576,85 @@ async fn look(
     position: usize,
 ) -> Result<LookResult, ServiceError> {
     let start = Instant::now();
-    core.jobs.running(id, "planning the view");
     core.events.send(Event::LookStarted { id, instruction: instruction.to_string() });
-    let plan = core.brain.call(move |b| b.plan_view(&q)).await??;
-    core.metrics.control(plan.timings.optimization_ms / 1e3);
-    let planned = Instant::now();
-    core.jobs.running(id, "moving");
-    let report = move_with_service_timing(core, plan.u).await?;
-    core.metrics.motion(report.seconds);
-    core.jobs.running(id, "capturing");
-    let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
+    let max = core.cfg.spnpb.control.max_attempts.max(1);
+    let mut attempts: Vec<Attempt> = Vec::new();
+    let mut best: Option<(usize, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>)> = None;
+    let mut tried = Vec::new();
+    let mut hypotheses: Vec<String> = Vec::new();
+    let since_t = core.uptime(start);
+    let mut optimization_ms = 0.0;
+    let mut motion_ms = 0.0;
+    let mut method = String::new();
+    while attempts.len() < max {
+        let k = attempts.len();
+        core.jobs.running(id, format!("attempt {}/{max}: planning and moving", k + 1));
+        // Further attempts may assume the room has changed (see `Brain::plan_view`).
+        let h = (k > 0).then(|| hypotheses.clone());
+        let (a, how, report, shot) = match attempt(core, &q, &tried, h).await {
+            Ok(x) => x,
+            // No candidate left away from the views tried: keep the best seen.
+            Err(ServiceError::Brain(e)) if k > 0 => {
+                tracing::debug!("look {id}: no further attempt ({e})");
+                break;
+            }
+            Err(e) => return Err(e),
+        };
+        optimization_ms += a.optimization_ms;
+        motion_ms += a.motion_ms;
+        if k == 0 {
+            method = how;
+        }
+        tried.push(a.commanded);
+        if let Some(h) = &a.hypothesis {
+            hypotheses.push(h.clone());
+            if a.seen.found {
+                // The room is as that trial's: p follows the view that proved it.
+                let (trial, t0) = (h.clone(), since_t);
+                match core.brain.call(move |b| b.adopt_hypothesis(&trial, t0)).await? {
+                    Ok(j) => {
+                        tracing::info!("look {id}: the room is as in trial {}: p is its p_k now", j.trial);
+                        core.events.send(Event::PbJumped { trial: j.trial, p: j.p, loss: j.loss_after });
+                    }
+                    Err(e) => tracing::warn!("look {id}: adopting room hypothesis {h}: {e}"),
+                }
+            }
+        }
+        let better = best.as_ref().is_none_or(|(b, _, _)| a.seen.score > attempts[*b].seen.score);
+        let found = a.seen.found;
+        attempts.push(a);
+        if better {
+            best = Some((k, report, shot));
+        }
+        if found {
+            break;
+        }
+    }
+    let (chosen, mut report, mut shot) = best.expect("one attempt at least");
+    let mut seen = attempts[chosen].seen;
+    if chosen + 1 != attempts.len() {
+        // The camera goes back to the best view it saw.
+        core.jobs.running(id, "returning to the best view seen");
+        let (r, s, c) = visit(core, &q, attempts[chosen].commanded).await?;
+        motion_ms += r.seconds * 1e3;
+        (report, shot, seen) = (r, s, c);
+    }
     let captured = Instant::now();
     core.snapshots.put(id, shot.jpeg.clone());
     core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
     let model = core.brain.view().model;
+    let plan = &attempts[chosen];
     Ok(LookResult {
         id,
         instruction: instruction.to_string(),
+        found: seen.found,
+        confidence: seen.confidence,
+        chosen,
         joints: Joints { commanded: report.commanded, measured: report.measured },
-        predicted: Predicted { score: plan.score, sigma: plan.sigma, loss: plan.loss },
-        pb: plan.p,
+        predicted: plan.predicted,
+        pb: plan.pb.clone(),
         model,
-        method: plan.method,
+        method,
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
         jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
         queue: QueueInfo {
@@ -420,12 +666,13 @@ async fn look(
         timings: LookTimings {
             text_embedding_ms,
             queue_ms: ms(start - submitted),
-            optimization_ms: ms(planned - start),
-            motion_ms: report.seconds * 1e3,
-            capture_ms: ms(captured - report.finished),
+            optimization_ms,
+            motion_ms,
+            capture_ms: ms(captured.saturating_duration_since(report.finished)),
             total_ms: ms(captured - submitted) + text_embedding_ms,
         },
-        motion: MotionWindow { started_s: core.uptime(report.started), finished_s: core.uptime(report.finished) },
+        motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
+        attempts,
     })
 }
 
@@ -483,9 +730,21 @@ pub fn random_target(limits: &crate::arm::JointLimits, rng: &mut impl Rng) -> [f
     })
 }
 
+/// Hold time at each exploration target after it settled, seconds (uniform in this
+/// range): as the training collection (`eval::collect`), one to three samples per pose at
+/// 10 Hz, so that every sample pairs u with the view u produced.
+const EXPLORE_HOLD_S: [f64; 2] = [0.1, 0.3];
+
 /// Random motion for `seconds` (recording a trial when `trial` is given), ending early on
-/// `POST /stop` or shutdown.
-async fn explore(core: &Core, id: u64, seconds: f64, trial: Option<TrialSpec>) -> Result<ExploreResult, ServiceError> {
+/// `POST /stop` or shutdown, or after `max_targets` targets. The arm holds each target,
+/// once settled, for a moment; the collector samples then.
+async fn explore(
+    core: &Core,
+    id: u64,
+    seconds: f64,
+    trial: Option<TrialSpec>,
+    max_targets: Option<usize>,
+) -> Result<ExploreResult, ServiceError> {
     let trial_name = trial.as_ref().map(|t| t.name.clone());
     let samples_before = core.metrics.samples.load(Ordering::Relaxed);
     if let Some(spec) = trial {
@@ -500,15 +759,17 @@ async fn explore(core: &Core, id: u64, seconds: f64, trial: Option<TrialSpec>) -
     let mut targets = 0;
     let mut last_report = start;
     let mut failure = None;
-    while Instant::now() < deadline && !core.motion.cancel.load(Ordering::SeqCst) && !*core.shutdown.borrow() {
+    let settle = Duration::from_millis(core.cfg.service.settle_ms);
+    let stopping = || core.motion.cancel.load(Ordering::SeqCst) || *core.shutdown.borrow();
+    while Instant::now() < deadline && !stopping() && max_targets.is_none_or(|m| targets < m) {
         let u = random_target(core.arm.limits(), &mut rng);
         let moved = match core.arm.send_target(u, core.cfg.arm.speed).await {
             Ok(motion) => {
                 targets += 1;
                 // Wait for this target (or the deadline), checking for a stop every 100 ms.
-                loop {
+                let arrived = loop {
                     let left = deadline.saturating_duration_since(Instant::now());
-                    if left.is_zero() || core.motion.cancel.load(Ordering::SeqCst) || *core.shutdown.borrow() {
+                    if left.is_zero() || stopping() {
                         break Ok(());
                     }
                     match core.arm.wait_stopped(motion, left.min(Duration::from_millis(100))).await {
@@ -516,13 +777,24 @@ async fn explore(core: &Core, id: u64, seconds: f64, trial: Option<TrialSpec>) -
                         Err(super::arm::ArmCommandError::Timeout(_)) => {}
                         Err(e) => break Err(e),
                     }
-                }
+                };
+                arrived.map(|()| settle + Duration::from_secs_f64(rng.gen_range(EXPLORE_HOLD_S[0]..=EXPLORE_HOLD_S[1])))
             }
             Err(e) => Err(e),
         };
-        if let Err(e) = moved {
-            failure = Some(ServiceError::from(e));
-            break;
+        match moved {
+            Ok(hold) => {
+                // Hold the target, settled, while the collector samples (checking for a stop).
+                let until = (Instant::now() + hold).min(deadline);
+                while Instant::now() < until && !stopping() {
+                    tokio::time::sleep(until.saturating_duration_since(Instant::now()).min(Duration::from_millis(100)))
+                        .await;
+                }
+            }
+            Err(e) => {
+                failure = Some(ServiceError::from(e));
+                break;
+            }
         }
         if last_report.elapsed() >= Duration::from_millis(500) {
             last_report = Instant::now();

@@ -1,18 +1,20 @@
 //! The product's brain: SPNPB (network, online PB updater, view controller) with its
 //! dataset store, behind the service's [`Brain`] trait.
 //!
-//! Layout under `model.dir`: `<name>.safetensors` checkpoints and `dataset/` (the
-//! crash-safe trial store).
+//! Layout under `model.dir`: `<name>.safetensors` checkpoints, `<name>.pb.json` (the
+//! online p of that model, written atomically now and then and at shutdown, restored when
+//! the model is activated again) and `dataset/` (the crash-safe trial store).
 
 use std::collections::BTreeMap;
-use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
+
 use super::brain::{
-    Brain, BrainError, PbReset, PbState, PbUpdate, PlanTimings, Sample, TrainProgress, TrainRequest, TrainedModel,
-    TrainedPb, TrialInfo, TrialSpec, ViewPlan,
+    Brain, BrainError, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, Sample, TrainProgress,
+    TrainRequest, TrainedModel, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
-use crate::arm::JointLimits;
+use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::config::SpnpbConfig;
 use crate::spnpb::{self, Spnpb, SpnpbError};
 use crate::store::{self, Store, StoreError};
@@ -30,6 +32,27 @@ pub struct SpnpbBrain {
     trials: Vec<TrialInfo>,
     recording: Option<TrialInfo>,
     updates: u64,
+    /// The active checkpoint's CRC-32: a stored p belongs to exactly this file.
+    checkpoint_crc: u32,
+    /// Sample time of the last p written to disk, and whether p changed since.
+    persisted_t: f64,
+    dirty: bool,
+    /// Where the active p came from: "default", "restored", "reset", "evidence", "update".
+    p_source: String,
+    calibration: Option<Calibration>,
+}
+
+/// How often (sample time, s) a changed p is written to disk at most; a jump to a
+/// trained p_k and shutdown write it at once.
+const PERSIST_EVERY_S: f64 = 10.0;
+
+/// The online p of a model, as stored beside its checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StoredPb {
+    model: String,
+    checkpoint_crc32: u32,
+    p: Vec<f32>,
+    source: String,
 }
 
 fn model_err(e: SpnpbError) -> BrainError {
@@ -121,7 +144,51 @@ impl SpnpbBrain {
             trials,
             recording: None,
             updates: 0,
+            checkpoint_crc: 0,
+            persisted_t: f64::NEG_INFINITY,
+            dirty: false,
+            p_source: "default".into(),
+            calibration: None,
         })
+    }
+
+    fn pb_file(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.pb.json"))
+    }
+
+    /// Writes the active model's p (atomically).
+    fn persist_p(&mut self) -> Result<(), BrainError> {
+        let Some((name, b)) = &self.active else { return Ok(()) };
+        if b.updater().is_none() {
+            return Ok(());
+        }
+        let stored = StoredPb {
+            model: name.clone(),
+            checkpoint_crc32: self.checkpoint_crc,
+            p: b.p(),
+            source: self.p_source.clone(),
+        };
+        let bytes = serde_json::to_vec_pretty(&stored).expect("serializes");
+        store::write_atomic(&self.pb_file(name), &bytes).map_err(store_err)?;
+        self.dirty = false;
+        Ok(())
+    }
+
+    /// The p stored for `name`, if it belongs to the checkpoint with this CRC.
+    fn stored_p(&self, name: &str, crc: u32, n_p: usize) -> Option<Vec<f32>> {
+        let path = self.pb_file(name);
+        let bytes = std::fs::read(&path).ok()?;
+        match serde_json::from_slice::<StoredPb>(&bytes) {
+            Ok(s) if s.checkpoint_crc32 == crc && s.p.len() == n_p && s.p.iter().all(|x| x.is_finite()) => Some(s.p),
+            Ok(_) => {
+                tracing::info!("{} belongs to another version of model {name}; p starts afresh", path.display());
+                None
+            }
+            Err(e) => {
+                tracing::warn!("ignoring {}: {e}", path.display());
+                None
+            }
+        }
     }
 
     fn to_store_sample(&self, s: &Sample) -> store::Sample {
@@ -157,21 +224,73 @@ impl Brain for SpnpbBrain {
         if !valid_model_name(name) || !self.checkpoint(name).exists() {
             return Err(BrainError::UnknownModel { name: name.into(), known: self.models.join(", ") });
         }
-        let model = Spnpb::load(self.checkpoint(name)).map_err(model_err)?;
-        let brain = spnpb::Brain::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
+        if self.dirty {
+            // The model being replaced keeps its p.
+            if let Err(e) = self.persist_p() {
+                tracing::warn!("storing p: {e}");
+            }
+        }
+        let path = self.checkpoint(name);
+        let crc = std::fs::read(&path).map(|b| crc32fast::hash(&b)).unwrap_or(0);
+        let model = Spnpb::load(&path).map_err(model_err)?;
+        let n_p = model.n_p();
+        let mut brain = spnpb::Brain::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
             .map_err(model_err)?;
+        self.p_source = "default".into();
+        if let Some(p) = self.stored_p(name, crc, n_p) {
+            if brain.updater().is_some() {
+                brain.set_pb(&p).map_err(model_err)?;
+                self.p_source = "restored".into();
+                tracing::info!("model {name}: p restored from {}: {p:?}", self.pb_file(name).display());
+            }
+        }
+        // The controller's first plan builds its candidates and reduced-precision weights
+        // (hundreds of ms): do it now rather than in the first look.
+        let mut probe = vec![0f32; brain.model().n_v()];
+        if let Some(x) = probe.first_mut() {
+            *x = 1.0;
+        }
+        if let Err(e) = brain.look(&probe) {
+            tracing::debug!("warming up the view controller: {e}");
+        }
         self.active = Some((name.to_string(), brain));
+        self.checkpoint_crc = crc;
         self.updates = 0;
+        self.dirty = false;
+        self.calibration = None;
         Ok(())
     }
 
-    fn plan_view(&mut self, q: &[f32]) -> Result<ViewPlan, BrainError> {
+    fn plan_view(
+        &mut self,
+        q: &[f32],
+        exclude: &[[f64; N_CONTROLLED]],
+        hypotheses: Option<&[String]>,
+    ) -> Result<ViewPlan, BrainError> {
+        let window = self.cfg.control.hypothesis_window;
         let b = self.brain()?;
         let p = b.p();
-        let r = b.look(q).map_err(|e| match e {
+        let hypothesis = match (hypotheses, b.updater()) {
+            (Some(tried), Some(u)) if window > 0 && !u.is_empty() => {
+                let m = b.model();
+                let here = u.recent_loss(m, window).map_err(model_err)?;
+                let nearest = m.pb_table().nearest(&p).map(|(n, _)| n.to_string());
+                u.rank_trained(m, window)
+                    .map_err(model_err)?
+                    .into_iter()
+                    .find(|(t, _, l)| Some(t) != nearest.as_ref() && !tried.contains(t) && *l < here)
+                    .map(|(t, pk, _)| (t, pk))
+            }
+            _ => None,
+        };
+        let invalid = |e| match e {
             SpnpbError::Config(m) => BrainError::Invalid(m),
             other => model_err(other),
-        })?;
+        };
+        let (r, p, hypothesis) = match hypothesis {
+            Some((trial, pk)) => (b.look_with_pb(q, &pk, exclude).map_err(invalid)?, pk, Some(trial)),
+            None => (b.look_excluding(q, exclude).map_err(invalid)?, p, None),
+        };
         Ok(ViewPlan {
             u: r.u,
             score: r.score,
@@ -179,18 +298,82 @@ impl Brain for SpnpbBrain {
             loss: r.loss,
             p,
             method: format!("{:?} / reading {:?}{}", r.method, r.reading, if r.cache_hit { " (cached)" } else { "" }),
+            hypothesis,
             timings: PlanTimings { optimization_ms: r.elapsed.as_secs_f64() * 1e3 },
         })
     }
 
-    fn push_sample(&mut self, sample: &Sample) -> Result<Option<PbUpdate>, BrainError> {
+    fn adopt_hypothesis(&mut self, trial: &str, since_t: f64) -> Result<PbJump, BrainError> {
+        let b = self.brain()?;
+        let model_loss = b.updater().and_then(|u| u.recent_loss(b.model(), usize::MAX).ok()).unwrap_or(f64::NAN);
+        let (model, updater) = b.parts_mut();
+        let u = updater.ok_or(BrainError::Invalid("this model has no parametric bias".into()))?;
+        let p = u.adopt_trained(model, trial, since_t).map_err(model_err)?;
+        let after = u.recent_loss(model, usize::MAX).unwrap_or(f64::NAN);
+        self.p_source = format!("confirmed:{trial}");
+        self.dirty = true;
+        if let Err(e) = self.persist_p() {
+            tracing::warn!("storing p: {e}");
+        }
+        Ok(PbJump { trial: trial.to_string(), p, loss_before: model_loss, loss_after: after })
+    }
+
+    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError> {
         let s = self.to_store_sample(sample);
         let b = self.brain()?;
         let r = b.observe(&s).map_err(model_err)?;
-        Ok(r.map(|r| {
+        let jump =
+            r.evidence.map(|e| PbJump { trial: e.trial, p: e.p, loss_before: e.loss_before, loss_after: e.loss_after });
+        let update = r.update.map(|r| PbUpdate {
+            p: r.p,
+            loss: if r.loss_after.is_finite() { r.loss_after } else { r.loss_last },
+            samples: r.n_data,
+            accepted: r.accepted,
+            duration_ms: r.elapsed.as_secs_f64() * 1e3,
+        });
+        if let Some(j) = &jump {
+            self.p_source = format!("evidence:{}", j.trial);
+            self.dirty = true;
+        }
+        if update.as_ref().is_some_and(|u| u.accepted) {
             self.updates += 1;
-            PbUpdate { p: r.p, loss: r.loss_last, samples: r.n_data, duration_ms: r.elapsed.as_secs_f64() * 1e3 }
-        }))
+            self.p_source = "update".into();
+            self.dirty = true;
+        }
+        if self.dirty && (jump.is_some() || sample.t - self.persisted_t >= PERSIST_EVERY_S) {
+            self.persisted_t = sample.t;
+            if let Err(e) = self.persist_p() {
+                tracing::warn!("storing p: {e}");
+            }
+        }
+        Ok(PbStep { jump, update })
+    }
+
+    fn estimate_pb(&mut self) -> Result<Option<PbJump>, BrainError> {
+        let b = self.brain()?;
+        if b.updater().is_none() {
+            return Ok(None);
+        }
+        let Some(e) = b.adopt_best_trained().map_err(model_err)? else { return Ok(None) };
+        self.p_source = format!("estimated:{}", e.trial);
+        self.persist_p()?;
+        Ok(Some(PbJump { trial: e.trial, p: e.p, loss_before: e.loss_before, loss_after: e.loss_after }))
+    }
+
+    fn confirm(&mut self, q: &[f32], v: &[f32]) -> Result<Confirmation, BrainError> {
+        if q.len() != v.len() || q.is_empty() {
+            return Err(BrainError::Invalid(format!(
+                "instruction and view embeddings differ in size ({} and {})",
+                q.len(),
+                v.len()
+            )));
+        }
+        let stamp: Vec<(String, usize)> =
+            self.trials.iter().filter(|t| !t.recording).map(|t| (t.name.clone(), t.samples)).collect();
+        if self.calibration.as_ref().is_none_or(|c| c.stamp != stamp) {
+            self.calibration = Some(Calibration::new(&self.store, stamp));
+        }
+        Ok(self.calibration.as_mut().expect("just built").confirm(q, v))
     }
 
     fn pb(&self) -> PbState {
@@ -201,7 +384,9 @@ impl Brain for SpnpbBrain {
                 trajectory: u.trajectory().map(|pt| pt.p.clone()).collect(),
                 buffer_len: u.len(),
                 buffer_capacity: u.config().n_max,
+                buffer_poses: u.distinct_poses(),
                 updates: self.updates,
+                source: self.p_source.clone(),
             },
             None => PbState::default(),
         }
@@ -223,6 +408,11 @@ impl Brain for SpnpbBrain {
             u.clear_buffer();
         }
         self.updates = 0;
+        self.p_source = "reset".into();
+        self.dirty = true;
+        if let Err(e) = self.persist_p() {
+            tracing::warn!("storing p: {e}");
+        }
         Ok(self.brain()?.p())
     }
 
@@ -294,11 +484,7 @@ impl Brain for SpnpbBrain {
         self.trials.clone()
     }
 
-    fn train(
-        &mut self,
-        req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
-    ) -> Result<TrainedModel, BrainError> {
+    fn prepare_training(&mut self, req: &TrainRequest) -> Result<TrainingRun, BrainError> {
         if !valid_model_name(&req.name) {
             return Err(BrainError::Invalid(format!(
                 "model name '{}' must be 1–64 letters, digits, '-', '_' or '.'",
@@ -327,30 +513,36 @@ impl Brain for SpnpbBrain {
         if let Some(e) = req.epochs {
             cfg.max_epochs = e as usize;
         }
-        let epochs = cfg.max_epochs as u32;
-        let mut cancelled = false;
-        let trained = spnpb::train(&data, &cfg, |r: spnpb::EpochReport| {
+        let trials: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+        let (name, path) = (req.name.clone(), self.checkpoint(&req.name));
+        let threads = self.cfg.threads;
+        Ok(Box::new(move |progress: super::brain::Progress<'_>| {
+            // A new thread starts with libtorch's default thread count.
+            tch::set_num_threads(threads);
+            let epochs = cfg.max_epochs as u32;
+            let mut cancelled = false;
+            let trained = spnpb::train(&data, &cfg, |r: spnpb::EpochReport| {
+                if cancelled {
+                    return;
+                }
+                let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
+                if progress(&p).is_break() {
+                    cancelled = true;
+                }
+            })
+            .map_err(model_err)?;
             if cancelled {
-                return;
+                return Err(BrainError::Cancelled);
             }
-            let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
-            if progress(&p).is_break() {
-                cancelled = true;
-            }
-        })
-        .map_err(model_err)?;
-        if cancelled {
-            return Err(BrainError::Cancelled);
-        }
-        let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
-        trained.model.save(self.checkpoint(&req.name)).map_err(model_err)?;
+            let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
+            trained.model.save(&path).map_err(model_err)?;
+            Ok(TrainedModel { name, trials, final_loss, duration_s: trained.elapsed.as_secs_f64() })
+        }))
+    }
+
+    fn trained(&mut self, _model: &TrainedModel) -> Result<(), BrainError> {
         self.models = list_models(&self.dir);
-        Ok(TrainedModel {
-            name: req.name.clone(),
-            trials: names.iter().map(|s| s.to_string()).collect(),
-            final_loss,
-            duration_s: trained.elapsed.as_secs_f64(),
-        })
+        Ok(())
     }
 
     fn flush(&mut self) -> Result<(), BrainError> {
@@ -358,6 +550,173 @@ impl Brain for SpnpbBrain {
         if self.recording.is_some() {
             self.finish_trial()?;
         }
-        Ok(())
+        // p is stored whatever it is, so that the next start resumes from it.
+        self.persist_p()
+    }
+}
+
+/// The calibration of closed-loop confirmation. For an instruction q, the scores q·v of
+/// the recorded views (random motion through the room: most of them do not show what q
+/// names) form a large "not shown" mode and a tail of views that show it. They are fitted
+/// with two Gaussians: the "not shown" one is started from the median and the spread
+/// below it (which views of the named thing rarely reach), the "shown" one from the views
+/// more than 3 of those spreads above; a few EM steps refine both. A view's confidence is
+/// the posterior probability of the "shown" component at its score (kept non-decreasing in
+/// the score above that component's mean). Without any such views in the data the "shown"
+/// component is a prior: 6 spreads above the median, 2 wide, 2 % of views.
+pub struct Calibration {
+    stamp: Vec<(String, usize)>,
+    /// The recorded views' embeddings [N, n_v] (at most `MAX_CALIBRATION_VIEWS`, evenly
+    /// spaced through the trials).
+    views: tch::Tensor,
+    n: usize,
+    /// Fitted mixtures of recent instructions.
+    fits: Vec<(Vec<u32>, Mixture)>,
+}
+
+/// Views the calibration keeps at most.
+const MAX_CALIBRATION_VIEWS: usize = 12_000;
+
+/// A two-component Gaussian mixture over scores.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Mixture {
+    pub m0: f64,
+    pub s0: f64,
+    pub m1: f64,
+    pub s1: f64,
+    pub pi1: f64,
+}
+
+fn normal_pdf(x: f64, m: f64, s: f64) -> f64 {
+    (-0.5 * ((x - m) / s).powi(2)).exp() / s
+}
+
+impl Mixture {
+    /// Fits the mixture to scores `s` (see [`Calibration`]).
+    pub fn fit(s: &[f64]) -> Mixture {
+        let mut v = s.to_vec();
+        v.sort_by(f64::total_cmp);
+        let n = v.len().max(1) as f64;
+        let m0 = v.get(v.len() / 2).copied().unwrap_or(0.0);
+        let below: Vec<f64> = v.iter().filter(|x| **x < m0).map(|x| (x - m0).powi(2)).collect();
+        let s0 = (below.iter().sum::<f64>() / below.len().max(1) as f64).sqrt().max(1e-6);
+        let tail: Vec<f64> = v.iter().copied().filter(|x| (x - m0) / s0 > 3.0).collect();
+        let mut mix = if tail.len() >= 5 {
+            let m1 = tail.iter().sum::<f64>() / tail.len() as f64;
+            let s1 = (tail.iter().map(|x| (x - m1).powi(2)).sum::<f64>() / tail.len() as f64).sqrt();
+            Mixture { m0, s0, m1, s1: s1.max(0.5 * s0), pi1: (tail.len() as f64 / n).clamp(0.005, 0.5) }
+        } else {
+            return Mixture { m0, s0, m1: m0 + 6.0 * s0, s1: 2.0 * s0, pi1: 0.02 };
+        };
+        let floor = 0.25 * s0;
+        for _ in 0..20 {
+            let (mut w1, mut a0, mut a1, mut b0, mut b1) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            let r: Vec<f64> = v.iter().map(|&x| mix.posterior_raw(x)).collect();
+            for (&x, &ri) in v.iter().zip(&r) {
+                w1 += ri;
+                a1 += ri * x;
+                a0 += (1.0 - ri) * x;
+            }
+            let w0 = n - w1;
+            if w1 < 1.0 || w0 < 1.0 {
+                break;
+            }
+            let (m0, m1) = (a0 / w0, a1 / w1);
+            for (&x, &ri) in v.iter().zip(&r) {
+                b1 += ri * (x - m1).powi(2);
+                b0 += (1.0 - ri) * (x - m0).powi(2);
+            }
+            if m1 <= m0 {
+                break;
+            }
+            mix = Mixture {
+                m0,
+                s0: (b0 / w0).sqrt().max(floor),
+                m1,
+                s1: (b1 / w1).sqrt().max(floor),
+                pi1: (w1 / n).clamp(0.005, 0.6),
+            };
+        }
+        mix
+    }
+
+    fn posterior_raw(&self, x: f64) -> f64 {
+        let a = self.pi1 * normal_pdf(x, self.m1, self.s1);
+        let b = (1.0 - self.pi1) * normal_pdf(x, self.m0, self.s0);
+        if a + b > 0.0 {
+            a / (a + b)
+        } else if x > self.m1 {
+            1.0
+        } else {
+            0.0
+        }
+    }
+
+    /// Probability that a view with score `x` shows what was asked for.
+    pub fn confidence(&self, x: f64) -> f64 {
+        let p = self.posterior_raw(x);
+        if x > self.m1 {
+            p.max(self.posterior_raw(self.m1))
+        } else {
+            p
+        }
+    }
+}
+
+impl Calibration {
+    fn new(store: &Store, stamp: Vec<(String, usize)>) -> Calibration {
+        let total: usize = stamp.iter().map(|(_, n)| n).sum();
+        let stride = total.div_ceil(MAX_CALIBRATION_VIEWS).max(1);
+        let mut flat = Vec::new();
+        let mut n = 0;
+        let mut dim = 0;
+        for (name, _) in &stamp {
+            let Some(t) = store.trial(name) else { continue };
+            for s in t.samples.iter().step_by(stride) {
+                if dim == 0 {
+                    dim = s.v.len();
+                }
+                if s.v.len() == dim && dim > 0 {
+                    flat.extend_from_slice(&s.v);
+                    n += 1;
+                }
+            }
+        }
+        let views = if n > 0 {
+            tch::Tensor::from_slice(&flat).view([n as i64, dim as i64])
+        } else {
+            tch::Tensor::zeros([0, 1], (tch::Kind::Float, tch::Device::Cpu))
+        };
+        Calibration { stamp, views, n, fits: Vec::new() }
+    }
+
+    fn mixture(&mut self, q: &[f32]) -> Mixture {
+        let key: Vec<u32> = q.iter().map(|x| x.to_bits()).collect();
+        if let Some((_, m)) = self.fits.iter().find(|(k, _)| *k == key) {
+            return *m;
+        }
+        let mix = if self.n == 0 || self.views.size()[1] as usize != q.len() {
+            // No recorded views: nothing to calibrate against but the score's own scale.
+            Mixture { m0: 0.0, s0: 0.05, m1: 0.3, s1: 0.1, pi1: 0.02 }
+        } else {
+            let _g = tch::no_grad_guard();
+            let scores: Vec<f32> = Vec::try_from(self.views.mv(&tch::Tensor::from_slice(q))).expect("float scores");
+            Mixture::fit(&scores.iter().map(|&x| f64::from(x)).collect::<Vec<_>>())
+        };
+        if self.fits.len() >= 64 {
+            self.fits.remove(0);
+        }
+        self.fits.push((key, mix));
+        mix
+    }
+
+    fn confirm(&mut self, q: &[f32], v: &[f32]) -> Confirmation {
+        let norm = |x: &[f32]| x.iter().map(|a| f64::from(*a).powi(2)).sum::<f64>().sqrt().max(1e-12);
+        let (nq, nv) = (norm(q), norm(v));
+        let qn: Vec<f32> = q.iter().map(|x| (f64::from(*x) / nq) as f32).collect();
+        let score = q.iter().zip(v).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum::<f64>() / (nq * nv);
+        let mix = self.mixture(&qn);
+        let confidence = mix.confidence(score);
+        Confirmation { score, confidence, found: confidence >= 0.5, z: (score - mix.m0) / mix.s0, views: self.n }
     }
 }

@@ -47,6 +47,7 @@ pub struct VlmHandle {
     tx: mpsc::SyncSender<VlmJob>,
     name: String,
     dim: usize,
+    timing: super::timing::Timing,
 }
 
 /// Calls waiting for the model beyond this answer busy.
@@ -54,7 +55,11 @@ const VLM_QUEUE: usize = 32;
 
 impl VlmHandle {
     /// Starts the model's thread with a text cache of `text_cache` entries.
-    pub fn spawn(vlm: Box<dyn VisionLanguage>, text_cache: usize) -> (VlmHandle, JoinHandle<()>) {
+    pub fn spawn(
+        vlm: Box<dyn VisionLanguage>,
+        text_cache: usize,
+        timing: super::timing::Timing,
+    ) -> (VlmHandle, JoinHandle<()>) {
         let (name, dim) = (vlm.name(), vlm.dim());
         let (tx, rx) = mpsc::sync_channel::<VlmJob>(VLM_QUEUE);
         let thread = std::thread::Builder::new()
@@ -66,7 +71,7 @@ impl VlmHandle {
                 }
             })
             .expect("spawning the vision-language thread");
-        (VlmHandle { tx, name, dim }, thread)
+        (VlmHandle { tx, name, dim, timing }, thread)
     }
 
     pub fn name(&self) -> &str {
@@ -90,7 +95,7 @@ impl VlmHandle {
                 mpsc::TrySendError::Full(_) => EmbedError::Busy,
                 mpsc::TrySendError::Disconnected(_) => EmbedError::Stopped,
             })?;
-        rx.await.map_err(|_| EmbedError::Stopped)
+        self.timing.reply(rx).await.ok_or(EmbedError::Stopped)
     }
 
     /// The text embedding q of an instruction.

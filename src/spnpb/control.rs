@@ -104,6 +104,17 @@ pub struct ControlConfig {
     pub screen_keep: usize,
     /// Seed of the N_init random initial u (drawn once per controller). Default 0.
     pub seed: u64,
+    /// Looks of the daemon: views tried per instruction when the view seen does not show
+    /// what was asked for (closed-loop confirmation, beyond the paper). Default 3.
+    pub max_attempts: usize,
+    /// A further attempt's u stays at least this far (Euclidean, degrees over joints 1–4)
+    /// from every u tried before for the same instruction. Default 30°, half the simulated
+    /// camera's horizontal field of view: a view that far away shows other things.
+    pub attempt_separation_deg: f64,
+    /// A further attempt may plan under another trained p_k (a room hypothesis) when the
+    /// newest this many samples favour it over the present p: after the room changed, the
+    /// old p plans the old room. Default 6 (about two looks of samples); 0 turns it off.
+    pub hypothesis_window: usize,
 }
 
 impl Default for ControlConfig {
@@ -120,6 +131,9 @@ impl Default for ControlConfig {
             screen: ScreenPrecision::Int8,
             screen_keep: 128,
             seed: 0,
+            max_attempts: 3,
+            attempt_separation_deg: 30.0,
+            hypothesis_window: 6,
         }
     }
 }
@@ -142,6 +156,12 @@ impl ControlConfig {
         }
         if self.screen_keep < self.top_k {
             return bad("screen_keep must be at least top_k");
+        }
+        if !(1..=10).contains(&self.max_attempts) {
+            return bad("max_attempts must be within 1–10");
+        }
+        if !(self.attempt_separation_deg >= 0.0 && self.attempt_separation_deg.is_finite()) {
+            return bad("attempt_separation_deg must be a finite number ≥ 0");
         }
         Ok(())
     }
@@ -242,6 +262,8 @@ struct ModelState {
     model_id: u64,
     /// The N_init random initial u, normalized [N, 4].
     u0: Tensor,
+    /// The same in degrees, row-major [N·4] (for the distance to excluded views).
+    u0_deg: Vec<f32>,
     lo: Tensor,
     hi: Tensor,
     /// bf16 copies of the hidden layers after the first, `(W [in, out], b)`.
@@ -486,6 +508,7 @@ impl ViewController {
                 gammas,
                 model_id: model.id(),
                 u0,
+                u0_deg: u,
                 lo: bound(|r| r.min),
                 hi: bound(|r| r.max),
                 hidden_bf16,
@@ -497,6 +520,20 @@ impl ViewController {
 
     /// Chooses u for the instruction embedding `q` (N_v values) under PB `p`.
     pub fn look(&mut self, model: &Spnpb, q: &[f32], p: &[f32]) -> Result<ControlResult, SpnpbError> {
+        self.look_excluding(model, q, p, &[])
+    }
+
+    /// [`ViewController::look`] with the initial u closer than `attempt_separation_deg` to
+    /// any of `exclude` (degrees) left out: the next attempt of a look whose earlier views
+    /// did not show what was asked for. The result keeps that distance too (when the line
+    /// search would end closer, its start is returned).
+    pub fn look_excluding(
+        &mut self,
+        model: &Spnpb,
+        q: &[f32],
+        p: &[f32],
+        exclude: &[[f64; N_CONTROLLED]],
+    ) -> Result<ControlResult, SpnpbError> {
         let start = Instant::now();
         model.check_p(p)?;
         if q.len() != model.n_v() {
@@ -517,14 +554,18 @@ impl ViewController {
             pool::warm();
         }
         let _ = self.state(model);
+        let allowed = self.allowed(exclude);
+        if allowed.as_ref().is_some_and(|a| !a.iter().any(|x| *x)) {
+            return Err(SpnpbError::Input("every candidate view is excluded by earlier attempts".into()));
+        }
         let mut clock = Clock::start();
         let (u_norm, cache_hit) = {
             let _g = tch::no_grad_guard();
             let qt = Tensor::from_slice(&qn);
             let pt = Tensor::from_slice(p);
             match self.cfg.method {
-                ControlMethod::Plain => (self.plain(model, &qt, &pt, &mut clock), false),
-                ControlMethod::Fast => self.fast(model, &qt, &pt, p, &mut clock),
+                ControlMethod::Plain => (self.plain(model, &qt, &pt, allowed.as_deref(), exclude, &mut clock), false),
+                ControlMethod::Fast => self.fast(model, &qt, &pt, p, allowed.as_deref(), exclude, &mut clock),
             }
         };
         let mut r = self.finish(model, &qn, p, &u_norm, cache_hit, start)?;
@@ -558,6 +599,44 @@ impl ViewController {
         Tensor::from_slice(&self.state.as_ref().expect("state built").gammas)
     }
 
+    /// Per initial u, whether it keeps `attempt_separation_deg` from every excluded view;
+    /// `None` when nothing is excluded.
+    fn allowed(&self, exclude: &[[f64; N_CONTROLLED]]) -> Option<Vec<bool>> {
+        if exclude.is_empty() {
+            return None;
+        }
+        let st = self.state.as_ref().expect("state built");
+        Some(st.u0_deg.chunks_exact(N_U).map(|u| self.keeps_away(u, exclude)).collect())
+    }
+
+    /// Whether `u` (degrees) keeps `attempt_separation_deg` from every excluded view.
+    fn keeps_away(&self, u: &[f32], exclude: &[[f64; N_CONTROLLED]]) -> bool {
+        let r2 = self.cfg.attempt_separation_deg.powi(2);
+        exclude.iter().all(|e| u.iter().zip(e).map(|(a, b)| (f64::from(*a) - b).powi(2)).sum::<f64>() >= r2)
+    }
+
+    /// The normalized u [1, 4] in degrees.
+    fn degrees(&self, model: &Spnpb, u_norm: &Tensor) -> Vec<f32> {
+        let n = model.normalization();
+        let u: Vec<f32> = Vec::try_from(u_norm.reshape([-1])).expect("float u");
+        u.iter().zip(n.u_mean.iter().zip(&n.u_std)).map(|(x, (m, d))| x * d + m).collect()
+    }
+
+    /// `refined` unless it came closer to an excluded view than allowed; then `start`.
+    fn keep_separation(
+        &self,
+        model: &Spnpb,
+        refined: Tensor,
+        start: Tensor,
+        exclude: &[[f64; N_CONTROLLED]],
+    ) -> Tensor {
+        if exclude.is_empty() || self.keeps_away(&self.degrees(model, &refined), exclude) {
+            refined
+        } else {
+            start
+        }
+    }
+
     /// N_epoch line-search steps from `starts` [K, 4] (normalized) with `loss_of` [B] over
     /// candidates [B, 4]; returns the best final u [1, 4].
     fn line_search(&self, starts: Tensor, start_loss: Tensor, loss_of: impl Fn(&Tensor) -> Tensor) -> Tensor {
@@ -587,16 +666,32 @@ impl ViewController {
     }
 
     /// The reference: the whole network on every candidate.
-    fn plain(&self, model: &Spnpb, q: &Tensor, p: &Tensor, clock: &mut Clock) -> Tensor {
+    fn plain(
+        &self,
+        model: &Spnpb,
+        q: &Tensor,
+        p: &Tensor,
+        allowed: Option<&[bool]>,
+        exclude: &[[f64; N_CONTROLLED]],
+        clock: &mut Clock,
+    ) -> Tensor {
         let st = self.state.as_ref().expect("state built");
         let net = model.net();
         let loss_of = |u: &Tensor| self.full_loss(model, &net.forward(&Self::plain_input(model, u, p)), q);
-        let l0 = loss_of(&st.u0);
-        let (lk, ik) = l0.topk(self.cfg.top_k as i64, 0, false, true);
+        let mut l0 = loss_of(&st.u0);
+        let mut k = self.cfg.top_k;
+        if let Some(a) = allowed {
+            let mask = Tensor::from_slice(&a.iter().map(|&x| if x { 0f32 } else { f32::INFINITY }).collect::<Vec<_>>());
+            l0 += mask;
+            k = k.min(a.iter().filter(|x| **x).count());
+        }
+        let (lk, ik) = l0.topk(k as i64, 0, false, true);
         clock.lap("initial");
-        let u = self.line_search(st.u0.index_select(0, &ik), lk, loss_of);
+        let starts = st.u0.index_select(0, &ik);
+        let first = starts.narrow(0, 0, 1);
+        let u = self.line_search(starts, lk, loss_of);
         clock.lap("line_search");
-        u
+        self.keep_separation(model, u, first, exclude)
     }
 
     fn folded(&self, model: &Spnpb, q: &Tensor) -> Folded {
@@ -613,7 +708,17 @@ impl ViewController {
     }
 
     /// Cached hidden activations, folded output layer, screening, fp32 refinement.
-    fn fast(&mut self, model: &Spnpb, q: &Tensor, pt: &Tensor, p: &[f32], clock: &mut Clock) -> (Tensor, bool) {
+    #[allow(clippy::too_many_arguments)]
+    fn fast(
+        &mut self,
+        model: &Spnpb,
+        q: &Tensor,
+        pt: &Tensor,
+        p: &[f32],
+        allowed: Option<&[bool]>,
+        exclude: &[[f64; N_CONTROLLED]],
+        clock: &mut Clock,
+    ) -> (Tensor, bool) {
         let precision = self.cfg.screen;
         let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p && c.precision == precision);
         if !hit {
@@ -629,9 +734,18 @@ impl ViewController {
         let exact = Exact::new(fz, &folded, &fz.bias1(pt));
 
         // Screening pass over every candidate from the cache.
-        let keep = self.cfg.screen_keep.min(self.cfg.n_init);
+        let n_allowed = allowed.map_or(self.cfg.n_init, |a| a.iter().filter(|x| **x).count());
+        let keep = self.cfg.screen_keep.min(n_allowed);
         let idx = match precision {
-            ScreenPrecision::F32 => folded.loss(cache.h_last()).topk(keep as i64, 0, false, true).1,
+            ScreenPrecision::F32 => {
+                let mut l = folded.loss(cache.h_last());
+                if let Some(a) = allowed {
+                    l += Tensor::from_slice(
+                        &a.iter().map(|&x| if x { 0f32 } else { f32::INFINITY }).collect::<Vec<_>>(),
+                    );
+                }
+                l.topk(keep as i64, 0, false, true).1
+            }
             ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
                 // Only q·v̂ depends on the instruction: one dot product per candidate over
                 // the cached activations, plus the cached ‖τ̂‖.
@@ -646,7 +760,10 @@ impl ViewController {
                     super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
                 }
                 let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
-                let loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
+                let mut loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
+                if let Some(a) = allowed {
+                    loss.iter_mut().zip(a).filter(|(_, ok)| !**ok).for_each(|(l, _)| *l = f32::INFINITY);
+                }
                 let mut ix: Vec<i64> = (0..n as i64).collect();
                 if keep < n {
                     ix.select_nth_unstable_by(keep - 1, |a, b| loss[*a as usize].total_cmp(&loss[*b as usize]));
@@ -671,9 +788,10 @@ impl ViewController {
             })
             .collect();
         clock.lap("rescore");
+        let first = Tensor::from_slice(&starts[0].u).view([1, N_U as i64]);
         let u = self.refine(fz, &exact, starts);
         clock.lap("line_search");
-        (u, hit)
+        (self.keep_separation(model, u, first, exclude), hit)
     }
 
     /// The per-p cache for `p` in the configured precision, in `old`'s buffers where given:

@@ -41,7 +41,7 @@ pub use checkpoint::MODEL_VERSION;
 pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
 pub use net::{gaussian_nll, LN_2PI};
-pub use pb::{PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
+pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
 pub use train::{train, EpochReport, TrainConfig, TrainedModel};
 
 use crate::store::{N_TAU, N_U};

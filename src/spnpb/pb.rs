@@ -58,6 +58,33 @@ pub struct PbConfig {
     /// runs single-threaded products on its share). Default 2, the reference machine's
     /// cores; with fewer than ~100 buffered rows one thread does all.
     pub threads: usize,
+    /// Most samples the buffer keeps of one pose (commanded u within
+    /// `pose_tolerance_deg` on every joint); a further one replaces the oldest of them.
+    /// Not in the paper, whose random motion never rests: a daemon's arm rests at a view
+    /// for minutes, and without a cap its one view would fill the buffer and pull p to
+    /// whatever explains that view best. Default 3, the most the training collection
+    /// takes per pose (1–3); 0 = no cap (the paper's ring buffer).
+    pub max_per_pose: usize,
+    /// Two commanded poses closer than this on every joint count as one, degrees.
+    /// Default 0.5.
+    pub pose_tolerance_deg: f64,
+    /// Updates run only while the buffer spans at least this many distinct poses (and
+    /// holds more than N_thre samples). Default 30: N_thre = 100 samples at the cap of 3.
+    pub min_poses: usize,
+    /// Keep an update's new p only when it lowers the loss over the buffer; otherwise p
+    /// stays and the momentum is cleared. Not in the paper. Default true.
+    pub accept_only_lower: bool,
+    /// Evidence for another state: when the newest `evidence_window` samples (from at
+    /// least `evidence_poses` poses) are explained better by a trained p_k than by the
+    /// present p, by more than `evidence_margin` (mean NLL per sensor value, nats), p
+    /// jumps to that p_k and the samples older than the window are dropped (they describe
+    /// the room as it was). This is also how p is found at a start without a stored p.
+    /// Not in the paper. Default 24; 0 turns it off.
+    pub evidence_window: usize,
+    /// Distinct poses the evidence window must span. Default 6.
+    pub evidence_poses: usize,
+    /// See `evidence_window`. Chosen on the training trials (`examples/pb_evidence.rs`).
+    pub evidence_margin: f64,
 }
 
 impl Default for PbConfig {
@@ -73,7 +100,23 @@ impl Default for PbConfig {
             max_trajectory: 10_000,
             precision: PbPrecision::Bf16,
             threads: 2,
+            max_per_pose: 3,
+            pose_tolerance_deg: 0.5,
+            min_poses: 30,
+            accept_only_lower: true,
+            evidence_window: 24,
+            evidence_poses: 6,
+            evidence_margin: 0.02,
         }
+    }
+}
+
+impl PbConfig {
+    /// The paper's update as `gaze eval` runs it: a plain ring buffer, every step taken, no
+    /// jumps between trained states (the guards of [`PbConfig::default`] for the daemon's
+    /// resting arm are off).
+    pub fn paper(self) -> PbConfig {
+        PbConfig { max_per_pose: 0, min_poses: 0, accept_only_lower: false, evidence_window: 0, ..self }
     }
 }
 
@@ -99,6 +142,15 @@ impl PbConfig {
         if !(self.learning_rate > 0.0 && (0.0..1.0).contains(&self.momentum)) {
             return bad("pb: learning_rate must be positive and momentum in [0, 1)");
         }
+        if !(self.pose_tolerance_deg >= 0.0 && self.pose_tolerance_deg.is_finite()) {
+            return bad("pb: pose_tolerance_deg must be a finite number ≥ 0");
+        }
+        if self.evidence_window > self.n_max {
+            return bad("pb: evidence_window must be at most n_max");
+        }
+        if self.evidence_margin.is_nan() || self.evidence_margin < 0.0 {
+            return bad("pb: evidence_margin must be ≥ 0 (inf turns the evidence rule off)");
+        }
         Ok(())
     }
 }
@@ -109,6 +161,8 @@ impl PbConfig {
 pub enum PbEvent {
     Update,
     Reset,
+    /// p jumped to a trained p_k on the evidence of the newest samples.
+    Evidence,
 }
 
 /// p at one moment.
@@ -131,7 +185,40 @@ pub struct UpdateReport {
     pub loss_last: f64,
     /// Samples in the batch.
     pub n_data: usize,
+    /// Whether the step was kept (see `accept_only_lower`); p is unchanged when not.
+    pub accepted: bool,
+    /// Loss over the buffer at the p the update ended with (NaN when not evaluated).
+    pub loss_after: f64,
     pub elapsed: Duration,
+}
+
+/// A jump of p to a trained p_k on the evidence of the newest samples.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvidenceReport {
+    pub t: f64,
+    /// The training trial whose p_k explains the newest samples best.
+    pub trial: String,
+    pub p: Vec<f32>,
+    /// Mean NLL of the window at the previous p and at the chosen p_k.
+    pub loss_before: f64,
+    pub loss_after: f64,
+    /// Samples in the window; older ones were dropped from the buffer.
+    pub window: usize,
+}
+
+/// What [`PbUpdater::observe`] did with a sample.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct Observed {
+    pub evidence: Option<EvidenceReport>,
+    pub update: Option<UpdateReport>,
+}
+
+/// One buffered sample's bookkeeping: its commanded u (deg) and its age.
+#[derive(Debug, Clone, Copy)]
+struct RowMeta {
+    u: [f32; N_U],
+    seq: u64,
+    t: f64,
 }
 
 /// The online PB updater for one model.
@@ -141,8 +228,10 @@ pub struct PbUpdater {
     n_s: usize,
     u_buf: Tensor,
     s_buf: Tensor,
+    /// Per buffered row (rows `0..len` are filled, in no particular order).
+    rows: Vec<RowMeta>,
     len: usize,
-    head: usize,
+    next_seq: u64,
     p: Vec<f32>,
     velocity: Vec<f32>,
     last_t: f64,
@@ -186,8 +275,9 @@ impl PbUpdater {
             cfg,
             model_id: model.id(),
             n_s,
+            rows: Vec::new(),
             len: 0,
-            head: 0,
+            next_seq: 0,
             p: vec![0.0; n_p as usize],
             velocity: vec![0.0; n_p as usize],
             last_t: f64::NAN,
@@ -212,9 +302,33 @@ impl PbUpdater {
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }
-    /// Whether the buffer holds enough samples (more than N_thre) to update.
+    /// Whether the buffer holds enough samples (more than N_thre, from at least
+    /// `min_poses` poses) to update.
     pub fn ready(&self) -> bool {
-        self.len > self.cfg.n_thre
+        self.len > self.cfg.n_thre && (self.cfg.min_poses == 0 || self.distinct_poses() >= self.cfg.min_poses)
+    }
+
+    fn same_pose(&self, a: &[f32; N_U], b: &[f32; N_U]) -> bool {
+        let tol = self.cfg.pose_tolerance_deg as f32;
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol)
+    }
+
+    /// Distinct commanded poses among the rows `rows` (greedy clustering at the pose
+    /// tolerance).
+    fn distinct_among(&self, rows: impl Iterator<Item = usize>) -> usize {
+        let mut seen: Vec<[f32; N_U]> = Vec::new();
+        for r in rows {
+            let u = self.rows[r].u;
+            if !seen.iter().any(|s| self.same_pose(s, &u)) {
+                seen.push(u);
+            }
+        }
+        seen.len()
+    }
+
+    /// Distinct commanded poses in the buffer.
+    pub fn distinct_poses(&self) -> usize {
+        self.distinct_among(0..self.len)
     }
     /// The current p.
     pub fn p(&self) -> Vec<f32> {
@@ -250,11 +364,26 @@ impl PbUpdater {
         if u.iter().chain(&sv).any(|x| !x.is_finite()) {
             return Err(SpnpbError::Input("sample has a non-finite value".into()));
         }
-        let row = self.head as i64;
-        self.u_buf.get(row).copy_(&Tensor::from_slice(&u));
-        self.s_buf.get(row).copy_(&Tensor::from_slice(&sv));
-        self.head = (self.head + 1) % self.cfg.n_max;
-        self.len = (self.len + 1).min(self.cfg.n_max);
+        let meta = RowMeta { u: s.u, seq: self.next_seq, t: s.t };
+        self.next_seq += 1;
+        let oldest = |rows: &mut dyn Iterator<Item = usize>| rows.min_by_key(|&r| self.rows[r].seq);
+        let same: Vec<usize> = if self.cfg.max_per_pose > 0 {
+            (0..self.len).filter(|&r| self.same_pose(&self.rows[r].u, &s.u)).collect()
+        } else {
+            Vec::new()
+        };
+        let row = if self.cfg.max_per_pose > 0 && same.len() >= self.cfg.max_per_pose {
+            oldest(&mut same.into_iter()).expect("a row of this pose")
+        } else if self.len < self.cfg.n_max {
+            self.len += 1;
+            self.rows.push(meta);
+            self.len - 1
+        } else {
+            oldest(&mut (0..self.len)).expect("a full buffer")
+        };
+        self.rows[row] = meta;
+        self.u_buf.get(row as i64).copy_(&Tensor::from_slice(&u));
+        self.s_buf.get(row as i64).copy_(&Tensor::from_slice(&sv));
         self.last_t = s.t;
         Ok(())
     }
@@ -262,7 +391,160 @@ impl PbUpdater {
     /// Empties the buffer (p is kept).
     pub fn clear_buffer(&mut self) {
         self.len = 0;
-        self.head = 0;
+        self.rows.clear();
+    }
+
+    /// Keeps only the rows `keep` (indices into the filled rows), moving them to the front.
+    fn retain_rows(&mut self, keep: &[usize]) {
+        let _g = tch::no_grad_guard();
+        let idx = Tensor::from_slice(&keep.iter().map(|&r| r as i64).collect::<Vec<_>>());
+        let (u, s) = (self.u_buf.index_select(0, &idx), self.s_buf.index_select(0, &idx));
+        let n = keep.len() as i64;
+        self.u_buf.narrow(0, 0, n).copy_(&u);
+        self.s_buf.narrow(0, 0, n).copy_(&s);
+        self.rows = keep.iter().map(|&r| self.rows[r]).collect();
+        self.len = keep.len();
+    }
+
+    /// Mean NLL (or MSE) of the buffered rows `rows` at `p`, in fp32.
+    fn loss_of_rows(&self, model: &Spnpb, rows: &[usize], p: &[f32]) -> f64 {
+        let _g = tch::no_grad_guard();
+        let idx = Tensor::from_slice(&rows.iter().map(|&r| r as i64).collect::<Vec<_>>());
+        let (u, s) = (self.u_buf.index_select(0, &idx), self.s_buf.index_select(0, &idx));
+        loss_and_grad_p(model, &self.weights, &u, &s, &Tensor::from_slice(p)).0
+    }
+
+    /// Mean NLL (or MSE) of the whole buffer at `p`, in fp32 (the loss the update lowers).
+    pub fn loss_at(&self, model: &Spnpb, p: &[f32]) -> Result<f64, SpnpbError> {
+        self.check_model(model)?;
+        model.check_p(p)?;
+        if self.len == 0 {
+            return Err(SpnpbError::Input("the buffer is empty".into()));
+        }
+        Ok(self.loss_of_rows(model, &(0..self.len).collect::<Vec<_>>(), p))
+    }
+
+    /// The newest `n` rows, newest first.
+    fn newest_rows(&self, n: usize) -> Vec<usize> {
+        let mut r: Vec<usize> = (0..self.len).collect();
+        r.sort_by_key(|&i| std::cmp::Reverse(self.rows[i].seq));
+        r.truncate(n);
+        r
+    }
+
+    /// The trained p_k that explains the buffered rows `rows` best: (trial, p_k, loss).
+    fn best_trained(&self, model: &Spnpb, rows: &[usize]) -> Option<(String, Vec<f32>, f64)> {
+        let t = model.pb_table();
+        t.names
+            .iter()
+            .zip(&t.values)
+            .filter(|(_, v)| v.len() == self.p.len())
+            .map(|(n, v)| (n.clone(), v.clone(), self.loss_of_rows(model, rows, v)))
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+    }
+
+    /// The evidence rule (see `PbConfig::evidence_window`): jumps p to the trained p_k
+    /// that explains the newest samples clearly better than p does.
+    pub fn check_evidence(&mut self, model: &Spnpb) -> Result<Option<EvidenceReport>, SpnpbError> {
+        self.check_model(model)?;
+        let m = self.cfg.evidence_window;
+        if m == 0 || self.len < m || !self.cfg.evidence_margin.is_finite() {
+            return Ok(None);
+        }
+        let window = self.newest_rows(m);
+        if self.distinct_among(window.iter().copied()) < self.cfg.evidence_poses {
+            return Ok(None);
+        }
+        let here = self.loss_of_rows(model, &window, &self.p);
+        let Some((trial, pk, best)) = self.best_trained(model, &window) else { return Ok(None) };
+        // NaN losses never count as evidence.
+        if best.partial_cmp(&(here - self.cfg.evidence_margin)) != Some(std::cmp::Ordering::Less) {
+            return Ok(None);
+        }
+        self.retain_rows(&window);
+        self.p = pk.clone();
+        self.velocity.fill(0.0);
+        self.record(PbEvent::Evidence);
+        Ok(Some(EvidenceReport { t: self.last_t, trial, p: pk, loss_before: here, loss_after: best, window: m }))
+    }
+
+    /// The trained p_k ranked by how well they explain the newest `n` samples (best
+    /// first): (trial, p_k, mean NLL).
+    pub fn rank_trained(&self, model: &Spnpb, n: usize) -> Result<Vec<(String, Vec<f32>, f64)>, SpnpbError> {
+        self.check_model(model)?;
+        let rows = self.newest_rows(n);
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let t = model.pb_table();
+        let mut r: Vec<(String, Vec<f32>, f64)> = t
+            .names
+            .iter()
+            .zip(&t.values)
+            .filter(|(_, v)| v.len() == self.p.len())
+            .map(|(n, v)| (n.clone(), v.clone(), self.loss_of_rows(model, &rows, v)))
+            .collect();
+        r.sort_by(|a, b| a.2.total_cmp(&b.2));
+        Ok(r)
+    }
+
+    /// Mean NLL of the newest `n` samples at the present p.
+    pub fn recent_loss(&self, model: &Spnpb, n: usize) -> Result<f64, SpnpbError> {
+        self.check_model(model)?;
+        let rows = self.newest_rows(n);
+        if rows.is_empty() {
+            return Err(SpnpbError::Input("the buffer is empty".into()));
+        }
+        Ok(self.loss_of_rows(model, &rows, &self.p))
+    }
+
+    /// Sets p to trial `trial`'s p_k on outside evidence (a view planned under it showed
+    /// what was asked for) and drops the samples older than `since_t`, which describe the
+    /// room as it was.
+    pub fn adopt_trained(&mut self, model: &Spnpb, trial: &str, since_t: f64) -> Result<Vec<f32>, SpnpbError> {
+        self.check_model(model)?;
+        let pk = model.pb_table().get(trial).ok_or_else(|| SpnpbError::NoSuchTrial(trial.to_string()))?.to_vec();
+        let keep: Vec<usize> = (0..self.len).filter(|&r| self.rows[r].t >= since_t).collect();
+        self.retain_rows(&keep);
+        self.p = pk.clone();
+        self.velocity.fill(0.0);
+        self.record(PbEvent::Evidence);
+        Ok(pk)
+    }
+
+    /// Sets p to the trained p_k that explains the whole buffer best, whatever the margin:
+    /// the estimate of p at a start with none stored, from a short exploration. `None`
+    /// with an empty buffer.
+    pub fn adopt_best_trained(&mut self, model: &Spnpb) -> Result<Option<EvidenceReport>, SpnpbError> {
+        self.check_model(model)?;
+        if self.len == 0 {
+            return Ok(None);
+        }
+        let rows: Vec<usize> = (0..self.len).collect();
+        let here = self.loss_of_rows(model, &rows, &self.p);
+        let Some((trial, pk, best)) = self.best_trained(model, &rows) else { return Ok(None) };
+        if best < here {
+            self.p = pk.clone();
+            self.velocity.fill(0.0);
+            self.record(PbEvent::Evidence);
+        }
+        Ok(Some(EvidenceReport {
+            t: self.last_t,
+            trial,
+            p: self.p.clone(),
+            loss_before: here,
+            loss_after: best,
+            window: self.len,
+        }))
+    }
+
+    /// Buffers a sample, applies the evidence rule, and updates p when the buffer is
+    /// ready: the daemon's online step.
+    pub fn observe(&mut self, model: &Spnpb, s: &Sample) -> Result<Observed, SpnpbError> {
+        self.push(model, s)?;
+        let evidence = self.check_evidence(model)?;
+        let update = self.update(model)?;
+        Ok(Observed { evidence, update })
     }
 
     /// Sets p to 0 and clears the momentum.
@@ -305,14 +587,16 @@ impl PbUpdater {
         let u = self.u_buf.narrow(0, 0, n);
         let s = self.s_buf.narrow(0, 0, n);
         let (mut first, mut last) = (f64::NAN, f64::NAN);
+        let before = self.p.clone();
+        let mut loss_and_grad = |p: &[f32]| match &mut self.fused {
+            Some(f) => f.loss_and_grad(model, &u, &s, p),
+            None => {
+                let (loss, g) = loss_and_grad_p(model, &self.weights, &u, &s, &Tensor::from_slice(p));
+                (loss, Vec::try_from(&g).expect("float gradient"))
+            }
+        };
         for e in 0..self.cfg.epochs {
-            let (loss, g) = match &mut self.fused {
-                Some(f) => f.loss_and_grad(model, &u, &s, &self.p),
-                None => {
-                    let (loss, g) = loss_and_grad_p(model, &self.weights, &u, &s, &Tensor::from_slice(&self.p));
-                    (loss, Vec::try_from(&g).expect("float gradient"))
-                }
-            };
+            let (loss, g) = loss_and_grad(&self.p);
             if e == 0 {
                 first = loss;
             }
@@ -330,16 +614,30 @@ impl PbUpdater {
                 }
             }
         }
-        if !self.p().iter().all(|x| x.is_finite()) {
+        if !self.p.iter().all(|x| x.is_finite()) {
             return Err(SpnpbError::Input("the PB update diverged (p is not finite); lower pb.learning_rate".into()));
         }
-        self.record(PbEvent::Update);
+        let (mut accepted, mut loss_after) = (true, f64::NAN);
+        if self.cfg.accept_only_lower {
+            loss_after = loss_and_grad(&self.p).0;
+            if loss_after.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
+                accepted = false;
+                loss_after = first;
+                self.p = before;
+                self.velocity.fill(0.0);
+            }
+        }
+        if accepted {
+            self.record(PbEvent::Update);
+        }
         Ok(Some(UpdateReport {
             t: self.last_t,
             p: self.p(),
             loss_first: first,
             loss_last: last,
             n_data: self.len,
+            accepted,
+            loss_after,
             elapsed: start.elapsed(),
         }))
     }

@@ -2,7 +2,6 @@
 //! test double, hardware wrappers that can be switched offline, and a small HTTP client.
 
 use std::collections::{BTreeMap, VecDeque};
-use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -46,6 +45,8 @@ pub struct DoubleBrain {
     pub epoch_time: Duration,
     /// Set when the service flushed the brain (shutdown).
     pub flushed: Arc<AtomicBool>,
+    /// Trained p_k of training runs that have not reported back yet.
+    pending: BTreeMap<String, Vec<TrainedPb>>,
 }
 
 /// Maps a text embedding q to joints 1–4.
@@ -72,6 +73,7 @@ impl DoubleBrain {
             recording: None,
             epoch_time: Duration::from_millis(50),
             flushed: Arc::new(AtomicBool::new(false)),
+            pending: BTreeMap::new(),
         }
     }
 
@@ -99,7 +101,12 @@ impl Brain for DoubleBrain {
         self.trajectory = vec![self.p.clone()];
         Ok(())
     }
-    fn plan_view(&mut self, q: &[f32]) -> Result<ViewPlan, BrainError> {
+    fn plan_view(
+        &mut self,
+        q: &[f32],
+        _exclude: &[[f64; 4]],
+        _hypotheses: Option<&[String]>,
+    ) -> Result<ViewPlan, BrainError> {
         if self.model.is_none() {
             return Err(BrainError::NoModel);
         }
@@ -112,10 +119,11 @@ impl Brain for DoubleBrain {
             loss: -0.3,
             p: self.p.clone(),
             method: "test double: aim by kinematics".into(),
+            hypothesis: None,
             timings: PlanTimings { optimization_ms: t.elapsed().as_secs_f64() * 1e3 },
         })
     }
-    fn push_sample(&mut self, sample: &Sample) -> Result<Option<PbUpdate>, BrainError> {
+    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError> {
         if sample.v.iter().any(|x| !x.is_finite()) || sample.u.iter().any(|x| !x.is_finite()) {
             return Err(BrainError::Invalid("sample has non-finite values".into()));
         }
@@ -124,19 +132,32 @@ impl Brain for DoubleBrain {
             self.buffer.pop_front();
         }
         if self.model.is_none() || self.buffer.len() < self.update_threshold {
-            return Ok(None);
+            return Ok(PbStep::default());
         }
         let n = self.buffer.len() as f64;
         let mean = |j: usize| (self.buffer.iter().map(|s| s.u[j]).sum::<f64>() / n / 100.0) as f32;
         self.p = vec![mean(0), mean(1)];
         self.trajectory.push(self.p.clone());
         self.updates += 1;
-        Ok(Some(PbUpdate {
+        let update = PbUpdate {
             p: self.p.clone(),
             loss: 1.0 / (1.0 + self.updates as f64),
             samples: self.buffer.len(),
+            accepted: true,
             duration_ms: 0.1,
-        }))
+        };
+        Ok(PbStep { jump: None, update: Some(update) })
+    }
+    fn estimate_pb(&mut self) -> Result<Option<PbJump>, BrainError> {
+        Ok(None)
+    }
+    fn adopt_hypothesis(&mut self, trial: &str, _since_t: f64) -> Result<PbJump, BrainError> {
+        Err(BrainError::UnknownTrial { name: trial.into(), known: String::new() })
+    }
+    /// The double aims by kinematics, so its views show what was asked for: it confirms
+    /// every view.
+    fn confirm(&mut self, q: &[f32], v: &[f32]) -> Result<Confirmation, BrainError> {
+        Ok(Confirmation { score: f64::from(dot(q, v)), confidence: 0.99, found: true, z: 10.0, views: 0 })
     }
     fn pb(&self) -> PbState {
         PbState {
@@ -144,7 +165,9 @@ impl Brain for DoubleBrain {
             trajectory: self.trajectory.clone(),
             buffer_len: self.buffer.len(),
             buffer_capacity: BUFFER,
+            buffer_poses: self.buffer.len(),
             updates: self.updates,
+            source: "double".into(),
         }
     }
     fn reset_pb(&mut self, to: &PbReset) -> Result<Vec<f32>, BrainError> {
@@ -204,11 +227,7 @@ impl Brain for DoubleBrain {
     fn trials(&self) -> Vec<TrialInfo> {
         self.trials.iter().map(|(t, _)| t.clone()).collect()
     }
-    fn train(
-        &mut self,
-        req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
-    ) -> Result<TrainedModel, BrainError> {
+    fn prepare_training(&mut self, req: &TrainRequest) -> Result<TrainingRun, BrainError> {
         let chosen: Vec<&(TrialInfo, Vec<Sample>)> = self
             .trials
             .iter()
@@ -216,16 +235,6 @@ impl Brain for DoubleBrain {
             .collect();
         if chosen.is_empty() {
             return Err(BrainError::NoTrial);
-        }
-        let epochs = req.epochs.unwrap_or(3);
-        let start = Instant::now();
-        let mut loss = 1.0;
-        for epoch in 1..=epochs {
-            std::thread::sleep(self.epoch_time);
-            loss *= 0.5;
-            if progress(&TrainProgress { epoch, epochs, loss }).is_break() {
-                return Err(BrainError::Cancelled);
-            }
         }
         let pbs: Vec<TrainedPb> = chosen
             .iter()
@@ -236,14 +245,26 @@ impl Brain for DoubleBrain {
                 p: vec![k as f32, s.len() as f32 / 1000.0],
             })
             .collect();
-        let names = pbs.iter().map(|p| p.trial.clone()).collect();
-        self.models.insert(req.name.clone(), pbs);
-        Ok(TrainedModel {
-            name: req.name.clone(),
-            trials: names,
-            final_loss: loss,
-            duration_s: start.elapsed().as_secs_f64(),
-        })
+        let names: Vec<String> = pbs.iter().map(|p| p.trial.clone()).collect();
+        self.pending.insert(req.name.clone(), pbs);
+        let (name, epochs, epoch_time) = (req.name.clone(), req.epochs.unwrap_or(3), self.epoch_time);
+        Ok(Box::new(move |progress: Progress<'_>| {
+            let start = Instant::now();
+            let mut loss = 1.0;
+            for epoch in 1..=epochs {
+                std::thread::sleep(epoch_time);
+                loss *= 0.5;
+                if progress(&TrainProgress { epoch, epochs, loss }).is_break() {
+                    return Err(BrainError::Cancelled);
+                }
+            }
+            Ok(TrainedModel { name, trials: names, final_loss: loss, duration_s: start.elapsed().as_secs_f64() })
+        }))
+    }
+    fn trained(&mut self, model: &TrainedModel) -> Result<(), BrainError> {
+        let pbs = self.pending.remove(&model.name).unwrap_or_default();
+        self.models.insert(model.name.clone(), pbs);
+        Ok(())
     }
     fn flush(&mut self) -> Result<(), BrainError> {
         self.flushed.store(true, Ordering::SeqCst);

@@ -21,7 +21,7 @@ fn eager_updates() -> Options {
 #[test]
 fn exploring_feeds_the_pb_updater_and_holds_other_motion_off() {
     let app = spawn_with(eager_updates());
-    let r = app.post("/api/v1/explore", &json!({ "seconds": 2.0 }));
+    let r = app.post("/api/v1/explore", &json!({ "seconds": 8.0 }));
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let job = r.json()["job"].as_u64().unwrap();
     // While it explores, looks and other explorations are refused with a reason.
@@ -32,13 +32,14 @@ fn exploring_feeds_the_pb_updater_and_holds_other_motion_off() {
     assert_eq!(app.post("/api/v1/explore", &json!({ "seconds": 1.0 })).status, 409);
     let st = app.get("/api/v1/state").json();
     assert_eq!(st["motion"]["exploring"], true);
-    let done = app.wait_job(job, Duration::from_secs(15));
+    let done = app.wait_job(job, Duration::from_secs(25));
     assert_eq!(done["status"], "done", "{done}");
     let res = &done["result"];
-    assert!(res["targets"].as_u64().unwrap() >= 2, "{res}");
-    // 10 Hz for 2 s.
+    let targets = res["targets"].as_u64().unwrap();
+    assert!(targets >= 3, "{res}");
+    // Samples only while the arm holds a target, settled: one to three per target.
     let samples = res["samples"].as_u64().unwrap();
-    assert!((10..=25).contains(&samples), "{samples} samples in 2 s at 10 Hz");
+    assert!((targets - 1..=3 * targets).contains(&samples), "{samples} samples at {targets} targets: {res}");
     let pb = app.get("/api/v1/pb").json();
     assert!(pb["buffer_len"].as_u64().unwrap() >= 10, "{pb}");
     assert!(pb["updates"].as_u64().unwrap() >= 1, "{pb}");
@@ -86,9 +87,9 @@ fn trials_then_training_then_activation() {
         assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
         assert_eq!(r.json()["env"], env);
         let r = app
-            .post("/api/v1/trials", &json!({ "name": name, "labels": { "env": env, "body": "B0" }, "seconds": 1.5 }));
+            .post("/api/v1/trials", &json!({ "name": name, "labels": { "env": env, "body": "B0" }, "seconds": 6.0 }));
         assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
-        let job = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(15));
+        let job = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(25));
         assert_eq!(job["status"], "done", "{job}");
         assert_eq!(job["result"]["trial"]["name"], name);
     }
@@ -97,7 +98,7 @@ fn trials_then_training_then_activation() {
     assert_eq!(list.len(), 2);
     for t in list {
         assert_eq!(t["recording"], false);
-        assert!(t["samples"].as_u64().unwrap() >= 8, "~15 samples in 1.5 s: {t}");
+        assert!(t["samples"].as_u64().unwrap() >= 3, "one to three samples per target in 6 s: {t}");
         assert_eq!(t["labels"]["body"], "B0");
     }
     // Names are checked, duplicates refused.
@@ -108,9 +109,16 @@ fn trials_then_training_then_activation() {
     let r = app.post("/api/v1/train", &json!({ "name": "m1", "trials": ["E9-B9"] }));
     assert_eq!((r.status, r.code()), (404, "unknown_trial".to_string()));
 
-    let r = app.post("/api/v1/train", &json!({ "name": "m1", "epochs": 4 }));
+    let r = app.post("/api/v1/train", &json!({ "name": "m1", "epochs": 40 }));
     assert_eq!(r.status, 202);
     let job = r.json()["job"].as_u64().unwrap();
+    // Training runs beside the active model: looks keep working meanwhile, and a second
+    // training is refused until the first ends.
+    let look = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
+    assert_eq!(look.status, 200, "{}", String::from_utf8_lossy(&look.body));
+    assert_eq!(app.get(&format!("/api/v1/jobs/{job}")).json()["status"], "running", "the look ran while training");
+    let again = app.post("/api/v1/train", &json!({ "name": "m2", "epochs": 1 }));
+    assert_eq!((again.status, again.code()), (409, "busy".to_string()));
     let done = app.wait_job(job, Duration::from_secs(15));
     assert_eq!(done["status"], "done", "{done}");
     assert_eq!(done["result"]["trials"], json!(["E0-B0", "E1-B0"]));
@@ -127,7 +135,7 @@ fn trials_then_training_then_activation() {
             _ => {}
         }
     }
-    assert_eq!(progress, 4, "one progress event per epoch");
+    assert_eq!(progress, 40, "one progress event per epoch");
 
     assert_eq!(app.get("/api/v1/models").json()["models"], json!(["double", "m1"]));
     let r = app.post("/api/v1/models/m1/activate", &json!({}));
