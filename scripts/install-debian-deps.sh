@@ -2,7 +2,11 @@
 # Installs the Debian packages the build and the tests need, if any are missing.
 # Idempotent; does nothing when everything is there.
 set -euo pipefail
-packages=(gcc g++ make python3 python3-pip pkg-config)
+# chromium and chromium-driver: the browser tests (tests/api/browser.rs) drive a headless
+# Chromium over WebDriver. Both come from the same Debian source package, so apt installs
+# matching versions; a fixed version is not pinned because Debian's security archive keeps
+# only the latest build of a browser.
+packages=(gcc g++ make python3 python3-pip pkg-config chromium chromium-driver)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

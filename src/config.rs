@@ -107,15 +107,37 @@ pub struct ServerConfig {
     /// Address to listen on. Anything beyond loopback needs `token`.
     pub bind: String,
     /// Bearer token required by every endpoint that moves the arm or changes state
-    /// (set it with `GAZE_SERVER__TOKEN` rather than in a committed file).
+    /// (set it with `GAZE_SERVER__TOKEN` rather than in a committed file). Always a string,
+    /// whatever it looks like: the environment variable is taken verbatim.
     pub token: Option<String>,
     /// Whether read-only endpoints (state, snapshots, streams, metrics) need the token too.
     /// `/healthz` never does.
     pub protect_reads: bool,
+    /// The URL the daemon is reached at when that is not its own address, e.g. behind a
+    /// reverse proxy (`https://gaze.home.example`): its host is an allowed `Host`, its
+    /// origin an allowed `Origin`.
+    pub public_url: Option<String>,
+    /// Further names the daemon may be reached by (`Host` header), besides IP addresses it
+    /// listens on, `localhost` and the host of `public_url`; e.g. `["gaze.lan"]`.
+    pub allowed_hosts: Vec<String>,
+    /// Web origins other than the daemon's own whose pages may call the API (answered with
+    /// CORS headers), e.g. `["http://homeassistant.local:8123"]`. Requests from any other
+    /// origin are refused with 403.
+    pub allowed_origins: Vec<String>,
     /// Largest request body accepted, bytes.
     pub body_limit_bytes: usize,
     /// Time limit of one request (streams and the WebSocket excepted), seconds.
     pub request_timeout_s: f64,
+    /// Time a connection has to send a complete request head, counted from its opening or
+    /// from the end of its previous response; so it is also the keep-alive idle timeout.
+    pub header_read_timeout_s: f64,
+    /// Time a response (a stream or WebSocket included) may wait for a client that reads
+    /// nothing before its connection is closed, seconds.
+    pub write_timeout_s: f64,
+    /// Most open connections; beyond it a new one is answered 503 and closed.
+    pub max_connections: usize,
+    /// Most open connections from one client IP address.
+    pub max_connections_per_client: usize,
     /// Rate of the state messages on the WebSocket, Hz.
     pub ws_state_hz: f64,
     /// Most WebSocket clients at once.
@@ -132,8 +154,15 @@ impl Default for ServerConfig {
             bind: "127.0.0.1:8080".into(),
             token: None,
             protect_reads: false,
+            public_url: None,
+            allowed_hosts: vec![],
+            allowed_origins: vec![],
             body_limit_bytes: 16 * 1024,
             request_timeout_s: 60.0,
+            header_read_timeout_s: 10.0,
+            write_timeout_s: 30.0,
+            max_connections: 512,
+            max_connections_per_client: 256,
             ws_state_hz: 5.0,
             max_ws_clients: 16,
             max_stream_clients: 8,
@@ -266,6 +295,9 @@ pub enum ConfigError {
     Invalid(String),
 }
 
+/// `GAZE_SERVER__TOKEN` without its prefix.
+const TOKEN_ENV_KEY: &str = "SERVER__TOKEN";
+
 impl Config {
     /// Defaults, then `file` (if given), then `GAZE_…` environment variables.
     pub fn load(file: Option<&Path>) -> Result<Config, ConfigError> {
@@ -276,8 +308,13 @@ impl Config {
             }
             fig = fig.merge(Toml::file(f));
         }
-        let cfg: Config =
-            fig.merge(Env::prefixed("GAZE_").split("__")).extract().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
+        // token is a string whatever it looks like, so it is taken verbatim.
+        fig = fig.merge(Env::prefixed("GAZE_").ignore(&[TOKEN_ENV_KEY]).split("__"));
+        if let Some(token) = Env::var(&format!("GAZE_{TOKEN_ENV_KEY}")) {
+            fig = fig.merge(Serialized::default("server.token", token));
+        }
+        let cfg: Config = fig.extract().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -326,11 +363,14 @@ impl Config {
         if s.token.as_deref().is_some_and(|t| t.trim().len() < 8) {
             return bad("server.token must be at least 8 characters".into());
         }
+        crate::api::guard::Policy::from_config(s).map_err(ConfigError::Invalid)?;
         if !(256..=16 * 1024 * 1024).contains(&s.body_limit_bytes) {
             return bad(format!("server.body_limit_bytes {} must be within 256–16777216", s.body_limit_bytes));
         }
         for (name, v, lo, hi) in [
             ("server.request_timeout_s", s.request_timeout_s, 1.0, 3600.0),
+            ("server.header_read_timeout_s", s.header_read_timeout_s, 0.1, 3600.0),
+            ("server.write_timeout_s", s.write_timeout_s, 0.1, 3600.0),
             ("server.ws_state_hz", s.ws_state_hz, 0.1, 50.0),
             ("server.stream_fps", s.stream_fps, 0.1, 60.0),
             ("service.move_timeout_s", self.service.move_timeout_s, 0.1, 600.0),
@@ -348,6 +388,8 @@ impl Config {
         for (name, v, lo, hi) in [
             ("server.max_ws_clients", s.max_ws_clients, 1, 1024),
             ("server.max_stream_clients", s.max_stream_clients, 1, 1024),
+            ("server.max_connections", s.max_connections, 1, 1_000_000),
+            ("server.max_connections_per_client", s.max_connections_per_client, 1, 1_000_000),
             ("service.motion_queue", sv.motion_queue, 0, 64),
             ("service.max_instruction_chars", sv.max_instruction_chars, 1, 10_000),
             ("service.keep_snapshots", sv.keep_snapshots, 1, 10_000),

@@ -49,12 +49,23 @@ impl ApiError {
     }
 }
 
+/// Longest message sent; messages quote what the client sent (a field name, a number),
+/// which can be long.
+const MAX_MESSAGE_CHARS: usize = 400;
+
+fn shorten(message: String) -> String {
+    match message.char_indices().nth(MAX_MESSAGE_CHARS) {
+        Some((cut, _)) => format!("{}…", &message[..cut]),
+        None => message,
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         if self.status.is_server_error() && self.status != StatusCode::SERVICE_UNAVAILABLE {
             tracing::error!("{} {}: {}", self.status, self.code, self.message);
         }
-        let body = ErrorBody { error: ErrorDetail { code: self.code, message: self.message } };
+        let body = ErrorBody { error: ErrorDetail { code: self.code, message: shorten(self.message) } };
         (self.status, Json(body)).into_response()
     }
 }
@@ -89,46 +100,67 @@ impl From<ServiceError> for ApiError {
     }
 }
 
-/// Whether the request says its body is JSON (or says nothing).
+/// Whether the request says its body is JSON. A body must say so: without a type, a web
+/// page could send it cross-site without a preflight (an untyped blob, a beacon). The
+/// request guard already refuses such bodies; this keeps the extractors safe on their own.
 fn json_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
-    let Some(ct) = headers.get(header::CONTENT_TYPE) else { return Ok(()) };
-    let ct = ct.to_str().unwrap_or("").to_ascii_lowercase();
-    let mime = ct.split(';').next().unwrap_or("").trim();
-    if mime == "application/json" || mime.ends_with("+json") {
-        Ok(())
-    } else {
-        Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            format!("the body must be JSON (content-type: application/json), not {mime}"),
-        ))
+    if super::guard::is_json(headers) {
+        return Ok(());
     }
+    let ct = headers.get(header::CONTENT_TYPE).map(|v| String::from_utf8_lossy(v.as_bytes()).to_ascii_lowercase());
+    let said = match ct.as_deref().map(|c| c.split(';').next().unwrap_or("").trim()) {
+        None | Some("") => "no content type".to_string(),
+        Some(m) => m.chars().take(60).collect(),
+    };
+    Err(ApiError::new(
+        StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        "unsupported_media_type",
+        format!("the body must be JSON (content-type: application/json), not {said}"),
+    ))
 }
 
-/// Parses a JSON body: syntax errors are 400 `malformed_json`, wrong types, missing or
-/// unknown fields are 422 `invalid_field` with serde's message (which names the fields
-/// that are allowed).
+/// Parses a JSON body: syntax errors are 400 `malformed_json`; anything but an object
+/// (serde would take an array for a struct, field by field), wrong types, missing or unknown
+/// fields are 422 `invalid_field` with serde's message (which names the fields that are
+/// allowed).
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(bytes).map_err(|e| {
-        use serde_json::error::Category;
-        match e.classify() {
-            Category::Syntax | Category::Eof | Category::Io => {
-                ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", format!("the body is not valid JSON: {e}"))
-            }
-            Category::Data => ApiError::invalid("invalid_field", format!("the body does not fit this endpoint: {e}")),
-        }
+    use serde_json::error::Category;
+    let malformed = |e: serde_json::Error| {
+        ApiError::new(StatusCode::BAD_REQUEST, "malformed_json", format!("the body is not valid JSON: {e}"))
+    };
+    let first = bytes.iter().find(|b| !b.is_ascii_whitespace()).copied();
+    if first != Some(b'{') {
+        let v: serde_json::Value = serde_json::from_slice(bytes).map_err(malformed)?;
+        let kind = match v {
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::String(_) => "a string",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::Bool(_) => "a boolean",
+            serde_json::Value::Null => "null",
+            serde_json::Value::Object(_) => "an object",
+        };
+        return Err(ApiError::invalid("invalid_field", format!("the body must be a JSON object, not {kind}")));
+    }
+    serde_json::from_slice(bytes).map_err(|e| match e.classify() {
+        Category::Syntax | Category::Eof | Category::Io => malformed(e),
+        Category::Data => ApiError::invalid("invalid_field", format!("the body does not fit this endpoint: {e}")),
     })
 }
 
 async fn body_bytes<S: Send + Sync>(req: Request, state: &S) -> Result<Bytes, ApiError> {
-    json_content_type(req.headers())?;
-    Bytes::from_request(req, state).await.map_err(|r| {
+    let typed = json_content_type(req.headers());
+    let bytes = Bytes::from_request(req, state).await.map_err(|r| {
         if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
             ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", "the request body is over the limit")
         } else {
             ApiError::new(StatusCode::BAD_REQUEST, "bad_body", r.body_text())
         }
-    })
+    })?;
+    // No body needs no type (`POST /pb/reset` without one); any body must be JSON.
+    if !bytes.is_empty() {
+        typed?;
+    }
+    Ok(bytes)
 }
 
 /// A JSON body, rejected in the app's own error format.

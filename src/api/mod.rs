@@ -1,12 +1,15 @@
 //! The HTTP API: an axum router over the service's [`Core`], versioned under `/api/v1`,
 //! with its OpenAPI document generated from the handlers (`/api/v1/openapi.json`), the
-//! control page at `/`, and the middleware every request passes: metrics, bearer-token
-//! auth, body limit and per-request timeout.
+//! control page at `/`, and the middleware every request passes: metrics, the request
+//! policy (`guard`: Host, Origin, CORS, content type), bearer-token auth, body limit and
+//! per-request timeout. `server` is the bounded HTTP/1.1 loop under it all.
 
 pub mod client;
 pub mod daemon;
 pub mod error;
+pub mod guard;
 pub mod routes;
+pub mod server;
 pub mod stream;
 pub mod types;
 
@@ -96,12 +99,18 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 
 /// The whole app: `/api/v1/…`, the OpenAPI document, and the control page at `/`.
 pub fn router(core: Arc<Core>) -> Router {
+    router_with(core, None)
+}
+
+/// The app, with the server's connection counts for `/metrics` when it has them.
+pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>>) -> Router {
     let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
+    let policy = Arc::new(guard::Policy::from_config(&core.cfg.server).expect("server config was validated"));
     let bounded = bounded_routes().layer(middleware::from_fn_with_state(timeout, timeout_layer));
     let (api, doc) =
         OpenApiRouter::with_openapi(ApiDoc::openapi()).nest(PREFIX, bounded.merge(stream_routes())).split_for_parts();
     let doc = Arc::new(doc);
-    Router::new()
+    let mut app = Router::new()
         .merge(api)
         .route(&format!("{PREFIX}/openapi.json"), axum::routing::get(move || async move { Json(doc.as_ref().clone()) }))
         .route("/", axum::routing::get(index))
@@ -110,8 +119,12 @@ pub fn router(core: Arc<Core>) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(core.clone(), auth_layer))
         .layer(DefaultBodyLimit::max(core.cfg.server.body_limit_bytes))
-        .layer(middleware::from_fn_with_state(core.clone(), metrics_layer))
-        .with_state(core)
+        .layer(middleware::from_fn_with_state(policy, guard::guard_layer))
+        .layer(middleware::from_fn_with_state(core.clone(), metrics_layer));
+    if let Some(c) = connections {
+        app = app.layer(axum::Extension(c));
+    }
+    app.with_state(core)
 }
 
 /// The control page, built into the binary.
@@ -143,24 +156,51 @@ async fn timeout_layer(State(limit): State<Duration>, req: Request, next: Next) 
     }
 }
 
+/// The method as a metric label: the standard ones as they are, anything else `other`, so
+/// that invented methods cannot grow the series without bound.
+fn method_label(m: &Method) -> &'static str {
+    match *m {
+        Method::GET => "GET",
+        Method::HEAD => "HEAD",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::PATCH => "PATCH",
+        Method::OPTIONS => "OPTIONS",
+        Method::CONNECT => "CONNECT",
+        Method::TRACE => "TRACE",
+        _ => "other",
+    }
+}
+
 async fn metrics_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
-    let method = req.method().to_string();
+    let method = method_label(req.method());
+    // The route as declared (`/api/v1/jobs/{id}`), never the path as sent.
     let route =
         req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
     let start = Instant::now();
     let resp = next.run(req).await;
-    core.metrics.request(&method, &route, resp.status().as_u16(), start.elapsed().as_secs_f64());
+    core.metrics.request(method, &route, resp.status().as_u16(), start.elapsed().as_secs_f64());
     resp
 }
 
-/// Compares two strings in time independent of where they differ.
-fn same_secret(a: &str, b: &str) -> bool {
-    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Compares a secret in time that depends on neither where it differs nor how long the
+/// given one is: both are hashed first (SHA-256) and the digests compared in full.
+fn same_secret(given: &str, expected: &str) -> bool {
+    use sha2::{Digest, Sha256};
+    let (a, b) = (Sha256::digest(given.as_bytes()), Sha256::digest(expected.as_bytes()));
+    a.iter().zip(b.iter()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The `access_token` of a query string, URL-decoded (the control page encodes it).
+fn query_token(query: &str) -> Option<String> {
+    form_urlencoded::parse(query.as_bytes()).find(|(k, _)| k == "access_token").map(|(_, v)| v.into_owned())
 }
 
 /// With a token configured, every request that changes state needs it (and reads too
 /// when `server.protect_reads`); `/healthz` and the page itself never do. GET requests may
-/// pass it as `?access_token=` for clients that cannot set headers (an `<img>` tag).
+/// pass it as `?access_token=` for clients that cannot set headers (an `<img>` tag, a
+/// browser's WebSocket).
 async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
     let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
     let path = req.uri().path();
@@ -174,11 +214,7 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
-    let query_token = if read {
-        req.uri().query().and_then(|q| q.split('&').find_map(|kv| kv.strip_prefix("access_token=").map(str::to_string)))
-    } else {
-        None
-    };
+    let query_token = if read { req.uri().query().and_then(query_token) } else { None };
     match header_token.or(query_token) {
         Some(t) if same_secret(&t, token) => next.run(req).await,
         Some(_) => ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong").into_response(),
@@ -220,12 +256,41 @@ pub async fn bind(cfg: &crate::config::ServerConfig) -> Result<tokio::net::TcpLi
 }
 
 /// Serves the app on `listener` until `shutdown` resolves, then lets open requests finish
-/// (streams and WebSockets end on the service's shutdown signal).
+/// (streams and WebSockets end on the service's shutdown signal). The connection limits and
+/// timeouts of `[server]` apply (see [`server`]).
 pub async fn serve(
     listener: tokio::net::TcpListener,
     core: Arc<Core>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
-    axum::serve(listener, router(core)).with_graceful_shutdown(shutdown).await?;
+    let conns = Arc::new(server::Connections::new(&core.cfg.server));
+    let app = router_with(core.clone(), Some(conns.clone()));
+    server::run(listener, app, conns, &core.cfg.server, shutdown).await?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn secrets_compare_whole() {
+        assert!(same_secret("s3cret-token", "s3cret-token"));
+        assert!(!same_secret("s3cret-toke", "s3cret-token"));
+        assert!(!same_secret("s3cret-tokeN", "s3cret-token"));
+        assert!(!same_secret("", "s3cret-token"));
+    }
+
+    #[test]
+    fn query_tokens_are_url_decoded() {
+        assert_eq!(query_token("a=1&access_token=ab%2Bc%2F%3D%3D").as_deref(), Some("ab+c/=="));
+        assert_eq!(query_token("access_token=x").as_deref(), Some("x"));
+        assert_eq!(query_token("other=1"), None);
+    }
+
+    #[test]
+    fn invented_methods_share_one_label() {
+        assert_eq!(method_label(&Method::from_bytes(b"XM0001").unwrap()), "other");
+        assert_eq!(method_label(&Method::POST), "POST");
+    }
 }

@@ -460,8 +460,14 @@ pub async fn healthz(State(core): S) -> Json<Health> {
 /// Prometheus metrics.
 #[utoipa::path(get, path = "/metrics", tag = "state",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
-pub async fn metrics(State(core): S) -> Response {
-    let text = core.metrics.render(&core.gauges());
+pub async fn metrics(
+    State(core): S,
+    connections: Option<axum::Extension<Arc<super::server::Connections>>>,
+) -> Response {
+    let mut text = core.metrics.render(&core.gauges());
+    if let Some(axum::Extension(c)) = connections {
+        c.render(&mut text);
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
 

@@ -20,24 +20,54 @@ use super::types::StateResponse;
 use crate::service::events::Event;
 use crate::service::Core;
 
-/// Counts a client for as long as it is connected.
-struct ClientSlot<'a>(&'a AtomicUsize);
+/// Which bounded kind of long-lived client a slot is for.
+#[derive(Debug, Clone, Copy)]
+enum SlotKind {
+    WebSocket,
+    Stream,
+}
 
-impl Drop for ClientSlot<'_> {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::SeqCst);
+impl SlotKind {
+    fn counter(self, core: &Core) -> &AtomicUsize {
+        match self {
+            SlotKind::WebSocket => &core.ws_clients,
+            SlotKind::Stream => &core.stream_clients,
+        }
     }
 }
 
-/// Takes a slot of `counter` if fewer than `max` are taken.
-fn take_slot(counter: &AtomicUsize, max: usize, what: &str) -> Result<(), ApiError> {
-    counter.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1)).map(|_| ()).map_err(|_| {
-        ApiError::new(
-            StatusCode::TOO_MANY_REQUESTS,
-            "too_many_clients",
-            format!("{max} {what} clients are connected already (the limit); close one and retry"),
-        )
-    })
+/// A taken client slot, given back when dropped, however the client ends: the stream or
+/// the session finishing, the response dropped unsent, or an upgrade that never completes
+/// (the handshake reset before the 101: the upgrade callback is dropped without running).
+struct ClientSlot {
+    core: Arc<Core>,
+    kind: SlotKind,
+}
+
+impl ClientSlot {
+    /// Takes a slot if fewer than the configured maximum are taken.
+    fn take(core: &Arc<Core>, kind: SlotKind) -> Result<ClientSlot, ApiError> {
+        let (max, what) = match kind {
+            SlotKind::WebSocket => (core.cfg.server.max_ws_clients, "WebSocket"),
+            SlotKind::Stream => (core.cfg.server.max_stream_clients, "stream"),
+        };
+        kind.counter(core)
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
+            .map(|_| ClientSlot { core: core.clone(), kind })
+            .map_err(|_| {
+                ApiError::new(
+                    StatusCode::TOO_MANY_REQUESTS,
+                    "too_many_clients",
+                    format!("{max} {what} clients are connected already (the limit); close one and retry"),
+                )
+            })
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.kind.counter(&self.core).fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 const BOUNDARY: &str = "gazeframe";
@@ -51,7 +81,7 @@ const BOUNDARY: &str = "gazeframe";
         (status = 429, description = "Too many stream clients", body = ErrorBody),
     ))]
 pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> {
-    take_slot(&core.stream_clients, core.cfg.server.max_stream_clients, "stream")?;
+    let slot = ClientSlot::take(&core, SlotKind::Stream)?;
     let period = Duration::from_secs_f64(1.0 / core.cfg.server.stream_fps);
     let frames = core.camera.watch();
     let shutdown = core.shutdown.clone();
@@ -61,11 +91,11 @@ pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> 
         tick: tokio::time::Interval,
         last_seq: Option<u64>,
         // Dropped with the stream (client gone, or shutdown): gives the slot back.
-        _slot: OwnedSlot,
+        _slot: ClientSlot,
     }
     let mut tick = tokio::time::interval(period);
     tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
-    let st = St { frames, shutdown, tick, last_seq: None, _slot: OwnedSlot(core.clone()) };
+    let st = St { frames, shutdown, tick, last_seq: None, _slot: slot };
     let stream = futures_util::stream::unfold(st, |mut st| async move {
         loop {
             tokio::select! {
@@ -101,15 +131,6 @@ pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> 
         .into_response())
 }
 
-/// A stream client's slot, released when the stream is dropped.
-struct OwnedSlot(Arc<Core>);
-
-impl Drop for OwnedSlot {
-    fn drop(&mut self) {
-        self.0.stream_clients.fetch_sub(1, Ordering::SeqCst);
-    }
-}
-
 /// What the WebSocket sends: the state at a steady rate, and every event.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
@@ -141,10 +162,11 @@ pub async fn ws(
     let upgrade = upgrade.map_err(|e| {
         ApiError::new(StatusCode::BAD_REQUEST, "websocket_required", format!("connect with a WebSocket client: {e}"))
     })?;
-    take_slot(&core.ws_clients, core.cfg.server.max_ws_clients, "WebSocket")?;
+    let slot = ClientSlot::take(&core, SlotKind::WebSocket)?;
+    // The slot moves into the callback: if the upgrade fails, axum drops the callback
+    // unrun, and the slot with it.
     Ok(upgrade.max_message_size(64 * 1024).on_upgrade(move |socket| async move {
-        let slot_core = core.clone();
-        let _slot = ClientSlot(&slot_core.ws_clients);
+        let _slot = slot;
         session(core, socket).await;
     }))
 }

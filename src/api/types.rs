@@ -33,11 +33,35 @@ pub struct LookRequest {
 #[derive(Debug, Clone, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PoseRequest {
-    /// Joints 1–4, degrees, within the configured working range.
+    /// Joints 1–4, degrees, within the configured working range (5 and 6 are held).
+    #[serde(deserialize_with = "four_joints")]
     pub joints: [f64; N_CONTROLLED],
     /// Wait for the arm to get there (default); `false` answers 202 with a job.
     #[serde(default = "yes")]
     pub wait: bool,
+}
+
+/// Joints 1–4 from a JSON array of any length, so that five or six angles (as pymycobot
+/// takes them) get a message that says what is expected rather than serde's "trailing
+/// characters".
+fn four_joints<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; N_CONTROLLED], D::Error> {
+    let v = Vec::<f64>::deserialize(d)?;
+    v.as_slice().try_into().map_err(|_| {
+        serde::de::Error::custom(format!(
+            "joints takes the {N_CONTROLLED} angles of joints 1–{N_CONTROLLED} in degrees, not {}{}",
+            v.len(),
+            if v.len() > N_CONTROLLED { "; joints 5 and 6 are held by the daemon (arm.limits.hold)" } else { "" }
+        ))
+    })
+}
+
+/// A number for a message: short whatever its size (`1e308`, not 309 digits).
+pub fn short_number(x: f64) -> String {
+    if x.is_finite() && x != 0.0 && !(1e-4..1e9).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
 }
 
 /// `POST /explore`.
@@ -273,7 +297,10 @@ pub fn check_seconds(seconds: f64, max: f64) -> Result<(), ApiError> {
     if seconds.is_finite() && seconds > 0.0 && seconds <= max {
         Ok(())
     } else {
-        Err(ApiError::invalid("out_of_range", format!("seconds {seconds} must be a number in (0, {max}]")))
+        Err(ApiError::invalid(
+            "out_of_range",
+            format!("seconds {} must be a number in (0, {max}]", short_number(seconds)),
+        ))
     }
 }
 

@@ -33,8 +33,17 @@ pub enum ArmError {
 pub enum LimitError {
     #[error("joint {joint} angle {value} is not a finite number")]
     NotFinite { joint: usize, value: f64 },
-    #[error("joint {joint} angle {value}° is outside its range [{min}°, {max}°]")]
+    #[error("joint {joint} angle {}° is outside its range [{min}°, {max}°]", short_angle(.value))]
     OutOfRange { joint: usize, value: f64, min: f64, max: f64 },
+}
+
+/// An angle for a message: `1e308`, not its 309 digits.
+fn short_angle(v: &f64) -> String {
+    if v.abs() >= 1e6 {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
 }
 
 /// Inclusive range of one joint, degrees.

@@ -172,3 +172,59 @@ fn binding_beyond_loopback_needs_a_token() {
     cfg.server.token = None;
     assert!(gaze::api::checked_bind(&cfg.server).is_ok());
 }
+
+#[test]
+fn only_json_objects_are_request_bodies() {
+    let app = spawn_app();
+    let j = "application/json";
+    let env_before = app.get("/api/v1/sim/state").json()["env"].clone();
+    for (path, body) in [
+        ("/api/v1/look", r#"["find the mug"]"#),
+        ("/api/v1/pose", "[[0,0,0,0]]"),
+        ("/api/v1/sim/state", r#"["E1"]"#),
+        ("/api/v1/trials", r#"["x",{},1]"#),
+        ("/api/v1/pb/reset", "[]"),
+        ("/api/v1/explore", "5"),
+        ("/api/v1/look", r#""find the mug""#),
+        ("/api/v1/pb/reset", "null"),
+    ] {
+        let m = assert_error(&app.post_raw(path, j, body.as_bytes(), &[]), 422, "invalid_field");
+        assert!(m.contains("must be a JSON object"), "{path} {body}: {m}");
+    }
+    // Still malformed when it is not JSON at all.
+    assert_error(&app.post_raw("/api/v1/look", j, b"[\"find", &[]), 400, "malformed_json");
+    assert!(!app.arm_commanded(), "no look or pose ran");
+    assert_eq!(app.get("/api/v1/sim/state").json()["env"], env_before, "the room did not change");
+    assert!(app.get("/api/v1/trials").json()["trials"].as_array().unwrap().is_empty(), "no trial started");
+}
+
+#[test]
+fn joint_counts_other_than_four_are_named() {
+    let app = spawn_app();
+    for joints in [json!([0, 0, 0, 0, 0]), json!([0, 0, 0, 0, 0, 0])] {
+        let n = joints.as_array().unwrap().len();
+        let m = assert_error(&app.post("/api/v1/pose", &json!({ "joints": joints })), 422, "invalid_field");
+        assert!(m.contains("4 angles") && m.contains(&format!("not {n}")), "{m}");
+        assert!(m.contains("joints 5 and 6 are held"), "{m}");
+    }
+    let m = assert_error(&app.post("/api/v1/pose", &json!({ "joints": [0, 0, 0] })), 422, "invalid_field");
+    assert!(m.contains("not 3") && !m.contains("held"), "{m}");
+    assert!(!app.arm_commanded());
+}
+
+#[test]
+fn huge_numbers_make_short_messages() {
+    let app = spawn_app();
+    let j = "application/json";
+    let m = assert_error(&app.post_raw("/api/v1/pose", j, b"{\"joints\": [1e308, 0, 0, 0]}", &[]), 422, "out_of_range");
+    assert!(m.contains("1e308") && m.len() < 120, "{m}");
+    let m = assert_error(&app.post_raw("/api/v1/explore", j, b"{\"seconds\": 1e300}", &[]), 422, "out_of_range");
+    assert!(m.contains("1e300") && m.len() < 120, "{m}");
+    // Whatever serde quotes (a number of the wrong type, a long unknown field), a message
+    // stays short.
+    let m = assert_error(&app.post_raw("/api/v1/look", j, b"{\"instruction\": 1e308}", &[]), 422, "invalid_field");
+    assert!(m.chars().count() <= 401, "{} characters", m.chars().count());
+    let long = format!("{{\"{}\": 1}}", "x".repeat(5000));
+    let m = assert_error(&app.post_raw("/api/v1/look", j, long.as_bytes(), &[]), 422, "invalid_field");
+    assert!(m.chars().count() <= 401, "{} characters", m.chars().count());
+}

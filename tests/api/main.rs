@@ -1,8 +1,11 @@
 //! The daemon over real HTTP on a free loopback port, the simulator behind it and a brain
 //! test double (see `support::DoubleBrain`) in place of SPNPB.
 
+mod browser;
+mod connections;
 mod errors;
 mod look;
+mod security;
 mod streams;
 mod support;
 mod training;

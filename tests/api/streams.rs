@@ -96,7 +96,7 @@ fn too_many_stream_clients_are_refused() {
     opts.cfg.server.max_stream_clients = 1;
     let app = spawn_with(opts);
     let mut first = TcpStream::connect(app.addr).unwrap();
-    write!(first, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    write!(first, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();
     let mut buf = [0u8; 12];
     first.read_exact(&mut buf).unwrap();
     assert_eq!(&buf, b"HTTP/1.1 200");

@@ -539,3 +539,80 @@ impl Drop for App {
         }
     }
 }
+
+/// A reply read off a raw socket.
+#[derive(Debug)]
+pub struct RawReply {
+    pub status: u16,
+    /// Header names in lower case.
+    pub headers: Vec<(String, String)>,
+    pub body: Vec<u8>,
+}
+
+impl RawReply {
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
+    }
+    pub fn json(&self) -> Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
+    }
+    /// The error code (and checks the error shape).
+    pub fn code(&self) -> String {
+        let v = self.json();
+        assert!(v["error"]["message"].as_str().is_some_and(|m| !m.is_empty()), "no message in {v}");
+        v["error"]["code"].as_str().unwrap_or_else(|| panic!("no error code in {v}")).to_string()
+    }
+}
+
+/// Reads one HTTP/1.1 response (head, then a body of `content-length` bytes, or none when
+/// it has no length: a 101 or a stream) from `s`.
+pub fn read_reply(s: &mut std::net::TcpStream) -> std::io::Result<RawReply> {
+    use std::io::Read;
+    let mut head = Vec::new();
+    let mut byte = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        if s.read(&mut byte)? == 0 {
+            return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "closed before a reply"));
+        }
+        head.push(byte[0]);
+    }
+    let text = String::from_utf8_lossy(&head).to_string();
+    let mut lines = text.split("\r\n");
+    let status = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
+        .collect();
+    let len = headers.iter().find(|(k, _)| k == "content-length").and_then(|(_, v)| v.parse().ok()).unwrap_or(0);
+    let mut body = vec![0; len];
+    s.read_exact(&mut body)?;
+    Ok(RawReply { status, headers, body })
+}
+
+impl App {
+    /// Sends `request` as it is over a new connection and reads the reply (10 s at most).
+    pub fn raw(&self, request: &str) -> RawReply {
+        use std::io::Write;
+        let mut s = std::net::TcpStream::connect(self.addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(request.as_bytes()).unwrap();
+        read_reply(&mut s).unwrap_or_else(|e| panic!("no reply to {request:?}: {e}"))
+    }
+
+    /// The `Host` header a client of this daemon sends.
+    pub fn host(&self) -> String {
+        self.addr.to_string()
+    }
+
+    /// The value of one series of `/metrics`, 0 when it is not there yet.
+    pub fn metric(&self, series: &str) -> f64 {
+        let t = String::from_utf8(self.get("/api/v1/metrics").body).unwrap();
+        t.lines().find_map(|l| l.strip_prefix(series).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
+    }
+
+    /// Whether the arm has been sent anywhere since the start.
+    pub fn arm_commanded(&self) -> bool {
+        self.core.arm.snapshot().commanded.is_some()
+    }
+}

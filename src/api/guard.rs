@@ -1,0 +1,354 @@
+//! What a request must look like before any handler sees it, so that a web page the user
+//! happens to visit cannot drive the arm:
+//!
+//! - `Host` must name the daemon: an IP address of the connection's own end, `localhost`, the
+//!   host of `server.public_url` or one of `server.allowed_hosts` (421 otherwise). A DNS
+//!   rebinding page always sends its own name, so it is refused here.
+//! - `Origin`, when a browser sends one, must be the daemon's own origin, that of
+//!   `server.public_url` or one of `server.allowed_origins` (403 otherwise), for HTTP and
+//!   for the WebSocket upgrade. Clients that are not browsers (curl, Home Assistant, `gaze
+//!   look`) send none and are not affected.
+//! - CORS: a preflight from an allowed foreign origin is answered with the methods and
+//!   headers the API takes; one from any other origin gets 403 and no CORS headers.
+//! - A request that changes state and carries a body must say `Content-Type:
+//!   application/json` (415 otherwise): the bodies a page can send without a preflight
+//!   (`text/plain`, forms, untyped blobs, beacons) never reach a handler.
+//! - A declared `Content-Length` over `server.body_limit_bytes` is answered 413 at once,
+//!   without waiting for the body.
+
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
+
+use axum::extract::{Request, State};
+use axum::http::uri::Authority;
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+
+use super::error::ApiError;
+use crate::config::ServerConfig;
+
+/// The two ends of the TCP connection a request came on (set by the server loop).
+#[derive(Debug, Clone, Copy)]
+pub struct ConnInfo {
+    pub local: SocketAddr,
+    pub peer: SocketAddr,
+}
+
+/// An origin as browsers send it: scheme, lower-case host, port (the scheme's default when
+/// left out).
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Origin {
+    scheme: String,
+    host: String,
+    port: u16,
+}
+
+impl Origin {
+    fn parse(s: &str) -> Option<Origin> {
+        let (scheme, rest) = s.split_once("://")?;
+        let scheme = scheme.to_ascii_lowercase();
+        let default = match scheme.as_str() {
+            "http" => 80,
+            "https" => 443,
+            _ => return None,
+        };
+        // An origin has no path, query or user part; a trailing '/' is tolerated in
+        // configuration.
+        let rest = rest.strip_suffix('/').unwrap_or(rest);
+        if rest.is_empty() || rest.contains(['/', '?', '#', '@']) {
+            return None;
+        }
+        let a: Authority = rest.parse().ok()?;
+        Some(Origin { scheme, host: normal_host(a.host()), port: a.port_u16().unwrap_or(default) })
+    }
+
+    fn ascii(&self) -> String {
+        let default = if self.scheme == "https" { 443 } else { 80 };
+        if self.port == default {
+            format!("{}://{}", self.scheme, self.host)
+        } else {
+            format!("{}://{}:{}", self.scheme, self.host, self.port)
+        }
+    }
+}
+
+/// The origin of a URL: its scheme and authority, without path, query or fragment.
+fn url_origin(url: &str) -> Option<Origin> {
+    let (scheme, rest) = url.split_once("://")?;
+    let end = rest.find(['/', '?', '#']).unwrap_or(rest.len());
+    Origin::parse(&url[..scheme.len() + 3 + end])
+}
+
+/// Lower case, without a trailing dot (`LOCALHOST.` is `localhost`).
+fn normal_host(h: &str) -> String {
+    h.trim_end_matches('.').to_ascii_lowercase()
+}
+
+/// An IP address written as a host: `127.0.0.1` or `[::1]`.
+fn host_ip(host: &str) -> Option<IpAddr> {
+    let bare = host.strip_prefix('[').and_then(|h| h.strip_suffix(']')).unwrap_or(host);
+    bare.parse::<IpAddr>().ok().map(|ip| ip.to_canonical())
+}
+
+/// The request policy of `[server]`, parsed once.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    /// Host names (not IP addresses) that name the daemon.
+    hosts: Vec<String>,
+    /// Foreign origins whose pages may call the API.
+    origins: Vec<Origin>,
+    /// The bind address, for requests that come without a [`ConnInfo`].
+    bind_ip: Option<IpAddr>,
+    body_limit: usize,
+}
+
+impl Policy {
+    /// Checks and parses `server.public_url`, `allowed_hosts` and `allowed_origins`.
+    pub fn from_config(cfg: &ServerConfig) -> Result<Policy, String> {
+        let mut hosts = vec!["localhost".to_string()];
+        let mut origins = vec![];
+        if let Some(url) = &cfg.public_url {
+            let o = url_origin(url)
+                .ok_or_else(|| format!("server.public_url \"{url}\" is not a URL like https://gaze.example"))?;
+            hosts.push(o.host.clone());
+            origins.push(o);
+        }
+        for h in &cfg.allowed_hosts {
+            let ok = !h.is_empty()
+                && h.len() <= 253
+                && h.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
+            if !ok {
+                return Err(format!(
+                    "server.allowed_hosts: \"{h}\" is not a host name (letters, digits, '.', '-'; no port, no scheme)"
+                ));
+            }
+            hosts.push(normal_host(h));
+        }
+        for o in &cfg.allowed_origins {
+            origins.push(Origin::parse(o).ok_or_else(|| {
+                format!("server.allowed_origins: \"{o}\" is not an origin like http://homeassistant.local:8123")
+            })?);
+        }
+        let bind_ip = cfg.bind.parse::<SocketAddr>().ok().map(|a| a.ip().to_canonical());
+        Ok(Policy { hosts, origins, bind_ip, body_limit: cfg.body_limit_bytes })
+    }
+
+    /// Whether `host` (the `Host` header's host part) names this daemon, for a request on
+    /// `conn`.
+    fn host_allowed(&self, host: &str, conn: Option<&ConnInfo>) -> bool {
+        if let Some(ip) = host_ip(host) {
+            // An address cannot be rebound: a browser sends one only when the page itself was
+            // loaded from that address. Accept the address the request came in on (the bind
+            // address, or with a wildcard bind whichever interface it is) and loopback for
+            // loopback connections.
+            let local = conn.map(|c| c.local.ip().to_canonical()).or(self.bind_ip);
+            return match local {
+                Some(l) if l.is_unspecified() => true,
+                Some(l) => ip == l || (ip.is_loopback() && l.is_loopback()),
+                None => ip.is_loopback(),
+            };
+        }
+        let h = normal_host(host);
+        self.hosts.contains(&h)
+    }
+
+    /// Whether `origin` is the daemon's own (same host and port as `host`) or allowed.
+    fn origin_allowed(&self, origin: &Origin, host: Option<&Authority>) -> bool {
+        let same = host.is_some_and(|a| {
+            let default = if origin.scheme == "https" { 443 } else { 80 };
+            normal_host(a.host()) == origin.host && a.port_u16().unwrap_or(default) == origin.port
+        });
+        same || self.foreign_allowed(origin)
+    }
+
+    fn foreign_allowed(&self, origin: &Origin) -> bool {
+        self.origins.contains(origin)
+    }
+}
+
+/// The request's authority: `Host`, or the URI's for absolute-form requests.
+fn authority(req: &Request) -> Result<Option<Authority>, ApiError> {
+    match req.headers().get(header::HOST) {
+        Some(v) => {
+            let a = v.to_str().ok().and_then(|s| s.parse::<Authority>().ok()).filter(|a| !a.as_str().contains('@'));
+            a.map(Some)
+                .ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "bad_host", "the Host header is not a host"))
+        }
+        None => Ok(req.uri().authority().cloned()),
+    }
+}
+
+fn has_body(headers: &HeaderMap) -> bool {
+    headers.contains_key(header::TRANSFER_ENCODING)
+        || headers
+            .get(header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|v| v.trim().parse::<u64>().map_or(true, |n| n > 0))
+}
+
+/// `application/json` or `application/<something>+json`, with any parameters.
+pub fn is_json(headers: &HeaderMap) -> bool {
+    let ct = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
+    let mime = ct.split(';').next().unwrap_or("").trim();
+    mime == "application/json" || (mime.starts_with("application/") && mime.ends_with("+json"))
+}
+
+/// A client's text, kept short for messages.
+fn short(s: &str) -> String {
+    if s.chars().count() > 100 {
+        format!("{}…", s.chars().take(100).collect::<String>())
+    } else {
+        s.to_string()
+    }
+}
+
+const ALLOW_METHODS: &str = "GET, POST";
+const ALLOW_HEADERS: &str = "authorization, content-type";
+
+/// The middleware: refuses what [`Policy`] does not allow, answers CORS preflights, and adds
+/// CORS headers to replies to allowed foreign origins.
+pub async fn guard_layer(State(policy): State<Arc<Policy>>, req: Request, next: Next) -> Response {
+    let host = match authority(&req) {
+        Ok(h) => h,
+        Err(e) => return e.into_response(),
+    };
+    if let Some(h) = &host {
+        if !policy.host_allowed(h.host(), req.extensions().get::<ConnInfo>()) {
+            return ApiError::new(
+                StatusCode::MISDIRECTED_REQUEST,
+                "host_not_allowed",
+                format!(
+                    "this daemon does not answer to the name \"{}\"; use its address or localhost, or add the name to server.allowed_hosts",
+                    short(h.host())
+                ),
+            )
+            .into_response();
+        }
+    }
+    let mut cors = None;
+    if let Some(raw) = req.headers().get(header::ORIGIN) {
+        let origin = raw.to_str().ok().and_then(Origin::parse);
+        let allowed = origin.as_ref().is_some_and(|o| policy.origin_allowed(o, host.as_ref()));
+        if !allowed {
+            return ApiError::new(
+                StatusCode::FORBIDDEN,
+                "origin_not_allowed",
+                format!(
+                    "requests from pages of another origin ({}) are refused; add it to server.allowed_origins to allow it",
+                    short(&String::from_utf8_lossy(raw.as_bytes()))
+                ),
+            )
+            .into_response();
+        }
+        cors = origin.filter(|o| policy.foreign_allowed(o)).map(|o| o.ascii());
+        if req.method() == Method::OPTIONS && req.headers().contains_key(header::ACCESS_CONTROL_REQUEST_METHOD) {
+            // A preflight (only foreign origins send them; the own origin never needs one).
+            let mut resp = StatusCode::NO_CONTENT.into_response();
+            let h = resp.headers_mut();
+            if let Some(o) = &cors {
+                h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, HeaderValue::from_str(o).expect("an origin is ASCII"));
+                h.insert(header::ACCESS_CONTROL_ALLOW_METHODS, HeaderValue::from_static(ALLOW_METHODS));
+                h.insert(header::ACCESS_CONTROL_ALLOW_HEADERS, HeaderValue::from_static(ALLOW_HEADERS));
+                h.insert(header::ACCESS_CONTROL_MAX_AGE, HeaderValue::from_static("600"));
+            }
+            h.insert(header::VARY, HeaderValue::from_static("origin"));
+            return resp;
+        }
+    }
+    let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if !reads && has_body(req.headers()) && !is_json(req.headers()) {
+        return ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            "a request body must be JSON, sent with content-type: application/json",
+        )
+        .into_response();
+    }
+    let declared = req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.trim().parse::<u64>().ok());
+    if declared.is_some_and(|n| n > policy.body_limit as u64) {
+        return ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body_too_large",
+            format!("the request body is over the limit of {} bytes", policy.body_limit),
+        )
+        .into_response();
+    }
+    let mut resp = next.run(req).await;
+    if let Some(o) = cors {
+        let h = resp.headers_mut();
+        h.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, HeaderValue::from_str(&o).expect("an origin is ASCII"));
+        h.append(header::VARY, HeaderValue::from_static("origin"));
+    }
+    resp
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn policy(f: impl FnOnce(&mut ServerConfig)) -> Policy {
+        let mut cfg = ServerConfig::default();
+        f(&mut cfg);
+        Policy::from_config(&cfg).unwrap()
+    }
+
+    fn conn(local: &str) -> ConnInfo {
+        ConnInfo { local: local.parse().unwrap(), peer: "127.0.0.1:5000".parse().unwrap() }
+    }
+
+    #[test]
+    fn origins_parse_to_scheme_host_and_effective_port() {
+        let o = Origin::parse("HTTP://LocalHost:8080").unwrap();
+        assert_eq!((o.scheme.as_str(), o.host.as_str(), o.port), ("http", "localhost", 8080));
+        assert_eq!(Origin::parse("https://gaze.example").unwrap().port, 443);
+        assert_eq!(Origin::parse("http://[::1]:8080").unwrap().host, "[::1]");
+        for bad in ["null", "file://", "ftp://x", "http://a/b", "http://u@h", "http://", "x"] {
+            assert!(Origin::parse(bad).is_none(), "{bad}");
+        }
+        assert_eq!(Origin::parse("http://h:80").unwrap().ascii(), "http://h");
+    }
+
+    #[test]
+    fn hosts_are_addresses_of_the_connection_localhost_or_configured() {
+        let p = policy(|c| {
+            c.public_url = Some("https://gaze.example/ui/".into());
+            c.allowed_hosts = vec!["Gaze.LAN".into()];
+        });
+        let lo = conn("127.0.0.1:8080");
+        for ok in ["127.0.0.1", "localhost", "LOCALHOST.", "gaze.example", "gaze.lan", "[::1]", "127.0.0.2"] {
+            assert!(p.host_allowed(ok, Some(&lo)), "{ok}");
+        }
+        for bad in ["attacker.example", "localhost.attacker.example", "192.168.1.5", "gaze.example.evil"] {
+            assert!(!p.host_allowed(bad, Some(&lo)), "{bad}");
+        }
+        // Listening on every interface: the address a LAN client used is the connection's.
+        let lan = conn("192.168.1.5:8080");
+        assert!(p.host_allowed("192.168.1.5", Some(&lan)));
+        assert!(!p.host_allowed("10.0.0.1", Some(&lan)));
+        assert!(p.host_allowed("192.168.1.5", Some(&conn("[::ffff:192.168.1.5]:8080"))), "mapped v4");
+    }
+
+    #[test]
+    fn the_own_origin_is_same_host_and_port() {
+        let p = policy(|c| c.allowed_origins = vec!["http://ha.local:8123/".into()]);
+        let host: Authority = "localhost:8080".parse().unwrap();
+        let o = |s: &str| Origin::parse(s).unwrap();
+        assert!(p.origin_allowed(&o("http://localhost:8080"), Some(&host)));
+        assert!(!p.origin_allowed(&o("http://localhost:8081"), Some(&host)));
+        assert!(!p.origin_allowed(&o("http://evil.example"), Some(&host)));
+        assert!(p.origin_allowed(&o("http://ha.local:8123"), Some(&host)));
+        let plain: Authority = "gaze.example".parse().unwrap();
+        assert!(p.origin_allowed(&o("https://gaze.example"), Some(&plain)), "TLS at a proxy");
+    }
+
+    #[test]
+    fn bad_configuration_is_named() {
+        let err = |cfg: ServerConfig| Policy::from_config(&cfg).unwrap_err();
+        let d = ServerConfig::default;
+        assert!(err(ServerConfig { allowed_origins: vec!["homeassistant.local".into()], ..d() })
+            .contains("allowed_origins"));
+        assert!(err(ServerConfig { allowed_hosts: vec!["http://x".into()], ..d() }).contains("allowed_hosts"));
+        assert!(err(ServerConfig { public_url: Some("gaze.example".into()), ..d() }).contains("public_url"));
+    }
+}

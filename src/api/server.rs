@@ -1,0 +1,402 @@
+//! The HTTP/1.1 server loop under the router, bounded so that no client can exhaust it:
+//!
+//! - at most `server.max_connections` open connections, and `server.max_connections_per_client`
+//!   from one IP address; a connection beyond either is answered `503 too_many_connections`
+//!   and closed at once, so the listener keeps accepting and file descriptors stay free;
+//! - a request head must arrive within `server.header_read_timeout_s` of the connection
+//!   opening or of the previous response ending (hyper's header timer, which is not reset
+//!   by each byte): slow, partial and idle keep-alive connections are closed;
+//! - a response whose client reads nothing for `server.write_timeout_s` (a stalled stream,
+//!   a WebSocket nobody reads) ends with its connection;
+//! - a connection's count is held by its socket, so it lasts as long as the socket does,
+//!   a WebSocket after its upgrade included.
+//!
+//! HTTP/2 is not served: no browser speaks it over plain HTTP, and HTTP/1.1 keeps one
+//! request per connection at a time.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::io;
+use std::net::IpAddr;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::Duration;
+
+use axum::extract::{ConnectInfo, Request};
+use axum::Router;
+use hyper::body::Incoming;
+use hyper_util::rt::{TokioIo, TokioTimer};
+use hyper_util::service::TowerToHyperService;
+use tokio::io::{AsyncRead, AsyncWrite, AsyncWriteExt, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{watch, Semaphore};
+use tokio::time::Sleep;
+use tower::ServiceExt;
+
+use super::guard::ConnInfo;
+use crate::config::ServerConfig;
+
+/// Largest request head (and read buffer) of a connection. Generous for cookies that other
+/// `localhost` apps may have set; bounds the memory one connection can hold.
+const MAX_HEAD_BYTES: usize = 64 * 1024;
+
+/// How many refused connections may linger at once to read out the client's request, so
+/// that the client sees the 503 rather than a reset. Beyond that they are closed at once.
+const LINGERING_REFUSALS: usize = 64;
+
+/// How long a refused connection lingers at most.
+const LINGER: Duration = Duration::from_secs(2);
+
+/// How long a shutdown waits for open requests to finish.
+const DRAIN: Duration = Duration::from_secs(10);
+
+/// Why a connection was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// `server.max_connections` are open.
+    Total,
+    /// `server.max_connections_per_client` are open from the same address.
+    PerClient,
+}
+
+#[derive(Debug, Default)]
+struct Counts {
+    open: usize,
+    by_client: HashMap<IpAddr, usize>,
+}
+
+/// The open connections, shared by the server loop and `/metrics`.
+#[derive(Debug)]
+pub struct Connections {
+    max: usize,
+    per_client: usize,
+    counts: Mutex<Counts>,
+    accepted: AtomicU64,
+    refused_total: AtomicU64,
+    refused_per_client: AtomicU64,
+}
+
+impl Connections {
+    pub fn new(cfg: &ServerConfig) -> Connections {
+        Connections {
+            max: cfg.max_connections,
+            per_client: cfg.max_connections_per_client,
+            counts: Mutex::default(),
+            accepted: AtomicU64::new(0),
+            refused_total: AtomicU64::new(0),
+            refused_per_client: AtomicU64::new(0),
+        }
+    }
+
+    /// Counts a new connection from `ip` in, if the limits allow it.
+    pub fn admit(self: &Arc<Self>, ip: IpAddr) -> Result<ConnSlot, Refusal> {
+        let ip = ip.to_canonical();
+        let mut c = self.counts.lock().expect("connection counts");
+        let refusal = if c.open >= self.max {
+            Some((Refusal::Total, &self.refused_total))
+        } else if c.by_client.get(&ip).copied().unwrap_or(0) >= self.per_client {
+            Some((Refusal::PerClient, &self.refused_per_client))
+        } else {
+            None
+        };
+        if let Some((why, counter)) = refusal {
+            counter.fetch_add(1, Ordering::Relaxed);
+            return Err(why);
+        }
+        c.open += 1;
+        *c.by_client.entry(ip).or_default() += 1;
+        self.accepted.fetch_add(1, Ordering::Relaxed);
+        Ok(ConnSlot { conns: self.clone(), ip })
+    }
+
+    /// Open connections now.
+    pub fn open(&self) -> usize {
+        self.counts.lock().expect("connection counts").open
+    }
+
+    /// Appends the connection series to a Prometheus text exposition.
+    pub fn render(&self, out: &mut String) {
+        use std::fmt::Write;
+        let (open, clients) = {
+            let c = self.counts.lock().expect("connection counts");
+            (c.open, c.by_client.len())
+        };
+        let _ = writeln!(out, "# HELP gaze_http_connections Open HTTP connections, WebSockets included.");
+        let _ = writeln!(out, "# TYPE gaze_http_connections gauge\ngaze_http_connections {open}");
+        let _ =
+            writeln!(out, "# HELP gaze_http_connections_max The limit of open connections (server.max_connections).");
+        let _ = writeln!(out, "# TYPE gaze_http_connections_max gauge\ngaze_http_connections_max {}", self.max);
+        let _ = writeln!(out, "# HELP gaze_http_clients Client addresses with an open connection.");
+        let _ = writeln!(out, "# TYPE gaze_http_clients gauge\ngaze_http_clients {clients}");
+        let _ = writeln!(out, "# HELP gaze_http_connections_accepted_total Connections accepted.");
+        let _ = writeln!(
+            out,
+            "# TYPE gaze_http_connections_accepted_total counter\ngaze_http_connections_accepted_total {}",
+            self.accepted.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "# HELP gaze_http_connections_refused_total Connections answered 503 and closed, by the limit they hit."
+        );
+        let _ = writeln!(out, "# TYPE gaze_http_connections_refused_total counter");
+        let _ = writeln!(
+            out,
+            "gaze_http_connections_refused_total{{limit=\"total\"}} {}",
+            self.refused_total.load(Ordering::Relaxed)
+        );
+        let _ = writeln!(
+            out,
+            "gaze_http_connections_refused_total{{limit=\"per_client\"}} {}",
+            self.refused_per_client.load(Ordering::Relaxed)
+        );
+    }
+}
+
+/// One counted connection; dropping it gives the count back.
+#[derive(Debug)]
+pub struct ConnSlot {
+    conns: Arc<Connections>,
+    ip: IpAddr,
+}
+
+impl Drop for ConnSlot {
+    fn drop(&mut self) {
+        let mut c = self.conns.counts.lock().expect("connection counts");
+        c.open -= 1;
+        if let Some(n) = c.by_client.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                c.by_client.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// A socket that carries its connection's count and ends writes that make no progress
+/// for the write timeout.
+struct GuardedIo {
+    io: TcpStream,
+    _slot: ConnSlot,
+    write_timeout: Duration,
+    stalled: Option<Pin<Box<Sleep>>>,
+}
+
+impl GuardedIo {
+    /// Turns a pending write into an error once it has been pending for the write timeout.
+    fn stall<T>(&mut self, cx: &mut Context<'_>, r: Poll<io::Result<T>>) -> Poll<io::Result<T>> {
+        match r {
+            Poll::Pending => {
+                let limit = self.write_timeout;
+                let timer = self.stalled.get_or_insert_with(|| Box::pin(tokio::time::sleep(limit)));
+                match timer.as_mut().poll(cx) {
+                    Poll::Ready(()) => Poll::Ready(Err(io::Error::new(
+                        io::ErrorKind::TimedOut,
+                        "the client read nothing for the write timeout",
+                    ))),
+                    Poll::Pending => Poll::Pending,
+                }
+            }
+            done => {
+                self.stalled = None;
+                done
+            }
+        }
+    }
+}
+
+impl AsyncRead for GuardedIo {
+    fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.io).poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for GuardedIo {
+    fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
+        let r = Pin::new(&mut self.io).poll_write(cx, buf);
+        self.stall(cx, r)
+    }
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[io::IoSlice<'_>],
+    ) -> Poll<io::Result<usize>> {
+        let r = Pin::new(&mut self.io).poll_write_vectored(cx, bufs);
+        self.stall(cx, r)
+    }
+    fn is_write_vectored(&self) -> bool {
+        self.io.is_write_vectored()
+    }
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        let r = Pin::new(&mut self.io).poll_flush(cx);
+        self.stall(cx, r)
+    }
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.io).poll_shutdown(cx)
+    }
+}
+
+/// The reply to a connection over a limit: a complete HTTP/1.1 response in the API's
+/// error shape, then the connection closes.
+fn refusal_response(why: Refusal, cfg: &ServerConfig) -> Vec<u8> {
+    let message = match why {
+        Refusal::Total => format!(
+            "{} connections are open (server.max_connections); close idle ones or retry shortly",
+            cfg.max_connections
+        ),
+        Refusal::PerClient => format!(
+            "{} connections are open from your address (server.max_connections_per_client); close idle ones or retry shortly",
+            cfg.max_connections_per_client
+        ),
+    };
+    let body = serde_json::json!({ "error": { "code": "too_many_connections", "message": message } }).to_string();
+    format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: {}\r\nretry-after: 1\r\nconnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .into_bytes()
+}
+
+/// Answers a refused connection and closes it. With a lingering permit it half-closes and
+/// reads out what the client sent (for up to [`LINGER`]) so the client reads the 503 rather
+/// than a reset; without one it writes what the socket takes now and drops it.
+async fn refuse(mut tcp: TcpStream, response: Vec<u8>, linger: Option<tokio::sync::OwnedSemaphorePermit>) {
+    if linger.is_none() {
+        let _ = tcp.try_write(&response);
+        return;
+    }
+    let _ = tokio::time::timeout(LINGER, async {
+        tcp.write_all(&response).await?;
+        tcp.shutdown().await?;
+        let mut sink = [0u8; 4096];
+        loop {
+            use tokio::io::AsyncReadExt;
+            if tcp.read(&mut sink).await? == 0 {
+                return io::Result::Ok(());
+            }
+        }
+    })
+    .await;
+}
+
+/// Errors of `accept` that concern one connection only (the client went away first).
+fn is_connection_error(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::ConnectionRefused | io::ErrorKind::ConnectionAborted | io::ErrorKind::ConnectionReset
+    )
+}
+
+/// Raises the soft limit of open files towards what `max_connections` needs (the hard limit
+/// allowing), and says so when it cannot: past the limit, `accept` fails for everyone.
+fn fit_open_file_limit(max_connections: usize) {
+    #[cfg(unix)]
+    {
+        // The connections, plus the daemon's own files, threads' wake-ups, the serial port,
+        // the camera and refusals lingering.
+        let needed = (max_connections + LINGERING_REFUSALS + 256) as libc::rlim_t;
+        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: getrlimit/setrlimit only read and write the struct passed.
+        unsafe {
+            if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) != 0 || lim.rlim_cur >= needed {
+                return;
+            }
+            let want = libc::rlimit { rlim_cur: needed.min(lim.rlim_max), rlim_max: lim.rlim_max };
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &want) == 0 {
+                lim.rlim_cur = want.rlim_cur;
+            }
+        }
+        if lim.rlim_cur < needed {
+            tracing::warn!(
+                "server.max_connections = {max_connections} needs about {needed} open files but the limit is {} \
+                 (ulimit -n); lower server.max_connections or raise the limit",
+                lim.rlim_cur
+            );
+        }
+    }
+}
+
+/// Serves `app` on `listener` until `shutdown` resolves; then stops accepting, lets open
+/// requests finish (at most [`DRAIN`]) and returns.
+pub async fn run(
+    listener: TcpListener,
+    app: Router,
+    conns: Arc<Connections>,
+    cfg: &ServerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> io::Result<()> {
+    fit_open_file_limit(cfg.max_connections);
+    let mut http = hyper::server::conn::http1::Builder::new();
+    http.timer(TokioTimer::new())
+        .header_read_timeout(Duration::from_secs_f64(cfg.header_read_timeout_s))
+        .max_buf_size(MAX_HEAD_BYTES)
+        .keep_alive(true);
+    let write_timeout = Duration::from_secs_f64(cfg.write_timeout_s);
+    let lingering = Arc::new(Semaphore::new(LINGERING_REFUSALS));
+    let local = listener.local_addr()?;
+    // Connection tasks hold a receiver: `closed()` tells when the last one ended.
+    let (stop_tx, stop_rx) = watch::channel(false);
+    tokio::pin!(shutdown);
+    loop {
+        let (tcp, peer) = tokio::select! {
+            biased;
+            _ = &mut shutdown => break,
+            r = listener.accept() => match r {
+                Ok(c) => c,
+                Err(e) if is_connection_error(&e) => continue,
+                Err(e) => {
+                    // Out of files or memory: back off briefly instead of spinning.
+                    tracing::error!("accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            },
+        };
+        let slot = match conns.admit(peer.ip()) {
+            Ok(s) => s,
+            Err(why) => {
+                tracing::debug!("refusing a connection from {peer}: {why:?}");
+                let permit = lingering.clone().try_acquire_owned().ok();
+                tokio::spawn(refuse(tcp, refusal_response(why, cfg), permit));
+                continue;
+            }
+        };
+        let _ = tcp.set_nodelay(true);
+        let info = ConnInfo { local: tcp.local_addr().unwrap_or(local), peer };
+        let io = TokioIo::new(GuardedIo { io: tcp, _slot: slot, write_timeout, stalled: None });
+        let svc = TowerToHyperService::new(app.clone().map_request(move |mut req: Request<Incoming>| {
+            req.extensions_mut().insert(info);
+            req.extensions_mut().insert(ConnectInfo(peer));
+            req
+        }));
+        let http = http.clone();
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            let conn = http.serve_connection(io, svc).with_upgrades();
+            tokio::pin!(conn);
+            let stopping = async move {
+                // (`wait_for`'s guard is dropped here, before anything else awaits.)
+                let _ = stop.wait_for(|s| *s).await.map(|_| ());
+                stop
+            };
+            let (r, _stop) = tokio::select! {
+                r = conn.as_mut() => (r, None),
+                stop = stopping => {
+                    conn.as_mut().graceful_shutdown();
+                    (conn.await, Some(stop))
+                }
+            };
+            if let Err(e) = r {
+                tracing::debug!("connection from {peer} ended: {e}");
+            }
+        });
+    }
+    drop(listener);
+    let _ = stop_tx.send(true);
+    drop(stop_rx);
+    if tokio::time::timeout(DRAIN, stop_tx.closed()).await.is_err() {
+        tracing::warn!("some requests were still open {} s after the shutdown began", DRAIN.as_secs());
+    }
+    Ok(())
+}
