@@ -389,6 +389,17 @@ async fn main() {
     );
     let probes = probed.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(" · ");
     println!("  new connections during the flood (one each 100 ms): {probes}");
+    // The daemon's own count (a daemon without the connection series shows none).
+    let mut m = TcpStream::connect(a.addr).await.expect("the daemon answers after the flood");
+    let mut buf = Vec::new();
+    m.write_all(format!("GET /api/v1/metrics HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", a.addr).as_bytes())
+        .await
+        .unwrap();
+    let _ = m.read_to_end(&mut buf).await;
+    let text = String::from_utf8_lossy(&buf);
+    let series: Vec<&str> =
+        text.lines().filter(|l| l.starts_with("gaze_http_connections") && !l.contains("_max")).collect();
+    println!("  the daemon's count after: {}", if series.is_empty() { "(none)".into() } else { series.join(" · ") });
     let mb = |x: Option<f64>| x.map(|v| format!("{v:.0} MB")).unwrap_or("?".into());
     println!(
         "  daemon RSS: before {} · peak during {} · 5 s after {} · peak open files {fds_peak}",
