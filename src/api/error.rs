@@ -24,7 +24,9 @@ pub struct ErrorBody {
 pub struct ErrorDetail {
     /// Stable, machine-readable: `malformed_json`, `invalid_field`, `invalid_instruction`,
     /// `out_of_range`, `unknown_concept`, `not_found`, `unknown_model`, `busy`,
-    /// `queue_full`, `arm_offline`, `camera_offline`, `body_too_large`, `unauthorized`, …
+    /// `queue_full`, `arm_offline`, `camera_offline`, `body_too_large`, `unauthorized`,
+    /// `host_not_allowed` (421), `origin_not_allowed` (403), `unsupported_media_type` (415),
+    /// `too_many_clients` (429), `too_many_connections` (503), …
     pub code: String,
     pub message: String,
 }
