@@ -102,7 +102,9 @@ pub fn router(core: Arc<Core>) -> Router {
     router_with(core, None)
 }
 
-/// The app, with the server's connection counts for `/metrics` when it has them.
+/// The app, with the server's connection counts for `/metrics` when it has them. Panics on
+/// an invalid request policy (`server.public_url`, `allowed_hosts`, `allowed_origins`), which
+/// `Config::validate` and [`checked_bind`] refuse first.
 pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>>) -> Router {
     let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
     let policy = Arc::new(guard::Policy::from_config(&core.cfg.server).expect("server config was validated"));
@@ -236,13 +238,17 @@ pub enum ServeError {
     BadAddress(String),
     #[error("cannot listen on {addr}: {source}")]
     Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("invalid [server] configuration: {0}")]
+    Config(String),
     #[error("server failed: {0}")]
     Io(#[from] std::io::Error),
 }
 
-/// The address to bind, refusing a non-loopback address without a token.
+/// The address to bind, refusing a non-loopback address without a token and an invalid
+/// request policy.
 pub fn checked_bind(cfg: &crate::config::ServerConfig) -> Result<SocketAddr, ServeError> {
     let addr: SocketAddr = cfg.bind.parse().map_err(|_| ServeError::BadAddress(cfg.bind.clone()))?;
+    guard::Policy::from_config(cfg).map_err(ServeError::Config)?;
     if !addr.ip().is_loopback() && cfg.token.is_none() {
         return Err(ServeError::NoToken(addr));
     }

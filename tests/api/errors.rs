@@ -171,6 +171,9 @@ fn binding_beyond_loopback_needs_a_token() {
     cfg.server.bind = "127.0.0.1:0".into();
     cfg.server.token = None;
     assert!(gaze::api::checked_bind(&cfg.server).is_ok());
+    cfg.server.allowed_origins = vec!["*".into()];
+    let e = gaze::api::checked_bind(&cfg.server).unwrap_err().to_string();
+    assert!(e.contains("allowed_origins"), "{e}");
 }
 
 #[test]
