@@ -40,7 +40,7 @@ impl Browser {
         let driver_bin = which("chromedriver").expect(
             "chromedriver is not installed: run `make deps` (scripts/install-debian-deps.sh installs chromium-driver)",
         );
-        let chromium = std::env::var("GAZE_CHROMIUM")
+        let chromium = std::env::var("CHROMIUM_BIN")
             .ok()
             .or_else(|| which("chromium"))
             .expect("chromium is not installed: run `make deps` (scripts/install-debian-deps.sh installs chromium)");
