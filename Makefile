@@ -1,7 +1,7 @@
 # The two set-up commands of a fresh machine (see README):
 #   make run   - installs what is missing, then runs gaze on the simulator
 #   make test  - installs what is missing, then runs the whole test suite
-.PHONY: run test deps libtorch debian-deps lint bench
+.PHONY: run test deps test-deps libtorch debian-deps lint bench install
 
 CARGO ?= cargo
 
@@ -17,7 +17,12 @@ run: deps
 	$(CARGO) build --release
 	bash scripts/run-sim.sh
 
-test: deps
+# The Python environment with pymycobot for tests/mycobot_pymycobot.rs. Without network
+# the test says SKIPPED (and fails on CI, where it must run).
+test-deps: debian-deps
+	bash scripts/pymycobot-venv.sh || echo "warning: no pymycobot environment; tests/mycobot_pymycobot.rs will be skipped" >&2
+
+test: deps test-deps
 	$(CARGO) test --no-fail-fast
 
 lint: deps

@@ -2,17 +2,23 @@
 # Installs the Debian packages the build and the tests need, if any are missing.
 # Idempotent; does nothing when everything is there.
 set -euo pipefail
-packages=(gcc g++ make python3 python3-pip pkg-config)
+packages=(gcc g++ make python3 python3-pip python3-venv pkg-config)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
-# python3 -m pip is what the libtorch installer uses; a pyenv python counts too.
+# python3 -m pip is what the libtorch installer uses, python3 -m venv what the pymycobot
+# test uses (scripts/pymycobot-venv.sh); a pyenv python counts too.
 if [[ ${#missing[@]} -gt 0 ]]; then
   have_py=0; python3 -m pip --version >/dev/null 2>&1 && have_py=1
   if [[ $have_py == 1 ]]; then
     filtered=()
-    for p in "${missing[@]}"; do [[ $p == python3 || $p == python3-pip ]] || filtered+=("$p"); done
+    have_venv=0; python3 -c "import venv, ensurepip" >/dev/null 2>&1 && have_venv=1
+    for p in "${missing[@]}"; do
+      [[ $p == python3 || $p == python3-pip ]] && continue
+      [[ $p == python3-venv && $have_venv == 1 ]] && continue
+      filtered+=("$p")
+    done
     missing=("${filtered[@]+"${filtered[@]}"}")
   fi
 fi

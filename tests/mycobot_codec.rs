@@ -1,6 +1,8 @@
 //! Codec tests: byte-exact agreement with pymycobot, and decoder robustness properties.
 
-use gaze::arm::mycobot::codec::{self, cmd, decode_all, hex, Command, Decoder, Event, Frame, Reply, ReplyShape};
+use gaze::arm::mycobot::codec::{
+    self, cmd, decode_all, decode_requests, hex, Command, Decoder, Event, Frame, Reply, ReplyShape, SkipReason,
+};
 use proptest::prelude::*;
 
 /// Bytes pymycobot 4.0.7 (`MyCobot280`) writes for each call, captured from its `_write`
@@ -33,6 +35,12 @@ const PYMYCOBOT: &[(&str, &str)] = &[
     ("get_encoders", "fe fe 02 3d fa"),
     ("focus_all_servos", "fe fe 03 57 00 fa"),
     ("set_color(0,10,250)", "fe fe 05 6a 00 0a fa fa"),
+    ("get_modify_version", "fe fe 02 01 fa"),
+    ("get_basic_version", "fe fe 02 c1 fa"),
+    ("get_encoder(1)", "fe fe 03 3b 01 fa"),
+    ("release_all_servos(1)", "fe fe 03 13 01 fa"),
+    // The pose of issue 16: −2.58° is `fe fe`, and the LEN/CMD-like bytes after it.
+    ("send_angles([-2.58,30,-10,-5,0,0],50)", "fe fe 0f 22 fe fe 0b b8 fc 18 fe 0c 00 00 00 00 32 fa"),
 ];
 
 fn ours(name: &str) -> Command {
@@ -46,7 +54,14 @@ fn ours(name: &str) -> Command {
         "get_error_information" => Command::GetErrorInformation,
         "power_off" => Command::PowerOff,
         "is_power_on" => Command::IsPowerOn,
-        "release_all_servos" => Command::ReleaseAllServos,
+        "release_all_servos" => Command::ReleaseAllServos { undamped: None },
+        "release_all_servos(1)" => Command::ReleaseAllServos { undamped: Some(true) },
+        "get_modify_version" => Command::GetModifyVersion,
+        "get_basic_version" => Command::GetBasicVersion,
+        "get_encoder(1)" => Command::GetEncoder { joint: 1 },
+        "send_angles([-2.58,30,-10,-5,0,0],50)" => {
+            Command::send_angles_deg(&[-2.58, 30.0, -10.0, -5.0, 0.0, 0.0], 50).unwrap()
+        }
         "set_fresh_mode(1)" => Command::SetFreshMode(true),
         "set_fresh_mode(0)" => Command::SetFreshMode(false),
         "send_angle(6,179.99,100)" => Command::send_angle_deg(6, 179.99, 100).unwrap(),
@@ -81,7 +96,7 @@ fn every_command_is_byte_exact_with_pymycobot() {
         let c = ours(name);
         assert_eq!(hex(&c.encode()), *bytes, "{name}");
         // The same bytes parse back to the same command (what the emulator relies on).
-        let frames = decode_all(&c.encode());
+        let frames = decode_requests(&c.encode());
         assert_eq!(frames.len(), 1, "{name}");
         assert_eq!(Command::parse(&frames[0]).unwrap(), c, "{name}");
     }
@@ -101,8 +116,20 @@ fn unhex(s: &str) -> Vec<u8> {
     s.split_whitespace().map(|h| u8::from_str_radix(h, 16).unwrap()).collect()
 }
 
+/// Values whose big-endian bytes often hold `FE` (and `FE FE`, `FA`, LEN- and
+/// command-like bytes next to it), the bytes a naive decoder trips over.
+fn arb_i16() -> impl Strategy<Value = i16> {
+    let tricky = prop::sample::select(vec![0xFEu8, 0xFE, 0xFA, 0x02, 0x03, 0x04, 0x0E, 0x20, 0x2B, 0x12, 0x3B, 0x00]);
+    prop_oneof![
+        2 => any::<i16>(),
+        1 => any::<u8>().prop_map(|lo| i16::from_be_bytes([0xFE, lo])),
+        1 => any::<u8>().prop_map(|hi| i16::from_be_bytes([hi, 0xFE])),
+        2 => (tricky.clone(), tricky).prop_map(|(hi, lo)| i16::from_be_bytes([hi, lo])),
+    ]
+}
+
 fn arb_i16x6() -> impl Strategy<Value = [i16; 6]> {
-    prop::array::uniform6(any::<i16>())
+    prop::array::uniform6(arb_i16())
 }
 
 fn arb_command() -> impl Strategy<Value = Command> {
@@ -112,10 +139,14 @@ fn arb_command() -> impl Strategy<Value = Command> {
         Just(Command::PowerOn),
         Just(Command::PowerOff),
         Just(Command::IsPowerOn),
-        Just(Command::ReleaseAllServos),
+        Just(Command::ReleaseAllServos { undamped: None }),
+        any::<bool>().prop_map(|b| Command::ReleaseAllServos { undamped: Some(b) }),
+        Just(Command::GetModifyVersion),
+        Just(Command::GetBasicVersion),
+        (1u8..=7).prop_map(|joint| Command::GetEncoder { joint }),
         any::<bool>().prop_map(Command::SetFreshMode),
         Just(Command::GetAngles),
-        (1u8..=6, any::<i16>(), 0u8..=100).prop_map(|(joint, angle, speed)| Command::SendAngle { joint, angle, speed }),
+        (1u8..=6, arb_i16(), 0u8..=100).prop_map(|(joint, angle, speed)| Command::SendAngle { joint, angle, speed }),
         (arb_i16x6(), 0u8..=100).prop_map(|(angles, speed)| Command::SendAngles { angles, speed }),
         Just(Command::GetCoords),
         (arb_i16x6(), 0u8..=100, any::<u8>()).prop_map(|(coords, speed, mode)| Command::SendCoords {
@@ -141,7 +172,138 @@ fn arb_reply() -> impl Strategy<Value = (u8, Reply)> {
             .prop_map(|(c, b)| (c, Reply::Byte(b))),
         (prop::sample::select(vec![cmd::GET_ANGLES, cmd::GET_COORDS, cmd::GET_ENCODERS]), arb_i16x6())
             .prop_map(|(c, v)| (c, Reply::Six(v))),
+        arb_i16().prop_map(|v| (cmd::GET_ENCODER, Reply::Int16(v))),
     ]
+}
+
+/// Pushes `bytes` in chunks of `chunk`, draining frames after each; then tells the
+/// decoder the line is quiet, as the driver does when its read times out.
+fn decode_chunked_then_quiet(bytes: &[u8], chunk: usize) -> (Vec<Frame>, Vec<SkipReason>) {
+    let mut d = Decoder::new();
+    let (mut frames, mut skips) = (vec![], vec![]);
+    let mut drain = |d: &mut Decoder| {
+        while let Some(ev) = d.next_event() {
+            match ev {
+                Event::Frame(f) => frames.push(f),
+                Event::Skipped { reason, .. } => skips.push(reason),
+            }
+        }
+    };
+    for part in bytes.chunks(chunk.max(1)) {
+        d.push(part);
+        drain(&mut d);
+    }
+    d.quiet();
+    drain(&mut d);
+    // Only an incomplete frame may stay buffered.
+    if d.pending() > 0 {
+        skips.push(SkipReason::NoFooter);
+    }
+    (frames, skips)
+}
+
+/// A reply alone on the line must come out exactly, whatever its payload holds.
+fn assert_lone_reply_decodes(c: u8, r: Reply) {
+    let bytes = r.to_frame(c).encode();
+    for chunk in [bytes.len(), 1, 5] {
+        let (frames, skips) = decode_chunked_then_quiet(&bytes, chunk);
+        assert!(skips.is_empty(), "{} (chunks of {chunk}): skipped {skips:?}", hex(&bytes));
+        assert_eq!(frames.len(), 1, "{} (chunks of {chunk})", hex(&bytes));
+        assert_eq!(Reply::decode(c, &frames[0]), Ok(r), "{}", hex(&bytes));
+    }
+}
+
+/// Every i16 whose big-endian encoding holds an `FE` byte (511 values).
+fn fe_values() -> Vec<i16> {
+    (i16::MIN..=i16::MAX).filter(|v| v.to_be_bytes().contains(&0xFE)).collect()
+}
+
+#[test]
+fn the_poses_of_issue_16_decode() {
+    // [-2.58, 30, -10, -5]: `fe fe 0b b8` inside read as a header whose frame never ends.
+    let f = decode_all(&unhex("fe fe 0e 20 fe fe 0b b8 fc 18 fe 0c 00 00 00 00 fa"));
+    assert_eq!(f.len(), 1);
+    let Ok(Reply::Six(v)) = Reply::decode(cmd::GET_ANGLES, &f[0]) else { panic!("{f:?}") };
+    assert_eq!(v.map(codec::wire_to_angle), [-2.58, 30.0, -10.0, -5.0, 0.0, 0.0]);
+    // [-2.58, 10, -0.06, -5]: `fe fe 03 e8 ff fa` inside looks like a whole frame.
+    let f = decode_all(&unhex("fe fe 0e 20 fe fe 03 e8 ff fa fe 0c 00 00 00 00 fa"));
+    assert_eq!(f.len(), 1);
+    let Ok(Reply::Six(v)) = Reply::decode(cmd::GET_ANGLES, &f[0]) else { panic!("{f:?}") };
+    assert_eq!(v.map(codec::wire_to_angle), [-2.58, 10.0, -0.06, -5.0, 0.0, 0.0]);
+    // Neither has to wait for the line to fall quiet: the bytes after FE FE are not a
+    // header of this protocol.
+    for s in
+        ["fe fe 0e 20 fe fe 0b b8 fc 18 fe 0c 00 00 00 00 fa", "fe fe 0e 20 fe fe 03 e8 ff fa fe 0c 00 00 00 00 fa"]
+    {
+        let mut d = Decoder::new();
+        d.push(&unhex(s));
+        assert!(matches!(d.next_event(), Some(Event::Frame(_))), "{s}");
+    }
+}
+
+#[test]
+fn every_angle_value_with_an_fe_byte_decodes_in_every_joint() {
+    let values = fe_values();
+    assert_eq!(values.len(), 511);
+    // The other joints: zero, all `fe fe`, and all the value itself (runs of FE).
+    for &v in &values {
+        for k in 0..6 {
+            for background in [0i16, -258, v, 0x00FE, -2] {
+                let mut a = [background; 6];
+                a[k] = v;
+                assert_lone_reply_decodes(cmd::GET_ANGLES, Reply::Six(a));
+            }
+        }
+        assert_lone_reply_decodes(cmd::GET_ENCODER, Reply::Int16(v));
+    }
+}
+
+#[test]
+fn every_pair_of_fe_values_in_neighbouring_joints_decodes() {
+    // Neighbours make `.. FE | FE ..` across the boundary of two values.
+    let values = fe_values();
+    for &a in &values {
+        for &b in &values {
+            for k in [0usize, 4] {
+                let mut angles = [0i16; 6];
+                angles[k] = a;
+                angles[k + 1] = b;
+                let bytes = Reply::Six(angles).to_frame(cmd::GET_ANGLES).encode();
+                let (frames, skips) = decode_chunked_then_quiet(&bytes, bytes.len());
+                assert!(skips.is_empty() && frames.len() == 1, "{}", hex(&bytes));
+                assert_eq!(Reply::decode(cmd::GET_ANGLES, &frames[0]), Ok(Reply::Six(angles)));
+            }
+        }
+    }
+}
+
+#[test]
+fn a_payload_holding_any_header_of_the_protocol_decodes() {
+    // The doubtful case: `FE FE LEN CMD` of a real command inside a reply, at every
+    // offset, with the inner frame's footer inside, at the outer footer, or nowhere.
+    let mut headers = vec![];
+    for c in 0..=255u8 {
+        for len in 2..=30u8 {
+            if codec::plausible_header(len, c) {
+                headers.push((len, c));
+            }
+        }
+    }
+    assert!(headers.len() > 30, "{headers:?}");
+    for &(len, c) in &headers {
+        for at in 0..=8usize {
+            for fill in [0x00u8, 0xFA, 0xFE, 0x01] {
+                let mut p = [fill; 12];
+                p[at..at + 4].copy_from_slice(&[0xFE, 0xFE, len, c]);
+                let inner_end = at + len as usize + 3; // in payload coordinates
+                if inner_end <= 12 {
+                    p[inner_end - 1] = 0xFA;
+                }
+                let v = std::array::from_fn(|k| i16::from_be_bytes([p[2 * k], p[2 * k + 1]]));
+                assert_lone_reply_decodes(cmd::GET_ANGLES, Reply::Six(v));
+            }
+        }
+    }
 }
 
 /// Noise that cannot contain a header (no FE byte), so frames around it stay findable.
@@ -186,26 +348,59 @@ proptest! {
     fn commands_round_trip(c in arb_command()) {
         let bytes = c.encode();
         prop_assert_eq!(bytes.len(), bytes[2] as usize + 3);
-        let frames = decode_all(&bytes);
+        prop_assert!(codec::plausible_header(bytes[2], bytes[3]));
+        let frames = decode_requests(&bytes);
         prop_assert_eq!(frames.len(), 1);
         prop_assert_eq!(Command::parse(&frames[0]).unwrap(), c);
     }
 
     #[test]
-    fn replies_round_trip_through_noise((c, r) in arb_reply(), before in arb_noise(), after in arb_noise(),
-                                        chunk in 1usize..8) {
+    fn replies_round_trip_after_noise((c, r) in arb_reply(), before in arb_noise(), chunk in 1usize..8) {
         let mut s = before.clone();
         s.extend_from_slice(&r.to_frame(c).encode());
-        s.extend_from_slice(&after);
-        let mut d = Decoder::new();
-        let mut frames = vec![];
-        for part in s.chunks(chunk) {
-            d.push(part);
-            frames.extend(std::iter::from_fn(|| d.next_frame()));
-        }
+        let (frames, _) = decode_chunked_then_quiet(&s, chunk);
         prop_assert_eq!(frames.len(), 1);
         prop_assert_eq!(Reply::decode(c, &frames[0]).unwrap(), r);
         prop_assert_eq!(codec::reply_shape(c).unwrap() == ReplyShape::Six, matches!(r, Reply::Six(_)));
+    }
+
+    /// Noise after a reply (no header byte in it): the reply comes out unless a whole
+    /// frame of the protocol lies inside its payload (then it is dropped, never misread).
+    #[test]
+    fn replies_followed_by_noise_are_never_misread((c, r) in arb_reply(), before in arb_noise(),
+                                                   after in prop::collection::vec(0u8..0xFA, 1..20), chunk in 1usize..8) {
+        let frame = r.to_frame(c).encode();
+        let mut s = before.clone();
+        s.extend_from_slice(&frame);
+        s.extend_from_slice(&after);
+        let (frames, _) = decode_chunked_then_quiet(&s, chunk);
+        let mine: Vec<Reply> = frames.iter().filter_map(|f| Reply::decode(c, f).ok()).collect();
+        prop_assert!(mine.iter().all(|got| *got == r), "misread {:?} as {:?}", r, mine);
+        if !frame[3..frame.len() - 1].windows(2).any(|w| w == [0xFE, 0xFE]) {
+            prop_assert_eq!(mine.len(), 1);
+        }
+    }
+
+    /// Noise with header bytes (`FE`, LEN- and command-like bytes) before a reply: it may
+    /// swallow the reply (a retry), never turn it into a wrong value. The noise has no `FA`,
+    /// so that no frame can lie wholly inside it.
+    #[test]
+    fn noise_with_headers_before_a_reply_never_yields_a_wrong_value(
+        (c, r) in arb_reply(),
+        before in prop::collection::vec(
+            prop_oneof![3 => Just(0xFEu8), 1 => Just(0x0E), 1 => Just(0x03), 1 => Just(0x20), 4 => 0u8..0xFA],
+            0..24,
+        ),
+        chunk in 1usize..8,
+    ) {
+        let mut s = before.clone();
+        s.extend_from_slice(&r.to_frame(c).encode());
+        let (frames, _) = decode_chunked_then_quiet(&s, chunk);
+        for f in frames {
+            if let Ok(got) = Reply::decode(c, &f) {
+                prop_assert_eq!(got, r);
+            }
+        }
     }
 
     #[test]
@@ -214,11 +409,14 @@ proptest! {
         let cut = cut.min(whole.len() - 1);
         let mut s = whole[..cut].to_vec();
         s.extend_from_slice(&whole);
+        let mut got_whole = false;
         for f in decode_all(&s) {
             if let Ok(got) = Reply::decode(c, &f) {
                 prop_assert_eq!(got, r);
+                got_whole = true;
             }
         }
+        prop_assert!(got_whole, "the whole reply was lost");
     }
 
     #[test]
@@ -233,15 +431,12 @@ proptest! {
             s.push(0xFE);
         }
         s.extend_from_slice(&whole);
-        let mut d = Decoder::new();
+        let (frames, _) = decode_chunked_then_quiet(&s, chunk);
         let mut got_whole = false;
-        for part in s.chunks(chunk) {
-            d.push(part);
-            while let Some(f) = d.next_frame() {
-                if let Ok(got) = Reply::decode(c, &f) {
-                    prop_assert!(got == r || (c2 == c && got == r2), "wrong value {:?}", got);
-                    got_whole |= got == r;
-                }
+        for f in frames {
+            if let Ok(got) = Reply::decode(c, &f) {
+                prop_assert!(got == r || (c2 == c && got == r2), "wrong value {:?}", got);
+                got_whole |= got == r;
             }
         }
         prop_assert!(got_whole, "the whole reply was lost");
@@ -253,7 +448,7 @@ proptest! {
         for c in &cs {
             s.extend_from_slice(&c.encode());
         }
-        let got: Vec<Command> = decode_all(&s).iter().map(|f| Command::parse(f).unwrap()).collect();
+        let got: Vec<Command> = decode_requests(&s).iter().map(|f| Command::parse(f).unwrap()).collect();
         prop_assert_eq!(got, cs);
     }
 }

@@ -7,7 +7,7 @@ use std::sync::{Mutex, OnceLock};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use gaze::arm::mycobot::codec::{self, decode_all, Command};
+use gaze::arm::mycobot::codec::{self, decode_requests, Command};
 use gaze::arm::mycobot::{
     probe, BackoffConfig, Emulator, EmulatorControl, EmulatorOptions, LedConfig, MyCobotConfig, MyCobotDriver,
 };
@@ -20,7 +20,7 @@ fn config(path: &Path) -> MyCobotConfig {
         read_timeout_ms: 150,
         ack_timeout_ms: 60,
         heartbeat_ms: 100,
-        reconnect: BackoffConfig { initial_ms: 30, max_ms: 200 },
+        reconnect: BackoffConfig { initial_ms: 30, max_ms: 200, max_ms_port_present: 200 },
         ..MyCobotConfig::default()
     }
 }
@@ -56,7 +56,7 @@ fn offline_reason(d: &MyCobotDriver) -> Option<String> {
 }
 
 fn sent_angle_frames(bytes: &[u8]) -> Vec<[f64; 6]> {
-    decode_all(bytes)
+    decode_requests(bytes)
         .iter()
         .filter_map(|f| match Command::parse(f) {
             Ok(Command::SendAngles { angles, .. }) => Some(angles.map(codec::wire_to_angle)),
@@ -76,7 +76,7 @@ fn connect_sequence_powers_on_and_sets_fresh_mode() {
     assert_eq!(s.fresh_mode, Some(true));
     assert_eq!(s.led, Some(LedConfig::default().idle));
     // The order on the wire: version, power on, fresh mode, then the idle colour.
-    let codes: Vec<u8> = decode_all(&ctl.received()).iter().map(|f| f.cmd).take(4).collect();
+    let codes: Vec<u8> = decode_requests(&ctl.received()).iter().map(|f| f.cmd).take(4).collect();
     assert_eq!(
         codes,
         vec![codec::cmd::GET_SYSTEM_VERSION, codec::cmd::POWER_ON, codec::cmd::SET_FRESH_MODE, codec::cmd::SET_COLOR]
@@ -154,7 +154,10 @@ fn late_replies_within_the_timeout_are_fine_and_beyond_it_are_timeouts() {
     ctl.set_late_ms(0);
     thread::sleep(Duration::from_millis(450));
     assert!(matches!(d.is_moving(), Ok(false)));
-    ctl.set_late_ms(400);
+    // Late enough to miss each heartbeat's 150 ms window, early enough to arrive before the
+    // next one (every 250 ms) flushes it: a reply 400 ms late would land at the very end of
+    // the next window, where it counts as that request's answer when the machine is slow.
+    ctl.set_late_ms(200);
     assert!(wait_for(Duration::from_secs(5), || offline_reason(&d).is_some()));
     ctl.set_late_ms(0);
     assert_eq!(d.wait_online(Duration::from_secs(5)), ArmStatus::Online);
@@ -287,7 +290,7 @@ fn led_shows_states_and_can_be_off() {
     assert_eq!(d.wait_online(Duration::from_secs(5)), ArmStatus::Online);
     d.set_led(LedState::Learning).unwrap();
     d.read_angles().unwrap();
-    assert!(decode_all(&ctl2.received()).iter().all(|f| f.cmd != codec::cmd::SET_COLOR));
+    assert!(decode_requests(&ctl2.received()).iter().all(|f| f.cmd != codec::cmd::SET_COLOR));
 }
 
 #[test]
@@ -325,6 +328,127 @@ async fn async_handle_works_from_the_runtime() {
     h.send_target_async(&t, 100).await.unwrap();
     assert!(h.is_moving_async().await.is_ok());
     h.stop_async().await.unwrap();
+}
+
+/// An angle the emulator holds so that it goes out as exactly `wire` (the firmware's
+/// reading truncates toward zero).
+fn angle_for_wire(wire: i16) -> f64 {
+    (wire as f64 + 0.5 * (wire as f64).signum()) / 100.0
+}
+
+#[test]
+fn every_angle_value_with_an_fe_byte_reads_back_over_the_port() {
+    let (_emu, ctl, path) = emulator();
+    let mut d = online(&path);
+    // The poses of issue 16 first: `fe fe 0b b8 …` and `fe fe 03 e8 ff fa …` in the reply.
+    for pose in [[-2.58, 30.0, -10.0, -5.0, 0.0, 0.0], [-2.58, 10.0, -0.06, -5.0, 0.0, 0.0]] {
+        ctl.set_angles(pose.map(|a| angle_for_wire(codec::angle_to_wire(a).unwrap())));
+        assert_eq!(d.read_angles().unwrap(), pose);
+    }
+    // Every i16 with an FE byte that a joint can read (within its hardware limits plus the
+    // driver's margin), each in turn in every joint, the other joints at −2.58° (`fe fe`).
+    let mut n = 0;
+    for wire in (i16::MIN..=i16::MAX).filter(|v| v.to_be_bytes().contains(&0xFE)) {
+        for j in 0..6 {
+            let deg = codec::wire_to_angle(wire);
+            let hard = MYCOBOT_HARD_LIMITS[j];
+            if deg < hard.min - 5.0 || deg > hard.max + 5.0 {
+                continue;
+            }
+            let mut a = [angle_for_wire(-258); 6];
+            a[j] = angle_for_wire(wire);
+            ctl.set_angles(a);
+            let mut want = [-2.58; 6];
+            want[j] = deg;
+            assert_eq!(d.read_angles().unwrap(), want, "joint {} at wire {wire} ({:02x?})", j + 1, wire.to_be_bytes());
+            n += 1;
+        }
+    }
+    assert!(n > 2000, "{n} readings");
+    let st = d.handle().stats();
+    assert_eq!((st.timeouts, st.bad_replies), (0, 0), "{st:?}");
+    assert_eq!(d.status(), ArmStatus::Online);
+}
+
+#[test]
+fn motion_to_a_pose_whose_frames_hold_fe_fe_works() {
+    let (_emu, ctl, path) = emulator();
+    let mut d = online(&path);
+    let target = JointLimits::default().target(&[-2.58, 30.0, -10.0, -5.0]).unwrap();
+    d.send_target(&target, 100).unwrap();
+    assert!(wait_for(Duration::from_secs(5), || !d.is_moving().unwrap()));
+    assert_eq!(ctl.state().targets, *target.angles());
+    let a = d.read_angles().unwrap();
+    assert!(a.iter().zip(target.angles()).all(|(g, w)| (g - w).abs() < 0.011), "{a:?}");
+}
+
+#[test]
+fn one_lost_reply_is_an_error_not_an_offline_arm() {
+    let (_emu, ctl, path) = emulator();
+    let mut d = online(&path);
+    ctl.drop_next_replies(1);
+    assert!(matches!(d.read_angles(), Err(ArmError::Timeout { .. })));
+    assert_eq!(d.status(), ArmStatus::Online);
+    assert_eq!(d.read_angles().unwrap(), [0.0; 6]);
+    // Two lost in a row: still online (max_failures = 3).
+    ctl.drop_next_replies(2);
+    assert!(d.read_angles().is_err());
+    assert!(d.is_moving().is_err());
+    assert_eq!(d.status(), ArmStatus::Online);
+    assert!(!d.is_moving().unwrap());
+}
+
+#[test]
+fn unreadable_angles_mark_the_arm_offline_even_while_is_moving_answers() {
+    let (_emu, ctl, path) = emulator();
+    let mut d = online(&path);
+    ctl.set_mute(Some(codec::cmd::GET_ANGLES));
+    for _ in 0..3 {
+        assert!(matches!(d.read_angles(), Err(ArmError::Timeout { command: "get_angles", .. })));
+        // The arm actor polls both; is_moving answering must not hide the failing reads.
+        assert!(d.is_moving().is_ok() || offline_reason(&d).is_some());
+    }
+    let why = offline_reason(&d).expect("offline after three unreadable get_angles");
+    assert!(why.contains("get_angles failed 3 times in a row"), "{why}");
+    ctl.set_mute(None);
+    assert_eq!(d.wait_online(Duration::from_secs(5)), ArmStatus::Online);
+}
+
+#[test]
+fn a_replugged_port_is_picked_up_as_soon_as_it_appears() {
+    let (_emu, ctl, path) = emulator();
+    let mut cfg = config(&path);
+    // Backoff that would keep the driver away for seconds after a few failed attempts.
+    cfg.reconnect = BackoffConfig { initial_ms: 30, max_ms: 20_000, max_ms_port_present: 20_000 };
+    let d = MyCobotDriver::spawn(cfg).unwrap();
+    assert_eq!(d.wait_online(Duration::from_secs(5)), ArmStatus::Online);
+    ctl.unplug();
+    assert!(ctl.wait_plug_settled(Duration::from_secs(2)));
+    // Attempts at about 0.03, 0.09, 0.21, 0.45, 0.93, 1.9 and 3.8 s; the next would come
+    // 7.7 s after that.
+    thread::sleep(Duration::from_millis(4500));
+    assert!(offline_reason(&d).unwrap_or_default().contains("does not exist"));
+    ctl.replug();
+    let t = Instant::now();
+    assert_eq!(d.wait_online(Duration::from_secs(3)), ArmStatus::Online, "not back within 3 s of the replug");
+    println!("back online {:.0} ms after the replug (settle 0 ms)", t.elapsed().as_secs_f64() * 1e3);
+}
+
+#[test]
+fn an_arm_switched_on_again_is_retried_within_the_present_port_cap() {
+    let (_emu, ctl, path) = emulator();
+    let mut cfg = config(&path);
+    cfg.reconnect = BackoffConfig { initial_ms: 30, max_ms: 20_000, max_ms_port_present: 300 };
+    let d = MyCobotDriver::spawn(cfg).unwrap();
+    assert_eq!(d.wait_online(Duration::from_secs(5)), ArmStatus::Online);
+    ctl.set_silent(true);
+    assert!(wait_for(Duration::from_secs(3), || offline_reason(&d).is_some()));
+    // Long enough for an uncapped backoff to reach many seconds.
+    thread::sleep(Duration::from_millis(4000));
+    ctl.set_silent(false);
+    let t = Instant::now();
+    assert_eq!(d.wait_online(Duration::from_secs(3)), ArmStatus::Online, "not back within 3 s");
+    println!("back online {:.0} ms after the arm answered again", t.elapsed().as_secs_f64() * 1e3);
 }
 
 /// One emulator and driver shared by all cases of the property test (opening a PTY per

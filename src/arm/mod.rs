@@ -196,4 +196,10 @@ pub trait Arm: Send {
     fn set_led(&mut self, _state: LedState) -> Result<(), ArmError> {
         Ok(())
     }
+    /// Counts the connections the backend has made to the hardware: when it changes, the
+    /// arm behind it may be another one, and readings taken before belong to the old one.
+    /// Backends without a link to lose keep 0.
+    fn link_epoch(&self) -> u64 {
+        0
+    }
 }

@@ -4,6 +4,10 @@
 //! Frame: `FE FE LEN CMD payload… FA`, LEN = len(payload) + 2, no checksum (see
 //! `shared/docs/mycobot-280.md`). Encoding is byte-exact with pymycobot 4.0.7: angles go
 //! out as `trunc(deg × 100)`, positions as `trunc(mm × 10)`, both as big-endian i16.
+//!
+//! Payloads may hold `FE` bytes, even `FE FE` (−2.58° is `fe fe`), so the decoder trusts
+//! the LEN byte of a well-formed frame, as pymycobot and the firmware do. It doubts one
+//! only when a plausible frame starts inside it (see [`Decoder`]).
 
 use std::fmt;
 
@@ -17,11 +21,13 @@ pub const MAX_LEN: u8 = 30;
 pub const MIN_LEN: u8 = 2;
 /// Largest payload a frame can carry.
 pub const MAX_PAYLOAD: usize = (MAX_LEN - 2) as usize;
-/// Most bytes a drained [`Decoder`] keeps: a candidate frame and an overlapping one.
+/// Most bytes a drained [`Decoder`] keeps: a candidate frame and the bytes after it that
+/// decide whether a frame starting inside it is whole.
 pub const MAX_PENDING: usize = 2 * (MAX_LEN as usize + 3);
 
 /// Command bytes (the CMD field).
 pub mod cmd {
+    pub const GET_MODIFY_VERSION: u8 = 0x01;
     pub const GET_SYSTEM_VERSION: u8 = 0x02;
     pub const GET_ERROR_INFORMATION: u8 = 0x07;
     pub const POWER_ON: u8 = 0x10;
@@ -37,9 +43,11 @@ pub mod cmd {
     pub const STOP: u8 = 0x29;
     pub const IS_IN_POSITION: u8 = 0x2A;
     pub const IS_MOVING: u8 = 0x2B;
+    pub const GET_ENCODER: u8 = 0x3B;
     pub const GET_ENCODERS: u8 = 0x3D;
     pub const FOCUS_ALL_SERVOS: u8 = 0x57;
     pub const SET_COLOR: u8 = 0x6A;
+    pub const GET_BASIC_VERSION: u8 = 0xC1;
 }
 
 /// Errors building or parsing a frame's contents.
@@ -177,12 +185,20 @@ fn read_i16s(b: &[u8]) -> [i16; 6] {
 /// that encoding and parsing are exact inverses; the `*_deg` constructors do the scaling.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Command {
+    /// The firmware's modification (patch) number.
+    GetModifyVersion,
     GetSystemVersion,
+    /// The M5 base's (Basic's) firmware version × 10.
+    GetBasicVersion,
     GetErrorInformation,
     PowerOn,
     PowerOff,
     IsPowerOn,
-    ReleaseAllServos,
+    /// Servos limp. `undamped`: pymycobot's optional byte (1 = no damping); `None` sends
+    /// no payload (the firmware's default, damped).
+    ReleaseAllServos {
+        undamped: Option<bool>,
+    },
     /// `true`: the latest command wins; `false`: commands queue.
     SetFreshMode(bool),
     GetAngles,
@@ -211,6 +227,10 @@ pub enum Command {
         coords: bool,
     },
     IsMoving,
+    /// One joint's encoder count (joint id 1–6; pymycobot also allows 7, the gripper).
+    GetEncoder {
+        joint: u8,
+    },
     GetEncoders,
     FocusAllServos,
     SetColor {
@@ -225,8 +245,11 @@ pub enum Command {
 pub enum ReplyShape {
     /// The firmware sends nothing the driver needs to wait for.
     None,
-    /// One byte (status, flag or version × 10).
+    /// One byte (status, flag or version × 10). Motion and LED commands are acknowledged
+    /// with one too (pymycobot 4.0.7 waits for it; older firmware sends nothing).
     Byte,
+    /// One big-endian i16 (`get_encoder`).
+    Int16,
     /// Six big-endian i16 values.
     Six,
 }
@@ -235,7 +258,9 @@ pub enum ReplyShape {
 pub fn reply_shape(cmd: u8) -> Option<ReplyShape> {
     use cmd::*;
     Some(match cmd {
-        GET_SYSTEM_VERSION
+        GET_MODIFY_VERSION
+        | GET_SYSTEM_VERSION
+        | GET_BASIC_VERSION
         | GET_ERROR_INFORMATION
         | POWER_ON
         | POWER_OFF
@@ -245,11 +270,58 @@ pub fn reply_shape(cmd: u8) -> Option<ReplyShape> {
         | STOP
         | IS_IN_POSITION
         | IS_MOVING
-        | FOCUS_ALL_SERVOS => ReplyShape::Byte,
+        | FOCUS_ALL_SERVOS
+        | SEND_ANGLE
+        | SEND_ANGLES
+        | SEND_COORDS
+        | SET_COLOR => ReplyShape::Byte,
+        GET_ENCODER => ReplyShape::Int16,
         GET_ANGLES | GET_COORDS | GET_ENCODERS => ReplyShape::Six,
-        SEND_ANGLE | SEND_ANGLES | SEND_COORDS | SET_COLOR => ReplyShape::None,
         _ => return None,
     })
+}
+
+/// The payload lengths a request with command byte `cmd` can have (what [`Command::parse`]
+/// accepts); empty for bytes this codec does not know.
+pub fn request_payload_lens(cmd: u8) -> &'static [usize] {
+    use cmd::*;
+    match cmd {
+        GET_MODIFY_VERSION
+        | GET_SYSTEM_VERSION
+        | GET_BASIC_VERSION
+        | GET_ERROR_INFORMATION
+        | POWER_ON
+        | POWER_OFF
+        | IS_POWER_ON
+        | GET_ANGLES
+        | GET_COORDS
+        | STOP
+        | IS_MOVING
+        | GET_ENCODERS => &[0],
+        RELEASE_ALL_SERVOS => &[0, 1],
+        SET_FRESH_MODE | FOCUS_ALL_SERVOS | GET_ENCODER => &[1],
+        SET_COLOR => &[3],
+        SEND_ANGLE => &[4],
+        SEND_ANGLES | IS_IN_POSITION => &[13],
+        SEND_COORDS => &[14],
+        _ => &[],
+    }
+}
+
+/// Whether `FE FE len cmd` can start a frame of this protocol: a known command byte whose
+/// request or reply has that LEN. The decoder doubts a frame only for such a header inside it.
+pub fn plausible_header(len: u8, cmd: u8) -> bool {
+    let payload = match (len as usize).checked_sub(2) {
+        Some(p) => p,
+        None => return false,
+    };
+    let reply = match reply_shape(cmd) {
+        Some(ReplyShape::Byte) => Some(1),
+        Some(ReplyShape::Int16) => Some(2),
+        Some(ReplyShape::Six) => Some(12),
+        Some(ReplyShape::None) | None => None,
+    };
+    reply == Some(payload) || request_payload_lens(cmd).contains(&payload)
 }
 
 fn check_speed(speed: u8) -> Result<u8, CodecError> {
@@ -289,12 +361,14 @@ impl Command {
     pub fn code(&self) -> u8 {
         use Command::*;
         match self {
+            GetModifyVersion => cmd::GET_MODIFY_VERSION,
             GetSystemVersion => cmd::GET_SYSTEM_VERSION,
+            GetBasicVersion => cmd::GET_BASIC_VERSION,
             GetErrorInformation => cmd::GET_ERROR_INFORMATION,
             PowerOn => cmd::POWER_ON,
             PowerOff => cmd::POWER_OFF,
             IsPowerOn => cmd::IS_POWER_ON,
-            ReleaseAllServos => cmd::RELEASE_ALL_SERVOS,
+            ReleaseAllServos { .. } => cmd::RELEASE_ALL_SERVOS,
             SetFreshMode(_) => cmd::SET_FRESH_MODE,
             GetAngles => cmd::GET_ANGLES,
             SendAngle { .. } => cmd::SEND_ANGLE,
@@ -304,6 +378,7 @@ impl Command {
             Stop => cmd::STOP,
             IsInPosition { .. } => cmd::IS_IN_POSITION,
             IsMoving => cmd::IS_MOVING,
+            GetEncoder { .. } => cmd::GET_ENCODER,
             GetEncoders => cmd::GET_ENCODERS,
             FocusAllServos => cmd::FOCUS_ALL_SERVOS,
             SetColor { .. } => cmd::SET_COLOR,
@@ -346,8 +421,10 @@ impl Command {
             }
             FocusAllServos => p.push(0),
             SetColor { r, g, b } => p.extend_from_slice(&[*r, *g, *b]),
-            GetSystemVersion | GetErrorInformation | PowerOn | PowerOff | IsPowerOn | ReleaseAllServos | GetAngles
-            | GetCoords | Stop | IsMoving | GetEncoders => {}
+            ReleaseAllServos { undamped } => p.extend(undamped.map(u8::from)),
+            GetEncoder { joint } => p.push(*joint),
+            GetModifyVersion | GetSystemVersion | GetBasicVersion | GetErrorInformation | PowerOn | PowerOff
+            | IsPowerOn | GetAngles | GetCoords | Stop | IsMoving | GetEncoders => {}
         }
         Frame { cmd: self.code(), payload: p }
     }
@@ -375,12 +452,28 @@ impl Command {
         };
         let plain = |c: Command| want(0).map(|_| c);
         match frame.cmd {
+            cmd::GET_MODIFY_VERSION => plain(GetModifyVersion),
             cmd::GET_SYSTEM_VERSION => plain(GetSystemVersion),
+            cmd::GET_BASIC_VERSION => plain(GetBasicVersion),
             cmd::GET_ERROR_INFORMATION => plain(GetErrorInformation),
             cmd::POWER_ON => plain(PowerOn),
             cmd::POWER_OFF => plain(PowerOff),
             cmd::IS_POWER_ON => plain(IsPowerOn),
-            cmd::RELEASE_ALL_SERVOS => plain(ReleaseAllServos),
+            cmd::RELEASE_ALL_SERVOS => match p.len() {
+                0 => Ok(ReleaseAllServos { undamped: None }),
+                _ => {
+                    want(1)?;
+                    Ok(ReleaseAllServos { undamped: Some(flag(p[0])?) })
+                }
+            },
+            cmd::GET_ENCODER => {
+                want(1)?;
+                // pymycobot allows 7 (a gripper's servo) besides joints 1–6.
+                if !(1..=7).contains(&p[0]) {
+                    return Err(CodecError::JointId(p[0]));
+                }
+                Ok(GetEncoder { joint: p[0] })
+            }
             cmd::GET_ANGLES => plain(GetAngles),
             cmd::GET_COORDS => plain(GetCoords),
             cmd::STOP => plain(Stop),
@@ -428,7 +521,9 @@ impl Command {
 /// pymycobot's method name for a command byte.
 pub fn command_name(code: u8) -> &'static str {
     match code {
+        cmd::GET_MODIFY_VERSION => "get_modify_version",
         cmd::GET_SYSTEM_VERSION => "get_system_version",
+        cmd::GET_BASIC_VERSION => "get_basic_version",
         cmd::GET_ERROR_INFORMATION => "get_error_information",
         cmd::POWER_ON => "power_on",
         cmd::POWER_OFF => "power_off",
@@ -443,6 +538,7 @@ pub fn command_name(code: u8) -> &'static str {
         cmd::STOP => "stop",
         cmd::IS_IN_POSITION => "is_in_position",
         cmd::IS_MOVING => "is_moving",
+        cmd::GET_ENCODER => "get_encoder",
         cmd::GET_ENCODERS => "get_encoders",
         cmd::FOCUS_ALL_SERVOS => "focus_all_servos",
         cmd::SET_COLOR => "set_color",
@@ -455,6 +551,8 @@ pub fn command_name(code: u8) -> &'static str {
 pub enum Reply {
     /// One byte: a status, a flag, or the firmware version × 10.
     Byte(u8),
+    /// One i16 (an encoder count).
+    Int16(i16),
     /// Six i16: angles (centidegrees), coordinates or encoder counts.
     Six([i16; 6]),
 }
@@ -488,6 +586,8 @@ impl Reply {
             ReplyShape::None => Err(ReplyError::NoReplyExpected { command }),
             ReplyShape::Byte if got == 1 => Ok(Reply::Byte(frame.payload[0])),
             ReplyShape::Byte => Err(ReplyError::Length { command, expected: 1, got }),
+            ReplyShape::Int16 if got == 2 => Ok(Reply::Int16(i16::from_be_bytes([frame.payload[0], frame.payload[1]]))),
+            ReplyShape::Int16 => Err(ReplyError::Length { command, expected: 2, got }),
             ReplyShape::Six if got == 12 => Ok(Reply::Six(read_i16s(&frame.payload))),
             ReplyShape::Six => Err(ReplyError::Length { command, expected: 12, got }),
         }
@@ -497,6 +597,7 @@ impl Reply {
     pub fn to_frame(&self, cmd: u8) -> Frame {
         let payload = match self {
             Reply::Byte(b) => vec![*b],
+            Reply::Int16(v) => v.to_be_bytes().to_vec(),
             Reply::Six(v) => {
                 let mut p = Vec::with_capacity(12);
                 push_i16s(&mut p, v);
@@ -516,10 +617,11 @@ pub enum SkipReason {
     BadLength(i8),
     /// A header whose frame does not end in `FA` where LEN says: a truncated frame or noise.
     NoFooter,
-    /// A frame-shaped run with a whole frame starting inside it: most likely a truncated
-    /// frame followed by a whole one. Without a checksum the outer reading cannot be
-    /// trusted, so it is dropped (a legitimate frame whose payload happens to contain a
-    /// whole frame is lost too: a retry, never a wrong value).
+    /// A well-formed frame that another plausible frame overlaps: a whole frame that starts
+    /// inside it and continues past its end, or one that lies inside it while more bytes
+    /// follow. That is the signature of a frame cut short and followed by another (whose
+    /// byte happens to sit where the cut one's footer belongs). Without a checksum the
+    /// outer reading cannot be trusted, so it is dropped: a retry, never a wrong value.
     Ambiguous,
 }
 
@@ -536,30 +638,85 @@ pub struct DecoderStats {
     pub frames: u64,
     pub skipped_bytes: u64,
     pub skip_events: u64,
+    /// Frames that waited for the line to fall quiet before they were trusted.
+    pub waited_for_quiet: u64,
 }
 
-/// Streaming frame decoder: push bytes as they arrive, pull events. Once the events are
-/// drained it holds at most [`MAX_PENDING`] bytes: one incomplete candidate frame, or a
-/// candidate and the start of a frame overlapping it that decides whether it is trusted.
+/// Which side of the link a [`Decoder`] reads.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    /// Replies from the arm, the noisy direction (servo-bus bytes, cut-off frames): a frame
+    /// that a plausible frame overlaps is checked against the bytes that follow it.
+    #[default]
+    Replies,
+    /// Requests to the arm, as the firmware (or the emulator) reads them: every
+    /// well-formed frame is taken as it stands, the way the firmware does; requests follow
+    /// each other back to back, so the bytes after a frame say nothing about it.
+    Requests,
+}
+
+/// Streaming frame decoder: push bytes as they arrive, pull events.
+///
+/// A frame is well-formed when `FE FE` is followed by a LEN in 2–30 and the byte LEN + 2
+/// further on is `FA`. Such a frame is trusted on its LEN byte, whatever its payload holds
+/// (`FE` bytes included): it is returned at once, except in one case. When a *plausible*
+/// header ([`plausible_header`]: a known command with a LEN its request or reply has)
+/// starts inside it, the bytes around it decide:
+/// - that inner frame is whole and continues past the outer one's end: the outer one was
+///   cut short, and is dropped ([`SkipReason::Ambiguous`]); the inner one comes next;
+/// - it lies whole inside the outer one and more bytes follow: dropped as well (a cut
+///   frame, another frame, then the rest of the stream);
+/// - the inner candidate is refuted (no `FA` where its LEN says): the outer is returned;
+/// - the line fell quiet before that was decided ([`Decoder::quiet`]): the outer frame is
+///   returned. In this request/reply protocol nothing follows a reply, while a cut frame
+///   is followed by the rest of what the arm sent.
+///
+/// Once the events are drained it holds at most [`MAX_PENDING`] bytes.
 #[derive(Debug, Default, Clone)]
 pub struct Decoder {
     buf: Vec<u8>,
     stats: DecoderStats,
+    direction: Direction,
+    quiet: bool,
 }
 
 impl Decoder {
+    /// A decoder for replies (the driver's side).
     pub fn new() -> Decoder {
         Decoder::default()
     }
 
+    /// A decoder for requests (the firmware's side: the emulator).
+    pub fn requests() -> Decoder {
+        Decoder { direction: Direction::Requests, ..Decoder::default() }
+    }
+
     /// Appends received bytes.
     pub fn push(&mut self, bytes: &[u8]) {
+        if !bytes.is_empty() {
+            self.quiet = false;
+        }
         self.buf.extend_from_slice(bytes);
+    }
+
+    /// Tells the decoder that no byte has arrived for a while (the caller's read timed
+    /// out): a frame waiting only for what follows it is trusted by the next
+    /// [`Decoder::next_event`]. Bytes pushed afterwards cancel it.
+    pub fn quiet(&mut self) {
+        self.quiet = true;
+    }
+
+    /// Whether a whole frame is held back until the line falls quiet (or more bytes
+    /// decide it); the caller should then read with a short timeout and call
+    /// [`Decoder::quiet`] when it expires.
+    pub fn awaiting_quiet(&self) -> bool {
+        matches!(self.candidate(), Candidate::Doubtful { .. })
     }
 
     /// Drops everything buffered (after flushing the port before a request).
     pub fn clear(&mut self) {
         self.buf.clear();
+        self.quiet = false;
     }
 
     /// Bytes buffered and not yet returned as events.
@@ -579,44 +736,61 @@ impl Decoder {
         Some(Event::Skipped { bytes, reason })
     }
 
-    /// The next frame or skipped run, or `None` when more bytes are needed.
-    pub fn next_event(&mut self) -> Option<Event> {
+    /// What the buffer starts with.
+    fn candidate(&self) -> Candidate {
         let b = &self.buf;
         if b.is_empty() {
-            return None;
+            return Candidate::NeedMore;
         }
-        let start = b.windows(2).position(|w| w == [HEADER, HEADER]);
-        let start = match start {
+        let start = match b.windows(2).position(|w| w == [HEADER, HEADER]) {
             Some(s) => s,
             // Keep a trailing lone FE: it may be the first half of a header.
             None => {
                 let keep = usize::from(b.last() == Some(&HEADER));
                 let drop = b.len() - keep;
-                return if drop > 0 { self.skip(drop, SkipReason::NoHeader) } else { None };
+                return if drop > 0 { Candidate::Skip(drop, SkipReason::NoHeader) } else { Candidate::NeedMore };
             }
         };
         if start > 0 {
-            return self.skip(start, SkipReason::NoHeader);
+            return Candidate::Skip(start, SkipReason::NoHeader);
         }
         if b.len() < 3 {
-            return None;
+            return Candidate::NeedMore;
         }
         let len = b[2] as i8;
         if len < MIN_LEN as i8 || len > MAX_LEN as i8 {
-            return self.skip(1, SkipReason::BadLength(len));
+            return Candidate::Skip(1, SkipReason::BadLength(len));
         }
         let total = len as usize + 3;
         if b.len() < total {
-            return None;
+            return Candidate::NeedMore;
         }
         if b[total - 1] != FOOTER {
-            return self.skip(1, SkipReason::NoFooter);
+            return Candidate::Skip(1, SkipReason::NoFooter);
         }
-        match inner_frames(b, total) {
-            Inner::Frame => return self.skip(1, SkipReason::Ambiguous),
-            Inner::Undecided => return None,
-            Inner::Clean => {}
+        if self.direction == Direction::Requests {
+            return Candidate::Whole(total);
         }
+        match overlap(b, total) {
+            Overlap::None => Candidate::Whole(total),
+            Overlap::Cut => Candidate::Skip(1, SkipReason::Ambiguous),
+            Overlap::Undecided => Candidate::Doubtful { total },
+        }
+    }
+
+    /// The next frame or skipped run, or `None` when more bytes (or quiet) are needed.
+    pub fn next_event(&mut self) -> Option<Event> {
+        let total = match self.candidate() {
+            Candidate::NeedMore => return None,
+            Candidate::Skip(n, why) => return self.skip(n, why),
+            Candidate::Whole(total) => total,
+            Candidate::Doubtful { total } if self.quiet => {
+                self.stats.waited_for_quiet += 1;
+                total
+            }
+            Candidate::Doubtful { .. } => return None,
+        };
+        let b = &self.buf;
         let frame = Frame { cmd: b[3], payload: b[4..total - 1].to_vec() };
         self.buf.drain(..total);
         self.stats.frames += 1;
@@ -634,46 +808,72 @@ impl Decoder {
     }
 }
 
-/// What lies inside a candidate frame `b[..total]` after its LEN byte.
-enum Inner {
-    /// No header of a possible frame.
-    Clean,
-    /// A whole well-formed frame starts inside the candidate: the signature of a truncated
-    /// frame followed by another one (whose byte happens to sit where the truncated one's
-    /// footer belongs). The candidate is not trusted.
-    Frame,
-    /// A header starts inside whose frame would end past the bytes buffered so far:
-    /// undecidable until more bytes come.
+/// What the buffer starts with, as [`Decoder::candidate`] sees it.
+enum Candidate {
+    NeedMore,
+    Skip(usize, SkipReason),
+    /// A well-formed frame of this many bytes, to be returned.
+    Whole(usize),
+    /// A well-formed frame that waits for the line to fall quiet (or for more bytes).
+    Doubtful {
+        total: usize,
+    },
+}
+
+/// How other plausible frames overlap the well-formed candidate `b[..total]`.
+enum Overlap {
+    /// None does (or every one is refuted by the bytes buffered).
+    None,
+    /// One shows the candidate to be a cut-off frame: drop it.
+    Cut,
+    /// Whether one does depends on bytes not yet received, or on whether any come.
     Undecided,
 }
 
-fn inner_frames(b: &[u8], total: usize) -> Inner {
+fn overlap(b: &[u8], total: usize) -> Overlap {
+    let followed = b.len() > total;
+    // An implausible frame (unknown command, or a LEN its command never has) hiding a
+    // plausible one is the noise, not the other way round.
+    let outer_plausible = plausible_header(b[2], b[3]);
     let mut undecided = false;
-    for j in 3..total - 1 {
-        if b[j] != HEADER || b[j + 1] != HEADER {
+    // An inner header needs its LEN and CMD inside the candidate, before the footer.
+    for j in 3..total.saturating_sub(4) {
+        if b[j] != HEADER || b[j + 1] != HEADER || !plausible_header(b[j + 2], b[j + 3]) {
             continue;
         }
-        // j ≤ total − 3 here (b[total − 1] is the footer), so the LEN byte is buffered.
-        let l = b[j + 2] as i8;
-        if !(MIN_LEN as i8..=MAX_LEN as i8).contains(&l) {
-            continue;
+        if !outer_plausible {
+            return Overlap::Cut;
         }
-        match b.get(j + l as usize + 2) {
-            Some(&FOOTER) => return Inner::Frame,
+        let end = j + b[j + 2] as usize + 3;
+        match b.get(end - 1) {
+            Some(&FOOTER) if end > total => return Overlap::Cut,
+            Some(&FOOTER) if followed => return Overlap::Cut,
+            Some(&FOOTER) => undecided = true,
             Some(_) => {}
             None => undecided = true,
         }
     }
     if undecided {
-        Inner::Undecided
+        Overlap::Undecided
     } else {
-        Inner::Clean
+        Overlap::None
     }
 }
 
-/// Decodes every complete frame in `bytes` (convenience for tests and recordings).
+/// Decodes every complete frame of a reply stream (convenience for tests and
+/// recordings); the end of `bytes` counts as the line falling quiet.
 pub fn decode_all(bytes: &[u8]) -> Vec<Frame> {
     let mut d = Decoder::new();
+    d.push(bytes);
+    let mut out: Vec<Frame> = std::iter::from_fn(|| d.next_frame()).collect();
+    d.quiet();
+    out.extend(std::iter::from_fn(|| d.next_frame()));
+    out
+}
+
+/// Decodes every complete frame of a request stream (what the arm receives).
+pub fn decode_requests(bytes: &[u8]) -> Vec<Frame> {
+    let mut d = Decoder::requests();
     d.push(bytes);
     std::iter::from_fn(|| d.next_frame()).collect()
 }
@@ -723,7 +923,7 @@ mod tests {
     fn other_commands_follow_the_rules() {
         assert_eq!(hex(&Command::PowerOff.encode()), "fe fe 02 11 fa");
         assert_eq!(hex(&Command::IsPowerOn.encode()), "fe fe 02 12 fa");
-        assert_eq!(hex(&Command::ReleaseAllServos.encode()), "fe fe 02 13 fa");
+        assert_eq!(hex(&Command::ReleaseAllServos { undamped: None }.encode()), "fe fe 02 13 fa");
         assert_eq!(hex(&Command::SetFreshMode(true).encode()), "fe fe 03 16 01 fa");
         assert_eq!(hex(&Command::GetCoords.encode()), "fe fe 02 23 fa");
         assert_eq!(hex(&Command::Stop.encode()), "fe fe 02 29 fa");
@@ -791,6 +991,48 @@ mod tests {
         assert_eq!(s[16], FOOTER, "test premise: coincidental footer");
         let frames = decode_all(&s);
         assert_eq!(frames, vec![Frame { cmd: 0x20, payload: whole[4..16].to_vec() }]);
+    }
+
+    #[test]
+    fn the_reply_of_issue_16_is_not_held_back() {
+        // `fe fe 0b b8` inside a get_angles reply is no header of this protocol: the frame
+        // comes out at once, without waiting for bytes that never come.
+        let mut d = Decoder::new();
+        d.push(&unhex("fe fe 0e 20 fe fe 0b b8 fc 18 fe 0c 00 00 00 00 fa"));
+        assert!(!d.awaiting_quiet());
+        let Some(Event::Frame(f)) = d.next_event() else { panic!("no frame") };
+        assert_eq!(f.payload, unhex("fe fe 0b b8 fc 18 fe 0c 00 00 00 00"));
+    }
+
+    #[test]
+    fn a_reply_holding_a_whole_frame_waits_for_quiet_or_for_what_follows() {
+        // Angles whose bytes hold `fe fe 03 2b 01 fa`, a whole is_moving reply.
+        let frame = unhex("fe fe 0e 20 00 00 00 fe fe 03 2b 01 fa 00 00 00 fa");
+        let mut d = Decoder::new();
+        d.push(&frame);
+        assert!(d.awaiting_quiet());
+        assert_eq!(d.next_event(), None);
+        d.quiet();
+        assert_eq!(d.next_event(), Some(Event::Frame(Frame { cmd: 0x20, payload: frame[4..16].to_vec() })));
+        assert_eq!(d.stats().waited_for_quiet, 1);
+        // The same bytes followed by more: a cut frame and another one; only the inner one
+        // (and whatever follows) is trusted.
+        let mut d = Decoder::new();
+        d.push(&frame);
+        d.push(&[0xFE]);
+        assert_eq!(d.next_event(), Some(Event::Skipped { bytes: 1, reason: SkipReason::Ambiguous }));
+        assert_eq!(d.next_frame(), Some(Frame { cmd: 0x2B, payload: vec![1] }));
+    }
+
+    #[test]
+    fn requests_are_taken_as_they_stand() {
+        // A request whose payload holds a whole frame, followed at once by the next request.
+        let a = Command::SendAngles { angles: [0, -258, 0x032B, 0x01FA, 0, 0], speed: 50 };
+        let b = Command::IsMoving;
+        let mut s = a.encode();
+        s.extend_from_slice(&b.encode());
+        let frames = decode_requests(&s);
+        assert_eq!(frames.iter().map(|f| Command::parse(f).unwrap()).collect::<Vec<_>>(), vec![a, b]);
     }
 
     #[test]

@@ -87,13 +87,17 @@ impl LedConfig {
 pub struct BackoffConfig {
     /// First retry delay, ms.
     pub initial_ms: u64,
-    /// Delays double up to this, ms.
+    /// Delays double up to this, ms, while the port is missing (the driver also watches
+    /// for it and retries the moment it appears).
     pub max_ms: u64,
+    /// Delays double only up to this, ms, while the port exists but the arm does not answer
+    /// (switched off, or booting): it may come back any moment.
+    pub max_ms_port_present: u64,
 }
 
 impl Default for BackoffConfig {
     fn default() -> Self {
-        BackoffConfig { initial_ms: 250, max_ms: 5_000 }
+        BackoffConfig { initial_ms: 250, max_ms: 5_000, max_ms_port_present: 1_000 }
     }
 }
 
@@ -115,8 +119,9 @@ pub struct MyCobotConfig {
     /// How long an acknowledged command (power, fresh mode) waits for its status byte, ms;
     /// a missing acknowledgement is logged, not an error.
     pub ack_timeout_ms: u64,
-    /// Consecutive failed reads (timeouts, implausible replies) after which the arm is
-    /// declared offline and the port reopened.
+    /// Failed exchanges (timeouts, implausible replies) after which the arm is declared
+    /// offline and the port reopened: this many in a row, or this many in a row of one
+    /// command whatever others answered. One failure alone never marks it offline.
     pub max_failures: u32,
     /// When idle this long, ms, the driver asks `is_power_on` to notice a silent arm;
     /// 0 turns it off.
@@ -188,10 +193,12 @@ impl MyCobotConfig {
         if self.max_failures == 0 {
             return Err("arm.mycobot.max_failures must be at least 1".into());
         }
-        if self.reconnect.initial_ms == 0 || self.reconnect.max_ms < self.reconnect.initial_ms {
+        let r = &self.reconnect;
+        if r.initial_ms == 0 || r.max_ms < r.initial_ms || r.max_ms_port_present < r.initial_ms {
             return Err(format!(
-                "arm.mycobot.reconnect: initial_ms = {} must be ≥ 1 and max_ms = {} at least that",
-                self.reconnect.initial_ms, self.reconnect.max_ms
+                "arm.mycobot.reconnect: initial_ms = {} must be ≥ 1, and max_ms = {} and max_ms_port_present = {} \
+                 at least that",
+                r.initial_ms, r.max_ms, r.max_ms_port_present
             ));
         }
         if self.baud() == 0 {

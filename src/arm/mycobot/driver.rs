@@ -31,6 +31,12 @@ const READING_MARGIN_DEG: f64 = 5.0;
 /// Highest encoder count a servo reports (2048 is zero).
 const ENCODER_MAX: i16 = 4096;
 
+/// Silence after a frame that tells the line is quiet: a frame whose payload looks like
+/// the start of another frame is trusted once nothing has followed it for this long. The
+/// firmware writes a reply in one burst (17 bytes take 1.5 ms at 115200 baud); USB serial
+/// adapters pass bytes on within a few ms.
+const QUIET_GAP: Duration = Duration::from_millis(15);
+
 /// What the worker should do with a command's reply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReplyPolicy {
@@ -47,14 +53,17 @@ pub fn reply_policy(c: &Command) -> ReplyPolicy {
     use Command::*;
     match c {
         SendAngle { .. } | SendAngles { .. } | SendCoords { .. } | SetColor { .. } | Stop => ReplyPolicy::FireAndForget,
-        PowerOn | PowerOff | ReleaseAllServos | FocusAllServos | SetFreshMode(_) => ReplyPolicy::Ack,
-        GetSystemVersion
+        PowerOn | PowerOff | ReleaseAllServos { .. } | FocusAllServos | SetFreshMode(_) => ReplyPolicy::Ack,
+        GetModifyVersion
+        | GetSystemVersion
+        | GetBasicVersion
         | GetErrorInformation
         | IsPowerOn
         | GetAngles
         | GetCoords
         | IsInPosition { .. }
         | IsMoving
+        | GetEncoder { .. }
         | GetEncoders => ReplyPolicy::Read,
     }
 }
@@ -372,6 +381,9 @@ impl Arm for MyCobotDriver {
     fn set_led(&mut self, state: LedState) -> Result<(), ArmError> {
         self.handle.set_led(state)
     }
+    fn link_epoch(&self) -> u64 {
+        self.handle.stats().connects
+    }
 }
 
 /// Checks six angles for a `send_angles` frame against `limits` (joints 1–4 in their working
@@ -559,6 +571,11 @@ impl Link {
             }
             let now = Instant::now();
             if now >= deadline {
+                // A frame held back only for what might follow it: nothing did.
+                if self.decoder.awaiting_quiet() {
+                    self.decoder.quiet();
+                    continue;
+                }
                 return Err(match wrong {
                     Some(e) => ArmError::BadReply { command: c.name(), detail: e.to_string() },
                     None => {
@@ -567,11 +584,16 @@ impl Link {
                     }
                 });
             }
-            self.port.set_timeout(deadline - now).map_err(|e| io_error("set timeout", e.into()))?;
+            // A frame that a plausible one overlaps waits for the line to fall quiet (see
+            // `codec::Decoder`): read briefly, and call it quiet when nothing comes.
+            let doubtful = self.decoder.awaiting_quiet();
+            let timeout = if doubtful { (deadline - now).min(QUIET_GAP) } else { deadline - now };
+            self.port.set_timeout(timeout).map_err(|e| io_error("set timeout", e.into()))?;
             match self.port.read(&mut buf) {
                 // A tty read of 0 bytes after poll said readable means the other end hung up.
                 Ok(0) => return Err(ArmError::Io(format!("{}: the port was closed (hang-up)", c.name()))),
                 Ok(n) => self.decoder.push(&buf[..n]),
+                Err(e) if e.kind() == io::ErrorKind::TimedOut && doubtful => self.decoder.quiet(),
                 Err(e) if e.kind() == io::ErrorKind::TimedOut || e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(io_error(c.name(), e)),
             }
@@ -648,15 +670,66 @@ fn is_link_loss(e: &ArmError) -> bool {
     matches!(e, ArmError::Io(_))
 }
 
+/// How often the worker looks for a missing port to appear.
+const PORT_WATCH: Duration = Duration::from_millis(100);
+
+/// The driver's one health rule. The link is lost, and the arm reported offline, when
+/// - the port fails (an I/O error or hang-up: at once), or
+/// - `max_failures` exchanges in a row failed (timeouts, implausible replies), or
+/// - one command failed `max_failures` times in a row, whatever others answered meanwhile
+///   (an arm whose `is_moving` answers while its angles are unreadable is not healthy).
+///
+/// A single failure is only counted: the caller gets its error, the arm stays online.
+#[derive(Debug, Default)]
+struct Health {
+    in_a_row: u32,
+    per_command: std::collections::BTreeMap<u8, u32>,
+}
+
+impl Health {
+    fn answered(&mut self, code: u8) {
+        self.in_a_row = 0;
+        self.per_command.remove(&code);
+    }
+
+    /// Counts a failure; returns why the link counts as lost, if it does now.
+    fn failed(&mut self, code: u8, max: u32) -> Option<String> {
+        self.in_a_row += 1;
+        let n = {
+            let n = self.per_command.entry(code).or_insert(0);
+            *n += 1;
+            *n
+        };
+        if self.in_a_row >= max {
+            Some(format!("{} failed exchanges in a row", self.in_a_row))
+        } else if n >= max {
+            Some(format!("{} failed {n} times in a row while other requests were answered", codec::command_name(code)))
+        } else {
+            None
+        }
+    }
+}
+
 /// Whether an error counts toward `max_failures`.
 fn is_exchange_failure(e: &ArmError) -> bool {
     matches!(e, ArmError::Timeout { .. } | ArmError::BadReply { .. })
 }
 
 enum Conn {
-    Down { retry_at: Instant, reason: String },
-    Settling { link: Link, until: Instant },
-    Up { link: Link },
+    /// `port_missing`: the device path did not exist when the link went down; the worker
+    /// then watches for it and retries as soon as it appears.
+    Down {
+        retry_at: Instant,
+        reason: String,
+        port_missing: bool,
+    },
+    Settling {
+        link: Link,
+        until: Instant,
+    },
+    Up {
+        link: Link,
+    },
 }
 
 struct Worker {
@@ -665,7 +738,7 @@ struct Worker {
     shared: Arc<Shared>,
     conn: Conn,
     backoff: Duration,
-    failures: u32,
+    health: Health,
     last_exchange: Instant,
     powered: bool,
     led: Option<LedState>,
@@ -678,9 +751,9 @@ impl Worker {
             cfg,
             rx,
             shared,
-            conn: Conn::Down { retry_at: Instant::now(), reason: "connecting".into() },
+            conn: Conn::Down { retry_at: Instant::now(), reason: "connecting".into(), port_missing: false },
             backoff,
-            failures: 0,
+            health: Health::default(),
             last_exchange: Instant::now(),
             powered: false,
             led: None,
@@ -692,6 +765,7 @@ impl Worker {
             self.advance_connection();
             let now = Instant::now();
             let wake = match &self.conn {
+                Conn::Down { retry_at, port_missing: true, .. } => (*retry_at).min(now + PORT_WATCH),
                 Conn::Down { retry_at, .. } => *retry_at,
                 Conn::Settling { until, .. } => *until,
                 Conn::Up { .. } if self.cfg.heartbeat_ms > 0 => {
@@ -711,15 +785,19 @@ impl Worker {
     /// Opens the port when a retry is due, and runs the connect sequence once settled.
     fn advance_connection(&mut self) {
         let now = Instant::now();
+        let appeared = || std::path::Path::new(self.cfg.port()).exists();
         match &self.conn {
-            Conn::Down { retry_at, .. } if now >= *retry_at => match Link::open(&self.cfg) {
-                Ok(link) => self.conn = Conn::Settling { link, until: now + self.cfg.settle() },
-                Err(e) => self.down(e.to_string()),
-            },
+            Conn::Down { retry_at, port_missing, .. } if now >= *retry_at || (*port_missing && appeared()) => {
+                match Link::open(&self.cfg) {
+                    Ok(link) => self.conn = Conn::Settling { link, until: now + self.cfg.settle() },
+                    Err(e) => self.down(e.to_string()),
+                }
+            }
             Conn::Settling { until, .. } if now >= *until => {
-                let Conn::Settling { link, .. } =
-                    std::mem::replace(&mut self.conn, Conn::Down { retry_at: now, reason: String::new() })
-                else {
+                let Conn::Settling { link, .. } = std::mem::replace(
+                    &mut self.conn,
+                    Conn::Down { retry_at: now, reason: String::new(), port_missing: false },
+                ) else {
                     unreachable!()
                 };
                 self.handshake(link);
@@ -749,7 +827,7 @@ impl Worker {
                 tracing::info!("mycobot on {} at {} baud, firmware {firmware}", self.cfg.port(), self.cfg.baud());
                 self.conn = Conn::Up { link };
                 self.backoff = Duration::from_millis(self.cfg.reconnect.initial_ms);
-                self.failures = 0;
+                self.health = Health::default();
                 self.powered = true;
                 self.led = self.cfg.led.enabled.then_some(LedState::Idle);
                 self.last_exchange = Instant::now();
@@ -769,12 +847,18 @@ impl Worker {
         }
     }
 
-    /// Drops the link and schedules a reconnect with exponential backoff.
+    /// Drops the link and schedules a reconnect with exponential backoff: up to
+    /// `reconnect.max_ms` while the port is missing (it is watched, and tried the moment
+    /// it appears), up to `reconnect.max_ms_port_present` while it exists (an arm switched
+    /// off and on again, or a board that is still booting, answers any moment).
     fn down(&mut self, reason: String) {
-        let retry_at = Instant::now() + self.backoff;
+        let port_missing = !std::path::Path::new(self.cfg.port()).exists();
+        let cap = if port_missing { self.cfg.reconnect.max_ms } else { self.cfg.reconnect.max_ms_port_present };
+        let delay = self.backoff.min(Duration::from_millis(cap));
+        let retry_at = Instant::now() + delay;
         self.backoff = (self.backoff * 2).min(Duration::from_millis(self.cfg.reconnect.max_ms));
         self.shared.set_status(ArmStatus::Offline(format!("{reason}; retrying")));
-        self.conn = Conn::Down { retry_at, reason };
+        self.conn = Conn::Down { retry_at, reason, port_missing };
         self.led = None;
     }
 
@@ -795,11 +879,12 @@ impl Worker {
         if self.last_exchange.elapsed() < Duration::from_millis(self.cfg.heartbeat_ms) {
             return;
         }
-        let _ = self.exchange(|link| link.read_flag(Command::IsPowerOn));
+        let _ = self.exchange(codec::cmd::IS_POWER_ON, |link| link.read_flag(Command::IsPowerOn));
     }
 
-    /// Runs one exchange on the live link and applies the failure policy to its result.
-    fn exchange<T>(&mut self, f: impl FnOnce(&mut Link) -> Result<T, ArmError>) -> Result<T, ArmError> {
+    /// Runs one exchange of command `code` on the live link and applies the health rule
+    /// ([`Health`]) to its result.
+    fn exchange<T>(&mut self, code: u8, f: impl FnOnce(&mut Link) -> Result<T, ArmError>) -> Result<T, ArmError> {
         let Conn::Up { link } = &mut self.conn else {
             return Err(self.offline_error());
         };
@@ -807,13 +892,11 @@ impl Worker {
         self.merge_stats_up();
         self.last_exchange = Instant::now();
         match &r {
-            Ok(_) => self.failures = 0,
+            Ok(_) => self.health.answered(code),
             Err(e) if is_link_loss(e) => self.down(format!("lost the serial link: {e}")),
             Err(e) if is_exchange_failure(e) => {
-                self.failures += 1;
-                if self.failures >= self.cfg.max_failures {
-                    let n = self.failures;
-                    self.down(format!("{n} failed exchanges in a row, last: {e}"));
+                if let Some(why) = self.health.failed(code, self.cfg.max_failures) {
+                    self.down(format!("{why}, last: {e}"));
                 }
             }
             Err(_) => {}
@@ -858,7 +941,8 @@ impl Worker {
         }
         match op {
             Op::Power(on) => {
-                self.exchange(|l| l.request(if on { &Command::PowerOn } else { &Command::PowerOff }))?;
+                let c = if on { Command::PowerOn } else { Command::PowerOff };
+                self.exchange(c.code(), |l| l.request(&c))?;
                 self.powered = on;
                 Ok(Answer::Done)
             }
@@ -870,12 +954,12 @@ impl Worker {
                 let c = Command::SendAngles { angles: wire, speed: speed.clamp(1, 100) };
                 self.write_checked(c)
             }
-            Op::Angles => self.exchange(|l| l.read_angles()).map(Answer::Angles),
-            Op::Coords => {
-                self.exchange(|l| l.read_six(Command::GetCoords)).map(|w| Answer::Angles(codec::wire_to_coords(&w)))
-            }
+            Op::Angles => self.exchange(codec::cmd::GET_ANGLES, |l| l.read_angles()).map(Answer::Angles),
+            Op::Coords => self
+                .exchange(codec::cmd::GET_COORDS, |l| l.read_six(Command::GetCoords))
+                .map(|w| Answer::Angles(codec::wire_to_coords(&w))),
             Op::Encoders => self
-                .exchange(|l| {
+                .exchange(codec::cmd::GET_ENCODERS, |l| {
                     let c = l.read_six(Command::GetEncoders)?;
                     if c.iter().any(|&v| !(0..=ENCODER_MAX).contains(&v)) {
                         l.stats.bad_replies += 1;
@@ -887,13 +971,13 @@ impl Worker {
                     Ok(c)
                 })
                 .map(Answer::Counts),
-            Op::Moving => self.exchange(|l| l.read_flag(Command::IsMoving)).map(Answer::Flag),
+            Op::Moving => self.exchange(codec::cmd::IS_MOVING, |l| l.read_flag(Command::IsMoving)).map(Answer::Flag),
             Op::InPosition(a) => {
                 let c = Command::is_in_position(&a, false).map_err(|e| ArmError::BadReply {
                     command: "is_in_position",
                     detail: format!("cannot encode {a:?}: {e}"),
                 })?;
-                self.exchange(|l| l.read_flag(c)).map(Answer::Flag)
+                self.exchange(c.code(), |l| l.read_flag(c)).map(Answer::Flag)
             }
             Op::Stop => self.write_checked(Command::Stop),
             Op::Led(state) => {
@@ -930,7 +1014,7 @@ impl Worker {
                 detail.unwrap_or_else(|| "it cannot be checked against the joint limits".into())
             )));
         }
-        self.exchange(|l| l.request(&c)).map(|_| Answer::Done)
+        self.exchange(c.code(), |l| l.request(&c)).map(|_| Answer::Done)
     }
 }
 

@@ -42,6 +42,11 @@ pub struct Faults {
     pub truncate: bool,
     /// Emit a steady stream of noise and no replies (a babbling servo bus).
     pub babble: bool,
+    /// Drop this many of the next replies (one lost reply, or a few), then answer again.
+    pub drop_next: u32,
+    /// Never answer these command bytes (e.g. `get_angles` unreadable while `is_moving`
+    /// answers).
+    pub mute: Vec<u8>,
 }
 
 /// How to start an emulator.
@@ -51,6 +56,10 @@ pub struct EmulatorOptions {
     pub link: Option<PathBuf>,
     /// Firmware version × 10 reported by `get_system_version`.
     pub firmware_x10: u8,
+    /// Patch number reported by `get_modify_version`.
+    pub modify_version: u8,
+    /// The M5 base's firmware version × 10, reported by `get_basic_version`.
+    pub basic_version_x10: u8,
     /// Joint speed at speed 100, degrees per second.
     pub max_speed_dps: f64,
     /// Joint angles at start, degrees.
@@ -66,6 +75,8 @@ impl Default for EmulatorOptions {
         EmulatorOptions {
             link: None,
             firmware_x10: 0x24,
+            modify_version: 1,
+            basic_version_x10: 10,
             max_speed_dps: 160.0,
             initial_angles: [0.0; 6],
             faults: Faults::default(),
@@ -140,6 +151,14 @@ impl EmulatorControl {
     }
     pub fn set_babble(&self, on: bool) {
         lock(&self.inner.faults).babble = on;
+    }
+    /// Drops the next `n` replies.
+    pub fn drop_next_replies(&self, n: u32) {
+        lock(&self.inner.faults).drop_next = n;
+    }
+    /// Stops answering command byte `code` (`None`: answers everything again).
+    pub fn set_mute(&self, code: Option<u8>) {
+        lock(&self.inner.faults).mute = code.into_iter().collect();
     }
     /// Closes the pseudo-terminal and removes the device path (USB unplugged).
     pub fn unplug(&self) {
@@ -331,7 +350,7 @@ impl Firmware {
         Firmware {
             opts,
             inner,
-            decoder: Decoder::new(),
+            decoder: Decoder::requests(),
             outbox: Vec::new(),
             rng,
             model: ArmModel::default(),
@@ -382,7 +401,7 @@ impl Firmware {
         self.decoder.push(bytes);
         while let Some(frame) = self.decoder.next_frame() {
             let reply = match Command::parse(&frame) {
-                Ok(c) => self.apply(&c).map(|r| r.to_frame(c.code()).encode()),
+                Ok(c) => Some(self.apply(&c).to_frame(c.code()).encode()),
                 Err(e) => {
                     tracing::debug!("emulator: unparsed frame {frame:?}: {e}");
                     lock(&self.inner.state).bad_frames += 1;
@@ -395,13 +414,18 @@ impl Firmware {
         }
     }
 
-    /// Applies a request to the state and returns the reply the firmware gives, if any.
-    fn apply(&mut self, c: &Command) -> Option<Reply> {
+    /// Applies a request to the state and returns the reply the firmware gives. Every request the firmware knows is answered with a frame of its own command byte,
+    /// as pymycobot 4.0.7 expects (it waits for one after every call): reads with their
+    /// values, everything else with the status byte 1.
+    fn apply(&mut self, c: &Command) -> Reply {
         let max = self.opts.max_speed_dps;
         let mut s = lock(&self.inner.state);
         let wire = |a: &[f64; 6]| a.map(|v| codec::angle_to_wire(v).unwrap_or(0));
-        Some(match c {
+        let encoder = |a: f64| (2048.0 + a / 360.0 * 4096.0).round().clamp(0.0, 4096.0) as i16;
+        match c {
+            Command::GetModifyVersion => Reply::Byte(self.opts.modify_version),
             Command::GetSystemVersion => Reply::Byte(self.opts.firmware_x10),
+            Command::GetBasicVersion => Reply::Byte(self.opts.basic_version_x10),
             Command::GetErrorInformation => Reply::Byte(0),
             Command::PowerOn => {
                 s.powered = true;
@@ -414,7 +438,7 @@ impl Firmware {
                 Reply::Byte(1)
             }
             Command::IsPowerOn => Reply::Byte(s.powered as u8),
-            Command::ReleaseAllServos => {
+            Command::ReleaseAllServos { .. } => {
                 s.released = true;
                 s.targets = s.angles;
                 Reply::Byte(1)
@@ -436,7 +460,7 @@ impl Firmware {
                     s.targets = deg;
                     s.speed_dps = max * (*speed).max(1) as f64 / 100.0;
                 }
-                return None;
+                Reply::Byte(1)
             }
             Command::SendAngle { joint, angle, speed } => {
                 let j = *joint as usize - 1;
@@ -447,10 +471,11 @@ impl Firmware {
                     s.targets[j] = v;
                     s.speed_dps = max * (*speed).max(1) as f64 / 100.0;
                 }
-                return None;
+                Reply::Byte(1)
             }
-            // Cartesian moves need the firmware's inverse kinematics; the emulator ignores them.
-            Command::SendCoords { .. } => return None,
+            // Cartesian moves need the firmware's inverse kinematics; the emulator
+            // acknowledges them and does not move.
+            Command::SendCoords { .. } => Reply::Byte(1),
             Command::GetCoords => Reply::Six(codec::coords_to_wire(&self.flange_coords(&s.angles)).unwrap_or([0; 6])),
             Command::Stop => {
                 s.targets = s.angles;
@@ -467,14 +492,16 @@ impl Firmware {
                 Reply::Byte(inside as u8)
             }
             Command::IsMoving => Reply::Byte(moving(&s) as u8),
-            Command::GetEncoders => {
-                Reply::Six(s.angles.map(|a| (2048.0 + a / 360.0 * 4096.0).round().clamp(0.0, 4096.0) as i16))
+            // Joint 7 is a gripper's servo, which the emulated arm does not have: centred.
+            Command::GetEncoder { joint } => {
+                Reply::Int16(s.angles.get(*joint as usize - 1).map_or(2048, |&a| encoder(a)))
             }
+            Command::GetEncoders => Reply::Six(s.angles.map(encoder)),
             Command::SetColor { r, g, b } => {
                 s.led = Some([*r, *g, *b]);
-                return None;
+                Reply::Byte(1)
             }
-        })
+        }
     }
 
     fn flange_coords(&self, angles: &[f64; 6]) -> [f64; 6] {
@@ -485,8 +512,16 @@ impl Firmware {
     }
 
     fn queue_reply(&mut self, mut bytes: Vec<u8>, code: u8) {
-        let f = lock(&self.inner.faults).clone();
-        if f.silent || f.babble {
+        let f = {
+            let mut g = lock(&self.inner.faults);
+            let f = g.clone();
+            if !(f.silent || f.babble || f.mute.contains(&code)) && g.drop_next > 0 {
+                g.drop_next -= 1;
+                return;
+            }
+            f
+        };
+        if f.silent || f.babble || f.mute.contains(&code) {
             return;
         }
         lock(&self.inner.state).replies += 1;
@@ -609,6 +644,7 @@ pub fn run_emulator_cli(args: EmulateArgs) -> anyhow::Result<()> {
             garbage: args.garbage,
             truncate: args.truncate,
             babble: args.babble,
+            ..Faults::default()
         },
         ..EmulatorOptions::default()
     };
