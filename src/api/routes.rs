@@ -203,6 +203,7 @@ pub fn state_of(core: &Core) -> StateResponse {
             moving: arm.moving,
             commanded: arm.commanded,
             measured: arm.measured,
+            reading_age_ms: arm.measured_at.map(|t| t.elapsed().as_secs_f64() * 1e3),
             limits: core.arm.limits().into(),
         },
         camera: CameraStateOut {

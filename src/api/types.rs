@@ -138,8 +138,11 @@ pub struct ArmState {
     pub moving: bool,
     /// Last target of joints 1–4, deg.
     pub commanded: Option<[f64; N_CONTROLLED]>,
-    /// Last reading of all six joints, deg.
+    /// Last reading of all six joints, deg; none while the arm is offline and until the
+    /// first reading after it came back.
     pub measured: Option<[f64; 6]>,
+    /// Age of `measured`, ms.
+    pub reading_age_ms: Option<f64>,
     pub limits: JointLimitsOut,
 }
 

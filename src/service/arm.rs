@@ -3,22 +3,26 @@
 //! `watch`. Commands arrive on a bounded channel, each with a oneshot for its reply.
 //! Joint limits are enforced here, whatever the caller.
 
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, watch};
 
 use super::events::{Event, Events};
-use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, LimitError, N_CONTROLLED};
+use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, LedState, LimitError, N_CONTROLLED};
 
 /// What the arm actor last saw.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ArmSnapshot {
     /// Last target sent (joints 1–4), if any.
     pub commanded: Option<[f64; N_CONTROLLED]>,
-    /// Last encoder reading of all six joints.
+    /// Last encoder reading of all six joints; `None` while the arm is offline and until
+    /// the first reading after it came back (it may be another arm).
     pub measured: Option<[f64; 6]>,
+    /// When `measured` was read.
+    pub measured_at: Option<Instant>,
     pub moving: bool,
     /// Counts the targets sent; a waiter knows its motion by this number.
     pub motion_id: u64,
@@ -76,6 +80,7 @@ pub struct ArmHandle {
     tx: mpsc::SyncSender<ArmCommand>,
     state: watch::Receiver<ArmSnapshot>,
     limits: JointLimits,
+    indicator: Arc<AtomicU8>,
 }
 
 /// Where a finished motion ended.
@@ -96,6 +101,7 @@ impl ArmHandle {
         let snap = ArmSnapshot {
             commanded: None,
             measured: None,
+            measured_at: None,
             moving: false,
             motion_id: 0,
             status: arm.status(),
@@ -103,13 +109,31 @@ impl ArmHandle {
             name: arm.name(),
         };
         let (state_tx, state) = watch::channel(snap);
-        let actor = ArmActor { arm, limits: limits.clone(), state: state_tx, events };
+        let indicator = Arc::new(AtomicU8::new(led_code(LedState::Idle)));
+        let actor = ArmActor {
+            arm,
+            limits: limits.clone(),
+            state: state_tx,
+            events,
+            indicator: indicator.clone(),
+            led_sent: None,
+            epoch: None,
+        };
         let period = Duration::from_secs_f64(1.0 / poll_hz);
         let thread = std::thread::Builder::new()
             .name("arm".into())
             .spawn(move || actor.run(rx, period))
             .expect("spawning the arm thread");
-        (ArmHandle { tx, state, limits }, thread)
+        (ArmHandle { tx, state, limits, indicator }, thread)
+    }
+
+    /// What the status LED shows while the arm stands still and nothing is wrong with it:
+    /// [`LedState::Learning`] (training, recording a trial), [`LedState::Error`] (e.g. the
+    /// camera is offline) or [`LedState::Idle`]. The arm actor shows
+    /// [`LedState::Moving`] over `Idle` while the arm moves, and `Error` while the joints
+    /// cannot be read.
+    pub fn set_indicator(&self, state: LedState) {
+        self.indicator.store(led_code(state), Ordering::Relaxed);
     }
 
     /// The joint limits every target is checked against.
@@ -146,9 +170,13 @@ impl ArmHandle {
     /// `timeout`.
     pub async fn wait_stopped(&self, id: u64, timeout: Duration) -> Result<ArmSnapshot, ArmCommandError> {
         let mut rx = self.state.clone();
-        let r = tokio::time::timeout(timeout, rx.wait_for(|s| s.motion_id > id || (s.motion_id == id && !s.moving)))
-            .await
-            .map_err(|_| ArmCommandError::Timeout(timeout.as_secs_f64()))?;
+        // A lost arm ends the wait at once (503), not after the move timeout.
+        let r = tokio::time::timeout(
+            timeout,
+            rx.wait_for(|s| s.motion_id > id || (s.motion_id == id && !s.moving) || !s.online()),
+        )
+        .await
+        .map_err(|_| ArmCommandError::Timeout(timeout.as_secs_f64()))?;
         let snap = r.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?.clone();
         if let ArmStatus::Offline(d) = &snap.status {
             return Err(ArmCommandError::Offline(d.clone()));
@@ -169,14 +197,20 @@ impl ArmHandle {
         let id = self.send_target(u, speed).await?;
         self.wait_stopped(id, timeout).await?;
         tokio::time::sleep(settle).await;
-        // The next poll after the settle delay is the settled reading.
+        // The first reading taken after the settle delay is the settled one.
         let mut rx = self.state.clone();
         let after = Instant::now();
-        let snap = tokio::time::timeout(Duration::from_secs(2), rx.wait_for(|s| s.at >= after))
-            .await
-            .map_err(|_| ArmCommandError::Timeout(2.0))?
-            .map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
-            .clone();
+        let snap = tokio::time::timeout(
+            Duration::from_secs(2),
+            rx.wait_for(|s| s.measured_at.is_some_and(|t| t >= after) || !s.online()),
+        )
+        .await
+        .map_err(|_| ArmCommandError::Timeout(2.0))?
+        .map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
+        .clone();
+        if let ArmStatus::Offline(d) = &snap.status {
+            return Err(ArmCommandError::Offline(d.clone()));
+        }
         let measured = snap.measured.ok_or_else(|| ArmCommandError::Offline("no joint reading".into()))?;
         let finished = Instant::now();
         Ok(MotionReport { commanded: u, measured, seconds: (finished - started).as_secs_f64(), started, finished })
@@ -200,6 +234,34 @@ struct ArmActor {
     limits: JointLimits,
     state: watch::Sender<ArmSnapshot>,
     events: Events,
+    /// The LED state asked for by the service ([`ArmHandle::set_indicator`]).
+    indicator: Arc<AtomicU8>,
+    /// What the LED was last set to on this link.
+    led_sent: Option<LedState>,
+    /// The backend's [`Arm::link_epoch`] at the last poll.
+    epoch: Option<u64>,
+}
+
+/// A joint reading older than this while the arm is online means the joints cannot be
+/// read: the LED shows the error colour.
+const STALE_READING: Duration = Duration::from_secs(1);
+
+fn led_code(s: LedState) -> u8 {
+    match s {
+        LedState::Idle => 0,
+        LedState::Moving => 1,
+        LedState::Learning => 2,
+        LedState::Error => 3,
+    }
+}
+
+fn led_from_code(c: u8) -> LedState {
+    match c {
+        1 => LedState::Moving,
+        2 => LedState::Learning,
+        3 => LedState::Error,
+        _ => LedState::Idle,
+    }
 }
 
 impl ArmActor {
@@ -265,26 +327,71 @@ impl ArmActor {
         }
     }
 
+    /// Reads the joints. Whether the arm is online is the backend's call
+    /// ([`Arm::status`]; the MyCobot driver's health rule): one failed read is logged and
+    /// leaves the last reading (with its age) in place. While the arm is offline, and after
+    /// it reconnected, the snapshot holds no reading until a new one comes.
     fn poll(&mut self) {
         let angles = self.arm.read_angles();
         let moving = self.arm.is_moving();
-        match (angles, moving) {
-            (Ok(a), Ok(m)) => {
-                let status = self.arm.status();
-                self.set_status(status);
-                self.state.send_modify(|s| {
-                    s.measured = Some(a);
-                    s.moving = m;
-                    s.at = Instant::now();
-                });
+        let offline_error =
+            [angles.as_ref().err(), moving.as_ref().err()].into_iter().flatten().find_map(|e| match e {
+                ArmError::Offline(d) => Some(d.clone()),
+                _ => None,
+            });
+        let status = match (self.arm.status(), offline_error) {
+            (ArmStatus::Offline(d), _) => ArmStatus::Offline(d),
+            (ArmStatus::Online, Some(d)) => ArmStatus::Offline(d),
+            (ArmStatus::Online, None) => ArmStatus::Online,
+        };
+        for e in [angles.as_ref().err(), moving.as_ref().err()].into_iter().flatten() {
+            if status == ArmStatus::Online {
+                tracing::debug!("arm poll: {e}");
             }
-            (Err(e), _) | (_, Err(e)) => {
-                let detail = match e {
-                    ArmError::Offline(d) => d,
-                    other => other.to_string(),
-                };
-                self.set_status(ArmStatus::Offline(detail));
-                self.state.send_modify(|s| s.at = Instant::now());
+        }
+        let epoch = self.arm.link_epoch();
+        let relinked = self.epoch.is_some_and(|e| e != epoch);
+        self.epoch = Some(epoch);
+        let now = Instant::now();
+        self.set_status(status.clone());
+        self.state.send_modify(|s| {
+            if status != ArmStatus::Online || relinked {
+                s.measured = None;
+                s.measured_at = None;
+                s.moving = false;
+            }
+            if status == ArmStatus::Online {
+                if let Ok(a) = &angles {
+                    s.measured = Some(*a);
+                    s.measured_at = Some(now);
+                }
+                if let Ok(m) = &moving {
+                    s.moving = *m;
+                }
+            }
+            s.at = now;
+        });
+        self.show_led(&status);
+    }
+
+    /// Sets the LED to what the service asks for, moving over idle, error while the
+    /// joints cannot be read; only when that changes (or the link is new).
+    fn show_led(&mut self, status: &ArmStatus) {
+        if *status != ArmStatus::Online {
+            self.led_sent = None;
+            return;
+        }
+        let snap = self.state.borrow().clone();
+        let stale = snap.measured_at.is_none_or(|t| t.elapsed() > STALE_READING);
+        let want = match led_from_code(self.indicator.load(Ordering::Relaxed)) {
+            _ if stale => LedState::Error,
+            LedState::Idle | LedState::Moving if snap.moving => LedState::Moving,
+            other => other,
+        };
+        if self.led_sent != Some(want) {
+            match self.arm.set_led(want) {
+                Ok(()) => self.led_sent = Some(want),
+                Err(e) => tracing::debug!("setting the LED: {e}"),
             }
         }
     }

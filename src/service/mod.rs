@@ -12,6 +12,7 @@ pub mod brain;
 pub mod camera;
 pub mod collector;
 pub mod events;
+pub mod indicator;
 pub mod jobs;
 pub mod metrics;
 pub mod motion;
@@ -359,6 +360,7 @@ impl Service {
         let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
             tokio::spawn(collector::run(core.clone(), parts.arm_model)),
+            tokio::spawn(indicator::run(core.clone())),
         ];
         Service {
             core,

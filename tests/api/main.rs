@@ -3,6 +3,7 @@
 
 mod errors;
 mod look;
+mod mycobot;
 mod streams;
 mod support;
 mod training;

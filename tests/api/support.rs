@@ -362,11 +362,14 @@ pub fn test_config() -> Config {
 pub struct Options {
     pub cfg: Config,
     pub brain: Option<MakeBrain>,
+    /// Another arm than the switchable simulated one (e.g. the MyCobot driver against the
+    /// firmware emulator); the simulated camera still renders the simulated world.
+    pub arm: Option<Box<dyn Arm>>,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { cfg: test_config(), brain: None }
+        Options { cfg: test_config(), brain: None, arm: None }
     }
 }
 
@@ -402,9 +405,11 @@ pub fn spawn_with(opts: Options) -> App {
     };
     let flushed = brain.flushed.clone();
     let parts = ServiceParts {
-        arm: Box::new(SwitchableArm {
-            inner: SimArm::new(world.clone(), cfg.arm.limits.clone()),
-            offline: arm_offline.clone(),
+        arm: opts.arm.unwrap_or_else(|| {
+            Box::new(SwitchableArm {
+                inner: SimArm::new(world.clone(), cfg.arm.limits.clone()),
+                offline: arm_offline.clone(),
+            })
         }),
         camera: Box::new(SwitchableCamera { inner: SimCamera::new(world.clone()), offline: camera_offline.clone() }),
         vlm: Box::new(OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap()),
