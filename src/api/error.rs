@@ -73,7 +73,9 @@ impl From<ServiceError> for ApiError {
             }
             ServiceError::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
             ServiceError::Brain(b) => match b {
-                BrainError::UnknownModel { .. } | BrainError::UnknownTrial { .. } => StatusCode::NOT_FOUND,
+                BrainError::UnknownModel { .. } | BrainError::UnknownTrial { .. } | BrainError::DamagedModel { .. } => {
+                    StatusCode::NOT_FOUND
+                }
                 BrainError::NoModel
                 | BrainError::TrialExists(_)
                 | BrainError::TrialInProgress(_)

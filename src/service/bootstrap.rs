@@ -70,7 +70,16 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     if let Some(m) = view.model {
         return Ok(Some(m));
     }
-    let pick = core.cfg.model.name.clone().or_else(|| view.models.last().cloned());
+    // The configured model if it is intact, else the newest intact one (damaged checkpoints
+    // were moved to quarantine when the brain opened).
+    let configured = core.cfg.model.name.clone();
+    if let Some(n) = configured.as_ref().filter(|n| !view.models.contains(n)) {
+        tracing::warn!(
+            "model.name = {n:?} is not an intact checkpoint in {}; using the newest one",
+            core.cfg.model.dir.display()
+        );
+    }
+    let pick = configured.filter(|n| view.models.contains(n)).or_else(|| view.models.last().cloned());
     if let Some(name) = pick {
         let n = name.clone();
         core.brain.call(move |b| b.activate(&n)).await??;
@@ -83,8 +92,21 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         return Ok(None);
     }
     let seconds = core.cfg.model.bootstrap_trial_s;
+    // A trial shorter than asked (the daemon stopped while recording it) is recorded again,
+    // never trained on as it is; one whose recording was cut by a crash was already moved
+    // aside when the store opened.
+    let conds = conditions(&core);
+    let min_s = 0.9 * seconds - 1.0 / core.cfg.service.collect_hz;
+    for t in view.trials.iter().filter(|t| !t.recording && t.seconds < min_s && conds.iter().any(|c| c.0 == t.name)) {
+        let why =
+            format!("bootstrap trial {} holds {:.1} s of the {seconds} s asked; recording it again", t.name, t.seconds);
+        tracing::warn!("{why}");
+        let (name, reason) = (t.name.clone(), why.clone());
+        core.brain.call(move |b| b.discard_trial(&name, &reason)).await??;
+    }
+    let view = core.brain.view();
     let recorded: Vec<String> = view.trials.iter().filter(|t| !t.recording).map(|t| t.name.clone()).collect();
-    let todo: Vec<_> = conditions(&core).into_iter().filter(|(n, _, _)| !recorded.contains(n)).collect();
+    let todo: Vec<_> = conds.into_iter().filter(|(n, _, _)| !recorded.contains(n)).collect();
     let (env0, body0) = core
         .sim
         .as_ref()
@@ -101,9 +123,17 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         core.jobs.running(id, "recording in a simulated copy of the room");
         let samples = {
             let (cfg, name, env, body) = (core.cfg.clone(), name.clone(), env.clone(), body.clone());
-            tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
+            let r = tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
                 .await
-                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))??
+                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))
+                .and_then(|r| r);
+            match r {
+                Ok(s) => s,
+                Err(e) => {
+                    core.jobs.failed(id, e.code(), e.to_string());
+                    return Err(e);
+                }
+            }
         };
         let mut labels = std::collections::BTreeMap::new();
         if let Some(e) = env {
@@ -113,16 +143,28 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             labels.insert("body".to_string(), b.clone());
         }
         let spec = TrialSpec { name: name.clone(), labels, seconds, hz: core.cfg.service.collect_hz };
-        let info = core
+        let r = core
             .brain
             .call(move |b| -> Result<_, BrainError> {
                 b.start_trial(&spec)?;
                 for s in &samples {
-                    b.record_sample(s)?;
+                    // A failed write closes the trial; finishing it reports why.
+                    if b.record_sample(s).is_err() {
+                        break;
+                    }
                 }
                 b.finish_trial()
             })
-            .await??;
+            .await
+            .map_err(ServiceError::from)
+            .and_then(|r| r.map_err(ServiceError::from));
+        let info = match r {
+            Ok(info) => info,
+            Err(e) => {
+                core.jobs.failed(id, e.code(), e.to_string());
+                return Err(e);
+            }
+        };
         core.jobs.done(id, serde_json::to_value(&info).unwrap_or_default());
     }
     for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| !fast) {

@@ -32,6 +32,9 @@ pub enum BrainError {
     NoModel,
     #[error("unknown model '{name}'; known models: {known}")]
     UnknownModel { name: String, known: String },
+    /// The checkpoint does not load (truncated, damaged); it was moved to quarantine.
+    #[error("model '{name}' is damaged and cannot be used: {detail}; intact models: {known}")]
+    DamagedModel { name: String, detail: String, known: String },
     #[error("unknown trial '{name}'; recorded trials: {known}")]
     UnknownTrial { name: String, known: String },
     #[error("a trial named '{0}' exists already; choose another name")]
@@ -49,6 +52,9 @@ pub enum BrainError {
     Unavailable(String),
     #[error("the model failed: {0}")]
     Failed(String),
+    /// Writing the dataset store or a checkpoint failed (e.g. a full disk).
+    #[error("{0}")]
+    Storage(String),
 }
 
 /// One sample of the collector: what was commanded, what the joints and the camera
@@ -227,6 +233,15 @@ pub trait Brain: Send {
     ) -> Result<TrainedModel, BrainError>;
     /// Writes anything pending to disk (called at shutdown).
     fn flush(&mut self) -> Result<(), BrainError>;
+    /// Moves a recorded trial out of use (the product keeps it in a quarantine folder),
+    /// e.g. a first-start trial shorter than asked, before it is recorded again.
+    fn discard_trial(&mut self, name: &str, _reason: &str) -> Result<(), BrainError> {
+        Err(BrainError::Unavailable(format!("this brain cannot discard trial '{name}'")))
+    }
+    /// What was moved to quarantine (damaged trials and checkpoints), one line each.
+    fn quarantined(&self) -> Vec<String> {
+        vec![]
+    }
 }
 
 /// Builds the product's brain from the configuration: SPNPB with its dataset store under
@@ -246,6 +261,8 @@ pub struct BrainView {
     pub pb: PbState,
     pub trained: Vec<TrainedPb>,
     pub trials: Vec<TrialInfo>,
+    /// What the brain moved to quarantine ([`Brain::quarantined`]), oldest first.
+    pub quarantined: Vec<String>,
 }
 
 impl BrainView {
@@ -256,6 +273,7 @@ impl BrainView {
             pb: b.pb(),
             trained: b.trained_pbs(),
             trials: b.trials(),
+            quarantined: b.quarantined(),
         }
     }
 }

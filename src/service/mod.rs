@@ -12,10 +12,10 @@ pub mod brain;
 pub mod camera;
 pub mod collector;
 pub mod events;
-pub mod indicator;
 pub mod jobs;
 pub mod metrics;
 pub mod motion;
+pub mod signals;
 pub mod spnpb_brain;
 pub mod vlm;
 
@@ -90,6 +90,7 @@ impl ServiceError {
             ServiceError::Brain(b) => match b {
                 BrainError::NoModel => "no_model",
                 BrainError::UnknownModel { .. } => "unknown_model",
+                BrainError::DamagedModel { .. } => "model_damaged",
                 BrainError::UnknownTrial { .. } => "unknown_trial",
                 BrainError::TrialExists(_) => "trial_exists",
                 BrainError::TrialInProgress(_) => "busy",
@@ -98,6 +99,7 @@ impl ServiceError {
                 BrainError::Cancelled => "cancelled",
                 BrainError::Unavailable(_) => "brain_unavailable",
                 BrainError::Failed(_) => "brain_failed",
+                BrainError::Storage(_) => "storage_failed",
             },
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Internal(_) => "internal",
@@ -360,7 +362,7 @@ impl Service {
         let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
             tokio::spawn(collector::run(core.clone(), parts.arm_model)),
-            tokio::spawn(indicator::run(core.clone())),
+            tokio::spawn(signals::run(core.clone())),
         ];
         Service {
             core,

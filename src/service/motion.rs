@@ -532,7 +532,11 @@ async fn explore(core: &Core, id: u64, seconds: f64, trial: Option<TrialSpec>) -
                 j.status = JobStatus::Running;
             });
             if let Some(name) = &trial_name {
-                let samples = core.brain.view().trials.iter().find(|t| &t.name == name).map(|t| t.samples).unwrap_or(0);
+                let view = core.brain.view();
+                let recording = view.trials.iter().find(|t| &t.name == name && t.recording);
+                // The brain closed the trial (a write failed, e.g. a full disk): stop here;
+                // finishing it below ends the job with the reason.
+                let Some(samples) = recording.map(|t| t.samples) else { break };
                 core.events.send(Event::TrialProgress {
                     job: id,
                     trial: name.clone(),

@@ -1,8 +1,14 @@
 //! The product's brain: SPNPB (network, online PB updater, view controller) with its
 //! dataset store, behind the service's [`Brain`] trait.
 //!
-//! Layout under `model.dir`: `<name>.safetensors` checkpoints and `dataset/` (the
-//! crash-safe trial store).
+//! Layout under `model.dir`: `<name>.safetensors` checkpoints, `dataset/` (the
+//! crash-safe trial store) and `quarantine/` (checkpoints that would not load, moved aside
+//! with the reason; the store has its own `dataset/quarantine/`).
+//!
+//! At start every checkpoint is loaded once: one that fails (truncated, damaged) is moved
+//! to quarantine, so that the newest intact one is the newest listed. A trial whose
+//! recording fails (a full disk) is closed and moved aside, and the recording job ends
+//! with the error; the brain keeps serving.
 
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
@@ -15,6 +21,7 @@ use super::brain::{
 use crate::arm::JointLimits;
 use crate::config::SpnpbConfig;
 use crate::spnpb::{self, Spnpb, SpnpbError};
+use crate::store::quarantine::{self, Quarantined};
 use crate::store::{self, Store, StoreError};
 
 /// SPNPB and the dataset store, owned by the brain thread.
@@ -29,6 +36,10 @@ pub struct SpnpbBrain {
     models: Vec<String>,
     trials: Vec<TrialInfo>,
     recording: Option<TrialInfo>,
+    /// Why the last recording was closed early (a failed write), for `finish_trial`.
+    aborted: Option<String>,
+    /// What was moved to quarantine since the brain opened.
+    quarantined: Vec<Quarantined>,
     updates: u64,
 }
 
@@ -98,6 +109,9 @@ impl SpnpbBrain {
     pub fn open(dir: &Path, n_v: usize, cfg: SpnpbConfig, limits: JointLimits) -> Result<SpnpbBrain, BrainError> {
         std::fs::create_dir_all(dir)
             .map_err(|e| BrainError::Unavailable(format!("cannot create model folder {}: {e}", dir.display())))?;
+        for p in quarantine::remove_atomic_temps(dir) {
+            tracing::info!("removed {}, left by an interrupted write", p.display());
+        }
         let (store, report) = Store::open_or_create(dir.join("dataset"), n_v).map_err(store_err)?;
         if store.n_v() != n_v {
             return Err(BrainError::Unavailable(format!(
@@ -107,11 +121,40 @@ impl SpnpbBrain {
                 store.n_v()
             )));
         }
-        tracing::info!("dataset store: {report:?}");
+        if report.has_damage() {
+            for f in report.findings() {
+                tracing::warn!("dataset store {}: {f}", store.dir().display());
+            }
+        }
+        tracing::info!(
+            "dataset store {}: {} trial(s), {} sample(s)",
+            store.dir().display(),
+            report.trials,
+            report.samples
+        );
         let trials = store.trials().map(|t| info(t, false)).collect();
         let hold = limits.hold;
+        let mut quarantined = report.quarantined.clone();
+        let models = list_models(dir)
+            .into_iter()
+            .filter(|name| {
+                let path = dir.join(format!("{name}.safetensors"));
+                match Spnpb::load(&path) {
+                    Ok(_) => true,
+                    Err(e) => {
+                        match quarantine_checkpoint(dir, &path, &e.to_string()) {
+                            Ok(q) => quarantined.push(q),
+                            Err(qe) => {
+                                tracing::warn!("checkpoint {} does not load ({e}) and stays: {qe}", path.display())
+                            }
+                        }
+                        false
+                    }
+                }
+            })
+            .collect();
         Ok(SpnpbBrain {
-            models: list_models(dir),
+            models,
             dir: dir.to_path_buf(),
             cfg,
             limits,
@@ -120,8 +163,15 @@ impl SpnpbBrain {
             active: None,
             trials,
             recording: None,
+            aborted: None,
+            quarantined,
             updates: 0,
         })
+    }
+
+    /// What was moved to quarantine since the brain opened (trials and checkpoints).
+    pub fn quarantined(&self) -> &[Quarantined] {
+        &self.quarantined
     }
 
     fn to_store_sample(&self, s: &Sample) -> store::Sample {
@@ -142,6 +192,36 @@ impl SpnpbBrain {
     fn checkpoint(&self, name: &str) -> PathBuf {
         self.dir.join(format!("{name}.safetensors"))
     }
+
+    /// Closes the recording after a failed write: the trial is moved aside (it lacks
+    /// samples), listed no more, and `finish_trial` reports `why`.
+    fn abort_recording(&mut self, name: &str, why: String) {
+        self.recording = None;
+        self.trials.retain(|t| t.name != name);
+        match self.store.quarantine_trial(name, &why) {
+            Ok(to) => self.quarantined.push(Quarantined { path: to, reason: why.clone() }),
+            Err(e) => tracing::warn!("could not move the failed trial {name} aside: {e}"),
+        }
+        tracing::warn!("{why}");
+        self.aborted = Some(why);
+    }
+}
+
+/// A store error as the owner should read it, with what to do about a full disk.
+fn storage_detail(e: &StoreError, dir: &Path) -> String {
+    if e.is_out_of_space() {
+        format!("the disk is full (or a file-size limit was reached): {e}; free some space under {}", dir.display())
+    } else {
+        format!("dataset store: {e}")
+    }
+}
+
+/// Moves a checkpoint that does not load to `<dir>/quarantine/`, with a warning.
+fn quarantine_checkpoint(dir: &Path, path: &Path, why: &str) -> std::io::Result<Quarantined> {
+    let reason = format!("checkpoint does not load: {why}");
+    let to = quarantine::move_aside(&dir.join(quarantine::QUARANTINE_DIR), path, &reason)?;
+    tracing::warn!("moved the damaged checkpoint {} to {}: {why}", path.display(), to.display());
+    Ok(Quarantined { path: to, reason })
 }
 
 impl Brain for SpnpbBrain {
@@ -157,7 +237,22 @@ impl Brain for SpnpbBrain {
         if !valid_model_name(name) || !self.checkpoint(name).exists() {
             return Err(BrainError::UnknownModel { name: name.into(), known: self.models.join(", ") });
         }
-        let model = Spnpb::load(self.checkpoint(name)).map_err(model_err)?;
+        let model = match Spnpb::load(self.checkpoint(name)) {
+            Ok(m) => m,
+            Err(e) => {
+                let path = self.checkpoint(name);
+                let detail = match quarantine_checkpoint(&self.dir, &path, &e.to_string()) {
+                    Ok(q) => {
+                        let to = q.path.display().to_string();
+                        self.quarantined.push(q);
+                        format!("{e}; it was moved to {to}")
+                    }
+                    Err(qe) => format!("{e} (and it could not be moved aside: {qe})"),
+                };
+                self.models.retain(|m| m != name);
+                return Err(BrainError::DamagedModel { name: name.into(), detail, known: self.models.join(", ") });
+            }
+        };
         let brain = spnpb::Brain::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
             .map_err(model_err)?;
         self.active = Some((name.to_string(), brain));
@@ -256,6 +351,7 @@ impl Brain for SpnpbBrain {
             return Err(BrainError::TrialExists(spec.name.clone()));
         }
         self.store.create_trial(&spec.name, &labels_to_strings(&spec.labels)).map_err(store_err)?;
+        self.aborted = None;
         self.recording = Some(TrialInfo {
             name: spec.name.clone(),
             labels: spec.labels.clone(),
@@ -270,7 +366,11 @@ impl Brain for SpnpbBrain {
     fn record_sample(&mut self, sample: &Sample) -> Result<(), BrainError> {
         let name = self.recording.as_ref().ok_or(BrainError::NoTrial)?.name.clone();
         let s = self.to_store_sample(sample);
-        self.store.append(&name, &s).map_err(store_err)?;
+        if let Err(e) = self.store.append(&name, &s) {
+            let why = format!("recording trial {name} failed and it was closed: {}", storage_detail(&e, &self.dir));
+            self.abort_recording(&name, why.clone());
+            return Err(BrainError::Storage(why));
+        }
         let t = self.store.trial(&name).expect("trial exists");
         let i = info(t, true);
         if let Some(slot) = self.trials.iter_mut().find(|t| t.name == name) {
@@ -281,7 +381,18 @@ impl Brain for SpnpbBrain {
     }
 
     fn finish_trial(&mut self) -> Result<TrialInfo, BrainError> {
-        let r = self.recording.take().ok_or(BrainError::NoTrial)?;
+        let Some(r) = self.recording.take() else {
+            return Err(match self.aborted.take() {
+                Some(why) => BrainError::Storage(why),
+                None => BrainError::NoTrial,
+            });
+        };
+        if let Err(e) = self.store.finish_trial(&r.name) {
+            let why = format!("finishing trial {} failed and it was closed: {}", r.name, storage_detail(&e, &self.dir));
+            self.abort_recording(&r.name, why.clone());
+            self.aborted = None;
+            return Err(BrainError::Storage(why));
+        }
         let t = self.store.trial(&r.name).expect("trial exists");
         let i = info(t, false);
         if let Some(slot) = self.trials.iter_mut().find(|t| t.name == r.name) {
@@ -351,6 +462,26 @@ impl Brain for SpnpbBrain {
             final_loss,
             duration_s: trained.elapsed.as_secs_f64(),
         })
+    }
+
+    fn discard_trial(&mut self, name: &str, reason: &str) -> Result<(), BrainError> {
+        if self.recording.as_ref().is_some_and(|r| r.name == name) {
+            return Err(BrainError::TrialInProgress(name.into()));
+        }
+        let to = self.store.quarantine_trial(name, reason).map_err(|e| match e {
+            StoreError::NoSuchTrial(_) => BrainError::UnknownTrial {
+                name: name.into(),
+                known: self.trials.iter().map(|t| t.name.clone()).collect::<Vec<_>>().join(", "),
+            },
+            other => store_err(other),
+        })?;
+        self.trials.retain(|t| t.name != name);
+        self.quarantined.push(Quarantined { path: to, reason: reason.into() });
+        Ok(())
+    }
+
+    fn quarantined(&self) -> Vec<String> {
+        self.quarantined.iter().map(|q| format!("{}: {}", q.path.display(), q.reason)).collect()
     }
 
     fn flush(&mut self) -> Result<(), BrainError> {

@@ -12,11 +12,19 @@
 //! tail ([`OpenReport::torn`]), loads every intact sample before it, and cuts the tail off
 //! before the next append to that trial. One process writes a store at a time.
 //!
+//! A trial is complete once [`Store::finish_trial`] marked it so in its `trial.json`; one
+//! whose recording was interrupted (the recorder killed) is never used silently:
+//! [`Store::open`] skips it and says so, and the writer's [`Store::open_and_repair`] moves
+//! it aside. That open also moves damaged trials (unreadable `trial.json` or `samples.rec`
+//! header) to `<dir>/quarantine/` ([`quarantine`]), rebuilds a damaged `store.json` from the
+//! trials, and removes temporary files of interrupted atomic writes.
+//!
 //! Labels (`env=E1`, `body=B0`, …) are free-form notes for people and evaluation; training
 //! never reads them.
 
 mod atomic;
 mod export;
+pub mod quarantine;
 mod record;
 
 use std::collections::BTreeMap;
@@ -69,6 +77,12 @@ pub enum StoreError {
 impl StoreError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         StoreError::Io { path: path.to_path_buf(), source }
+    }
+
+    /// Whether the disk (or a limit on file sizes) refused to take more data.
+    pub fn is_out_of_space(&self) -> bool {
+        matches!(self, StoreError::Io { source, .. }
+            if matches!(source.kind(), std::io::ErrorKind::StorageFull | std::io::ErrorKind::FileTooLarge))
     }
 }
 
@@ -173,8 +187,50 @@ pub struct OpenReport {
     pub samples: usize,
     /// Torn tails skipped (a crash mid-append leaves one); cut off at the next append.
     pub torn: Vec<TornTail>,
-    /// Trial folders that were skipped, with the reason (e.g. a crash while creating one).
+    /// Trial folders that were skipped, with the reason (damaged, or a recording that did
+    /// not finish); [`Store::open_and_repair`] moves them to quarantine instead.
     pub skipped: Vec<(PathBuf, String)>,
+    /// What [`Store::open_and_repair`] moved to `quarantine/`.
+    pub quarantined: Vec<quarantine::Quarantined>,
+    /// Temporary files of interrupted atomic writes that were removed.
+    pub removed_temp: Vec<PathBuf>,
+    /// `store.json` was damaged or missing and was rebuilt from the trials (why).
+    pub rebuilt_info: Option<String>,
+}
+
+impl OpenReport {
+    /// Whether anything was damaged, torn or cleaned up: worth a warning.
+    pub fn has_damage(&self) -> bool {
+        !(self.torn.is_empty()
+            && self.skipped.is_empty()
+            && self.quarantined.is_empty()
+            && self.removed_temp.is_empty()
+            && self.rebuilt_info.is_none())
+    }
+
+    /// One line per finding, for logs and `gaze doctor`.
+    pub fn findings(&self) -> Vec<String> {
+        let mut out = vec![];
+        if let Some(why) = &self.rebuilt_info {
+            out.push(format!("store.json rebuilt from the trials: {why}"));
+        }
+        for t in &self.torn {
+            out.push(format!(
+                "trial {}: {} damaged byte(s) at byte {} skipped ({}); its {} intact sample(s) are used",
+                t.trial, t.bytes, t.offset, t.reason, "earlier"
+            ));
+        }
+        for (p, why) in &self.skipped {
+            out.push(format!("skipped {}: {why}", p.display()));
+        }
+        for q in &self.quarantined {
+            out.push(format!("moved to {}: {}", q.path.display(), q.reason));
+        }
+        for p in &self.removed_temp {
+            out.push(format!("removed {} (left by an interrupted write)", p.display()));
+        }
+        out
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -190,12 +246,17 @@ struct StoreInfo {
 struct TrialInfo {
     name: String,
     labels: Vec<String>,
+    /// `false` while recording, `true` once finished; absent in stores written before this
+    /// flag existed (taken as finished).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    complete: Option<bool>,
 }
 
 struct TrialState {
     trial: Trial,
     good_len: u64,
     appender: Option<record::Appender>,
+    complete: bool,
 }
 
 /// An open dataset store (one writer at a time).
@@ -217,6 +278,69 @@ fn check_name(name: &str) -> Result<(), StoreError> {
     }
 }
 
+/// Why a trial folder could not be loaded.
+enum TrialDamage {
+    /// A folder left by a crash during `create_trial`, holding no sample.
+    Leftover,
+    /// Unreadable or inconsistent: the reason.
+    Damaged(String),
+    /// The disk failed: the open fails.
+    Io(StoreError),
+}
+
+fn load_trial(path: &Path, n_v: usize) -> Result<(TrialInfo, record::ReadResult), TrialDamage> {
+    let tj = path.join("trial.json");
+    let rec = path.join("samples.rec");
+    let ti: TrialInfo = match fs::read(&tj) {
+        Ok(b) => {
+            serde_json::from_slice(&b).map_err(|e| TrialDamage::Damaged(format!("trial.json is not valid: {e}")))?
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let len = fs::metadata(&rec).map(|m| m.len()).unwrap_or(0);
+            return Err(if len <= record::HEADER_LEN {
+                TrialDamage::Leftover
+            } else {
+                TrialDamage::Damaged(format!("no trial.json beside {len} bytes of samples"))
+            });
+        }
+        Err(e) => return Err(TrialDamage::Damaged(format!("trial.json cannot be read: {e}"))),
+    };
+    if check_name(&ti.name).is_err() {
+        return Err(TrialDamage::Damaged(format!("trial.json names it {:?}, not a valid trial name", ti.name)));
+    }
+    match record::read_all(&rec, n_v) {
+        Ok(rr) => Ok((ti, rr)),
+        Err(StoreError::Corrupt(why)) => Err(TrialDamage::Damaged(why)),
+        Err(StoreError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            Err(TrialDamage::Damaged("samples.rec is missing".into()))
+        }
+        Err(e @ StoreError::Io { .. }) => Err(TrialDamage::Io(e)),
+        Err(other) => Err(TrialDamage::Damaged(other.to_string())),
+    }
+}
+
+/// The embedding size most trials' `samples.rec` headers give.
+fn infer_n_v(trial_dirs: &[PathBuf]) -> Option<usize> {
+    let mut counts: BTreeMap<usize, usize> = BTreeMap::new();
+    for d in trial_dirs {
+        if let Some(n) = record::header_n_v(&d.join("samples.rec")) {
+            *counts.entry(n).or_default() += 1;
+        }
+    }
+    counts.into_iter().max_by_key(|&(n, c)| (c, std::cmp::Reverse(n))).map(|(n, _)| n)
+}
+
+/// Skips a trial folder (read-only open) or moves it to quarantine (repairing open).
+fn set_aside(report: &mut OpenReport, qdir: &Path, path: &Path, why: String, repair: bool) -> Result<(), StoreError> {
+    if !repair {
+        report.skipped.push((path.to_path_buf(), why));
+        return Ok(());
+    }
+    let to = quarantine::move_aside(qdir, path, &why).map_err(|e| StoreError::io(path, e))?;
+    report.quarantined.push(quarantine::Quarantined { path: to, reason: why });
+    Ok(())
+}
+
 impl Store {
     /// Creates a new, empty store in `dir` (created if missing; must not hold a store).
     pub fn create(dir: impl AsRef<Path>, n_v: usize) -> Result<Store, StoreError> {
@@ -231,69 +355,131 @@ impl Store {
         Ok(Store { dir, n_v, trials: BTreeMap::new() })
     }
 
-    /// Opens the store in `dir`, loading every intact sample; reports torn tails.
+    /// Opens the store in `dir` to read it, loading every intact sample; reports torn
+    /// tails. Changes nothing on disk: trials that are damaged or whose recording did not
+    /// finish are skipped and reported ([`OpenReport::skipped`]); a damaged `store.json`
+    /// is worked around (the embedding size read from the trials) and reported.
     pub fn open(dir: impl AsRef<Path>) -> Result<(Store, OpenReport), StoreError> {
-        let dir = dir.as_ref().to_path_buf();
-        let info_path = dir.join("store.json");
-        let bytes = match fs::read(&info_path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(StoreError::NotAStore(dir)),
-            Err(e) => return Err(StoreError::io(&info_path, e)),
-        };
-        let info: StoreInfo =
-            serde_json::from_slice(&bytes).map_err(|e| StoreError::Corrupt(format!("{}: {e}", info_path.display())))?;
-        if info.format != "gaze-store" || info.version != STORE_VERSION {
-            return Err(StoreError::Corrupt(format!(
-                "{} is format {:?} version {}; this gaze reads gaze-store version {STORE_VERSION}",
-                info_path.display(),
-                info.format,
-                info.version
-            )));
-        }
-        let mut report = OpenReport::default();
-        let mut trials = BTreeMap::new();
-        let tdir = dir.join("trials");
-        let mut entries: Vec<_> = fs::read_dir(&tdir)
-            .map_err(|e| StoreError::io(&tdir, e))?
-            .filter_map(|e| e.ok())
-            .map(|e| e.path())
-            .filter(|p| p.is_dir())
-            .collect();
-        entries.sort();
-        for path in entries {
-            let tj = path.join("trial.json");
-            let ti: TrialInfo = match fs::read(&tj) {
-                Ok(b) => match serde_json::from_slice(&b) {
-                    Ok(ti) => ti,
-                    Err(e) => {
-                        report.skipped.push((path, format!("trial.json is not valid: {e}")));
-                        continue;
-                    }
-                },
-                Err(e) => {
-                    report.skipped.push((path, format!("no readable trial.json ({e})")));
-                    continue;
-                }
-            };
-            let rec = path.join("samples.rec");
-            let rr = record::read_all(&rec, info.n_v)?;
-            if let Some((bytes, reason)) = rr.torn {
-                report.torn.push(TornTail { trial: ti.name.clone(), offset: rr.good_len, bytes, reason });
-            }
-            report.samples += rr.samples.len();
-            let trial = Trial { name: ti.name.clone(), labels: ti.labels, samples: rr.samples };
-            trials.insert(ti.name, TrialState { trial, good_len: rr.good_len, appender: None });
-        }
-        report.trials = trials.len();
-        Ok((Store { dir, n_v: info.n_v, trials }, report))
+        Store::load(dir.as_ref(), None, false)
     }
 
-    /// Opens the store in `dir`, or creates it with dimension `n_v` where there is none.
-    /// An existing store must have the same `n_v`.
+    /// Opens the store in `dir` as its one writer (the daemon at start), repairing what a
+    /// crash or a damaged disk left: damaged trials and trials whose recording did not
+    /// finish go to `<dir>/quarantine/`, a damaged or missing `store.json` is moved there
+    /// and rebuilt from the trials (`n_v` when there are none), and temporary files of
+    /// interrupted atomic writes are removed. The report says what was done.
+    pub fn open_and_repair(dir: impl AsRef<Path>, n_v: Option<usize>) -> Result<(Store, OpenReport), StoreError> {
+        Store::load(dir.as_ref(), n_v, true)
+    }
+
+    fn load(dir: &Path, n_v_hint: Option<usize>, repair: bool) -> Result<(Store, OpenReport), StoreError> {
+        let dir = dir.to_path_buf();
+        let mut report = OpenReport::default();
+        let info_path = dir.join("store.json");
+        let tdir = dir.join("trials");
+        let qdir = dir.join(quarantine::QUARANTINE_DIR);
+        if repair {
+            report.removed_temp.extend(quarantine::remove_atomic_temps(&dir));
+        }
+        // store.json: its n_v, or why it cannot be trusted.
+        let info: Result<StoreInfo, String> = match fs::read(&info_path) {
+            Ok(b) => serde_json::from_slice::<StoreInfo>(&b)
+                .map_err(|e| format!("{} is not valid: {e}", info_path.display())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                if !(repair && tdir.is_dir()) {
+                    return Err(StoreError::NotAStore(dir));
+                }
+                Err(format!("{} is missing", info_path.display()))
+            }
+            Err(e) => return Err(StoreError::io(&info_path, e)),
+        };
+        if let Ok(i) = &info {
+            if i.format != "gaze-store" || i.version != STORE_VERSION {
+                return Err(StoreError::Corrupt(format!(
+                    "{} is format {:?} version {}; this gaze reads gaze-store version {STORE_VERSION}",
+                    info_path.display(),
+                    i.format,
+                    i.version
+                )));
+            }
+        }
+        let mut entries: Vec<_> = match fs::read_dir(&tdir) {
+            Ok(rd) => rd.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect(),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound && info.is_err() => vec![],
+            Err(e) => return Err(StoreError::io(&tdir, e)),
+        };
+        entries.sort();
+        let n_v = match &info {
+            Ok(i) => i.n_v,
+            Err(why) => {
+                let n = infer_n_v(&entries).or(n_v_hint).ok_or_else(|| {
+                    StoreError::Corrupt(format!(
+                        "{why}, and no trial tells the embedding size to rebuild it from; move the folder aside \
+                         or remove store.json's damage by hand"
+                    ))
+                })?;
+                if repair {
+                    if info_path.exists() {
+                        match quarantine::move_aside(&qdir, &info_path, why) {
+                            Ok(to) => {
+                                report.quarantined.push(quarantine::Quarantined { path: to, reason: why.clone() })
+                            }
+                            Err(e) => return Err(StoreError::io(&info_path, e)),
+                        }
+                    }
+                    fs::create_dir_all(&tdir).map_err(|e| StoreError::io(&tdir, e))?;
+                    let rebuilt = StoreInfo { format: "gaze-store".into(), version: STORE_VERSION, n_v: n };
+                    write_atomic(&info_path, &serde_json::to_vec_pretty(&rebuilt).expect("serializes"))?;
+                }
+                report.rebuilt_info = Some(why.clone());
+                n
+            }
+        };
+        let mut trials = BTreeMap::new();
+        for path in entries {
+            if repair {
+                report.removed_temp.extend(quarantine::remove_atomic_temps(&path));
+            }
+            match load_trial(&path, n_v) {
+                Ok((ti, rr)) if ti.complete == Some(false) => {
+                    let why = format!(
+                        "trial {} was being recorded when the recorder stopped ({} sample(s)); it is not used",
+                        ti.name,
+                        rr.samples.len()
+                    );
+                    set_aside(&mut report, &qdir, &path, why, repair)?;
+                }
+                Ok((ti, rr)) => {
+                    if let Some((bytes, reason)) = rr.torn {
+                        report.torn.push(TornTail { trial: ti.name.clone(), offset: rr.good_len, bytes, reason });
+                    }
+                    report.samples += rr.samples.len();
+                    let trial = Trial { name: ti.name.clone(), labels: ti.labels, samples: rr.samples };
+                    trials.insert(ti.name, TrialState { trial, good_len: rr.good_len, appender: None, complete: true });
+                }
+                Err(TrialDamage::Leftover) => {
+                    // A crash between creating the folder and writing trial.json: no data.
+                    if repair {
+                        fs::remove_dir_all(&path).map_err(|e| StoreError::io(&path, e))?;
+                    } else {
+                        report.skipped.push((path, "an unfinished trial folder without samples".into()));
+                    }
+                }
+                Err(TrialDamage::Damaged(why)) => set_aside(&mut report, &qdir, &path, why, repair)?,
+                Err(TrialDamage::Io(e)) => return Err(e),
+            }
+        }
+        report.trials = trials.len();
+        Ok((Store { dir, n_v, trials }, report))
+    }
+
+    /// Opens the store in `dir` as its writer ([`Store::open_and_repair`]), or creates it
+    /// with dimension `n_v` where there is none. An existing store must have the same `n_v`.
     pub fn open_or_create(dir: impl AsRef<Path>, n_v: usize) -> Result<(Store, OpenReport), StoreError> {
         let dir = dir.as_ref();
-        if dir.join("store.json").exists() {
-            let (s, r) = Store::open(dir)?;
+        let has_trials = fs::read_dir(dir.join("trials")).is_ok_and(|mut rd| rd.next().is_some());
+        if dir.join("store.json").exists() || has_trials {
+            let (s, r) = Store::open_and_repair(dir, Some(n_v))?;
             if s.n_v != n_v {
                 return Err(StoreError::WrongEmbeddingDim { expected: s.n_v, got: n_v });
             }
@@ -329,11 +515,14 @@ impl Store {
         }
         fs::create_dir_all(&td).map_err(|e| StoreError::io(&td, e))?;
         record::create(&td.join("samples.rec"), self.n_v)?;
-        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec() };
+        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec(), complete: Some(false) };
         // trial.json last: a trial exists once it is there.
         write_atomic(&td.join("trial.json"), &serde_json::to_vec_pretty(&ti).expect("serializes"))?;
         let trial = Trial { name: name.to_string(), labels: labels.to_vec(), samples: Vec::new() };
-        self.trials.insert(name.to_string(), TrialState { trial, good_len: record::HEADER_LEN, appender: None });
+        self.trials.insert(
+            name.to_string(),
+            TrialState { trial, good_len: record::HEADER_LEN, appender: None, complete: false },
+        );
         Ok(())
     }
 
@@ -341,10 +530,40 @@ impl Store {
     pub fn set_labels(&mut self, name: &str, labels: &[String]) -> Result<(), StoreError> {
         let td = self.trial_dir(name);
         let st = self.trials.get_mut(name).ok_or_else(|| StoreError::NoSuchTrial(name.to_string()))?;
-        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec() };
+        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec(), complete: Some(st.complete) };
         write_atomic(&td.join("trial.json"), &serde_json::to_vec_pretty(&ti).expect("serializes"))?;
         st.trial.labels = labels.to_vec();
         Ok(())
+    }
+
+    /// Marks a trial as completely recorded (written atomically). Until then it counts as a
+    /// recording in progress: if the recorder dies, the next open does not use it.
+    pub fn finish_trial(&mut self, name: &str) -> Result<(), StoreError> {
+        let td = self.trial_dir(name);
+        let st = self.trials.get_mut(name).ok_or_else(|| StoreError::NoSuchTrial(name.to_string()))?;
+        let ti = TrialInfo { name: name.to_string(), labels: st.trial.labels.clone(), complete: Some(true) };
+        write_atomic(&td.join("trial.json"), &serde_json::to_vec_pretty(&ti).expect("serializes"))?;
+        st.complete = true;
+        st.appender = None;
+        Ok(())
+    }
+
+    /// Whether a trial was completely recorded ([`Store::finish_trial`]).
+    pub fn is_complete(&self, name: &str) -> Option<bool> {
+        self.trials.get(name).map(|s| s.complete)
+    }
+
+    /// Moves a trial out of the store into `<dir>/quarantine/` (with `reason` beside it)
+    /// and forgets it. Returns where it went.
+    pub fn quarantine_trial(&mut self, name: &str, reason: &str) -> Result<PathBuf, StoreError> {
+        if !self.trials.contains_key(name) {
+            return Err(StoreError::NoSuchTrial(name.to_string()));
+        }
+        let td = self.trial_dir(name);
+        let to = quarantine::move_aside(&self.dir.join(quarantine::QUARANTINE_DIR), &td, reason)
+            .map_err(|e| StoreError::io(&td, e))?;
+        self.trials.remove(name);
+        Ok(to)
     }
 
     /// Appends one sample; durable (fsynced) when this returns.
@@ -410,6 +629,7 @@ impl Store {
         for t in &data.trials {
             self.create_trial(&t.name, &t.labels)?;
             self.append_batch(&t.name, &t.samples)?;
+            self.finish_trial(&t.name)?;
         }
         Ok(())
     }

@@ -95,6 +95,13 @@ pub fn create(path: &Path, n_v: usize) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// The embedding size in a samples file's header, if the header is intact.
+pub fn header_n_v(path: &Path) -> Option<usize> {
+    let mut h = [0u8; HEADER_LEN as usize];
+    File::open(path).and_then(|mut f| f.read_exact(&mut h)).ok()?;
+    (&h[..8] == MAGIC).then(|| u32::from_le_bytes(h[8..12].try_into().expect("4 bytes")) as usize)
+}
+
 /// Reads every intact record; stops at the first torn or corrupt one.
 pub fn read_all(path: &Path, n_v: usize) -> Result<ReadResult, StoreError> {
     let mut buf = Vec::new();

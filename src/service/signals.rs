@@ -1,11 +1,14 @@
-//! The status LED's background state: what the arm's LED shows while the arm stands still
-//! and can be read. Learning while a model trains or a trial is recorded, the error colour
-//! while the camera is offline, idle otherwise; the arm actor shows the moving colour over
-//! idle and the error colour while the joints cannot be read (`service::arm`).
+//! What the service signals without being asked: the status LED's background state, and
+//! an event for each damaged file the brain moved to quarantine.
+//!
+//! The LED shows learning while a model trains or a trial is recorded, the error colour
+//! while the camera is offline, idle otherwise; the arm actor (`service::arm`) shows the
+//! moving colour over idle and the error colour while the joints cannot be read.
 
 use std::sync::Arc;
 use std::time::Duration;
 
+use super::events::Event;
 use super::Core;
 use crate::arm::LedState;
 use crate::camera::CameraStatus;
@@ -29,8 +32,15 @@ pub fn indicator_state(core: &Core) -> LedState {
 /// Runs until shutdown.
 pub async fn run(core: Arc<Core>) {
     let mut shutdown = core.shutdown.clone();
+    let mut reported = 0;
     loop {
         core.arm.set_indicator(indicator_state(&core));
+        let quarantined = core.brain.view().quarantined;
+        for entry in quarantined.iter().skip(reported) {
+            tracing::debug!("quarantined: {entry}");
+            core.events.send(Event::Quarantined { entry: entry.clone() });
+        }
+        reported = reported.max(quarantined.len());
         tokio::select! {
             _ = tokio::time::sleep(PERIOD) => {}
             _ = super::stopped(&mut shutdown) => return,
