@@ -25,6 +25,11 @@ test-deps: debian-deps
 test: deps test-deps
 	$(CARGO) test --no-fail-fast
 
+# Puts `gaze` on the PATH (~/.cargo/bin). It finds libtorch in this checkout's .libtorch/
+# (its run path), so keep the checkout where it is.
+install: deps
+	$(CARGO) install --path . --locked
+
 lint: deps
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings

@@ -47,6 +47,24 @@ pub enum Command {
     Eval(crate::eval::EvalArgs),
 }
 
+impl Command {
+    /// Whether the command runs, prints and ends (as opposed to serving until stopped).
+    pub fn is_one_shot(&self) -> bool {
+        !matches!(self, Command::Serve(_) | Command::Emulate(_))
+    }
+}
+
+/// Makes a write to a closed stdout end the process quietly, as other command-line tools
+/// do (`gaze look … | head -2`), instead of a "failed printing to stdout" panic: the
+/// default action of SIGPIPE, which Rust's runtime sets to "ignore". Only for one-shot
+/// commands: the daemon must survive clients that hang up.
+pub fn quit_quietly_on_closed_stdout() {
+    // SAFETY: restores the default disposition of one signal before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct ServeArgs {
     /// Address to listen on (overrides server.bind / GAZE_SERVER__BIND).

@@ -7,9 +7,18 @@ fn main() -> anyhow::Result<()> {
     if std::env::var_os("OMP_WAIT_POLICY").is_none() {
         std::env::set_var("OMP_WAIT_POLICY", "PASSIVE");
     }
+    // RUST_BACKTRACE=1 is for panics: a user's error (a missing file, a bad flag) is a
+    // message, not a 20-frame backtrace. RUST_LIB_BACKTRACE=1 still gets them.
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        std::env::set_var("RUST_LIB_BACKTRACE", "0");
+    }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    gaze::cli::run(gaze::cli::Cli::parse())
+    let cli = gaze::cli::Cli::parse();
+    if cli.command.is_one_shot() {
+        gaze::cli::quit_quietly_on_closed_stdout();
+    }
+    gaze::cli::run(cli)
 }

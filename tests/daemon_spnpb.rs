@@ -63,3 +63,53 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     assert!(image::load_from_memory(&bytes).is_ok());
     rt.block_on(daemon.stop()).expect("orderly stop");
 }
+
+#[test]
+fn look_during_the_first_start_says_that_training_runs_and_when_it_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = Config::default();
+    cfg.server.bind = "127.0.0.1:0".into();
+    cfg.model.dir = dir.path().join("models");
+    cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
+    let parts = gaze::service::build_parts(&cfg).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let daemon = rt.block_on(Daemon::start(cfg, parts)).expect("daemon starts");
+    let core = daemon.core();
+    let url = format!("{}/api/v1/look", daemon.url());
+    let http: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
+    let start = Instant::now();
+    while !core.first_start.running() {
+        assert!(start.elapsed() < Duration::from_secs(30), "the first start never began");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut r = http
+        .post(&url)
+        .header("content-type", "application/json")
+        .send_json(json!({"instruction": "find the mug"}))
+        .unwrap();
+    let body: Value = r.body_mut().read_json().unwrap();
+    assert_eq!(r.status(), 409, "{body}");
+    assert_eq!(body["error"]["code"], "no_model", "{body}");
+    let msg = body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("the first start is"), "{msg}");
+    assert!(msg.contains("/look works once it is done"), "{msg}");
+    assert!(!msg.contains("POST /api/v1/train"), "{msg}");
+    eprintln!("/look during the first start: {msg}");
+    // Once a trial is done it can tell when the rest should be.
+    loop {
+        let mut r = http
+            .post(&url)
+            .header("content-type", "application/json")
+            .send_json(json!({"instruction": "mug"}))
+            .unwrap();
+        let body: Value = r.body_mut().read_json().unwrap();
+        let msg = body["error"]["message"].as_str().unwrap_or_default().to_string();
+        if msg.contains(" in about ") || msg.contains("at most about") {
+            eprintln!("later: {msg}");
+            break;
+        }
+        assert!(r.status() == 409 && start.elapsed() < Duration::from_secs(120), "{body}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    rt.block_on(daemon.stop()).expect("orderly stop");
+}

@@ -13,7 +13,7 @@ fn args(data: &std::path::Path, out: &std::path::Path) -> TrainArgs {
         variant: None,
         epochs: Some(3),
         seed: None,
-        threads: Some(1),
+        threads: 1,
         quiet: true,
     }
 }

@@ -77,6 +77,7 @@ impl From<ServiceError> for ApiError {
                     StatusCode::NOT_FOUND
                 }
                 BrainError::NoModel
+                | BrainError::NotReady(_)
                 | BrainError::TrialExists(_)
                 | BrainError::TrialInProgress(_)
                 | BrainError::NoTrial

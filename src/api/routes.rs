@@ -83,7 +83,7 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
     arm_ready(&core)?;
     camera_ready(&core)?;
     if core.brain.view().model.is_none() {
-        return Err(ServiceError::Brain(crate::service::brain::BrainError::NoModel).into());
+        return Err(ServiceError::Brain(core.first_start.no_model_error()).into());
     }
     let t0 = Instant::now();
     let q = core.vlm.embed_text(&instruction).await.map_err(ServiceError::from)?;

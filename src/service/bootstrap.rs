@@ -4,14 +4,95 @@
 //! experiment does; with real hardware, one trial in whatever condition the room is in.
 //! Progress goes to the log, the job table and the WebSocket like any trial or training.
 
-use std::sync::Arc;
-use std::time::Duration;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use super::brain::{BrainError, TrainRequest, TrialSpec};
 use super::events::Event;
 use super::jobs::{JobKind, JobStatus};
 use super::motion::MotionJob;
 use super::{Core, ServiceError};
+
+/// How far the first start is, for the answer `/look` gives meanwhile.
+#[derive(Debug, Default)]
+pub struct FirstStart(Mutex<Option<Progress>>);
+
+#[derive(Debug, Clone)]
+struct Progress {
+    trials: usize,
+    done: usize,
+    trial_s: f64,
+    /// Trials recorded in a simulated copy of the room, faster than real time.
+    fast: bool,
+    started: Instant,
+    trial_started: Instant,
+    epochs: u32,
+    epoch: u32,
+    training_started: Option<Instant>,
+}
+
+impl FirstStart {
+    fn update(&self, f: impl FnOnce(&mut Progress)) {
+        if let Some(p) = self.0.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            f(p);
+        }
+    }
+
+    /// Whether the first start's recording or training is running.
+    pub fn running(&self) -> bool {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).is_some()
+    }
+
+    /// What `/look` says while there is no model: how far the first start is and about
+    /// when it should be done, or the plain "train one" when none is running.
+    pub fn no_model_error(&self) -> BrainError {
+        let Some(p) = self.0.lock().unwrap_or_else(|e| e.into_inner()).clone() else { return BrainError::NoModel };
+        let s = |x: f64| format!("{:.0} s", x.max(1.0));
+        let msg = match p.training_started {
+            None => {
+                let per_trial = if p.fast {
+                    (p.done > 0).then(|| (p.trial_started - p.started).as_secs_f64() / p.done as f64)
+                } else {
+                    Some(p.trial_s)
+                };
+                let left = per_trial.map(|t| {
+                    (p.trials - p.done) as f64 * t - if p.fast { 0.0 } else { p.trial_started.elapsed().as_secs_f64() }
+                });
+                format!(
+                    "no model yet: the first start is recording trial {} of {}{}, then trains a model (up to {} \
+                     epochs){}; /look works once it is done",
+                    (p.done + 1).min(p.trials),
+                    p.trials,
+                    if p.fast { " in a simulated copy of the room" } else { " (the arm moves at random)" },
+                    p.epochs,
+                    left.map(|l| format!("; the recording should be done in about {}", s(l))).unwrap_or_default()
+                )
+            }
+            Some(t) => {
+                let left = (p.epoch > 0).then(|| {
+                    t.elapsed().as_secs_f64() / f64::from(p.epoch) * f64::from(p.epochs - p.epoch.min(p.epochs))
+                });
+                format!(
+                    "no model yet: the first start is training it, epoch {} of at most {}{}; /look works once it is done",
+                    p.epoch,
+                    p.epochs,
+                    left.map(|l| format!(", done in at most about {} (early stopping usually ends it sooner)", s(l)))
+                        .unwrap_or_default()
+                )
+            }
+        };
+        BrainError::NotReady(msg)
+    }
+}
+
+/// Clears the first start's progress when the bootstrap ends, however it ends.
+struct Running(Arc<Core>);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        *self.0.first_start.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
+    }
+}
 
 /// Waits for a job to end; its error becomes the result's.
 async fn wait_job(core: &Core, id: u64) -> Result<(), ServiceError> {
@@ -117,8 +198,25 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         .unzip();
     tracing::info!("no model yet: recording {} trial(s) of {seconds} s, then training", todo.len());
     let fast = core.sim.is_some() && core.cfg.vlm.kind == crate::config::VlmKind::Oracle;
+    let now = Instant::now();
+    *core.first_start.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(Progress {
+        trials: todo.len(),
+        done: 0,
+        trial_s: seconds,
+        fast,
+        started: now,
+        trial_started: now,
+        epochs: core.cfg.model.bootstrap_epochs,
+        epoch: 0,
+        training_started: None,
+    });
+    let _running = Running(core.clone());
     for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| fast) {
         tracing::info!("bootstrap trial {}/{}: {name} (simulated time, faster than real time)", k + 1, todo.len());
+        core.first_start.update(|p| {
+            p.done = k;
+            p.trial_started = Instant::now();
+        });
         let id = core.jobs.create(JobKind::Trial, format!("bootstrap trial {name}"));
         core.jobs.running(id, "recording in a simulated copy of the room");
         let samples = {
@@ -170,6 +268,10 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| !fast) {
         set_condition(&core, env, body)?;
         tracing::info!("bootstrap trial {}/{}: {name}", k + 1, todo.len());
+        core.first_start.update(|p| {
+            p.done = k;
+            p.trial_started = Instant::now();
+        });
         let mut labels = std::collections::BTreeMap::new();
         if let Some(e) = env {
             labels.insert("env".to_string(), e.clone());
@@ -192,6 +294,10 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     }
     set_condition(&core, &env0, &body0)?;
     let name = core.cfg.model.bootstrap_name.clone();
+    core.first_start.update(|p| {
+        p.done = p.trials;
+        p.training_started = Some(Instant::now());
+    });
     let id = core.jobs.create(JobKind::Train, format!("train {name} (bootstrap)"));
     core.jobs.running(id, "training");
     let progress_core = core.clone();
@@ -202,6 +308,10 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) },
             move |p| {
                 tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+                progress_core.first_start.update(|f| {
+                    f.epoch = p.epoch;
+                    f.epochs = p.epochs;
+                });
                 progress_core.report_training(id, &model, p);
                 std::ops::ControlFlow::Continue(())
             },

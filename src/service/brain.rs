@@ -30,6 +30,10 @@ pub enum BrainError {
         "no model is active; train one (POST /api/v1/train) or activate one (POST /api/v1/models/{{name}}/activate)"
     )]
     NoModel,
+    /// No model yet, and one is on its way (the first start's training): the message says
+    /// how far it is.
+    #[error("{0}")]
+    NotReady(String),
     #[error("unknown model '{name}'; known models: {known}")]
     UnknownModel { name: String, known: String },
     /// The checkpoint does not load (truncated, damaged); it was moved to quarantine.

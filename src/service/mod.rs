@@ -88,7 +88,7 @@ impl ServiceError {
             ServiceError::CameraOffline(_) => "camera_offline",
             ServiceError::Timeout(_) => "timeout",
             ServiceError::Brain(b) => match b {
-                BrainError::NoModel => "no_model",
+                BrainError::NoModel | BrainError::NotReady(_) => "no_model",
                 BrainError::UnknownModel { .. } => "unknown_model",
                 BrainError::DamagedModel { .. } => "model_damaged",
                 BrainError::UnknownTrial { .. } => "unknown_trial",
@@ -280,6 +280,8 @@ pub struct Core {
     pub stream_clients: AtomicUsize,
     /// The simulated world, when the arm and camera are simulated.
     pub sim: Option<crate::sim::SharedWorld>,
+    /// How far the first start's recording and training are (`bootstrap`).
+    pub first_start: bootstrap::FirstStart,
 }
 
 impl Core {
@@ -358,6 +360,7 @@ impl Service {
             ws_clients: AtomicUsize::new(0),
             stream_clients: AtomicUsize::new(0),
             sim: parts.sim,
+            first_start: bootstrap::FirstStart::default(),
         });
         let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),

@@ -1,6 +1,10 @@
 //! Scenes: the room, the desk and the objects around the arm, read from TOML files in
 //! `config/scenes/`. Environment states (`E0`, `E1`, …) are variants of one scene that
 //! move objects, change the light or bring a person in.
+//!
+//! The shipped scenes (`basic`, `advanced`) and their textures are also compiled into the
+//! binary: a name that is not a file in the scenes folder falls back to them, so that an
+//! installed `gaze` works outside the checkout. A file in the folder wins (edit a copy).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -21,9 +25,44 @@ pub enum SceneError {
     Texture { path: PathBuf, message: String },
     #[error("scene '{scene}' has no environment state '{env}'; it has: {known}")]
     UnknownEnv { scene: String, env: String, known: String },
-    #[error("no scene named '{0}' (looked for {1})")]
+    #[error("no scene named '{0}' (looked for {1}; the built-in scenes are {builtin})", builtin = BUILTIN_SCENES.iter().map(|s| s.0).collect::<Vec<_>>().join(", "))]
     NotFound(String, PathBuf),
 }
+
+/// The scenes shipped in `config/scenes/`, compiled in: (name, TOML).
+pub const BUILTIN_SCENES: &[(&str, &str)] = &[
+    ("basic", include_str!("../../config/scenes/basic.toml")),
+    ("advanced", include_str!("../../config/scenes/advanced.toml")),
+];
+
+macro_rules! textures {
+    ($($name:literal),* $(,)?) => {
+        &[$(($name, include_bytes!(concat!("../../config/scenes/textures/", $name)))),*]
+    };
+}
+
+/// The textures of the shipped scenes, compiled in: (file name, PNG bytes).
+const BUILTIN_TEXTURES: &[(&str, &[u8])] = textures![
+    "alarm_clock.png",
+    "astronaut_photo.png",
+    "books.png",
+    "bottle.png",
+    "bottle2.png",
+    "chair.png",
+    "clock.png",
+    "coffee_photo.png",
+    "hands.png",
+    "headphones.png",
+    "keyboard.png",
+    "lamp.png",
+    "laptop.png",
+    "monitor.png",
+    "mouse.png",
+    "mug.png",
+    "picture.png",
+    "plant.png",
+    "tissue.png",
+];
 
 /// Axis-aligned box, mm.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
@@ -173,7 +212,8 @@ pub struct EnvState {
 }
 
 impl Scene {
-    /// Finds a scene by name in `dir` (`<dir>/<name>.toml`) or reads a path to a file.
+    /// Finds a scene by name in `dir` (`<dir>/<name>.toml`), else among the built-in
+    /// scenes, or reads a path to a file.
     pub fn open(name_or_path: &str, dir: &Path) -> Result<Scene, SceneError> {
         let p = Path::new(name_or_path);
         let path = if p.extension().is_some_and(|e| e == "toml") {
@@ -182,22 +222,52 @@ impl Scene {
             dir.join(format!("{name_or_path}.toml"))
         };
         if !path.exists() {
+            if p.extension().is_none() {
+                if let Some(scene) = Scene::builtin(name_or_path) {
+                    return scene;
+                }
+            }
             return Err(SceneError::NotFound(name_or_path.to_string(), path));
         }
         Scene::load(&path)
     }
 
+    /// A scene compiled into the binary, by name.
+    pub fn builtin(name: &str) -> Option<Result<Scene, SceneError>> {
+        let (_, text) = BUILTIN_SCENES.iter().find(|(n, _)| *n == name)?;
+        let source = PathBuf::from(format!("(built-in)/{name}.toml"));
+        Some(Scene::parse(text, &source, |file| {
+            let (_, bytes) = BUILTIN_TEXTURES.iter().find(|(n, _)| *n == file).ok_or_else(|| SceneError::Texture {
+                path: PathBuf::from(format!("(built-in)/textures/{file}")),
+                message: "not compiled in".into(),
+            })?;
+            image::load_from_memory(bytes).map_err(|e| SceneError::Texture {
+                path: PathBuf::from(format!("(built-in)/textures/{file}")),
+                message: e.to_string(),
+            })
+        }))
+    }
+
     /// Reads a scene file and its textures.
     pub fn load(path: &Path) -> Result<Scene, SceneError> {
         let text = std::fs::read_to_string(path).map_err(|source| SceneError::Read { path: path.into(), source })?;
-        let spec: SceneSpec =
-            toml::from_str(&text).map_err(|e| SceneError::Parse { path: path.into(), message: e.to_string() })?;
         let tex_dir = path.parent().unwrap_or(Path::new(".")).join("textures");
+        Scene::parse(&text, path, |file| {
+            let tp = tex_dir.join(file);
+            image::open(&tp).map_err(|e| SceneError::Texture { path: tp.clone(), message: e.to_string() })
+        })
+    }
+
+    fn parse(
+        text: &str,
+        path: &Path,
+        mut texture: impl FnMut(&str) -> Result<image::DynamicImage, SceneError>,
+    ) -> Result<Scene, SceneError> {
+        let spec: SceneSpec =
+            toml::from_str(text).map_err(|e| SceneError::Parse { path: path.into(), message: e.to_string() })?;
         let mut textures = Vec::with_capacity(spec.objects.len());
         for o in &spec.objects {
-            let tp = tex_dir.join(&o.texture);
-            let img = image::open(&tp).map_err(|e| SceneError::Texture { path: tp.clone(), message: e.to_string() })?;
-            textures.push(Arc::new(img.to_rgba8()));
+            textures.push(Arc::new(texture(&o.texture)?.to_rgba8()));
         }
         let scene = Scene { spec, textures, source: path.into() };
         scene.validate().map_err(|message| SceneError::Parse { path: path.into(), message })?;

@@ -1,5 +1,6 @@
 //! `gaze train`: trains a model on a dataset store and writes a checkpoint.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -11,7 +12,8 @@ use crate::store::Store;
 /// Arguments of `gaze train`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Dataset store folder (made by the collector, or by `Store::create`).
+    /// Dataset store folder: the trials the daemon recorded (`<model.dir>/dataset`, e.g.
+    /// models/dataset), or one `gaze eval` wrote (reports/<experiment>/dataset).
     #[arg(long)]
     pub data: PathBuf,
     /// Checkpoint to write, e.g. models/basic.safetensors.
@@ -33,9 +35,10 @@ pub struct TrainArgs {
     /// Random seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Torch intra-op threads (default: torch's choice).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    /// Torch threads. Default 1, as `gaze eval`: on a 2-core machine torch's own choice
+    /// (2) trained 5.7× slower (15 epochs of 3000 samples: 22.6 s against 3.9 s).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
     /// Print nothing but errors.
     #[arg(long)]
     pub quiet: bool,
@@ -75,9 +78,10 @@ pub fn config_from_args(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
 /// epoch, prints the learned p_k per trial, writes the checkpoint.
 pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
     let cfg = config_from_args(&args)?;
-    if let Some(t) = args.threads {
-        tch::set_num_threads(t as i32);
+    if !(1..=64).contains(&args.threads) {
+        anyhow::bail!("--threads must be within 1–64");
     }
+    tch::set_num_threads(args.threads as i32);
     let (store, report) =
         Store::open(&args.data).with_context(|| format!("cannot open the dataset store {}", args.data.display()))?;
     for t in &report.torn {
@@ -105,12 +109,18 @@ pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
             cfg.max_epochs
         );
     }
-    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(cfg.max_epochs as u64) };
+    // A progress bar on a terminal; elsewhere (a log file, a pipe) a line every 10 epochs,
+    // as `gaze eval` prints.
+    let terminal = std::io::stderr().is_terminal();
+    let bar = if args.quiet || !terminal { ProgressBar::hidden() } else { ProgressBar::new(cfg.max_epochs as u64) };
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} epochs  {elapsed_precise}  {msg}").expect("valid template"),
     );
     let trained = train(&data, &cfg, |r| {
         let val = r.val_loss.map_or(String::new(), |v| format!("  held-out {v:.5}"));
+        if !terminal && !args.quiet && (r.epoch == 1 || r.epoch % 10 == 0) {
+            println!("epoch {:4}/{}  train {:.5}{val}", r.epoch, cfg.max_epochs, r.train_loss);
+        }
         bar.println(format!("epoch {:4}  train {:.5}{val}", r.epoch, r.train_loss));
         bar.set_position(r.epoch as u64);
         bar.set_message(format!("loss {:.4}", r.train_loss));
