@@ -31,9 +31,9 @@ pub enum Command {
     Sim(SimCommand),
     /// Trains an SPNPB model from recorded trials.
     Train(crate::spnpb::TrainArgs),
-    /// Checks the configuration against this machine (arm port, camera, CLIP weights,
-    /// model folder) without moving the arm.
-    Doctor,
+    /// Checks the configuration against this machine (arm port and angles, camera, CLIP
+    /// weights, model folder, what was moved to quarantine) without moving the arm.
+    Doctor(DoctorArgs),
     /// Firmware emulators, for trying the drivers without hardware.
     #[command(subcommand)]
     Emulate(EmulateCommand),
@@ -63,6 +63,14 @@ pub fn quit_quietly_on_closed_stdout() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+}
+
+#[derive(Debug, Args)]
+pub struct DoctorArgs {
+    /// Where a running daemon answers, asked when it holds the arm's port (default: from
+    /// server.bind).
+    #[arg(long, env = "GAZE_URL")]
+    pub url: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -145,7 +153,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Look(args) => look(args),
         Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
         Command::Train(args) => crate::spnpb::train_cli(args),
-        Command::Doctor => doctor(load_config(cli.config.as_ref())?),
+        Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }
@@ -216,10 +224,15 @@ fn look(args: LookArgs) -> Result<()> {
     Ok(())
 }
 
-fn doctor(cfg: Config) -> Result<()> {
-    let checks = crate::doctor::run(&cfg);
+fn doctor(cfg: Config, args: DoctorArgs) -> Result<()> {
+    let checks = crate::doctor::run_with(&cfg, &crate::doctor::DoctorOptions { url: args.url });
     for c in &checks {
-        println!("{} {:<22} {}", if c.ok { "ok  " } else { "FAIL" }, c.what, c.detail);
+        let mark = match (c.ok, c.warn) {
+            (false, _) => "FAIL",
+            (true, true) => "WARN",
+            (true, false) => "ok  ",
+        };
+        println!("{mark} {:<22} {}", c.what, c.detail);
     }
     let failed = checks.iter().filter(|c| !c.ok).count();
     if failed > 0 {

@@ -1,25 +1,121 @@
-//! `gaze doctor`: checks a configuration against the machine (the arm's port answers, the
-//! camera gives a frame, the vision-language model loads, the model folder is usable) and
-//! says what is wrong and how to fix it. It never moves the arm.
+//! `gaze doctor`: checks a configuration against the machine (the arm's port answers and
+//! its angles can be read, the camera gives a frame, the vision-language model loads, the
+//! model folder is usable) and says what is wrong and how to fix it, and lists what was
+//! moved to quarantine. It never moves the arm, and writes only a probe file that it
+//! removes again.
+//!
+//! While `gaze serve` runs, the arm's port (and the webcam) are the daemon's: the doctor
+//! then asks the daemon (`GET /api/v1/state`) how they are.
 
+use std::path::Path;
 use std::time::{Duration, Instant};
 
+use serde_json::Value;
+
+use crate::arm::ArmError;
 use crate::camera::Camera;
 use crate::config::{ArmKind, CameraKind, Config, VlmKind};
+use crate::store::quarantine::{self, QUARANTINE_DIR};
 
 /// One check's outcome.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Check {
     pub what: String,
     pub ok: bool,
+    /// Worth a look, not a failure (something was moved to quarantine, a torn tail).
+    pub warn: bool,
     pub detail: String,
 }
 
 fn check(what: &str, r: Result<String, String>) -> Check {
     match r {
-        Ok(detail) => Check { what: what.into(), ok: true, detail },
-        Err(detail) => Check { what: what.into(), ok: false, detail },
+        Ok(detail) => Check { what: what.into(), ok: true, warn: false, detail },
+        Err(detail) => Check { what: what.into(), ok: false, warn: false, detail },
     }
+}
+
+fn warning(what: &str, detail: String) -> Check {
+    Check { what: what.into(), ok: true, warn: true, detail }
+}
+
+/// How to reach a running daemon.
+#[derive(Debug, Clone, Default)]
+pub struct DoctorOptions {
+    /// The daemon's base URL; default: from `server.bind`.
+    pub url: Option<String>,
+}
+
+/// The URL a local client reaches `server.bind` at.
+fn local_url(bind: &str) -> String {
+    let b = bind.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]");
+    format!("http://{b}")
+}
+
+/// Asks the daemon for its state.
+fn daemon_state(cfg: &Config, opts: &DoctorOptions) -> Result<(String, Value), String> {
+    let url = opts.url.clone().unwrap_or_else(|| local_url(&cfg.server.bind));
+    let client = crate::api::client::Client::new(&url, cfg.server.token.clone(), Duration::from_secs(5));
+    client.get_json("/api/v1/state").map(|v| (url.clone(), v)).map_err(|e| e.to_string())
+}
+
+/// The arm as the daemon sees it: ok when online with a fresh reading.
+fn arm_from_daemon(url: &str, state: &Value) -> Result<String, String> {
+    let arm = &state["arm"];
+    let name = arm["name"].as_str().unwrap_or("the arm");
+    if arm["status"]["online"] != true {
+        let why = arm["status"]["detail"].as_str().unwrap_or("no reason given");
+        return Err(format!("the daemon at {url} holds the port and says {name} is offline: {why}"));
+    }
+    match (arm["measured"].as_array(), arm["reading_age_ms"].as_f64()) {
+        (Some(a), Some(age)) if age < 2000.0 => Ok(format!(
+            "the daemon at {url} holds the port (asked it instead): {name} online, angles [{}]° read {age:.0} ms ago",
+            a.iter().map(|v| format!("{:.2}", v.as_f64().unwrap_or(f64::NAN))).collect::<Vec<_>>().join(", ")
+        )),
+        (_, age) => Err(format!(
+            "the daemon at {url} holds the port and says {name} is online, but its angles are unreadable{}",
+            age.map(|a| format!(" (last reading {:.1} s ago)", a / 1e3)).unwrap_or_default()
+        )),
+    }
+}
+
+/// The camera as the daemon sees it.
+fn camera_from_daemon(url: &str, state: &Value) -> Result<String, String> {
+    let cam = &state["camera"];
+    let name = cam["name"].as_str().unwrap_or("the camera");
+    if cam["status"]["online"] == true {
+        Ok(format!("the daemon at {url} holds it (asked it instead): {name} online"))
+    } else {
+        Err(format!(
+            "the daemon at {url} says {name} is offline: {}",
+            cam["status"]["detail"].as_str().unwrap_or("no reason given")
+        ))
+    }
+}
+
+/// What was moved to quarantine under `model_dir`, and damage a read of the dataset
+/// store finds (it changes nothing, so it is safe while the daemon runs).
+fn quarantine_checks(model_dir: &Path) -> Vec<Check> {
+    let mut out = vec![];
+    for q in [model_dir.join(QUARANTINE_DIR), model_dir.join("dataset").join(QUARANTINE_DIR)] {
+        for e in quarantine::list(&q) {
+            out.push(warning("quarantined", format!("{}: {}", e.path.display(), e.reason)));
+        }
+    }
+    let data = model_dir.join("dataset");
+    if data.join("store.json").exists() {
+        match crate::store::Store::open(&data) {
+            Ok((_, report)) => {
+                for f in report.findings() {
+                    out.push(warning("dataset store", f));
+                }
+            }
+            Err(e) => out.push(check("dataset store", Err(format!("{}: {e}", data.display())))),
+        }
+    }
+    if out.is_empty() {
+        out.push(check("quarantine", Ok(format!("nothing moved aside under {}", model_dir.display()))));
+    }
+    out
 }
 
 fn first_frame(cam: &mut dyn Camera, within: Duration) -> Result<String, String> {
@@ -35,7 +131,13 @@ fn first_frame(cam: &mut dyn Camera, within: Duration) -> Result<String, String>
 
 /// Runs every check the configuration calls for.
 pub fn run(cfg: &Config) -> Vec<Check> {
+    run_with(cfg, &DoctorOptions::default())
+}
+
+/// [`run`], reaching a running daemon as `opts` says.
+pub fn run_with(cfg: &Config, opts: &DoctorOptions) -> Vec<Check> {
     let mut out = Vec::new();
+    let mut daemon: Option<(String, Value)> = None;
     match cfg.arm.kind {
         ArmKind::Sim => out.push(check(
             "arm",
@@ -46,25 +148,42 @@ pub fn run(cfg: &Config) -> Vec<Check> {
         ArmKind::Mycobot => {
             let mut mc = cfg.arm.mycobot.clone();
             mc.limits = cfg.arm.limits.clone();
-            out.push(check(
-                "arm",
-                crate::arm::mycobot::probe(&mc)
-                    .map(|r| {
-                        format!(
-                            "MyCobot on {} at {} baud answers: firmware {:.1}, power {}, angles {}",
-                            r.port,
-                            r.baud,
-                            r.firmware,
-                            r.powered.map_or("unknown".into(), |p| if p { "on".to_string() } else { "off".into() }),
-                            r.angles.map_or("unreadable".into(), |a| format!("{a:?}"))
-                        )
-                    })
-                    .map_err(|e| e.to_string()),
-            ));
+            let arm = match crate::arm::mycobot::probe(&mc) {
+                Ok(r) => {
+                    let power = r.powered.map_or("unknown".into(), |p| if p { "on".to_string() } else { "off".into() });
+                    let head = format!(
+                        "MyCobot on {} at {} baud answers: firmware {:.1}, power {power}",
+                        r.port, r.baud, r.firmware
+                    );
+                    match (r.angles, r.angles_error) {
+                        (Some(a), _) => Ok(format!("{head}, angles {a:?}")),
+                        (None, why) => Err(format!(
+                            "{head}, but its angles are unreadable: {} (check the servo cables and the \
+                             firmware; an arm whose angles cannot be read cannot be used)",
+                            why.unwrap_or_else(|| "no reply".into())
+                        )),
+                    }
+                }
+                Err(ArmError::PortBusy(why)) => match daemon_state(cfg, opts) {
+                    Ok((url, state)) => {
+                        let r = arm_from_daemon(&url, &state);
+                        daemon = Some((url, state));
+                        r
+                    }
+                    Err(e) => Err(format!(
+                        "{why}; no gaze daemon answered either ({e}): stop the program that holds the port, or \
+                         give the daemon's address with --url"
+                    )),
+                },
+                Err(e) => Err(e.to_string()),
+            };
+            out.push(check("arm", arm));
         }
     }
     let camera = match cfg.camera.kind {
         CameraKind::Sim => Ok("the simulated camera renders the simulated arm's view".to_string()),
+        // The daemon holds the arm, so the webcam too: ask it rather than fight over it.
+        _ if daemon.is_some() => daemon.as_ref().map_or(Err(String::new()), |(u, s)| camera_from_daemon(u, s)),
         CameraKind::V4l => crate::camera::v4l::V4lCamera::new(cfg.camera.v4l.clone())
             .map_err(|e| e.to_string())
             .and_then(|mut c| first_frame(&mut c, Duration::from_secs(5))),
@@ -98,5 +217,6 @@ pub fn run(cfg: &Config) -> Vec<Check> {
         })
         .map_err(|e| format!("{} is not writable: {e} (set model.dir)", dir.display()));
     out.push(check("model folder", models));
+    out.extend(quarantine_checks(dir));
     out
 }

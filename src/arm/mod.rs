@@ -26,6 +26,9 @@ pub enum ArmError {
     PoweredOff,
     #[error("serial I/O error: {0}")]
     Io(String),
+    /// Another program holds the port (a running `gaze serve`, a pymycobot script).
+    #[error("{0}")]
+    PortBusy(String),
 }
 
 /// A requested angle that the limits refuse.

@@ -348,3 +348,33 @@ impl Scene {
         self.spec.objects.iter().map(|o| o.name.clone()).collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_built_in_scenes_are_the_shipped_files() {
+        let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes"));
+        for (name, _) in BUILTIN_SCENES {
+            let file = Scene::load(&dir.join(format!("{name}.toml"))).unwrap();
+            let built = Scene::builtin(name).unwrap().unwrap();
+            assert_eq!(file.object_names(), built.object_names());
+            assert_eq!(file.env_names(), built.env_names());
+            for (a, b) in file.textures.iter().zip(&built.textures) {
+                assert_eq!(a.as_raw(), b.as_raw(), "{name}");
+            }
+        }
+        // Every picture in the folder is compiled in (a new scene's textures too).
+        for e in std::fs::read_dir(dir.join("textures")).unwrap().flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.ends_with(".png") {
+                assert!(BUILTIN_TEXTURES.iter().any(|(t, _)| *t == n), "{n} is not in BUILTIN_TEXTURES");
+            }
+        }
+        // A name that is no file falls back to the built-in scene; a file wins.
+        let s = Scene::open("basic", Path::new("/nonexistent")).unwrap();
+        assert!(s.source.starts_with("(built-in)"));
+        assert!(matches!(Scene::open("kitchen", Path::new("/nonexistent")), Err(SceneError::NotFound(..))));
+    }
+}

@@ -457,6 +457,8 @@ pub struct ProbeReport {
     pub powered: Option<bool>,
     /// `None` when the reading was missing or implausible.
     pub angles: Option<[f64; 6]>,
+    /// Why the angles could not be read, when they could not.
+    pub angles_error: Option<String>,
 }
 
 /// Checks a configuration against the machine without moving the arm: the port exists and
@@ -471,8 +473,11 @@ pub fn probe(config: &MyCobotConfig) -> Result<ProbeReport, ArmError> {
         Some(Reply::Byte(b)) if b <= 1 => Some(b == 1),
         _ => None,
     };
-    let angles = link.read_angles().ok();
-    Ok(ProbeReport { port: config.port().to_string(), baud: config.baud(), firmware, powered, angles })
+    let (angles, angles_error) = match link.read_angles() {
+        Ok(a) => (Some(a), None),
+        Err(e) => (None, Some(e.to_string())),
+    };
+    Ok(ProbeReport { port: config.port().to_string(), baud: config.baud(), firmware, powered, angles, angles_error })
 }
 
 /// An open port plus the decoder and timeouts: request/response, no retry policy.
@@ -495,6 +500,14 @@ impl Link {
         }
         let read_timeout = Duration::from_millis(config.read_timeout_ms);
         let mut port = serialport::new(path, config.baud()).timeout(read_timeout).open().map_err(|e| {
+            let busy = e.description.contains("lock")
+                || matches!(e.kind(), serialport::ErrorKind::Io(io::ErrorKind::ResourceBusy));
+            if busy {
+                return ArmError::PortBusy(format!(
+                    "serial port {path} is held by another program: a running `gaze serve`, or a pymycobot script \
+                     ({e})"
+                ));
+            }
             let hint = match e.kind() {
                 serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => {
                     " (no permission: add your user to the `dialout` group and log in again)"
