@@ -205,3 +205,51 @@ fn the_led_shows_moving_learning_and_error() {
     app.camera_offline.store(false, std::sync::atomic::Ordering::SeqCst);
     app.wait_until("idle colour again", Duration::from_secs(5), || shows(led.idle));
 }
+
+/// The figures of issue 16's closing note, with the default driver and service settings
+/// (read timeout 200 ms, max_failures 3, M5 settle 500 ms, reconnect 250 ms–5 s / 1 s).
+/// A measurement, not a check: `cargo test --test api figures -- --ignored --nocapture`.
+#[test]
+#[ignore = "measurement: cargo test --test api figures -- --ignored --nocapture"]
+fn figures_with_the_default_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyARM");
+    let (emu, path) =
+        Emulator::spawn(EmulatorOptions { link: Some(link), max_speed_dps: 20.0, ..Default::default() }).unwrap();
+    let ctl = emu.control();
+    let driver =
+        MyCobotDriver::spawn(MyCobotConfig { port: path.to_str().unwrap().into(), ..MyCobotConfig::default() })
+            .unwrap();
+    assert_eq!(driver.wait_online(Duration::from_secs(5)), gaze::arm::ArmStatus::Online);
+    let app = spawn_with(Options { arm: Some(Box::new(driver)), ..Options::default() });
+    app.wait_until("online", Duration::from_secs(5), || app.core.arm.snapshot().online());
+    for (what, lose, back) in [
+        (
+            "unplugged",
+            (|c: &EmulatorControl| c.unplug()) as fn(&EmulatorControl),
+            (|c: &EmulatorControl| c.replug()) as fn(&EmulatorControl),
+        ),
+        ("silent", |c: &EmulatorControl| c.set_silent(true), |c: &EmulatorControl| c.set_silent(false)),
+    ] {
+        for hold_s in [1.0, 10.0] {
+            let t0 = Instant::now();
+            let first = post_pose_bg(&app, [if hold_s > 5.0 { -100.0 } else { 100.0 }, 0.0, -10.0, -5.0], t0);
+            app.wait_until("moving", Duration::from_secs(5), || app.core.arm.snapshot().moving);
+            thread::sleep(Duration::from_millis(300));
+            let lost = Instant::now();
+            lose(&ctl);
+            let (status, code, _) = first.join().unwrap();
+            let to_503 = lost.elapsed().as_secs_f64();
+            thread::sleep(Duration::from_secs_f64(hold_s));
+            let t = Instant::now();
+            back(&ctl);
+            app.wait_until("online again", Duration::from_secs(30), || app.core.arm.snapshot().online());
+            let recovered = t.elapsed().as_secs_f64();
+            app.wait_until("a reading", Duration::from_secs(5), || app.core.arm.snapshot().measured.is_some());
+            println!(
+                "{what}: the waiting /pose got {status} {code} {:.3} s after the loss; back {hold_s:.0} s later: online {recovered:.2} s after",
+                to_503
+            );
+        }
+    }
+}
