@@ -8,91 +8,30 @@ use utoipa::ToSchema;
 
 use super::brain::TrialInfo;
 
-/// Something that happened in the service.
+/// Something that happened in the service. `Quarantined`: a damaged trial or checkpoint
+/// was moved to a quarantine folder (`entry`: where it lies now, and why).
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Event {
-    LookStarted {
-        id: u64,
-        instruction: String,
-    },
-    LookDone {
-        id: u64,
-        joints: [f64; 4],
-        score: f64,
-        sigma: f64,
-    },
-    LookFailed {
-        id: u64,
-        code: String,
-        message: String,
-    },
-    PoseDone {
-        id: u64,
-        joints: [f64; 4],
-    },
-    PbUpdated {
-        p: Vec<f32>,
-        loss: f64,
-        samples: usize,
-        duration_ms: f64,
-    },
-    PbReset {
-        p: Vec<f32>,
-    },
-    ExploreStarted {
-        job: u64,
-        seconds: f64,
-    },
-    ExploreDone {
-        job: u64,
-        targets: usize,
-        samples: u64,
-    },
-    TrialProgress {
-        job: u64,
-        trial: String,
-        samples: usize,
-        elapsed_s: f64,
-        seconds: f64,
-    },
-    TrialDone {
-        job: u64,
-        trial: TrialInfo,
-    },
-    TrainingProgress {
-        job: u64,
-        model: String,
-        epoch: u32,
-        epochs: u32,
-        loss: f64,
-    },
-    TrainingDone {
-        job: u64,
-        model: String,
-        final_loss: f64,
-    },
-    TrainingFailed {
-        job: u64,
-        model: String,
-        message: String,
-    },
-    ModelActivated {
-        model: String,
-    },
-    /// A damaged trial or checkpoint was moved to a quarantine folder (`entry`: where it
-    /// lies now, and why).
-    Quarantined {
-        entry: String,
-    },
+    LookStarted { id: u64, instruction: String },
+    LookDone { id: u64, joints: [f64; 4], score: f64, sigma: f64 },
+    LookFailed { id: u64, code: String, message: String },
+    PoseDone { id: u64, joints: [f64; 4] },
+    PbUpdated { p: Vec<f32>, loss: f64, samples: usize, duration_ms: f64 },
+    PbReset { p: Vec<f32> },
+    ExploreStarted { job: u64, seconds: f64 },
+    ExploreDone { job: u64, targets: usize, samples: u64 },
+    TrialProgress { job: u64, trial: String, samples: usize, elapsed_s: f64, seconds: f64 },
+    TrialDone { job: u64, trial: TrialInfo },
+    TrainingProgress { job: u64, model: String, epoch: u32, epochs: u32, loss: f64 },
+    TrainingDone { job: u64, model: String, final_loss: f64 },
+    TrainingFailed { job: u64, model: String, message: String },
+    ModelActivated { model: String },
+    Quarantined { entry: String },
     ArmOnline,
-    ArmOffline {
-        detail: String,
-    },
+    ArmOffline { detail: String },
     CameraOnline,
-    CameraOffline {
-        detail: String,
-    },
+    CameraOffline { detail: String },
     MotionStopped,
 }
 
