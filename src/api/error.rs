@@ -86,8 +86,11 @@ impl From<ServiceError> for ApiError {
             }
             ServiceError::Timeout(_) => StatusCode::GATEWAY_TIMEOUT,
             ServiceError::Brain(b) => match b {
-                BrainError::UnknownModel { .. } | BrainError::UnknownTrial { .. } => StatusCode::NOT_FOUND,
+                BrainError::UnknownModel { .. } | BrainError::UnknownTrial { .. } | BrainError::DamagedModel { .. } => {
+                    StatusCode::NOT_FOUND
+                }
                 BrainError::NoModel
+                | BrainError::NotReady(_)
                 | BrainError::TrialExists(_)
                 | BrainError::TrialInProgress(_)
                 | BrainError::NoTrial

@@ -26,6 +26,9 @@ pub enum ArmError {
     PoweredOff,
     #[error("serial I/O error: {0}")]
     Io(String),
+    /// Another program holds the port (a running `gaze serve`, a pymycobot script).
+    #[error("{0}")]
+    PortBusy(String),
 }
 
 /// A requested angle that the limits refuse.
@@ -204,5 +207,11 @@ pub trait Arm: Send {
     /// Shows a state on the status LED, where the arm has one.
     fn set_led(&mut self, _state: LedState) -> Result<(), ArmError> {
         Ok(())
+    }
+    /// Counts the connections the backend has made to the hardware: when it changes, the
+    /// arm behind it may be another one, and readings taken before belong to the old one.
+    /// Backends without a link to lose keep 0.
+    fn link_epoch(&self) -> u64 {
+        0
     }
 }

@@ -4,14 +4,95 @@
 //! experiment does; with real hardware, one trial in whatever condition the room is in.
 //! Progress goes to the log, the job table and the WebSocket like any trial or training.
 
-use std::sync::Arc;
-use std::time::Duration;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use super::brain::{BrainError, TrainRequest, TrialSpec};
 use super::events::Event;
 use super::jobs::{JobKind, JobStatus};
 use super::motion::MotionJob;
 use super::{Core, ServiceError};
+
+/// How far the first start is, for the answer `/look` gives meanwhile.
+#[derive(Debug, Default)]
+pub struct FirstStart(Mutex<Option<Progress>>);
+
+#[derive(Debug, Clone)]
+struct Progress {
+    trials: usize,
+    done: usize,
+    trial_s: f64,
+    /// Trials recorded in a simulated copy of the room, faster than real time.
+    fast: bool,
+    started: Instant,
+    trial_started: Instant,
+    epochs: u32,
+    epoch: u32,
+    training_started: Option<Instant>,
+}
+
+impl FirstStart {
+    fn update(&self, f: impl FnOnce(&mut Progress)) {
+        if let Some(p) = self.0.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            f(p);
+        }
+    }
+
+    /// Whether the first start's recording or training is running.
+    pub fn running(&self) -> bool {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).is_some()
+    }
+
+    /// What `/look` says while there is no model: how far the first start is and about
+    /// when it should be done, or the plain "train one" when none is running.
+    pub fn no_model_error(&self) -> BrainError {
+        let Some(p) = self.0.lock().unwrap_or_else(|e| e.into_inner()).clone() else { return BrainError::NoModel };
+        let s = |x: f64| format!("{:.0} s", x.max(1.0));
+        let msg = match p.training_started {
+            None => {
+                let per_trial = if p.fast {
+                    (p.done > 0).then(|| (p.trial_started - p.started).as_secs_f64() / p.done as f64)
+                } else {
+                    Some(p.trial_s)
+                };
+                let left = per_trial.map(|t| {
+                    (p.trials - p.done) as f64 * t - if p.fast { 0.0 } else { p.trial_started.elapsed().as_secs_f64() }
+                });
+                format!(
+                    "no model yet: the first start is recording trial {} of {}{}, then trains a model (up to {} \
+                     epochs){}; /look works once it is done",
+                    (p.done + 1).min(p.trials),
+                    p.trials,
+                    if p.fast { " in a simulated copy of the room" } else { " (the arm moves at random)" },
+                    p.epochs,
+                    left.map(|l| format!("; the recording should be done in about {}", s(l))).unwrap_or_default()
+                )
+            }
+            Some(t) => {
+                let left = (p.epoch > 0).then(|| {
+                    t.elapsed().as_secs_f64() / f64::from(p.epoch) * f64::from(p.epochs - p.epoch.min(p.epochs))
+                });
+                format!(
+                    "no model yet: the first start is training it, epoch {} of at most {}{}; /look works once it is done",
+                    p.epoch,
+                    p.epochs,
+                    left.map(|l| format!(", done in at most about {} (early stopping usually ends it sooner)", s(l)))
+                        .unwrap_or_default()
+                )
+            }
+        };
+        BrainError::NotReady(msg)
+    }
+}
+
+/// Clears the first start's progress when the bootstrap ends, however it ends.
+struct Running(Arc<Core>);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        *self.0.first_start.0.lock().unwrap_or_else(|e| e.into_inner()) = None;
+    }
+}
 
 /// Waits for a job to end; its error becomes the result's.
 async fn wait_job(core: &Core, id: u64) -> Result<(), ServiceError> {
@@ -70,7 +151,16 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     if let Some(m) = view.model {
         return Ok(Some(m));
     }
-    let pick = core.cfg.model.name.clone().or_else(|| view.models.last().cloned());
+    // The configured model if it is intact, else the newest intact one (damaged checkpoints
+    // were moved to quarantine when the brain opened).
+    let configured = core.cfg.model.name.clone();
+    if let Some(n) = configured.as_ref().filter(|n| !view.models.contains(n)) {
+        tracing::warn!(
+            "model.name = {n:?} is not an intact checkpoint in {}; using the newest one",
+            core.cfg.model.dir.display()
+        );
+    }
+    let pick = configured.filter(|n| view.models.contains(n)).or_else(|| view.models.last().cloned());
     if let Some(name) = pick {
         let n = name.clone();
         core.brain.call(move |b| b.activate(&n)).await??;
@@ -84,8 +174,21 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         return Ok(None);
     }
     let seconds = core.cfg.model.bootstrap_trial_s;
+    // A trial shorter than asked (the daemon stopped while recording it) is recorded again,
+    // never trained on as it is; one whose recording was cut by a crash was already moved
+    // aside when the store opened.
+    let conds = conditions(&core);
+    let min_s = 0.9 * seconds - 1.0 / core.cfg.service.collect_hz;
+    for t in view.trials.iter().filter(|t| !t.recording && t.seconds < min_s && conds.iter().any(|c| c.0 == t.name)) {
+        let why =
+            format!("bootstrap trial {} holds {:.1} s of the {seconds} s asked; recording it again", t.name, t.seconds);
+        tracing::warn!("{why}");
+        let (name, reason) = (t.name.clone(), why.clone());
+        core.brain.call(move |b| b.discard_trial(&name, &reason)).await??;
+    }
+    let view = core.brain.view();
     let recorded: Vec<String> = view.trials.iter().filter(|t| !t.recording).map(|t| t.name.clone()).collect();
-    let todo: Vec<_> = conditions(&core).into_iter().filter(|(n, _, _)| !recorded.contains(n)).collect();
+    let todo: Vec<_> = conds.into_iter().filter(|(n, _, _)| !recorded.contains(n)).collect();
     let (env0, body0) = core
         .sim
         .as_ref()
@@ -96,15 +199,40 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         .unzip();
     tracing::info!("no model yet: recording {} trial(s) of {seconds} s, then training", todo.len());
     let fast = core.sim.is_some() && core.cfg.vlm.kind == crate::config::VlmKind::Oracle;
+    let now = Instant::now();
+    *core.first_start.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(Progress {
+        trials: todo.len(),
+        done: 0,
+        trial_s: seconds,
+        fast,
+        started: now,
+        trial_started: now,
+        epochs: core.cfg.model.bootstrap_epochs,
+        epoch: 0,
+        training_started: None,
+    });
+    let _running = Running(core.clone());
     for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| fast) {
         tracing::info!("bootstrap trial {}/{}: {name} (simulated time, faster than real time)", k + 1, todo.len());
+        core.first_start.update(|p| {
+            p.done = k;
+            p.trial_started = Instant::now();
+        });
         let id = core.jobs.create(JobKind::Trial, format!("bootstrap trial {name}"));
         core.jobs.running(id, "recording in a simulated copy of the room");
         let samples = {
             let (cfg, name, env, body) = (core.cfg.clone(), name.clone(), env.clone(), body.clone());
-            tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
+            let r = tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
                 .await
-                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))??
+                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))
+                .and_then(|r| r);
+            match r {
+                Ok(s) => s,
+                Err(e) => {
+                    core.jobs.failed(id, e.code(), e.to_string());
+                    return Err(e);
+                }
+            }
         };
         let mut labels = std::collections::BTreeMap::new();
         if let Some(e) = env {
@@ -114,21 +242,37 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             labels.insert("body".to_string(), b.clone());
         }
         let spec = TrialSpec { name: name.clone(), labels, seconds, hz: core.cfg.service.collect_hz };
-        let info = core
+        let r = core
             .brain
             .call(move |b| -> Result<_, BrainError> {
                 b.start_trial(&spec)?;
                 for s in &samples {
-                    b.record_sample(s)?;
+                    // A failed write closes the trial; finishing it reports why.
+                    if b.record_sample(s).is_err() {
+                        break;
+                    }
                 }
                 b.finish_trial()
             })
-            .await??;
+            .await
+            .map_err(ServiceError::from)
+            .and_then(|r| r.map_err(ServiceError::from));
+        let info = match r {
+            Ok(info) => info,
+            Err(e) => {
+                core.jobs.failed(id, e.code(), e.to_string());
+                return Err(e);
+            }
+        };
         core.jobs.done(id, serde_json::to_value(&info).unwrap_or_default());
     }
     for (k, (name, env, body)) in todo.iter().enumerate().filter(|_| !fast) {
         set_condition(&core, env, body)?;
         tracing::info!("bootstrap trial {}/{}: {name}", k + 1, todo.len());
+        core.first_start.update(|p| {
+            p.done = k;
+            p.trial_started = Instant::now();
+        });
         let mut labels = std::collections::BTreeMap::new();
         if let Some(e) = env {
             labels.insert("env".to_string(), e.clone());
@@ -151,9 +295,20 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     }
     set_condition(&core, &env0, &body0)?;
     let name = core.cfg.model.bootstrap_name.clone();
+    core.first_start.update(|p| {
+        p.done = p.trials;
+        p.training_started = Some(Instant::now());
+    });
     let id = super::training::create_job(&core, format!("train {name} (bootstrap)"));
     let req = TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) };
-    let trained = super::training::run(&core, id, req).await?;
+    let progress_core = core.clone();
+    let trained = super::training::run(&core, id, req, move |p| {
+        progress_core.first_start.update(|f| {
+            f.epoch = p.epoch;
+            f.epochs = p.epochs;
+        });
+    })
+    .await?;
     let n = trained.name.clone();
     core.brain.call(move |b| b.activate(&n)).await?.map_err(|e: BrainError| ServiceError::from(e))?;
     core.events.send(Event::ModelActivated { model: trained.name.clone() });

@@ -8,7 +8,8 @@ use utoipa::ToSchema;
 
 use super::brain::TrialInfo;
 
-/// Something that happened in the service.
+/// Something that happened in the service. `Quarantined`: a damaged trial or checkpoint
+/// was moved to a quarantine folder (`entry`: where it lies now, and why).
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Event {
@@ -90,6 +91,9 @@ pub enum Event {
     },
     ModelActivated {
         model: String,
+    },
+    Quarantined {
+        entry: String,
     },
     ArmOnline,
     ArmOffline {

@@ -15,6 +15,7 @@ pub mod events;
 pub mod jobs;
 pub mod metrics;
 pub mod motion;
+pub mod signals;
 pub mod spnpb_brain;
 pub mod timing;
 pub mod training;
@@ -91,8 +92,9 @@ impl ServiceError {
             ServiceError::CameraOffline(_) => "camera_offline",
             ServiceError::Timeout(_) => "timeout",
             ServiceError::Brain(b) => match b {
-                BrainError::NoModel => "no_model",
+                BrainError::NoModel | BrainError::NotReady(_) => "no_model",
                 BrainError::UnknownModel { .. } => "unknown_model",
+                BrainError::DamagedModel { .. } => "model_damaged",
                 BrainError::UnknownTrial { .. } => "unknown_trial",
                 BrainError::TrialExists(_) => "trial_exists",
                 BrainError::TrialInProgress(_) => "busy",
@@ -101,6 +103,7 @@ impl ServiceError {
                 BrainError::Cancelled => "cancelled",
                 BrainError::Unavailable(_) => "brain_unavailable",
                 BrainError::Failed(_) => "brain_failed",
+                BrainError::Storage(_) => "storage_failed",
             },
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Internal(_) => "internal",
@@ -290,6 +293,8 @@ pub struct Core {
     pub stream_clients: AtomicUsize,
     /// The simulated world, when the arm and camera are simulated.
     pub sim: Option<crate::sim::SharedWorld>,
+    /// How far the first start's recording and training are (`bootstrap`).
+    pub first_start: bootstrap::FirstStart,
 }
 
 impl Core {
@@ -377,9 +382,13 @@ impl Service {
             ws_clients: AtomicUsize::new(0),
             stream_clients: AtomicUsize::new(0),
             sim: parts.sim,
+            first_start: bootstrap::FirstStart::default(),
         });
-        let tasks =
-            vec![tokio::spawn(motion::run_worker(core.clone(), motion_rx)), tokio::spawn(collector::run(core.clone()))];
+        let tasks = vec![
+            tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
+            tokio::spawn(collector::run(core.clone())),
+            tokio::spawn(signals::run(core.clone())),
+        ];
         Service {
             core,
             shutdown_tx: Arc::new(shutdown_tx),

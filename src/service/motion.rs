@@ -364,7 +364,7 @@ pub async fn submit_look(core: &Core, instruction: String, inline_jpeg: bool) ->
         return Err(ServiceError::CameraOffline(d));
     }
     if core.brain.view().model.is_none() {
-        return Err(ServiceError::Brain(super::brain::BrainError::NoModel));
+        return Err(ServiceError::Brain(core.first_start.no_model_error()));
     }
     let t0 = std::time::Instant::now();
     let q = core.vlm.embed_text(&instruction).await?;
@@ -804,7 +804,11 @@ async fn explore(
                 j.status = JobStatus::Running;
             });
             if let Some(name) = &trial_name {
-                let samples = core.brain.view().trials.iter().find(|t| &t.name == name).map(|t| t.samples).unwrap_or(0);
+                let view = core.brain.view();
+                let recording = view.trials.iter().find(|t| &t.name == name && t.recording);
+                // The brain closed the trial (a write failed, e.g. a full disk): stop here;
+                // finishing it below ends the job with the reason.
+                let Some(samples) = recording.map(|t| t.samples) else { break };
                 core.events.send(Event::TrialProgress {
                     job: id,
                     trial: name.clone(),

@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use super::brain::{TrainRequest, TrainedModel};
+use super::brain::{TrainProgress, TrainRequest, TrainedModel};
 use super::events::Event;
 use super::jobs::JobKind;
 use super::{Core, ServiceError};
@@ -16,8 +16,14 @@ pub fn create_job(core: &Core, what: String) -> u64 {
     core.jobs.create(JobKind::Train, what)
 }
 
-/// Runs training job `id` to its end and records the outcome.
-pub async fn run(core: &Arc<Core>, id: u64, req: TrainRequest) -> Result<TrainedModel, ServiceError> {
+/// Runs training job `id` to its end and records the outcome; `also` sees every epoch's
+/// progress too.
+pub async fn run(
+    core: &Arc<Core>,
+    id: u64,
+    req: TrainRequest,
+    mut also: impl FnMut(&TrainProgress) + Send + 'static,
+) -> Result<TrainedModel, ServiceError> {
     core.jobs.running(id, "training");
     let name = req.name.clone();
     let progress_core = core.clone();
@@ -27,6 +33,7 @@ pub async fn run(core: &Arc<Core>, id: u64, req: TrainRequest) -> Result<Trained
         .train(req, move |p| {
             tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
             progress_core.report_training(id, &model, p);
+            also(p);
             std::ops::ControlFlow::Continue(())
         })
         .await;
@@ -52,6 +59,6 @@ pub async fn run(core: &Arc<Core>, id: u64, req: TrainRequest) -> Result<Trained
 /// Starts training job `id` in the background.
 pub fn spawn(core: Arc<Core>, id: u64, req: TrainRequest) {
     tokio::spawn(async move {
-        let _ = run(&core, id, req).await;
+        let _ = run(&core, id, req, |_| {}).await;
     });
 }

@@ -5,6 +5,7 @@ mod browser;
 mod connections;
 mod errors;
 mod look;
+mod mycobot;
 mod security;
 mod streams;
 mod support;
