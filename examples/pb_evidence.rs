@@ -25,7 +25,15 @@ fn main() {
     for (n, p) in tab.names.iter().zip(&tab.values) {
         println!("  {n}: {p:?}");
     }
-    let cfg = PbConfig { n_max: window, n_thre: window - 1, evidence_window: 0, ..PbConfig::default() }.paper();
+    let cfg = PbConfig {
+        n_max: window,
+        n_thre: window - 1,
+        evidence_window: 0,
+        // fp32 products: no fused lanes to set up for every window.
+        precision: gaze::spnpb::PbPrecision::F32,
+        ..PbConfig::default()
+    }
+    .paper();
     // (own loss, best other loss, loss at p = 0, per other p_j: loss there) per window
     let mut rows: Vec<(f64, f64, f64, Vec<f64>)> = Vec::new();
     for (k, name) in tab.names.iter().enumerate() {

@@ -232,9 +232,10 @@ fn a_full_disk_ends_the_recording_and_the_daemon_keeps_serving() {
     let child_args = ["--exact", "full_disk_child", "--ignored", "--nocapture", "--test-threads=1"];
     let tmpfs = can_unshare();
     let mut cmd = if tmpfs {
-        // A 96 KiB disk: store.json fits, a trial of 512-d samples fills it in a second or two.
+        // A 40 KiB disk: store.json fits, a trial of 512-d samples (about 2 KiB each, one to
+        // three per target the arm holds) fills it within a few seconds.
         let mut c = Command::new("unshare");
-        c.args(["-rm", "sh", "-c", "mount -t tmpfs -o size=96k tmpfs \"$0\" && exec \"$@\""])
+        c.args(["-rm", "sh", "-c", "mount -t tmpfs -o size=40k tmpfs \"$0\" && exec \"$@\""])
             .arg(dir.path())
             .arg(&exe)
             .args(child_args)
@@ -245,7 +246,7 @@ fn a_full_disk_ends_the_recording_and_the_daemon_keeps_serving() {
         c.args(child_args);
         c
     };
-    eprintln!("full disk: {}", if tmpfs { "a 96 KiB tmpfs (ENOSPC)" } else { "RLIMIT_FSIZE 8 KiB (EFBIG)" });
+    eprintln!("full disk: {}", if tmpfs { "a 40 KiB tmpfs (ENOSPC)" } else { "RLIMIT_FSIZE 8 KiB (EFBIG)" });
     let mut child = cmd.env(FULL_DISK_CHILD, dir.path()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let base = loop {
