@@ -110,6 +110,26 @@ fn instructions_resolve_synonyms_groups_and_pairs() {
     }
 }
 
+/// Verbs of looking never name an object: not through the shipped vocabulary (the basic
+/// clock once listed "watch"), and not when a scene lists one as a synonym.
+#[test]
+fn verbs_of_looking_name_no_object() {
+    let basic = world("basic", "E0");
+    let vlm = OracleVlm::new(&basic.scene, OracleConfig::default()).unwrap();
+    assert_eq!(vlm.resolve("Watch the mug.").unwrap(), ["mug"]);
+    assert_eq!(vlm.resolve("watch my headphones").unwrap(), ["headphones"]);
+    assert_eq!(vlm.resolve("Look at the clock").unwrap(), ["clock"]);
+    assert!(matches!(vlm.resolve("watch"), Err(VlmError::UnknownConcept(_))));
+    let mut scene = (*basic.scene).clone();
+    let clock = scene.spec.objects.iter_mut().find(|o| o.name == "clock").unwrap();
+    clock.synonyms.extend(["watch".to_string(), "look".to_string(), "show".to_string()]);
+    let vlm = OracleVlm::new(&scene, OracleConfig::default()).unwrap();
+    for text in ["Watch the mug.", "Show me the mug", "look for the mug", "Check the mug, then watch it"] {
+        assert_eq!(vlm.resolve(text).unwrap(), ["mug"], "{text}");
+    }
+    assert_eq!(vlm.resolve("watch the clock").unwrap(), ["clock"]);
+}
+
 #[test]
 fn the_oracle_refuses_real_camera_frames() {
     let w = world("basic", "E0");

@@ -7,6 +7,7 @@ pub mod live;
 pub mod plot;
 pub mod report;
 pub mod run;
+pub mod seeds;
 
 use std::path::PathBuf;
 
@@ -30,10 +31,15 @@ pub struct EvalArgs {
     /// Seed of everything the run draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// `live` only: the seeds to run, `A..B` (both included), `N` or a comma list; default
-    /// `--seed`.
+    /// The seeds to run, `A..B` (both included), `N` or a comma list. With basic and
+    /// advanced: each seed into <out>/seed-N (reused when already run with the same
+    /// settings), then the aggregate across seeds (`eval::seeds`) into <out>.
     #[arg(long)]
     pub seeds: Option<String>,
+    /// basic and advanced with --seeds: seeds run at a time (default: 2 where there are two
+    /// cores or more; each uses --threads torch threads).
+    #[arg(long)]
+    pub jobs: Option<usize>,
     /// Torch threads. Default 1: on the 2-core reference machine one thread trains faster
     /// than two (`cargo bench --bench spnpb -- train/`: 321 vs 446 ms per epoch).
     #[arg(long, default_value_t = 1)]
@@ -48,12 +54,15 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     if args.experiment == "live" {
         return live_cli(cfg, args);
     }
-    if args.seeds.is_some() {
-        bail!("--seeds is for `gaze eval live`; use --seed N with basic and advanced");
-    }
     let Some(exp) = Experiment::by_name(&args.experiment) else {
         bail!("unknown experiment {:?}: use basic, advanced or live", args.experiment);
     };
+    if let Some(spec) = &args.seeds {
+        return seeds_cli(cfg, &exp, live::parse_seeds(spec)?, args);
+    }
+    if args.jobs.is_some() {
+        bail!("--jobs runs several seeds at a time: give --seeds A..B too");
+    }
     let mut st = if args.quick { EvalSettings::quick(cfg, args.seed) } else { EvalSettings::full(cfg, args.seed) };
     st.threads = args.threads;
     let out = args.out.unwrap_or_else(|| {
@@ -81,7 +90,37 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn seeds_cli(cfg: &crate::config::Config, exp: &Experiment, mut seeds: Vec<u64>, args: EvalArgs) -> Result<()> {
+    seeds.sort_unstable();
+    seeds.dedup();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let jobs = args.jobs.unwrap_or(cores.min(2));
+    if !(1..=64).contains(&jobs) {
+        bail!("--jobs must be within 1–64");
+    }
+    let out = args.out.unwrap_or_else(|| seeds::default_out(exp, args.quick));
+    let started = std::time::Instant::now();
+    let report = seeds::run_seeds(cfg, exp, &seeds, args.quick, args.threads, jobs, &out, |line| {
+        eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
+    })?;
+    println!("{}", seeds::markdown(&report));
+    println!("wrote {} files to {}", report.files.len(), out.display());
+    let failed: Vec<String> = report
+        .seeds
+        .iter()
+        .filter(|s| !s.failed_checks.is_empty())
+        .map(|s| format!("seed {}: {}", s.seed, s.failed_checks.join(", ")))
+        .collect();
+    if !failed.is_empty() {
+        bail!("sanity checks failed at {} of {} seeds: {}", failed.len(), report.seeds.len(), failed.join("; "));
+    }
+    Ok(())
+}
+
 fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
+    if args.jobs.is_some() {
+        bail!("--jobs is for basic and advanced with --seeds; `gaze eval live` runs its seeds in turn");
+    }
     let seeds = match &args.seeds {
         Some(s) => live::parse_seeds(s)?,
         None => vec![args.seed],

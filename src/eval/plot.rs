@@ -209,6 +209,16 @@ pub fn pb_map_png(
     })
 }
 
+/// One bar of [`interval_bars_png`]: its height, the ends of its whisker (non-finite: none),
+/// and dots drawn over it (e.g. each seed's mean).
+#[derive(Debug, Clone)]
+pub struct IntervalBar {
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub dots: Vec<f64>,
+}
+
 /// Grouped bar chart with error bars: one group per `groups` entry (e.g. state "E0-B1"), one bar
 /// per `series` entry within each group (e.g. variant "PB+ST", "ST", "PB", "None", "random"), with
 /// `values[g][s] = (mean, std)`. The y axis starts at 0 (lower only if a mean is negative).
@@ -223,6 +233,30 @@ pub fn grouped_bars_png(
     series: &[String],
     values: &[Vec<(f64, f64)>],
 ) -> Result<(), PlotError> {
+    let bars: Vec<Vec<IntervalBar>> = values
+        .iter()
+        .map(|row| {
+            row.iter()
+                .map(|&(mean, std)| {
+                    let sd = clean_std(std).unwrap_or(f64::NAN);
+                    IntervalBar { mean, lo: mean - sd, hi: mean + sd, dots: Vec::new() }
+                })
+                .collect()
+        })
+        .collect();
+    interval_bars_png(path, title, y_label, groups, series, &bars)
+}
+
+/// Grouped bar chart whose whiskers run from `lo` to `hi` (an interval, not a symmetric spread),
+/// with each bar's `dots` drawn over it; otherwise as [`grouped_bars_png`].
+pub fn interval_bars_png(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    groups: &[String],
+    series: &[String],
+    values: &[Vec<IntervalBar>],
+) -> Result<(), PlotError> {
     if groups.is_empty() || series.is_empty() {
         return Err(empty(path, "bar chart needs at least one group and one series"));
     }
@@ -233,15 +267,19 @@ pub fn grouped_bars_png(
         let what = format!("group {:?} has {} values for {} series", groups[g], row.len(), series.len());
         return Err(invalid(path, what));
     }
-    let bars: Vec<(f64, Option<f64>)> = values.iter().flatten().map(|&(m, s)| (m, clean_std(s))).collect();
-    if !bars.iter().any(|b| b.0.is_finite()) {
+    let bars: Vec<&IntervalBar> = values.iter().flatten().collect();
+    if !bars.iter().any(|b| b.mean.is_finite()) {
         return Err(empty(path, "no finite bar values"));
     }
-    let top = bars.iter().filter(|b| b.0.is_finite()).map(|&(m, s)| m + s.unwrap_or(0.0)).fold(0.0_f64, f64::max);
-    let bottom = bars
-        .iter()
-        .filter(|b| b.0.is_finite())
-        .map(|&(m, s)| if m < 0.0 { m - s.unwrap_or(0.0) } else { m })
+    let finite = |x: f64| x.is_finite().then_some(x);
+    // The axis reaches every bar's top, whisker and dots; below 0 only for a negative bar
+    // (its whisker included) or a negative dot.
+    let live = || bars.iter().filter(|b| b.mean.is_finite());
+    let dots = |b: &&IntervalBar| b.dots.clone().into_iter().filter(|d| d.is_finite());
+    let top =
+        live().flat_map(|b| [Some(b.mean), finite(b.hi)].into_iter().flatten().chain(dots(&b))).fold(0.0_f64, f64::max);
+    let bottom = live()
+        .flat_map(|b| [Some(b.mean), finite(b.lo).filter(|_| b.mean < 0.0)].into_iter().flatten().chain(dots(&b)))
         .fold(0.0_f64, f64::min);
     let (y0, y1) = if top - bottom > 0.0 {
         let span = top - bottom;
@@ -283,7 +321,8 @@ pub fn grouped_bars_png(
             .transform(FontTransform::Rotate270)
             .pos(Pos::new(HPos::Left, VPos::Center));
         for (g, row) in values.iter().enumerate() {
-            for (s, &(mean, std)) in row.iter().enumerate() {
+            for (s, bar) in row.iter().enumerate() {
+                let mean = bar.mean;
                 let x0 = g as f64 + 0.1 + s as f64 * slot;
                 let x1 = x0 + slot * 0.92;
                 let xc = (x0 + x1) / 2.0;
@@ -294,17 +333,20 @@ pub fn grouped_bars_png(
                 }
                 let (lo, hi) = if mean < 0.0 { (mean, 0.0) } else { (0.0, mean) };
                 chart.draw_series([Rectangle::new([(x0, lo), (x1, hi)], color(s).filled())])?;
-                if let Some(sd) = clean_std(std).filter(|&sd| sd > 0.0) {
-                    let low = (mean - sd).max(y0);
-                    let high = (mean + sd).min(y1);
-                    let cap = (x1 - x0) * 0.25;
-                    let whisker = BLACK.stroke_width(1);
-                    chart.draw_series([
-                        PathElement::new(vec![(xc, low), (xc, high)], whisker),
-                        PathElement::new(vec![(xc - cap, high), (xc + cap, high)], whisker),
-                        PathElement::new(vec![(xc - cap, low), (xc + cap, low)], whisker),
-                    ])?;
+                if let (Some(low), Some(high)) = (finite(bar.lo), finite(bar.hi)) {
+                    if high > low {
+                        let (low, high) = (low.max(y0), high.min(y1));
+                        let cap = (x1 - x0) * 0.25;
+                        let whisker = BLACK.stroke_width(1);
+                        chart.draw_series([
+                            PathElement::new(vec![(xc, low), (xc, high)], whisker),
+                            PathElement::new(vec![(xc - cap, high), (xc + cap, high)], whisker),
+                            PathElement::new(vec![(xc - cap, low), (xc + cap, low)], whisker),
+                        ])?;
+                    }
                 }
+                let dots = bar.dots.iter().filter(|d| d.is_finite());
+                chart.draw_series(dots.map(|&d| Circle::new((xc, d), 2, POINT.filled())))?;
             }
         }
 
@@ -1090,6 +1132,24 @@ mod tests {
         assert!(count_colour(&img, PALETTE[5]) == 0, "unused palette colour present");
         assert!(dark_pixels_in_rows(&img, 0..TITLE_H) > 50, "title text not rendered");
         assert!(fs::metadata(&path).unwrap().len() < 100_000);
+    }
+
+    #[test]
+    fn interval_bars_draw_their_dots_and_reach_them() {
+        let dir = out_dir("interval-bars");
+        let groups = strings(&["E0-B1"]);
+        let series = strings(&["PB+ST", "ST"]);
+        let bar = |dots: Vec<f64>| IntervalBar { mean: 10.0, lo: 8.0, hi: 12.0, dots };
+        let plain = vec![vec![bar(Vec::new()), bar(Vec::new())]];
+        interval_bars_png(&dir.join("plain.png"), "t", "mm", &groups, &series, &plain).unwrap();
+        // A dot far above every bar: the axis must reach it, and it must be drawn.
+        let dotted = vec![vec![bar(vec![9.0, 40.0]), bar(vec![11.0])]];
+        interval_bars_png(&dir.join("dots.png"), "t", "mm", &groups, &series, &dotted).unwrap();
+        let (plain, dots) = (load(&dir.join("plain.png")), load(&dir.join("dots.png")));
+        // (text antialiasing has a few pixels of the dots' grey too)
+        assert!(count_colour(&dots, POINT) > count_colour(&plain, POINT) + 20, "the seeds' dots are drawn");
+        // The axis grew to the dot at 40, so the bars (mean 10) are drawn shorter.
+        assert!(count_colour(&dots, PALETTE[0]) * 2 < count_colour(&plain, PALETTE[0]));
     }
 
     #[test]

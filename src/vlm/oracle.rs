@@ -103,6 +103,15 @@ fn words(text: &str) -> Vec<String> {
         .collect()
 }
 
+/// Verbs of looking: an instruction's verb, never an object ("Watch my monitor" names the
+/// monitor, not a watch). A scene phrase made of them alone is ignored.
+const LOOK_VERBS: &[&str] =
+    &["watch", "watching", "look", "looking", "see", "check", "find", "show", "view", "observe", "spot"];
+
+fn is_look_verb(w: &str) -> bool {
+    LOOK_VERBS.contains(&w)
+}
+
 /// A crude singular form, enough to let "mugs" find "mug" and "boxes" find "box".
 fn singular(w: &str) -> String {
     if w.len() > 4 && w.ends_with("ies") {
@@ -126,7 +135,11 @@ impl OracleVlm {
         let mut groups: BTreeMap<String, Vec<String>> = BTreeMap::new();
         for o in &scene.spec.objects {
             for p in std::iter::once(&o.name).chain(&o.synonyms) {
-                phrases.push(Phrase { words: words(p), objects: vec![o.name.clone()] });
+                let ws = words(p);
+                if ws.iter().all(|w| is_look_verb(w)) {
+                    continue;
+                }
+                phrases.push(Phrase { words: ws, objects: vec![o.name.clone()] });
             }
             for g in &o.groups {
                 groups.entry(g.clone()).or_default().push(o.name.clone());
@@ -172,7 +185,8 @@ impl OracleVlm {
     pub fn resolve(&self, text: &str) -> Result<Vec<String>, VlmError> {
         let ws: Vec<String> = words(text);
         let sing: Vec<String> = ws.iter().map(|w| singular(w)).collect();
-        let mut used = vec![false; ws.len()];
+        // The verbs of looking are taken before any phrase can claim them.
+        let mut used: Vec<bool> = ws.iter().map(|w| is_look_verb(w)).collect();
         let mut found: Vec<String> = Vec::new();
         // Exact phrases first (so the group "mugs" beats the object "mug"), then phrases
         // that match up to plural endings.

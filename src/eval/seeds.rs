@@ -1,0 +1,774 @@
+//! `gaze eval basic|advanced --seeds A..B`: the experiment at each seed, then what holds
+//! across them.
+//!
+//! Each seed runs as `gaze eval --seed N` would, into `<out>/seed-N/` (a folder whose
+//! `results.json` was written with the same settings is reused instead of re-run), up to
+//! `jobs` seeds at a time. The aggregate reads the seeds' `results.json` back, so it
+//! depends only on the file format, and writes `<out>/results.json`, `results.md` and
+//! `ablation.png`.
+//!
+//! Statistics: the unit of an interval is the (seed, object) pair, not the instruction —
+//! the five phrasings of one object give nearly the same joints, so 25 instructions are
+//! about five independent outcomes per seed. Intervals are 95 % percentile bootstraps
+//! over those units (2,000 resamples, a fixed seed, so the figures are reproducible).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use anyhow::{bail, Context, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use serde_json::Value;
+
+use super::{plot, run, EvalSettings, Experiment};
+use crate::config::Config;
+
+/// The variants of the ablation, PB+ST first.
+pub const VARIANTS: [&str; 4] = ["PB+ST", "ST", "PB", "None"];
+const BOOTSTRAP: usize = 2000;
+
+/// A mean with its 95 % interval over `n` units.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Interval {
+    pub mean: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub n: usize,
+}
+
+/// Mean and 95 % percentile-bootstrap interval of `units` (deterministic for equal input).
+pub fn bootstrap(units: &[f64], seed: u64) -> Interval {
+    let n = units.len();
+    let mean = units.iter().sum::<f64>() / n.max(1) as f64;
+    if n < 2 {
+        return Interval { mean, lo: mean, hi: mean, n };
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut means: Vec<f64> =
+        (0..BOOTSTRAP).map(|_| (0..n).map(|_| units[rng.gen_range(0..n)]).sum::<f64>() / n as f64).collect();
+    means.sort_by(f64::total_cmp);
+    let at = |q: f64| means[((q * (BOOTSTRAP - 1) as f64).round() as usize).min(BOOTSTRAP - 1)];
+    Interval { mean, lo: at(0.025), hi: at(0.975), n }
+}
+
+/// Spearman's rank correlation (no ties expected; ties get their mean rank).
+pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
+    fn ranks(v: &[f64]) -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+        let mut r = vec![0.0; v.len()];
+        let mut i = 0;
+        while i < idx.len() {
+            let mut j = i;
+            while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
+                j += 1;
+            }
+            for &k in &idx[i..=j] {
+                r[k] = (i + j) as f64 / 2.0;
+            }
+            i = j + 1;
+        }
+        r
+    }
+    let (rx, ry) = (ranks(x), ranks(y));
+    let n = x.len() as f64;
+    let (mx, my) = (rx.iter().sum::<f64>() / n, ry.iter().sum::<f64>() / n);
+    let cov: f64 = rx.iter().zip(&ry).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let (vx, vy): (f64, f64) = (rx.iter().map(|a| (a - mx).powi(2)).sum(), ry.iter().map(|b| (b - my).powi(2)).sum());
+    if vx == 0.0 || vy == 0.0 {
+        0.0
+    } else {
+        cov / (vx * vy).sqrt()
+    }
+}
+
+/// Per state and variant: the mean error over every (seed, object) unit.
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    pub state: String,
+    pub variant: String,
+    pub error_mm: Interval,
+    /// Per object: its mean error over the seeds.
+    pub per_object: Vec<(String, f64)>,
+    /// Per seed: the mean error of that seed's run.
+    pub per_seed: Vec<(u64, f64)>,
+}
+
+/// PB+ST against another variant in one state ("all" = every state): the other's error
+/// minus PB+ST's, per (seed, object).
+#[derive(Debug, Clone, Serialize)]
+pub struct Paired {
+    pub state: String,
+    pub against: String,
+    pub difference_mm: Interval,
+    /// Units where PB+ST's error was lower, of `difference_mm.n`.
+    pub wins: usize,
+    /// Seeds at which the other's mean error exceeded PB+ST's, and twice PB+ST's, of `seeds`.
+    pub seeds_above: usize,
+    pub seeds_above_twice: usize,
+    pub seeds: usize,
+}
+
+/// The PB map (PCA of PB+ST's trained p_k) of one seed, as numbers.
+#[derive(Debug, Clone, Serialize)]
+pub struct MapArrangement {
+    pub seed: u64,
+    pub explained: [f64; 2],
+    /// Per principal component: Spearman's ρ of the coordinate against the environment index,
+    /// within each body, averaged over the bodies (sign taken so the mean is ≥ 0; the sign of
+    /// a component is arbitrary), and whether every body has |ρ| = 1 with one sign.
+    pub env_rho: [f64; 2],
+    pub env_ordered: [bool; 2],
+    /// Per principal component: the bodies' centroids apart in units of the pooled
+    /// within-body spread, and whether the bodies fall on either side of a threshold.
+    pub body_separation: [f64; 2],
+    pub bodies_split: [bool; 2],
+}
+
+/// The online update of one state and variant across the seeds.
+#[derive(Debug, Clone, Serialize)]
+pub struct OnlineAcross {
+    pub state: String,
+    pub variant: String,
+    /// Seeds whose update ended nearest an expected trained p_k, of `seeds`.
+    pub ends_near_expected: usize,
+    pub seeds: usize,
+    /// Final distance to the nearest expected p_k: median, least, most.
+    pub final_distance: [f64; 3],
+    /// Per seed: the trial whose p_k the update ended nearest.
+    pub nearest: Vec<(u64, String)>,
+}
+
+/// One seed's run as the aggregate saw it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedEntry {
+    pub seed: u64,
+    pub folder: String,
+    pub reused: bool,
+    pub wall_s: f64,
+    /// The sequence: framed (line of sight nearest a target) of its instructions.
+    pub sequence_framed: usize,
+    pub sequence_len: usize,
+    /// The seed's own sanity checks that failed.
+    pub failed_checks: Vec<String>,
+}
+
+/// What a multi-seed run produced (`results.json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct MultiReport {
+    pub experiment: String,
+    pub quick: bool,
+    pub seeds: Vec<SeedEntry>,
+    pub machine: run::Machine,
+    pub jobs: usize,
+    pub wall_s: f64,
+    pub cells: Vec<Cell>,
+    pub paired: Vec<Paired>,
+    pub maps: Vec<MapArrangement>,
+    pub online: Vec<OnlineAcross>,
+    pub files: Vec<String>,
+}
+
+/// Runs `exp` at every seed (reusing finished seeds) and aggregates.
+#[allow(clippy::too_many_arguments)]
+pub fn run_seeds(
+    cfg: &Config,
+    exp: &Experiment,
+    seeds: &[u64],
+    quick: bool,
+    threads: i32,
+    jobs: usize,
+    out: &Path,
+    log: impl Fn(&str) + Sync,
+) -> Result<MultiReport> {
+    if seeds.is_empty() {
+        bail!("no seeds to run");
+    }
+    let started = std::time::Instant::now();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let settings = |seed: u64| {
+        let mut st = if quick { EvalSettings::quick(cfg, seed) } else { EvalSettings::full(cfg, seed) };
+        st.threads = threads;
+        st
+    };
+    let next = AtomicUsize::new(0);
+    let results: Mutex<BTreeMap<u64, Result<(Value, bool)>>> = Mutex::new(BTreeMap::new());
+    let jobs = jobs.clamp(1, seeds.len());
+    std::thread::scope(|s| {
+        for _ in 0..jobs {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                let Some(&seed) = seeds.get(i) else { break };
+                let st = settings(seed);
+                let dir = out.join(format!("seed-{seed}"));
+                let r = match reusable(&dir, exp, &st) {
+                    Some(v) => {
+                        log(&format!("seed {seed}: reusing {}", dir.display()));
+                        Ok((v, true))
+                    }
+                    None => {
+                        log(&format!("seed {seed}: running into {}", dir.display()));
+                        run::run(cfg, exp, &st, &dir, |line| log(&format!("seed {seed}: {line}")))
+                            .and_then(|r| Ok((serde_json::to_value(&r)?, false)))
+                    }
+                };
+                results.lock().unwrap_or_else(|e| e.into_inner()).insert(seed, r);
+            });
+        }
+    });
+    let mut runs = Vec::new();
+    for (seed, r) in results.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        let (v, reused) = r.with_context(|| format!("seed {seed}"))?;
+        runs.push((seed, v, reused));
+    }
+    let mut report = aggregate(exp, quick, &runs, jobs)?;
+    report.wall_s = started.elapsed().as_secs_f64();
+    report.files = write(&report, out)?;
+    std::fs::write(out.join("results.json"), serde_json::to_vec_pretty(&report)?)?;
+    std::fs::write(out.join("results.md"), markdown(&report))?;
+    Ok(report)
+}
+
+/// A seed folder's results when they were written by a finished run with `st`.
+fn reusable(dir: &Path, exp: &Experiment, st: &EvalSettings) -> Option<Value> {
+    let v: Value = serde_json::from_slice(&std::fs::read(dir.join("results.json")).ok()?).ok()?;
+    let same = v.get("settings") == serde_json::to_value(st).ok().as_ref()
+        && v.pointer("/experiment/name").and_then(Value::as_str) == Some(exp.name.as_str());
+    same.then_some(v)
+}
+
+fn str_of<'a>(v: &'a Value, key: &str) -> &'a str {
+    v.get(key).and_then(Value::as_str).unwrap_or("")
+}
+
+fn f64_of(v: &Value, key: &str) -> Option<f64> {
+    v.get(key).and_then(Value::as_f64)
+}
+
+fn targets_of(v: &Value) -> Vec<String> {
+    v.get("targets")
+        .and_then(Value::as_array)
+        .map(|a| a.iter().filter_map(|t| t.as_str().map(String::from)).collect())
+        .unwrap_or_default()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+/// Aggregates the seeds' `results.json` (as values).
+pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], jobs: usize) -> Result<MultiReport> {
+    // (state, variant) -> (seed, object) -> errors
+    let mut errors: BTreeMap<(String, String), BTreeMap<(u64, String), Vec<f64>>> = BTreeMap::new();
+    let mut seeds = Vec::new();
+    let mut maps = Vec::new();
+    let mut online: BTreeMap<(String, String), Vec<(u64, bool, Option<f64>, String)>> = BTreeMap::new();
+    for (seed, v, reused) in runs {
+        let control = v.get("control").and_then(Value::as_array).context("results.json without control runs")?;
+        for c in control {
+            let variant = str_of(c, "variant");
+            if !VARIANTS.contains(&variant) {
+                continue;
+            }
+            let Some(e) = f64_of(c, "error_mm") else { continue };
+            let key = (str_of(c, "state").to_string(), variant.to_string());
+            errors.entry(key).or_default().entry((*seed, targets_of(c).join(" + "))).or_default().push(e);
+        }
+        for o in v.get("online").and_then(Value::as_array).into_iter().flatten() {
+            let nearest = o.pointer("/end_distances/0/0").and_then(Value::as_str).unwrap_or("").to_string();
+            online.entry((str_of(o, "state").to_string(), str_of(o, "variant").to_string())).or_default().push((
+                *seed,
+                o.get("ends_near_expected").and_then(Value::as_bool).unwrap_or(false),
+                f64_of(o, "expected_distance_end"),
+                nearest,
+            ));
+        }
+        if let Some(m) = v.get("pb_map").filter(|m| !m.is_null()) {
+            if let Some(a) = map_arrangement(*seed, m) {
+                maps.push(a);
+            }
+        }
+        let seq = v.get("sequence").and_then(Value::as_array).cloned().unwrap_or_default();
+        let framed = seq.iter().filter(|r| targets_of(r).iter().any(|t| t == str_of(r, "nearest_object"))).count();
+        let failed_checks = v
+            .get("checks")
+            .and_then(Value::as_array)
+            .into_iter()
+            .flatten()
+            .filter(|c| c.get("passed").and_then(Value::as_bool) == Some(false))
+            .map(|c| str_of(c, "name").to_string())
+            .collect();
+        seeds.push(SeedEntry {
+            seed: *seed,
+            folder: format!("seed-{seed}"),
+            reused: *reused,
+            wall_s: f64_of(v, "wall_s").unwrap_or(f64::NAN),
+            sequence_framed: framed,
+            sequence_len: seq.len(),
+            failed_checks,
+        });
+    }
+
+    // Unit means: (state, variant) -> (seed, object) -> mean error.
+    let units: BTreeMap<(String, String), BTreeMap<(u64, String), f64>> = errors
+        .iter()
+        .map(|(k, m)| (k.clone(), m.iter().map(|(u, e)| (u.clone(), e.iter().sum::<f64>() / e.len() as f64)).collect()))
+        .collect();
+    let states: Vec<String> = exp.control.iter().map(|s| s.name.clone()).collect();
+    let mut cells = Vec::new();
+    for (si, state) in states.iter().enumerate() {
+        for (vi, variant) in VARIANTS.iter().enumerate() {
+            let Some(u) = units.get(&(state.clone(), variant.to_string())) else { continue };
+            let vals: Vec<f64> = u.values().copied().collect();
+            let mut per_object: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+            let mut per_seed: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+            for ((seed, obj), e) in u {
+                per_object.entry(obj.clone()).or_default().push(*e);
+                per_seed.entry(*seed).or_default().push(*e);
+            }
+            let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
+            cells.push(Cell {
+                state: state.clone(),
+                variant: variant.to_string(),
+                error_mm: bootstrap(&vals, 1000 + (si * 10 + vi) as u64),
+                per_object: per_object.iter().map(|(o, v)| (o.clone(), mean(v))).collect(),
+                per_seed: per_seed.iter().map(|(s, v)| (*s, mean(v))).collect(),
+            });
+        }
+    }
+    let mut paired = Vec::new();
+    if exp.ablation {
+        for (ai, against) in VARIANTS[1..].iter().enumerate() {
+            let mut all = Vec::new();
+            let (mut all_above, mut all_twice, mut all_seeds) = (0, 0, 0);
+            for (si, state) in states.iter().enumerate() {
+                let (Some(a), Some(b)) =
+                    (units.get(&(state.clone(), "PB+ST".into())), units.get(&(state.clone(), against.to_string())))
+                else {
+                    continue;
+                };
+                let diffs: Vec<f64> = a.iter().filter_map(|(u, ea)| b.get(u).map(|eb| eb - ea)).collect();
+                let seed_mean = |m: &BTreeMap<(u64, String), f64>, s: u64| {
+                    let v: Vec<f64> = m.iter().filter(|((x, _), _)| *x == s).map(|(_, e)| *e).collect();
+                    v.iter().sum::<f64>() / v.len().max(1) as f64
+                };
+                let seed_list: Vec<u64> = runs.iter().map(|r| r.0).collect();
+                let above = seed_list.iter().filter(|&&s| seed_mean(b, s) > seed_mean(a, s)).count();
+                let twice = seed_list.iter().filter(|&&s| seed_mean(b, s) > 2.0 * seed_mean(a, s)).count();
+                all_above += above;
+                all_twice += twice;
+                all_seeds += seed_list.len();
+                paired.push(Paired {
+                    state: state.clone(),
+                    against: against.to_string(),
+                    wins: diffs.iter().filter(|d| **d > 0.0).count(),
+                    difference_mm: bootstrap(&diffs, 2000 + (ai * 10 + si) as u64),
+                    seeds_above: above,
+                    seeds_above_twice: twice,
+                    seeds: seed_list.len(),
+                });
+                all.extend(diffs);
+            }
+            if !all.is_empty() {
+                paired.push(Paired {
+                    state: "all".into(),
+                    against: against.to_string(),
+                    wins: all.iter().filter(|d| **d > 0.0).count(),
+                    difference_mm: bootstrap(&all, 3000 + ai as u64),
+                    seeds_above: all_above,
+                    seeds_above_twice: all_twice,
+                    seeds: all_seeds,
+                });
+            }
+        }
+    }
+    let online = online
+        .into_iter()
+        .filter(|((_, variant), _)| variant == "PB+ST" || variant == "PB")
+        .map(|((state, variant), v)| {
+            let mut d: Vec<f64> = v.iter().filter_map(|x| x.2).collect();
+            let lo = d.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = d.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            OnlineAcross {
+                state,
+                variant,
+                ends_near_expected: v.iter().filter(|x| x.1).count(),
+                seeds: v.len(),
+                final_distance: [median(&mut d), lo, hi],
+                nearest: v.iter().map(|x| (x.0, x.3.clone())).collect(),
+            }
+        })
+        .collect();
+    Ok(MultiReport {
+        experiment: exp.name.clone(),
+        quick,
+        seeds,
+        machine: run::Machine::this(),
+        jobs,
+        wall_s: 0.0,
+        cells,
+        paired,
+        maps,
+        online,
+        files: Vec::new(),
+    })
+}
+
+/// The PB map's arrangement, where its trials are named "E<k>-B<l>" (the basic experiment).
+fn map_arrangement(seed: u64, m: &Value) -> Option<MapArrangement> {
+    let points = m.get("points")?.as_array()?;
+    let mut by_body: BTreeMap<String, Vec<(f64, [f64; 2])>> = BTreeMap::new();
+    for p in points {
+        let name = p.get(0)?.as_str()?;
+        let (e, b) = name.split_once('-')?;
+        let env: f64 = e.strip_prefix('E')?.parse().ok()?;
+        let xy = p.get(1)?.as_array()?;
+        by_body.entry(b.to_string()).or_default().push((env, [xy.first()?.as_f64()?, xy.get(1)?.as_f64()?]));
+    }
+    if by_body.len() != 2 || by_body.values().any(|v| v.len() < 2) {
+        return None;
+    }
+    let explained = m.get("explained")?.as_array()?;
+    let explained = [explained.first()?.as_f64()?, explained.get(1)?.as_f64()?];
+    let bodies: Vec<&Vec<(f64, [f64; 2])>> = by_body.values().collect();
+    let mut env_rho = [0.0; 2];
+    let mut env_ordered = [false; 2];
+    let mut body_separation = [0.0; 2];
+    let mut bodies_split = [false; 2];
+    for a in 0..2 {
+        let rhos: Vec<f64> = bodies
+            .iter()
+            .map(|pts| {
+                let (x, y): (Vec<f64>, Vec<f64>) = pts.iter().map(|(e, xy)| (*e, xy[a])).unzip();
+                spearman(&x, &y)
+            })
+            .collect();
+        let mean = rhos.iter().sum::<f64>() / rhos.len() as f64;
+        env_rho[a] = mean.abs();
+        env_ordered[a] =
+            rhos.iter().all(|r| (r.abs() - 1.0).abs() < 1e-9) && rhos.iter().all(|r| r.signum() == rhos[0].signum());
+        let coords: Vec<Vec<f64>> = bodies.iter().map(|pts| pts.iter().map(|p| p.1[a]).collect()).collect();
+        let centroid = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
+        let (c0, c1) = (centroid(&coords[0]), centroid(&coords[1]));
+        let ss: f64 = coords.iter().zip([c0, c1]).map(|(v, c)| v.iter().map(|x| (x - c).powi(2)).sum::<f64>()).sum();
+        let dof = (coords[0].len() + coords[1].len()).saturating_sub(2).max(1);
+        let pooled = (ss / dof as f64).sqrt();
+        body_separation[a] = if pooled > 0.0 { (c0 - c1).abs() / pooled } else { f64::INFINITY };
+        let (max0, min0) =
+            (coords[0].iter().copied().fold(f64::MIN, f64::max), coords[0].iter().copied().fold(f64::MAX, f64::min));
+        let (max1, min1) =
+            (coords[1].iter().copied().fold(f64::MIN, f64::max), coords[1].iter().copied().fold(f64::MAX, f64::min));
+        bodies_split[a] = max0 < min1 || max1 < min0;
+    }
+    Some(MapArrangement { seed, explained, env_rho, env_ordered, body_separation, bodies_split })
+}
+
+fn write(r: &MultiReport, out: &Path) -> Result<Vec<String>> {
+    let states: Vec<String> = {
+        let mut s: Vec<String> = r.cells.iter().map(|c| c.state.clone()).collect();
+        s.dedup();
+        s
+    };
+    let series: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
+    let bars: Vec<Vec<plot::IntervalBar>> = states
+        .iter()
+        .map(|st| {
+            VARIANTS
+                .iter()
+                .map(|v| match r.cells.iter().find(|c| &c.state == st && c.variant == *v) {
+                    Some(c) => plot::IntervalBar {
+                        mean: c.error_mm.mean,
+                        lo: c.error_mm.lo,
+                        hi: c.error_mm.hi,
+                        dots: c.per_seed.iter().map(|x| x.1).collect(),
+                    },
+                    None => plot::IntervalBar { mean: f64::NAN, lo: f64::NAN, hi: f64::NAN, dots: Vec::new() },
+                })
+                .collect()
+        })
+        .collect();
+    let title = format!(
+        "{}: error per variant, {} seeds (95 % interval over seed × object; dots: seeds)",
+        r.experiment,
+        r.seeds.len()
+    );
+    plot::interval_bars_png(&out.join("ablation.png"), &title, "error, mm", &states, &series, &bars)?;
+    Ok(vec!["results.json".into(), "results.md".into(), "ablation.png".into()])
+}
+
+fn iv(i: &Interval) -> String {
+    format!("{:.0} [{:.0}, {:.0}]", i.mean, i.lo, i.hi)
+}
+
+/// `results.md` of a multi-seed run.
+pub fn markdown(r: &MultiReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let seeds: Vec<u64> = r.seeds.iter().map(|x| x.seed).collect();
+    let _ = writeln!(
+        s,
+        "# gaze eval {}{} over {} seeds\n\nSeeds {}; each seed's own report is in `seed-N/`. Intervals: 95 % bootstrap \
+         over (seed, object) units. Machine: {} ({} cores), {} seed(s) at a time; wall time {:.0} s.\n",
+        r.experiment,
+        if r.quick { " --quick" } else { "" },
+        seeds.len(),
+        seed_span(&seeds),
+        r.machine.cpu,
+        r.machine.cores,
+        r.jobs,
+        r.wall_s
+    );
+    let _ = writeln!(s, "## Error per state and variant, mm\n");
+    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+    let mut states: Vec<String> = r.cells.iter().map(|c| c.state.clone()).collect();
+    states.dedup();
+    for st in &states {
+        let row: Vec<String> = VARIANTS
+            .iter()
+            .map(|v| {
+                r.cells.iter().find(|c| &c.state == st && c.variant == *v).map(|c| iv(&c.error_mm)).unwrap_or_default()
+            })
+            .collect();
+        let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
+    }
+    let _ = writeln!(s, "\n### Per object (mean over seeds), mm\n");
+    for st in &states {
+        let objects: Vec<String> = r
+            .cells
+            .iter()
+            .find(|c| &c.state == st)
+            .map(|c| c.per_object.iter().map(|o| o.0.clone()).collect())
+            .unwrap_or_default();
+        let _ = writeln!(s, "| {st} | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+        for o in &objects {
+            let row: Vec<String> = VARIANTS
+                .iter()
+                .map(|v| {
+                    r.cells
+                        .iter()
+                        .find(|c| &c.state == st && c.variant == *v)
+                        .and_then(|c| c.per_object.iter().find(|x| &x.0 == o))
+                        .map(|x| format!("{:.0}", x.1))
+                        .unwrap_or_default()
+                })
+                .collect();
+            let _ = writeln!(s, "| {o} | {} |", row.join(" | "));
+        }
+        let _ = writeln!(s);
+    }
+    if !r.paired.is_empty() {
+        let _ = writeln!(
+            s,
+            "## PB+ST against each variant\n\nDifference = the other's error − PB+ST's (positive: PB+ST better), per \
+             (seed, object); wins = units where PB+ST was better; seeds above = seeds whose mean error exceeded \
+             PB+ST's (and twice it).\n"
+        );
+        let _ = writeln!(
+            s,
+            "| state | against | difference, mm [95 %] | wins | seeds above | seeds above twice |\n|---|---|---|---|---|---|"
+        );
+        for p in &r.paired {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {}/{} | {}/{} | {}/{} |",
+                p.state,
+                p.against,
+                iv(&p.difference_mm),
+                p.wins,
+                p.difference_mm.n,
+                p.seeds_above,
+                p.seeds,
+                p.seeds_above_twice,
+                p.seeds
+            );
+        }
+        let _ = writeln!(s);
+    }
+    if !r.maps.is_empty() {
+        let _ = writeln!(
+            s,
+            "## The PB map (PCA of PB+ST's p_k)\n\nρ: Spearman's rank correlation of the component with the environment \
+             index within each body (mean over bodies; \"ordered\" = |ρ| = 1 in every body, one sign). Separation: \
+             the bodies' centroids apart, in pooled within-body standard deviations; \"split\" = the bodies lie on \
+             either side of a threshold.\n"
+        );
+        let _ = writeln!(
+            s,
+            "| seed | explained PC1 / PC2 | ρ env, PC1 | ρ env, PC2 | separation PC1 | separation PC2 | PC1 orders E, PC2 splits B |\n|---|---|---|---|---|---|---|"
+        );
+        for m in &r.maps {
+            let mark = |b: bool| if b { " ✓" } else { "" };
+            let _ = writeln!(
+                s,
+                "| {} | {:.0} % / {:.0} % | {:.2}{} | {:.2}{} | {:.1}{} | {:.1}{} | {} |",
+                m.seed,
+                100.0 * m.explained[0],
+                100.0 * m.explained[1],
+                m.env_rho[0],
+                mark(m.env_ordered[0]),
+                m.env_rho[1],
+                mark(m.env_ordered[1]),
+                m.body_separation[0],
+                mark(m.bodies_split[0]),
+                m.body_separation[1],
+                mark(m.bodies_split[1]),
+                if m.env_ordered[0] && m.bodies_split[1] { "yes" } else { "no" }
+            );
+        }
+        let holds = r.maps.iter().filter(|m| m.env_ordered[0] && m.bodies_split[1]).count();
+        let _ = writeln!(
+            s,
+            "\n\"PC1 orders the environments, PC2 splits the bodies\" holds at {holds} of {} seeds.\n",
+            r.maps.len()
+        );
+    }
+    let _ = writeln!(
+        s,
+        "## Online update\n\n| state | variant | ends nearest an expected p_k | final distance: median [least, most] | nearest p_k per seed |\n|---|---|---|---|---|"
+    );
+    for o in &r.online {
+        let nearest: Vec<String> = o.nearest.iter().map(|(sd, n)| format!("{sd}: {n}")).collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {}/{} | {:.3} [{:.3}, {:.3}] | {} |",
+            o.state,
+            o.variant,
+            o.ends_near_expected,
+            o.seeds,
+            o.final_distance[0],
+            o.final_distance[1],
+            o.final_distance[2],
+            nearest.join(", ")
+        );
+    }
+    let _ = writeln!(s, "\n## Per seed\n\n| seed | wall time | sequence framed | failed checks |\n|---|---|---|---|");
+    for x in &r.seeds {
+        let _ = writeln!(
+            s,
+            "| {} | {:.0} s{} | {}/{} | {} |",
+            x.seed,
+            x.wall_s,
+            if x.reused { " (reused)" } else { "" },
+            x.sequence_framed,
+            x.sequence_len,
+            if x.failed_checks.is_empty() { "–".to_string() } else { x.failed_checks.join("; ") }
+        );
+    }
+    s
+}
+
+fn seed_span(seeds: &[u64]) -> String {
+    match (seeds.first(), seeds.last()) {
+        (Some(a), Some(b)) if seeds.len() > 2 && seeds.windows(2).all(|w| w[1] == w[0] + 1) => format!("{a}–{b}"),
+        _ => seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+    }
+}
+
+/// Where a multi-seed run writes by default: reports/<experiment>-seeds[-quick].
+pub fn default_out(exp: &Experiment, quick: bool) -> PathBuf {
+    PathBuf::from("reports").join(format!("{}-seeds{}", exp.name, if quick { "-quick" } else { "" }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bootstrap_brackets_the_mean_and_is_reproducible() {
+        let v: Vec<f64> = (0..20).map(|i| i as f64).collect();
+        let a = bootstrap(&v, 1);
+        assert_eq!(a.mean, 9.5);
+        assert!(a.lo < 9.5 && a.hi > 9.5 && a.lo > 5.0 && a.hi < 14.0, "{a:?}");
+        let b = bootstrap(&v, 1);
+        assert_eq!((a.lo, a.hi), (b.lo, b.hi));
+        let one = bootstrap(&[3.0], 1);
+        assert_eq!((one.lo, one.hi, one.n), (3.0, 3.0, 1));
+    }
+
+    #[test]
+    fn spearman_of_orders() {
+        assert!((spearman(&[0.0, 1.0, 2.0], &[0.1, 0.5, 3.0]) - 1.0).abs() < 1e-12);
+        assert!((spearman(&[0.0, 1.0, 2.0], &[3.0, 0.5, 0.1]) + 1.0).abs() < 1e-12);
+        assert!((spearman(&[0.0, 1.0, 2.0], &[0.5, 0.1, 3.0]) - 0.5).abs() < 1e-12);
+    }
+
+    fn point(name: &str, x: f64, y: f64) -> Value {
+        serde_json::json!([name, [x, y]])
+    }
+
+    #[test]
+    fn the_map_arrangement_reads_order_and_split() {
+        // PC1 orders E0 < E1 < E2 in both bodies; PC2 puts B0 above B1.
+        let m = serde_json::json!({
+            "explained": [0.7, 0.2],
+            "points": [point("E0-B0", -1.0, 1.0), point("E1-B0", 0.0, 1.2), point("E2-B0", 1.0, 0.9),
+                       point("E0-B1", -0.9, -1.0), point("E1-B1", 0.1, -1.1), point("E2-B1", 1.2, -0.8)]
+        });
+        let a = map_arrangement(0, &m).unwrap();
+        assert!(a.env_ordered[0] && !a.env_ordered[1], "{a:?}");
+        assert!(a.bodies_split[1] && !a.bodies_split[0], "{a:?}");
+        assert!(a.body_separation[1] > 5.0 && a.body_separation[0] < 1.0, "{a:?}");
+        // Opposite orders in the two bodies are not an ordering.
+        let m = serde_json::json!({
+            "explained": [0.7, 0.2],
+            "points": [point("E0-B0", -1.0, 1.0), point("E1-B0", 0.0, 1.2), point("E2-B0", 1.0, 0.9),
+                       point("E0-B1", 1.0, -1.0), point("E1-B1", 0.1, -1.1), point("E2-B1", -1.2, -0.8)]
+        });
+        let a = map_arrangement(0, &m).unwrap();
+        assert!(!a.env_ordered[0] && a.env_rho[0] < 1e-9, "{a:?}");
+    }
+
+    fn run_value(seed: u64, errors: &[(&str, &str, &str, f64)]) -> Value {
+        let control: Vec<Value> = errors
+            .iter()
+            .map(|(state, variant, object, e)| {
+                serde_json::json!({"state": state, "variant": variant, "targets": [object], "error_mm": e,
+                                   "nearest_object": object, "instruction": format!("Find the {object}.")})
+            })
+            .collect();
+        serde_json::json!({"control": control, "online": [], "pb_map": null, "sequence": [],
+                           "checks": [{"name": "x", "passed": seed != 1, "detail": ""}], "wall_s": 1.0})
+    }
+
+    #[test]
+    fn paired_comparisons_count_units_and_seeds() {
+        let exp = Experiment::basic();
+        let runs: Vec<(u64, Value, bool)> = (0..2)
+            .map(|seed| {
+                let mut e = Vec::new();
+                for (k, o) in ["mug", "clock"].iter().enumerate() {
+                    // Two phrasings per object: one unit each.
+                    for _ in 0..2 {
+                        e.push(("E0-B1", "PB+ST", *o, 10.0 + k as f64));
+                        e.push(("E0-B1", "ST", *o, if seed == 0 { 30.0 } else { 5.0 }));
+                        e.push(("E0-B1", "PB", *o, 12.0));
+                        e.push(("E0-B1", "None", *o, 50.0));
+                    }
+                }
+                (seed, run_value(seed, &e), false)
+            })
+            .collect();
+        let r = aggregate(&exp, true, &runs, 1).unwrap();
+        let pbst = r.cells.iter().find(|c| c.variant == "PB+ST").unwrap();
+        assert_eq!(pbst.error_mm.n, 4);
+        assert_eq!(pbst.error_mm.mean, 10.5);
+        let st = r.paired.iter().find(|p| p.state == "E0-B1" && p.against == "ST").unwrap();
+        assert_eq!((st.wins, st.difference_mm.n, st.seeds_above, st.seeds_above_twice), (2, 4, 1, 1));
+        let none = r.paired.iter().find(|p| p.state == "all" && p.against == "None").unwrap();
+        assert_eq!((none.wins, none.seeds_above_twice, none.seeds), (4, 2, 2));
+        assert_eq!(r.seeds[1].failed_checks, ["x"]);
+        assert!(markdown(&r).contains("| E0-B1 | ST |"));
+    }
+}
