@@ -91,6 +91,9 @@ pub struct Cell {
     pub state: String,
     pub variant: String,
     pub error_mm: Interval,
+    /// Share of the instructions whose line of sight passed nearest a target (the eval's
+    /// "framed", without the live run's share-of-frame rule).
+    pub nearest_is_target: f64,
     /// Per object: its mean error over the seeds.
     pub per_object: Vec<(String, f64)>,
     /// Per seed: the mean error of that seed's run.
@@ -272,6 +275,7 @@ fn median(v: &mut [f64]) -> f64 {
 pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], jobs: usize) -> Result<MultiReport> {
     // (state, variant) -> (seed, object) -> errors
     let mut errors: BTreeMap<(String, String), BTreeMap<(u64, String), Vec<f64>>> = BTreeMap::new();
+    let mut nearest_hits: BTreeMap<(String, String), (usize, usize)> = BTreeMap::new();
     let mut seeds = Vec::new();
     let mut maps = Vec::new();
     let mut online: BTreeMap<(String, String), Vec<(u64, bool, Option<f64>, String)>> = BTreeMap::new();
@@ -284,6 +288,9 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
             }
             let Some(e) = f64_of(c, "error_mm") else { continue };
             let key = (str_of(c, "state").to_string(), variant.to_string());
+            let hit = nearest_hits.entry(key.clone()).or_default();
+            hit.1 += 1;
+            hit.0 += usize::from(targets_of(c).iter().any(|t| t == str_of(c, "nearest_object")));
             errors.entry(key).or_default().entry((*seed, targets_of(c).join(" + "))).or_default().push(e);
         }
         for o in v.get("online").and_then(Value::as_array).into_iter().flatten() {
@@ -343,6 +350,10 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
                 state: state.clone(),
                 variant: variant.to_string(),
                 error_mm: bootstrap(&vals, 1000 + (si * 10 + vi) as u64),
+                nearest_is_target: nearest_hits
+                    .get(&(state.clone(), variant.to_string()))
+                    .map(|&(k, n)| k as f64 / n.max(1) as f64)
+                    .unwrap_or(f64::NAN),
                 per_object: per_object.iter().map(|(o, v)| (o.clone(), mean(v))).collect(),
                 per_seed: per_seed.iter().map(|(s, v)| (*s, mean(v))).collect(),
             });
@@ -539,6 +550,21 @@ pub fn markdown(r: &MultiReport) -> String {
             .iter()
             .map(|v| {
                 r.cells.iter().find(|c| &c.state == st && c.variant == *v).map(|c| iv(&c.error_mm)).unwrap_or_default()
+            })
+            .collect();
+        let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
+    }
+    let _ = writeln!(s, "\nLine of sight nearest a target (every instruction of every seed):\n");
+    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+    for st in &states {
+        let row: Vec<String> = VARIANTS
+            .iter()
+            .map(|v| {
+                r.cells
+                    .iter()
+                    .find(|c| &c.state == st && c.variant == *v)
+                    .map(|c| format!("{:.1} %", 100.0 * c.nearest_is_target))
+                    .unwrap_or_default()
             })
             .collect();
         let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
