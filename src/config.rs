@@ -124,6 +124,9 @@ pub struct ServerConfig {
     /// CORS headers), e.g. `["http://homeassistant.local:8123"]`. Requests from any other
     /// origin are refused with 403.
     pub allowed_origins: Vec<String>,
+    /// Serve the control page's files from this folder (read at each request) rather
+    /// than the copy built into the binary: for working on `web/` without rebuilding.
+    pub web_dir: Option<std::path::PathBuf>,
     /// Largest request body accepted, bytes.
     pub body_limit_bytes: usize,
     /// Time limit of one request (streams and the WebSocket excepted), seconds.
@@ -157,6 +160,7 @@ impl Default for ServerConfig {
             public_url: None,
             allowed_hosts: vec![],
             allowed_origins: vec![],
+            web_dir: None,
             body_limit_bytes: 16 * 1024,
             request_timeout_s: 60.0,
             header_read_timeout_s: 10.0,
@@ -275,6 +279,10 @@ pub struct ServiceConfig {
     pub keep_snapshots: usize,
     /// Finished jobs kept for `GET /jobs/{id}`.
     pub keep_jobs: usize,
+    /// Recent looks kept for `GET /looks` (record and snapshot), across restarts.
+    pub keep_looks: usize,
+    /// Folder of the kept looks; `<model.dir>/looks` when unset.
+    pub looks_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for ServiceConfig {
@@ -292,6 +300,8 @@ impl Default for ServiceConfig {
             max_explore_s: 600.0,
             keep_snapshots: 32,
             keep_jobs: 256,
+            keep_looks: 64,
+            looks_dir: None,
         }
     }
 }
@@ -309,6 +319,11 @@ pub enum ConfigError {
 const TOKEN_ENV_KEY: &str = "SERVER__TOKEN";
 
 impl Config {
+    /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
+    pub fn looks_dir(&self) -> std::path::PathBuf {
+        self.service.looks_dir.clone().unwrap_or_else(|| self.model.dir.join("looks"))
+    }
+
     /// Defaults, then `file` (if given), then `GAZE_…` environment variables.
     pub fn load(file: Option<&Path>) -> Result<Config, ConfigError> {
         let mut fig = Figment::from(Serialized::defaults(Config::default()));
@@ -403,6 +418,7 @@ impl Config {
             ("service.motion_queue", sv.motion_queue, 0, 64),
             ("service.max_instruction_chars", sv.max_instruction_chars, 1, 10_000),
             ("service.keep_snapshots", sv.keep_snapshots, 1, 10_000),
+            ("service.keep_looks", sv.keep_looks, 1, 10_000),
             ("service.keep_jobs", sv.keep_jobs, 1, 100_000),
             ("service.samples_per_pose", sv.samples_per_pose, 1, 1000),
             ("vlm.text_cache", self.vlm.text_cache, 1, 1_000_000),

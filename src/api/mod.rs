@@ -12,6 +12,7 @@ pub mod routes;
 pub mod server;
 pub mod stream;
 pub mod types;
+pub mod web;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -20,7 +21,7 @@ use std::time::{Duration, Instant};
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, Method, StatusCode};
 use axum::middleware::{self, Next};
-use axum::response::{Html, IntoResponse, Response};
+use axum::response::{IntoResponse, Response};
 use axum::{Json, Router};
 use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
@@ -73,11 +74,14 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::state))
         .routes(routes!(routes::snapshot))
         .routes(routes!(routes::look_snapshot))
+        .routes(routes!(routes::looks))
+        .routes(routes!(routes::auth))
         .routes(routes!(routes::pb))
         .routes(routes!(routes::pb_reset))
         .routes(routes!(routes::start_trial, routes::trials))
         .routes(routes!(routes::train))
         .routes(routes!(routes::job))
+        .routes(routes!(routes::cancel_job))
         .routes(routes!(routes::models))
         .routes(routes!(routes::activate))
         .routes(routes!(routes::healthz))
@@ -115,8 +119,9 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
     let mut app = Router::new()
         .merge(api)
         .route(&format!("{PREFIX}/openapi.json"), axum::routing::get(move || async move { Json(doc.as_ref().clone()) }))
-        .route("/", axum::routing::get(index))
-        .route("/index.html", axum::routing::get(index))
+        .route("/", axum::routing::get(web::index))
+        .route("/index.html", axum::routing::get(web::index))
+        .route(&format!("{}{{name}}", web::STATIC), axum::routing::get(web::asset))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(core.clone(), auth_layer))
@@ -127,11 +132,6 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
         app = app.layer(axum::Extension(c));
     }
     app.with_state(core)
-}
-
-/// The control page, built into the binary.
-async fn index() -> Html<&'static str> {
-    Html(include_str!("../../web/index.html"))
 }
 
 async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {
@@ -199,25 +199,29 @@ fn query_token(query: &str) -> Option<String> {
     form_urlencoded::parse(query.as_bytes()).find(|(k, _)| k == "access_token").map(|(_, v)| v.into_owned())
 }
 
+/// The token a request carries: `Authorization: Bearer`, or for a read `?access_token=`.
+fn request_token(headers: &axum::http::HeaderMap, query: Option<&str>, read: bool) -> Option<String> {
+    let header_token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
+    header_token.or_else(|| if read { query.and_then(query_token) } else { None })
+}
+
 /// With a token configured, every request that changes state needs it (and reads too
-/// when `server.protect_reads`); `/healthz` and the page itself never do. GET requests may
+/// when `server.protect_reads`); `/healthz`, `/auth` (which checks a token itself) and the
+/// page's files never do. GET requests may
 /// pass it as `?access_token=` for clients that cannot set headers (an `<img>` tag, a
 /// browser's WebSocket).
 async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
     let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
     let path = req.uri().path();
     let read = matches!(*req.method(), Method::GET | Method::HEAD);
-    let public = path == format!("{PREFIX}/healthz") || path == "/" || path == "/index.html";
+    let public = path == format!("{PREFIX}/healthz") || path == format!("{PREFIX}/auth") || web::is_page(path);
     if public || (read && !core.cfg.server.protect_reads) {
         return next.run(req).await;
     }
-    let header_token = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
-    let query_token = if read { req.uri().query().and_then(query_token) } else { None };
-    match header_token.or(query_token) {
+    match request_token(req.headers(), req.uri().query(), read) {
         Some(t) if same_secret(&t, token) => next.run(req).await,
         Some(_) => ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong").into_response(),
         None => ApiError::new(

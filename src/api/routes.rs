@@ -4,7 +4,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::{Path, State};
+use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -238,13 +238,70 @@ pub async fn snapshot(State(core): S) -> Result<Response, ApiError> {
     ))]
 pub async fn look_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
     let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("look id \"{id}\" is not a number")))?;
-    let bytes = core.snapshots.get(n).ok_or_else(|| {
+    let bytes = core.snapshots.get(n).or_else(|| core.looks.jpeg(n)).ok_or_else(|| {
         ApiError::not_found(format!(
             "no snapshot of look {n}: it does not exist, has not finished, or is older than the last {} looks",
-            core.cfg.service.keep_snapshots
+            core.cfg.service.keep_snapshots.max(core.cfg.service.keep_looks)
         ))
     })?;
     Ok(jpeg(bytes))
+}
+
+/// The recent looks, newest first, a page at a time; kept across restarts (the last
+/// `service.keep_looks`).
+#[utoipa::path(get, path = "/looks", tag = "view",
+    params(
+        ("limit" = Option<usize>, Query, description = "Looks per page, 1–100 (default 20)"),
+        ("before" = Option<u64>, Query, description = "Only looks older than this id: the previous page's `next_before`"),
+    ),
+    responses(
+        (status = 200, body = LooksResponse),
+        (status = 422, description = "limit or before is not a number in range", body = ErrorBody),
+    ))]
+pub async fn looks(State(core): S, RawQuery(query): RawQuery) -> Result<Json<LooksResponse>, ApiError> {
+    let (mut limit, mut before) = (20usize, None);
+    for (k, v) in form_urlencoded::parse(query.unwrap_or_default().as_bytes()) {
+        match k.as_ref() {
+            "limit" => {
+                limit = v.parse().ok().filter(|n| (1..=100).contains(n)).ok_or_else(|| {
+                    ApiError::invalid("out_of_range", format!("limit \"{v}\" must be a whole number within 1–100"))
+                })?
+            }
+            "before" => {
+                before = Some(v.parse::<u64>().map_err(|_| {
+                    ApiError::invalid("invalid_field", format!("before \"{v}\" must be a look id (a whole number)"))
+                })?)
+            }
+            _ => {}
+        }
+    }
+    let (looks, total) = core.looks.page(before, limit);
+    let next_before = match looks.last() {
+        Some(last) if core.looks.page(Some(last.id), 1).0.len() == 1 => Some(last.id),
+        _ => None,
+    };
+    Ok(Json(LooksResponse { looks, next_before, total, keep: core.cfg.service.keep_looks }))
+}
+
+/// Whether a token is needed, and whether the one sent (if any) is right: a client can
+/// check a token before it relies on it, whatever `server.protect_reads` says.
+#[utoipa::path(get, path = "/auth", tag = "state",
+    responses(
+        (status = 200, description = "No token needed, none sent, or the right one", body = AuthResponse),
+        (status = 401, description = "The token sent is wrong", body = ErrorBody),
+    ))]
+pub async fn auth(State(core): S, headers: axum::http::HeaderMap, RawQuery(query): RawQuery) -> Result<Json<AuthResponse>, ApiError> {
+    let token_required = core.cfg.server.token.is_some();
+    let given = super::request_token(&headers, query.as_deref(), true);
+    let authorized = match (core.cfg.server.token.as_deref(), given) {
+        (None, _) => true,
+        (Some(_), None) => false,
+        (Some(expected), Some(t)) if super::same_secret(&t, expected) => true,
+        (Some(_), Some(_)) => {
+            return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong"));
+        }
+    };
+    Ok(Json(AuthResponse { token_required, protect_reads: token_required && core.cfg.server.protect_reads, authorized }))
 }
 
 /// Resets p to 0 (empty body) or to a training trial's p_k.
@@ -371,6 +428,43 @@ pub async fn job(State(core): S, Path(id): Path<String>) -> Result<Json<Job>, Ap
     })
 }
 
+/// Cancels a job where that can be done: a training run ends as `cancelled` after the
+/// epoch under way (nothing is saved); a trial or exploration ends at once, as with
+/// `POST /stop`, keeping what it recorded. Looks and poses cannot be cancelled.
+#[utoipa::path(post, path = "/jobs/{id}/cancel", tag = "jobs",
+    params(("id" = u64, Path, description = "The job's id")),
+    responses(
+        (status = 202, description = "Cancelling: the job shows how it ended", body = Job),
+        (status = 404, description = "No such job", body = ErrorBody),
+        (status = 409, description = "The job has ended, or cannot be cancelled", body = ErrorBody),
+    ))]
+pub async fn cancel_job(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("job id \"{id}\" is not a number")))?;
+    let job = core.jobs.get(n).ok_or_else(|| ApiError::not_found(format!("no job {n}")))?;
+    let conflict = |code: &str, message: String| ApiError::new(StatusCode::CONFLICT, code, message);
+    if job.status.finished() {
+        let status = serde_json::to_value(job.status).ok().and_then(|v| v.as_str().map(str::to_string));
+        return Err(conflict("job_finished", format!("job {n} has ended already ({})", status.unwrap_or_default())));
+    }
+    match job.kind {
+        JobKind::Train => core.jobs.request_cancel(n),
+        JobKind::Trial | JobKind::Explore if core.motion.long_job() == Some(n) => {
+            core.motion.cancel_long();
+            core.jobs.request_cancel(n);
+        }
+        JobKind::Trial | JobKind::Explore => {
+            return Err(conflict("not_cancellable", format!("job {n} is not running yet; try again in a moment")));
+        }
+        JobKind::Look | JobKind::Pose => {
+            return Err(conflict(
+                "not_cancellable",
+                format!("job {n} is a motion, which cannot be cancelled; POST {}/stop stops the arm", super::PREFIX),
+            ));
+        }
+    }
+    Ok((StatusCode::ACCEPTED, Json(core.jobs.get(n).unwrap_or(job))).into_response())
+}
+
 /// The models that can be activated.
 #[utoipa::path(get, path = "/models", tag = "training", responses((status = 200, body = ModelsResponse)))]
 pub async fn models(State(core): S) -> Json<ModelsResponse> {
@@ -437,6 +531,7 @@ fn sim_state_of(core: &Core) -> Result<SimStateResponse, ApiError> {
     let w =
         world.lock().map_err(|_| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "sim world poisoned"))?;
     Ok(SimStateResponse {
+        objects: w.scene.object_names(),
         scene: w.scene.spec.name.clone(),
         env: w.env.env.clone(),
         body: w.body.clone(),

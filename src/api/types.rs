@@ -124,6 +124,8 @@ pub struct SimStateRequest {
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct SimStateResponse {
     pub scene: String,
+    /// The names of the scene's objects: what an instruction can ask for.
+    pub objects: Vec<String>,
     pub env: String,
     pub body: String,
     pub envs: Vec<String>,
@@ -349,4 +351,29 @@ pub fn check_instruction(text: &str, max: usize) -> Result<String, ApiError> {
         ));
     }
     Ok(t.to_string())
+}
+
+/// `GET /looks`: a page of the recent looks.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct LooksResponse {
+    /// Newest first.
+    pub looks: Vec<crate::service::looks::LookRecord>,
+    /// Pass as `before` for the next (older) page; none on the last page.
+    pub next_before: Option<u64>,
+    /// Looks kept now.
+    pub total: usize,
+    /// Most looks kept (`service.keep_looks`).
+    pub keep: usize,
+}
+
+/// `GET /auth`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct AuthResponse {
+    /// Whether the daemon has a token: requests that change something need it.
+    pub token_required: bool,
+    /// Whether reads need it too.
+    pub protect_reads: bool,
+    /// Whether this request's token (header or `access_token`) is the right one, or none
+    /// is needed.
+    pub authorized: bool,
 }

@@ -2,7 +2,7 @@
 //! for) that a client follows through `GET /jobs/{id}`. Bounded: the oldest finished jobs
 //! are forgotten first.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Mutex;
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -63,7 +63,8 @@ pub struct Job {
     pub updated: f64,
 }
 
-fn unix_now() -> f64 {
+/// The wall clock as Unix time, seconds.
+pub fn unix_now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
@@ -72,12 +73,20 @@ fn unix_now() -> f64 {
 pub struct Jobs {
     inner: Mutex<(u64, BTreeMap<u64, Job>)>,
     keep: usize,
+    /// Jobs asked to stop (`POST /jobs/{id}/cancel`) that have not ended yet.
+    cancels: Mutex<BTreeSet<u64>>,
 }
 
 impl Jobs {
     /// A table that keeps at most `keep` finished jobs.
     pub fn new(keep: usize) -> Jobs {
-        Jobs { inner: Mutex::new((0, BTreeMap::new())), keep: keep.max(1) }
+        Jobs::starting_after(keep, 0)
+    }
+
+    /// A table whose first id is `after + 1` (so that look ids, which are job ids, stay
+    /// unique across restarts: see `service::looks`).
+    pub fn starting_after(keep: usize, after: u64) -> Jobs {
+        Jobs { inner: Mutex::new((after, BTreeMap::new())), keep: keep.max(1), cancels: Mutex::new(BTreeSet::new()) }
     }
 
     /// Registers a new queued job and returns its id.
@@ -111,9 +120,16 @@ impl Jobs {
 
     /// Changes a job in place (nothing happens for a forgotten id).
     pub fn update(&self, id: u64, f: impl FnOnce(&mut Job)) {
-        if let Some(j) = self.inner.lock().expect("jobs").1.get_mut(&id) {
-            f(j);
-            j.updated = unix_now();
+        let finished = match self.inner.lock().expect("jobs").1.get_mut(&id) {
+            Some(j) => {
+                f(j);
+                j.updated = unix_now();
+                j.status.finished()
+            }
+            None => true,
+        };
+        if finished {
+            self.cancels.lock().expect("jobs").remove(&id);
         }
     }
 
@@ -144,6 +160,17 @@ impl Jobs {
             j.detail = message.clone();
             j.error = Some(JobError { code: code.into(), message });
         });
+    }
+
+    /// Asks job `id` to stop; the work that runs it checks [`Jobs::cancel_requested`].
+    pub fn request_cancel(&self, id: u64) {
+        self.cancels.lock().expect("jobs").insert(id);
+        self.update(id, |j| j.detail = "cancelling".into());
+    }
+
+    /// Whether job `id` was asked to stop.
+    pub fn cancel_requested(&self, id: u64) -> bool {
+        self.cancels.lock().expect("jobs").contains(&id)
     }
 
     pub fn get(&self, id: u64) -> Option<Job> {

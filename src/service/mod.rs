@@ -13,6 +13,7 @@ pub mod camera;
 pub mod collector;
 pub mod events;
 pub mod jobs;
+pub mod looks;
 pub mod metrics;
 pub mod motion;
 pub mod signals;
@@ -280,6 +281,8 @@ pub struct Core {
     pub metrics: Metrics,
     pub jobs: Jobs,
     pub snapshots: Snapshots,
+    /// The recent looks (`GET /looks`), kept across restarts.
+    pub looks: looks::LookHistory,
     pub motion: MotionQueue,
     /// When the service started; sample and motion times count from here.
     pub started: Instant,
@@ -364,8 +367,10 @@ impl Service {
         let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache, timing);
         let (brain, brain_thread) = BrainHandle::spawn(parts.brain, timing);
         let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
+        let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
         let core = Arc::new(Core {
-            jobs: Jobs::new(cfg.service.keep_jobs),
+            jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
+            looks,
             snapshots: Snapshots::new(cfg.service.keep_snapshots),
             cfg,
             arm,

@@ -56,7 +56,7 @@ pub struct LookTimings {
 }
 
 /// Commanded and measured joints.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize, ToSchema)]
 pub struct Joints {
     /// Joints 1–4 sent to the arm, deg.
     pub commanded: [f64; N_CONTROLLED],
@@ -324,6 +324,11 @@ impl MotionQueue {
     }
 
     /// Ends a running exploration or trial early. Returns whether one was running.
+    /// The id of the exploration or trial that holds the arm, if any.
+    pub fn long_job(&self) -> Option<u64> {
+        self.state.lock().expect("motion queue").long.as_ref().map(|l| l.0)
+    }
+
     pub fn cancel_long(&self) -> bool {
         let running = self.state.lock().expect("motion queue").long.is_some();
         self.cancel.store(true, Ordering::SeqCst);
@@ -644,7 +649,7 @@ async fn look(
     core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
     let model = core.brain.view().model;
     let plan = &attempts[chosen];
-    Ok(LookResult {
+    let result = LookResult {
         id,
         instruction: instruction.to_string(),
         found: seen.found,
@@ -673,7 +678,9 @@ async fn look(
         },
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
         attempts,
-    })
+    };
+    core.looks.record(super::looks::LookRecord::of(&result, super::jobs::unix_now()), shot.jpeg.clone());
+    Ok(result)
 }
 
 /// Moves to `u` at the configured speed, with the service's move timeout and settle time.

@@ -34,7 +34,11 @@ pub async fn run(
             tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
             progress_core.report_training(id, &model, p);
             also(p);
-            std::ops::ControlFlow::Continue(())
+            if progress_core.jobs.cancel_requested(id) {
+                std::ops::ControlFlow::Break(())
+            } else {
+                std::ops::ControlFlow::Continue(())
+            }
         })
         .await;
     let r = match r {

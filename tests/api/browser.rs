@@ -15,10 +15,10 @@ use serde_json::{json, Value};
 use crate::support::*;
 
 /// One browser at a time: the machines are small.
-static ONE_BROWSER: Mutex<()> = Mutex::new(());
+pub static ONE_BROWSER: Mutex<()> = Mutex::new(());
 
 /// A Chromium session over chromedriver.
-struct Browser {
+pub struct Browser {
     driver: Child,
     base: String,
     session: String,
@@ -36,7 +36,12 @@ fn which(name: &str) -> Option<String> {
 
 impl Browser {
     /// Starts chromedriver and a headless Chromium with `extra_args`.
-    fn start(extra_args: &[&str]) -> Browser {
+    pub fn start(extra_args: &[&str]) -> Browser {
+        Browser::start_with(extra_args, None)
+    }
+
+    /// As [`Browser::start`], saving downloads into `downloads` when given.
+    pub fn start_with(extra_args: &[&str], downloads: Option<&std::path::Path>) -> Browser {
         let driver_bin = which("chromedriver").expect(
             "chromedriver is not installed: run `make deps` (scripts/install-debian-deps.sh installs chromium-driver)",
         );
@@ -81,9 +86,17 @@ impl Browser {
         .collect();
         args.push(format!("--user-data-dir={}", profile.path().display()));
         args.extend(extra_args.iter().map(|s| s.to_string()));
+        let mut options = json!({ "binary": chromium, "args": args });
+        if let Some(d) = downloads {
+            options["prefs"] = json!({
+                "download.default_directory": d.display().to_string(),
+                "download.prompt_for_download": false,
+            });
+        }
         let caps = json!({ "capabilities": { "alwaysMatch": {
             "browserName": "chrome",
-            "goog:chromeOptions": { "binary": chromium, "args": args },
+            "goog:chromeOptions": options,
+            "goog:loggingPrefs": { "browser": "ALL" },
         }}});
         let mut b = Browser { driver, base, session: String::new(), http, _profile: profile };
         let v = b.call("POST", "/session", caps);
@@ -92,7 +105,7 @@ impl Browser {
         b
     }
 
-    fn call(&self, method: &str, path: &str, body: Value) -> Value {
+    pub fn call(&self, method: &str, path: &str, body: Value) -> Value {
         let url = format!("{}{path}", self.base);
         let resp = match method {
             "POST" => self.http.post(&url).send_json(&body),
@@ -107,12 +120,12 @@ impl Browser {
         v["value"].clone()
     }
 
-    fn goto(&self, url: &str) {
+    pub fn goto(&self, url: &str) {
         self.call("POST", &format!("/session/{}/url", self.session), json!({ "url": url }));
     }
 
     /// Runs `script` in the page; it ends by calling `done(value)`; `args` are `args`.
-    fn run(&self, script: &str, args: Value) -> Value {
+    pub fn run(&self, script: &str, args: Value) -> Value {
         let wrapped = format!("const done = arguments[arguments.length - 1]; const args = arguments[0]; {script}");
         self.call(
             "POST",
@@ -122,7 +135,7 @@ impl Browser {
     }
 
     /// Evaluates `expr` every 100 ms until it is truthy; panics after `limit`.
-    fn wait_for(&self, what: &str, expr: &str, limit: Duration) -> Value {
+    pub fn wait_for(&self, what: &str, expr: &str, limit: Duration) -> Value {
         let start = Instant::now();
         loop {
             let v = self.run(&format!("done({expr});"), Value::Null);
@@ -132,6 +145,81 @@ impl Browser {
             assert!(start.elapsed() < limit, "timed out waiting for {what}");
             std::thread::sleep(Duration::from_millis(100));
         }
+    }
+}
+
+impl Browser {
+    /// The session's path prefix.
+    fn at(&self, rest: &str) -> String {
+        format!("/session/{}{rest}", self.session)
+    }
+
+    /// The browser's console messages since the last call, as `LEVEL source: text`.
+    pub fn console(&self) -> Vec<String> {
+        let v = self.call("POST", &self.at("/se/log"), json!({ "type": "browser" }));
+        v.as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|e| format!("{} {}", e["level"].as_str().unwrap_or("?"), e["message"].as_str().unwrap_or("")))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// The console's errors since the last call.
+    pub fn console_errors(&self) -> Vec<String> {
+        self.console().into_iter().filter(|l| l.starts_with("SEVERE")).collect()
+    }
+
+    /// Makes the page's viewport `width` × `height` CSS pixels (a phone's is mobile).
+    pub fn viewport(&self, width: u32, height: u32) {
+        self.call(
+            "POST",
+            &self.at("/goog/cdp/execute"),
+            json!({ "cmd": "Emulation.setDeviceMetricsOverride",
+                    "params": { "width": width, "height": height, "deviceScaleFactor": 1, "mobile": width < 600 } }),
+        );
+    }
+
+    /// A PNG of the viewport.
+    pub fn screenshot(&self) -> Vec<u8> {
+        use base64::Engine;
+        let v = self.call("GET", &self.at("/screenshot"), Value::Null);
+        base64::engine::general_purpose::STANDARD.decode(v.as_str().expect("a base64 screenshot")).unwrap()
+    }
+
+    /// The element `css` selects (panics when there is none).
+    pub fn element(&self, css: &str) -> String {
+        let v = self.call("POST", &self.at("/element"), json!({ "using": "css selector", "value": css }));
+        v.as_object()
+            .and_then(|o| o.values().next())
+            .and_then(Value::as_str)
+            .unwrap_or_else(|| panic!("no element {css}: {v}"))
+            .to_string()
+    }
+
+    /// Clicks the element `css` selects, as a person would (WebDriver's pointer).
+    pub fn click(&self, css: &str) {
+        let e = self.element(css);
+        self.call("POST", &self.at(&format!("/element/{e}/click")), json!({}));
+    }
+
+    /// Types `text` into the element `css` selects, key by key ("\u{E007}" is Enter).
+    pub fn type_into(&self, css: &str, text: &str) {
+        let e = self.element(css);
+        self.call("POST", &self.at(&format!("/element/{e}/value")), json!({ "text": text }));
+    }
+
+    /// Empties the input `css` selects.
+    pub fn clear(&self, css: &str) {
+        let e = self.element(css);
+        self.call("POST", &self.at(&format!("/element/{e}/clear")), json!({}));
+    }
+
+    /// The text of the element `css` selects, as the page shows it.
+    pub fn text(&self, css: &str) -> String {
+        let v = self.run("done((e => e ? e.textContent : null)(document.querySelector(args)));", json!(css));
+        v.as_str().unwrap_or_else(|| panic!("no element {css}")).to_string()
     }
 }
 
@@ -274,37 +362,37 @@ fn a_rebound_name_reaches_nothing() {
     assert!(!app.arm_commanded());
 }
 
-/// Uses the control page as a person would: looks, watches the state arrive on the
-/// WebSocket, sees the thumbnail and the live stream.
+/// Uses the control page as a person would: logs in where there is a token, looks, watches
+/// the state arrive on the WebSocket, sees the thumbnail and the live stream.
 fn use_the_control_page(app: &App, token: Option<&str>) {
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = Browser::start(&[]);
-    if let Some(t) = token {
-        // As typed into the page's token box before, kept in the origin's local storage;
-        // set on an open page of the same origin so the control page never runs without it.
-        b.goto(&format!("{}/api/v1/healthz", app.base));
-        b.run("localStorage.setItem('gaze-token', args); done(true);", json!(t));
-    }
     b.goto(&format!("{}/", app.base));
-    b.wait_for("the WebSocket", "document.getElementById('conn').textContent === 'connected'", Duration::from_secs(20));
+    if let Some(t) = token {
+        b.wait_for("the page to ask for the token", "document.getElementById('login').open", Duration::from_secs(20));
+        b.type_into("#login-token", &format!("{t}\u{E007}"));
+        b.wait_for("the login to close", "!document.getElementById('login').open", Duration::from_secs(20));
+    }
     b.wait_for(
-        "state over the WebSocket",
-        "document.getElementById('state').textContent.includes('online')",
+        "the WebSocket",
+        "document.getElementById('st-daemon').dataset.socket === 'open'",
         Duration::from_secs(20),
     );
-    b.run(
-        "document.getElementById('instruction').value = 'find the mug'; document.getElementById('look').requestSubmit(); done(true);",
-        Value::Null,
+    b.wait_for(
+        "state over the WebSocket",
+        "document.getElementById('st-arm').textContent.includes('online')",
+        Duration::from_secs(20),
     );
+    b.type_into("#instruction", "find the mug\u{E007}");
     let result = b.wait_for(
         "the look's result",
-        "(t => t.includes('joints') || t.includes('err') ? t : false)(document.getElementById('result').innerHTML)",
+        "(r => !r.hidden ? r.textContent : (e => e.hidden ? false : 'error: ' + e.textContent)(document.getElementById('ask-error')))(document.getElementById('result'))",
         Duration::from_secs(30),
     );
-    assert!(result.as_str().unwrap().contains("score"), "the look failed in the page: {result}");
+    assert!(result.as_str().unwrap().contains("find the mug"), "the look failed in the page: {result}");
     b.wait_for(
         "the thumbnail",
-        "(i => i !== null && i.complete && i.naturalWidth > 0)(document.querySelector('#result img'))",
+        "(i => i.complete && i.naturalWidth > 0)(document.getElementById('result-img'))",
         Duration::from_secs(20),
     );
     b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", Duration::from_secs(20));

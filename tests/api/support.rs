@@ -77,6 +77,12 @@ impl DoubleBrain {
         }
     }
 
+    /// The model "double" as trained on these trials (their p_k, for the PB map).
+    pub fn with_trained(mut self, trained: Vec<TrainedPb>) -> DoubleBrain {
+        self.models.insert("double".into(), trained);
+        self
+    }
+
     /// No model loaded (as on a fresh machine).
     pub fn without_model(mut self) -> DoubleBrain {
         self.model = None;
@@ -406,6 +412,7 @@ pub struct App {
     pub http: ureq::Agent,
     rt: Option<tokio::runtime::Runtime>,
     daemon: Option<Daemon>,
+    _dir: tempfile::TempDir,
 }
 
 /// Starts a daemon with the default test options.
@@ -415,7 +422,13 @@ pub fn spawn_app() -> App {
 
 /// Starts a daemon with `opts`.
 pub fn spawn_with(opts: Options) -> App {
-    let cfg = opts.cfg;
+    let mut cfg = opts.cfg;
+    // The model folder (and the looks kept in it) of this daemon alone, unless the test
+    // chose one.
+    let dir = tempfile::tempdir().unwrap();
+    if cfg.model.dir == Config::default().model.dir {
+        cfg.model.dir = dir.path().join("models");
+    }
     let world = SimWorld::new(&cfg.sim, Arc::new(WallClock::new())).unwrap().shared();
     let arm_offline = Arc::new(AtomicBool::new(false));
     let camera_offline = Arc::new(AtomicBool::new(false));
@@ -457,6 +470,7 @@ pub fn spawn_with(opts: Options) -> App {
         http,
         rt: Some(rt),
         daemon: Some(daemon),
+        _dir: dir,
     };
     app.wait_until("the first frame", Duration::from_secs(10), || app.core.camera.latest().is_some());
     app

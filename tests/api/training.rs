@@ -201,3 +201,43 @@ fn a_first_start_without_a_model_records_trials_and_trains_one() {
     assert_eq!((sim["env"].as_str(), sim["body"].as_str()), (Some("E0"), Some("B0")));
     assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
 }
+
+#[test]
+fn training_and_trials_can_be_cancelled_and_motions_cannot() {
+    let app = spawn_app();
+    let r = app.post("/api/v1/trials", &json!({ "name": "long", "seconds": 60.0 }));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let trial = r.json()["job"].as_u64().unwrap();
+    app.wait_until("the trial to record", Duration::from_secs(30), || {
+        app.get("/api/v1/trials").json()["trials"][0]["samples"].as_u64().is_some_and(|n| n >= 2)
+    });
+    let r = app.post(&format!("/api/v1/jobs/{trial}/cancel"), &json!({}));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let done = app.wait_job(trial, Duration::from_secs(20));
+    assert_eq!(done["status"], "done", "{done}");
+    assert_eq!(done["result"]["stopped_early"], true, "{done}");
+    assert!(done["result"]["trial"]["samples"].as_u64().unwrap() >= 2, "what it recorded is kept: {done}");
+
+    let r = app.post("/api/v1/train", &json!({ "name": "never", "epochs": 2000 }));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let job = r.json()["job"].as_u64().unwrap();
+    app.wait_until("an epoch", Duration::from_secs(30), || {
+        app.get(&format!("/api/v1/jobs/{job}")).json()["progress"].as_f64().unwrap() > 0.0
+    });
+    let r = app.post(&format!("/api/v1/jobs/{job}/cancel"), &json!({}));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let ended = app.wait_job(job, Duration::from_secs(20));
+    assert_eq!(ended["status"], "cancelled", "{ended}");
+    assert_eq!(ended["error"]["code"], "cancelled", "{ended}");
+    assert!(!app.get("/api/v1/models").json()["models"].as_array().unwrap().iter().any(|m| m == "never"));
+    let again = app.post(&format!("/api/v1/jobs/{job}/cancel"), &json!({}));
+    assert_eq!((again.status, again.code()), (409, "job_finished".to_string()));
+
+    let look = app.post("/api/v1/look", &json!({ "instruction": "find the mug", "wait": false }));
+    let id = look.json()["job"].as_u64().unwrap();
+    let r = app.post(&format!("/api/v1/jobs/{id}/cancel"), &json!({}));
+    // Refused whether it still runs (a motion) or has ended already.
+    assert_eq!(r.status, 409);
+    assert!(["not_cancellable", "job_finished"].contains(&r.code().as_str()));
+    assert_eq!(app.post("/api/v1/jobs/99999/cancel", &json!({})).status, 404);
+}
