@@ -454,6 +454,10 @@ async function loadLooks(more = false) {
     const q = more && oldest ? `?limit=12&before=${oldest}` : "?limit=12";
     const v = await call("GET", "/looks" + q);
     const cards = v.looks.map(card);
+    if (!page.lastLook && v.looks.length) {
+      const l = v.looks[0];
+      setOverlay({ instruction: l.instruction, score: l.score, sigma: l.sigma, found: l.found });
+    }
     if (more) $("gallery").append(...cards); else $("gallery").replaceChildren(...cards);
     oldest = more ? (v.next_before ?? oldest) : v.next_before;
     $("gallery-more").hidden = v.next_before === null || v.next_before === undefined;

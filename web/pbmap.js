@@ -1,7 +1,7 @@
 // The PB map: the trained p_k of the active model's trials (dots, labelled), and the online
 // p (a ring) with its recent trajectory (a line), on the first two components of p. What
 // was drawn, and where, is left on the canvas's data attributes (`data-trained`,
-// `data-online`, `data-online-xy`) for people and tests to read.
+// `data-trained-xy`, `data-online`, `data-online-xy`, in canvas pixels) for tests to read.
 
 const COLORS = { grid: "#26303a", axis: "#5d6b78", trained: "#4fa3ff", label: "#c9d3dc", online: "#ff9f43", trail: "#ff9f4399" };
 
@@ -48,6 +48,7 @@ export function drawPbMap(canvas, data) {
   g.fillStyle = COLORS.axis;
   g.fillText("p₁", cssW - m / 2 - 16, cssH - m / 2 - 6);
   g.fillText("p₂", m / 2 + 6, m / 2 + 14);
+  canvas.dataset.trainedXy = JSON.stringify(trained.map((t) => [Math.round(X(t.p[0]) * dpr), Math.round(Y(t.p[1]) * dpr)]));
   for (const t of trained) {
     g.fillStyle = COLORS.trained;
     g.beginPath(); g.arc(X(t.p[0]), Y(t.p[1]), 5, 0, 2 * Math.PI); g.fill();

@@ -290,7 +290,11 @@ pub async fn looks(State(core): S, RawQuery(query): RawQuery) -> Result<Json<Loo
         (status = 200, description = "No token needed, none sent, or the right one", body = AuthResponse),
         (status = 401, description = "The token sent is wrong", body = ErrorBody),
     ))]
-pub async fn auth(State(core): S, headers: axum::http::HeaderMap, RawQuery(query): RawQuery) -> Result<Json<AuthResponse>, ApiError> {
+pub async fn auth(
+    State(core): S,
+    headers: axum::http::HeaderMap,
+    RawQuery(query): RawQuery,
+) -> Result<Json<AuthResponse>, ApiError> {
     let token_required = core.cfg.server.token.is_some();
     let given = super::request_token(&headers, query.as_deref(), true);
     let authorized = match (core.cfg.server.token.as_deref(), given) {
@@ -301,7 +305,11 @@ pub async fn auth(State(core): S, headers: axum::http::HeaderMap, RawQuery(query
             return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong"));
         }
     };
-    Ok(Json(AuthResponse { token_required, protect_reads: token_required && core.cfg.server.protect_reads, authorized }))
+    Ok(Json(AuthResponse {
+        token_required,
+        protect_reads: token_required && core.cfg.server.protect_reads,
+        authorized,
+    }))
 }
 
 /// Resets p to 0 (empty body) or to a training trial's p_k.

@@ -24,10 +24,8 @@ fn looks_are_listed_newest_first_a_page_at_a_time_and_kept_across_a_restart() {
     let cfg = opts.cfg.clone();
     let app = spawn_with(opts);
     assert_eq!(app.get("/api/v1/looks").json()["looks"], json!([]));
-    let done: Vec<Value> = ["find the mug", "the clock", "headphones", "find the bottle"]
-        .iter()
-        .map(|i| look(&app, i))
-        .collect();
+    let done: Vec<Value> =
+        ["find the mug", "the clock", "headphones", "find the bottle"].iter().map(|i| look(&app, i)).collect();
     let all: Vec<u64> = done.iter().map(|l| l["id"].as_u64().unwrap()).collect();
 
     // Newest first, at most keep_looks, one page at a time.
@@ -105,7 +103,8 @@ fn auth_says_whether_a_token_is_needed_and_whether_it_is_right() {
         assert_eq!(app.get(path).status, 200, "{path}");
     }
     assert_eq!(app.get("/api/v1/looks").status, 401);
-    assert_eq!(app.get("/static/secrets.txt").status, 404);
+    // Only the page's own files are public: anything else under /static is behind the token.
+    assert_eq!(app.get("/static/secrets.txt").status, 401);
 }
 
 #[test]

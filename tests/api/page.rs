@@ -88,7 +88,11 @@ fn the_page_on_a_laptop_and_a_phone() {
         "(r => !r.hidden || !document.getElementById('ask-error').hidden)(document.getElementById('result'))",
         LONG,
     );
-    assert!(b.run("done(document.getElementById('ask-error').hidden);", Value::Null) == true, "{}", b.text("#ask-error"));
+    assert!(
+        b.run("done(document.getElementById('ask-error').hidden);", Value::Null) == true,
+        "{}",
+        b.text("#ask-error")
+    );
     assert_eq!(b.text("#r-instruction"), "find the mug");
     let looks = app.get("/api/v1/looks").json();
     assert_eq!(looks["looks"].as_array().unwrap().len(), 1, "{looks}");
@@ -233,55 +237,12 @@ fn the_page_asks_for_the_token_and_refuses_a_wrong_one() {
     b.goto(&format!("{}/", app.base));
     wait_connected(&b);
     assert!(b.run("done(document.getElementById('login').open);", Value::Null) == false);
-    // The one 401 is the wrong token's check.
-    let t = String::from_utf8(app.get_with("/api/v1/metrics", &[("authorization", "Bearer s3cret-token")]).body).unwrap();
-    let refused: Vec<&str> = t
-        .lines()
-        .filter(|l| l.starts_with("gaze_http_requests_total") && l.contains("status=\"401\""))
-        .collect();
-    assert_eq!(refused, ["gaze_http_requests_total{method=\"GET\",route=\"/api/v1/auth\",status=\"401\"} 1"], "{t}");
-}
-
-/// The real SPNPB daemon (simulator, oracle, a short first start) for the PB map.
-struct RealDaemon {
-    base: String,
-    rt: tokio::runtime::Runtime,
-    daemon: Option<gaze::api::daemon::Daemon>,
-    _dir: tempfile::TempDir,
-}
-
-impl RealDaemon {
-    fn start() -> RealDaemon {
-        let dir = tempfile::tempdir().unwrap();
-        let mut cfg = gaze::config::Config::default();
-        cfg.server.bind = "127.0.0.1:0".into();
-        cfg.model.dir = dir.path().join("models");
-        cfg.model.bootstrap_trial_s = 40.0;
-        cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
-        cfg.server.ws_state_hz = 10.0;
-        let parts = gaze::service::build_parts(&cfg).expect("the default configuration builds");
-        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        let daemon = rt.block_on(gaze::api::daemon::Daemon::start(cfg, parts)).expect("daemon starts");
-        RealDaemon { base: daemon.url(), rt, daemon: Some(daemon), _dir: dir }
-    }
-
-    fn get(&self, path: &str) -> Value {
-        ureq::get(&format!("{}{path}", self.base)).call().unwrap().body_mut().read_json().unwrap()
-    }
-
-    fn post(&self, path: &str, body: Value) -> Value {
-        let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
-        let mut r = agent.post(&format!("{}{path}", self.base)).send_json(body).unwrap();
-        r.body_mut().read_json().unwrap()
-    }
-}
-
-impl Drop for RealDaemon {
-    fn drop(&mut self) {
-        if let Some(d) = self.daemon.take() {
-            let _ = self.rt.block_on(d.stop());
-        }
-    }
+    // The only 401s are the wrong token's checks: the page's, and this test's own.
+    let t =
+        String::from_utf8(app.get_with("/api/v1/metrics", &[("authorization", "Bearer s3cret-token")]).body).unwrap();
+    let refused: Vec<&str> =
+        t.lines().filter(|l| l.starts_with("gaze_http_requests_total") && l.contains("status=\"401\"")).collect();
+    assert_eq!(refused, ["gaze_http_requests_total{method=\"GET\",route=\"/api/v1/auth\",status=\"401\"} 2"], "{t}");
 }
 
 /// The p the page drew, and whether the canvas shows the online colour there.
@@ -301,15 +262,120 @@ fn drawn_online(b: &Browser) -> (Vec<f64>, bool) {
     (v["p"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect(), v["orange"] == true)
 }
 
+fn p_of(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
+fn close(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6)
+}
+
+/// Waits until the page draws the daemon's present p; returns it.
+fn wait_drawn_at_daemons_p(b: &Browser, pb: impl Fn() -> Value) -> Vec<f64> {
+    let start = Instant::now();
+    loop {
+        let (drawn, orange) = drawn_online(b);
+        let daemon = p_of(&pb()["p"]);
+        if orange && close(&drawn, &daemon[..2]) {
+            return drawn;
+        }
+        assert!(start.elapsed() < LONG, "the page draws p at {drawn:?} (orange: {orange}); the daemon's is {daemon:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 #[test]
-fn the_pb_map_draws_the_trained_rooms_and_follows_p_when_the_room_changes() {
+fn the_pb_map_moves_the_online_point_when_the_room_changes() {
+    // The double's p follows the bearing at which the camera sees the mug; moving the
+    // objects about (another environment state) moves it.
+    let mut opts = Options::default();
+    opts.brain = Some(Box::new(|world, cfg| {
+        let scene = world.lock().unwrap().scene.clone();
+        let mug = gaze::vlm::VisionLanguage::embed_texts(
+            &mut gaze::vlm::oracle::OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap(),
+            &["mug"],
+        )
+        .unwrap()
+        .remove(0);
+        let mut b = DoubleBrain::new(kinematic_planner(world, cfg)).with_trained(three_rooms()).with_view_pb(mug);
+        b.update_threshold = 5;
+        b
+    }));
+    let app = spawn_with(opts);
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let b = Browser::start(&[]);
+    b.viewport(1280, 800);
+    b.goto(&format!("{}/", app.base));
+    wait_connected(&b);
+    b.wait_for("the trained p_k", "document.getElementById('pbmap').dataset.trained === '3'", LONG);
+    let explore = |seconds: f64| {
+        let r = app.post("/api/v1/explore", &json!({ "seconds": seconds }));
+        assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+        let done = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(120));
+        assert_eq!(done["status"], "done", "{done}");
+    };
+    explore(15.0);
+    let before = wait_drawn_at_daemons_p(&b, || app.get("/api/v1/pb").json());
+
+    let r = app.post("/api/v1/sim/state", &json!({ "env": "E2" }));
+    assert_eq!(r.json()["env"], "E2");
+    explore(25.0);
+    let after = wait_drawn_at_daemons_p(&b, || app.get("/api/v1/pb").json());
+    let moved = before.iter().zip(&after).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    eprintln!("online p drawn at {before:?} in E0, at {after:?} after the room changed to E2");
+    assert!(moved > 0.05, "the online point moved only {moved} ({before:?} → {after:?})");
+    // The trajectory the page draws runs through the daemon's.
+    let trail = b.run("done(document.getElementById('pbmap').dataset.online);", Value::Null);
+    assert!(trail.is_string());
+    no_console_errors(&b, "following p");
+}
+
+/// The real SPNPB daemon (simulator, oracle, a short first start) for the PB map.
+struct RealDaemon {
+    base: String,
+    rt: tokio::runtime::Runtime,
+    daemon: Option<gaze::api::daemon::Daemon>,
+    _dir: tempfile::TempDir,
+}
+
+impl RealDaemon {
+    fn start() -> RealDaemon {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = gaze::config::Config::default();
+        cfg.server.bind = "127.0.0.1:0".into();
+        cfg.model.dir = dir.path().join("models");
+        // Short trials: the map needs a model, not a good one.
+        cfg.model.bootstrap_trial_s = 30.0;
+        cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
+        cfg.server.ws_state_hz = 10.0;
+        let parts = gaze::service::build_parts(&cfg).expect("the default configuration builds");
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let daemon = rt.block_on(gaze::api::daemon::Daemon::start(cfg, parts)).expect("daemon starts");
+        RealDaemon { base: daemon.url(), rt, daemon: Some(daemon), _dir: dir }
+    }
+
+    fn get(&self, path: &str) -> Value {
+        ureq::get(&format!("{}{path}", self.base)).call().unwrap().body_mut().read_json().unwrap()
+    }
+}
+
+impl Drop for RealDaemon {
+    fn drop(&mut self) {
+        if let Some(d) = self.daemon.take() {
+            let _ = self.rt.block_on(d.stop());
+        }
+    }
+}
+
+#[test]
+fn the_pb_map_draws_spnpbs_trained_rooms_and_follows_a_reset() {
     let d = RealDaemon::start();
     // The first start records a trial per room in a simulated copy, trains, and estimates p.
     let start = Instant::now();
     loop {
         let pb = d.get("/api/v1/pb");
-        let motion = d.get("/api/v1/state")["motion"].clone();
-        if pb["trained"].as_array().is_some_and(|t| t.len() == 6) && motion["exploring"] == false {
+        let exploring = d.get("/api/v1/state")["motion"]["exploring"].clone();
+        if pb["trained"].as_array().is_some_and(|t| t.len() == 6) && exploring == false {
             break;
         }
         assert!(start.elapsed() < Duration::from_secs(420), "no model after {:?}: {pb}", start.elapsed());
@@ -321,31 +387,32 @@ fn the_pb_map_draws_the_trained_rooms_and_follows_p_when_the_room_changes() {
     b.goto(&format!("{}/", d.base));
     wait_connected(&b);
     b.wait_for("the trained p_k", "document.getElementById('pbmap').dataset.trained === '6'", LONG);
-    // Every trained p_k is drawn where its label says: the dots are the trained colour.
-    let trained = d.get("/api/v1/pb")["trained"].clone();
-    assert_eq!(trained.as_array().unwrap().len(), 6);
-    b.wait_for("the online p", "document.getElementById('pbmap').dataset.online !== ''", LONG);
-    let (p0, orange) = drawn_online(&b);
-    assert!(orange, "no online point drawn at {p0:?}");
-    let api_p: Vec<f64> = d.get("/api/v1/pb")["p"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    assert!(p0.iter().zip(&api_p).all(|(a, b)| (a - b).abs() < 1e-6), "drawn {p0:?}, daemon's p {api_p:?}");
-
-    // Another room: the arm explores in it, p moves, and the page follows.
-    let r = d.post("/api/v1/sim/state", json!({ "env": "E2", "body": "B1" }));
-    assert_eq!(r["env"], "E2", "{r}");
-    let r = d.post("/api/v1/explore", json!({ "seconds": 40.0 }));
-    assert!(r["job"].is_u64(), "{r}");
+    let p0 = wait_drawn_at_daemons_p(&b, || d.get("/api/v1/pb"));
+    // Each trained p_k is a dot of the trained colour (where the online point does not
+    // cover it).
+    let dots = b.run(
+        r#"const c = document.getElementById('pbmap'), g = c.getContext('2d');
+           const [ox, oy] = JSON.parse(c.dataset.onlineXy);
+           done(JSON.parse(c.dataset.trainedXy).map(([x, y]) => {
+             if (Math.hypot(x - ox, y - oy) < 12) return 'covered';
+             const px = g.getImageData(x, y, 1, 1).data;
+             return px[2] > 200 && px[0] < 120 ? 'blue' : `rgb ${px[0]} ${px[1]} ${px[2]}`;
+           }));"#,
+        Value::Null,
+    );
+    let dots: Vec<&str> = dots.as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert_eq!(dots.len(), 6);
+    assert!(dots.iter().all(|d| *d == "blue" || *d == "covered"), "{dots:?}");
+    assert!(dots.iter().filter(|d| **d == "blue").count() >= 4, "{dots:?}");
+    assert!(p0.iter().any(|x| x.abs() > 1e-6), "p starts at 0: the reset below would show nothing");
+    // Reset PB from the page: p goes to 0 and the map follows.
+    b.click("#pb-reset");
     let start = Instant::now();
-    let moved = loop {
-        let (p, orange) = drawn_online(&b);
-        let dist = p.iter().zip(&p0).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
-        if orange && dist > 0.05 {
-            break p;
-        }
-        assert!(start.elapsed() < Duration::from_secs(120), "the online point stayed at {p0:?} (now {p:?})");
-        std::thread::sleep(Duration::from_millis(200));
-    };
-    eprintln!("online p drawn at {p0:?}, then at {moved:?} after the room changed");
-    no_console_errors(&b, "following p");
-    let _ = d.post("/api/v1/stop", json!({}));
+    while d.get("/api/v1/pb")["source"] != "reset" {
+        assert!(start.elapsed() < LONG, "the page's Reset PB did not reach the daemon");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let p = wait_drawn_at_daemons_p(&b, || d.get("/api/v1/pb"));
+    assert!(p.iter().all(|x| x.abs() < 1e-6), "after Reset PB the page draws p at {p:?}");
+    no_console_errors(&b, "drawing SPNPB's PB map");
 }

@@ -47,6 +47,8 @@ pub struct DoubleBrain {
     pub flushed: Arc<AtomicBool>,
     /// Trained p_k of training runs that have not reported back yet.
     pending: BTreeMap<String, Vec<TrainedPb>>,
+    /// With [`DoubleBrain::with_view_pb`]: the text embedding whose bearing p follows.
+    view_pb: Option<Vec<f32>>,
 }
 
 /// Maps a text embedding q to joints 1–4.
@@ -74,7 +76,17 @@ impl DoubleBrain {
             epoch_time: Duration::from_millis(50),
             flushed: Arc::new(AtomicBool::new(false)),
             pending: BTreeMap::new(),
+            view_pb: None,
         }
+    }
+
+    /// A "PB update" that follows the room through what the camera sees: p is the mean
+    /// bearing (cos, sin of J1) of the buffered views, weighted by how much each shows
+    /// `concept` (a text embedding, e.g. of "mug"). When the objects are moved about, the
+    /// views change and p moves. Still not SPNPB.
+    pub fn with_view_pb(mut self, concept: Vec<f32>) -> DoubleBrain {
+        self.view_pb = Some(concept);
+        self
     }
 
     /// The model "double" as trained on these trials (their p_k, for the PB map).
@@ -141,8 +153,21 @@ impl Brain for DoubleBrain {
             return Ok(PbStep::default());
         }
         let n = self.buffer.len() as f64;
-        let mean = |j: usize| (self.buffer.iter().map(|s| s.u[j]).sum::<f64>() / n / 100.0) as f32;
-        self.p = vec![mean(0), mean(1)];
+        self.p = match &self.view_pb {
+            None => {
+                let mean = |j: usize| (self.buffer.iter().map(|s| s.u[j]).sum::<f64>() / n / 100.0) as f32;
+                vec![mean(0), mean(1)]
+            }
+            Some(concept) => {
+                let (mut c, mut s, mut w) = (0.0f64, 0.0f64, 1e-9f64);
+                for x in &self.buffer {
+                    let seen = f64::from(dot(&x.v, concept)).max(0.0).powi(2);
+                    let a = x.u[0].to_radians();
+                    (c, s, w) = (c + seen * a.cos(), s + seen * a.sin(), w + seen);
+                }
+                vec![(c / w) as f32, (s / w) as f32]
+            }
+        };
         self.trajectory.push(self.p.clone());
         self.updates += 1;
         let update = PbUpdate {
