@@ -142,7 +142,13 @@ impl Browser {
             if v.as_bool() != Some(false) && !v.is_null() {
                 return v;
             }
-            assert!(start.elapsed() < limit, "timed out waiting for {what}");
+            if start.elapsed() > limit {
+                let page = self.run("done(document.body ? document.body.innerText.slice(0, 2000) : '');", Value::Null);
+                panic!(
+                    "timed out after {limit:?} waiting for {what} ({expr}); the page shows:\n{}",
+                    page.as_str().unwrap_or("")
+                );
+            }
             std::thread::sleep(Duration::from_millis(100));
         }
     }

@@ -53,9 +53,7 @@ fn looks_are_listed_newest_first_a_page_at_a_time_and_kept_across_a_restart() {
     app.stop().unwrap();
 
     // After a restart: the same looks, their snapshots, and new ids after theirs.
-    let mut opts = Options::default();
-    opts.cfg = cfg;
-    let app = spawn_with(opts);
+    let app = spawn_with(Options { cfg, ..Options::default() });
     let kept = app.get("/api/v1/looks").json();
     assert_eq!(ids(&kept), [all[3], all[2], all[1]], "{kept}");
     let shot = app.get(kept["looks"][0]["snapshot_url"].as_str().unwrap());

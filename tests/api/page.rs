@@ -288,8 +288,7 @@ fn wait_drawn_at_daemons_p(b: &Browser, pb: impl Fn() -> Value) -> Vec<f64> {
 fn the_pb_map_moves_the_online_point_when_the_room_changes() {
     // The double's p follows the bearing at which the camera sees the mug; moving the
     // objects about (another environment state) moves it.
-    let mut opts = Options::default();
-    opts.brain = Some(Box::new(|world, cfg| {
+    let brain: MakeBrain = Box::new(|world, cfg| {
         let scene = world.lock().unwrap().scene.clone();
         let mug = gaze::vlm::VisionLanguage::embed_texts(
             &mut gaze::vlm::oracle::OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap(),
@@ -300,8 +299,8 @@ fn the_pb_map_moves_the_online_point_when_the_room_changes() {
         let mut b = DoubleBrain::new(kinematic_planner(world, cfg)).with_trained(three_rooms()).with_view_pb(mug);
         b.update_threshold = 5;
         b
-    }));
-    let app = spawn_with(opts);
+    });
+    let app = spawn_with(Options { brain: Some(brain), ..Options::default() });
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = Browser::start(&[]);
     b.viewport(1280, 800);
@@ -415,4 +414,79 @@ fn the_pb_map_draws_spnpbs_trained_rooms_and_follows_a_reset() {
     let p = wait_drawn_at_daemons_p(&b, || d.get("/api/v1/pb"));
     assert!(p.iter().all(|x| x.abs() < 1e-6), "after Reset PB the page draws p at {p:?}");
     no_console_errors(&b, "drawing SPNPB's PB map");
+}
+
+#[test]
+fn the_page_records_a_trial_trains_a_model_and_activates_it() {
+    let app = app_with_rooms(Options::default());
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let b = Browser::start(&[]);
+    b.viewport(1280, 800);
+    b.goto(&format!("{}/", app.base));
+    wait_connected(&b);
+
+    b.type_into("#trial-name", "desk");
+    b.type_into("#trial-labels", "env=E0, body=B0");
+    b.clear("#trial-seconds");
+    b.type_into("#trial-seconds", &format!("4{ENTER}"));
+    b.wait_for("the trial's progress", "document.getElementById('trial-progress').value > 0", LONG);
+    b.wait_for(
+        "the trial to end",
+        "document.getElementById('trial-status').textContent.startsWith('recorded desk')",
+        LONG,
+    );
+    let trials = app.get("/api/v1/trials").json();
+    assert_eq!(trials["trials"][0]["name"], "desk", "{trials}");
+    assert_eq!(trials["trials"][0]["labels"], json!({ "env": "E0", "body": "B0" }), "{trials}");
+
+    b.type_into("#train-name", "mine");
+    b.type_into("#train-epochs", &format!("40{ENTER}"));
+    b.wait_for(
+        "epochs, loss and time left",
+        "(t => t.includes('epoch') && t.includes('loss') && t.includes('left'))(document.getElementById('train-status').textContent)",
+        LONG,
+    );
+    b.wait_for(
+        "the training to end",
+        "document.getElementById('train-status').textContent.startsWith('trained mine')",
+        LONG,
+    );
+    assert_eq!(b.run("done(document.getElementById('train-progress').value);", Value::Null), 1);
+    b.wait_for(
+        "the new model in the list",
+        "document.querySelector('#models button[aria-label=\"activate mine\"]') !== null",
+        LONG,
+    );
+    b.click("#models button[aria-label=\"activate mine\"]");
+    b.wait_for("the model to be active", "document.getElementById('st-model').textContent === 'model mine'", LONG);
+    assert_eq!(app.get("/api/v1/models").json()["active"], "mine");
+    no_console_errors(&b, "teaching");
+}
+
+#[test]
+fn the_page_says_when_the_daemon_is_gone_and_reconnects_when_it_is_back() {
+    let app = spawn_app();
+    let addr = app.addr;
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let b = Browser::start(&[]);
+    b.goto(&format!("{}/", app.base));
+    wait_connected(&b);
+    b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", LONG);
+    assert!(b.run("done(document.getElementById('banner').hidden);", Value::Null) == true);
+    app.stop().unwrap();
+    b.wait_for("the banner", "!document.getElementById('banner').hidden", LONG);
+    assert!(b.text("#st-daemon").contains("unreachable"));
+
+    // Back on the same address: the banner goes, the WebSocket and the stream come back.
+    let mut opts = Options::default();
+    opts.cfg.server.bind = addr.to_string();
+    let app = spawn_with(opts);
+    b.wait_for("the banner to go", "document.getElementById('banner').hidden", LONG);
+    wait_connected(&b);
+    // The new daemon serves the page's stream and WebSocket (the old frame stays in the
+    // <img> meanwhile, so its size proves nothing).
+    app.wait_until("the stream to reconnect", LONG, || {
+        app.core.stream_clients.load(std::sync::atomic::Ordering::SeqCst) == 1
+    });
+    assert_eq!(app.core.ws_clients.load(std::sync::atomic::Ordering::SeqCst), 1);
 }

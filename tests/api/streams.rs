@@ -217,6 +217,9 @@ fn openapi_document_covers_every_route() {
         ("get", "/api/v1/state"),
         ("get", "/api/v1/snapshot.jpg"),
         ("get", "/api/v1/looks/{id}/snapshot.jpg"),
+        ("get", "/api/v1/looks"),
+        ("get", "/api/v1/auth"),
+        ("post", "/api/v1/jobs/{id}/cancel"),
         ("get", "/api/v1/stream.mjpg"),
         ("get", "/api/v1/ws"),
         ("get", "/api/v1/pb"),
@@ -254,8 +257,7 @@ fn openapi_document_covers_every_route() {
     let page = app.get("/");
     assert_eq!(page.status, 200);
     let html = String::from_utf8_lossy(&page.body);
-    assert!(
-        html.contains("id=\"instruction\"") && html.contains("/stream.mjpg") && html.contains("/pb"),
-        "the control page"
-    );
+    assert!(html.contains("id=\"instruction\"") && html.contains("/static/app.js"), "the control page");
+    let js = String::from_utf8(app.get("/static/app.js").body).unwrap();
+    assert!(js.contains("/stream.mjpg") && js.contains("\"/pb\""), "the control page's script");
 }
