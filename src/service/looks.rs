@@ -102,46 +102,35 @@ impl LookHistory {
                 return LookHistory::in_memory(keep);
             }
         };
-        let mut stray = Vec::new();
         for entry in entries.flatten() {
             let path = entry.path();
-            match path.extension().and_then(|e| e.to_str()) {
-                Some("json") => {
-                    let record = std::fs::read(&path)
-                        .ok()
-                        .and_then(|b| serde_json::from_slice::<LookRecord>(&b).ok())
-                        .filter(|r| path.file_stem().and_then(|s| s.to_str()) == Some(r.id.to_string().as_str()));
-                    let jpeg = record.as_ref().and_then(|r| std::fs::read(jpeg_path(dir, r.id)).ok());
-                    match (record, jpeg) {
-                        (Some(r), Some(j)) if j.starts_with(&[0xFF, 0xD8]) => found.push((r, Bytes::from(j))),
-                        _ => {
-                            tracing::warn!("dropping the unreadable look record {}", path.display());
-                            stray.push(path);
-                        }
-                    }
-                }
-                Some("jpg") => {
-                    let id = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<u64>().ok());
-                    if !id.is_some_and(|id| record_path(dir, id).exists()) {
-                        stray.push(path);
-                    }
-                }
-                Some("tmp") => stray.push(path),
-                _ => {}
+            if path.extension().and_then(|e| e.to_str()) != Some("json") {
+                continue;
+            }
+            let record = std::fs::read(&path)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<LookRecord>(&b).ok())
+                .filter(|r| path.file_stem().and_then(|s| s.to_str()) == Some(r.id.to_string().as_str()));
+            let jpeg = record.as_ref().and_then(|r| std::fs::read(jpeg_path(dir, r.id)).ok());
+            match (record, jpeg) {
+                (Some(r), Some(j)) if j.starts_with(&[0xFF, 0xD8]) => found.push((r, Bytes::from(j))),
+                _ => tracing::warn!("dropping the unreadable look record {}", path.display()),
             }
         }
-        for p in stray {
-            let _ = std::fs::remove_file(p);
-        }
         found.sort_by_key(|(r, _)| r.id);
-        let history = LookHistory { inner: Mutex::new(VecDeque::new()), keep, dir: Some(dir.to_path_buf()) };
-        {
-            let mut g = history.inner.lock().expect("looks");
-            g.extend(found);
-        }
-        for old in history.prune() {
-            let _ = std::fs::remove_file(record_path(dir, old));
-            let _ = std::fs::remove_file(jpeg_path(dir, old));
+        let history = LookHistory { inner: Mutex::new(found.into()), keep, dir: Some(dir.to_path_buf()) };
+        history.prune();
+        // Whatever is not a kept look goes: older looks, unreadable records, images without
+        // a record, leftover temporary files.
+        let kept: std::collections::BTreeSet<String> =
+            history.inner.lock().expect("looks").iter().map(|(r, _)| r.id.to_string()).collect();
+        for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let path = entry.path();
+            let ext = path.extension().and_then(|e| e.to_str());
+            let id = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            if (matches!(ext, Some("json" | "jpg")) && !kept.contains(id)) || ext == Some("tmp") {
+                let _ = std::fs::remove_file(&path);
+            }
         }
         history
     }
