@@ -186,6 +186,7 @@ fn the_page_on_a_laptop_and_a_phone() {
     b.goto(&format!("{}/", app.base));
     wait_connected(&b);
     b.wait_for("the gallery", "document.querySelectorAll('#gallery .card').length === 1", LONG);
+    b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", LONG);
     b.wait_for("the PB map", "document.getElementById('pbmap').dataset.trained === '3'", LONG);
     assert_eq!(b.run("done(window.innerWidth);", Value::Null), 390);
     let width = b.run("done(document.documentElement.scrollWidth);", Value::Null).as_u64().unwrap();
@@ -371,10 +372,12 @@ fn the_pb_map_draws_spnpbs_trained_rooms_and_follows_a_reset() {
     let d = RealDaemon::start();
     // The first start records a trial per room in a simulated copy, trains, and estimates p.
     let start = Instant::now();
+    let core = d.daemon.as_ref().unwrap().core();
     loop {
         let pb = d.get("/api/v1/pb");
-        let exploring = d.get("/api/v1/state")["motion"]["exploring"].clone();
-        if pb["trained"].as_array().is_some_and(|t| t.len() == 6) && exploring == false {
+        let motion = d.get("/api/v1/state")["motion"].clone();
+        let idle = motion["exploring"] == false && motion["busy"] == false && !core.first_start.running();
+        if pb["trained"].as_array().is_some_and(|t| t.len() == 6) && idle {
             break;
         }
         assert!(start.elapsed() < Duration::from_secs(420), "no model after {:?}: {pb}", start.elapsed());
@@ -387,6 +390,7 @@ fn the_pb_map_draws_spnpbs_trained_rooms_and_follows_a_reset() {
     wait_connected(&b);
     b.wait_for("the trained p_k", "document.getElementById('pbmap').dataset.trained === '6'", LONG);
     let p0 = wait_drawn_at_daemons_p(&b, || d.get("/api/v1/pb"));
+    let trained = d.get("/api/v1/pb")["trained"].clone();
     // Each trained p_k is a dot of the trained colour (where the online point does not
     // cover it).
     let dots = b.run(
@@ -403,8 +407,21 @@ fn the_pb_map_draws_spnpbs_trained_rooms_and_follows_a_reset() {
     assert_eq!(dots.len(), 6);
     assert!(dots.iter().all(|d| *d == "blue" || *d == "covered"), "{dots:?}");
     assert!(dots.iter().filter(|d| **d == "blue").count() >= 4, "{dots:?}");
-    assert!(p0.iter().any(|x| x.abs() > 1e-6), "p starts at 0: the reset below would show nothing");
-    // Reset PB from the page: p goes to 0 and the map follows.
+    // p set through the API to a trained p_k, then reset from the page: the map follows both.
+    let e2 = trained.as_array().unwrap().iter().find(|t| t["trial"] == "E2-B1").expect("a trial E2-B1");
+    let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
+    let r = agent.post(&format!("{}/api/v1/pb/reset", d.base)).send_json(json!({ "trial": "E2-B1" })).unwrap();
+    assert_eq!(r.status(), 200);
+    let start = Instant::now();
+    let at_e2 = loop {
+        let p = wait_drawn_at_daemons_p(&b, || d.get("/api/v1/pb"));
+        if close(&p, &p_of(&e2["p"])[..2]) {
+            break p;
+        }
+        assert!(start.elapsed() < LONG, "the page draws p at {p:?}, not at E2-B1's p_k {}", e2["p"]);
+    };
+    assert!(at_e2.iter().any(|x| x.abs() > 1e-6), "E2-B1's p_k is 0: the reset below would show nothing");
+    eprintln!("p drawn at {p0:?} after the first start, at E2-B1's p_k {at_e2:?} after a reset to it");
     b.click("#pb-reset");
     let start = Instant::now();
     while d.get("/api/v1/pb")["source"] != "reset" {
