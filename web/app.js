@@ -351,6 +351,7 @@ const clamp = (x, [lo, hi]) => Math.min(hi, Math.max(lo, x));
 
 async function pose(joints) {
   showError("arm-error", null);
+  $("arm-msg").textContent = "";
   page.jogTarget = joints;
   page.jogAt = Date.now();
   try {
@@ -377,7 +378,8 @@ async function stop() {
   page.jogTarget = null;
   try {
     const r = await call("POST", "/stop");
-    $("motion").textContent = r.ended_exploration ? "stopped (an exploration or trial was ended)" : "stopped";
+    const at = new Date().toLocaleTimeString();
+    $("arm-msg").textContent = (r.ended_exploration ? "stopped (an exploration or trial was ended)" : "stopped") + ` at ${at}`;
   } catch (e) {
     showError("arm-error", e);
   }

@@ -177,7 +177,7 @@ fn the_page_on_a_laptop_and_a_phone() {
 
     // Stop.
     b.click("#stop");
-    b.wait_for("the stop", "document.getElementById('motion').textContent.startsWith('stopped')", LONG);
+    b.wait_for("the stop", "document.getElementById('arm-msg').textContent.startsWith('stopped')", LONG);
     assert_eq!(app.metric("gaze_http_requests_total{method=\"POST\",route=\"/api/v1/stop\",status=\"200\"}"), 1.0);
     no_console_errors(&b, "jogging and stopping");
 
@@ -457,7 +457,8 @@ fn the_page_records_a_trial_trains_a_model_and_activates_it() {
     assert_eq!(trials["trials"][0]["labels"], json!({ "env": "E0", "body": "B0" }), "{trials}");
 
     b.type_into("#train-name", "mine");
-    b.type_into("#train-epochs", &format!("40{ENTER}"));
+    // 200 epochs of 50 ms: the progress stays on screen long enough to be seen on a loaded machine.
+    b.type_into("#train-epochs", &format!("200{ENTER}"));
     b.wait_for(
         "epochs, loss and time left",
         "(t => t.includes('epoch') && t.includes('loss') && t.includes('left'))(document.getElementById('train-status').textContent)",
