@@ -140,7 +140,8 @@ impl LookHistory {
         self.inner.lock().expect("looks").back().map(|(r, _)| r.id).unwrap_or(0)
     }
 
-    /// Adds a finished look. The files are written in the background.
+    /// Adds a finished look. The files are written in the background (a look forgotten
+    /// before its own write ran leaves files that the next [`LookHistory::open`] removes).
     pub fn record(&self, record: LookRecord, jpeg: Bytes) {
         let (id, json) = (record.id, serde_json::to_vec(&record));
         self.inner.lock().expect("looks").push_back((record, jpeg.clone()));
