@@ -143,6 +143,14 @@ fn the_page_on_a_laptop_and_a_phone() {
     b.wait_for("the viewer to close", "!document.getElementById('viewer').open", LONG);
     std::fs::write(screenshots().join("page-laptop.png"), b.screenshot()).unwrap();
 
+    // A suggestion from the room's vocabulary is one click; it joins the history.
+    assert_eq!(b.text("#suggestions button:nth-child(5)"), "find the clock");
+    b.click("#suggestions button:nth-child(5)");
+    b.wait_for("the second look", "document.getElementById('r-instruction').textContent === 'find the clock'", LONG);
+    b.wait_for("the gallery to grow again", "document.querySelectorAll('#gallery .card').length === 2", LONG);
+    assert_eq!(b.text("#gallery .card .ins"), "find the clock", "the newest look comes first");
+    b.wait_for("the history", "document.getElementById('history').textContent === 'find the clockfind the mug'", LONG);
+
     // What the simulator cannot know: the page shows the API's own message, by the box.
     let unknown = "find the unicorn";
     let api = app.post("/api/v1/look", &json!({ "instruction": unknown }));
@@ -185,7 +193,7 @@ fn the_page_on_a_laptop_and_a_phone() {
     b.viewport(390, 844);
     b.goto(&format!("{}/", app.base));
     wait_connected(&b);
-    b.wait_for("the gallery", "document.querySelectorAll('#gallery .card').length === 1", LONG);
+    b.wait_for("the gallery", "document.querySelectorAll('#gallery .card').length === 2", LONG);
     b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", LONG);
     b.wait_for("the PB map", "document.getElementById('pbmap').dataset.trained === '3'", LONG);
     assert_eq!(b.run("done(window.innerWidth);", Value::Null), 390);
