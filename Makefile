@@ -1,7 +1,7 @@
 # The two set-up commands of a fresh machine (see README):
 #   make run   - installs what is missing, then runs gaze on the simulator
 #   make test  - installs what is missing, then runs the whole test suite
-.PHONY: run test deps test-deps libtorch debian-deps lint bench install
+.PHONY: run test test-aarch64 deps test-deps libtorch debian-deps lint bench install
 
 CARGO ?= cargo
 
@@ -24,6 +24,11 @@ test-deps: debian-deps
 
 test: deps test-deps
 	$(CARGO) test --no-fail-fast
+
+# Cross-builds for aarch64 (Raspberry Pi 4/5, Jetson) and runs the library's unit tests
+# and the SPNPB and codec tests under qemu-user (scripts/test-aarch64.sh).
+test-aarch64: debian-deps
+	bash scripts/test-aarch64.sh
 
 # Puts `gaze` on the PATH (~/.cargo/bin). It finds libtorch in this checkout's .libtorch/
 # (its run path), so keep the checkout where it is.

@@ -6,7 +6,10 @@ set -euo pipefail
 # Chromium over WebDriver. Both come from the same Debian source package, so apt installs
 # matching versions; a fixed version is not pinned because Debian's security archive keeps
 # only the latest build of a browser.
-packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver)
+# g++-aarch64-linux-gnu (the cross compiler, linker and aarch64 C library) and qemu-user
+# (running its test binaries): `make test-aarch64`.
+packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver
+          g++-aarch64-linux-gnu qemu-user)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
