@@ -1,12 +1,18 @@
-# gaze in a container. NOT built or tested in this project's CI (its machines have no
-# Docker engine); it takes the official libtorch CPU archive instead of the PyPI wheels.
+# gaze in a container, for x86_64 and aarch64 (a Raspberry Pi 4/5, a Jetson):
+#
+#   docker buildx build --platform linux/amd64,linux/arm64 -t gaze .
+#
+# libtorch comes from scripts/install-libtorch.sh, the installer the README's set-up uses
+# (PyPI wheels, hash-pinned), for the platform being built. NOT built or tested in this
+# project's CI: its machines have no Docker engine.
 FROM rust:1.95-bookworm AS build
-RUN apt-get update && apt-get install -y --no-install-recommends unzip curl && rm -rf /var/lib/apt/lists/*
-RUN curl -fsSL -o /tmp/libtorch.zip \
-      "https://download.pytorch.org/libtorch/cpu/libtorch-shared-with-deps-2.13.0%2Bcpu.zip" \
- && unzip -q /tmp/libtorch.zip -d /opt && rm /tmp/libtorch.zip
-ENV LIBTORCH=/opt/libtorch LD_LIBRARY_PATH=/opt/libtorch/lib
+RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip \
+ && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
+COPY scripts/install-libtorch.sh scripts/install-libtorch.sh
+RUN GAZE_LIBTORCH_DIR=/opt/libtorch GAZE_WHEEL_CACHE=/tmp/wheels bash scripts/install-libtorch.sh \
+ && rm -rf /tmp/wheels
+ENV LIBTORCH=/opt/libtorch
 COPY . .
 RUN cargo build --release --locked
 

@@ -27,7 +27,8 @@ test: deps test-deps
 
 # Cross-builds for aarch64 (Raspberry Pi 4/5, Jetson) and runs the library's unit tests
 # and the SPNPB and codec tests under qemu-user (scripts/test-aarch64.sh).
-test-aarch64: debian-deps
+test-aarch64:
+	bash scripts/install-debian-deps.sh cross
 	bash scripts/test-aarch64.sh
 
 # Puts `gaze` on the PATH (~/.cargo/bin). It finds libtorch in this checkout's .libtorch/

@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the build and the tests need, if any are missing.
-# Idempotent; does nothing when everything is there.
+# Idempotent; does nothing when everything is there. With the argument `cross` (what
+# `make test-aarch64` passes), also what cross-building and emulating aarch64 needs.
 set -euo pipefail
 # chromium and chromium-driver: the browser tests (tests/api/browser.rs) drive a headless
 # Chromium over WebDriver. Both come from the same Debian source package, so apt installs
 # matching versions; a fixed version is not pinned because Debian's security archive keeps
 # only the latest build of a browser.
-# g++-aarch64-linux-gnu (the cross compiler, linker and aarch64 C library) and qemu-user
-# (running its test binaries): `make test-aarch64`.
-packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver
-          g++-aarch64-linux-gnu qemu-user)
+packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver)
+# `make test-aarch64` on an x86_64 machine: g++-aarch64-linux-gnu (the cross compiler,
+# linker and aarch64 C library) and qemu-user (runs its test binaries).
+if [[ ${1:-} == cross && $(uname -m) != aarch64 ]]; then
+  packages+=(g++-aarch64-linux-gnu qemu-user)
+fi
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -12,12 +12,17 @@ cd "$(dirname "$0")/.."
 target=aarch64-unknown-linux-gnu
 sysroot=/usr/aarch64-linux-gnu
 
-for tool in aarch64-linux-gnu-gcc aarch64-linux-gnu-g++ qemu-aarch64; do
-  command -v "$tool" >/dev/null || {
-    echo "error: $tool is missing (Debian: g++-aarch64-linux-gnu, qemu-user; run scripts/install-debian-deps.sh as root)" >&2
-    exit 1
-  }
-done
+# On an aarch64 machine (a Pi, a Jetson) the same subset runs natively.
+native=0
+[[ $(uname -m) == aarch64 ]] && native=1
+if [[ $native == 0 ]]; then
+  for tool in aarch64-linux-gnu-gcc aarch64-linux-gnu-g++ qemu-aarch64; do
+    command -v "$tool" >/dev/null || {
+      echo "error: $tool is missing (Debian: g++-aarch64-linux-gnu, qemu-user; run 'scripts/install-debian-deps.sh cross' as root)" >&2
+      exit 1
+    }
+  done
+fi
 if ! rustup target list --installed 2>/dev/null | grep -qx "$target"; then
   echo "adding the Rust target $target ..."
   rustup target add "$target" || {
@@ -26,16 +31,22 @@ if ! rustup target list --installed 2>/dev/null | grep -qx "$target"; then
   }
 fi
 
-libtorch=${LIBTORCH_AARCH64:-$PWD/.libtorch/libtorch-aarch64}
+if [[ $native == 1 ]]; then
+  libtorch=${LIBTORCH_AARCH64:-$PWD/.libtorch/libtorch}
+else
+  libtorch=${LIBTORCH_AARCH64:-$PWD/.libtorch/libtorch-aarch64}
+fi
 GAZE_LIBTORCH_DIR=$libtorch bash scripts/install-libtorch.sh aarch64
 
 export LIBTORCH=$libtorch
+if [[ $native == 0 ]]; then
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
 export CC_aarch64_unknown_linux_gnu=aarch64-linux-gnu-gcc
 export CXX_aarch64_unknown_linux_gnu=aarch64-linux-gnu-g++
 export AR_aarch64_unknown_linux_gnu=aarch64-linux-gnu-ar
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="qemu-aarch64 -L $sysroot"
 export QEMU_LD_PREFIX=$sysroot
+fi
 # Under emulation every thread is slow; one torch thread, as the unit tests assume.
 export OMP_NUM_THREADS=1
 

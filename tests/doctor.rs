@@ -72,7 +72,7 @@ fn a_port_held_by_the_daemon_is_asked_about_through_the_daemon() {
     let brain = gaze::service::brain::make_brain(&dcfg, dcfg.vlm.oracle.dim).unwrap();
     let parts = gaze::service::ServiceParts {
         arm: Box::new(driver),
-        camera: Box::new(gaze::camera::sim::SimCamera::new(world.clone())),
+        camera: Box::new(gaze::sim::camera::SimCamera::new(world.clone())),
         vlm: Box::new(vlm),
         brain,
         arm_model: gaze::kinematics::ArmModel::default(),

@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use gaze::arm::JointLimits;
-use gaze::camera::sim::SimCamera;
+use gaze::sim::camera::SimCamera;
 use gaze::camera::Camera;
 use gaze::sim::aim::aim_at;
 use gaze::sim::clock::ManualClock;

@@ -2,9 +2,9 @@
 
 use std::sync::Arc;
 
-use gaze::arm::sim::SimArm;
+use gaze::sim::arm::SimArm;
 use gaze::arm::{Arm, ArmError, JointLimits, LimitError};
-use gaze::camera::sim::SimCamera;
+use gaze::sim::camera::SimCamera;
 use gaze::camera::Camera;
 use gaze::kinematics::ArmModel;
 use gaze::sim::clock::ManualClock;

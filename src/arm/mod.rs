@@ -3,7 +3,6 @@
 //! that every motion passes through.
 
 pub mod mycobot;
-pub mod sim;
 
 use serde::{Deserialize, Serialize};
 

@@ -1,7 +1,6 @@
 //! Cameras: one trait for the webcam, HTTP cameras and the simulated camera.
 
 pub mod http;
-pub mod sim;
 pub mod v4l;
 
 use std::sync::Arc;

@@ -13,9 +13,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::arm::sim::SimArm;
+use crate::sim::arm::SimArm;
 use crate::arm::{Arm, JointLimits};
-use crate::camera::sim::SimCamera;
+use crate::sim::camera::SimCamera;
 use crate::camera::Camera;
 use crate::sim::clock::ManualClock;
 use crate::sim::SharedWorld;

@@ -180,7 +180,7 @@ pub struct SeedSummary {
 #[derive(Debug, Clone, Serialize)]
 pub struct LiveReport {
     pub settings: LiveSettings,
-    pub machine: super::run::Machine,
+    pub machine: super::results::Machine,
     pub looks: Vec<LookRecord>,
     pub switches: Vec<SwitchRecord>,
     pub starts: Vec<StartRecord>,
@@ -189,7 +189,7 @@ pub struct LiveReport {
     pub overall: SeedSummary,
     /// Reliability of the confidence: per bin [lo, hi), attempts and framed share.
     pub calibration: Vec<(f64, f64, usize, f64)>,
-    pub checks: Vec<super::run::Check>,
+    pub checks: Vec<super::results::Check>,
     pub files: Vec<String>,
     pub wall_s: f64,
 }
@@ -560,7 +560,7 @@ pub fn run(base: &Config, st: &LiveSettings, out: &Path, log: impl Fn(&str)) -> 
     let mut report = LiveReport {
         overall,
         settings: st.clone(),
-        machine: super::run::Machine::this(),
+        machine: super::results::Machine::this(),
         calibration: calibration(&all.looks),
         checks: Vec::new(),
         files: Vec::new(),
@@ -594,7 +594,7 @@ fn calibration(looks: &[LookRecord]) -> Vec<(f64, f64, usize, f64)> {
 }
 
 /// Sanity checks: loose for `--quick` (CI), the targets otherwise.
-fn checks(r: &LiveReport) -> Vec<super::run::Check> {
+fn checks(r: &LiveReport) -> Vec<super::results::Check> {
     let q = r.settings.quick;
     let n = r.looks.len();
     let framed = share(r.looks.iter().filter(|l| l.framed).count(), n);
@@ -603,17 +603,17 @@ fn checks(r: &LiveReport) -> Vec<super::run::Check> {
     let max_attempts = r.looks.iter().map(|l| l.attempts).max().unwrap_or(0);
     let limit = 3;
     let mut c = vec![
-        super::run::Check {
+        super::results::Check {
             name: "looks frame what they are asked for".into(),
             passed: framed >= if q { 0.6 } else { 0.9 },
             detail: format!("{:.1} % of {n} looks framed (needs ≥ {} %)", 100.0 * framed, if q { 60 } else { 90 }),
         },
-        super::run::Check {
+        super::results::Check {
             name: "no look takes more than max_attempts".into(),
             passed: max_attempts <= limit,
             detail: format!("most attempts in one look: {max_attempts} (max_attempts {limit})"),
         },
-        super::run::Check {
+        super::results::Check {
             name: "p survives a restart".into(),
             passed: r.starts.iter().filter(|s| s.kind == "restart").all(|s| s.p_source == "restored"),
             detail: r
@@ -625,7 +625,7 @@ fn checks(r: &LiveReport) -> Vec<super::run::Check> {
         },
     ];
     if !q {
-        c.push(super::run::Check {
+        c.push(super::results::Check {
             name: "settled states frame ≥ 95 %".into(),
             passed: settled_rate >= 0.95,
             detail: format!("{:.1} % of {} looks more than 10 after a switch", 100.0 * settled_rate, settled.len()),

@@ -6,6 +6,7 @@ pub mod experiment;
 pub mod live;
 pub mod plot;
 pub mod report;
+pub mod results;
 pub mod run;
 
 use std::path::PathBuf;
@@ -13,7 +14,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 pub use experiment::{Experiment, Instruction, State};
-pub use run::{run, EvalReport, EvalSettings};
+pub use results::{EvalReport, EvalSettings};
+pub use run::run;
 
 /// `gaze eval`: runs one of the paper's experiments in the simulator.
 #[derive(Debug, clap::Args)]

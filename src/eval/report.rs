@@ -2,7 +2,7 @@
 
 use std::fmt::Write;
 
-use super::run::EvalReport;
+use super::results::EvalReport;
 
 fn fmt_p(p: &[f32]) -> String {
     format!("({})", p.iter().map(|x| format!("{x:+.3}")).collect::<Vec<_>>().join(", "))
@@ -120,9 +120,9 @@ pub fn markdown(r: &EvalReport) -> String {
          rigid arm's kinematics knowing where the object is. `{}` (trained states only) is SPNPB with \
          the p_k learned for the state instead of the online p: the model's error without the online \
          update's.\n",
-        super::run::RANDOM,
-        super::run::RIGID_IK,
-        super::run::TRAINED_PK
+        super::results::RANDOM,
+        super::results::RIGID_IK,
+        super::results::TRAINED_PK
     );
     let _ =
         writeln!(s, "| state | variant | n | mean [mm] | variance [mm²] | std [mm] | nearest object is the target |");

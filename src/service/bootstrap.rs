@@ -369,7 +369,7 @@ fn fast_trial(
     body: Option<String>,
     seconds: f64,
     k: u64,
-) -> Result<Vec<super::brain::Sample>, ServiceError> {
+) -> Result<Vec<super::brain::CollectedSample>, ServiceError> {
     let mut sim = cfg.sim.clone();
     if let Some(e) = env {
         sim.env = e;
@@ -394,7 +394,7 @@ fn fast_trial(
         .map_err(|e| ServiceError::Internal(format!("bootstrap trial {name}: {e}")))?;
     Ok(samples
         .into_iter()
-        .map(|s| super::brain::Sample {
+        .map(|s| super::brain::CollectedSample {
             t: s.t,
             u: s.u.map(f64::from),
             theta: [s.joints[0], s.joints[1], s.joints[2], s.joints[3]].map(f64::from),

@@ -6,7 +6,8 @@
 //! names) is republished after every call as a [`BrainView`], so that reads never wait for
 //! a long call such as training.
 //!
-//! [`make_brain`] is the one place the product builds its brain.
+//! The product's brain (`spnpb_brain::SpnpbBrain`) is built in [`super::build_parts_on`];
+//! this module does not know it.
 
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
@@ -19,7 +20,6 @@ use tokio::sync::{oneshot, watch};
 use utoipa::ToSchema;
 
 use crate::arm::N_CONTROLLED;
-use crate::config::Config;
 
 /// Errors the brain reports.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -64,7 +64,7 @@ pub enum BrainError {
 /// One sample of the collector: what was commanded, what the joints and the camera
 /// measured, at one instant.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Sample {
+pub struct CollectedSample {
     /// Seconds since the service started.
     pub t: f64,
     /// Commanded target of joints 1–4 (the control input u), deg.
@@ -237,7 +237,7 @@ pub struct TrainProgress {
 
 /// The outcome of a training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct TrainedModel {
+pub struct TrainOutcome {
     pub name: String,
     pub trials: Vec<String>,
     pub final_loss: f64,
@@ -270,7 +270,7 @@ pub trait Brain: Send {
     fn adopt_hypothesis(&mut self, trial: &str, since_t: f64) -> Result<PbJump, BrainError>;
     /// Pushes a sample into the PB updater's buffer (200 samples) and runs the evidence
     /// rule and an update when one is due.
-    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError>;
+    fn push_sample(&mut self, sample: &CollectedSample) -> Result<PbStep, BrainError>;
     /// Sets p to the trained p_k that explains the buffered samples best (the estimate of
     /// p after a short exploration at a start with no p stored). `None`: nothing buffered,
     /// or a model without PB.
@@ -286,7 +286,7 @@ pub trait Brain: Send {
     /// Starts recording a trial; samples follow through [`Brain::record_sample`].
     fn start_trial(&mut self, spec: &TrialSpec) -> Result<(), BrainError>;
     /// Appends a sample to the trial being recorded.
-    fn record_sample(&mut self, sample: &Sample) -> Result<(), BrainError>;
+    fn record_sample(&mut self, sample: &CollectedSample) -> Result<(), BrainError>;
     /// Ends the trial being recorded and writes it to the store.
     fn finish_trial(&mut self) -> Result<TrialInfo, BrainError>;
     /// Every recorded trial.
@@ -295,7 +295,7 @@ pub trait Brain: Send {
     /// data out. The run itself goes on another thread, beside the active model.
     fn prepare_training(&mut self, req: &TrainRequest) -> Result<TrainingRun, BrainError>;
     /// Takes note of a model a training run wrote.
-    fn trained(&mut self, model: &TrainedModel) -> Result<(), BrainError>;
+    fn trained(&mut self, model: &TrainOutcome) -> Result<(), BrainError>;
     /// Writes anything pending to disk (called at shutdown).
     fn flush(&mut self) -> Result<(), BrainError>;
     /// Moves a recorded trial out of use (the product keeps it in a quarantine folder),
@@ -314,16 +314,7 @@ pub type Progress<'a> = &'a mut dyn FnMut(&TrainProgress) -> ControlFlow<()>;
 
 /// A training run prepared by [`Brain::prepare_training`]: it owns its data and writes the
 /// new checkpoint itself, so it runs on a thread of its own.
-pub type TrainingRun = Box<dyn FnOnce(Progress<'_>) -> Result<TrainedModel, BrainError> + Send>;
-
-/// Builds the product's brain from the configuration: SPNPB with its dataset store under
-/// `model.dir`, for embeddings of size `n_v`.
-pub fn make_brain(cfg: &Config, n_v: usize) -> Result<Box<dyn Brain>, BrainError> {
-    // tch's thread pool is process-wide; the brain is its main user.
-    tch::set_num_threads(cfg.spnpb.threads);
-    let brain = super::spnpb_brain::SpnpbBrain::open(&cfg.model.dir, n_v, cfg.spnpb.clone(), cfg.arm.limits.clone())?;
-    Ok(Box::new(brain))
-}
+pub type TrainingRun = Box<dyn FnOnce(Progress<'_>) -> Result<TrainOutcome, BrainError> + Send>;
 
 /// What the rest of the service can read about the brain without waiting for it.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -448,7 +439,7 @@ impl BrainHandle {
         &self,
         req: TrainRequest,
         progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
-    ) -> Result<Result<TrainedModel, BrainError>, BrainCallError> {
+    ) -> Result<Result<TrainOutcome, BrainError>, BrainCallError> {
         if self.training.swap(true, Ordering::SeqCst) {
             return Err(BrainCallError::Busy("a model is being trained already".into()));
         }
@@ -461,7 +452,7 @@ impl BrainHandle {
         &self,
         req: TrainRequest,
         mut progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
-    ) -> Result<Result<TrainedModel, BrainError>, BrainCallError> {
+    ) -> Result<Result<TrainOutcome, BrainError>, BrainCallError> {
         let run = match self.call(move |b| b.prepare_training(&req)).await? {
             Ok(run) => run,
             Err(e) => return Ok(Err(e)),

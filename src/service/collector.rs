@@ -13,7 +13,7 @@ use std::time::Duration;
 
 use tokio::time::{Instant, MissedTickBehavior};
 
-use super::brain::Sample;
+use super::brain::CollectedSample;
 use super::Core;
 
 /// A frame older than this is not paired with the present joints.
@@ -69,7 +69,7 @@ pub async fn run(core: Arc<Core>) {
         }
         taken.1 += 1;
         let q = measured.map(f64::to_radians);
-        let sample = Sample {
+        let sample = CollectedSample {
             t: core.uptime(shot.requested),
             u,
             theta: [measured[0], measured[1], measured[2], measured[3]],

@@ -187,7 +187,7 @@ pub enum SetupError {
 }
 
 /// Builds the parts the configuration names: the simulator's arm and camera on the wall
-/// clock, the oracle VLM, and the brain from [`brain::make_brain`].
+/// clock, the oracle VLM, and the SPNPB brain with its dataset store under `model.dir`.
 pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
     build_parts_on(cfg, Arc::new(crate::sim::clock::WallClock::new()))
 }
@@ -203,8 +203,8 @@ pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) ->
             let world = world.shared();
             sim = Some(world.clone());
             (
-                Box::new(crate::arm::sim::SimArm::new(world.clone(), cfg.arm.limits.clone())),
-                Box::new(crate::camera::sim::SimCamera::new(world)),
+                Box::new(crate::sim::arm::SimArm::new(world.clone(), cfg.arm.limits.clone())),
+                Box::new(crate::sim::camera::SimCamera::new(world)),
                 Some(scene),
             )
         }
@@ -242,7 +242,14 @@ pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) ->
                 .map_err(|e| SetupError::Vlm(VlmError::Model(e.to_string())))?,
         ),
     };
-    let brain = brain::make_brain(cfg, vlm.dim())?;
+    // tch's thread pool is process-wide; the brain is its main user.
+    tch::set_num_threads(cfg.spnpb.threads);
+    let brain: Box<dyn Brain> = Box::new(spnpb_brain::SpnpbBrain::open(
+        &cfg.model.dir,
+        vlm.dim(),
+        cfg.spnpb.clone(),
+        cfg.arm.limits.clone(),
+    )?);
     Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })
 }
 

@@ -20,7 +20,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use utoipa::ToSchema;
 
-use super::brain::{Confirmation, PbStep, Sample, TrialInfo, TrialSpec};
+use super::brain::{Confirmation, PbStep, CollectedSample, TrialInfo, TrialSpec};
 use super::events::Event;
 use super::jobs::{JobKind, JobStatus};
 use super::{Core, ServiceError};
@@ -505,10 +505,10 @@ pub(crate) fn report_pb_step(core: &Core, step: &PbStep) {
 }
 
 /// The sample of a settled view: u commanded, θ measured, τ of the nominal model at θ.
-fn settled_sample(core: &Core, report: &super::arm::MotionReport, at: Instant, v: Vec<f32>) -> Sample {
+fn settled_sample(core: &Core, report: &super::arm::MotionReport, at: Instant, v: Vec<f32>) -> CollectedSample {
     let m = report.measured;
     let q = m.map(f64::to_radians);
-    Sample {
+    CollectedSample {
         t: core.uptime(at),
         u: report.commanded,
         theta: [m[0], m[1], m[2], m[3]],

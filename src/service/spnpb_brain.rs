@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::brain::{
-    Brain, BrainError, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, Sample, TrainProgress,
-    TrainRequest, TrainedModel, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
+    Brain, BrainError, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, CollectedSample, TrainProgress,
+    TrainRequest, TrainOutcome, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::config::SpnpbConfig;
@@ -34,7 +34,7 @@ pub struct SpnpbBrain {
     limits: JointLimits,
     hold: [f64; 2],
     store: Store,
-    active: Option<(String, spnpb::Brain)>,
+    active: Option<(String, spnpb::OnlineModel)>,
     /// Names of the checkpoints in `dir` (kept, so that reads do no disk I/O).
     models: Vec<String>,
     trials: Vec<TrialInfo>,
@@ -242,7 +242,7 @@ impl SpnpbBrain {
         &self.quarantined
     }
 
-    fn to_store_sample(&self, s: &Sample) -> store::Sample {
+    fn to_store_sample(&self, s: &CollectedSample) -> store::Sample {
         store::Sample {
             t: s.t,
             u: s.u.map(|x| x as f32),
@@ -253,7 +253,7 @@ impl SpnpbBrain {
         }
     }
 
-    fn brain(&mut self) -> Result<&mut spnpb::Brain, BrainError> {
+    fn brain(&mut self) -> Result<&mut spnpb::OnlineModel, BrainError> {
         self.active.as_mut().map(|(_, b)| b).ok_or(BrainError::NoModel)
     }
 
@@ -329,7 +329,7 @@ impl Brain for SpnpbBrain {
             }
         };
         let n_p = model.n_p();
-        let mut brain = spnpb::Brain::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
+        let mut brain = spnpb::OnlineModel::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
             .map_err(model_err)?;
         self.p_source = "default".into();
         if let Some(p) = self.stored_p(name, crc, n_p) {
@@ -413,7 +413,7 @@ impl Brain for SpnpbBrain {
         Ok(PbJump { trial: trial.to_string(), p, loss_before: model_loss, loss_after: after })
     }
 
-    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError> {
+    fn push_sample(&mut self, sample: &CollectedSample) -> Result<PbStep, BrainError> {
         let s = self.to_store_sample(sample);
         let b = self.brain()?;
         let r = b.observe(&s).map_err(model_err)?;
@@ -553,7 +553,7 @@ impl Brain for SpnpbBrain {
         Ok(())
     }
 
-    fn record_sample(&mut self, sample: &Sample) -> Result<(), BrainError> {
+    fn record_sample(&mut self, sample: &CollectedSample) -> Result<(), BrainError> {
         let name = self.recording.as_ref().ok_or(BrainError::NoTrial)?.name.clone();
         let s = self.to_store_sample(sample);
         if let Err(e) = self.store.append(&name, &s) {
@@ -647,11 +647,11 @@ impl Brain for SpnpbBrain {
             }
             let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
             trained.model.save(&path).map_err(model_err)?;
-            Ok(TrainedModel { name, trials, final_loss, duration_s: trained.elapsed.as_secs_f64() })
+            Ok(TrainOutcome { name, trials, final_loss, duration_s: trained.elapsed.as_secs_f64() })
         }))
     }
 
-    fn trained(&mut self, _model: &TrainedModel) -> Result<(), BrainError> {
+    fn trained(&mut self, _model: &TrainOutcome) -> Result<(), BrainError> {
         self.models = list_models(&self.dir);
         Ok(())
     }

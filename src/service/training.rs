@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use super::brain::{TrainProgress, TrainRequest, TrainedModel};
+use super::brain::{TrainProgress, TrainRequest, TrainOutcome};
 use super::events::Event;
 use super::jobs::JobKind;
 use super::{Core, ServiceError};
@@ -23,7 +23,7 @@ pub async fn run(
     id: u64,
     req: TrainRequest,
     mut also: impl FnMut(&TrainProgress) + Send + 'static,
-) -> Result<TrainedModel, ServiceError> {
+) -> Result<TrainOutcome, ServiceError> {
     core.jobs.running(id, "training");
     let name = req.name.clone();
     let progress_core = core.clone();

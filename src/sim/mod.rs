@@ -1,10 +1,12 @@
 //! The simulator: a MyCobot-280-shaped arm that sags, rings and jitters like the real
 //! one (`physics`), rooms with real-looking objects (`scene`), and a renderer that shows
 //! what the camera at the arm's actual pose sees (`render`). [`SimWorld`] ties them
-//! together; [`crate::arm::sim::SimArm`] and [`crate::camera::sim::SimCamera`] are its
+//! together; [`crate::sim::arm::SimArm`] and [`crate::sim::camera::SimCamera`] are its
 //! two faces behind the same traits as the real hardware.
 
 pub mod aim;
+pub mod arm;
+pub mod camera;
 pub mod clock;
 pub mod physics;
 pub mod render;

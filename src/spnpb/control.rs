@@ -26,9 +26,10 @@
 //!   projection (1 column for q·v̂, 4 for τ̂). The `screen_keep` best candidates of that
 //!   screening pass are re-scored exactly in fp32, and the line search runs in fp32 from the
 //!   best of those, so the result does not depend on the reduced precision unless the true
-//!   best candidate is not among the `screen_keep` screened best. The per-instruction passes
-//!   (screening dot products, re-scoring, the line search's candidates) split their rows
-//!   over the calling thread and one persistent helper thread (`pool`).
+//!   best candidate is not among the `screen_keep` screened best. The cache and the exact
+//!   fp32 scoring are `fast`'s ([`fast::CandidateCache`], [`fast::Exact`]): which
+//!   implementation builds the cache (AMX tiles, libtorch's bf16 products, the fp32
+//!   reference) is chosen when the controller is made, and nothing here depends on it.
 
 use std::time::{Duration, Instant};
 
@@ -37,7 +38,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::{pool, Spnpb, SpnpbError};
+use super::{fast, Spnpb, SpnpbError};
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::store::{N_TAU, N_U};
 
@@ -235,29 +236,12 @@ impl Clock {
 /// The fast method's per-p cache of the candidates' last hidden activations.
 struct Cache {
     model_id: u64,
+    /// The p the cache was built for.
     p: Vec<f32>,
-    precision: ScreenPrecision,
-    /// Activations of every layer, reused as buffers when p changes; the last one is what
-    /// the screening pass reads.
-    layers: Vec<Tensor>,
-    /// ‖τ̂‖₂ (N·m) of every candidate: τ̂ depends on p but not on the instruction (bf16
-    /// and int8 screening).
-    tau_norm: Vec<f32>,
-    /// The last layer's activations as bytes ([`super::kernels::quantize_u8`]; int8
-    /// screening only).
-    h8: Vec<u8>,
-    /// The AMX builder's activation buffers (int8 screening on AMX; `layers` is then empty).
-    amx: Option<super::control_amx::CandidateBufs>,
+    candidates: Box<dyn fast::CandidateCache>,
 }
 
-impl Cache {
-    fn h_last(&self) -> &Tensor {
-        self.layers.last().expect("hidden layers")
-    }
-}
-
-/// Model-specific state: candidates and bounds in normalized units, reduced-precision
-/// weights.
+/// Model-specific state: candidates and bounds in normalized units.
 struct ModelState {
     model_id: u64,
     /// The N_init random initial u, normalized [N, 4].
@@ -266,14 +250,12 @@ struct ModelState {
     u0_deg: Vec<f32>,
     lo: Tensor,
     hi: Tensor,
-    /// bf16 copies of the hidden layers after the first, `(W [in, out], b)`.
-    hidden_bf16: Vec<(Tensor, Vec<f32>)>,
-    /// The int8 screen's cache builder on AMX (absent without AMX).
-    amx_net: Option<Box<super::control_amx::CandidateNet>>,
+    /// `lo` and `hi` as values, for the fast line search.
+    lo_v: [f32; N_U],
+    hi_v: [f32; N_U],
     /// The line search's learning rates, log-spaced over [γ_min, γ_max].
     gammas: Vec<f32>,
 }
-
 /// The output layer folded for one instruction: `r = h·w` [B, 5], column 0 the score
 /// (minus its offset), columns 1–4 τ̂ (minus their offsets).
 struct Folded {
@@ -293,145 +275,6 @@ impl Folded {
     }
 }
 
-/// The τ̂ part of the folded output layer, which does not depend on the instruction:
-/// de-normalized columns `w_t` [H_last, 4] and offsets `tau0` [4], so that τ̂ = h·w_t + tau0.
-fn fold_tau(model: &Spnpb) -> (Tensor, Tensor) {
-    let fz = model.frozen();
-    let nt = model.norm_t();
-    let n_v = model.n_v() as i64;
-    let sd_t = nt.s_std.narrow(0, n_v, N_TAU as i64);
-    let w_t = fz.w_out.narrow(1, n_v, N_TAU as i64) * &sd_t;
-    let tau0 = fz.b_out.narrow(0, n_v, N_TAU as i64) * &sd_t + nt.s_mean.narrow(0, n_v, N_TAU as i64);
-    (w_t.contiguous(), tau0)
-}
-
-/// Threads for the fast method's own passes: the per-p cache build, the screening dot
-/// products, and the fp32 re-scoring and line-search batches, which split their rows over
-/// the calling thread and the helper (`pool`) when this is 2 or more. At least two where
-/// the machine has them, whatever torch's thread count: two cores get through these passes
-/// faster than one (session 3, the dot products over 30000 × 500 bf16: 2.66 against
-/// 1.58 ms; the first instruction after a p change: 59.6 against 48.1 ms), while torch's own
-/// small ops run best on one thread.
-fn pass_threads() -> usize {
-    // Looked up once: on Linux it reads the affinity mask and cgroup quota, not free on an
-    // instruction's path.
-    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    (tch::get_num_threads().max(1) as usize).max(cores.min(2))
-}
-
-/// The fast method's exact fp32 evaluation: hidden layers from u at a fixed p, the folded
-/// output layer and the loss. Holds handles (shallow copies) of the weights, movable to the
-/// helper thread ([`pool::join`]) for half of a batch: both threads then read the same
-/// tensors, which libtorch allows; nothing writes them while a controller lives.
-struct Exact {
-    w1u: Tensor,
-    b1p: Tensor,
-    hidden: Vec<(Tensor, Tensor)>,
-    /// The folded output layer [H_last, 5] (see [`Folded`]).
-    w_fold: Tensor,
-    score0: f32,
-    tau0: [f32; N_TAU],
-    c_tau: f32,
-}
-
-/// The storage of a contiguous fp32 CPU tensor that nothing writes while the slice lives.
-fn f32s(t: &Tensor) -> &[f32] {
-    // SAFETY: `slice_of` checks kind, contiguity and device; the tensors passed here are
-    // results or weights that are only read from here on.
-    unsafe { super::kernels::slice_of::<f32>(t, Kind::Float) }
-}
-
-impl Exact {
-    fn new(fz: &super::net::Frozen, folded: &Folded, b1p: &Tensor) -> Exact {
-        let mut tau0 = [0f32; N_TAU];
-        tau0.copy_from_slice(f32s(&folded.tau0));
-        Exact {
-            w1u: fz.w1u.shallow_clone(),
-            b1p: b1p.shallow_clone(),
-            hidden: fz.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(),
-            w_fold: folded.w.shallow_clone(),
-            score0: folded.score0 as f32,
-            tau0,
-            c_tau: folded.c_tau as f32,
-        }
-    }
-
-    fn shallow(&self) -> Exact {
-        Exact {
-            w1u: self.w1u.shallow_clone(),
-            b1p: self.b1p.shallow_clone(),
-            hidden: self.hidden.iter().map(|(w, b)| (w.shallow_clone(), b.shallow_clone())).collect(),
-            w_fold: self.w_fold.shallow_clone(),
-            ..*self
-        }
-    }
-
-    /// Activations of every hidden layer for normalized `u` [B, N_u].
-    fn hidden(&self, u: &Tensor) -> Vec<Tensor> {
-        let mut hs = Vec::with_capacity(self.hidden.len() + 1);
-        hs.push(self.b1p.addmm(u, &self.w1u).tanh_());
-        for (w, b) in &self.hidden {
-            let next = b.addmm(hs.last().expect("first layer"), w).tanh_();
-            hs.push(next);
-        }
-        hs
-    }
-
-    /// The losses of `u` [B, N_u] (call without grad): [`Folded::loss`]'s arithmetic, with
-    /// the last few steps per row in plain Rust instead of small tensor ops.
-    fn losses(&self, u: &Tensor) -> Vec<f32> {
-        let r = self.hidden(u).last().expect("hidden layers").mm(&self.w_fold);
-        f32s(&r)
-            .chunks_exact(1 + N_TAU)
-            .map(|r| {
-                let tn = (r[1..].iter().zip(&self.tau0).map(|(x, t)| (x + t) * (x + t)).sum::<f32>() + 1e-12).sqrt();
-                tn * self.c_tau - (r[0] + self.score0)
-            })
-            .collect()
-    }
-
-    /// [`Exact::losses`], split over this thread and the helper for larger batches.
-    fn losses_split(&self, u: &Tensor) -> Vec<f32> {
-        let n = u.size()[0];
-        if n < 32 || pass_threads() < 2 {
-            return self.losses(u);
-        }
-        let h = n / 2;
-        let (ua, ub) = (u.narrow(0, 0, h), u.narrow(0, h, n - h));
-        let other = self.shallow();
-        let (mut a, b) = pool::join(
-            || self.losses(&ua),
-            move || {
-                // Grad mode is per thread; the caller's no-grad guard does not reach here.
-                let _g = tch::no_grad_guard();
-                other.losses(&ub)
-            },
-        );
-        a.extend(b);
-        a
-    }
-
-    /// ∂loss/∂u at the rows `u` [K, N_u], by hand: autograd's graph costs more than the
-    /// arithmetic for the line search's few rows. The products have the shapes autograd
-    /// uses in the plain procedure (a forward pass of these rows, then `grad · W` layer by
-    /// layer with `fz`'s [out, in] copies), so the steps round as the plain procedure's do.
-    fn grad(&self, fz: &super::net::Frozen, u: &Tensor) -> Tensor {
-        let hs = self.hidden(u);
-        let h = hs.last().expect("hidden layers");
-        let tau = h.mm(&self.w_fold).narrow(1, 1, N_TAU as i64) + Tensor::from_slice(&self.tau0);
-        let tn = (tau.square().sum_dim_intlist(1, true, Kind::Float) + 1e-12).sqrt();
-        let d_score = Tensor::full([h.size()[0], 1], -1.0, (Kind::Float, Device::Cpu));
-        let dr = Tensor::cat(&[d_score, tau * self.c_tau as f64 / tn], 1);
-        let mut g = dr.mm(&self.w_fold.tr());
-        for (i, h) in hs.iter().enumerate().rev() {
-            let dz: Tensor = &g * (h * h * -1.0 + 1.0);
-            g = dz.mm(if i == 0 { &fz.w1u_t } else { &fz.hidden_t[i - 1] });
-        }
-        g
-    }
-}
-
 /// One start of the fast method's line search: u (normalized) and its loss.
 struct Start {
     u: [f32; N_U],
@@ -444,6 +287,8 @@ struct Start {
 pub struct ViewController {
     cfg: ControlConfig,
     limits: JointLimits,
+    /// Which code the fast method's candidate cache may use (`fast`).
+    backend: fast::Backend,
     state: Option<ModelState>,
     cache: Option<Cache>,
 }
@@ -451,9 +296,18 @@ pub struct ViewController {
 impl ViewController {
     /// A controller over the joint ranges `limits.working`.
     pub fn new(cfg: ControlConfig, limits: JointLimits) -> Result<ViewController, SpnpbError> {
+        Self::with_backend(cfg, limits, fast::Backend::detect())
+    }
+
+    /// [`ViewController::new`] with the fast method's code chosen by the caller (tests).
+    pub(crate) fn with_backend(
+        cfg: ControlConfig,
+        limits: JointLimits,
+        backend: fast::Backend,
+    ) -> Result<ViewController, SpnpbError> {
         cfg.validate()?;
         limits.validate().map_err(SpnpbError::Config)?;
-        Ok(ViewController { cfg, limits, state: None, cache: None })
+        Ok(ViewController { cfg, limits, backend, state: None, cache: None })
     }
 
     pub fn config(&self) -> &ControlConfig {
@@ -484,18 +338,11 @@ impl ViewController {
                 let v: Vec<f32> = w.iter().map(|r| f(r) as f32).collect();
                 model.normalize_u(&Tensor::from_slice(&v))
             };
-            let fz = model.frozen();
-            let hidden_bf16 = fz
-                .hidden
-                .iter()
-                .map(|(w, b)| (w.to_kind(Kind::BFloat16), Vec::<f32>::try_from(b).expect("float bias")))
-                .collect();
-            let amx_net = (self.cfg.method == ControlMethod::Fast && self.cfg.screen == ScreenPrecision::Int8)
-                .then(|| {
-                    let (w_tau, tau0) = fold_tau(model);
-                    super::control_amx::CandidateNet::new(fz, &w_tau, &tau0).map(Box::new)
-                })
-                .flatten();
+            let (lo, hi) = (bound(|r| r.min), bound(|r| r.max));
+            let values = |t: &Tensor| {
+                let v = Vec::<f32>::try_from(t).expect("float bounds");
+                <[f32; N_U]>::try_from(v.as_slice()).expect("one bound per joint")
+            };
             let gammas = Tensor::logspace(
                 self.cfg.gamma_min.log10(),
                 self.cfg.gamma_max.log10(),
@@ -509,10 +356,10 @@ impl ViewController {
                 model_id: model.id(),
                 u0,
                 u0_deg: u,
-                lo: bound(|r| r.min),
-                hi: bound(|r| r.max),
-                hidden_bf16,
-                amx_net,
+                lo_v: values(&lo),
+                hi_v: values(&hi),
+                lo,
+                hi,
             });
         }
         self.state.as_ref().expect("just built")
@@ -548,10 +395,10 @@ impl ViewController {
             return Err(SpnpbError::Input("instruction embedding is zero or not finite".into()));
         }
         let qn: Vec<f32> = q.iter().map(|x| x / norm).collect();
-        if self.cfg.method == ControlMethod::Fast && pass_threads() >= 2 {
-            // The fast method's passes split over the helper thread: wake it now, while the
-            // instruction is being prepared, instead of at the first pass.
-            pool::warm();
+        if self.cfg.method == ControlMethod::Fast {
+            // Wake the helper thread of the fast method's passes now, while the instruction
+            // is being prepared.
+            fast::wake_helper();
         }
         let _ = self.state(model);
         let allowed = self.allowed(exclude);
@@ -701,7 +548,7 @@ impl ViewController {
         let sd_v = nt.s_std.narrow(0, 0, n_v);
         let qs = q * &sd_v;
         let w_v = fz.w_out.narrow(1, 0, n_v);
-        let (w_t, tau0) = fold_tau(model);
+        let (w_t, tau0) = model.tau_head();
         let w = Tensor::cat(&[w_v.mv(&qs).unsqueeze(1), w_t], 1).contiguous();
         let score0 = (fz.b_out.narrow(0, 0, n_v).dot(&qs) + nt.s_mean.narrow(0, 0, n_v).dot(q)).double_value(&[]);
         Folded { w, score0, tau0, c_tau: self.cfg.c_tau }
@@ -719,66 +566,50 @@ impl ViewController {
         exclude: &[[f64; N_CONTROLLED]],
         clock: &mut Clock,
     ) -> (Tensor, bool) {
-        let precision = self.cfg.screen;
-        let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p && c.precision == precision);
+        let hit = self.cache.as_ref().is_some_and(|c| c.model_id == model.id() && c.p == p);
         if !hit {
             // Reuse the buffers of the previous p where they fit.
-            let old = self.cache.take().filter(|c| c.model_id == model.id() && c.precision == precision);
-            self.cache = Some(self.build_cache(model, pt, p, old));
+            let mut candidates = match self.cache.take().filter(|c| c.model_id == model.id()) {
+                Some(c) => c.candidates,
+                None => fast::candidate_cache(model, self.cfg.screen, self.backend),
+            };
+            candidates.build(model, &self.state.as_ref().expect("state built").u0, pt);
+            self.cache = Some(Cache { model_id: model.id(), p: p.to_vec(), candidates });
             clock.lap("candidates");
         }
         let st = self.state.as_ref().expect("state built");
         let cache = self.cache.as_ref().expect("cache built");
         let fz = model.frozen();
         let folded = self.folded(model, q);
-        let exact = Exact::new(fz, &folded, &fz.bias1(pt));
+        let exact = fast::Exact::new(fz, &folded.w, folded.score0, &folded.tau0, folded.c_tau, &fz.bias1(pt));
 
-        // Screening pass over every candidate from the cache.
+        // Screening pass over every candidate from the cache: only q·v̂ depends on the
+        // instruction, one dot product per candidate, plus the cached ‖τ̂‖.
         let n_allowed = allowed.map_or(self.cfg.n_init, |a| a.iter().filter(|x| **x).count());
         let keep = self.cfg.screen_keep.min(n_allowed);
-        let idx = match precision {
-            ScreenPrecision::F32 => {
-                let mut l = folded.loss(cache.h_last());
-                if let Some(a) = allowed {
-                    l += Tensor::from_slice(
-                        &a.iter().map(|&x| if x { 0f32 } else { f32::INFINITY }).collect::<Vec<_>>(),
-                    );
-                }
-                l.topk(keep as i64, 0, false, true).1
-            }
-            ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
-                // Only q·v̂ depends on the instruction: one dot product per candidate over
-                // the cached activations, plus the cached ‖τ̂‖.
-                let w_q: Vec<f32> = Vec::try_from(folded.w.narrow(1, 0, 1).reshape([-1])).expect("float weights");
-                let n = cache.tau_norm.len();
-                let mut score = vec![0f32; n];
-                if precision == ScreenPrecision::Int8 {
-                    super::kernels::U8Dot::new(&w_q).rows_par(&cache.h8, &mut score, pass_threads());
-                } else {
-                    // SAFETY: the cache's bf16 activations are contiguous and only read here.
-                    let h = unsafe { super::kernels::slice_of::<u16>(cache.h_last(), Kind::BFloat16) };
-                    super::kernels::dot_rows_bf16_par(h, &w_q, &mut score, pass_threads());
-                }
-                let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
-                let mut loss: Vec<f32> = score.iter().zip(&cache.tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
-                if let Some(a) = allowed {
-                    loss.iter_mut().zip(a).filter(|(_, ok)| !**ok).for_each(|(l, _)| *l = f32::INFINITY);
-                }
-                let mut ix: Vec<i64> = (0..n as i64).collect();
-                if keep < n {
-                    ix.select_nth_unstable_by(keep - 1, |a, b| loss[*a as usize].total_cmp(&loss[*b as usize]));
-                    ix.truncate(keep);
-                }
-                Tensor::from_slice(&ix)
-            }
-        };
+        let w_q: Vec<f32> = Vec::try_from(folded.w.narrow(1, 0, 1).reshape([-1])).expect("float weights");
+        let tau_norm = cache.candidates.tau_norm();
+        let n = tau_norm.len();
+        let mut score = vec![0f32; n];
+        cache.candidates.scores(&w_q, &mut score);
+        let (s0, ct) = (folded.score0 as f32, folded.c_tau as f32);
+        let mut loss: Vec<f32> = score.iter().zip(tau_norm).map(|(s, t)| ct * t - (s + s0)).collect();
+        if let Some(a) = allowed {
+            loss.iter_mut().zip(a).filter(|(_, ok)| !**ok).for_each(|(l, _)| *l = f32::INFINITY);
+        }
+        let mut ix: Vec<i64> = (0..n as i64).collect();
+        if keep < n {
+            ix.select_nth_unstable_by(keep - 1, |a, b| loss[*a as usize].total_cmp(&loss[*b as usize]));
+            ix.truncate(keep);
+        }
+        let idx = Tensor::from_slice(&ix);
         clock.lap("screen");
         // Exact fp32 scores of the survivors; the K best start the line search.
         let u_keep = st.u0.index_select(0, &idx);
         let loss = exact.losses_split(&u_keep);
         let mut order: Vec<usize> = (0..loss.len()).collect();
         order.sort_by(|a, b| loss[*a].total_cmp(&loss[*b]));
-        let u_rows = f32s(&u_keep);
+        let u_rows = Vec::<f32>::try_from(u_keep.reshape([-1])).expect("float u");
         let starts: Vec<Start> = order[..self.cfg.top_k.min(order.len())]
             .iter()
             .map(|&i| {
@@ -794,61 +625,19 @@ impl ViewController {
         (self.keep_separation(model, u, first, exclude), hit)
     }
 
-    /// The per-p cache for `p` in the configured precision, in `old`'s buffers where given:
-    /// on AMX for the int8 screen where the CPU has it, else with libtorch's products.
-    fn build_cache(&self, model: &Spnpb, pt: &Tensor, p: &[f32], old: Option<Cache>) -> Cache {
-        let precision = self.cfg.screen;
-        let st = self.state.as_ref().expect("state built");
-        let (layers, mut h8, mut tau_norm, mut amx) = match old {
-            Some(c) => (Some(c.layers).filter(|l| !l.is_empty()), c.h8, c.tau_norm, c.amx),
-            None => (None, Vec::new(), Vec::new(), None),
-        };
-        let cache = |layers, tau_norm, h8, amx| Cache {
-            model_id: model.id(),
-            p: p.to_vec(),
-            precision,
-            layers,
-            tau_norm,
-            h8,
-            amx,
-        };
-        if let (Some(net), ScreenPrecision::Int8) = (&st.amx_net, precision) {
-            let b1p = Vec::<f32>::try_from(model.frozen().bias1(pt)).expect("float bias");
-            net.build(f32s(&st.u0), &b1p, &mut amx, &mut h8, &mut tau_norm, pass_threads() >= 2);
-            return cache(Vec::new(), tau_norm, h8, amx);
-        }
-        let layers = self.candidate_activations(model, pt, precision, layers);
-        if precision == ScreenPrecision::F32 {
-            return cache(layers, Vec::new(), Vec::new(), None);
-        }
-        let last = layers.last().expect("hidden layers");
-        let (w_t, tau0) = fold_tau(model);
-        let tau = last.mm(&w_t.to_kind(Kind::BFloat16)).to_kind(Kind::Float) + tau0;
-        let tau_norm = Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
-        if precision == ScreenPrecision::Int8 {
-            // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
-            let h = unsafe { super::kernels::slice_of::<u16>(last, Kind::BFloat16) };
-            h8.resize(h.len(), 0);
-            super::kernels::quantize_u8_par(h, &mut h8, pass_threads());
-        } else {
-            h8 = Vec::new();
-        }
-        cache(layers, tau_norm, h8, None)
-    }
-
     /// The fast method's line search: the same steps as [`ViewController::line_search`]
     /// (N_epoch steps, every rate tried, the current u kept when no rate improves it), with
     /// the bookkeeping in plain Rust instead of small tensor ops.
-    fn refine(&self, fz: &super::net::Frozen, exact: &Exact, mut starts: Vec<Start>) -> Tensor {
+    fn refine(&self, fz: &super::net::Frozen, exact: &fast::Exact, mut starts: Vec<Start>) -> Tensor {
         let st = self.state.as_ref().expect("state built");
         let gam = &st.gammas;
-        let (lo, hi) = (f32s(&st.lo), f32s(&st.hi));
+        let (lo, hi) = (&st.lo_v, &st.hi_v);
         let r = gam.len();
         for _ in 0..self.cfg.n_epoch {
             // Candidates u − γ·g, clamped to the joint box, [K·R, 4].
             let u: Vec<f32> = starts.iter().flat_map(|s| s.u).collect();
             let g = exact.grad(fz, &Tensor::from_slice(&u).view([starts.len() as i64, N_U as i64]));
-            let g = f32s(&g);
+            let g = Vec::<f32>::try_from(g.reshape([-1])).expect("float gradient");
             let mut cand = Vec::with_capacity(starts.len() * r * N_U);
             for (s, g) in starts.iter().zip(g.chunks_exact(N_U)) {
                 for gm in gam {
@@ -876,51 +665,6 @@ impl ViewController {
             }
         }
         Tensor::from_slice(&best.u).view([1, N_U as i64])
-    }
-
-    /// Activations of every hidden layer for all N_init candidates at `p`, in `precision`,
-    /// written into `buffers` when given (same shapes and kinds as a previous call).
-    fn candidate_activations(
-        &self,
-        model: &Spnpb,
-        pt: &Tensor,
-        precision: ScreenPrecision,
-        buffers: Option<Vec<Tensor>>,
-    ) -> Vec<Tensor> {
-        let st = self.state.as_ref().expect("state built");
-        let fz = model.frozen();
-        let n = st.u0.size()[0];
-        let kind = match precision {
-            ScreenPrecision::F32 => Kind::Float,
-            ScreenPrecision::Bf16 | ScreenPrecision::Int8 => Kind::BFloat16,
-        };
-        let widths: Vec<i64> =
-            std::iter::once(fz.w1u.size()[1]).chain(fz.hidden.iter().map(|(w, _)| w.size()[1])).collect();
-        let mut bufs =
-            buffers.unwrap_or_else(|| widths.iter().map(|&h| Tensor::empty([n, h], (kind, Device::Cpu))).collect());
-        let b1p = fz.bias1(pt);
-        // The first layer (N_u + N_p inputs) is cheap: fp32, then stored in `kind`.
-        let h1 = b1p.addmm(&st.u0, &fz.w1u).tanh_();
-        bufs[0].copy_(&h1);
-        drop(h1);
-        let threads = pass_threads();
-        for i in 0..fz.hidden.len() {
-            let (done, rest) = bufs.split_at_mut(i + 1);
-            let (prev, out) = (&done[i], &mut rest[0]);
-            match precision {
-                ScreenPrecision::F32 => {
-                    let (w, b) = &fz.hidden[i];
-                    let _ = b.addmm_out(out, prev, w);
-                    let _ = out.tanh_();
-                }
-                ScreenPrecision::Bf16 | ScreenPrecision::Int8 => {
-                    let (w, b) = &st.hidden_bf16[i];
-                    let _ = prev.mm_out(out, w);
-                    super::kernels::bias_tanh_bf16_(out, b, threads);
-                }
-            }
-        }
-        bufs
     }
 
     /// De-normalizes, clamps and checks u, and predicts score, torques and σ there.
@@ -996,7 +740,8 @@ mod tests {
         let q = Tensor::from_slice(&[0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1]);
         let folded = vc.folded(&m, &(&q / q.norm().double_value(&[])));
         let fz = m.frozen();
-        let exact = Exact::new(fz, &folded, &fz.bias1(&Tensor::from_slice(&[0.1f32, -0.2])));
+        let b1p = fz.bias1(&Tensor::from_slice(&[0.1f32, -0.2]));
+        let exact = fast::Exact::new(fz, &folded.w, folded.score0, &folded.tau0, folded.c_tau, &b1p);
         let u = Tensor::randn([40, N_U as i64], (Kind::Float, Device::Cpu));
         let want = tch::with_grad(|| {
             let x = u.detach().set_requires_grad(true);
@@ -1018,59 +763,49 @@ mod tests {
         }
     }
 
+    /// The int8 screen on AMX tiles and through libtorch's products pick the same view:
+    /// the screen only chooses which candidates are re-scored exactly (the caches
+    /// themselves are compared in `fast`'s tests).
     #[test]
-    fn int8_cache_on_amx_matches_the_libtorch_build() {
+    #[cfg_attr(not(target_arch = "x86_64"), ignore = "AMX exists only on x86_64")]
+    fn int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks() {
+        if !fast::amx_available() {
+            fast::report_skipped("int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks", "no AMX on this CPU");
+            return;
+        }
         tch::set_num_threads(1);
         let m = small_model(5);
         // 1000 candidates: the two threads' parts of 512 and 488 rows leave partial blocks.
         let cfg = ControlConfig { n_init: 1000, ..ControlConfig::default() };
-        let mut amx = ViewController::new(cfg.clone(), JointLimits::default()).unwrap();
-        let _ = amx.state(&m);
-        if amx.state.as_ref().unwrap().amx_net.is_none() {
-            eprintln!("no AMX on this CPU: only the libtorch build runs");
-            return;
-        }
-        let mut torch = ViewController::new(cfg, JointLimits::default()).unwrap();
-        let _ = torch.state(&m);
-        torch.state.as_mut().unwrap().amx_net = None;
+        let mut amx = ViewController::with_backend(cfg.clone(), JointLimits::default(), fast::Backend::Amx).unwrap();
+        let mut torch = ViewController::with_backend(cfg, JointLimits::default(), fast::Backend::Portable).unwrap();
         let q = [0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1];
         for p in [[0.1f32, -0.2], [0.6, 0.4]] {
             let (a, b) = (amx.look(&m, &q, &p).unwrap(), torch.look(&m, &q, &p).unwrap());
-            let (ca, cb) = (amx.cache.as_ref().unwrap(), torch.cache.as_ref().unwrap());
-            assert!(ca.amx.is_some() && ca.layers.is_empty() && cb.amx.is_none());
-            assert_eq!(ca.h8.len(), 1000 * 500);
-            assert_eq!(ca.h8.len(), cb.h8.len());
-            // Both round bf16 products; the codes (step 1/127) differ by a step at most here
-            // and there.
-            let diffs: Vec<i32> = ca.h8.iter().zip(&cb.h8).map(|(x, y)| (*x as i32 - *y as i32).abs()).collect();
-            let max = *diffs.iter().max().unwrap();
-            let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
-            assert!(max <= 2 && mean < 0.25, "codes differ by up to {max}, {mean} on average");
-            // ‖τ̂‖ against fp32 activations: both builds carry bf16 rounding from the earlier
-            // layers (measured: ~1 % at most, where ‖τ̂‖ is small against its terms).
-            let st = amx.state.as_ref().unwrap();
-            let fz = m.frozen();
-            let (w_t, tau0) = fold_tau(&m);
-            let h = {
-                let _g = tch::no_grad_guard();
-                let b1p = fz.bias1(&Tensor::from_slice(&p));
-                let mut h = b1p.addmm(&st.u0, &fz.w1u).tanh_();
-                for (w, b) in &fz.hidden {
-                    h = b.addmm(&h, w).tanh_();
-                }
-                h
-            };
-            let tau = h.mm(&w_t) + tau0;
-            let want = Vec::<f32>::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).unwrap();
-            let rel = |got: &[f32]| {
-                got.iter().zip(&want).map(|(x, y)| (x - y).abs() / y.abs().max(1e-3)).fold(0f32, f32::max)
-            };
-            let (ea, eb) = (rel(&ca.tau_norm), rel(&cb.tau_norm));
-            assert!(ea < 3e-2 && eb < 3e-2, "‖τ̂‖ relative errors: AMX {ea}, libtorch {eb}");
-            eprintln!("‖τ̂‖ relative errors: AMX {ea}, libtorch {eb}; codes differ by {max} at most, {mean} on average");
-            // The screen only picks which candidates are re-scored exactly.
+            assert_eq!(amx.cache.as_ref().unwrap().candidates.name(), "amx_int8");
+            assert_eq!(torch.cache.as_ref().unwrap().candidates.name(), "torch_bf16_int8");
             assert_eq!(a.u, b.u, "p {p:?}");
             assert_eq!(a.loss, b.loss);
+        }
+    }
+
+    /// Every screen precision finds the view the fp32 reference screen finds on a small
+    /// model (the survivors are re-scored exactly in fp32).
+    #[test]
+    fn every_screen_precision_finds_the_reference_screens_view() {
+        tch::set_num_threads(1);
+        let m = small_model(5);
+        let q = [0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1];
+        let p = [0.1f32, -0.2];
+        let look = |screen| {
+            let cfg = ControlConfig { n_init: 2000, screen, ..ControlConfig::default() };
+            let vc = ViewController::with_backend(cfg, JointLimits::default(), fast::Backend::Portable);
+            vc.unwrap().look(&m, &q, &p).unwrap()
+        };
+        let reference = look(ScreenPrecision::F32);
+        for screen in [ScreenPrecision::Bf16, ScreenPrecision::Int8] {
+            let r = look(screen);
+            assert!((r.loss - reference.loss).abs() < 1e-6 * reference.loss.abs().max(1.0), "{screen:?}: {r:?}");
         }
     }
 }

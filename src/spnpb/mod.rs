@@ -6,7 +6,7 @@
 //!   from a checkpoint ([`Spnpb::load`]).
 //! - [`PbUpdater`]: the online PB update (W frozen, only p changes).
 //! - [`ViewController`]: open-vocabulary view control, `u = argmin −q·v̂ + C_τ‖τ̂‖₂`.
-//! - [`Brain`]: one owner of the three, for the thread that owns the tch state (tch tensors
+//! - [`OnlineModel`]: one owner of the three, for the thread that owns the tch state (tch tensors
 //!   are `Send` but not `Sync`, so all of this lives on one thread).
 //!
 //! Signals: `u` = commanded angles of joints 1–4 (degrees), `s = (v, τ)` = image embedding
@@ -15,19 +15,13 @@
 //! training data (stored with the model); every public input and output is in physical
 //! units (degrees, embedding space, N·m).
 
-mod adam;
-mod brain;
+mod online;
 mod checkpoint;
 mod cli;
 mod control;
-#[cfg(target_arch = "x86_64")]
-mod control_amx;
-mod kernels;
+mod fast;
 pub(crate) mod net;
 mod pb;
-#[cfg(target_arch = "x86_64")]
-mod pb_amx;
-mod pool;
 pub mod synthetic;
 mod train;
 
@@ -36,7 +30,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Kind, Tensor};
 
-pub use brain::Brain;
+pub use online::OnlineModel;
 pub use checkpoint::MODEL_VERSION;
 pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
@@ -335,6 +329,18 @@ impl Spnpb {
             return Err(SpnpbError::Input("p has a non-finite value".into()));
         }
         Ok(())
+    }
+
+    /// The τ̂ part of the output layer, de-normalized: columns `w_t` [H_last, 4] and offsets
+    /// `tau0` [4], so that τ̂ (N·m) = h·w_t + tau0 for last hidden activations h.
+    pub(crate) fn tau_head(&self) -> (Tensor, Tensor) {
+        let fz = &self.frozen;
+        let nt = &self.norm_t;
+        let n_v = self.n_v as i64;
+        let sd_t = nt.s_std.narrow(0, n_v, N_TAU as i64);
+        let w_t = fz.w_out.narrow(1, n_v, N_TAU as i64) * &sd_t;
+        let tau0 = fz.b_out.narrow(0, n_v, N_TAU as i64) * &sd_t + nt.s_mean.narrow(0, n_v, N_TAU as i64);
+        (w_t.contiguous(), tau0)
     }
 
     /// Normalizes commanded angles (degrees) [B, 4] → network units.

@@ -217,7 +217,7 @@ pub fn train(
         .into_iter()
         .map(|(name, t)| (t, if name.starts_with("pb.") { cfg.pb_learning_rate } else { cfg.learning_rate }))
         .collect();
-    let mut opt = super::adam::Adam::new(params);
+    let mut opt = super::fast::adam::Adam::new(params);
 
     let kind = match cfg.precision {
         super::PbPrecision::F32 => Kind::Float,

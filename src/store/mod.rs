@@ -35,12 +35,12 @@ use serde::{Deserialize, Serialize};
 
 pub use atomic::write_atomic;
 
-/// Number of commanded joints in a sample (joints 1–4).
-pub const N_U: usize = 4;
+/// Number of commanded joints in a sample (joints 1–4): the joints the controller drives.
+pub const N_U: usize = crate::arm::N_CONTROLLED;
 /// Number of measured joint angles in a sample.
 pub const N_JOINTS: usize = 6;
-/// Number of gravity torques in a sample (joints 1–4).
-pub const N_TAU: usize = 4;
+/// Number of gravity torques in a sample: one per controlled joint (joints 1–4).
+pub const N_TAU: usize = crate::arm::N_CONTROLLED;
 /// Version of the store's on-disk layout.
 pub const STORE_VERSION: u32 = 1;
 

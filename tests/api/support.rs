@@ -7,9 +7,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gaze::api::daemon::Daemon;
-use gaze::arm::sim::SimArm;
+use gaze::sim::arm::SimArm;
 use gaze::arm::{Arm, ArmError, ArmStatus, JointTarget};
-use gaze::camera::sim::SimCamera;
+use gaze::sim::camera::SimCamera;
 use gaze::camera::{Camera, CameraError, CameraStatus, Frame};
 use gaze::config::Config;
 use gaze::kinematics::ArmModel;
@@ -35,11 +35,11 @@ pub struct DoubleBrain {
     models: BTreeMap<String, Vec<TrainedPb>>,
     p: Vec<f32>,
     trajectory: Vec<Vec<f32>>,
-    buffer: VecDeque<Sample>,
+    buffer: VecDeque<CollectedSample>,
     updates: u64,
     /// Samples in the buffer before updates start (SPNPB: 100).
     pub update_threshold: usize,
-    trials: Vec<(TrialInfo, Vec<Sample>)>,
+    trials: Vec<(TrialInfo, Vec<CollectedSample>)>,
     recording: Option<usize>,
     /// Time each training epoch takes, so tests can watch progress.
     pub epoch_time: Duration,
@@ -123,7 +123,7 @@ impl Brain for DoubleBrain {
             timings: PlanTimings { optimization_ms: t.elapsed().as_secs_f64() * 1e3 },
         })
     }
-    fn push_sample(&mut self, sample: &Sample) -> Result<PbStep, BrainError> {
+    fn push_sample(&mut self, sample: &CollectedSample) -> Result<PbStep, BrainError> {
         if sample.v.iter().any(|x| !x.is_finite()) || sample.u.iter().any(|x| !x.is_finite()) {
             return Err(BrainError::Invalid("sample has non-finite values".into()));
         }
@@ -211,7 +211,7 @@ impl Brain for DoubleBrain {
         self.recording = Some(self.trials.len() - 1);
         Ok(())
     }
-    fn record_sample(&mut self, sample: &Sample) -> Result<(), BrainError> {
+    fn record_sample(&mut self, sample: &CollectedSample) -> Result<(), BrainError> {
         let i = self.recording.ok_or(BrainError::NoTrial)?;
         let (info, samples) = &mut self.trials[i];
         samples.push(sample.clone());
@@ -228,7 +228,7 @@ impl Brain for DoubleBrain {
         self.trials.iter().map(|(t, _)| t.clone()).collect()
     }
     fn prepare_training(&mut self, req: &TrainRequest) -> Result<TrainingRun, BrainError> {
-        let chosen: Vec<&(TrialInfo, Vec<Sample>)> = self
+        let chosen: Vec<&(TrialInfo, Vec<CollectedSample>)> = self
             .trials
             .iter()
             .filter(|(t, _)| !t.recording && (req.trials.is_empty() || req.trials.contains(&t.name)))
@@ -258,10 +258,10 @@ impl Brain for DoubleBrain {
                     return Err(BrainError::Cancelled);
                 }
             }
-            Ok(TrainedModel { name, trials: names, final_loss: loss, duration_s: start.elapsed().as_secs_f64() })
+            Ok(TrainOutcome { name, trials: names, final_loss: loss, duration_s: start.elapsed().as_secs_f64() })
         }))
     }
-    fn trained(&mut self, model: &TrainedModel) -> Result<(), BrainError> {
+    fn trained(&mut self, model: &TrainOutcome) -> Result<(), BrainError> {
         let pbs = self.pending.remove(&model.name).unwrap_or_default();
         self.models.insert(model.name.clone(), pbs);
         Ok(())

@@ -1,5 +1,5 @@
 //! The PB update's lane on AMX: the same forward and backward pass as the libtorch lane
-//! (`pb::Lane`), with the products in `kernels::amx` (weights packed once) and every
+//! (`pb_lanes::Lane`), with the products in `kernels::amx` (weights packed once) and every
 //! elementwise step fused into the products' epilogues. Used where the CPU has AMX-BF16.
 //!
 //! Buffers hold bf16 activations with K padded to whole tiles; their padding columns stay
@@ -11,7 +11,7 @@ use tch::Tensor;
 
 use super::kernels::amx::{self, a_stride, round_up, Aligned, PackedB};
 use super::kernels::avx512 as k;
-use super::Spnpb;
+use crate::spnpb::Spnpb;
 use crate::store::N_U;
 
 struct Layer {
@@ -132,7 +132,7 @@ impl AmxLane {
         }
     }
 
-    /// As `pb::Lane::pass`: forward and backward over `u.len() / N_U` rows; returns the loss
+    /// As `pb_lanes::Lane::pass`: forward and backward over `u.len() / N_U` rows; returns the loss
     /// sum and Σ_rows ∂L/∂z₁ (gradients scaled by `ic`).
     pub(super) fn pass(
         &mut self,

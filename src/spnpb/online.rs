@@ -7,18 +7,18 @@ use crate::store::Sample;
 
 /// The model with its online PB updater and view controller. Not `Sync` (tch tensors are
 /// not): keep it on one thread and send it requests.
-pub struct Brain {
+pub struct OnlineModel {
     model: Spnpb,
     pb_cfg: PbConfig,
     updater: Option<PbUpdater>,
     controller: ViewController,
 }
 
-impl Brain {
+impl OnlineModel {
     /// Builds the updater (PB models only; p starts at 0) and the controller.
-    pub fn new(model: Spnpb, pb: PbConfig, control: ControlConfig, limits: JointLimits) -> Result<Brain, SpnpbError> {
+    pub fn new(model: Spnpb, pb: PbConfig, control: ControlConfig, limits: JointLimits) -> Result<OnlineModel, SpnpbError> {
         let updater = if model.net_config().parametric_bias { Some(PbUpdater::new(&model, pb.clone())?) } else { None };
-        Ok(Brain { model, pb_cfg: pb, updater, controller: ViewController::new(control, limits)? })
+        Ok(OnlineModel { model, pb_cfg: pb, updater, controller: ViewController::new(control, limits)? })
     }
 
     pub fn model(&self) -> &Spnpb {

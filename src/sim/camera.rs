@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use super::{Camera, CameraError, CameraStatus, Frame, SimView};
-use crate::sim::SharedWorld;
+use crate::camera::{Camera, CameraError, CameraStatus, Frame, SimView};
+use super::SharedWorld;
 
 /// The camera face of a [`crate::sim::SimWorld`].
 pub struct SimCamera {

@@ -7,16 +7,17 @@
 //! candidate. Nothing of the last layer is stored in bf16, and no elementwise pass re-reads
 //! an activation matrix.
 //!
-//! Used for the default int8 screen where the CPU has AMX-BF16; elsewhere the controller
-//! builds the same cache with libtorch's products and the portable passes.
+//! Used for the default int8 screen where the CPU has AMX-BF16 ([`AmxCandidates`]);
+//! elsewhere the same cache is built with libtorch's products (`candidates::TorchBf16`).
 
 use super::kernels::amx::{self, a_stride, round_up, Aligned, PackedB};
 use super::kernels::avx512::{self as k, LastLayerOut};
-use super::net::Frozen;
-use super::pool;
+use crate::spnpb::net::Frozen;
+use super::{kernels, pass_threads, pool, CandidateCache};
+use crate::spnpb::Spnpb;
 
 /// The candidate network's weights in the kernels' layouts, for one model.
-pub(super) struct CandidateNet {
+struct CandidateNet {
     nu: usize,
     /// First layer, u part [nu, np[0]], zero in the padding columns.
     w1u: Vec<f32>,
@@ -32,7 +33,7 @@ pub(super) struct CandidateNet {
 }
 
 /// Activation buffers of the hidden layers but the last, rows padded to 32 (zero there).
-pub(super) struct CandidateBufs {
+struct CandidateBufs {
     rows: usize,
     h: Vec<Aligned>,
 }
@@ -44,7 +45,7 @@ fn to_vec(t: &tch::Tensor) -> Vec<f32> {
 impl CandidateNet {
     /// Packs `fz`'s hidden layers; `w_tau` [H_last, 4] and `tau0` fold the output layer's τ̂
     /// (see the controller's `Folded`). `None` where AMX is not available.
-    pub(super) fn new(fz: &Frozen, w_tau: &tch::Tensor, tau0: &tch::Tensor) -> Option<CandidateNet> {
+    fn new(fz: &Frozen, w_tau: &tch::Tensor, tau0: &tch::Tensor) -> Option<CandidateNet> {
         if !amx::available() {
             return None;
         }
@@ -87,7 +88,7 @@ impl CandidateNet {
     /// [rows, nu]) at first-layer bias `b1p` (p folded in), into `h8` and `tau_norm`
     /// (resized); `bufs` is reused when it fits. With `two`, the rows split over this
     /// thread and the helper.
-    pub(super) fn build(
+    fn build(
         &self,
         u: &[f32],
         b1p: &[f32],
@@ -165,5 +166,40 @@ impl CandidateNet {
                 }
             }
         }
+    }
+}
+
+/// The int8 candidate cache built on AMX tiles.
+pub(crate) struct AmxCandidates {
+    net: CandidateNet,
+    bufs: Option<CandidateBufs>,
+    pub(super) h8: Vec<u8>,
+    tau_norm: Vec<f32>,
+}
+
+impl AmxCandidates {
+    /// `None` where AMX is not available.
+    pub(crate) fn new(model: &Spnpb) -> Option<AmxCandidates> {
+        let (w_tau, tau0) = model.tau_head();
+        let net = CandidateNet::new(model.frozen(), &w_tau, &tau0)?;
+        Some(AmxCandidates { net, bufs: None, h8: Vec::new(), tau_norm: Vec::new() })
+    }
+}
+
+impl CandidateCache for AmxCandidates {
+    fn build(&mut self, model: &Spnpb, u0: &tch::Tensor, p: &tch::Tensor) {
+        let b1p = Vec::<f32>::try_from(model.frozen().bias1(p)).expect("float bias");
+        // SAFETY: `u0` is a contiguous fp32 CPU tensor that nothing writes meanwhile.
+        let u = unsafe { kernels::slice_of::<f32>(u0, tch::Kind::Float) };
+        self.net.build(u, &b1p, &mut self.bufs, &mut self.h8, &mut self.tau_norm, pass_threads() >= 2);
+    }
+    fn scores(&self, w_q: &[f32], out: &mut [f32]) {
+        kernels::U8Dot::new(w_q).rows_par(&self.h8, out, pass_threads());
+    }
+    fn tau_norm(&self) -> &[f32] {
+        &self.tau_norm
+    }
+    fn name(&self) -> &'static str {
+        "amx_int8"
     }
 }

@@ -1,0 +1,177 @@
+//! The hand-tuned implementations of SPNPB's passes, apart from the procedures that use them.
+//!
+//! The paper's procedures — training (`train`), the online PB update (`pb`) and view
+//! control (`control`) — hold the maths, the schedule and the bookkeeping. What they need
+//! computed fast they ask of a small number of traits, each with one reference
+//! implementation in plain tch (`reference`) and the fused implementations beside it:
+//!
+//! | trait | what | reference | fused |
+//! |---|---|---|---|
+//! | [`PbPass`] | loss and gradient of the ring buffer with respect to p | [`TorchPass`] (fp32) | [`LanePass`](pb_lanes::LanePass): bf16, rows over lane threads, each lane on AMX tiles (`pb_amx`) or libtorch's products, elementwise steps fused (`kernels`) |
+//! | [`CandidateCache`] | the view controller's per-p activations of its N_init candidates, and their screen | [`TorchCandidates`] (fp32) | `candidates::TorchBf16` (bf16 or byte-coded, libtorch's products, VNNI dots), `candidates_amx` (byte-coded on AMX tiles) |
+//!
+//! Beside them: [`Exact`], the fast controller's fp32 scoring of a few hundred rows with a
+//! hand-written gradient (its batches split over the `pool` helper thread), and `adam`,
+//! training's fused Adam. Which implementation runs is decided once, at construction
+//! ([`pb_pass`], [`candidate_cache`]), from the configuration and what the CPU has
+//! ([`Backend::detect`]); the procedures never know which one it is. x86_64 CPUs without
+//! AMX run the same fused passes on libtorch's products and the kernels' AVX-512 or generic
+//! code; on aarch64 everything falls back to the fp32 references.
+//!
+//! Every fused implementation is tested against the reference on the same inputs (the
+//! tests below and in `control`); a test that needs AMX says `SKIPPED` in its output on a
+//! CPU without it.
+
+pub(crate) mod adam;
+mod candidates;
+#[cfg(target_arch = "x86_64")]
+mod candidates_amx;
+mod exact;
+pub(crate) mod kernels;
+#[cfg(target_arch = "x86_64")]
+mod pb_amx;
+mod pb_lanes;
+mod pool;
+mod reference;
+
+use tch::Tensor;
+
+pub(crate) use exact::Exact;
+pub(crate) use reference::{TorchCandidates, TorchPass};
+
+use super::{PbPrecision, ScreenPrecision, Spnpb};
+
+/// Which implementations may run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Backend {
+    /// The fused implementations on AMX tiles (and AVX-512): x86_64 CPUs with AMX-BF16,
+    /// unless `GAZE_NO_AMX` is set.
+    Amx,
+    /// The fused implementations on libtorch's products and the kernels' runtime-selected
+    /// AVX-512 or generic code: other x86_64 CPUs.
+    Portable,
+    /// The fp32 references only, whatever precision is configured: CPUs the fused bf16
+    /// paths were not written for (aarch64: no bf16 products on a Pi 4/5 or a Jetson's
+    /// cores, where libtorch's bf16 products would be emulated).
+    Reference,
+}
+
+impl Backend {
+    /// The best this CPU and process allow.
+    pub(crate) fn detect() -> Backend {
+        if amx_available() {
+            Backend::Amx
+        } else if cfg!(target_arch = "x86_64") {
+            Backend::Portable
+        } else {
+            Backend::Reference
+        }
+    }
+}
+
+/// Whether this CPU has AMX-BF16 and this process may use it (`GAZE_NO_AMX` unset).
+pub(crate) fn amx_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        kernels::amx::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The online PB update's pass: loss and gradient with respect to p over buffered rows.
+pub(crate) trait PbPass: Send {
+    /// The mean NLL (or mean squared error) of the rows `(u, s)` (normalized, fp32,
+    /// contiguous) at `p`, and its gradient with respect to p.
+    fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>);
+    /// Which implementation this is (benchmarks, logs).
+    fn name(&self) -> &'static str;
+}
+
+/// The PB update's pass for `precision`: fp32 (or [`Backend::Reference`]) is the
+/// reference; bf16 the fused lanes over `threads` threads for at most `n_max` rows, on AMX
+/// with [`Backend::Amx`].
+pub(crate) fn pb_pass(
+    model: &Spnpb,
+    precision: PbPrecision,
+    n_max: usize,
+    threads: usize,
+    backend: Backend,
+) -> Box<dyn PbPass> {
+    match (precision, backend) {
+        (PbPrecision::F32, _) | (_, Backend::Reference) => Box::new(TorchPass::new(model)),
+        (PbPrecision::Bf16, _) => Box::new(pb_lanes::LanePass::new(model, n_max, threads, backend == Backend::Amx)),
+    }
+}
+
+/// The view controller's per-p cache of its candidates' last hidden activations.
+pub(crate) trait CandidateCache: Send {
+    /// Computes the activations of the candidates `u0` (normalized, [N, N_u]) at `p`, and
+    /// their ‖τ̂‖, in this cache's buffers (reused from the previous p).
+    fn build(&mut self, model: &Spnpb, u0: &Tensor, p: &Tensor);
+    /// Per candidate, the cached last activations times `w_q` (H_last values): q·v̂ minus
+    /// its offset, in the cache's precision.
+    fn scores(&self, w_q: &[f32], out: &mut [f32]);
+    /// ‖τ̂‖ (N·m) of every candidate at the p of the last build.
+    fn tau_norm(&self) -> &[f32];
+    /// Which implementation this is (benchmarks, logs).
+    fn name(&self) -> &'static str;
+}
+
+/// The candidate cache for `precision`: fp32 (or [`Backend::Reference`]) is the
+/// reference; bf16 and the byte-coded int8 run libtorch's bf16 products, int8 on AMX tiles
+/// with [`Backend::Amx`].
+pub(crate) fn candidate_cache(model: &Spnpb, precision: ScreenPrecision, backend: Backend) -> Box<dyn CandidateCache> {
+    if backend == Backend::Reference {
+        return Box::new(TorchCandidates::new());
+    }
+    match precision {
+        ScreenPrecision::F32 => Box::new(TorchCandidates::new()),
+        ScreenPrecision::Bf16 => Box::new(candidates::TorchBf16::new(model, false)),
+        ScreenPrecision::Int8 => {
+            #[cfg(target_arch = "x86_64")]
+            if backend == Backend::Amx {
+                if let Some(c) = candidates_amx::AmxCandidates::new(model) {
+                    return Box::new(c);
+                }
+            }
+            let _ = backend;
+            Box::new(candidates::TorchBf16::new(model, true))
+        }
+    }
+}
+
+/// Threads for the fast controller's own passes: the per-p cache build, the screening dot
+/// products, and the fp32 re-scoring and line-search batches, which split their rows over
+/// the calling thread and the helper (`pool`) when this is 2 or more. At least two where
+/// the machine has them, whatever torch's thread count: two cores get through these passes
+/// faster than one (session 3, the dot products over 30000 × 500 bf16: 2.66 against
+/// 1.58 ms; the first instruction after a p change: 59.6 against 48.1 ms), while torch's own
+/// small ops run best on one thread.
+pub(crate) fn pass_threads() -> usize {
+    // Looked up once: on Linux it reads the affinity mask and cgroup quota, not free on an
+    // instruction's path.
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    (tch::get_num_threads().max(1) as usize).max(cores.min(2))
+}
+
+/// Wakes the helper thread ahead of an instruction's passes, where they will split over it:
+/// waking it at the first pass would cost more than the half-pass it takes.
+pub(crate) fn wake_helper() {
+    if pass_threads() >= 2 {
+        pool::warm();
+    }
+}
+
+/// Says on the test output, past the harness's capture, that a test compared nothing.
+#[cfg(test)]
+pub(crate) fn report_skipped(test: &str, why: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "test {test} ... SKIPPED: {why}");
+}
+
+#[cfg(test)]
+mod tests;
