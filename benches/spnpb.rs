@@ -116,6 +116,7 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
     let mut fused: Vec<PbUpdater> =
         [1, 2].iter().map(|&threads| PbUpdater::new(m, PbConfig { threads, ..cfg.clone() }).unwrap()).collect();
     let mut up32 = PbUpdater::new(m, PbConfig { precision: PbPrecision::F32, ..cfg.clone() }).unwrap();
+    println!("PB update passes: bf16 {}, f32 {}", fused[0].implementation(), up32.implementation());
     for s in &samples {
         fused.iter_mut().for_each(|up| up.push(m, s).unwrap());
         up32.push(m, s).unwrap();
@@ -180,6 +181,7 @@ fn compare_losses(m: &Spnpb, qs: &[Vec<f32>], p: &[f32]) {
             b.score_std.unwrap_or(f64::NAN)
         );
     }
+    println!("fast controller's candidate cache: {}", fast.implementation().unwrap_or("none"));
 }
 
 fn bench_control(c: &mut Criterion, m: &Spnpb) {

@@ -3,9 +3,9 @@
 use std::sync::Arc;
 
 use gaze::arm::JointLimits;
-use gaze::sim::camera::SimCamera;
 use gaze::camera::Camera;
 use gaze::sim::aim::aim_at;
+use gaze::sim::camera::SimCamera;
 use gaze::sim::clock::ManualClock;
 use gaze::sim::physics::JointState;
 use gaze::sim::{SimConfig, SimWorld};

@@ -2,11 +2,11 @@
 
 use std::sync::Arc;
 
-use gaze::sim::arm::SimArm;
 use gaze::arm::{Arm, ArmError, JointLimits, LimitError};
-use gaze::sim::camera::SimCamera;
 use gaze::camera::Camera;
 use gaze::kinematics::ArmModel;
+use gaze::sim::arm::SimArm;
+use gaze::sim::camera::SimCamera;
 use gaze::sim::clock::ManualClock;
 use gaze::sim::render::Renderer;
 use gaze::sim::{aim::aim_at, SimConfig, SimWorld};

@@ -13,10 +13,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::sim::arm::SimArm;
 use crate::arm::{Arm, JointLimits};
-use crate::sim::camera::SimCamera;
 use crate::camera::Camera;
+use crate::sim::arm::SimArm;
+use crate::sim::camera::SimCamera;
 use crate::sim::clock::ManualClock;
 use crate::sim::SharedWorld;
 use crate::store::Sample;

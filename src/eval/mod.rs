@@ -72,7 +72,7 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", report::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&run::Check> = report.checks.iter().filter(|c| !c.passed).collect();
+    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
     if !failed.is_empty() {
         bail!(
             "{} sanity check(s) failed: {}",
@@ -97,7 +97,7 @@ fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", live::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&run::Check> = report.checks.iter().filter(|c| !c.passed).collect();
+    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
     if !failed.is_empty() {
         bail!(
             "{} sanity check(s) failed: {}",

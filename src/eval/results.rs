@@ -218,4 +218,3 @@ pub struct Check {
     pub passed: bool,
     pub detail: String,
 }
-

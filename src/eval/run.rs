@@ -26,23 +26,22 @@ use anyhow::{bail, Context, Result};
 use nalgebra::{DMatrix, SymmetricEigen};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
 
 use super::collect::{collect_random_motion, random_u, CollectConfig};
 use super::experiment::{Experiment, Instruction, State};
 use super::plot;
 use super::results::{
-    Check, ControlRun, ControlSummary, EvalReport, EvalSettings, Machine, OnlineInfo, PbMap, TrainingInfo, RecordedTrial,
-    RANDOM, RIGID_IK, TRAINED_PK,
+    Check, ControlRun, ControlSummary, EvalReport, EvalSettings, Machine, OnlineInfo, PbMap, RecordedTrial,
+    TrainingInfo, RANDOM, RIGID_IK, TRAINED_PK,
 };
-use crate::sim::arm::SimArm;
 use crate::arm::{Arm, JointLimits};
-use crate::sim::camera::SimCamera;
 use crate::camera::Camera;
 use crate::config::Config;
+use crate::sim::arm::SimArm;
+use crate::sim::camera::SimCamera;
 use crate::sim::clock::ManualClock;
 use crate::sim::{SharedWorld, SimWorld};
-use crate::spnpb::{train, ControlConfig, PbConfig, PbUpdater, Spnpb, TrainConfig, ViewController};
+use crate::spnpb::{train, PbUpdater, Spnpb, ViewController};
 use crate::store::{Dataset, Sample, Trial};
 use crate::vlm::oracle::OracleVlm;
 use crate::vlm::VisionLanguage;

@@ -244,12 +244,8 @@ pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) ->
     };
     // tch's thread pool is process-wide; the brain is its main user.
     tch::set_num_threads(cfg.spnpb.threads);
-    let brain: Box<dyn Brain> = Box::new(spnpb_brain::SpnpbBrain::open(
-        &cfg.model.dir,
-        vlm.dim(),
-        cfg.spnpb.clone(),
-        cfg.arm.limits.clone(),
-    )?);
+    let brain: Box<dyn Brain> =
+        Box::new(spnpb_brain::SpnpbBrain::open(&cfg.model.dir, vlm.dim(), cfg.spnpb.clone(), cfg.arm.limits.clone())?);
     Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })
 }
 

@@ -20,7 +20,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use utoipa::ToSchema;
 
-use super::brain::{Confirmation, PbStep, CollectedSample, TrialInfo, TrialSpec};
+use super::brain::{CollectedSample, Confirmation, PbStep, TrialInfo, TrialSpec};
 use super::events::Event;
 use super::jobs::{JobKind, JobStatus};
 use super::{Core, ServiceError};

@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::brain::{
-    Brain, BrainError, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, CollectedSample, TrainProgress,
-    TrainRequest, TrainOutcome, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
+    Brain, BrainError, CollectedSample, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings,
+    TrainOutcome, TrainProgress, TrainRequest, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::config::SpnpbConfig;
@@ -329,8 +329,9 @@ impl Brain for SpnpbBrain {
             }
         };
         let n_p = model.n_p();
-        let mut brain = spnpb::OnlineModel::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
-            .map_err(model_err)?;
+        let mut brain =
+            spnpb::OnlineModel::new(model, self.cfg.pb.clone(), self.cfg.control.clone(), self.limits.clone())
+                .map_err(model_err)?;
         self.p_source = "default".into();
         if let Some(p) = self.stored_p(name, crc, n_p) {
             if brain.updater().is_some() {

@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use super::brain::{TrainProgress, TrainRequest, TrainOutcome};
+use super::brain::{TrainOutcome, TrainProgress, TrainRequest};
 use super::events::Event;
 use super::jobs::JobKind;
 use super::{Core, ServiceError};

@@ -1,7 +1,7 @@
 //! The simulated low-rigidity arm behind the [`Arm`] trait.
 
-use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, JointTarget};
 use super::SharedWorld;
+use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, JointTarget};
 
 /// The arm face of a [`crate::sim::SimWorld`].
 pub struct SimArm {

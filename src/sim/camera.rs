@@ -2,8 +2,8 @@
 
 use std::sync::Arc;
 
-use crate::camera::{Camera, CameraError, CameraStatus, Frame, SimView};
 use super::SharedWorld;
+use crate::camera::{Camera, CameraError, CameraStatus, Frame, SimView};
 
 /// The camera face of a [`crate::sim::SimWorld`].
 pub struct SimCamera {

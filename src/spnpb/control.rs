@@ -266,6 +266,8 @@ struct Folded {
 }
 
 impl Folded {
+    /// The loss of last hidden activations `h` (the tests' reference for [`fast::Exact`]).
+    #[cfg(test)]
     fn loss(&self, h: &Tensor) -> Tensor {
         let r = h.mm(&self.w);
         let score = r.narrow(1, 0, 1).squeeze_dim(1) + self.score0;
@@ -315,6 +317,11 @@ impl ViewController {
     }
     pub fn limits(&self) -> &JointLimits {
         &self.limits
+    }
+    /// Which implementation holds the fast method's candidate cache (`torch_f32`,
+    /// `torch_bf16`, `torch_bf16_int8`, `amx_int8`); `None` before the first fast look.
+    pub fn implementation(&self) -> Option<&'static str> {
+        self.cache.as_ref().map(|c| c.candidates.name())
     }
 
     /// Drops the cached hidden activations (they are also dropped whenever p or the model
@@ -760,32 +767,6 @@ mod tests {
         assert_eq!(got.len(), l.len());
         for (a, b) in got.iter().zip(&l) {
             assert!((a - b).abs() <= 1e-6 * b.abs().max(1.0), "{a} vs {b}");
-        }
-    }
-
-    /// The int8 screen on AMX tiles and through libtorch's products pick the same view:
-    /// the screen only chooses which candidates are re-scored exactly (the caches
-    /// themselves are compared in `fast`'s tests).
-    #[test]
-    #[cfg_attr(not(target_arch = "x86_64"), ignore = "AMX exists only on x86_64")]
-    fn int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks() {
-        if !fast::amx_available() {
-            fast::report_skipped("int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks", "no AMX on this CPU");
-            return;
-        }
-        tch::set_num_threads(1);
-        let m = small_model(5);
-        // 1000 candidates: the two threads' parts of 512 and 488 rows leave partial blocks.
-        let cfg = ControlConfig { n_init: 1000, ..ControlConfig::default() };
-        let mut amx = ViewController::with_backend(cfg.clone(), JointLimits::default(), fast::Backend::Amx).unwrap();
-        let mut torch = ViewController::with_backend(cfg, JointLimits::default(), fast::Backend::Portable).unwrap();
-        let q = [0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1];
-        for p in [[0.1f32, -0.2], [0.6, 0.4]] {
-            let (a, b) = (amx.look(&m, &q, &p).unwrap(), torch.look(&m, &q, &p).unwrap());
-            assert_eq!(amx.cache.as_ref().unwrap().candidates.name(), "amx_int8");
-            assert_eq!(torch.cache.as_ref().unwrap().candidates.name(), "torch_bf16_int8");
-            assert_eq!(a.u, b.u, "p {p:?}");
-            assert_eq!(a.loss, b.loss);
         }
     }
 

@@ -15,12 +15,12 @@
 //! training data (stored with the model); every public input and output is in physical
 //! units (degrees, embedding space, N·m).
 
-mod online;
 mod checkpoint;
 mod cli;
 mod control;
 mod fast;
 pub(crate) mod net;
+mod online;
 mod pb;
 pub mod synthetic;
 mod train;
@@ -30,11 +30,11 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Kind, Tensor};
 
-pub use online::OnlineModel;
 pub use checkpoint::MODEL_VERSION;
 pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
 pub use net::{gaussian_nll, LN_2PI};
+pub use online::OnlineModel;
 pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
 pub use train::{train, EpochReport, TrainConfig, TrainedModel};
 

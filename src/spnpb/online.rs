@@ -16,7 +16,12 @@ pub struct OnlineModel {
 
 impl OnlineModel {
     /// Builds the updater (PB models only; p starts at 0) and the controller.
-    pub fn new(model: Spnpb, pb: PbConfig, control: ControlConfig, limits: JointLimits) -> Result<OnlineModel, SpnpbError> {
+    pub fn new(
+        model: Spnpb,
+        pb: PbConfig,
+        control: ControlConfig,
+        limits: JointLimits,
+    ) -> Result<OnlineModel, SpnpbError> {
         let updater = if model.net_config().parametric_bias { Some(PbUpdater::new(&model, pb.clone())?) } else { None };
         Ok(OnlineModel { model, pb_cfg: pb, updater, controller: ViewController::new(control, limits)? })
     }

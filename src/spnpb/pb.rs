@@ -303,6 +303,11 @@ impl PbUpdater {
     pub fn config(&self) -> &PbConfig {
         &self.cfg
     }
+    /// Which implementation of the pass the update steps with (`torch_f32`,
+    /// `lanes_bf16_torch`, `lanes_bf16_amx`): chosen from `precision` and the CPU.
+    pub fn implementation(&self) -> &'static str {
+        self.pass.name()
+    }
     /// Samples in the buffer.
     pub fn len(&self) -> usize {
         self.len

@@ -7,14 +7,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gaze::api::daemon::Daemon;
-use gaze::sim::arm::SimArm;
 use gaze::arm::{Arm, ArmError, ArmStatus, JointTarget};
-use gaze::sim::camera::SimCamera;
 use gaze::camera::{Camera, CameraError, CameraStatus, Frame};
 use gaze::config::Config;
 use gaze::kinematics::ArmModel;
 use gaze::service::brain::*;
 use gaze::service::{Core, ServiceParts};
+use gaze::sim::arm::SimArm;
+use gaze::sim::camera::SimCamera;
 use gaze::sim::clock::WallClock;
 use gaze::sim::{aim::aim_at, SharedWorld, SimWorld};
 use gaze::vlm::oracle::OracleVlm;

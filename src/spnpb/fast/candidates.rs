@@ -59,8 +59,7 @@ impl CandidateCache for TorchBf16 {
         let (w_t, tau0) = model.tau_head();
         let last = self.h_last();
         let tau = last.mm(&w_t.to_kind(Kind::BFloat16)).to_kind(Kind::Float) + tau0;
-        self.tau_norm =
-            Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
+        self.tau_norm = Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
         if self.int8 {
             // SAFETY: the last layer is a contiguous bf16 tensor, only read here.
             let h = unsafe { kernels::slice_of::<u16>(self.layers.last().expect("hidden layers"), Kind::BFloat16) };

@@ -12,8 +12,8 @@
 
 use super::kernels::amx::{self, a_stride, round_up, Aligned, PackedB};
 use super::kernels::avx512::{self as k, LastLayerOut};
-use crate::spnpb::net::Frozen;
 use super::{kernels, pass_threads, pool, CandidateCache};
+use crate::spnpb::net::Frozen;
 use crate::spnpb::Spnpb;
 
 /// The candidate network's weights in the kernels' layouts, for one model.

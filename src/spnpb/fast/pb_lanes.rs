@@ -335,7 +335,6 @@ impl Lane {
     }
 }
 
-
 impl PbPass for LanePass {
     fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
         LanePass::loss_and_grad(self, model, u, s, p)

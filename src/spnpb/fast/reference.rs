@@ -82,7 +82,6 @@ impl PassWeights {
     }
 }
 
-
 /// The training loss (mean NLL or mean squared error) of `(u, s)` (normalized) at `p`, and
 /// its gradient with respect to p, by a hand-written backward pass over frozen weights.
 fn loss_and_grad_p(model: &Spnpb, pw: &PassWeights, u: &Tensor, s: &Tensor, p: &Tensor) -> (f64, Tensor) {
@@ -129,7 +128,6 @@ fn loss_and_grad_p(model: &Spnpb, pw: &PassWeights, u: &Tensor, s: &Tensor, p: &
     (loss, gp)
 }
 
-
 /// The view controller's candidate cache in fp32 through libtorch's products: the
 /// reference, and the `f32` screen.
 pub(crate) struct TorchCandidates {
@@ -159,8 +157,7 @@ impl CandidateCache for TorchCandidates {
         let h = candidate_activations_f32(model, u0, p);
         let (w_t, tau0) = model.tau_head();
         let tau = h.mm(&w_t) + tau0;
-        self.tau_norm =
-            Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
+        self.tau_norm = Vec::try_from(tau.square().sum_dim_intlist(1, false, Kind::Float).sqrt()).expect("float norms");
         self.h_last = Some(h);
     }
     fn scores(&self, w_q: &[f32], out: &mut [f32]) {

@@ -3,8 +3,9 @@
 use tch::{Device, Kind, Tensor};
 
 use super::*;
+use crate::arm::JointLimits;
 use crate::spnpb::synthetic::SyntheticWorld;
-use crate::spnpb::{net, train, TrainConfig};
+use crate::spnpb::{net, train, ControlConfig, TrainConfig, ViewController};
 use crate::store::{Dataset, N_U};
 
 /// A model trained with `cfg` on `data`, and the first `rows` samples of trial `trial`
@@ -191,9 +192,35 @@ fn int8_cache_on_amx_matches_the_libtorch_build() {
             assert!(max <= 2 && mean < 0.25, "codes differ by up to {max}, {mean} on average");
             // ‖τ̂‖ against fp32 activations: both builds carry bf16 rounding from the earlier
             // layers (measured: ~1 % at most, where ‖τ̂‖ is small against its terms).
-            let (ea, eb) =
-                (max_rel(amx.tau_norm(), reference.tau_norm(), 1e-3), max_rel(torch.tau_norm(), reference.tau_norm(), 1e-3));
+            let (ea, eb) = (
+                max_rel(amx.tau_norm(), reference.tau_norm(), 1e-3),
+                max_rel(torch.tau_norm(), reference.tau_norm(), 1e-3),
+            );
             assert!(ea < 3e-2 && eb < 3e-2, "‖τ̂‖ relative errors: AMX {ea}, libtorch {eb}");
         }
+    }
+}
+
+/// The int8 screen on AMX tiles and through libtorch's products pick the same view: the
+/// screen only chooses which candidates are re-scored exactly.
+#[test]
+#[cfg_attr(not(target_arch = "x86_64"), ignore = "AMX exists only on x86_64")]
+fn int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks() {
+    if !amx_available() {
+        report_skipped("int8_screen_on_amx_picks_the_view_the_libtorch_screen_picks", "no AMX on this CPU");
+        return;
+    }
+    let (m, _) = candidates_setup();
+    // 1000 candidates: the two threads' parts of 512 and 488 rows leave partial blocks.
+    let cfg = ControlConfig { n_init: 1000, ..ControlConfig::default() };
+    let mut amx = ViewController::with_backend(cfg.clone(), JointLimits::default(), Backend::Amx).unwrap();
+    let mut torch = ViewController::with_backend(cfg, JointLimits::default(), Backend::Portable).unwrap();
+    let q = [0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2, 0.6, -0.1];
+    for p in [[0.1f32, -0.2], [0.6, 0.4]] {
+        let (a, b) = (amx.look(&m, &q, &p).unwrap(), torch.look(&m, &q, &p).unwrap());
+        assert_eq!(amx.implementation(), Some("amx_int8"));
+        assert_eq!(torch.implementation(), Some("torch_bf16_int8"));
+        assert_eq!(a.u, b.u, "p {p:?}");
+        assert_eq!(a.loss, b.loss);
     }
 }

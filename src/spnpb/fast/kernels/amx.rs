@@ -197,12 +197,12 @@ pub unsafe fn gemm(a: &[u16], lda: usize, rows: usize, b: &PackedB, mut epilogue
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::spnpb::kernels::{bf16_to_f32, f32_to_bf16};
+    use crate::spnpb::fast::kernels::{bf16_to_f32, f32_to_bf16};
 
     #[test]
     fn gemm_matches_a_plain_product() {
         if !available() {
-            eprintln!("no AMX on this CPU: skipped");
+            crate::spnpb::fast::report_skipped("gemm_matches_a_plain_product", "no AMX on this CPU");
             return;
         }
         for (m, k, n) in [(37usize, 100usize, 300usize), (100, 500, 1032), (5, 7, 3), (64, 512, 40)] {

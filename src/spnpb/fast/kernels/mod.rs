@@ -641,7 +641,15 @@ mod tests {
     /// The dispatching kernels (AVX-512 where the CPU has it) agree with the portable ones,
     /// at widths that leave row tails (100, 300 and 516 are not multiples of 16).
     #[test]
+    #[cfg_attr(not(target_arch = "x86_64"), ignore = "AVX-512 exists only on x86_64")]
     fn kernels_agree_with_portable_versions() {
+        if !has_avx512() {
+            crate::spnpb::fast::report_skipped(
+                "kernels_agree_with_portable_versions",
+                "no AVX-512 on this CPU: the dispatched kernels are the portable ones",
+            );
+            return;
+        }
         let rows = 37;
         for (seed, w) in [(1u32, 100usize), (2, 300), (3, 516), (4, 7)] {
             let z = bf16s(&noise(rows * w, 4.0, seed));
