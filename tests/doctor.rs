@@ -69,7 +69,15 @@ fn a_port_held_by_the_daemon_is_asked_about_through_the_daemon() {
     let scene = world.scene.clone();
     let world = world.shared();
     let vlm = gaze::vlm::oracle::OracleVlm::new(&scene, dcfg.vlm.oracle.clone()).unwrap();
-    let brain = gaze::service::brain::make_brain(&dcfg, dcfg.vlm.oracle.dim).unwrap();
+    let brain = Box::new(
+        gaze::service::spnpb_brain::SpnpbBrain::open(
+            &dcfg.model.dir,
+            dcfg.vlm.oracle.dim,
+            dcfg.spnpb.clone(),
+            dcfg.arm.limits.clone(),
+        )
+        .unwrap(),
+    );
     let parts = gaze::service::ServiceParts {
         arm: Box::new(driver),
         camera: Box::new(gaze::sim::camera::SimCamera::new(world.clone())),

@@ -53,7 +53,7 @@ impl CandidateCache for TorchBf16 {
         for i in 0..self.hidden.len() {
             let (done, rest) = self.layers.split_at_mut(i + 1);
             let (w, b) = &self.hidden[i];
-            let _ = done[i].mm_out(&mut rest[0], w);
+            let _ = done[i].mm_out(&rest[0], w);
             kernels::bias_tanh_bf16_(&mut rest[0], b, threads);
         }
         let (w_t, tau0) = model.tau_head();

@@ -165,7 +165,7 @@ impl AmxLane {
         let last = w.layers.len();
         let mut total = 0.0;
         let mut acc = vec![0f32; w.np[0]];
-        // SAFETY (the products and epilogues below): AMX is available (the caller built
+        // SAFETY: (the products and epilogues below) AMX is available (the caller built
         // this lane only then); every A operand is one of this lane's buffers, padded to
         // whole blocks of rows and tiles of K with finite values; each epilogue writes rows
         // r0.. r0 + 32 of a buffer other than the one being read, within its padded size.

@@ -272,7 +272,7 @@ impl Lane {
         let h1 = b1p.len();
         let rows = |t: &Tensor| t.narrow(0, 0, n);
         let mut colsum = vec![0f64; h1];
-        // SAFETY (all slices below): every tensor is a contiguous CPU buffer of the stated
+        // SAFETY: (all slices below) every tensor is a contiguous CPU buffer of the stated
         // kind owned by this lane (row blocks of its own buffers), and each is either only
         // read or only written while its slice lives; no two slices alias.
         let total = unsafe {

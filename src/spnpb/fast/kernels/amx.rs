@@ -219,6 +219,8 @@ mod tests {
             let b = PackedB::from_fn(k, n, |r, c| if r < k && c < n { bv[r * n + c] } else { 0.0 });
             let mut c = vec![f32::NAN; m * n];
             let mut padding_zero = true;
+            // SAFETY: AMX is available (checked above); `a` holds `m` rows padded to whole
+            // blocks and tiles, and the epilogue writes only within `c`.
             unsafe {
                 gemm(a.as_slice(), lda, m, &b, |r0, c0, blk| {
                     for r in 0..32 {

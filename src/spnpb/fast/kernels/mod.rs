@@ -538,6 +538,7 @@ mod tests {
             (Tensor::rand([n as i64, k as i64], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0).to_kind(Kind::BFloat16);
         let w = Tensor::randn([k as i64], (Kind::Float, tch::Device::Cpu)) * 0.05;
         let want = Vec::<f32>::try_from(h.to_kind(Kind::Float).mv(&w)).unwrap();
+        // SAFETY: `h` is a contiguous bf16 CPU tensor, only read while `hs` lives.
         let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
         let wv = Vec::<f32>::try_from(&w).unwrap();
         let mut q = vec![0u8; n * k];
@@ -588,6 +589,7 @@ mod tests {
         let h = Tensor::randn([5000, 37], (Kind::Float, tch::Device::Cpu)).to_kind(Kind::BFloat16);
         let w = Tensor::randn([37], (Kind::Float, tch::Device::Cpu));
         let want = h.to_kind(Kind::Float).mv(&w);
+        // SAFETY: `h` is a contiguous bf16 CPU tensor, only read while `hs` lives.
         let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
         let wv = Vec::<f32>::try_from(&w).unwrap();
         for threads in [1, 2] {
