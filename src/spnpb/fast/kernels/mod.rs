@@ -102,6 +102,7 @@ fn rows(data: &mut [u16], bias: &[f32]) {
 }
 
 /// AVX-512 F, BW and VL: what every hand-written AVX-512 function here is compiled for.
+#[cfg_attr(not(any(test, target_arch = "x86_64")), allow(dead_code))]
 pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -322,6 +323,7 @@ pub fn dot_rows_bf16_par(h: &[u16], w: &[f32], out: &mut [f32], threads: usize) 
 /// ≤ 0.004, about twice bf16's worst case near ±1).
 pub const H8_SCALE: f32 = 127.0;
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn has_vnni() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
