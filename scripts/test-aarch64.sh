@@ -7,7 +7,7 @@
 # driver, store, camera, eval, simulator: 61 of 96), and tests/mycobot_codec.rs. What is
 # only built: the SPNPB and CLIP tests (`spnpb::`, `vlm::`, tests/spnpb_core.rs): under
 # Debian 12's qemu-user 7.2 libtorch dies with SIGSEGV at its first operation (its CPU
-# detection reads the x86 host's /proc/cpuinfo, which qemu 7.2 passes through for aarch64),
+# detection has read the x86 host's /proc/cpuinfo and sysfs, which qemu 7.2 passes through),
 # so they run on a real aarch64 machine only (`make test-aarch64` there runs them natively).
 #
 # Environment: LIBTORCH_AARCH64 (default: <repo>/.libtorch/libtorch-aarch64),
