@@ -6,6 +6,7 @@ pub mod experiment;
 pub mod live;
 pub mod plot;
 pub mod report;
+pub mod results;
 pub mod run;
 pub mod seeds;
 
@@ -14,7 +15,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 pub use experiment::{Experiment, Instruction, State};
-pub use run::{run, EvalReport, EvalSettings};
+pub use results::{EvalReport, EvalSettings};
+pub use run::run;
 
 /// `gaze eval`: runs one of the paper's experiments in the simulator.
 #[derive(Debug, clap::Args)]
@@ -79,7 +81,7 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", report::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&run::Check> = report.checks.iter().filter(|c| !c.passed).collect();
+    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
     if !failed.is_empty() {
         bail!(
             "{} sanity check(s) failed: {}",
@@ -134,7 +136,7 @@ fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", live::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&run::Check> = report.checks.iter().filter(|c| !c.passed).collect();
+    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
     if !failed.is_empty() {
         bail!(
             "{} sanity check(s) failed: {}",

@@ -1,5 +1,5 @@
 //! The PB update's lane on AMX: the same forward and backward pass as the libtorch lane
-//! (`pb::Lane`), with the products in `kernels::amx` (weights packed once) and every
+//! (`pb_lanes::Lane`), with the products in `kernels::amx` (weights packed once) and every
 //! elementwise step fused into the products' epilogues. Used where the CPU has AMX-BF16.
 //!
 //! Buffers hold bf16 activations with K padded to whole tiles; their padding columns stay
@@ -11,7 +11,7 @@ use tch::Tensor;
 
 use super::kernels::amx::{self, a_stride, round_up, Aligned, PackedB};
 use super::kernels::avx512 as k;
-use super::Spnpb;
+use crate::spnpb::Spnpb;
 use crate::store::N_U;
 
 struct Layer {
@@ -132,7 +132,7 @@ impl AmxLane {
         }
     }
 
-    /// As `pb::Lane::pass`: forward and backward over `u.len() / N_U` rows; returns the loss
+    /// As `pb_lanes::Lane::pass`: forward and backward over `u.len() / N_U` rows; returns the loss
     /// sum and Σ_rows ∂L/∂z₁ (gradients scaled by `ic`).
     pub(super) fn pass(
         &mut self,
@@ -165,7 +165,7 @@ impl AmxLane {
         let last = w.layers.len();
         let mut total = 0.0;
         let mut acc = vec![0f32; w.np[0]];
-        // SAFETY (the products and epilogues below): AMX is available (the caller built
+        // SAFETY: (the products and epilogues below) AMX is available (the caller built
         // this lane only then); every A operand is one of this lane's buffers, padded to
         // whole blocks of rows and tiles of K with finite values; each epilogue writes rows
         // r0.. r0 + 32 of a buffer other than the one being read, within its padded size.

@@ -102,6 +102,7 @@ fn rows(data: &mut [u16], bias: &[f32]) {
 }
 
 /// AVX-512 F, BW and VL: what every hand-written AVX-512 function here is compiled for.
+#[cfg_attr(not(any(test, target_arch = "x86_64")), allow(dead_code))]
 pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -322,6 +323,7 @@ pub fn dot_rows_bf16_par(h: &[u16], w: &[f32], out: &mut [f32], threads: usize) 
 /// ≤ 0.004, about twice bf16's worst case near ±1).
 pub const H8_SCALE: f32 = 127.0;
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn has_vnni() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -538,6 +540,7 @@ mod tests {
             (Tensor::rand([n as i64, k as i64], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0).to_kind(Kind::BFloat16);
         let w = Tensor::randn([k as i64], (Kind::Float, tch::Device::Cpu)) * 0.05;
         let want = Vec::<f32>::try_from(h.to_kind(Kind::Float).mv(&w)).unwrap();
+        // SAFETY: `h` is a contiguous bf16 CPU tensor, only read while `hs` lives.
         let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
         let wv = Vec::<f32>::try_from(&w).unwrap();
         let mut q = vec![0u8; n * k];
@@ -588,6 +591,7 @@ mod tests {
         let h = Tensor::randn([5000, 37], (Kind::Float, tch::Device::Cpu)).to_kind(Kind::BFloat16);
         let w = Tensor::randn([37], (Kind::Float, tch::Device::Cpu));
         let want = h.to_kind(Kind::Float).mv(&w);
+        // SAFETY: `h` is a contiguous bf16 CPU tensor, only read while `hs` lives.
         let hs: &[u16] = unsafe { slice_of(&h, Kind::BFloat16) };
         let wv = Vec::<f32>::try_from(&w).unwrap();
         for threads in [1, 2] {
@@ -641,7 +645,15 @@ mod tests {
     /// The dispatching kernels (AVX-512 where the CPU has it) agree with the portable ones,
     /// at widths that leave row tails (100, 300 and 516 are not multiples of 16).
     #[test]
+    #[cfg_attr(not(target_arch = "x86_64"), ignore = "AVX-512 exists only on x86_64")]
     fn kernels_agree_with_portable_versions() {
+        if !has_avx512() {
+            crate::spnpb::fast::report_skipped(
+                "kernels_agree_with_portable_versions",
+                "no AVX-512 on this CPU: the dispatched kernels are the portable ones",
+            );
+            return;
+        }
         let rows = 37;
         for (seed, w) in [(1u32, 100usize), (2, 300), (3, 516), (4, 7)] {
             let z = bf16s(&noise(rows * w, 4.0, seed));
