@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use serde_json::Value;
 
-use super::{plot, run, EvalSettings, Experiment};
+use super::{plot, results, run, EvalSettings, Experiment};
 use crate::config::Config;
 
 /// The variants of the ablation, PB+ST first.
@@ -165,7 +165,7 @@ pub struct MultiReport {
     pub experiment: String,
     pub quick: bool,
     pub seeds: Vec<SeedEntry>,
-    pub machine: run::Machine,
+    pub machine: results::Machine,
     pub jobs: usize,
     pub wall_s: f64,
     pub cells: Vec<Cell>,
@@ -426,7 +426,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
         experiment: exp.name.clone(),
         quick,
         seeds,
-        machine: run::Machine::this(),
+        machine: results::Machine::this(),
         jobs,
         wall_s: 0.0,
         cells,

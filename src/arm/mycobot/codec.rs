@@ -710,7 +710,7 @@ impl Decoder {
     /// decide it); the caller should then read with a short timeout and call
     /// [`Decoder::quiet`] when it expires.
     pub fn awaiting_quiet(&self) -> bool {
-        matches!(self.candidate(), Candidate::Doubtful { .. })
+        matches!(self.candidate(), Candidate::Doubtful { .. } | Candidate::Stalled)
     }
 
     /// Drops everything buffered (after flushing the port before a request).
@@ -763,7 +763,10 @@ impl Decoder {
         }
         let total = len as usize + 3;
         if b.len() < total {
-            return Candidate::NeedMore;
+            // A cut-off frame followed by a whole one: the whole one starts inside the
+            // cut one's claimed length, which then waits for bytes that never come. Once
+            // the line is quiet the cut one is dropped and the whole one comes out.
+            return if whole_frame_inside(b) { Candidate::Stalled } else { Candidate::NeedMore };
         }
         if b[total - 1] != FOOTER {
             return Candidate::Skip(1, SkipReason::NoFooter);
@@ -789,6 +792,8 @@ impl Decoder {
                 total
             }
             Candidate::Doubtful { .. } => return None,
+            Candidate::Stalled if self.quiet => return self.skip(1, SkipReason::Ambiguous),
+            Candidate::Stalled => return None,
         };
         let b = &self.buf;
         let frame = Frame { cmd: b[3], payload: b[4..total - 1].to_vec() };
@@ -818,6 +823,20 @@ enum Candidate {
     Doubtful {
         total: usize,
     },
+    /// An incomplete frame with a whole, plausible frame inside it: dropped once the line
+    /// falls quiet.
+    Stalled,
+}
+
+/// Whether a whole, plausible frame starts after the header of the (incomplete) frame at
+/// the start of `b`.
+fn whole_frame_inside(b: &[u8]) -> bool {
+    (2..b.len().saturating_sub(4)).any(|j| {
+        b[j] == HEADER
+            && b[j + 1] == HEADER
+            && plausible_header(b[j + 2], b[j + 3])
+            && b.get(j + b[j + 2] as usize + 2) == Some(&FOOTER)
+    })
 }
 
 /// How other plausible frames overlap the well-formed candidate `b[..total]`.
