@@ -277,9 +277,9 @@ pub fn interval_bars_png(
     let live = || bars.iter().filter(|b| b.mean.is_finite());
     let dots = |b: &&IntervalBar| b.dots.clone().into_iter().filter(|d| d.is_finite());
     let top =
-        live().flat_map(|b| [Some(b.mean), finite(b.hi)].into_iter().flatten().chain(dots(&b))).fold(0.0_f64, f64::max);
+        live().flat_map(|b| [Some(b.mean), finite(b.hi)].into_iter().flatten().chain(dots(b))).fold(0.0_f64, f64::max);
     let bottom = live()
-        .flat_map(|b| [Some(b.mean), finite(b.lo).filter(|_| b.mean < 0.0)].into_iter().flatten().chain(dots(&b)))
+        .flat_map(|b| [Some(b.mean), finite(b.lo).filter(|_| b.mean < 0.0)].into_iter().flatten().chain(dots(b)))
         .fold(0.0_f64, f64::min);
     let (y0, y1) = if top - bottom > 0.0 {
         let span = top - bottom;

@@ -271,14 +271,23 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
+/// (state, variant).
+type Key = (String, String);
+/// (seed, object): the unit of the intervals.
+type Unit = (u64, String);
+
+/// One seed's online update: (seed, ends near an expected p_k, final distance, nearest
+/// trained p_k).
+type OnlineEnd = (u64, bool, Option<f64>, String);
+
 /// Aggregates the seeds' `results.json` (as values).
 pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], jobs: usize) -> Result<MultiReport> {
     // (state, variant) -> (seed, object) -> errors
-    let mut errors: BTreeMap<(String, String), BTreeMap<(u64, String), Vec<f64>>> = BTreeMap::new();
-    let mut nearest_hits: BTreeMap<(String, String), (usize, usize)> = BTreeMap::new();
+    let mut errors: BTreeMap<Key, BTreeMap<Unit, Vec<f64>>> = BTreeMap::new();
+    let mut nearest_hits: BTreeMap<Key, (usize, usize)> = BTreeMap::new();
     let mut seeds = Vec::new();
     let mut maps = Vec::new();
-    let mut online: BTreeMap<(String, String), Vec<(u64, bool, Option<f64>, String)>> = BTreeMap::new();
+    let mut online: BTreeMap<Key, Vec<OnlineEnd>> = BTreeMap::new();
     for (seed, v, reused) in runs {
         let control = v.get("control").and_then(Value::as_array).context("results.json without control runs")?;
         for c in control {
@@ -329,7 +338,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
     }
 
     // Unit means: (state, variant) -> (seed, object) -> mean error.
-    let units: BTreeMap<(String, String), BTreeMap<(u64, String), f64>> = errors
+    let units: BTreeMap<Key, BTreeMap<Unit, f64>> = errors
         .iter()
         .map(|(k, m)| (k.clone(), m.iter().map(|(u, e)| (u.clone(), e.iter().sum::<f64>() / e.len() as f64)).collect()))
         .collect();
@@ -371,7 +380,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
                     continue;
                 };
                 let diffs: Vec<f64> = a.iter().filter_map(|(u, ea)| b.get(u).map(|eb| eb - ea)).collect();
-                let seed_mean = |m: &BTreeMap<(u64, String), f64>, s: u64| {
+                let seed_mean = |m: &BTreeMap<Unit, f64>, s: u64| {
                     let v: Vec<f64> = m.iter().filter(|((x, _), _)| *x == s).map(|(_, e)| *e).collect();
                     v.iter().sum::<f64>() / v.len().max(1) as f64
                 };
@@ -542,33 +551,11 @@ pub fn markdown(r: &MultiReport) -> String {
         r.wall_s
     );
     let _ = writeln!(s, "## Error per state and variant, mm\n");
-    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
     let mut states: Vec<String> = r.cells.iter().map(|c| c.state.clone()).collect();
     states.dedup();
-    for st in &states {
-        let row: Vec<String> = VARIANTS
-            .iter()
-            .map(|v| {
-                r.cells.iter().find(|c| &c.state == st && c.variant == *v).map(|c| iv(&c.error_mm)).unwrap_or_default()
-            })
-            .collect();
-        let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
-    }
+    variant_table(&mut s, r, &states, |c| iv(&c.error_mm));
     let _ = writeln!(s, "\nLine of sight nearest a target (every instruction of every seed):\n");
-    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
-    for st in &states {
-        let row: Vec<String> = VARIANTS
-            .iter()
-            .map(|v| {
-                r.cells
-                    .iter()
-                    .find(|c| &c.state == st && c.variant == *v)
-                    .map(|c| format!("{:.1} %", 100.0 * c.nearest_is_target))
-                    .unwrap_or_default()
-            })
-            .collect();
-        let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
-    }
+    variant_table(&mut s, r, &states, |c| format!("{:.1} %", 100.0 * c.nearest_is_target));
     let _ = writeln!(s, "\n### Per object (mean over seeds), mm\n");
     for st in &states {
         let objects: Vec<String> = r
@@ -693,6 +680,19 @@ pub fn markdown(r: &MultiReport) -> String {
         );
     }
     s
+}
+
+/// A table of one figure per state (rows) and variant (columns).
+fn variant_table(s: &mut String, r: &MultiReport, states: &[String], figure: impl Fn(&Cell) -> String) {
+    use std::fmt::Write;
+    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+    for st in states {
+        let row: Vec<String> = VARIANTS
+            .iter()
+            .map(|v| r.cells.iter().find(|c| &c.state == st && c.variant == *v).map(&figure).unwrap_or_default())
+            .collect();
+        let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
+    }
 }
 
 fn seed_span(seeds: &[u64]) -> String {
