@@ -81,13 +81,14 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", report::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
+    fail_on(&report.checks)
+}
+
+/// Fails, naming them, when sanity checks did not hold.
+fn fail_on(checks: &[results::Check]) -> Result<()> {
+    let failed: Vec<&str> = checks.iter().filter(|c| !c.passed).map(|c| c.name.as_str()).collect();
     if !failed.is_empty() {
-        bail!(
-            "{} sanity check(s) failed: {}",
-            failed.len(),
-            failed.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join("; ")
-        );
+        bail!("{} sanity check(s) failed: {}", failed.len(), failed.join("; "));
     }
     Ok(())
 }
@@ -136,13 +137,5 @@ fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     })?;
     println!("{}", live::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
-    let failed: Vec<&results::Check> = report.checks.iter().filter(|c| !c.passed).collect();
-    if !failed.is_empty() {
-        bail!(
-            "{} sanity check(s) failed: {}",
-            failed.len(),
-            failed.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join("; ")
-        );
-    }
-    Ok(())
+    fail_on(&report.checks)
 }
