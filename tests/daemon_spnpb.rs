@@ -179,6 +179,42 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     assert_eq!(a["p"], b["p"], "E0-B0: {a}; E2-B1: {b}");
     assert_eq!(a["source"], "default", "{a}");
 
+    // A look that arrives the moment the model is active takes the arm from the exploration
+    // that estimates p; its views are evidence too, and p is still estimated.
+    {
+        let _ = std::fs::remove_file(cfg.model.dir.join("bootstrap.pb.json"));
+        let mut c = cfg.clone();
+        c.sim.env = "E1".into();
+        let parts = gaze::service::build_parts(&c).unwrap();
+        let d = rt.block_on(Daemon::start(c, parts)).unwrap();
+        let url = d.url();
+        let start = Instant::now();
+        while !http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json::<Value>().unwrap()
+            ["model"]
+            .is_string()
+        {
+            assert!(start.elapsed() < Duration::from_secs(30), "no model after a restart");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let mut r = http
+            .post(&format!("{url}/api/v1/look"))
+            .header("content-type", "application/json")
+            .send_json(json!({"instruction": "find the mug"}))
+            .unwrap();
+        assert_eq!(r.status(), 200, "{:?}", r.body_mut().read_to_string());
+        let pb = loop {
+            let pb: Value = http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json().unwrap();
+            let source = pb["source"].as_str().unwrap_or_default().to_string();
+            if source.starts_with("estimated:") || source.starts_with("evidence:") {
+                break pb;
+            }
+            assert!(start.elapsed() < Duration::from_secs(120), "p was never estimated after an early look: {pb}");
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        eprintln!("p after a look at once: {pb}");
+        rt.block_on(d.stop()).unwrap();
+    }
+
     // With one attempt and another room's p, a view that misses is reported as a miss.
     let mut c = cfg.clone();
     c.spnpb.control.max_attempts = 1;

@@ -94,6 +94,10 @@ pub struct LookRecord {
     pub framed: bool,
     /// Whether the first attempt's view was framed (the open-loop result).
     pub open_loop_framed: bool,
+    /// Whether the first attempt's line of sight passed nearest the target, with no share
+    /// rule: the eval's offline "nearest is target" criterion, for a like-for-like
+    /// comparison of the open loop.
+    pub open_loop_nearest: bool,
     /// Distance from the target to the camera's line of sight, mm, at the end and at the
     /// first attempt.
     pub error_mm: f64,
@@ -162,6 +166,11 @@ pub struct SeedSummary {
     /// the open-loop share of those.
     pub framed_settled: f64,
     pub open_loop_settled: f64,
+    /// The eval's criterion on the open loop: the first attempt's line of sight nearest the
+    /// target, over the settled looks, and over the settled looks in the states the eval's
+    /// ablation tests (E0-B1, E1-B0, E2-B1).
+    pub open_loop_nearest_settled: f64,
+    pub open_loop_nearest_eval_states: f64,
     pub mean_attempts: f64,
     pub max_attempts: usize,
     /// Planning compute per attempt, ms: median, 90th percentile, most.
@@ -365,6 +374,7 @@ async fn look(
         res.attempts.iter().map(|a| judged(a.seen_at_s).context("no frame of an attempt")).collect::<Result<_>>()?;
     drop(frames);
     let pk = state_pk(&r.core, state).unwrap_or_default();
+    let open_loop_nearest = per[0].2 == target;
     Ok(LookRecord {
         seed,
         start: start_k,
@@ -374,6 +384,7 @@ async fn look(
         target,
         framed: end.0,
         open_loop_framed: per[0].0,
+        open_loop_nearest,
         error_mm: end.1,
         open_loop_error_mm: per[0].1,
         nearest: end.2,
@@ -519,6 +530,13 @@ fn summarize(seed: u64, o: &SeedOut, wall_s: f64) -> SeedSummary {
         open_loop_framed: share(l.iter().filter(|r| r.open_loop_framed).count(), n),
         framed_settled: share(settled.iter().filter(|r| r.framed).count(), settled.len()),
         open_loop_settled: share(settled.iter().filter(|r| r.open_loop_framed).count(), settled.len()),
+        open_loop_nearest_settled: share(settled.iter().filter(|r| r.open_loop_nearest).count(), settled.len()),
+        open_loop_nearest_eval_states: {
+            let eval_states = Experiment::basic().control;
+            let in_eval: Vec<&&LookRecord> =
+                settled.iter().filter(|r| eval_states.iter().any(|e| e.name == r.state)).collect();
+            share(in_eval.iter().filter(|r| r.open_loop_nearest).count(), in_eval.len())
+        },
         mean_attempts: l.iter().map(|r| r.attempts as f64).sum::<f64>() / n.max(1) as f64,
         max_attempts: l.iter().map(|r| r.attempts).max().unwrap_or(0),
         compute_ms: {
@@ -657,17 +675,19 @@ pub fn markdown(r: &LiveReport) -> String {
         r.machine.cores,
         r.wall_s
     ));
-    s.push_str("## Per seed\n\n| seed | looks | framed | open loop (1st attempt) | framed > 10 looks after a switch (open loop) | mean attempts | most attempts | plan ms: median / p90 / max | mean error, mm | recovered ≤ 10 looks | p near p_k ≤ 200 samples | found = truth |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str("## Per seed\n\n| seed | looks | framed | open loop (1st attempt) | framed > 10 looks after a switch (open loop) | open loop nearest the target, settled (in E0-B1/E1-B0/E2-B1) | mean attempts | most attempts | plan ms: median / p90 / max | mean error, mm | recovered ≤ 10 looks | p near p_k ≤ 200 samples | found = truth |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let rows = r.seeds.iter().map(|x| (x.seed.to_string(), x)).chain(std::iter::once(("all".to_string(), &r.overall)));
     for (label, x) in rows {
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} ({}) | {:.2} | {} | {:.1} / {:.1} / {:.1} | {:.0} | {}/{} | {}/{} | {} |\n",
+            "| {} | {} | {} | {} | {} ({}) | {} ({}) | {:.2} | {} | {:.1} / {:.1} / {:.1} | {:.0} | {}/{} | {}/{} | {} |\n",
             label,
             x.looks,
             pct(x.framed),
             pct(x.open_loop_framed),
             pct(x.framed_settled),
             pct(x.open_loop_settled),
+            pct(x.open_loop_nearest_settled),
+            pct(x.open_loop_nearest_eval_states),
             x.mean_attempts,
             x.max_attempts,
             x.compute_ms[0],

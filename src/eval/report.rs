@@ -32,7 +32,7 @@ pub fn markdown(r: &EvalReport) -> String {
     let _ = writeln!(
         s,
         "Training: at most {} epochs, batch {}, Adam lr {} (p_k: {}), {:.0} % held out for early stopping \
-         (patience {}). Online update: N_max {}, N_thre {}, {} epochs per update, momentum SGD lr {} μ {}. \
+         (patience {}, on the held-out {}). Online update: N_max {}, N_thre {}, {} epochs per update, momentum SGD lr {} μ {}. \
          Controller: N_init {}, {} rates up to {}, {} epochs, C_τ {}.\n",
         st.train.max_epochs,
         st.train.batch_size,
@@ -40,6 +40,10 @@ pub fn markdown(r: &EvalReport) -> String {
         st.train.pb_learning_rate,
         st.train.val_fraction * 100.0,
         st.train.patience,
+        match st.train.stop_on {
+            crate::spnpb::StopOn::MeanError => "error of the mean",
+            crate::spnpb::StopOn::Loss => "loss",
+        },
         st.pb.n_max,
         st.pb.n_thre,
         st.pb.epochs,

@@ -348,6 +348,23 @@ async fn estimate_p(core: &Arc<Core>) {
         tracing::warn!("exploring to estimate p: {e}");
         return;
     }
+    // The exploration gives way to looks, and their views are evidence too: when it gave
+    // way before the buffer held its poses, wait (bounded) for the looks to end and for
+    // their samples to reach the buffer, so that the estimate has something to go on.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(seconds.max(30.0));
+    loop {
+        let pb = core.brain.view().pb;
+        let idle = !core.motion.busy();
+        if pb.buffer_poses >= poses || (idle && pb.buffer_poses > 0) || tokio::time::Instant::now() >= deadline {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    let source = core.brain.view().pb.source;
+    if source.starts_with("evidence:") || source == "reset" || source == "restored" {
+        tracing::info!("p was set meanwhile ({source}); no estimate needed");
+        return;
+    }
     match core.brain.call(|b| b.estimate_pb()).await {
         Ok(Ok(Some(j))) => {
             tracing::info!("p estimated from {poses} poses: the p_k of trial {} ({:?})", j.trial, j.p);

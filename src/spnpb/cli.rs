@@ -12,8 +12,9 @@ use crate::store::Store;
 /// Arguments of `gaze train`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Dataset store folder: the trials the daemon recorded (`<model.dir>/dataset`, e.g.
-    /// models/dataset), or one `gaze eval` wrote (reports/<experiment>/dataset).
+    /// The trials to train on: a dataset store folder (what the daemon recorded,
+    /// `<model.dir>/dataset`, e.g. models/dataset) or a dataset file `gaze eval` wrote
+    /// (reports/<experiment>/dataset.safetensors).
     #[arg(long)]
     pub data: PathBuf,
     /// Checkpoint to write, e.g. models/basic.safetensors.
@@ -74,14 +75,26 @@ pub fn config_from_args(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
     Ok(cfg)
 }
 
-/// Runs `gaze train`: loads the store, trains with a progress bar and a loss line per
-/// epoch, prints the learned p_k per trial, writes the checkpoint.
-pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
-    let cfg = config_from_args(&args)?;
-    if !(1..=64).contains(&args.threads) {
-        anyhow::bail!("--threads must be within 1–64");
+/// Reads `--data` (a store folder or a `.safetensors` dataset file) and keeps `--trials`.
+fn load_data(args: &TrainArgs) -> anyhow::Result<crate::store::Dataset> {
+    let names: Vec<&str> = args.trials.iter().map(String::as_str).collect();
+    if args.data.is_file() {
+        let all = crate::store::Dataset::read_safetensors(&args.data)
+            .with_context(|| format!("cannot read the dataset file {}", args.data.display()))?;
+        if names.is_empty() {
+            return Ok(all);
+        }
+        let trials = names
+            .iter()
+            .map(|n| {
+                all.trials.iter().find(|t| t.name == *n).cloned().with_context(|| {
+                    let known: Vec<&str> = all.trials.iter().map(|t| t.name.as_str()).collect();
+                    format!("{} has no trial {n:?} (it has {})", args.data.display(), known.join(", "))
+                })
+            })
+            .collect::<anyhow::Result<_>>()?;
+        return Ok(crate::store::Dataset { n_v: all.n_v, trials });
     }
-    tch::set_num_threads(args.threads as i32);
     let (store, report) =
         Store::open(&args.data).with_context(|| format!("cannot open the dataset store {}", args.data.display()))?;
     for t in &report.torn {
@@ -93,12 +106,18 @@ pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
     for (p, why) in &report.skipped {
         eprintln!("warning: skipped {}: {why}", p.display());
     }
-    let data = if args.trials.is_empty() {
-        store.dataset()
-    } else {
-        let names: Vec<&str> = args.trials.iter().map(String::as_str).collect();
-        store.select(&names)?
-    };
+    Ok(if names.is_empty() { store.dataset() } else { store.select(&names)? })
+}
+
+/// Runs `gaze train`: loads the store, trains with a progress bar and a loss line per
+/// epoch, prints the learned p_k per trial, writes the checkpoint.
+pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
+    let cfg = config_from_args(&args)?;
+    if !(1..=64).contains(&args.threads) {
+        anyhow::bail!("--threads must be within 1–64");
+    }
+    tch::set_num_threads(args.threads as i32);
+    let data = load_data(&args)?;
     if !args.quiet {
         println!(
             "training {} on {} samples in {} trials (N_v = {}), up to {} epochs",
@@ -117,7 +136,8 @@ pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} epochs  {elapsed_precise}  {msg}").expect("valid template"),
     );
     let trained = train(&data, &cfg, |r| {
-        let val = r.val_loss.map_or(String::new(), |v| format!("  held-out {v:.5}"));
+        let val = r.val_loss.map_or(String::new(), |v| format!("  held-out {v:.5}"))
+            + &r.val_mean_error.map_or(String::new(), |v| format!("  mean error {v:.5}"));
         if !terminal && !args.quiet && (r.epoch == 1 || r.epoch % 10 == 0) {
             println!("epoch {:4}/{}  train {:.5}{val}", r.epoch, cfg.max_epochs, r.train_loss);
         }

@@ -36,7 +36,7 @@ pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, S
 pub use net::{gaussian_nll, LN_2PI};
 pub use online::OnlineModel;
 pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
-pub use train::{train, EpochReport, TrainConfig, TrainedModel};
+pub use train::{train, EpochReport, StopOn, TrainConfig, TrainedModel};
 
 use crate::store::{N_TAU, N_U};
 

@@ -37,6 +37,9 @@ pub struct TrainConfig {
     /// Stop after this many epochs without a held-out improvement of `min_delta`; the best
     /// epoch's weights and PB are kept. Default 30.
     pub patience: usize,
+    /// What early stopping watches on the held-out split, and so which epoch is kept.
+    /// Default `mean_error`; see [`StopOn`].
+    pub stop_on: StopOn,
     /// Smallest held-out loss decrease that counts as an improvement. Default 1e-4.
     pub min_delta: f64,
     /// Seed of weight initialization, the held-out split and shuffling. Default 0.
@@ -61,6 +64,7 @@ impl Default for TrainConfig {
             pb_learning_rate: 1e-2,
             val_fraction: 0.1,
             patience: 30,
+            stop_on: StopOn::MeanError,
             min_delta: 1e-4,
             seed: 0,
             precision: super::PbPrecision::Bf16,
@@ -89,6 +93,24 @@ impl TrainConfig {
     }
 }
 
+/// The held-out figure early stopping watches.
+///
+/// Training always minimizes the paper's loss (the Gaussian NLL with ST, the squared error
+/// without). The held-out NLL is a poor guide to the epoch to keep: on the held-out poses
+/// the variance head turns overconfident long before the mean stops improving, so the NLL
+/// bottoms out early (epochs 10–60 on the basic experiment's training trials, seeds 0, 21,
+/// 22, 23) while the held-out error of the mean ŝ still falls for 100–200 epochs. View
+/// control uses ŝ alone. At `--quick` seed 22 the NLL kept epoch 10 (held-out mean error
+/// 0.995, against 0.971 at epoch 150) and PB+ST framed worse than random joints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopOn {
+    /// The held-out squared error of the predicted mean ŝ (the default).
+    MeanError,
+    /// The held-out training loss (NLL with ST): what gaze did before.
+    Loss,
+}
+
 /// What one epoch did.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EpochReport {
@@ -99,10 +121,21 @@ pub struct EpochReport {
     pub train_loss: f64,
     /// Held-out loss after the epoch (`None` without a held-out split).
     pub val_loss: Option<f64>,
-    /// Best held-out loss so far.
+    /// Held-out loss of the best epoch so far (by `stop_on`: the epoch that would be kept).
     pub best_val_loss: Option<f64>,
+    /// Held-out mean squared error of the predicted mean ŝ alone (what view control uses;
+    /// for the variants without ST it equals `val_loss`).
+    pub val_mean_error: Option<f64>,
     /// Time since training started.
     pub elapsed: Duration,
+}
+
+/// The epoch early stopping would keep, with its weights and PB.
+struct Best {
+    watched: f64,
+    val_loss: f64,
+    epoch: usize,
+    snap: HashMap<String, Tensor>,
 }
 
 /// The result of [`train`].
@@ -226,7 +259,7 @@ pub fn train(
     let n_train = train_rows.len();
     let mut order: Vec<i64> = (0..n_train as i64).collect();
     let mut history = Vec::new();
-    let mut best: Option<(f64, usize, HashMap<String, Tensor>)> = None;
+    let mut best: Option<Best> = None;
     let mut stopped_early = false;
     for epoch in 1..=cfg.max_epochs {
         order.shuffle(&mut rng);
@@ -247,18 +280,26 @@ pub fn train(
                 "training diverged at epoch {epoch} (loss {train_loss}); lower learning_rate"
             )));
         }
-        let val_loss = va.as_ref().map(|va| {
+        let held_out = va.as_ref().map(|va| {
             let _g = tch::no_grad_guard();
             let x = input(&cfg.net, &va.u, pb.as_ref(), &va.trial);
-            net::loss(&cfg.net, &net.forward(&x), &va.s).double_value(&[])
+            let out = net.forward(&x);
+            let (mean, _) = net::split_output(&cfg.net, &out, va.s.size()[1]);
+            let mean_error = (mean - &va.s).square().mean(Kind::Float).double_value(&[]);
+            (net::loss(&cfg.net, &out, &va.s).double_value(&[]), mean_error)
         });
+        let val_loss = held_out.map(|h| h.0);
         let mut stop = false;
-        if let Some(vl) = val_loss {
-            let improved = best.as_ref().is_none_or(|(b, _, _)| vl < b - cfg.min_delta);
+        if let Some((vl, me)) = held_out {
+            let watched = match cfg.stop_on {
+                StopOn::MeanError => me,
+                StopOn::Loss => vl,
+            };
+            let improved = best.as_ref().is_none_or(|b| watched < b.watched - cfg.min_delta);
             if improved {
                 let snap = vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect();
-                best = Some((vl, epoch, snap));
-            } else if epoch - best.as_ref().map_or(0, |b| b.1) >= cfg.patience {
+                best = Some(Best { watched, val_loss: vl, epoch, snap });
+            } else if epoch - best.as_ref().map_or(0, |b| b.epoch) >= cfg.patience {
                 stop = true;
             }
         }
@@ -267,7 +308,8 @@ pub fn train(
             max_epochs: cfg.max_epochs,
             train_loss,
             val_loss,
-            best_val_loss: best.as_ref().map(|b| b.0),
+            best_val_loss: best.as_ref().map(|b| b.val_loss),
+            val_mean_error: held_out.map(|h| h.1),
             elapsed: start.elapsed(),
         };
         history.push(report.clone());
@@ -278,12 +320,12 @@ pub fn train(
         }
     }
     let best_epoch = match &best {
-        Some((_, e, snap)) => {
+        Some(b) => {
             let _g = tch::no_grad_guard();
             for (k, mut v) in vs.variables() {
-                v.copy_(&snap[&k]);
+                v.copy_(&b.snap[&k]);
             }
-            *e
+            b.epoch
         }
         None => history.len(),
     };
