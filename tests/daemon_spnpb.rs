@@ -189,8 +189,7 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
         let d = rt.block_on(Daemon::start(c, parts)).unwrap();
         let url = d.url();
         let start = Instant::now();
-        while !http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json::<Value>().unwrap()
-            ["model"]
+        while !http.get(&format!("{url}/api/v1/pb")).call().unwrap().body_mut().read_json::<Value>().unwrap()["model"]
             .is_string()
         {
             assert!(start.elapsed() < Duration::from_secs(30), "no model after a restart");

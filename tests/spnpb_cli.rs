@@ -36,6 +36,18 @@ fn train_cli_writes_a_loadable_checkpoint() {
     train_cli(a).unwrap();
     let m = Spnpb::load(dir.path().join("st.safetensors")).unwrap();
     assert_eq!((m.n_p(), m.pb_table().names.len()), (0, 2));
+
+    // The dataset file `gaze eval` writes trains too, with --trials picking from it.
+    let file = dir.path().join("dataset.safetensors");
+    SyntheticWorld::new(8).dataset(&[("E0-B0", -1.0), ("E1-B1", 1.0)], 60, 1).write_safetensors(&file).unwrap();
+    let mut a = args(&file, &dir.path().join("from-file.safetensors"));
+    a.trials = vec!["E1-B1".into()];
+    train_cli(a).unwrap();
+    assert_eq!(Spnpb::load(dir.path().join("from-file.safetensors")).unwrap().pb_table().names, ["E1-B1"]);
+    let mut a = args(&file, &dir.path().join("x.safetensors"));
+    a.trials = vec!["E9-B9".into()];
+    let err = format!("{:#}", train_cli(a).unwrap_err());
+    assert!(err.contains("has no trial \"E9-B9\"") && err.contains("E0-B0, E1-B1"), "{err}");
 }
 
 #[test]

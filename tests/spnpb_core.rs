@@ -3,8 +3,8 @@
 use gaze::arm::JointLimits;
 use gaze::spnpb::synthetic::SyntheticWorld;
 use gaze::spnpb::{
-    gaussian_nll, train, ControlConfig, ControlMethod, PbConfig, PbUpdater, ScreenPrecision, Spnpb, TrainConfig,
-    ViewController,
+    gaussian_nll, train, ControlConfig, ControlMethod, EpochReport, PbConfig, PbUpdater, ScreenPrecision, Spnpb,
+    StopOn, TrainConfig, ViewController,
 };
 use rand::SeedableRng;
 use std::sync::OnceLock;
@@ -23,7 +23,8 @@ fn quick_cfg() -> TrainConfig {
     // Patience 40: with 20, early stopping sometimes kept an under-trained model (held-out
     // NLL −0.39 to −0.59 against −0.69 to −0.76) whose landscape led the update from p = 0
     // to the box's edge: measured over training seeds 0–7 × both trials, 1 recovery in 16
-    // missed with patience 20, none with 40.
+    // missed with patience 20, none with 40 (measured when early stopping watched the NLL;
+    // it now watches the error of the mean, and the tests below still hold).
     TrainConfig { max_epochs: 150, batch_size: 100, patience: 40, ..TrainConfig::default() }
 }
 
@@ -98,6 +99,25 @@ fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
         assert_eq!(nearest, name, "p = {p:?} is nearest to {nearest} (d = {d}); table {t:?}");
         assert!(d < 0.25 * dist, "p = {p:?} is {d} from {name}'s p_k, the two p_k are {dist} apart");
         assert_eq!(up.trajectory().len(), 50);
+    }
+}
+
+#[test]
+fn early_stopping_keeps_the_epoch_its_criterion_prefers() {
+    let data = world().dataset(&TWO, 200, 3);
+    for stop_on in [StopOn::MeanError, StopOn::Loss] {
+        let cfg = TrainConfig { max_epochs: 60, batch_size: 100, patience: 8, stop_on, ..TrainConfig::default() };
+        let t = train(&data, &cfg, |_| {}).unwrap();
+        let watched = |r: &EpochReport| match stop_on {
+            StopOn::MeanError => r.val_mean_error.unwrap(),
+            StopOn::Loss => r.val_loss.unwrap(),
+        };
+        let kept = watched(&t.history[t.best_epoch - 1]);
+        let least = t.history.iter().map(watched).fold(f64::INFINITY, f64::min);
+        assert!(kept <= least + cfg.min_delta, "{stop_on:?}: kept epoch {} at {kept}, least {least}", t.best_epoch);
+        assert_eq!(t.history.last().unwrap().best_val_loss, t.history[t.best_epoch - 1].val_loss);
+        // ŝ's held-out error is the NLL's own figure without ST; with ST it is separate.
+        assert!(t.history.iter().all(|r| r.val_mean_error.is_some_and(f64::is_finite)));
     }
 }
 

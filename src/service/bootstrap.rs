@@ -322,6 +322,10 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
 /// With no p stored for the active model, p is estimated from a short exploration: the
 /// PB updater's evidence rule jumps to the trained p_k that explains the views best, and
 /// the normal update goes on from there (`model.estimate_poses` poses; 0 skips it).
+///
+/// The exploration gives way to looks, whose views are evidence too. When a look took the
+/// arm before the buffer held the poses, the estimate waits (bounded) for the looks to end
+/// and explores the poses still missing, at most three times.
 async fn estimate_p(core: &Arc<Core>) {
     let poses = core.cfg.model.estimate_poses;
     let view = core.brain.view();
@@ -329,51 +333,66 @@ async fn estimate_p(core: &Arc<Core>) {
         return;
     }
     tracing::info!("no p is stored for model {:?}: exploring {poses} poses to estimate it", view.model);
-    let id = core.jobs.create(JobKind::Explore, format!("estimate p from {poses} poses"));
-    let seconds = core.cfg.service.max_explore_s.min(10.0 * poses as f64);
-    loop {
-        let job = MotionJob::Explore { id, seconds, trial: None, max_targets: Some(poses) };
-        // It gives way to the first look: that look's views are evidence too.
-        match core.motion.submit_yielding(id, seconds, job) {
-            Ok(()) => break,
-            Err(ServiceError::Busy(_)) => tokio::time::sleep(Duration::from_millis(200)).await,
-            Err(e) => {
-                tracing::warn!("could not explore to estimate p: {e}");
-                core.jobs.failed(id, e.code(), e.to_string());
-                return;
-            }
-        }
-    }
-    if let Err(e) = wait_job(core, id).await {
-        tracing::warn!("exploring to estimate p: {e}");
-        return;
-    }
-    // The exploration gives way to looks, and their views are evidence too: when it gave
-    // way before the buffer held its poses, wait (bounded) for the looks to end and for
-    // their samples to reach the buffer, so that the estimate has something to go on.
-    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(seconds.max(30.0));
-    loop {
+    for round in 0..3 {
         let pb = core.brain.view().pb;
-        let idle = !core.motion.busy();
-        if pb.buffer_poses >= poses || (idle && pb.buffer_poses > 0) || tokio::time::Instant::now() >= deadline {
+        if pb.source.starts_with("evidence:") || pb.source == "reset" || pb.source == "restored" {
+            tracing::info!("p was set meanwhile ({}); no estimate needed", pb.source);
+            return;
+        }
+        let missing = poses.saturating_sub(pb.buffer_poses);
+        if missing == 0 {
             break;
         }
-        tokio::time::sleep(Duration::from_millis(250)).await;
-    }
-    let source = core.brain.view().pb.source;
-    if source.starts_with("evidence:") || source == "reset" || source == "restored" {
-        tracing::info!("p was set meanwhile ({source}); no estimate needed");
-        return;
+        if round > 0 {
+            tracing::info!("a look took the arm from the exploration; exploring {missing} more poses");
+        }
+        if !explore_for_estimate(core, missing).await {
+            return;
+        }
+        // Wait for looks that took the arm, and for their samples to reach the buffer.
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+        while core.motion.busy() && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
     }
     match core.brain.call(|b| b.estimate_pb()).await {
         Ok(Ok(Some(j))) => {
-            tracing::info!("p estimated from {poses} poses: the p_k of trial {} ({:?})", j.trial, j.p);
+            let n = core.brain.view().pb.buffer_poses;
+            tracing::info!("p estimated from {n} poses: the p_k of trial {} ({:?})", j.trial, j.p);
             core.events.send(Event::PbJumped { trial: j.trial, p: j.p, loss: j.loss_after });
         }
         Ok(Ok(None)) => tracing::warn!("no samples from the exploration: p stays at {:?}", core.brain.view().pb.p),
         Ok(Err(e)) => tracing::warn!("estimating p: {e}"),
         Err(e) => tracing::warn!("estimating p: {e}"),
     }
+}
+
+/// Runs one yielding exploration of `poses` poses and waits for it. False when it could
+/// not run at all.
+async fn explore_for_estimate(core: &Arc<Core>, poses: usize) -> bool {
+    let id = core.jobs.create(JobKind::Explore, format!("estimate p from {poses} poses"));
+    let seconds = core.cfg.service.max_explore_s.min(10.0 * poses as f64);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+    loop {
+        let job = MotionJob::Explore { id, seconds, trial: None, max_targets: Some(poses) };
+        match core.motion.submit_yielding(id, seconds, job) {
+            Ok(()) => break,
+            Err(ServiceError::Busy(_)) if tokio::time::Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(200)).await
+            }
+            Err(e) => {
+                tracing::warn!("could not explore to estimate p: {e}");
+                core.jobs.failed(id, e.code(), e.to_string());
+                return false;
+            }
+        }
+    }
+    if let Err(e) = wait_job(core, id).await {
+        tracing::warn!("exploring to estimate p: {e}");
+        return false;
+    }
+    true
 }
 
 /// Records one bootstrap trial of random motion in a simulated copy of the room on a
