@@ -1,12 +1,17 @@
 # gaze in a container, for x86_64 and aarch64 (a Raspberry Pi 4/5, a Jetson):
 #
 #   docker buildx build --platform linux/amd64,linux/arm64 -t gaze .
+#   docker run -d -p 8080:8080 -e GAZE_SERVER__TOKEN=<a long secret> -v gaze:/var/lib/gaze gaze
 #
 # libtorch comes from scripts/install-libtorch.sh, the installer the README's set-up uses
-# (PyPI wheels, hash-pinned), for the platform being built. NOT built or tested in this
-# project's CI: its machines have no Docker engine.
+# (PyPI wheels, hash-pinned), for the platform being built. The runtime file set is
+# scripts/runtime-root.sh's, which scripts/check-container.sh also builds and starts (with
+# this file's ENV, USER and CMD) on machines without a Docker engine. The image itself is
+# not built in this project's CI: its machines have no Docker engine.
 FROM rust:1.95-bookworm AS build
-RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip \
+# python3-pip: the libtorch installer; libclang-dev: bindgen for the v4l feature (webcams).
+# hadolint ignore=DL3008
+RUN apt-get update && apt-get install -y --no-install-recommends python3 python3-pip libclang-dev \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY scripts/install-libtorch.sh scripts/install-libtorch.sh
@@ -14,15 +19,28 @@ RUN GAZE_LIBTORCH_DIR=/opt/libtorch GAZE_WHEEL_CACHE=/tmp/wheels bash scripts/in
  && rm -rf /tmp/wheels
 ENV LIBTORCH=/opt/libtorch
 COPY . .
-RUN cargo build --release --locked
+# The `dist` profile: release without debug info, stripped.
+RUN cargo build --profile dist --locked --features v4l \
+ && bash scripts/runtime-root.sh target/dist/gaze /opt/libtorch/lib /rootfs
 
 FROM debian:bookworm-slim
-COPY --from=build /opt/libtorch/lib /opt/libtorch/lib
-COPY --from=build /src/target/release/gaze /usr/local/bin/gaze
-COPY --from=build /src/config /etc/gaze/config
-COPY --from=build /src/web /usr/share/gaze/web
+COPY --from=build /rootfs/ /
+# An unprivileged user; dialout (20) opens the arm's serial port, video (44) the webcam.
+RUN groupadd --system --gid 10001 gaze \
+ && useradd --system --uid 10001 --gid 10001 --groups dialout,video --no-create-home \
+      --home-dir /var/lib/gaze --shell /usr/sbin/nologin gaze \
+ && chown 10001:10001 /var/lib/gaze
 ENV LD_LIBRARY_PATH=/opt/libtorch/lib
+ENV GAZE_CONFIG=/usr/share/gaze/config/default.toml
+ENV GAZE_SIM__SCENES_DIR=/usr/share/gaze/config/scenes
+ENV GAZE_MODEL__DIR=/var/lib/gaze/models
+ENV GAZE_VLM__CLIP_DIR=/var/lib/gaze/models/clip-vit-base-patch32
+ENV GAZE_SERVER__BIND=0.0.0.0:8080
 WORKDIR /var/lib/gaze
-RUN cp -r /etc/gaze/config ./config && mkdir -p models
+USER 10001:10001
+VOLUME ["/var/lib/gaze"]
 EXPOSE 8080
-CMD ["gaze", "serve", "--bind", "0.0.0.0:8080"]
+HEALTHCHECK --interval=30s --timeout=10s --start-period=30s --retries=3 CMD ["gaze", "healthcheck"]
+# Needs GAZE_SERVER__TOKEN or GAZE_SERVER__TOKEN_FILE (a Docker secret): without either it
+# stops at once with a message that names both.
+CMD ["gaze", "serve"]

@@ -39,6 +39,7 @@ install: deps
 lint: deps
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
+	bash scripts/lint-dockerfile.sh
 
 bench: deps
 	$(CARGO) bench

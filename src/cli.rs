@@ -45,6 +45,20 @@ pub enum Command {
     /// Reproduces the paper's experiments in the simulator (data, training of the four
     /// variants, PB map, online update, view control), with tables and figures.
     Eval(crate::eval::EvalArgs),
+    /// Asks the daemon on this machine whether it answers (`GET /api/v1/healthz`); exits 0
+    /// when it does. The container's HEALTHCHECK, which needs no curl in the image.
+    Healthcheck(HealthcheckArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct HealthcheckArgs {
+    /// The daemon's address; default: `server.bind` of the configuration, with a wildcard
+    /// address (0.0.0.0, [::]) asked on loopback.
+    #[arg(long)]
+    pub url: Option<String>,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
 }
 
 impl Command {
@@ -154,6 +168,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
         Command::Train(args) => crate::spnpb::train_cli(args),
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
+        Command::Healthcheck(args) => healthcheck(&load_config(cli.config.as_ref())?, args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }
@@ -180,6 +195,39 @@ fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {
         daemon.stop().await?;
         anyhow::Ok(())
     })?;
+    Ok(())
+}
+
+/// The URL `gaze healthcheck` asks when none is given: the configured bind address, with a
+/// wildcard host replaced by loopback.
+pub fn local_url(bind: &str) -> String {
+    let (host, port) = bind.rsplit_once(':').unwrap_or((bind, "8080"));
+    let host = match host {
+        "0.0.0.0" | "" => "127.0.0.1",
+        "[::]" => "[::1]",
+        h => h,
+    };
+    format!("http://{host}:{port}")
+}
+
+fn healthcheck(cfg: &Config, args: HealthcheckArgs) -> Result<()> {
+    if !(args.timeout.is_finite() && args.timeout > 0.0) {
+        bail!("--timeout must be a positive number of seconds");
+    }
+    let url = args.url.unwrap_or_else(|| local_url(&cfg.server.bind));
+    let client = crate::api::client::Client::new(
+        &url,
+        cfg.server.token.clone(),
+        std::time::Duration::from_secs_f64(args.timeout),
+    );
+    let h = client.get_json("/api/v1/healthz")?;
+    println!(
+        "{url}: {} (arm {}, camera {}, model {})",
+        h["status"].as_str().unwrap_or("?"),
+        if h["arm_online"] == true { "online" } else { "offline" },
+        if h["camera_online"] == true { "online" } else { "offline" },
+        h["model"].as_str().unwrap_or("none yet")
+    );
     Ok(())
 }
 

@@ -317,6 +317,9 @@ pub enum ConfigError {
 
 /// `GAZE_SERVER__TOKEN` without its prefix.
 const TOKEN_ENV_KEY: &str = "SERVER__TOKEN";
+const TOKEN_FILE_ENV_KEY: &str = "SERVER__TOKEN_FILE";
+/// `GAZE_CONFIG` names the configuration file (`--config`); it is not a setting.
+const CONFIG_ENV_KEY: &str = "CONFIG";
 
 impl Config {
     /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
@@ -335,8 +338,19 @@ impl Config {
         }
         // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
         // token is a string whatever it looks like, so it is taken verbatim.
-        fig = fig.merge(Env::prefixed("GAZE_").ignore(&[TOKEN_ENV_KEY]).split("__"));
+        fig =
+            fig.merge(Env::prefixed("GAZE_").ignore(&[TOKEN_ENV_KEY, TOKEN_FILE_ENV_KEY, CONFIG_ENV_KEY]).split("__"));
         if let Some(token) = Env::var(&format!("GAZE_{TOKEN_ENV_KEY}")) {
+            fig = fig.merge(Serialized::default("server.token", token));
+        } else if let Some(path) = Env::var(&format!("GAZE_{TOKEN_FILE_ENV_KEY}")) {
+            // A Docker/compose secret (/run/secrets/…): the file's first line is the token.
+            let text = std::fs::read_to_string(&path).map_err(|e| {
+                ConfigError::Invalid(format!("GAZE_{TOKEN_FILE_ENV_KEY}={path}: cannot read the token file: {e}"))
+            })?;
+            let token = text.lines().next().unwrap_or_default().trim().to_string();
+            if token.is_empty() {
+                return Err(ConfigError::Invalid(format!("GAZE_{TOKEN_FILE_ENV_KEY}={path}: the token file is empty")));
+            }
             fig = fig.merge(Serialized::default("server.token", token));
         }
         let cfg: Config = fig.extract().map_err(|e| ConfigError::Invalid(e.to_string()))?;

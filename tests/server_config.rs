@@ -3,8 +3,12 @@
 
 use gaze::config::Config;
 
+/// The tests of this binary take turns: each sets variables the others read.
+static ENV: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn a_token_from_the_environment_is_a_string_whatever_it_looks_like() {
+    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
     for token in ["1234567890", "0012345678", "1.500000000", "true-ish-token", "[not, toml]"] {
         std::env::set_var("GAZE_SERVER__TOKEN", token);
         let cfg = Config::load(None).unwrap_or_else(|e| panic!("{token}: {e}"));
@@ -24,4 +28,30 @@ fn a_token_from_the_environment_is_a_string_whatever_it_looks_like() {
     std::env::remove_var("GAZE_SERVER__ALLOWED_ORIGINS");
     std::env::remove_var("GAZE_SERVER__MAX_CONNECTIONS");
     assert_eq!(Config::load(None).unwrap().server.token, None);
+}
+
+#[test]
+fn a_token_file_and_the_config_variable() {
+    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    // GAZE_CONFIG names the file (`--config`); it is not a setting.
+    std::env::set_var("GAZE_CONFIG", "/nowhere/default.toml");
+    // A Docker secret: the file's first line, without its newline.
+    let secret = dir.path().join("gaze_token");
+    std::fs::write(&secret, "a-secret-from-a-file\n").unwrap();
+    std::env::set_var("GAZE_SERVER__TOKEN_FILE", &secret);
+    let cfg = Config::load(None).unwrap();
+    assert_eq!(cfg.server.token.as_deref(), Some("a-secret-from-a-file"));
+    // GAZE_SERVER__TOKEN wins over the file.
+    std::env::set_var("GAZE_SERVER__TOKEN", "the-direct-token");
+    assert_eq!(Config::load(None).unwrap().server.token.as_deref(), Some("the-direct-token"));
+    std::env::remove_var("GAZE_SERVER__TOKEN");
+    std::fs::write(&secret, "\n").unwrap();
+    let err = Config::load(None).unwrap_err().to_string();
+    assert!(err.contains("GAZE_SERVER__TOKEN_FILE") && err.contains("empty"), "{err}");
+    std::env::set_var("GAZE_SERVER__TOKEN_FILE", dir.path().join("missing"));
+    let err = Config::load(None).unwrap_err().to_string();
+    assert!(err.contains("GAZE_SERVER__TOKEN_FILE") && err.contains("cannot read"), "{err}");
+    std::env::remove_var("GAZE_SERVER__TOKEN_FILE");
+    std::env::remove_var("GAZE_CONFIG");
 }

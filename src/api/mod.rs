@@ -236,7 +236,7 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
 /// Errors starting the server.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    #[error("refusing to listen on {0} without a token: anyone on the network could move the arm. Set server.token (GAZE_SERVER__TOKEN) or bind to 127.0.0.1")]
+    #[error("refusing to listen on {0} without a token: anyone on the network could move the arm. Set server.token (GAZE_SERVER__TOKEN, or GAZE_SERVER__TOKEN_FILE naming a file that holds it) or bind to 127.0.0.1")]
     NoToken(SocketAddr),
     #[error("server.bind \"{0}\" is not an address like 127.0.0.1:8080")]
     BadAddress(String),
