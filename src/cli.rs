@@ -45,6 +45,16 @@ pub enum Command {
     /// Reproduces the paper's experiments in the simulator (data, training of the four
     /// variants, PB map, online update, view control), with tables and figures.
     Eval(crate::eval::EvalArgs),
+    /// Home Assistant over MQTT.
+    #[command(subcommand)]
+    Mqtt(MqttCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum MqttCommand {
+    /// Clears this node's retained discovery documents (and state, image, availability)
+    /// on the broker of `[mqtt]`, so that the device leaves Home Assistant.
+    Remove,
 }
 
 impl Command {
@@ -155,7 +165,18 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => crate::spnpb::train_cli(args),
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
+        Command::Mqtt(MqttCommand::Remove) => mqtt_remove(load_config(cli.config.as_ref())?),
     }
+}
+
+fn mqtt_remove(cfg: Config) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the runtime")?;
+    let topics = rt.block_on(crate::integrations::mqtt::remove(&cfg.mqtt))?;
+    println!("cleared {} retained topics of node {}:", topics.len(), cfg.mqtt.node());
+    for t in topics {
+        println!("  {t}");
+    }
+    Ok(())
 }
 
 fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {

@@ -59,6 +59,12 @@ pub struct Config {
     pub service: ServiceConfig,
     pub spnpb: SpnpbConfig,
     pub camera: CameraConfig,
+    /// Home Assistant over MQTT (off unless `mqtt.url` is set).
+    pub mqtt: crate::integrations::mqtt::MqttConfig,
+    /// Outbound webhooks (`[[webhooks]]`).
+    pub webhooks: Vec<crate::integrations::webhooks::WebhookConfig>,
+    /// The PB as a room-state sensor (`room.changed`).
+    pub room: crate::service::room::RoomConfig,
 }
 
 /// Which camera the daemon uses.
@@ -283,6 +289,8 @@ pub struct ServiceConfig {
     pub keep_looks: usize,
     /// Folder of the kept looks; `<model.dir>/looks` when unset.
     pub looks_dir: Option<std::path::PathBuf>,
+    /// Folder of the webhooks' outbox; `<model.dir>/webhooks` when unset.
+    pub webhooks_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for ServiceConfig {
@@ -302,6 +310,7 @@ impl Default for ServiceConfig {
             keep_jobs: 256,
             keep_looks: 64,
             looks_dir: None,
+            webhooks_dir: None,
         }
     }
 }
@@ -315,13 +324,20 @@ pub enum ConfigError {
     Invalid(String),
 }
 
-/// `GAZE_SERVER__TOKEN` without its prefix.
-const TOKEN_ENV_KEY: &str = "SERVER__TOKEN";
+/// Variables taken verbatim as strings, whatever they look like (without `GAZE_`), and
+/// their keys: the token, the MQTT user name and password.
+const VERBATIM_ENV_KEYS: [(&str, &str); 3] =
+    [("SERVER__TOKEN", "server.token"), ("MQTT__USERNAME", "mqtt.username"), ("MQTT__PASSWORD", "mqtt.password")];
 
 impl Config {
     /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
     pub fn looks_dir(&self) -> std::path::PathBuf {
         self.service.looks_dir.clone().unwrap_or_else(|| self.model.dir.join("looks"))
+    }
+
+    /// The folder of the webhooks' outbox (`service.webhooks_dir`, else `<model.dir>/webhooks`).
+    pub fn webhooks_dir(&self) -> std::path::PathBuf {
+        self.service.webhooks_dir.clone().unwrap_or_else(|| self.model.dir.join("webhooks"))
     }
 
     /// Defaults, then `file` (if given), then `GAZE_…` environment variables.
@@ -334,10 +350,13 @@ impl Config {
             fig = fig.merge(Toml::file(f));
         }
         // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
-        // token is a string whatever it looks like, so it is taken verbatim.
-        fig = fig.merge(Env::prefixed("GAZE_").ignore(&[TOKEN_ENV_KEY]).split("__"));
-        if let Some(token) = Env::var(&format!("GAZE_{TOKEN_ENV_KEY}")) {
-            fig = fig.merge(Serialized::default("server.token", token));
+        // token or a password is a string whatever it looks like, so they are taken verbatim.
+        let verbatim: Vec<&str> = VERBATIM_ENV_KEYS.iter().map(|(v, _)| *v).collect();
+        fig = fig.merge(Env::prefixed("GAZE_").ignore(&verbatim).split("__"));
+        for (var, key) in VERBATIM_ENV_KEYS {
+            if let Some(value) = Env::var(&format!("GAZE_{var}")) {
+                fig = fig.merge(Serialized::default(key, value));
+            }
         }
         let cfg: Config = fig.extract().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         cfg.validate()?;
@@ -373,6 +392,8 @@ impl Config {
             return Err(ConfigError::Invalid(format!("spnpb.threads {} must be within 1–64", self.spnpb.threads)));
         }
         self.validate_service()?;
+        self.room.validate().map_err(ConfigError::Invalid)?;
+        crate::integrations::validate(self).map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }

@@ -12,6 +12,7 @@ pub mod cli;
 pub mod config;
 pub mod doctor;
 pub mod eval;
+pub mod integrations;
 pub mod kinematics;
 pub mod service;
 pub mod sim;

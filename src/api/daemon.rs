@@ -17,6 +17,18 @@ pub struct Daemon {
     service: Service,
     stop_tx: oneshot::Sender<()>,
     server: tokio::task::JoinHandle<Result<(), ServeError>>,
+    /// The MQTT task (`[mqtt]`): ends at shutdown after publishing `offline`.
+    mqtt: Option<tokio::task::JoinHandle<()>>,
+}
+
+/// The daemon's base URL: `server.public_url`, else its address (the host name where it
+/// listens on every address).
+fn public_base(cfg: &crate::config::ServerConfig, addr: SocketAddr) -> String {
+    match &cfg.public_url {
+        Some(u) => u.trim_end_matches('/').to_string(),
+        None if addr.ip().is_unspecified() => format!("http://{}:{}", crate::integrations::host_name(), addr.port()),
+        None => format!("http://{addr}"),
+    }
 }
 
 impl Daemon {
@@ -25,8 +37,16 @@ impl Daemon {
     pub async fn start(cfg: Config, parts: ServiceParts) -> Result<Daemon, ServeError> {
         let listener = bind(&cfg.server).await?;
         let addr = listener.local_addr()?;
+        // A webhook outbox that cannot be written would lose events: refuse to start.
+        crate::integrations::webhooks::Outbox::preflight(&cfg).map_err(|e| ServeError::Config(e.to_string()))?;
         let service = Service::start(cfg, parts);
         let core = service.core();
+        let _ = core.public_base.set(public_base(&core.cfg.server, addr));
+        let mqtt = core
+            .cfg
+            .mqtt
+            .enabled()
+            .then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), super::router(core.clone()))));
         tokio::spawn(async move {
             if let Err(e) = crate::service::bootstrap::ensure_model(core).await {
                 tracing::error!("could not get a model ready: {e}");
@@ -39,7 +59,7 @@ impl Daemon {
             // Streams and WebSockets end on the service's signal, so the server can drain.
             trigger();
         }));
-        Ok(Daemon { addr, service, stop_tx, server })
+        Ok(Daemon { addr, service, stop_tx, server, mqtt })
     }
 
     /// The service's handles.
@@ -59,6 +79,9 @@ impl Daemon {
             Ok(r) => r,
             Err(e) => Err(ServeError::Io(std::io::Error::other(e.to_string()))),
         };
+        if let Some(m) = self.mqtt {
+            let _ = m.await;
+        }
         self.service.shutdown().await;
         served
     }

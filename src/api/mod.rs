@@ -8,6 +8,7 @@ pub mod client;
 pub mod daemon;
 pub mod error;
 pub mod guard;
+pub mod integrations;
 pub mod routes;
 pub mod server;
 pub mod stream;
@@ -47,6 +48,7 @@ pub const PREFIX: &str = "/api/v1";
         (name = "jobs", description = "Background work"),
         (name = "state", description = "State, health, metrics, events"),
         (name = "simulator", description = "Only when the arm is simulated"),
+        (name = "integrations", description = "Outbound webhooks"),
     )
 )]
 struct ApiDoc;
@@ -87,6 +89,8 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::metrics))
         .routes(routes!(routes::sim_state, routes::set_sim_state))
+        .routes(routes!(integrations::webhooks))
+        .routes(routes!(integrations::retry))
 }
 
 fn stream_routes() -> OpenApiRouter<Arc<Core>> {

@@ -1,6 +1,9 @@
 //! Events the service publishes to WebSocket clients (and to anything else that
 //! subscribes): one `broadcast` channel, so a slow client loses old events rather than
-//! holding the service up.
+//! holding the service up. A consumer that must see every event (the webhooks' outbox)
+//! takes a [`Events::tap`] instead: an unbounded channel that never drops one.
+
+use std::sync::{mpsc, Arc, Mutex};
 
 use serde::Serialize;
 use tokio::sync::broadcast;
@@ -17,15 +20,19 @@ pub enum Event {
         id: u64,
         instruction: String,
     },
-    /// `score`/`sigma`: the prediction; `found`/`confidence`: the view actually seen.
+    /// `score`/`sigma`: the prediction; `found`/`confidence`: the view actually seen;
+    /// `optimization_ms`: the brain's compute for all attempts.
     LookDone {
         id: u64,
+        instruction: String,
         joints: [f64; 4],
         score: f64,
         sigma: f64,
         found: bool,
         confidence: f64,
         attempts: usize,
+        optimization_ms: f64,
+        snapshot_url: String,
     },
     LookFailed {
         id: u64,
@@ -104,6 +111,17 @@ pub enum Event {
         detail: String,
     },
     MotionStopped,
+    /// The room looks like another trained state than before (`trial`: the trained state
+    /// the online p settled nearest), or like none of them (`familiar` false: the mean NLL
+    /// of the ring buffer, `familiarity`, crossed `room.unfamiliar_nll`). See
+    /// `service::room`.
+    RoomChanged {
+        previous: Option<String>,
+        trial: Option<String>,
+        familiar: bool,
+        familiarity: Option<f64>,
+        reason: String,
+    },
 }
 
 /// Events kept for a subscriber that falls behind.
@@ -111,18 +129,34 @@ pub const EVENT_BACKLOG: usize = 256;
 
 /// The sending side; cloning it is cheap.
 #[derive(Clone)]
-pub struct Events(broadcast::Sender<Event>);
+pub struct Events {
+    tx: broadcast::Sender<Event>,
+    taps: Arc<Mutex<Vec<mpsc::Sender<Event>>>>,
+}
 
 impl Events {
     pub fn new() -> Events {
-        Events(broadcast::channel(EVENT_BACKLOG).0)
+        Events { tx: broadcast::channel(EVENT_BACKLOG).0, taps: Arc::default() }
     }
-    /// Publishes an event (dropped when nobody listens).
+    /// Publishes an event (dropped when nobody listens). Never blocks: a tap is unbounded.
     pub fn send(&self, e: Event) {
-        let _ = self.0.send(e);
+        {
+            let mut taps = self.taps.lock().expect("event taps");
+            if !taps.is_empty() {
+                taps.retain(|t| t.send(e.clone()).is_ok());
+            }
+        }
+        let _ = self.tx.send(e);
     }
     pub fn subscribe(&self) -> broadcast::Receiver<Event> {
-        self.0.subscribe()
+        self.tx.subscribe()
+    }
+    /// Every event sent from now on, in order, none dropped (a plain thread can block on
+    /// it). The tap goes when its receiver is dropped.
+    pub fn tap(&self) -> mpsc::Receiver<Event> {
+        let (tx, rx) = mpsc::channel();
+        self.taps.lock().expect("event taps").push(tx);
+        rx
     }
 }
 

@@ -16,6 +16,7 @@ pub mod jobs;
 pub mod looks;
 pub mod metrics;
 pub mod motion;
+pub mod room;
 pub mod signals;
 pub mod spnpb_brain;
 pub mod timing;
@@ -301,6 +302,13 @@ pub struct Core {
     pub sim: Option<crate::sim::SharedWorld>,
     /// How far the first start's recording and training are (`bootstrap`).
     pub first_start: bootstrap::FirstStart,
+    /// The webhooks' outbox, when `[[webhooks]]` are configured.
+    pub webhooks: Option<Arc<crate::integrations::webhooks::Outbox>>,
+    /// The room sensor (`room`).
+    pub room: watch::Receiver<room::RoomState>,
+    /// The daemon's base URL once it listens (`server.public_url`, else its address): for
+    /// absolute snapshot URLs in webhooks and Home Assistant's link to the control page.
+    pub public_base: Arc<std::sync::OnceLock<String>>,
 }
 
 impl Core {
@@ -362,6 +370,16 @@ impl Service {
     /// runtime with its clock paused, and simulated parts).
     pub fn start_with(cfg: Config, parts: ServiceParts, timing: Timing) -> Service {
         let events = Events::new();
+        // The outbox taps the events before any task can send one.
+        let webhooks = match crate::integrations::webhooks::Outbox::open(&cfg) {
+            Ok(o) => o.map(|o| (Arc::new(o), events.tap())),
+            Err(e) => {
+                tracing::error!("webhooks are off: {e}");
+                None
+            }
+        };
+        let room_events = events.subscribe();
+        let (room_tx, room_rx) = watch::channel(room::RoomState { familiar: true, ..Default::default() });
         let (shutdown_tx, shutdown) = watch::channel(false);
         let (arm, arm_run) =
             ArmHandle::spawn(parts.arm, cfg.arm.limits.clone(), cfg.service.arm_poll_hz, events.clone(), timing);
@@ -391,16 +409,26 @@ impl Service {
             stream_clients: AtomicUsize::new(0),
             sim: parts.sim,
             first_start: bootstrap::FirstStart::default(),
+            webhooks: webhooks.as_ref().map(|(o, _)| o.clone()),
+            room: room_rx,
+            public_base: Arc::default(),
         });
-        let tasks = vec![
+        let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
             tokio::spawn(collector::run(core.clone())),
             tokio::spawn(signals::run(core.clone())),
+            tokio::spawn(room::run(core.clone(), room_events, room_tx)),
         ];
+        let mut threads = vec![("brain", brain_thread)];
+        if let Some((outbox, tap)) = webhooks {
+            threads
+                .push(("outbox", outbox.start_recorder(tap, crate::integrations::webhooks::RecordContext::of(&core))));
+            tasks.extend(outbox.spawn_delivery(core.shutdown.clone()));
+        }
         Service {
             core,
             shutdown_tx: Arc::new(shutdown_tx),
-            threads: vec![("brain", brain_thread)],
+            threads,
             actors: vec![("arm", arm_run), ("camera", camera_run)],
             tasks,
         }
@@ -442,6 +470,10 @@ impl Service {
             if !a.join().await {
                 tracing::error!("the {name} actor panicked");
             }
+        }
+        // The outbox writes the last events (the actors' own among them) and ends.
+        if let Some(o) = &self.core.webhooks {
+            o.stop_recording();
         }
         let threads = self.threads;
         let joined = tokio::task::spawn_blocking(move || {

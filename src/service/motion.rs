@@ -411,12 +411,15 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.finished();
                 finish(&core, id, r, reply, |r| Event::LookDone {
                     id,
+                    instruction: r.instruction.clone(),
                     joints: r.joints.commanded,
                     score: r.predicted.score,
                     sigma: r.predicted.sigma,
                     found: r.found,
                     confidence: r.confidence,
                     attempts: r.attempts.len(),
+                    optimization_ms: r.timings.optimization_ms,
+                    snapshot_url: r.snapshot_url.clone(),
                 });
             }
             MotionJob::Pose { id, u, submitted, position, reply } => {

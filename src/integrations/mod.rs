@@ -1,0 +1,207 @@
+//! Home automation: Home Assistant over MQTT discovery (`mqtt`) and signed outbound
+//! webhooks with a durable outbox (`webhooks`).
+//!
+//! Neither moves the arm on its own: an MQTT command is an in-process request to the same
+//! API handler a client would call (`POST /api/v1/look`, `/pose`, `/explore`, `/stop`,
+//! `/pb/reset`), so it passes the same validation, queue, limits and errors. What they
+//! report comes from the service's events; here is the one naming of those events
+//! (`look.done`, `arm.offline`, …) that the webhooks' filters, their bodies and the MQTT
+//! event topic share.
+
+pub mod mqtt;
+pub mod webhooks;
+
+use serde::{Deserialize, Serialize};
+
+use crate::service::events::Event;
+
+/// A secret from the configuration (a password, a signing key): its `Debug` never shows
+/// it, so a configuration printed for debugging does not leak it.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Secret(pub String);
+
+impl Secret {
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Secret(***)")
+    }
+}
+
+/// The events a webhook can ask for, by name. Progress events (PB updates, trial and
+/// training progress) are left out: they come several times a second.
+pub const EVENT_NAMES: &[&str] = &[
+    "look.started",
+    "look.done",
+    "look.failed",
+    "pose.done",
+    "explore.started",
+    "explore.done",
+    "trial.done",
+    "training.done",
+    "training.failed",
+    "model.activated",
+    "pb.reset",
+    "pb.jumped",
+    "room.changed",
+    "arm.online",
+    "arm.offline",
+    "camera.online",
+    "camera.offline",
+    "motion.stopped",
+    "quarantined",
+];
+
+/// The name of an event for webhooks and the MQTT event topic; `None` for the progress
+/// events that are not forwarded.
+pub fn event_name(e: &Event) -> Option<&'static str> {
+    Some(match e {
+        Event::LookStarted { .. } => "look.started",
+        Event::LookDone { .. } => "look.done",
+        Event::LookFailed { .. } => "look.failed",
+        Event::PoseDone { .. } => "pose.done",
+        Event::ExploreStarted { .. } => "explore.started",
+        Event::ExploreDone { .. } => "explore.done",
+        Event::TrialDone { .. } => "trial.done",
+        Event::TrainingDone { .. } => "training.done",
+        Event::TrainingFailed { .. } => "training.failed",
+        Event::ModelActivated { .. } => "model.activated",
+        Event::PbReset { .. } => "pb.reset",
+        Event::PbJumped { .. } => "pb.jumped",
+        Event::RoomChanged { .. } => "room.changed",
+        Event::ArmOnline => "arm.online",
+        Event::ArmOffline { .. } => "arm.offline",
+        Event::CameraOnline => "camera.online",
+        Event::CameraOffline { .. } => "camera.offline",
+        Event::MotionStopped => "motion.stopped",
+        Event::Quarantined { .. } => "quarantined",
+        Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
+    })
+}
+
+/// An event's own fields (as the WebSocket shows them, without `type`), with a look's
+/// snapshot URL made absolute against `base` (the daemon's public address) when known.
+pub fn event_data(e: &Event, base: Option<&str>) -> serde_json::Value {
+    let mut v = serde_json::to_value(e).unwrap_or(serde_json::Value::Null);
+    if let Some(m) = v.as_object_mut() {
+        m.remove("type");
+        if let (Some(base), Some(serde_json::Value::String(url))) = (base, m.get_mut("snapshot_url")) {
+            if url.starts_with('/') {
+                *url = format!("{}{url}", base.trim_end_matches('/'));
+            }
+        }
+    }
+    v
+}
+
+/// Checks `[mqtt]` and `[[webhooks]]`; the message names the key at fault.
+pub fn validate(cfg: &crate::config::Config) -> Result<(), String> {
+    cfg.mqtt.validate()?;
+    webhooks::validate_all(&cfg.webhooks)
+}
+
+/// The TLS provider of `mqtts://` and `https://` webhooks: ring. rustls' default,
+/// aws-lc-rs, is a large C build (for the 2-core machines and the aarch64 cross build);
+/// ring has no post-quantum key exchange, which rustls 0.23.48 marks deprecated: a choice
+/// made knowingly for brokers and Home Assistant on a home network.
+#[allow(deprecated)]
+pub fn tls_provider() -> std::sync::Arc<rustls::crypto::CryptoProvider> {
+    std::sync::Arc::new(rustls::crypto::ring::default_provider())
+}
+
+/// Makes [`tls_provider`] the process' default (rustls needs one chosen per process; ureq
+/// takes it from there).
+pub fn install_tls_provider() {
+    let _ = tls_provider().as_ref().clone().install_default();
+}
+
+/// RFC 3339 UTC time of a Unix time in seconds, with milliseconds
+/// (`2026-12-15T15:38:33.123Z`).
+pub fn rfc3339(unix_s: f64) -> String {
+    let ms_total = (unix_s * 1000.0).round().max(0.0) as i64;
+    let (secs, ms) = (ms_total.div_euclid(1000), ms_total.rem_euclid(1000));
+    let (days, sod) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{ms:03}Z", sod / 3600, sod % 3600 / 60, sod % 60)
+}
+
+/// This machine's host name (for the MQTT node id), or `gaze` when it has none.
+pub fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: `buf` is writable for its whole length, which is what we pass; gethostname
+    // writes at most that many bytes.
+    let rc = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
+    let name = if rc == 0 {
+        let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+        String::from_utf8_lossy(&buf[..end]).into_owned()
+    } else {
+        String::new()
+    };
+    let name = name.split('.').next().unwrap_or("").to_string();
+    if name.is_empty() {
+        "gaze".into()
+    } else {
+        name
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_are_rfc3339_utc() {
+        assert_eq!(rfc3339(0.0), "1970-01-01T00:00:00.000Z");
+        assert_eq!(rfc3339(951_782_400.5), "2000-02-29T00:00:00.500Z");
+        assert_eq!(rfc3339(1_781_537_913.123), "2026-06-15T15:38:33.123Z");
+    }
+
+    #[test]
+    fn every_named_event_is_listed_and_progress_is_not_forwarded() {
+        let named = [
+            Event::ArmOnline,
+            Event::MotionStopped,
+            Event::LookFailed { id: 1, code: "x".into(), message: "y".into() },
+            Event::RoomChanged { previous: None, trial: None, familiar: false, familiarity: None, reason: "r".into() },
+        ];
+        for e in &named {
+            assert!(EVENT_NAMES.contains(&event_name(e).unwrap()), "{e:?}");
+        }
+        assert_eq!(event_name(&Event::PbUpdated { p: vec![], loss: 0.0, samples: 0, duration_ms: 0.0 }), None);
+    }
+
+    #[test]
+    fn snapshot_urls_become_absolute_and_the_type_goes() {
+        let e = Event::LookDone {
+            id: 7,
+            instruction: "find the mug".into(),
+            joints: [1.0, 2.0, 3.0, 4.0],
+            score: 0.3,
+            sigma: 0.1,
+            found: true,
+            confidence: 0.9,
+            attempts: 1,
+            optimization_ms: 12.0,
+            snapshot_url: "/api/v1/looks/7/snapshot.jpg".into(),
+        };
+        let d = event_data(&e, Some("http://gaze.lan:8080/"));
+        assert_eq!(d["snapshot_url"], "http://gaze.lan:8080/api/v1/looks/7/snapshot.jpg");
+        assert_eq!(d["instruction"], "find the mug");
+        assert!(d.get("type").is_none());
+        assert!(format!("{:?}", Secret("hunter2".into())).find("hunter2").is_none());
+    }
+}

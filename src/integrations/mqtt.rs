@@ -1,0 +1,1003 @@
+//! Home Assistant over MQTT: discovery documents for one device (text, buttons, images,
+//! sensors, binary sensors), its state on retained topics, commands from Home Assistant.
+//!
+//! Two tasks: the client's event loop (connects, reconnects with a capped, jittered
+//! backoff, hands every incoming packet over a channel) and the handler (publishes and
+//! executes). Publishing never waits (`try_publish`): a full request queue drops a state
+//! update, never holds anything up. A command becomes an in-process request to the
+//! API's own handler (`POST /api/v1/look` with `"wait": false`, `/pose`, `/explore`,
+//! `/stop`, `/pb/reset`), with the daemon's token: the same validation, queue, limits and
+//! errors as over HTTP. A command that fails, a malformed payload or a command on an
+//! unknown topic is logged and published as an `error` event on `gaze/<node>/event`.
+//!
+//! Topics (`<base>` = `gaze/<node_id>`): `<base>/availability` (`online`, and the last
+//! will `offline`), `<base>/state` (JSON), `<base>/instruction` and
+//! `<base>/instruction/set`, `<base>/button/<home|stop|explore|reset_pb>/press`,
+//! `<base>/last_look/image` (JPEG), `<base>/live/image`, `<base>/event`; discovery under
+//! `<discovery_prefix>/<component>/<node_id>/<object>/config`.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use rand::Rng;
+use rumqttc::{AsyncClient, Event as MqttEvent, LastWill, MqttOptions, Packet, QoS, Transport};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+
+use super::Secret;
+use crate::config::{ArmKind, Config};
+use crate::service::events::Event;
+use crate::service::Core;
+
+/// `[mqtt]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MqttConfig {
+    /// The broker, `mqtt://host[:1883]` or `mqtts://host[:8883]`; MQTT is off without it.
+    pub url: Option<String>,
+    pub username: Option<String>,
+    /// Better set with `GAZE_MQTT__PASSWORD` than in a file.
+    pub password: Option<Secret>,
+    /// Default `gaze-<node_id>`.
+    pub client_id: Option<String>,
+    /// This daemon's name in the topics (`gaze/<node_id>`) and in Home Assistant; letters,
+    /// digits, `_` and `-`. Default: the host name.
+    pub node_id: Option<String>,
+    /// Home Assistant's discovery prefix.
+    pub discovery_prefix: String,
+    /// Publish the discovery documents (true), or clear them (false: the entities leave
+    /// Home Assistant; `gaze mqtt remove` does the same once).
+    pub discovery: bool,
+    /// PEM file of the CA that signed the broker's certificate (`mqtts://` with a
+    /// private CA); without it the public web roots are trusted.
+    pub ca_file: Option<PathBuf>,
+    /// MQTT keep-alive, seconds.
+    pub keep_alive_s: f64,
+    /// Longest wait between two connection attempts, seconds (from 0.5 s, doubling, with
+    /// jitter).
+    pub reconnect_max_s: f64,
+    /// How often the state topic is refreshed at most, seconds.
+    pub state_interval_s: f64,
+    /// Publish the camera's latest frame on `<base>/live/image` this often, seconds; 0:
+    /// no "Live" entity. Keep it low: every frame is a message of tens of kilobytes.
+    pub live_interval_s: f64,
+    /// The pose of the Home button, joints 1–4, degrees.
+    pub home_joints: [f64; 4],
+    /// How long the Explore button explores, seconds.
+    pub explore_s: f64,
+}
+
+impl Default for MqttConfig {
+    fn default() -> Self {
+        MqttConfig {
+            url: None,
+            username: None,
+            password: None,
+            client_id: None,
+            node_id: None,
+            discovery_prefix: "homeassistant".into(),
+            discovery: true,
+            ca_file: None,
+            keep_alive_s: 30.0,
+            reconnect_max_s: 10.0,
+            state_interval_s: 1.0,
+            live_interval_s: 0.0,
+            home_joints: [0.0; 4],
+            explore_s: 60.0,
+        }
+    }
+}
+
+/// Where the broker is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Broker {
+    pub host: String,
+    pub port: u16,
+    pub tls: bool,
+}
+
+/// Whether a name may stand in a topic level and in Home Assistant's node id.
+fn is_node_id(s: &str) -> bool {
+    !s.is_empty() && s.len() <= 64 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+impl MqttConfig {
+    pub fn enabled(&self) -> bool {
+        self.url.is_some()
+    }
+
+    /// The node id: the configured one, else the host name made fit for a topic.
+    pub fn node(&self) -> String {
+        self.node_id.clone().unwrap_or_else(|| {
+            let h: String = super::host_name()
+                .to_lowercase()
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
+                .collect();
+            if is_node_id(&h) {
+                h
+            } else {
+                "gaze".into()
+            }
+        })
+    }
+
+    /// `mqtt.url` taken apart.
+    pub fn broker(&self) -> Result<Option<Broker>, String> {
+        let Some(raw) = &self.url else { return Ok(None) };
+        let u = url::Url::parse(raw)
+            .map_err(|e| format!("mqtt.url \"{raw}\" is not a URL ({e}); use mqtt://host:1883 or mqtts://host:8883"))?;
+        let tls = match u.scheme() {
+            "mqtt" | "tcp" => false,
+            "mqtts" | "ssl" => true,
+            other => return Err(format!("mqtt.url must start with mqtt:// or mqtts://, not {other}://")),
+        };
+        let host = u.host_str().unwrap_or("").trim_matches(['[', ']']).to_string();
+        if host.is_empty() {
+            return Err(format!("mqtt.url \"{raw}\" has no host; use mqtt://host:1883"));
+        }
+        if !u.username().is_empty() || u.password().is_some() {
+            return Err("mqtt.url must not carry a user name or password: set mqtt.username, and mqtt.password \
+                 (or GAZE_MQTT__PASSWORD)"
+                .into());
+        }
+        if !matches!(u.path(), "" | "/") || u.query().is_some() {
+            return Err(format!("mqtt.url \"{raw}\" must be just mqtt://host:port, without a path or query"));
+        }
+        Ok(Some(Broker { host, port: u.port().unwrap_or(if tls { 8883 } else { 1883 }), tls }))
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let Some(broker) = self.broker()? else { return Ok(()) };
+        if let Some(n) = &self.node_id {
+            if !is_node_id(n) {
+                return Err(format!("mqtt.node_id \"{n}\" must be 1–64 letters, digits, '_' or '-'"));
+            }
+        }
+        if let Some(c) = &self.client_id {
+            if c.is_empty() || c.len() > 128 {
+                return Err("mqtt.client_id must be 1–128 characters".into());
+            }
+        }
+        let p = &self.discovery_prefix;
+        if p.is_empty() || p.contains(['+', '#']) || p.starts_with('/') || p.ends_with('/') {
+            return Err(format!("mqtt.discovery_prefix \"{p}\" must be a topic without wildcards, e.g. homeassistant"));
+        }
+        if self.password.is_some() && self.username.is_none() {
+            return Err("mqtt.password is set without mqtt.username".into());
+        }
+        if let Some(ca) = &self.ca_file {
+            if !broker.tls {
+                return Err("mqtt.ca_file is for mqtts:// brokers; mqtt.url is mqtt://".into());
+            }
+            if !ca.is_file() {
+                return Err(format!("mqtt.ca_file {} does not exist", ca.display()));
+            }
+        }
+        for (name, v, lo, hi) in [
+            ("mqtt.keep_alive_s", self.keep_alive_s, 5.0, 3600.0),
+            ("mqtt.reconnect_max_s", self.reconnect_max_s, 0.5, 3600.0),
+            ("mqtt.state_interval_s", self.state_interval_s, 0.1, 3600.0),
+            ("mqtt.explore_s", self.explore_s, 1.0, 86_400.0),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(format!("{name} {v} must be within {lo}–{hi}"));
+            }
+        }
+        let live = self.live_interval_s;
+        if !(live.is_finite() && (live == 0.0 || (0.2..=3600.0).contains(&live))) {
+            return Err(format!("mqtt.live_interval_s {live} must be 0 (off) or within 0.2–3600"));
+        }
+        Ok(())
+    }
+
+    /// The topics of this node.
+    pub fn topics(&self) -> Topics {
+        Topics::new(&self.node(), &self.discovery_prefix)
+    }
+}
+
+/// Every topic gaze publishes or listens on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Topics {
+    pub node: String,
+    pub prefix: String,
+    pub base: String,
+    pub availability: String,
+    pub state: String,
+    pub instruction: String,
+    pub instruction_set: String,
+    pub last_look_image: String,
+    pub live_image: String,
+    pub event: String,
+    /// Home Assistant's birth and will messages.
+    pub ha_status: String,
+}
+
+/// The buttons, by the object id in their topic.
+pub const BUTTONS: [&str; 4] = ["home", "stop", "explore", "reset_pb"];
+
+impl Topics {
+    pub fn new(node: &str, prefix: &str) -> Topics {
+        let base = format!("gaze/{node}");
+        Topics {
+            node: node.into(),
+            prefix: prefix.into(),
+            availability: format!("{base}/availability"),
+            state: format!("{base}/state"),
+            instruction: format!("{base}/instruction"),
+            instruction_set: format!("{base}/instruction/set"),
+            last_look_image: format!("{base}/last_look/image"),
+            live_image: format!("{base}/live/image"),
+            event: format!("{base}/event"),
+            ha_status: format!("{prefix}/status"),
+            base,
+        }
+    }
+
+    pub fn button(&self, name: &str) -> String {
+        format!("{}/button/{name}/press", self.base)
+    }
+
+    pub fn discovery(&self, component: &str, object: &str) -> String {
+        format!("{}/{component}/{}/{object}/config", self.prefix, self.node)
+    }
+
+    /// What the daemon subscribes to.
+    pub fn subscriptions(&self) -> Vec<String> {
+        vec![format!("{}/+/set", self.base), format!("{}/button/+/press", self.base), self.ha_status.clone()]
+    }
+}
+
+/// What the device block says about this daemon.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceInfo {
+    pub model: String,
+    pub manufacturer: String,
+    pub sw_version: String,
+    /// The control page.
+    pub configuration_url: Option<String>,
+    /// Longest instruction (the text entity's `max`).
+    pub max_instruction: usize,
+}
+
+impl DeviceInfo {
+    pub fn of(cfg: &Config, configuration_url: Option<String>) -> DeviceInfo {
+        let (model, manufacturer) = match cfg.arm.kind {
+            ArmKind::Sim => ("simulator", "gaze"),
+            ArmKind::Mycobot => ("MyCobot 280", "Elephant Robotics"),
+        };
+        DeviceInfo {
+            model: model.into(),
+            manufacturer: manufacturer.into(),
+            sw_version: env!("CARGO_PKG_VERSION").into(),
+            configuration_url,
+            max_instruction: cfg.service.max_instruction_chars.min(255),
+        }
+    }
+}
+
+/// Lower case, anything but letters and digits as `_`: how Home Assistant makes entity ids.
+fn slug(s: &str) -> String {
+    let mut out = String::new();
+    for c in s.to_lowercase().chars() {
+        if c.is_ascii_alphanumeric() {
+            out.push(c);
+        } else if !out.ends_with('_') {
+            out.push('_');
+        }
+    }
+    out.trim_matches('_').to_string()
+}
+
+/// The device's name in Home Assistant: `gaze`, or `gaze <node>` for another node id.
+pub fn device_name(node: &str) -> String {
+    if node == "gaze" {
+        "gaze".into()
+    } else {
+        format!("gaze {node}")
+    }
+}
+
+/// The entity id Home Assistant gives an entity of this device (`text.gaze_instruction`).
+pub fn entity_id(node: &str, component: &str, object: &str) -> String {
+    format!("{component}.{}_{object}", slug(&device_name(node)))
+}
+
+/// Every discovery document: (topic, document). `with_live` adds the "Live" image.
+pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
+    let t = cfg.topics();
+    let node = t.node.clone();
+    let mut device = json!({
+        "identifiers": [format!("gaze_{node}")],
+        "name": device_name(&node),
+        "model": dev.model,
+        "manufacturer": dev.manufacturer,
+        "sw_version": dev.sw_version,
+    });
+    if let Some(u) = &dev.configuration_url {
+        device["configuration_url"] = json!(u);
+    }
+    let state = |key: &str| json!({ "state_topic": t.state, "value_template": format!("{{{{ value_json.{key} }}}}") });
+    let binary = |key: &str| {
+        json!({
+            "state_topic": t.state,
+            "value_template": format!("{{{{ 'ON' if value_json.{key} else 'OFF' }}}}"),
+        })
+    };
+    let mut entities: Vec<(&str, String, &str, Value)> = vec![(
+        "text",
+        "instruction".into(),
+        "Instruction",
+        json!({
+            "command_topic": t.instruction_set,
+            "state_topic": t.instruction,
+            "min": 1,
+            "max": dev.max_instruction,
+            "mode": "text",
+            "icon": "mdi:eye",
+        }),
+    )];
+    for (b, name, icon) in [
+        ("home", "Home", "mdi:home"),
+        ("stop", "Stop", "mdi:stop"),
+        ("explore", "Explore", "mdi:compass"),
+        ("reset_pb", "Reset PB", "mdi:restore"),
+    ] {
+        entities.push((
+            "button",
+            b.into(),
+            name,
+            json!({ "command_topic": t.button(b), "payload_press": "PRESS", "icon": icon }),
+        ));
+    }
+    entities.push((
+        "image",
+        "last_look".into(),
+        "Last look",
+        json!({ "image_topic": t.last_look_image, "content_type": "image/jpeg" }),
+    ));
+    if cfg.live_interval_s > 0.0 {
+        entities.push((
+            "image",
+            "live".into(),
+            "Live",
+            json!({ "image_topic": t.live_image, "content_type": "image/jpeg" }),
+        ));
+    }
+    for j in 1..=4 {
+        let mut s = state(&format!("j{j}"));
+        s["unit_of_measurement"] = json!("°");
+        s["state_class"] = json!("measurement");
+        s["icon"] = json!("mdi:axis-arrow");
+        entities.push(("sensor", format!("j{j}"), ["Joint 1", "Joint 2", "Joint 3", "Joint 4"][j - 1], s));
+    }
+    for (k, name) in [("p1", "PB p1"), ("p2", "PB p2")] {
+        let mut s = state(k);
+        s["state_class"] = json!("measurement");
+        s["icon"] = json!("mdi:vector-point");
+        entities.push(("sensor", format!("pb_{k}"), name, s));
+    }
+    let mut model = state("model");
+    model["icon"] = json!("mdi:brain");
+    entities.push(("sensor", "model".into(), "Active model", model));
+    let mut fill = state("buffer_fill");
+    fill["unit_of_measurement"] = json!("%");
+    fill["state_class"] = json!("measurement");
+    fill["entity_category"] = json!("diagnostic");
+    entities.push(("sensor", "buffer_fill".into(), "PB buffer fill", fill));
+    let mut compute = state("compute_ms");
+    compute["unit_of_measurement"] = json!("ms");
+    compute["device_class"] = json!("duration");
+    compute["entity_category"] = json!("diagnostic");
+    entities.push(("sensor", "compute_time".into(), "Last look compute time", compute));
+    let mut fam = state("familiarity");
+    fam["state_class"] = json!("measurement");
+    fam["icon"] = json!("mdi:home-search");
+    entities.push(("sensor", "familiarity".into(), "Room familiarity", fam));
+    let mut room = state("room");
+    room["icon"] = json!("mdi:floor-plan");
+    entities.push(("sensor", "room".into(), "Room state", room));
+    for (k, name, class) in [
+        ("moving", "Moving", "moving"),
+        ("arm_online", "Arm online", "connectivity"),
+        ("camera_online", "Camera online", "connectivity"),
+        ("training", "Training", "running"),
+    ] {
+        let mut b = binary(k);
+        b["device_class"] = json!(class);
+        if class == "connectivity" {
+            b["entity_category"] = json!("diagnostic");
+        }
+        entities.push(("binary_sensor", k.into(), name, b));
+    }
+    entities
+        .into_iter()
+        .map(|(component, object, name, mut doc)| {
+            doc["name"] = json!(name);
+            doc["unique_id"] = json!(format!("gaze_{node}_{object}"));
+            doc["default_entity_id"] = json!(entity_id(&node, component, &object));
+            doc["availability"] = json!([{
+                "topic": t.availability,
+                "payload_available": "online",
+                "payload_not_available": "offline",
+            }]);
+            doc["device"] = device.clone();
+            doc["origin"] = json!({ "name": "gaze", "sw_version": dev.sw_version });
+            (t.discovery(component, &object), doc)
+        })
+        .collect()
+}
+
+/// Every discovery topic gaze may have published (the "Live" image included).
+pub fn all_discovery_topics(cfg: &MqttConfig) -> Vec<String> {
+    let mut with_live = cfg.clone();
+    with_live.live_interval_s = 1.0;
+    let dev = DeviceInfo {
+        model: String::new(),
+        manufacturer: String::new(),
+        sw_version: String::new(),
+        configuration_url: None,
+        max_instruction: 1,
+    };
+    discovery(&with_live, &dev).into_iter().map(|(t, _)| t).collect()
+}
+
+/// A command from Home Assistant, parsed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    Look(String),
+    Button(&'static str),
+    /// Home Assistant (re)started: discovery again.
+    HaOnline,
+    /// Home Assistant's will (it went away): nothing to do.
+    Ignore,
+}
+
+/// A command that cannot be run: an error event's code and message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refused {
+    pub code: &'static str,
+    pub message: String,
+}
+
+fn refused(code: &'static str, message: impl Into<String>) -> Refused {
+    Refused { code, message: message.into() }
+}
+
+/// Largest command payload read.
+const MAX_COMMAND_BYTES: usize = 16 * 1024;
+
+/// What a message on a subscribed topic asks for.
+pub fn parse_command(t: &Topics, topic: &str, payload: &[u8], retained: bool) -> Result<Command, Refused> {
+    if topic == t.ha_status {
+        return Ok(if payload == b"online" { Command::HaOnline } else { Command::Ignore });
+    }
+    if retained {
+        // A retained command would run again at every reconnect.
+        return Err(refused(
+            "retained_command",
+            format!("ignored a retained message on {topic}: commands must be sent without the retain flag"),
+        ));
+    }
+    if payload.len() > MAX_COMMAND_BYTES {
+        return Err(refused("payload_too_large", format!("the payload on {topic} is over {MAX_COMMAND_BYTES} bytes")));
+    }
+    let text = std::str::from_utf8(payload)
+        .map_err(|_| refused("malformed_payload", format!("the payload on {topic} is not UTF-8 text")))?;
+    if topic == t.instruction_set {
+        return Ok(Command::Look(text.to_string()));
+    }
+    if let Some(b) = BUTTONS.iter().find(|b| topic == t.button(b)) {
+        return if text == "PRESS" {
+            Ok(Command::Button(b))
+        } else {
+            Err(refused(
+                "malformed_payload",
+                format!("a button press on {topic} must be \"PRESS\", not \"{}\"", short(text)),
+            ))
+        };
+    }
+    Err(refused(
+        "unknown_topic",
+        format!(
+            "no command on {topic}; the commands are {} and {}/button/<{}>/press",
+            t.instruction_set,
+            t.base,
+            BUTTONS.join("|")
+        ),
+    ))
+}
+
+fn short(s: &str) -> String {
+    match s.char_indices().nth(40) {
+        Some((i, _)) => format!("{}…", &s[..i]),
+        None => s.to_string(),
+    }
+}
+
+/// The request a command makes to the API: method, path, body.
+pub fn api_request(cfg: &MqttConfig, c: &Command) -> Option<(axum::http::Method, &'static str, Option<Value>)> {
+    use axum::http::Method;
+    Some(match c {
+        Command::Look(text) => (Method::POST, "/api/v1/look", Some(json!({ "instruction": text, "wait": false }))),
+        Command::Button("home") => {
+            (Method::POST, "/api/v1/pose", Some(json!({ "joints": cfg.home_joints, "wait": false })))
+        }
+        Command::Button("stop") => (Method::POST, "/api/v1/stop", None),
+        Command::Button("explore") => (Method::POST, "/api/v1/explore", Some(json!({ "seconds": cfg.explore_s }))),
+        Command::Button("reset_pb") => (Method::POST, "/api/v1/pb/reset", None),
+        Command::Button(_) | Command::HaOnline | Command::Ignore => return None,
+    })
+}
+
+/// Sends a request through the API's router in process: (status, JSON body).
+async fn call_api(
+    app: &axum::Router,
+    token: Option<&str>,
+    method: axum::http::Method,
+    path: &str,
+    body: Option<Value>,
+) -> (u16, Value) {
+    use axum::http::header;
+    use tower::ServiceExt;
+    let mut b = axum::http::Request::builder().method(method).uri(path);
+    if let Some(t) = token {
+        b = b.header(header::AUTHORIZATION, format!("Bearer {t}"));
+    }
+    let req = match body {
+        Some(v) => b.header(header::CONTENT_TYPE, "application/json").body(axum::body::Body::from(v.to_string())),
+        None => b.body(axum::body::Body::empty()),
+    };
+    let Ok(req) = req else { return (500, json!({ "error": { "code": "internal", "message": "bad request" } })) };
+    let resp = match app.clone().oneshot(req).await {
+        Ok(r) => r,
+        Err(never) => match never {},
+    };
+    let status = resp.status().as_u16();
+    let bytes = axum::body::to_bytes(resp.into_body(), 1 << 20).await.unwrap_or_default();
+    (status, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
+}
+
+/// The options of the connection, the last will included.
+fn options(cfg: &MqttConfig, broker: &Broker, client_id: String, will: bool) -> Result<MqttOptions, String> {
+    let mut o = MqttOptions::new(client_id, broker.host.clone(), broker.port);
+    o.set_keep_alive(Duration::from_secs_f64(cfg.keep_alive_s));
+    o.set_clean_session(true);
+    // Snapshots are tens of kilobytes; rumqttc's default limit is 10 KiB.
+    o.set_max_packet_size(1 << 20, 8 << 20);
+    if let (Some(u), p) = (&cfg.username, &cfg.password) {
+        o.set_credentials(u.clone(), p.as_ref().map(|p| p.expose().to_string()).unwrap_or_default());
+    }
+    if will {
+        o.set_last_will(LastWill::new(cfg.topics().availability, "offline", QoS::AtLeastOnce, true));
+    }
+    if broker.tls {
+        super::install_tls_provider();
+        let transport = match &cfg.ca_file {
+            Some(ca) => {
+                let pem = std::fs::read(ca).map_err(|e| format!("mqtt.ca_file {}: {e}", ca.display()))?;
+                Transport::tls(pem, None, None)
+            }
+            None => {
+                let roots = rustls::RootCertStore { roots: webpki_roots::TLS_SERVER_ROOTS.to_vec() };
+                let tls = rustls::ClientConfig::builder_with_provider(super::tls_provider())
+                    .with_safe_default_protocol_versions()
+                    .map_err(|e| format!("mqtts: {e}"))?
+                    .with_root_certificates(roots)
+                    .with_no_client_auth();
+                Transport::tls_with_config(tls.into())
+            }
+        };
+        o.set_transport(transport);
+    }
+    Ok(o)
+}
+
+/// A capped exponential backoff with jitter (from 0.5 s).
+struct Backoff {
+    next: f64,
+    max: f64,
+}
+
+impl Backoff {
+    fn new(max: f64) -> Backoff {
+        Backoff { next: 0.5, max }
+    }
+    fn reset(&mut self) {
+        self.next = 0.5;
+    }
+    fn delay(&mut self) -> Duration {
+        let d = self.next.min(self.max) * rand::thread_rng().gen_range(0.5..=1.0);
+        self.next = (self.next * 2.0).min(self.max);
+        Duration::from_secs_f64(d)
+    }
+}
+
+/// What the event-loop task hands over.
+enum Incoming {
+    Connected,
+    Publish { topic: String, payload: Vec<u8>, retain: bool },
+    Lost(String),
+}
+
+/// The client's event loop in a task of its own: reconnects after a capped, jittered
+/// wait; ends when `stop` is set and the connection is closed or lost.
+async fn run_event_loop(
+    mut el: rumqttc::EventLoop,
+    tx: mpsc::UnboundedSender<Incoming>,
+    stop: Arc<AtomicBool>,
+    max_backoff: f64,
+) {
+    let mut backoff = Backoff::new(max_backoff);
+    loop {
+        match el.poll().await {
+            Ok(MqttEvent::Incoming(Packet::ConnAck(_))) => {
+                backoff.reset();
+                let _ = tx.send(Incoming::Connected);
+            }
+            Ok(MqttEvent::Incoming(Packet::Publish(p))) => {
+                let _ = tx.send(Incoming::Publish {
+                    topic: p.topic.clone(),
+                    payload: p.payload.to_vec(),
+                    retain: p.retain,
+                });
+            }
+            Ok(MqttEvent::Outgoing(rumqttc::Outgoing::Disconnect)) if stop.load(Ordering::SeqCst) => return,
+            Ok(_) => {}
+            Err(e) => {
+                if stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                let _ = tx.send(Incoming::Lost(e.to_string()));
+                tokio::time::sleep(backoff.delay()).await;
+            }
+        }
+    }
+}
+
+/// The state topic's document.
+fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
+    let arm = core.arm.snapshot();
+    let view = core.brain.view();
+    let room = core.room.borrow().clone();
+    let joints: Option<[f64; 4]> =
+        arm.measured.map(|m| [m[0], m[1], m[2], m[3]]).or(arm.commanded).map(|j| j.map(|x| (x * 10.0).round() / 10.0));
+    let j = |i: usize| joints.map(|j| json!(j[i])).unwrap_or(Value::Null);
+    let p = |i: usize| view.pb.p.get(i).map(|x| json!((f64::from(*x) * 1e4).round() / 1e4)).unwrap_or(Value::Null);
+    let fill = (view.pb.buffer_capacity > 0)
+        .then(|| (100.0 * view.pb.buffer_len as f64 / view.pb.buffer_capacity as f64).round());
+    json!({
+        "j1": j(0), "j2": j(1), "j3": j(2), "j4": j(3),
+        "p1": p(0), "p2": p(1),
+        "model": view.model,
+        "buffer_fill": fill,
+        "compute_ms": compute_ms.map(|m| (m * 10.0).round() / 10.0),
+        "familiarity": room.familiarity.map(|f| (f * 1e3).round() / 1e3),
+        "room": room.trial,
+        "moving": arm.moving,
+        "arm_online": arm.online(),
+        "camera_online": core.camera.status().0 == crate::camera::CameraStatus::Online,
+        "training": core.brain.is_training(),
+    })
+}
+
+/// The MQTT side of the daemon, started by [`crate::api::daemon::Daemon`] once it
+/// listens; ends at shutdown after publishing `offline`.
+pub async fn run(core: Arc<Core>, app: axum::Router) {
+    let cfg = core.cfg.mqtt.clone();
+    let broker = match cfg.broker() {
+        Ok(Some(b)) => b,
+        _ => return,
+    };
+    let t = cfg.topics();
+    let client_id = cfg.client_id.clone().unwrap_or_else(|| format!("gaze-{}", t.node));
+    let opts = match options(&cfg, &broker, client_id, true) {
+        Ok(o) => o,
+        Err(e) => {
+            tracing::error!("MQTT is off: {e}");
+            return;
+        }
+    };
+    let (client, el) = AsyncClient::new(opts, 1024);
+    let (tx, mut rx) = mpsc::unbounded_channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let el_task = tokio::spawn(run_event_loop(el, tx, stop.clone(), cfg.reconnect_max_s));
+    let dev = DeviceInfo::of(&core.cfg, core.public_base.get().map(|b| format!("{}/", b.trim_end_matches('/'))));
+    let docs = discovery(&cfg, &dev);
+    let token = core.cfg.server.token.clone();
+    let mut events = core.events.subscribe();
+    let mut shutdown = core.shutdown.clone();
+    let mut state_tick = tokio::time::interval(Duration::from_secs_f64(cfg.state_interval_s));
+    let live_every = Duration::from_secs_f64(if cfg.live_interval_s > 0.0 { cfg.live_interval_s } else { 3600.0 });
+    let mut live_tick = tokio::time::interval(live_every);
+    let (mut connected, mut last_state, mut compute_ms) = (false, String::new(), None::<f64>);
+    let mut lost_at: Option<Instant> = None;
+    let publish = |topic: &str, payload: Vec<u8>, retain: bool| {
+        if let Err(e) = client.try_publish(topic, QoS::AtLeastOnce, retain, payload) {
+            tracing::debug!("MQTT: not published on {topic}: {e}");
+        }
+    };
+    let publish_error = |topic: &str, r: &Refused| {
+        tracing::warn!("MQTT command on {topic}: {} ({})", r.message, r.code);
+        let body = json!({
+            "event": "error",
+            "time": super::rfc3339(crate::service::jobs::unix_now()),
+            "data": { "topic": topic, "code": r.code, "message": r.message },
+        });
+        if let Err(e) = client.try_publish(&t.event, QoS::AtLeastOnce, false, body.to_string()) {
+            tracing::debug!("MQTT: error event not published: {e}");
+        }
+    };
+    let announce = |last_state: &mut String, compute_ms: Option<f64>| {
+        for topic in t.subscriptions() {
+            if let Err(e) = client.try_subscribe(topic.clone(), QoS::AtLeastOnce) {
+                tracing::warn!("MQTT: subscribing to {topic}: {e}");
+            }
+        }
+        for (topic, doc) in &docs {
+            let payload = if cfg.discovery { doc.to_string().into_bytes() } else { Vec::new() };
+            publish(topic, payload, true);
+        }
+        if !cfg.discovery {
+            for topic in all_discovery_topics(&cfg) {
+                publish(&topic, Vec::new(), true);
+            }
+        }
+        publish(&t.availability, b"online".to_vec(), true);
+        let s = state_json(&core, compute_ms).to_string();
+        publish(&t.state, s.clone().into_bytes(), true);
+        *last_state = s;
+        if let Some(last) = core.looks.page(None, 1).0.first() {
+            publish(&t.instruction, last.instruction.clone().into_bytes(), true);
+            if let Some(jpeg) = core.looks.jpeg(last.id) {
+                publish(&t.last_look_image, jpeg.to_vec(), true);
+            }
+        }
+    };
+    tracing::info!("MQTT: connecting to {}:{} as node {}", broker.host, broker.port, t.node);
+    loop {
+        tokio::select! {
+            m = rx.recv() => match m {
+                Some(Incoming::Connected) => {
+                    connected = true;
+                    match lost_at.take() {
+                        Some(at) => tracing::info!(
+                            "MQTT: connected to {}:{} again after {:.1} s",
+                            broker.host, broker.port, at.elapsed().as_secs_f64()
+                        ),
+                        None => tracing::info!("MQTT: connected to {}:{}", broker.host, broker.port),
+                    }
+                    announce(&mut last_state, compute_ms);
+                }
+                Some(Incoming::Lost(e)) => {
+                    if connected || lost_at.is_none() {
+                        tracing::warn!("MQTT: connection to {}:{} lost or refused: {e}; retrying", broker.host, broker.port);
+                        lost_at = Some(Instant::now());
+                    }
+                    connected = false;
+                }
+                Some(Incoming::Publish { topic, payload, retain }) => {
+                    match parse_command(&t, &topic, &payload, retain) {
+                        Ok(Command::HaOnline) => {
+                            tracing::info!("MQTT: Home Assistant is online; publishing discovery again");
+                            announce(&mut last_state, compute_ms);
+                        }
+                        Ok(Command::Ignore) => {}
+                        Ok(c) => {
+                            let Some((method, path, body)) = api_request(&cfg, &c) else { continue };
+                            let (app, token, client, event_topic) = (app.clone(), token.clone(), client.clone(), t.event.clone());
+                            tokio::spawn(async move {
+                                let (status, reply) = call_api(&app, token.as_deref(), method, path, body).await;
+                                if !(200..300).contains(&status) {
+                                    let code = reply["error"]["code"].as_str().unwrap_or("failed").to_string();
+                                    let message = reply["error"]["message"].as_str().unwrap_or("the request failed").to_string();
+                                    tracing::warn!("MQTT command on {topic}: {path} answered {status}: {message} ({code})");
+                                    let body = json!({
+                                        "event": "error",
+                                        "time": super::rfc3339(crate::service::jobs::unix_now()),
+                                        "data": { "topic": topic, "status": status, "code": code, "message": message },
+                                    });
+                                    let _ = client.try_publish(event_topic, QoS::AtLeastOnce, false, body.to_string());
+                                } else {
+                                    tracing::info!("MQTT command on {topic}: {path} answered {status}");
+                                }
+                            });
+                        }
+                        Err(r) => publish_error(&topic, &r),
+                    }
+                }
+                None => break,
+            },
+            e = events.recv() => {
+                let e = match e {
+                    Ok(e) => e,
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(_) => break,
+                };
+                if let Event::LookDone { optimization_ms, .. } = &e {
+                    compute_ms = Some(*optimization_ms);
+                }
+                if !connected {
+                    continue;
+                }
+                match &e {
+                    Event::LookStarted { instruction, .. } => publish(&t.instruction, instruction.clone().into_bytes(), true),
+                    Event::LookDone { id, .. } => {
+                        if let Some(jpeg) = core.snapshots.get(*id).or_else(|| core.looks.jpeg(*id)) {
+                            publish(&t.last_look_image, jpeg.to_vec(), true);
+                        }
+                        let s = state_json(&core, compute_ms).to_string();
+                        publish(&t.state, s.clone().into_bytes(), true);
+                        last_state = s;
+                    }
+                    _ => {}
+                }
+                if let Some(name) = super::event_name(&e) {
+                    let body = json!({
+                        "event": name,
+                        "time": super::rfc3339(crate::service::jobs::unix_now()),
+                        "data": super::event_data(&e, core.public_base.get().map(String::as_str)),
+                    });
+                    publish(&t.event, body.to_string().into_bytes(), false);
+                }
+            }
+            _ = state_tick.tick() => {
+                if connected {
+                    let s = state_json(&core, compute_ms).to_string();
+                    if s != last_state {
+                        publish(&t.state, s.clone().into_bytes(), true);
+                        last_state = s;
+                    }
+                }
+            }
+            _ = live_tick.tick() => {
+                if connected && cfg.live_interval_s > 0.0 {
+                    if let Some(shot) = core.camera.latest() {
+                        publish(&t.live_image, shot.jpeg.to_vec(), false);
+                    }
+                }
+            }
+            _ = crate::service::stopped(&mut shutdown) => break,
+        }
+    }
+    // An orderly stop says offline itself (the will is for a crash).
+    stop.store(true, Ordering::SeqCst);
+    if connected {
+        publish(&t.availability, b"offline".to_vec(), true);
+        let _ = client.try_disconnect();
+    }
+    if tokio::time::timeout(Duration::from_secs(2), el_task).await.is_err() {
+        tracing::debug!("MQTT: the event loop did not end in time");
+    }
+}
+
+/// Errors of `gaze mqtt remove`.
+#[derive(Debug, thiserror::Error)]
+pub enum MqttError {
+    #[error("MQTT is not configured: set mqtt.url (or GAZE_MQTT__URL)")]
+    NotConfigured,
+    #[error("{0}")]
+    Config(String),
+    #[error("the broker {0} did not confirm the removal within 10 s: {1}")]
+    Broker(String, String),
+}
+
+/// `gaze mqtt remove`: clears this node's retained discovery documents, state, image and
+/// availability, so the device leaves Home Assistant. Returns the topics cleared.
+pub async fn remove(cfg: &MqttConfig) -> Result<Vec<String>, MqttError> {
+    let broker = cfg.broker().map_err(MqttError::Config)?.ok_or(MqttError::NotConfigured)?;
+    let t = cfg.topics();
+    // Its own client id: the daemon's would push a running daemon off the broker.
+    let id = format!("{}-remove", cfg.client_id.clone().unwrap_or_else(|| format!("gaze-{}", t.node)));
+    let (client, mut el) = AsyncClient::new(options(cfg, &broker, id, false).map_err(MqttError::Config)?, 256);
+    let mut topics = all_discovery_topics(cfg);
+    topics.extend([t.state.clone(), t.instruction.clone(), t.last_look_image.clone(), t.availability.clone()]);
+    let addr = format!("{}:{}", broker.host, broker.port);
+    for topic in &topics {
+        client
+            .try_publish(topic.clone(), QoS::AtLeastOnce, true, Vec::new())
+            .map_err(|e| MqttError::Broker(addr.clone(), e.to_string()))?;
+    }
+    let mut acked = 0;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while acked < topics.len() {
+        match tokio::time::timeout_at(deadline, el.poll()).await {
+            Ok(Ok(MqttEvent::Incoming(Packet::PubAck(_)))) => acked += 1,
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => return Err(MqttError::Broker(addr, e.to_string())),
+            Err(_) => return Err(MqttError::Broker(addr, format!("{acked} of {} confirmed", topics.len()))),
+        }
+    }
+    let _ = client.try_disconnect();
+    let _ = tokio::time::timeout(Duration::from_secs(1), el.poll()).await;
+    Ok(topics)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(url: &str) -> MqttConfig {
+        MqttConfig { url: Some(url.into()), node_id: Some("gaze".into()), ..MqttConfig::default() }
+    }
+
+    #[test]
+    fn broker_urls_are_checked_and_name_the_key() {
+        assert_eq!(
+            cfg("mqtt://127.0.0.1:1883").broker().unwrap(),
+            Some(Broker { host: "127.0.0.1".into(), port: 1883, tls: false })
+        );
+        assert_eq!(cfg("mqtts://broker.lan").broker().unwrap().unwrap().port, 8883);
+        for bad in ["mqtt://:1883", "mqtt://", "http://broker:1883", "mqtt://u:p@broker", "broker:1883"] {
+            let e = cfg(bad).validate().unwrap_err();
+            assert!(e.starts_with("mqtt.url"), "{bad}: {e}");
+        }
+        assert!(MqttConfig::default().validate().is_ok(), "off unless configured");
+        let mut c = cfg("mqtt://b");
+        c.node_id = Some("a/b".into());
+        assert!(c.validate().unwrap_err().starts_with("mqtt.node_id"));
+    }
+
+    #[test]
+    fn discovery_documents_have_what_home_assistant_needs() {
+        let c = cfg("mqtt://b");
+        let dev = DeviceInfo {
+            model: "simulator".into(),
+            manufacturer: "gaze".into(),
+            sw_version: "0".into(),
+            configuration_url: Some("http://127.0.0.1:8080/".into()),
+            max_instruction: 200,
+        };
+        let docs = discovery(&c, &dev);
+        assert_eq!(docs.len(), 21);
+        let mut ids = std::collections::BTreeSet::new();
+        for (topic, d) in &docs {
+            assert!(ids.insert(d["unique_id"].as_str().unwrap().to_string()), "{topic}");
+            assert_eq!(d["availability"][0]["topic"], "gaze/gaze/availability");
+            assert_eq!(d["device"]["identifiers"][0], "gaze_gaze");
+        }
+        let text = &docs.iter().find(|(t, _)| t == "homeassistant/text/gaze/instruction/config").unwrap().1;
+        assert_eq!(text["command_topic"], "gaze/gaze/instruction/set");
+        assert_eq!(text["default_entity_id"], "text.gaze_instruction");
+        let mut live = c.clone();
+        live.live_interval_s = 2.0;
+        assert_eq!(discovery(&live, &dev).len(), 22);
+        assert_eq!(all_discovery_topics(&c).len(), 22);
+    }
+
+    #[test]
+    fn commands_are_parsed_and_bad_ones_refused() {
+        let t = Topics::new("gaze", "homeassistant");
+        assert_eq!(
+            parse_command(&t, "gaze/gaze/instruction/set", b"find the mug", false),
+            Ok(Command::Look("find the mug".into()))
+        );
+        assert_eq!(parse_command(&t, "gaze/gaze/button/home/press", b"PRESS", false), Ok(Command::Button("home")));
+        assert_eq!(parse_command(&t, "homeassistant/status", b"online", false), Ok(Command::HaOnline));
+        assert_eq!(
+            parse_command(&t, "gaze/gaze/button/home/press", b"push", false).unwrap_err().code,
+            "malformed_payload"
+        );
+        assert_eq!(
+            parse_command(&t, "gaze/gaze/button/self_destruct/press", b"PRESS", false).unwrap_err().code,
+            "unknown_topic"
+        );
+        assert_eq!(parse_command(&t, "gaze/gaze/joints/set", b"1", false).unwrap_err().code, "unknown_topic");
+        assert_eq!(
+            parse_command(&t, "gaze/gaze/instruction/set", &[0xff, 0xfe], false).unwrap_err().code,
+            "malformed_payload"
+        );
+        assert_eq!(
+            parse_command(&t, "gaze/gaze/button/stop/press", b"PRESS", true).unwrap_err().code,
+            "retained_command"
+        );
+        let c = MqttConfig::default();
+        let (_, path, body) = api_request(&c, &Command::Look("x".into())).unwrap();
+        assert_eq!((path, body.unwrap()["wait"].clone()), ("/api/v1/look", json!(false)));
+    }
+}
