@@ -12,10 +12,15 @@ fn main() -> anyhow::Result<()> {
     if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
         std::env::set_var("RUST_LIB_BACKTRACE", "0");
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    // The HTTP and MQTT clients log URLs (a Home Assistant webhook's path is its secret,
+    // a camera URL may carry a password) and raw bytes at debug and trace: they stay at
+    // info whatever RUST_LOG says.
+    let filter = ["ureq=info", "ureq_proto=info", "rumqttc=info"]
+        .iter()
+        .fold(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()), |f, d| {
+            f.add_directive(d.parse().expect("a valid directive"))
+        });
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     let cli = gaze::cli::Cli::parse();
     if cli.command.is_one_shot() {
         gaze::cli::quit_quietly_on_closed_stdout();

@@ -108,7 +108,8 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
     let mut gaze_urls = 0;
     let mut looked = false;
     for text in &yamls {
-        let y: Yaml = serde_yaml::from_str(text).unwrap_or_else(|e| panic!("a YAML snippet does not parse: {e}\n{text}"));
+        let y: Yaml =
+            serde_yaml::from_str(text).unwrap_or_else(|e| panic!("a YAML snippet does not parse: {e}\n{text}"));
         let mut all = Vec::new();
         strings(&y, "", &mut all);
         for (key, s) in &all {
@@ -120,9 +121,7 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
             }
             for word in s.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == '.')) {
                 let domain = word.split('.').next().unwrap_or("");
-                if ["text", "image", "button", "sensor", "binary_sensor"].contains(&domain)
-                    && word.contains(".gaze_")
-                {
+                if ["text", "image", "button", "sensor", "binary_sensor"].contains(&domain) && word.contains(".gaze_") {
                     assert!(entities.contains(word), "{word} is not an entity gaze publishes ({key}: {s})");
                 }
             }

@@ -13,7 +13,10 @@ use serde_json::{json, Value};
 const LONG: Duration = Duration::from_secs(60);
 
 fn mqtt_section(broker: &Broker, extra: &str) -> String {
-    format!("[mqtt]\nurl = \"{}\"\nnode_id = \"gaze\"\nstate_interval_s = 0.2\nreconnect_max_s = 2.0\n{extra}", broker.url())
+    format!(
+        "[mqtt]\nurl = \"{}\"\nnode_id = \"gaze\"\nstate_interval_s = 0.2\nreconnect_max_s = 2.0\n{extra}",
+        broker.url()
+    )
 }
 
 /// The keys Home Assistant requires of each component's discovery document, besides
@@ -114,7 +117,10 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     ha.publish(text["command_topic"].as_str().unwrap(), b"find the mug", false);
     let img = ha.wait("a snapshot of the look", mark, &image_topic, LONG, |m| m.payload.len() > 1000);
     assert!(img.payload.starts_with(&[0xFF, 0xD8]), "not a JPEG");
-    assert!(img.retain, "the last look's image is retained");
+    // Retained: Home Assistant sees it after its own restart (a new subscriber gets it).
+    let later = Listener::connect(broker.port, &[image_topic.as_str()], None);
+    let kept = later.wait("the retained image", 0, &image_topic, LONG, |m| m.retain);
+    assert_eq!(kept.payload, img.payload);
     ha.wait("the instruction as the text's state", mark, text["state_topic"].as_str().unwrap(), LONG, |m| {
         m.text() == "find the mug"
     });
@@ -122,9 +128,9 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     assert_eq!(looks["total"].as_u64().unwrap(), looks_before + 1, "{looks}");
     assert_eq!(looks["looks"][0]["instruction"], "find the mug");
     let id = looks["looks"][0]["id"].as_u64().unwrap();
-    let (_, jpeg) = g.get_text(&format!("/api/v1/looks/{id}/snapshot.jpg"));
-    assert!(!jpeg.is_empty());
-    let done = ha.wait("look.done on the event topic", mark, "gaze/gaze/event", LONG, |m| m.json()["event"] == "look.done");
+    assert_eq!(g.get_text(&format!("/api/v1/looks/{id}/snapshot.jpg")).0, 200);
+    let done =
+        ha.wait("look.done on the event topic", mark, "gaze/gaze/event", LONG, |m| m.json()["event"] == "look.done");
     assert_eq!(done.json()["data"]["instruction"], "find the mug");
     ha.wait("the look's compute time", mark, "gaze/gaze/state", LONG, |m| m.json()["compute_ms"].is_number());
 
@@ -184,7 +190,8 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let mark = ha.mark();
     broker.restart();
     let restarted = Instant::now();
-    let online = ha.wait("online after the broker restart", mark, "gaze/gaze/availability", LONG, |m| m.text() == "online");
+    let online =
+        ha.wait("online after the broker restart", mark, "gaze/gaze/availability", LONG, |m| m.text() == "online");
     wait_for("discovery after the broker restart", LONG, || discovery_docs(&ha, mark).len() >= 21);
     eprintln!(
         "FIGURE reconnect: availability online {:.2} s after the broker came back (broker down 2 s, reconnect_max_s 2)",
@@ -196,7 +203,10 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let mark = ha.mark();
     g.kill9();
     let off = ha.wait("the last will", mark, "gaze/gaze/availability", LONG, |m| m.text() == "offline");
-    assert!(off.retain, "the will is retained, so Home Assistant sees it after its own restart");
+    let later = Listener::connect(broker.port, &["gaze/gaze/availability"], None);
+    let kept = later.wait("the retained will", 0, "gaze/gaze/availability", LONG, |m| m.retain);
+    assert_eq!(kept.text(), "offline", "the will is retained, so Home Assistant sees it after its own restart");
+    drop(off);
 
     // `gaze mqtt remove` clears the retained discovery documents.
     let cfg = dir.path().join("gaze.toml");
@@ -217,7 +227,8 @@ fn secrets_never_show_in_logs_state_metrics_or_errors() {
     const PASSWORD: &str = "mqtt-pa55-wordXYZ";
     const SECRET: &str = "hook-s3cret-ABCDEF";
     const TOKEN: &str = "api-t0ken-QWERTY12";
-    let Some(broker) = broker_or_skip("secrets_never_show_in_logs_state_metrics_or_errors", &[("gaze", PASSWORD)]) else {
+    let Some(broker) = broker_or_skip("secrets_never_show_in_logs_state_metrics_or_errors", &[("gaze", PASSWORD)])
+    else {
         return;
     };
     let ha = Listener::connect(broker.port, &["#"], Some(("gaze", PASSWORD)));
@@ -232,7 +243,7 @@ fn secrets_never_show_in_logs_state_metrics_or_errors() {
     let mut g = Gaze::start(
         dir.path(),
         &config_toml(&models, &extra),
-        &[("GAZE_MQTT__PASSWORD", PASSWORD), ("GAZE_SERVER__TOKEN", TOKEN), ("GAZE_TEST_LOG", "trace")],
+        &[("GAZE_MQTT__PASSWORD", PASSWORD), ("GAZE_SERVER__TOKEN", TOKEN), ("RUST_LOG", "trace")],
     );
     ha.wait("online", 0, "gaze/gaze/availability", LONG, |m| m.text() == "online");
     // Things that produce log lines, error bodies and events.
@@ -249,19 +260,30 @@ fn secrets_never_show_in_logs_state_metrics_or_errors() {
     ha.publish("gaze/gaze/instruction/set", b"", false);
     ha.publish("gaze/gaze/nonsense/set", b"x", false);
     wait_for("the webhook to give up", LONG, || g.get("/api/v1/webhooks")["hooks"][0]["failed"].as_u64() >= Some(1));
-    for path in ["/api/v1/state", "/api/v1/metrics", "/api/v1/webhooks", "/api/v1/healthz", "/api/v1/openapi.json", "/api/v1/nope"] {
+    for path in [
+        "/api/v1/state",
+        "/api/v1/metrics",
+        "/api/v1/webhooks",
+        "/api/v1/healthz",
+        "/api/v1/openapi.json",
+        "/api/v1/nope",
+    ] {
         seen.push_str(&g.get_text(path).1);
     }
     std::thread::sleep(Duration::from_millis(500));
     g.stop();
     let logs = g.output();
     let mqtt: String = ha.all().iter().map(|m| format!("{} {}\n", m.topic, m.text())).collect();
-    assert!(logs.contains("TRACE") || logs.contains("DEBUG"), "the daemon logged at trace level");
+    // The logs tell of the failed commands and attempts (so there was something to leak).
+    assert!(logs.contains("MQTT command on gaze/gaze/nonsense/set") && logs.contains("attempt 1"), "{logs}");
     assert!(receiver.received().len() >= 2, "the hook was called");
+    let lines_with = |text: &str, s: &str| text.lines().filter(|l| l.contains(s)).collect::<Vec<_>>().join("\n");
     for secret in [PASSWORD, SECRET, TOKEN] {
-        assert!(!logs.contains(secret), "a secret in the logs:\n{logs}");
-        assert!(!seen.contains(secret), "a secret in a response");
-        assert!(!mqtt.contains(secret), "a secret on MQTT");
+        assert!(!logs.contains(secret), "a secret in the logs:\n{}", lines_with(&logs, secret));
+        assert!(!seen.contains(secret), "a secret in a response:\n{}", lines_with(&seen, secret));
+        assert!(!mqtt.contains(secret), "a secret on MQTT:\n{}", lines_with(&mqtt, secret));
     }
-    assert!(!logs.contains("hook-id") && !seen.contains("hook-id"), "the webhook's path (its id) was shown");
+    // The path of a Home Assistant webhook is its secret.
+    assert!(!seen.contains("hook-id"), "the webhook's path in a response:\n{}", lines_with(&seen, "hook-id"));
+    assert!(!logs.contains("hook-id"), "the webhook's path in the logs:\n{}", lines_with(&logs, "hook-id"));
 }

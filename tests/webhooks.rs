@@ -48,7 +48,8 @@ fn check_with_documented_recipes(r: &Received) {
         std::fs::write(dir.path().join("body.json"), &body).unwrap();
         let env = [("SECRET", SECRET), ("TIMESTAMP", ts.as_str()), ("SIGNATURE", sig.as_str())];
         if which("openssl") {
-            let out = Command::new("sh").arg("-c").arg(doc_snippet("sh")).current_dir(dir.path()).envs(env).output().unwrap();
+            let out =
+                Command::new("sh").arg("-c").arg(doc_snippet("sh")).current_dir(dir.path()).envs(env).output().unwrap();
             let said = String::from_utf8_lossy(&out.stdout).trim().to_string();
             assert_eq!(said, if expect { "valid" } else { "INVALID" }, "shell recipe, tampered {tampered}: {out:?}");
         } else {
@@ -109,7 +110,11 @@ fn a_failing_receiver_gets_the_event_once_it_accepts_with_the_same_id_and_a_vali
     }
     check_with_documented_recipes(&got[3]);
     let st = status(&g);
-    assert_eq!((st["pending"].clone(), st["failed"].clone(), st["failed_attempts"].clone()), (json!(0), json!(0), json!(3)), "{st}");
+    assert_eq!(
+        (st["pending"].clone(), st["failed"].clone(), st["failed_attempts"].clone()),
+        (json!(0), json!(0), json!(3)),
+        "{st}"
+    );
     assert!(st["last_error"].as_str().unwrap().contains("HTTP 500"), "{st}");
     assert_eq!(st["url"], format!("http://127.0.0.1:{}/…", receiver.port), "the path (HA's webhook id) is not shown");
 }
@@ -145,13 +150,22 @@ fn events_pending_at_a_kill_9_are_delivered_after_the_restart_with_the_same_ids(
     let receiver = Receiver::start(port, Box::new(|_| Some(200)));
     let g = Gaze::start(dir.path(), &toml, &[]);
     wait_for("every pending event delivered", LONG, || {
-        receiver.received().iter().map(|r| r.json()["id"].as_str().unwrap_or("").to_string()).collect::<BTreeSet<_>>().len()
+        receiver
+            .received()
+            .iter()
+            .map(|r| r.json()["id"].as_str().unwrap_or("").to_string())
+            .collect::<BTreeSet<_>>()
+            .len()
             >= N
     });
     let got: Vec<Value> = receiver.received().iter().map(Received::json).collect();
     let ids: Vec<String> = got.iter().map(|b| b["id"].as_str().unwrap().to_string()).collect();
     let lost: Vec<&String> = pending.iter().filter(|p| !ids.contains(p)).collect();
-    eprintln!("FIGURE kill -9: {} of {N} pending events delivered after the restart, {} lost", N - lost.len(), lost.len());
+    eprintln!(
+        "FIGURE kill -9: {} of {N} pending events delivered after the restart, {} lost",
+        N - lost.len(),
+        lost.len()
+    );
     assert!(lost.is_empty(), "lost: {lost:?}");
     assert_eq!(ids[..N], pending[..], "delivered in the order they happened");
     assert_eq!(got.iter().filter(|b| b["event"] == "look.done").count(), 1);

@@ -129,8 +129,10 @@ impl MqttConfig {
     /// `mqtt.url` taken apart.
     pub fn broker(&self) -> Result<Option<Broker>, String> {
         let Some(raw) = &self.url else { return Ok(None) };
-        let u = url::Url::parse(raw)
-            .map_err(|e| format!("mqtt.url \"{raw}\" is not a URL ({e}); use mqtt://host:1883 or mqtts://host:8883"))?;
+        let u = url::Url::parse(raw).map_err(|e| match e {
+            url::ParseError::EmptyHost => format!("mqtt.url \"{raw}\" has no host; use mqtt://host:1883"),
+            e => format!("mqtt.url \"{raw}\" is not a URL ({e}); use mqtt://host:1883 or mqtts://host:8883"),
+        })?;
         let tls = match u.scheme() {
             "mqtt" | "tcp" => false,
             "mqtts" | "ssl" => true,

@@ -91,7 +91,7 @@ impl Gaze {
             .arg(&cfg)
             .arg("serve")
             .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .env("RUST_LOG", std::env::var("GAZE_TEST_LOG").unwrap_or_else(|_| "info".into()))
+            .env("RUST_LOG", std::env::var("TEST_LOG_GAZE").unwrap_or_else(|_| "info".into()))
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
@@ -390,7 +390,14 @@ impl Listener {
     }
 
     /// Waits for a message after `mark` on `topic` that `pred` accepts.
-    pub fn wait(&self, what: &str, mark: usize, topic: &str, limit: Duration, pred: impl Fn(&Message) -> bool) -> Message {
+    pub fn wait(
+        &self,
+        what: &str,
+        mark: usize,
+        topic: &str,
+        limit: Duration,
+        pred: impl Fn(&Message) -> bool,
+    ) -> Message {
         let mut found = None;
         wait_for(what, limit, || {
             found = self.since(mark, topic).into_iter().find(|m| pred(m));
