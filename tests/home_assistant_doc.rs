@@ -96,9 +96,9 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
     let paths = api["paths"].as_object().unwrap();
     let route = |method: &str, url: &str| {
         let path = url.strip_prefix(GAZE).unwrap().split('?').next().unwrap();
-        let rel = path.strip_prefix("/api/v1").unwrap_or_else(|| panic!("{url} is not under /api/v1"));
+        assert!(path.starts_with("/api/v1/"), "{url} is not under /api/v1");
         assert!(
-            paths.iter().any(|(t, ops)| matches_template(t, rel) && ops.get(method).is_some()),
+            paths.iter().any(|(t, ops)| matches_template(t, path) && ops.get(method).is_some()),
             "{method} {url} is not a route of the API"
         );
     };
