@@ -311,7 +311,10 @@ fn seq_of(path: &Path) -> Option<u64> {
 
 /// Reads `dir/*.json` (sorted by sequence number), removing leftover temporary files;
 /// unreadable files are returned apart.
-fn read_folder(dir: &Path) -> std::io::Result<(Vec<(u64, Stored)>, Vec<PathBuf>)> {
+/// Stored events with their sequence numbers, oldest first.
+type Entries = Vec<(u64, Stored)>;
+
+fn read_folder(dir: &Path) -> std::io::Result<(Entries, Vec<PathBuf>)> {
     std::fs::create_dir_all(dir)?;
     let (mut good, mut bad) = (Vec::new(), Vec::new());
     for entry in std::fs::read_dir(dir)?.flatten() {

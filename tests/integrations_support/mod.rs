@@ -36,7 +36,7 @@ pub fn models_dir(root: &Path) -> PathBuf {
     let n_v = gaze::config::Config::default().vlm.oracle.dim;
     let data = gaze::spnpb::synthetic::SyntheticWorld::new(n_v).dataset(&[("E0-B0", -1.0), ("E1-B0", 1.0)], 40, 3);
     let cfg = gaze::spnpb::TrainConfig { max_epochs: 2, ..gaze::spnpb::TrainConfig::default() };
-    gaze::spnpb::train(&data, &cfg, |_| {}).unwrap().model.save(&models.join("small.safetensors")).unwrap();
+    gaze::spnpb::train(&data, &cfg, |_| {}).unwrap().model.save(models.join("small.safetensors")).unwrap();
     models
 }
 
