@@ -234,6 +234,8 @@ fn openapi_document_covers_every_route() {
         ("get", "/api/v1/metrics"),
         ("get", "/api/v1/sim/state"),
         ("post", "/api/v1/sim/state"),
+        ("get", "/api/v1/webhooks"),
+        ("post", "/api/v1/webhooks/{name}/retry"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];
