@@ -48,6 +48,9 @@ pub enum Command {
     /// Asks the daemon on this machine whether it answers (`GET /api/v1/healthz`); exits 0
     /// when it does. The container's HEALTHCHECK, which needs no curl in the image.
     Healthcheck(HealthcheckArgs),
+    /// Home Assistant over MQTT.
+    #[command(subcommand)]
+    Mqtt(MqttCommand),
 }
 
 #[derive(Debug, Args)]
@@ -59,6 +62,13 @@ pub struct HealthcheckArgs {
     /// Seconds to wait for the answer.
     #[arg(long, default_value_t = 5.0)]
     pub timeout: f64,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum MqttCommand {
+    /// Clears this node's retained discovery documents (and state, image, availability)
+    /// on the broker of `[mqtt]`, so that the device leaves Home Assistant.
+    Remove,
 }
 
 impl Command {
@@ -170,7 +180,18 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
         Command::Healthcheck(args) => healthcheck(&load_config(cli.config.as_ref())?, args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
+        Command::Mqtt(MqttCommand::Remove) => mqtt_remove(load_config(cli.config.as_ref())?),
     }
+}
+
+fn mqtt_remove(cfg: Config) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the runtime")?;
+    let topics = rt.block_on(crate::integrations::mqtt::remove(&cfg.mqtt))?;
+    println!("cleared {} retained topics of node {}:", topics.len(), cfg.mqtt.node());
+    for t in topics {
+        println!("  {t}");
+    }
+    Ok(())
 }
 
 fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {
