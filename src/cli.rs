@@ -51,6 +51,23 @@ pub enum Command {
     /// Home Assistant over MQTT.
     #[command(subcommand)]
     Mqtt(MqttCommand),
+    /// Chat bots (Telegram, Slack, Discord; docs/chat.md).
+    #[command(subcommand)]
+    Chat(ChatCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ChatCommand {
+    /// Discord: register gaze's slash commands for the application of `[discord]`.
+    #[command(subcommand)]
+    Discord(DiscordCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DiscordCommand {
+    /// Registers /look, /snapshot, /home, /stop and /status (overwrites the application's
+    /// global commands); needs discord.application_id and discord.bot_token.
+    Register,
 }
 
 #[derive(Debug, Args)]
@@ -181,7 +198,17 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Healthcheck(args) => healthcheck(&load_config(cli.config.as_ref())?, args),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
         Command::Mqtt(MqttCommand::Remove) => mqtt_remove(load_config(cli.config.as_ref())?),
+        Command::Chat(ChatCommand::Discord(DiscordCommand::Register)) => {
+            discord_register(load_config(cli.config.as_ref())?)
+        }
     }
+}
+
+fn discord_register(cfg: Config) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the runtime")?;
+    let names = rt.block_on(crate::integrations::chat::discord::register(&cfg))?;
+    println!("registered {} commands: /{}", names.len(), names.join(", /"));
+    Ok(())
 }
 
 fn mqtt_remove(cfg: Config) -> Result<()> {

@@ -65,6 +65,12 @@ pub struct Config {
     pub webhooks: Vec<crate::integrations::webhooks::WebhookConfig>,
     /// The PB as a room-state sensor (`room.changed`).
     pub room: crate::service::room::RoomConfig,
+    /// What the chat bots share (rate limit, home pose).
+    pub chat: crate::integrations::chat::ChatConfig,
+    /// Chat bots (each off unless its token, signing secret or public key is set).
+    pub telegram: crate::integrations::chat::telegram::TelegramConfig,
+    pub slack: crate::integrations::chat::slack::SlackConfig,
+    pub discord: crate::integrations::chat::discord::DiscordConfig,
 }
 
 /// Which camera the daemon uses.
@@ -325,9 +331,17 @@ pub enum ConfigError {
 }
 
 /// Variables taken verbatim as strings, whatever they look like (without `GAZE_`), and
-/// their keys: the token, the MQTT user name and password.
-const VERBATIM_ENV_KEYS: [(&str, &str); 3] =
-    [("SERVER__TOKEN", "server.token"), ("MQTT__USERNAME", "mqtt.username"), ("MQTT__PASSWORD", "mqtt.password")];
+/// their keys: the token, the MQTT user name and password, the chat bots' secrets.
+const VERBATIM_ENV_KEYS: [(&str, &str); 8] = [
+    ("SERVER__TOKEN", "server.token"),
+    ("MQTT__USERNAME", "mqtt.username"),
+    ("MQTT__PASSWORD", "mqtt.password"),
+    ("TELEGRAM__TOKEN", "telegram.token"),
+    ("TELEGRAM__WEBHOOK_SECRET", "telegram.webhook_secret"),
+    ("SLACK__SIGNING_SECRET", "slack.signing_secret"),
+    ("SLACK__BOT_TOKEN", "slack.bot_token"),
+    ("DISCORD__BOT_TOKEN", "discord.bot_token"),
+];
 /// `GAZE_SERVER__TOKEN_FILE`: a file whose first line is the token (a Docker secret).
 const TOKEN_FILE_ENV_KEY: &str = "SERVER__TOKEN_FILE";
 /// `GAZE_CONFIG` names the configuration file (`--config`); it is not a setting.

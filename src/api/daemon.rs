@@ -19,6 +19,8 @@ pub struct Daemon {
     server: tokio::task::JoinHandle<Result<(), ServeError>>,
     /// The MQTT task (`[mqtt]`): ends at shutdown after publishing `offline`.
     mqtt: Option<tokio::task::JoinHandle<()>>,
+    /// The chat bots' own tasks (Telegram's long polling): end at shutdown.
+    chat: Vec<tokio::task::JoinHandle<()>>,
 }
 
 /// The daemon's base URL: `server.public_url`, else its address (the host name where it
@@ -47,6 +49,7 @@ impl Daemon {
             .mqtt
             .enabled()
             .then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), super::router(core.clone()))));
+        let chat = crate::integrations::chat::spawn(&core);
         tokio::spawn(async move {
             if let Err(e) = crate::service::bootstrap::ensure_model(core).await {
                 tracing::error!("could not get a model ready: {e}");
@@ -59,7 +62,7 @@ impl Daemon {
             // Streams and WebSockets end on the service's signal, so the server can drain.
             trigger();
         }));
-        Ok(Daemon { addr, service, stop_tx, server, mqtt })
+        Ok(Daemon { addr, service, stop_tx, server, mqtt, chat })
     }
 
     /// The service's handles.
@@ -81,6 +84,9 @@ impl Daemon {
         };
         if let Some(m) = self.mqtt {
             let _ = m.await;
+        }
+        for c in self.chat {
+            let _ = c.await;
         }
         self.service.shutdown().await;
         served

@@ -257,7 +257,9 @@ pub async fn guard_layer(State(policy): State<Arc<Policy>>, req: Request, next: 
         }
     }
     let reads = matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-    if !reads && has_body(req.headers()) && !is_json(req.headers()) {
+    // The chat hooks check their platform's signature before reading the body (a page
+    // cannot forge one); Slack's slash commands are forms.
+    if !reads && has_body(req.headers()) && !is_json(req.headers()) && !super::is_chat_hook(req.uri().path()) {
         return ApiError::new(
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported_media_type",

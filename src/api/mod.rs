@@ -123,6 +123,9 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
     let mut app = Router::new()
         .merge(api)
         .route(&format!("{PREFIX}/openapi.json"), axum::routing::get(move || async move { Json(doc.as_ref().clone()) }))
+        .route(&format!("{PREFIX}/hooks/telegram"), axum::routing::post(crate::integrations::chat::telegram::hook))
+        .route(&format!("{PREFIX}/hooks/slack"), axum::routing::post(crate::integrations::chat::slack::hook))
+        .route(&format!("{PREFIX}/hooks/discord"), axum::routing::post(crate::integrations::chat::discord::hook))
         .route("/", axum::routing::get(web::index))
         .route("/index.html", axum::routing::get(web::index))
         .route(&format!("{}{{name}}", web::STATIC), axum::routing::get(web::asset))
@@ -221,7 +224,11 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
     let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
     let path = req.uri().path();
     let read = matches!(*req.method(), Method::GET | Method::HEAD);
-    let public = path == format!("{PREFIX}/healthz") || path == format!("{PREFIX}/auth") || web::is_page(path);
+    // The chat hooks verify their platform's signature themselves (`integrations::chat`).
+    let public = path == format!("{PREFIX}/healthz")
+        || path == format!("{PREFIX}/auth")
+        || web::is_page(path)
+        || is_chat_hook(path);
     if public || (read && !core.cfg.server.protect_reads) {
         return next.run(req).await;
     }
@@ -235,6 +242,14 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
         )
         .into_response(),
     }
+}
+
+/// The chat platforms' hooks (`/api/v1/hooks/{telegram,slack,discord}`): signed by the
+/// platform, not by the daemon's token, and Slack's are forms, not JSON.
+pub fn is_chat_hook(path: &str) -> bool {
+    path.strip_prefix(PREFIX)
+        .and_then(|p| p.strip_prefix("/hooks/"))
+        .is_some_and(|p| matches!(p, "telegram" | "slack" | "discord"))
 }
 
 /// Errors starting the server.

@@ -8,6 +8,7 @@
 //! (`look.done`, `arm.offline`, …) that the webhooks' filters, their bodies and the MQTT
 //! event topic share.
 
+pub mod chat;
 pub mod mqtt;
 pub mod webhooks;
 
@@ -55,6 +56,7 @@ pub const EVENT_NAMES: &[&str] = &[
     "camera.offline",
     "motion.stopped",
     "quarantined",
+    "chat.command",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -80,6 +82,7 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::CameraOffline { .. } => "camera.offline",
         Event::MotionStopped => "motion.stopped",
         Event::Quarantined { .. } => "quarantined",
+        Event::ChatCommand { .. } => "chat.command",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }
@@ -99,9 +102,10 @@ pub fn event_data(e: &Event, base: Option<&str>) -> serde_json::Value {
     v
 }
 
-/// Checks `[mqtt]` and `[[webhooks]]`; the message names the key at fault.
+/// Checks `[mqtt]`, the chat bots and `[[webhooks]]`; the message names the key at fault.
 pub fn validate(cfg: &crate::config::Config) -> Result<(), String> {
     cfg.mqtt.validate()?;
+    chat::validate(cfg)?;
     webhooks::validate_all(&cfg.webhooks)
 }
 

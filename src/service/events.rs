@@ -122,6 +122,14 @@ pub enum Event {
         familiarity: Option<f64>,
         reason: String,
     },
+    /// A chat bot accepted a command (`integrations::chat`): who sent it, where, and what.
+    ChatCommand {
+        platform: String,
+        user: String,
+        place: String,
+        command: String,
+        instruction: Option<String>,
+    },
 }
 
 /// Events kept for a subscriber that falls behind.

@@ -309,6 +309,8 @@ pub struct Core {
     /// The daemon's base URL once it listens (`server.public_url`, else its address): for
     /// absolute snapshot URLs in webhooks and Home Assistant's link to the control page.
     pub public_base: Arc<std::sync::OnceLock<String>>,
+    /// The chat bots' shared command layer (its per-user rate limit).
+    pub chat: crate::integrations::chat::Chat,
 }
 
 impl Core {
@@ -388,6 +390,7 @@ impl Service {
         let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache, timing);
         let (brain, brain_thread) = BrainHandle::spawn(parts.brain, timing);
         let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
+        let cfg_chat = cfg.chat.clone();
         let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
         let core = Arc::new(Core {
             jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
@@ -412,6 +415,7 @@ impl Service {
             webhooks: webhooks.as_ref().map(|(o, _)| o.clone()),
             room: room_rx,
             public_base: Arc::default(),
+            chat: crate::integrations::chat::Chat::new(&cfg_chat),
         });
         let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),

@@ -1,0 +1,309 @@
+//! Discord: the application's Interactions Endpoint URL is `POST /api/v1/hooks/discord`.
+//! Each request is verified first: `X-Signature-Ed25519` (hex) must be the Ed25519
+//! signature of `X-Signature-Timestamp` + the raw body under the application's public
+//! key. A PING (type 1) is answered PONG; an application command (type 2) gets a deferred
+//! response (type 5) at once, then the follow-up message with the snapshot attached
+//! (multipart, `payload_json` + `files[0]`) on the interaction's webhook.
+//! `gaze chat discord register` registers the commands (a bulk overwrite of the
+//! application's global commands).
+//!
+//! Ed25519 is ring's (already in the tree through rustls) rather than `ed25519-dalek`,
+//! which would be a second curve implementation to build.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::Bytes;
+use axum::extract::State;
+use axum::http::HeaderMap;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use super::{Command, Http, Multipart, Out, Platform, Reply, Sender};
+use crate::integrations::Secret;
+use crate::service::Core;
+
+/// Discord's API.
+pub const DEFAULT_API_URL: &str = "https://discord.com/api/v10";
+
+/// `[discord]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiscordConfig {
+    /// The application's public key (hex, General Information); Discord is off without it.
+    pub public_key: Option<String>,
+    /// The application id (for `gaze chat discord register` and follow-ups).
+    pub application_id: Option<String>,
+    /// The bot token (better `GAZE_DISCORD__BOT_TOKEN`): only `register` needs it.
+    pub bot_token: Option<Secret>,
+    /// Who may use it: every list that is not empty must hold the interaction's id.
+    pub allowed_users: Vec<String>,
+    pub allowed_guilds: Vec<String>,
+    /// Discord's API (for tests).
+    pub api_url: String,
+}
+
+impl Default for DiscordConfig {
+    fn default() -> Self {
+        DiscordConfig {
+            public_key: None,
+            application_id: None,
+            bot_token: None,
+            allowed_users: vec![],
+            allowed_guilds: vec![],
+            api_url: DEFAULT_API_URL.into(),
+        }
+    }
+}
+
+fn is_snowflake(s: &str) -> bool {
+    !s.is_empty() && s.len() <= 20 && s.chars().all(|c| c.is_ascii_digit())
+}
+
+impl DiscordConfig {
+    pub fn enabled(&self) -> bool {
+        self.public_key.is_some()
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let Some(key) = &self.public_key else { return Ok(()) };
+        if super::unhex(key.trim()).is_none_or(|k| k.len() != 32) {
+            return Err("discord.public_key must be the application's public key: 64 hex digits".into());
+        }
+        if let Some(id) = &self.application_id {
+            if !is_snowflake(id) {
+                return Err(format!("discord.application_id \"{id}\" must be the application's id (digits)"));
+            }
+        }
+        if self.allowed_users.is_empty() && self.allowed_guilds.is_empty() {
+            return Err("discord.allowed_users and discord.allowed_guilds are both empty: list who may use gaze \
+                 (the bot tells a refused user their id)"
+                .into());
+        }
+        if let Some(bad) = self.allowed_users.iter().chain(&self.allowed_guilds).find(|s| !is_snowflake(s)) {
+            return Err(format!("discord.allowed_users / allowed_guilds: \"{bad}\" is not a Discord id (digits)"));
+        }
+        let u = url::Url::parse(&self.api_url).map_err(|e| format!("discord.api_url \"{}\": {e}", self.api_url))?;
+        if !matches!(u.scheme(), "http" | "https") {
+            return Err(format!("discord.api_url \"{}\" must be http:// or https://", self.api_url));
+        }
+        Ok(())
+    }
+
+    fn secrets(&self) -> Vec<String> {
+        self.bot_token.iter().map(|s| s.expose().to_string()).collect()
+    }
+}
+
+/// Checks `X-Signature-Ed25519` over `X-Signature-Timestamp` + body with `public_key`.
+pub fn verify(public_key: &[u8], headers: &HeaderMap, body: &[u8]) -> Result<(), &'static str> {
+    let h = |k: &str| headers.get(k).and_then(|v| v.to_str().ok()).map(str::trim);
+    let (Some(sig), Some(ts)) = (h("x-signature-ed25519"), h("x-signature-timestamp")) else {
+        return Err("X-Signature-Ed25519 and X-Signature-Timestamp are required");
+    };
+    let sig = super::unhex(sig).filter(|s| s.len() == 64).ok_or("X-Signature-Ed25519 is not 64 bytes of hex")?;
+    let mut msg = ts.as_bytes().to_vec();
+    msg.extend_from_slice(body);
+    ring::signature::UnparsedPublicKey::new(&ring::signature::ED25519, public_key)
+        .verify(&msg, &sig)
+        .map_err(|_| "X-Signature-Ed25519 does not verify with discord.public_key")
+}
+
+/// The command of an application-command interaction: its name and its `what` option.
+pub fn command_of(data: &Value) -> Command {
+    let name = data["name"].as_str().unwrap_or("");
+    let args = data["options"]
+        .as_array()
+        .and_then(|o| o.iter().find(|o| o["name"] == "what"))
+        .and_then(|o| o["value"].as_str())
+        .unwrap_or("");
+    super::command(name, args)
+}
+
+fn message(text: &str) -> Response {
+    // 4: a message now; flag 64: only the user sees it.
+    axum::Json(json!({ "type": 4, "data": { "content": super::short(text, 1900), "flags": 64 } })).into_response()
+}
+
+/// `POST /api/v1/hooks/discord`.
+pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes) -> Response {
+    let cfg = &core.cfg.discord;
+    let Some(key) = cfg.public_key.as_deref().and_then(|k| super::unhex(k.trim())) else {
+        return crate::api::error::ApiError::not_found("Discord is off: set discord.public_key").into_response();
+    };
+    if let Err(why) = verify(&key, &headers, &body) {
+        tracing::warn!("discord: refused a request: {why}");
+        return super::unauthorized(why);
+    }
+    let Ok(i) = serde_json::from_slice::<Value>(&body) else {
+        return crate::api::error::ApiError::invalid("malformed_interaction", "the body is not an interaction")
+            .into_response();
+    };
+    match i["type"].as_u64() {
+        Some(1) => return axum::Json(json!({ "type": 1 })).into_response(),
+        Some(2) => {}
+        _ => return message("gaze answers its slash commands only."),
+    }
+    let user = i["member"]["user"]["id"].as_str().or(i["user"]["id"].as_str()).unwrap_or("").to_string();
+    let guild = i["guild_id"].as_str().unwrap_or("").to_string();
+    let channel = i["channel_id"].as_str().or(i["channel"]["id"].as_str()).unwrap_or("");
+    let who = Sender {
+        platform: Platform::Discord,
+        user: user.clone(),
+        place: if guild.is_empty() { format!("DM {channel}") } else { format!("guild {guild} channel {channel}") },
+    };
+    let ok = (cfg.allowed_users.is_empty() || cfg.allowed_users.contains(&user))
+        && (cfg.allowed_guilds.is_empty() || cfg.allowed_guilds.contains(&guild));
+    if !ok {
+        return message(&core.chat.refuse(&who, "discord.allowed_users / allowed_guilds").text);
+    }
+    let cmd = match core.chat.accept(&core, &who, command_of(&i["data"])) {
+        Ok(c) => c,
+        Err(r) => return message(&r.text),
+    };
+    let app = i["application_id"].as_str().map(str::to_string).or_else(|| cfg.application_id.clone());
+    let token = i["token"].as_str().unwrap_or("").to_string();
+    let (Some(app), false) = (app.filter(|a| is_snowflake(a)), token.is_empty()) else {
+        return message("the interaction has no application id or token to answer on");
+    };
+    let core2 = core.clone();
+    tokio::spawn(async move {
+        let reply = super::execute(&core2, &cmd).await;
+        follow_up(&core2.cfg.discord, &app, &token, &reply).await;
+    });
+    // 5: deferred; the follow-up brings the answer.
+    axum::Json(json!({ "type": 5 })).into_response()
+}
+
+/// The follow-up message on the interaction's webhook, with the photo as `files[0]`.
+async fn follow_up(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
+    let mut secrets = cfg.secrets();
+    secrets.push(token.to_string());
+    let http = Http::new(Duration::from_secs(30), secrets);
+    let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
+    let content = super::short(&r.text, 1900);
+    let out = match &r.jpeg {
+        Some(jpeg) => {
+            let payload = json!({ "content": content, "attachments": [{ "id": 0, "filename": "snapshot.jpg" }] });
+            let (ct, body) = Multipart::default()
+                .text("payload_json", &payload.to_string())
+                .file("files[0]", "snapshot.jpg", "image/jpeg", jpeg)
+                .finish();
+            Out::post(url, &ct, body)
+        }
+        None => Out::json("POST", url, &json!({ "content": content })),
+    };
+    match http.send_retrying(out, 4).await {
+        Ok((200..=299, _)) => {}
+        Ok((s, _)) => tracing::warn!("discord: the follow-up was refused: HTTP {s}"),
+        Err(e) => tracing::warn!("discord: the follow-up could not be sent: {e}"),
+    }
+}
+
+/// The commands `register` installs.
+pub fn commands(max_instruction: usize) -> Value {
+    json!([
+        { "name": "look", "type": 1, "description": "Point the camera where you say and get the photo",
+          "options": [{ "type": 3, "name": "what", "description": "What to look at, e.g. where are my headphones?",
+                        "required": true, "max_length": max_instruction.min(6000) }] },
+        { "name": "snapshot", "type": 1, "description": "The camera's view now" },
+        { "name": "home", "type": 1, "description": "Move the arm to its home pose" },
+        { "name": "stop", "type": 1, "description": "Stop the arm" },
+        { "name": "status", "type": 1, "description": "Arm, camera and model" },
+    ])
+}
+
+/// Errors of `gaze chat discord register`.
+#[derive(Debug, thiserror::Error)]
+pub enum RegisterError {
+    #[error("{0} is not set: `gaze chat discord register` needs discord.application_id and discord.bot_token")]
+    Missing(&'static str),
+    #[error("Discord refused the commands: {0}")]
+    Refused(String),
+}
+
+/// `gaze chat discord register`: overwrites the application's global commands with
+/// [`commands`]; returns their names.
+pub async fn register(cfg: &crate::config::Config) -> Result<Vec<String>, RegisterError> {
+    let d = &cfg.discord;
+    let app = d.application_id.as_deref().ok_or(RegisterError::Missing("discord.application_id"))?;
+    let token = d.bot_token.as_ref().ok_or(RegisterError::Missing("discord.bot_token"))?;
+    let http = Http::new(Duration::from_secs(30), d.secrets());
+    let url = format!("{}/applications/{app}/commands", d.api_url.trim_end_matches('/'));
+    let out = Out::json("PUT", url, &commands(cfg.service.max_instruction_chars))
+        .header("authorization", format!("Bot {}", token.expose()));
+    match http.send_retrying(out, 3).await {
+        Ok((200..=299, b)) => {
+            let v: Value = serde_json::from_slice(&b).unwrap_or(Value::Null);
+            Ok(v.as_array()
+                .map(|a| a.iter().filter_map(|c| c["name"].as_str().map(str::to_string)).collect())
+                .unwrap_or_default())
+        }
+        Ok((s, b)) => Err(RegisterError::Refused(format!(
+            "HTTP {s} {}",
+            http.scrub(&super::short(&String::from_utf8_lossy(&b), 300))
+        ))),
+        Err(e) => Err(RegisterError::Refused(e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ring::signature::KeyPair;
+
+    fn keypair() -> ring::signature::Ed25519KeyPair {
+        let rng = ring::rand::SystemRandom::new();
+        let pkcs8 = ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap();
+        ring::signature::Ed25519KeyPair::from_pkcs8(pkcs8.as_ref()).unwrap()
+    }
+
+    fn signed(k: &ring::signature::Ed25519KeyPair, ts: &str, body: &[u8]) -> HeaderMap {
+        let mut msg = ts.as_bytes().to_vec();
+        msg.extend_from_slice(body);
+        let mut h = HeaderMap::new();
+        h.insert("x-signature-ed25519", super::super::hex(k.sign(&msg).as_ref()).parse().unwrap());
+        h.insert("x-signature-timestamp", ts.parse().unwrap());
+        h
+    }
+
+    #[test]
+    fn signatures_verify_and_changes_do_not() {
+        let k = keypair();
+        let pk = k.public_key().as_ref().to_vec();
+        let body = br#"{"type":1}"#;
+        let h = signed(&k, "1700000000", body);
+        assert_eq!(verify(&pk, &h, body), Ok(()));
+        assert!(verify(&pk, &h, br#"{"type":2}"#).is_err(), "body changed");
+        let mut later = h.clone();
+        later.insert("x-signature-timestamp", "1700000001".parse().unwrap());
+        assert!(verify(&pk, &later, body).is_err(), "timestamp changed");
+        assert!(verify(keypair().public_key().as_ref(), &h, body).is_err(), "another key");
+        assert!(verify(&pk, &HeaderMap::new(), body).unwrap_err().contains("required"));
+    }
+
+    #[test]
+    fn options_become_commands() {
+        let d = json!({ "name": "look", "options": [{ "name": "what", "type": 3, "value": "the mug" }] });
+        assert_eq!(command_of(&d), Command::Look("the mug".into()));
+        assert_eq!(command_of(&json!({ "name": "stop" })), Command::Stop);
+    }
+
+    #[test]
+    fn configuration_is_checked_and_names_the_key() {
+        assert!(DiscordConfig::default().validate().is_ok(), "off unless configured");
+        let on = DiscordConfig { public_key: Some("ab".repeat(32)), ..Default::default() };
+        assert!(on.validate().unwrap_err().starts_with("discord.allowed_users"));
+        assert!(DiscordConfig { public_key: Some("xyz".into()), ..on.clone() }
+            .validate()
+            .unwrap_err()
+            .starts_with("discord.public_key"));
+        let ok = DiscordConfig { allowed_guilds: vec!["123".into()], ..on };
+        assert!(ok.validate().is_ok());
+        assert!(DiscordConfig { application_id: Some("app".into()), ..ok }
+            .validate()
+            .unwrap_err()
+            .starts_with("discord.application_id"));
+    }
+}
