@@ -1,0 +1,268 @@
+//! Telegram against a local fake of the Bot API (`getUpdates`, `sendPhoto`, `sendMessage`)
+//! and the `gaze serve` binary: a look answered with the look's own JPEG and a caption;
+//! refusals that move nothing (a chat not on the allow-list, an empty or over-long
+//! instruction with the REST API's message, a flood from one user); a Bot API that answers
+//! 502 and then times out, retried while the daemon keeps serving; the offset kept across
+//! a `kill -9`, so a message sent while the daemon is down is answered exactly once; the
+//! token nowhere in the logs, `/state` or `/metrics`.
+//!
+//! The fake keeps every update, confirmed or not (Telegram forgets confirmed ones), so a
+//! daemon that lost its offset would answer old messages again and fail here.
+
+mod chat_support;
+mod integrations_support;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use chat_support::*;
+use integrations_support::{config_toml, models_dir, wait_for, Gaze};
+use serde_json::{json, Value};
+
+const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
+const LONG: Duration = Duration::from_secs(90);
+
+/// The fake Bot API's state: every update sent so far, and how many getUpdates calls fail
+/// first (502 twice, then one that never answers).
+#[derive(Default)]
+struct Bot {
+    updates: Vec<Value>,
+    next_id: i64,
+    next_message: i64,
+}
+
+impl Bot {
+    /// A message from `from` in `chat`; returns its message id.
+    fn send(&mut self, chat: i64, from: i64, text: &str) -> i64 {
+        self.next_id += 1;
+        self.next_message += 1;
+        self.updates.push(json!({
+            "update_id": 1000 + self.next_id,
+            "message": {
+                "message_id": self.next_message,
+                "date": 0,
+                "chat": { "id": chat, "type": if chat == from { "private" } else { "group" } },
+                "from": { "id": from, "is_bot": false, "first_name": "t" },
+                "text": text,
+            },
+        }));
+        self.next_message
+    }
+}
+
+fn fake(bot: Arc<Mutex<Bot>>, faults: bool) -> Fake {
+    let prefix = format!("/bot{TOKEN}/");
+    let polls = Arc::new(Mutex::new(0usize));
+    Fake::start(move |r, _| {
+        let Some(method) = r.path().strip_prefix(&prefix) else {
+            return json_resp(401, json!({ "ok": false, "error_code": 401, "description": "Unauthorized" }));
+        };
+        match method {
+            "getUpdates" => {
+                let n = {
+                    let mut p = polls.lock().unwrap();
+                    *p += 1;
+                    *p
+                };
+                if faults && n <= 2 {
+                    return json_resp(502, json!({ "ok": false, "error_code": 502, "description": "Bad Gateway" }));
+                }
+                if faults && n == 3 {
+                    return None;
+                }
+                let offset: i64 = r.query("offset").and_then(|o| o.parse().ok()).unwrap_or(0);
+                let pending: Vec<Value> = bot
+                    .lock()
+                    .unwrap()
+                    .updates
+                    .iter()
+                    .filter(|u| u["update_id"].as_i64().unwrap() >= offset)
+                    .cloned()
+                    .collect();
+                if pending.is_empty() {
+                    // A short long poll.
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                json_resp(200, json!({ "ok": true, "result": pending }))
+            }
+            "sendPhoto" | "sendMessage" => json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } })),
+            _ => json_resp(404, json!({ "ok": false, "description": "Not Found" })),
+        }
+    })
+}
+
+/// The replies so far: (method, chat id, replied-to message id, text or caption, photo).
+fn replies(f: &Fake) -> Vec<(String, i64, i64, String, Option<Vec<u8>>)> {
+    f.requests()
+        .into_iter()
+        .filter_map(|r| {
+            let method = r.path().rsplit('/').next().unwrap_or("").to_string();
+            match method.as_str() {
+                "sendMessage" => {
+                    let v = r.json();
+                    Some((
+                        method,
+                        v["chat_id"].as_i64().unwrap(),
+                        v["reply_parameters"]["message_id"].as_i64().unwrap_or(0),
+                        v["text"].as_str().unwrap_or("").to_string(),
+                        None,
+                    ))
+                }
+                "sendPhoto" => {
+                    let rp: Value = serde_json::from_str(&r.part_text("reply_parameters").unwrap()).unwrap();
+                    Some((
+                        method,
+                        r.part_text("chat_id").unwrap().parse().unwrap(),
+                        rp["message_id"].as_i64().unwrap(),
+                        r.part_text("caption").unwrap_or_default(),
+                        r.part("photo"),
+                    ))
+                }
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+fn reply_to(f: &Fake, message: i64) -> (String, i64, i64, String, Option<Vec<u8>>) {
+    let mut found = None;
+    wait_for(&format!("the reply to message {message}"), LONG, || {
+        found = replies(f).into_iter().find(|r| r.2 == message);
+        found.is_some()
+    });
+    found.unwrap()
+}
+
+fn looks(g: &Gaze) -> usize {
+    g.get("/api/v1/looks?limit=100")["looks"].as_array().map(Vec::len).unwrap_or(0)
+}
+
+fn toml(models: &std::path::Path, api: &str) -> String {
+    config_toml(
+        models,
+        &format!(
+            "[chat]\nper_user_per_minute = 3\n\n[telegram]\nallowed_chats = [42, -100]\napi_url = \"{api}\"\npoll_timeout_s = 1\n"
+        ),
+    )
+}
+
+#[test]
+fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_a_restart_once() {
+    let bot = Arc::new(Mutex::new(Bot::default()));
+    let f = fake(bot.clone(), true);
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let env = [("GAZE_TELEGRAM__TOKEN", TOKEN)];
+    let mut g = Gaze::start(dir.path(), &toml(&models, &f.url()), &env);
+
+    // 502 twice, then a poll that never answers: the daemon keeps serving meanwhile, and
+    // polls again once its own timeout ends.
+    wait_for("the poll that hangs", LONG, || f.to("/getUpdates").len() >= 3);
+    assert_eq!(g.get_text("/api/v1/healthz").0, 200, "the daemon serves while Telegram hangs");
+    wait_for("a poll after the hang", LONG, || f.to("/getUpdates").len() >= 4);
+
+    // A look: the photo is the look's own snapshot, the caption says what it found.
+    let m1 = bot.lock().unwrap().send(42, 42, "/look find the mug");
+    let (method, chat, _, caption, photo) = reply_to(&f, m1);
+    assert_eq!((method.as_str(), chat), ("sendPhoto", 42), "{caption}");
+    let photo = photo.unwrap();
+    jpeg_size(&photo);
+    let last = g.get("/api/v1/looks?limit=1")["looks"][0].clone();
+    assert_eq!(last["instruction"], "find the mug");
+    let (s, _) = g.get_text(&format!("/api/v1/looks/{}/snapshot.jpg", last["id"]));
+    assert_eq!(s, 200);
+    let mut stored = ureq::get(&format!("{}/api/v1/looks/{}/snapshot.jpg", g.base, last["id"])).call().unwrap();
+    assert_eq!(stored.body_mut().read_to_vec().unwrap(), photo, "the photo is the look's snapshot");
+    for part in ["find the mug", "joints", "score", "σ", " s"] {
+        assert!(caption.contains(part), "{part} in {caption}");
+    }
+    // The chat command is an event and an audit line.
+    wait_for("the audit line", LONG, || g.output().contains("chat telegram user 42 in chat 42: look"));
+
+    // Someone else: refused politely, nothing moves.
+    let before = looks(&g);
+    let joints = g.get("/api/v1/state")["arm"]["commanded"].clone();
+    let m2 = bot.lock().unwrap().send(99, 99, "/look find the mug");
+    let (method, chat, _, text, _) = reply_to(&f, m2);
+    assert_eq!((method.as_str(), chat), ("sendMessage", 99));
+    assert!(text.starts_with("Sorry") && text.contains("99"), "{text}");
+
+    // An empty and an over-long instruction: the REST API's own message.
+    let rest = |instruction: &str| {
+        let (s, v) = g.post("/api/v1/look", json!({ "instruction": instruction }));
+        assert_eq!(s, 422);
+        v["error"]["message"].as_str().unwrap().to_string()
+    };
+    let long = "x".repeat(201);
+    let m3 = bot.lock().unwrap().send(42, 42, "/look");
+    let m4 = bot.lock().unwrap().send(42, 42, &format!("/look {long}"));
+    assert_eq!(reply_to(&f, m3).3, rest(""));
+    assert_eq!(reply_to(&f, m4).3, rest(&long));
+    assert_eq!(looks(&g), before, "no look for the refused ones");
+    assert_eq!(g.get("/api/v1/state")["arm"]["commanded"], joints, "the arm did not move");
+
+    // A flood from one user of a group: three photos a minute, then a polite refusal.
+    let flood: Vec<i64> = (0..4).map(|_| bot.lock().unwrap().send(-100, 7, "/snapshot")).collect();
+    let answers: Vec<_> = flood.iter().map(|m| reply_to(&f, *m)).collect();
+    assert_eq!(answers.iter().filter(|a| a.0 == "sendPhoto").count(), 3);
+    let refused = answers.iter().find(|a| a.0 == "sendMessage").expect("one refusal");
+    assert!(refused.3.starts_with("Slow down"), "{}", refused.3);
+
+    // Down hard; a message meanwhile; back: it is answered once, and nothing before it again.
+    let last_id = bot.lock().unwrap().updates.last().unwrap()["update_id"].as_i64().unwrap();
+    wait_for("the offset kept", LONG, || {
+        std::fs::read_to_string(models.join("telegram-offset.json"))
+            .is_ok_and(|s| s.contains(&(last_id + 1).to_string()))
+    });
+    g.kill9();
+    let polls_before = f.to("/getUpdates").len();
+    let m5 = bot.lock().unwrap().send(42, 42, "/status");
+    let g = Gaze::start(dir.path(), &toml(&models, &f.url()), &env);
+    let (_, _, _, status, _) = reply_to(&f, m5);
+    assert!(status.contains("arm online"), "{status}");
+    let first_poll = f.to("/getUpdates")[polls_before].clone();
+    assert_eq!(first_poll.query("offset"), Some((last_id + 1).to_string()), "the kept offset");
+    let m6 = bot.lock().unwrap().send(42, 42, "/help");
+    assert!(reply_to(&f, m6).3.contains("/snapshot"));
+    let mut count: BTreeMap<i64, usize> = BTreeMap::new();
+    for r in replies(&f) {
+        *count.entry(r.2).or_default() += 1;
+    }
+    let all: Vec<i64> = (1..=m6).collect();
+    assert_eq!(count.keys().copied().collect::<Vec<_>>(), all, "every message answered");
+    assert!(count.values().all(|&n| n == 1), "each exactly once: {count:?}");
+
+    // The token is in no log line, state or metrics.
+    let (_, metrics) = g.get_text("/api/v1/metrics");
+    let state = g.get("/api/v1/state").to_string();
+    for (what, text) in [("the log", g.output()), ("/metrics", metrics), ("/state", state)] {
+        assert!(!text.contains(TOKEN) && !text.contains("AAtest-Token"), "the bot token in {what}");
+    }
+}
+
+#[test]
+fn a_bad_telegram_configuration_stops_the_start_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let cfg = dir.path().join("gaze.toml");
+    for (extra, env, key) in [
+        ("[telegram]\nallowed_chats = [1]\n", "not-a-token", "telegram.token"),
+        ("[telegram]\n", TOKEN, "telegram.allowed_chats"),
+        ("[telegram]\nallowed_chats = [1]\nmode = \"webhook\"\n", TOKEN, "telegram.webhook_secret"),
+    ] {
+        std::fs::write(&cfg, config_toml(&models, extra)).unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
+            .arg("--config")
+            .arg(&cfg)
+            .arg("serve")
+            .env("GAZE_TELEGRAM__TOKEN", env)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{extra}");
+        assert!(err.contains(key), "{key} in {err}");
+        assert!(!err.contains(TOKEN) && !err.contains("not-a-token"), "the token in the message: {err}");
+    }
+}
