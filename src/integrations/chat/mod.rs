@@ -5,7 +5,7 @@
 //! snapshot, home, stop, status, help), [`Chat::accept`] checks the per-user rate limit and
 //! writes the audit line and the `chat.command` event, and [`execute`] sends the command
 //! in-process through the API's own router with the daemon's token (as MQTT does):
-//! `POST /look`, `GET /snapshot`, `POST /pose`, `POST /stop`, `GET /state`. So a chat look
+//! `POST /look`, `GET /snapshot.jpg`, `POST /pose`, `POST /stop`, `GET /state`. So a chat look
 //! passes the same instruction checks, motion queue, limits and errors as HTTP, and the
 //! reply to a refused one is the API's own message. Nothing here calls the arm.
 //!
@@ -338,7 +338,7 @@ async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
             Ok(Reply { text: caption(&result), jpeg: (s == 200).then_some(jpeg), look_id: Some(id) })
         }
         Command::Snapshot => {
-            let (s, jpeg) = call(core, Method::GET, &format!("{v1}/snapshot"), None).await;
+            let (s, jpeg) = call(core, Method::GET, &format!("{v1}/snapshot.jpg"), None).await;
             if s != 200 {
                 return Err(api_message(s, &jpeg));
             }
