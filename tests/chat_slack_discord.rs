@@ -16,6 +16,9 @@ use integrations_support::{config_toml, models_dir, wait_for, Gaze};
 use ring::signature::KeyPair;
 use serde_json::{json, Value};
 
+/// Request headers to send.
+type Headers = Vec<(&'static str, String)>;
+
 const LONG: Duration = Duration::from_secs(90);
 const SIGNING_SECRET: &str = "slack-signing-secret-made-in-the-test";
 const BOT_TOKEN: &str = "xoxb-test-bot-token-0123";
@@ -92,7 +95,7 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
     let before = looks(&g);
     let body = slack_form("U1", "find the mug", &respond);
     let old = now() - 400;
-    let cases: Vec<(&str, Vec<(&str, String)>, String)> = vec![
+    let cases: Vec<(&str, Headers, String)> = vec![
         ("unsigned", vec![], body.clone()),
         (
             "wrong signature",

@@ -23,8 +23,7 @@ use serde_json::{json, Value};
 const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
 const LONG: Duration = Duration::from_secs(90);
 
-/// The fake Bot API's state: every update sent so far, and how many getUpdates calls fail
-/// first (502 twice, then one that never answers).
+/// The fake Bot API's updates: every one sent so far, confirmed or not.
 #[derive(Default)]
 struct Bot {
     updates: Vec<Value>,
@@ -51,6 +50,7 @@ impl Bot {
     }
 }
 
+/// The fake Bot API; with `faults`, the first two getUpdates answer 502 and the third never.
 fn fake(bot: Arc<Mutex<Bot>>, faults: bool) -> Fake {
     let prefix = format!("/bot{TOKEN}/");
     let polls = Arc::new(Mutex::new(0usize));
@@ -92,8 +92,11 @@ fn fake(bot: Arc<Mutex<Bot>>, faults: bool) -> Fake {
     })
 }
 
-/// The replies so far: (method, chat id, replied-to message id, text or caption, photo).
-fn replies(f: &Fake) -> Vec<(String, i64, i64, String, Option<Vec<u8>>)> {
+/// A reply: (method, chat id, replied-to message id, text or caption, photo).
+type Answer = (String, i64, i64, String, Option<Vec<u8>>);
+
+/// The replies so far.
+fn replies(f: &Fake) -> Vec<Answer> {
     f.requests()
         .into_iter()
         .filter_map(|r| {
@@ -125,7 +128,7 @@ fn replies(f: &Fake) -> Vec<(String, i64, i64, String, Option<Vec<u8>>)> {
         .collect()
 }
 
-fn reply_to(f: &Fake, message: i64) -> (String, i64, i64, String, Option<Vec<u8>>) {
+fn reply_to(f: &Fake, message: i64) -> Answer {
     let mut found = None;
     wait_for(&format!("the reply to message {message}"), LONG, || {
         found = replies(f).into_iter().find(|r| r.2 == message);
