@@ -52,7 +52,8 @@ impl EvalSettings {
             speed: cfg.arm.speed.max(1),
             settle_s: 1.0,
             threads: 1,
-            train: TrainConfig { seed, ..cfg.spnpb.train.clone() },
+            // The paper's training: early stopping on the held-out NLL (`TrainConfig::paper`).
+            train: TrainConfig { seed, ..cfg.spnpb.train.clone().paper() },
             // The paper's update: the daemon's guards for a resting arm stay off here.
             pb: cfg.spnpb.pb.clone().paper(),
             control: ControlConfig { seed, ..cfg.spnpb.control.clone() },

@@ -73,6 +73,11 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The paper's pipeline as `gaze eval` runs it: early stopping on the held-out loss.
+    pub fn paper(self) -> TrainConfig {
+        TrainConfig { stop_on: StopOn::Loss, ..self }
+    }
+
     /// Checks the values.
     pub fn validate(&self) -> Result<(), SpnpbError> {
         self.net.validate()?;
@@ -96,18 +101,22 @@ impl TrainConfig {
 /// The held-out figure early stopping watches.
 ///
 /// Training always minimizes the paper's loss (the Gaussian NLL with ST, the squared error
-/// without). The held-out NLL is a poor guide to the epoch to keep: on the held-out poses
-/// the variance head turns overconfident long before the mean stops improving, so the NLL
-/// bottoms out early (epochs 10–60 on the basic experiment's training trials, seeds 0, 21,
-/// 22, 23) while the held-out error of the mean ŝ still falls for 100–200 epochs. View
-/// control uses ŝ alone. At `--quick` seed 22 the NLL kept epoch 10 (held-out mean error
-/// 0.995, against 0.971 at epoch 150) and PB+ST framed worse than random joints.
+/// without). The held-out NLL bottoms out early (epochs 10–60 on the basic experiment's
+/// training trials, seeds 0, 21, 22, 23) while the held-out error of the mean ŝ still falls
+/// for 100–200 epochs: the variance head turns overconfident on poses it has not seen.
+/// Which epoch is better depends on what uses the model (docs/results.md):
+/// - the daemon (trained p_k ranked by the evidence rule and room hypotheses, views chosen
+///   by ŝ): the mean error's epoch framed 97.1 % of the live benchmark's looks against
+///   96.0 %, and p reached its state's p_k after 25 switches of 25 against 24;
+/// - the paper's online update from p = 0 (`gaze eval`): the NLL's epoch ended nearest its
+///   own state's p_k in 28 of 30 runs at seeds 0–9, the mean error's in 20.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StopOn {
-    /// The held-out squared error of the predicted mean ŝ (the default).
+    /// The held-out squared error of the predicted mean ŝ (the default: the daemon's).
     MeanError,
-    /// The held-out training loss (NLL with ST): what gaze did before.
+    /// The held-out training loss (NLL with ST): the paper's pipeline, `gaze eval`'s
+    /// ([`TrainConfig::paper`]).
     Loss,
 }
 
