@@ -1,72 +1,51 @@
 #!/usr/bin/env bash
-# Downloads openai/clip-vit-base-patch32 (Hugging Face layout: model.safetensors,
-# config.json, tokenizer.json, preprocessor_config.json) into models/clip-vit-base-patch32/,
-# for machines with internet access. gaze never downloads weights at build, test or run time;
-# `Clip::load("models/clip-vit-base-patch32")` reads what this script leaves there.
+# Downloads openai/clip-vit-base-patch32 (Hugging Face layout) into
+# models/clip-vit-base-patch32/, where `Clip::load` and config/mycobot.toml read it, for
+# machines with internet access. gaze never downloads weights at build, test or run time.
 #
-# Hashes, honestly: this script was written on a machine that cannot reach the hub, so no
-# sha256 is pinned for these files here (none was invented). Instead:
-#   1. each large file is checked against the sha256 the hub itself declares for it (the
-#      X-Linked-Etag header of a Git LFS file), which catches truncated or corrupt downloads;
-#   2. the first download records every file's sha256 in scripts/clip-vit-base-patch32.sha256
-#      and prints them: commit that file, and from then on every download is verified
-#      against it (a changed file on the hub, or a tampered one, then fails loudly).
-# Set GAZE_CLIP_REVISION to a commit id of the hub repository to pin the revision as well.
+# The work is `gaze clip fetch` (src/vlm/clip/fetch.rs): config.json, then model.safetensors
+# or, where the hub's revision has none (it answers 404 EntryNotFound), pytorch_model.bin
+# converted once to model.safetensors by gaze itself (no Python); tokenizer.json and
+# preprocessor_config.json where present. Every file is checked against the size and hash
+# (ETag) the hub declares, the tensors' names and shapes against ViT-B/32's, and the whole
+# folder must load, before it is installed in one rename; a failure leaves nothing
+# half-installed and an earlier install as it was.
 #
-# Usage: scripts/fetch-clip.sh [--force]
-# Environment: GAZE_CLIP_REVISION (default: main), GAZE_MODELS_DIR (default: <repo>/models).
+# Hashes and revision, honestly: this script was written on a machine that cannot reach the
+# hub, so no commit or sha256 is pinned here (none was invented). The first successful run
+# records the commit it got and every file's sha256 in scripts/clip-vit-base-patch32.lock.json:
+# commit that file, and from then on every fetch asks for exactly that commit and refuses
+# files whose sha256 differs.
+#
+# Usage: scripts/fetch-clip.sh [--force] [other `gaze clip fetch` options]
+# Environment:
+#   GAZE_CLIP_ENDPOINT  the hub's base URL (default https://huggingface.co): a mirror, or a
+#                       local copy of the hub's protocol (as tests/clip_fetch.rs uses)
+#   GAZE_CLIP_REVISION  branch, tag or commit id (default: the lock's commit, else main)
+#   GAZE_CLIP_REPO      another repository (default openai/clip-vit-base-patch32; others are
+#                       checked against their own config.json)
+#   GAZE_MODELS_DIR     where model folders go (default <repo>/models)
+#   GAZE_CLIP_LOCK      the lock file (default scripts/<model>.lock.json)
+#   GAZE_BIN            the gaze binary to run (default: build this checkout's, release)
 set -euo pipefail
 
 repo_root=$(cd "$(dirname "$0")/.." && pwd)
-model=openai/clip-vit-base-patch32
-revision=${GAZE_CLIP_REVISION:-main}
-dest=${GAZE_MODELS_DIR:-$repo_root/models}/clip-vit-base-patch32
-pins=$repo_root/scripts/clip-vit-base-patch32.sha256
-base=https://huggingface.co/$model/resolve/$revision
-files=(config.json preprocessor_config.json tokenizer.json model.safetensors)
-force=${1:-}
+repo=${GAZE_CLIP_REPO:-openai/clip-vit-base-patch32}
+name=${repo##*/}
+dest=${GAZE_MODELS_DIR:-$repo_root/models}/$name
+lock=${GAZE_CLIP_LOCK:-$repo_root/scripts/$name.lock.json}
 
-command -v curl >/dev/null || { echo "error: curl is needed" >&2; exit 1; }
-command -v sha256sum >/dev/null || { echo "error: sha256sum is needed" >&2; exit 1; }
-
-mkdir -p "$dest"
-tmp=$(mktemp -d "$dest/.fetch.XXXXXX")
-trap 'rm -rf "$tmp"' EXIT
-
-for f in "${files[@]}"; do
-  if [[ -f "$dest/$f" && "$force" != "--force" ]]; then
-    cp "$dest/$f" "$tmp/$f"
-    echo "have $f"
-    continue
-  fi
-  echo "downloading $model/$f ($revision) ..."
-  curl -fL --retry 3 --progress-bar -o "$tmp/$f" "$base/$f"
-  # For Git LFS files the hub names their sha256 in X-Linked-Etag.
-  declared=$(curl -fsIL "$base/$f" | tr -d '\r' | awk 'tolower($1) == "x-linked-etag:" { gsub(/"/, "", $2); print $2 }' | tail -1)
-  if [[ "$declared" =~ ^[0-9a-f]{64}$ ]]; then
-    actual=$(sha256sum "$tmp/$f" | cut -d' ' -f1)
-    if [[ "$actual" != "$declared" ]]; then
-      echo "error: $f has sha256 $actual, but the hub declares $declared; not installing it" >&2
-      exit 1
-    fi
-  fi
-done
-
-(cd "$tmp" && sha256sum "${files[@]}") > "$tmp/SHA256SUMS"
-if [[ -f "$pins" ]]; then
-  if ! (cd "$tmp" && sha256sum --quiet -c "$pins"); then
-    echo "error: the files differ from the hashes pinned in $pins; not installing them" >&2
-    echo "(if the hub's model changed on purpose, delete $pins and run again to record new ones)" >&2
-    exit 1
-  fi
-  echo "all files match the hashes pinned in $pins"
+if [[ -n ${GAZE_BIN:-} ]]; then
+  gaze=$GAZE_BIN
+elif command -v cargo >/dev/null; then
+  echo "building gaze (cargo build --release) ..." >&2
+  (cd "$repo_root" && cargo build --release --quiet)
+  gaze=$repo_root/target/release/gaze
+elif command -v gaze >/dev/null; then
+  gaze=gaze
 else
-  cp "$tmp/SHA256SUMS" "$pins"
-  echo "no hashes were pinned yet; recorded these in $pins (commit that file):"
-  cat "$pins"
+  echo "error: no gaze binary: install Rust (see README) or set GAZE_BIN" >&2
+  exit 1
 fi
 
-for f in "${files[@]}" SHA256SUMS; do
-  mv -f "$tmp/$f" "$dest/$f"
-done
-echo "openai/clip-vit-base-patch32 is in $dest"
+exec "$gaze" clip fetch --repo "$repo" --dest "$dest" --lock "$lock" "$@"

@@ -9,7 +9,8 @@ Outputs:
   - tests/fixtures/clip-tiny/: a tiny random `transformers.CLIPModel` (fixed seed) in the
     Hugging Face checkpoint layout (model.safetensors + config.json), a variant config with
     other activations, input images, and reference.json with the reference token ids,
-    pixel data and embeddings.
+    pixel data and embeddings; then pytorch_model.bin, the same weights as a PyTorch zip
+    checkpoint, by scripts/make-clip-torch-fixture.py.
 
 Reference implementations: transformers' CLIPModel and CLIPImageProcessor (the slow, PIL
 one), and open_clip's SimpleTokenizer, which is OpenAI's original CLIP tokenizer (ftfy +
@@ -24,6 +25,7 @@ Needs a throw-away venv (not part of the repo):
 import gzip
 import json
 import os
+import runpy
 import shutil
 import tempfile
 from pathlib import Path
@@ -287,6 +289,7 @@ def main():
     for r in text_refs:
         if not r["hf_fast_agrees"]:
             print("HF fast tokenizer differs from OpenAI's on:", repr(r["text"]))
+    runpy.run_path(str(ROOT / "scripts" / "make-clip-torch-fixture.py"), run_name="__main__")
 
 
 if __name__ == "__main__":

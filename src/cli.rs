@@ -34,6 +34,10 @@ pub enum Command {
     /// Checks the configuration against this machine (arm port and angles, camera, CLIP
     /// weights, model folder, what was moved to quarantine) without moving the arm.
     Doctor(DoctorArgs),
+    /// CLIP weights: fetch them from the Hugging Face hub or a mirror, convert a PyTorch
+    /// checkpoint.
+    #[command(subcommand)]
+    Clip(crate::vlm::clip::fetch::ClipCommand),
     /// Firmware emulators, for trying the drivers without hardware.
     #[command(subcommand)]
     Emulate(EmulateCommand),
@@ -154,6 +158,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
         Command::Train(args) => crate::spnpb::train_cli(args),
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
+        Command::Clip(cmd) => crate::vlm::clip::fetch::clip_cli(&load_config(cli.config.as_ref())?, cmd),
         Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
     }
 }

@@ -335,7 +335,11 @@ impl Config {
         }
         // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
         // token is a string whatever it looks like, so it is taken verbatim.
-        fig = fig.merge(Env::prefixed("GAZE_").ignore(&[TOKEN_ENV_KEY]).split("__"));
+        // Only `GAZE_<TABLE>__<KEY>` variables are configuration (every key is in a table);
+        // the others (GAZE_CONFIG, GAZE_URL, GAZE_CLIP_ENDPOINT, GAZE_NO_AMX, …) belong to
+        // commands and scripts, and must not fail the load as unknown keys.
+        let env = Env::prefixed("GAZE_").filter(|k| k.as_str().contains("__"));
+        fig = fig.merge(env.ignore(&[TOKEN_ENV_KEY]).split("__"));
         if let Some(token) = Env::var(&format!("GAZE_{TOKEN_ENV_KEY}")) {
             fig = fig.merge(Serialized::default("server.token", token));
         }

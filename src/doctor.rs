@@ -118,6 +118,99 @@ fn quarantine_checks(model_dir: &Path) -> Vec<Check> {
     out
 }
 
+/// The vision-language model, and the real CLIP weights in `vlm.clip_dir`: whether they
+/// are there, where they came from, their sha256 against what their install recorded, and
+/// whether they load. With the oracle, weights are not needed: their problems are warnings.
+fn vlm_checks(cfg: &Config) -> Vec<Check> {
+    use crate::vlm::clip::{fetch, Clip};
+    let dir = &cfg.vlm.clip_dir;
+    let needed = cfg.vlm.kind == VlmKind::Clip;
+    let mut out = vec![];
+    if !needed {
+        out.push(check("vision-language model", Ok("the simulator's oracle (no weights needed)".into())));
+    }
+    let bad =
+        |detail: String| if needed { check("CLIP weights", Err(detail)) } else { warning("CLIP weights", detail) };
+    let ins = match fetch::inspect(dir) {
+        Ok(i) => i,
+        Err(e) => {
+            out.push(bad(e.to_string()));
+            return out;
+        }
+    };
+    if !ins.present {
+        let none = format!(
+            "none in {} (scripts/fetch-clip.sh fetches {} there; GAZE_CLIP_ENDPOINT names a mirror)",
+            dir.display(),
+            fetch::VIT_B32_REPO
+        );
+        out.push(if needed {
+            check("CLIP weights", Err(none))
+        } else {
+            check("CLIP weights", Ok(format!("{none}; the oracle needs none")))
+        });
+        return out;
+    }
+    let origin = match &ins.manifest {
+        Some(m) => format!(
+            "{} at {}{}",
+            m.repo,
+            m.commit.as_deref().unwrap_or(&m.revision),
+            if m.weights_from == "model.safetensors" {
+                String::new()
+            } else {
+                format!(", converted from {}", m.weights_from)
+            }
+        ),
+        None => format!("not installed by gaze clip fetch (no {})", fetch::MANIFEST),
+    };
+    let hashes = ins
+        .files
+        .iter()
+        .map(|(f, now, was)| {
+            format!("{f} sha256 {now}{}", if was.is_none() { " (not recorded at install)" } else { "" })
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    let head = format!("{}: {origin}; {hashes}", dir.display());
+    let changed = ins.changed();
+    if !changed.is_empty() {
+        out.push(bad(format!(
+            "{head}: {} differ(s) from the sha256 recorded in {} at install (changed or damaged since; \
+             scripts/fetch-clip.sh --force fetches them again)",
+            changed.join(", "),
+            fetch::SHA256SUMS
+        )));
+    }
+    let load = Clip::load(dir).map(|c| {
+        let v = &c.config().vision_config;
+        format!(
+            "{}-d embeddings, vision {}×{} patches of {} px",
+            c.dim(),
+            c.config().grid(),
+            c.config().grid(),
+            v.patch_size
+        )
+    });
+    match (needed, load) {
+        (true, load) => {
+            if changed.is_empty() {
+                out.push(check("CLIP weights", Ok(head)));
+            }
+            out.push(check(
+                "vision-language model",
+                load.map(|what| format!("CLIP loads from {}: {what}", dir.display())).map_err(|e| e.to_string()),
+            ));
+        }
+        (false, Ok(what)) if changed.is_empty() => {
+            out.push(check("CLIP weights", Ok(format!("{head}; they load ({what})"))))
+        }
+        (false, Ok(_)) => {}
+        (false, Err(e)) => out.push(warning("CLIP weights", format!("{head}; they do not load: {e}"))),
+    }
+    out
+}
+
 fn first_frame(cam: &mut dyn Camera, within: Duration) -> Result<String, String> {
     let end = Instant::now() + within;
     loop {
@@ -195,13 +288,7 @@ pub fn run_with(cfg: &Config, opts: &DoctorOptions) -> Vec<Check> {
         },
     };
     out.push(check("camera", camera));
-    let vlm = match cfg.vlm.kind {
-        VlmKind::Oracle => Ok("the simulator's oracle (no weights needed)".to_string()),
-        VlmKind::Clip => crate::vlm::clip::Clip::load(&cfg.vlm.clip_dir)
-            .map(|_| format!("CLIP loads from {}", cfg.vlm.clip_dir.display()))
-            .map_err(|e| e.to_string()),
-    };
-    out.push(check("vision-language model", vlm));
+    out.extend(vlm_checks(cfg));
     let dir = &cfg.model.dir;
     let models = std::fs::create_dir_all(dir)
         .and_then(|_| {

@@ -135,6 +135,95 @@ impl ClipConfig {
         })
     }
 
+    /// Every tensor of the Hugging Face checkpoint layout this config describes, by name, with
+    /// its shape: what the model is built from (the loader's check, made without building
+    /// it), so that a download can be checked before it is installed. Tensors a checkpoint
+    /// may carry that inference does not use (`logit_scale`, `*.position_ids`) are not
+    /// listed; see [`ClipConfig::is_unused_tensor`].
+    pub fn tensor_shapes(&self) -> std::collections::BTreeMap<String, Vec<i64>> {
+        let mut out = std::collections::BTreeMap::new();
+        let mut put = |name: String, shape: &[i64]| {
+            out.insert(name, shape.to_vec());
+        };
+        let mut encoder = |tower: &str, d: i64, mlp: i64, layers: i64| {
+            for i in 0..layers {
+                let l = format!("{tower}.encoder.layers.{i}");
+                for p in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+                    put(format!("{l}.self_attn.{p}.weight"), &[d, d]);
+                    put(format!("{l}.self_attn.{p}.bias"), &[d]);
+                }
+                for n in ["layer_norm1", "layer_norm2"] {
+                    put(format!("{l}.{n}.weight"), &[d]);
+                    put(format!("{l}.{n}.bias"), &[d]);
+                }
+                put(format!("{l}.mlp.fc1.weight"), &[mlp, d]);
+                put(format!("{l}.mlp.fc1.bias"), &[mlp]);
+                put(format!("{l}.mlp.fc2.weight"), &[d, mlp]);
+                put(format!("{l}.mlp.fc2.bias"), &[d]);
+            }
+        };
+        let (t, v) = (&self.text_config, &self.vision_config);
+        encoder("text_model", t.hidden_size, t.intermediate_size, t.num_hidden_layers);
+        encoder("vision_model", v.hidden_size, v.intermediate_size, v.num_hidden_layers);
+        let (dt, dv) = (t.hidden_size, v.hidden_size);
+        let patches = self.grid() * self.grid();
+        for (name, shape) in [
+            ("text_model.embeddings.token_embedding.weight", vec![t.vocab_size, dt]),
+            ("text_model.embeddings.position_embedding.weight", vec![t.max_position_embeddings, dt]),
+            ("text_model.final_layer_norm.weight", vec![dt]),
+            ("text_model.final_layer_norm.bias", vec![dt]),
+            ("vision_model.embeddings.class_embedding", vec![dv]),
+            ("vision_model.embeddings.patch_embedding.weight", vec![dv, v.num_channels, v.patch_size, v.patch_size]),
+            ("vision_model.embeddings.position_embedding.weight", vec![patches + 1, dv]),
+            ("vision_model.pre_layrnorm.weight", vec![dv]),
+            ("vision_model.pre_layrnorm.bias", vec![dv]),
+            ("vision_model.post_layernorm.weight", vec![dv]),
+            ("vision_model.post_layernorm.bias", vec![dv]),
+            ("visual_projection.weight", vec![self.projection_dim, dv]),
+            ("text_projection.weight", vec![self.projection_dim, dt]),
+        ] {
+            out.insert(name.to_string(), shape);
+        }
+        out
+    }
+
+    /// Tensors a Hugging Face CLIP checkpoint may carry that inference does not use.
+    pub fn is_unused_tensor(name: &str) -> bool {
+        name == "logit_scale" || name.ends_with("position_ids")
+    }
+
+    /// Where this config's shapes differ from `other`'s (`text_config.hidden_size 16, not
+    /// 512`), in a fixed order; empty when the models have the same tensors. Token ids,
+    /// activations and epsilons are not shapes and are not compared.
+    pub fn shape_differences(&self, other: &ClipConfig) -> Vec<String> {
+        let (a, b) = (self, other);
+        let fields = [
+            ("text_config.vocab_size", a.text_config.vocab_size, b.text_config.vocab_size),
+            ("text_config.hidden_size", a.text_config.hidden_size, b.text_config.hidden_size),
+            ("text_config.intermediate_size", a.text_config.intermediate_size, b.text_config.intermediate_size),
+            ("text_config.num_hidden_layers", a.text_config.num_hidden_layers, b.text_config.num_hidden_layers),
+            ("text_config.num_attention_heads", a.text_config.num_attention_heads, b.text_config.num_attention_heads),
+            (
+                "text_config.max_position_embeddings",
+                a.text_config.max_position_embeddings,
+                b.text_config.max_position_embeddings,
+            ),
+            ("vision_config.hidden_size", a.vision_config.hidden_size, b.vision_config.hidden_size),
+            ("vision_config.intermediate_size", a.vision_config.intermediate_size, b.vision_config.intermediate_size),
+            ("vision_config.num_hidden_layers", a.vision_config.num_hidden_layers, b.vision_config.num_hidden_layers),
+            (
+                "vision_config.num_attention_heads",
+                a.vision_config.num_attention_heads,
+                b.vision_config.num_attention_heads,
+            ),
+            ("vision_config.num_channels", a.vision_config.num_channels, b.vision_config.num_channels),
+            ("vision_config.image_size", a.vision_config.image_size, b.vision_config.image_size),
+            ("vision_config.patch_size", a.vision_config.patch_size, b.vision_config.patch_size),
+            ("projection_dim", a.projection_dim, b.projection_dim),
+        ];
+        fields.into_iter().filter(|(_, x, y)| x != y).map(|(name, x, y)| format!("{name} {x}, not {y}")).collect()
+    }
+
     /// Number of patches along each side of the image.
     pub fn grid(&self) -> i64 {
         self.vision_config.image_size / self.vision_config.patch_size

@@ -10,11 +10,6 @@ use tch::{nn::VarStore, Kind, Tensor};
 
 use super::ClipError;
 
-/// Tensors a Hugging Face CLIP checkpoint may carry that inference does not use.
-fn ignorable(name: &str) -> bool {
-    name == "logit_scale" || name.ends_with("position_ids")
-}
-
 pub(super) fn fill(vs: &VarStore, path: &Path) -> Result<(), ClipError> {
     let bytes = std::fs::read(path).map_err(|e| ClipError::Io { path: path.to_path_buf(), source: e })?;
     let st = SafeTensors::deserialize(&bytes)
@@ -25,7 +20,7 @@ pub(super) fn fill(vs: &VarStore, path: &Path) -> Result<(), ClipError> {
     let mut extra: Vec<(String, Vec<i64>)> = st
         .tensors()
         .into_iter()
-        .filter(|(name, _)| !known.contains(name.as_str()) && !ignorable(name))
+        .filter(|(name, _)| !known.contains(name.as_str()) && !super::ClipConfig::is_unused_tensor(name))
         .map(|(name, view)| (name, view.shape().iter().map(|&d| d as i64).collect()))
         .collect();
     extra.sort();

@@ -11,10 +11,13 @@
 //! the full 77-token context.
 
 pub mod config;
+pub mod fetch;
+pub mod hub;
 mod load;
 mod model;
 pub mod preprocess;
 pub mod tokenizer;
+pub mod torch_zip;
 
 use std::path::{Path, PathBuf};
 
@@ -350,6 +353,24 @@ mod tests {
         assert_eq!(pool_position(&[49406, 320, 49407, 49407], 49407), 2);
         assert_eq!(pool_position(&[49406, 320, 49407, 0], 2), 2);
         assert_eq!(pool_position(&[5, 7, 9], 49407), 0);
+    }
+
+    #[test]
+    fn tensor_shapes_are_the_models_variables() {
+        // What a download is checked against must be what the model is built from.
+        let tiny = ClipConfig::from_json(include_str!("../../../tests/fixtures/clip-tiny/config.json")).unwrap();
+        let mut other = tiny.clone();
+        other.vision_config.num_hidden_layers = 3;
+        other.text_config.max_position_embeddings = 40;
+        other.vision_config.image_size = 96;
+        for config in [tiny, other, ClipConfig::vit_b32()] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let _model = model::ClipModel::new(&vs.root(), &config);
+            let vars: std::collections::BTreeMap<String, Vec<i64>> =
+                vs.variables().into_iter().map(|(k, v)| (k, v.size())).collect();
+            assert_eq!(vars, config.tensor_shapes());
+        }
+        assert!(ClipConfig::vit_b32().shape_differences(&ClipConfig::vit_b32()).is_empty());
     }
 
     #[test]
