@@ -464,10 +464,10 @@ pub fn fetch(opts: &FetchOptions, log: &dyn Fn(&str)) -> Result<FetchReport, Fet
     let stage = staging.path.clone();
     let repo = opts.repo.as_str();
     let mut files: BTreeMap<String, SourceFile> = BTreeMap::new();
-    let bar = ProgressBar::new(opts.progress);
     let download = |remote: &RemoteFile, files: &mut BTreeMap<String, SourceFile>| -> Result<(), FetchError> {
-        let size = remote.size.map(|s| format!(", {:.1} MB", s as f64 / 1e6)).unwrap_or_default();
+        let size = remote.size.map(|s| format!(" ({})", fmt_bytes(s))).unwrap_or_default();
         log(&format!("downloading {repo}/{}{size}", remote.file));
+        let bar = ProgressBar::new(opts.progress && remote.size.is_some_and(|s| s > 1 << 20));
         let d = hub.download(remote, &stage.join(&remote.file), &|got, total| bar.update(got, total), log)?;
         bar.finish();
         if !d.etag_checked {
@@ -638,13 +638,29 @@ pub fn fetch(opts: &FetchOptions, log: &dyn Fn(&str)) -> Result<FetchReport, Fet
     Ok(FetchReport { dest: opts.dest.clone(), manifest, already_installed: false, lock_written })
 }
 
-/// A progress bar on a terminal; nothing otherwise.
+fn fmt_bytes(n: u64) -> String {
+    match n {
+        n if n >= 1 << 20 => format!("{:.1} MB", n as f64 / 1e6),
+        n if n >= 1 << 10 => format!("{:.1} kB", n as f64 / 1e3),
+        n => format!("{n} bytes"),
+    }
+}
+
+/// A progress bar on a terminal (stderr); nothing otherwise.
 struct ProgressBar(Option<indicatif::ProgressBar>);
 
 impl ProgressBar {
     fn new(show: bool) -> Self {
         use std::io::IsTerminal;
-        ProgressBar((show && std::io::stderr().is_terminal()).then(|| indicatif::ProgressBar::new(0)))
+        ProgressBar((show && std::io::stderr().is_terminal()).then(|| {
+            let b = indicatif::ProgressBar::new(0);
+            if let Ok(style) =
+                indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {bytes_per_sec}, {eta} left")
+            {
+                b.set_style(style);
+            }
+            b
+        }))
     }
 
     fn update(&self, got: u64, total: Option<u64>) {
@@ -659,7 +675,6 @@ impl ProgressBar {
     fn finish(&self) {
         if let Some(b) = &self.0 {
             b.finish_and_clear();
-            b.reset();
         }
     }
 }
