@@ -743,7 +743,8 @@ pub fn clip_cli(cfg: &crate::config::Config, cmd: ClipCommand) -> anyhow::Result
                 progress: true,
                 ..FetchOptions::new(&a.repo, &dest)
             };
-            let r = fetch(&opts, &|m| eprintln!("{m}"))?;
+            let r = fetch(&opts, &|m| eprintln!("{m}"))
+                .map_err(|e| anyhow::anyhow!("{e}\n(nothing was installed: {} is as it was)", opts.dest.display()))?;
             for (f, sha) in &r.manifest.installed {
                 println!("{sha}  {}", r.dest.join(f).display());
             }

@@ -88,13 +88,13 @@ pub enum HubError {
     RepoNotFound { url: String, repo: String, status: u16 },
     #[error("{url}: {repo} is gated (HTTP {status}): accept its terms on the hub first")]
     Gated { url: String, repo: String, status: u16 },
-    #[error("{url}: HTTP {status}{}", detail.as_ref().map(|d| format!(" ({d})")).unwrap_or_default())]
+    #[error("{url}: HTTP {status}{}", status_detail(*status, detail.as_deref()))]
     Status { url: String, status: u16, detail: Option<String> },
     #[error("{url}: more than {max} redirects")]
     TooManyRedirects { url: String, max: usize },
     #[error("{url}: {reason}")]
     Transport { url: String, reason: String },
-    #[error("{url}: no data for {} s after {got} of {} bytes; the server stopped answering", idle.as_secs_f64(), fmt_size(*expected))]
+    #[error("{url}: {}; the server stopped answering", stalled(*got, *expected, *idle))]
     Stalled { url: String, got: u64, expected: Option<u64>, idle: Duration },
     #[error("{url}: the download ended after {got} of {} bytes (a truncated download: try again)", fmt_size(*expected))]
     Truncated { url: String, got: u64, expected: Option<u64> },
@@ -111,6 +111,24 @@ pub enum HubError {
     /// itself may be a CDN's).
     #[error("downloading {file} ({url}): {source}")]
     Download { file: String, url: String, source: Box<HubError> },
+}
+
+fn status_detail(status: u16, detail: Option<&str>) -> String {
+    match (detail, status) {
+        (Some(d), _) => format!(" ({d})"),
+        (None, 429) => " (too many requests: try again later)".into(),
+        (None, s) if s >= 500 => " (a server error: try again later)".into(),
+        (None, _) => String::new(),
+    }
+}
+
+fn stalled(got: u64, expected: Option<u64>, idle: Duration) -> String {
+    let secs = idle.as_secs_f64();
+    if got == 0 && expected.is_none() {
+        format!("no answer for {secs} s")
+    } else {
+        format!("no data for {secs} s after {got} of {} bytes", fmt_size(expected))
+    }
 }
 
 fn fmt_size(s: Option<u64>) -> String {
