@@ -409,6 +409,7 @@ fn the_script_fetches_through_the_endpoint_it_is_given() {
         stderr.contains("openai/clip-vit-base-patch32/resolve/main/config.json") && stderr.contains("ViT-B/32"),
         "{stderr}"
     );
+    assert!(stderr.contains("nothing was installed"), "{stderr}");
     assert!(!s.tmp.path().join("models/clip-vit-base-patch32").exists());
     assert!(!s.tmp.path().join("lock.json").exists());
 
