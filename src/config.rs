@@ -330,8 +330,6 @@ const VERBATIM_ENV_KEYS: [(&str, &str); 3] =
     [("SERVER__TOKEN", "server.token"), ("MQTT__USERNAME", "mqtt.username"), ("MQTT__PASSWORD", "mqtt.password")];
 /// `GAZE_SERVER__TOKEN_FILE`: a file whose first line is the token (a Docker secret).
 const TOKEN_FILE_ENV_KEY: &str = "SERVER__TOKEN_FILE";
-/// `GAZE_CONFIG` names the configuration file (`--config`); it is not a setting.
-const CONFIG_ENV_KEY: &str = "CONFIG";
 
 impl Config {
     /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
@@ -355,9 +353,13 @@ impl Config {
         }
         // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
         // token or a password is a string whatever it looks like, so they are taken verbatim.
+        // Only `GAZE_<TABLE>__<KEY>` variables are configuration (every key is in a table);
+        // the others (GAZE_CONFIG, GAZE_URL, GAZE_CLIP_ENDPOINT, GAZE_NO_AMX, …) belong to
+        // commands and scripts, and must not fail the load as unknown keys.
         let mut ignored: Vec<&str> = VERBATIM_ENV_KEYS.iter().map(|(v, _)| *v).collect();
-        ignored.extend([TOKEN_FILE_ENV_KEY, CONFIG_ENV_KEY]);
-        fig = fig.merge(Env::prefixed("GAZE_").ignore(&ignored).split("__"));
+        ignored.push(TOKEN_FILE_ENV_KEY);
+        let env = Env::prefixed("GAZE_").filter(|k| k.as_str().contains("__"));
+        fig = fig.merge(env.ignore(&ignored).split("__"));
         for (var, key) in VERBATIM_ENV_KEYS {
             if let Some(value) = Env::var(&format!("GAZE_{var}")) {
                 fig = fig.merge(Serialized::default(key, value));
