@@ -165,6 +165,24 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     assert_eq!(g.get_text("/api/v1/healthz").0, 200, "the daemon serves while Telegram hangs");
     wait_for("a poll after the hang", LONG, || f.to("/getUpdates").len() >= 4);
 
+    // Listen on the WebSocket as the control page does: the accepted command must show up
+    // there as a `chat_command` event.
+    let seen: Arc<Mutex<Vec<Value>>> = Arc::default();
+    {
+        let url = format!("{}/api/v1/ws", g.base.replacen("http://", "ws://", 1));
+        let (mut ws, _) = tungstenite::connect(url).expect("the WebSocket");
+        let seen = seen.clone();
+        std::thread::spawn(move || {
+            while let Ok(m) = ws.read() {
+                if let Ok(v) = serde_json::from_str::<Value>(m.to_text().unwrap_or_default()) {
+                    if v["type"] == "event" && v["event"]["type"] == "chat_command" {
+                        seen.lock().unwrap().push(v["event"].clone());
+                    }
+                }
+            }
+        });
+    }
+
     // A look: the photo is the look's own snapshot, the caption says what it found.
     let m1 = bot.lock().unwrap().send(42, 42, "/look find the mug");
     let (method, chat, _, caption, photo) = reply_to(&f, m1);
@@ -182,6 +200,14 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     }
     // The chat command is an event and an audit line.
     wait_for("the audit line", LONG, || g.output().contains("chat telegram user 42 in chat 42: look"));
+    wait_for("the chat_command event", LONG, || !seen.lock().unwrap().is_empty());
+    let event = seen.lock().unwrap()[0].clone();
+    assert_eq!(
+        (event["platform"].as_str(), event["user"].as_str(), event["command"].as_str()),
+        (Some("telegram"), Some("42"), Some("look")),
+        "{event}"
+    );
+    assert_eq!(event["instruction"], "find the mug", "{event}");
 
     // Someone else: refused politely, nothing moves.
     let before = looks(&g);
