@@ -10,6 +10,7 @@ pub mod arm;
 pub mod camera;
 pub mod cli;
 pub mod config;
+pub mod cpu;
 pub mod doctor;
 pub mod eval;
 pub mod integrations;

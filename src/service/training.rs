@@ -31,7 +31,12 @@ pub async fn run(
     let r = core
         .brain
         .train(req, move |p| {
-            tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+            // Every epoch is in the job's progress (API, page); the log gets one line in 25.
+            if p.epoch == 1 || p.epoch % 25 == 0 {
+                tracing::info!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+            } else {
+                tracing::debug!("training {model}: epoch {}/{}, loss {:.4}", p.epoch, p.epochs, p.loss);
+            }
             progress_core.report_training(id, &model, p);
             also(p);
             if progress_core.jobs.cancel_requested(id) {

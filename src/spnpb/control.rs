@@ -99,7 +99,8 @@ pub struct ControlConfig {
     pub top_k: usize,
     /// Implementation. Default `fast`.
     pub method: ControlMethod,
-    /// Precision of the fast method's screening pass. Default `int8`.
+    /// Precision of the fast method's screening pass. Default `int8`. CPUs without native
+    /// bf16 (AVX2-only x86_64, aarch64) screen in fp32 whatever this says.
     pub screen: ScreenPrecision,
     /// Candidates the fast method re-scores exactly after screening. Default 128.
     pub screen_keep: usize,

@@ -54,7 +54,8 @@ pub struct PbConfig {
     pub max_trajectory: usize,
     /// Precision of the matrix products. Default `bf16`: on CPUs with AMX it is several
     /// times faster, and its gradient agrees with fp32 to within a few per mille
-    /// (`tests::bf16_gradient_is_close_to_f32`); use `f32` on CPUs without bf16 support.
+    /// (`tests::bf16_gradient_is_close_to_f32`). CPUs without native bf16 (AVX2-only x86_64,
+    /// aarch64) run the fp32 reference whatever this says.
     pub precision: PbPrecision,
     /// Threads of the bf16 update: the buffer's rows are split between them (each thread
     /// runs single-threaded products on its share). Default 2, the reference machine's

@@ -49,8 +49,8 @@ pub struct TrainConfig {
     /// `bf16`: on the 2-core reference machine (AMX) an epoch of 6000 samples takes 246 ms
     /// against 326 ms in fp32 at 1 thread, and 400 epochs take 88 s (held-out loss −1.460)
     /// against fp32's 115 s for 391 epochs to an early stop (−1.466) (`cargo bench --bench
-    /// spnpb`, session 3). Use `f32` on CPUs without bf16
-    /// support.
+    /// spnpb`, session 3). On CPUs without native bf16 (`crate::cpu::native_bf16`:
+    /// AVX2-only x86_64, aarch64) training runs in fp32 whatever this says.
     pub precision: super::PbPrecision,
 }
 
@@ -261,9 +261,10 @@ pub fn train(
         .collect();
     let mut opt = super::fast::adam::Adam::new(params);
 
+    // bf16 only where the CPU has it: emulated, it is many times slower than fp32.
     let kind = match cfg.precision {
-        super::PbPrecision::F32 => Kind::Float,
-        super::PbPrecision::Bf16 => Kind::BFloat16,
+        super::PbPrecision::Bf16 if crate::cpu::native_bf16() => Kind::BFloat16,
+        _ => Kind::Float,
     };
     let n_train = train_rows.len();
     let mut order: Vec<i64> = (0..n_train as i64).collect();

@@ -14,9 +14,10 @@
 //! hand-written gradient (its batches split over the `pool` helper thread), and `adam`,
 //! training's fused Adam. Which implementation runs is decided once, at construction
 //! ([`pb_pass`], [`candidate_cache`]), from the configuration and what the CPU has
-//! ([`Backend::detect`]); the procedures never know which one it is. x86_64 CPUs without
-//! AMX run the same fused passes on libtorch's products and the kernels' AVX-512 or generic
-//! code; on aarch64 everything falls back to the fp32 references.
+//! ([`Backend::detect`]); the procedures never know which one it is. x86_64 CPUs with
+//! AVX512-BF16 but no AMX run the same fused passes on libtorch's products and the kernels'
+//! AVX-512 or generic code; CPUs without native bf16 (AVX2-only x86_64, aarch64) fall back
+//! to the fp32 references, and training runs in fp32 there too.
 //!
 //! Every fused implementation is tested against the reference on the same inputs (the
 //! tests below and in `control`); a test that needs AMX says `SKIPPED` in its output on a
@@ -48,11 +49,12 @@ pub(crate) enum Backend {
     /// unless `GAZE_NO_AMX` is set.
     Amx,
     /// The fused implementations on libtorch's products and the kernels' runtime-selected
-    /// AVX-512 or generic code: other x86_64 CPUs.
+    /// AVX-512 or generic code: other x86_64 CPUs with native bf16 (AVX512-BF16).
     Portable,
-    /// The fp32 references only, whatever precision is configured: CPUs the fused bf16
-    /// paths were not written for (aarch64: no bf16 products on a Pi 4/5 or a Jetson's
-    /// cores, where libtorch's bf16 products would be emulated).
+    /// The fp32 references only, whatever precision is configured: CPUs without native
+    /// bf16 ([`crate::cpu::native_bf16`]), where libtorch's bf16 products are emulated and
+    /// many times slower than fp32 (x86_64 with AVX2 only, most laptops' CPUs; aarch64: a
+    /// Pi 4/5 or a Jetson's cores).
     Reference,
 }
 
@@ -61,7 +63,7 @@ impl Backend {
     pub(crate) fn detect() -> Backend {
         if amx_available() {
             Backend::Amx
-        } else if cfg!(target_arch = "x86_64") {
+        } else if cfg!(target_arch = "x86_64") && crate::cpu::native_bf16() {
             Backend::Portable
         } else {
             Backend::Reference

@@ -30,7 +30,7 @@ impl Precision {
     /// What `Auto` means on this machine; the others stay as they are.
     pub fn resolve(self) -> Precision {
         match self {
-            Precision::Auto if native_bf16() => Precision::Bf16,
+            Precision::Auto if crate::cpu::native_bf16() => Precision::Bf16,
             Precision::Auto => Precision::F32,
             p => p,
         }
@@ -41,17 +41,6 @@ impl Precision {
             Precision::Bf16 => Kind::BFloat16,
             _ => Kind::Float,
         }
-    }
-}
-
-fn native_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
