@@ -297,6 +297,9 @@ pub struct ServiceConfig {
     pub looks_dir: Option<std::path::PathBuf>,
     /// Folder of the webhooks' outbox; `<model.dir>/webhooks` when unset.
     pub webhooks_dir: Option<std::path::PathBuf>,
+    /// Where privacy mode parks the arm, joints 1–4, deg: within the working limits,
+    /// the camera turned as far down as they allow (away from the room).
+    pub privacy_joints: [f64; 4],
 }
 
 impl Default for ServiceConfig {
@@ -317,9 +320,13 @@ impl Default for ServiceConfig {
             keep_looks: 64,
             looks_dir: None,
             webhooks_dir: None,
+            privacy_joints: PRIVACY_JOINTS,
         }
     }
 }
+
+/// The default privacy pose (see `ServiceConfig::privacy_joints`).
+pub const PRIVACY_JOINTS: [f64; 4] = [0.0, 45.0, -22.5, -22.5];
 
 /// Errors reading the configuration.
 #[derive(Debug, thiserror::Error)]
@@ -482,6 +489,9 @@ impl Config {
         }
         if !(1..=100).contains(&sv.jpeg_quality) {
             return bad(format!("service.jpeg_quality {} must be within 1–100", sv.jpeg_quality));
+        }
+        if let Err(e) = self.arm.limits.check(&sv.privacy_joints) {
+            return bad(format!("service.privacy_joints: {e}"));
         }
         if sv.settle_ms > 60_000 {
             return bad(format!("service.settle_ms {} must be at most 60000", sv.settle_ms));

@@ -227,11 +227,76 @@ impl ArmModel {
         }
         tau
     }
+
+    /// Joints 1–4 (degrees) that turn the camera's view from `joints` (all six, degrees)
+    /// by `right_deg` toward the picture's right and `up_deg` toward its top, joints 5 and
+    /// 6 held. The target view direction is the present optical axis turned about the
+    /// camera's own up axis (left/right), then about its right axis (up/down), so "left"
+    /// is left in the picture whatever the arm's pose or the mount's pitch; the joints are
+    /// found by damped Gauss–Newton on the optical axis, with a light weight on keeping
+    /// image-up where the turn puts it (the arm has no roll joint among 1–4). Not clamped.
+    pub fn turned_view(&self, joints: &[f64; 6], right_deg: f64, up_deg: f64) -> [f64; 4] {
+        let q0 = deg6_to_rad(joints);
+        let c0 = self.camera(&q0);
+        let yaw = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.up), -right_deg.to_radians());
+        let pitch = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.right()), up_deg.to_radians());
+        let turn = pitch * yaw;
+        let (f_goal, u_goal) = (turn * c0.forward, turn * c0.up);
+        const UP_WEIGHT: f64 = 0.2;
+        let residual = |q: &[f64; 6]| -> nalgebra::SVector<f64, 6> {
+            let c = self.camera(q);
+            let (df, du) = (c.forward - f_goal, (c.up - u_goal) * UP_WEIGHT);
+            nalgebra::SVector::<f64, 6>::from_column_slice(&[df.x, df.y, df.z, du.x, du.y, du.z])
+        };
+        let mut q = q0;
+        for _ in 0..30 {
+            let r = residual(&q);
+            let mut jac = nalgebra::SMatrix::<f64, 6, 4>::zeros();
+            const H: f64 = 1e-6;
+            for j in 0..4 {
+                let mut qh = q;
+                qh[j] += H;
+                jac.set_column(j, &((residual(&qh) - r) / H));
+            }
+            let lhs = jac.transpose() * jac + nalgebra::Matrix4::identity() * 1e-6;
+            let Some(step) = lhs.lu().solve(&(jac.transpose() * r)) else { break };
+            for j in 0..4 {
+                q[j] -= step[j];
+            }
+            if step.norm() < 1e-9 {
+                break;
+            }
+        }
+        [q[0], q[1], q[2], q[3]].map(f64::to_degrees)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A turn to the right moves the optical axis toward the camera's right by the angle
+    /// asked, at the home pose and at a bent one, with the camera pitched 30° too.
+    #[test]
+    fn turned_view_turns_the_optical_axis_by_the_angle_asked() {
+        for pitch in [0.0, 30.0] {
+            let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..model() };
+            for joints in [[0.0; 6], [20.0, -30.0, 40.0, 10.0, 0.0, 0.0], [-60.0, 20.0, -50.0, 30.0, 0.0, 0.0]] {
+                let c0 = m.camera(&deg6_to_rad(&joints));
+                for (right, up) in [(10.0, 0.0), (-10.0, 0.0), (0.0, 10.0), (0.0, -5.0), (20.0, 0.0)] {
+                    let u = m.turned_view(&joints, right, up);
+                    let q = deg6_to_rad(&[u[0], u[1], u[2], u[3], joints[4], joints[5]]);
+                    let f = m.camera(&q).forward;
+                    let along = |v: Vector3<f64>| f.dot(&v).asin().to_degrees();
+                    let (r, t) = (along(c0.right()), along(c0.up));
+                    assert!(
+                        (r - right).abs() < 1.0 && (t - up).abs() < 1.0,
+                        "{pitch}° {joints:?} ({right}, {up}): {r:.2}, {t:.2}"
+                    );
+                }
+            }
+        }
+    }
 
     fn model() -> ArmModel {
         ArmModel::default()

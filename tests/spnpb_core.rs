@@ -42,8 +42,13 @@ fn two_trial_model() -> Spnpb {
     tch::set_num_threads(1);
     static CKPT: OnceLock<(tempfile::TempDir, std::path::PathBuf)> = OnceLock::new();
     let (_, path) = CKPT.get_or_init(|| {
+        // The paper's pipeline (early stopping on the held-out NLL), as `gaze eval` trains:
+        // the tests below run the paper's update from p = 0. With the daemon's stopping
+        // rule (the error of the mean) the update from p = 0 missed at training seed 0 in
+        // fp32 (ended 0.71 of the p_k distance away); with the NLL's it ended within 0.10
+        // at seeds 0–5 in fp32 (2-core AVX2 machine, session 27).
         let data = world().dataset(&TWO, 400, 1);
-        let m = train(&data, &quick_cfg(), |_| {}).unwrap().model;
+        let m = train(&data, &quick_cfg().paper(), |_| {}).unwrap().model;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("two.safetensors");
         m.save(&path).unwrap();

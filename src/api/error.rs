@@ -79,7 +79,9 @@ impl From<ServiceError> for ApiError {
                 StatusCode::UNPROCESSABLE_ENTITY
             }
             ServiceError::NotFound(_) => StatusCode::NOT_FOUND,
-            ServiceError::Busy(_) => StatusCode::CONFLICT,
+            ServiceError::Busy(_) | ServiceError::Conflict(_) => StatusCode::CONFLICT,
+            ServiceError::TooMany(_) => StatusCode::TOO_MANY_REQUESTS,
+            ServiceError::Privacy(_) => StatusCode::LOCKED,
             ServiceError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::ArmOffline(_) | ServiceError::CameraOffline(_) | ServiceError::ShuttingDown => {
                 StatusCode::SERVICE_UNAVAILABLE

@@ -41,6 +41,7 @@ pub const PREFIX: &str = "/api/v1";
     modifiers(&BearerAuth),
     tags(
         (name = "view", description = "Open-vocabulary view control"),
+        (name = "views", description = "Presets and privacy mode"),
         (name = "arm", description = "Direct motion"),
         (name = "camera", description = "Frames"),
         (name = "pb", description = "The parametric bias"),
@@ -89,6 +90,11 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::metrics))
         .routes(routes!(routes::sim_state, routes::set_sim_state))
+        .routes(routes!(routes::presets, routes::save_preset))
+        .routes(routes!(routes::go_preset))
+        .routes(routes!(routes::rename_preset, routes::delete_preset))
+        .routes(routes!(routes::preset_thumbnail))
+        .routes(routes!(routes::privacy, routes::set_privacy))
         .routes(routes!(integrations::webhooks))
         .routes(routes!(integrations::retry))
 }

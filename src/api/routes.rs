@@ -69,19 +69,26 @@ async fn wait_or_accept<T: serde::Serialize>(
 #[utoipa::path(post, path = "/look", tag = "view",
     request_body = LookRequest,
     responses(
-        (status = 200, description = "The arm looks there now", body = LookResult),
+        (status = 200, description = "The arm looks there now (`resolved_as`: the VLM, a preset, a relative move or back)", body = LookResult),
+        (status = 201, description = "\"Save this view as …\": the view was saved as a preset", body = PresetSaved),
         (status = 202, description = "Accepted (wait = false, or still running): follow the job", body = JobAccepted),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 404, description = "\"back\" or \"again\" with nothing to go back to or repeat", body = ErrorBody),
         (status = 409, description = "The arm is exploring, or no model is active", body = ErrorBody),
         (status = 413, description = "Body too large", body = ErrorBody),
-        (status = 422, description = "Invalid instruction or fields", body = ErrorBody),
-        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 422, description = "Invalid instruction, preset name or fields", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The motion queue is full, or the most presets are saved", body = ErrorBody),
         (status = 503, description = "Arm or camera offline", body = ErrorBody),
     ))]
 pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<Response, ApiError> {
+    use crate::service::motion::{submit_instruction, Submitted, SubmittedLook};
     let instruction = check_instruction(&req.instruction, core.cfg.service.max_instruction_chars)?;
-    let crate::service::motion::SubmittedLook { id, position, result: rx } =
-        crate::service::motion::submit_look(&core, instruction, req.inline_jpeg).await?;
+    let SubmittedLook { id, position, result: rx } =
+        match submit_instruction(&core, instruction, req.inline_jpeg).await? {
+            Submitted::Look(s) => s,
+            Submitted::Saved { preset, replaced } => return Ok(saved(preset, replaced)),
+        };
     if !req.wait {
         return Ok(
             (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
@@ -99,6 +106,7 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
         (status = 400, description = "Malformed JSON", body = ErrorBody),
         (status = 409, description = "The arm is exploring", body = ErrorBody),
         (status = 422, description = "Angles out of range or not numbers", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
         (status = 429, description = "The motion queue is full", body = ErrorBody),
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
@@ -127,6 +135,7 @@ pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<
         (status = 202, description = "Exploring: follow the job", body = JobAccepted),
         (status = 409, description = "The arm is busy", body = ErrorBody),
         (status = 422, description = "seconds out of range", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
 pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> Result<Response, ApiError> {
@@ -579,4 +588,133 @@ pub async fn set_sim_state(
         }
     }
     sim_state_of(&core).map(Json)
+}
+
+fn saved(preset: crate::service::views::Preset, replaced: bool) -> Response {
+    (StatusCode::CREATED, Json(PresetSaved { resolved_as: "save_preset".into(), preset, replaced })).into_response()
+}
+
+/// The saved views, in the order they were saved.
+#[utoipa::path(get, path = "/presets", tag = "views",
+    responses((status = 200, description = "The presets", body = PresetsResponse)))]
+pub async fn presets(State(core): S) -> Json<PresetsResponse> {
+    Json(PresetsResponse { presets: core.presets.list() })
+}
+
+/// Saves the present view under a name (replacing a preset of that name).
+#[utoipa::path(post, path = "/presets", tag = "views",
+    request_body = PresetRequest,
+    responses(
+        (status = 201, description = "Saved", body = PresetSaved),
+        (status = 422, description = "Invalid name", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The most presets are saved", body = ErrorBody),
+        (status = 503, description = "Arm or camera offline", body = ErrorBody),
+    ))]
+pub async fn save_preset(State(core): S, AppJson(req): AppJson<PresetRequest>) -> Result<Response, ApiError> {
+    let (preset, replaced) = crate::service::motion::save_preset(&core, &req.name).await?;
+    Ok(saved(preset, replaced))
+}
+
+/// Goes to a preset (like the instruction "look at <name>").
+#[utoipa::path(post, path = "/presets/{name}/go", tag = "views",
+    params(("name" = String, Path, description = "The preset's name")),
+    request_body(content = PresetGo, description = "Optional"),
+    responses(
+        (status = 200, description = "The arm is at the preset", body = LookResult),
+        (status = 202, description = "Accepted: follow the job", body = JobAccepted),
+        (status = 404, description = "No such preset (the message names the known ones)", body = ErrorBody),
+        (status = 409, description = "The arm is exploring", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn go_preset(
+    State(core): S,
+    Path(name): Path<String>,
+    OptionalJson(req): OptionalJson<PresetGo>,
+) -> Result<Response, ApiError> {
+    use crate::service::motion::{submit_view, SubmittedLook, ViewTarget};
+    core.privacy.refuse()?;
+    let p = core.presets.get(&name)?;
+    let instruction = format!("look at {}", p.name);
+    let SubmittedLook { id, position, result: rx } =
+        submit_view(&core, instruction, ViewTarget::Preset(p.name), req.inline_jpeg)?;
+    if req.wait == Some(false) {
+        return Ok(
+            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
+        );
+    }
+    wait_or_accept(&core, id, JobKind::Look, position, rx).await
+}
+
+/// Renames a preset.
+#[utoipa::path(patch, path = "/presets/{name}", tag = "views",
+    params(("name" = String, Path, description = "The preset's name")),
+    request_body = PresetRename,
+    responses(
+        (status = 200, description = "Renamed", body = crate::service::views::Preset),
+        (status = 404, description = "No such preset", body = ErrorBody),
+        (status = 409, description = "The new name is taken", body = ErrorBody),
+        (status = 422, description = "Invalid name", body = ErrorBody),
+    ))]
+pub async fn rename_preset(
+    State(core): S,
+    Path(name): Path<String>,
+    AppJson(req): AppJson<PresetRename>,
+) -> Result<Json<crate::service::views::Preset>, ApiError> {
+    let to =
+        crate::service::instruction::check_preset_name(&req.name).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+    let old = core.presets.get(&name)?;
+    let p = core.presets.rename(&name, &to)?;
+    core.events.send(Event::PresetRenamed { from: old.name, to: p.name.clone() });
+    Ok(Json(p))
+}
+
+/// Deletes a preset.
+#[utoipa::path(delete, path = "/presets/{name}", tag = "views",
+    params(("name" = String, Path, description = "The preset's name")),
+    responses(
+        (status = 200, description = "Deleted; the preset as it was", body = crate::service::views::Preset),
+        (status = 404, description = "No such preset", body = ErrorBody),
+    ))]
+pub async fn delete_preset(
+    State(core): S,
+    Path(name): Path<String>,
+) -> Result<Json<crate::service::views::Preset>, ApiError> {
+    let p = core.presets.delete(&name)?;
+    core.events.send(Event::PresetDeleted { name: p.name.clone() });
+    Ok(Json(p))
+}
+
+/// The view a preset was saved with.
+#[utoipa::path(get, path = "/presets/{name}/thumbnail.jpg", tag = "views",
+    params(("name" = String, Path, description = "The preset's name")),
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg"),
+        (status = 404, description = "No such preset", body = ErrorBody),
+    ))]
+pub async fn preset_thumbnail(State(core): S, Path(name): Path<String>) -> Result<Response, ApiError> {
+    Ok(jpeg(core.presets.thumbnail(&name)?))
+}
+
+/// Whether privacy mode is on.
+#[utoipa::path(get, path = "/privacy", tag = "views",
+    responses((status = 200, description = "The stored state", body = crate::service::views::PrivacyState)))]
+pub async fn privacy(State(core): S) -> Json<crate::service::views::PrivacyState> {
+    Json(core.privacy.state())
+}
+
+/// Turns privacy mode on (park the arm, cover the camera, refuse looks) or off.
+#[utoipa::path(post, path = "/privacy", tag = "views",
+    request_body = PrivacyRequest,
+    responses(
+        (status = 200, description = "Done", body = crate::service::views::PrivacyReply),
+        (status = 422, description = "Invalid body", body = ErrorBody),
+    ))]
+pub async fn set_privacy(
+    State(core): S,
+    AppJson(req): AppJson<PrivacyRequest>,
+) -> Result<Json<crate::service::views::PrivacyReply>, ApiError> {
+    Ok(Json(crate::service::views::switch_privacy(&core, req.on).await?))
 }

@@ -377,3 +377,53 @@ pub struct AuthResponse {
     /// is needed.
     pub authorized: bool,
 }
+
+/// `POST /presets`: save the present view.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PresetRequest {
+    /// 1–40 letters, digits, spaces, '-' or '_'; matched by its words, any case.
+    pub name: String,
+}
+
+/// `PATCH /presets/{name}`: rename.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PresetRename {
+    /// The new name.
+    pub name: String,
+}
+
+/// `POST /presets/{name}/go`.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct PresetGo {
+    /// Wait for the arm to get there (default); `false` answers 202 with a job.
+    pub wait: Option<bool>,
+    /// Also return the snapshot inline, base64 JPEG.
+    pub inline_jpeg: bool,
+}
+
+/// A preset saved (`POST /presets`, or an instruction "save this view as …" to `/look`).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PresetSaved {
+    /// Always "save_preset" (for `/look`'s callers).
+    pub resolved_as: String,
+    pub preset: crate::service::views::Preset,
+    /// Whether a preset of that name was replaced.
+    pub replaced: bool,
+}
+
+/// `GET /presets`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PresetsResponse {
+    pub presets: Vec<crate::service::views::Preset>,
+}
+
+/// `POST /privacy`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PrivacyRequest {
+    /// On: park the arm, cover the camera, refuse every look until it is off.
+    pub on: bool,
+}

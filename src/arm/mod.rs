@@ -183,6 +183,8 @@ pub enum LedState {
     Moving,
     Learning,
     Error,
+    /// Privacy mode (shown over everything else while it is on).
+    Privacy,
 }
 
 /// One arm backend. Calls block (serial I/O, or the simulator's integration step); the

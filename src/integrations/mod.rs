@@ -57,6 +57,10 @@ pub const EVENT_NAMES: &[&str] = &[
     "motion.stopped",
     "quarantined",
     "chat.command",
+    "preset.saved",
+    "preset.renamed",
+    "preset.deleted",
+    "privacy.changed",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -83,6 +87,10 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::MotionStopped => "motion.stopped",
         Event::Quarantined { .. } => "quarantined",
         Event::ChatCommand { .. } => "chat.command",
+        Event::PresetSaved { .. } => "preset.saved",
+        Event::PresetRenamed { .. } => "preset.renamed",
+        Event::PresetDeleted { .. } => "preset.deleted",
+        Event::PrivacyChanged { .. } => "privacy.changed",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }

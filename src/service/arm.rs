@@ -304,6 +304,7 @@ fn led_code(s: LedState) -> u8 {
         LedState::Moving => 1,
         LedState::Learning => 2,
         LedState::Error => 3,
+        LedState::Privacy => 4,
     }
 }
 
@@ -312,6 +313,7 @@ fn led_from_code(c: u8) -> LedState {
         1 => LedState::Moving,
         2 => LedState::Learning,
         3 => LedState::Error,
+        4 => LedState::Privacy,
         _ => LedState::Idle,
     }
 }
@@ -448,6 +450,7 @@ impl ArmActor {
         let snap = self.state.borrow().clone();
         let stale = snap.measured_at.is_none_or(|t| t.elapsed() > STALE_READING);
         let want = match led_from_code(self.indicator.load(Ordering::Relaxed)) {
+            LedState::Privacy => LedState::Privacy,
             _ if stale => LedState::Error,
             LedState::Idle | LedState::Moving if snap.moving => LedState::Moving,
             other => other,

@@ -27,6 +27,8 @@ pub struct Captured {
     /// When the capture began (a frame counts as taken after a motion only if its capture
     /// began after the motion settled).
     pub requested: Instant,
+    /// The privacy frame, not the camera's (privacy mode): nothing may learn from it.
+    pub private: bool,
 }
 
 /// What the camera task publishes.
@@ -67,6 +69,7 @@ impl CameraHandle {
         camera: Box<dyn Camera>,
         fps: f64,
         quality: u8,
+        covered: Arc<AtomicBool>,
         events: Events,
         timing: Timing,
     ) -> (CameraHandle, ActorRun) {
@@ -74,7 +77,8 @@ impl CameraHandle {
         let stop = Arc::new(AtomicBool::new(false));
         let stopping = stop.clone();
         let period = Duration::from_secs_f64(1.0 / fps);
-        let run = ActorRun::start("camera", timing, move || run(camera, period, quality, tx, events, stopping));
+        let run =
+            ActorRun::start("camera", timing, move || run(camera, period, quality, covered, tx, events, stopping));
         (CameraHandle { state, stop }, run)
     }
 
@@ -123,17 +127,33 @@ async fn run(
     mut camera: Box<dyn Camera>,
     period: Duration,
     quality: u8,
+    covered: Arc<AtomicBool>,
     tx: watch::Sender<CameraState>,
     events: Events,
     stop: Arc<AtomicBool>,
 ) {
     let mut online = matches!(camera.status(), CameraStatus::Online);
+    let mut private: Option<(Frame, Bytes)> = None;
+    let mut seq = 0;
     while !stop.load(Ordering::SeqCst) {
         let requested = Instant::now();
-        let result = camera.capture().map_err(|e| e.to_string()).and_then(|frame| {
-            let jpeg = encode_jpeg(&frame.image, quality).map_err(|e| format!("encoding JPEG: {e}"))?;
-            Ok(Captured { frame, jpeg, requested })
-        });
+        seq += 1;
+        let result = if covered.load(Ordering::SeqCst) {
+            // Privacy mode: the camera is not read at all; everyone gets the privacy frame.
+            let (frame, jpeg) = private.get_or_insert_with(|| {
+                let (w, h) = tx.borrow().latest.as_ref().map_or((640, 480), |c| c.frame.image.dimensions());
+                let img = super::views::privacy_image(w, h);
+                let jpeg = encode_jpeg(&img, quality).unwrap_or_default();
+                (Frame { image: Arc::new(img), timestamp: 0.0, seq: 0, sim: None }, jpeg)
+            });
+            let frame = Frame { timestamp: crate::service::jobs::unix_now(), seq, ..frame.clone() };
+            Ok(Captured { frame, jpeg: jpeg.clone(), requested, private: true })
+        } else {
+            camera.capture().map_err(|e| e.to_string()).and_then(|frame| {
+                let jpeg = encode_jpeg(&frame.image, quality).map_err(|e| format!("encoding JPEG: {e}"))?;
+                Ok(Captured { frame, jpeg, requested, private: false })
+            })
+        };
         match result {
             Ok(c) => {
                 if !online {

@@ -49,8 +49,10 @@ pub async fn run(core: Arc<Core>) {
         if taken.1 >= per_pose {
             continue;
         }
-        let Some(shot) =
-            core.camera.latest().filter(|c| c.requested >= settled && c.requested.elapsed() <= MAX_FRAME_AGE)
+        let Some(shot) = core
+            .camera
+            .latest()
+            .filter(|c| !c.private && c.requested >= settled && c.requested.elapsed() <= MAX_FRAME_AGE)
         else {
             continue;
         };

@@ -122,6 +122,23 @@ pub enum Event {
         familiarity: Option<f64>,
         reason: String,
     },
+    /// A preset was saved (`replaced`: one of that name existed), renamed or deleted.
+    PresetSaved {
+        name: String,
+        joints: [f64; 4],
+        replaced: bool,
+    },
+    PresetRenamed {
+        from: String,
+        to: String,
+    },
+    PresetDeleted {
+        name: String,
+    },
+    /// Privacy mode turned on (the arm parked, the camera covered) or off.
+    PrivacyChanged {
+        on: bool,
+    },
     /// A chat bot accepted a command (`integrations::chat`): who sent it, where, and what.
     ChatCommand {
         platform: String,

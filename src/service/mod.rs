@@ -12,6 +12,7 @@ pub mod brain;
 pub mod camera;
 pub mod collector;
 pub mod events;
+pub mod instruction;
 pub mod jobs;
 pub mod looks;
 pub mod metrics;
@@ -21,6 +22,7 @@ pub mod signals;
 pub mod spnpb_brain;
 pub mod timing;
 pub mod training;
+pub mod views;
 pub mod vlm;
 
 use std::collections::VecDeque;
@@ -62,6 +64,15 @@ pub enum ServiceError {
     NotFound(String),
     #[error("{0}")]
     Busy(String),
+    /// The request clashes with what exists (a preset of that name).
+    #[error("{0}")]
+    Conflict(String),
+    /// More of something than the configuration keeps (presets).
+    #[error("{0}")]
+    TooMany(String),
+    /// Privacy mode is on: nothing moves or looks.
+    #[error("{0}")]
+    Privacy(String),
     #[error(
         "{waiting} motion request(s) are already waiting (the queue holds {capacity}); try again when the arm is free"
     )]
@@ -89,6 +100,9 @@ impl ServiceError {
             ServiceError::UnknownConcept(_) => "unknown_concept",
             ServiceError::NotFound(_) => "not_found",
             ServiceError::Busy(_) => "busy",
+            ServiceError::Conflict(_) => "conflict",
+            ServiceError::TooMany(_) => "too_many",
+            ServiceError::Privacy(_) => "privacy_mode",
             ServiceError::QueueFull { .. } => "queue_full",
             ServiceError::ArmOffline(_) => "arm_offline",
             ServiceError::CameraOffline(_) => "camera_offline",
@@ -311,6 +325,12 @@ pub struct Core {
     pub public_base: Arc<std::sync::OnceLock<String>>,
     /// The chat bots' shared command layer (its per-user rate limit).
     pub chat: crate::integrations::chat::Chat,
+    /// Named views (`views`).
+    pub presets: views::Presets,
+    /// The views the arm was left at, for "back" and "again".
+    pub views: views::ViewHistory,
+    /// Privacy mode (`views`).
+    pub privacy: views::Privacy,
 }
 
 impl Core {
@@ -385,12 +405,22 @@ impl Service {
         let (shutdown_tx, shutdown) = watch::channel(false);
         let (arm, arm_run) =
             ArmHandle::spawn(parts.arm, cfg.arm.limits.clone(), cfg.service.arm_poll_hz, events.clone(), timing);
-        let (camera, camera_run) =
-            CameraHandle::spawn(parts.camera, cfg.service.camera_fps, cfg.service.jpeg_quality, events.clone(), timing);
+        // Read before the camera's first frame: a restart never uncovers it.
+        let privacy = views::Privacy::open(&cfg.model.dir);
+        let (camera, camera_run) = CameraHandle::spawn(
+            parts.camera,
+            cfg.service.camera_fps,
+            cfg.service.jpeg_quality,
+            privacy.flag(),
+            events.clone(),
+            timing,
+        );
         let (vlm, _vlm_thread) = VlmHandle::spawn(parts.vlm, cfg.vlm.text_cache, timing);
         let (brain, brain_thread) = BrainHandle::spawn(parts.brain, timing);
         let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
+        motion.set_privacy_flag(privacy.flag());
         let cfg_chat = cfg.chat.clone();
+        let presets_dir = cfg.model.dir.join("presets");
         let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
         let core = Arc::new(Core {
             jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
@@ -416,12 +446,16 @@ impl Service {
             room: room_rx,
             public_base: Arc::default(),
             chat: crate::integrations::chat::Chat::new(&cfg_chat),
+            presets: views::Presets::open(&presets_dir),
+            views: views::ViewHistory::default(),
+            privacy,
         });
         let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
             tokio::spawn(collector::run(core.clone())),
             tokio::spawn(signals::run(core.clone())),
             tokio::spawn(room::run(core.clone(), room_events, room_tx)),
+            tokio::spawn(views::park_if_private(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];
         if let Some((outbox, tap)) = webhooks {

@@ -108,6 +108,14 @@ pub struct Attempt {
 pub struct LookResult {
     pub id: u64,
     pub instruction: String,
+    /// How the instruction was understood: `vlm` (the VLM and SPNPB chose the view),
+    /// `preset` (a saved view's name), `relative` ("more to the left"), `back` (the
+    /// previous view). Only `vlm` looks are judged by the VLM: for the others `found` is
+    /// true and `confidence` 1 once the arm is there, and `attempts` is empty.
+    pub resolved_as: ResolvedAs,
+    /// What was done, in words, for the resolutions other than `vlm` (e.g. "turned the
+    /// view 10° left").
+    pub action: Option<String>,
     /// Whether the view the camera was left at shows what was asked for, by the
     /// calibrated confidence of the view actually seen (not the prediction).
     pub found: bool,
@@ -133,6 +141,24 @@ pub struct LookResult {
     pub queue: QueueInfo,
     pub timings: LookTimings,
     pub motion: MotionWindow,
+}
+
+/// How an instruction was understood (`service::instruction`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ResolvedAs {
+    Vlm,
+    Preset,
+    Relative,
+    Back,
+}
+
+/// A view the instruction layer resolved without the VLM.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ViewTarget {
+    Preset(String),
+    Relative(super::instruction::Direction, super::instruction::Step),
+    Back,
 }
 
 /// The result of a pose (`POST /pose`).
@@ -182,6 +208,16 @@ pub enum MotionJob {
         position: usize,
         reply: Reply<PoseResult>,
     },
+    /// A view the instruction layer resolved (a preset, a relative move, back).
+    View {
+        id: u64,
+        instruction: String,
+        target: ViewTarget,
+        inline_jpeg: bool,
+        submitted: Instant,
+        position: usize,
+        reply: Reply<LookResult>,
+    },
     Explore {
         id: u64,
         seconds: f64,
@@ -219,6 +255,7 @@ pub struct MotionQueue {
     capacity: usize,
     cancel: AtomicBool,
     mode_tx: watch::Sender<CollectMode>,
+    private: std::sync::OnceLock<Arc<AtomicBool>>,
 }
 
 impl MotionQueue {
@@ -233,6 +270,7 @@ impl MotionQueue {
                 capacity: capacity.min(MAX_QUEUE),
                 cancel: AtomicBool::new(false),
                 mode_tx,
+                private: std::sync::OnceLock::new(),
             },
             rx,
         )
@@ -271,6 +309,7 @@ impl MotionQueue {
 
     /// Queues a look or pose. Returns how many requests were ahead of it.
     pub fn submit(&self, make: impl FnOnce(usize) -> MotionJob) -> Result<usize, ServiceError> {
+        self.refuse_private()?;
         let mut s = self.state.lock().expect("motion queue");
         if let Some(long) = &s.long {
             if !s.yields {
@@ -307,6 +346,7 @@ impl MotionQueue {
         job: MotionJob,
         yields: bool,
     ) -> Result<(), ServiceError> {
+        self.refuse_private()?;
         let mut s = self.state.lock().expect("motion queue");
         if let Some(long) = &s.long {
             return Err(Self::busy_long(long));
@@ -333,6 +373,20 @@ impl MotionQueue {
         let running = self.state.lock().expect("motion queue").long.is_some();
         self.cancel.store(true, Ordering::SeqCst);
         running
+    }
+
+    /// While privacy mode is on nothing is queued (the privacy switch parks the arm
+    /// itself, around the queue).
+    fn refuse_private(&self) -> Result<(), ServiceError> {
+        match self.private.get() {
+            Some(p) if p.load(Ordering::SeqCst) => Err(super::views::privacy_error()),
+            _ => Ok(()),
+        }
+    }
+
+    /// The privacy flag the queue refuses by (set once, at the service's start).
+    pub fn set_privacy_flag(&self, flag: Arc<AtomicBool>) {
+        let _ = self.private.set(flag);
     }
 
     fn started(&self) {
@@ -401,6 +455,15 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
             j = rx.recv() => match j { Some(j) => j, None => break },
             _ = crate::service::stopped(&mut shutdown) => break,
         };
+        // Privacy mode turned on while it waited.
+        if core.privacy.is_on() {
+            if matches!(job, MotionJob::Look { .. } | MotionJob::View { .. } | MotionJob::Pose { .. }) {
+                core.motion.started();
+                core.motion.finished();
+            }
+            fail_job(&core, job, super::views::privacy_error());
+            continue;
+        }
         match job {
             MotionJob::Look { id, instruction, q, text_embedding_ms, inline_jpeg, submitted, position, reply } => {
                 core.motion.started();
@@ -409,18 +472,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                     _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
-                finish(&core, id, r, reply, |r| Event::LookDone {
-                    id,
-                    instruction: r.instruction.clone(),
-                    joints: r.joints.commanded,
-                    score: r.predicted.score,
-                    sigma: r.predicted.sigma,
-                    found: r.found,
-                    confidence: r.confidence,
-                    attempts: r.attempts.len(),
-                    optimization_ms: r.timings.optimization_ms,
-                    snapshot_url: r.snapshot_url.clone(),
-                });
+                finish(&core, id, r, reply, |r| look_done(id, r));
             }
             MotionJob::Pose { id, u, submitted, position, reply } => {
                 core.motion.started();
@@ -430,6 +482,15 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 };
                 core.motion.finished();
                 finish(&core, id, r, reply, |r| Event::PoseDone { id, joints: r.joints.commanded });
+            }
+            MotionJob::View { id, instruction, target, inline_jpeg, submitted, position, reply } => {
+                core.motion.started();
+                let r = tokio::select! {
+                    r = view(&core, id, &instruction, target, inline_jpeg, submitted, position) => r,
+                    _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
+                };
+                core.motion.finished();
+                finish(&core, id, r, reply, |r| look_done(id, r));
             }
             MotionJob::Explore { id, seconds, trial, max_targets } => {
                 let kind = if trial.is_some() { JobKind::Trial } else { JobKind::Explore };
@@ -446,15 +507,36 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     // Whatever was queued ends with the service.
     rx.close();
     while let Ok(job) = rx.try_recv() {
-        match job {
-            MotionJob::Look { id, reply, .. } => {
-                finish::<LookResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!())
-            }
-            MotionJob::Pose { id, reply, .. } => {
-                finish::<PoseResult>(&core, id, Err(ServiceError::ShuttingDown), reply, |_| unreachable!())
-            }
-            MotionJob::Explore { id, .. } => core.jobs.failed(id, "shutting_down", "the service shut down"),
+        fail_job(&core, job, ServiceError::ShuttingDown);
+    }
+}
+
+/// Ends a job that will not run.
+fn fail_job(core: &Core, job: MotionJob, e: ServiceError) {
+    match job {
+        MotionJob::Look { id, reply, .. } | MotionJob::View { id, reply, .. } => {
+            finish::<LookResult>(core, id, Err(e), reply, |_| unreachable!())
         }
+        MotionJob::Pose { id, reply, .. } => finish::<PoseResult>(core, id, Err(e), reply, |_| unreachable!()),
+        MotionJob::Explore { id, .. } => {
+            core.motion.finished_long();
+            core.jobs.failed(id, e.code(), e.to_string())
+        }
+    }
+}
+
+fn look_done(id: u64, r: &LookResult) -> Event {
+    Event::LookDone {
+        id,
+        instruction: r.instruction.clone(),
+        joints: r.joints.commanded,
+        score: r.predicted.score,
+        sigma: r.predicted.sigma,
+        found: r.found,
+        confidence: r.confidence,
+        attempts: r.attempts.len(),
+        optimization_ms: r.timings.optimization_ms,
+        snapshot_url: r.snapshot_url.clone(),
     }
 }
 
@@ -652,9 +734,12 @@ async fn look(
     core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
     let model = core.brain.view().model;
     let plan = &attempts[chosen];
+    core.views.visited(report.commanded);
     let result = LookResult {
         id,
         instruction: instruction.to_string(),
+        resolved_as: ResolvedAs::Vlm,
+        action: None,
         found: seen.found,
         confidence: seen.confidence,
         chosen,
@@ -686,6 +771,227 @@ async fn look(
     Ok(result)
 }
 
+/// Where a view target points, from the arm's present view: joints 1–4 and what it means
+/// in words. Relative moves start from the commanded joints 1–4 (the nominal kinematics
+/// knows nothing of the sag, and the turn is a difference) and the measured joints 5–6.
+fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED], String), ServiceError> {
+    match target {
+        ViewTarget::Preset(name) => {
+            let p = core.presets.get(name)?;
+            Ok((p.commanded, format!("went to the preset \"{}\"", p.name)))
+        }
+        ViewTarget::Back => Ok((core.views.back()?, "went back to the previous view".into())),
+        ViewTarget::Relative(dir, step) => {
+            use super::instruction::Direction;
+            let arm = core.arm.snapshot();
+            let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
+            let c = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
+            let joints = [c[0], c[1], c[2], c[3], measured[4], measured[5]];
+            let deg = step.degrees();
+            let (right, up) = match dir {
+                Direction::Left => (-deg, 0.0),
+                Direction::Right => (deg, 0.0),
+                Direction::Up => (0.0, deg),
+                Direction::Down => (0.0, -deg),
+            };
+            let wanted = core.arm_model.turned_view(&joints, right, up);
+            let limits = &core.arm.limits().working;
+            let mut u = wanted;
+            let mut clamped = Vec::new();
+            for j in 0..N_CONTROLLED {
+                let r = limits[j];
+                if wanted[j] < r.min || wanted[j] > r.max {
+                    u[j] = wanted[j].clamp(r.min, r.max);
+                    clamped.push(format!("joint {} stopped at its limit of {:.0}°", j + 1, u[j]));
+                }
+            }
+            let mut action = format!("turned the view {deg:.0}° {} ({} step)", dir.as_str(), step.as_str());
+            if !clamped.is_empty() {
+                action.push_str(&format!("; {}", clamped.join(", ")));
+            }
+            Ok((u, action))
+        }
+    }
+}
+
+/// A view the instruction layer resolved: move there, take the settled frame, feed it to
+/// the PB buffer like any settled view, and answer like a look.
+#[allow(clippy::too_many_arguments)]
+async fn view(
+    core: &Core,
+    id: u64,
+    instruction: &str,
+    target: ViewTarget,
+    inline_jpeg: bool,
+    submitted: Instant,
+    position: usize,
+) -> Result<LookResult, ServiceError> {
+    let start = Instant::now();
+    core.events.send(Event::LookStarted { id, instruction: instruction.to_string() });
+    core.jobs.running(id, "moving");
+    let (u, action) = resolve_view(core, &target)?;
+    let report = move_with_service_timing(core, u).await?;
+    core.metrics.motion(report.seconds);
+    let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
+    if core.brain.view().model.is_some() && !shot.private {
+        let v = core.vlm.embed_frame(shot.frame.clone()).await?;
+        let sample = settled_sample(core, &report, shot.requested, v);
+        core.metrics.samples.fetch_add(1, Ordering::Relaxed);
+        match core.brain.call(move |b| b.push_sample(&sample)).await? {
+            Ok(step) => report_pb_step(core, &step),
+            Err(e) => tracing::debug!("PB update: {e}"),
+        }
+    }
+    if !matches!(target, ViewTarget::Back) {
+        core.views.visited(report.commanded);
+    }
+    let captured = Instant::now();
+    core.snapshots.put(id, shot.jpeg.clone());
+    core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
+    let view = core.brain.view();
+    let result = LookResult {
+        id,
+        instruction: instruction.to_string(),
+        resolved_as: match target {
+            ViewTarget::Preset(_) => ResolvedAs::Preset,
+            ViewTarget::Relative(..) => ResolvedAs::Relative,
+            ViewTarget::Back => ResolvedAs::Back,
+        },
+        action: Some(action),
+        found: true,
+        confidence: 1.0,
+        attempts: vec![],
+        chosen: 0,
+        joints: Joints { commanded: report.commanded, measured: report.measured },
+        predicted: Predicted { score: 0.0, sigma: 0.0, loss: 0.0 },
+        pb: view.pb.p,
+        model: view.model,
+        method: "instruction layer".into(),
+        snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
+        queue: QueueInfo {
+            policy: "fifo".into(),
+            position,
+            capacity: core.motion.capacity(),
+            waited_ms: ms(start - submitted),
+        },
+        timings: LookTimings {
+            text_embedding_ms: 0.0,
+            queue_ms: ms(start - submitted),
+            optimization_ms: 0.0,
+            motion_ms: report.seconds * 1e3,
+            capture_ms: ms(captured.saturating_duration_since(report.finished)),
+            total_ms: ms(captured - submitted),
+        },
+        motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
+    };
+    core.looks.record(super::looks::LookRecord::of(&result, super::jobs::unix_now()), shot.jpeg.clone());
+    Ok(result)
+}
+
+/// What an instruction came to at submission.
+pub enum Submitted {
+    /// A look or a view, queued.
+    Look(SubmittedLook),
+    /// "Save this view as …": saved at once.
+    Saved { preset: super::views::Preset, replaced: bool },
+}
+
+/// The one path of an instruction from every interface: the instruction layer first
+/// (`service::instruction`), then the VLM look for everything it does not recognize.
+pub async fn submit_instruction(core: &Core, text: String, inline_jpeg: bool) -> Result<Submitted, ServiceError> {
+    use super::instruction::{parse, Parsed};
+    core.privacy.refuse()?;
+    let names = core.presets.names();
+    let mut parsed =
+        parse(&text, names.iter().map(String::as_str)).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+    let mut resolved_text = text.clone();
+    if parsed == Parsed::Again {
+        let last = core.views.last_instruction().ok_or_else(|| {
+            ServiceError::NotFound("there is no earlier instruction to do again (none since the start)".into())
+        })?;
+        parsed = parse(&last, names.iter().map(String::as_str)).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+        resolved_text = last;
+    }
+    let is_back = parsed == Parsed::Back;
+    let target = match parsed {
+        Parsed::Look(t) => {
+            let s = submit_look(core, t, inline_jpeg).await?;
+            core.views.set_last_instruction(&resolved_text);
+            return Ok(Submitted::Look(s));
+        }
+        Parsed::SavePreset(name) => {
+            let (preset, replaced) = save_preset(core, &name).await?;
+            return Ok(Submitted::Saved { preset, replaced });
+        }
+        Parsed::Again => unreachable!("resolved above"),
+        Parsed::Preset(name) => ViewTarget::Preset(name),
+        Parsed::Relative(d, s) => ViewTarget::Relative(d, s),
+        Parsed::Back => ViewTarget::Back,
+    };
+    let s = submit_view(core, text, target, inline_jpeg)?;
+    // "Again" after "back" repeats what came before it, not the walk back.
+    if !is_back {
+        core.views.set_last_instruction(&resolved_text);
+    }
+    Ok(Submitted::Look(s))
+}
+
+/// Queues a view the instruction layer resolved.
+pub fn submit_view(
+    core: &Core,
+    instruction: String,
+    target: ViewTarget,
+    inline_jpeg: bool,
+) -> Result<SubmittedLook, ServiceError> {
+    if let crate::arm::ArmStatus::Offline(d) = core.arm.snapshot().status {
+        return Err(ServiceError::ArmOffline(d));
+    }
+    if let ViewTarget::Preset(name) = &target {
+        core.presets.get(name)?;
+    }
+    let id = core.jobs.create(JobKind::Look, format!("look: {instruction}"));
+    let (tx, rx) = oneshot::channel();
+    let submitted = Instant::now();
+    let position = core
+        .motion
+        .submit(|position| MotionJob::View {
+            id,
+            instruction,
+            target,
+            inline_jpeg,
+            submitted,
+            position,
+            reply: Some(tx),
+        })
+        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    Ok(SubmittedLook { id, position, result: rx })
+}
+
+/// Saves the present view as a preset: the commanded and measured joints, the PB and
+/// model, and the latest frame as its thumbnail.
+pub async fn save_preset(core: &Core, name: &str) -> Result<(super::views::Preset, bool), ServiceError> {
+    core.privacy.refuse()?;
+    let name = super::instruction::check_preset_name(name).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+    let arm = core.arm.snapshot();
+    let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
+    let commanded = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
+    let shot = core.camera.latest().ok_or_else(|| ServiceError::CameraOffline("no frame yet".into()))?;
+    let view = core.brain.view();
+    let preset = super::views::Preset {
+        name,
+        commanded,
+        measured,
+        pb: view.pb.p,
+        model: view.model,
+        saved_at: super::jobs::unix_now(),
+        thumbnail_url: String::new(),
+    };
+    let (preset, replaced) = core.presets.save(preset, &shot.jpeg)?;
+    core.events.send(Event::PresetSaved { name: preset.name.clone(), joints: preset.commanded, replaced });
+    Ok((preset, replaced))
+}
+
 /// Moves to `u` at the configured speed, with the service's move timeout and settle time.
 async fn move_with_service_timing(
     core: &Core,
@@ -714,6 +1020,7 @@ async fn pose(
     core.jobs.running(id, "moving");
     let report = move_with_service_timing(core, u).await?;
     core.metrics.motion(report.seconds);
+    core.views.visited(report.commanded);
     Ok(PoseResult {
         id,
         joints: Joints { commanded: report.commanded, measured: report.measured },

@@ -1,7 +1,7 @@
 //! What the service signals without being asked: the status LED's background state, and
 //! an event for each damaged file the brain moved to quarantine.
 //!
-//! The LED shows learning while a model trains or a trial is recorded, the error colour
+//! The LED shows privacy mode over everything else, learning while a model trains or a trial is recorded, the error colour
 //! while the camera is offline, idle otherwise; the arm actor (`service::arm`) shows the
 //! moving colour over idle and the error colour while the joints cannot be read.
 
@@ -20,7 +20,9 @@ const PERIOD: Duration = Duration::from_millis(200);
 pub fn indicator_state(core: &Core) -> LedState {
     let camera_down = core.camera.status().0 != CameraStatus::Online;
     let learning = core.brain.is_training() || core.motion.mode().borrow().trial.is_some();
-    if camera_down {
+    if core.privacy.is_on() {
+        LedState::Privacy
+    } else if camera_down {
         LedState::Error
     } else if learning {
         LedState::Learning

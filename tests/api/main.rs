@@ -12,3 +12,4 @@ mod security;
 mod streams;
 mod support;
 mod training;
+mod views;

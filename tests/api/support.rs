@@ -546,6 +546,19 @@ impl App {
         Self::reply(r.call())
     }
 
+    pub fn patch(&self, path: &str, body: &Value) -> Reply {
+        Self::reply(
+            self.http
+                .patch(&self.url(path))
+                .header("content-type", "application/json")
+                .send(&serde_json::to_vec(body).unwrap()),
+        )
+    }
+
+    pub fn delete(&self, path: &str) -> Reply {
+        Self::reply(self.http.delete(&self.url(path)).call())
+    }
+
     pub fn post(&self, path: &str, body: &Value) -> Reply {
         self.post_raw(path, "application/json", &serde_json::to_vec(body).unwrap(), &[])
     }

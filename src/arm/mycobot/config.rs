@@ -61,11 +61,20 @@ pub struct LedConfig {
     pub moving: [u8; 3],
     pub learning: [u8; 3],
     pub error: [u8; 3],
+    /// Privacy mode: the camera is parked and covered.
+    pub privacy: [u8; 3],
 }
 
 impl Default for LedConfig {
     fn default() -> Self {
-        LedConfig { enabled: true, idle: [0, 40, 0], moving: [0, 0, 255], learning: [255, 160, 0], error: [255, 0, 0] }
+        LedConfig {
+            enabled: true,
+            idle: [0, 40, 0],
+            moving: [0, 0, 255],
+            learning: [255, 160, 0],
+            error: [255, 0, 0],
+            privacy: [120, 0, 160],
+        }
     }
 }
 
@@ -77,6 +86,7 @@ impl LedConfig {
             LedState::Moving => self.moving,
             LedState::Learning => self.learning,
             LedState::Error => self.error,
+            LedState::Privacy => self.privacy,
         }
     }
 }

@@ -97,6 +97,8 @@ pub enum Command {
     Stop,
     Status,
     Help,
+    /// Privacy mode on (`true`), off, or its state (`None`).
+    Privacy(Option<bool>),
     /// A slash command gaze does not know (its name).
     Unknown(String),
 }
@@ -111,6 +113,7 @@ impl Command {
             Command::Stop => "stop",
             Command::Status => "status",
             Command::Help => "help",
+            Command::Privacy(_) => "privacy",
             Command::Unknown(_) => "unknown",
         }
     }
@@ -130,6 +133,11 @@ pub fn command(name: &str, args: &str) -> Command {
         "stop" => Command::Stop,
         "status" => Command::Status,
         "help" | "start" => Command::Help,
+        "privacy" => Command::Privacy(match args.trim().to_ascii_lowercase().as_str() {
+            "on" => Some(true),
+            "off" => Some(false),
+            _ => None,
+        }),
         other => Command::Unknown(other.chars().take(32).collect()),
     }
 }
@@ -196,7 +204,9 @@ pub const HELP: &str = "Tell me what to look at and I send the photo:\n\
     /snapshot: the camera's view now\n\
     /home: back to the home pose\n\
     /stop: stop the arm\n\
-    /status: arm, camera and model";
+    /status: arm, camera and model\n\
+    /privacy on|off: park the arm and cover the camera, or uncover it\n\
+    Also: \"more to the left\", \"a little up\", \"back\", \"again\", \"save this view as door\", \"door\"";
 
 impl Chat {
     pub fn new(cfg: &ChatConfig) -> Chat {
@@ -330,6 +340,18 @@ async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
         Command::Look(text) => {
             let body = json!({ "instruction": text, "wait": true });
             let (status, mut result) = call_json(core, Method::POST, &format!("{v1}/look"), Some(body)).await?;
+            if status == 201 {
+                // "Save this view as …".
+                let name = result["preset"]["name"].as_str().unwrap_or_default().to_string();
+                let url = result["preset"]["thumbnail_url"].as_str().unwrap_or_default().to_string();
+                let (s, jpeg) = call(core, Method::GET, &url, None).await;
+                let again = if result["replaced"].as_bool() == Some(true) { " (it replaces the old one)" } else { "" };
+                return Ok(Reply {
+                    text: format!("Saved this view as “{name}”{again}; say “{name}” to come back to it."),
+                    jpeg: (s == 200).then_some(jpeg),
+                    look_id: None,
+                });
+            }
             if status == 202 {
                 result = follow_job(core, result["id"].as_u64().unwrap_or(0)).await?;
             }
@@ -362,6 +384,17 @@ async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
             Ok(Reply::text(status_text(&s)))
         }
         Command::Help => Ok(Reply::text(HELP)),
+        Command::Privacy(on) => {
+            let r = match on {
+                Some(on) => call_json(core, Method::POST, &format!("{v1}/privacy"), Some(json!({ "on": on }))).await?.1,
+                None => call_json(core, Method::GET, &format!("{v1}/privacy"), None).await?.1,
+            };
+            Ok(Reply::text(if r["on"].as_bool() == Some(true) {
+                "Privacy mode is on: the arm is parked and the camera covered. /privacy off to end it."
+            } else {
+                "Privacy mode is off."
+            }))
+        }
         Command::Unknown(name) => Ok(Reply::text(format!("I don't know /{name}.\n{HELP}"))),
     }
 }
@@ -389,6 +422,15 @@ pub fn caption(r: &Value) -> String {
         .as_array()
         .map(|a| a.iter().map(|j| format!("{:.1}°", f(j))).collect())
         .unwrap_or_default();
+    if let Some(action) = r["action"].as_str() {
+        // A preset, a relative move or back: no VLM judged the view.
+        return format!(
+            "“{}”: {action}\njoints {} · {:.1} s",
+            r["instruction"].as_str().unwrap_or(""),
+            joints.join(", "),
+            f(&r["timings"]["total_ms"]) / 1000.0,
+        );
+    }
     let found = if r["found"].as_bool() == Some(true) { "found" } else { "not sure it is in view" };
     format!(
         "“{}”: {found} (confidence {:.2})\njoints {}\nscore {:.3}, σ {:.3} · {:.1} s",

@@ -1,0 +1,523 @@
+//! Views beyond one-shot looks: named presets, the history "back" walks, and privacy mode.
+//!
+//! - **Presets** (`<model.dir>/presets/`): a name, the commanded and measured joints, the
+//!   PB and model at that time, and a JPEG thumbnail. `presets.json` is replaced
+//!   atomically (`store::write_atomic`) after each change, thumbnails are written before
+//!   the record that names them, so a crash leaves the old list or the new one; a damaged
+//!   list is moved aside and the daemon starts with none.
+//! - **History**: the commanded joints of the last [`HISTORY`] views the arm was left at
+//!   (looks, poses, presets, relative moves) and the last instruction, for "back" and
+//!   "again". In memory: after a restart there is nothing to go back to.
+//! - **Privacy** (`<model.dir>/privacy.json`): whether the camera is covered. Written
+//!   before the arm parks, read at start, so a restart never turns the camera back on.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use axum::body::Bytes;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::instruction::preset_key;
+use super::ServiceError;
+use crate::arm::N_CONTROLLED;
+
+/// Views "back" can walk.
+pub const HISTORY: usize = 20;
+
+/// Most presets kept; one more answers 429.
+pub const MAX_PRESETS: usize = 100;
+
+/// A named view.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Preset {
+    /// The name as given.
+    pub name: String,
+    /// Joints 1–4 sent to the arm, deg.
+    pub commanded: [f64; N_CONTROLLED],
+    /// All six joints as measured when it was saved, deg.
+    pub measured: [f64; 6],
+    /// The parametric bias p at that time.
+    pub pb: Vec<f32>,
+    /// The active model at that time.
+    pub model: Option<String>,
+    /// When it was saved (or last renamed), Unix seconds.
+    pub saved_at: f64,
+    /// The view when it was saved.
+    pub thumbnail_url: String,
+}
+
+/// A preset as stored: with its thumbnail's file name.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Stored {
+    #[serde(flatten)]
+    preset: Preset,
+    thumbnail_file: String,
+}
+
+#[derive(Debug, Default, Clone, Serialize, Deserialize)]
+struct PresetFile {
+    presets: Vec<Stored>,
+    next_thumbnail: u64,
+}
+
+impl PresetFile {
+    fn find(&self, name: &str) -> Option<usize> {
+        let key = preset_key(name);
+        self.presets.iter().position(|p| preset_key(&p.preset.name) == key)
+    }
+}
+
+/// The presets and their thumbnails.
+#[derive(Debug)]
+pub struct Presets {
+    dir: PathBuf,
+    inner: Mutex<PresetFile>,
+}
+
+fn thumbnail_url(name: &str) -> String {
+    let enc: String = name
+        .bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b == b'-' || b == b'_' {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect();
+    format!("/api/v1/presets/{enc}/thumbnail.jpg")
+}
+
+impl Presets {
+    /// Opens (or starts) the presets in `dir`.
+    pub fn open(dir: &Path) -> Presets {
+        let file = dir.join("presets.json");
+        let inner = match std::fs::read(&file) {
+            Ok(bytes) => match serde_json::from_slice::<PresetFile>(&bytes) {
+                Ok(mut f) => {
+                    f.presets.iter_mut().for_each(|p| p.preset.thumbnail_url = thumbnail_url(&p.preset.name));
+                    f
+                }
+                Err(e) => {
+                    let aside = dir.join(format!("presets.json.damaged-{}", super::jobs::unix_now() as u64));
+                    tracing::error!(
+                        "{} is damaged ({e}); moved to {}, starting with no presets",
+                        file.display(),
+                        aside.display()
+                    );
+                    let _ = std::fs::rename(&file, &aside);
+                    PresetFile::default()
+                }
+            },
+            Err(_) => PresetFile::default(),
+        };
+        Presets { dir: dir.to_path_buf(), inner: Mutex::new(inner) }
+    }
+
+    fn write(&self, f: &PresetFile) -> Result<(), ServiceError> {
+        std::fs::create_dir_all(&self.dir)
+            .map_err(|e| ServiceError::Internal(format!("creating {}: {e}", self.dir.display())))?;
+        let bytes = serde_json::to_vec_pretty(f).expect("serializes");
+        crate::store::write_atomic(&self.dir.join("presets.json"), &bytes)
+            .map_err(|e| ServiceError::Internal(format!("storing the presets: {e}")))
+    }
+
+    /// Every preset, in the order they were saved.
+    pub fn list(&self) -> Vec<Preset> {
+        self.inner.lock().expect("presets").presets.iter().map(|p| p.preset.clone()).collect()
+    }
+
+    /// The names, for the instruction layer.
+    pub fn names(&self) -> Vec<String> {
+        self.inner.lock().expect("presets").presets.iter().map(|p| p.preset.name.clone()).collect()
+    }
+
+    fn unknown(f: &PresetFile, name: &str) -> ServiceError {
+        let known: Vec<String> = f.presets.iter().map(|p| format!("\"{}\"", p.preset.name)).collect();
+        ServiceError::NotFound(if known.is_empty() {
+            format!("there is no preset \"{name}\"; none are saved yet (POST /api/v1/presets {{\"name\": …}})")
+        } else {
+            format!("there is no preset \"{name}\"; the presets are {}", known.join(", "))
+        })
+    }
+
+    /// The preset called `name` (matched by its words, any case).
+    pub fn get(&self, name: &str) -> Result<Preset, ServiceError> {
+        let f = self.inner.lock().expect("presets");
+        f.find(name).map(|i| f.presets[i].preset.clone()).ok_or_else(|| Self::unknown(&f, name))
+    }
+
+    /// A preset's thumbnail.
+    pub fn thumbnail(&self, name: &str) -> Result<Bytes, ServiceError> {
+        let (file, name) = {
+            let f = self.inner.lock().expect("presets");
+            let i = f.find(name).ok_or_else(|| Self::unknown(&f, name))?;
+            (f.presets[i].thumbnail_file.clone(), f.presets[i].preset.name.clone())
+        };
+        std::fs::read(self.dir.join(file))
+            .map(Bytes::from)
+            .map_err(|e| ServiceError::NotFound(format!("the thumbnail of preset \"{name}\" is gone ({e})")))
+    }
+
+    /// Saves (or replaces) a preset; `preset.name` is already checked. Returns it and
+    /// whether it replaced one.
+    pub fn save(&self, mut preset: Preset, jpeg: &[u8]) -> Result<(Preset, bool), ServiceError> {
+        let mut f = self.inner.lock().expect("presets");
+        let existing = f.find(&preset.name);
+        if existing.is_none() && f.presets.len() >= MAX_PRESETS {
+            return Err(ServiceError::TooMany(format!(
+                "{MAX_PRESETS} presets are saved, the most kept; delete one first (DELETE /api/v1/presets/{{name}})"
+            )));
+        }
+        std::fs::create_dir_all(&self.dir)
+            .map_err(|e| ServiceError::Internal(format!("creating {}: {e}", self.dir.display())))?;
+        let mut next = f.clone();
+        next.next_thumbnail += 1;
+        let thumbnail_file = format!("thumb-{}.jpg", next.next_thumbnail);
+        preset.thumbnail_url = thumbnail_url(&preset.name);
+        crate::store::write_atomic(&self.dir.join(&thumbnail_file), jpeg)
+            .map_err(|e| ServiceError::Internal(format!("storing the thumbnail: {e}")))?;
+        let stored = Stored { preset: preset.clone(), thumbnail_file };
+        let old = match existing {
+            Some(i) => Some(std::mem::replace(&mut next.presets[i], stored)),
+            None => {
+                next.presets.push(stored);
+                None
+            }
+        };
+        self.write(&next)?;
+        *f = next;
+        if let Some(old) = &old {
+            let _ = std::fs::remove_file(self.dir.join(&old.thumbnail_file));
+        }
+        Ok((preset, old.is_some()))
+    }
+
+    /// Renames a preset; `to` is already checked.
+    pub fn rename(&self, from: &str, to: &str) -> Result<Preset, ServiceError> {
+        let mut f = self.inner.lock().expect("presets");
+        let i = f.find(from).ok_or_else(|| Self::unknown(&f, from))?;
+        if f.find(to).is_some_and(|j| j != i) {
+            return Err(ServiceError::Conflict(format!(
+                "a preset called \"{to}\" exists already; delete or rename it first"
+            )));
+        }
+        let mut next = f.clone();
+        next.presets[i].preset.name = to.to_string();
+        next.presets[i].preset.thumbnail_url = thumbnail_url(to);
+        next.presets[i].preset.saved_at = super::jobs::unix_now();
+        self.write(&next)?;
+        *f = next;
+        Ok(f.presets[i].preset.clone())
+    }
+
+    /// Deletes a preset.
+    pub fn delete(&self, name: &str) -> Result<Preset, ServiceError> {
+        let mut f = self.inner.lock().expect("presets");
+        let i = f.find(name).ok_or_else(|| Self::unknown(&f, name))?;
+        let mut next = f.clone();
+        let gone = next.presets.remove(i);
+        self.write(&next)?;
+        *f = next;
+        let _ = std::fs::remove_file(self.dir.join(&gone.thumbnail_file));
+        Ok(gone.preset)
+    }
+}
+
+#[derive(Debug, Default)]
+struct HistoryState {
+    views: VecDeque<[f64; N_CONTROLLED]>,
+    last_instruction: Option<String>,
+}
+
+/// The views the arm was left at, newest last, and the last instruction.
+#[derive(Debug, Default)]
+pub struct ViewHistory {
+    inner: Mutex<HistoryState>,
+}
+
+impl ViewHistory {
+    /// The arm was left at `u`.
+    pub fn visited(&self, u: [f64; N_CONTROLLED]) {
+        let mut h = self.inner.lock().expect("view history");
+        if h.views.back() != Some(&u) {
+            h.views.push_back(u);
+        }
+        while h.views.len() > HISTORY {
+            h.views.pop_front();
+        }
+    }
+
+    /// The view before the present one, which becomes the present one.
+    pub fn back(&self) -> Result<[f64; N_CONTROLLED], ServiceError> {
+        let mut h = self.inner.lock().expect("view history");
+        if h.views.len() < 2 {
+            return Err(ServiceError::NotFound(
+                "there is no earlier view to go back to (the history starts empty after a restart)".into(),
+            ));
+        }
+        h.views.pop_back();
+        Ok(*h.views.back().expect("two views"))
+    }
+
+    pub fn set_last_instruction(&self, text: &str) {
+        self.inner.lock().expect("view history").last_instruction = Some(text.to_string());
+    }
+
+    pub fn last_instruction(&self) -> Option<String> {
+        self.inner.lock().expect("view history").last_instruction.clone()
+    }
+}
+
+/// Whether privacy mode is on, as stored.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PrivacyState {
+    pub on: bool,
+    /// When it last changed, Unix seconds.
+    pub since: f64,
+}
+
+/// Privacy mode: a flag the camera task, the motion paths and the API read, stored in
+/// `privacy.json`.
+#[derive(Debug)]
+pub struct Privacy {
+    file: PathBuf,
+    state: Mutex<PrivacyState>,
+    on: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Privacy {
+    /// Reads the stored state. A file that cannot be read as JSON counts as on: a
+    /// damaged file must not turn the camera back on.
+    pub fn open(dir: &Path) -> Privacy {
+        let file = dir.join("privacy.json");
+        let state = match std::fs::read(&file) {
+            Ok(bytes) => serde_json::from_slice(&bytes).unwrap_or_else(|e| {
+                tracing::error!("{} is damaged ({e}): privacy mode stays on until it is turned off", file.display());
+                PrivacyState { on: true, since: super::jobs::unix_now() }
+            }),
+            Err(_) => PrivacyState::default(),
+        };
+        let on = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(state.on));
+        Privacy { file, state: Mutex::new(state), on }
+    }
+
+    pub fn is_on(&self) -> bool {
+        self.on.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// The flag the camera task reads.
+    pub fn flag(&self) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+        self.on.clone()
+    }
+
+    pub fn state(&self) -> PrivacyState {
+        self.state.lock().expect("privacy").clone()
+    }
+
+    /// Turns it on or off; stored before it takes effect. Returns whether it changed.
+    pub fn set(&self, on: bool) -> Result<bool, ServiceError> {
+        let mut s = self.state.lock().expect("privacy");
+        if s.on == on && self.is_on() == on {
+            return Ok(false);
+        }
+        let next = PrivacyState { on, since: super::jobs::unix_now() };
+        if let Some(dir) = self.file.parent() {
+            let _ = std::fs::create_dir_all(dir);
+        }
+        crate::store::write_atomic(&self.file, &serde_json::to_vec_pretty(&next).expect("serializes"))
+            .map_err(|e| ServiceError::Internal(format!("storing the privacy state: {e}")))?;
+        *s = next;
+        self.on.store(on, std::sync::atomic::Ordering::SeqCst);
+        Ok(true)
+    }
+
+    /// Fails with [`privacy_error`] while it is on.
+    pub fn refuse(&self) -> Result<(), ServiceError> {
+        if self.is_on() {
+            return Err(privacy_error());
+        }
+        Ok(())
+    }
+}
+
+/// The error every look, pose, exploration and preset answers while privacy mode is on.
+pub fn privacy_error() -> ServiceError {
+    ServiceError::Privacy(
+        "privacy mode is on: the camera is parked and covered; turn it off first (POST /api/v1/privacy {\"on\": false})"
+            .into(),
+    )
+}
+
+/// What `POST /privacy` answers.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct PrivacyReply {
+    pub on: bool,
+    /// When it last changed, Unix seconds.
+    pub since: f64,
+    /// Whether this request changed it.
+    pub changed: bool,
+    /// Where the arm was parked (turning it on), joints 1–4, deg.
+    pub parked_at: Option<[f64; N_CONTROLLED]>,
+    /// Why the arm could not be parked, if it could not (the camera is covered anyway).
+    pub park_error: Option<String>,
+}
+
+/// Turns privacy mode on or off. On: stored first (so nothing new is queued and a restart
+/// keeps it), the exploration or trial ends, the looks already running finish (their
+/// queued followers are refused), then the arm parks at `service.privacy_joints`. The
+/// camera task shows the privacy frame from its next capture on. Off: stored; the arm
+/// stays where it is until asked.
+pub async fn switch_privacy(core: &super::Core, on: bool) -> Result<PrivacyReply, ServiceError> {
+    let changed = core.privacy.set(on)?;
+    let (mut parked_at, mut park_error) = (None, None);
+    if on {
+        core.motion.cancel_long();
+        let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(30);
+        while core.motion.busy() && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        let svc = &core.cfg.service;
+        match core
+            .arm
+            .move_and_settle(
+                svc.privacy_joints,
+                core.cfg.arm.speed,
+                std::time::Duration::from_secs_f64(svc.move_timeout_s),
+                std::time::Duration::from_millis(0),
+            )
+            .await
+        {
+            Ok(r) => parked_at = Some(r.commanded),
+            Err(e) => {
+                tracing::warn!("privacy mode: parking the arm: {e}");
+                park_error = Some(e.to_string());
+            }
+        }
+    }
+    if changed {
+        tracing::info!("privacy mode {}", if on { "on" } else { "off" });
+        core.events.send(super::events::Event::PrivacyChanged { on });
+    }
+    let s = core.privacy.state();
+    Ok(PrivacyReply { on: s.on, since: s.since, changed, parked_at, park_error })
+}
+
+/// At a start with privacy mode stored on: park the arm once it answers (the camera is
+/// covered from its first frame).
+pub async fn park_if_private(core: std::sync::Arc<super::Core>) {
+    if !core.privacy.is_on() {
+        return;
+    }
+    tracing::info!("privacy mode is on (stored): parking the arm");
+    let mut shutdown = core.shutdown.clone();
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !core.arm.snapshot().online() {
+        if tokio::time::Instant::now() > deadline || *shutdown.borrow() {
+            return;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(std::time::Duration::from_millis(200)) => {}
+            _ = super::stopped(&mut shutdown) => return,
+        }
+    }
+    if let Err(e) = switch_privacy(&core, true).await {
+        tracing::warn!("privacy mode: {e}");
+    }
+}
+
+/// The frame shown instead of the camera's while privacy mode is on: dark grey with a
+/// light diagonal band, no camera pixels.
+pub fn privacy_image(width: u32, height: u32) -> image::RgbImage {
+    image::RgbImage::from_fn(width.max(16), height.max(16), |x, y| {
+        let band = (x as i64 - y as i64).rem_euclid(64) < 8;
+        if band {
+            image::Rgb([90, 90, 100])
+        } else {
+            image::Rgb([30, 30, 36])
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn preset(name: &str) -> Preset {
+        Preset {
+            name: name.into(),
+            commanded: [1.0, 2.0, 3.0, 4.0],
+            measured: [1.0; 6],
+            pb: vec![0.1, 0.2],
+            model: Some("m".into()),
+            saved_at: 1.0,
+            thumbnail_url: String::new(),
+        }
+    }
+
+    #[test]
+    fn presets_survive_a_reopen_and_match_by_words() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = Presets::open(dir.path());
+        p.save(preset("Front Door"), b"jpeg1").unwrap();
+        p.save(preset("desk"), b"jpeg2").unwrap();
+        let (_, replaced) = p.save(preset("front  door"), b"jpeg3").unwrap();
+        assert!(replaced);
+        let p = Presets::open(dir.path());
+        assert_eq!(p.names(), vec!["front  door".to_string(), "desk".into()]);
+        assert_eq!(&p.thumbnail("FRONT DOOR").unwrap()[..], b"jpeg3");
+        p.rename("desk", "Desk 2").unwrap();
+        assert!(matches!(p.rename("desk 2", "front door"), Err(ServiceError::Conflict(_))));
+        p.delete("front door").unwrap();
+        let err = p.get("door").unwrap_err().to_string();
+        assert!(err.contains("\"Desk 2\""), "{err}");
+        // Only the remaining thumbnail is on disk.
+        let jpgs = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "jpg"))
+            .count();
+        assert_eq!(jpgs, 1);
+    }
+
+    #[test]
+    fn a_damaged_list_is_moved_aside() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("presets.json"), b"{not json").unwrap();
+        let p = Presets::open(dir.path());
+        assert!(p.list().is_empty());
+        assert!(std::fs::read_dir(dir.path()).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with("presets.json.damaged")));
+    }
+
+    #[test]
+    fn privacy_is_stored_and_a_damaged_file_counts_as_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = Privacy::open(dir.path());
+        assert!(!p.is_on());
+        assert!(p.set(true).unwrap());
+        assert!(!p.set(true).unwrap());
+        assert!(Privacy::open(dir.path()).is_on());
+        std::fs::write(dir.path().join("privacy.json"), b"garbage").unwrap();
+        assert!(Privacy::open(dir.path()).is_on());
+    }
+
+    #[test]
+    fn back_walks_the_history() {
+        let h = ViewHistory::default();
+        assert!(h.back().is_err());
+        for k in 0..(HISTORY + 5) {
+            h.visited([k as f64, 0.0, 0.0, 0.0]);
+        }
+        assert_eq!(h.back().unwrap()[0], (HISTORY + 3) as f64);
+        assert_eq!(h.back().unwrap()[0], (HISTORY + 2) as f64);
+        for _ in 0..(HISTORY - 3) {
+            h.back().unwrap();
+        }
+        assert!(h.back().is_err());
+    }
+}

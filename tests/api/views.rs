@@ -1,0 +1,230 @@
+//! Beyond one-shot looks: relative moves, back and again, presets, privacy mode — through
+//! `/look` and their own routes, on the simulator.
+
+use std::time::Duration;
+
+use serde_json::{json, Value};
+
+use crate::support::*;
+
+/// Where an object appears in the camera's view now: the mean column and row of its
+/// pixels in the renderer's object map, and how many there are.
+fn centroid(app: &App, object: &str) -> Option<(f64, f64, usize)> {
+    let mut w = app.world.lock().unwrap();
+    let k = w.scene.spec.objects.iter().position(|o| o.name == object).expect("an object of the scene");
+    let r = w.render();
+    let width = r.image.width() as usize;
+    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+    for (i, &id) in r.ids.iter().enumerate() {
+        if id as usize == k + 1 {
+            sx += (i % width) as f64;
+            sy += (i / width) as f64;
+            n += 1;
+        }
+    }
+    (n > 0).then(|| (sx / n as f64, sy / n as f64, n))
+}
+
+fn look(app: &App, instruction: &str) -> Value {
+    let r = app.post("/api/v1/look", &json!({ "instruction": instruction }));
+    assert_eq!(r.status, 200, "{instruction}: {}", String::from_utf8_lossy(&r.body));
+    r.json()
+}
+
+fn commanded(v: &Value) -> Vec<f64> {
+    v["joints"]["commanded"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
+/// "More to the left" turns the view left: the object in the middle of the picture moves
+/// to the right of it; with the camera mounted level (B0) and pitched 30° down (B1).
+#[test]
+fn more_to_the_left_moves_the_centred_object_right_in_the_picture() {
+    for body in ["B0", "B1"] {
+        let mut cfg = test_config();
+        cfg.sim.body = body.into();
+        let app = spawn_with(Options { cfg, ..Options::default() });
+        let first = look(&app, "find the clock");
+        assert_eq!(first["resolved_as"], "vlm", "{first}");
+        let (x0, y0, _) = centroid(&app, "clock").expect("the clock in view");
+        let width = app.world.lock().unwrap().render().image.width() as f64;
+        assert!(
+            (x0 - width / 2.0).abs() < width / 4.0,
+            "{body}: the clock is near the middle first ({x0:.0} of {width})"
+        );
+
+        let v = look(&app, "a little more to the left");
+        assert_eq!(v["resolved_as"], "relative", "{v}");
+        assert!(v["action"].as_str().unwrap().contains("5° left"), "{v}");
+        assert!(v["attempts"].as_array().unwrap().is_empty());
+        let (x1, y1, _) = centroid(&app, "clock").expect("the clock still in view");
+        eprintln!("{body}: clock at x {x0:.0} → {x1:.0} (y {y0:.0} → {y1:.0}) after a small turn left");
+        assert!(x1 > x0 + 10.0, "{body}: after \"more to the left\" the clock moved from x {x0:.0} to {x1:.0}");
+        assert!((y1 - y0).abs() < (x1 - x0), "{body}: mostly sideways: y {y0:.0} → {y1:.0}");
+
+        // "Again" turns once more; "back" walks the views in reverse.
+        let again = look(&app, "again");
+        assert_eq!(again["resolved_as"], "relative", "{again}");
+        let (x2, _, _) = centroid(&app, "clock").expect("the clock still in view");
+        assert!(x2 > x1 + 10.0, "{body}: again: x {x1:.0} → {x2:.0}");
+        let right = look(&app, "more right");
+        let (x3, _, _) = centroid(&app, "clock").expect("the clock in view");
+        assert!(x3 < x2 - 10.0, "{body}: more right: x {x2:.0} → {x3:.0} ({right})");
+        let back = look(&app, "back");
+        assert_eq!(back["resolved_as"], "back", "{back}");
+        assert_eq!(commanded(&back), commanded(&again), "back returns to the view before");
+        let back = look(&app, "go back");
+        let b = commanded(&back);
+        let v1 = commanded(&v);
+        assert!(b.iter().zip(&v1).all(|(a, c)| (a - c).abs() < 1e-9), "{b:?} vs {v1:?}");
+        look(&app, "back");
+        let err = app.post("/api/v1/look", &json!({ "instruction": "back" }));
+        assert_eq!((err.status, err.code().as_str()), (404, "not_found"), "nothing before the first view");
+
+        // The tilt joints have a narrow working range: a large move stops at a limit and says so.
+        let up = look(&app, "a lot more up");
+        let up2 = look(&app, "a lot more up");
+        let limits = app.core.arm.limits().working;
+        for (j, (u, r)) in commanded(&up2).into_iter().zip(limits).enumerate() {
+            assert!(r.contains(u), "{body}: joint {} at {u}", j + 1);
+        }
+        eprintln!("{body}: {} / {}", up["action"], up2["action"]);
+        app.stop().unwrap();
+    }
+}
+
+/// Presets: save (REST and "save this view as …"), list, go (REST and by name in an
+/// instruction), rename, delete, thumbnails, the errors, and a restart.
+#[test]
+fn presets_are_saved_used_renamed_deleted_and_survive_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    let mut events = app.core.events.subscribe();
+
+    let err = app.post("/api/v1/presets/desk/go", &json!({}));
+    assert_eq!((err.status, err.code().as_str()), (404, "not_found"));
+    assert!(err.json()["error"]["message"].as_str().unwrap().contains("none are saved yet"), "{}", err.json());
+
+    let mug = look(&app, "find the mug");
+    let r = app.post("/api/v1/presets", &json!({ "name": "Desk" }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let saved = r.json();
+    assert_eq!(saved["preset"]["name"], "Desk");
+    assert_eq!(saved["preset"]["commanded"], mug["joints"]["commanded"]);
+    assert_eq!(saved["preset"]["pb"].as_array().unwrap().len(), 2);
+    let thumb = app.get(saved["preset"]["thumbnail_url"].as_str().unwrap());
+    assert_eq!((thumb.status, thumb.content_type.as_str()), (200, "image/jpeg"));
+    assert!(image::load_from_memory(&thumb.body).is_ok());
+
+    let clock = look(&app, "find the clock");
+    let r = app.post("/api/v1/look", &json!({ "instruction": "Save this view as front door" }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["resolved_as"], "save_preset");
+    assert_eq!(r.json()["preset"]["commanded"], clock["joints"]["commanded"]);
+
+    // A name wins over the VLM; the reply says so.
+    let v = look(&app, "look at the desk");
+    assert_eq!(v["resolved_as"], "preset", "{v}");
+    assert_eq!(v["joints"]["commanded"], mug["joints"]["commanded"]);
+    let d = app.sight_distances();
+    assert_eq!(d.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0, "mug", "{d:?}");
+    let r = app.post("/api/v1/presets/front%20door/go", &json!({}));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["joints"]["commanded"], clock["joints"]["commanded"]);
+    let err = app.post("/api/v1/presets/garage/go", &json!({}));
+    assert_eq!(err.status, 404);
+    let msg = err.json()["error"]["message"].as_str().unwrap().to_string();
+    assert!(msg.contains("\"Desk\"") && msg.contains("\"front door\""), "the 404 names the known presets: {msg}");
+
+    // Bad names.
+    for bad in ["", "a/b", "left", &"x".repeat(41)] {
+        let r = app.post("/api/v1/presets", &json!({ "name": bad }));
+        assert_eq!((r.status, r.code().as_str()), (422, "invalid_request"), "{bad:?}");
+    }
+    let r = app.post("/api/v1/look", &json!({ "instruction": "save this view as" }));
+    assert_eq!(r.status, 422);
+
+    let r = app.patch("/api/v1/presets/desk", &json!({ "name": "front door" }));
+    assert_eq!((r.status, r.code().as_str()), (409, "conflict"));
+    let r = app.patch("/api/v1/presets/desk", &json!({ "name": "Mug corner" }));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(app.get("/api/v1/presets").json()["presets"].as_array().unwrap().len(), 2);
+    app.stop().unwrap();
+
+    // After a restart: the same presets, their thumbnails, and the names still win.
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    let list = app.get("/api/v1/presets").json();
+    let names: Vec<&str> = list["presets"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["Mug corner", "front door"]);
+    assert_eq!(app.get("/api/v1/presets/mug%20corner/thumbnail.jpg").status, 200);
+    let v = look(&app, "mug corner");
+    assert_eq!((v["resolved_as"].as_str(), &v["joints"]["commanded"]), (Some("preset"), &mug["joints"]["commanded"]));
+    let r = app.delete("/api/v1/presets/front%20door");
+    assert_eq!(r.status, 200);
+    assert_eq!(app.delete("/api/v1/presets/front%20door").status, 404);
+    assert_eq!(app.get("/api/v1/presets").json()["presets"].as_array().unwrap().len(), 1);
+    app.stop().unwrap();
+
+    let mut seen = Vec::new();
+    while let Ok(e) = events.try_recv() {
+        seen.push(serde_json::to_value(&e).unwrap()["type"].as_str().unwrap().to_string());
+    }
+    for t in ["preset_saved", "preset_renamed"] {
+        assert!(seen.iter().any(|s| s == t), "{t} in {seen:?}");
+    }
+}
+
+/// Privacy mode parks the arm, covers the camera (snapshots and the stream show the
+/// privacy frame), answers 423 to every look, pose, exploration and preset, survives a
+/// restart, and ends when asked.
+#[test]
+fn privacy_mode_parks_covers_refuses_and_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    look(&app, "find the mug");
+    assert_eq!(app.post("/api/v1/presets", &json!({ "name": "desk" })).status, 201);
+    let r = app.post("/api/v1/privacy", &json!({ "on": true }));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!((v["on"].as_bool(), v["changed"].as_bool()), (Some(true), Some(true)), "{v}");
+    assert_eq!(v["parked_at"], json!(cfg.service.privacy_joints), "{v}");
+    let covered = |app: &App| {
+        app.wait_until("the privacy frame", Duration::from_secs(5), || {
+            app.core.camera.latest().is_some_and(|c| c.private)
+        });
+        let s = app.get("/api/v1/snapshot.jpg");
+        assert_eq!(s.status, 200);
+        let img = image::load_from_memory(&s.body).unwrap().to_rgb8();
+        let mean: f64 = img.pixels().map(|p| p.0.iter().map(|&c| c as f64).sum::<f64>() / 3.0).sum::<f64>()
+            / (img.width() * img.height()) as f64;
+        assert!(mean < 50.0, "the snapshot is the dark privacy frame, mean {mean:.0}");
+    };
+    covered(&app);
+    for (path, body) in [
+        ("/api/v1/look", json!({ "instruction": "find the mug" })),
+        ("/api/v1/look", json!({ "instruction": "more left" })),
+        ("/api/v1/look", json!({ "instruction": "save this view as door" })),
+        ("/api/v1/pose", json!({ "joints": [0, 0, 0, 0] })),
+        ("/api/v1/explore", json!({ "seconds": 5 })),
+        ("/api/v1/presets", json!({ "name": "door" })),
+        ("/api/v1/presets/desk/go", json!({})),
+    ] {
+        let r = app.post(path, &body);
+        assert_eq!((r.status, r.code().as_str()), (423, "privacy_mode"), "{path} {body}");
+        assert!(r.json()["error"]["message"].as_str().unwrap().contains("privacy mode is on"));
+    }
+    app.stop().unwrap();
+
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    assert_eq!(app.get("/api/v1/privacy").json()["on"], true);
+    covered(&app);
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 423);
+    let r = app.post("/api/v1/privacy", &json!({ "on": false }));
+    assert_eq!(r.json()["on"], false);
+    app.wait_until("a camera frame", Duration::from_secs(5), || app.core.camera.latest().is_some_and(|c| !c.private));
+    look(&app, "find the mug");
+    app.stop().unwrap();
+}
