@@ -10,9 +10,19 @@ use gaze::api::daemon::Daemon;
 use gaze::config::Config;
 use serde_json::{json, Value};
 
+/// An object this close to the camera's line of sight is in the middle of the picture
+/// (a framed look leaves it 30–60 mm off; the basic scene's objects stand 400 mm and more
+/// apart). `found: true` must mean at least this.
+const IN_VIEW_MM: f64 = 150.0;
+
+/// Farther than this from the line of sight, an object is not what the view shows:
+/// `found` must be false. Between the two, the view is ambiguous and nothing is asserted.
+const OUT_OF_VIEW_MM: f64 = 300.0;
+
 #[test]
 fn first_start_trains_a_model_and_look_finds_the_mug() {
-    let _ = tracing_subscriber::fmt().with_test_writer().with_env_filter("info").try_init();
+    // Info, but not every HTTP client line: a failure's message must fit CI's excerpt.
+    let _ = tracing_subscriber::fmt().with_test_writer().with_env_filter("info,ureq=warn,hyper=warn").try_init();
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = Config::default();
     cfg.server.bind = "127.0.0.1:0".into();
@@ -83,11 +93,14 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
         let (status, body) = post("/api/v1/look", json!({"instruction": format!("find the {object}")}));
         assert_eq!(status, 200, "{body}");
         let d = world.lock().unwrap().sight_distances();
-        let nearest = d.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0.clone();
+        let off = d.iter().find(|(n, _)| n == object).unwrap().1;
         let attempts = body["attempts"].as_array().unwrap();
         assert!(attempts.len() <= 3, "{body}");
         if body["found"] == true {
-            assert_eq!(nearest, object, "found: true, but the camera's line of sight is nearest the {nearest}: {body}");
+            assert!(
+                off < IN_VIEW_MM,
+                "found: true, but the {object} is {off:.0} mm off the line of sight: {d:?} {body}"
+            );
         }
         if attempts[0]["seen"]["found"] == false {
             missed_first += 1;
@@ -240,11 +253,14 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
         post("/api/v1/pb/reset", json!({"trial": "E2-B1"}));
         let body = post("/api/v1/look", json!({"instruction": format!("find the {object}")}));
         let dists = world.lock().unwrap().sight_distances();
-        let nearest = dists.iter().min_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0.clone();
+        let off = dists.iter().find(|(n, _)| n == object).unwrap().1;
         assert_eq!(body["attempts"].as_array().unwrap().len(), 1, "{body}");
-        if nearest != object {
+        if off > OUT_OF_VIEW_MM {
             misses += 1;
-            assert_eq!(body["found"], false, "the view shows the {nearest}, yet the reply says found: {body}");
+            assert_eq!(
+                body["found"], false,
+                "the {object} is {off:.0} mm off the line of sight, yet the reply says found: {dists:?} {body}"
+            );
         }
     }
     assert!(misses >= 1, "no look missed with another room's p: the honesty check saw no miss");
