@@ -300,6 +300,11 @@ pub struct ServiceConfig {
     /// Where privacy mode parks the arm, joints 1–4, deg: within the working limits,
     /// the camera turned as far down as they allow (away from the room).
     pub privacy_joints: [f64; 4],
+    /// Watches put their checks off for this long after a direct request (a look, a
+    /// pose, a preset), seconds.
+    pub watch_pause_s: f64,
+    /// Most active watches; one more answers 429.
+    pub max_watches: usize,
 }
 
 impl Default for ServiceConfig {
@@ -321,6 +326,8 @@ impl Default for ServiceConfig {
             looks_dir: None,
             webhooks_dir: None,
             privacy_joints: PRIVACY_JOINTS,
+            watch_pause_s: 30.0,
+            max_watches: 8,
         }
     }
 }
@@ -459,6 +466,7 @@ impl Config {
             ("server.ws_state_hz", s.ws_state_hz, 0.1, 50.0),
             ("server.stream_fps", s.stream_fps, 0.1, 60.0),
             ("service.move_timeout_s", self.service.move_timeout_s, 0.1, 600.0),
+            ("service.watch_pause_s", self.service.watch_pause_s, 0.0, 86_400.0),
             ("service.collect_hz", self.service.collect_hz, 0.1, 100.0),
             ("service.camera_fps", self.service.camera_fps, 0.1, 120.0),
             ("service.arm_poll_hz", self.service.arm_poll_hz, 1.0, 1000.0),
@@ -481,6 +489,7 @@ impl Config {
             ("service.keep_looks", sv.keep_looks, 1, 10_000),
             ("service.keep_jobs", sv.keep_jobs, 1, 100_000),
             ("service.samples_per_pose", sv.samples_per_pose, 1, 1000),
+            ("service.max_watches", sv.max_watches, 1, 1000),
             ("vlm.text_cache", self.vlm.text_cache, 1, 1_000_000),
         ] {
             if !(lo..=hi).contains(&v) {

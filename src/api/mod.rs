@@ -95,6 +95,9 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::rename_preset, routes::delete_preset))
         .routes(routes!(routes::preset_thumbnail))
         .routes(routes!(routes::privacy, routes::set_privacy))
+        .routes(routes!(routes::watches, routes::add_watch))
+        .routes(routes!(routes::cancel_watch))
+        .routes(routes!(routes::watch_snapshot))
         .routes(routes!(integrations::webhooks))
         .routes(routes!(integrations::retry))
 }

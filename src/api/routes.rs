@@ -70,7 +70,7 @@ async fn wait_or_accept<T: serde::Serialize>(
     request_body = LookRequest,
     responses(
         (status = 200, description = "The arm looks there now (`resolved_as`: the VLM, a preset, a relative move or back)", body = LookResult),
-        (status = 201, description = "\"Save this view as …\": the view was saved as a preset", body = PresetSaved),
+        (status = 201, description = "\"Save this view as …\": the view was saved as a preset (`PresetSaved`); \"tell me when …\": a watch started (`WatchStarted`)", body = PresetSaved),
         (status = 202, description = "Accepted (wait = false, or still running): follow the job", body = JobAccepted),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
         (status = 404, description = "\"back\" or \"again\" with nothing to go back to or repeat", body = ErrorBody),
@@ -88,6 +88,10 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
         match submit_instruction(&core, instruction, req.inline_jpeg).await? {
             Submitted::Look(s) => s,
             Submitted::Saved { preset, replaced } => return Ok(saved(preset, replaced)),
+            Submitted::Watching(watch) => {
+                let started = WatchStarted { resolved_as: "watch".into(), watch };
+                return Ok((StatusCode::CREATED, Json(started)).into_response());
+            }
         };
     if !req.wait {
         return Ok(
@@ -113,6 +117,7 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
 pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<Response, ApiError> {
     core.arm.limits().check(&req.joints).map_err(ServiceError::from)?;
     arm_ready(&core)?;
+    core.views.touch_direct();
     let id = core.jobs.create(JobKind::Pose, format!("pose {:?}", req.joints));
     let (tx, rx) = oneshot::channel();
     let submitted = tokio::time::Instant::now();
@@ -636,6 +641,7 @@ pub async fn go_preset(
 ) -> Result<Response, ApiError> {
     use crate::service::motion::{submit_view, SubmittedLook, ViewTarget};
     core.privacy.refuse()?;
+    core.views.touch_direct();
     let p = core.presets.get(&name)?;
     let instruction = format!("look at {}", p.name);
     let SubmittedLook { id, position, result: rx } =
@@ -717,4 +723,58 @@ pub async fn set_privacy(
     AppJson(req): AppJson<PrivacyRequest>,
 ) -> Result<Json<crate::service::views::PrivacyReply>, ApiError> {
     Ok(Json(crate::service::views::switch_privacy(&core, req.on).await?))
+}
+
+/// The watches ("tell me when …"), active and recently ended.
+#[utoipa::path(get, path = "/watches", tag = "views",
+    responses((status = 200, description = "The watches", body = WatchesResponse)))]
+pub async fn watches(State(core): S) -> Json<WatchesResponse> {
+    Json(WatchesResponse { watches: core.watches.list() })
+}
+
+/// Starts a watch: look where `instruction` says, then check every `every_s` seconds
+/// whether the view shows `condition`; a `watch_fired` event when it comes true.
+#[utoipa::path(post, path = "/watches", tag = "views",
+    request_body = crate::service::watches::WatchSpec,
+    responses(
+        (status = 201, description = "Watching", body = crate::service::watches::Watch),
+        (status = 422, description = "Invalid fields (every_s below 2 s, …)", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The most watches are active", body = ErrorBody),
+    ))]
+pub async fn add_watch(
+    State(core): S,
+    AppJson(spec): AppJson<crate::service::watches::WatchSpec>,
+) -> Result<Response, ApiError> {
+    let w = crate::service::watches::start(&core, spec)?;
+    Ok((StatusCode::CREATED, Json(w)).into_response())
+}
+
+/// Cancels a watch.
+#[utoipa::path(delete, path = "/watches/{id}", tag = "views",
+    params(("id" = u64, Path, description = "The watch's id")),
+    responses(
+        (status = 200, description = "Cancelled; the watch as it was", body = crate::service::watches::Watch),
+        (status = 404, description = "No such watch", body = ErrorBody),
+    ))]
+pub async fn cancel_watch(
+    State(core): S,
+    Path(id): Path<String>,
+) -> Result<Json<crate::service::watches::Watch>, ApiError> {
+    let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("there is no watch {id}")))?;
+    let w = core.watches.cancel(id)?;
+    core.events.send(Event::WatchEnded { id, reason: "cancelled".into() });
+    Ok(Json(w))
+}
+
+/// The frame of a watch's last firing.
+#[utoipa::path(get, path = "/watches/{id}/snapshot.jpg", tag = "views",
+    params(("id" = u64, Path, description = "The watch's id")),
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg"),
+        (status = 404, description = "No such watch, or it has not fired", body = ErrorBody),
+    ))]
+pub async fn watch_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("there is no watch {id}")))?;
+    Ok(jpeg(core.watches.snapshot(id)?))
 }

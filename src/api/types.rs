@@ -427,3 +427,17 @@ pub struct PrivacyRequest {
     /// On: park the arm, cover the camera, refuse every look until it is off.
     pub on: bool,
 }
+
+/// `GET /watches`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WatchesResponse {
+    pub watches: Vec<crate::service::watches::Watch>,
+}
+
+/// "Tell me when …" sent to `/look`: the watch it started.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct WatchStarted {
+    /// Always "watch".
+    pub resolved_as: String,
+    pub watch: crate::service::watches::Watch,
+}

@@ -61,6 +61,9 @@ pub const EVENT_NAMES: &[&str] = &[
     "preset.renamed",
     "preset.deleted",
     "privacy.changed",
+    "watch.fired",
+    "watch.created",
+    "watch.ended",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -91,6 +94,9 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::PresetRenamed { .. } => "preset.renamed",
         Event::PresetDeleted { .. } => "preset.deleted",
         Event::PrivacyChanged { .. } => "privacy.changed",
+        Event::WatchFired { .. } => "watch.fired",
+        Event::WatchCreated { .. } => "watch.created",
+        Event::WatchEnded { .. } => "watch.ended",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }

@@ -135,6 +135,25 @@ pub enum Event {
     PresetDeleted {
         name: String,
     },
+    /// A watch's condition came true (`score` ≥ `threshold`); `snapshot_url`: the frame.
+    WatchFired {
+        id: u64,
+        condition: String,
+        score: f64,
+        threshold: f64,
+        fires: u32,
+        snapshot_url: String,
+    },
+    WatchCreated {
+        id: u64,
+        instruction: String,
+        condition: String,
+    },
+    /// A watch ended (its time or count) or was cancelled (`reason`).
+    WatchEnded {
+        id: u64,
+        reason: String,
+    },
     /// Privacy mode turned on (the arm parked, the camera covered) or off.
     PrivacyChanged {
         on: bool,

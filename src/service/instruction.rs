@@ -11,6 +11,7 @@
 //! | again | "again", "look again", "repeat" | the last instruction once more |
 //! | save a preset | "save this view as door", "remember this view as desk", "save as door" | store the current view under that name |
 //! | a preset | "door", "look at door", "go to the door", "show me door" | the stored view, when the name is exactly a preset's |
+//! | a watch | "tell me when someone is at the desk", "let me know when the door opens" | a watch (`service::watches`) looking for what follows "when" |
 //!
 //! Anything else goes to the VLM unchanged. A relative word inside a longer sentence ("the
 //! left speaker", "look up at the clock") is not a relative move: the grammar must match
@@ -89,6 +90,8 @@ pub enum Parsed {
     SavePreset(String),
     /// Go to this preset (its stored name).
     Preset(String),
+    /// "Tell me when …": a watch whose view and condition are this text.
+    Watch(String),
 }
 
 /// Why an instruction that matched the grammar cannot be carried out as written.
@@ -96,6 +99,8 @@ pub enum Parsed {
 pub enum ParseError {
     #[error("say what to call this view, e.g. \"save this view as door\"")]
     NoName,
+    #[error("say what to watch for, e.g. \"tell me when someone is at the desk\"")]
+    NoCondition,
     #[error("a preset name has at most {MAX_PRESET_NAME} characters; \"{0}…\" is longer")]
     NameTooLong(String),
     #[error(
@@ -241,6 +246,14 @@ pub fn parse<'a>(text: &str, presets: impl IntoIterator<Item = &'a str>) -> Resu
             return check_preset_name(&typed_tail(text, p.len(), rest.len())).map(Parsed::SavePreset);
         }
     }
+    for p in [&["tell", "me", "when"][..], &["let", "me", "know", "when"][..], &["notify", "me", "when"][..]] {
+        if let Some(rest) = strip(&w, p) {
+            if rest.is_empty() {
+                return Err(ParseError::NoCondition);
+            }
+            return Ok(Parsed::Watch(typed_tail(text, p.len(), rest.len())));
+        }
+    }
     match joined.as_str() {
         "back"
         | "go back"
@@ -316,6 +329,9 @@ mod tests {
             ("Go back!", Ok(Back)),
             ("previous view", Ok(Back)),
             ("again", Ok(Again)),
+            ("Tell me when someone is at the desk.", Ok(Watch("someone is at the desk".into()))),
+            ("let me know when the door opens", Ok(Watch("the door opens".into()))),
+            ("tell me when", Err(ParseError::NoCondition)),
             ("look again", Ok(Again)),
             ("save this view as front door", Ok(SavePreset("front door".into()))),
             ("Save this view as \"Front Door\".", Ok(SavePreset("Front Door".into()))),

@@ -24,6 +24,7 @@ pub mod timing;
 pub mod training;
 pub mod views;
 pub mod vlm;
+pub mod watches;
 
 use std::collections::VecDeque;
 use std::sync::atomic::AtomicUsize;
@@ -331,6 +332,8 @@ pub struct Core {
     pub views: views::ViewHistory,
     /// Privacy mode (`views`).
     pub privacy: views::Privacy,
+    /// "Tell me when …" (`watches`).
+    pub watches: watches::Watches,
 }
 
 impl Core {
@@ -421,6 +424,7 @@ impl Service {
         motion.set_privacy_flag(privacy.flag());
         let cfg_chat = cfg.chat.clone();
         let presets_dir = cfg.model.dir.join("presets");
+        let (watches_dir, max_watches) = (cfg.model.dir.join("watches"), cfg.service.max_watches);
         let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
         let core = Arc::new(Core {
             jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
@@ -449,6 +453,7 @@ impl Service {
             presets: views::Presets::open(&presets_dir),
             views: views::ViewHistory::default(),
             privacy,
+            watches: watches::Watches::open(&watches_dir, max_watches),
         });
         let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
@@ -456,6 +461,7 @@ impl Service {
             tokio::spawn(signals::run(core.clone())),
             tokio::spawn(room::run(core.clone(), room_events, room_tx)),
             tokio::spawn(views::park_if_private(core.clone())),
+            tokio::spawn(watches::run(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];
         if let Some((outbox, tap)) = webhooks {

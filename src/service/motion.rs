@@ -151,6 +151,8 @@ pub enum ResolvedAs {
     Preset,
     Relative,
     Back,
+    /// A watch's own view (`service::watches`).
+    Watch,
 }
 
 /// A view the instruction layer resolved without the VLM.
@@ -159,6 +161,8 @@ pub enum ViewTarget {
     Preset(String),
     Relative(super::instruction::Direction, super::instruction::Step),
     Back,
+    /// Joints a watch keeps coming back to.
+    Joints([f64; N_CONTROLLED]),
 }
 
 /// The result of a pose (`POST /pose`).
@@ -781,6 +785,10 @@ fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED]
             Ok((p.commanded, format!("went to the preset \"{}\"", p.name)))
         }
         ViewTarget::Back => Ok((core.views.back()?, "went back to the previous view".into())),
+        ViewTarget::Joints(u) => {
+            core.arm.limits().check(u)?;
+            Ok((*u, "went back to the watch's view".into()))
+        }
         ViewTarget::Relative(dir, step) => {
             use super::instruction::Direction;
             let arm = core.arm.snapshot();
@@ -842,7 +850,7 @@ async fn view(
             Err(e) => tracing::debug!("PB update: {e}"),
         }
     }
-    if !matches!(target, ViewTarget::Back) {
+    if !matches!(target, ViewTarget::Back | ViewTarget::Joints(_)) {
         core.views.visited(report.commanded);
     }
     let captured = Instant::now();
@@ -856,6 +864,7 @@ async fn view(
             ViewTarget::Preset(_) => ResolvedAs::Preset,
             ViewTarget::Relative(..) => ResolvedAs::Relative,
             ViewTarget::Back => ResolvedAs::Back,
+            ViewTarget::Joints(_) => ResolvedAs::Watch,
         },
         action: Some(action),
         found: true,
@@ -895,13 +904,29 @@ pub enum Submitted {
     Look(SubmittedLook),
     /// "Save this view as …": saved at once.
     Saved { preset: super::views::Preset, replaced: bool },
+    /// "Tell me when …": a watch started.
+    Watching(super::watches::Watch),
 }
 
 /// The one path of an instruction from every interface: the instruction layer first
 /// (`service::instruction`), then the VLM look for everything it does not recognize.
 pub async fn submit_instruction(core: &Core, text: String, inline_jpeg: bool) -> Result<Submitted, ServiceError> {
+    submit_instruction_as(core, text, inline_jpeg, true).await
+}
+
+/// [`submit_instruction`]; `direct`: a person asked (watches give way to it for a while),
+/// not a watch.
+pub async fn submit_instruction_as(
+    core: &Core,
+    text: String,
+    inline_jpeg: bool,
+    direct: bool,
+) -> Result<Submitted, ServiceError> {
     use super::instruction::{parse, Parsed};
     core.privacy.refuse()?;
+    if direct {
+        core.views.touch_direct();
+    }
     let names = core.presets.names();
     let mut parsed =
         parse(&text, names.iter().map(String::as_str)).map_err(|e| ServiceError::Invalid(e.to_string()))?;
@@ -923,6 +948,16 @@ pub async fn submit_instruction(core: &Core, text: String, inline_jpeg: bool) ->
         Parsed::SavePreset(name) => {
             let (preset, replaced) = save_preset(core, &name).await?;
             return Ok(Submitted::Saved { preset, replaced });
+        }
+        Parsed::Watch(what) => {
+            let spec = super::watches::WatchSpec {
+                instruction: what.clone(),
+                condition: what,
+                every_s: 10.0,
+                for_s: None,
+                max_fires: None,
+            };
+            return Ok(Submitted::Watching(super::watches::start(core, spec)?));
         }
         Parsed::Again => unreachable!("resolved above"),
         Parsed::Preset(name) => ViewTarget::Preset(name),

@@ -230,6 +230,7 @@ impl Presets {
 struct HistoryState {
     views: VecDeque<[f64; N_CONTROLLED]>,
     last_instruction: Option<String>,
+    last_direct: Option<std::time::Instant>,
 }
 
 /// The views the arm was left at, newest last, and the last instruction.
@@ -268,6 +269,16 @@ impl ViewHistory {
 
     pub fn last_instruction(&self) -> Option<String> {
         self.inner.lock().expect("view history").last_instruction.clone()
+    }
+
+    /// A person asked for a view or pose now (watches give way for a while).
+    pub fn touch_direct(&self) {
+        self.inner.lock().expect("view history").last_direct = Some(std::time::Instant::now());
+    }
+
+    /// How long ago a person last asked for a view or pose.
+    pub fn since_direct(&self) -> Option<std::time::Duration> {
+        self.inner.lock().expect("view history").last_direct.map(|t| t.elapsed())
     }
 }
 

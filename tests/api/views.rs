@@ -228,3 +228,106 @@ fn privacy_mode_parks_covers_refuses_and_survives_a_restart() {
     look(&app, "find the mug");
     app.stop().unwrap();
 }
+
+/// A watch for "a person at the desk" in the advanced scene fires after the room switches
+/// to a Human state and not before, once per arrival; it gives way to a direct look and
+/// comes back to its view afterwards; it is listed, survives in the store, and is
+/// cancelled.
+#[test]
+fn a_watch_fires_once_per_arrival_and_gives_way_to_a_look() {
+    let mut cfg = test_config();
+    cfg.sim.scene = "advanced".into();
+    cfg.sim.env = "E0".into();
+    cfg.service.watch_pause_s = 3.0;
+    let app = spawn_with(Options { cfg, ..Options::default() });
+    let set_env = |env: &str| assert_eq!(app.post("/api/v1/sim/state", &json!({ "env": env })).status, 200);
+    look(&app, "find the person");
+    assert_eq!(app.post("/api/v1/presets", &json!({ "name": "seat" })).status, 201);
+    set_env("E1"); // None/Bright: nobody at the desk
+    let mut events = app.core.events.subscribe();
+    for bad in [
+        json!({ "instruction": "seat", "condition": "a person", "every_s": 0.5 }),
+        json!({ "instruction": "", "condition": "a person" }),
+    ] {
+        let r = app.post("/api/v1/watches", &bad);
+        assert_eq!((r.status, r.code().as_str()), (422, "invalid_request"), "{bad}");
+    }
+    let r = app
+        .post("/api/v1/watches", &json!({ "instruction": "seat", "condition": "a person at the desk", "every_s": 2 }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_u64().unwrap();
+    let watch = || {
+        app.get("/api/v1/watches").json()["watches"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|w| w["id"] == id)
+            .cloned()
+            .unwrap()
+    };
+    app.wait_until("the watch's calibration", Duration::from_secs(40), || watch()["threshold"].is_number());
+    let w = watch();
+    assert_eq!(w["fires"], 0, "nothing fires while nobody is there: {w}");
+    let joints = w["joints"].clone();
+    assert_eq!(
+        joints,
+        app.get("/api/v1/presets").json()["presets"][0]["commanded"],
+        "the watch looks where its instruction says"
+    );
+
+    // A direct look takes the arm; the watch waits, then goes back to its view.
+    let mug = look(&app, "find the mug");
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(
+        app.core.arm.snapshot().commanded.map(|c| json!(c)),
+        Some(mug["joints"]["commanded"].clone()),
+        "the watch gave way"
+    );
+    app.wait_until("the watch back at its view", Duration::from_secs(20), || {
+        app.core.arm.snapshot().commanded.map(|c| json!(c)) == Some(joints.clone())
+    });
+
+    set_env("E0"); // Human/Bright: someone sits down
+    app.wait_until("the watch to fire", Duration::from_secs(20), || watch()["fires"] == 1);
+    let checks_after = |n: usize| std::thread::sleep(Duration::from_secs_f64(2.0 * n as f64 + 1.0));
+    checks_after(3);
+    let w = watch();
+    assert_eq!(
+        (w["fires"].as_u64(), w["armed"].as_bool()),
+        (Some(1), Some(false)),
+        "once per arrival, not per frame: {w}"
+    );
+    let s = app.get(w["snapshot_url"].as_str().unwrap());
+    assert_eq!((s.status, s.content_type.as_str()), (200, "image/jpeg"));
+    set_env("E1"); // they leave
+    app.wait_until("the watch to re-arm", Duration::from_secs(20), || watch()["armed"] == true);
+    assert_eq!(watch()["fires"], 1);
+    set_env("E0"); // and come back
+    app.wait_until("the second firing", Duration::from_secs(20), || watch()["fires"] == 2);
+
+    let mut fired = 0;
+    while let Ok(e) = events.try_recv() {
+        let v = serde_json::to_value(&e).unwrap();
+        if v["type"] == "watch_fired" {
+            fired += 1;
+            assert_eq!(v["condition"], "a person at the desk");
+            assert!(v["score"].as_f64().unwrap() >= v["threshold"].as_f64().unwrap(), "{v}");
+        }
+    }
+    assert_eq!(fired, 2);
+    eprintln!("watch after two arrivals: {}", watch());
+
+    // The sentence form, as a chat would send it.
+    let r = app.post("/api/v1/look", &json!({ "instruction": "Tell me when someone is at the desk" }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(
+        (r.json()["resolved_as"].as_str(), r.json()["watch"]["condition"].as_str()),
+        (Some("watch"), Some("someone is at the desk"))
+    );
+    let second = r.json()["watch"]["id"].as_u64().unwrap();
+    assert_eq!(app.delete(&format!("/api/v1/watches/{second}")).status, 200);
+    assert_eq!(app.delete(&format!("/api/v1/watches/{id}")).status, 200);
+    assert_eq!(app.delete(&format!("/api/v1/watches/{id}")).status, 404);
+    assert_eq!(app.get("/api/v1/watches").json()["watches"].as_array().unwrap().len(), 0);
+    app.stop().unwrap();
+}

@@ -340,6 +340,16 @@ async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
         Command::Look(text) => {
             let body = json!({ "instruction": text, "wait": true });
             let (status, mut result) = call_json(core, Method::POST, &format!("{v1}/look"), Some(body)).await?;
+            if status == 201 && result["resolved_as"] == "watch" {
+                let w = &result["watch"];
+                return Ok(Reply::text(format!(
+                    "Watching (watch {}): I check every {} s whether the view shows “{}”; when it does, a watch.fired \
+                     event goes out (webhooks, MQTT, the page's events).",
+                    w["id"],
+                    w["every_s"],
+                    w["condition"].as_str().unwrap_or_default()
+                )));
+            }
             if status == 201 {
                 // "Save this view as …".
                 let name = result["preset"]["name"].as_str().unwrap_or_default().to_string();
