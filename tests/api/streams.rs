@@ -236,6 +236,18 @@ fn openapi_document_covers_every_route() {
         ("post", "/api/v1/sim/state"),
         ("get", "/api/v1/webhooks"),
         ("post", "/api/v1/webhooks/{name}/retry"),
+        ("get", "/api/v1/presets"),
+        ("post", "/api/v1/presets"),
+        ("post", "/api/v1/presets/{name}/go"),
+        ("patch", "/api/v1/presets/{name}"),
+        ("delete", "/api/v1/presets/{name}"),
+        ("get", "/api/v1/presets/{name}/thumbnail.jpg"),
+        ("get", "/api/v1/privacy"),
+        ("post", "/api/v1/privacy"),
+        ("get", "/api/v1/watches"),
+        ("post", "/api/v1/watches"),
+        ("delete", "/api/v1/watches/{id}"),
+        ("get", "/api/v1/watches/{id}/snapshot.jpg"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];
