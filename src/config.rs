@@ -305,6 +305,10 @@ pub struct ServiceConfig {
     pub watch_pause_s: f64,
     /// Most active watches; one more answers 429.
     pub max_watches: usize,
+    /// Privacy hours, local time of the daemon (its `TZ`), e.g. `["22:00-07:00"]`: privacy
+    /// mode turns on as each window begins and off as it ends, unless someone turned it
+    /// off meanwhile (then it stays off until the next window). Default none.
+    pub privacy_hours: Vec<String>,
 }
 
 impl Default for ServiceConfig {
@@ -328,6 +332,7 @@ impl Default for ServiceConfig {
             privacy_joints: PRIVACY_JOINTS,
             watch_pause_s: 30.0,
             max_watches: 8,
+            privacy_hours: vec![],
         }
     }
 }
@@ -498,6 +503,9 @@ impl Config {
         }
         if !(1..=100).contains(&sv.jpeg_quality) {
             return bad(format!("service.jpeg_quality {} must be within 1–100", sv.jpeg_quality));
+        }
+        if let Err(e) = crate::service::views::PrivacyHours::parse(&sv.privacy_hours) {
+            return bad(format!("service.privacy_hours: {e}"));
         }
         if let Err(e) = self.arm.limits.check(&sv.privacy_joints) {
             return bad(format!("service.privacy_joints: {e}"));

@@ -462,6 +462,7 @@ impl Service {
             tokio::spawn(room::run(core.clone(), room_events, room_tx)),
             tokio::spawn(views::park_if_private(core.clone())),
             tokio::spawn(watches::run(core.clone())),
+            tokio::spawn(views::run_privacy_hours(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];
         if let Some((outbox, tap)) = webhooks {

@@ -439,6 +439,92 @@ pub async fn park_if_private(core: std::sync::Arc<super::Core>) {
     }
 }
 
+/// Privacy hours: windows of the day, minutes since local midnight, `[start, end)`; a
+/// window whose end is before its start runs over midnight.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct PrivacyHours(Vec<(u32, u32)>);
+
+impl PrivacyHours {
+    /// Parses `"HH:MM-HH:MM"` entries.
+    pub fn parse(entries: &[String]) -> Result<PrivacyHours, String> {
+        let minute = |t: &str| -> Option<u32> {
+            let (h, m) = t.trim().split_once(':')?;
+            let (h, m): (u32, u32) = (h.parse().ok()?, m.parse().ok()?);
+            (h < 24 && m < 60).then_some(h * 60 + m)
+        };
+        entries
+            .iter()
+            .map(|e| {
+                let (a, b) = e.split_once('-').ok_or_else(|| format!("\"{e}\" is not HH:MM-HH:MM"))?;
+                match (minute(a), minute(b)) {
+                    (Some(a), Some(b)) if a != b => Ok((a, b)),
+                    (Some(_), Some(_)) => Err(format!("\"{e}\" starts and ends at the same minute")),
+                    _ => Err(format!("\"{e}\" is not HH:MM-HH:MM (00:00–23:59)")),
+                }
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map(PrivacyHours)
+    }
+
+    /// Whether `minute` (since midnight) is inside a window.
+    pub fn contains(&self, minute: u32) -> bool {
+        self.0.iter().any(|&(a, b)| if a < b { (a..b).contains(&minute) } else { minute >= a || minute < b })
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+/// Minutes since local midnight now (the process's time zone, `TZ`).
+fn local_minute() -> u32 {
+    // SAFETY: `time` and `localtime_r` with valid pointers to locals.
+    unsafe {
+        let t = libc::time(std::ptr::null_mut());
+        let mut tm: libc::tm = std::mem::zeroed();
+        if libc::localtime_r(&t, &mut tm).is_null() {
+            return ((t / 60) % 1440) as u32;
+        }
+        (tm.tm_hour * 60 + tm.tm_min) as u32
+    }
+}
+
+/// Runs `service.privacy_hours` until shutdown: on as a window begins (and at a start
+/// inside one), off as it ends if the schedule turned it on and nobody turned it off.
+pub async fn run_privacy_hours(core: std::sync::Arc<super::Core>) {
+    let hours = match PrivacyHours::parse(&core.cfg.service.privacy_hours) {
+        Ok(h) if !h.is_empty() => h,
+        _ => return,
+    };
+    let mut shutdown = core.shutdown.clone();
+    let (mut inside_before, mut ours) = (None::<bool>, false);
+    loop {
+        let inside = hours.contains(local_minute());
+        if inside_before != Some(inside) {
+            if inside {
+                ours = !core.privacy.is_on();
+                if ours {
+                    tracing::info!("privacy hours begin");
+                    if let Err(e) = switch_privacy(&core, true).await {
+                        tracing::warn!("privacy hours: {e}");
+                    }
+                }
+            } else if inside_before.is_some() && ours && core.privacy.is_on() {
+                tracing::info!("privacy hours end");
+                if let Err(e) = switch_privacy(&core, false).await {
+                    tracing::warn!("privacy hours: {e}");
+                }
+                ours = false;
+            }
+            inside_before = Some(inside);
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(std::time::Duration::from_secs(20)) => {}
+            _ = super::stopped(&mut shutdown) => return,
+        }
+    }
+}
+
 /// The frame shown instead of the camera's while privacy mode is on: dark grey with a
 /// light diagonal band, no camera pixels.
 pub fn privacy_image(width: u32, height: u32) -> image::RgbImage {
@@ -515,6 +601,32 @@ mod tests {
         assert!(Privacy::open(dir.path()).is_on());
         std::fs::write(dir.path().join("privacy.json"), b"garbage").unwrap();
         assert!(Privacy::open(dir.path()).is_on());
+    }
+
+    #[test]
+    fn privacy_hours_parse_and_wrap_over_midnight() {
+        let h = PrivacyHours::parse(&["22:00-07:00".into(), "12:30-13:00".into()]).unwrap();
+        for (m, inside) in [
+            (22 * 60, true),
+            (23 * 60 + 59, true),
+            (0, true),
+            (6 * 60 + 59, true),
+            (7 * 60, false),
+            (12 * 60 + 45, true),
+            (13 * 60, false),
+            (21 * 60 + 59, false),
+        ] {
+            assert_eq!(h.contains(m), inside, "minute {m}");
+        }
+        for bad in ["22:00", "25:00-07:00", "10:00-10:00", "a-b", "10:60-11:00"] {
+            assert!(PrivacyHours::parse(&[bad.to_string()]).is_err(), "{bad}");
+        }
+        assert!(PrivacyHours::parse(&[]).unwrap().is_empty());
+        // A bad entry stops the start and names the key.
+        let mut cfg = crate::config::Config::default();
+        cfg.service.privacy_hours = vec!["22-7".into()];
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("service.privacy_hours") && err.contains("22-7"), "{err}");
     }
 
     #[test]
