@@ -297,8 +297,8 @@ pub struct ServiceConfig {
     pub looks_dir: Option<std::path::PathBuf>,
     /// Folder of the webhooks' outbox; `<model.dir>/webhooks` when unset.
     pub webhooks_dir: Option<std::path::PathBuf>,
-    /// Where privacy mode parks the arm, joints 1–4, deg: within the working limits,
-    /// the camera turned as far down as they allow (away from the room).
+    /// Where privacy mode parks the arm, joints 1–4, deg. Default [0, −45, −22.5, −22.5]:
+    /// the camera faces the desk straight down (nominal kinematics), away from the room.
     pub privacy_joints: [f64; 4],
     /// Watches put their checks off for this long after a direct request (a look, a
     /// pose, a preset), seconds.
@@ -338,7 +338,7 @@ impl Default for ServiceConfig {
 }
 
 /// The default privacy pose (see `ServiceConfig::privacy_joints`).
-pub const PRIVACY_JOINTS: [f64; 4] = [0.0, 45.0, -22.5, -22.5];
+pub const PRIVACY_JOINTS: [f64; 4] = [0.0, -45.0, -22.5, -22.5];
 
 /// Errors reading the configuration.
 #[derive(Debug, thiserror::Error)]

@@ -629,6 +629,24 @@ mod tests {
         assert!(err.contains("service.privacy_hours") && err.contains("22-7"), "{err}");
     }
 
+    /// The default privacy pose turns the camera as far down as the working limits allow
+    /// (of their corners), with the nominal kinematics.
+    #[test]
+    fn the_privacy_pose_looks_down_as_far_as_the_limits_allow() {
+        let m = crate::kinematics::ArmModel::default();
+        let lim = crate::arm::JointLimits::default().working;
+        let down =
+            |u: [f64; 4]| m.camera(&crate::kinematics::deg6_to_rad(&[u[0], u[1], u[2], u[3], 0.0, 0.0])).forward.z;
+        let corners: Vec<[f64; 4]> = (0..16usize)
+            .map(|c| std::array::from_fn(|j| if c >> j & 1 == 1 { lim[j].max } else { lim[j].min }))
+            .collect();
+        let best = corners.iter().map(|u| down(*u)).fold(f64::INFINITY, f64::min);
+        let ours = down(crate::config::PRIVACY_JOINTS);
+        assert!(ours <= best + 1e-9, "privacy pose forward.z {ours:.3}, lowest corner {best:.3}");
+        assert!(ours < -0.99, "the camera faces the desk straight down: forward.z {ours:.3}");
+        eprintln!("privacy pose: optical axis {:.0}° below the horizon", (-ours).asin().to_degrees());
+    }
+
     #[test]
     fn back_walks_the_history() {
         let h = ViewHistory::default();
