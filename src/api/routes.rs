@@ -750,6 +750,10 @@ pub async fn add_watch(
     Ok((StatusCode::CREATED, Json(w)).into_response())
 }
 
+fn watch_id(id: &str) -> Result<u64, ServiceError> {
+    id.parse().map_err(|_| ServiceError::NotFound(format!("there is no watch {id}")))
+}
+
 /// Cancels a watch.
 #[utoipa::path(delete, path = "/watches/{id}", tag = "views",
     params(("id" = u64, Path, description = "The watch's id")),
@@ -761,7 +765,7 @@ pub async fn cancel_watch(
     State(core): S,
     Path(id): Path<String>,
 ) -> Result<Json<crate::service::watches::Watch>, ApiError> {
-    let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("there is no watch {id}")))?;
+    let id = watch_id(&id)?;
     let w = core.watches.cancel(id)?;
     core.events.send(Event::WatchEnded { id, reason: "cancelled".into() });
     Ok(Json(w))
@@ -775,6 +779,6 @@ pub async fn cancel_watch(
         (status = 404, description = "No such watch, or it has not fired", body = ErrorBody),
     ))]
 pub async fn watch_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
-    let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("there is no watch {id}")))?;
+    let id = watch_id(&id)?;
     Ok(jpeg(core.watches.snapshot(id)?))
 }

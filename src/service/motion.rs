@@ -42,6 +42,12 @@ pub struct QueueInfo {
     pub waited_ms: f64,
 }
 
+impl QueueInfo {
+    fn fifo(core: &Core, position: usize, waited: Duration) -> QueueInfo {
+        QueueInfo { policy: "fifo".into(), position, capacity: core.motion.capacity(), waited_ms: ms(waited) }
+    }
+}
+
 /// How long each step of a look took, ms.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, ToSchema)]
 pub struct LookTimings {
@@ -734,8 +740,6 @@ async fn look(
         (report, shot, seen) = (r, s, c);
     }
     let captured = Instant::now();
-    core.snapshots.put(id, shot.jpeg.clone());
-    core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
     let model = core.brain.view().model;
     let plan = &attempts[chosen];
     core.views.visited(report.commanded);
@@ -754,12 +758,7 @@ async fn look(
         method,
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
         jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
-        queue: QueueInfo {
-            policy: "fifo".into(),
-            position,
-            capacity: core.motion.capacity(),
-            waited_ms: ms(start - submitted),
-        },
+        queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms,
             queue_ms: ms(start - submitted),
@@ -771,8 +770,15 @@ async fn look(
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
         attempts,
     };
-    core.looks.record(super::looks::LookRecord::of(&result, super::jobs::unix_now()), shot.jpeg.clone());
+    keep_look(core, &result, &shot.jpeg);
     Ok(result)
+}
+
+/// A finished look's frame for its snapshot URL, the metric, and the look history.
+fn keep_look(core: &Core, result: &LookResult, jpeg: &axum::body::Bytes) {
+    core.snapshots.put(result.id, jpeg.clone());
+    core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
+    core.looks.record(super::looks::LookRecord::of(result, super::jobs::unix_now()), jpeg.clone());
 }
 
 /// Where a view target points, from the arm's present view: joints 1–4 and what it means
@@ -854,8 +860,6 @@ async fn view(
         core.views.visited(report.commanded);
     }
     let captured = Instant::now();
-    core.snapshots.put(id, shot.jpeg.clone());
-    core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
     let view = core.brain.view();
     let result = LookResult {
         id,
@@ -878,12 +882,7 @@ async fn view(
         method: "instruction layer".into(),
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
         jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
-        queue: QueueInfo {
-            policy: "fifo".into(),
-            position,
-            capacity: core.motion.capacity(),
-            waited_ms: ms(start - submitted),
-        },
+        queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms: 0.0,
             queue_ms: ms(start - submitted),
@@ -894,7 +893,7 @@ async fn view(
         },
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
     };
-    core.looks.record(super::looks::LookRecord::of(&result, super::jobs::unix_now()), shot.jpeg.clone());
+    keep_look(core, &result, &shot.jpeg);
     Ok(result)
 }
 
@@ -1059,12 +1058,7 @@ async fn pose(
     Ok(PoseResult {
         id,
         joints: Joints { commanded: report.commanded, measured: report.measured },
-        queue: QueueInfo {
-            policy: "fifo".into(),
-            position,
-            capacity: core.motion.capacity(),
-            waited_ms: ms(start - submitted),
-        },
+        queue: QueueInfo::fifo(core, position, start - submitted),
         motion: MotionWindow { started_s: core.uptime(report.started), finished_s: core.uptime(report.finished) },
         motion_ms: report.seconds * 1e3,
     })

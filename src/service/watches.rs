@@ -93,6 +93,38 @@ pub struct Watch {
     pub snapshot_url: Option<String>,
 }
 
+impl Watch {
+    /// Takes one check's score: calibration first, then firing and re-arming with
+    /// hysteresis. Returns whether it fired.
+    fn observe(&mut self, score: f64) -> bool {
+        self.last_score = Some(score);
+        let base = |c: &[f64]| c.iter().sum::<f64>() / c.len() as f64;
+        if self.calibration.len() < CALIBRATION {
+            self.calibration.push(score);
+            if self.calibration.len() == CALIBRATION {
+                self.threshold = Some(base(&self.calibration) + margin(&self.calibration));
+            }
+            return false;
+        }
+        let Some(on) = self.threshold else { return false };
+        let b = base(&self.calibration);
+        if self.armed && score >= on {
+            self.armed = false;
+            self.fires += 1;
+            self.last_fired_at = Some(super::jobs::unix_now());
+            self.snapshot_url = Some(format!("/api/v1/watches/{}/snapshot.jpg", self.id));
+            if self.spec.max_fires.is_some_and(|m| self.fires >= m) {
+                self.status = "ended".into();
+            }
+            return true;
+        }
+        if !self.armed && score <= b + (on - b) / 2.0 {
+            self.armed = true;
+        }
+        false
+    }
+}
+
 #[derive(Debug, Default, Serialize, Deserialize)]
 struct WatchFile {
     watches: Vec<Watch>,
@@ -197,18 +229,17 @@ impl Watches {
         Ok(w)
     }
 
-    /// Changes a watch; stores the list when `persist`.
-    fn update(&self, id: u64, persist: bool, change: impl FnOnce(&mut Watch)) -> Option<Watch> {
+    /// Changes a watch; `change` returns its result and whether to store the list.
+    fn update<R>(&self, id: u64, change: impl FnOnce(&mut Watch) -> (R, bool)) -> Option<R> {
         let mut f = self.inner.lock().expect("watches");
         let w = f.watches.iter_mut().find(|w| w.id == id)?;
-        change(w);
-        let w = w.clone();
+        let (r, persist) = change(w);
         if persist {
             if let Err(e) = self.write(&f) {
                 tracing::warn!("watch {id}: {e}");
             }
         }
-        Some(w)
+        Some(r)
     }
 
     fn snapshot_path(&self, id: u64) -> PathBuf {
@@ -220,7 +251,7 @@ impl Watches {
         self.get(id)?;
         std::fs::read(self.snapshot_path(id))
             .map(axum::body::Bytes::from)
-            .map_err(|_| ServiceError::NotFound(format!("watch {id} has not fired yet")))
+            .map_err(|_| ServiceError::NotFound(format!("watch {id} has no frame of a firing (yet)")))
     }
 }
 
@@ -277,9 +308,11 @@ pub async fn run(core: Arc<Core>) {
             _ = super::stopped(&mut shutdown) => return,
         }
         let now = tokio::time::Instant::now();
-        for w in core.watches.list().into_iter().filter(|w| w.status == "active") {
+        let watches = core.watches.list();
+        next_check.retain(|id, _| watches.iter().any(|w| w.id == *id));
+        for w in watches.into_iter().filter(|w| w.status == "active") {
             if w.until.is_some_and(|u| super::jobs::unix_now() > u) {
-                core.watches.update(w.id, true, |w| w.status = "ended".into());
+                core.watches.update(w.id, |w| ((), std::mem::replace(&mut w.status, "ended".into()) != "ended"));
                 core.events.send(Event::WatchEnded { id: w.id, reason: "its time is up".into() });
                 continue;
             }
@@ -298,7 +331,6 @@ pub async fn run(core: Arc<Core>) {
                 next_check.insert(w.id, now + Duration::from_secs(1));
             }
         }
-        next_check.retain(|id, _| core.watches.get(*id).is_ok());
     }
 }
 
@@ -326,7 +358,7 @@ async fn check(core: &Arc<Core>, w: &Watch) -> Result<(), ServiceError> {
                     ))
                 }
             };
-            core.watches.update(w.id, true, |x| x.joints = Some(r.joints.commanded));
+            core.watches.update(w.id, |x| ((), x.joints.replace(r.joints.commanded).is_none()));
         }
     }
     let settled = tokio::time::Instant::now();
@@ -337,38 +369,15 @@ async fn check(core: &Arc<Core>, w: &Watch) -> Result<(), ServiceError> {
     let q = core.vlm.embed_text(&w.spec.condition).await?;
     let v = core.vlm.embed_frame(shot.frame.clone()).await?;
     let score = cosine(&q, &v);
-    let mut fired = None;
-    let calibrating = w.calibration.len() < CALIBRATION;
-    core.watches.update(w.id, calibrating, |x| {
-        x.last_score = Some(score);
-        if x.calibration.len() < CALIBRATION {
-            x.calibration.push(score);
-            if x.calibration.len() == CALIBRATION {
-                let base = x.calibration.iter().sum::<f64>() / CALIBRATION as f64;
-                x.threshold = Some(base + margin(&x.calibration));
-            }
-            return;
-        }
-        let Some(on) = x.threshold else { return };
-        let base = x.calibration.iter().sum::<f64>() / CALIBRATION as f64;
-        let off = base + (on - base) / 2.0;
-        if x.armed && score >= on {
-            x.armed = false;
-            x.fires += 1;
-            x.last_fired_at = Some(super::jobs::unix_now());
-            x.snapshot_url = Some(format!("/api/v1/watches/{}/snapshot.jpg", x.id));
-            if x.spec.max_fires.is_some_and(|m| x.fires >= m) {
-                x.status = "ended".into();
-            }
-            fired = Some(x.clone());
-        } else if !x.armed && score <= off {
-            x.armed = true;
-        }
+    let fired = core.watches.update(w.id, |x| {
+        let (calibrating, was_armed) = (x.calibration.len() < CALIBRATION, x.armed);
+        let fired = x.observe(score);
+        // Scores alone are not stored; calibration, firings and re-arming are.
+        let persist = calibrating || fired || x.armed != was_armed;
+        (fired.then(|| x.clone()), persist)
     });
-    if let Some(x) = fired {
+    if let Some(x) = fired.flatten() {
         let _ = crate::store::write_atomic(&core.watches.snapshot_path(x.id), &shot.jpeg);
-        // Stored with its new state (fires, armed, status).
-        core.watches.update(x.id, true, |_| {});
         tracing::info!(
             "watch {}: \"{}\" (score {score:.3} ≥ {:.3})",
             x.id,

@@ -25,6 +25,22 @@ fn centroid(app: &App, object: &str) -> Option<(f64, f64, usize)> {
     (n > 0).then(|| (sx / n as f64, sy / n as f64, n))
 }
 
+/// Every event of the daemon from now on, as JSON, read on a thread of its own so that
+/// none is lost to the broadcast's backlog while the test waits.
+fn record_events(app: &App) -> std::sync::Arc<std::sync::Mutex<Vec<Value>>> {
+    let mut rx = app.core.events.subscribe();
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let out = seen.clone();
+    std::thread::spawn(move || loop {
+        match rx.blocking_recv() {
+            Ok(e) => out.lock().unwrap().push(serde_json::to_value(&e).unwrap()),
+            Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => panic!("{n} events lost"),
+            Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+        }
+    });
+    seen
+}
+
 fn look(app: &App, instruction: &str) -> Value {
     let r = app.post("/api/v1/look", &json!({ "instruction": instruction }));
     assert_eq!(r.status, 200, "{instruction}: {}", String::from_utf8_lossy(&r.body));
@@ -100,7 +116,7 @@ fn presets_are_saved_used_renamed_deleted_and_survive_a_restart() {
     let mut cfg = test_config();
     cfg.model.dir = dir.path().join("models");
     let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
-    let mut events = app.core.events.subscribe();
+    let events = record_events(&app);
 
     let err = app.post("/api/v1/presets/desk/go", &json!({}));
     assert_eq!((err.status, err.code().as_str()), (404, "not_found"));
@@ -166,10 +182,7 @@ fn presets_are_saved_used_renamed_deleted_and_survive_a_restart() {
     assert_eq!(app.get("/api/v1/presets").json()["presets"].as_array().unwrap().len(), 1);
     app.stop().unwrap();
 
-    let mut seen = Vec::new();
-    while let Ok(e) = events.try_recv() {
-        seen.push(serde_json::to_value(&e).unwrap()["type"].as_str().unwrap().to_string());
-    }
+    let seen: Vec<String> = events.lock().unwrap().iter().map(|v| v["type"].as_str().unwrap().to_string()).collect();
     for t in ["preset_saved", "preset_renamed"] {
         assert!(seen.iter().any(|s| s == t), "{t} in {seen:?}");
     }
@@ -244,7 +257,7 @@ fn a_watch_fires_once_per_arrival_and_gives_way_to_a_look() {
     look(&app, "find the person");
     assert_eq!(app.post("/api/v1/presets", &json!({ "name": "seat" })).status, 201);
     set_env("E1"); // None/Bright: nobody at the desk
-    let mut events = app.core.events.subscribe();
+    let events = record_events(&app);
     for bad in [
         json!({ "instruction": "seat", "condition": "a person", "every_s": 0.5 }),
         json!({ "instruction": "", "condition": "a person" }),
@@ -306,8 +319,7 @@ fn a_watch_fires_once_per_arrival_and_gives_way_to_a_look() {
     app.wait_until("the second firing", Duration::from_secs(20), || watch()["fires"] == 2);
 
     let mut fired = 0;
-    while let Ok(e) = events.try_recv() {
-        let v = serde_json::to_value(&e).unwrap();
+    for v in events.lock().unwrap().iter() {
         if v["type"] == "watch_fired" {
             fired += 1;
             assert_eq!(v["condition"], "a person at the desk");
