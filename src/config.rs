@@ -300,11 +300,17 @@ pub struct ServiceConfig {
     /// Where privacy mode parks the arm, joints 1–4, deg. Default [0, −45, −22.5, −22.5]:
     /// the camera faces the desk straight down (nominal kinematics), away from the room.
     pub privacy_joints: [f64; 4],
-    /// Watches put their checks off for this long after a direct request (a look, a
-    /// pose, a preset), seconds.
+    /// Watches put their checks off, and patrols pause, for this long after a direct
+    /// request (a look, a pose, a preset), seconds.
     pub watch_pause_s: f64,
     /// Most active watches; one more answers 429.
     pub max_watches: usize,
+    /// Most patrols; one more answers 429.
+    pub max_patrols: usize,
+    /// Patrol snapshots kept (all patrols together); the oldest go first.
+    pub patrol_snapshots: usize,
+    /// Disk the patrol snapshots may take, MiB; the oldest go first.
+    pub patrol_snapshots_mb: u64,
     /// Privacy hours, local time of the daemon (its `TZ`), e.g. `["22:00-07:00"]`: privacy
     /// mode turns on as each window begins and off as it ends, unless someone turned it
     /// off meanwhile (then it stays off until the next window). Default none.
@@ -332,6 +338,9 @@ impl Default for ServiceConfig {
             privacy_joints: PRIVACY_JOINTS,
             watch_pause_s: 30.0,
             max_watches: 8,
+            max_patrols: 8,
+            patrol_snapshots: 500,
+            patrol_snapshots_mb: 200,
             privacy_hours: vec![],
         }
     }
@@ -495,6 +504,9 @@ impl Config {
             ("service.keep_jobs", sv.keep_jobs, 1, 100_000),
             ("service.samples_per_pose", sv.samples_per_pose, 1, 1000),
             ("service.max_watches", sv.max_watches, 1, 1000),
+            ("service.max_patrols", sv.max_patrols, 1, 1000),
+            ("service.patrol_snapshots", sv.patrol_snapshots, 1, 1_000_000),
+            ("service.patrol_snapshots_mb", sv.patrol_snapshots_mb as usize, 1, 1_000_000),
             ("vlm.text_cache", self.vlm.text_cache, 1, 1_000_000),
         ] {
             if !(lo..=hi).contains(&v) {

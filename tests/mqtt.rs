@@ -24,6 +24,7 @@ fn mqtt_section(broker: &Broker, extra: &str) -> String {
 fn required(component: &str) -> &'static [&'static str] {
     match component {
         "text" | "button" => &["command_topic"],
+        "switch" => &["command_topic", "state_topic"],
         "image" => &["image_topic", "content_type"],
         "sensor" | "binary_sensor" => &["state_topic"],
         other => panic!("unexpected component {other}"),
@@ -65,10 +66,10 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     ha.publish("gaze/gaze/button/explore/press", b"", true);
 
     ha.wait("availability online", 0, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("21 discovery documents", LONG, || discovery_docs(&ha, 0).len() >= 21);
+    wait_for("22 discovery documents", LONG, || discovery_docs(&ha, 0).len() >= 22);
     let docs = discovery_docs(&ha, 0);
     eprintln!("FIGURE discovery entities: {}", docs.len());
-    assert_eq!(docs.len(), 21, "{:?}", docs.iter().map(|(t, _)| t).collect::<Vec<_>>());
+    assert_eq!(docs.len(), 22, "{:?}", docs.iter().map(|(t, _)| t).collect::<Vec<_>>());
     let mut ids = BTreeSet::new();
     for (topic, d) in &docs {
         let parts: Vec<&str> = topic.split('/').collect();
@@ -91,7 +92,7 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
             }
         }
     }
-    for component in ["text", "button", "image", "sensor", "binary_sensor"] {
+    for component in ["text", "button", "switch", "image", "sensor", "binary_sensor"] {
         assert!(docs.iter().any(|(t, _)| t.contains(&format!("/{component}/"))), "no {component}");
     }
     // The state topic carries every sensor's value.
@@ -134,13 +135,31 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     assert_eq!(done.json()["data"]["instruction"], "find the mug");
     ha.wait("the look's compute time", mark, "gaze/gaze/state", LONG, |m| m.json()["compute_ms"].is_number());
 
+    // The privacy switch: ON parks the arm and refuses looks; its state follows the
+    // daemon's whichever way it was switched (here OFF through the API).
+    let switch = doc(&docs, "switch", "privacy");
+    let mark = ha.mark();
+    ha.publish(switch["command_topic"].as_str().unwrap(), switch["payload_on"].as_str().unwrap().as_bytes(), false);
+    ha.wait("privacy on in the state", mark, "gaze/gaze/state", LONG, |m| m.json()["privacy"] == true);
+    ha.wait("privacy.changed on the event topic", mark, "gaze/gaze/event", LONG, |m| {
+        m.json()["event"] == "privacy.changed" && m.json()["data"]["on"] == true
+    });
+    assert_eq!(g.get("/api/v1/privacy")["on"], true);
+    let (s, b) = g.post("/api/v1/look", json!({ "instruction": "find the mug" }));
+    assert_eq!(s, 423, "{b}");
+    let mark = ha.mark();
+    let (s, b) = g.post("/api/v1/privacy", json!({ "on": false }));
+    assert_eq!(s, 200, "{b}");
+    ha.wait("privacy off in the state", mark, "gaze/gaze/state", LONG, |m| m.json()["privacy"] == false);
+
     // Malformed commands: an error event each, no move, no look, no crash.
     std::thread::sleep(Duration::from_millis(300));
     let before = g.get("/api/v1/state")["arm"]["commanded"].clone();
     let looks_before = g.get("/api/v1/looks")["total"].clone();
     let mark = ha.mark();
-    let bad: [(&str, &[u8]); 5] = [
+    let bad: [(&str, &[u8]); 6] = [
         ("gaze/gaze/button/home/press", b"push it"),
+        ("gaze/gaze/privacy/set", b"maybe"),
         ("gaze/gaze/joints/set", b"[90, 0, 0, 0]"),
         ("gaze/gaze/button/self_destruct/press", b"PRESS"),
         ("gaze/gaze/instruction/set", b"find the unicorn"),
@@ -149,8 +168,8 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     for (topic, payload) in bad {
         ha.publish(topic, payload, false);
     }
-    wait_for("five error events", LONG, || {
-        ha.since(mark, "gaze/gaze/event").iter().filter(|m| m.json()["event"] == "error").count() >= 5
+    wait_for("six error events", LONG, || {
+        ha.since(mark, "gaze/gaze/event").iter().filter(|m| m.json()["event"] == "error").count() >= 6
     });
     let errors: Vec<Value> = ha.since(mark, "gaze/gaze/event").iter().map(Message::json).collect();
     let codes: Vec<&str> = errors.iter().filter_map(|e| e["data"]["code"].as_str()).collect();
@@ -176,12 +195,12 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let models = models_dir(dir.path());
     let mut g = Gaze::start(dir.path(), &config_toml(&models, &mqtt_section(&broker, "")), &[]);
     ha.wait("availability online", 0, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 21);
+    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 22);
 
     // Home Assistant restarts: its birth message brings the discovery documents again.
     let mark = ha.mark();
     ha.publish("homeassistant/status", b"online", false);
-    wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, mark).len() >= 21);
+    wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, mark).len() >= 22);
 
     // The broker restarts and forgets every retained message: the daemon reconnects and
     // publishes availability, discovery and state again.
@@ -192,7 +211,7 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let restarted = Instant::now();
     let online =
         ha.wait("online after the broker restart", mark, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("discovery after the broker restart", LONG, || discovery_docs(&ha, mark).len() >= 21);
+    wait_for("discovery after the broker restart", LONG, || discovery_docs(&ha, mark).len() >= 22);
     eprintln!(
         "FIGURE reconnect: availability online {:.2} s after the broker came back (broker down 2 s, reconnect_max_s 2)",
         online.at.saturating_duration_since(restarted).as_secs_f64()

@@ -98,6 +98,11 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::watches, routes::add_watch))
         .routes(routes!(routes::cancel_watch))
         .routes(routes!(routes::watch_snapshot))
+        .routes(routes!(routes::patrols, routes::add_patrol))
+        .routes(routes!(routes::patrol, routes::delete_patrol))
+        .routes(routes!(routes::run_patrol))
+        .routes(routes!(routes::patrol_snapshots))
+        .routes(routes!(routes::patrol_snapshot))
         .routes(routes!(integrations::webhooks))
         .routes(routes!(integrations::retry))
 }

@@ -782,3 +782,119 @@ pub async fn watch_snapshot(State(core): S, Path(id): Path<String>) -> Result<Re
     let id = watch_id(&id)?;
     Ok(jpeg(core.watches.snapshot(id)?))
 }
+
+/// The patrols and how their last runs went.
+#[utoipa::path(get, path = "/patrols", tag = "views",
+    responses((status = 200, description = "The patrols", body = PatrolsResponse)))]
+pub async fn patrols(State(core): S) -> Json<PatrolsResponse> {
+    let (snapshots, snapshot_bytes) = core.patrols.history_size();
+    Json(PatrolsResponse { patrols: core.patrols.list(), snapshots, snapshot_bytes })
+}
+
+/// Makes a patrol: a round of views (preset names or instructions), each held `dwell_s`
+/// and photographed, run every `every_min` minutes and/or at the local times `at` (or only
+/// when asked: `POST /patrols/{name}/run`).
+#[utoipa::path(post, path = "/patrols", tag = "views",
+    request_body = crate::service::patrols::PatrolSpec,
+    responses(
+        (status = 201, description = "Made", body = crate::service::patrols::Patrol),
+        (status = 409, description = "A patrol of that name exists", body = ErrorBody),
+        (status = 422, description = "Invalid fields (every_min below 1, a stop that is not a view, …)", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The most patrols are made", body = ErrorBody),
+    ))]
+pub async fn add_patrol(
+    State(core): S,
+    AppJson(spec): AppJson<crate::service::patrols::PatrolSpec>,
+) -> Result<Response, ApiError> {
+    let p = crate::service::patrols::create(&core, spec)?;
+    Ok((StatusCode::CREATED, Json(p)).into_response())
+}
+
+/// One patrol.
+#[utoipa::path(get, path = "/patrols/{name}", tag = "views",
+    params(("name" = String, Path, description = "The patrol's name")),
+    responses(
+        (status = 200, description = "The patrol", body = crate::service::patrols::Patrol),
+        (status = 404, description = "No such patrol (the message names the known ones)", body = ErrorBody),
+    ))]
+pub async fn patrol(
+    State(core): S,
+    Path(name): Path<String>,
+) -> Result<Json<crate::service::patrols::Patrol>, ApiError> {
+    Ok(Json(core.patrols.get(&name)?))
+}
+
+/// Deletes a patrol; a run in progress ends at its next stop. Its snapshots stay in the
+/// history until they age out.
+#[utoipa::path(delete, path = "/patrols/{name}", tag = "views",
+    params(("name" = String, Path, description = "The patrol's name")),
+    responses(
+        (status = 200, description = "Deleted; the patrol as it was", body = crate::service::patrols::Patrol),
+        (status = 404, description = "No such patrol", body = ErrorBody),
+    ))]
+pub async fn delete_patrol(
+    State(core): S,
+    Path(name): Path<String>,
+) -> Result<Json<crate::service::patrols::Patrol>, ApiError> {
+    let p = core.patrols.delete(&name)?;
+    core.events.send(Event::PatrolDeleted { name: p.spec.name.clone() });
+    Ok(Json(p))
+}
+
+/// Runs a patrol now (after the one running, if any).
+#[utoipa::path(post, path = "/patrols/{name}/run", tag = "views",
+    params(("name" = String, Path, description = "The patrol's name")),
+    responses(
+        (status = 202, description = "Queued: `patrol_started`, `patrol_snapshot` and `patrol_finished` events follow", body = crate::service::patrols::Patrol),
+        (status = 404, description = "No such patrol", body = ErrorBody),
+        (status = 409, description = "It is running or queued already", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+    ))]
+pub async fn run_patrol(State(core): S, Path(name): Path<String>) -> Result<Response, ApiError> {
+    core.privacy.refuse()?;
+    let p = core.patrols.request_run(&name)?;
+    Ok((StatusCode::ACCEPTED, Json(p)).into_response())
+}
+
+/// A patrol's snapshots, newest first.
+#[utoipa::path(get, path = "/patrols/{name}/snapshots", tag = "views",
+    params(
+        ("name" = String, Path, description = "The patrol's name"),
+        ("limit" = Option<usize>, Query, description = "At most this many (1–1000, default 100)"),
+    ),
+    responses(
+        (status = 200, description = "The snapshots", body = PatrolSnapshotsResponse),
+        (status = 404, description = "No such patrol, and no snapshots of one by that name", body = ErrorBody),
+        (status = 422, description = "limit is not a number in range", body = ErrorBody),
+    ))]
+pub async fn patrol_snapshots(
+    State(core): S,
+    Path(name): Path<String>,
+    RawQuery(query): RawQuery,
+) -> Result<Json<PatrolSnapshotsResponse>, ApiError> {
+    let mut limit = 100usize;
+    for (k, v) in form_urlencoded::parse(query.unwrap_or_default().as_bytes()) {
+        if k == "limit" {
+            limit = v.parse().ok().filter(|n| (1..=1000).contains(n)).ok_or_else(|| {
+                ApiError::invalid("out_of_range", format!("limit \"{v}\" must be a whole number within 1–1000"))
+            })?;
+        }
+    }
+    Ok(Json(PatrolSnapshotsResponse { snapshots: core.patrols.snapshots(&name, limit)? }))
+}
+
+/// One snapshot of a patrol.
+#[utoipa::path(get, path = "/patrols/{name}/snapshots/{id}", tag = "views",
+    params(
+        ("name" = String, Path, description = "The patrol's name"),
+        ("id" = u64, Path, description = "The snapshot's id"),
+    ),
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg"),
+        (status = 404, description = "No such snapshot (or it aged out of the history)", body = ErrorBody),
+    ))]
+pub async fn patrol_snapshot(State(core): S, Path((name, id)): Path<(String, String)>) -> Result<Response, ApiError> {
+    let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("patrol \"{name}\" has no snapshot {id}")))?;
+    Ok(jpeg(core.patrols.snapshot(&name, id)?))
+}

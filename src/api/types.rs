@@ -434,6 +434,21 @@ pub struct WatchesResponse {
     pub watches: Vec<crate::service::watches::Watch>,
 }
 
+/// `GET /patrols`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PatrolsResponse {
+    pub patrols: Vec<crate::service::patrols::Patrol>,
+    /// Snapshots in the history (all patrols) and their bytes on disk.
+    pub snapshots: usize,
+    pub snapshot_bytes: u64,
+}
+
+/// `GET /patrols/{name}/snapshots`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PatrolSnapshotsResponse {
+    pub snapshots: Vec<crate::service::patrols::PatrolSnapshot>,
+}
+
 /// "Tell me when …" sent to `/look`: the watch it started.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct WatchStarted {

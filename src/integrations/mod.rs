@@ -64,6 +64,12 @@ pub const EVENT_NAMES: &[&str] = &[
     "watch.fired",
     "watch.created",
     "watch.ended",
+    "patrol.created",
+    "patrol.deleted",
+    "patrol.started",
+    "patrol.paused",
+    "patrol.snapshot",
+    "patrol.finished",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -97,6 +103,12 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::WatchFired { .. } => "watch.fired",
         Event::WatchCreated { .. } => "watch.created",
         Event::WatchEnded { .. } => "watch.ended",
+        Event::PatrolCreated { .. } => "patrol.created",
+        Event::PatrolDeleted { .. } => "patrol.deleted",
+        Event::PatrolStarted { .. } => "patrol.started",
+        Event::PatrolPaused { .. } => "patrol.paused",
+        Event::PatrolSnapshot { .. } => "patrol.snapshot",
+        Event::PatrolFinished { .. } => "patrol.finished",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }

@@ -213,6 +213,8 @@ pub struct Topics {
     pub state: String,
     pub instruction: String,
     pub instruction_set: String,
+    /// Privacy mode's switch: `ON` / `OFF`.
+    pub privacy_set: String,
     pub last_look_image: String,
     pub live_image: String,
     pub event: String,
@@ -233,6 +235,7 @@ impl Topics {
             state: format!("{base}/state"),
             instruction: format!("{base}/instruction"),
             instruction_set: format!("{base}/instruction/set"),
+            privacy_set: format!("{base}/privacy/set"),
             last_look_image: format!("{base}/last_look/image"),
             live_image: format!("{base}/live/image"),
             event: format!("{base}/event"),
@@ -358,6 +361,21 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         ));
     }
     entities.push((
+        "switch",
+        "privacy".into(),
+        "Privacy mode",
+        json!({
+            "command_topic": t.privacy_set,
+            "state_topic": t.state,
+            "value_template": "{{ 'ON' if value_json.privacy else 'OFF' }}",
+            "payload_on": "ON",
+            "payload_off": "OFF",
+            "state_on": "ON",
+            "state_off": "OFF",
+            "icon": "mdi:eye-off",
+        }),
+    ));
+    entities.push((
         "image",
         "last_look".into(),
         "Last look",
@@ -453,6 +471,8 @@ pub fn all_discovery_topics(cfg: &MqttConfig) -> Vec<String> {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Command {
     Look(String),
+    /// Privacy mode on or off.
+    Privacy(bool),
     Button(&'static str),
     /// Home Assistant (re)started: discovery again.
     HaOnline,
@@ -494,6 +514,16 @@ pub fn parse_command(t: &Topics, topic: &str, payload: &[u8], retained: bool) ->
     if topic == t.instruction_set {
         return Ok(Command::Look(text.to_string()));
     }
+    if topic == t.privacy_set {
+        return match text {
+            "ON" => Ok(Command::Privacy(true)),
+            "OFF" => Ok(Command::Privacy(false)),
+            _ => Err(refused(
+                "malformed_payload",
+                format!("privacy mode on {topic} is \"ON\" or \"OFF\", not \"{}\"", short(text)),
+            )),
+        };
+    }
     if let Some(b) = BUTTONS.iter().find(|b| topic == t.button(b)) {
         return if text == "PRESS" {
             Ok(Command::Button(b))
@@ -507,8 +537,9 @@ pub fn parse_command(t: &Topics, topic: &str, payload: &[u8], retained: bool) ->
     Err(refused(
         "unknown_topic",
         format!(
-            "no command on {topic}; the commands are {} and {}/button/<{}>/press",
+            "no command on {topic}; the commands are {}, {} and {}/button/<{}>/press",
             t.instruction_set,
+            t.privacy_set,
             t.base,
             BUTTONS.join("|")
         ),
@@ -527,6 +558,7 @@ pub fn api_request(cfg: &MqttConfig, c: &Command) -> Option<(axum::http::Method,
     use axum::http::Method;
     Some(match c {
         Command::Look(text) => (Method::POST, "/api/v1/look", Some(json!({ "instruction": text, "wait": false }))),
+        Command::Privacy(on) => (Method::POST, "/api/v1/privacy", Some(json!({ "on": on }))),
         Command::Button("home") => {
             (Method::POST, "/api/v1/pose", Some(json!({ "joints": cfg.home_joints, "wait": false })))
         }
@@ -685,6 +717,7 @@ fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
         "arm_online": arm.online(),
         "camera_online": core.camera.status().0 == crate::camera::CameraStatus::Online,
         "training": core.brain.is_training(),
+        "privacy": core.privacy.is_on(),
     })
 }
 
@@ -829,6 +862,11 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
                 }
                 match &e {
                     Event::LookStarted { instruction, .. } => publish(&t.instruction, instruction.clone().into_bytes(), true),
+                    Event::PrivacyChanged { .. } => {
+                        let s = state_json(&core, compute_ms).to_string();
+                        publish(&t.state, s.clone().into_bytes(), true);
+                        last_state = s;
+                    }
                     Event::LookDone { id, .. } => {
                         if let Some(jpeg) = core.snapshots.get(*id).or_else(|| core.looks.jpeg(*id)) {
                             publish(&t.last_look_image, jpeg.to_vec(), true);
@@ -956,7 +994,7 @@ mod tests {
             max_instruction: 200,
         };
         let docs = discovery(&c, &dev);
-        assert_eq!(docs.len(), 21);
+        assert_eq!(docs.len(), 22);
         let mut ids = std::collections::BTreeSet::new();
         for (topic, d) in &docs {
             assert!(ids.insert(d["unique_id"].as_str().unwrap().to_string()), "{topic}");
@@ -968,8 +1006,11 @@ mod tests {
         assert_eq!(text["default_entity_id"], "text.gaze_instruction");
         let mut live = c.clone();
         live.live_interval_s = 2.0;
-        assert_eq!(discovery(&live, &dev).len(), 22);
-        assert_eq!(all_discovery_topics(&c).len(), 22);
+        let switch = &docs.iter().find(|(t, _)| t == "homeassistant/switch/gaze/privacy/config").unwrap().1;
+        assert_eq!(switch["command_topic"], "gaze/gaze/privacy/set");
+        assert_eq!(switch["default_entity_id"], "switch.gaze_privacy");
+        assert_eq!(discovery(&live, &dev).len(), 23);
+        assert_eq!(all_discovery_topics(&c).len(), 23);
     }
 
     #[test]
@@ -981,6 +1022,9 @@ mod tests {
         );
         assert_eq!(parse_command(&t, "gaze/gaze/button/home/press", b"PRESS", false), Ok(Command::Button("home")));
         assert_eq!(parse_command(&t, "homeassistant/status", b"online", false), Ok(Command::HaOnline));
+        assert_eq!(parse_command(&t, "gaze/gaze/privacy/set", b"ON", false), Ok(Command::Privacy(true)));
+        assert_eq!(parse_command(&t, "gaze/gaze/privacy/set", b"OFF", false), Ok(Command::Privacy(false)));
+        assert_eq!(parse_command(&t, "gaze/gaze/privacy/set", b"on", false).unwrap_err().code, "malformed_payload");
         assert_eq!(
             parse_command(&t, "gaze/gaze/button/home/press", b"push", false).unwrap_err().code,
             "malformed_payload"

@@ -154,6 +154,43 @@ pub enum Event {
         id: u64,
         reason: String,
     },
+    /// A patrol was made (`stops`: how many) or deleted.
+    PatrolCreated {
+        name: String,
+        stops: usize,
+    },
+    PatrolDeleted {
+        name: String,
+    },
+    /// A patrol's run began (`reason`: "scheduled" or "asked").
+    PatrolStarted {
+        name: String,
+        run: u32,
+        stops: usize,
+        reason: String,
+    },
+    /// A direct request took the arm; the run goes on after `service.watch_pause_s`.
+    PatrolPaused {
+        name: String,
+        run: u32,
+        reason: String,
+    },
+    /// A stop's frame was kept (`snapshot_url`).
+    PatrolSnapshot {
+        name: String,
+        run: u32,
+        stop: usize,
+        instruction: String,
+        snapshot_url: String,
+    },
+    /// A run ended: `snapshots` of `stops` taken; `result` says how it went.
+    PatrolFinished {
+        name: String,
+        run: u32,
+        snapshots: usize,
+        stops: usize,
+        result: String,
+    },
     /// Privacy mode turned on (the arm parked, the camera covered) or off.
     PrivacyChanged {
         on: bool,

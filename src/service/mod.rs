@@ -17,6 +17,7 @@ pub mod jobs;
 pub mod looks;
 pub mod metrics;
 pub mod motion;
+pub mod patrols;
 pub mod room;
 pub mod signals;
 pub mod spnpb_brain;
@@ -334,6 +335,8 @@ pub struct Core {
     pub privacy: views::Privacy,
     /// "Tell me when …" (`watches`).
     pub watches: watches::Watches,
+    /// Rounds of views on a schedule (`patrols`).
+    pub patrols: patrols::Patrols,
 }
 
 impl Core {
@@ -426,6 +429,12 @@ impl Service {
         let presets_dir = cfg.model.dir.join("presets");
         let (watches_dir, max_watches) = (cfg.model.dir.join("watches"), cfg.service.max_watches);
         let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
+        let patrols = patrols::Patrols::open(
+            &cfg.model.dir.join("patrols"),
+            cfg.service.max_patrols,
+            cfg.service.patrol_snapshots,
+            cfg.service.patrol_snapshots_mb.saturating_mul(1 << 20),
+        );
         let core = Arc::new(Core {
             jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
             looks,
@@ -454,6 +463,7 @@ impl Service {
             views: views::ViewHistory::default(),
             privacy,
             watches: watches::Watches::open(&watches_dir, max_watches),
+            patrols,
         });
         let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
@@ -462,6 +472,7 @@ impl Service {
             tokio::spawn(room::run(core.clone(), room_events, room_tx)),
             tokio::spawn(views::park_if_private(core.clone())),
             tokio::spawn(watches::run(core.clone())),
+            tokio::spawn(patrols::run(core.clone())),
             tokio::spawn(views::run_privacy_hours(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];

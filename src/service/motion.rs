@@ -652,6 +652,13 @@ async fn visit(
     let report = move_with_service_timing(core, u).await?;
     core.metrics.motion(report.seconds);
     let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
+    if shot.private {
+        // Privacy mode turned on while the look ran: the frame is the cover, which nothing
+        // may learn from or be scored by.
+        return Err(ServiceError::Privacy(
+            "privacy mode turned on while this look ran: the camera is covered, so the view was not checked".into(),
+        ));
+    }
     let v = core.vlm.embed_frame(shot.frame.clone()).await?;
     let sample = settled_sample(core, &report, shot.requested, v.clone());
     core.metrics.samples.fetch_add(1, Ordering::Relaxed);

@@ -476,47 +476,63 @@ impl PrivacyHours {
     }
 }
 
-/// Minutes since local midnight now (the process's time zone, `TZ`).
-fn local_minute() -> u32 {
+/// The local time of day now (the process's time zone, `TZ`): minutes since midnight and
+/// the second within the minute.
+pub fn local_time() -> (u32, u32) {
     // SAFETY: `time` and `localtime_r` with valid pointers to locals.
     unsafe {
         let t = libc::time(std::ptr::null_mut());
         let mut tm: libc::tm = std::mem::zeroed();
         if libc::localtime_r(&t, &mut tm).is_null() {
-            return ((t / 60) % 1440) as u32;
+            return (((t / 60) % 1440) as u32, (t % 60) as u32);
         }
-        (tm.tm_hour * 60 + tm.tm_min) as u32
+        ((tm.tm_hour * 60 + tm.tm_min) as u32, tm.tm_sec.clamp(0, 59) as u32)
     }
 }
 
-/// Runs `service.privacy_hours` until shutdown: on as a window begins (and at a start
-/// inside one), off as it ends if the schedule turned it on and nobody turned it off.
+/// What privacy hours do as the clock moves, apart from the clock: on as a window begins
+/// (and at a start inside one) unless privacy is on already; off as the window ends only if
+/// the schedule turned it on and it is still on (a person who turned it off meanwhile, or
+/// on before the window, keeps their choice).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct HoursSwitch {
+    inside_before: Option<bool>,
+    ours: bool,
+}
+
+impl HoursSwitch {
+    /// `inside`: now is within a window; `on`: privacy mode is on now. Returns the state to
+    /// switch to, if any.
+    pub fn step(&mut self, inside: bool, on: bool) -> Option<bool> {
+        if self.inside_before == Some(inside) {
+            return None;
+        }
+        let first = self.inside_before.is_none();
+        self.inside_before = Some(inside);
+        if inside {
+            self.ours = !on;
+            return self.ours.then_some(true);
+        }
+        let off = !first && self.ours && on;
+        self.ours = false;
+        off.then_some(false)
+    }
+}
+
+/// Runs `service.privacy_hours` until shutdown (see [`HoursSwitch`]).
 pub async fn run_privacy_hours(core: std::sync::Arc<super::Core>) {
     let hours = match PrivacyHours::parse(&core.cfg.service.privacy_hours) {
         Ok(h) if !h.is_empty() => h,
         _ => return,
     };
     let mut shutdown = core.shutdown.clone();
-    let (mut inside_before, mut ours) = (None::<bool>, false);
+    let mut switch = HoursSwitch::default();
     loop {
-        let inside = hours.contains(local_minute());
-        if inside_before != Some(inside) {
-            if inside {
-                ours = !core.privacy.is_on();
-                if ours {
-                    tracing::info!("privacy hours begin");
-                    if let Err(e) = switch_privacy(&core, true).await {
-                        tracing::warn!("privacy hours: {e}");
-                    }
-                }
-            } else if inside_before.is_some() && ours && core.privacy.is_on() {
-                tracing::info!("privacy hours end");
-                if let Err(e) = switch_privacy(&core, false).await {
-                    tracing::warn!("privacy hours: {e}");
-                }
-                ours = false;
+        if let Some(on) = switch.step(hours.contains(local_time().0), core.privacy.is_on()) {
+            tracing::info!("privacy hours {}", if on { "begin" } else { "end" });
+            if let Err(e) = switch_privacy(&core, on).await {
+                tracing::warn!("privacy hours: {e}");
             }
-            inside_before = Some(inside);
         }
         tokio::select! {
             _ = tokio::time::sleep(std::time::Duration::from_secs(20)) => {}
@@ -627,6 +643,27 @@ mod tests {
         cfg.service.privacy_hours = vec!["22-7".into()];
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("service.privacy_hours") && err.contains("22-7"), "{err}");
+    }
+
+    #[test]
+    fn privacy_hours_switch_on_and_off_and_leave_a_persons_choice_alone() {
+        let mut h = HoursSwitch::default();
+        // Outside at the start: nothing; a window begins: on; it ends: off.
+        assert_eq!(h.step(false, false), None);
+        assert_eq!(h.step(false, false), None);
+        assert_eq!(h.step(true, false), Some(true));
+        assert_eq!(h.step(true, true), None, "once per change, not every tick");
+        assert_eq!(h.step(false, true), Some(false));
+        // Someone turned it off during the window: it stays off, and the end does nothing.
+        assert_eq!(h.step(true, false), Some(true));
+        assert_eq!(h.step(false, false), None);
+        // On by hand before the window: the window's end leaves it on.
+        assert_eq!(h.step(true, true), None);
+        assert_eq!(h.step(false, true), None);
+        // A start inside a window turns it on.
+        assert_eq!(HoursSwitch::default().step(true, false), Some(true));
+        // A start outside one with privacy on (stored) leaves it on.
+        assert_eq!(HoursSwitch::default().step(false, true), None);
     }
 
     /// The default privacy pose turns the camera as far down as the working limits allow

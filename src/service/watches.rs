@@ -10,9 +10,9 @@
 //! it fires once per change, not on every frame. A firing is a `watch_fired` event (with
 //! the snapshot's URL) for the WebSocket, webhooks and MQTT.
 //!
-//! Watches give way: a check is put off while the arm is busy and for
-//! `service.watch_pause_s` after any direct request (a look, a pose, a preset), and no
-//! check runs in privacy mode. They are stored in `<model.dir>/watches/watches.json`
+//! Watches give way: a check is put off while the arm is busy, while a patrol runs, and
+//! for `service.watch_pause_s` after any direct request (a look, a pose, a preset), and
+//! no check runs in privacy mode. They are stored in `<model.dir>/watches/watches.json`
 //! (atomically, on every change but the scores), with the frame of their last firing.
 
 use std::path::{Path, PathBuf};
@@ -91,6 +91,18 @@ pub struct Watch {
     pub last_fired_at: Option<f64>,
     /// The frame of the last firing.
     pub snapshot_url: Option<String>,
+    /// The chat a firing is told to, for a watch started from a chat bot.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub notify: Option<ChatTarget>,
+}
+
+/// Where a chat bot tells a watch's firings: the platform and its chat or channel id.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct ChatTarget {
+    /// `telegram`, `slack` or `discord`.
+    pub platform: String,
+    /// Telegram's chat id, Slack's or Discord's channel id.
+    pub to: String,
 }
 
 impl Watch {
@@ -197,6 +209,7 @@ impl Watches {
             fires: 0,
             last_fired_at: None,
             snapshot_url: None,
+            notify: None,
         };
         f.watches.push(w.clone());
         // Ended watches beyond the last 32 are forgotten.
@@ -227,6 +240,12 @@ impl Watches {
         self.write(&f)?;
         let _ = std::fs::remove_file(self.snapshot_path(id));
         Ok(w)
+    }
+
+    /// Tells the watch's firings to a chat.
+    pub fn set_notify(&self, id: u64, to: ChatTarget) -> Result<(), ServiceError> {
+        self.update(id, |w| ((), w.notify.replace(to.clone()).as_ref() != Some(&to)))
+            .ok_or_else(|| ServiceError::NotFound(format!("there is no watch {id}")))
     }
 
     /// Changes a watch; `change` returns its result and whether to store the list.
@@ -321,7 +340,12 @@ pub async fn run(core: Arc<Core>) {
             }
             let paused =
                 core.views.since_direct().is_some_and(|d| d < Duration::from_secs_f64(core.cfg.service.watch_pause_s));
-            if core.privacy.is_on() || core.motion.busy() || paused || core.brain.view().model.is_none() {
+            if core.privacy.is_on()
+                || core.motion.busy()
+                || paused
+                || core.patrols.running()
+                || core.brain.view().model.is_none()
+            {
                 next_check.insert(w.id, now + Duration::from_secs(1));
                 continue;
             }

@@ -199,8 +199,32 @@ fn privacy_mode_parks_covers_refuses_and_survives_a_restart() {
     let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
     look(&app, "find the mug");
     assert_eq!(app.post("/api/v1/presets", &json!({ "name": "desk" })).status, 201);
+    // Three looks queued at once; privacy mode turns on while the first runs: the ones
+    // still waiting are refused, none starts after it.
+    let queued: Vec<u64> = ["find the clock", "find the bottle", "find the headphones"]
+        .iter()
+        .map(|i| {
+            let r = app.post("/api/v1/look", &json!({ "instruction": i, "wait": false }));
+            assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+            r.json()["job"].as_u64().unwrap()
+        })
+        .collect();
     let r = app.post("/api/v1/privacy", &json!({ "on": true }));
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let ends: Vec<Value> = queued.iter().map(|id| app.wait_job(*id, Duration::from_secs(30))).collect();
+    let last = ends.last().unwrap();
+    assert_eq!(
+        (last["status"].as_str(), last["error"]["code"].as_str()),
+        (Some("failed"), Some("privacy_mode")),
+        "{last}"
+    );
+    for j in &ends {
+        let refused = j["status"] == "failed" && j["error"]["code"] == "privacy_mode";
+        assert!(
+            j["status"] == "done" || refused,
+            "a queued look ran before privacy mode, or was refused (queued) or stopped (running) by it: {j}"
+        );
+    }
     let v = r.json();
     assert_eq!((v["on"].as_bool(), v["changed"].as_bool()), (Some(true), Some(true)), "{v}");
     assert_eq!(v["parked_at"], json!(cfg.service.privacy_joints), "{v}");
@@ -317,6 +341,10 @@ fn a_watch_fires_once_per_arrival_and_gives_way_to_a_look() {
     assert_eq!(watch()["fires"], 1);
     set_env("E0"); // and come back
     app.wait_until("the second firing", Duration::from_secs(20), || watch()["fires"] == 2);
+    // The store counts a firing just before its event goes out.
+    app.wait_until("the second watch_fired event", Duration::from_secs(5), || {
+        of_type(&events, "watch_fired").len() >= 2
+    });
 
     let mut fired = 0;
     for v in events.lock().unwrap().iter() {
@@ -341,5 +369,198 @@ fn a_watch_fires_once_per_arrival_and_gives_way_to_a_look() {
     assert_eq!(app.delete(&format!("/api/v1/watches/{id}")).status, 200);
     assert_eq!(app.delete(&format!("/api/v1/watches/{id}")).status, 404);
     assert_eq!(app.get("/api/v1/watches").json()["watches"].as_array().unwrap().len(), 0);
+    app.stop().unwrap();
+}
+
+/// The events of `kind` recorded so far.
+fn of_type(events: &std::sync::Mutex<Vec<Value>>, kind: &str) -> Vec<Value> {
+    events.lock().unwrap().iter().filter(|v| v["type"] == kind).cloned().collect()
+}
+
+/// Patrols: made and checked, run on request with a snapshot per stop, paused by a direct
+/// look (the interrupted stop is taken again), refused in privacy mode, bounded in their
+/// history, run by their schedule, kept across a restart, deleted.
+#[test]
+fn patrols_run_pause_for_a_look_keep_a_bounded_history_and_follow_their_schedule() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    cfg.service.watch_pause_s = 2.0;
+    cfg.service.patrol_snapshots = 3;
+    cfg.service.max_patrols = 2;
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    let events = record_events(&app);
+    let mug = look(&app, "find the mug");
+    assert_eq!(app.post("/api/v1/presets", &json!({ "name": "mug" })).status, 201);
+    let clock = look(&app, "find the clock");
+    assert_eq!(app.post("/api/v1/presets", &json!({ "name": "clock" })).status, 201);
+
+    // Made first: its first run comes a minute later, by the schedule alone.
+    let r = app.post("/api/v1/patrols", &json!({ "name": "minutely", "stops": ["mug"], "dwell_s": 1, "every_min": 1 }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let made = std::time::Instant::now();
+    for bad in [
+        json!({ "name": "x", "stops": ["mug"], "every_min": 0.5 }),
+        json!({ "name": "x", "stops": ["mug"], "dwell_s": 0 }),
+        json!({ "name": "x", "stops": [] }),
+        json!({ "name": "x", "stops": ["a little more to the left"] }),
+        json!({ "name": "x", "stops": ["tell me when someone is here"] }),
+        json!({ "name": "x", "stops": ["mug"], "at": ["25:00"] }),
+        json!({ "name": "a/b", "stops": ["mug"] }),
+        json!({ "name": "x", "stops": ["mug"], "every": 5 }),
+    ] {
+        let r = app.post("/api/v1/patrols", &bad);
+        assert_eq!(r.status, 422, "{bad}: {}", String::from_utf8_lossy(&r.body));
+    }
+    let r = app.post("/api/v1/patrols", &json!({ "name": "round", "stops": ["mug", "clock"], "dwell_s": 3 }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(app.post("/api/v1/patrols", &json!({ "name": "Round", "stops": ["mug"] })).status, 409);
+    let r = app.post("/api/v1/patrols", &json!({ "name": "third", "stops": ["mug"] }));
+    assert_eq!((r.status, r.code().as_str()), (429, "too_many"), "{}", String::from_utf8_lossy(&r.body));
+    let r = app.get("/api/v1/patrols/kitchen");
+    assert_eq!(r.status, 404);
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("\"round\""), "names the known ones");
+
+    // Run now; a direct look during the second stop pauses the round, which takes that
+    // stop again afterwards.
+    assert_eq!(app.post("/api/v1/patrols/round/run", &json!({})).status, 202);
+    assert_eq!(app.post("/api/v1/patrols/round/run", &json!({})).status, 409, "queued already");
+    app.wait_until("the first stop's snapshot", Duration::from_secs(30), || {
+        of_type(&events, "patrol_snapshot").iter().any(|v| v["name"] == "round" && v["stop"] == 0)
+    });
+    look(&app, "find the bottle");
+    app.wait_until("the round to finish", Duration::from_secs(60), || {
+        of_type(&events, "patrol_finished").iter().any(|v| v["name"] == "round")
+    });
+    let paused = of_type(&events, "patrol_paused");
+    assert!(paused.iter().any(|v| v["name"] == "round" && v["run"] == 1), "the look paused it: {paused:?}");
+    let done = of_type(&events, "patrol_finished")[0].clone();
+    assert_eq!((done["snapshots"].as_u64(), done["stops"].as_u64()), (Some(2), Some(2)), "{done}");
+    let snaps = app.get("/api/v1/patrols/round/snapshots").json()["snapshots"].as_array().unwrap().clone();
+    assert_eq!(snaps.len(), 2);
+    assert_eq!((snaps[0]["stop"].as_u64(), snaps[1]["stop"].as_u64()), (Some(1), Some(0)), "newest first");
+    assert_eq!(snaps[1]["joints"], mug["joints"]["commanded"]);
+    assert_eq!(snaps[0]["joints"], clock["joints"]["commanded"], "the interrupted stop taken again, at its view");
+    for s in &snaps {
+        let img = app.get(s["url"].as_str().unwrap());
+        assert_eq!((img.status, img.content_type.as_str()), (200, "image/jpeg"));
+    }
+    let p = app.get("/api/v1/patrols/round").json();
+    assert_eq!((p["runs"].as_u64(), p["state"].as_str()), (Some(1), Some("idle")), "{p}");
+
+    // A second run: the history keeps the newest 3 (service.patrol_snapshots).
+    assert_eq!(app.post("/api/v1/patrols/round/run", &json!({})).status, 202);
+    app.wait_until("the second run", Duration::from_secs(60), || {
+        of_type(&events, "patrol_finished").iter().filter(|v| v["name"] == "round").count() == 2
+    });
+    let all = app.get("/api/v1/patrols").json();
+    assert_eq!(all["snapshots"], 3, "{all}");
+    let oldest = snaps[1]["url"].as_str().unwrap();
+    assert_eq!(app.get(oldest).status, 404, "the oldest snapshot aged out");
+
+    // Privacy mode: no run, no new patrol.
+    assert_eq!(app.post("/api/v1/privacy", &json!({ "on": true })).status, 200);
+    for (path, body) in
+        [("/api/v1/patrols/round/run", json!({})), ("/api/v1/patrols", json!({ "name": "night", "stops": ["mug"] }))]
+    {
+        let r = app.post(path, &body);
+        assert_eq!((r.status, r.code().as_str()), (423, "privacy_mode"), "{path}");
+    }
+    assert_eq!(app.post("/api/v1/privacy", &json!({ "on": false })).status, 200);
+
+    // The schedule: "minutely" runs about a minute after it was made, unasked.
+    app.wait_until("the scheduled run", Duration::from_secs(150), || {
+        of_type(&events, "patrol_finished").iter().any(|v| v["name"] == "minutely")
+    });
+    let started = of_type(&events, "patrol_started").into_iter().find(|v| v["name"] == "minutely").unwrap();
+    assert_eq!(started["reason"], "scheduled");
+    eprintln!("scheduled run {:.0} s after the patrol was made", made.elapsed().as_secs_f64());
+    assert!(made.elapsed() >= Duration::from_secs(59), "not before its minute");
+    app.stop().unwrap();
+
+    // Kept across a restart; deleted.
+    let app = spawn_with(Options { cfg, ..Options::default() });
+    let all = app.get("/api/v1/patrols").json();
+    let names: Vec<&str> = all["patrols"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, vec!["minutely", "round"], "{all}");
+    assert_eq!(all["snapshots"], 3);
+    assert_eq!(app.get("/api/v1/patrols/round").json()["runs"], 2);
+    assert_eq!(app.delete("/api/v1/patrols/round").status, 200);
+    assert_eq!(app.get("/api/v1/patrols/round").status, 404);
+    app.stop().unwrap();
+}
+
+/// "Tell me when …" from Telegram: the chat is told, with the photo, when the watch fires
+/// (a local fake of the Bot API; the update comes by the webhook route).
+#[test]
+fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
+    use crate::chat_support::{json_resp, Fake};
+    const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
+    let fake = Fake::start(|r, _| {
+        if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
+            json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } }))
+        } else {
+            json_resp(404, json!({ "ok": false }))
+        }
+    });
+    let mut cfg = test_config();
+    cfg.sim.scene = "advanced".into();
+    cfg.sim.env = "E0".into();
+    cfg.service.watch_pause_s = 1.0;
+    cfg.telegram.token = Some(gaze::integrations::Secret(TOKEN.into()));
+    cfg.telegram.allowed_chats = vec![42];
+    cfg.telegram.api_url = fake.url();
+    cfg.telegram.mode = gaze::integrations::chat::telegram::TelegramMode::Webhook;
+    cfg.telegram.webhook_secret = Some(gaze::integrations::Secret("hook-secret".into()));
+    // The kinematic double plans for objects in the room only; this one keeps its last
+    // plan for a person who left (as a learned model would still point at the seat).
+    let brain: MakeBrain = Box::new(|world, cfg| {
+        let mut plan = kinematic_planner(world, cfg);
+        let mut last = None;
+        DoubleBrain::new(move |q| match plan(q) {
+            Ok(u) => {
+                last = Some(u);
+                Ok(u)
+            }
+            Err(e) => last.ok_or(e),
+        })
+    });
+    let app = spawn_with(Options { cfg, brain: Some(brain), ..Options::default() });
+    look(&app, "find the person");
+    assert_eq!(app.post("/api/v1/sim/state", &json!({ "env": "E1" })).status, 200); // they leave
+    let update = json!({ "update_id": 1, "message": {
+        "message_id": 7, "date": 0, "chat": { "id": 42, "type": "private" },
+        "from": { "id": 42, "is_bot": false, "first_name": "t" },
+        "text": "tell me when someone is at the desk" } });
+    let r = app.post_raw(
+        "/api/v1/hooks/telegram",
+        "application/json",
+        update.to_string().as_bytes(),
+        &[("x-telegram-bot-api-secret-token", "hook-secret")],
+    );
+    assert_eq!(r.status, 200);
+    let sent = |method: &str| -> Vec<crate::chat_support::Req> {
+        fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
+    };
+    app.wait_until("the reply", Duration::from_secs(30), || !sent("/sendMessage").is_empty());
+    let reply = sent("/sendMessage")[0].json();
+    assert_eq!(reply["chat_id"], 42);
+    assert!(reply["text"].as_str().unwrap().contains("I tell you here"), "{reply}");
+    let w = &app.get("/api/v1/watches").json()["watches"][0];
+    assert_eq!(w["notify"], json!({ "platform": "telegram", "to": "42" }), "{w}");
+    let id = w["id"].as_u64().unwrap();
+    app.wait_until("the calibration", Duration::from_secs(60), || {
+        app.get("/api/v1/watches").json()["watches"][0]["threshold"].is_number()
+    });
+    assert!(sent("/sendPhoto").is_empty(), "nothing is told before the person comes");
+    assert_eq!(app.post("/api/v1/sim/state", &json!({ "env": "E0" })).status, 200);
+    app.wait_until("the chat told", Duration::from_secs(40), || !sent("/sendPhoto").is_empty());
+    let told = &sent("/sendPhoto")[0];
+    assert_eq!(told.part_text("chat_id").as_deref(), Some("42"));
+    assert!(told.part_text("reply_parameters").is_none(), "told unasked, not as a reply");
+    let caption = told.part_text("caption").unwrap();
+    assert!(caption.contains(&format!("Watch {id}")) && caption.contains("someone is at the desk"), "{caption}");
+    let frame = app.get(&format!("/api/v1/watches/{id}/snapshot.jpg"));
+    assert_eq!(told.part("photo").unwrap(), frame.body.to_vec(), "the frame of the firing");
     app.stop().unwrap();
 }

@@ -35,7 +35,8 @@ pub struct DiscordConfig {
     pub public_key: Option<String>,
     /// The application id (for `gaze chat discord register` and follow-ups).
     pub application_id: Option<String>,
-    /// The bot token (better `GAZE_DISCORD__BOT_TOKEN`): only `register` needs it.
+    /// The bot token (better `GAZE_DISCORD__BOT_TOKEN`): for `register`, and to tell a
+    /// channel when a watch started there fires.
     pub bot_token: Option<Secret>,
     /// Who may use it: every list that is not empty must hold the interaction's id.
     pub allowed_users: Vec<String>,
@@ -168,22 +169,19 @@ pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes
         return message("the interaction has no application id or token to answer on");
     };
     let core2 = core.clone();
+    let here = crate::service::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
     tokio::spawn(async move {
-        let reply = super::execute(&core2, &cmd).await;
+        let reply = super::execute(&core2, &cmd, &here).await;
         follow_up(&core2.cfg.discord, &app, &token, &reply).await;
     });
     // 5: deferred; the follow-up brings the answer.
     axum::Json(json!({ "type": 5 })).into_response()
 }
 
-/// The follow-up message on the interaction's webhook, with the photo as `files[0]`.
-async fn follow_up(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
-    let mut secrets = cfg.secrets();
-    secrets.push(token.to_string());
-    let http = Http::new(Duration::from_secs(30), secrets);
-    let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
+/// A message to `url`: the text, with the photo as `files[0]`.
+fn message_out(url: String, r: &Reply) -> Out {
     let content = super::short(&r.text, 1900);
-    let out = match &r.jpeg {
+    match &r.jpeg {
         Some(jpeg) => {
             let payload = json!({ "content": content, "attachments": [{ "id": 0, "filename": "snapshot.jpg" }] });
             let (ct, body) = Multipart::default()
@@ -193,11 +191,40 @@ async fn follow_up(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
             Out::post(url, &ct, body)
         }
         None => Out::json("POST", url, &json!({ "content": content })),
-    };
-    match http.send_retrying(out, 4).await {
+    }
+}
+
+/// The follow-up message on the interaction's webhook, with the photo as `files[0]`.
+async fn follow_up(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
+    let mut secrets = cfg.secrets();
+    secrets.push(token.to_string());
+    let http = Http::new(Duration::from_secs(30), secrets);
+    let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
+    match http.send_retrying(message_out(url, r), 4).await {
         Ok((200..=299, _)) => {}
         Ok((s, _)) => tracing::warn!("discord: the follow-up was refused: HTTP {s}"),
         Err(e) => tracing::warn!("discord: the follow-up could not be sent: {e}"),
+    }
+}
+
+/// Tells `channel` something gaze noticed (a watch's firing), as the bot: an
+/// interaction's token lasts 15 minutes, so this needs `discord.bot_token`.
+pub async fn notify(cfg: &DiscordConfig, channel: &str, r: &Reply) {
+    let Some(bot) = &cfg.bot_token else {
+        tracing::warn!("discord: cannot tell channel {channel} of a watch's firing: discord.bot_token is not set");
+        return;
+    };
+    if !is_snowflake(channel) {
+        tracing::warn!("discord: \"{channel}\" is not a channel id");
+        return;
+    }
+    let http = Http::new(Duration::from_secs(30), cfg.secrets());
+    let url = format!("{}/channels/{channel}/messages", cfg.api_url.trim_end_matches('/'));
+    let out = message_out(url, r).header("authorization", format!("Bot {}", bot.expose()));
+    match http.send_retrying(out, 4).await {
+        Ok((200..=299, _)) => {}
+        Ok((s, _)) => tracing::warn!("discord: the message to channel {channel} was refused: HTTP {s}"),
+        Err(e) => tracing::warn!("discord: the message to channel {channel} could not be sent: {e}"),
     }
 }
 

@@ -28,6 +28,7 @@ use serde_json::{json, Value};
 use tokio::time::Instant;
 
 use crate::service::events::Event;
+use crate::service::watches::ChatTarget;
 use crate::service::Core;
 
 /// `[chat]`: what the three platforms share.
@@ -327,14 +328,15 @@ async fn call_json(core: &Arc<Core>, method: Method, path: &str, body: Option<Va
 }
 
 /// Runs an accepted command through the API and shapes the reply.
-pub async fn execute(core: &Arc<Core>, cmd: &Command) -> Reply {
-    match run(core, cmd).await {
+/// `here`: the chat it came from, told of the firings of a watch it starts.
+pub async fn execute(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Reply {
+    match run(core, cmd, here).await {
         Ok(r) => r,
         Err(message) => Reply::text(message),
     }
 }
 
-async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
+async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply, String> {
     let v1 = crate::api::PREFIX;
     match cmd {
         Command::Look(text) => {
@@ -342,9 +344,17 @@ async fn run(core: &Arc<Core>, cmd: &Command) -> Result<Reply, String> {
             let (status, mut result) = call_json(core, Method::POST, &format!("{v1}/look"), Some(body)).await?;
             if status == 201 && result["resolved_as"] == "watch" {
                 let w = &result["watch"];
+                let told = match (w["id"].as_u64(), can_notify(core, here)) {
+                    (Some(id), Ok(())) => match core.watches.set_notify(id, here.clone()) {
+                        Ok(()) => "I tell you here, with the photo".to_string(),
+                        Err(e) => format!("I cannot tell you here ({e})"),
+                    },
+                    (_, Err(why)) => format!("I cannot tell you here ({why})"),
+                    (None, _) => "I cannot tell you here (the watch has no id)".to_string(),
+                };
                 return Ok(Reply::text(format!(
-                    "Watching (watch {}): I check every {} s whether the view shows “{}”; when it does, a watch.fired \
-                     event goes out (webhooks, MQTT, the page's events).",
+                    "Watching (watch {}): I check every {} s whether the view shows “{}”; when it does, {told}, and \
+                     a watch.fired event goes out (webhooks, MQTT, the page's events).",
                     w["id"],
                     w["every_s"],
                     w["condition"].as_str().unwrap_or_default()
@@ -672,13 +682,75 @@ pub fn unix_s() -> i64 {
 }
 
 /// Starts the tasks of the configured platforms that run on their own (Telegram's long
-/// polling); the hooks are routes of the API.
+/// polling, and the watch notifier); the hooks are routes of the API.
 pub fn spawn(core: &Arc<Core>) -> Vec<tokio::task::JoinHandle<()>> {
     let mut tasks = vec![];
     if core.cfg.telegram.polling() {
         tasks.push(tokio::spawn(telegram::run(core.clone())));
     }
+    if core.cfg.telegram.enabled() || core.cfg.slack.enabled() || core.cfg.discord.enabled() {
+        tasks.push(tokio::spawn(notify_watches(core.clone())));
+    }
     tasks
+}
+
+/// Whether a firing can be told to `to` (Slack and Discord need their bot token to post
+/// unasked).
+pub fn can_notify(core: &Core, to: &ChatTarget) -> Result<(), String> {
+    match to.platform.as_str() {
+        "telegram" if core.cfg.telegram.enabled() => Ok(()),
+        "slack" if core.cfg.slack.bot_token.is_some() => Ok(()),
+        "slack" => Err("set slack.bot_token to be told in Slack".into()),
+        "discord" if core.cfg.discord.bot_token.is_some() => Ok(()),
+        "discord" => Err("set discord.bot_token to be told in Discord".into()),
+        other => Err(format!("{other} is not configured")),
+    }
+}
+
+/// The text of a watch's firing in a chat.
+pub fn fired_text(id: u64, condition: &str, fires: u32, score: f64, threshold: f64) -> String {
+    format!(
+        "Watch {id}: “{condition}” — it is in view now (firing {fires}; score {score:.3}, threshold {threshold:.3}). \
+         Cancel it with DELETE /api/v1/watches/{id}."
+    )
+}
+
+/// Tells each watch's firing, with its frame, to the chat that started the watch, until
+/// shutdown.
+async fn notify_watches(core: Arc<Core>) {
+    let mut events = core.events.subscribe();
+    let mut shutdown = core.shutdown.clone();
+    loop {
+        let e = tokio::select! {
+            e = events.recv() => e,
+            _ = crate::service::stopped(&mut shutdown) => return,
+        };
+        let (id, text) = match e {
+            Ok(Event::WatchFired { id, condition, fires, score, threshold, .. }) => {
+                (id, fired_text(id, &condition, fires, score, threshold))
+            }
+            Ok(_) => continue,
+            Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
+                tracing::warn!("chat: {n} events passed unseen (a watch's firing may not be told)");
+                continue;
+            }
+            Err(_) => return,
+        };
+        let Some(to) = core.watches.get(id).ok().and_then(|w| w.notify) else { continue };
+        let reply = Reply { text, jpeg: core.watches.snapshot(id).ok().map(|b| b.to_vec()), look_id: None };
+        let core = core.clone();
+        tokio::spawn(async move {
+            match to.platform.as_str() {
+                "telegram" => match to.to.parse() {
+                    Ok(chat) => telegram::notify(&core.cfg.telegram, chat, &reply).await,
+                    Err(_) => tracing::warn!("chat: watch {id}: \"{}\" is not a Telegram chat id", to.to),
+                },
+                "slack" => slack::notify(&core.cfg.slack, &to.to, &reply).await,
+                "discord" => discord::notify(&core.cfg.discord, &to.to, &reply).await,
+                other => tracing::warn!("chat: watch {id}: unknown platform {other}"),
+            }
+        });
+    }
 }
 
 #[cfg(test)]

@@ -205,7 +205,8 @@ pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes
     };
     let core2 = core.clone();
     tokio::spawn(async move {
-        let reply = super::execute(&core2, &cmd).await;
+        let here = crate::service::watches::ChatTarget { platform: "slack".into(), to: c.channel_id.clone() };
+        let reply = super::execute(&core2, &cmd, &here).await;
         deliver(&core2, &c, &reply).await;
     });
     ephemeral(&ack)
@@ -240,6 +241,33 @@ async fn deliver(core: &Arc<Core>, c: &SlashCommand, r: &Reply) {
         Ok((200, _)) => {}
         Ok((s, _)) => tracing::warn!("slack: response_url answered HTTP {s}"),
         Err(e) => tracing::warn!("slack: the reply could not be posted: {e}"),
+    }
+}
+
+/// Tells `channel` something gaze noticed (a watch's firing): the photo by upload, or the
+/// text by `chat.postMessage`; both need `slack.bot_token`.
+pub async fn notify(cfg: &SlackConfig, channel: &str, r: &Reply) {
+    let Some(token) = &cfg.bot_token else {
+        tracing::warn!("slack: cannot tell channel {channel} of a watch's firing: slack.bot_token is not set");
+        return;
+    };
+    let http = Http::new(Duration::from_secs(30), cfg.secrets());
+    if let Some(jpeg) = &r.jpeg {
+        match upload(&http, cfg, token.expose(), channel, &r.text, jpeg).await {
+            Ok(()) => return,
+            Err(e) => tracing::warn!("slack: uploading the photo failed: {e}; sending the text"),
+        }
+    }
+    let api = cfg.api_url.trim_end_matches('/');
+    let out = Out::json("POST", format!("{api}/chat.postMessage"), &json!({ "channel": channel, "text": r.text }))
+        .header("authorization", format!("Bearer {}", token.expose()));
+    match http.send_retrying(out, 4).await {
+        Ok((200, b)) if serde_json::from_slice::<Value>(&b).is_ok_and(|v| v["ok"] == true) => {}
+        Ok((s, b)) => tracing::warn!(
+            "slack: chat.postMessage to {channel} refused: HTTP {s} {}",
+            http.scrub(&super::short(&String::from_utf8_lossy(&b), 200))
+        ),
+        Err(e) => tracing::warn!("slack: chat.postMessage to {channel} failed: {e}"),
     }
 }
 

@@ -214,33 +214,37 @@ impl Bot {
         };
         let (bot, core, chat, reply_to) = (self.clone(), core.clone(), m.chat, m.message_id);
         tokio::spawn(async move {
+            let here = crate::service::watches::ChatTarget { platform: "telegram".into(), to: chat.to_string() };
             let reply = match accepted {
-                Ok(cmd) => super::execute(&core, &cmd).await,
+                Ok(cmd) => super::execute(&core, &cmd, &here).await,
                 Err(r) => r,
             };
-            bot.reply(chat, reply_to, &reply).await;
+            bot.reply(chat, Some(reply_to), &reply).await;
         });
     }
 
-    async fn reply(&self, chat: i64, reply_to: i64, r: &Reply) {
-        let reply_parameters = json!({ "message_id": reply_to, "allow_sending_without_reply": true }).to_string();
+    /// Sends `r` to `chat`, as a reply to the message `reply_to` when given.
+    async fn reply(&self, chat: i64, reply_to: Option<i64>, r: &Reply) {
+        let reply_parameters = reply_to.map(|m| json!({ "message_id": m, "allow_sending_without_reply": true }));
         let out = match &r.jpeg {
             Some(jpeg) => {
                 // A caption is at most 1024 characters.
-                let (ct, body) = Multipart::default()
+                let mut form = Multipart::default()
                     .text("chat_id", &chat.to_string())
-                    .text("caption", &super::short(&r.text, 1000))
-                    .text("reply_parameters", &reply_parameters)
-                    .file("photo", "snapshot.jpg", "image/jpeg", jpeg)
-                    .finish();
+                    .text("caption", &super::short(&r.text, 1000));
+                if let Some(rp) = &reply_parameters {
+                    form = form.text("reply_parameters", &rp.to_string());
+                }
+                let (ct, body) = form.file("photo", "snapshot.jpg", "image/jpeg", jpeg).finish();
                 Out::post(self.cfg.method_url("sendPhoto"), &ct, body)
             }
-            None => Out::json(
-                "POST",
-                self.cfg.method_url("sendMessage"),
-                &json!({ "chat_id": chat, "text": super::short(&r.text, 4000), "reply_parameters": {
-                    "message_id": reply_to, "allow_sending_without_reply": true } }),
-            ),
+            None => {
+                let mut m = json!({ "chat_id": chat, "text": super::short(&r.text, 4000) });
+                if let Some(rp) = reply_parameters {
+                    m["reply_parameters"] = rp;
+                }
+                Out::json("POST", self.cfg.method_url("sendMessage"), &m)
+            }
         };
         match self.http.send_retrying(out, 5).await {
             Ok((200, _)) => {}
@@ -251,6 +255,11 @@ impl Bot {
             Err(e) => tracing::warn!("telegram: the reply to chat {chat} could not be sent: {e}"),
         }
     }
+}
+
+/// Tells `chat` something gaze noticed (a watch's firing), not as a reply.
+pub async fn notify(cfg: &TelegramConfig, chat: i64, r: &Reply) {
+    Bot::new(cfg, Duration::from_secs(30)).reply(chat, None, r).await;
 }
 
 /// Long polling, until shutdown: `getUpdates` from the kept offset; a failed call (no
