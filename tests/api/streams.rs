@@ -248,6 +248,13 @@ fn openapi_document_covers_every_route() {
         ("post", "/api/v1/watches"),
         ("delete", "/api/v1/watches/{id}"),
         ("get", "/api/v1/watches/{id}/snapshot.jpg"),
+        ("get", "/api/v1/patrols"),
+        ("post", "/api/v1/patrols"),
+        ("get", "/api/v1/patrols/{name}"),
+        ("delete", "/api/v1/patrols/{name}"),
+        ("post", "/api/v1/patrols/{name}/run"),
+        ("get", "/api/v1/patrols/{name}/snapshots"),
+        ("get", "/api/v1/patrols/{name}/snapshots/{id}"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];
