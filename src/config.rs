@@ -65,6 +65,8 @@ pub struct Config {
     pub webhooks: Vec<crate::integrations::webhooks::WebhookConfig>,
     /// The PB as a room-state sensor (`room.changed`).
     pub room: crate::service::room::RoomConfig,
+    /// Keeping the samples of normal use for continual learning (`service::live`).
+    pub live: crate::service::live::LiveConfig,
     /// What the chat bots share (rate limit, home pose).
     pub chat: crate::integrations::chat::ChatConfig,
     /// Chat bots (each off unless its token, signing secret or public key is set).
@@ -453,6 +455,7 @@ impl Config {
         }
         self.validate_service()?;
         self.room.validate().map_err(ConfigError::Invalid)?;
+        self.live.validate().map_err(ConfigError::Invalid)?;
         crate::integrations::validate(self).map_err(ConfigError::Invalid)?;
         Ok(())
     }

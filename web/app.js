@@ -139,7 +139,11 @@ function onEvent(e) {
       page.instructions.set(e.id, e.instruction);
       $("ask-status").textContent = `looking: ${e.instruction}`;
       break;
+    case "live_keeping":
+      loadLive();
+      break;
     case "look_done":
+      setTimeout(loadLive, 1000);
       setOverlay({ instruction: page.instructions.get(e.id) || `look ${e.id}`, score: e.score, sigma: e.sigma, found: e.found });
       $("ask-status").textContent = "";
       loadLooks();
@@ -198,6 +202,7 @@ function refreshAll() {
   loadHealth();
   loadPb();
   loadModels();
+  loadLive();
   loadLooks();
   loadVocabulary();
 }
@@ -406,6 +411,22 @@ function loadPbSoon() {
   if (!pbTimer) pbTimer = setTimeout(() => { pbTimer = null; loadPb(); }, 300);
 }
 
+async function loadLive() {
+  try {
+    const v = await call("GET", "/live");
+    const mb = (v.bytes / 1048576).toFixed(1), of = (v.budget_bytes / 1048576).toFixed(0);
+    $("live-kept").textContent = `${v.samples} samples in ${v.trials.length} trial${v.trials.length === 1 ? "" : "s"}, ` +
+      `${mb} of ${of} MB` + (v.dropped ? `, ${v.dropped} dropped` : "") + (v.error ? ` (${v.error})` : "");
+    $("live-keep").checked = v.keep;
+  } catch { /* banner or login */ }
+}
+
+async function setLive(keep) {
+  showError("live-error", null);
+  try { await call("POST", "/live", { keep }); } catch (e) { showError("live-error", e); }
+  loadLive();
+}
+
 async function loadModels() {
   try {
     const v = await call("GET", "/models");
@@ -579,6 +600,7 @@ function wire() {
   $("home").addEventListener("click", () => page.limits && pose(page.limits.map((r) => clamp(0, r))));
   $("stop").addEventListener("click", stop);
   $("pb-reset").addEventListener("click", resetPb);
+  $("live-keep").addEventListener("change", (ev) => setLive(ev.target.checked));
   $("gallery-more").addEventListener("click", () => loadLooks(true));
   $("trial-form").addEventListener("submit", recordTrial);
   $("trial-stop").addEventListener("click", () => (page.jobs.trial ? cancelJob(page.jobs.trial) : stop()));

@@ -103,6 +103,7 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::run_patrol))
         .routes(routes!(routes::patrol_snapshots))
         .routes(routes!(routes::patrol_snapshot))
+        .routes(routes!(routes::live, routes::set_live))
         .routes(routes!(integrations::webhooks))
         .routes(routes!(integrations::retry))
 }

@@ -898,3 +898,28 @@ pub async fn patrol_snapshot(State(core): S, Path((name, id)): Path<(String, Str
     let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("patrol \"{name}\" has no snapshot {id}")))?;
     Ok(jpeg(core.patrols.snapshot(&name, id)?))
 }
+
+/// The live data: the samples of normal use kept for continual learning, by trial.
+#[utoipa::path(get, path = "/live", tag = "training",
+    responses((status = 200, description = "What is kept", body = crate::service::live::LiveStatus)))]
+pub async fn live(State(core): S) -> Json<crate::service::live::LiveStatus> {
+    Json(core.live.status())
+}
+
+/// Turns keeping the samples of normal use on or off (stored; what is kept stays).
+#[utoipa::path(post, path = "/live", tag = "training",
+    request_body = LiveRequest,
+    responses(
+        (status = 200, description = "Done", body = crate::service::live::LiveStatus),
+        (status = 422, description = "Invalid body", body = ErrorBody),
+    ))]
+pub async fn set_live(
+    State(core): S,
+    AppJson(req): AppJson<LiveRequest>,
+) -> Result<Json<crate::service::live::LiveStatus>, ApiError> {
+    if core.live.set_keep(req.keep)? {
+        tracing::info!("live data: keeping {}", if req.keep { "on" } else { "off" });
+        core.events.send(Event::LiveKeeping { keep: req.keep });
+    }
+    Ok(Json(core.live.status()))
+}

@@ -428,6 +428,14 @@ pub struct PrivacyRequest {
     pub on: bool,
 }
 
+/// `POST /live`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LiveRequest {
+    /// Keep the samples of normal use (on), or stop keeping them (off; what is kept stays).
+    pub keep: bool,
+}
+
 /// `GET /watches`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct WatchesResponse {

@@ -70,6 +70,7 @@ pub const EVENT_NAMES: &[&str] = &[
     "patrol.paused",
     "patrol.snapshot",
     "patrol.finished",
+    "live.keeping",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -109,6 +110,7 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::PatrolPaused { .. } => "patrol.paused",
         Event::PatrolSnapshot { .. } => "patrol.snapshot",
         Event::PatrolFinished { .. } => "patrol.finished",
+        Event::LiveKeeping { .. } => "live.keeping",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }

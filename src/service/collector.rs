@@ -5,7 +5,8 @@
 //! in transit would pair u with a view from somewhere on the way (measured on the first
 //! daemon: a median of 62° between u and θ), so none is. At most
 //! `service.samples_per_pose` samples are taken per target: an arm resting at one view
-//! adds no more. Samples go to the brain's PB updater (and to the trial being recorded).
+//! adds no more. Samples go to the brain's PB updater, and to the trial being recorded or
+//! else to the live data (`live`).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -79,6 +80,10 @@ pub async fn run(core: Arc<Core>) {
             v,
         };
         let record = mode.borrow().trial.is_some();
+        if !record {
+            // A recorded trial keeps its own samples.
+            core.live.offer(&sample, core.room.borrow().trial.clone());
+        }
         let r = core
             .brain
             .call(move |b| {

@@ -191,6 +191,10 @@ pub enum Event {
         stops: usize,
         result: String,
     },
+    /// Keeping the samples of normal use (`service::live`) was turned on or off.
+    LiveKeeping {
+        keep: bool,
+    },
     /// Privacy mode turned on (the arm parked, the camera covered) or off.
     PrivacyChanged {
         on: bool,

@@ -70,6 +70,8 @@ pub struct Gauges {
     pub motion_queue: usize,
     pub ws_clients: usize,
     pub stream_clients: usize,
+    pub live_samples: usize,
+    pub live_bytes: u64,
 }
 
 impl Metrics {
@@ -135,6 +137,8 @@ impl Metrics {
             ("gaze_motion_queue", "Motion requests waiting.", g.motion_queue as u64),
             ("gaze_ws_clients", "Connected WebSocket clients.", g.ws_clients as u64),
             ("gaze_stream_clients", "Connected MJPEG stream clients.", g.stream_clients as u64),
+            ("gaze_live_samples", "Samples of normal use kept in the live store.", g.live_samples as u64),
+            ("gaze_live_bytes", "Bytes the live store's trials take.", g.live_bytes),
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");

@@ -14,6 +14,7 @@ pub mod collector;
 pub mod events;
 pub mod instruction;
 pub mod jobs;
+pub mod live;
 pub mod looks;
 pub mod metrics;
 pub mod motion;
@@ -337,6 +338,8 @@ pub struct Core {
     pub watches: watches::Watches,
     /// Rounds of views on a schedule (`patrols`).
     pub patrols: patrols::Patrols,
+    /// The samples of normal use, kept (`live`).
+    pub live: live::LiveKeeper,
 }
 
 impl Core {
@@ -365,6 +368,7 @@ impl Core {
     pub fn gauges(&self) -> Gauges {
         let arm = self.arm.snapshot();
         let view = self.brain.view();
+        let live = self.live.status();
         Gauges {
             arm_up: arm.status == ArmStatus::Online,
             camera_up: self.camera.status().0 == CameraStatus::Online,
@@ -375,6 +379,8 @@ impl Core {
             motion_queue: self.motion.waiting(),
             ws_clients: self.ws_clients.load(std::sync::atomic::Ordering::Relaxed),
             stream_clients: self.stream_clients.load(std::sync::atomic::Ordering::Relaxed),
+            live_samples: live.samples,
+            live_bytes: live.bytes,
         }
     }
 }
@@ -435,6 +441,7 @@ impl Service {
             cfg.service.patrol_snapshots,
             cfg.service.patrol_snapshots_mb.saturating_mul(1 << 20),
         );
+        let live = live::LiveKeeper::start(&cfg);
         let core = Arc::new(Core {
             jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
             looks,
@@ -464,6 +471,7 @@ impl Service {
             privacy,
             watches: watches::Watches::open(&watches_dir, max_watches),
             patrols,
+            live,
         });
         let mut tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
@@ -522,6 +530,7 @@ impl Service {
         self.core.arm.shutdown().await;
         self.core.camera.shutdown();
         self.core.brain.shutdown();
+        self.core.live.shutdown();
         for (name, a) in self.actors {
             if !a.join().await {
                 tracing::error!("the {name} actor panicked");

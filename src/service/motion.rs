@@ -661,6 +661,7 @@ async fn visit(
     }
     let v = core.vlm.embed_frame(shot.frame.clone()).await?;
     let sample = settled_sample(core, &report, shot.requested, v.clone());
+    core.live.offer(&sample, core.room.borrow().trial.clone());
     core.metrics.samples.fetch_add(1, Ordering::Relaxed);
     let qq = q.to_vec();
     let (step, seen) = core.brain.call(move |b| (b.push_sample(&sample), b.confirm(&qq, &v))).await?;

@@ -6,6 +6,7 @@
 //! <dir>/store.json                   {"format":"gaze-store","version":1,"n_v":512}
 //! <dir>/trials/<name>/trial.json     {"name":…,"labels":[…]}   (written atomically)
 //! <dir>/trials/<name>/samples.rec    append-only records, see `record`
+//! <dir>/removing/<name>/              a trial being deleted (`Store::remove_trial`)
 //! ```
 //! Every append is written with one `write` and `fsync`ed before it returns, so a process
 //! killed at any moment loses at most the sample in flight. A reopened store reports a torn
@@ -43,6 +44,8 @@ pub const N_JOINTS: usize = 6;
 pub const N_TAU: usize = crate::arm::N_CONTROLLED;
 /// Version of the store's on-disk layout.
 pub const STORE_VERSION: u32 = 1;
+/// Where `Store::remove_trial` moves a trial before deleting it.
+const REMOVING_DIR: &str = "removing";
 
 /// Errors of the dataset store.
 #[derive(Debug, thiserror::Error)]
@@ -380,6 +383,11 @@ impl Store {
         let qdir = dir.join(quarantine::QUARANTINE_DIR);
         if repair {
             report.removed_temp.extend(quarantine::remove_atomic_temps(&dir));
+            // Trials a crash left half-deleted (`remove_trial`).
+            let gone = dir.join(REMOVING_DIR);
+            if gone.is_dir() {
+                fs::remove_dir_all(&gone).map_err(|e| StoreError::io(&gone, e))?;
+            }
         }
         // store.json: its n_v, or why it cannot be trusted.
         let info: Result<StoreInfo, String> = match fs::read(&info_path) {
@@ -502,8 +510,18 @@ impl Store {
         self.dir.join("trials").join(name)
     }
 
-    /// Creates an empty trial.
+    /// Creates an empty trial, a recording until [`Store::finish_trial`].
     pub fn create_trial(&mut self, name: &str, labels: &[String]) -> Result<(), StoreError> {
+        self.create_trial_as(name, labels, false)
+    }
+
+    /// Creates an empty trial that is complete from the start: data kept as it comes (the
+    /// live data), where every durable sample counts even if the writer dies.
+    pub fn create_complete_trial(&mut self, name: &str, labels: &[String]) -> Result<(), StoreError> {
+        self.create_trial_as(name, labels, true)
+    }
+
+    fn create_trial_as(&mut self, name: &str, labels: &[String], complete: bool) -> Result<(), StoreError> {
         check_name(name)?;
         if self.trials.contains_key(name) {
             return Err(StoreError::TrialExists(name.to_string()));
@@ -515,14 +533,12 @@ impl Store {
         }
         fs::create_dir_all(&td).map_err(|e| StoreError::io(&td, e))?;
         record::create(&td.join("samples.rec"), self.n_v)?;
-        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec(), complete: Some(false) };
+        let ti = TrialInfo { name: name.to_string(), labels: labels.to_vec(), complete: Some(complete) };
         // trial.json last: a trial exists once it is there.
         write_atomic(&td.join("trial.json"), &serde_json::to_vec_pretty(&ti).expect("serializes"))?;
         let trial = Trial { name: name.to_string(), labels: labels.to_vec(), samples: Vec::new() };
-        self.trials.insert(
-            name.to_string(),
-            TrialState { trial, good_len: record::HEADER_LEN, appender: None, complete: false },
-        );
+        self.trials
+            .insert(name.to_string(), TrialState { trial, good_len: record::HEADER_LEN, appender: None, complete });
         Ok(())
     }
 
@@ -564,6 +580,31 @@ impl Store {
             .map_err(|e| StoreError::io(&td, e))?;
         self.trials.remove(name);
         Ok(to)
+    }
+
+    /// Deletes a trial for good. Its folder leaves `trials/` first by one rename (into
+    /// `removing/`), then is deleted, so a crash leaves the whole trial or none of it; what
+    /// a crash left in `removing/` the next writer's open deletes.
+    pub fn remove_trial(&mut self, name: &str) -> Result<(), StoreError> {
+        if !self.trials.contains_key(name) {
+            return Err(StoreError::NoSuchTrial(name.to_string()));
+        }
+        let td = self.trial_dir(name);
+        let gone = self.dir.join(REMOVING_DIR);
+        fs::create_dir_all(&gone).map_err(|e| StoreError::io(&gone, e))?;
+        let to = gone.join(name);
+        if to.exists() {
+            fs::remove_dir_all(&to).map_err(|e| StoreError::io(&to, e))?;
+        }
+        fs::rename(&td, &to).map_err(|e| StoreError::io(&td, e))?;
+        self.trials.remove(name);
+        fs::remove_dir_all(&to).map_err(|e| StoreError::io(&to, e))?;
+        Ok(())
+    }
+
+    /// Bytes a trial's samples take on disk.
+    pub fn trial_bytes(&self, name: &str) -> Option<u64> {
+        self.trials.get(name).map(|s| s.good_len)
     }
 
     /// Appends one sample; durable (fsynced) when this returns.

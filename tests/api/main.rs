@@ -9,6 +9,7 @@ mod integrations_support;
 mod browser;
 mod connections;
 mod errors;
+mod live;
 mod look;
 mod looks;
 mod mycobot;

@@ -110,6 +110,17 @@ fn the_page_on_a_laptop_and_a_phone() {
         LONG,
     );
     b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", LONG);
+    // The look's samples are kept as live data, and the page says how much.
+    b.wait_for(
+        "the live data shown",
+        "/^[1-9][0-9]* samples/.test(document.getElementById('live-kept').textContent)",
+        LONG,
+    );
+    assert_eq!(b.run("done(document.getElementById('live-keep').checked);", Value::Null), true);
+    b.click("#live-keep");
+    app.wait_until("keeping off", LONG, || app.get("/api/v1/live").json()["keep"] == false);
+    b.click("#live-keep");
+    app.wait_until("keeping on again", LONG, || app.get("/api/v1/live").json()["keep"] == true);
 
     // The snapshot button downloads a JPEG.
     b.click("#snapshot");

@@ -255,6 +255,8 @@ fn openapi_document_covers_every_route() {
         ("post", "/api/v1/patrols/{name}/run"),
         ("get", "/api/v1/patrols/{name}/snapshots"),
         ("get", "/api/v1/patrols/{name}/snapshots/{id}"),
+        ("get", "/api/v1/live"),
+        ("post", "/api/v1/live"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];
