@@ -215,6 +215,7 @@ pub fn state_of(core: &Core) -> StateResponse {
             buffer_len: view.pb.buffer_len,
             buffer_capacity: view.pb.buffer_capacity,
             vlm: core.vlm.name().to_string(),
+            room: core.room.borrow().clone(),
         },
         motion: MotionStateOut {
             busy: core.motion.busy(),
@@ -491,7 +492,8 @@ pub async fn cancel_job(State(core): S, Path(id): Path<String>) -> Result<Respon
 #[utoipa::path(get, path = "/models", tag = "training", responses((status = 200, body = ModelsResponse)))]
 pub async fn models(State(core): S) -> Json<ModelsResponse> {
     let v = core.brain.view();
-    Json(ModelsResponse { active: v.model, models: v.models })
+    let versions = crate::service::models::versions(&core.cfg.model.dir, v.model.as_deref(), &v.models);
+    Json(ModelsResponse { active: v.model, models: v.models, versions })
 }
 
 /// Makes a trained model the active one (p restarts at 0).
@@ -504,9 +506,24 @@ pub async fn models(State(core): S) -> Json<ModelsResponse> {
     ))]
 pub async fn activate(State(core): S, Path(name): Path<String>) -> Result<Json<ActivateResponse>, ApiError> {
     check_name("model", &name).map_err(|e| ApiError::not_found(e.message))?;
-    let n = name.clone();
-    core.brain.call(move |b| b.activate(&n)).await.map_err(ServiceError::from)?.map_err(ServiceError::from)?;
-    core.events.send(Event::ModelActivated { model: name.clone() });
+    crate::service::models::activate(&core, &name, "asked (POST /models/{name}/activate)").await?;
+    Ok(Json(ActivateResponse { model: name }))
+}
+
+/// Makes the model that was active before the present one active again.
+#[utoipa::path(post, path = "/models/rollback", tag = "training",
+    responses(
+        (status = 200, body = ActivateResponse),
+        (status = 404, description = "No earlier model (that still exists)", body = ErrorBody),
+        (status = 409, description = "Training", body = ErrorBody),
+    ))]
+pub async fn rollback(State(core): S) -> Result<Json<ActivateResponse>, ApiError> {
+    let v = core.brain.view();
+    let name =
+        crate::service::models::previous(&core.cfg.model.dir, v.model.as_deref(), &v.models).ok_or_else(|| {
+            ApiError::not_found("there is no earlier model to go back to (GET /api/v1/models lists the activations)")
+        })?;
+    crate::service::models::activate(&core, &name, "rollback (POST /models/rollback)").await?;
     Ok(Json(ActivateResponse { model: name }))
 }
 

@@ -206,6 +206,9 @@ pub struct BrainStateOut {
     pub buffer_len: usize,
     pub buffer_capacity: usize,
     pub vlm: String,
+    /// The room sensor: nearest trained state, familiarity, the best trained p_k's fit,
+    /// the threshold, and whether the room counts as familiar.
+    pub room: crate::service::room::RoomState,
 }
 
 /// The motion queue's part of `GET /state`.
@@ -255,6 +258,8 @@ pub struct TrialsResponse {
 pub struct ModelsResponse {
     pub active: Option<String>,
     pub models: Vec<String>,
+    /// Each model with what it was trained on and when and why it was made active.
+    pub versions: Vec<crate::service::models::ModelVersion>,
 }
 
 /// `POST /models/{name}/activate`.

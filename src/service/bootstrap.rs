@@ -149,6 +149,7 @@ fn set_condition(core: &Core, env: &Option<String>, body: &Option<String>) -> Re
 pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceError> {
     let view = core.brain.view();
     if let Some(m) = view.model {
+        super::models::note_active(&core.cfg.model.dir, &m, "at start: it was active");
         return Ok(Some(m));
     }
     // The configured model if it is intact, else the newest intact one (damaged checkpoints
@@ -162,10 +163,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     }
     let pick = configured.filter(|n| view.models.contains(n)).or_else(|| view.models.last().cloned());
     if let Some(name) = pick {
-        let n = name.clone();
-        core.brain.call(move |b| b.activate(&n)).await??;
-        core.events.send(Event::ModelActivated { model: name.clone() });
-        tracing::info!("activated model {name}");
+        super::models::activate(&core, &name, "at start: the configured model, else the newest intact one").await?;
         estimate_p(&core).await;
         return Ok(Some(name));
     }
@@ -309,9 +307,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         });
     })
     .await?;
-    let n = trained.name.clone();
-    core.brain.call(move |b| b.activate(&n)).await?.map_err(|e: BrainError| ServiceError::from(e))?;
-    core.events.send(Event::ModelActivated { model: trained.name.clone() });
+    super::models::activate(&core, &trained.name, "first start: the bootstrap trained it").await?;
     tracing::info!("model {} trained on {} trial(s) and active", trained.name, trained.trials.len());
     // Nothing here reads the simulator's room to set p: p is found from what the camera
     // sees, as on a real arm.

@@ -172,6 +172,49 @@ pub struct PbState {
     /// Where p came from: "default" (p = 0, nothing stored), "restored" (stored with the
     /// model), "reset", "evidence:<trial>" (jumped to a trained p_k) or "update".
     pub source: String,
+    /// Room familiarity: the mean NLL of the buffer at the online p (the last update's).
+    pub familiarity: Option<f64>,
+    /// The trained state whose p_k explains the buffer best, and its mean NLL there.
+    pub best_trained: Option<String>,
+    pub best_trained_nll: Option<f64>,
+    /// The active model's novelty threshold (see [`Novelty`]).
+    pub novelty: Option<Novelty>,
+}
+
+/// When a room counts as new to a model, calibrated on its training data at activation:
+/// the mean NLL at p_k of each trained trial's held-out part (its last `val_fraction` in
+/// time, which training never fitted), in windows of [`Novelty::WINDOW`] samples. The
+/// buffer's mean over `n_max` samples varies less than a window's: the threshold is the
+/// windows' mean plus 3 standard deviations of a mean of `n_max` samples,
+/// `mean + 3·sd·√(WINDOW / n_max)` (as if the samples were independent). The room is
+/// unfamiliar when even the better of the online p and the best trained p_k explains the
+/// buffer worse than that.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Novelty {
+    pub threshold: f64,
+    /// Mean and standard deviation of the held-out windows' NLL.
+    pub mean: f64,
+    pub sd: f64,
+    pub windows: usize,
+}
+
+impl Novelty {
+    /// Samples per calibration window.
+    pub const WINDOW: usize = 20;
+
+    /// The threshold of window NLLs `values` for a buffer of `n_max` samples (None for
+    /// fewer than 3 windows).
+    pub fn of(values: &[f64], n_max: usize) -> Option<Novelty> {
+        let v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+        if v.len() < 3 {
+            return None;
+        }
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let shrink = (Self::WINDOW as f64 / n_max.max(Self::WINDOW) as f64).sqrt();
+        Some(Novelty { threshold: mean + 3.0 * sd * shrink, mean, sd, windows: v.len() })
+    }
 }
 
 /// What `reset_pb` resets p to.

@@ -122,6 +122,15 @@ pub enum Event {
         familiarity: Option<f64>,
         reason: String,
     },
+    /// The room has looked like no trained state for `room.novel_after_s`: even the best
+    /// trained p_k explains the buffer worse than the threshold (`service::room`).
+    RoomNovel {
+        familiarity: f64,
+        best_trained: Option<String>,
+        best_trained_nll: Option<f64>,
+        threshold: f64,
+        for_s: f64,
+    },
     /// A preset was saved (`replaced`: one of that name existed), renamed or deleted.
     PresetSaved {
         name: String,

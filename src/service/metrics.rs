@@ -72,6 +72,11 @@ pub struct Gauges {
     pub stream_clients: usize,
     pub live_samples: usize,
     pub live_bytes: u64,
+    /// Room familiarity (mean NLL of the PB buffer at the online p), the best trained
+    /// p_k's, and the threshold above which the room counts as new.
+    pub room_familiarity: Option<f64>,
+    pub room_best_nll: Option<f64>,
+    pub room_threshold: Option<f64>,
 }
 
 impl Metrics {
@@ -142,6 +147,16 @@ impl Metrics {
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+        }
+        let floats = [
+            ("gaze_room_familiarity", "Mean NLL of the PB buffer at the online p.", g.room_familiarity),
+            ("gaze_room_best_trained_nll", "Mean NLL of the PB buffer at the best trained p_k.", g.room_best_nll),
+            ("gaze_room_novel_threshold", "Mean NLL above which the room counts as new.", g.room_threshold),
+        ];
+        for (name, help, v) in floats {
+            if let Some(v) = v.filter(|v| v.is_finite()) {
+                let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+            }
         }
         out
     }

@@ -17,6 +17,7 @@ pub mod jobs;
 pub mod live;
 pub mod looks;
 pub mod metrics;
+pub mod models;
 pub mod motion;
 pub mod patrols;
 pub mod room;
@@ -369,6 +370,7 @@ impl Core {
         let arm = self.arm.snapshot();
         let view = self.brain.view();
         let live = self.live.status();
+        let room = self.room.borrow().clone();
         Gauges {
             arm_up: arm.status == ArmStatus::Online,
             camera_up: self.camera.status().0 == CameraStatus::Online,
@@ -381,6 +383,9 @@ impl Core {
             stream_clients: self.stream_clients.load(std::sync::atomic::Ordering::Relaxed),
             live_samples: live.samples,
             live_bytes: live.bytes,
+            room_familiarity: room.familiarity,
+            room_best_nll: room.best_trained_nll,
+            room_threshold: room.threshold,
         }
     }
 }

@@ -25,15 +25,19 @@ use super::Core;
 pub struct RoomConfig {
     /// PB updates in a row nearest the same trained state before p counts as settled there.
     pub settle_updates: usize,
-    /// Familiarity (mean NLL) above which the room looks like no trained state. Unset: the
-    /// familiarity is reported (MQTT sensor) but never raises `room.changed`; watch it for
-    /// a while to choose a value for your room and model.
+    /// Mean NLL above which the room looks like no trained state. Unset (the default):
+    /// the active model's own threshold, calibrated on its training data's held-out parts
+    /// at activation (`brain::Novelty`); set it to override that for your room.
     pub unfamiliar_nll: Option<f64>,
+    /// How long the room must look like no trained state before it counts as new
+    /// (`room.novel`), seconds. Default 60: a few updates after a lamp is switched on
+    /// should not count.
+    pub novel_after_s: f64,
 }
 
 impl Default for RoomConfig {
     fn default() -> Self {
-        RoomConfig { settle_updates: 3, unfamiliar_nll: None }
+        RoomConfig { settle_updates: 3, unfamiliar_nll: None, novel_after_s: 60.0 }
     }
 }
 
@@ -44,6 +48,9 @@ impl RoomConfig {
         }
         if self.unfamiliar_nll.is_some_and(|v| !v.is_finite()) {
             return Err("room.unfamiliar_nll must be a finite number".into());
+        }
+        if !(self.novel_after_s.is_finite() && (0.0..=86_400.0).contains(&self.novel_after_s)) {
+            return Err(format!("room.novel_after_s {} must be within 0–86400 seconds", self.novel_after_s));
         }
         Ok(())
     }
@@ -56,8 +63,13 @@ pub struct RoomState {
     pub trial: Option<String>,
     /// The mean NLL of the ring buffer at the online p (the last accepted update's).
     pub familiarity: Option<f64>,
-    /// Whether the familiarity is within `room.unfamiliar_nll` (always true without one).
+    /// False once the room has looked like no trained state for `room.novel_after_s`.
     pub familiar: bool,
+    /// The trained state whose p_k explains the buffer best, and its mean NLL there.
+    pub best_trained: Option<String>,
+    pub best_trained_nll: Option<f64>,
+    /// The threshold in use: `room.unfamiliar_nll`, else the model's calibrated one.
+    pub threshold: Option<f64>,
 }
 
 /// The room sensor's logic, fed with PB events.
@@ -66,6 +78,19 @@ pub struct RoomWatcher {
     cfg: RoomConfig,
     state: RoomState,
     streak: Option<(String, usize)>,
+    /// Since when (seconds, the caller's clock) the fit has been above the threshold.
+    above_since: Option<f64>,
+}
+
+/// How the room fits the active model after an update.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Fit {
+    /// Mean NLL of the buffer at the online p.
+    pub familiarity: Option<f64>,
+    pub best_trained: Option<String>,
+    pub best_trained_nll: Option<f64>,
+    /// The model's calibrated threshold.
+    pub calibrated: Option<f64>,
 }
 
 fn nearest(p: &[f32], trained: &[TrainedPb]) -> Option<String> {
@@ -75,7 +100,12 @@ fn nearest(p: &[f32], trained: &[TrainedPb]) -> Option<String> {
 
 impl RoomWatcher {
     pub fn new(cfg: RoomConfig) -> RoomWatcher {
-        RoomWatcher { cfg, state: RoomState { familiar: true, ..RoomState::default() }, streak: None }
+        RoomWatcher {
+            cfg,
+            state: RoomState { familiar: true, ..RoomState::default() },
+            streak: None,
+            above_since: None,
+        }
     }
 
     pub fn state(&self) -> &RoomState {
@@ -86,6 +116,7 @@ impl RoomWatcher {
     pub fn forget(&mut self) {
         self.state = RoomState { familiar: true, ..RoomState::default() };
         self.streak = None;
+        self.above_since = None;
     }
 
     /// p moved (an accepted update; `decisive` when it jumped to a p_k by the evidence
@@ -115,30 +146,56 @@ impl RoomWatcher {
         })
     }
 
-    /// A new familiarity figure. Returns the event when it crossed the threshold.
-    pub fn observe_loss(&mut self, loss: f64) -> Option<Event> {
-        if !loss.is_finite() {
-            return None;
-        }
+    /// A new fit at time `now_s`. The room turns unfamiliar — `room.changed` with
+    /// `familiar: false`, and `room.novel` — once even the better of the online p and the
+    /// best trained p_k has explained the buffer worse than the threshold for
+    /// `room.novel_after_s`; familiar again (`room.changed`) as soon as one explains it
+    /// within the threshold.
+    pub fn observe_fit(&mut self, fit: &Fit, now_s: f64) -> Vec<Event> {
+        let Some(loss) = fit.familiarity.filter(|l| l.is_finite()) else { return vec![] };
         self.state.familiarity = Some(loss);
-        let limit = self.cfg.unfamiliar_nll?;
-        let familiar = loss <= limit;
-        if familiar == self.state.familiar {
-            return None;
+        self.state.best_trained = fit.best_trained.clone();
+        self.state.best_trained_nll = fit.best_trained_nll;
+        self.state.threshold = self.cfg.unfamiliar_nll.or(fit.calibrated);
+        let Some(limit) = self.state.threshold else { return vec![] };
+        let best = fit.best_trained_nll.filter(|b| b.is_finite()).map_or(loss, |b| b.min(loss));
+        if best <= limit {
+            self.above_since = None;
+            if self.state.familiar {
+                return vec![];
+            }
+            self.state.familiar = true;
+            return vec![Event::RoomChanged {
+                previous: self.state.trial.clone(),
+                trial: self.state.trial.clone(),
+                familiar: true,
+                familiarity: Some(loss),
+                reason: format!("the room looks familiar again: mean NLL {best:.3} ≤ {limit:.3}"),
+            }];
         }
-        self.state.familiar = familiar;
-        let reason = if familiar {
-            format!("the room looks familiar again: mean NLL {loss:.3} ≤ room.unfamiliar_nll {limit}")
-        } else {
-            format!("the room looks like no trained state: mean NLL {loss:.3} > room.unfamiliar_nll {limit}")
-        };
-        Some(Event::RoomChanged {
-            previous: self.state.trial.clone(),
-            trial: self.state.trial.clone(),
-            familiar,
-            familiarity: Some(loss),
-            reason,
-        })
+        let since = *self.above_since.get_or_insert(now_s);
+        if !self.state.familiar || now_s - since < self.cfg.novel_after_s {
+            return vec![];
+        }
+        self.state.familiar = false;
+        let reason =
+            format!("the room looks like no trained state: mean NLL {best:.3} > {limit:.3} for {:.0} s", now_s - since);
+        vec![
+            Event::RoomChanged {
+                previous: self.state.trial.clone(),
+                trial: self.state.trial.clone(),
+                familiar: false,
+                familiarity: Some(loss),
+                reason: reason.clone(),
+            },
+            Event::RoomNovel {
+                familiarity: loss,
+                best_trained: fit.best_trained.clone(),
+                best_trained_nll: fit.best_trained_nll,
+                threshold: limit,
+                for_s: now_s - since,
+            },
+        ]
     }
 }
 
@@ -160,8 +217,16 @@ pub async fn run(core: Arc<Core>, mut events: broadcast::Receiver<Event>, state:
         };
         let changes = match &e {
             Event::PbUpdated { p, loss, .. } => {
-                let trained = core.brain.view().trained;
-                vec![w.observe_p(p, &trained, false), w.observe_loss(*loss)]
+                let view = core.brain.view();
+                let fit = Fit {
+                    familiarity: view.pb.familiarity.or(Some(*loss)),
+                    best_trained: view.pb.best_trained.clone(),
+                    best_trained_nll: view.pb.best_trained_nll,
+                    calibrated: view.pb.novelty.as_ref().map(|n| n.threshold),
+                };
+                let mut c = vec![w.observe_p(p, &view.trained, false)];
+                c.extend(w.observe_fit(&fit, core.uptime(tokio::time::Instant::now())).into_iter().map(Some));
+                c
             }
             Event::PbJumped { p, .. } => {
                 let trained = core.brain.view().trained;
@@ -174,7 +239,9 @@ pub async fn run(core: Arc<Core>, mut events: broadcast::Receiver<Event>, state:
             _ => continue,
         };
         for c in changes.into_iter().flatten() {
-            tracing::info!("room: {}", if let Event::RoomChanged { reason, .. } = &c { reason.as_str() } else { "" });
+            if let Event::RoomChanged { reason, .. } = &c {
+                tracing::info!("room: {reason}");
+            }
             core.events.send(c);
         }
         state.send_replace(w.state().clone());
@@ -217,15 +284,38 @@ mod tests {
     }
 
     #[test]
-    fn familiarity_crossings_are_changes_both_ways() {
-        let mut w = RoomWatcher::new(RoomConfig { settle_updates: 3, unfamiliar_nll: Some(2.0) });
-        assert_eq!(w.observe_loss(1.0), None);
-        let Some(Event::RoomChanged { familiar, .. }) = w.observe_loss(2.5) else { panic!("no change") };
-        assert!(!familiar);
-        assert_eq!(w.observe_loss(3.0), None);
-        assert!(matches!(w.observe_loss(1.5), Some(Event::RoomChanged { familiar: true, .. })));
-        let mut off = RoomWatcher::new(RoomConfig::default());
-        assert_eq!(off.observe_loss(1e9), None);
-        assert_eq!(off.state().familiarity, Some(1e9));
+    fn the_room_turns_new_after_its_fit_stays_above_the_threshold_for_a_while() {
+        let mut w = RoomWatcher::new(RoomConfig { novel_after_s: 30.0, ..RoomConfig::default() });
+        let fit = |online: f64, best: f64| Fit {
+            familiarity: Some(online),
+            best_trained: Some("E0".into()),
+            best_trained_nll: Some(best),
+            calibrated: Some(2.0),
+        };
+        assert!(w.observe_fit(&fit(1.0, 1.2), 0.0).is_empty());
+        // Above at the online p but a trained p_k still explains it: familiar.
+        assert!(w.observe_fit(&fit(3.0, 1.5), 1.0).is_empty());
+        // Both above: not yet new for 30 s; a dip below starts the clock again.
+        assert!(w.observe_fit(&fit(3.0, 2.5), 10.0).is_empty());
+        assert!(w.observe_fit(&fit(3.0, 2.5), 35.0).is_empty());
+        assert!(w.observe_fit(&fit(1.9, 2.5), 36.0).is_empty());
+        assert!(w.observe_fit(&fit(3.0, 2.5), 37.0).is_empty());
+        let e = w.observe_fit(&fit(3.0, 2.6), 67.0);
+        assert!(matches!(e[..], [Event::RoomChanged { familiar: false, .. }, Event::RoomNovel { .. }]), "{e:?}");
+        if let Event::RoomNovel { for_s, threshold, .. } = &e[1] {
+            assert_eq!((*for_s, *threshold), (30.0, 2.0));
+        }
+        assert!(!w.state().familiar);
+        assert!(w.observe_fit(&fit(3.0, 2.6), 200.0).is_empty(), "once per novel period");
+        let back = w.observe_fit(&fit(3.0, 1.0), 201.0);
+        assert!(matches!(back[..], [Event::RoomChanged { familiar: true, .. }]), "{back:?}");
+        // room.unfamiliar_nll overrides the model's threshold; without either, nothing.
+        let mut o =
+            RoomWatcher::new(RoomConfig { unfamiliar_nll: Some(5.0), novel_after_s: 0.0, ..RoomConfig::default() });
+        assert!(o.observe_fit(&fit(3.0, 2.6), 0.0).is_empty());
+        assert_eq!(o.state().threshold, Some(5.0));
+        let mut none = RoomWatcher::new(RoomConfig::default());
+        assert!(none.observe_fit(&Fit { familiarity: Some(1e9), ..Fit::default() }, 1e6).is_empty());
+        assert_eq!(none.state().familiarity, Some(1e9));
     }
 }

@@ -52,6 +52,10 @@ pub struct SpnpbBrain {
     /// Where the active p came from: "default", "restored", "reset", "evidence", "update".
     p_source: String,
     calibration: Option<Calibration>,
+    /// The room's fit after the last update: familiarity, and the best trained p_k.
+    fit: (Option<f64>, Option<(String, f64)>),
+    /// The active model's novelty threshold.
+    novelty: Option<super::brain::Novelty>,
 }
 
 /// How often (sample time, s) a changed p is written to disk at most; a jump to a
@@ -195,6 +199,8 @@ impl SpnpbBrain {
             dirty: false,
             p_source: "default".into(),
             calibration: None,
+            fit: (None, None),
+            novelty: None,
         })
     }
 
@@ -276,6 +282,32 @@ impl SpnpbBrain {
 }
 
 /// A store error as the owner should read it, with what to do about a full disk.
+/// The novelty threshold of `model` (see [`super::brain::Novelty`]): each trained trial's
+/// held-out part (its last `val_fraction` of samples, as training holds out) in windows
+/// of `Novelty::WINDOW`, scored at the trial's p_k.
+fn calibrate_novelty(
+    store: &Store,
+    model: &Spnpb,
+    pb: &spnpb::PbConfig,
+    val_fraction: f64,
+) -> Option<super::brain::Novelty> {
+    let w = super::brain::Novelty::WINDOW;
+    let table = model.pb_table();
+    let mut values = vec![];
+    for (name, pk) in table.names.iter().zip(&table.values) {
+        let Some(t) = store.trial(name).filter(|_| !pk.is_empty()) else { continue };
+        let n = t.samples.len();
+        let held = ((n as f64 * val_fraction).ceil() as usize).min(n);
+        for c in t.samples[n - held..].chunks_exact(w) {
+            match spnpb::PbUpdater::loss_of_samples(model, pb, c, pk) {
+                Ok(l) => values.push(l),
+                Err(e) => tracing::debug!("novelty calibration, trial {name}: {e}"),
+            }
+        }
+    }
+    super::brain::Novelty::of(&values, pb.n_max)
+}
+
 fn storage_detail(e: &StoreError, dir: &Path) -> String {
     if e.is_out_of_space() {
         format!("the disk is full (or a file-size limit was reached): {e}; free some space under {}", dir.display())
@@ -349,6 +381,18 @@ impl Brain for SpnpbBrain {
         if let Err(e) = brain.look(&probe) {
             tracing::debug!("warming up the view controller: {e}");
         }
+        self.novelty = calibrate_novelty(&self.store, brain.model(), &self.cfg.pb, self.cfg.train.val_fraction);
+        match &self.novelty {
+            Some(n) => tracing::info!(
+                "model {name}: the room counts as new above a mean NLL of {:.3} (held-out windows: {:.3} ± {:.3}, {})",
+                n.threshold,
+                n.mean,
+                n.sd,
+                n.windows
+            ),
+            None => tracing::info!("model {name}: no novelty threshold (its training trials are not in the store)"),
+        }
+        self.fit = (None, None);
         self.active = Some((name.to_string(), brain));
         self.checkpoint_crc = crc;
         self.updates = 0;
@@ -436,6 +480,14 @@ impl Brain for SpnpbBrain {
             self.p_source = "update".into();
             self.dirty = true;
         }
+        if let Some(u) = &update {
+            let b = self.brain()?;
+            let best = match b.updater() {
+                Some(up) => up.rank_trained(b.model(), up.len()).map_err(model_err)?.into_iter().next(),
+                None => None,
+            };
+            self.fit = (u.loss.is_finite().then_some(u.loss), best.map(|(t, _, l)| (t, l)));
+        }
         if self.dirty && (jump.is_some() || sample.t - self.persisted_t >= PERSIST_EVERY_S) {
             self.persisted_t = sample.t;
             if let Err(e) = self.persist_p() {
@@ -483,6 +535,10 @@ impl Brain for SpnpbBrain {
                 buffer_poses: u.distinct_poses(),
                 updates: self.updates,
                 source: self.p_source.clone(),
+                familiarity: self.fit.0,
+                best_trained: self.fit.1.as_ref().map(|f| f.0.clone()),
+                best_trained_nll: self.fit.1.as_ref().map(|f| f.1),
+                novelty: self.novelty.clone(),
             },
             None => PbState::default(),
         }
@@ -504,6 +560,7 @@ impl Brain for SpnpbBrain {
             u.clear_buffer();
         }
         self.updates = 0;
+        self.fit = (None, None);
         self.p_source = "reset".into();
         self.dirty = true;
         if let Err(e) = self.persist_p() {

@@ -54,6 +54,7 @@ pub async fn run(
     match &r {
         Ok(m) => {
             tracing::info!("model {} trained on {} trial(s) in {:.1} s", m.name, m.trials.len(), m.duration_s);
+            super::models::write_card(&core.cfg.model.dir, m);
             core.events.send(Event::TrainingDone { job: id, model: m.name.clone(), final_loss: m.final_loss });
             core.jobs.done(id, serde_json::to_value(m).unwrap_or_default());
         }

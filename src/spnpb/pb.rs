@@ -438,6 +438,28 @@ impl PbUpdater {
         Ok(self.loss_of_rows(model, &(0..self.len).collect::<Vec<_>>(), p))
     }
 
+    /// Mean NLL (or MSE) of `samples` at `p`, in fp32, as [`PbUpdater::loss_at`] gives it
+    /// for a buffer holding exactly these samples (every one counts, none is dropped as a
+    /// repeat of its pose).
+    pub fn loss_of_samples(model: &Spnpb, cfg: &PbConfig, samples: &[Sample], p: &[f32]) -> Result<f64, SpnpbError> {
+        if samples.is_empty() {
+            return Err(SpnpbError::Input("no samples".into()));
+        }
+        let cfg = PbConfig {
+            n_max: samples.len(),
+            n_thre: 0,
+            max_per_pose: 0,
+            evidence_window: 0,
+            min_poses: 0,
+            ..cfg.clone()
+        };
+        let mut u = PbUpdater::with_backend(model, cfg, fast::Backend::Reference)?;
+        for s in samples {
+            u.push(model, s)?;
+        }
+        u.loss_at(model, p)
+    }
+
     /// The newest `n` rows, newest first.
     fn newest_rows(&self, n: usize) -> Vec<usize> {
         let mut r: Vec<usize> = (0..self.len).collect();

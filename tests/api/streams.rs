@@ -255,6 +255,7 @@ fn openapi_document_covers_every_route() {
         ("post", "/api/v1/patrols/{name}/run"),
         ("get", "/api/v1/patrols/{name}/snapshots"),
         ("get", "/api/v1/patrols/{name}/snapshots/{id}"),
+        ("post", "/api/v1/models/rollback"),
         ("get", "/api/v1/live"),
         ("post", "/api/v1/live"),
     ];

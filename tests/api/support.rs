@@ -199,6 +199,7 @@ impl Brain for DoubleBrain {
             buffer_poses: self.buffer.len(),
             updates: self.updates,
             source: "double".into(),
+            ..PbState::default()
         }
     }
     fn reset_pb(&mut self, to: &PbReset) -> Result<Vec<f32>, BrainError> {

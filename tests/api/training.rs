@@ -152,6 +152,18 @@ fn trials_then_training_then_activation() {
     assert_eq!(r.json()["p"], trained[1]["p"]);
     // And the new model looks.
     assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
+
+    // Versions: m1's card says what it was trained on; the activations say when and why;
+    // a rollback goes back to the model active before.
+    let models = app.get("/api/v1/models").json();
+    let m1 = models["versions"].as_array().unwrap().iter().find(|v| v["name"] == "m1").unwrap().clone();
+    assert_eq!((m1["active"].as_bool(), m1["card"]["trials"].clone()), (Some(true), json!(["E0-B0", "E1-B0"])), "{m1}");
+    assert!(m1["activations"][0]["reason"].as_str().unwrap().starts_with("asked"), "{m1}");
+    let r = app.post("/api/v1/models/rollback", &json!({}));
+    assert_eq!((r.status, r.json()["model"].as_str()), (200, Some("double")), "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(app.get("/api/v1/state").json()["brain"]["model"], "double");
+    let r = app.post("/api/v1/models/rollback", &json!({}));
+    assert_eq!(r.json()["model"], "m1", "a second rollback undoes the first");
 }
 
 #[test]
