@@ -456,6 +456,16 @@ impl Config {
         self.validate_service()?;
         self.room.validate().map_err(ConfigError::Invalid)?;
         self.live.validate().map_err(ConfigError::Invalid)?;
+        if let Some(d) = &self.live.dir {
+            let dataset = self.model.dir.join("dataset");
+            if d.starts_with(&dataset) || *d == self.model.dir {
+                return Err(ConfigError::Invalid(format!(
+                    "live.dir {} must be a folder of its own, not model.dir or its dataset ({})",
+                    d.display(),
+                    dataset.display()
+                )));
+            }
+        }
         crate::integrations::validate(self).map_err(ConfigError::Invalid)?;
         Ok(())
     }

@@ -184,11 +184,11 @@ pub struct PbState {
 /// When a room counts as new to a model, calibrated on its training data at activation:
 /// the mean NLL at p_k of each trained trial's held-out part (its last `val_fraction` in
 /// time, which training never fitted), in windows of [`Novelty::WINDOW`] samples. The
-/// buffer's mean over `n_max` samples varies less than a window's: the threshold is the
-/// windows' mean plus 3 standard deviations of a mean of `n_max` samples,
-/// `mean + 3·sd·√(WINDOW / n_max)` (as if the samples were independent). The room is
-/// unfamiliar when even the better of the online p and the best trained p_k explains the
-/// buffer worse than that.
+/// buffer's mean over n samples varies less than a window's: the threshold for a buffer
+/// of n samples is the windows' mean plus 3 standard deviations of a mean of n samples,
+/// `mean + 3·sd·√(WINDOW / n)` (as if the samples were independent); `threshold` is that
+/// of a full buffer (`n_max`). The room is unfamiliar when even the better of the online p
+/// and the best trained p_k explains the buffer worse than that.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Novelty {
     pub threshold: f64,
@@ -212,8 +212,14 @@ impl Novelty {
         let n = v.len() as f64;
         let mean = v.iter().sum::<f64>() / n;
         let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-        let shrink = (Self::WINDOW as f64 / n_max.max(Self::WINDOW) as f64).sqrt();
-        Some(Novelty { threshold: mean + 3.0 * sd * shrink, mean, sd, windows: v.len() })
+        let mut n = Novelty { threshold: 0.0, mean, sd, windows: v.len() };
+        n.threshold = n.threshold_for(n_max);
+        Some(n)
+    }
+
+    /// The threshold for a buffer of `samples` samples.
+    pub fn threshold_for(&self, samples: usize) -> f64 {
+        self.mean + 3.0 * self.sd * (Self::WINDOW as f64 / samples.max(Self::WINDOW) as f64).sqrt()
     }
 }
 

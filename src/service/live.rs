@@ -236,12 +236,14 @@ impl LiveWriter {
             let cur = self.current.as_ref().map(|c| c.0.clone());
             // Names sort by their start time; the current trial is the newest.
             let victim = names.iter().find(|n| Some(*n) != cur.as_ref()).or(names.first()).cloned().expect("not empty");
-            store.remove_trial(&victim)?;
-            self.removed += 1;
-            tracing::info!("live data: trial {victim} deleted (live.max_mb)");
+            let r = store.remove_trial(&victim);
             if Some(&victim) == cur.as_ref() {
+                // Gone or half gone: the next sample begins a new trial either way.
                 self.current = None;
             }
+            r?;
+            self.removed += 1;
+            tracing::info!("live data: trial {victim} deleted (live.max_mb)");
         }
     }
 
@@ -272,6 +274,8 @@ struct KeepFile {
 /// The keeper: the switch, the channel to the writer thread, and its status.
 pub struct LiveKeeper {
     keep: AtomicBool,
+    /// Held while the switch is stored and set, so that disk and memory agree.
+    switching: Mutex<()>,
     switch_file: PathBuf,
     tx: Mutex<Option<SyncSender<LiveSample>>>,
     status: Arc<Mutex<LiveStatus>>,
@@ -315,6 +319,7 @@ impl LiveKeeper {
             .expect("spawns the live thread");
         LiveKeeper {
             keep: AtomicBool::new(keep),
+            switching: Mutex::new(()),
             switch_file,
             tx: Mutex::new(Some(tx)),
             status,
@@ -352,6 +357,7 @@ impl LiveKeeper {
 
     /// Turns keeping on or off (stored first). Returns whether it changed.
     pub fn set_keep(&self, keep: bool) -> Result<bool, ServiceError> {
+        let _one_at_a_time = self.switching.lock().expect("live switch");
         if let Some(d) = self.switch_file.parent() {
             let _ = std::fs::create_dir_all(d);
         }

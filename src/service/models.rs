@@ -4,9 +4,10 @@
 //! - A **card** per trained model, `<model.dir>/<name>.model.json`, written (atomically)
 //!   when its training ends: the trials, the final loss, the time it took.
 //! - The **activations**, `<model.dir>/activations.json` (atomically, the last
-//!   [`KEEP_ACTIVATIONS`]): every model made active, when, and why ("bootstrap", "newest
-//!   intact model at start", "asked", "rollback"). `rollback` activates the model that was
-//!   active before the present one.
+//!   [`KEEP_ACTIVATIONS`]): every model made active, when, and why (the first start's
+//!   bootstrap, the configured or newest model at a start, asked through the API, a
+//!   rollback). `POST /models/rollback` activates the model that was active before the
+//!   present one.
 //!
 //! Every activation goes through [`activate`]: the brain, the `model_activated` event and
 //! the record.
@@ -87,7 +88,11 @@ pub fn activations(dir: &Path) -> Vec<Activation> {
     std::fs::read(activations_path(dir)).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default()
 }
 
+/// One writer of the activations at a time (their file is read, changed and replaced).
+static RECORDING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn record(dir: &Path, model: &str, reason: &str) {
+    let _one_at_a_time = RECORDING.lock().unwrap_or_else(|e| e.into_inner());
     let mut a = activations(dir);
     a.push(Activation { model: model.into(), at: super::jobs::unix_now(), reason: reason.into() });
     let drop = a.len().saturating_sub(KEEP_ACTIVATIONS);
@@ -107,8 +112,12 @@ pub fn note_active(dir: &Path, model: &str, reason: &str) {
     }
 }
 
+/// One activation at a time: the brain's order and the record's agree.
+static ACTIVATING: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// Makes `name` the active model: the brain, the event, the record.
 pub async fn activate(core: &Core, name: &str, reason: &str) -> Result<(), ServiceError> {
+    let _one_at_a_time = ACTIVATING.lock().await;
     let n = name.to_string();
     core.brain.call(move |b| b.activate(&n)).await??;
     core.events.send(Event::ModelActivated { model: name.to_string() });

@@ -855,7 +855,12 @@ async fn view(
     let report = move_with_service_timing(core, u).await?;
     core.metrics.motion(report.seconds);
     let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
-    if core.brain.view().model.is_some() && !shot.private {
+    if shot.private {
+        return Err(ServiceError::Privacy(
+            "privacy mode turned on while the arm went to this view: the camera is covered".into(),
+        ));
+    }
+    if core.brain.view().model.is_some() {
         let v = core.vlm.embed_frame(shot.frame.clone()).await?;
         let sample = settled_sample(core, &report, shot.requested, v);
         core.metrics.samples.fetch_add(1, Ordering::Relaxed);

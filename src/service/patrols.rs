@@ -4,7 +4,7 @@
 //! A patrol's stops are instructions as any interface sends them: a preset's name, or a
 //! sentence for the VLM (relative moves, "back", "again", saving and watching are refused:
 //! a round must not depend on where the arm was left). The runner task starts a patrol
-//! when it is due — every `every_min` minutes after its last start (or its creation), or
+//! when it is due — every `every_min` minutes after its last run ended (or its creation), or
 //! at the local times `at` (a time missed while the arm was busy is made up within
 //! [`AT_GRACE_MIN`] minutes) — or when `POST /patrols/{name}/run` asked. One patrol runs at
 //! a time; at each stop it looks (the motion queue, as `/look`), waits `dwell_s`, takes a
@@ -57,7 +57,7 @@ pub struct PatrolSpec {
     /// Seconds the camera stays at each stop before its snapshot; 1–600. Default 5.
     #[serde(default = "default_dwell")]
     pub dwell_s: f64,
-    /// Runs every this many minutes (at least 1), counted from its last start.
+    /// Runs every this many minutes (at least 1), counted from the end of its last run.
     #[serde(default)]
     pub every_min: Option<f64>,
     /// Runs at these local times of day, `"HH:MM"` (the daemon's `TZ`).
@@ -158,28 +158,31 @@ impl Patrols {
     /// snapshots and `keep_bytes` bytes.
     pub fn open(dir: &Path, max: usize, keep: usize, keep_bytes: u64) -> Patrols {
         let file = dir.join("patrols.json");
+        // Whether the index was read whole (only then are JPEGs it does not name orphans).
+        let mut intact = true;
+        let mut set_aside = |why: String| {
+            intact = false;
+            let aside = dir.join(format!("patrols.json.damaged-{}", super::jobs::unix_now() as u64));
+            tracing::error!("{} {why}; moved to {}, starting with no patrols", file.display(), aside.display());
+            let _ = std::fs::rename(&file, &aside);
+            PatrolFile::default()
+        };
         let mut inner = match std::fs::read(&file) {
-            Ok(b) => serde_json::from_slice::<PatrolFile>(&b).unwrap_or_else(|e| {
-                let aside = dir.join(format!("patrols.json.damaged-{}", super::jobs::unix_now() as u64));
-                tracing::error!(
-                    "{} is damaged ({e}); moved to {}, starting with no patrols",
-                    file.display(),
-                    aside.display()
-                );
-                let _ = std::fs::rename(&file, &aside);
-                PatrolFile::default()
-            }),
-            Err(_) => PatrolFile::default(),
+            Ok(b) => {
+                serde_json::from_slice::<PatrolFile>(&b).unwrap_or_else(|e| set_aside(format!("is damaged ({e})")))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => PatrolFile::default(),
+            Err(e) => set_aside(format!("cannot be read ({e})")),
         };
         for p in &mut inner.patrols {
             if p.state != "idle" {
                 // A run a stop cut short is not resumed; the schedule goes on.
                 p.state = "idle".into();
-                p.last_result.get_or_insert_with(|| "cut short by a restart".into());
+                p.last_result = Some("cut short by a restart".into());
             }
         }
         // JPEGs the index does not name: a crash between the frame and the index.
-        if let Ok(entries) = std::fs::read_dir(dir) {
+        if let (true, Ok(entries)) = (intact, std::fs::read_dir(dir)) {
             let named: std::collections::HashSet<String> =
                 inner.snapshots.iter().map(|s| snapshot_file(s.id)).collect();
             for e in entries.flatten() {
@@ -266,6 +269,7 @@ impl Patrols {
         let gone = next.patrols.remove(i);
         self.write(&next)?;
         *f = next;
+        drop(f);
         let key = preset_key(&gone.spec.name);
         self.queue.lock().expect("patrol queue").retain(|q| preset_key(q) != key);
         Ok(gone)
@@ -282,9 +286,10 @@ impl Patrols {
                 if p.state == "idle" { "queued" } else { p.state.as_str() }
             )));
         }
+        // Queued in the record before the runner can see it (lock order: queue, then list).
+        self.update(&p.spec.name, false, |p| p.state = "queued".into());
         q.push_back(p.spec.name.clone());
         drop(q);
-        self.update(&p.spec.name, false, |p| p.state = "queued".into());
         self.get(name)
     }
 
@@ -295,6 +300,13 @@ impl Patrols {
     /// Whether a patrol is running (or paused in a run): watches wait for it.
     pub fn running(&self) -> bool {
         self.running.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Whether the patrol called `name` is still the one made at `created_at` (not deleted,
+    /// not replaced by another of that name).
+    fn is_same(&self, name: &str, created_at: f64) -> bool {
+        let f = self.inner.lock().expect("patrols");
+        f.find(name).is_some_and(|i| f.patrols[i].created_at == created_at)
     }
 
     /// Changes a patrol; `persist`: store the list. Returns false if it is gone.
@@ -464,8 +476,9 @@ pub fn create(core: &Core, spec: PatrolSpec) -> Result<Patrol, ServiceError> {
     Ok(p)
 }
 
-/// Whether a patrol is due now. `base`: its last start, or its creation; `local`: the
-/// local time of day now, (minute since midnight, second).
+/// Whether a patrol is due now. `base`: the end of its last run (its start for a skipped
+/// one), or its creation; `local`: the local time of day now, (minute since midnight,
+/// second).
 pub fn due(spec: &PatrolSpec, base: f64, now: f64, local: (u32, u32)) -> bool {
     if spec.every_min.is_some_and(|m| now >= base + m * 60.0) {
         return true;
@@ -492,10 +505,12 @@ pub async fn run(core: Arc<Core>) {
         let local = super::views::local_time();
         let requested = core.patrols.next_requested();
         let scheduled = || {
-            core.patrols
-                .list()
-                .into_iter()
-                .find(|p| p.state == "idle" && due(&p.spec, p.last_started_at.unwrap_or(p.created_at), now, local))
+            core.patrols.list().into_iter().find(|p| {
+                // Counted from the end of the last run (its start for one skipped): a
+                // round longer than its interval still leaves the arm idle in between.
+                let base = [p.last_started_at, p.last_finished_at].into_iter().flatten().fold(p.created_at, f64::max);
+                p.state == "idle" && due(&p.spec, base, now, local)
+            })
         };
         let (name, why) = match requested {
             Some(n) => (n, "asked"),
@@ -528,7 +543,7 @@ enum Abort {
 
 /// Waits until the arm is free for the patrol: no direct request for
 /// `service.watch_pause_s`, nothing queued or moving. Says "paused" once per pause.
-async fn wait_for_turn(core: &Arc<Core>, name: &str, run: u32) -> Result<(), Abort> {
+async fn wait_for_turn(core: &Arc<Core>, name: &str, created: f64, run: u32) -> Result<(), Abort> {
     let pause = Duration::from_secs_f64(core.cfg.service.watch_pause_s);
     let mut said = false;
     loop {
@@ -537,6 +552,9 @@ async fn wait_for_turn(core: &Arc<Core>, name: &str, run: u32) -> Result<(), Abo
         }
         if core.privacy.is_on() {
             return Err(Abort::Privacy);
+        }
+        if !core.patrols.is_same(name, created) {
+            return Err(Abort::Deleted);
         }
         let paused = core.views.since_direct().is_some_and(|d| d < pause);
         if !paused && !core.motion.busy() {
@@ -566,9 +584,11 @@ fn interrupted(core: &Core, since: tokio::time::Instant) -> bool {
 }
 
 /// One stop: look, dwell, photograph. `Ok(None)`: a direct request interrupted it.
+#[allow(clippy::too_many_arguments)]
 async fn take_stop(
     core: &Arc<Core>,
     name: &str,
+    created: f64,
     run: u32,
     i: usize,
     stop: &str,
@@ -587,10 +607,13 @@ async fn take_stop(
     };
     let end = tokio::time::Instant::now() + dwell;
     while tokio::time::Instant::now() < end {
-        if interrupted(core, t0) || core.privacy.is_on() {
+        // Given way, covered, stopping or deleted: the caller's next turn says which.
+        let stopping = *core.shutdown.borrow();
+        if interrupted(core, t0) || core.privacy.is_on() || stopping || !core.patrols.is_same(name, created) {
             return Ok(None);
         }
-        tokio::time::sleep(Duration::from_millis(100).min(end - tokio::time::Instant::now())).await;
+        let left = end.saturating_duration_since(tokio::time::Instant::now());
+        tokio::time::sleep(Duration::from_millis(100).min(left)).await;
     }
     if interrupted(core, t0) {
         return Ok(None);
@@ -600,7 +623,7 @@ async fn take_stop(
         .frame_after(tokio::time::Instant::now(), Duration::from_secs(5))
         .await
         .map_err(|e| e.to_string())?;
-    if shot.private || interrupted(core, t0) {
+    if shot.private || interrupted(core, t0) || !core.patrols.is_same(name, created) {
         return Ok(None);
     }
     core.patrols
@@ -611,7 +634,7 @@ async fn take_stop(
 
 async fn run_patrol(core: &Arc<Core>, name: &str, why: &str) {
     let Ok(p) = core.patrols.get(name) else { return };
-    let name = p.spec.name.clone();
+    let (name, created) = (p.spec.name.clone(), p.created_at);
     let run = p.runs + 1;
     core.patrols.update(&name, true, |p| {
         p.state = "running".into();
@@ -624,11 +647,11 @@ async fn run_patrol(core: &Arc<Core>, name: &str, why: &str) {
     let (mut taken, mut failed, mut abort) = (0usize, Vec::<String>::new(), None);
     'stops: for (i, stop) in p.spec.stops.iter().enumerate() {
         for _ in 0..=MAX_RETAKES {
-            if let Err(a) = wait_for_turn(core, &name, run).await {
+            if let Err(a) = wait_for_turn(core, &name, created, run).await {
                 abort = Some(a);
                 break 'stops;
             }
-            match take_stop(core, &name, run, i, stop, dwell).await {
+            match take_stop(core, &name, created, run, i, stop, dwell).await {
                 Ok(Some(s)) => {
                     taken += 1;
                     core.events.send(Event::PatrolSnapshot {
@@ -659,11 +682,14 @@ async fn run_patrol(core: &Arc<Core>, name: &str, why: &str) {
         None => format!("{taken} of {n} stops; {}", failed.join("; ")),
     };
     tracing::info!("patrol \"{name}\": run {run}: {result}");
-    core.patrols.update(&name, true, |p| {
-        p.state = "idle".into();
-        p.last_finished_at = Some(super::jobs::unix_now());
-        p.last_result = Some(result.clone());
-    });
+    // A patrol deleted (or replaced by one of the same name) keeps no record of this run.
+    if core.patrols.is_same(&name, created) {
+        core.patrols.update(&name, true, |p| {
+            p.state = "idle".into();
+            p.last_finished_at = Some(super::jobs::unix_now());
+            p.last_result = Some(result.clone());
+        });
+    }
     core.events.send(Event::PatrolFinished { name, run, snapshots: taken, stops: n, result });
 }
 

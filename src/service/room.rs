@@ -204,9 +204,39 @@ impl RoomWatcher {
 pub async fn run(core: Arc<Core>, mut events: broadcast::Receiver<Event>, state: watch::Sender<RoomState>) {
     let mut w = RoomWatcher::new(core.cfg.room.clone());
     let mut shutdown = core.shutdown.clone();
+    // The fit is read after each accepted update and every few seconds besides: a
+    // converged p's updates are rejected (no event), and a room put back must read as
+    // familiar again all the same.
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(3));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let fit_of = |core: &Core, loss: Option<f64>| {
+        let view = core.brain.view();
+        let fit = Fit {
+            familiarity: view.pb.familiarity.or(loss),
+            best_trained: view.pb.best_trained.clone(),
+            best_trained_nll: view.pb.best_trained_nll,
+            calibrated: view.pb.novelty.as_ref().map(|n| n.threshold_for(view.pb.buffer_len)),
+        };
+        (view, fit)
+    };
+    let mut last_fit = Fit::default();
     loop {
         let e = tokio::select! {
             e = events.recv() => e,
+            _ = tick.tick() => {
+                let (_, fit) = fit_of(&core, None);
+                if fit != last_fit && fit.familiarity.is_some() {
+                    for c in w.observe_fit(&fit, core.uptime(tokio::time::Instant::now())) {
+                        if let Event::RoomChanged { reason, .. } = &c {
+                            tracing::info!("room: {reason}");
+                        }
+                        core.events.send(c);
+                    }
+                    last_fit = fit;
+                    state.send_replace(w.state().clone());
+                }
+                continue;
+            }
             _ = super::stopped(&mut shutdown) => return,
         };
         let e = match e {
@@ -217,15 +247,10 @@ pub async fn run(core: Arc<Core>, mut events: broadcast::Receiver<Event>, state:
         };
         let changes = match &e {
             Event::PbUpdated { p, loss, .. } => {
-                let view = core.brain.view();
-                let fit = Fit {
-                    familiarity: view.pb.familiarity.or(Some(*loss)),
-                    best_trained: view.pb.best_trained.clone(),
-                    best_trained_nll: view.pb.best_trained_nll,
-                    calibrated: view.pb.novelty.as_ref().map(|n| n.threshold),
-                };
+                let (view, fit) = fit_of(&core, Some(*loss));
                 let mut c = vec![w.observe_p(p, &view.trained, false)];
                 c.extend(w.observe_fit(&fit, core.uptime(tokio::time::Instant::now())).into_iter().map(Some));
+                last_fit = fit;
                 c
             }
             Event::PbJumped { p, .. } => {

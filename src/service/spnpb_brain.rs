@@ -297,7 +297,11 @@ fn calibrate_novelty(
     for (name, pk) in table.names.iter().zip(&table.values) {
         let Some(t) = store.trial(name).filter(|_| !pk.is_empty()) else { continue };
         let n = t.samples.len();
-        let held = ((n as f64 * val_fraction).ceil() as usize).min(n);
+        // As training splits: the last floor(n·val_fraction) samples in time.
+        if n == 0 {
+            continue;
+        }
+        let held = ((n as f64 * val_fraction).floor() as usize).min(n - 1);
         for c in t.samples[n - held..].chunks_exact(w) {
             match spnpb::PbUpdater::loss_of_samples(model, pb, c, pk) {
                 Ok(l) => values.push(l),

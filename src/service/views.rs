@@ -288,6 +288,10 @@ pub struct PrivacyState {
     pub on: bool,
     /// When it last changed, Unix seconds.
     pub since: f64,
+    /// Whether privacy hours turned it on (so that their end turns it off, also after a
+    /// restart in between).
+    #[serde(default)]
+    pub by_schedule: bool,
 }
 
 /// Privacy mode: a flag the camera task, the motion paths and the API read, stored in
@@ -307,7 +311,7 @@ impl Privacy {
         let state = match std::fs::read(&file) {
             Ok(bytes) => serde_json::from_slice(&bytes).unwrap_or_else(|e| {
                 tracing::error!("{} is damaged ({e}): privacy mode stays on until it is turned off", file.display());
-                PrivacyState { on: true, since: super::jobs::unix_now() }
+                PrivacyState { on: true, since: super::jobs::unix_now(), by_schedule: false }
             }),
             Err(_) => PrivacyState::default(),
         };
@@ -330,11 +334,21 @@ impl Privacy {
 
     /// Turns it on or off; stored before it takes effect. Returns whether it changed.
     pub fn set(&self, on: bool) -> Result<bool, ServiceError> {
+        self.set_as(on, false)
+    }
+
+    /// [`Privacy::set`]; `by_schedule`: privacy hours switch it.
+    fn set_as(&self, on: bool, by_schedule: bool) -> Result<bool, ServiceError> {
         let mut s = self.state.lock().expect("privacy");
-        if s.on == on && self.is_on() == on {
+        if s.on == on && self.is_on() == on && s.by_schedule == (by_schedule && on) {
             return Ok(false);
         }
-        let next = PrivacyState { on, since: super::jobs::unix_now() };
+        let changed = s.on != on;
+        let next = PrivacyState {
+            on,
+            since: if changed { super::jobs::unix_now() } else { s.since },
+            by_schedule: by_schedule && on,
+        };
         if let Some(dir) = self.file.parent() {
             let _ = std::fs::create_dir_all(dir);
         }
@@ -342,7 +356,7 @@ impl Privacy {
             .map_err(|e| ServiceError::Internal(format!("storing the privacy state: {e}")))?;
         *s = next;
         self.on.store(on, std::sync::atomic::Ordering::SeqCst);
-        Ok(true)
+        Ok(changed)
     }
 
     /// Fails with [`privacy_error`] while it is on.
@@ -382,7 +396,12 @@ pub struct PrivacyReply {
 /// camera task shows the privacy frame from its next capture on. Off: stored; the arm
 /// stays where it is until asked.
 pub async fn switch_privacy(core: &super::Core, on: bool) -> Result<PrivacyReply, ServiceError> {
-    let changed = core.privacy.set(on)?;
+    switch_privacy_as(core, on, false).await
+}
+
+/// [`switch_privacy`]; `by_schedule`: privacy hours switch it.
+async fn switch_privacy_as(core: &super::Core, on: bool, by_schedule: bool) -> Result<PrivacyReply, ServiceError> {
+    let changed = core.privacy.set_as(on, by_schedule)?;
     let (mut parked_at, mut park_error) = (None, None);
     if on {
         core.motion.cancel_long();
@@ -501,6 +520,11 @@ pub struct HoursSwitch {
 }
 
 impl HoursSwitch {
+    /// At a start: `by_schedule`, whether privacy hours had turned privacy mode on (stored).
+    pub fn resume(by_schedule: bool) -> HoursSwitch {
+        HoursSwitch { inside_before: None, ours: by_schedule }
+    }
+
     /// `inside`: now is within a window; `on`: privacy mode is on now. Returns the state to
     /// switch to, if any.
     pub fn step(&mut self, inside: bool, on: bool) -> Option<bool> {
@@ -510,10 +534,14 @@ impl HoursSwitch {
         let first = self.inside_before.is_none();
         self.inside_before = Some(inside);
         if inside {
+            if first && self.ours && on {
+                // Turned on by the schedule before a restart: still the schedule's.
+                return None;
+            }
             self.ours = !on;
             return self.ours.then_some(true);
         }
-        let off = !first && self.ours && on;
+        let off = self.ours && on;
         self.ours = false;
         off.then_some(false)
     }
@@ -526,11 +554,11 @@ pub async fn run_privacy_hours(core: std::sync::Arc<super::Core>) {
         _ => return,
     };
     let mut shutdown = core.shutdown.clone();
-    let mut switch = HoursSwitch::default();
+    let mut switch = HoursSwitch::resume(core.privacy.state().by_schedule);
     loop {
         if let Some(on) = switch.step(hours.contains(local_time().0), core.privacy.is_on()) {
             tracing::info!("privacy hours {}", if on { "begin" } else { "end" });
-            if let Err(e) = switch_privacy(&core, on).await {
+            if let Err(e) = switch_privacy_as(&core, on, true).await {
                 tracing::warn!("privacy hours: {e}");
             }
         }
@@ -664,6 +692,19 @@ mod tests {
         assert_eq!(HoursSwitch::default().step(true, false), Some(true));
         // A start outside one with privacy on (stored) leaves it on.
         assert_eq!(HoursSwitch::default().step(false, true), None);
+        // A restart inside a window the schedule had turned on: its end still turns it off;
+        // a restart after the window ended turns it off at once.
+        let mut r = HoursSwitch::resume(true);
+        assert_eq!(r.step(true, true), None);
+        assert_eq!(r.step(false, true), Some(false));
+        assert_eq!(HoursSwitch::resume(true).step(false, true), Some(false));
+        // The stored flag: set by the schedule's switch, cleared by a person's.
+        let dir = tempfile::tempdir().unwrap();
+        let p = Privacy::open(dir.path());
+        assert!(p.set_as(true, true).unwrap());
+        assert!(Privacy::open(dir.path()).state().by_schedule);
+        assert!(!p.set(true).unwrap(), "already on");
+        assert!(!Privacy::open(dir.path()).state().by_schedule, "a person's switch makes it theirs");
     }
 
     /// The default privacy pose turns the camera as far down as the working limits allow
