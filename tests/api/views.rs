@@ -487,6 +487,24 @@ fn patrols_run_pause_for_a_look_keep_a_bounded_history_and_follow_their_schedule
     assert_eq!(app.get("/api/v1/patrols/round").json()["runs"], 2);
     assert_eq!(app.delete("/api/v1/patrols/round").status, 200);
     assert_eq!(app.get("/api/v1/patrols/round").status, 404);
+
+    let events = record_events(&app);
+    // Deleted during a run: the run ends at its next step, and says so.
+    let r = app.post("/api/v1/patrols", &json!({ "name": "gone", "stops": ["mug", "clock"], "dwell_s": 30 }));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(app.post("/api/v1/patrols/gone/run", &json!({})).status, 202);
+    app.wait_until("its run", Duration::from_secs(30), || {
+        of_type(&events, "patrol_started").iter().any(|v| v["name"] == "gone")
+    });
+    assert_eq!(app.delete("/api/v1/patrols/gone").status, 200);
+    let deleted = std::time::Instant::now();
+    app.wait_until("the deleted run to end", Duration::from_secs(20), || {
+        of_type(&events, "patrol_finished").iter().any(|v| v["name"] == "gone")
+    });
+    let end = of_type(&events, "patrol_finished").into_iter().find(|v| v["name"] == "gone").unwrap();
+    assert!(end["result"].as_str().unwrap().starts_with("deleted"), "{end}");
+    assert!(deleted.elapsed() < Duration::from_secs(20), "not after its 30 s dwell");
+
     app.stop().unwrap();
 }
 
