@@ -3,11 +3,11 @@
 //! threshold on their held-out parts; the room's fit is read after 100 s of exploration in
 //! a trained state, in a state it never saw, and in a trained one again.
 //!
-//! What it found (2026-12-23, this repository's CPU machine, two runs): threshold 1.435 and
-//! 1.442 (mean NLL); trained E0-B0 1.362 / 1.383 (familiar); E2-B0 (never trained) 1.426 →
-//! 1.444, around the threshold (`room.novel` fired once and the room turned familiar again
-//! a minute later); E0-B1 (the camera pitched 30°, never trained) 1.388 — not told apart
-//! from a trained state. The buffer's mean NLL over the 516 sensor dimensions barely
+//! What it found (2026-12-23, this repository's CPU machine, three runs): threshold 1.435,
+//! 1.442, 1.442 (mean NLL); trained E0-B0 1.362 / 1.383 / 1.416 and E1-B0 1.389 (familiar);
+//! E2-B0 (never trained) 1.426 → 1.444 and 1.457 → 1.464, around or just above the
+//! threshold (`room.novel` fired once in each of those runs); E0-B1 (the camera pitched
+//! 30°, never trained) 1.388 / 1.418 — not told apart from a trained state. The buffer's mean NLL over the 516 sensor dimensions barely
 //! moves with the body, so only the trained-state half is asserted: a trained room must
 //! not count as new. Ignored by default (about 6 minutes); run it with
 //! `cargo test --test room_novelty -- --ignored --nocapture`.
