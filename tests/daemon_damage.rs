@@ -286,7 +286,14 @@ fn a_full_disk_ends_the_recording_and_the_daemon_keeps_serving() {
     let took = t0.elapsed().as_secs_f64();
     assert_eq!(job["status"], "failed", "{job}");
     let msg = job["error"]["message"].as_str().unwrap_or_default().to_string();
-    assert!(msg.contains("recording trial full failed and it was closed"), "{job}");
+    // The disk fills while samples are appended, or (on a loaded machine, fewer samples in
+    // the 30 s; the live data shares the disk) when the finished trial is marked: either
+    // way the recording ends with the disk-full error and is closed.
+    assert!(
+        msg.contains("recording trial full failed and it was closed")
+            || msg.contains("finishing trial full failed and it was closed"),
+        "{job}"
+    );
     assert!(msg.contains("the disk is full"), "{job}");
     eprintln!("the 30 s trial failed after {took:.1} s: {msg}");
     // The trial is closed (not left "recording"), and a new one is accepted and runs into
