@@ -140,39 +140,17 @@ fn snapshot_file(id: u64) -> String {
 
 /// The URL path of a patrol's snapshot.
 pub fn snapshot_url(patrol: &str, id: u64) -> String {
-    let enc: String = patrol
-        .bytes()
-        .map(|b| {
-            if b.is_ascii_alphanumeric() || b == b'-' || b == b'_' {
-                (b as char).to_string()
-            } else {
-                format!("%{b:02X}")
-            }
-        })
-        .collect();
-    format!("/api/v1/patrols/{enc}/snapshots/{id}")
+    format!("/api/v1/patrols/{}/snapshots/{id}", super::views::url_segment(patrol))
 }
 
 impl Patrols {
     /// Opens (or starts) the patrols in `dir`: at most `max` patrols, a history of `keep`
     /// snapshots and `keep_bytes` bytes.
     pub fn open(dir: &Path, max: usize, keep: usize, keep_bytes: u64) -> Patrols {
-        let file = dir.join("patrols.json");
-        // Whether the index was read whole (only then are JPEGs it does not name orphans).
-        let mut intact = true;
-        let mut set_aside = |why: String| {
-            intact = false;
-            let aside = dir.join(format!("patrols.json.damaged-{}", super::jobs::unix_now() as u64));
-            tracing::error!("{} {why}; moved to {}, starting with no patrols", file.display(), aside.display());
-            let _ = std::fs::rename(&file, &aside);
-            PatrolFile::default()
-        };
-        let mut inner = match std::fs::read(&file) {
-            Ok(b) => {
-                serde_json::from_slice::<PatrolFile>(&b).unwrap_or_else(|e| set_aside(format!("is damaged ({e})")))
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => PatrolFile::default(),
-            Err(e) => set_aside(format!("cannot be read ({e})")),
+        // Only an index read whole tells which JPEGs are orphans.
+        let (mut inner, intact) = match crate::store::read_json_or_set_aside::<PatrolFile>(&dir.join("patrols.json")) {
+            Ok(f) => (f.unwrap_or_default(), true),
+            Err(_) => (PatrolFile::default(), false),
         };
         for p in &mut inner.patrols {
             if p.state != "idle" {

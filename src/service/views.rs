@@ -76,9 +76,10 @@ pub struct Presets {
     inner: Mutex<PresetFile>,
 }
 
-fn thumbnail_url(name: &str) -> String {
-    let enc: String = name
-        .bytes()
+/// `name` as one URL path segment: letters, digits, '-' and '_' as they are, every other
+/// byte percent-encoded.
+pub fn url_segment(name: &str) -> String {
+    name.bytes()
         .map(|b| {
             if b.is_ascii_alphanumeric() || b == b'-' || b == b'_' {
                 (b as char).to_string()
@@ -86,33 +87,19 @@ fn thumbnail_url(name: &str) -> String {
                 format!("%{b:02X}")
             }
         })
-        .collect();
-    format!("/api/v1/presets/{enc}/thumbnail.jpg")
+        .collect()
+}
+
+fn thumbnail_url(name: &str) -> String {
+    format!("/api/v1/presets/{}/thumbnail.jpg", url_segment(name))
 }
 
 impl Presets {
     /// Opens (or starts) the presets in `dir`.
     pub fn open(dir: &Path) -> Presets {
-        let file = dir.join("presets.json");
-        let inner = match std::fs::read(&file) {
-            Ok(bytes) => match serde_json::from_slice::<PresetFile>(&bytes) {
-                Ok(mut f) => {
-                    f.presets.iter_mut().for_each(|p| p.preset.thumbnail_url = thumbnail_url(&p.preset.name));
-                    f
-                }
-                Err(e) => {
-                    let aside = dir.join(format!("presets.json.damaged-{}", super::jobs::unix_now() as u64));
-                    tracing::error!(
-                        "{} is damaged ({e}); moved to {}, starting with no presets",
-                        file.display(),
-                        aside.display()
-                    );
-                    let _ = std::fs::rename(&file, &aside);
-                    PresetFile::default()
-                }
-            },
-            Err(_) => PresetFile::default(),
-        };
+        let mut inner: PresetFile =
+            crate::store::read_json_or_set_aside(&dir.join("presets.json")).ok().flatten().unwrap_or_default();
+        inner.presets.iter_mut().for_each(|p| p.preset.thumbnail_url = thumbnail_url(&p.preset.name));
         Presets { dir: dir.to_path_buf(), inner: Mutex::new(inner) }
     }
 

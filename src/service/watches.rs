@@ -153,16 +153,7 @@ pub struct Watches {
 
 impl Watches {
     pub fn open(dir: &Path, max: usize) -> Watches {
-        let file = dir.join("watches.json");
-        let inner = match std::fs::read(&file) {
-            Ok(b) => serde_json::from_slice(&b).unwrap_or_else(|e| {
-                let aside = dir.join(format!("watches.json.damaged-{}", super::jobs::unix_now() as u64));
-                tracing::error!("{} is damaged ({e}); moved to {}", file.display(), aside.display());
-                let _ = std::fs::rename(&file, &aside);
-                WatchFile::default()
-            }),
-            Err(_) => WatchFile::default(),
-        };
+        let inner = crate::store::read_json_or_set_aside(&dir.join("watches.json")).ok().flatten().unwrap_or_default();
         Watches { dir: dir.to_path_buf(), inner: Mutex::new(inner), max }
     }
 

@@ -34,7 +34,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use atomic::write_atomic;
+pub use atomic::{read_json_or_set_aside, write_atomic};
 
 /// Number of commanded joints in a sample (joints 1–4): the joints the controller drives.
 pub const N_U: usize = crate::arm::N_CONTROLLED;
