@@ -67,6 +67,8 @@ pub struct Config {
     pub room: crate::service::room::RoomConfig,
     /// Keeping the samples of normal use for continual learning (`service::live`).
     pub live: crate::service::live::LiveConfig,
+    /// Continual learning: guarded retraining on the live data (`service::retrain`).
+    pub retrain: crate::service::retrain::RetrainConfig,
     /// What the chat bots share (rate limit, home pose).
     pub chat: crate::integrations::chat::ChatConfig,
     /// Chat bots (each off unless its token, signing secret or public key is set).
@@ -456,6 +458,7 @@ impl Config {
         self.validate_service()?;
         self.room.validate().map_err(ConfigError::Invalid)?;
         self.live.validate().map_err(ConfigError::Invalid)?;
+        self.retrain.validate().map_err(ConfigError::Invalid)?;
         if let Some(d) = &self.live.dir {
             let dataset = self.model.dir.join("dataset");
             if d.starts_with(&dataset) || *d == self.model.dir {

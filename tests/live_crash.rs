@@ -26,6 +26,7 @@ fn sample(i: usize) -> LiveSample {
         },
         unix_t: t,
         near: Some(if (i / 200).is_multiple_of(2) { "E0-B0" } else { "E1-B0" }.into()),
+        period: (i / 200) as u64,
     }
 }
 

@@ -199,7 +199,21 @@ fn camera_renders_from_the_actual_pose_and_reports_visible_objects() {
 #[test]
 fn scenes_have_the_papers_states() {
     let (w, _) = world("basic", "E0", "B0");
-    assert_eq!(w.scene.env_names(), ["E0", "E1", "E2"]);
+    assert_eq!(w.scene.env_names(), ["E0", "E1", "E2", "E3"]);
+    // The paper's three are recorded at a first start; E3 (for `gaze eval drift`) is not.
+    assert_eq!(w.scene.bootstrap_env_names(), ["E0", "E1", "E2"]);
+    // E3 has every object where no other state has one.
+    let e3 = w.scene.env("E3").unwrap();
+    for e in ["E0", "E1", "E2"] {
+        let other = w.scene.env(e).unwrap();
+        for a in &e3.objects {
+            assert!(
+                other.objects.iter().all(|b| (a.center - b.center).norm() > 100.0),
+                "object {} in E3 vs {e}",
+                a.index
+            );
+        }
+    }
     // Every object moves one place along from E0 to E1.
     let e0 = w.scene.env("E0").unwrap();
     let e1 = w.scene.env("E1").unwrap();

@@ -88,6 +88,7 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::models))
         .routes(routes!(routes::activate))
         .routes(routes!(routes::rollback))
+        .routes(routes!(routes::retrain))
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::metrics))
         .routes(routes!(routes::sim_state, routes::set_sim_state))

@@ -493,7 +493,7 @@ pub async fn cancel_job(State(core): S, Path(id): Path<String>) -> Result<Respon
 pub async fn models(State(core): S) -> Json<ModelsResponse> {
     let v = core.brain.view();
     let versions = crate::service::models::versions(&core.cfg.model.dir, v.model.as_deref(), &v.models);
-    Json(ModelsResponse { active: v.model, models: v.models, versions })
+    Json(ModelsResponse { active: v.model, models: v.models, versions, retrain: core.retrain.status(&core) })
 }
 
 /// Makes a trained model the active one (p restarts at 0).
@@ -525,6 +525,19 @@ pub async fn rollback(State(core): S) -> Result<Json<ActivateResponse>, ApiError
         })?;
     crate::service::models::activate(&core, &name, "rollback (POST /models/rollback)").await?;
     Ok(Json(ActivateResponse { model: name }))
+}
+
+/// Starts a guarded retraining now: a candidate trained on the recorded and live trials,
+/// promoted only if it passes the gate (`GET /models` shows the decision; the job's result
+/// has the figures). Training never moves the arm.
+#[utoipa::path(post, path = "/models/retrain", tag = "training",
+    responses(
+        (status = 202, description = "Training the candidate: follow the job", body = RetrainAccepted),
+        (status = 409, description = "A training runs already", body = ErrorBody),
+    ))]
+pub async fn retrain(State(core): S) -> Result<Response, ApiError> {
+    let id = crate::service::retrain::start(&core, "asked (POST /models/retrain)".into())?;
+    Ok((StatusCode::ACCEPTED, Json(RetrainAccepted { job: id })).into_response())
 }
 
 /// Liveness and readiness in one: 200 whenever the daemon runs.

@@ -260,6 +260,14 @@ pub struct ModelsResponse {
     pub models: Vec<String>,
     /// Each model with what it was trained on and when and why it was made active.
     pub versions: Vec<crate::service::models::ModelVersion>,
+    /// Continual learning: whether a guarded retraining runs or waits, and the last decision.
+    pub retrain: crate::service::retrain::RetrainStatus,
+}
+
+/// `POST /models/retrain`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RetrainAccepted {
+    pub job: u64,
 }
 
 /// `POST /models/{name}/activate`.

@@ -205,7 +205,7 @@ pub struct LiveReport {
 
 /// The frames the camera published, with their ground truth, by capture time.
 #[derive(Default)]
-struct FrameLog {
+pub(super) struct FrameLog {
     frames: VecDeque<(f64, Arc<SimView>)>,
 }
 
@@ -216,18 +216,18 @@ impl FrameLog {
 }
 
 /// p after each PB event: (samples taken so far, p).
-type PbLog = Vec<(u64, Vec<f32>)>;
+pub(super) type PbLog = Vec<(u64, Vec<f32>)>;
 
 /// Whether `view` frames `target`: nearest to the line of sight, and at least `min_share`
 /// of the frame. Returns (framed, distance mm, nearest, share).
-fn judge(view: &SimView, target: &str, min_share: f32) -> (bool, f64, String, f32) {
+pub(super) fn judge(view: &SimView, target: &str, min_share: f32) -> (bool, f64, String, f32) {
     let nearest = view.sight_mm.iter().min_by(|a, b| a.1.total_cmp(&b.1)).map(|x| x.0.clone()).unwrap_or_default();
     let d = view.sight_mm.iter().find(|(n, _)| n == target).map(|x| x.1).unwrap_or(f64::INFINITY);
     let share = view.shares().into_iter().find(|(n, _)| n == target).map(|x| x.1).unwrap_or(0.0);
     (nearest == target && share >= min_share, d, nearest, share)
 }
 
-fn dist(a: &[f32], b: &[f32]) -> f64 {
+pub(super) fn dist(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>().sqrt()
 }
 
@@ -236,7 +236,7 @@ fn state_pk(core: &Core, state: &str) -> Option<Vec<f32>> {
     core.brain.view().trained.iter().find(|t| t.trial == state).map(|t| t.p.clone())
 }
 
-fn set_state(core: &Core, env: &str, body: &str) -> Result<()> {
+pub(super) fn set_state(core: &Core, env: &str, body: &str) -> Result<()> {
     let world = core.sim.as_ref().context("the live run needs the simulator")?;
     let state = core.cfg.sim.body_state(body)?;
     let mut w = world.lock().map_err(|_| anyhow::anyhow!("sim world poisoned"))?;
@@ -247,7 +247,7 @@ fn set_state(core: &Core, env: &str, body: &str) -> Result<()> {
 }
 
 /// The daemon's configuration for one seed.
-fn config(base: &Config, st: &LiveSettings, seed: u64, dir: &Path, state: &(String, String)) -> Config {
+pub(super) fn config(base: &Config, st: &LiveSettings, seed: u64, dir: &Path, state: &(String, String)) -> Config {
     let mut cfg = base.clone();
     cfg.arm.kind = crate::config::ArmKind::Sim;
     cfg.vlm.kind = crate::config::VlmKind::Oracle;
@@ -264,18 +264,18 @@ fn config(base: &Config, st: &LiveSettings, seed: u64, dir: &Path, state: &(Stri
 }
 
 /// The running daemon of one start, and the logs the script keeps of it.
-struct Running {
+pub(super) struct Running {
     service: Service,
-    core: Arc<Core>,
+    pub(super) core: Arc<Core>,
     frames: Arc<Mutex<FrameLog>>,
     pb: Arc<Mutex<PbLog>>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
 
 /// Samples taken in previous starts (the counter restarts with the service).
-struct SampleBase(u64);
+pub(super) struct SampleBase(pub(super) u64);
 
-fn start(cfg: &Config, pb_log: Arc<Mutex<PbLog>>, base: &Arc<Mutex<SampleBase>>) -> Result<Running> {
+pub(super) fn start(cfg: &Config, pb_log: Arc<Mutex<PbLog>>, base: &Arc<Mutex<SampleBase>>) -> Result<Running> {
     let parts = crate::service::build_parts_on(cfg, Arc::new(TokioClock::new()))?;
     let service = Service::start_with(cfg.clone(), parts, Timing::Virtual);
     let core = service.core();
@@ -321,7 +321,7 @@ fn start(cfg: &Config, pb_log: Arc<Mutex<PbLog>>, base: &Arc<Mutex<SampleBase>>)
 }
 
 impl Running {
-    async fn stop(self, base: &Arc<Mutex<SampleBase>>) {
+    pub(super) async fn stop(self, base: &Arc<Mutex<SampleBase>>) {
         base.lock().expect("sample base").0 += self.core.metrics.samples.load(std::sync::atomic::Ordering::Relaxed);
         let _ = self.pb;
         self.service.shutdown().await;
@@ -353,7 +353,7 @@ async fn ready(r: &Running, seed: u64, kind: &str, state: &str) -> Result<StartR
 }
 
 /// One look of the script.
-async fn look(
+pub(super) async fn look(
     r: &Running,
     st: &LiveSettings,
     seed: u64,

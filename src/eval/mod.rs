@@ -2,6 +2,7 @@
 //! (`gaze eval basic|advanced`).
 
 pub mod collect;
+pub mod drift;
 pub mod experiment;
 pub mod live;
 pub mod plot;
@@ -22,7 +23,8 @@ pub use run::run;
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
     /// `basic` (five objects, E0–E2 × B0/B1), `advanced` (the cluttered desk, E0–E9), or
-    /// `live` (the daemon itself through a script of sessions, `eval::live`).
+    /// `live` (the daemon itself through a script of sessions, `eval::live`), or `drift`
+    /// (rooms never trained on, and the daemon's continual learning, `eval::drift`).
     pub experiment: String,
     /// The reduced run for CI: 60 s trials, at most 150 epochs, 40 s online updates.
     #[arg(long)]
@@ -56,8 +58,11 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     if args.experiment == "live" {
         return live_cli(cfg, args);
     }
+    if args.experiment == "drift" {
+        return drift_cli(cfg, args);
+    }
     let Some(exp) = Experiment::by_name(&args.experiment) else {
-        bail!("unknown experiment {:?}: use basic, advanced or live", args.experiment);
+        bail!("unknown experiment {:?}: use basic, advanced, live or drift", args.experiment);
     };
     if let Some(spec) = &args.seeds {
         return seeds_cli(cfg, &exp, live::parse_seeds(spec)?, args);
@@ -136,6 +141,26 @@ fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
         eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
     })?;
     println!("{}", live::markdown(&report));
+    println!("wrote {} files to {}", report.files.len(), out.display());
+    fail_on(&report.checks)
+}
+
+fn drift_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
+    if args.jobs.is_some() {
+        bail!("--jobs is for basic and advanced with --seeds; `gaze eval drift` runs its seeds in turn");
+    }
+    let seeds = match &args.seeds {
+        Some(s) => live::parse_seeds(s)?,
+        None => vec![args.seed],
+    };
+    let mut st = if args.quick { drift::DriftSettings::quick(seeds) } else { drift::DriftSettings::full(seeds) };
+    st.threads = args.threads;
+    let out = args.out.unwrap_or_else(|| drift::default_out(args.quick));
+    let started = std::time::Instant::now();
+    let report = drift::run(cfg, &st, &out, |line| {
+        eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
+    })?;
+    println!("{}", drift::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
     fail_on(&report.checks)
 }

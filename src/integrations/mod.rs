@@ -72,6 +72,9 @@ pub const EVENT_NAMES: &[&str] = &[
     "patrol.snapshot",
     "patrol.finished",
     "live.keeping",
+    "model.retrain_started",
+    "model.promoted",
+    "model.rejected",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -88,6 +91,9 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::TrainingDone { .. } => "training.done",
         Event::TrainingFailed { .. } => "training.failed",
         Event::ModelActivated { .. } => "model.activated",
+        Event::RetrainStarted { .. } => "model.retrain_started",
+        Event::ModelPromoted { .. } => "model.promoted",
+        Event::CandidateRejected { .. } => "model.rejected",
         Event::PbReset { .. } => "pb.reset",
         Event::PbJumped { .. } => "pb.jumped",
         Event::RoomChanged { .. } => "room.changed",

@@ -1,6 +1,7 @@
 //! The first start: make sure a model is active. Activate the configured one, else the
-//! newest known one, else (with `model.train_on_start`) record trials and train one: in the
-//! simulator one trial per environment × body state of the scene, as the paper's basic
+//! one last made active (`activations.json`), else the newest known one, else (with
+//! `model.train_on_start`) record trials and train one: in the simulator one trial per
+//! environment × body state of the scene (its `bootstrap` ones), as the paper's basic
 //! experiment does; with real hardware, one trial in whatever condition the room is in.
 //! Progress goes to the log, the job table and the WebSocket like any trial or training.
 
@@ -119,7 +120,11 @@ async fn wait_job(core: &Core, id: u64) -> Result<(), ServiceError> {
 /// The conditions to record: (trial name, env, body); env and body only in the simulator.
 fn conditions(core: &Core) -> Vec<(String, Option<String>, Option<String>)> {
     let Some(world) = &core.sim else { return vec![("bootstrap-0".into(), None, None)] };
-    let envs = world.lock().map(|w| w.scene.env_names()).unwrap_or_default();
+    let envs = if core.cfg.sim.bootstrap_envs.is_empty() {
+        world.lock().map(|w| w.scene.bootstrap_env_names()).unwrap_or_default()
+    } else {
+        core.cfg.sim.bootstrap_envs.clone()
+    };
     let bodies: Vec<String> = core.cfg.sim.bodies.keys().cloned().collect();
     let mut out = vec![];
     for e in &envs {
@@ -161,9 +166,17 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             core.cfg.model.dir.display()
         );
     }
-    let pick = configured.filter(|n| view.models.contains(n)).or_else(|| view.models.last().cloned());
+    // Else the model last made active (a rollback or a promotion survives a restart), else
+    // the newest intact one.
+    let last_active = super::models::activations(&core.cfg.model.dir)
+        .into_iter()
+        .rev()
+        .map(|a| a.model)
+        .find(|m| view.models.contains(m));
+    let pick = configured.filter(|n| view.models.contains(n)).or(last_active).or_else(|| view.models.last().cloned());
     if let Some(name) = pick {
-        super::models::activate(&core, &name, "at start: the configured model, else the newest intact one").await?;
+        super::models::activate(&core, &name, "at start: the configured model, else the last active, else the newest")
+            .await?;
         estimate_p(&core).await;
         return Ok(Some(name));
     }

@@ -293,6 +293,72 @@ pub struct TrainOutcome {
     pub duration_s: f64,
 }
 
+/// A guarded retraining run (`service::retrain`): a candidate trained on every recorded
+/// trial and the live trials' earlier parts, then measured beside the active model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateRequest {
+    /// Name of the candidate model.
+    pub name: String,
+    /// The live store (`service::live`).
+    pub live_dir: std::path::PathBuf,
+    /// Share of every live trial, its last samples in time, held out for the gate.
+    pub holdout_fraction: f64,
+    /// Live trials with fewer samples are left out.
+    pub min_trial_samples: usize,
+    /// Epochs; the brain's default when unset.
+    pub epochs: Option<u32>,
+    /// Torch threads of the run.
+    pub threads: i32,
+}
+
+/// How well one model explains one held-out set (`spnpb::gate`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct HeldOutFit {
+    /// Ranking error of the predicted views (0: each view's own prediction is the most
+    /// like it; 0.5: chance), what the gate decides on.
+    pub rank_error: f64,
+    /// Mean squared error of the predicted image embedding, per sample.
+    pub mse: f64,
+    /// Share of the set's variance explained, 1 − SSE/SST.
+    pub explained: f64,
+    pub samples: usize,
+}
+
+impl HeldOutFit {
+    pub fn of(e: &crate::spnpb::gate::Errors) -> HeldOutFit {
+        HeldOutFit { rank_error: e.rank_error(), mse: e.mse(), explained: e.explained(), samples: e.n }
+    }
+}
+
+/// The figures the gate decides on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct GateFigures {
+    /// The model the candidate is measured against.
+    pub active: String,
+    /// On the live trials' held-out last parts: the active model (at the best of its trained
+    /// p_k and its online p) and the candidate (at the best of its p_k).
+    pub live_active: HeldOutFit,
+    pub live_candidate: HeldOutFit,
+    /// On the recorded trials' held-out last parts (`spnpb.train.val_fraction`), each at
+    /// its own trial's p_k.
+    pub recorded_active: HeldOutFit,
+    pub recorded_candidate: HeldOutFit,
+    /// The live trials trained on, and their samples trained on.
+    pub live_trials: Vec<String>,
+    pub live_trained: usize,
+}
+
+/// A candidate trained and measured; its checkpoint waits beside the models until it is
+/// adopted ([`Brain::adopt_candidate`]) or deleted ([`Brain::delete_model`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateOutcome {
+    pub train: TrainOutcome,
+    pub gate: GateFigures,
+}
+
+/// A candidate's run, prepared by [`Brain::prepare_candidate`], for a thread of its own.
+pub type CandidateRun = Box<dyn FnOnce(Progress<'_>) -> Result<CandidateOutcome, BrainError> + Send>;
+
 /// The operations the service needs from SPNPB, its PB updater, view controller and
 /// dataset store. Calls block (tch work, disk I/O); the service makes them only on the
 /// brain thread.
@@ -351,6 +417,19 @@ pub trait Brain: Send {
     /// e.g. a first-start trial shorter than asked, before it is recorded again.
     fn discard_trial(&mut self, name: &str, _reason: &str) -> Result<(), BrainError> {
         Err(BrainError::Unavailable(format!("this brain cannot discard trial '{name}'")))
+    }
+    /// Prepares a guarded retraining run ([`CandidateRequest`]); like
+    /// [`Brain::prepare_training`], the run goes on another thread.
+    fn prepare_candidate(&mut self, req: &CandidateRequest) -> Result<CandidateRun, BrainError> {
+        Err(BrainError::Unavailable(format!("this brain cannot train candidate '{}'", req.name)))
+    }
+    /// Makes a candidate a model that can be activated (its checkpoint moves into place).
+    fn adopt_candidate(&mut self, name: &str) -> Result<(), BrainError> {
+        Err(BrainError::Unavailable(format!("this brain cannot adopt candidate '{name}'")))
+    }
+    /// Deletes a model's checkpoint, or a candidate's; never the active model's.
+    fn delete_model(&mut self, name: &str) -> Result<(), BrainError> {
+        Err(BrainError::Unavailable(format!("this brain cannot delete model '{name}'")))
     }
     /// What was moved to quarantine (damaged trials and checkpoints), one line each.
     fn quarantined(&self) -> Vec<String> {
@@ -500,9 +579,52 @@ impl BrainHandle {
     async fn train_beside(
         &self,
         req: TrainRequest,
-        mut progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
+        progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
     ) -> Result<Result<TrainOutcome, BrainError>, BrainCallError> {
-        let run = match self.call(move |b| b.prepare_training(&req)).await? {
+        let trained = match self.run_beside(move |b| b.prepare_training(&req), progress).await? {
+            Ok(m) => m,
+            Err(e) => return Ok(Err(e)),
+        };
+        let m = trained.clone();
+        Ok(self.call(move |b| b.trained(&m)).await?.map(|()| trained))
+    }
+
+    /// Trains and measures a candidate ([`CandidateRequest`]) on a thread of its own, at
+    /// low priority; one training run at a time, like [`BrainHandle::train`].
+    pub async fn train_candidate(
+        &self,
+        req: CandidateRequest,
+        progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
+    ) -> Result<Result<CandidateOutcome, BrainError>, BrainCallError> {
+        if self.training.swap(true, Ordering::SeqCst) {
+            return Err(BrainCallError::Busy("a model is being trained already".into()));
+        }
+        let r = self
+            .run_beside(
+                move |b| {
+                    b.prepare_candidate(&req).map(|run| -> CandidateRun {
+                        Box::new(move |p: Progress<'_>| {
+                            lower_priority();
+                            run(p)
+                        })
+                    })
+                },
+                progress,
+            )
+            .await;
+        self.training.store(false, Ordering::SeqCst);
+        r
+    }
+
+    /// Prepares a run on the brain thread and runs it on a thread of its own.
+    async fn run_beside<T: Send + 'static>(
+        &self,
+        prepare: impl FnOnce(&mut dyn Brain) -> Result<Box<dyn FnOnce(Progress<'_>) -> Result<T, BrainError> + Send>, BrainError>
+            + Send
+            + 'static,
+        mut progress: impl FnMut(&TrainProgress) -> ControlFlow<()> + Send + 'static,
+    ) -> Result<Result<T, BrainError>, BrainCallError> {
+        let run = match self.call(prepare).await? {
             Ok(run) => run,
             Err(e) => return Ok(Err(e)),
         };
@@ -521,13 +643,10 @@ impl BrainHandle {
         if let Err(e) = spawned {
             return Ok(Err(BrainError::Unavailable(format!("cannot start a training thread: {e}"))));
         }
-        let trained = match self.timing.reply(rx).await {
-            Some(Ok(m)) => m,
-            Some(Err(e)) => return Ok(Err(e)),
-            None => return Ok(Err(BrainError::Failed("the training thread ended without an answer".into()))),
-        };
-        let m = trained.clone();
-        Ok(self.call(move |b| b.trained(&m)).await?.map(|()| trained))
+        Ok(match self.timing.reply(rx).await {
+            Some(r) => r,
+            None => Err(BrainError::Failed("the training thread ended without an answer".into())),
+        })
     }
 
     /// Whether a training run is going on.
@@ -543,5 +662,18 @@ impl BrainHandle {
     /// Subscribes to changes of the brain's state.
     pub fn watch(&self) -> watch::Receiver<BrainView> {
         self.view.clone()
+    }
+}
+
+/// Lowers the calling thread's scheduling priority (nice +10 on Linux), so that a
+/// background retraining gives way to looks.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority on the calling thread, no pointers.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, 10) != 0 {
+            tracing::debug!("could not lower the retraining thread's priority");
+        }
     }
 }

@@ -99,6 +99,27 @@ pub enum Event {
     ModelActivated {
         model: String,
     },
+    /// A guarded retraining began (`service::retrain`): `reason` says what set it off.
+    RetrainStarted {
+        job: u64,
+        model: String,
+        reason: String,
+    },
+    /// A retrained candidate passed the gate and became the active model.
+    ModelPromoted {
+        job: u64,
+        model: String,
+        replaced: String,
+        figures: super::brain::GateFigures,
+    },
+    /// A retrained candidate failed the gate (`reasons`) and was deleted; the active model
+    /// stays.
+    CandidateRejected {
+        job: u64,
+        model: String,
+        reasons: Vec<String>,
+        figures: super::brain::GateFigures,
+    },
     Quarantined {
         entry: String,
     },

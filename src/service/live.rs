@@ -4,7 +4,10 @@
 //!
 //! They go to a dataset store of their own, `<model.dir>/live/` (`live.dir`), one trial
 //! per contiguous period: a new "live" trial begins after `live.gap_s` without a sample,
-//! or when the room sensor's nearest trained state changes. Each trial is labelled `live`,
+//! or when the room is noticed as new (`room.novel`, [`LiveKeeper::new_period`]), so that
+//! a trial holds one room. (Not at every change of the room sensor's nearest trained
+//! state: in one room it moves between neighbouring states now and then, and a trial of a
+//! few samples teaches continual learning nothing.) Each trial is labelled `live`,
 //! `started=<RFC 3339 UTC>` and `near=<trained state>` (or `near=unknown`); sample times
 //! are Unix seconds. The recorded trials (`<model.dir>/dataset/`) are never touched, and a
 //! plain `POST /train` never trains on live data: the store is apart so that the disk
@@ -64,6 +67,11 @@ impl LiveConfig {
     }
 }
 
+/// The live store's folder: `live.dir`, else `<model.dir>/live`.
+pub fn live_dir(cfg: &crate::config::Config) -> PathBuf {
+    cfg.live.dir.clone().unwrap_or_else(|| cfg.model.dir.join("live"))
+}
+
 /// Samples waiting for the writer; one more is dropped.
 const CHANNEL: usize = 1024;
 /// The writer appends at most this often (one `fsync` per batch).
@@ -108,6 +116,8 @@ pub struct LiveSample {
     /// Unix seconds.
     pub unix_t: f64,
     pub near: Option<String>,
+    /// The room period ([`LiveKeeper::new_period`]): a new one begins a new trial.
+    pub period: u64,
 }
 
 /// The writing side: the live store, its current trial and the budget. Used by the
@@ -117,8 +127,8 @@ pub struct LiveWriter {
     store: Option<Store>,
     max_bytes: u64,
     gap_s: f64,
-    /// The trial being appended: name, near, Unix time of its last sample.
-    current: Option<(String, Option<String>, f64)>,
+    /// The trial being appended: name, room period, Unix time of its last sample.
+    current: Option<(String, u64, f64)>,
     pub removed: u64,
 }
 
@@ -175,7 +185,7 @@ impl LiveWriter {
         let mut run: Vec<Sample> = vec![];
         for s in batch {
             let continues =
-                self.current.as_ref().is_some_and(|(_, near, last)| *near == s.near && s.unix_t - *last <= self.gap_s);
+                self.current.as_ref().is_some_and(|(_, p, last)| *p == s.period && s.unix_t - *last <= self.gap_s);
             if !continues {
                 self.flush(&mut run, n_v)?;
                 self.begin(s, n_v)?;
@@ -209,7 +219,7 @@ impl LiveWriter {
         // to its last whole sample after a crash.
         store.create_complete_trial(&name, &labels)?;
         tracing::info!("live data: trial {name} begins (near {})", s.near.as_deref().unwrap_or("unknown"));
-        self.current = Some((name, s.near.clone(), s.unix_t));
+        self.current = Some((name, s.period, s.unix_t));
         Ok(())
     }
 
@@ -283,6 +293,11 @@ pub struct LiveKeeper {
     thread: Mutex<Option<std::thread::JoinHandle<()>>>,
     /// The ends of the joints the controller does not drive (θ5, θ6 of the samples).
     hold: [f64; 2],
+    /// The room period: bumped when the room is noticed as new.
+    period: AtomicU64,
+    /// Sample times: Unix seconds at the start plus the service's clock since (tokio's, so
+    /// that a run on the paused clock, `gaze eval`, has its gaps in simulated time).
+    t0: (f64, tokio::time::Instant),
 }
 
 impl std::fmt::Debug for LiveKeeper {
@@ -296,7 +311,7 @@ impl LiveKeeper {
     /// `<model.dir>/live.json`, else `live.keep`).
     pub fn start(cfg: &crate::config::Config) -> LiveKeeper {
         let lc = &cfg.live;
-        let dir = lc.dir.clone().unwrap_or_else(|| cfg.model.dir.join("live"));
+        let dir = live_dir(cfg);
         let switch_file = cfg.model.dir.join("live.json");
         let keep = std::fs::read(&switch_file)
             .ok()
@@ -326,11 +341,19 @@ impl LiveKeeper {
             dropped,
             thread: Mutex::new(Some(thread)),
             hold: cfg.arm.limits.hold,
+            period: AtomicU64::new(0),
+            t0: (super::jobs::unix_now(), tokio::time::Instant::now()),
         }
     }
 
     pub fn keeping(&self) -> bool {
         self.keep.load(Ordering::SeqCst)
+    }
+
+    /// The room was noticed as new: the next sample begins a new live trial, so that one
+    /// trial holds one room (what continual learning gives one p_k).
+    pub fn new_period(&self) {
+        self.period.fetch_add(1, Ordering::SeqCst);
     }
 
     /// Offers a sample of normal use (never blocks; dropped and counted when the writer is
@@ -340,14 +363,14 @@ impl LiveKeeper {
             return;
         }
         let sample = Sample {
-            t: super::jobs::unix_now(),
+            t: self.t0.0 + self.t0.1.elapsed().as_secs_f64(),
             u: s.u.map(|x| x as f32),
             joints: [s.theta[0], s.theta[1], s.theta[2], s.theta[3], self.hold[0], self.hold[1]].map(|x| x as f32),
             tau: s.tau.map(|x| x as f32),
             v: s.v.clone(),
             meta: None,
         };
-        let ls = LiveSample { unix_t: sample.t, sample, near };
+        let ls = LiveSample { unix_t: sample.t, sample, near, period: self.period.load(Ordering::SeqCst) };
         if let Some(tx) = self.tx.lock().expect("live channel").as_ref() {
             if let Err(TrySendError::Full(_)) = tx.try_send(ls) {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
@@ -452,6 +475,7 @@ mod tests {
     use super::*;
 
     fn s(t: f64, near: Option<&str>) -> LiveSample {
+        let period = u64::from(near == Some("E1-B0"));
         LiveSample {
             sample: Sample {
                 t,
@@ -463,16 +487,17 @@ mod tests {
             },
             unix_t: t,
             near: near.map(str::to_string),
+            period,
         }
     }
 
     #[test]
-    fn periods_and_nearest_states_make_trials_and_the_budget_deletes_the_oldest() {
+    fn periods_and_new_rooms_make_trials_and_the_budget_deletes_the_oldest() {
         let dir = tempfile::tempdir().unwrap();
         let live = dir.path().join("live");
         let mut w = LiveWriter::open(&live, 1 << 20, 60.0).unwrap();
         let t0 = 1_800_000_000.0;
-        // Two samples, a gap of 61 s, two more, then the room's nearest state changes.
+        // Two samples, a gap of 61 s, two more, then the room is noticed as new (a new period).
         w.keep(&[s(t0, Some("E0-B0")), s(t0 + 1.0, Some("E0-B0"))]).unwrap();
         w.keep(&[s(t0 + 62.0, Some("E0-B0")), s(t0 + 63.0, Some("E0-B0")), s(t0 + 64.0, Some("E1-B0"))]).unwrap();
         let (trials, samples, bytes) = w.status();

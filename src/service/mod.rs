@@ -20,6 +20,7 @@ pub mod metrics;
 pub mod models;
 pub mod motion;
 pub mod patrols;
+pub mod retrain;
 pub mod room;
 pub mod signals;
 pub mod spnpb_brain;
@@ -264,8 +265,10 @@ pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) ->
     };
     // tch's thread pool is process-wide; the brain is its main user.
     tch::set_num_threads(cfg.spnpb.threads);
-    let brain: Box<dyn Brain> =
-        Box::new(spnpb_brain::SpnpbBrain::open(&cfg.model.dir, vlm.dim(), cfg.spnpb.clone(), cfg.arm.limits.clone())?);
+    let brain: Box<dyn Brain> = Box::new(
+        spnpb_brain::SpnpbBrain::open(&cfg.model.dir, vlm.dim(), cfg.spnpb.clone(), cfg.arm.limits.clone())?
+            .with_live_dir(live::live_dir(cfg)),
+    );
     Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })
 }
 
@@ -341,6 +344,8 @@ pub struct Core {
     pub patrols: patrols::Patrols,
     /// The samples of normal use, kept (`live`).
     pub live: live::LiveKeeper,
+    /// Guarded retraining (`retrain`).
+    pub retrain: retrain::Retrainer,
 }
 
 impl Core {
@@ -476,6 +481,7 @@ impl Service {
             privacy,
             watches: watches::Watches::open(&watches_dir, max_watches),
             patrols,
+            retrain: retrain::Retrainer::default(),
             live,
         });
         let mut tasks = vec![
@@ -486,6 +492,7 @@ impl Service {
             tokio::spawn(views::park_if_private(core.clone())),
             tokio::spawn(watches::run(core.clone())),
             tokio::spawn(patrols::run(core.clone())),
+            tokio::spawn(retrain::run_policy(core.clone())),
             tokio::spawn(views::run_privacy_hours(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];

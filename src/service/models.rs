@@ -33,6 +33,9 @@ pub struct ModelCard {
     pub trials: Vec<String>,
     pub final_loss: f64,
     pub duration_s: f64,
+    /// A retraining candidate's gate: figures, decision and why (`service::retrain`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrain: Option<super::retrain::RetrainRecord>,
 }
 
 /// A model made active.
@@ -49,6 +52,8 @@ pub struct Activation {
 pub struct ModelVersion {
     pub name: String,
     pub active: bool,
+    /// Whether its checkpoint exists (it can be activated).
+    pub available: bool,
     /// Its card (absent for checkpoints trained elsewhere, e.g. by `gaze train`).
     pub card: Option<ModelCard>,
     /// When it was made active, newest first.
@@ -65,14 +70,23 @@ fn activations_path(dir: &Path) -> PathBuf {
 
 /// Writes the card of a model that was just trained.
 pub fn write_card(dir: &Path, m: &TrainOutcome) {
-    let card = ModelCard {
-        name: m.name.clone(),
-        trained_at: super::jobs::unix_now(),
-        trials: m.trials.clone(),
-        final_loss: m.final_loss,
-        duration_s: m.duration_s,
-    };
-    let bytes = serde_json::to_vec_pretty(&card).expect("serializes");
+    save_card(
+        dir,
+        &ModelCard {
+            name: m.name.clone(),
+            trained_at: super::jobs::unix_now(),
+            trials: m.trials.clone(),
+            final_loss: m.final_loss,
+            duration_s: m.duration_s,
+            retrain: None,
+        },
+    );
+}
+
+/// Writes (or replaces) a model's card.
+pub fn save_card(dir: &Path, card: &ModelCard) {
+    let m = card;
+    let bytes = serde_json::to_vec_pretty(card).expect("serializes");
     if let Err(e) = crate::store::write_atomic(&card_path(dir, &m.name), &bytes) {
         tracing::warn!("model {}: its card was not written: {e}", m.name);
     }
@@ -141,16 +155,44 @@ pub fn previous(dir: &Path, active: Option<&str>, known: &[String]) -> Option<St
         .map(|x| x.model.clone())
 }
 
-/// Every model, with its card and activations.
+/// Every model, with its card and activations; then the retraining candidates that are
+/// no model any more (rejected by the gate, or retired by `retrain.keep_versions`), whose
+/// cards stay as the record of what was tried (`available` false).
 pub fn versions(dir: &Path, active: Option<&str>, known: &[String]) -> Vec<ModelVersion> {
     let a = activations(dir);
-    known
+    let mut out: Vec<ModelVersion> = known
         .iter()
         .map(|n| ModelVersion {
             name: n.clone(),
             active: Some(n.as_str()) == active,
+            available: true,
             card: card(dir, n),
             activations: a.iter().rev().filter(|x| &x.model == n).cloned().collect(),
+        })
+        .collect();
+    let mut gone: Vec<ModelCard> =
+        cards(dir).into_iter().filter(|c| c.retrain.is_some() && !known.contains(&c.name)).collect();
+    gone.sort_by(|x, y| x.trained_at.total_cmp(&y.trained_at));
+    out.extend(gone.into_iter().map(|c| ModelVersion {
+        name: c.name.clone(),
+        active: false,
+        available: false,
+        activations: a.iter().rev().filter(|x| x.model == c.name).cloned().collect(),
+        card: Some(c),
+    }));
+    out
+}
+
+/// Every card in `dir`.
+pub fn cards(dir: &Path) -> Vec<ModelCard> {
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let f = e.file_name().to_str()?.to_string();
+            let name = f.strip_suffix(".model.json")?;
+            card(dir, name)
         })
         .collect()
 }

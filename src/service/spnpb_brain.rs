@@ -18,8 +18,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::brain::{
-    Brain, BrainError, CollectedSample, Confirmation, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings,
-    TrainOutcome, TrainProgress, TrainRequest, TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
+    Brain, BrainError, CandidateOutcome, CandidateRequest, CandidateRun, CollectedSample, Confirmation, GateFigures,
+    HeldOutFit, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, TrainOutcome, TrainProgress, TrainRequest,
+    TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::config::SpnpbConfig;
@@ -56,6 +57,8 @@ pub struct SpnpbBrain {
     fit: (Option<f64>, Option<(String, f64)>),
     /// The active model's novelty threshold.
     novelty: Option<super::brain::Novelty>,
+    /// The live store (`service::live`), where a retrained model's live trials are.
+    live_dir: Option<PathBuf>,
 }
 
 /// How often (sample time, s) a changed p is written to disk at most; a jump to a
@@ -140,6 +143,15 @@ impl SpnpbBrain {
         for p in quarantine::remove_atomic_temps(dir) {
             tracing::info!("removed {}, left by an interrupted write", p.display());
         }
+        // A candidate the gate had not decided on when the daemon stopped is not kept.
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            if e.path().extension().is_some_and(|x| x == "candidate") {
+                match std::fs::remove_file(e.path()) {
+                    Ok(()) => tracing::info!("removed {}, a retraining candidate left undecided", e.path().display()),
+                    Err(err) => tracing::warn!("cannot remove {}: {err}", e.path().display()),
+                }
+            }
+        }
         let (store, report) = Store::open_or_create(dir.join("dataset"), n_v).map_err(store_err)?;
         if store.n_v() != n_v {
             return Err(BrainError::Unavailable(format!(
@@ -198,6 +210,7 @@ impl SpnpbBrain {
             persisted_t: f64::NEG_INFINITY,
             dirty: false,
             p_source: "default".into(),
+            live_dir: None,
             calibration: None,
             fit: (None, None),
             novelty: None,
@@ -267,6 +280,18 @@ impl SpnpbBrain {
         self.dir.join(format!("{name}.safetensors"))
     }
 
+    /// Where a candidate's checkpoint waits for the gate: not a `.safetensors`, so that
+    /// nothing lists or activates it before it is adopted.
+    fn candidate_path(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.candidate"))
+    }
+
+    /// Tells the brain where the live store is (a retrained model's live trials).
+    pub fn with_live_dir(mut self, dir: PathBuf) -> SpnpbBrain {
+        self.live_dir = Some(dir);
+        self
+    }
+
     /// Closes the recording after a failed write: the trial is moved aside (it lacks
     /// samples), listed no more, and `finish_trial` reports `why`.
     fn abort_recording(&mut self, name: &str, why: String) {
@@ -287,6 +312,7 @@ impl SpnpbBrain {
 /// of `Novelty::WINDOW`, scored at the trial's p_k.
 fn calibrate_novelty(
     store: &Store,
+    live: Option<&Store>,
     model: &Spnpb,
     pb: &spnpb::PbConfig,
     val_fraction: f64,
@@ -295,7 +321,9 @@ fn calibrate_novelty(
     let table = model.pb_table();
     let mut values = vec![];
     for (name, pk) in table.names.iter().zip(&table.values) {
-        let Some(t) = store.trial(name).filter(|_| !pk.is_empty()) else { continue };
+        let Some(t) = store.trial(name).or_else(|| live.and_then(|l| l.trial(name))).filter(|_| !pk.is_empty()) else {
+            continue;
+        };
         let n = t.samples.len();
         // As training splits: the last floor(n·val_fraction) samples in time.
         if n == 0 {
@@ -310,6 +338,94 @@ fn calibrate_novelty(
         }
     }
     super::brain::Novelty::of(&values, pb.n_max)
+}
+
+/// The training data of a candidate: every recorded trial, then each live trial of at
+/// least `min_samples` samples without its last `holdout` share in time; and those held-out
+/// parts, by trial.
+fn split_live(
+    live: &Store,
+    recorded: &store::Dataset,
+    holdout: f64,
+    min_samples: usize,
+) -> Result<(store::Dataset, Vec<(String, Vec<store::Sample>)>), BrainError> {
+    if live.n_v() != recorded.n_v {
+        return Err(BrainError::Invalid(format!(
+            "the live data holds {}-d embeddings, the recorded trials {}-d ones",
+            live.n_v(),
+            recorded.n_v
+        )));
+    }
+    let mut data = recorded.clone();
+    let mut held = Vec::new();
+    for t in live.trials() {
+        if t.samples.len() < min_samples.max(2) {
+            continue;
+        }
+        if data.trials.iter().any(|r| r.name == t.name) {
+            return Err(BrainError::Invalid(format!("live trial {} has a recorded trial's name", t.name)));
+        }
+        let mut samples = t.samples.clone();
+        samples.sort_by(|a, b| a.t.total_cmp(&b.t));
+        let n_held = ((samples.len() as f64 * holdout).ceil() as usize).clamp(1, samples.len() - 1);
+        let rest = samples.split_off(samples.len() - n_held);
+        data.trials.push(store::Trial { name: t.name.clone(), labels: t.labels.clone(), samples });
+        held.push((t.name.clone(), rest));
+    }
+    if held.is_empty() {
+        return Err(BrainError::Invalid(format!(
+            "no live trial holds {min_samples} samples or more yet; nothing new to learn from"
+        )));
+    }
+    Ok((data, held))
+}
+
+/// The gate's figures ([`GateFigures`]; the live lists are filled by the caller).
+fn gate_figures(
+    current: &Spnpb,
+    current_name: &str,
+    online_p: &[f32],
+    candidate: &Spnpb,
+    recorded: &store::Dataset,
+    held: &[(String, Vec<store::Sample>)],
+    val_fraction: f64,
+) -> Result<GateFigures, SpnpbError> {
+    use spnpb::gate::{best_errors, trained_ps, Errors};
+    let mut current_ps = trained_ps(current);
+    current_ps.push(("online".into(), online_p.to_vec()));
+    let candidate_ps = trained_ps(candidate);
+    let (mut la, mut lc) = (Errors::default(), Errors::default());
+    for (_, h) in held {
+        la.add(best_errors(current, h, &current_ps)?.1);
+        lc.add(best_errors(candidate, h, &candidate_ps)?.1);
+    }
+    let (mut ra, mut rc) = (Errors::default(), Errors::default());
+    let own = |m: &Spnpb, name: &str, all: &[(String, Vec<f32>)]| -> Vec<(String, Vec<f32>)> {
+        match m.pb_table().get(name) {
+            Some(p) => vec![(name.to_string(), p.to_vec())],
+            None => all.to_vec(),
+        }
+    };
+    let current_trained = trained_ps(current);
+    for t in &recorded.trials {
+        let n = t.samples.len();
+        let k = ((n as f64 * val_fraction).floor() as usize).min(n);
+        if k == 0 {
+            continue;
+        }
+        let h = &t.samples[n - k..];
+        ra.add(best_errors(current, h, &own(current, &t.name, &current_trained))?.1);
+        rc.add(best_errors(candidate, h, &own(candidate, &t.name, &candidate_ps))?.1);
+    }
+    Ok(GateFigures {
+        active: current_name.to_string(),
+        live_active: HeldOutFit::of(&la),
+        live_candidate: HeldOutFit::of(&lc),
+        recorded_active: HeldOutFit::of(&ra),
+        recorded_candidate: HeldOutFit::of(&rc),
+        live_trials: vec![],
+        live_trained: 0,
+    })
 }
 
 fn storage_detail(e: &StoreError, dir: &Path) -> String {
@@ -385,7 +501,14 @@ impl Brain for SpnpbBrain {
         if let Err(e) = brain.look(&probe) {
             tracing::debug!("warming up the view controller: {e}");
         }
-        self.novelty = calibrate_novelty(&self.store, brain.model(), &self.cfg.pb, self.cfg.train.val_fraction);
+        let live = self.live_dir.as_ref().filter(|d| d.join("store.json").exists()).and_then(|d| Store::open(d).ok());
+        self.novelty = calibrate_novelty(
+            &self.store,
+            live.as_ref().map(|l| &l.0),
+            brain.model(),
+            &self.cfg.pb,
+            self.cfg.train.val_fraction,
+        );
         match &self.novelty {
             Some(n) => tracing::info!(
                 "model {name}: the room counts as new above a mean NLL of {:.3} (held-out windows: {:.3} ± {:.3}, {})",
@@ -711,6 +834,98 @@ impl Brain for SpnpbBrain {
             trained.model.save(&path).map_err(model_err)?;
             Ok(TrainOutcome { name, trials, final_loss, duration_s: trained.elapsed.as_secs_f64() })
         }))
+    }
+
+    fn prepare_candidate(&mut self, req: &CandidateRequest) -> Result<CandidateRun, BrainError> {
+        if !valid_model_name(&req.name) || self.checkpoint(&req.name).exists() {
+            return Err(BrainError::Invalid(format!("candidate name '{}' is not free", req.name)));
+        }
+        let (active, b) = self.active.as_ref().ok_or(BrainError::NoModel)?;
+        let (active, online_p) = (active.clone(), b.p());
+        let active_path = self.checkpoint(&active);
+        let names: Vec<&str> = self.trials.iter().filter(|t| !t.recording).map(|t| t.name.as_str()).collect();
+        let recorded = self.store.select(&names).map_err(store_err)?;
+        let mut cfg = self.cfg.train.clone();
+        if let Some(e) = req.epochs {
+            cfg.max_epochs = e as usize;
+        }
+        let (req, path) = (req.clone(), self.candidate_path(&req.name));
+        Ok(Box::new(move |progress: super::brain::Progress<'_>| {
+            tch::set_num_threads(req.threads.max(1));
+            let (live, _) = Store::open(&req.live_dir)
+                .map_err(|e| BrainError::Invalid(format!("no live data to learn from ({e})")))?;
+            let (mut data, held) = split_live(&live, &recorded, req.holdout_fraction, req.min_trial_samples)?;
+            let live_trials: Vec<String> = held.iter().map(|(n, _)| n.clone()).collect();
+            let live_trained: usize = data.trials[recorded.trials.len()..].iter().map(|t| t.samples.len()).sum();
+            data.n_v = recorded.n_v;
+            let epochs = cfg.max_epochs as u32;
+            let mut cancelled = false;
+            let trained = spnpb::train(&data, &cfg, |r: spnpb::EpochReport| {
+                if cancelled {
+                    return;
+                }
+                let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
+                if progress(&p).is_break() {
+                    cancelled = true;
+                }
+            })
+            .map_err(model_err)?;
+            if cancelled {
+                return Err(BrainError::Cancelled);
+            }
+            let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
+            let candidate = trained.model;
+            let current = Spnpb::load(&active_path).map_err(model_err)?;
+            let gate = gate_figures(&current, &active, &online_p, &candidate, &recorded, &held, cfg.val_fraction)
+                .map_err(model_err)?;
+            candidate.save(&path).map_err(model_err)?;
+            let trials = data.trials.iter().map(|t| t.name.clone()).collect();
+            Ok(CandidateOutcome {
+                train: TrainOutcome {
+                    name: req.name.clone(),
+                    trials,
+                    final_loss,
+                    duration_s: trained.elapsed.as_secs_f64(),
+                },
+                gate: GateFigures { live_trials, live_trained, ..gate },
+            })
+        }))
+    }
+
+    fn adopt_candidate(&mut self, name: &str) -> Result<(), BrainError> {
+        let from = self.candidate_path(name);
+        if !valid_model_name(name) || !from.exists() {
+            return Err(BrainError::UnknownModel { name: name.into(), known: self.models.join(", ") });
+        }
+        let to = self.checkpoint(name);
+        std::fs::rename(&from, &to)
+            .and_then(|()| std::fs::File::open(&self.dir)?.sync_all())
+            .map_err(|e| BrainError::Storage(format!("adopting candidate {name}: {e}")))?;
+        self.models = list_models(&self.dir);
+        Ok(())
+    }
+
+    fn delete_model(&mut self, name: &str) -> Result<(), BrainError> {
+        if !valid_model_name(name) {
+            return Err(BrainError::UnknownModel { name: name.into(), known: self.models.join(", ") });
+        }
+        if self.model_name().as_deref() == Some(name) {
+            return Err(BrainError::Invalid(format!("model '{name}' is active; activate another one first")));
+        }
+        let mut removed = false;
+        for p in [self.candidate_path(name), self.checkpoint(name), self.pb_file(name)] {
+            match std::fs::remove_file(&p) {
+                Ok(()) => removed = true,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(BrainError::Storage(format!("deleting {}: {e}", p.display()))),
+            }
+        }
+        self.models = list_models(&self.dir);
+        if removed {
+            Ok(())
+        } else {
+            Err(BrainError::UnknownModel { name: name.into(), known: self.models.join(", ") })
+        }
     }
 
     fn trained(&mut self, _model: &TrainOutcome) -> Result<(), BrainError> {

@@ -68,6 +68,9 @@ pub struct SimConfig {
     pub seed: u64,
     /// Joint angles the arm starts at, degrees.
     pub start_angles: [f64; 6],
+    /// Environment states the first start's bootstrap records; empty (the default): every
+    /// state of the scene but those marked `bootstrap = false`.
+    pub bootstrap_envs: Vec<String>,
 }
 
 impl Default for SimConfig {
@@ -84,6 +87,7 @@ impl Default for SimConfig {
             camera: Intrinsics::default(),
             seed: 1,
             start_angles: [0.0; 6],
+            bootstrap_envs: vec![],
         }
     }
 }

@@ -160,6 +160,14 @@ pub struct EnvSpec {
     /// Free-form description ("Human/Bright, morning").
     #[serde(default)]
     pub description: String,
+    /// Whether the first start's bootstrap records this state (default true); false for a
+    /// state kept for experiments of rooms never trained on (`gaze eval drift`).
+    #[serde(default = "yes")]
+    pub bootstrap: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn one() -> f32 {
@@ -318,6 +326,11 @@ impl Scene {
     /// Names of the environment states, sorted.
     pub fn env_names(&self) -> Vec<String> {
         self.spec.envs.keys().cloned().collect()
+    }
+
+    /// The environment states the bootstrap records (`bootstrap`, true unless set false).
+    pub fn bootstrap_env_names(&self) -> Vec<String> {
+        self.spec.envs.iter().filter(|(_, e)| e.bootstrap).map(|(k, _)| k.clone()).collect()
     }
 
     /// Resolves an environment state.

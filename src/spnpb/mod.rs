@@ -19,6 +19,7 @@ mod checkpoint;
 mod cli;
 mod control;
 mod fast;
+pub mod gate;
 pub(crate) mod net;
 mod online;
 mod pb;

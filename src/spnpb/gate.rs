@@ -1,0 +1,210 @@
+//! How well a model explains samples it was not trained on: the figures continual
+//! learning's gate compares (`service::retrain`).
+//!
+//! Only the image embedding counts (what view control uses; the torques follow from the
+//! joint angles whatever the room). Two figures:
+//! - the **ranking error**: for each sample i, the share of the other samples j whose
+//!   predicted view v̂_j is more like the view v_i actually seen (cosine) than v̂_i, the
+//!   prediction at i's own joints. 0: the model knows what is seen where; 0.5: chance.
+//!   Only the most distinctive third of the views are ranked (farthest from the set's mean
+//!   view: the ones that show an object rather than the wall or the desk, which look
+//!   alike from many poses and rank near chance for any model).
+//!   This is what view control needs — choosing the joints whose predicted view matches —
+//!   and it is not drowned by what no model predicts (the SPNPB's held-out squared error
+//!   is about the samples' own variance: most of an embedding's variation between nearby
+//!   poses is not predictable from the joints, the objects' directions are);
+//! - the squared error of v̂, in the embedding's own units, summed over its dimensions
+//!   (reported; comparable between models with different normalizations).
+
+use super::{Spnpb, SpnpbError};
+use crate::store::Sample;
+
+/// Squared errors of the predicted mean v̂ over a set of samples.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Errors {
+    /// Σ over samples and dimensions of (v − v̂)².
+    pub sse: f64,
+    /// Σ over samples and dimensions of (v − v̄)², v̄ the samples' own mean.
+    pub sst: f64,
+    pub n: usize,
+    /// Σ over ranked samples of their ranking error, and how many were ranked.
+    pub rank_sum: f64,
+    pub ranked: usize,
+}
+
+impl Errors {
+    /// Mean squared error per sample (summed over dimensions).
+    pub fn mse(&self) -> f64 {
+        if self.n == 0 {
+            f64::NAN
+        } else {
+            self.sse / self.n as f64
+        }
+    }
+
+    /// Share of the samples' variance the predictions explain, 1 − SSE/SST.
+    pub fn explained(&self) -> f64 {
+        if self.n == 0 || self.sst <= 0.0 {
+            f64::NAN
+        } else {
+            1.0 - self.sse / self.sst
+        }
+    }
+
+    /// Mean ranking error (0 best, 0.5 chance).
+    pub fn rank_error(&self) -> f64 {
+        if self.ranked == 0 {
+            f64::NAN
+        } else {
+            self.rank_sum / self.ranked as f64
+        }
+    }
+
+    /// Both sets together (each set's SST about its own mean, its ranks among its own).
+    pub fn add(&mut self, o: Errors) {
+        self.sse += o.sse;
+        self.sst += o.sst;
+        self.n += o.n;
+        self.rank_sum += o.rank_sum;
+        self.ranked += o.ranked;
+    }
+}
+
+/// The errors of `model` at PB `p` on `samples`.
+pub fn errors_at(model: &Spnpb, samples: &[Sample], p: &[f32]) -> Result<Errors, SpnpbError> {
+    if samples.is_empty() {
+        return Ok(Errors::default());
+    }
+    let nv = model.n_v();
+    let mut mean = vec![0f64; nv];
+    for s in samples {
+        for (m, x) in mean.iter_mut().zip(&s.v) {
+            *m += f64::from(*x);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= samples.len() as f64);
+    let mut e = Errors { n: samples.len(), ..Default::default() };
+    let mut predicted: Vec<Vec<f32>> = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(512) {
+        let u: Vec<[f32; crate::store::N_U]> = chunk.iter().map(|s| s.u).collect();
+        for (s, pr) in chunk.iter().zip(model.predict(&u, p)?) {
+            for ((x, y), m) in s.v.iter().zip(&pr.v).zip(&mean) {
+                e.sse += f64::from(x - y).powi(2);
+                e.sst += (f64::from(*x) - m).powi(2);
+            }
+            predicted.push(pr.v);
+        }
+    }
+    let seen: Vec<&[f32]> = samples.iter().map(|s| s.v.as_slice()).collect();
+    let (sum, n) = ranking(&predicted, &seen);
+    e.rank_sum = sum;
+    e.ranked = n;
+    Ok(e)
+}
+
+/// Most samples ranked against each other (evenly spaced beyond: the cost is quadratic).
+const MAX_RANKED: usize = 400;
+
+/// The ranking errors of predictions `pred` against the views `seen` (see the module
+/// docs): their sum and how many samples were ranked (none below 3 samples).
+pub fn ranking(pred: &[Vec<f32>], seen: &[&[f32]]) -> (f64, usize) {
+    let n = pred.len().min(seen.len());
+    if n < 3 {
+        return (0.0, 0);
+    }
+    let pick: Vec<usize> =
+        if n > MAX_RANKED { (0..MAX_RANKED).map(|k| k * n / MAX_RANKED).collect() } else { (0..n).collect() };
+    let unit = |v: &[f32]| -> Vec<f32> {
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        v.iter().map(|x| x / norm).collect()
+    };
+    let p: Vec<Vec<f32>> = pick.iter().map(|&i| unit(&pred[i])).collect();
+    let s: Vec<Vec<f32>> = pick.iter().map(|&i| unit(seen[i])).collect();
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    let m = pick.len();
+    // The most distinctive third of the views (at least 3).
+    let dim = s[0].len();
+    let mean: Vec<f32> = (0..dim).map(|d| s.iter().map(|v| v[d]).sum::<f32>() / m as f32).collect();
+    let mut by_distance: Vec<(f32, usize)> =
+        (0..m).map(|i| (s[i].iter().zip(&mean).map(|(x, y)| (x - y).powi(2)).sum::<f32>(), i)).collect();
+    by_distance.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let ranked: Vec<usize> = by_distance.iter().take((m / 3).max(3)).map(|x| x.1).collect();
+    let mut sum = 0.0;
+    for &i in &ranked {
+        let own = dot(&p[i], &s[i]);
+        // Ties count half: a model that predicts one view everywhere ranks at chance.
+        let mut better = 0.0;
+        for j in (0..m).filter(|&j| j != i) {
+            let d = dot(&p[j], &s[i]);
+            better += if d > own {
+                1.0
+            } else if d == own {
+                0.5
+            } else {
+                0.0
+            };
+        }
+        sum += better / (m - 1) as f64;
+    }
+    (sum, ranked.len())
+}
+
+/// The lowest errors over the PB values `ps` (name, p): which one, and its errors. A model
+/// without PB is judged at its one p (empty).
+pub fn best_errors(
+    model: &Spnpb,
+    samples: &[Sample],
+    ps: &[(String, Vec<f32>)],
+) -> Result<(String, Errors), SpnpbError> {
+    if model.n_p() == 0 || ps.is_empty() {
+        return Ok(("none".into(), errors_at(model, samples, &[])?));
+    }
+    let mut best: Option<(String, Errors)> = None;
+    for (name, p) in ps {
+        let e = errors_at(model, samples, p)?;
+        if best.as_ref().is_none_or(|b| e.sse < b.1.sse) {
+            best = Some((name.clone(), e));
+        }
+    }
+    Ok(best.expect("at least one p"))
+}
+
+/// The model's trained p_k as (trial, p).
+pub fn trained_ps(model: &Spnpb) -> Vec<(String, Vec<f32>)> {
+    let t = model.pb_table();
+    t.names.iter().cloned().zip(t.values.iter().cloned()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranking_is_zero_for_a_model_that_knows_and_near_a_half_for_one_that_does_not() {
+        // Views that differ by direction: four concepts.
+        let views: Vec<Vec<f32>> = (0..4).map(|k| (0..4).map(|d| if d == k { 1.0 } else { 0.1 }).collect()).collect();
+        let seen: Vec<&[f32]> = views.iter().map(Vec::as_slice).collect();
+        assert_eq!(ranking(&views, &seen), (0.0, 3), "the three most distinctive (at least 3) ranked");
+        // Predictions of another room: every view predicted at the next sample's joints.
+        let shifted: Vec<Vec<f32>> = (0..4).map(|k| views[(k + 1) % 4].clone()).collect();
+        let (sum, n) = ranking(&shifted, &seen);
+        assert_eq!(n, 3);
+        assert!((sum / n as f64 - 1.0 / 3.0).abs() < 1e-9, "one better of three: {}", sum / n as f64);
+        // A constant prediction ranks at chance: ties count half.
+        let constant = vec![vec![0.5f32; 4]; 4];
+        assert_eq!(ranking(&constant, &seen), (1.5, 3));
+        assert_eq!(ranking(&views[..2], &seen[..2]), (0.0, 0), "too few to rank");
+    }
+
+    #[test]
+    fn errors_add_up_and_explained_is_one_minus_the_ratio() {
+        let mut a = Errors { sse: 1.0, sst: 4.0, n: 2, ..Default::default() };
+        assert_eq!(a.mse(), 0.5);
+        assert_eq!(a.explained(), 0.75);
+        a.add(Errors { sse: 3.0, sst: 4.0, n: 2, rank_sum: 1.0, ranked: 4 });
+        assert_eq!(a.rank_error(), 0.25);
+        assert_eq!(a.mse(), 1.0);
+        assert_eq!(a.explained(), 0.5);
+        assert!(Errors::default().mse().is_nan() && Errors::default().explained().is_nan());
+    }
+}
