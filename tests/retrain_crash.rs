@@ -46,7 +46,8 @@ async fn start(cfg: &Config) -> (Service, Arc<Core>) {
 
 fn say(line: &str) {
     let mut out = std::io::stdout();
-    writeln!(out, "{line}").unwrap();
+    // On a line of its own (libtest prints the test's name before its first output).
+    writeln!(out, "\n@@ {line}").unwrap();
     out.flush().unwrap();
 }
 
@@ -120,6 +121,11 @@ fn child(mode: &str, dir: &Path) -> std::process::Child {
         .unwrap()
 }
 
+/// The child's own lines (`say`).
+fn said(out: std::process::ChildStdout) -> impl Iterator<Item = String> {
+    BufReader::new(out).lines().map_while(Result::ok).filter_map(|l| l.strip_prefix("@@ ").map(str::to_string))
+}
+
 /// What must hold after a kill, whatever it interrupted.
 fn check_intact(models: &Path, round: &str) -> Vec<String> {
     let (_, report) = Store::open(models.join("dataset")).unwrap();
@@ -157,7 +163,7 @@ fn kill_9_while_retraining() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("models");
     let mut setup = child("setup", dir.path());
-    let lines: Vec<String> = BufReader::new(setup.stdout.take().unwrap()).lines().map(Result::unwrap).collect();
+    let lines: Vec<String> = said(setup.stdout.take().unwrap()).collect();
     assert!(setup.wait().unwrap().success() && lines.iter().any(|l| l.starts_with("ready")), "setup: {lines:?}");
     eprintln!("setup: {lines:?}");
     // Where each round is killed: a marker line, then a delay.
@@ -172,13 +178,12 @@ fn kill_9_while_retraining() {
     let mut hit = Vec::new();
     for (round, marker, delay_ms) in rounds {
         let mut c = child("loop", dir.path());
-        let mut out = BufReader::new(c.stdout.take().unwrap()).lines();
+        let mut out = said(c.stdout.take().unwrap());
         let deadline = Instant::now() + Duration::from_secs(600);
         let mut seen = Vec::new();
         let mut decisions = 0;
         loop {
             let Some(line) = out.next() else { panic!("{round}: the child ended: {seen:?}") };
-            let line = line.unwrap();
             decisions += usize::from(line.starts_with("decided"));
             let hit_marker = line.starts_with(marker);
             seen.push(line);
@@ -198,7 +203,7 @@ fn kill_9_while_retraining() {
     // A start after the last kill activates the model last recorded as active.
     let last = gaze::service::models::activations(&models).last().unwrap().model.clone();
     let mut c = child("loop", dir.path());
-    let first = BufReader::new(c.stdout.take().unwrap()).lines().next().unwrap().unwrap();
+    let first = said(c.stdout.take().unwrap()).next().unwrap();
     c.kill().unwrap();
     c.wait().unwrap();
     assert_eq!(first, format!("active {last}"));

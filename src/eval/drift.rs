@@ -265,8 +265,7 @@ async fn looks(
     sh: &Shared,
     out: &mut SeedOut,
     rng: &mut ChaCha8Rng,
-    state: &str,
-    when: &str,
+    (state, when): (&str, &str),
 ) -> Result<()> {
     let exp = Experiment::basic();
     let mut order: Vec<&Instruction> = exp.instructions.iter().collect();
@@ -368,7 +367,7 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
     // E0: trained, unchanged. Looks, an exploration (as an owner might ask for, and as
     // every phase has one), idle time in which the policy may run; if it did not, a forced
     // run. The gate must see nothing to gain.
-    looks(&running, &ls, st, &sh, &mut out, &mut rng, "E0", "before").await?;
+    looks(&running, &ls, st, &sh, &mut out, &mut rng, ("E0", "before")).await?;
     let n_events = sh.events.lock().expect("events").len();
     explore(&running, st.explore_s).await?;
     let (t, wall) = (tokio::time::Instant::now(), Instant::now());
@@ -393,7 +392,7 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
     };
     log(&format!("seed {seed}: E0 {} run: {}", d.kind, outcome(&d)));
     out.decisions.push(d);
-    looks(&running, &ls, st, &sh, &mut out, &mut rng, "E0", "after").await?;
+    looks(&running, &ls, st, &sh, &mut out, &mut rng, ("E0", "after")).await?;
     out.phases.push(summary(&out, seed, "E0", None));
 
     for state in ["E2", "E3"] {
@@ -404,7 +403,7 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
         let t_switch = sh.t();
         let n_events = sh.events.lock().expect("events").len();
         log(&format!("seed {seed}: the room switches to {state} (the daemon is not told)"));
-        looks(&running, &ls, st, &sh, &mut out, &mut rng, state, "before").await?;
+        looks(&running, &ls, st, &sh, &mut out, &mut rng, (state, "before")).await?;
         explore(&running, st.explore_s).await?;
         let (t, wall) = (tokio::time::Instant::now(), Instant::now());
         let decided = idle_until_decision(&running, &sh, &mut out, st.wait_s, n_events).await;
@@ -421,7 +420,7 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
         };
         log(&format!("seed {seed}: {state}: room.novel after {novel:?} s; {}", outcome(&d)));
         out.decisions.push(d);
-        looks(&running, &ls, st, &sh, &mut out, &mut rng, state, "after").await?;
+        looks(&running, &ls, st, &sh, &mut out, &mut rng, (state, "after")).await?;
         out.phases.push(summary(&out, seed, state, novel));
     }
 

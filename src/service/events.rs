@@ -110,7 +110,7 @@ pub enum Event {
         job: u64,
         model: String,
         replaced: String,
-        figures: super::brain::GateFigures,
+        figures: Box<super::brain::GateFigures>,
     },
     /// A retrained candidate failed the gate (`reasons`) and was deleted; the active model
     /// stays.
@@ -118,7 +118,7 @@ pub enum Event {
         job: u64,
         model: String,
         reasons: Vec<String>,
-        figures: super::brain::GateFigures,
+        figures: Box<super::brain::GateFigures>,
     },
     Quarantined {
         entry: String,

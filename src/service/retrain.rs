@@ -449,7 +449,7 @@ async fn run_job(core: &Arc<Core>, id: u64, reason: String) -> Result<RetrainRec
 async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRecord, ServiceError> {
     let cfg = &core.cfg.retrain;
     let name = candidate_name(core);
-    core.jobs.running(id, &format!("training candidate {name}"));
+    core.jobs.running(id, format!("training candidate {name}"));
     core.events.send(Event::RetrainStarted { job: id, model: name.clone(), reason: reason.to_string() });
     tracing::info!("retraining: candidate {name} ({reason})");
     let req = CandidateRequest {
@@ -524,7 +524,12 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
             }
         }
         tracing::info!("retraining: {name} promoted; {}", record.decision.join("; "));
-        core.events.send(Event::ModelPromoted { job: id, model: name.clone(), replaced, figures: out.gate.clone() });
+        core.events.send(Event::ModelPromoted {
+            job: id,
+            model: name.clone(),
+            replaced,
+            figures: Box::new(out.gate.clone()),
+        });
         retire_old(core).await;
     } else {
         let n = name.clone();
@@ -537,7 +542,7 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
             job: id,
             model: name.clone(),
             reasons: record.decision.iter().filter(|d| d.starts_with('✗')).cloned().collect(),
-            figures: out.gate.clone(),
+            figures: Box::new(out.gate.clone()),
         });
     }
     core.jobs.done(id, serde_json::to_value(&record).unwrap_or_default());

@@ -340,6 +340,9 @@ fn calibrate_novelty(
     super::brain::Novelty::of(&values, pb.n_max)
 }
 
+/// Held-out samples by live trial.
+type HeldOut = Vec<(String, Vec<store::Sample>)>;
+
 /// The training data of a candidate: every recorded trial, then each live trial of at
 /// least `min_samples` samples without its last `holdout` share in time; and those held-out
 /// parts, by trial.
@@ -348,7 +351,7 @@ fn split_live(
     recorded: &store::Dataset,
     holdout: f64,
     min_samples: usize,
-) -> Result<(store::Dataset, Vec<(String, Vec<store::Sample>)>), BrainError> {
+) -> Result<(store::Dataset, HeldOut), BrainError> {
     if live.n_v() != recorded.n_v {
         return Err(BrainError::Invalid(format!(
             "the live data holds {}-d embeddings, the recorded trials {}-d ones",

@@ -1,0 +1,45 @@
+//! `gaze eval drift --quick`, the CI-sized run of the continual-learning experiment: the
+//! binary, its exit status (it fails when a sanity check does not hold: nothing promoted
+//! in the unchanged room, the sabotaged candidate rejected, a new room learnt and its
+//! error lower after the promotion) and what its report holds.
+
+use std::process::Command;
+
+#[test]
+fn eval_drift_quick_learns_a_new_room_and_rejects_what_does_not_help() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("drift");
+    let run = Command::new(env!("CARGO_BIN_EXE_gaze"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["eval", "drift", "--quick", "--seed", "1", "--out"])
+        .arg(&out)
+        .env("OMP_WAIT_POLICY", "PASSIVE")
+        .output()
+        .expect("run gaze eval drift");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let tail = |s: &str| s.chars().rev().take(6000).collect::<Vec<_>>().into_iter().rev().collect::<String>();
+    assert!(
+        run.status.success(),
+        "gaze eval drift --quick failed\n--- stdout\n{stdout}\n--- stderr (end)\n{}",
+        tail(&stderr)
+    );
+    for f in ["results.json", "results.md", "familiarity.png"] {
+        let p = out.join(f);
+        assert!(p.metadata().map(|m| m.len() > 0).unwrap_or(false), "missing or empty: {}", p.display());
+    }
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+    let states: Vec<&str> = r["phases"].as_array().unwrap().iter().map(|p| p["state"].as_str().unwrap()).collect();
+    assert_eq!(states, ["E0", "E2", "E3"]);
+    let kinds: Vec<&str> = r["decisions"].as_array().unwrap().iter().map(|d| d["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds.last(), Some(&"sabotage"), "{kinds:?}");
+    // Every decision carries the gate's figures and its reasons.
+    for d in r["decisions"].as_array().unwrap() {
+        let rec = &d["record"];
+        assert!(rec["figures"]["live_candidate"]["rank_error"].is_number(), "{d}");
+        assert_eq!(rec["decision"].as_array().unwrap().len(), 4, "{d}");
+    }
+    let checks = r["checks"].as_array().unwrap();
+    assert_eq!(checks.len(), 4);
+    assert!(checks.iter().all(|c| c["passed"] == true), "{checks:?}");
+}
