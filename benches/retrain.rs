@@ -27,8 +27,12 @@ fn config(dir: &std::path::Path, envs: &[&str]) -> Config {
     cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
     cfg.sim.bodies.retain(|k, _| k == "B0");
     cfg.sim.bootstrap_envs = envs.iter().map(|e| e.to_string()).collect();
+    cfg.model.bootstrap_epochs = 60;
     cfg.retrain.enabled = false;
     cfg.retrain.min_holdout = 5;
+    // A retraining long enough for a dozen looks: all 400 epochs, no early stop.
+    cfg.retrain.epochs = Some(400);
+    cfg.spnpb.train.patience = 100_000;
     cfg
 }
 

@@ -142,6 +142,9 @@ function onEvent(e) {
     case "live_keeping":
       loadLive();
       break;
+    case "retrain_started": case "model_promoted": case "candidate_rejected":
+      loadModels();
+      break;
     case "look_done":
       setTimeout(loadLive, 1000);
       setOverlay({ instruction: page.instructions.get(e.id) || `look ${e.id}`, score: e.score, sigma: e.sigma, found: e.found });
@@ -435,6 +438,11 @@ async function loadModels() {
       m === v.active ? h("span", { class: "badge ok" }, "active")
         : h("button", { type: "button", class: "small", onclick: () => activate(m), "aria-label": `activate ${m}` }, "Activate"),
     )) : [h("li", { class: "muted" }, "No model yet.")]));
+    const r = v.retrain || {};
+    const last = r.last ? `last retraining: ${r.last.promoted ? "promoted" : "rejected"}` : "no retraining yet";
+    $("retrain").textContent = !r.enabled ? "Retraining is off."
+      : r.running ? "Retraining a candidate…"
+      : `${last}; ${r.new_samples} of ${r.min_new_samples} new samples${r.waiting_for ? ` (waiting: ${r.waiting_for})` : ""}`;
   } catch { /* banner or login */ }
 }
 

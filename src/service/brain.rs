@@ -346,6 +346,9 @@ pub struct GateFigures {
     /// The live trials trained on, and their samples trained on.
     pub live_trials: Vec<String>,
     pub live_trained: usize,
+    /// The candidate's trained p_k that explains the newest live trial's held-out part
+    /// best: the room as it is now, where p goes when the candidate is promoted.
+    pub room_now: Option<String>,
 }
 
 /// A candidate trained and measured; its checkpoint waits beside the models until it is

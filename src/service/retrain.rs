@@ -30,8 +30,8 @@
 //!
 //! A promoted candidate's checkpoint moves into place (`<name>.candidate` →
 //! `<name>.safetensors`, one rename) and is activated through `models::activate` (the
-//! activations record says why, with the figures); p is set to the p_k of the newest live
-//! trial. A rejected one is deleted. Either way its card (`<name>.model.json`) keeps the
+//! activations record says why, with the figures); p is set to the candidate's p_k that
+//! explains the newest live trial's held-out part best (`room_now`). A rejected one is deleted. Either way its card (`<name>.model.json`) keeps the
 //! figures, the decision and why, and an event says so (`model.promoted`,
 //! `model.rejected`). Of the promoted models, the newest `keep_versions` keep their
 //! checkpoints (never the active one or the one a rollback would go to); older ones are
@@ -516,8 +516,8 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
             out.gate.live_candidate.mse, out.gate.live_active.mse
         );
         super::models::activate(core, &name, &why).await?;
-        // The room now is the newest live trial's.
-        if let Some(newest) = out.gate.live_trials.last().cloned() {
+        // The room now: the p_k that explains the newest live trial's held-out part best.
+        if let Some(newest) = out.gate.room_now.clone() {
             let r = core.brain.call(move |b| b.reset_pb(&PbReset::Trial(newest))).await?;
             if let Err(e) = r {
                 tracing::warn!("retraining: p stays where activation put it: {e}");
@@ -593,6 +593,7 @@ mod tests {
             recorded_candidate: f(rc, 100),
             live_trials: vec!["live-1".into()],
             live_trained: 4 * n,
+            room_now: Some("live-1".into()),
         }
     }
 

@@ -398,9 +398,12 @@ fn gate_figures(
     current_ps.push(("online".into(), online_p.to_vec()));
     let candidate_ps = trained_ps(candidate);
     let (mut la, mut lc) = (Errors::default(), Errors::default());
+    let mut room_now = None;
     for (_, h) in held {
         la.add(best_errors(current, h, &current_ps)?.1);
-        lc.add(best_errors(candidate, h, &candidate_ps)?.1);
+        let (best, e) = best_errors(candidate, h, &candidate_ps)?;
+        lc.add(e);
+        room_now = Some(best);
     }
     let (mut ra, mut rc) = (Errors::default(), Errors::default());
     let own = |m: &Spnpb, name: &str, all: &[(String, Vec<f32>)]| -> Vec<(String, Vec<f32>)> {
@@ -428,6 +431,7 @@ fn gate_figures(
         recorded_candidate: HeldOutFit::of(&rc),
         live_trials: vec![],
         live_trained: 0,
+        room_now: room_now.filter(|n| candidate.pb_table().get(n).is_some()),
     })
 }
 

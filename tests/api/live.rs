@@ -47,3 +47,30 @@ fn looks_are_kept_as_live_data_until_switched_off_across_a_restart() {
     assert_eq!(live()["trials"].as_array().unwrap().len(), 2, "a restart begins a new period");
     app.stop().unwrap();
 }
+
+#[test]
+fn a_retraining_that_cannot_run_fails_its_job_clearly_and_changes_nothing() {
+    // The test double brain trains no candidates: the run fails, and says why.
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    let app = spawn_with(Options { cfg, ..Options::default() });
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
+    let before = app.get("/api/v1/models").json();
+    let r = app.post("/api/v1/models/retrain", &json!({}));
+    assert_eq!(r.status, 202, "{}", r.json());
+    let job = r.json()["job"].as_u64().unwrap();
+    app.wait_until("the retraining's job ends", Duration::from_secs(60), || {
+        app.get(&format!("/api/v1/jobs/{job}")).json()["status"] == "failed"
+    });
+    let j = app.get(&format!("/api/v1/jobs/{job}")).json();
+    let msg = j["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("cannot train candidate"), "the error says why: {j}");
+    let after = app.get("/api/v1/models").json();
+    assert_eq!(after["active"], before["active"]);
+    assert_eq!(after["models"], before["models"], "no model was added");
+    assert_eq!(after["retrain"]["running"], false);
+    assert_eq!(after["retrain"]["last_error"].as_str(), Some(msg), "{after}");
+    assert_eq!(after["retrain"]["enabled"], true);
+    app.stop().unwrap();
+}
