@@ -256,6 +256,7 @@ fn openapi_document_covers_every_route() {
         ("get", "/api/v1/patrols/{name}/snapshots"),
         ("get", "/api/v1/patrols/{name}/snapshots/{id}"),
         ("post", "/api/v1/models/rollback"),
+        ("post", "/api/v1/models/retrain"),
         ("get", "/api/v1/live"),
         ("post", "/api/v1/live"),
     ];
