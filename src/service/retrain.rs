@@ -512,8 +512,8 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
         let n = name.clone();
         core.brain.call(move |b| b.adopt_candidate(&n)).await??;
         let why = format!(
-            "retrained ({reason}): held-out live error {:.4} against {:.4}",
-            out.gate.live_candidate.mse, out.gate.live_active.mse
+            "retrained ({reason}): held-out live ranking error {:.3} against {:.3}",
+            out.gate.live_candidate.rank_error, out.gate.live_active.rank_error
         );
         super::models::activate(core, &name, &why).await?;
         // The room now: the p_k that explains the newest live trial's held-out part best.
