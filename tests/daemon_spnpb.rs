@@ -118,7 +118,7 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
     let r = http
         .post(&format!("{base}/api/v1/trials"))
         .header("content-type", "application/json")
-        .send_json(json!({"name": "live", "seconds": 12.0}))
+        .send_json(json!({"name": "live", "seconds": 20.0}))
         .unwrap();
     assert_eq!(r.status(), 202);
     let start = Instant::now();
