@@ -340,6 +340,32 @@ fn calibrate_novelty(
     super::brain::Novelty::of(&values, pb.n_max)
 }
 
+/// Trains on `data`, reporting every epoch to `progress` (whose `Break` cancels); the
+/// model and its final (held-out, else training) loss.
+fn train_reporting(
+    data: &store::Dataset,
+    cfg: &spnpb::TrainConfig,
+    progress: super::brain::Progress<'_>,
+) -> Result<(spnpb::TrainedModel, f64), BrainError> {
+    let epochs = cfg.max_epochs as u32;
+    let mut cancelled = false;
+    let trained = spnpb::train(data, cfg, |r: spnpb::EpochReport| {
+        if cancelled {
+            return;
+        }
+        let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
+        if progress(&p).is_break() {
+            cancelled = true;
+        }
+    })
+    .map_err(model_err)?;
+    if cancelled {
+        return Err(BrainError::Cancelled);
+    }
+    let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
+    Ok((trained, final_loss))
+}
+
 /// Held-out samples by live trial.
 type HeldOut = Vec<(String, Vec<store::Sample>)>;
 
@@ -508,7 +534,13 @@ impl Brain for SpnpbBrain {
         if let Err(e) = brain.look(&probe) {
             tracing::debug!("warming up the view controller: {e}");
         }
-        let live = self.live_dir.as_ref().filter(|d| d.join("store.json").exists()).and_then(|d| Store::open(d).ok());
+        // The live store (all of it is read) only for a model trained on live trials.
+        let needs_live = brain.model().pb_table().names.iter().any(|n| self.store.trial(n).is_none());
+        let live = self
+            .live_dir
+            .as_ref()
+            .filter(|d| needs_live && d.join("store.json").exists())
+            .and_then(|d| Store::open(d).ok());
         self.novelty = calibrate_novelty(
             &self.store,
             live.as_ref().map(|l| &l.0),
@@ -822,22 +854,7 @@ impl Brain for SpnpbBrain {
         Ok(Box::new(move |progress: super::brain::Progress<'_>| {
             // A new thread starts with libtorch's default thread count.
             tch::set_num_threads(threads);
-            let epochs = cfg.max_epochs as u32;
-            let mut cancelled = false;
-            let trained = spnpb::train(&data, &cfg, |r: spnpb::EpochReport| {
-                if cancelled {
-                    return;
-                }
-                let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
-                if progress(&p).is_break() {
-                    cancelled = true;
-                }
-            })
-            .map_err(model_err)?;
-            if cancelled {
-                return Err(BrainError::Cancelled);
-            }
-            let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
+            let (trained, final_loss) = train_reporting(&data, &cfg, progress)?;
             trained.model.save(&path).map_err(model_err)?;
             Ok(TrainOutcome { name, trials, final_loss, duration_s: trained.elapsed.as_secs_f64() })
         }))
@@ -865,22 +882,7 @@ impl Brain for SpnpbBrain {
             let live_trials: Vec<String> = held.iter().map(|(n, _)| n.clone()).collect();
             let live_trained: usize = data.trials[recorded.trials.len()..].iter().map(|t| t.samples.len()).sum();
             data.n_v = recorded.n_v;
-            let epochs = cfg.max_epochs as u32;
-            let mut cancelled = false;
-            let trained = spnpb::train(&data, &cfg, |r: spnpb::EpochReport| {
-                if cancelled {
-                    return;
-                }
-                let p = TrainProgress { epoch: r.epoch as u32, epochs, loss: r.val_loss.unwrap_or(r.train_loss) };
-                if progress(&p).is_break() {
-                    cancelled = true;
-                }
-            })
-            .map_err(model_err)?;
-            if cancelled {
-                return Err(BrainError::Cancelled);
-            }
-            let final_loss = trained.history.last().map(|h| h.val_loss.unwrap_or(h.train_loss)).unwrap_or(f64::NAN);
+            let (trained, final_loss) = train_reporting(&data, &cfg, progress)?;
             let candidate = trained.model;
             let current = Spnpb::load(&active_path).map_err(model_err)?;
             let gate = gate_figures(&current, &active, &online_p, &candidate, &recorded, &held, cfg.val_fraction)
