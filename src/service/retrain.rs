@@ -263,7 +263,7 @@ impl Retrainer {
             novel_pending: s.novel_at.is_some(),
             new_samples: now.saturating_sub(since(&s, core.cfg.retrain.when)),
             min_new_samples: core.cfg.retrain.min_new_samples,
-            waiting_for: s.waiting_for.clone(),
+            waiting_for: if s.running { None } else { s.waiting_for.clone() },
             last: s.last.clone(),
             last_error: s.last_error.clone(),
         }
@@ -337,6 +337,11 @@ pub async fn run_policy(core: Arc<Core>) {
             wait("live data is not kept (POST /api/v1/live)".into());
             continue;
         }
+        let exploring = explore && cfg.explore_s > 0.0;
+        if !exploring && new < cfg.min_new_samples {
+            wait(format!("{new} of {} new samples", cfg.min_new_samples));
+            continue;
+        }
         let idle_for = last_active.elapsed().as_secs_f64();
         if idle_for < cfg.idle_s {
             wait(format!("the arm was in use {idle_for:.0} s ago (retrain.idle_s {})", cfg.idle_s));
@@ -350,7 +355,7 @@ pub async fn run_policy(core: Arc<Core>) {
             wait("a training run or privacy mode".into());
             continue;
         }
-        if explore && cfg.explore_s > 0.0 {
+        if exploring {
             core.retrain.state.lock().expect("retrain state").explored = true;
             explore_new_room(&core, cfg.explore_s).await;
             last_active = Instant::now();
