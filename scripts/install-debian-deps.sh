@@ -11,9 +11,23 @@ set -euo pipefail
 # mosquitto_passwd for its password test); Home Assistant's own broker is the same program.
 packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver mosquitto)
 # `make test-aarch64` on an x86_64 machine: g++-aarch64-linux-gnu (the cross compiler,
-# linker and aarch64 C library) and qemu-user (runs its test binaries).
+# linker and aarch64 C library) and qemu-user 8 or newer (runs its test binaries). Debian
+# 12's own qemu-user 7.2 runs libtorch's aarch64 build into SIGSEGV at its first tensor
+# operation; 10.0 from bookworm-backports (Debian's build of trixie's qemu for Debian 12)
+# runs it, so on Debian 12 qemu-user comes from there.
+qemu_major() { qemu-aarch64 --version 2>/dev/null | sed -n 's/^qemu-aarch64 version \([0-9]*\).*/\1/p'; }
+backports_qemu=0
 if [[ ${1:-} == cross && $(uname -m) != aarch64 ]]; then
-  packages+=(g++-aarch64-linux-gnu qemu-user)
+  packages+=(g++-aarch64-linux-gnu)
+  major=$(qemu_major)
+  if [[ -z $major || $major -lt 8 ]]; then
+    codename=$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-}")
+    if [[ $codename == bookworm ]]; then
+      backports_qemu=1
+    else
+      packages+=(qemu-user)
+    fi
+  fi
 fi
 missing=()
 for p in "${packages[@]}"; do
@@ -34,13 +48,37 @@ if [[ ${#missing[@]} -gt 0 ]]; then
     missing=("${filtered[@]+"${filtered[@]}"}")
   fi
 fi
-if [[ ${#missing[@]} -eq 0 ]]; then
+if [[ ${#missing[@]} -eq 0 && $backports_qemu == 0 ]]; then
   exit 0
 fi
 if [[ $(id -u) -ne 0 ]]; then
-  echo "error: missing Debian packages: ${missing[*]} (run: sudo apt-get install ${missing[*]})" >&2
+  [[ ${#missing[@]} -gt 0 ]] &&
+    echo "error: missing Debian packages: ${missing[*]} (run: sudo apt-get install ${missing[*]})" >&2
+  [[ $backports_qemu == 1 ]] &&
+    echo "error: qemu-user 8 or newer is needed (qemu-aarch64 is ${major:-missing}); on Debian 12 as root: add bookworm-backports to apt's sources and run 'apt-get install -t bookworm-backports qemu-user', or run this script as root" >&2
   exit 1
 fi
-echo "installing Debian packages: ${missing[*]}"
+if [[ $backports_qemu == 1 ]]; then
+  list=/etc/apt/sources.list.d/gaze-bookworm-backports.sources
+  if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+    echo "adding bookworm-backports to apt's sources ($list) for qemu-user 10"
+    printf '%s\n' "Types: deb" "URIs: http://deb.debian.org/debian" "Suites: bookworm-backports" "Components: main" \
+      "Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg" >"$list"
+  fi
+fi
 apt-get update -qq
-DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+if [[ ${#missing[@]} -gt 0 ]]; then
+  echo "installing Debian packages: ${missing[*]}"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+fi
+if [[ $backports_qemu == 1 ]]; then
+  echo "installing qemu-user from bookworm-backports (qemu-aarch64 is ${major:-missing}; 8 or newer runs libtorch)"
+  # Without recommends: qemu-user-binfmt would register binfmt handlers, which the tests do
+  # not use (they name the runner); an older qemu-user-binfmt is replaced with it.
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends -t bookworm-backports qemu-user
+  major=$(qemu_major)
+  if [[ -z $major || $major -lt 8 ]]; then
+    echo "error: qemu-aarch64 is still ${major:-missing} after installing qemu-user from bookworm-backports" >&2
+    exit 1
+  fi
+fi

@@ -3,16 +3,17 @@
 # (Raspberry Pi 4/5, Jetson) with Debian's g++-aarch64-linux-gnu against the aarch64
 # libtorch, and runs a subset under qemu-user.
 #
-# What runs: the library's unit tests except those that call libtorch (kinematics, codec,
-# driver, store, camera, eval, simulator: 61 of 96), and tests/mycobot_codec.rs. What is
-# only built: the SPNPB and CLIP tests (`spnpb::`, `vlm::`, tests/spnpb_core.rs): under
-# Debian 12's qemu-user 7.2 libtorch dies with SIGSEGV at its first operation (its CPU
-# detection has read the x86 host's /proc/cpuinfo and sysfs, which qemu 7.2 passes through),
-# so they run on a real aarch64 machine only (`make test-aarch64` there runs them natively).
+# What runs: the library's unit tests (kinematics, codec, driver, store, camera, eval,
+# simulator, SPNPB, CLIP) and tests/mycobot_codec.rs; under qemu without the few SPNPB tests
+# that take minutes there (GAZE_AARCH64_SKIP below). qemu-user must be 8 or newer: Debian 12's
+# own 7.2 runs libtorch's aarch64 build into SIGSEGV at its first tensor operation, so
+# scripts/install-debian-deps.sh installs 10.0 from bookworm-backports. With an older qemu
+# the SPNPB and CLIP tests are built but skipped, and the script says so.
 #
 # Environment: LIBTORCH_AARCH64 (default: <repo>/.libtorch/libtorch-aarch64),
 #              GAZE_AARCH64_TESTS (cargo test targets, default "--lib --test mycobot_codec"),
-#              GAZE_AARCH64_SKIP (test name filters skipped under qemu, default "spnpb vlm").
+#              GAZE_AARCH64_SKIP (test name filters skipped under qemu; default: the slow
+#              tests below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 target=aarch64-unknown-linux-gnu
@@ -55,11 +56,27 @@ export QEMU_LD_PREFIX=$sysroot
 fi
 # Under emulation every thread is slow; one torch thread, as the unit tests assume.
 export OMP_NUM_THREADS=1
+# The emulated CPU: a Raspberry Pi 4's Cortex-A72 (Armv8.0, NEON, no SVE) unless QEMU_CPU says
+# otherwise, so the tests run on the smallest instruction set gaze is built for.
+[[ $native == 0 ]] && export QEMU_CPU=${QEMU_CPU:-cortex-a72}
 
 read -r -a tests <<<"${GAZE_AARCH64_TESTS:---lib --test mycobot_codec}"
+# Under qemu every libtorch kernel is emulated instruction by instruction: these four run
+# hundreds of PB updates or lane passes and take 2-20 minutes each there (3 s natively);
+# they run natively on an aarch64 machine.
+slow="spnpb::pb::tests::p_stays_within_the_bound spnpb::pb::tests::lanes_agree_with_one_lane"
+slow+=" spnpb::pb::tests::bf16_update_steps_like_the_f32_update spnpb::fast::tests::fused_lanes_are_close_to_the_reference"
 skip=()
 if [[ $native == 0 ]]; then
-  for f in ${GAZE_AARCH64_SKIP-spnpb vlm}; do skip+=(--skip "$f"); done
+  default_skip=$slow
+  major=$(qemu-aarch64 --version | sed -n 's/^qemu-aarch64 version \([0-9]*\).*/\1/p')
+  if [[ -z $major || $major -lt 8 ]]; then
+    echo "warning: qemu-aarch64 ${major:-of unknown version} runs libtorch into SIGSEGV (8 or newer needed:" \
+      "scripts/install-debian-deps.sh cross installs it); the SPNPB and CLIP tests are built but SKIPPED" >&2
+    default_skip="spnpb vlm"
+  fi
+  for f in ${GAZE_AARCH64_SKIP-$default_skip}; do skip+=(--skip "$f"); done
+  echo "test-aarch64: under $(qemu-aarch64 --version | head -1); skipped: ${GAZE_AARCH64_SKIP-$default_skip}"
 fi
 start=$(date +%s)
 cargo build --profile cross --target "$target" --lib --bins
