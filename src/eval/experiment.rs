@@ -20,6 +20,16 @@ impl State {
     }
 }
 
+/// A training trial's condition in the advanced experiment's two factors, as the paper names
+/// its periods (Human/None, Bright/Dark). Checked against the scene before every run (a
+/// trial is dark when its light level is below 0.5).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Condition {
+    pub trial: String,
+    pub person: bool,
+    pub dark: bool,
+}
+
 /// An instruction and the objects it refers to (the metric takes the nearest of them, so
 /// "Find the bottles." is right when the line of sight passes through either bottle).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -57,6 +67,10 @@ pub struct Experiment {
     /// The state and instructions of the contact sheet (SPNPB = PB+ST).
     pub sequence_state: State,
     pub sequence: Vec<Instruction>,
+    /// The training trials' conditions whose arrangement in the PB map the paper reports
+    /// (advanced: person × light); empty where the map is read by environment and body
+    /// (basic, whose trial names say both).
+    pub conditions: Vec<Condition>,
 }
 
 /// The five phrasings of the paper's ablation, with `O` for the object.
@@ -92,6 +106,7 @@ impl Experiment {
                 Instruction::new("Find the mug.", &["mug"]),
                 Instruction::new("Look at the bottle.", &["bottle"]),
             ],
+            conditions: Vec::new(),
         }
     }
 
@@ -120,6 +135,18 @@ impl Experiment {
             ablation: false,
             sequence_state: st("E8"),
             sequence: seven,
+            conditions: [
+                ("E0", true, false),
+                ("E1", false, false),
+                ("E2", true, false),
+                ("E3", true, false),
+                ("E4", false, false),
+                ("E5", false, false),
+                ("E6", true, true),
+                ("E7", false, true),
+            ]
+            .map(|(t, person, dark)| Condition { trial: t.into(), person, dark })
+            .into(),
         }
     }
 

@@ -265,6 +265,27 @@ fn check_experiment(cfg: &Config, exp: &Experiment) -> Result<()> {
             }
         }
     }
+    for c in &exp.conditions {
+        let state = exp
+            .train
+            .iter()
+            .find(|s| s.name == c.trial)
+            .with_context(|| format!("condition of {}: not a training trial", c.trial))?;
+        let r = room(cfg, exp, state, 0)?;
+        let w = r.world.lock().expect("sim world poisoned");
+        let env =
+            w.scene.spec.envs.get(&state.env).with_context(|| format!("{}: no environment {}", c.trial, state.env))?;
+        if env.person != c.person || (env.light < 0.5) != c.dark {
+            bail!(
+                "{}: the experiment expects {} / {}, the scene has person = {}, light = {}",
+                c.trial,
+                if c.person { "Human" } else { "None" },
+                if c.dark { "Dark" } else { "Bright" },
+                env.person,
+                env.light
+            );
+        }
+    }
     if !exp.online.contains(&exp.sequence_state) {
         bail!("the sequence state {} needs an online update", exp.sequence_state.name);
     }

@@ -23,6 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use serde_json::Value;
 
+use super::experiment::Condition;
 use super::{plot, results, run, EvalSettings, Experiment};
 use crate::config::Config;
 
@@ -131,6 +132,22 @@ pub struct MapArrangement {
     pub bodies_split: [bool; 2],
 }
 
+/// The PB map of one seed read by the experiment's conditions (advanced: person × light).
+#[derive(Debug, Clone, Serialize)]
+pub struct ConditionArrangement {
+    pub seed: u64,
+    pub explained: [f64; 2],
+    /// Per principal component: Human against None — the groups' centroids apart in pooled
+    /// within-group standard deviations, and whether they lie on either side of a threshold.
+    pub person_separation: [f64; 2],
+    pub person_split: [bool; 2],
+    /// The same for Bright against Dark.
+    pub light_separation: [f64; 2],
+    pub light_split: [bool; 2],
+    /// The paper's reading: one component splits the person, the other the light.
+    pub arranged: bool,
+}
+
 /// The online update of one state and variant across the seeds.
 #[derive(Debug, Clone, Serialize)]
 pub struct OnlineAcross {
@@ -171,6 +188,8 @@ pub struct MultiReport {
     pub cells: Vec<Cell>,
     pub paired: Vec<Paired>,
     pub maps: Vec<MapArrangement>,
+    /// The map by condition, where the experiment names conditions (advanced).
+    pub condition_maps: Vec<ConditionArrangement>,
     pub online: Vec<OnlineAcross>,
     pub files: Vec<String>,
 }
@@ -287,6 +306,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
     let mut nearest_hits: BTreeMap<Key, (usize, usize)> = BTreeMap::new();
     let mut seeds = Vec::new();
     let mut maps = Vec::new();
+    let mut condition_maps = Vec::new();
     let mut online: BTreeMap<Key, Vec<OnlineEnd>> = BTreeMap::new();
     for (seed, v, reused) in runs {
         let control = v.get("control").and_then(Value::as_array).context("results.json without control runs")?;
@@ -314,6 +334,9 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
         if let Some(m) = v.get("pb_map").filter(|m| !m.is_null()) {
             if let Some(a) = map_arrangement(*seed, m) {
                 maps.push(a);
+            }
+            if let Some(a) = condition_arrangement(*seed, m, &exp.conditions) {
+                condition_maps.push(a);
             }
         }
         let seq = v.get("sequence").and_then(Value::as_array).cloned().unwrap_or_default();
@@ -441,6 +464,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
         cells,
         paired,
         maps,
+        condition_maps,
         online,
         files: Vec::new(),
     })
@@ -480,19 +504,66 @@ fn map_arrangement(seed: u64, m: &Value) -> Option<MapArrangement> {
         env_ordered[a] =
             rhos.iter().all(|r| (r.abs() - 1.0).abs() < 1e-9) && rhos.iter().all(|r| r.signum() == rhos[0].signum());
         let coords: Vec<Vec<f64>> = bodies.iter().map(|pts| pts.iter().map(|p| p.1[a]).collect()).collect();
-        let centroid = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
-        let (c0, c1) = (centroid(&coords[0]), centroid(&coords[1]));
-        let ss: f64 = coords.iter().zip([c0, c1]).map(|(v, c)| v.iter().map(|x| (x - c).powi(2)).sum::<f64>()).sum();
-        let dof = (coords[0].len() + coords[1].len()).saturating_sub(2).max(1);
-        let pooled = (ss / dof as f64).sqrt();
-        body_separation[a] = if pooled > 0.0 { (c0 - c1).abs() / pooled } else { f64::INFINITY };
-        let (max0, min0) =
-            (coords[0].iter().copied().fold(f64::MIN, f64::max), coords[0].iter().copied().fold(f64::MAX, f64::min));
-        let (max1, min1) =
-            (coords[1].iter().copied().fold(f64::MIN, f64::max), coords[1].iter().copied().fold(f64::MAX, f64::min));
-        bodies_split[a] = max0 < min1 || max1 < min0;
+        (body_separation[a], bodies_split[a]) = separation(&coords[0], &coords[1]);
     }
     Some(MapArrangement { seed, explained, env_rho, env_ordered, body_separation, bodies_split })
+}
+
+/// Two groups' centroids apart in pooled within-group standard deviations, and whether the
+/// groups lie on either side of a threshold.
+fn separation(a: &[f64], b: &[f64]) -> (f64, bool) {
+    let centroid = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (ca, cb) = (centroid(a), centroid(b));
+    let ss: f64 = a.iter().map(|x| (x - ca).powi(2)).sum::<f64>() + b.iter().map(|x| (x - cb).powi(2)).sum::<f64>();
+    let dof = (a.len() + b.len()).saturating_sub(2).max(1);
+    let pooled = (ss / dof as f64).sqrt();
+    let sep = if pooled > 0.0 { (ca - cb).abs() / pooled } else { f64::INFINITY };
+    let range = |v: &[f64]| (v.iter().copied().fold(f64::MAX, f64::min), v.iter().copied().fold(f64::MIN, f64::max));
+    let ((lo_a, hi_a), (lo_b, hi_b)) = (range(a), range(b));
+    (sep, hi_a < lo_b || hi_b < lo_a)
+}
+
+/// The PB map's arrangement by the experiment's conditions (person, light), where it names
+/// them for at least two trials of each level.
+fn condition_arrangement(seed: u64, m: &Value, conditions: &[Condition]) -> Option<ConditionArrangement> {
+    if conditions.is_empty() {
+        return None;
+    }
+    let points = m.get("points")?.as_array()?;
+    let mut coords: Vec<(&Condition, [f64; 2])> = Vec::new();
+    for p in points {
+        let name = p.get(0)?.as_str()?;
+        let Some(c) = conditions.iter().find(|c| c.trial == name) else { continue };
+        let xy = p.get(1)?.as_array()?;
+        coords.push((c, [xy.first()?.as_f64()?, xy.get(1)?.as_f64()?]));
+    }
+    let explained = m.get("explained")?.as_array()?;
+    let explained = [explained.first()?.as_f64()?, explained.get(1)?.as_f64()?];
+    let factor = |level: &dyn Fn(&Condition) -> bool| -> Option<([f64; 2], [bool; 2])> {
+        let mut sep = [0.0; 2];
+        let mut split = [false; 2];
+        for a in 0..2 {
+            let (yes, no): (Vec<_>, Vec<_>) = coords.iter().partition(|(c, _)| level(c));
+            if yes.len() < 2 || no.len() < 2 {
+                return None;
+            }
+            let pick = |v: &[&(&Condition, [f64; 2])]| v.iter().map(|x| x.1[a]).collect::<Vec<f64>>();
+            (sep[a], split[a]) = separation(&pick(&yes), &pick(&no));
+        }
+        Some((sep, split))
+    };
+    let (person_separation, person_split) = factor(&|c| c.person)?;
+    let (light_separation, light_split) = factor(&|c| c.dark)?;
+    let arranged = (person_split[0] && light_split[1]) || (person_split[1] && light_split[0]);
+    Some(ConditionArrangement {
+        seed,
+        explained,
+        person_separation,
+        person_split,
+        light_separation,
+        light_split,
+        arranged,
+    })
 }
 
 fn write(r: &MultiReport, out: &Path) -> Result<Vec<String>> {
@@ -647,6 +718,43 @@ pub fn markdown(r: &MultiReport) -> String {
             r.maps.len()
         );
     }
+    if !r.condition_maps.is_empty() {
+        let _ = writeln!(
+            s,
+            "## The PB map by condition (PCA of PB+ST's p_k)\n\nSeparation: the groups' centroids apart along the \
+             component, in pooled within-group standard deviations (Human against None; Bright against Dark); \
+             ✓ = the groups lie on either side of a threshold.\n"
+        );
+        let _ = writeln!(
+            s,
+            "| seed | explained PC1 / PC2 | person, PC1 | person, PC2 | light, PC1 | light, PC2 | one PC splits the person, the other the light |\n|---|---|---|---|---|---|---|"
+        );
+        for m in &r.condition_maps {
+            let mark = |b: bool| if b { " ✓" } else { "" };
+            let _ = writeln!(
+                s,
+                "| {} | {:.0} % / {:.0} % | {:.1}{} | {:.1}{} | {:.1}{} | {:.1}{} | {} |",
+                m.seed,
+                100.0 * m.explained[0],
+                100.0 * m.explained[1],
+                m.person_separation[0],
+                mark(m.person_split[0]),
+                m.person_separation[1],
+                mark(m.person_split[1]),
+                m.light_separation[0],
+                mark(m.light_split[0]),
+                m.light_separation[1],
+                mark(m.light_split[1]),
+                if m.arranged { "yes" } else { "no" }
+            );
+        }
+        let holds = r.condition_maps.iter().filter(|m| m.arranged).count();
+        let _ = writeln!(
+            s,
+            "\n\"One component splits the person, the other the light\" holds at {holds} of {} seeds.\n",
+            r.condition_maps.len()
+        );
+    }
     let _ = writeln!(
         s,
         "## Online update\n\n| state | variant | ends nearest an expected p_k | final distance: median [least, most] | nearest p_k per seed |\n|---|---|---|---|---|"
@@ -754,6 +862,32 @@ mod tests {
         });
         let a = map_arrangement(0, &m).unwrap();
         assert!(!a.env_ordered[0] && a.env_rho[0] < 1e-9, "{a:?}");
+    }
+
+    #[test]
+    fn the_condition_arrangement_reads_which_component_splits_what() {
+        let conds: Vec<Condition> =
+            [("E0", true, false), ("E1", false, false), ("E2", true, true), ("E3", false, true)]
+                .map(|(t, person, dark)| Condition { trial: t.into(), person, dark })
+                .into();
+        let map = |pts: &[(&str, f64, f64)]| {
+            serde_json::json!({
+                "explained": [0.6, 0.4],
+                "points": pts.iter().map(|(n, x, y)| point(n, *x, *y)).collect::<Vec<_>>(),
+            })
+        };
+        // PC1 splits the person (Human left), PC2 the light (Dark below).
+        let m = map(&[("E0", -1.0, 0.5), ("E1", 1.0, 0.6), ("E2", -0.9, -0.5), ("E3", 1.1, -0.4)]);
+        let a = condition_arrangement(3, &m, &conds).unwrap();
+        assert_eq!((a.person_split, a.light_split, a.arranged), ([true, false], [false, true], true));
+        assert!(a.person_separation[0] > 5.0 && a.light_separation[1] > 5.0);
+        // Both along PC1 (light mixed into the person's axis): not the paper's arrangement.
+        let m = map(&[("E0", -1.0, 0.1), ("E1", 1.0, -0.1), ("E2", -2.0, 0.0), ("E3", 2.0, 0.05)]);
+        let a = condition_arrangement(3, &m, &conds).unwrap();
+        assert!(a.person_split[0] && !a.light_split[1] && !a.arranged);
+        // No conditions named (basic), or too few trials of a level: nothing to read.
+        assert!(condition_arrangement(3, &m, &[]).is_none());
+        assert!(condition_arrangement(3, &m, &conds[..3]).is_none());
     }
 
     fn run_value(seed: u64, errors: &[(&str, &str, &str, f64)]) -> Value {
