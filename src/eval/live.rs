@@ -108,8 +108,10 @@ pub struct LookRecord {
     pub attempts: usize,
     pub found: bool,
     pub confidence: f64,
-    /// Per attempt: planning compute, ms.
+    /// Per attempt: planning compute, ms, and whether the plan found the candidates'
+    /// activations for its p cached (p unchanged since the last plan).
     pub compute_ms: Vec<f64>,
+    pub cached: Vec<bool>,
     /// Per attempt: confidence and whether that view was framed (for calibration).
     pub attempt_confidence: Vec<f64>,
     pub attempt_framed: Vec<bool>,
@@ -173,8 +175,14 @@ pub struct SeedSummary {
     pub open_loop_nearest_eval_states: f64,
     pub mean_attempts: f64,
     pub max_attempts: usize,
-    /// Planning compute per attempt, ms: median, 90th percentile, most.
+    /// Planning compute per attempt, ms: median, 90th percentile, most; then the same over
+    /// the attempts whose p was cached, and over those that planned for a new p (the
+    /// candidates' hidden layers recomputed: the view controller's "p changed" case).
     pub compute_ms: [f64; 3],
+    pub compute_cached_ms: [f64; 3],
+    pub compute_new_p_ms: [f64; 3],
+    pub attempts_cached: usize,
+    pub attempts_new_p: usize,
     pub mean_error_mm: f64,
     /// Of the switches: recovered within 10 looks, and p near its p_k within 200 samples.
     pub recovered_within_10: usize,
@@ -393,6 +401,7 @@ pub(super) async fn look(
         found: res.found,
         confidence: res.confidence,
         compute_ms: res.attempts.iter().map(|a| a.optimization_ms).collect(),
+        cached: res.attempts.iter().map(|a| a.method.ends_with("(cached)")).collect(),
         attempt_confidence: res.attempts.iter().map(|a| a.seen.confidence).collect(),
         attempt_framed: per.iter().map(|x| x.0).collect(),
         p_distance: dist(&res.attempts[0].pb, &pk),
@@ -539,12 +548,11 @@ fn summarize(seed: u64, o: &SeedOut, wall_s: f64) -> SeedSummary {
         },
         mean_attempts: l.iter().map(|r| r.attempts as f64).sum::<f64>() / n.max(1) as f64,
         max_attempts: l.iter().map(|r| r.attempts).max().unwrap_or(0),
-        compute_ms: {
-            let mut c: Vec<f64> = l.iter().flat_map(|r| r.compute_ms.iter().copied()).collect();
-            c.sort_by(f64::total_cmp);
-            let q = |f: f64| c.get(((c.len().max(1) - 1) as f64 * f).round() as usize).copied().unwrap_or(f64::NAN);
-            [q(0.5), q(0.9), q(1.0)]
-        },
+        compute_ms: quantiles(l.iter().flat_map(|r| r.compute_ms.iter().copied()).collect()),
+        compute_cached_ms: quantiles(compute_where(l, true)),
+        compute_new_p_ms: quantiles(compute_where(l, false)),
+        attempts_cached: compute_where(l, true).len(),
+        attempts_new_p: compute_where(l, false).len(),
         mean_error_mm: l.iter().map(|r| r.error_mm).sum::<f64>() / n.max(1) as f64,
         recovered_within_10: switches.iter().filter(|s| s.looks_to_recover.is_some_and(|k| k <= 10)).count(),
         p_near_within_200: switches.iter().filter(|s| s.samples_to_near.is_some_and(|k| k <= 200)).count(),
@@ -552,6 +560,18 @@ fn summarize(seed: u64, o: &SeedOut, wall_s: f64) -> SeedSummary {
         found_agreement: share(agree, total),
         wall_s,
     }
+}
+
+/// Median, 90th percentile and most of `c` (NaN when empty).
+fn quantiles(mut c: Vec<f64>) -> [f64; 3] {
+    c.sort_by(f64::total_cmp);
+    let q = |f: f64| c.get(((c.len().max(1) - 1) as f64 * f).round() as usize).copied().unwrap_or(f64::NAN);
+    [q(0.5), q(0.9), q(1.0)]
+}
+
+/// The planning compute of the attempts whose p was cached (or not).
+fn compute_where(l: &[LookRecord], cached: bool) -> Vec<f64> {
+    l.iter().flat_map(|r| r.compute_ms.iter().zip(&r.cached).filter(|(_, c)| **c == cached).map(|(m, _)| *m)).collect()
 }
 
 /// Runs the live benchmark for every seed and writes its report to `out`.
@@ -699,6 +719,16 @@ pub fn markdown(r: &LiveReport) -> String {
             x.p_near_within_200,
             x.switches,
             pct(x.found_agreement)
+        ));
+    }
+    s.push_str("\n## Planning compute per attempt, ms\n\nCached: the candidates' activations for the plan's p were kept from the last plan (p unchanged); new p: recomputed (the view controller's \"p changed\" case: `cargo bench --bench spnpb -- control`).\n\n| seed | cached: attempts | median / p90 / max | new p: attempts | median / p90 / max |\n|---|---|---|---|---|\n");
+    let rows = r.seeds.iter().map(|x| (x.seed.to_string(), x)).chain(std::iter::once(("all".to_string(), &r.overall)));
+    for (label, x) in rows {
+        let [a, b, c] = x.compute_cached_ms;
+        let [d, e, f] = x.compute_new_p_ms;
+        s.push_str(&format!(
+            "| {label} | {} | {a:.1} / {b:.1} / {c:.1} | {} | {d:.1} / {e:.1} / {f:.1} |\n",
+            x.attempts_cached, x.attempts_new_p
         ));
     }
     s.push_str("\n## Starts\n\n| seed | start | state | ready (wall) | ready (simulated) | p from | distance of p to the state's p_k |\n|---|---|---|---|---|---|---|\n");

@@ -105,6 +105,9 @@ pub struct Attempt {
     pub seen_at_s: f64,
     /// Planning this attempt, ms (compute).
     pub optimization_ms: f64,
+    /// Which optimization planned it; "(cached)" at its end when the candidates' activations
+    /// for this p were already computed (the cheap case: p unchanged since the last plan).
+    pub method: String,
     /// Moving and settling, ms.
     pub motion_ms: f64,
 }
@@ -637,9 +640,11 @@ async fn attempt(
         hypothesis: plan.hypothesis,
         seen_at_s: core.uptime(shot.requested),
         optimization_ms: plan.timings.optimization_ms,
+        method: plan.method,
         motion_ms: report.seconds * 1e3,
     };
-    Ok((a, plan.method, report, shot))
+    let how = a.method.clone();
+    Ok((a, how, report, shot))
 }
 
 /// Moves to `u`, waits for a frame taken after the arm settled, embeds it, feeds it to the
