@@ -15,17 +15,23 @@ packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chro
 # 12's own qemu-user 7.2 runs libtorch's aarch64 build into SIGSEGV at its first tensor
 # operation; 10.0 from bookworm-backports (Debian's build of trixie's qemu for Debian 12)
 # runs it, so on Debian 12 qemu-user comes from there.
-qemu_major() { qemu-aarch64 --version 2>/dev/null | sed -n 's/^qemu-aarch64 version \([0-9]*\).*/\1/p'; }
+qemu_major() {
+  command -v qemu-aarch64 >/dev/null || return 0
+  qemu-aarch64 --version 2>/dev/null | sed -n 's/^qemu-aarch64 version \([0-9]*\).*/\1/p' || true
+}
 backports_qemu=0
 if [[ ${1:-} == cross && $(uname -m) != aarch64 ]]; then
   packages+=(g++-aarch64-linux-gnu)
   major=$(qemu_major)
   if [[ -z $major || $major -lt 8 ]]; then
-    codename=$(. /etc/os-release 2>/dev/null && echo "${VERSION_CODENAME:-}")
+    codename=$( (. /etc/os-release && echo "${VERSION_CODENAME:-}") 2>/dev/null || true)
     if [[ $codename == bookworm ]]; then
       backports_qemu=1
     else
       packages+=(qemu-user)
+      if [[ -n $major ]]; then
+        echo "warning: qemu-aarch64 $major runs libtorch into SIGSEGV; install qemu-user 8 or newer, or make test-aarch64 skips the SPNPB and CLIP tests" >&2
+      fi
     fi
   fi
 fi
@@ -60,7 +66,10 @@ if [[ $(id -u) -ne 0 ]]; then
 fi
 if [[ $backports_qemu == 1 ]]; then
   list=/etc/apt/sources.list.d/gaze-bookworm-backports.sources
-  if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+  # An enabled source only: not a commented line, not a file apt ignores.
+  # (grep -q answers 0 on a match even where one of the files is missing.)
+  if ! grep -qs '^[^#]*bookworm-backports' /etc/apt/sources.list /etc/apt/sources.list.d/*.list \
+    /etc/apt/sources.list.d/*.sources; then
     echo "adding bookworm-backports to apt's sources ($list) for qemu-user 10"
     printf '%s\n' "Types: deb" "URIs: http://deb.debian.org/debian" "Suites: bookworm-backports" "Components: main" \
       "Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg" >"$list"
