@@ -401,7 +401,7 @@ pub(super) async fn look(
         found: res.found,
         confidence: res.confidence,
         compute_ms: res.attempts.iter().map(|a| a.optimization_ms).collect(),
-        cached: res.attempts.iter().map(|a| a.method.ends_with("(cached)")).collect(),
+        cached: res.attempts.iter().map(|a| a.cached).collect(),
         attempt_confidence: res.attempts.iter().map(|a| a.seen.confidence).collect(),
         attempt_framed: per.iter().map(|x| x.0).collect(),
         p_distance: dist(&res.attempts[0].pb, &pk),

@@ -265,25 +265,31 @@ fn check_experiment(cfg: &Config, exp: &Experiment) -> Result<()> {
             }
         }
     }
-    for c in &exp.conditions {
-        let state = exp
-            .train
-            .iter()
-            .find(|s| s.name == c.trial)
-            .with_context(|| format!("condition of {}: not a training trial", c.trial))?;
-        let r = room(cfg, exp, state, 0)?;
-        let w = r.world.lock().expect("sim world poisoned");
-        let env =
-            w.scene.spec.envs.get(&state.env).with_context(|| format!("{}: no environment {}", c.trial, state.env))?;
-        if env.person != c.person || (env.light < 0.5) != c.dark {
-            bail!(
-                "{}: the experiment expects {} / {}, the scene has person = {}, light = {}",
-                c.trial,
-                if c.person { "Human" } else { "None" },
-                if c.dark { "Dark" } else { "Bright" },
-                env.person,
-                env.light
-            );
+    if !exp.conditions.is_empty() {
+        let scene = crate::sim::scene::Scene::open(&exp.scene, &cfg.sim.scenes_dir)?;
+        for state in &exp.train {
+            let named: Vec<_> = exp.conditions.iter().filter(|c| c.trial == state.name).collect();
+            let [c] = named[..] else {
+                bail!("training trial {} has {} conditions in the experiment, not one", state.name, named.len());
+            };
+            let env = scene
+                .spec
+                .envs
+                .get(&state.env)
+                .with_context(|| format!("{}: no environment {} in scene {}", c.trial, state.env, exp.scene))?;
+            if env.person != c.person || (env.light < 0.5) != c.dark {
+                bail!(
+                    "{}: the experiment expects {} / {}, the scene has person = {}, light = {}",
+                    c.trial,
+                    if c.person { "Human" } else { "None" },
+                    if c.dark { "Dark" } else { "Bright" },
+                    env.person,
+                    env.light
+                );
+            }
+        }
+        if let Some(c) = exp.conditions.iter().find(|c| !exp.train.iter().any(|s| s.name == c.trial)) {
+            bail!("condition of {}: not a training trial", c.trial);
         }
     }
     if !exp.online.contains(&exp.sequence_state) {
@@ -731,4 +737,25 @@ fn checks(r: &EvalReport) -> Vec<Check> {
 /// Where `gaze eval` writes by default.
 pub fn default_out(exp: &Experiment) -> PathBuf {
     PathBuf::from("reports").join(&exp.name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_experiments_agree_with_their_scenes_and_a_wrong_condition_is_named() {
+        let cfg = Config::default();
+        check_experiment(&cfg, &Experiment::basic()).unwrap();
+        let mut exp = Experiment::advanced();
+        check_experiment(&cfg, &exp).unwrap();
+        let e6 = exp.conditions.iter_mut().find(|c| c.trial == "E6").unwrap();
+        e6.dark = false;
+        let err = check_experiment(&cfg, &exp).unwrap_err().to_string();
+        assert!(err.contains("E6") && err.contains("Bright") && err.contains("light = 0.35"), "{err}");
+        let mut exp = Experiment::advanced();
+        exp.conditions.retain(|c| c.trial != "E3");
+        let err = check_experiment(&cfg, &exp).unwrap_err().to_string();
+        assert!(err.contains("E3 has 0 conditions"), "{err}");
+    }
 }

@@ -681,78 +681,46 @@ pub fn markdown(r: &MultiReport) -> String {
         let _ = writeln!(s);
     }
     if !r.maps.is_empty() {
-        let _ = writeln!(
-            s,
+        let mark = |b: bool| if b { " ✓" } else { "" };
+        let rows = r.maps.iter().map(|m| {
+            let cells = [
+                format!("{:.2}{}", m.env_rho[0], mark(m.env_ordered[0])),
+                format!("{:.2}{}", m.env_rho[1], mark(m.env_ordered[1])),
+                format!("{:.1}{}", m.body_separation[0], mark(m.bodies_split[0])),
+                format!("{:.1}{}", m.body_separation[1], mark(m.bodies_split[1])),
+            ];
+            (m.seed, m.explained, cells, m.env_ordered[0] && m.bodies_split[1])
+        });
+        map_table(
+            &mut s,
             "## The PB map (PCA of PB+ST's p_k)\n\nρ: Spearman's rank correlation of the component with the environment \
              index within each body (mean over bodies; \"ordered\" = |ρ| = 1 in every body, one sign). Separation: \
              the bodies' centroids apart, in pooled within-body standard deviations; \"split\" = the bodies lie on \
-             either side of a threshold.\n"
-        );
-        let _ = writeln!(
-            s,
-            "| seed | explained PC1 / PC2 | ρ env, PC1 | ρ env, PC2 | separation PC1 | separation PC2 | PC1 orders E, PC2 splits B |\n|---|---|---|---|---|---|---|"
-        );
-        for m in &r.maps {
-            let mark = |b: bool| if b { " ✓" } else { "" };
-            let _ = writeln!(
-                s,
-                "| {} | {:.0} % / {:.0} % | {:.2}{} | {:.2}{} | {:.1}{} | {:.1}{} | {} |",
-                m.seed,
-                100.0 * m.explained[0],
-                100.0 * m.explained[1],
-                m.env_rho[0],
-                mark(m.env_ordered[0]),
-                m.env_rho[1],
-                mark(m.env_ordered[1]),
-                m.body_separation[0],
-                mark(m.bodies_split[0]),
-                m.body_separation[1],
-                mark(m.bodies_split[1]),
-                if m.env_ordered[0] && m.bodies_split[1] { "yes" } else { "no" }
-            );
-        }
-        let holds = r.maps.iter().filter(|m| m.env_ordered[0] && m.bodies_split[1]).count();
-        let _ = writeln!(
-            s,
-            "\n\"PC1 orders the environments, PC2 splits the bodies\" holds at {holds} of {} seeds.\n",
-            r.maps.len()
+             either side of a threshold.",
+            ["ρ env, PC1", "ρ env, PC2", "separation PC1", "separation PC2"],
+            "PC1 orders the environments, PC2 splits the bodies",
+            rows,
         );
     }
     if !r.condition_maps.is_empty() {
-        let _ = writeln!(
-            s,
+        let mark = |b: bool| if b { " ✓" } else { "" };
+        let rows = r.condition_maps.iter().map(|m| {
+            let cells = [
+                format!("{:.1}{}", m.person_separation[0], mark(m.person_split[0])),
+                format!("{:.1}{}", m.person_separation[1], mark(m.person_split[1])),
+                format!("{:.1}{}", m.light_separation[0], mark(m.light_split[0])),
+                format!("{:.1}{}", m.light_separation[1], mark(m.light_split[1])),
+            ];
+            (m.seed, m.explained, cells, m.arranged)
+        });
+        map_table(
+            &mut s,
             "## The PB map by condition (PCA of PB+ST's p_k)\n\nSeparation: the groups' centroids apart along the \
              component, in pooled within-group standard deviations (Human against None; Bright against Dark); \
-             ✓ = the groups lie on either side of a threshold.\n"
-        );
-        let _ = writeln!(
-            s,
-            "| seed | explained PC1 / PC2 | person, PC1 | person, PC2 | light, PC1 | light, PC2 | one PC splits the person, the other the light |\n|---|---|---|---|---|---|---|"
-        );
-        for m in &r.condition_maps {
-            let mark = |b: bool| if b { " ✓" } else { "" };
-            let _ = writeln!(
-                s,
-                "| {} | {:.0} % / {:.0} % | {:.1}{} | {:.1}{} | {:.1}{} | {:.1}{} | {} |",
-                m.seed,
-                100.0 * m.explained[0],
-                100.0 * m.explained[1],
-                m.person_separation[0],
-                mark(m.person_split[0]),
-                m.person_separation[1],
-                mark(m.person_split[1]),
-                m.light_separation[0],
-                mark(m.light_split[0]),
-                m.light_separation[1],
-                mark(m.light_split[1]),
-                if m.arranged { "yes" } else { "no" }
-            );
-        }
-        let holds = r.condition_maps.iter().filter(|m| m.arranged).count();
-        let _ = writeln!(
-            s,
-            "\n\"One component splits the person, the other the light\" holds at {holds} of {} seeds.\n",
-            r.condition_maps.len()
+             ✓ = the groups lie on either side of a threshold.",
+            ["person, PC1", "person, PC2", "light, PC1", "light, PC2"],
+            "One component splits the person, the other the light",
+            rows,
         );
     }
     let _ = writeln!(
@@ -788,6 +756,38 @@ pub fn markdown(r: &MultiReport) -> String {
         );
     }
     s
+}
+
+/// One PB-map table: per seed the explained variance, four figures and whether `claim`
+/// holds, then how many seeds it holds at.
+fn map_table(
+    s: &mut String,
+    intro: &str,
+    columns: [&str; 4],
+    claim: &str,
+    rows: impl Iterator<Item = (u64, [f64; 2], [String; 4], bool)>,
+) {
+    use std::fmt::Write;
+    let _ = writeln!(s, "{intro}\n");
+    let _ = writeln!(
+        s,
+        "| seed | explained PC1 / PC2 | {} | {claim} |\n|---|---|---|---|---|---|---|",
+        columns.join(" | ")
+    );
+    let (mut holds, mut n) = (0, 0);
+    for (seed, explained, cells, yes) in rows {
+        let _ = writeln!(
+            s,
+            "| {seed} | {:.0} % / {:.0} % | {} | {} |",
+            100.0 * explained[0],
+            100.0 * explained[1],
+            cells.join(" | "),
+            if yes { "yes" } else { "no" }
+        );
+        holds += usize::from(yes);
+        n += 1;
+    }
+    let _ = writeln!(s, "\n\"{claim}\" holds at {holds} of {n} seeds.\n");
 }
 
 /// A table of one figure per state (rows) and variant (columns).

@@ -100,6 +100,9 @@ pub struct ViewPlan {
     pub p: Vec<f32>,
     /// Which optimization ran (e.g. "best of 30000 + 2 line-search epochs").
     pub method: String,
+    /// Whether the candidates' activations for `p` were already computed (p unchanged
+    /// since the last plan): the cheap case of the view controller.
+    pub cached: bool,
     /// When planned under a room hypothesis: the training trial whose p_k it assumed.
     pub hypothesis: Option<String>,
     pub timings: PlanTimings,

@@ -105,9 +105,11 @@ pub struct Attempt {
     pub seen_at_s: f64,
     /// Planning this attempt, ms (compute).
     pub optimization_ms: f64,
-    /// Which optimization planned it; "(cached)" at its end when the candidates' activations
-    /// for this p were already computed (the cheap case: p unchanged since the last plan).
+    /// Which optimization planned it.
     pub method: String,
+    /// Whether the candidates' activations for this p were already computed (p unchanged
+    /// since the last plan: the view controller's cheap case).
+    pub cached: bool,
     /// Moving and settling, ms.
     pub motion_ms: f64,
 }
@@ -627,7 +629,7 @@ async fn attempt(
     q: &[f32],
     tried: &[[f64; N_CONTROLLED]],
     hypotheses: Option<Vec<String>>,
-) -> Result<(Attempt, String, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>), ServiceError> {
+) -> Result<(Attempt, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>), ServiceError> {
     let (qq, ex) = (q.to_vec(), tried.to_vec());
     let plan = core.brain.call(move |b| b.plan_view(&qq, &ex, hypotheses.as_deref())).await??;
     core.metrics.control(plan.timings.optimization_ms / 1e3);
@@ -641,10 +643,10 @@ async fn attempt(
         seen_at_s: core.uptime(shot.requested),
         optimization_ms: plan.timings.optimization_ms,
         method: plan.method,
+        cached: plan.cached,
         motion_ms: report.seconds * 1e3,
     };
-    let how = a.method.clone();
-    Ok((a, how, report, shot))
+    Ok((a, report, shot))
 }
 
 /// Moves to `u`, waits for a frame taken after the arm settled, embeds it, feeds it to the
@@ -704,7 +706,7 @@ async fn look(
         core.jobs.running(id, format!("attempt {}/{max}: planning and moving", k + 1));
         // Further attempts may assume the room has changed (see `Brain::plan_view`).
         let h = (k > 0).then(|| hypotheses.clone());
-        let (a, how, report, shot) = match attempt(core, &q, &tried, h).await {
+        let (a, report, shot) = match attempt(core, &q, &tried, h).await {
             Ok(x) => x,
             // No candidate left away from the views tried: keep the best seen.
             Err(ServiceError::Brain(e)) if k > 0 => {
@@ -716,7 +718,7 @@ async fn look(
         optimization_ms += a.optimization_ms;
         motion_ms += a.motion_ms;
         if k == 0 {
-            method = how;
+            method = a.method.clone();
         }
         tried.push(a.commanded);
         if let Some(h) = &a.hypothesis {

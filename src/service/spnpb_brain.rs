@@ -604,6 +604,7 @@ impl Brain for SpnpbBrain {
             loss: r.loss,
             p,
             method: format!("{:?} / reading {:?}{}", r.method, r.reading, if r.cache_hit { " (cached)" } else { "" }),
+            cached: r.cache_hit,
             hypothesis,
             timings: PlanTimings { optimization_ms: r.elapsed.as_secs_f64() * 1e3 },
         })

@@ -137,6 +137,7 @@ impl Brain for DoubleBrain {
             loss: -0.3,
             p: self.p.clone(),
             method: "test double: aim by kinematics".into(),
+            cached: false,
             hypothesis: None,
             timings: PlanTimings { optimization_ms: t.elapsed().as_secs_f64() * 1e3 },
         })
