@@ -527,6 +527,7 @@ fn summarize(seed: u64, o: &SeedOut, wall_s: f64) -> SeedSummary {
     let l = &o.looks;
     let n = l.len();
     let settled: Vec<&LookRecord> = l.iter().filter(|r| r.since_switch > 10).collect();
+    let (cached, new_p) = (compute_where(l, true), compute_where(l, false));
     let (agree, total) = l.iter().fold((0, 0), |(a, t), r| {
         let found: Vec<bool> = r.attempt_confidence.iter().map(|c| *c >= 0.5).collect();
         (a + found.iter().zip(&r.attempt_framed).filter(|(f, g)| f == g).count(), t + found.len())
@@ -549,10 +550,10 @@ fn summarize(seed: u64, o: &SeedOut, wall_s: f64) -> SeedSummary {
         mean_attempts: l.iter().map(|r| r.attempts as f64).sum::<f64>() / n.max(1) as f64,
         max_attempts: l.iter().map(|r| r.attempts).max().unwrap_or(0),
         compute_ms: quantiles(l.iter().flat_map(|r| r.compute_ms.iter().copied()).collect()),
-        compute_cached_ms: quantiles(compute_where(l, true)),
-        compute_new_p_ms: quantiles(compute_where(l, false)),
-        attempts_cached: compute_where(l, true).len(),
-        attempts_new_p: compute_where(l, false).len(),
+        attempts_cached: cached.len(),
+        attempts_new_p: new_p.len(),
+        compute_cached_ms: quantiles(cached),
+        compute_new_p_ms: quantiles(new_p),
         mean_error_mm: l.iter().map(|r| r.error_mm).sum::<f64>() / n.max(1) as f64,
         recovered_within_10: switches.iter().filter(|s| s.looks_to_recover.is_some_and(|k| k <= 10)).count(),
         p_near_within_200: switches.iter().filter(|s| s.samples_to_near.is_some_and(|k| k <= 200)).count(),

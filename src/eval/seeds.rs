@@ -540,13 +540,13 @@ fn condition_arrangement(seed: u64, m: &Value, conditions: &[Condition]) -> Opti
     let explained = m.get("explained")?.as_array()?;
     let explained = [explained.first()?.as_f64()?, explained.get(1)?.as_f64()?];
     let factor = |level: &dyn Fn(&Condition) -> bool| -> Option<([f64; 2], [bool; 2])> {
+        let (yes, no): (Vec<_>, Vec<_>) = coords.iter().partition(|(c, _)| level(c));
+        if yes.len() < 2 || no.len() < 2 {
+            return None;
+        }
         let mut sep = [0.0; 2];
         let mut split = [false; 2];
         for a in 0..2 {
-            let (yes, no): (Vec<_>, Vec<_>) = coords.iter().partition(|(c, _)| level(c));
-            if yes.len() < 2 || no.len() < 2 {
-                return None;
-            }
             let pick = |v: &[&(&Condition, [f64; 2])]| v.iter().map(|x| x.1[a]).collect::<Vec<f64>>();
             (sep[a], split[a]) = separation(&pick(&yes), &pick(&no));
         }
