@@ -61,11 +61,12 @@ export OMP_NUM_THREADS=1
 [[ $native == 0 ]] && export QEMU_CPU=${QEMU_CPU:-cortex-a72}
 
 read -r -a tests <<<"${GAZE_AARCH64_TESTS:---lib --test mycobot_codec}"
-# Under qemu every libtorch kernel is emulated instruction by instruction: these four run
+# Under qemu every libtorch kernel is emulated instruction by instruction: these five run
 # hundreds of PB updates or lane passes and take 2-20 minutes each there (3 s natively);
 # they run natively on an aarch64 machine.
 slow="spnpb::pb::tests::p_stays_within_the_bound spnpb::pb::tests::lanes_agree_with_one_lane"
 slow+=" spnpb::pb::tests::bf16_update_steps_like_the_f32_update spnpb::fast::tests::fused_lanes_are_close_to_the_reference"
+slow+=" spnpb::pb::tests::the_acceptance_rule_compares_fp32_losses_on_every_backend"
 skip=()
 if [[ $native == 0 ]]; then
   default_skip=$slow

@@ -3,8 +3,8 @@
 use gaze::arm::JointLimits;
 use gaze::spnpb::synthetic::SyntheticWorld;
 use gaze::spnpb::{
-    gaussian_nll, train, ControlConfig, ControlMethod, EpochReport, PbConfig, PbUpdater, ScreenPrecision, Spnpb,
-    StopOn, TrainConfig, ViewController,
+    gaussian_nll, train, train_on, Backend, ControlConfig, ControlMethod, EpochReport, PbConfig, PbUpdater,
+    ScreenPrecision, Spnpb, StopOn, TrainConfig, ViewController,
 };
 use rand::SeedableRng;
 use std::sync::OnceLock;
@@ -36,25 +36,44 @@ fn quick_cfg() -> TrainConfig {
 /// change of light or room is for the PB.
 const TWO: [(&str, f32); 2] = [("c-neg", -0.3), ("c-pos", 0.3)];
 
-/// One PB+ST model on two conditions, trained once per test binary; each test loads its
-/// own copy from the checkpoint (tch models are not `Sync`).
-fn two_trial_model() -> Spnpb {
+/// One PB+ST model on two conditions per backend, trained once per test binary on that
+/// backend (bf16 batches on `portable` and `amx`, fp32 on `reference`); each test loads
+/// its own copy from the checkpoint (tch models are not `Sync`).
+fn two_trial_model(backend: Backend) -> Spnpb {
     tch::set_num_threads(1);
-    static CKPT: OnceLock<(tempfile::TempDir, std::path::PathBuf)> = OnceLock::new();
-    let (_, path) = CKPT.get_or_init(|| {
+    static CKPT: [OnceLock<(tempfile::TempDir, std::path::PathBuf)>; 3] =
+        [OnceLock::new(), OnceLock::new(), OnceLock::new()];
+    let slot = match backend {
+        Backend::Reference => 0,
+        Backend::Portable => 1,
+        Backend::Amx => 2,
+    };
+    let (_, path) = CKPT[slot].get_or_init(|| {
         // The paper's pipeline (early stopping on the held-out NLL), as `gaze eval` trains:
         // the tests below run the paper's update from p = 0. With the daemon's stopping
         // rule (the error of the mean) the update from p = 0 missed at training seed 0 in
         // fp32 (ended 0.71 of the p_k distance away); with the NLL's it ended within 0.10
         // at seeds 0–5 in fp32 (2-core AVX2 machine, session 27).
         let data = world().dataset(&TWO, 400, 1);
-        let m = train(&data, &quick_cfg().paper(), |_| {}).unwrap().model;
+        let m = train_on(&data, &quick_cfg().paper(), backend, |_| {}).unwrap().model;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("two.safetensors");
         m.save(&path).unwrap();
         (dir, path)
     });
     Spnpb::load(path).unwrap()
+}
+
+/// The backends every precision-dependent test runs: the fp32 reference and the bf16
+/// passes on every machine (emulated, slowly, where the CPU has no native bf16), AMX where
+/// the CPU has it; the AMX runs' absence is said on the test output.
+fn backends(test: &str) -> Vec<Backend> {
+    let b = Backend::runnable();
+    if !b.contains(&Backend::Amx) {
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr(), "test {test} (amx) ... SKIPPED: no AMX on this CPU");
+    }
+    b
 }
 
 #[test]
@@ -81,15 +100,24 @@ fn nll_matches_the_closed_form() {
 
 #[test]
 fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
-    let m = &two_trial_model();
+    for backend in backends("training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one") {
+        learns_and_recovers(backend);
+    }
+}
+
+/// Trained on `backend` and updated on it, as the daemon runs on a CPU that picks it.
+fn learns_and_recovers(backend: Backend) {
+    let m = &two_trial_model(backend);
     let t = m.pb_table();
     let (a, b) = (&t.values[0], &t.values[1]);
     let dist = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt();
-    assert!(dist > 0.2, "p_k too close: {a:?} vs {b:?}");
+    assert!(dist > 0.2, "{backend:?}: p_k too close: {a:?} vs {b:?}");
+    // Training centres the table: the paper's start, p = 0, is the p_k's centroid.
+    assert!(a.iter().zip(b).all(|(x, y)| (x + y).abs() < 1e-5), "{backend:?}: not centred: {a:?}, {b:?}");
 
     let w = world();
     for (k, (name, c)) in TWO.into_iter().enumerate() {
-        let mut up = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
+        let mut up = PbUpdater::with_backend(m, PbConfig::default().paper(), backend).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + k as u64);
         let mut updates = 0;
         for i in 0..150 {
@@ -101,8 +129,8 @@ fn training_learns_two_distinct_pbs_and_the_updater_recovers_the_right_one() {
         assert_eq!(updates, 50, "updates start once the buffer holds more than 100");
         let p = up.p();
         let (nearest, d) = t.nearest(&p).unwrap();
-        assert_eq!(nearest, name, "p = {p:?} is nearest to {nearest} (d = {d}); table {t:?}");
-        assert!(d < 0.25 * dist, "p = {p:?} is {d} from {name}'s p_k, the two p_k are {dist} apart");
+        assert_eq!(nearest, name, "{backend:?}: p = {p:?} is nearest to {nearest} (d = {d}); table {t:?}");
+        assert!(d < 0.25 * dist, "{backend:?}: p = {p:?} is {d} from {name}'s p_k, the two p_k are {dist} apart");
         assert_eq!(up.trajectory().len(), 50);
     }
 }
@@ -128,13 +156,19 @@ fn early_stopping_keeps_the_epoch_its_criterion_prefers() {
 
 #[test]
 fn pb_updater_leaves_the_weights_bit_identical() {
-    let m = &two_trial_model();
+    for backend in backends("pb_updater_leaves_the_weights_bit_identical") {
+        leaves_the_weights_bit_identical(backend);
+    }
+}
+
+fn leaves_the_weights_bit_identical(backend: Backend) {
+    let m = &two_trial_model(backend);
     let before: Vec<(String, Vec<f32>)> = {
         let mut v: Vec<_> = m.var_store().variables().into_iter().collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v.into_iter().map(|(k, t)| (k, Vec::<f32>::try_from(t.detach().reshape([-1])).unwrap())).collect()
     };
-    let mut up = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
+    let mut up = PbUpdater::with_backend(m, PbConfig::default().paper(), backend).unwrap();
     let w = world();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for i in 0..130 {
@@ -144,7 +178,7 @@ fn pb_updater_leaves_the_weights_bit_identical() {
     assert_ne!(up.p(), vec![0.0, 0.0], "p did not move, the test would prove nothing");
     for (k, t) in before {
         let now = Vec::<f32>::try_from(m.var_store().variables()[&k].detach().reshape([-1])).unwrap();
-        assert!(now.iter().zip(&t).all(|(a, b)| a.to_bits() == b.to_bits()), "{k} changed");
+        assert!(now.iter().zip(&t).all(|(a, b)| a.to_bits() == b.to_bits()), "{backend:?}: {k} changed");
         let g = m.var_store().variables()[&k].grad();
         assert!(!g.defined() || g.abs().sum(tch::Kind::Float).double_value(&[]) == 0.0, "{k} received a gradient");
     }
@@ -152,7 +186,7 @@ fn pb_updater_leaves_the_weights_bit_identical() {
 
 #[test]
 fn pb_updater_reset_and_errors() {
-    let m = &two_trial_model();
+    let m = &two_trial_model(Backend::Reference);
     let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
     up.reset_to_trial(m, "c-pos").unwrap();
     assert_eq!(up.p(), m.pb_table().get("c-pos").unwrap());
@@ -166,7 +200,7 @@ fn pb_updater_reset_and_errors() {
 
 #[test]
 fn checkpoint_round_trip_and_clear_errors() {
-    let m = &two_trial_model();
+    let m = &two_trial_model(Backend::Reference);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("models/m.safetensors");
     m.save(&path).unwrap();
@@ -215,39 +249,45 @@ fn write_with_header(dir: &std::path::Path, name: &str, bytes: &[u8], header: &s
 fn four_variants_train_from_the_same_data_and_seed() {
     let data = world().dataset(&[("a", -1.0), ("b", 1.0)], 100, 3);
     let cfg = TrainConfig { max_epochs: 3, batch_size: 50, ..TrainConfig::default() };
-    let mut names = Vec::new();
-    for (pb, st) in [(true, true), (false, true), (true, false), (false, false)] {
-        let mut c = cfg.clone();
-        c.net.parametric_bias = pb;
-        c.net.stochastic = st;
-        let m1 = train(&data, &c, |_| {}).unwrap().model;
-        let m2 = train(&data, &c, |_| {}).unwrap().model;
-        let u = [[0.0f32, 0.0, -10.0, -10.0]];
-        let p = vec![0.0; m1.n_p()];
-        let (a, b) = (m1.predict(&u, &p).unwrap(), m2.predict(&u, &p).unwrap());
-        assert_eq!(a, b, "{} is not reproducible with the same seed", c.net.variant());
-        assert_eq!(a[0].v_var.is_some(), st);
-        assert_eq!(m1.n_p(), if pb { 2 } else { 0 });
-        names.push(c.net.variant());
-        if !pb {
-            assert!(PbUpdater::new(&m1, PbConfig::default()).is_err());
+    for backend in backends("four_variants_train_from_the_same_data_and_seed") {
+        let mut names = Vec::new();
+        for (pb, st) in [(true, true), (false, true), (true, false), (false, false)] {
+            let mut c = cfg.clone();
+            c.net.parametric_bias = pb;
+            c.net.stochastic = st;
+            let m1 = train_on(&data, &c, backend, |_| {}).unwrap().model;
+            let m2 = train_on(&data, &c, backend, |_| {}).unwrap().model;
+            let u = [[0.0f32, 0.0, -10.0, -10.0]];
+            let p = vec![0.0; m1.n_p()];
+            let (a, b) = (m1.predict(&u, &p).unwrap(), m2.predict(&u, &p).unwrap());
+            assert_eq!(a, b, "{backend:?}: {} is not reproducible with the same seed", c.net.variant());
+            assert_eq!(a[0].v_var.is_some(), st);
+            assert_eq!(m1.n_p(), if pb { 2 } else { 0 });
+            names.push(c.net.variant());
+            if !pb {
+                assert!(PbUpdater::new(&m1, PbConfig::default()).is_err());
+            }
         }
+        assert_eq!(names, ["PB+ST", "ST", "PB", "None"]);
     }
-    assert_eq!(names, ["PB+ST", "ST", "PB", "None"]);
 }
 
 #[test]
 fn controller_stays_in_range_and_fast_matches_plain() {
-    let m = &two_trial_model();
+    for backend in backends("controller_stays_in_range_and_fast_matches_plain") {
+        stays_in_range_and_fast_matches_plain(backend);
+    }
+}
+
+fn stays_in_range_and_fast_matches_plain(backend: Backend) {
+    let m = &two_trial_model(Backend::Reference);
     let limits = JointLimits::default();
     let small = ControlConfig { n_init: 3000, ..ControlConfig::default() };
-    let mut plain =
-        ViewController::new(ControlConfig { method: ControlMethod::Plain, ..small.clone() }, limits.clone()).unwrap();
-    let mut fast = ViewController::new(small.clone(), limits.clone()).unwrap();
-    let mut fast32 =
-        ViewController::new(ControlConfig { screen: ScreenPrecision::F32, ..small.clone() }, limits.clone()).unwrap();
-    let mut fast16 =
-        ViewController::new(ControlConfig { screen: ScreenPrecision::Bf16, ..small.clone() }, limits.clone()).unwrap();
+    let vc = |cfg: ControlConfig| ViewController::with_backend(cfg, limits.clone(), backend).unwrap();
+    let mut plain = vc(ControlConfig { method: ControlMethod::Plain, ..small.clone() });
+    let mut fast = vc(small.clone());
+    let mut fast32 = vc(ControlConfig { screen: ScreenPrecision::F32, ..small.clone() });
+    let mut fast16 = vc(ControlConfig { screen: ScreenPrecision::Bf16, ..small.clone() });
     assert_eq!(small.screen, ScreenPrecision::Int8, "the default screen reads bytes");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
     use rand::Rng;
@@ -264,9 +304,9 @@ fn controller_stays_in_range_and_fast_matches_plain() {
             limits.check(&r.u).unwrap();
             assert!(r.score_std.unwrap() > 0.0);
         }
-        assert!(b.loss <= a.loss + 1e-5, "fast {} worse than plain {} (q {q:?}, p {p:?})", b.loss, a.loss);
-        assert!(c.loss <= a.loss + 1e-5, "fast f32 {} worse than plain {}", c.loss, a.loss);
-        assert!(d.loss <= a.loss + 1e-5, "fast bf16 {} worse than plain {}", d.loss, a.loss);
+        assert!(b.loss <= a.loss + 1e-5, "{backend:?}: fast {} worse than plain {} (q {q:?}, p {p:?})", b.loss, a.loss);
+        assert!(c.loss <= a.loss + 1e-5, "{backend:?}: fast f32 {} worse than plain {}", c.loss, a.loss);
+        assert!(d.loss <= a.loss + 1e-5, "{backend:?}: fast bf16 {} worse than plain {}", d.loss, a.loss);
         // The result really is the minimum of the loss among the random candidates' region.
         assert!(a.loss < 0.0 || scale > 1.0, "score should be positive for some view: {a:?}");
     }
@@ -284,13 +324,16 @@ fn controller_stays_in_range_and_fast_matches_plain() {
 
 #[test]
 fn controller_respects_narrow_custom_ranges() {
-    let m = &two_trial_model();
+    let m = &two_trial_model(Backend::Reference);
     let mut limits = JointLimits::default();
     limits.working[0] = gaze::arm::Range::new(10.0, 12.0);
     limits.working[1] = gaze::arm::Range::new(-1.0, 1.0);
-    for method in [ControlMethod::Plain, ControlMethod::Fast] {
+    let runs = backends("controller_respects_narrow_custom_ranges")
+        .into_iter()
+        .flat_map(|b| [ControlMethod::Plain, ControlMethod::Fast].map(|method| (b, method)));
+    for (backend, method) in runs {
         let cfg = ControlConfig { n_init: 500, method, gamma_max: 0.1, ..ControlConfig::default() };
-        let mut vc = ViewController::new(cfg, limits.clone()).unwrap();
+        let mut vc = ViewController::with_backend(cfg, limits.clone(), backend).unwrap();
         for s in 0..5 {
             let q: Vec<f32> = (0..N_V).map(|i| ((i + s) as f32).sin()).collect();
             let r = vc.look(m, &q, &[3.0 * s as f32, -2.0]).unwrap();
@@ -304,13 +347,20 @@ fn controller_respects_narrow_custom_ranges() {
 /// too few poses, and a step that does not lower the buffer's loss is not kept.
 #[test]
 fn a_resting_pose_does_not_fill_the_buffer_or_move_p() {
-    let m = &two_trial_model();
+    for backend in backends("a_resting_pose_does_not_fill_the_buffer_or_move_p") {
+        resting_pose(backend);
+    }
+}
+
+fn resting_pose(backend: Backend) {
+    let m = &two_trial_model(backend);
+    let new = |cfg: PbConfig| PbUpdater::with_backend(m, cfg, backend).unwrap();
     let w = world();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let start = m.pb_table().get("c-pos").unwrap().to_vec();
     let rest = [40.0, 10.0, -5.0, -5.0];
-    let mut guarded = PbUpdater::new(m, PbConfig::default()).unwrap();
-    let mut paper = PbUpdater::new(m, PbConfig::default().paper()).unwrap();
+    let mut guarded = new(PbConfig::default());
+    let mut paper = new(PbConfig::default().paper());
     guarded.set_p(m, &start).unwrap();
     paper.set_p(m, &start).unwrap();
     // 40 poses of the right condition, then the arm rests at one view for a long time.
@@ -334,7 +384,7 @@ fn a_resting_pose_does_not_fill_the_buffer_or_move_p() {
     assert_eq!(paper.distinct_poses(), 1, "the paper's ring buffer holds only the resting view");
 
     // Too few distinct poses: no update at all, whatever the sample count.
-    let mut few = PbUpdater::new(m, PbConfig { n_thre: 10, ..PbConfig::default() }).unwrap();
+    let mut few = new(PbConfig { n_thre: 10, ..PbConfig::default() });
     for i in 0..60 {
         let u = [(i % 10) as f32 * 20.0 - 90.0, 0.0, -5.0, -5.0];
         few.push(m, &w.sample_at(u, 0.3, i as f64, &mut rng)).unwrap();
@@ -345,7 +395,13 @@ fn a_resting_pose_does_not_fill_the_buffer_or_move_p() {
 
 #[test]
 fn an_update_that_does_not_lower_the_loss_is_not_kept() {
-    let m = &two_trial_model();
+    for backend in backends("an_update_that_does_not_lower_the_loss_is_not_kept") {
+        not_kept(backend);
+    }
+}
+
+fn not_kept(backend: Backend) {
+    let m = &two_trial_model(backend);
     let w = world();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
     // Huge steps overshoot: the loss after them is higher, so p stays.
@@ -355,7 +411,7 @@ fn an_update_that_does_not_lower_the_loss_is_not_kept() {
         bound_margin: f64::INFINITY,
         ..PbConfig::default()
     };
-    let mut up = PbUpdater::new(m, cfg).unwrap();
+    let mut up = PbUpdater::with_backend(m, cfg, backend).unwrap();
     let pk = m.pb_table().get("c-neg").unwrap().to_vec();
     up.set_p(m, &pk).unwrap();
     for i in 0..150 {
@@ -363,36 +419,42 @@ fn an_update_that_does_not_lower_the_loss_is_not_kept() {
     }
     let before = up.p();
     let r = up.update(m).unwrap().expect("the buffer is ready");
-    assert!(!r.accepted, "{r:?}");
+    assert!(!r.accepted, "{backend:?}: {r:?}");
     assert_eq!(up.p(), before, "a rejected step leaves p where it was");
     assert!(r.loss_after <= r.loss_first + 1e-9);
     // A sane step from a wrong p is kept and lowers the loss.
-    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let mut up = PbUpdater::with_backend(m, PbConfig::default(), backend).unwrap();
     up.set_p(m, m.pb_table().get("c-pos").unwrap()).unwrap();
     for i in 0..150 {
         up.push(m, &w.sample(-0.3, i as f64, &mut rng)).unwrap();
     }
     let r = up.update(m).unwrap().expect("the buffer is ready");
-    assert!(r.accepted && r.loss_after < r.loss_first, "{r:?}");
+    assert!(r.accepted && r.loss_after < r.loss_first, "{backend:?}: {r:?}");
 }
 
 /// The evidence rule: samples of the other condition make p jump to that condition's p_k
 /// and drop the older samples; samples of the present condition leave p where it is.
 #[test]
 fn evidence_moves_p_to_the_trained_state_that_explains_the_newest_samples() {
-    let m = &two_trial_model();
+    for backend in backends("evidence_moves_p_to_the_trained_state_that_explains_the_newest_samples") {
+        evidence(backend);
+    }
+}
+
+fn evidence(backend: Backend) {
+    let m = &two_trial_model(backend);
     let w = world();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
     let t = m.pb_table();
     let (neg, pos) = (t.get("c-neg").unwrap().to_vec(), t.get("c-pos").unwrap().to_vec());
-    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let mut up = PbUpdater::with_backend(m, PbConfig::default(), backend).unwrap();
     up.set_p(m, &neg).unwrap();
     let mut jumps = vec![];
     for i in 0..60 {
         let r = up.observe(m, &w.sample(-0.3, i as f64, &mut rng)).unwrap();
         jumps.extend(r.evidence);
     }
-    assert!(jumps.is_empty(), "no jump away from the right p_k: {jumps:?}");
+    assert!(jumps.is_empty(), "{backend:?}: no jump away from the right p_k: {jumps:?}");
     // The room changes to the other condition.
     let mut first = None;
     for i in 0..60 {
@@ -407,7 +469,7 @@ fn evidence_moves_p_to_the_trained_state_that_explains_the_newest_samples() {
     assert!(after < 24 + 6, "jumped after {after} samples of the new condition");
     assert!(e.loss_after < e.loss_before);
     // From p = 0 (no p stored), a short exploration's samples pick the right p_k.
-    let mut up = PbUpdater::new(m, PbConfig::default()).unwrap();
+    let mut up = PbUpdater::with_backend(m, PbConfig::default(), backend).unwrap();
     for i in 0..24 {
         up.push(m, &w.sample(0.3, i as f64, &mut rng)).unwrap();
     }

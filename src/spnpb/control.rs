@@ -302,8 +302,9 @@ impl ViewController {
         Self::with_backend(cfg, limits, fast::Backend::detect())
     }
 
-    /// [`ViewController::new`] with the fast method's code chosen by the caller (tests).
-    pub(crate) fn with_backend(
+    /// [`ViewController::new`] with the fast method's code chosen by the caller (tests run
+    /// every backend on every machine).
+    pub fn with_backend(
         cfg: ControlConfig,
         limits: JointLimits,
         backend: fast::Backend,

@@ -34,10 +34,11 @@ use tch::{nn, Kind, Tensor};
 pub use checkpoint::MODEL_VERSION;
 pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
+pub use fast::{amx_available, Backend};
 pub use net::{gaussian_nll, LN_2PI};
 pub use online::OnlineModel;
 pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
-pub use train::{train, EpochReport, StopOn, TrainConfig, TrainedModel};
+pub use train::{train, train_on, EpochReport, StopOn, TrainConfig, TrainedModel};
 
 use crate::store::{N_TAU, N_U};
 

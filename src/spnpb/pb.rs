@@ -183,7 +183,9 @@ pub struct UpdateReport {
     pub t: f64,
     /// p after the update.
     pub p: Vec<f32>,
-    /// Loss at the first and at the last epoch (before its step).
+    /// Loss at the first and at the last epoch (before its step), as the pass computes it;
+    /// with `accept_only_lower` the first is the fp32 reference's, the one the rule
+    /// compares with `loss_after`.
     pub loss_first: f64,
     pub loss_last: f64,
     /// Samples in the batch.
@@ -253,8 +255,9 @@ impl PbUpdater {
         Self::with_backend(model, cfg, fast::Backend::detect())
     }
 
-    /// [`PbUpdater::new`] with the pass's code chosen by the caller (tests).
-    pub(crate) fn with_backend(model: &Spnpb, cfg: PbConfig, backend: fast::Backend) -> Result<PbUpdater, SpnpbError> {
+    /// [`PbUpdater::new`] with the pass's code chosen by the caller (tests run every
+    /// backend on every machine).
+    pub fn with_backend(model: &Spnpb, cfg: PbConfig, backend: fast::Backend) -> Result<PbUpdater, SpnpbError> {
         cfg.validate()?;
         if !model.net_config().parametric_bias {
             return Err(SpnpbError::NoParametricBias("the PB updater"));
@@ -650,7 +653,11 @@ impl PbUpdater {
         }
         let (mut accepted, mut loss_after) = (true, f64::NAN);
         if self.cfg.accept_only_lower {
-            loss_after = loss_and_grad(&self.p).0;
+            // Judged on the fp32 reference's losses, whatever the pass: the bf16 pass's
+            // loss is off by up to ~1e-2 near a minimum (examples/pb_recovery.rs), as
+            // much as a converged update's gain, so the decision would depend on the CPU.
+            first = self.exact.loss(model, &u, &s, &before);
+            loss_after = self.exact.loss(model, &u, &s, &self.p);
             if loss_after.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
                 accepted = false;
                 loss_after = first;
@@ -732,7 +739,8 @@ mod tests {
         let mut ups: Vec<PbUpdater> = [PbPrecision::F32, PbPrecision::Bf16]
             .iter()
             .map(|&precision| {
-                let cfg = PbConfig { precision, ..PbConfig::default() };
+                // The pass's own losses (the acceptance rule's are the fp32 reference's).
+                let cfg = PbConfig { precision, accept_only_lower: false, ..PbConfig::default() };
                 PbUpdater::with_backend(&m, cfg, fast::Backend::Portable).unwrap()
             })
             .collect();
@@ -744,6 +752,25 @@ mod tests {
         let step = r[0].p.iter().map(|x| x * x).sum::<f32>().sqrt();
         let diff = r[0].p.iter().zip(&r[1].p).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
         assert!(step > 0.0 && diff < 0.05 * step, "f32 {:?} vs bf16 {:?}", r[0].p, r[1].p);
+    }
+
+    /// The acceptance rule judges a bf16 update's step on the fp32 reference's losses, so
+    /// that whether a step is kept does not depend on the CPU.
+    #[test]
+    fn the_acceptance_rule_compares_fp32_losses_on_every_backend() {
+        let (_, data, m) = two_trial_model(1.0, 300, 5);
+        for backend in fast::Backend::runnable() {
+            let mut up = PbUpdater::with_backend(&m, PbConfig::default(), backend).unwrap();
+            up.set_p(&m, m.pb_table().get("a").unwrap()).unwrap();
+            for s in &data.trials[1].samples[..200] {
+                up.push(&m, s).unwrap();
+            }
+            let before = up.p();
+            let r = up.update(&m).unwrap().unwrap();
+            assert_eq!(r.loss_first, up.loss_at(&m, &before).unwrap(), "{backend:?}");
+            assert_eq!(r.loss_after, up.loss_at(&m, &up.p()).unwrap(), "{backend:?}");
+            assert!(r.accepted && r.loss_after < r.loss_first, "{backend:?}: {r:?}");
+        }
     }
 
     /// However hard the data pushes, p stays in the box around the trained p_k.

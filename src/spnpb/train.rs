@@ -50,7 +50,8 @@ pub struct TrainConfig {
     /// against 326 ms in fp32 at 1 thread, and 400 epochs take 88 s (held-out loss −1.460)
     /// against fp32's 115 s for 391 epochs to an early stop (−1.466) (`cargo bench --bench
     /// spnpb`, session 3). On CPUs without native bf16 (`crate::cpu::native_bf16`:
-    /// AVX2-only x86_64, aarch64) training runs in fp32 whatever this says.
+    /// AVX2-only x86_64, aarch64) training runs in fp32 whatever this says, unless a
+    /// backend is forced ([`train_on`], `GAZE_SPNPB_BACKEND`).
     pub precision: super::PbPrecision,
 }
 
@@ -199,6 +200,40 @@ fn input(cfg: &NetConfig, u: &Tensor, pb: Option<&Tensor>, trial: &Tensor) -> Te
     }
 }
 
+/// Moves the trained PB table's origin to its centroid: every p_k loses the table's mean p̄
+/// and the first layer's bias gains `W_p · p̄`, so `h(u, p_k − p̄)` after is `h(u, p_k)`
+/// before (the first layer sees `W_u·u + W_p·p + b`; only the coordinates of p change).
+///
+/// Why: the paper starts the online update at p = 0 ("the initial value of p is 0"), and
+/// training starts every p_k at 0 too, but the p_k move off together while the weights
+/// learn, so after training 0 can lie outside the region they span. There the network only
+/// extrapolates: on the two-condition model of `tests/spnpb_core.rs` trained in bf16 both
+/// p_k have p₀ > 0.37, p = 0 lies 0.15 beyond the update's bound, the gradient at it points
+/// to a basin of the extrapolation at p₀ < 0 (without the bound all 20 updates of
+/// `examples/pb_recovery.rs` ended there), and the bounded update slid along the bound's
+/// wall into its corner for 5 of 20 buffers in fp32; which way it went was decided by
+/// differences as small as a product's rounding (the bf16 update's miss that failed the
+/// suite on an AVX512-BF16 CPU ended in that corner, while emulated bf16 on an AVX2 CPU
+/// passed the same draw). Started from the centroid, none of the 20 missed; centred, none
+/// missed either, for fp32 and bf16 training at training seeds 0 and 1. Centred, p = 0
+/// is the centroid and the paper's start is inside the trained region whatever the run.
+fn center_pb(vs: &nn::VarStore, values: &mut [Vec<f32>]) {
+    let Some(n_p) = values.first().map(Vec::len).filter(|&n| n > 0) else { return };
+    let mean: Vec<f32> = (0..n_p)
+        .map(|d| values.iter().map(|v| f64::from(v[d])).sum::<f64>() / values.len() as f64)
+        .map(|m| m as f32)
+        .collect();
+    for v in values.iter_mut() {
+        v.iter_mut().zip(&mean).for_each(|(x, m)| *x -= m);
+    }
+    let _g = tch::no_grad_guard();
+    let vars = vs.variables();
+    let w = &vars["net.l0.weight"];
+    let mut b = vars["net.l0.bias"].shallow_clone();
+    let shift = w.narrow(1, N_U as i64, n_p as i64).mv(&Tensor::from_slice(&mean));
+    b += shift;
+}
+
 /// Computes the normalization statistics of u and s over every sample of `data`.
 pub fn normalization(data: &Dataset) -> Normalization {
     let all = data.trials.iter().flat_map(|t| &t.samples);
@@ -211,9 +246,17 @@ pub fn normalization(data: &Dataset) -> Normalization {
 
 /// Trains a model on every trial of `data` (each trial gets its own p_k); `progress` is
 /// called after every epoch.
-pub fn train(
+pub fn train(data: &Dataset, cfg: &TrainConfig, progress: impl FnMut(EpochReport)) -> Result<TrainedModel, SpnpbError> {
+    train_on(data, cfg, super::Backend::detect(), progress)
+}
+
+/// [`train`] with the products' code chosen by the caller: `cfg.precision = bf16` runs
+/// bf16 batches on any backend but [`Backend::Reference`](super::Backend) (emulated, and
+/// slow, on a CPU without native bf16: tests force it there to check the bf16 path).
+pub fn train_on(
     data: &Dataset,
     cfg: &TrainConfig,
+    backend: super::Backend,
     mut progress: impl FnMut(EpochReport),
 ) -> Result<TrainedModel, SpnpbError> {
     cfg.validate()?;
@@ -261,9 +304,10 @@ pub fn train(
         .collect();
     let mut opt = super::fast::adam::Adam::new(params);
 
-    // bf16 only where the CPU has it: emulated, it is many times slower than fp32.
+    // bf16 only where the backend takes it (by default where the CPU has it: emulated, it
+    // is many times slower than fp32).
     let kind = match cfg.precision {
-        super::PbPrecision::Bf16 if crate::cpu::native_bf16() => Kind::BFloat16,
+        super::PbPrecision::Bf16 if backend.bf16() => Kind::BFloat16,
         _ => Kind::Float,
     };
     let n_train = train_rows.len();
@@ -340,14 +384,13 @@ pub fn train(
         None => history.len(),
     };
 
-    let values = match &pb {
+    let mut values: Vec<Vec<f32>> = match &pb {
         Some(pb) => {
             let flat: Vec<f32> = Vec::try_from(pb.detach().to_kind(Kind::Float).reshape([-1]))?;
             flat.chunks(cfg.net.n_p).map(<[f32]>::to_vec).collect()
         }
         None => vec![Vec::new(); data.trials.len()],
     };
-    let table = PbTable { names: data.trials.iter().map(|t| t.name.clone()).collect(), values };
 
     // The model keeps a VarStore with only the network's weights.
     let (vs2, net2) = fresh_net(&cfg.net, n_s);
@@ -358,6 +401,42 @@ pub fn train(
             v.copy_(&src[&k]);
         }
     }
+    if pb.is_some() {
+        center_pb(&vs2, &mut values);
+    }
+    let table = PbTable { names: data.trials.iter().map(|t| t.name.clone()).collect(), values };
     let model = Spnpb::assemble(data.n_v, cfg.net.clone(), cfg.clone(), vs2, net2, table, norm);
     Ok(TrainedModel { model, history, best_epoch, stopped_early, elapsed: start.elapsed() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Centring the PB table changes p's coordinates, not the network's function at the
+    /// trained p_k, and leaves the table's mean at 0.
+    #[test]
+    fn centring_the_pb_keeps_the_function_at_every_p_k() {
+        tch::manual_seed(3);
+        let cfg = NetConfig::default();
+        let (vs, net) = fresh_net(&cfg, 12);
+        let mut values = vec![vec![0.9f32, 0.3], vec![0.4, -0.85], vec![1.3, 0.1]];
+        let u = Tensor::randn([5, N_U as i64], (Kind::Float, Device::Cpu));
+        let at = |p: &[f32]| {
+            let _g = tch::no_grad_guard();
+            let pv = Tensor::from_slice(p).view([1, -1]).expand([5, p.len() as i64], false);
+            net.forward(&Tensor::cat(&[u.shallow_clone(), pv], 1))
+        };
+        let before: Vec<Tensor> = values.iter().map(|p| at(p)).collect();
+        center_pb(&vs, &mut values);
+        for d in 0..2 {
+            let m: f32 = values.iter().map(|v| v[d]).sum::<f32>() / 3.0;
+            assert!(m.abs() < 1e-6, "mean of dimension {d} is {m}");
+        }
+        assert!((values[0][0] - (0.9 - 2.6 / 3.0)).abs() < 1e-6, "{values:?}");
+        for (p, b) in values.iter().zip(&before) {
+            let err = (at(p) - b).abs().max().double_value(&[]);
+            assert!(err < 1e-5, "output moved by {err}");
+        }
+    }
 }

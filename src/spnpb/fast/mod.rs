@@ -42,14 +42,17 @@ pub(crate) use reference::{TorchCandidates, TorchPass};
 
 use super::{PbPrecision, ScreenPrecision, Spnpb};
 
-/// Which implementations may run.
+/// Which implementations of SPNPB's passes may run: the CPU's choice
+/// ([`Backend::detect`]), or one a caller forces (tests run every path on every machine;
+/// `GAZE_SPNPB_BACKEND` forces one for a whole process).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Backend {
+pub enum Backend {
     /// The fused implementations on AMX tiles (and AVX-512): x86_64 CPUs with AMX-BF16,
     /// unless `GAZE_NO_AMX` is set.
     Amx,
     /// The fused implementations on libtorch's products and the kernels' runtime-selected
-    /// AVX-512 or generic code: other x86_64 CPUs with native bf16 (AVX512-BF16).
+    /// AVX-512 or generic code: other x86_64 CPUs with native bf16 (AVX512-BF16). Forced on
+    /// a CPU without native bf16 it runs, on libtorch's emulated bf16, many times slower.
     Portable,
     /// The fp32 references only, whatever precision is configured: CPUs without native
     /// bf16 ([`crate::cpu::native_bf16`]), where libtorch's bf16 products are emulated and
@@ -59,8 +62,52 @@ pub(crate) enum Backend {
 }
 
 impl Backend {
+    /// What this process runs: `GAZE_SPNPB_BACKEND` (`reference`, `portable`, `amx`) where
+    /// it is set and can run here, else the best this CPU allows ([`Backend::native`]).
+    pub fn detect() -> Backend {
+        static CHOSEN: std::sync::OnceLock<Backend> = std::sync::OnceLock::new();
+        *CHOSEN.get_or_init(|| {
+            let b = Backend::forced_or_native();
+            tracing::info!("SPNPB runs the {} paths ({})", b.name(), b.what());
+            b
+        })
+    }
+
+    fn forced_or_native() -> Backend {
+        {
+            let Some(v) = std::env::var_os("GAZE_SPNPB_BACKEND") else { return Backend::native() };
+            let v = v.to_string_lossy().to_ascii_lowercase();
+            match Backend::parse(&v) {
+                Some(Backend::Amx) if !amx_available() => {
+                    tracing::warn!(
+                        "GAZE_SPNPB_BACKEND=amx, but this CPU or process has no AMX: {:?}",
+                        Backend::native()
+                    );
+                    Backend::native()
+                }
+                Some(b) => {
+                    tracing::info!("GAZE_SPNPB_BACKEND={}: forced", b.name());
+                    b
+                }
+                None => {
+                    tracing::warn!("GAZE_SPNPB_BACKEND={v:?} is none of reference, portable, amx; ignored");
+                    Backend::native()
+                }
+            }
+        }
+    }
+
+    /// What runs on this backend, for the log.
+    pub fn what(self) -> &'static str {
+        match self {
+            Backend::Amx => "bf16 training, PB update and candidate cache on AMX tiles",
+            Backend::Portable => "bf16 training, PB update and candidate cache on libtorch's products",
+            Backend::Reference => "fp32 training, PB update and candidate cache",
+        }
+    }
+
     /// The best this CPU and process allow.
-    pub(crate) fn detect() -> Backend {
+    pub fn native() -> Backend {
         if amx_available() {
             Backend::Amx
         } else if cfg!(target_arch = "x86_64") && crate::cpu::native_bf16() {
@@ -69,10 +116,41 @@ impl Backend {
             Backend::Reference
         }
     }
+
+    /// Every backend that can run in this process, the reference first: `Portable` always
+    /// (emulated where the CPU has no bf16), `Amx` where the CPU has it. What the tests
+    /// that depend on precision loop over.
+    pub fn runnable() -> Vec<Backend> {
+        let mut v = vec![Backend::Reference, Backend::Portable];
+        if amx_available() {
+            v.push(Backend::Amx);
+        }
+        v
+    }
+
+    /// `reference`, `portable` or `amx`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Amx => "amx",
+            Backend::Portable => "portable",
+            Backend::Reference => "reference",
+        }
+    }
+
+    /// The inverse of [`Backend::name`].
+    pub fn parse(s: &str) -> Option<Backend> {
+        [Backend::Amx, Backend::Portable, Backend::Reference].into_iter().find(|b| b.name() == s)
+    }
+
+    /// Whether a configured bf16 precision is honoured (training's batches, the PB
+    /// update's products, the candidate cache); the reference runs fp32 whatever it says.
+    pub fn bf16(self) -> bool {
+        self != Backend::Reference
+    }
 }
 
 /// Whether this CPU has AMX-BF16 and this process may use it (`GAZE_NO_AMX` unset).
-pub(crate) fn amx_available() -> bool {
+pub fn amx_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         kernels::amx::available()
