@@ -1,9 +1,10 @@
 //! Slack and Discord against the `gaze serve` binary and local fakes of what gaze calls
 //! (Slack's `response_url` and upload flow; Discord's follow-up webhook and command
 //! registration), with secrets and Ed25519 keys made here: signed requests answered at
-//! once and followed by the photo; unsigned, wrongly signed, replayed and changed ones
-//! answered 401 JSON; users not on the allow-lists refused; nothing moves for any of them;
-//! the secrets nowhere in the logs.
+//! once and followed by the photo; unsigned, wrongly signed, stale and changed ones
+//! answered 401 JSON, and without the signature headers (or the platform off: 404) before
+//! the body is read; a replay within the window answered 409 and run once; users not on
+//! the allow-lists refused; nothing moves for any of them; the secrets nowhere in the logs.
 
 mod chat_support;
 mod integrations_support;
@@ -20,6 +21,9 @@ use serde_json::{json, Value};
 type Headers = Vec<(&'static str, String)>;
 
 const LONG: Duration = Duration::from_secs(90);
+/// How long a hook may take to answer a request whose body never comes (a bound on the
+/// test: the answer needs no body, so it comes at once).
+const NO_BODY: Duration = Duration::from_secs(15);
 const SIGNING_SECRET: &str = "slack-signing-secret-made-in-the-test";
 const BOT_TOKEN: &str = "xoxb-test-bot-token-0123";
 const DISCORD_BOT_TOKEN: &str = "discord-bot-token-made-in-the-test";
@@ -91,6 +95,22 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
         vec![("x-slack-request-timestamp", ts.to_string()), ("x-slack-signature", slack_sig(ts, body))]
     };
 
+    // Before the body is read: the platforms that are off answer 404, a request without
+    // Slack's signature headers or with a stale timestamp 401; the body never comes.
+    for off in ["/api/v1/hooks/discord", "/api/v1/hooks/telegram"] {
+        assert_eq!(status_without_body(&g.base, off, &[], NO_BODY), 404, "{off} is off");
+    }
+    let stale =
+        vec![("x-slack-request-timestamp", (now() - 2 * 86_400).to_string()), ("x-slack-signature", "v0=00".into())];
+    for (what, headers) in [
+        ("no signature headers", vec![]),
+        ("no timestamp", vec![("x-slack-signature", "v0=00".to_string())]),
+        ("no signature", vec![("x-slack-request-timestamp", now().to_string())]),
+        ("a timestamp 2 days old", stale),
+    ] {
+        assert_eq!(status_without_body(&g.base, hook, &headers, NO_BODY), 401, "{what}");
+    }
+
     // Refused, and nothing moves: no signature, a wrong one, a replay, a changed body.
     let before = looks(&g);
     let body = slack_form("U1", "find the mug", &respond);
@@ -118,7 +138,8 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
     assert_eq!(looks(&g), before, "no look for the refused requests");
 
     // A signed look: acknowledged at once, then the photo through the upload flow.
-    let (s, v) = post(&g, hook, form, &signed(now(), &body), &body);
+    let first = signed(now(), &body);
+    let (s, v) = post(&g, hook, form, &first, &body);
     assert_eq!((s, v["response_type"].as_str()), (200, Some("ephemeral")), "{v}");
     assert!(v["text"].as_str().unwrap().contains("find the mug"), "{v}");
     wait_for("the upload to complete", LONG, || !f.to("/files.completeUploadExternal").is_empty());
@@ -135,6 +156,18 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
     assert_eq!(done["files"][0]["id"], "F1");
     assert!(done["initial_comment"].as_str().unwrap().contains("find the mug"), "{done}");
     assert_eq!(looks(&g), before + 1);
+
+    // The same request again (same signature, within the 5 minutes): refused, not run.
+    let (s, v) = post(&g, hook, form, &first, &body);
+    assert_eq!((s, v["error"]["code"].as_str()), (409, Some("replayed")), "{v}");
+    // A new request after it is run, and only it: the replay started nothing (the look it
+    // would have queued would have run before this one).
+    let again = slack_form("U1", "find the mug again", &respond);
+    let (s, _) = post(&g, hook, form, &signed(now(), &again), &again);
+    assert_eq!(s, 200);
+    wait_for("the second upload", LONG, || f.to("/files.completeUploadExternal").len() >= 2);
+    assert_eq!(looks(&g), before + 2, "the replay ran no look");
+    assert_eq!(f.to("/files.completeUploadExternal").len(), 2, "the replay posted no photo");
 
     // An empty look: the REST API's message, on the response URL (no photo).
     let empty = slack_form("U1", "", &respond);
@@ -182,40 +215,65 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let hook = "/api/v1/hooks/discord";
     let js = "application/json";
 
-    let ping = r#"{"type":1,"id":"1","application_id":"555","token":"t"}"#;
-    let (s, v) = post(&g, hook, js, &discord_sign(&key, "1700000000", ping), ping);
-    assert_eq!((s, v), (200, json!({ "type": 1 })));
+    // Before the body is read: Slack is off (404); without Discord's signature headers, or
+    // with a timestamp 2 days old, 401. The body never comes.
+    assert_eq!(status_without_body(&g.base, "/api/v1/hooks/slack", &[], NO_BODY), 404, "Slack is off");
+    let sig = "ab".repeat(64);
+    for (what, headers) in [
+        ("no signature headers", vec![]),
+        ("no timestamp", vec![("x-signature-ed25519", sig.clone())]),
+        ("no signature", vec![("x-signature-timestamp", now().to_string())]),
+        (
+            "a timestamp 2 days old",
+            vec![("x-signature-ed25519", sig.clone()), ("x-signature-timestamp", (now() - 2 * 86_400).to_string())],
+        ),
+    ] {
+        assert_eq!(status_without_body(&g.base, hook, &headers, NO_BODY), 401, "{what}");
+    }
 
-    let look = |user: &str, what: &str| {
+    let ts = || now().to_string();
+    let ping = r#"{"type":1,"id":"1","application_id":"555","token":"t"}"#;
+    let (s, v) = post(&g, hook, js, &discord_sign(&key, &ts(), ping), ping);
+    assert_eq!((s, v), (200, json!({ "type": 1 })));
+    let (s, v) = post(&g, hook, js, &discord_sign(&key, &ts(), ping), ping);
+    assert_eq!((s, v), (200, json!({ "type": 1 })), "a PING runs nothing: it may come again");
+
+    let interaction = |id: &str, token: &str, user: &str, what: &str| {
         json!({
-            "type": 2, "id": "9", "application_id": "555", "token": "interaction-token", "guild_id": "1",
+            "type": 2, "id": id, "application_id": "555", "token": token, "guild_id": "1",
             "channel_id": "2", "member": { "user": { "id": user } },
             "data": { "name": "look", "options": [{ "name": "what", "type": 3, "value": what }] },
         })
         .to_string()
     };
+    let look = |user: &str, what: &str| interaction("9", "interaction-token", user, what);
     let before = looks(&g);
     let body = look("77", "find the mug");
     let other_key = ring::signature::Ed25519KeyPair::from_pkcs8(
         ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
     )
     .unwrap();
+    // Signed with Discord's key 2 days ago (a captured interaction): 401, nothing runs.
+    let two_days_ago = (now() - 2 * 86_400).to_string();
+    let old = interaction("8", "old-token", "77", "find the mug");
     for (what, headers, sent) in [
         ("unsigned", vec![], body.clone()),
-        ("another key", discord_sign(&other_key, "1700000000", &body), body.clone()),
-        ("changed after signing", discord_sign(&key, "1700000000", &body), body.replace("mug", "cat")),
+        ("another key", discord_sign(&other_key, &ts(), &body), body.clone()),
+        ("changed after signing", discord_sign(&key, &ts(), &body), body.replace("mug", "cat")),
+        ("signed 2 days ago", discord_sign(&key, &two_days_ago, &old), old.clone()),
     ] {
         let (s, v) = post(&g, hook, js, &headers, &sent);
         assert_eq!(s, 401, "{what}: {v}");
         assert_eq!(v["error"]["code"], "bad_signature", "{what}");
     }
-    let stranger = look("78", "find the mug");
-    let (s, v) = post(&g, hook, js, &discord_sign(&key, "1700000000", &stranger), &stranger);
+    let stranger = interaction("10", "stranger-token", "78", "find the mug");
+    let (s, v) = post(&g, hook, js, &discord_sign(&key, &ts(), &stranger), &stranger);
     assert_eq!((s, v["type"].as_u64()), (200, Some(4)), "{v}");
     assert!(v["data"]["content"].as_str().unwrap().starts_with("Sorry"), "{v}");
     assert_eq!(looks(&g), before, "nothing moved");
 
-    let (s, v) = post(&g, hook, js, &discord_sign(&key, "1700000000", &body), &body);
+    let fresh = discord_sign(&key, &ts(), &body);
+    let (s, v) = post(&g, hook, js, &fresh, &body);
     assert_eq!((s, v), (200, json!({ "type": 5 })), "deferred");
     wait_for("the follow-up", LONG, || !f.to("/webhooks/555/interaction-token").is_empty());
     let fu = &f.to("/webhooks/555/interaction-token")[0];
@@ -223,6 +281,23 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let payload: Value = serde_json::from_str(&fu.part_text("payload_json").unwrap()).unwrap();
     assert!(payload["content"].as_str().unwrap().contains("find the mug"), "{payload}");
     assert_eq!(payload["attachments"][0]["id"], 0);
+    assert_eq!(looks(&g), before + 1);
+
+    // The same interaction again, fresh and validly signed (a replay within the window),
+    // and the same id signed anew: refused, not run again.
+    let (s, v) = post(&g, hook, js, &fresh, &body);
+    assert_eq!((s, v["error"]["code"].as_str()), (409, Some("replayed")), "{v}");
+    let (s, v) = post(&g, hook, js, &discord_sign(&key, &ts(), &body), &body);
+    assert_eq!((s, v["error"]["code"].as_str()), (409, Some("replayed")), "the same id: {v}");
+    // A new interaction after them runs, and only it (a look the replays had queued would
+    // have run before this one).
+    let next = interaction("11", "next-token", "77", "find the mug again");
+    let (s, _) = post(&g, hook, js, &discord_sign(&key, &ts(), &next), &next);
+    assert_eq!(s, 200);
+    wait_for("the next follow-up", LONG, || !f.to("/webhooks/555/next-token").is_empty());
+    assert_eq!(looks(&g), before + 2, "the replays ran no look");
+    assert_eq!(f.to("/webhooks/555/interaction-token").len(), 1, "one follow-up for the one interaction");
+    assert!(f.to("/webhooks/555/old-token").is_empty(), "the old interaction ran nothing");
 
     // `gaze chat discord register`.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
@@ -238,6 +313,6 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     assert_eq!(reg.header("authorization").as_deref(), Some(&*format!("Bot {DISCORD_BOT_TOKEN}")));
     let names: Vec<String> =
         reg.json().as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
-    assert_eq!(names, ["look", "snapshot", "home", "stop", "status"]);
+    assert_eq!(names, ["look", "snapshot", "home", "stop", "status", "privacy"]);
     assert!(!g.output().contains(DISCORD_BOT_TOKEN), "the bot token in the log");
 }

@@ -22,6 +22,10 @@ use serde_json::{json, Value};
 
 const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
 const LONG: Duration = Duration::from_secs(90);
+const SECRET: &str = "webhook-secret_made-in-the-test";
+/// How long the hook may take to answer a request whose body never comes (a bound on the
+/// test: the answer needs no body, so it comes at once).
+const NO_BODY: Duration = Duration::from_secs(15);
 
 /// The fake Bot API's updates: every one sent so far, confirmed or not.
 #[derive(Default)]
@@ -164,6 +168,9 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     wait_for("the poll that hangs", LONG, || f.to("/getUpdates").len() >= 3);
     assert_eq!(g.get_text("/api/v1/healthz").0, 200, "the daemon serves while Telegram hangs");
     wait_for("a poll after the hang", LONG, || f.to("/getUpdates").len() >= 4);
+    // In polling mode the webhook is off: 404 before the body is read (it never comes).
+    let secret = vec![("x-telegram-bot-api-secret-token", SECRET.to_string())];
+    assert_eq!(status_without_body(&g.base, "/api/v1/hooks/telegram", &secret, NO_BODY), 404);
 
     // Listen on the WebSocket as the control page does: the accepted command must show up
     // there as a `chat_command` event.
@@ -294,4 +301,63 @@ fn a_bad_telegram_configuration_stops_the_start_naming_the_key() {
         assert!(err.contains(key), "{key} in {err}");
         assert!(!err.contains(TOKEN) && !err.contains("not-a-token"), "the token in the message: {err}");
     }
+}
+
+/// POSTs a webhook update with `secret` (none: no header): status and JSON.
+fn deliver(g: &Gaze, secret: Option<&str>, update: &Value) -> (u16, Value) {
+    let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
+    let mut req = agent.post(&format!("{}/api/v1/hooks/telegram", g.base)).header("content-type", "application/json");
+    if let Some(s) = secret {
+        req = req.header("x-telegram-bot-api-secret-token", s);
+    }
+    let mut r = req.send(update.to_string()).unwrap();
+    let text = r.body_mut().read_to_string().unwrap_or_default();
+    (r.status().as_u16(), serde_json::from_str(&text).unwrap_or(Value::Null))
+}
+
+#[test]
+fn the_webhook_checks_its_secret_before_the_body_and_runs_each_update_once() {
+    let bot = Arc::new(Mutex::new(Bot::default()));
+    let f = fake(bot.clone(), false);
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let toml = config_toml(
+        &models,
+        &format!("[telegram]\nallowed_chats = [42]\napi_url = \"{}\"\nmode = \"webhook\"\n", f.url()),
+    );
+    let env = [("GAZE_TELEGRAM__TOKEN", TOKEN), ("GAZE_TELEGRAM__WEBHOOK_SECRET", SECRET)];
+    let g = Gaze::start(dir.path(), &toml, &env);
+    let hook = "/api/v1/hooks/telegram";
+
+    // Without the secret token, or with a wrong one: 401 before the body is read (it
+    // never comes).
+    assert_eq!(status_without_body(&g.base, hook, &[], NO_BODY), 401, "no secret token");
+    let wrong = vec![("x-telegram-bot-api-secret-token", "not-the-secret".to_string())];
+    assert_eq!(status_without_body(&g.base, hook, &wrong, NO_BODY), 401, "a wrong secret token");
+
+    let m = bot.lock().unwrap().send(42, 42, "/status");
+    let update = bot.lock().unwrap().updates.last().unwrap().clone();
+    let (s, v) = deliver(&g, None, &update);
+    assert_eq!((s, v["error"]["code"].as_str()), (401, Some("bad_signature")), "{v}");
+    let (s, v) = deliver(&g, Some("not-the-secret"), &update);
+    assert_eq!(s, 401, "{v}");
+    assert!(replies(&f).is_empty(), "nothing answered for the refused deliveries");
+
+    // With the secret: run, answered.
+    let (s, v) = deliver(&g, Some(SECRET), &update);
+    assert_eq!((s, v["ok"].as_bool()), (200, Some(true)), "{v}");
+    assert!(reply_to(&f, m).3.contains("arm online"));
+    // The same update_id again (Telegram redelivering, or a replay): 200, so Telegram
+    // stops, and not run again.
+    let (s, v) = deliver(&g, Some(SECRET), &update);
+    assert_eq!((s, v["ok"].as_bool(), v["duplicate"].as_bool()), (200, Some(true), Some(true)), "{v}");
+    // A new update after it is answered, and only it (the replay's reply would have been
+    // started first).
+    let m2 = bot.lock().unwrap().send(42, 42, "/help");
+    let update2 = bot.lock().unwrap().updates.last().unwrap().clone();
+    assert_eq!(deliver(&g, Some(SECRET), &update2).0, 200);
+    assert!(reply_to(&f, m2).3.contains("/snapshot"));
+    let answers: Vec<i64> = replies(&f).into_iter().map(|r| r.2).collect();
+    assert_eq!(answers, [m, m2], "each update answered once");
+    assert!(f.to("/getUpdates").is_empty(), "webhook mode does not poll");
 }

@@ -357,7 +357,7 @@ pub fn check_instruction(text: &str, max: usize) -> Result<String, ApiError> {
             format!("the instruction has {n} characters; at most {max} are allowed"),
         ));
     }
-    if t.chars().any(|c| c.is_control()) {
+    if crate::service::instruction::has_control(t) {
         return Err(ApiError::invalid(
             "invalid_instruction",
             "the instruction contains control characters; send plain text",

@@ -176,6 +176,13 @@ fn relative(w: &[String]) -> Option<(Direction, Step)> {
     Some((dir, step))
 }
 
+/// Whether `text` holds a control character (a newline, a tab, an escape, NUL, …): no
+/// instruction may (`POST /look`), nor a watch's instruction or condition, nor a patrol's
+/// stop. The one check of all of them.
+pub fn has_control(text: &str) -> bool {
+    text.chars().any(char::is_control)
+}
+
 /// The key a preset name is matched by: its words, lowercased, single-spaced.
 pub fn preset_key(name: &str) -> String {
     words(name).join(" ")

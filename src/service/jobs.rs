@@ -1,8 +1,15 @@
 //! Jobs: long or deferred work (training, trials, explorations, looks that were not waited
 //! for) that a client follows through `GET /jobs/{id}`. Bounded: the oldest finished jobs
 //! are forgotten first.
+//!
+//! Ids are never used twice, across restarts too: the newest id handed out is kept in
+//! `<model.dir>/jobs.json` (atomically, before [`Jobs::create`] returns it), and a table
+//! opened from that file starts after it, or after the newest stored look if that is
+//! newer (a look's id is its job id). Only the counter is kept, not the jobs: a job that
+//! was running when the daemon stopped is gone, but its id is not given again.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -75,6 +82,14 @@ pub struct Jobs {
     keep: usize,
     /// Jobs asked to stop (`POST /jobs/{id}/cancel`) that have not ended yet.
     cancels: Mutex<BTreeSet<u64>>,
+    /// Where the newest id is kept, and the newest id written there.
+    counter: Option<Mutex<(PathBuf, u64)>>,
+}
+
+/// `jobs.json`: the newest job id handed out.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct CounterFile {
+    last_id: u64,
 }
 
 impl Jobs {
@@ -83,14 +98,54 @@ impl Jobs {
         Jobs::starting_after(keep, 0)
     }
 
-    /// A table whose first id is `after + 1` (so that look ids, which are job ids, stay
-    /// unique across restarts: see `service::looks`).
+    /// A table whose first id is `after + 1`, kept in memory only.
     pub fn starting_after(keep: usize, after: u64) -> Jobs {
-        Jobs { inner: Mutex::new((after, BTreeMap::new())), keep: keep.max(1), cancels: Mutex::new(BTreeSet::new()) }
+        Jobs {
+            inner: Mutex::new((after, BTreeMap::new())),
+            keep: keep.max(1),
+            cancels: Mutex::new(BTreeSet::new()),
+            counter: None,
+        }
+    }
+
+    /// A table whose ids continue after the newest one ever handed out: the one kept in
+    /// `file` (`<model.dir>/jobs.json`), or `after` (the newest stored look) when that is
+    /// newer or the file is missing. A damaged file is moved aside (and logged), and the
+    /// ids go on after `after`.
+    pub fn open(keep: usize, file: &Path, after: u64) -> Jobs {
+        let kept = crate::store::read_json_or_set_aside::<CounterFile>(file).ok().flatten().map_or(0, |c| c.last_id);
+        let last = kept.max(after);
+        let mut jobs = Jobs::starting_after(keep, last);
+        jobs.counter = Some(Mutex::new((file.to_path_buf(), kept)));
+        jobs
+    }
+
+    /// Keeps `id` as the newest id handed out (ids are handed out only once it is kept,
+    /// so a crash never gives one twice; a failed write is logged and the id still used).
+    fn keep_counter(&self, id: u64) {
+        let Some(counter) = &self.counter else { return };
+        let mut c = counter.lock().expect("job counter");
+        if id <= c.1 {
+            return;
+        }
+        if let Some(dir) = c.0.parent().filter(|d| !d.as_os_str().is_empty()) {
+            let _ = std::fs::create_dir_all(dir);
+        }
+        let bytes = serde_json::to_vec(&CounterFile { last_id: id }).expect("serializes");
+        match crate::store::write_atomic(&c.0, &bytes) {
+            Ok(()) => c.1 = id,
+            Err(e) => tracing::warn!("job {id}: the job counter is not kept ({e}); after a restart an id may repeat"),
+        }
     }
 
     /// Registers a new queued job and returns its id.
     pub fn create(&self, kind: JobKind, detail: impl Into<String>) -> u64 {
+        let id = self.create_in_memory(kind, detail.into());
+        self.keep_counter(id);
+        id
+    }
+
+    fn create_in_memory(&self, kind: JobKind, detail: String) -> u64 {
         let mut g = self.inner.lock().expect("jobs");
         g.0 += 1;
         let id = g.0;
@@ -102,7 +157,7 @@ impl Jobs {
                 kind,
                 status: JobStatus::Queued,
                 progress: 0.0,
-                detail: detail.into(),
+                detail,
                 result: None,
                 error: None,
                 created: now,
@@ -180,5 +235,52 @@ impl Jobs {
     /// The most recent jobs, newest first.
     pub fn recent(&self, n: usize) -> Vec<Job> {
         self.inner.lock().expect("jobs").1.values().rev().take(n).cloned().collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_continue_after_a_restart_past_jobs_that_left_no_look() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("jobs.json");
+        {
+            let jobs = Jobs::open(8, &file, 0);
+            for _ in 0..13 {
+                jobs.create(JobKind::Look, "a look");
+            }
+            // A retraining, killed while it ran: no look, no record of it beyond its id.
+            assert_eq!(jobs.create(JobKind::Train, "retraining"), 14);
+        }
+        // The newest stored look was 13.
+        let jobs = Jobs::open(8, &file, 13);
+        assert_eq!(jobs.create(JobKind::Train, "retraining again"), 15, "not 14 again");
+        drop(jobs);
+        // Looks newer than the file (an older daemon that kept no counter) win.
+        let jobs = Jobs::open(8, &file, 40);
+        assert_eq!(jobs.create(JobKind::Look, "a look"), 41);
+    }
+
+    #[test]
+    fn a_missing_or_damaged_counter_starts_after_the_looks() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("sub/jobs.json");
+        assert_eq!(Jobs::open(8, &file, 5).create(JobKind::Pose, "a pose"), 6, "no file yet");
+        assert_eq!(Jobs::open(8, &file, 0).create(JobKind::Pose, "a pose"), 7, "the file was made");
+        std::fs::write(&file, b"{\"last_id\": 9").unwrap();
+        assert_eq!(Jobs::open(8, &file, 3).create(JobKind::Pose, "a pose"), 4, "damaged: after the looks");
+        let aside = std::fs::read_dir(file.parent().unwrap())
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("jobs.json.damaged-"))
+            .count();
+        assert_eq!(aside, 1, "the damaged file is kept aside");
+    }
+
+    #[test]
+    fn a_table_in_memory_keeps_no_file() {
+        let jobs = Jobs::starting_after(4, 7);
+        assert_eq!(jobs.create(JobKind::Look, "a look"), 8);
     }
 }

@@ -70,12 +70,10 @@ fn jpeg_path(dir: &Path, id: u64) -> PathBuf {
     dir.join(format!("{id}.jpg"))
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename, so a reader never sees
-/// half a file.
+/// Writes `bytes` to `path` with the store's atomic write (a temporary file
+/// `.<name>.tmp-<pid>`, fsync, rename), so a reader never sees half a file.
 fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
+    crate::store::write_atomic(path, bytes).map_err(std::io::Error::other)
 }
 
 impl LookHistory {
@@ -90,6 +88,7 @@ impl LookHistory {
     /// the history in memory, with a warning.
     pub fn open(dir: &Path, keep: usize) -> LookHistory {
         let keep = keep.max(1);
+        crate::store::quarantine::clear_atomic_temps(dir);
         if let Err(e) = std::fs::create_dir_all(dir) {
             tracing::warn!("looks are kept in memory only: cannot create {}: {e}", dir.display());
             return LookHistory::in_memory(keep);
@@ -121,7 +120,7 @@ impl LookHistory {
         let history = LookHistory { inner: Mutex::new(found.into()), keep, dir: Some(dir.to_path_buf()) };
         history.prune();
         // Whatever is not a kept look goes: older looks, unreadable records, images without
-        // a record, leftover temporary files.
+        // a record, leftover temporary files (`<id>.tmp` of older versions).
         let kept: std::collections::BTreeSet<String> =
             history.inner.lock().expect("looks").iter().map(|(r, _)| r.id.to_string()).collect();
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {

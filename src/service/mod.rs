@@ -453,7 +453,7 @@ impl Service {
         );
         let live = live::LiveKeeper::start(&cfg);
         let core = Arc::new(Core {
-            jobs: Jobs::starting_after(cfg.service.keep_jobs, looks.last_id()),
+            jobs: Jobs::open(cfg.service.keep_jobs, &cfg.model.dir.join("jobs.json"), looks.last_id()),
             looks,
             snapshots: Snapshots::new(cfg.service.keep_snapshots),
             cfg,

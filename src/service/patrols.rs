@@ -145,8 +145,10 @@ pub fn snapshot_url(patrol: &str, id: u64) -> String {
 
 impl Patrols {
     /// Opens (or starts) the patrols in `dir`: at most `max` patrols, a history of `keep`
-    /// snapshots and `keep_bytes` bytes.
+    /// snapshots and `keep_bytes` bytes. The temporary files interrupted writes left there
+    /// are removed.
     pub fn open(dir: &Path, max: usize, keep: usize, keep_bytes: u64) -> Patrols {
+        crate::store::quarantine::clear_atomic_temps(dir);
         // Only an index read whole tells which JPEGs are orphans.
         let (mut inner, intact) = match crate::store::read_json_or_set_aside::<PatrolFile>(&dir.join("patrols.json")) {
             Ok(f) => (f.unwrap_or_default(), true),
@@ -405,18 +407,24 @@ pub fn parse_time(t: &str) -> Option<u32> {
 }
 
 /// Checks a spec from the API; returns it with its name trimmed.
-pub fn check_spec(core: &Core, mut spec: PatrolSpec) -> Result<PatrolSpec, ServiceError> {
+pub fn check_spec(core: &Core, spec: PatrolSpec) -> Result<PatrolSpec, ServiceError> {
+    check_fields(spec, core.cfg.service.max_instruction_chars, &core.presets.names())
+}
+
+/// [`check_spec`] with stops of at most `max` characters and the presets `names`.
+fn check_fields(mut spec: PatrolSpec, max: usize, names: &[String]) -> Result<PatrolSpec, ServiceError> {
     spec.name = check_name(&spec.name)?;
     if spec.stops.is_empty() || spec.stops.len() > MAX_STOPS {
         return Err(ServiceError::Invalid(format!("a patrol has 1–{MAX_STOPS} stops, not {}", spec.stops.len())));
     }
-    let max = core.cfg.service.max_instruction_chars;
-    let names = core.presets.names();
     for (i, s) in spec.stops.iter_mut().enumerate() {
         *s = s.trim().to_string();
         let n = s.chars().count();
         if n == 0 || n > max {
             return Err(ServiceError::Invalid(format!("stop {i} must have 1–{max} characters, not {n}")));
+        }
+        if super::instruction::has_control(s) {
+            return Err(ServiceError::Invalid(format!("stop {i} contains control characters; send plain text")));
         }
         match parse(s, names.iter().map(String::as_str)).map_err(|e| ServiceError::Invalid(e.to_string()))? {
             Parsed::Look(_) | Parsed::Preset(_) => {}
@@ -683,6 +691,21 @@ mod tests {
             every_min: every,
             at: at.iter().map(|s| s.to_string()).collect(),
         }
+    }
+
+    #[test]
+    fn a_stop_with_control_characters_is_refused() {
+        let names = vec!["door".to_string()];
+        let ok = PatrolSpec { stops: vec!["door".into(), "look at the window".into()], ..spec(Some(10.0), &[]) };
+        assert!(check_fields(ok.clone(), 200, &names).is_ok());
+        for bad in ["look at the\nwindow", "the window\u{1b}[31m", "nul\0", "tab\there", "del\u{7f}"] {
+            let s = PatrolSpec { stops: vec!["door".into(), bad.into()], ..ok.clone() };
+            let e = check_fields(s, 200, &names).unwrap_err().to_string();
+            assert!(e.contains("stop 1 contains control characters"), "{bad:?}: {e}");
+        }
+        // Trimmed as an instruction is: a trailing newline is not part of the stop.
+        let s = PatrolSpec { stops: vec!["door\n".into()], ..ok };
+        assert_eq!(check_fields(s, 200, &names).unwrap().stops, ["door"]);
     }
 
     #[test]

@@ -95,8 +95,10 @@ fn thumbnail_url(name: &str) -> String {
 }
 
 impl Presets {
-    /// Opens (or starts) the presets in `dir`.
+    /// Opens (or starts) the presets in `dir`, removing the temporary files interrupted
+    /// writes left there.
     pub fn open(dir: &Path) -> Presets {
+        crate::store::quarantine::clear_atomic_temps(dir);
         let mut inner: PresetFile =
             crate::store::read_json_or_set_aside(&dir.join("presets.json")).ok().flatten().unwrap_or_default();
         inner.presets.iter_mut().for_each(|p| p.preset.thumbnail_url = thumbnail_url(&p.preset.name));

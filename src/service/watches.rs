@@ -152,7 +152,10 @@ pub struct Watches {
 }
 
 impl Watches {
+    /// Opens (or starts) the watches in `dir`, removing the temporary files interrupted
+    /// writes left there.
     pub fn open(dir: &Path, max: usize) -> Watches {
+        crate::store::quarantine::clear_atomic_temps(dir);
         let inner = crate::store::read_json_or_set_aside(&dir.join("watches.json")).ok().flatten().unwrap_or_default();
         Watches { dir: dir.to_path_buf(), inner: Mutex::new(inner), max }
     }
@@ -267,11 +270,20 @@ impl Watches {
 
 /// Checks a spec from the API (or the chat).
 pub fn check_spec(core: &Core, spec: &WatchSpec) -> Result<(), ServiceError> {
-    let max = core.cfg.service.max_instruction_chars;
+    check_fields(spec, core.cfg.service.max_instruction_chars)
+}
+
+/// [`check_spec`] with instructions of at most `max` characters.
+fn check_fields(spec: &WatchSpec, max: usize) -> Result<(), ServiceError> {
     for (what, t) in [("instruction", &spec.instruction), ("condition", &spec.condition)] {
         let n = t.trim().chars().count();
         if n == 0 || n > max {
             return Err(ServiceError::Invalid(format!("the watch's {what} must have 1–{max} characters, not {n}")));
+        }
+        if super::instruction::has_control(t.trim()) {
+            return Err(ServiceError::Invalid(format!(
+                "the watch's {what} contains control characters; send plain text"
+            )));
         }
     }
     if !(spec.every_s.is_finite() && spec.every_s >= MIN_INTERVAL_S && spec.every_s <= 86_400.0) {
@@ -292,6 +304,9 @@ pub fn check_spec(core: &Core, spec: &WatchSpec) -> Result<(), ServiceError> {
 /// when …").
 pub fn start(core: &Core, spec: WatchSpec) -> Result<Watch, ServiceError> {
     core.privacy.refuse()?;
+    // Kept trimmed, as an instruction is.
+    let spec =
+        WatchSpec { instruction: spec.instruction.trim().into(), condition: spec.condition.trim().into(), ..spec };
     check_spec(core, &spec)?;
     let w = core.watches.add(spec)?;
     core.events.send(Event::WatchCreated {
@@ -445,5 +460,58 @@ mod tests {
         assert!(matches!(w.cancel(a.id), Err(ServiceError::NotFound(_))));
         let b = w.add(spec).unwrap();
         assert!(b.id > a.id + 1, "ids are not reused");
+    }
+
+    #[test]
+    fn a_condition_or_instruction_with_control_characters_is_refused() {
+        let ok = WatchSpec {
+            instruction: "look at the desk".into(),
+            condition: "a person at the desk".into(),
+            every_s: 10.0,
+            for_s: None,
+            max_fires: None,
+        };
+        assert!(check_fields(&ok, 200).is_ok());
+        for bad in ["a person\nat the desk", "a person\u{1b}[2J", "nul\0", "tab\there", "del\u{7f}"] {
+            let e = check_fields(&WatchSpec { condition: bad.into(), ..ok.clone() }, 200).unwrap_err();
+            assert!(e.to_string().contains("condition contains control characters"), "{bad:?}: {e}");
+            let e = check_fields(&WatchSpec { instruction: bad.into(), ..ok.clone() }, 200).unwrap_err();
+            assert!(e.to_string().contains("instruction contains control characters"), "{bad:?}: {e}");
+        }
+        // Spaces around it are trimmed, as an instruction's are, and other text is plain text.
+        assert!(check_fields(&WatchSpec { condition: "  the cat ‘Mia’ 🐈 \n".into(), ..ok }, 200).is_ok());
+    }
+
+    #[test]
+    fn every_store_clears_stale_temporaries_when_it_opens() {
+        use crate::service::looks::LookHistory;
+        use crate::service::patrols::Patrols;
+        use crate::service::views::Presets;
+        let root = tempfile::tempdir().unwrap();
+        // What a `kill -9` during each store's saves leaves: `store::write_atomic`'s
+        // temporaries, beside a file that must stay.
+        let plant = |sub: &str, keep: &str, temps: &[&str]| {
+            let d = root.path().join(sub);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join(keep), b"keep").unwrap();
+            for t in temps {
+                std::fs::write(d.join(t), b"half a file").unwrap();
+            }
+            d
+        };
+        let presets =
+            plant("presets", "notes.txt", &[".presets.json.tmp-4242", ".thumb-3.jpg.tmp-4242", ".thumb-4.jpg.tmp-17"]);
+        let watches = plant("watches", "notes.txt", &[".watches.json.tmp-99", ".watch-2.jpg.tmp-99"]);
+        let patrols = plant("patrols", "notes.txt", &[".patrols.json.tmp-5", ".snap-7.jpg.tmp-5"]);
+        let looks = plant("looks", "notes.txt", &[".12.json.tmp-8", ".12.jpg.tmp-8"]);
+        let _ = Presets::open(&presets);
+        let _ = Watches::open(&watches, 4);
+        let _ = Patrols::open(&patrols, 4, 10, 1 << 20);
+        let _ = LookHistory::open(&looks, 10);
+        for d in [presets, watches, patrols, looks] {
+            let left: Vec<String> =
+                std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+            assert_eq!(left, ["notes.txt"], "{}", d.display());
+        }
     }
 }

@@ -101,6 +101,14 @@ pub fn remove_atomic_temps(dir: &Path) -> Vec<PathBuf> {
     removed
 }
 
+/// [`remove_atomic_temps`] as a store opens its folder (before anything writes there), each
+/// removal logged: what a `kill -9` during a save left does not pile up.
+pub fn clear_atomic_temps(dir: &Path) {
+    for p in remove_atomic_temps(dir) {
+        tracing::info!("removed {}, left by an interrupted write", p.display());
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

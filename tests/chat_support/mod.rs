@@ -145,3 +145,29 @@ pub fn jpeg_size(bytes: &[u8]) -> (u32, u32) {
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg).expect("a decodable JPEG");
     (img.width(), img.height())
 }
+
+/// Sends only the head of a `POST` that declares a 16,000-byte body, with `headers`, and
+/// none of the body: the status the daemon answers without it. Panics when no answer comes
+/// within `limit` (a hook that waits for the body: a bound on the test, not a timing
+/// assertion).
+pub fn status_without_body(base: &str, path: &str, headers: &[(&str, String)], limit: Duration) -> u16 {
+    use std::io::{BufRead, Read};
+    let addr = base.trim_start_matches("http://");
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(limit)).unwrap();
+    let mut head = format!(
+        "POST {path} HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/x-www-form-urlencoded\r\ncontent-length: 16000\r\n"
+    );
+    for (k, v) in headers {
+        head.push_str(&format!("{k}: {v}\r\n"));
+    }
+    head.push_str("\r\n");
+    s.write_all(head.as_bytes()).unwrap();
+    let mut line = String::new();
+    match BufReader::new((&s).take(1 << 16)).read_line(&mut line) {
+        Ok(n) if n > 0 => {}
+        Ok(_) => panic!("{path}: the connection closed without an answer"),
+        Err(e) => panic!("{path}: no answer within {limit:?} without the body ({e}): the hook waits for the body"),
+    }
+    line.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or_else(|| panic!("{path}: {line:?}"))
+}

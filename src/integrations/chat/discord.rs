@@ -1,11 +1,14 @@
 //! Discord: the application's Interactions Endpoint URL is `POST /api/v1/hooks/discord`.
 //! Each request is verified first: `X-Signature-Ed25519` (hex) must be the Ed25519
 //! signature of `X-Signature-Timestamp` + the raw body under the application's public
-//! key. A PING (type 1) is answered PONG; an application command (type 2) gets a deferred
-//! response (type 5) at once, then the follow-up message with the snapshot attached
-//! (multipart, `payload_json` + `files[0]`) on the interaction's webhook.
-//! `gaze chat discord register` registers the commands (a bulk overwrite of the
-//! application's global commands).
+//! key, and the timestamp within 5 minutes of now (both headers are checked before the
+//! body is read). An interaction id is run once: the ids seen are kept until their
+//! timestamp leaves the window, and one seen again is answered 409. A PING (type 1) is
+//! answered PONG; an application command (type 2) gets a deferred response (type 5) at
+//! once, then the follow-up message with the snapshot attached (multipart, `payload_json`
+//! + `files[0]`) on the interaction's webhook. `gaze chat discord register` registers the
+//! commands (a bulk overwrite of the application's global commands), and only those
+//! ([`REGISTERED`]) are taken.
 //!
 //! Ed25519 is ring's (already in the tree through rustls) rather than `ed25519-dalek`,
 //! which would be a second curve implementation to build.
@@ -13,8 +16,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::body::Bytes;
-use axum::extract::State;
+use axum::extract::{Request, State};
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
@@ -97,29 +99,63 @@ impl DiscordConfig {
     }
 }
 
-/// Checks `X-Signature-Ed25519` over `X-Signature-Timestamp` + body with `public_key`.
-pub fn verify(public_key: &[u8], headers: &HeaderMap, body: &[u8]) -> Result<(), &'static str> {
+/// How far an interaction's `X-Signature-Timestamp` may be from now, seconds.
+pub const MAX_SKEW_S: i64 = 300;
+
+/// The signature headers of an interaction, checked before its body is read: both there,
+/// the signature 64 bytes of hex, the timestamp a Unix time within [`MAX_SKEW_S`] of `now`.
+/// Returns the timestamp as sent, as a number, and the signature's bytes.
+pub fn signed_headers(headers: &HeaderMap, now: i64) -> Result<(String, i64, Vec<u8>), &'static str> {
     let h = |k: &str| headers.get(k).and_then(|v| v.to_str().ok()).map(str::trim);
     let (Some(sig), Some(ts)) = (h("x-signature-ed25519"), h("x-signature-timestamp")) else {
         return Err("X-Signature-Ed25519 and X-Signature-Timestamp are required");
     };
     let sig = super::unhex(sig).filter(|s| s.len() == 64).ok_or("X-Signature-Ed25519 is not 64 bytes of hex")?;
-    let mut msg = ts.as_bytes().to_vec();
+    let t: i64 = ts.parse().map_err(|_| "X-Signature-Timestamp is not a Unix time")?;
+    if (now - t).abs() > MAX_SKEW_S {
+        return Err("X-Signature-Timestamp is more than 5 minutes from now (a replayed interaction?)");
+    }
+    Ok((ts.to_string(), t, sig))
+}
+
+/// Checks the Ed25519 signature `sig` over `timestamp` + `body` with `public_key`.
+pub fn check_signature(public_key: &[u8], timestamp: &str, sig: &[u8], body: &[u8]) -> Result<(), &'static str> {
+    let mut msg = timestamp.as_bytes().to_vec();
     msg.extend_from_slice(body);
     ring::signature::UnparsedPublicKey::new(&ring::signature::ED25519, public_key)
-        .verify(&msg, &sig)
+        .verify(&msg, sig)
         .map_err(|_| "X-Signature-Ed25519 does not verify with discord.public_key")
 }
 
-/// The command of an application-command interaction: its name and its `what` option.
+/// Checks `X-Signature-Ed25519` over `X-Signature-Timestamp` + body with `public_key`, and
+/// the timestamp against `now` (Unix seconds).
+pub fn verify(public_key: &[u8], headers: &HeaderMap, body: &[u8], now: i64) -> Result<(), &'static str> {
+    let (ts, _, sig) = signed_headers(headers, now)?;
+    check_signature(public_key, &ts, &sig, body)
+}
+
+/// The names of the commands [`commands`] registers: the only ones an interaction can
+/// carry (Discord sends nothing else), so the only ones taken.
+pub const REGISTERED: [&str; 6] = ["look", "snapshot", "home", "stop", "status", "privacy"];
+
+/// The command of an application-command interaction: its name and its option (`what` of
+/// `/look`, `state` of `/privacy`). A name that is not registered is unknown here, even
+/// when another platform takes it (`help`, `find`, `photo`, …).
 pub fn command_of(data: &Value) -> Command {
     let name = data["name"].as_str().unwrap_or("");
-    let args = data["options"]
-        .as_array()
-        .and_then(|o| o.iter().find(|o| o["name"] == "what"))
-        .and_then(|o| o["value"].as_str())
-        .unwrap_or("");
-    super::command(name, args)
+    if !REGISTERED.contains(&name) {
+        return Command::Unknown(name.chars().take(32).collect());
+    }
+    let option = |key: &str| {
+        data["options"]
+            .as_array()
+            .and_then(|o| o.iter().find(|o| o["name"] == key))
+            .and_then(|o| o["value"].as_str())
+            .unwrap_or("")
+            .to_string()
+    };
+    let args = if name == "privacy" { option("state") } else { option("what") };
+    super::command(name, &args)
 }
 
 fn message(text: &str) -> Response {
@@ -127,13 +163,29 @@ fn message(text: &str) -> Response {
     axum::Json(json!({ "type": 4, "data": { "content": super::short(text, 1900), "flags": 64 } })).into_response()
 }
 
-/// `POST /api/v1/hooks/discord`.
-pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes) -> Response {
+/// `POST /api/v1/hooks/discord`. In this order, so that nobody without Discord's key can
+/// hold a connection open by sending a slow body or replay an old interaction: Discord off
+/// → 404, the signature headers missing or the timestamp more than 5 minutes from now →
+/// 401, all before the body is read; then the body (within the body limit), its signature
+/// (401), and an interaction id already run within the window → 409, nothing run again.
+pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.discord;
     let Some(key) = cfg.public_key.as_deref().and_then(|k| super::unhex(k.trim())) else {
         return crate::api::error::ApiError::not_found("Discord is off: set discord.public_key").into_response();
     };
-    if let Err(why) = verify(&key, &headers, &body) {
+    let now = super::unix_s();
+    let (ts, t, sig) = match signed_headers(req.headers(), now) {
+        Ok(h) => h,
+        Err(why) => {
+            tracing::warn!("discord: refused a request: {why}");
+            return super::unauthorized(why);
+        }
+    };
+    let body = match super::body(req).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    if let Err(why) = check_signature(&key, &ts, &sig, &body) {
         tracing::warn!("discord: refused a request: {why}");
         return super::unauthorized(why);
     }
@@ -141,6 +193,24 @@ pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes
         return crate::api::error::ApiError::invalid("malformed_interaction", "the body is not an interaction")
             .into_response();
     };
+    // A PING runs nothing and is answered the same each time; anything else runs once.
+    if i["type"].as_u64() != Some(1) {
+        let id = match &i["id"] {
+            Value::String(s) => s.clone(),
+            Value::Number(n) => n.to_string(),
+            _ => String::new(),
+        };
+        if id.is_empty() {
+            return crate::api::error::ApiError::invalid("malformed_interaction", "the interaction has no id")
+                .into_response();
+        }
+        if !core.chat.discord_seen.first_time(&id, t + MAX_SKEW_S, now) {
+            return super::replayed(&format!(
+                "interaction {} was already received; it is not run again",
+                super::short(&id, 24)
+            ));
+        }
+    }
     match i["type"].as_u64() {
         Some(1) => return axum::Json(json!({ "type": 1 })).into_response(),
         Some(2) => {}
@@ -238,6 +308,10 @@ pub fn commands(max_instruction: usize) -> Value {
         { "name": "home", "type": 1, "description": "Move the arm to its home pose" },
         { "name": "stop", "type": 1, "description": "Stop the arm" },
         { "name": "status", "type": 1, "description": "Arm, camera and model" },
+        { "name": "privacy", "type": 1, "description": "Park the arm and cover the camera, uncover it, or say which",
+          "options": [{ "type": 3, "name": "state", "description": "on: cover the camera; off: uncover it; \
+                        left out: say which", "required": false,
+                        "choices": [{ "name": "on", "value": "on" }, { "name": "off", "value": "off" }] }] },
     ])
 }
 
@@ -300,14 +374,33 @@ mod tests {
         let k = keypair();
         let pk = k.public_key().as_ref().to_vec();
         let body = br#"{"type":1}"#;
+        let now = 1_700_000_000;
         let h = signed(&k, "1700000000", body);
-        assert_eq!(verify(&pk, &h, body), Ok(()));
-        assert!(verify(&pk, &h, br#"{"type":2}"#).is_err(), "body changed");
+        assert_eq!(verify(&pk, &h, body, now), Ok(()));
+        assert!(verify(&pk, &h, br#"{"type":2}"#, now).is_err(), "body changed");
         let mut later = h.clone();
         later.insert("x-signature-timestamp", "1700000001".parse().unwrap());
-        assert!(verify(&pk, &later, body).is_err(), "timestamp changed");
-        assert!(verify(keypair().public_key().as_ref(), &h, body).is_err(), "another key");
-        assert!(verify(&pk, &HeaderMap::new(), body).unwrap_err().contains("required"));
+        assert!(verify(&pk, &later, body, now).is_err(), "timestamp changed");
+        assert!(verify(keypair().public_key().as_ref(), &h, body, now).is_err(), "another key");
+        assert!(verify(&pk, &HeaderMap::new(), body, now).unwrap_err().contains("required"));
+    }
+
+    #[test]
+    fn timestamps_more_than_five_minutes_away_are_refused_before_the_signature() {
+        let k = keypair();
+        let pk = k.public_key().as_ref().to_vec();
+        let body = br#"{"type":2}"#;
+        let h = signed(&k, "1700000000", body);
+        assert_eq!(verify(&pk, &h, body, 1_700_000_000 + MAX_SKEW_S), Ok(()), "at the edge of the window");
+        assert_eq!(verify(&pk, &h, body, 1_700_000_000 - MAX_SKEW_S), Ok(()), "a clock a little behind");
+        for now in [1_700_000_000 + MAX_SKEW_S + 1, 1_700_000_000 + 2 * 86_400, 1_700_000_000 - MAX_SKEW_S - 1] {
+            let e = verify(&pk, &h, body, now).unwrap_err();
+            assert!(e.contains("5 minutes"), "{now}: {e}");
+            assert!(signed_headers(&h, now).is_err(), "refused from the headers alone");
+        }
+        let mut bad = h.clone();
+        bad.insert("x-signature-timestamp", "soon".parse().unwrap());
+        assert!(signed_headers(&bad, 1_700_000_000).unwrap_err().contains("Unix time"));
     }
 
     #[test]
@@ -315,6 +408,24 @@ mod tests {
         let d = json!({ "name": "look", "options": [{ "name": "what", "type": 3, "value": "the mug" }] });
         assert_eq!(command_of(&d), Command::Look("the mug".into()));
         assert_eq!(command_of(&json!({ "name": "stop" })), Command::Stop);
+        let privacy = |state: &str| json!({ "name": "privacy", "options": [{ "name": "state", "value": state }] });
+        assert_eq!(command_of(&privacy("off")), Command::Privacy(Some(false)));
+        assert_eq!(command_of(&privacy("on")), Command::Privacy(Some(true)));
+        assert_eq!(command_of(&json!({ "name": "privacy" })), Command::Privacy(None));
+    }
+
+    #[test]
+    fn discord_takes_exactly_the_commands_it_registers() {
+        let registered: Vec<String> =
+            commands(200).as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
+        assert_eq!(registered, REGISTERED);
+        for name in REGISTERED {
+            assert!(!matches!(command_of(&json!({ "name": name })), Command::Unknown(_)), "{name} is taken");
+        }
+        // Names the shared parser takes on other platforms, but Discord never registered.
+        for name in ["help", "start", "find", "photo", "selfdestruct"] {
+            assert_eq!(command_of(&json!({ "name": name })), Command::Unknown(name.into()), "{name}");
+        }
     }
 
     #[test]

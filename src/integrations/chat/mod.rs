@@ -192,12 +192,64 @@ pub struct Sender {
     pub place: String,
 }
 
-/// The chat layer's state: the per-user rate limit.
+/// The chat layer's state: the per-user rate limit, and what each hook has seen (so that
+/// a replayed request runs nothing).
 #[derive(Debug)]
 pub struct Chat {
     per_minute: usize,
     recent: Mutex<HashMap<(Platform, String), VecDeque<Instant>>>,
+    /// Slack: the signatures of the requests run, until their timestamp is too old.
+    pub slack_seen: Seen,
+    /// Discord: the ids of the interactions run, until their timestamp is too old.
+    pub discord_seen: Seen,
+    /// Telegram's webhook: the `update_id`s run, for a day.
+    pub telegram_seen: Seen,
 }
+
+/// Keys a hook has run (a Slack signature, a Discord interaction id, a Telegram
+/// `update_id`), each until its expiry (Unix seconds): bounded by the window (an expired
+/// key is dropped on the next insert) and by `cap` (the key that expires first goes when
+/// it is full; filling it takes `cap` authentic requests within one window).
+#[derive(Debug)]
+pub struct Seen {
+    cap: usize,
+    keys: Mutex<HashMap<String, i64>>,
+}
+
+impl Seen {
+    pub fn new(cap: usize) -> Seen {
+        Seen { cap: cap.max(1), keys: Mutex::default() }
+    }
+
+    /// Records `key` until `expires` and says whether it is new: `false` for a key seen
+    /// before that has not expired at `now` (a replay: run nothing).
+    pub fn first_time(&self, key: &str, expires: i64, now: i64) -> bool {
+        let mut keys = self.keys.lock().expect("chat replay guard");
+        keys.retain(|_, e| *e >= now);
+        if keys.contains_key(key) {
+            return false;
+        }
+        if keys.len() >= self.cap {
+            if let Some(soonest) = keys.iter().min_by_key(|(_, e)| **e).map(|(k, _)| k.clone()) {
+                keys.remove(&soonest);
+            }
+        }
+        keys.insert(key.to_string(), expires);
+        true
+    }
+
+    /// Keys remembered now.
+    pub fn len(&self) -> usize {
+        self.keys.lock().expect("chat replay guard").len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Most keys each hook's replay guard keeps.
+pub const SEEN_CAP: usize = 4096;
 
 /// The help text every platform shows.
 pub const HELP: &str = "Tell me what to look at and I send the photo:\n\
@@ -211,7 +263,13 @@ pub const HELP: &str = "Tell me what to look at and I send the photo:\n\
 
 impl Chat {
     pub fn new(cfg: &ChatConfig) -> Chat {
-        Chat { per_minute: cfg.per_user_per_minute as usize, recent: Mutex::default() }
+        Chat {
+            per_minute: cfg.per_user_per_minute as usize,
+            recent: Mutex::default(),
+            slack_seen: Seen::new(SEEN_CAP),
+            discord_seen: Seen::new(SEEN_CAP),
+            telegram_seen: Seen::new(SEEN_CAP),
+        }
     }
 
     /// A command from someone on the platform's allow-list: refused (with the reply) when
@@ -676,6 +734,34 @@ pub fn unauthorized(message: &str) -> axum::response::Response {
         .into_response()
 }
 
+/// The `409` of a signed request that was already run (a replay): nothing runs again.
+pub fn replayed(message: &str) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    tracing::warn!("chat: refused a replayed request: {message}");
+    crate::api::error::ApiError::new(axum::http::StatusCode::CONFLICT, "replayed", message.to_string()).into_response()
+}
+
+/// A hook's body, read only once its headers have passed (the platform is on, its
+/// signature headers are there and fresh): within `server.body_limit_bytes`, as every
+/// route. Errors in the API's one shape.
+pub async fn body(req: axum::extract::Request) -> Result<axum::body::Bytes, axum::response::Response> {
+    use axum::extract::FromRequest;
+    use axum::http::StatusCode;
+    use axum::response::IntoResponse;
+    axum::body::Bytes::from_request(req, &()).await.map_err(|r| {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            crate::api::error::ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "body_too_large",
+                "the request body is over the limit",
+            )
+        } else {
+            crate::api::error::ApiError::new(StatusCode::BAD_REQUEST, "bad_body", r.body_text())
+        }
+        .into_response()
+    })
+}
+
 /// The Unix time now, seconds.
 pub fn unix_s() -> i64 {
     crate::service::jobs::unix_now() as i64
@@ -769,6 +855,26 @@ mod tests {
         assert_eq!(parse("/selfdestruct now"), Command::Unknown("selfdestruct".into()));
         assert_eq!(parse_words("stop"), Command::Stop);
         assert_eq!(parse_words("the stop sign"), Command::Look("the stop sign".into()));
+    }
+
+    #[test]
+    fn a_key_is_new_once_within_its_window_and_the_memory_is_bounded() {
+        let seen = Seen::new(3);
+        assert!(seen.first_time("a", 1_300, 1_000));
+        assert!(!seen.first_time("a", 1_300, 1_100), "seen again within the window");
+        assert!(!seen.first_time("a", 1_300, 1_300), "still at its expiry");
+        assert!(seen.first_time("b", 1_400, 1_100));
+        // Past its expiry a key is forgotten (its timestamp would be refused as stale anyway).
+        assert!(seen.first_time("a", 1_601, 1_301));
+        assert_eq!(seen.len(), 2, "b and the new a");
+        // Expired keys go on the next insert: the memory is the window's, not all time's.
+        assert!(seen.first_time("c", 3_000, 2_000));
+        assert_eq!(seen.len(), 1);
+        // Full: the key that expires first makes room.
+        assert!(seen.first_time("d", 2_500, 2_000) && seen.first_time("e", 2_900, 2_000));
+        assert!(seen.first_time("f", 2_950, 2_000));
+        assert_eq!(seen.len(), 3);
+        assert!(seen.first_time("d", 2_500, 2_000), "d, the soonest to expire, made room");
     }
 
     #[test]

@@ -2,18 +2,18 @@
 //! to `POST /api/v1/hooks/slack`. The signature is checked before anything is parsed:
 //! `X-Slack-Signature` = `v0=` + hex HMAC-SHA256 with the signing secret over
 //! `v0:<X-Slack-Request-Timestamp>:<raw body>`, compared in constant time, and the
-//! timestamp must be within 5 minutes of now. Slack wants an answer within 3 s: the hook
-//! answers at once (an ephemeral "Looking for …"), then posts the result to the
-//! command's `response_url`. The photo goes up with the bot token through Slack's upload
-//! flow (`files.getUploadURLExternal`, the bytes to the upload URL,
+//! timestamp must be within 5 minutes of now (both headers are checked before the body is
+//! read); a signature already run within that window is refused (409). Slack wants an
+//! answer within 3 s: the hook answers at once (an ephemeral "Looking for …"), then posts
+//! the result to the command's `response_url`. The photo goes up with the bot token
+//! through Slack's upload flow (`files.getUploadURLExternal`, the bytes to the upload URL,
 //! `files.completeUploadExternal`), or as an image block pointing at the look's snapshot
 //! when `server.public_url` is set and reads need no token.
 
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::body::Bytes;
-use axum::extract::State;
+use axum::extract::{Request, State};
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use hmac::{Hmac, Mac};
@@ -109,8 +109,10 @@ pub fn signature(secret: &str, timestamp: &str, body: &[u8]) -> String {
     format!("v0={}", super::hex(&mac.finalize().into_bytes()))
 }
 
-/// Checks a request's signature and timestamp against `now` (Unix seconds).
-pub fn verify(secret: &str, headers: &HeaderMap, body: &[u8], now: i64) -> Result<(), &'static str> {
+/// The signature headers of a request, checked before its body is read: both there, the
+/// timestamp a Unix time within [`MAX_SKEW_S`] of `now` (Unix seconds). Returns the
+/// timestamp as sent, as a number, and the signature.
+pub fn signed_headers(headers: &HeaderMap, now: i64) -> Result<(String, i64, String), &'static str> {
     let h = |k: &str| headers.get(k).and_then(|v| v.to_str().ok()).map(str::trim);
     let (Some(ts), Some(sig)) = (h("x-slack-request-timestamp"), h("x-slack-signature")) else {
         return Err("X-Slack-Signature and X-Slack-Request-Timestamp are required");
@@ -119,7 +121,13 @@ pub fn verify(secret: &str, headers: &HeaderMap, body: &[u8], now: i64) -> Resul
     if (now - t).abs() > MAX_SKEW_S {
         return Err("X-Slack-Request-Timestamp is more than 5 minutes from now (a replayed request?)");
     }
-    if !super::same_bytes(signature(secret, ts, body).as_bytes(), sig.as_bytes()) {
+    Ok((ts.to_string(), t, sig.to_string()))
+}
+
+/// Checks a request's signature and timestamp against `now` (Unix seconds).
+pub fn verify(secret: &str, headers: &HeaderMap, body: &[u8], now: i64) -> Result<(), &'static str> {
+    let (ts, _, sig) = signed_headers(headers, now)?;
+    if !super::same_bytes(signature(secret, &ts, body).as_bytes(), sig.as_bytes()) {
         return Err("X-Slack-Signature does not match the body");
     }
     Ok(())
@@ -161,15 +169,39 @@ fn ephemeral(text: &str) -> Response {
     axum::Json(json!({ "response_type": "ephemeral", "text": text })).into_response()
 }
 
-/// `POST /api/v1/hooks/slack`.
-pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes) -> Response {
+/// `POST /api/v1/hooks/slack`. In this order, so that nobody without the signing secret
+/// can hold a connection open by sending a slow body: Slack off → 404, the signature
+/// headers missing or the timestamp stale → 401, all before the body is read; then the
+/// body (within the body limit), its signature (401), and a signature already run within
+/// the window → 409, nothing run again.
+pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.slack;
     let Some(secret) = &cfg.signing_secret else {
         return crate::api::error::ApiError::not_found("Slack is off: set slack.signing_secret").into_response();
     };
-    if let Err(why) = verify(secret.expose(), &headers, &body, super::unix_s()) {
+    let now = super::unix_s();
+    let (ts, t, sig) = match signed_headers(req.headers(), now) {
+        Ok(h) => h,
+        Err(why) => {
+            tracing::warn!("slack: refused a request: {why}");
+            return super::unauthorized(why);
+        }
+    };
+    let body = match super::body(req).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    if !super::same_bytes(signature(secret.expose(), &ts, &body).as_bytes(), sig.as_bytes()) {
+        let why = "X-Slack-Signature does not match the body";
         tracing::warn!("slack: refused a request: {why}");
         return super::unauthorized(why);
+    }
+    // The signature covers the timestamp and the body: the same one again within the
+    // window is the same request again.
+    if !core.chat.slack_seen.first_time(&sig, t + MAX_SKEW_S, now) {
+        return super::replayed(
+            "this Slack request was already received (the same X-Slack-Signature within 5 minutes); it is not run again",
+        );
     }
     // The Events API's handshake, should the app's Request URL point here.
     if let Ok(v) = serde_json::from_slice::<Value>(&body) {

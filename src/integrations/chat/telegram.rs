@@ -1,6 +1,7 @@
 //! Telegram: long polling with `getUpdates` (the default for a home: no inbound port), or
 //! webhook mode (`POST /api/v1/hooks/telegram`, checked against the secret token given to
-//! `setWebhook`). Replies with `sendPhoto` (multipart) or `sendMessage`.
+//! `setWebhook`; the header is checked before the body is read, and an `update_id` is run
+//! once). Replies with `sendPhoto` (multipart) or `sendMessage`.
 //!
 //! The offset survives restarts: after each batch of updates is accepted (allow-list,
 //! rate limit, the command handed to the motion queue), `update_id + 1` of the last one is
@@ -13,9 +14,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::body::Bytes;
-use axum::extract::State;
-use axum::http::HeaderMap;
+use axum::extract::{Request, State};
 use axum::response::{IntoResponse, Response};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
@@ -338,9 +337,18 @@ pub async fn run(core: Arc<Core>) {
     }
 }
 
-/// `POST /api/v1/hooks/telegram` (webhook mode): the secret token must match, then each
-/// message is accepted as in long polling; Telegram gets 200 at once.
-pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes) -> Response {
+/// How long the webhook remembers an `update_id` it ran, seconds: Telegram keeps an
+/// update (and so may deliver it again) for at most 24 hours.
+pub const SEEN_FOR_S: i64 = 86_400;
+
+/// `POST /api/v1/hooks/telegram` (webhook mode). In this order, so that nobody without
+/// the secret can hold a connection open by sending a slow body: the webhook off → 404,
+/// `X-Telegram-Bot-Api-Secret-Token` missing or wrong → 401, both before the body is read;
+/// then the body (within the body limit), and each message is accepted as in long
+/// polling. Telegram gets 200 at once. An `update_id` already run (Telegram delivers an
+/// update again when it did not get the 200 in time, and a captured request may be sent
+/// again) gets 200 too, so Telegram stops, but runs nothing.
+pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.telegram;
     let expected = match (&cfg.token, cfg.mode, &cfg.webhook_secret) {
         (Some(_), TelegramMode::Webhook, Some(s)) => s.expose(),
@@ -351,14 +359,26 @@ pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes
             .into_response()
         }
     };
-    let given = headers.get("x-telegram-bot-api-secret-token").map(|v| v.as_bytes()).unwrap_or_default();
+    let given = req.headers().get("x-telegram-bot-api-secret-token").map(|v| v.as_bytes()).unwrap_or_default();
     if !super::same_bytes(&sha(given), &sha(expected.as_bytes())) {
+        tracing::warn!("telegram: refused a webhook request: the secret token is missing or wrong");
         return super::unauthorized("the X-Telegram-Bot-Api-Secret-Token header is missing or wrong");
     }
+    let body = match super::body(req).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
     let Ok(update) = serde_json::from_slice::<Value>(&body) else {
         return crate::api::error::ApiError::invalid("malformed_update", "the body is not a Telegram update")
             .into_response();
     };
+    let now = super::unix_s();
+    if let Some(id) = update["update_id"].as_i64() {
+        if !core.chat.telegram_seen.first_time(&id.to_string(), now + SEEN_FOR_S, now) {
+            tracing::warn!("telegram: update {id} came again; it is not run again");
+            return axum::Json(json!({ "ok": true, "duplicate": true })).into_response();
+        }
+    }
     let bot = Bot::new(cfg, Duration::from_secs(30));
     for m in messages(std::slice::from_ref(&update)) {
         bot.accept(&core, &m);
