@@ -5,9 +5,9 @@
 //! body is read). An interaction id is run once: the ids seen are kept until their
 //! timestamp leaves the window, and one seen again is answered 409. A PING (type 1) is
 //! answered PONG; an application command (type 2) gets a deferred response (type 5) at
-//! once, then the follow-up message with the snapshot attached (multipart, `payload_json`
-//! + `files[0]`) on the interaction's webhook. `gaze chat discord register` registers the
-//! commands (a bulk overwrite of the application's global commands), and only those
+//! once, then the follow-up message with the snapshot attached (multipart: `payload_json`
+//! and `files[0]`) on the interaction's webhook. `gaze chat discord register` registers
+//! the commands (a bulk overwrite of the application's global commands), and only those
 //! ([`REGISTERED`]) are taken.
 //!
 //! Ed25519 is ring's (already in the tree through rustls) rather than `ed25519-dalek`,
