@@ -250,10 +250,11 @@ pub async fn snapshot(State(core): S) -> Result<Response, ApiError> {
     responses(
         (status = 200, description = "JPEG", content_type = "image/jpeg", body = Vec<u8>),
         (status = 404, description = "No such look (or it is too old)", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: frames stored before it are withheld", body = ErrorBody),
     ))]
 pub async fn look_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
     let n: u64 = id.parse().map_err(|_| ApiError::not_found(format!("look id \"{id}\" is not a number")))?;
-    let bytes = core.snapshots.get(n).or_else(|| core.looks.jpeg(n)).ok_or_else(|| {
+    let bytes = core.look_jpeg(n)?.ok_or_else(|| {
         ApiError::not_found(format!(
             "no snapshot of look {n}: it does not exist, has not finished, or is older than the last {} looks",
             core.cfg.service.keep_snapshots.max(core.cfg.service.keep_looks)
@@ -729,9 +730,10 @@ pub async fn delete_preset(
     responses(
         (status = 200, description = "JPEG", content_type = "image/jpeg"),
         (status = 404, description = "No such preset", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: frames stored before it are withheld", body = ErrorBody),
     ))]
 pub async fn preset_thumbnail(State(core): S, Path(name): Path<String>) -> Result<Response, ApiError> {
-    Ok(jpeg(core.presets.thumbnail(&name)?))
+    Ok(jpeg(core.preset_thumbnail(&name)?))
 }
 
 /// Whether privacy mode is on.
@@ -807,10 +809,11 @@ pub async fn cancel_watch(
     responses(
         (status = 200, description = "JPEG", content_type = "image/jpeg"),
         (status = 404, description = "No such watch, or it has not fired", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: frames stored before it are withheld", body = ErrorBody),
     ))]
 pub async fn watch_snapshot(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
     let id = watch_id(&id)?;
-    Ok(jpeg(core.watches.snapshot(id)?))
+    Ok(jpeg(core.watch_snapshot(id)?))
 }
 
 /// The patrols and how their last runs went.
@@ -923,10 +926,11 @@ pub async fn patrol_snapshots(
     responses(
         (status = 200, description = "JPEG", content_type = "image/jpeg"),
         (status = 404, description = "No such snapshot (or it aged out of the history)", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: frames stored before it are withheld", body = ErrorBody),
     ))]
 pub async fn patrol_snapshot(State(core): S, Path((name, id)): Path<(String, String)>) -> Result<Response, ApiError> {
     let id: u64 = id.parse().map_err(|_| ServiceError::NotFound(format!("patrol \"{name}\" has no snapshot {id}")))?;
-    Ok(jpeg(core.patrols.snapshot(&name, id)?))
+    Ok(jpeg(core.patrol_snapshot(&name, id)?))
 }
 
 /// The live data: the samples of normal use kept for continual learning, by trial.

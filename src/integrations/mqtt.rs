@@ -15,6 +15,11 @@
 //! `<base>/instruction/set`, `<base>/button/<home|stop|explore|reset_pb>/press`,
 //! `<base>/last_look/image` (JPEG), `<base>/live/image`, `<base>/event`; discovery under
 //! `<discovery_prefix>/<component>/<node_id>/<object>/config`.
+//!
+//! Privacy mode: as it goes on, the retained `<base>/last_look/image` becomes the privacy
+//! frame; while it is on no frame of the room is published (not a look's, not at a
+//! (re)connect or Home Assistant's birth message, and `<base>/live/image` is the privacy
+//! frame). As it goes off the last look's image is published again.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -768,6 +773,17 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
             tracing::debug!("MQTT: error event not published: {e}");
         }
     };
+    // The last look's image, or while privacy mode is on the privacy frame: no frame of
+    // the room is published then, at a (re)connect and a birth message neither.
+    let publish_last_look = || {
+        if core.privacy.is_on() {
+            publish(&t.last_look_image, core.camera.privacy_jpeg().to_vec(), true);
+        } else if let Some(last) = core.looks.page(None, 1).0.first() {
+            if let Ok(Some(jpeg)) = core.look_jpeg(last.id) {
+                publish(&t.last_look_image, jpeg.to_vec(), true);
+            }
+        }
+    };
     let announce = |last_state: &mut String, compute_ms: Option<f64>| {
         for topic in t.subscriptions() {
             if let Err(e) = client.try_subscribe(topic.clone(), QoS::AtLeastOnce) {
@@ -789,10 +805,8 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
         *last_state = s;
         if let Some(last) = core.looks.page(None, 1).0.first() {
             publish(&t.instruction, last.instruction.clone().into_bytes(), true);
-            if let Some(jpeg) = core.looks.jpeg(last.id) {
-                publish(&t.last_look_image, jpeg.to_vec(), true);
-            }
         }
+        publish_last_look();
     };
     tracing::info!("MQTT: connecting to {}:{} as node {}", broker.host, broker.port, t.node);
     loop {
@@ -863,12 +877,16 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
                 match &e {
                     Event::LookStarted { instruction, .. } => publish(&t.instruction, instruction.clone().into_bytes(), true),
                     Event::PrivacyChanged { .. } => {
+                        // As privacy mode is now, whatever the event said (another switch
+                        // may have followed it).
+                        publish_last_look();
                         let s = state_json(&core, compute_ms).to_string();
                         publish(&t.state, s.clone().into_bytes(), true);
                         last_state = s;
                     }
                     Event::LookDone { id, .. } => {
-                        if let Some(jpeg) = core.snapshots.get(*id).or_else(|| core.looks.jpeg(*id)) {
+                        // Withheld while privacy mode is on (the privacy frame stays).
+                        if let Ok(Some(jpeg)) = core.look_jpeg(*id) {
                             publish(&t.last_look_image, jpeg.to_vec(), true);
                         }
                         let s = state_json(&core, compute_ms).to_string();
@@ -897,7 +915,9 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
             }
             _ = live_tick.tick() => {
                 if connected && cfg.live_interval_s > 0.0 {
-                    if let Some(shot) = core.camera.latest() {
+                    if core.privacy.is_on() {
+                        publish(&t.live_image, core.camera.privacy_jpeg().to_vec(), false);
+                    } else if let Some(shot) = core.camera.latest() {
                         publish(&t.live_image, shot.jpeg.to_vec(), false);
                     }
                 }

@@ -18,6 +18,12 @@
 //!
 //! With a `secret`, each request carries `X-Gaze-Timestamp` (Unix seconds) and
 //! `X-Gaze-Signature: sha256=<hex HMAC-SHA256 of "<timestamp>.<body>">`.
+//!
+//! Privacy mode: no frame of the room leaves through a hook while it is on. A `look.done`
+//! recorded then carries `data.snapshot_withheld: "privacy_mode"` instead of
+//! `snapshot_jpeg`, and a pending body recorded before with a `snapshot_jpeg` is sent
+//! without it (and with `snapshot_withheld`) while privacy mode is on; the stored body is
+//! kept, so an attempt after privacy mode ends sends it whole (same `id`).
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -609,10 +615,16 @@ impl Outbox {
             .expect("spawning the outbox thread")
     }
 
-    /// Starts one delivery task per hook; they end at shutdown.
-    pub fn spawn_delivery(&self, shutdown: watch::Receiver<bool>) -> Vec<tokio::task::JoinHandle<()>> {
+    /// Starts one delivery task per hook; they end at shutdown. While `private` (privacy
+    /// mode's flag) is up, a body's `data.snapshot_jpeg` is left out of what is sent
+    /// ([`without_snapshot`]); the outbox keeps the body as it was.
+    pub fn spawn_delivery(
+        &self,
+        shutdown: watch::Receiver<bool>,
+        private: Arc<AtomicBool>,
+    ) -> Vec<tokio::task::JoinHandle<()>> {
         super::install_tls_provider();
-        self.hooks.iter().map(|h| tokio::spawn(deliver(h.clone(), shutdown.clone()))).collect()
+        self.hooks.iter().map(|h| tokio::spawn(deliver(h.clone(), shutdown.clone(), private.clone()))).collect()
     }
 }
 
@@ -621,8 +633,9 @@ impl Outbox {
 pub struct RecordContext {
     /// The daemon's public base URL, once it listens.
     pub base: Arc<OnceLock<String>>,
-    /// The JPEG of a look by id.
-    pub snapshot: Box<dyn Fn(u64) -> Option<axum::body::Bytes> + Send>,
+    /// The JPEG of a look by id; `Err` while privacy mode withholds it.
+    #[allow(clippy::type_complexity)]
+    pub snapshot: Box<dyn Fn(u64) -> Result<Option<axum::body::Bytes>, crate::service::ServiceError> + Send>,
     /// The node id, in every body (`node`).
     pub node: String,
 }
@@ -633,7 +646,7 @@ impl RecordContext {
         let c = core.clone();
         RecordContext {
             base: core.public_base.clone(),
-            snapshot: Box::new(move |id| c.snapshots.get(id).or_else(|| c.looks.jpeg(id))),
+            snapshot: Box::new(move |id| c.look_jpeg(id)),
             node: core.cfg.mqtt.node(),
         }
     }
@@ -653,12 +666,18 @@ fn record(hooks: &[Arc<Hook>], ctx: &RecordContext, e: &Event) {
     let data = super::event_data(e, ctx.base.get().map(String::as_str));
     let snapshot = match e {
         Event::LookDone { id, .. } if wanted.iter().any(|h| h.cfg.include_snapshot) => (ctx.snapshot)(*id),
-        _ => None,
+        _ => Ok(None),
     };
     for h in wanted {
         let mut data = data.clone();
-        if let (true, Some(jpeg), Some(m)) = (h.cfg.include_snapshot, &snapshot, data.as_object_mut()) {
-            m.insert("snapshot_jpeg".into(), base64::engine::general_purpose::STANDARD.encode(jpeg).into());
+        match (h.cfg.include_snapshot, &snapshot, data.as_object_mut()) {
+            (true, Ok(Some(jpeg)), Some(m)) => {
+                m.insert("snapshot_jpeg".into(), base64::engine::general_purpose::STANDARD.encode(jpeg).into());
+            }
+            (true, Err(_), Some(m)) => {
+                m.insert("snapshot_withheld".into(), WITHHELD.into());
+            }
+            _ => {}
         }
         let body = serde_json::json!({
             "id": id,
@@ -682,8 +701,22 @@ fn record(hooks: &[Arc<Hook>], ctx: &RecordContext, e: &Event) {
     }
 }
 
+/// What `data.snapshot_withheld` says when privacy mode kept a look's frame out of a body.
+pub const WITHHELD: &str = "privacy_mode";
+
+/// `body` without its `data.snapshot_jpeg`, and `data.snapshot_withheld` saying why
+/// (privacy mode is on: no frame of the room leaves the daemon, also none recorded before
+/// it); `None` when it has none.
+pub fn without_snapshot(body: &str) -> Option<String> {
+    let mut v: serde_json::Value = serde_json::from_str(body).ok()?;
+    let m = v.get_mut("data")?.as_object_mut()?;
+    m.remove("snapshot_jpeg")?;
+    m.insert("snapshot_withheld".into(), WITHHELD.into());
+    Some(v.to_string())
+}
+
 /// The delivery task of one hook: the oldest pending event first, one at a time.
-async fn deliver(hook: Arc<Hook>, mut shutdown: watch::Receiver<bool>) {
+async fn deliver(hook: Arc<Hook>, mut shutdown: watch::Receiver<bool>, private: Arc<AtomicBool>) {
     let agent: ureq::Agent = ureq::Agent::config_builder()
         .timeout_global(Some(Duration::from_secs_f64(hook.cfg.timeout_s)))
         .http_status_as_error(false)
@@ -709,7 +742,10 @@ async fn deliver(hook: Arc<Hook>, mut shutdown: watch::Receiver<bool>) {
             continue;
         }
         let (a, h) = (agent.clone(), hook.clone());
-        let body = stored.body.clone();
+        let body = match private.load(Ordering::SeqCst).then(|| without_snapshot(&stored.body)).flatten() {
+            Some(stripped) => stripped,
+            None => stored.body.clone(),
+        };
         let attempt = tokio::task::spawn_blocking(move || post(&a, &h.cfg, &stored, &body));
         let outcome = tokio::select! {
             r = attempt => r.unwrap_or_else(|e| Err(Failure { permanent: false, message: format!("attempt panicked: {e}") })),

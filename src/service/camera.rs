@@ -2,10 +2,17 @@
 //! rate, encodes each frame to JPEG once (snapshots and the MJPEG stream share it) and
 //! publishes the latest on a `watch`. With [`Timing::Virtual`] it is a task of the
 //! service's runtime instead (see `timing`).
+//!
+//! Privacy mode: while the `covered` flag is up the camera is not read and the privacy
+//! frame is published instead. [`CameraHandle::cover`] replaces a real latest frame at
+//! once (the privacy switch calls it right after raising the flag), and a capture that was
+//! under way when the flag went up is dropped, not published: once `cover` returned, no
+//! reader of the `watch` (snapshots, the stream, MQTT) gets a camera frame until the flag
+//! is down again.
 
 use std::io::Cursor;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 
 use tokio::time::Instant;
@@ -52,7 +59,40 @@ pub enum CaptureError {
 #[derive(Clone)]
 pub struct CameraHandle {
     state: watch::Receiver<CameraState>,
+    /// The task's sender (weak: the receivers see the channel close when the task ends).
+    tx: Weak<watch::Sender<CameraState>>,
     stop: Arc<AtomicBool>,
+    covered: Arc<AtomicBool>,
+    private: PrivacyFrame,
+}
+
+/// The privacy frame and its JPEG, made once per frame size and shared by the task and the
+/// handle.
+#[derive(Clone)]
+struct PrivacyFrame {
+    cached: Arc<Mutex<Option<(Frame, Bytes)>>>,
+    quality: u8,
+}
+
+impl PrivacyFrame {
+    fn new(quality: u8) -> PrivacyFrame {
+        PrivacyFrame { cached: Arc::default(), quality }
+    }
+
+    /// The privacy frame as a capture: as large as `like` (the last frame), else 640×480.
+    fn capture(&self, like: Option<&Captured>, seq: u64, requested: Instant) -> Captured {
+        let (w, h) = like.map_or((640, 480), |c| c.frame.image.dimensions());
+        let mut cached = self.cached.lock().expect("privacy frame");
+        // `privacy_image` is at least 16×16.
+        if !cached.as_ref().is_some_and(|(f, _)| f.image.dimensions() == (w.max(16), h.max(16))) {
+            let img = super::views::privacy_image(w, h);
+            let jpeg = encode_jpeg(&img, self.quality).unwrap_or_default();
+            *cached = Some((Frame { image: Arc::new(img), timestamp: 0.0, seq: 0, sim: None }, jpeg));
+        }
+        let (frame, jpeg) = cached.as_ref().expect("made above");
+        let frame = Frame { timestamp: crate::service::jobs::unix_now(), seq, ..frame.clone() };
+        Captured { frame, jpeg: jpeg.clone(), requested, private: true }
+    }
 }
 
 /// Encodes an RGB image as JPEG.
@@ -74,12 +114,36 @@ impl CameraHandle {
         timing: Timing,
     ) -> (CameraHandle, ActorRun) {
         let (tx, state) = watch::channel(CameraState { latest: None, status: camera.status(), name: camera.name() });
+        let tx = Arc::new(tx);
         let stop = Arc::new(AtomicBool::new(false));
-        let stopping = stop.clone();
+        let private = PrivacyFrame::new(quality);
+        let handle =
+            CameraHandle { state, tx: Arc::downgrade(&tx), stop: stop.clone(), covered: covered.clone(), private };
+        let task = Task { covered, tx, events, stop, private: handle.private.clone() };
         let period = Duration::from_secs_f64(1.0 / fps);
-        let run =
-            ActorRun::start("camera", timing, move || run(camera, period, quality, covered, tx, events, stopping));
-        (CameraHandle { state, stop }, run)
+        let run = ActorRun::start("camera", timing, move || run(camera, period, task));
+        (handle, run)
+    }
+
+    /// Privacy mode just went on (the `covered` flag is up): a camera frame still held as
+    /// the latest is replaced by the privacy frame now, not at the next capture.
+    pub fn cover(&self) {
+        let Some(tx) = self.tx.upgrade() else { return };
+        tx.send_if_modified(|s| {
+            if !self.covered.load(Ordering::SeqCst) || s.latest.as_ref().is_none_or(|c| c.private) {
+                return false;
+            }
+            let seq = s.latest.as_ref().map_or(0, |c| c.frame.seq);
+            s.latest = Some(Arc::new(self.private.capture(s.latest.as_deref(), seq, Instant::now())));
+            true
+        });
+    }
+
+    /// The privacy frame's JPEG, as large as the camera's frames (what MQTT's image
+    /// topics show while privacy mode is on).
+    pub fn privacy_jpeg(&self) -> Bytes {
+        let latest = self.latest();
+        self.private.capture(latest.as_deref(), 0, Instant::now()).jpeg
     }
 
     /// The latest frame, if any.
@@ -123,31 +187,26 @@ impl CameraHandle {
     }
 }
 
-async fn run(
-    mut camera: Box<dyn Camera>,
-    period: Duration,
-    quality: u8,
+/// What the camera loop owns besides the camera.
+struct Task {
     covered: Arc<AtomicBool>,
-    tx: watch::Sender<CameraState>,
+    tx: Arc<watch::Sender<CameraState>>,
     events: Events,
     stop: Arc<AtomicBool>,
-) {
+    private: PrivacyFrame,
+}
+
+async fn run(mut camera: Box<dyn Camera>, period: Duration, task: Task) {
+    let Task { covered, tx, events, stop, private } = task;
+    let quality = private.quality;
     let mut online = matches!(camera.status(), CameraStatus::Online);
-    let mut private: Option<(Frame, Bytes)> = None;
     let mut seq = 0;
     while !stop.load(Ordering::SeqCst) {
         let requested = Instant::now();
         seq += 1;
         let result = if covered.load(Ordering::SeqCst) {
             // Privacy mode: the camera is not read at all; everyone gets the privacy frame.
-            let (frame, jpeg) = private.get_or_insert_with(|| {
-                let (w, h) = tx.borrow().latest.as_ref().map_or((640, 480), |c| c.frame.image.dimensions());
-                let img = super::views::privacy_image(w, h);
-                let jpeg = encode_jpeg(&img, quality).unwrap_or_default();
-                (Frame { image: Arc::new(img), timestamp: 0.0, seq: 0, sim: None }, jpeg)
-            });
-            let frame = Frame { timestamp: crate::service::jobs::unix_now(), seq, ..frame.clone() };
-            Ok(Captured { frame, jpeg: jpeg.clone(), requested, private: true })
+            Ok(private.capture(tx.borrow().latest.as_deref(), seq, requested))
         } else {
             camera.capture().map_err(|e| e.to_string()).and_then(|frame| {
                 let jpeg = encode_jpeg(&frame.image, quality).map_err(|e| format!("encoding JPEG: {e}"))?;
@@ -161,6 +220,13 @@ async fn run(
                     online = true;
                 }
                 tx.send_modify(|s| {
+                    // A capture under way when privacy mode went on is not published (the
+                    // flag is read under the channel's lock, as `cover` does).
+                    let c = if !c.private && covered.load(Ordering::SeqCst) {
+                        private.capture(Some(&c), seq, requested)
+                    } else {
+                        c
+                    };
                     s.latest = Some(Arc::new(c));
                     s.status = CameraStatus::Online;
                 });

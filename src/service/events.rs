@@ -229,6 +229,13 @@ pub enum Event {
     PrivacyChanged {
         on: bool,
     },
+    /// Privacy mode was switched (`on`: to what) and is in force, but `privacy.json` could
+    /// not be written (`message`: why, and what a restart would start with); it is
+    /// written again every few seconds.
+    PrivacyStoreFailed {
+        on: bool,
+        message: String,
+    },
     /// A chat bot accepted a command (`integrations::chat`): who sent it, where, and what.
     ChatCommand {
         platform: String,

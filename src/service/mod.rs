@@ -365,6 +365,32 @@ impl Core {
         });
     }
 
+    /// A look's JPEG (the recent snapshots, then the looks gallery); `Ok(None)`: there is
+    /// none. Every frame stored before privacy mode is read through these methods, and
+    /// withheld (`423 privacy_mode`) while it is on; the files are kept for when it is off.
+    pub fn look_jpeg(&self, id: u64) -> Result<Option<Bytes>, ServiceError> {
+        self.privacy.refuse_stored()?;
+        Ok(self.snapshots.get(id).or_else(|| self.looks.jpeg(id)))
+    }
+
+    /// A preset's thumbnail; withheld while privacy mode is on (see [`Core::look_jpeg`]).
+    pub fn preset_thumbnail(&self, name: &str) -> Result<Bytes, ServiceError> {
+        self.privacy.refuse_stored()?;
+        self.presets.thumbnail(name)
+    }
+
+    /// A watch's snapshot; withheld while privacy mode is on (see [`Core::look_jpeg`]).
+    pub fn watch_snapshot(&self, id: u64) -> Result<Bytes, ServiceError> {
+        self.privacy.refuse_stored()?;
+        self.watches.snapshot(id)
+    }
+
+    /// A patrol's snapshot; withheld while privacy mode is on (see [`Core::look_jpeg`]).
+    pub fn patrol_snapshot(&self, name: &str, id: u64) -> Result<Bytes, ServiceError> {
+        self.privacy.refuse_stored()?;
+        self.patrols.snapshot(name, id)
+    }
+
     /// Seconds since the service started.
     pub fn uptime(&self, at: Instant) -> f64 {
         at.saturating_duration_since(self.started).as_secs_f64()
@@ -494,12 +520,13 @@ impl Service {
             tokio::spawn(patrols::run(core.clone())),
             tokio::spawn(retrain::run_policy(core.clone())),
             tokio::spawn(views::run_privacy_hours(core.clone())),
+            tokio::spawn(views::run_privacy_store(core.clone())),
         ];
         let mut threads = vec![("brain", brain_thread)];
         if let Some((outbox, tap)) = webhooks {
             threads
                 .push(("outbox", outbox.start_recorder(tap, crate::integrations::webhooks::RecordContext::of(&core))));
-            tasks.extend(outbox.spawn_delivery(core.shutdown.clone()));
+            tasks.extend(outbox.spawn_delivery(core.shutdown.clone(), core.privacy.flag()));
         }
         Service {
             core,

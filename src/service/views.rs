@@ -269,7 +269,8 @@ impl ViewHistory {
     }
 }
 
-/// Whether privacy mode is on, as stored.
+/// Whether privacy mode is on, as stored (and as `GET /privacy` shows it, with a warning
+/// while it could not be stored).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct PrivacyState {
     pub on: bool,
@@ -279,31 +280,72 @@ pub struct PrivacyState {
     /// restart in between).
     #[serde(default)]
     pub by_schedule: bool,
+    /// Set while the state in force could not be stored (`privacy.json` could not be
+    /// written): why, and what a restart would start with. Never stored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warning: Option<String>,
+}
+
+/// How often a state that could not be stored is written again.
+pub const PRIVACY_STORE_RETRY: std::time::Duration = std::time::Duration::from_secs(5);
+
+#[derive(Debug)]
+struct PrivacyInner {
+    /// The state in force (its `warning` unset).
+    state: PrivacyState,
+    /// Why the state in force is not stored, while it is not.
+    unstored: Option<String>,
+    /// Whether what is stored (what a restart reads) means on: an unreadable file does.
+    stored_on: bool,
 }
 
 /// Privacy mode: a flag the camera task, the motion paths and the API read, stored in
-/// `privacy.json`.
+/// `privacy.json`. The flag never waits for the disk: turning it on raises the flag first
+/// and stores afterwards; a state that could not be stored is kept in force, reported
+/// (`warning`) and written again every [`PRIVACY_STORE_RETRY`] ([`run_privacy_store`]) and
+/// at the next switch.
 #[derive(Debug)]
 pub struct Privacy {
     file: PathBuf,
-    state: Mutex<PrivacyState>,
+    inner: Mutex<PrivacyInner>,
     on: std::sync::Arc<std::sync::atomic::AtomicBool>,
 }
 
+/// What a switch did: whether it changed the state, and why the new state could not be
+/// stored (then it is in force anyway and retried).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrivacySet {
+    pub changed: bool,
+    pub store_error: Option<String>,
+}
+
 impl Privacy {
-    /// Reads the stored state. A file that cannot be read as JSON counts as on: a
-    /// damaged file must not turn the camera back on.
+    /// Reads the stored state. Only a missing file means off: a file that cannot be read
+    /// (a directory, a dangling symlink, EACCES, EIO) or parsed counts as on, logged, so
+    /// that a damaged or unreachable file never turns the camera back on.
     pub fn open(dir: &Path) -> Privacy {
         let file = dir.join("privacy.json");
+        let on_unreadable = |why: String| {
+            tracing::error!(
+                "{}: {why}: privacy mode is on (the camera stays covered) until it is turned off",
+                file.display()
+            );
+            PrivacyState { on: true, since: super::jobs::unix_now(), ..PrivacyState::default() }
+        };
         let state = match std::fs::read(&file) {
-            Ok(bytes) => serde_json::from_slice(&bytes).unwrap_or_else(|e| {
-                tracing::error!("{} is damaged ({e}): privacy mode stays on until it is turned off", file.display());
-                PrivacyState { on: true, since: super::jobs::unix_now(), by_schedule: false }
-            }),
-            Err(_) => PrivacyState::default(),
+            Ok(bytes) => serde_json::from_slice::<PrivacyState>(&bytes)
+                .map(|s| PrivacyState { warning: None, ..s })
+                .unwrap_or_else(|e| on_unreadable(format!("damaged ({e})"))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => match std::fs::symlink_metadata(&file) {
+                // Not found through a link that is there: a dangling symlink.
+                Ok(_) => on_unreadable(format!("a link to nothing ({e})")),
+                Err(_) => PrivacyState::default(),
+            },
+            Err(e) => on_unreadable(format!("cannot be read ({e})")),
         };
         let on = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(state.on));
-        Privacy { file, state: Mutex::new(state), on }
+        let stored_on = state.on;
+        Privacy { file, inner: Mutex::new(PrivacyInner { state, unstored: None, stored_on }), on }
     }
 
     pub fn is_on(&self) -> bool {
@@ -315,35 +357,101 @@ impl Privacy {
         self.on.clone()
     }
 
+    /// The state in force, with a warning while it is not stored.
     pub fn state(&self) -> PrivacyState {
-        self.state.lock().expect("privacy").clone()
+        let g = self.inner.lock().expect("privacy");
+        PrivacyState { warning: g.unstored.as_ref().map(|e| Self::warning(&g, e)), ..g.state.clone() }
     }
 
-    /// Turns it on or off; stored before it takes effect. Returns whether it changed.
-    pub fn set(&self, on: bool) -> Result<bool, ServiceError> {
+    fn warning(g: &PrivacyInner, error: &str) -> String {
+        let now = if g.state.on { "on: the camera is covered" } else { "off, as asked" };
+        let restart = match (g.state.on, g.stored_on) {
+            (true, true) => "a restart before then still starts with privacy mode on (the state last stored)",
+            (true, false) => "a restart before then starts with privacy mode off (the state last stored)",
+            (false, true) => {
+                "a restart before then comes back with privacy mode on (the state last stored): it fails closed"
+            }
+            (false, false) => "a restart before then starts with privacy mode off (the state last stored)",
+        };
+        format!(
+            "privacy mode is {now}, but that could not be stored ({error}); it is stored again every {} s until \
+             that works, and {restart}",
+            PRIVACY_STORE_RETRY.as_secs()
+        )
+    }
+
+    /// Writes the state in force; `Err`: why not (remembered for [`Privacy::state`]).
+    fn store(&self, g: &mut PrivacyInner) -> Result<(), String> {
+        let bytes = serde_json::to_vec_pretty(&g.state).expect("serializes");
+        let result = (|| {
+            if let Some(dir) = self.file.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+            }
+            crate::store::write_atomic(&self.file, &bytes).map_err(|e| format!("writing {}: {e}", self.file.display()))
+        })();
+        match &result {
+            Ok(()) => {
+                g.unstored = None;
+                g.stored_on = g.state.on;
+            }
+            Err(e) => g.unstored = Some(e.clone()),
+        }
+        result
+    }
+
+    /// Turns it on or off (see [`Privacy::set_as`]).
+    pub fn set(&self, on: bool) -> PrivacySet {
         self.set_as(on, false)
     }
 
-    /// [`Privacy::set`]; `by_schedule`: privacy hours switch it.
-    fn set_as(&self, on: bool, by_schedule: bool) -> Result<bool, ServiceError> {
-        let mut s = self.state.lock().expect("privacy");
-        if s.on == on && self.is_on() == on && s.by_schedule == (by_schedule && on) {
-            return Ok(false);
+    /// Turns it on or off; `by_schedule`: privacy hours switch it. On: the flag goes up
+    /// before anything is written. Off: the flag goes down whether or not the store works
+    /// (the person asked; what is stored decides a restart). The state in force is stored
+    /// when it changed or when an earlier store failed; a failure is logged and returned.
+    pub fn set_as(&self, on: bool, by_schedule: bool) -> PrivacySet {
+        let mut g = self.inner.lock().expect("privacy");
+        let same = g.state.on == on && self.is_on() == on && g.state.by_schedule == (by_schedule && on);
+        let changed = g.state.on != on;
+        if on {
+            self.on.store(true, std::sync::atomic::Ordering::SeqCst);
         }
-        let changed = s.on != on;
-        let next = PrivacyState {
-            on,
-            since: if changed { super::jobs::unix_now() } else { s.since },
-            by_schedule: by_schedule && on,
+        if !same {
+            g.state = PrivacyState {
+                on,
+                since: if changed { super::jobs::unix_now() } else { g.state.since },
+                by_schedule: by_schedule && on,
+                warning: None,
+            };
+        }
+        let store_error = if same && g.unstored.is_none() {
+            None
+        } else {
+            self.store(&mut g).err().map(|e| {
+                let w = Self::warning(&g, &e);
+                tracing::warn!("{w}");
+                w
+            })
         };
-        if let Some(dir) = self.file.parent() {
-            let _ = std::fs::create_dir_all(dir);
+        if !on {
+            self.on.store(false, std::sync::atomic::Ordering::SeqCst);
         }
-        crate::store::write_atomic(&self.file, &serde_json::to_vec_pretty(&next).expect("serializes"))
-            .map_err(|e| ServiceError::Internal(format!("storing the privacy state: {e}")))?;
-        *s = next;
-        self.on.store(on, std::sync::atomic::Ordering::SeqCst);
-        Ok(changed)
+        PrivacySet { changed, store_error }
+    }
+
+    /// Stores the state in force again if an earlier store failed: `None` when nothing was
+    /// waiting, else whether it worked.
+    pub fn retry_store(&self) -> Option<Result<(), String>> {
+        let mut g = self.inner.lock().expect("privacy");
+        g.unstored.as_ref()?;
+        let r = self.store(&mut g);
+        if r.is_ok() {
+            tracing::info!(
+                "privacy mode ({}) is stored again in {}",
+                if g.state.on { "on" } else { "off" },
+                self.file.display()
+            );
+        }
+        Some(r)
     }
 
     /// Fails with [`privacy_error`] while it is on.
@@ -353,12 +461,32 @@ impl Privacy {
         }
         Ok(())
     }
+
+    /// Fails with [`stored_frame_error`] while it is on: every frame stored before privacy
+    /// mode (looks, preset thumbnails, watch and patrol snapshots) is withheld until it is
+    /// off; the files are kept.
+    pub fn refuse_stored(&self) -> Result<(), ServiceError> {
+        if self.is_on() {
+            return Err(stored_frame_error());
+        }
+        Ok(())
+    }
 }
 
 /// The error every look, pose, exploration and preset answers while privacy mode is on.
 pub fn privacy_error() -> ServiceError {
     ServiceError::Privacy(
         "privacy mode is on: the camera is parked and covered; turn it off first (POST /api/v1/privacy {\"on\": false})"
+            .into(),
+    )
+}
+
+/// The error a stored frame (a look's snapshot, a preset's thumbnail, a watch's or a
+/// patrol's snapshot) answers while privacy mode is on.
+pub fn stored_frame_error() -> ServiceError {
+    ServiceError::Privacy(
+        "privacy mode is on: frames taken before it (looks, preset thumbnails, watch and patrol snapshots) are not \
+         shown until it is off (POST /api/v1/privacy {\"on\": false}); they are kept"
             .into(),
     )
 }
@@ -375,20 +503,38 @@ pub struct PrivacyReply {
     pub parked_at: Option<[f64; N_CONTROLLED]>,
     /// Why the arm could not be parked, if it could not (the camera is covered anyway).
     pub park_error: Option<String>,
+    /// Set when the state could not be stored (`privacy.json`): it is in force anyway and
+    /// stored again every few seconds; says what a restart before then would start with.
+    pub warning: Option<String>,
 }
 
-/// Turns privacy mode on or off. On: stored first (so nothing new is queued and a restart
-/// keeps it), the exploration or trial ends, the looks already running finish (their
-/// queued followers are refused), then the arm parks at `service.privacy_joints`. The
-/// camera task shows the privacy frame from its next capture on. Off: stored; the arm
-/// stays where it is until asked.
+/// Turns privacy mode on or off: the one path of the API, chat (`/privacy`, through the
+/// API), MQTT's switch (through the API) and privacy hours. On: the flag goes up first —
+/// the camera task shows the privacy frame and the latest camera frame is replaced at once,
+/// the motion queue refuses, stored frames are withheld — then the state is stored (a
+/// failure is a `warning` in the reply, a warning in the log and a
+/// `privacy_store_failed` event; it is retried), the exploration or trial ends, the looks
+/// already running finish (their queued followers are refused), then the arm parks at
+/// `service.privacy_joints`. Off: the flag goes down and the state is stored (the same
+/// warning if it cannot be: a restart would then come back on); the arm stays where it is
+/// until asked.
 pub async fn switch_privacy(core: &super::Core, on: bool) -> Result<PrivacyReply, ServiceError> {
     switch_privacy_as(core, on, false).await
 }
 
 /// [`switch_privacy`]; `by_schedule`: privacy hours switch it.
 async fn switch_privacy_as(core: &super::Core, on: bool, by_schedule: bool) -> Result<PrivacyReply, ServiceError> {
-    let changed = core.privacy.set_as(on, by_schedule)?;
+    let set = core.privacy.set_as(on, by_schedule);
+    if on {
+        core.camera.cover();
+    }
+    if set.changed {
+        tracing::info!("privacy mode {}", if on { "on" } else { "off" });
+        core.events.send(super::events::Event::PrivacyChanged { on });
+    }
+    if let Some(message) = &set.store_error {
+        core.events.send(super::events::Event::PrivacyStoreFailed { on, message: message.clone() });
+    }
     let (mut parked_at, mut park_error) = (None, None);
     if on {
         core.motion.cancel_long();
@@ -414,12 +560,23 @@ async fn switch_privacy_as(core: &super::Core, on: bool, by_schedule: bool) -> R
             }
         }
     }
-    if changed {
-        tracing::info!("privacy mode {}", if on { "on" } else { "off" });
-        core.events.send(super::events::Event::PrivacyChanged { on });
-    }
     let s = core.privacy.state();
-    Ok(PrivacyReply { on: s.on, since: s.since, changed, parked_at, park_error })
+    Ok(PrivacyReply { on: s.on, since: s.since, changed: set.changed, parked_at, park_error, warning: s.warning })
+}
+
+/// Stores privacy mode again every [`PRIVACY_STORE_RETRY`] while it could not be stored,
+/// until shutdown.
+pub async fn run_privacy_store(core: std::sync::Arc<super::Core>) {
+    let mut shutdown = core.shutdown.clone();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(PRIVACY_STORE_RETRY) => {}
+            _ = super::stopped(&mut shutdown) => return,
+        }
+        if let Some(Err(e)) = core.privacy.retry_store() {
+            tracing::debug!("privacy mode is still not stored: {e}");
+        }
+    }
 }
 
 /// At a start with privacy mode stored on: park the arm once it answers (the camera is
@@ -627,11 +784,76 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = Privacy::open(dir.path());
         assert!(!p.is_on());
-        assert!(p.set(true).unwrap());
-        assert!(!p.set(true).unwrap());
+        assert_eq!(p.set(true), PrivacySet { changed: true, store_error: None });
+        assert!(!p.set(true).changed);
         assert!(Privacy::open(dir.path()).is_on());
         std::fs::write(dir.path().join("privacy.json"), b"garbage").unwrap();
         assert!(Privacy::open(dir.path()).is_on());
+    }
+
+    /// Only a missing `privacy.json` means off: a directory, a dangling symlink or garbage
+    /// in its place means on.
+    #[test]
+    fn an_unreadable_privacy_file_counts_as_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("privacy.json");
+        assert!(!Privacy::open(dir.path()).is_on(), "missing: off");
+        assert!(!Privacy::open(&dir.path().join("not-made-yet")).is_on(), "no folder either: off");
+        std::fs::create_dir(&file).unwrap();
+        let p = Privacy::open(dir.path());
+        assert!(p.is_on() && p.state().on, "a directory: on");
+        std::fs::remove_dir(&file).unwrap();
+        std::os::unix::fs::symlink(dir.path().join("gone.json"), &file).unwrap();
+        assert!(Privacy::open(dir.path()).is_on(), "a dangling symlink: on");
+        std::fs::remove_file(&file).unwrap();
+        for garbage in [&b"garbage"[..], b"", b"{\"on\": \"no\"}", &[0xFF, 0xFE]] {
+            std::fs::write(&file, garbage).unwrap();
+            assert!(Privacy::open(dir.path()).is_on(), "{garbage:?}: on");
+        }
+        std::fs::write(&file, br#"{"on": false, "since": 1.0}"#).unwrap();
+        assert!(!Privacy::open(dir.path()).is_on(), "stored off: off");
+    }
+
+    /// Covering the camera never waits for the disk: with `privacy.json`'s path blocked (a
+    /// directory in its place; root is not stopped by a read-only mode) the flag goes up,
+    /// the failure is returned and shown, the store is retried; off with a blocked path is
+    /// off now and a restart comes back on.
+    #[test]
+    fn privacy_goes_on_when_it_cannot_be_stored_and_is_stored_later() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("privacy.json");
+        let p = Privacy::open(dir.path());
+        std::fs::create_dir(&file).unwrap();
+        let set = p.set(true);
+        assert!(set.changed && p.is_on() && p.state().on, "{set:?}");
+        let w = set.store_error.expect("the store failed");
+        assert!(w.contains("privacy mode is on") && w.contains("privacy.json"), "{w}");
+        assert!(w.contains("a restart before then starts with privacy mode off"), "nothing was stored before: {w}");
+        assert_eq!(p.state().warning.as_deref(), Some(w.as_str()));
+        // Asking again tries again (and still says so).
+        assert!(p.set(true).store_error.is_some());
+        assert!(matches!(p.retry_store(), Some(Err(_))));
+        assert!(p.is_on(), "still on");
+        // The path is free again: the retry stores it, the warning goes.
+        std::fs::remove_dir(&file).unwrap();
+        assert_eq!(p.retry_store(), Some(Ok(())));
+        assert_eq!(p.retry_store(), None, "nothing waits");
+        assert_eq!(p.state().warning, None);
+        assert!(Privacy::open(dir.path()).is_on());
+        // Off with the path blocked: off now, and a restart comes back on (fails closed).
+        std::fs::rename(&file, dir.path().join("stored-on.json")).unwrap();
+        std::fs::create_dir(&file).unwrap();
+        let set = p.set(false);
+        assert!(set.changed && !p.is_on() && !p.state().on, "{set:?}");
+        let w = set.store_error.expect("the store failed");
+        assert!(w.contains("privacy mode is off") && w.contains("comes back with privacy mode on"), "{w}");
+        assert!(Privacy::open(dir.path()).is_on(), "a restart now: on");
+        std::fs::remove_dir(&file).unwrap();
+        assert_eq!(p.retry_store(), Some(Ok(())));
+        assert!(!Privacy::open(dir.path()).is_on(), "stored off at last");
+        // The state in the file never carries the warning.
+        let stored = std::fs::read_to_string(&file).unwrap();
+        assert!(!stored.contains("warning"), "{stored}");
     }
 
     #[test]
@@ -688,9 +910,9 @@ mod tests {
         // The stored flag: set by the schedule's switch, cleared by a person's.
         let dir = tempfile::tempdir().unwrap();
         let p = Privacy::open(dir.path());
-        assert!(p.set_as(true, true).unwrap());
+        assert!(p.set_as(true, true).changed);
         assert!(Privacy::open(dir.path()).state().by_schedule);
-        assert!(!p.set(true).unwrap(), "already on");
+        assert!(!p.set(true).changed, "already on");
         assert!(!Privacy::open(dir.path()).state().by_schedule, "a person's switch makes it theirs");
     }
 
