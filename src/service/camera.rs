@@ -245,3 +245,68 @@ async fn run(mut camera: Box<dyn Camera>, period: Duration, task: Task) {
         tokio::time::sleep_until(requested + pause).await;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc;
+
+    /// A camera whose every capture waits until the test lets it finish (a bright frame).
+    struct Gated {
+        capturing: mpsc::Sender<()>,
+        finish: mpsc::Receiver<()>,
+        seq: u64,
+    }
+
+    impl Camera for Gated {
+        fn name(&self) -> String {
+            "gated".into()
+        }
+        fn capture(&mut self) -> Result<Frame, crate::camera::CameraError> {
+            let _ = self.capturing.send(());
+            self.finish.recv().map_err(|_| crate::camera::CameraError::Offline("the test ended".into()))?;
+            self.seq += 1;
+            let image = image::RgbImage::from_pixel(32, 24, image::Rgb([250, 250, 250]));
+            Ok(Frame { image: Arc::new(image), timestamp: 0.0, seq: self.seq, sim: None })
+        }
+        fn status(&self) -> CameraStatus {
+            CameraStatus::Online
+        }
+    }
+
+    /// Once privacy mode's flag is up and `cover` returned, no reader sees a camera frame:
+    /// the latest one is replaced at once, and a capture that was under way is dropped.
+    #[tokio::test]
+    async fn no_camera_frame_is_shown_once_covered() {
+        let ((capturing, started), (finish, gate)) = (mpsc::channel(), mpsc::channel());
+        let covered = Arc::new(AtomicBool::new(false));
+        let camera = Box::new(Gated { capturing, finish: gate, seq: 0 });
+        let (cam, run) = CameraHandle::spawn(camera, 100.0, 80, covered.clone(), Events::new(), Timing::Real);
+        let mut rx = cam.watch();
+        started.recv().unwrap();
+        finish.send(()).unwrap();
+        rx.wait_for(|s| s.latest.is_some()).await.unwrap();
+        assert!(!cam.latest().unwrap().private, "a camera frame first");
+        // The next capture is under way as privacy mode goes on.
+        started.recv().unwrap();
+        covered.store(true, Ordering::SeqCst);
+        cam.cover();
+        let now = cam.latest().unwrap();
+        assert!(now.private && now.frame.image.dimensions() == (32, 24), "covered at once, as large as the camera's");
+        assert_eq!(cam.privacy_jpeg(), now.jpeg);
+        rx.borrow_and_update();
+        finish.send(()).unwrap();
+        for _ in 0..3 {
+            rx.changed().await.unwrap();
+            assert!(rx.borrow_and_update().latest.as_ref().unwrap().private, "a camera frame after the cover");
+        }
+        // Uncovered: camera frames again.
+        covered.store(false, Ordering::SeqCst);
+        started.recv().unwrap();
+        finish.send(()).unwrap();
+        rx.wait_for(|s| s.latest.as_ref().is_some_and(|c| !c.private)).await.unwrap();
+        cam.shutdown();
+        drop(finish);
+        assert!(run.join().await);
+    }
+}

@@ -266,6 +266,150 @@ fn privacy_mode_parks_covers_refuses_and_survives_a_restart() {
     app.stop().unwrap();
 }
 
+/// The mean grey level of a JPEG (the privacy frame is dark: under 50).
+fn mean_level(jpeg: &[u8]) -> f64 {
+    let img = image::load_from_memory(jpeg).unwrap().to_rgb8();
+    img.pixels().map(|p| p.0.iter().map(|&c| c as f64).sum::<f64>() / 3.0).sum::<f64>()
+        / (img.width() * img.height()) as f64
+}
+
+/// The first JPEG of the MJPEG stream, read over a raw socket.
+fn first_stream_frame(app: &App) -> Vec<u8> {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let mut s = std::net::TcpStream::connect(app.addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();
+    let mut r = BufReader::new(s);
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    assert!(line.starts_with("HTTP/1.1 200"), "{line}");
+    loop {
+        line.clear();
+        assert!(r.read_line(&mut line).unwrap() > 0, "the stream ended in its head");
+        if line.trim().is_empty() {
+            break;
+        }
+    }
+    // De-chunk until one whole part (its head and `content-length` bytes) is there.
+    let mut data = Vec::new();
+    loop {
+        line.clear();
+        r.read_line(&mut line).unwrap();
+        let mut chunk = vec![0; usize::from_str_radix(line.trim(), 16).unwrap() + 2];
+        r.read_exact(&mut chunk).unwrap();
+        data.extend_from_slice(&chunk[..chunk.len() - 2]);
+        let text = String::from_utf8_lossy(&data).to_string();
+        let Some(end) = text.find("\r\n\r\n") else { continue };
+        let len: usize = text[..end]
+            .lines()
+            .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-length: ").map(|v| v.trim().parse().unwrap()))
+            .expect("a part's length");
+        // The head is ASCII: its byte length is its text length.
+        if data.len() >= end + 4 + len {
+            return data[end + 4..end + 4 + len].to_vec();
+        }
+    }
+}
+
+/// Covering the camera never depends on the disk: with `privacy.json`'s path blocked (a
+/// directory in its place) privacy mode goes on anyway — 200 with `on: true` and a
+/// warning, a `privacy_store_failed` event, `GET /privacy` on, the snapshot and the stream
+/// the privacy frame, looks 423 — and is stored once the path is free. Frames stored before
+/// it (the looks gallery, a preset's thumbnail) answer 423 while it is on and are there
+/// again, unchanged, once it is off.
+#[test]
+fn privacy_goes_on_with_its_file_blocked_and_withholds_the_frames_stored_before() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    let events = record_events(&app);
+    let gallery = look(&app, "find the mug")["snapshot_url"].as_str().unwrap().to_string();
+    assert_eq!(app.post("/api/v1/presets", &json!({ "name": "desk" })).status, 201);
+    let thumbnail = "/api/v1/presets/desk/thumbnail.jpg";
+    let before: Vec<Vec<u8>> = [gallery.as_str(), thumbnail]
+        .iter()
+        .map(|p| {
+            let r = app.get(p);
+            assert_eq!(r.status, 200, "{p}");
+            assert!(mean_level(&r.body) > 50.0, "{p}: a real frame");
+            r.body
+        })
+        .collect();
+
+    let file = cfg.model.dir.join("privacy.json");
+    std::fs::create_dir_all(&file).unwrap();
+    let r = app.post("/api/v1/privacy", &json!({ "on": true }));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!((v["on"].as_bool(), v["changed"].as_bool()), (Some(true), Some(true)), "{v}");
+    let warning = v["warning"].as_str().unwrap_or_else(|| panic!("no warning: {v}"));
+    assert!(warning.contains("could not be stored") && warning.contains("privacy.json"), "{warning}");
+    let state = app.get("/api/v1/privacy").json();
+    assert_eq!(state["on"], true, "{state}");
+    assert!(state["warning"].as_str().is_some_and(|w| w.contains("could not be stored")), "{state}");
+    let snapshot = app.get("/api/v1/snapshot.jpg");
+    assert_eq!(snapshot.status, 200);
+    assert!(mean_level(&snapshot.body) < 50.0, "the snapshot is the privacy frame");
+    assert!(mean_level(&first_stream_frame(&app)) < 50.0, "the stream shows the privacy frame");
+    let r = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
+    assert_eq!((r.status, r.code().as_str()), (423, "privacy_mode"));
+    for path in [gallery.as_str(), thumbnail] {
+        let r = app.get(path);
+        assert_eq!((r.status, r.code().as_str()), (423, "privacy_mode"), "{path}");
+        assert!(r.json()["error"]["message"].as_str().unwrap().contains("not shown until it is off"), "{path}");
+    }
+    app.wait_until("privacy_store_failed", Duration::from_secs(5), || {
+        !of_type(&events, "privacy_store_failed").is_empty()
+    });
+    let failed = of_type(&events, "privacy_store_failed");
+    assert_eq!(failed[0]["on"], true, "{failed:?}");
+    assert_eq!(of_type(&events, "privacy_changed")[0]["on"], true);
+
+    // The path is free again: the retry stores it.
+    std::fs::remove_dir(&file).unwrap();
+    app.wait_until("privacy.json written by the retry", Duration::from_secs(30), || file.is_file());
+    assert_eq!(app.get("/api/v1/privacy").json()["warning"], Value::Null);
+    app.stop().unwrap();
+
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    assert_eq!(app.get("/api/v1/privacy").json()["on"], true, "stored by the retry");
+    assert_eq!(app.get(thumbnail).status, 423);
+    let r = app.post("/api/v1/privacy", &json!({ "on": false }));
+    assert_eq!((r.status, r.json()["warning"].clone()), (200, Value::Null));
+    for (path, was) in [gallery.as_str(), thumbnail].iter().zip(&before) {
+        let r = app.get(path);
+        assert_eq!(r.status, 200, "{path}");
+        assert_eq!(&r.body, was, "{path}: kept as it was");
+    }
+    app.stop().unwrap();
+}
+
+/// Off with `privacy.json`'s path blocked: off now (the person asked), with a warning that
+/// a restart comes back on — and it does (the stored state decides).
+#[test]
+fn privacy_off_that_cannot_be_stored_is_off_until_a_restart_which_comes_back_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = test_config();
+    cfg.model.dir = dir.path().join("models");
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    assert_eq!(app.post("/api/v1/privacy", &json!({ "on": true })).json()["warning"], Value::Null);
+    let file = cfg.model.dir.join("privacy.json");
+    std::fs::rename(&file, dir.path().join("stored.json")).unwrap();
+    std::fs::create_dir(&file).unwrap();
+    let r = app.post("/api/v1/privacy", &json!({ "on": false }));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!(v["on"], false, "{v}");
+    assert!(v["warning"].as_str().is_some_and(|w| w.contains("a restart before then comes back with privacy mode on")), "{v}");
+    look(&app, "find the mug");
+    app.stop().unwrap();
+    let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
+    assert_eq!(app.get("/api/v1/privacy").json()["on"], true, "an unreadable file (a directory) means on");
+    assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 423);
+    app.stop().unwrap();
+}
+
 /// A watch for "a person at the desk" in the advanced scene fires after the room switches
 /// to a Human state and not before, once per arrival; it gives way to a direct look and
 /// comes back to its view afterwards; it is listed, survives in the store, and is
