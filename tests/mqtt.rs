@@ -184,6 +184,71 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     assert!(g.get("/api/v1/jobs/999999").is_object(), "still serving");
 }
 
+/// The mean grey level of a JPEG (the privacy frame is dark: under 50).
+fn mean_level(jpeg: &[u8]) -> f64 {
+    let img = image::load_from_memory(jpeg).expect("a JPEG").to_rgb8();
+    img.pixels().map(|p| p.0.iter().map(|&c| c as f64).sum::<f64>() / 3.0).sum::<f64>()
+        / (img.width() * img.height()) as f64
+}
+
+/// Privacy mode on (Home Assistant's switch): the retained last-look image becomes the
+/// privacy frame, and no frame of the room is published while it is on — not at Home
+/// Assistant's birth message either. Off: the last look's image again.
+#[test]
+fn privacy_mode_replaces_the_retained_image_and_no_real_frame_is_published_while_on() {
+    let Some(broker) =
+        broker_or_skip("privacy_mode_replaces_the_retained_image_and_no_real_frame_is_published_while_on", &[])
+    else {
+        return;
+    };
+    const IMAGE: &str = "gaze/gaze/last_look/image";
+    let ha = Listener::connect(broker.port, &["homeassistant/#", "gaze/#"], None);
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let g = Gaze::start(dir.path(), &config_toml(&models, &mqtt_section(&broker, "live_interval_s = 0.2\n")), &[]);
+    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 23);
+    let mark = ha.mark();
+    let (s, b) = g.post("/api/v1/look", json!({ "instruction": "find the mug" }));
+    assert_eq!(s, 200, "{b}");
+    let real = ha.wait("the look's image", mark, IMAGE, LONG, |m| m.payload.len() > 1000).payload;
+    assert!(mean_level(&real) > 50.0, "a frame of the room");
+
+    let mark = ha.mark();
+    ha.publish("gaze/gaze/privacy/set", b"ON", false);
+    ha.wait("privacy on in the state", mark, "gaze/gaze/state", LONG, |m| m.json()["privacy"] == true);
+    ha.wait("the privacy frame on the image topic", mark, IMAGE, LONG, |m| mean_level(&m.payload) < 50.0);
+    // Home Assistant restarting later sees the privacy frame, not the room.
+    let later = Listener::connect(broker.port, &[IMAGE], None);
+    let kept = later.wait("the retained image", 0, IMAGE, LONG, |m| m.retain);
+    assert!(mean_level(&kept.payload) < 50.0, "the retained image is the privacy frame");
+    // A birth message while on: discovery again, and no real frame.
+    let birth = ha.mark();
+    ha.publish("homeassistant/status", b"online", false);
+    wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, birth).len() >= 23);
+    ha.wait("the image again after the birth message", birth, IMAGE, LONG, |_| true);
+    ha.wait("a live image after the birth message", birth, "gaze/gaze/live/image", LONG, |_| true);
+    std::thread::sleep(Duration::from_millis(500));
+    for topic in [IMAGE, "gaze/gaze/live/image"] {
+        let sent = ha.since(mark, topic);
+        let wait_on = sent.iter().position(|m| mean_level(&m.payload) < 50.0).unwrap_or(sent.len());
+        // The live image may show the room until the camera is covered; after the first
+        // privacy frame nothing else.
+        let real: Vec<f64> = sent[wait_on..].iter().map(|m| mean_level(&m.payload)).filter(|&l| l >= 50.0).collect();
+        assert!(real.is_empty(), "{topic}: a frame of the room published while privacy mode is on: {real:?}");
+        if topic == IMAGE {
+            assert_eq!(wait_on, 0, "the last look's image republished after privacy mode went on");
+        }
+    }
+    let id = g.get("/api/v1/looks")["looks"][0]["id"].as_u64().unwrap();
+    assert_eq!(g.get_text(&format!("/api/v1/looks/{id}/snapshot.jpg")).0, 423, "the gallery withholds it too");
+
+    let mark = ha.mark();
+    let (s, b) = g.post("/api/v1/privacy", json!({ "on": false }));
+    assert_eq!(s, 200, "{b}");
+    let back = ha.wait("the last look's image again", mark, IMAGE, LONG, |m| mean_level(&m.payload) > 50.0);
+    assert_eq!(back.payload, real, "the last look's own frame");
+}
+
 #[test]
 fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let Some(mut broker) = broker_or_skip("the_device_comes_back_after_restarts_and_goes_offline_when_killed", &[])

@@ -401,7 +401,10 @@ fn privacy_off_that_cannot_be_stored_is_off_until_a_restart_which_comes_back_on(
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
     let v = r.json();
     assert_eq!(v["on"], false, "{v}");
-    assert!(v["warning"].as_str().is_some_and(|w| w.contains("a restart before then comes back with privacy mode on")), "{v}");
+    assert!(
+        v["warning"].as_str().is_some_and(|w| w.contains("a restart before then comes back with privacy mode on")),
+        "{v}"
+    );
     look(&app, "find the mug");
     app.stop().unwrap();
     let app = spawn_with(Options { cfg: cfg.clone(), ..Options::default() });
