@@ -839,6 +839,23 @@ mod tests {
         assert!(validate_all(&twice).unwrap_err().contains("webhooks[1].name"));
     }
 
+    /// In privacy mode a body is sent without its frame, and says why; others go as they are.
+    #[test]
+    fn a_body_loses_its_snapshot_in_privacy_mode() {
+        let body = serde_json::json!({
+            "id": "evt_1", "event": "look.done", "node": "gaze",
+            "data": { "id": 7, "snapshot_url": "/api/v1/looks/7/snapshot.jpg", "snapshot_jpeg": "/9j/4AAQ" },
+        })
+        .to_string();
+        let v: serde_json::Value = serde_json::from_str(&without_snapshot(&body).unwrap()).unwrap();
+        assert_eq!(v["data"].get("snapshot_jpeg"), None, "{v}");
+        assert_eq!(v["data"]["snapshot_withheld"], WITHHELD);
+        assert_eq!((v["id"].clone(), v["data"]["id"].clone()), (serde_json::json!("evt_1"), serde_json::json!(7)));
+        let plain = serde_json::json!({ "id": "evt_2", "event": "arm.online", "data": {} }).to_string();
+        assert_eq!(without_snapshot(&plain), None);
+        assert_eq!(without_snapshot("not json"), None);
+    }
+
     #[test]
     fn the_signature_is_hmac_sha256_of_timestamp_dot_body() {
         // printf '1700000000.{"id":"evt_1"}' | openssl dgst -sha256 -hmac 'a-secret-key'
