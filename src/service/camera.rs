@@ -84,7 +84,7 @@ impl PrivacyFrame {
         let (w, h) = like.map_or((640, 480), |c| c.frame.image.dimensions());
         let mut cached = self.cached.lock().expect("privacy frame");
         // `privacy_image` is at least 16×16.
-        if !cached.as_ref().is_some_and(|(f, _)| f.image.dimensions() == (w.max(16), h.max(16))) {
+        if cached.as_ref().is_none_or(|(f, _)| f.image.dimensions() != (w.max(16), h.max(16))) {
             let img = super::views::privacy_image(w, h);
             let jpeg = encode_jpeg(&img, self.quality).unwrap_or_default();
             *cached = Some((Frame { image: Arc::new(img), timestamp: 0.0, seq: 0, sim: None }, jpeg));
