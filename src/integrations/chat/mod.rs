@@ -823,7 +823,7 @@ async fn notify_watches(core: Arc<Core>) {
             Err(_) => return,
         };
         let Some(to) = core.watches.get(id).ok().and_then(|w| w.notify) else { continue };
-        let reply = Reply { text, jpeg: core.watches.snapshot(id).ok().map(|b| b.to_vec()), look_id: None };
+        let reply = Reply { text, jpeg: core.watch_snapshot(id).ok().map(|b| b.to_vec()), look_id: None };
         let core = core.clone();
         tokio::spawn(async move {
             match to.platform.as_str() {
