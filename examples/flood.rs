@@ -10,6 +10,20 @@
 //! Prints requests, statuses, errors, latency p50/p99, the daemon's RSS (`--pid`) before,
 //! at the peak of and after the flood, and what became of the flood's connections.
 //! `cargo run --release --example flood -- --addr 127.0.0.1:8080 --pid <pid>`.
+//!
+//! The load's clients come from `--load-sources` addresses 127.0.2.x (4: 50 each of the
+//! 200, within the default per-address share of 64), the probes of new connections from
+//! 127.0.3.1, so that the figures are of the flood and not of the load's own address.
+//!
+//! Other modes (`--mode`):
+//! - `slow-body`: issue 31's lockout. `--slow-body` connections from `--body-sources`
+//!   addresses 127.0.4.x POST `/api/v1/hooks/slack` with plausible signature headers and
+//!   `Content-Length: 16000`, then send the body a byte every `--body-interval` seconds,
+//!   for `--hold` seconds; meanwhile `GET /api/v1/healthz` from 127.0.5.1 every 100 ms.
+//!   Prints what the probes got and what became of the slow connections.
+//! - `ws`: `--ws` WebSocket clients from `--ws-sources` addresses 127.0.6.x that read
+//!   nothing, held for `--hold` seconds; meanwhile a new WebSocket from 127.0.7.1 every
+//!   second. Prints how many were admitted, refused, dropped and when.
 
 use std::collections::BTreeMap;
 use std::net::{Ipv4Addr, SocketAddr, SocketAddrV4};
@@ -30,6 +44,13 @@ struct Args {
     slow: usize,
     sources: u8,
     hold: f64,
+    mode: String,
+    load_sources: u8,
+    slow_body: usize,
+    body_sources: u8,
+    body_interval: f64,
+    ws: usize,
+    ws_sources: u8,
 }
 
 fn args() -> Args {
@@ -43,6 +64,13 @@ fn args() -> Args {
         slow: 1500,
         sources: 40,
         hold: 30.0,
+        mode: "flood".into(),
+        load_sources: 4,
+        slow_body: 512,
+        body_sources: 2,
+        body_interval: 10.0,
+        ws: 64,
+        ws_sources: 2,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -57,6 +85,13 @@ fn args() -> Args {
             "--slow" => a.slow = v.parse().expect("--slow"),
             "--sources" => a.sources = v.parse().expect("--sources (1-250)"),
             "--hold" => a.hold = v.parse().expect("--hold"),
+            "--mode" => a.mode = v,
+            "--load-sources" => a.load_sources = v.parse().expect("--load-sources (1-250)"),
+            "--slow-body" => a.slow_body = v.parse().expect("--slow-body"),
+            "--body-sources" => a.body_sources = v.parse().expect("--body-sources (1-250)"),
+            "--body-interval" => a.body_interval = v.parse().expect("--body-interval"),
+            "--ws" => a.ws = v.parse().expect("--ws"),
+            "--ws-sources" => a.ws_sources = v.parse().expect("--ws-sources (1-250)"),
             _ => panic!("unknown option {k}"),
         }
     }
@@ -87,7 +122,23 @@ struct LoadReport {
 /// One request on a keep-alive connection: the status, and whether the server closes the
 /// connection after it.
 async fn get_state(s: &mut TcpStream, host: &str, buf: &mut Vec<u8>) -> std::io::Result<(u16, bool)> {
-    s.write_all(format!("GET /api/v1/state HTTP/1.1\r\nHost: {host}\r\n\r\n").as_bytes()).await?;
+    get(s, host, "/api/v1/state", buf).await
+}
+
+/// A connection to `addr` from the local address `source`.
+async fn connect_from(addr: SocketAddr, source: Ipv4Addr) -> std::io::Result<TcpStream> {
+    let sock = TcpSocket::new_v4()?;
+    sock.bind(SocketAddr::V4(SocketAddrV4::new(source, 0)))?;
+    sock.connect(addr).await
+}
+
+/// The address of the `i`-th of `n` sources in 127.0.`net`.x.
+fn source(net: u8, i: usize, n: u8) -> Ipv4Addr {
+    Ipv4Addr::new(127, 0, net, 1 + (i % n.max(1) as usize) as u8)
+}
+
+async fn get(s: &mut TcpStream, host: &str, path: &str, buf: &mut Vec<u8>) -> std::io::Result<(u16, bool)> {
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {host}\r\n\r\n").as_bytes()).await?;
     buf.clear();
     let mut chunk = [0u8; 8192];
     loop {
@@ -115,23 +166,25 @@ async fn get_state(s: &mut TcpStream, host: &str, buf: &mut Vec<u8>) -> std::io:
     }
 }
 
-/// `clients` connections opened now; then `run` starts them for `seconds`.
-async fn connect_clients(addr: SocketAddr, clients: usize) -> Vec<Option<TcpStream>> {
+/// `clients` connections opened now from `sources` addresses; then `load` runs them.
+async fn connect_clients(addr: SocketAddr, clients: usize, sources: u8) -> Vec<Option<TcpStream>> {
     let mut v = Vec::with_capacity(clients);
-    for _ in 0..clients {
-        v.push(tokio::time::timeout(Duration::from_secs(5), TcpStream::connect(addr)).await.ok().and_then(|r| r.ok()));
+    for i in 0..clients {
+        let c = tokio::time::timeout(Duration::from_secs(5), connect_from(addr, source(2, i, sources))).await;
+        v.push(c.ok().and_then(|r| r.ok()));
     }
     v
 }
 
-async fn load(addr: SocketAddr, conns: Vec<Option<TcpStream>>, seconds: f64) -> LoadReport {
+async fn load(addr: SocketAddr, conns: Vec<Option<TcpStream>>, seconds: f64, sources: u8) -> LoadReport {
     let report = Arc::new(Mutex::new(LoadReport::default()));
     let end = Instant::now() + Duration::from_secs_f64(seconds);
     let host = addr.to_string();
     let mut tasks = vec![];
-    for conn in conns {
+    for (i, conn) in conns.into_iter().enumerate() {
         let report = report.clone();
         let host = host.clone();
+        let from = source(2, i, sources);
         tasks.push(tokio::spawn(async move {
             let mut conn = conn;
             let mut buf = Vec::new();
@@ -139,7 +192,7 @@ async fn load(addr: SocketAddr, conns: Vec<Option<TcpStream>>, seconds: f64) -> 
             while Instant::now() < end {
                 let mut s = match conn.take() {
                     Some(s) => s,
-                    None => match tokio::time::timeout(Duration::from_secs(5), TcpStream::connect(addr)).await {
+                    None => match tokio::time::timeout(Duration::from_secs(5), connect_from(addr, from)).await {
                         Ok(Ok(s)) => s,
                         _ => {
                             mine.errors += 1;
@@ -280,7 +333,8 @@ async fn probe_new_connections(addr: SocketAddr, length: Duration) -> BTreeMap<S
     let mut buf = Vec::new();
     while Instant::now() < end {
         let outcome = async {
-            let mut s = TcpStream::connect(addr).await.map_err(|_| "connect failed".to_string())?;
+            let mut s =
+                connect_from(addr, Ipv4Addr::new(127, 0, 3, 1)).await.map_err(|_| "connect failed".to_string())?;
             let (status, _) =
                 get_state(&mut s, &addr.to_string(), &mut buf).await.map_err(|_| "no reply".to_string())?;
             Ok::<_, String>(format!("{status}"))
@@ -295,20 +349,259 @@ async fn probe_new_connections(addr: SocketAddr, length: Duration) -> BTreeMap<S
     seen
 }
 
+/// What became of the slow-body or WebSocket connections.
+#[derive(Default)]
+struct Ends {
+    attempted: AtomicU64,
+    connect_failed: AtomicU64,
+    /// Refused at once: 503 (connections) or 429 (WebSocket slots).
+    refused: Mutex<BTreeMap<u16, u64>>,
+    /// Admitted (a 101, or a body being sent).
+    admitted: AtomicU64,
+    /// Admitted, then answered (the status) and closed by the server, after that long (ms).
+    closed: Mutex<Vec<(u16, f64)>>,
+    still_open: AtomicU64,
+}
+
+impl Ends {
+    fn print(&self, what: &str) {
+        let g = |x: &AtomicU64| x.load(Ordering::Relaxed);
+        let refused = self.refused.lock().unwrap().iter().map(|(s, n)| format!("{s}×{n}")).collect::<Vec<_>>();
+        let closed = self.closed.lock().unwrap().clone();
+        let mut by: BTreeMap<u16, Vec<f64>> = BTreeMap::new();
+        for (s, t) in closed {
+            by.entry(s).or_default().push(t);
+        }
+        let closed = by
+            .iter_mut()
+            .map(|(s, ts)| {
+                ts.sort_by(f64::total_cmp);
+                let st = if *s == 0 { "no answer".to_string() } else { s.to_string() };
+                format!("{st}×{} (median after {:.1} s, max {:.1} s)", ts.len(), pct(ts, 0.5) / 1e3, pct(ts, 1.0) / 1e3)
+            })
+            .collect::<Vec<_>>();
+        println!(
+            "  {what}: {} attempted · refused at once: {} · admitted: {} · closed by the server: {} · still open at the end: {} · connect failed: {}",
+            g(&self.attempted),
+            if refused.is_empty() { "none".into() } else { refused.join(" ") },
+            g(&self.admitted),
+            if closed.is_empty() { "none".into() } else { closed.join(", ") },
+            g(&self.still_open),
+            g(&self.connect_failed)
+        );
+    }
+}
+
+fn status_of(got: &[u8]) -> u16 {
+    String::from_utf8_lossy(got).split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+}
+
+/// One slow-body connection: the head of a Slack slash command, then its body a byte each
+/// `interval`, until the server answers and closes or `until`.
+async fn slow_body_one(addr: SocketAddr, from: Ipv4Addr, interval: Duration, until: Instant, r: Arc<Ends>) {
+    r.attempted.fetch_add(1, Ordering::Relaxed);
+    let t0 = Instant::now();
+    let mut s = match tokio::time::timeout(Duration::from_secs(5), connect_from(addr, from)).await {
+        Ok(Ok(s)) => s,
+        _ => {
+            r.connect_failed.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+    };
+    let ts = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs();
+    let head = format!(
+        "POST /api/v1/hooks/slack HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/x-www-form-urlencoded\r\n\
+         X-Slack-Request-Timestamp: {ts}\r\nX-Slack-Signature: v0={}\r\nContent-Length: 16000\r\n\r\n",
+        "ab".repeat(32)
+    );
+    let _ = s.write_all(head.as_bytes()).await;
+    let mut got = Vec::new();
+    let mut buf = [0u8; 1024];
+    let mut next = Instant::now() + interval;
+    loop {
+        if Instant::now() >= until {
+            if got.is_empty() {
+                r.admitted.fetch_add(1, Ordering::Relaxed);
+                r.still_open.fetch_add(1, Ordering::Relaxed);
+            }
+            return;
+        }
+        match tokio::time::timeout_at(next.min(until).into(), s.read(&mut buf)).await {
+            Ok(Ok(n)) if n > 0 => got.extend_from_slice(&buf[..n]),
+            Ok(_) => break,
+            Err(_) => {
+                if Instant::now() >= next {
+                    if s.write_all(b"x").await.is_err() {
+                        break;
+                    }
+                    next += interval;
+                }
+            }
+        }
+    }
+    let status = status_of(&got);
+    if status == 503 {
+        *r.refused.lock().unwrap().entry(503).or_default() += 1;
+    } else {
+        r.admitted.fetch_add(1, Ordering::Relaxed);
+        r.closed.lock().unwrap().push((status, t0.elapsed().as_secs_f64() * 1e3));
+    }
+}
+
+/// GETs `path` on a new connection from `from` every 100 ms for `length`: the statuses.
+async fn probe(addr: SocketAddr, from: Ipv4Addr, path: &str, length: Duration) -> BTreeMap<String, u64> {
+    let end = Instant::now() + length;
+    let mut seen = BTreeMap::new();
+    let mut buf = Vec::new();
+    while Instant::now() < end {
+        let outcome = async {
+            let mut s = connect_from(addr, from).await.map_err(|_| "connect failed".to_string())?;
+            let (status, _) =
+                get(&mut s, &addr.to_string(), path, &mut buf).await.map_err(|_| "no reply".to_string())?;
+            Ok::<_, String>(format!("{status}"))
+        };
+        let k = match tokio::time::timeout(Duration::from_secs(5), outcome).await {
+            Ok(Ok(k)) | Ok(Err(k)) => k,
+            Err(_) => "timed out".into(),
+        };
+        *seen.entry(k).or_default() += 1;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    seen
+}
+
+async fn slow_body_mode(a: &Args) {
+    println!(
+        "\nslow bodies: {} connections from {} addresses, POST /api/v1/hooks/slack, Content-Length: 16000, a byte every {} s, held {} s",
+        a.slow_body, a.body_sources, a.body_interval, a.hold
+    );
+    let ends = Arc::new(Ends::default());
+    let until = Instant::now() + Duration::from_secs_f64(a.hold);
+    let mut tasks = vec![];
+    for i in 0..a.slow_body {
+        let from = source(4, i, a.body_sources);
+        tasks.push(tokio::spawn(slow_body_one(
+            a.addr,
+            from,
+            Duration::from_secs_f64(a.body_interval),
+            until,
+            ends.clone(),
+        )));
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let probed =
+        probe(a.addr, Ipv4Addr::new(127, 0, 5, 1), "/api/v1/healthz", Duration::from_secs_f64(a.hold - 2.0)).await;
+    for t in tasks {
+        let _ = t.await;
+    }
+    let probes = probed.iter().map(|(k, n)| format!("{k}×{n}")).collect::<Vec<_>>().join(" · ");
+    println!("  GET /api/v1/healthz from a third address meanwhile (one each 100 ms): {probes}");
+    ends.print("slow connections");
+}
+
+/// One WebSocket client that reads nothing after its handshake.
+async fn silent_ws_one(addr: SocketAddr, from: Ipv4Addr, until: Instant, r: Arc<Ends>) {
+    r.attempted.fetch_add(1, Ordering::Relaxed);
+    let t0 = Instant::now();
+    let mut s = match tokio::time::timeout(Duration::from_secs(5), connect_from(addr, from)).await {
+        Ok(Ok(s)) => s,
+        _ => {
+            r.connect_failed.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+    };
+    let req = format!(
+        "GET /api/v1/ws HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n"
+    );
+    let _ = s.write_all(req.as_bytes()).await;
+    let mut head = [0u8; 12];
+    if tokio::time::timeout(Duration::from_secs(5), s.read_exact(&mut head)).await.map_or(true, |r| r.is_err()) {
+        r.connect_failed.fetch_add(1, Ordering::Relaxed);
+        return;
+    }
+    let status = status_of(&head);
+    if status != 101 {
+        *r.refused.lock().unwrap().entry(status).or_default() += 1;
+        return;
+    }
+    r.admitted.fetch_add(1, Ordering::Relaxed);
+    // Reads nothing (so it answers no ping); once a second it asks the kernel whether the
+    // server closed its end (POLLRDHUP), without reading.
+    loop {
+        if Instant::now() >= until {
+            r.still_open.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        if peer_closed(&s) {
+            r.closed.lock().unwrap().push((0, t0.elapsed().as_secs_f64() * 1e3));
+            return;
+        }
+    }
+}
+
+/// Whether the other end closed (or reset) `s`, whatever unread data is still queued.
+fn peer_closed(s: &TcpStream) -> bool {
+    use std::os::fd::AsRawFd;
+    let mut p = libc::pollfd { fd: s.as_raw_fd(), events: libc::POLLRDHUP, revents: 0 };
+    // SAFETY: one pollfd of a descriptor this function borrows; timeout 0.
+    let n = unsafe { libc::poll(&mut p, 1, 0) };
+    n > 0 && p.revents & (libc::POLLRDHUP | libc::POLLHUP | libc::POLLERR) != 0
+}
+
+async fn ws_mode(a: &Args) {
+    println!("\nsilent WebSockets: {} clients from {} addresses, held {} s", a.ws, a.ws_sources, a.hold);
+    let ends = Arc::new(Ends::default());
+    let until = Instant::now() + Duration::from_secs_f64(a.hold);
+    let mut tasks = vec![];
+    for i in 0..a.ws {
+        tasks.push(tokio::spawn(silent_ws_one(a.addr, source(6, i, a.ws_sources), until, ends.clone())));
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    // The owner's page from another address: a fresh WebSocket every second.
+    let owner = Arc::new(Ends::default());
+    while Instant::now() + Duration::from_secs(2) < until {
+        let o = owner.clone();
+        let probe_until = Instant::now() + Duration::from_millis(500);
+        tokio::spawn(silent_ws_one(a.addr, Ipv4Addr::new(127, 0, 7, 1), probe_until, o)).await.ok();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    for t in tasks {
+        let _ = t.await;
+    }
+    ends.print("silent WebSockets (no reads, so no pongs; a byte peeked once a second)");
+    owner.print("a new WebSocket from a third address each second");
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let a = args();
-    println!("# flood of {} (pid {:?})", a.addr, a.pid);
+    println!("# {} of {} (pid {:?})", a.mode, a.addr, a.pid);
+    match a.mode.as_str() {
+        "flood" => {}
+        "slow-body" | "ws" => {
+            let rss_before = rss_mb(a.pid);
+            if a.mode == "ws" {
+                ws_mode(&a).await
+            } else {
+                slow_body_mode(&a).await
+            }
+            let mb = |x: Option<f64>| x.map(|v| format!("{v:.0} MB")).unwrap_or("?".into());
+            println!("  daemon RSS before {} · after {}", mb(rss_before), mb(rss_mb(a.pid)));
+            return;
+        }
+        m => panic!("--mode {m}: flood, slow-body or ws"),
+    }
     println!("\nthe daemon before: RSS {:.0} MB, {:?} open files", rss_mb(a.pid).unwrap_or(f64::NAN), fds(a.pid));
     let header = "| phase | requests | req/s | 2xx | 5xx | errors | p50 ms | p99 ms | statuses |\n|---|---|---|---|---|---|---|---|---|";
     let mut lines = vec![];
-    let conns = connect_clients(a.addr, a.clients).await;
-    let mut before = load(a.addr, conns, a.seconds).await;
+    let conns = connect_clients(a.addr, a.clients, a.load_sources).await;
+    let mut before = load(a.addr, conns, a.seconds, a.load_sources).await;
     lines.push(summary("before the flood", &mut before, a.seconds));
     let rss_before = rss_mb(a.pid);
 
     // The load's connections for during the flood, opened before it (clients already there).
-    let conns = connect_clients(a.addr, a.clients).await;
+    let conns = connect_clients(a.addr, a.clients, a.load_sources).await;
     let report = Arc::new(FloodReport::default());
     let stop = Arc::new(AtomicBool::new(false));
     let until = Instant::now() + Duration::from_secs_f64(a.hold);
@@ -347,7 +640,7 @@ async fn main() {
     let load_seconds = a.seconds.min((a.hold - opened_s - 1.0).max(1.0));
     // New clients meanwhile: a fresh connection every 100 ms.
     let probe = tokio::spawn(probe_new_connections(a.addr, Duration::from_secs_f64(load_seconds)));
-    let mut during = load(a.addr, conns, load_seconds).await;
+    let mut during = load(a.addr, conns, load_seconds, a.load_sources).await;
     let probed = probe.await.unwrap_or_default();
     lines.push(summary("during the flood", &mut during, load_seconds));
     for f in flood {
@@ -358,8 +651,8 @@ async fn main() {
     stop.store(true, Ordering::Relaxed);
     tokio::time::sleep(Duration::from_secs(5)).await;
     let rss_after = rss_mb(a.pid);
-    let conns = connect_clients(a.addr, a.clients).await;
-    let mut after = load(a.addr, conns, a.seconds).await;
+    let conns = connect_clients(a.addr, a.clients, a.load_sources).await;
+    let mut after = load(a.addr, conns, a.seconds, a.load_sources).await;
     lines.push(summary("after the flood", &mut after, a.seconds));
 
     println!("\n{header}");

@@ -5,6 +5,9 @@
 # RSS before, during and after the flood and what became of the flood's connections.
 #
 #   scripts/flood.sh [flood options]    e.g. --clients 200 --idle 12000 --hold 30
+#   scripts/flood.sh --mode slow-body --slow-body 512 --hold 40   issue 31's slow bodies to
+#     /api/v1/hooks/slack from 2 addresses (Slack is on: a signing secret is set below)
+#   scripts/flood.sh --mode ws --ws 64 --hold 45   WebSocket clients that read nothing
 #   FLOOD_NOFILE=1024 scripts/flood.sh    the daemon under a lower open-file limit
 #   FLOOD_BIN=/path/to/gaze scripts/flood.sh   measures another build (an older one;
 #   not GAZE_…: the daemon reads every GAZE_ variable as configuration)
@@ -24,6 +27,7 @@ port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); pr
 models=$(mktemp -d)
 log=${TMPDIR:-/tmp}/gaze-flood.log
 GAZE_MODEL__TRAIN_ON_START=false GAZE_MODEL__DIR="$models" RUST_LOG=${RUST_LOG:-warn} \
+  GAZE_SLACK__SIGNING_SECRET=flood-signing-secret-not-a-real-one \
   bash -c 'ulimit -Sn "$1"; shift; exec "$@"' _ "$nofile" "$FLOOD_BIN" serve --bind "127.0.0.1:$port" >"$log" 2>&1 &
 pid=$!
 trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$models"' EXIT

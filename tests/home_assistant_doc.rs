@@ -118,6 +118,10 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
                 // A rest_command's method is its `method`; the camera's URLs are reads.
                 let method = if key == "url" { "post" } else { "get" };
                 route(method, s);
+                // The camera cannot send a header, and a token protects reads.
+                if method == "get" {
+                    assert!(s.contains("?access_token="), "the camera's {key} carries no token: {s}");
+                }
             }
             for word in s.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == '.')) {
                 let domain = word.split('.').next().unwrap_or("");

@@ -55,3 +55,75 @@ fn a_token_file_and_the_config_variable() {
     std::env::remove_var("GAZE_SERVER__TOKEN_FILE");
     std::env::remove_var("GAZE_CONFIG");
 }
+
+#[test]
+fn a_token_a_header_cannot_carry_is_refused_at_start() {
+    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    for (token, says) in [
+        ("pässwort-geheim", "printable ASCII"),
+        ("tokenwith\u{7f}del", "printable ASCII"),
+        ("line\nbreak-token", "printable ASCII"),
+        (" leading-space-token", "space"),
+        ("trailing-space-token ", "space"),
+        ("short", "at least 8"),
+    ] {
+        std::env::set_var("GAZE_SERVER__TOKEN", token);
+        let err = Config::load(None).unwrap_err().to_string();
+        assert!(err.contains("server.token") && err.contains(says), "{token:?}: {err}");
+        // And the server refuses it as well, for a configuration built in code.
+        let mut cfg = Config::default();
+        cfg.server.token = Some(token.into());
+        assert!(gaze::api::checked_bind(&cfg.server).is_err(), "{token:?}");
+    }
+    std::env::set_var("GAZE_SERVER__TOKEN", "inner spaces are fine");
+    assert!(Config::load(None).is_ok());
+    std::env::remove_var("GAZE_SERVER__TOKEN");
+}
+
+#[test]
+fn public_reads_replaces_protect_reads() {
+    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    std::env::set_var("GAZE_SERVER__TOKEN", "a-long-enough-token");
+    let cfg = Config::load(None).unwrap();
+    assert!(cfg.server.reads_need_token(), "a token protects reads by default");
+    assert!(cfg.server.warnings().is_empty(), "{:?}", cfg.server.warnings());
+    // The old key still loads, but `false` no longer opens reads; it is warned about.
+    std::env::set_var("GAZE_SERVER__PROTECT_READS", "false");
+    let cfg = Config::load(None).unwrap();
+    assert!(cfg.server.reads_need_token());
+    assert!(cfg.server.warnings().iter().any(|w| w.contains("no longer opens")), "{:?}", cfg.server.warnings());
+    std::env::remove_var("GAZE_SERVER__PROTECT_READS");
+    // Only the explicit opt-out opens them, and beyond loopback it is warned about.
+    std::env::set_var("GAZE_SERVER__PUBLIC_READS", "true");
+    std::env::set_var("GAZE_SERVER__BIND", "0.0.0.0:8080");
+    let cfg = Config::load(None).unwrap();
+    assert!(!cfg.server.reads_need_token());
+    assert!(cfg.server.warnings().iter().any(|w| w.contains("without the token")), "{:?}", cfg.server.warnings());
+    std::env::remove_var("GAZE_SERVER__PUBLIC_READS");
+    std::env::remove_var("GAZE_SERVER__BIND");
+    std::env::remove_var("GAZE_SERVER__TOKEN");
+    assert!(!Config::load(None).unwrap().server.reads_need_token(), "no token: nothing to need");
+}
+
+#[test]
+fn the_per_address_share_defaults_to_an_eighth_and_the_body_deadline_is_checked() {
+    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = Config::load(None).unwrap();
+    assert_eq!(cfg.server.max_connections, 512);
+    assert_eq!(cfg.server.per_client_connections(), 64);
+    assert_eq!(cfg.server.body_read_timeout_s, 10.0);
+    std::env::set_var("GAZE_SERVER__MAX_CONNECTIONS", "40");
+    assert_eq!(Config::load(None).unwrap().server.per_client_connections(), 5);
+    std::env::set_var("GAZE_SERVER__MAX_CONNECTIONS_PER_CLIENT", "30");
+    let cfg = Config::load(None).unwrap();
+    assert_eq!(cfg.server.per_client_connections(), 30);
+    assert!(cfg.server.warnings().iter().any(|w| w.contains("two addresses")), "{:?}", cfg.server.warnings());
+    std::env::remove_var("GAZE_SERVER__MAX_CONNECTIONS_PER_CLIENT");
+    std::env::remove_var("GAZE_SERVER__MAX_CONNECTIONS");
+    for bad in ["0", "-1", "100000"] {
+        std::env::set_var("GAZE_SERVER__BODY_READ_TIMEOUT_S", bad);
+        let err = Config::load(None).unwrap_err().to_string();
+        assert!(err.contains("body_read_timeout_s"), "{bad}: {err}");
+    }
+    std::env::remove_var("GAZE_SERVER__BODY_READ_TIMEOUT_S");
+}

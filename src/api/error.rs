@@ -26,7 +26,8 @@ pub struct ErrorDetail {
     /// `out_of_range`, `unknown_concept`, `not_found`, `unknown_model`, `busy`,
     /// `queue_full`, `arm_offline`, `camera_offline`, `body_too_large`, `unauthorized`,
     /// `host_not_allowed` (421), `origin_not_allowed` (403), `unsupported_media_type` (415),
-    /// `too_many_clients` (429), `too_many_connections` (503), …
+    /// `too_many_clients` (429), `too_many_connections` (503), `body_timeout` (408),
+    /// `bad_host` and `bad_path` (400), …
     pub code: String,
     pub message: String,
 }

@@ -15,10 +15,24 @@
 //!   (`text/plain`, forms, untyped blobs, beacons) never reach a handler.
 //! - A declared `Content-Length` over `server.body_limit_bytes` is answered 413 at once,
 //!   without waiting for the body.
+//!
+//! Before all of that, [`edge_layer`] holds every request to the protocol's edges: one
+//! `Host` header (400 for two, RFC 9112 §3.2), path segments that decode to UTF-8 (400 in
+//! the API's error shape), and a body that arrives in full within
+//! `server.body_read_timeout_s` of the head (408 otherwise). Any response sent while a
+//! declared body is still unread (an early 413, 415, 401, 404, the 408) carries
+//! `Connection: close`, and the connection is closed after it: a keep-alive client sees the
+//! close rather than losing its next request.
 
+use std::future::Future;
 use std::net::{IpAddr, SocketAddr};
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
+use std::task::{Context, Poll};
+use std::time::Duration;
 
+use axum::body::{Body, Bytes};
 use axum::extract::{Request, State};
 use axum::http::uri::Authority;
 use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
@@ -153,12 +167,12 @@ impl Policy {
         self.hosts.contains(&h)
     }
 
-    /// Whether `origin` is the daemon's own (same host and port as `host`) or allowed.
+    /// Whether `origin` is the daemon's own (`http`, same host and port as `host`) or
+    /// allowed. The daemon serves plain HTTP: an `https` origin is its own only through
+    /// `server.public_url` (TLS at a reverse proxy), which puts it among the allowed ones.
     fn origin_allowed(&self, origin: &Origin, host: Option<&Authority>) -> bool {
-        let same = host.is_some_and(|a| {
-            let default = if origin.scheme == "https" { 443 } else { 80 };
-            normal_host(a.host()) == origin.host && a.port_u16().unwrap_or(default) == origin.port
-        });
+        let same = origin.scheme == "http"
+            && host.is_some_and(|a| normal_host(a.host()) == origin.host && a.port_u16().unwrap_or(80) == origin.port);
         same || self.foreign_allowed(origin)
     }
 
@@ -179,7 +193,8 @@ fn authority(req: &Request) -> Result<Option<Authority>, ApiError> {
     }
 }
 
-fn has_body(headers: &HeaderMap) -> bool {
+/// Whether the request declares a body (a `Content-Length` above 0, or chunked).
+pub fn has_body(headers: &HeaderMap) -> bool {
     headers.contains_key(header::TRANSFER_ENCODING)
         || headers
             .get(header::CONTENT_LENGTH)
@@ -285,9 +300,183 @@ pub async fn guard_layer(State(policy): State<Arc<Policy>>, req: Request, next: 
     resp
 }
 
+/// What [`edge_layer`] needs of `[server]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Edge {
+    /// `server.body_read_timeout_s`.
+    pub body_read_timeout: Duration,
+}
+
+impl Edge {
+    pub fn from_config(cfg: &ServerConfig) -> Edge {
+        Edge { body_read_timeout: Duration::from_secs_f64(cfg.body_read_timeout_s) }
+    }
+}
+
+/// Where a request's body stands, shared by the body (which the handler reads) and
+/// [`edge_layer`] (which answers after the handler): 0 while it is being (or not yet) read,
+/// then [`READ`] or [`TIMED_OUT`].
+#[derive(Debug, Default)]
+struct BodyState(AtomicU8);
+
+const READ: u8 = 1;
+const TIMED_OUT: u8 = 2;
+
+impl BodyState {
+    fn get(&self) -> u8 {
+        self.0.load(Ordering::SeqCst)
+    }
+    fn set(&self, v: u8) {
+        self.0.store(v, Ordering::SeqCst);
+    }
+}
+
+/// A request body that fails once it has not arrived in full by its deadline, however
+/// slowly its bytes trickle in (hyper's header timer ends with the head).
+struct DeadlineBody {
+    inner: Body,
+    deadline: Pin<Box<tokio::time::Sleep>>,
+    limit: Duration,
+    state: Arc<BodyState>,
+}
+
+impl hyper::body::Body for DeadlineBody {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<hyper::body::Frame<Bytes>, axum::Error>>> {
+        let this = self.get_mut();
+        if this.state.get() == TIMED_OUT {
+            return Poll::Ready(Some(Err(axum::Error::new(body_timeout_error(this.limit)))));
+        }
+        match Pin::new(&mut this.inner).poll_frame(cx) {
+            Poll::Ready(None) => {
+                this.state.set(READ);
+                Poll::Ready(None)
+            }
+            Poll::Ready(Some(Ok(frame))) => {
+                if this.inner.is_end_stream() {
+                    this.state.set(READ);
+                }
+                Poll::Ready(Some(Ok(frame)))
+            }
+            Poll::Ready(Some(Err(e))) => Poll::Ready(Some(Err(e))),
+            Poll::Pending => match this.deadline.as_mut().poll(cx) {
+                Poll::Ready(()) => {
+                    this.state.set(TIMED_OUT);
+                    Poll::Ready(Some(Err(axum::Error::new(body_timeout_error(this.limit)))))
+                }
+                Poll::Pending => Poll::Pending,
+            },
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> hyper::body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+fn body_timeout_error(limit: Duration) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::TimedOut,
+        format!("the request body did not arrive in full within {} s", limit.as_secs_f64()),
+    )
+}
+
+/// The first path segment that does not percent-decode to UTF-8, if any (what axum's
+/// `Path` extractor would refuse in plain text).
+fn undecodable_segment(path: &str) -> Option<&str> {
+    path.split('/').find(|seg| {
+        let b = seg.as_bytes();
+        let mut out = Vec::with_capacity(b.len());
+        let mut i = 0;
+        while i < b.len() {
+            let hex = |c: u8| (c as char).to_digit(16);
+            if b[i] == b'%' && i + 2 < b.len() {
+                if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                    out.push((h * 16 + l) as u8);
+                    i += 3;
+                    continue;
+                }
+            }
+            out.push(b[i]);
+            i += 1;
+        }
+        std::str::from_utf8(&out).is_err()
+    })
+}
+
+/// A response that closes its connection.
+fn closing(mut resp: Response) -> Response {
+    resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+    resp
+}
+
+/// The middleware at the edge (outside the policy): one `Host`, decodable path segments,
+/// the body deadline, and `Connection: close` on a response sent before its body was read.
+pub async fn edge_layer(State(edge): State<Edge>, req: Request, next: Next) -> Response {
+    let body = has_body(req.headers());
+    let early = |e: ApiError| if body { closing(e.into_response()) } else { e.into_response() };
+    if req.headers().get_all(header::HOST).iter().nth(1).is_some() {
+        // RFC 9112 §3.2: a request with more than one Host is answered 400.
+        return closing(
+            ApiError::new(StatusCode::BAD_REQUEST, "bad_host", "the request has more than one Host header")
+                .into_response(),
+        );
+    }
+    if let Some(seg) = undecodable_segment(req.uri().path()) {
+        return early(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "bad_path",
+            format!("the path segment \"{}\" does not decode to UTF-8 text", short(seg)),
+        ));
+    }
+    if !body {
+        return next.run(req).await;
+    }
+    let state = Arc::new(BodyState::default());
+    let (parts, inner) = req.into_parts();
+    let deadline = Box::pin(tokio::time::sleep(edge.body_read_timeout));
+    let wrapped = DeadlineBody { inner, deadline, limit: edge.body_read_timeout, state: state.clone() };
+    let resp = next.run(Request::from_parts(parts, Body::new(wrapped))).await;
+    match state.get() {
+        READ => resp,
+        TIMED_OUT => closing(
+            ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "body_timeout",
+                format!(
+                    "the request body did not arrive in full within {} s (server.body_read_timeout_s)",
+                    edge.body_read_timeout.as_secs_f64()
+                ),
+            )
+            .into_response(),
+        ),
+        // Answered before the body was read (or while it was): the connection cannot carry
+        // another request, and says so.
+        _ => closing(resp),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn undecodable_path_segments_are_found() {
+        assert_eq!(undecodable_segment("/api/v1/presets/%FF/go"), Some("%FF"));
+        assert_eq!(undecodable_segment("/api/v1/presets/caf%C3%A9"), None);
+        assert_eq!(undecodable_segment("/api/v1/presets/100%/go"), None, "a lone % is literal");
+        assert_eq!(undecodable_segment("/api/v1/presets/%e2%82"), Some("%e2%82"), "cut short");
+        assert_eq!(undecodable_segment("/"), None);
+    }
 
     fn policy(f: impl FnOnce(&mut ServerConfig)) -> Policy {
         let mut cfg = ServerConfig::default();
@@ -340,8 +529,14 @@ mod tests {
         assert!(!p.origin_allowed(&o("http://localhost:8081"), Some(&host)));
         assert!(!p.origin_allowed(&o("http://evil.example"), Some(&host)));
         assert!(p.origin_allowed(&o("http://ha.local:8123"), Some(&host)));
+        // The daemon serves plain HTTP: an https origin on its host and port is not its own…
         let plain: Authority = "gaze.example".parse().unwrap();
+        assert!(!p.origin_allowed(&o("https://gaze.example"), Some(&plain)));
+        assert!(!p.origin_allowed(&o("https://localhost:8080"), Some(&host)));
+        // …unless public_url says so (TLS at a reverse proxy).
+        let p = policy(|c| c.public_url = Some("https://gaze.example".into()));
         assert!(p.origin_allowed(&o("https://gaze.example"), Some(&plain)), "TLS at a proxy");
+        assert!(!p.origin_allowed(&o("https://localhost:8080"), Some(&host)));
     }
 
     #[test]

@@ -1,8 +1,10 @@
 //! The HTTP API: an axum router over the service's [`Core`], versioned under `/api/v1`,
 //! with its OpenAPI document generated from the handlers (`/api/v1/openapi.json`), the
-//! control page at `/`, and the middleware every request passes: metrics, the request
-//! policy (`guard`: Host, Origin, CORS, content type), bearer-token auth, body limit and
-//! per-request timeout. `server` is the bounded HTTP/1.1 loop under it all.
+//! control page at `/`, and the middleware every request passes: metrics, the protocol's
+//! edges (`guard::edge_layer`: one Host, decodable paths, the body deadline, `Connection:
+//! close` on early answers), the request policy (`guard`: Host, Origin, CORS, content
+//! type), bearer-token auth, body limit and per-request timeout. `server` is the bounded
+//! HTTP/1.1 loop under it all.
 
 pub mod client;
 pub mod daemon;
@@ -133,6 +135,7 @@ pub fn router(core: Arc<Core>) -> Router {
 pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>>) -> Router {
     let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
     let policy = Arc::new(guard::Policy::from_config(&core.cfg.server).expect("server config was validated"));
+    let edge = guard::Edge::from_config(&core.cfg.server);
     let bounded = bounded_routes().layer(middleware::from_fn_with_state(timeout, timeout_layer));
     let (api, doc) =
         OpenApiRouter::with_openapi(ApiDoc::openapi()).nest(PREFIX, bounded.merge(stream_routes())).split_for_parts();
@@ -140,9 +143,10 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
     let mut app = Router::new()
         .merge(api)
         .route(&format!("{PREFIX}/openapi.json"), axum::routing::get(move || async move { Json(doc.as_ref().clone()) }))
-        .route(&format!("{PREFIX}/hooks/telegram"), axum::routing::post(crate::integrations::chat::telegram::hook))
-        .route(&format!("{PREFIX}/hooks/slack"), axum::routing::post(crate::integrations::chat::slack::hook))
-        .route(&format!("{PREFIX}/hooks/discord"), axum::routing::post(crate::integrations::chat::discord::hook))
+        // The chat hooks under the request timeout too (and, as every route, the body deadline).
+        .route(&format!("{PREFIX}/hooks/telegram"), bounded_post(crate::integrations::chat::telegram::hook, timeout))
+        .route(&format!("{PREFIX}/hooks/slack"), bounded_post(crate::integrations::chat::slack::hook, timeout))
+        .route(&format!("{PREFIX}/hooks/discord"), bounded_post(crate::integrations::chat::discord::hook, timeout))
         .route("/", axum::routing::get(web::index))
         .route("/index.html", axum::routing::get(web::index))
         .route(&format!("{}{{name}}", web::STATIC), axum::routing::get(web::asset))
@@ -151,11 +155,22 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
         .layer(middleware::from_fn_with_state(core.clone(), auth_layer))
         .layer(DefaultBodyLimit::max(core.cfg.server.body_limit_bytes))
         .layer(middleware::from_fn_with_state(policy, guard::guard_layer))
-        .layer(middleware::from_fn_with_state(core.clone(), metrics_layer));
+        .layer(middleware::from_fn_with_state(edge, guard::edge_layer))
+        .layer(middleware::from_fn_with_state(core.clone(), metrics_layer))
+        .layer(axum::Extension(Arc::new(stream::Slots::default())));
     if let Some(c) = connections {
         app = app.layer(axum::Extension(c));
     }
     app.with_state(core)
+}
+
+/// A POST route under the per-request timeout.
+fn bounded_post<H, T>(handler: H, timeout: Duration) -> axum::routing::MethodRouter<Arc<Core>>
+where
+    H: axum::handler::Handler<T, Arc<Core>>,
+    T: 'static,
+{
+    axum::routing::post(handler).layer(middleware::from_fn_with_state(timeout, timeout_layer))
 }
 
 async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {
@@ -218,25 +233,32 @@ fn same_secret(given: &str, expected: &str) -> bool {
     a.iter().zip(b.iter()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// The `access_token` of a query string, URL-decoded (the control page encodes it).
+/// The `access_token` of a query string, URL-decoded (the control page encodes it) and
+/// trimmed as the header's is.
 fn query_token(query: &str) -> Option<String> {
-    form_urlencoded::parse(query.as_bytes()).find(|(k, _)| k == "access_token").map(|(_, v)| v.into_owned())
+    form_urlencoded::parse(query.as_bytes()).find(|(k, _)| k == "access_token").map(|(_, v)| v.trim().to_string())
+}
+
+/// The credentials of an `Authorization: Bearer <token>` value; the scheme's name is
+/// case-insensitive (RFC 7235 §2.1), the token trimmed.
+fn bearer(value: &str) -> Option<&str> {
+    let value = value.trim_start();
+    let (scheme, rest) = value.split_at(value.find([' ', '\t'])?);
+    scheme.eq_ignore_ascii_case("bearer").then(|| rest.trim()).filter(|t| !t.is_empty())
 }
 
 /// The token a request carries: `Authorization: Bearer`, or for a read `?access_token=`.
 fn request_token(headers: &axum::http::HeaderMap, query: Option<&str>, read: bool) -> Option<String> {
-    let header_token = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer ").map(str::trim).map(str::to_string));
+    let header_token =
+        headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer).map(str::to_string);
     header_token.or_else(|| if read { query.and_then(query_token) } else { None })
 }
 
-/// With a token configured, every request that changes state needs it (and reads too
-/// when `server.protect_reads`); `/healthz`, `/auth` (which checks a token itself) and the
-/// page's files never do. GET requests may
-/// pass it as `?access_token=` for clients that cannot set headers (an `<img>` tag, a
-/// browser's WebSocket).
+/// With a token configured, every request needs it, reads included unless the owner
+/// opened them (`server.public_reads`); `/healthz`, `/auth` (which checks a token itself)
+/// and the page's files never do. GET requests may pass it as `?access_token=` for clients
+/// that cannot set headers (an `<img>` tag, a browser's WebSocket, Home Assistant's MJPEG
+/// camera).
 async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
     let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
     let path = req.uri().path();
@@ -246,7 +268,7 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
         || path == format!("{PREFIX}/auth")
         || web::is_page(path)
         || is_chat_hook(path);
-    if public || (read && !core.cfg.server.protect_reads) {
+    if public || (read && !core.cfg.server.reads_need_token()) {
         return next.run(req).await;
     }
     match request_token(req.headers(), req.uri().query(), read) {
@@ -289,6 +311,7 @@ pub enum ServeError {
 pub fn checked_bind(cfg: &crate::config::ServerConfig) -> Result<SocketAddr, ServeError> {
     let addr: SocketAddr = cfg.bind.parse().map_err(|_| ServeError::BadAddress(cfg.bind.clone()))?;
     guard::Policy::from_config(cfg).map_err(ServeError::Config)?;
+    cfg.check_token().map_err(ServeError::Config)?;
     if !addr.ip().is_loopback() && cfg.token.is_none() {
         return Err(ServeError::NoToken(addr));
     }
@@ -309,6 +332,9 @@ pub async fn serve(
     core: Arc<Core>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    for w in core.cfg.server.warnings() {
+        tracing::warn!("{w}");
+    }
     let conns = Arc::new(server::Connections::new(&core.cfg.server));
     let app = router_with(core.clone(), Some(conns.clone()));
     server::run(listener, app, conns, &core.cfg.server, shutdown).await?;
@@ -328,10 +354,22 @@ mod tests {
     }
 
     #[test]
-    fn query_tokens_are_url_decoded() {
+    fn query_tokens_are_url_decoded_and_trimmed() {
         assert_eq!(query_token("a=1&access_token=ab%2Bc%2F%3D%3D").as_deref(), Some("ab+c/=="));
         assert_eq!(query_token("access_token=x").as_deref(), Some("x"));
+        assert_eq!(query_token("access_token=%20x%20").as_deref(), Some("x"));
+        assert_eq!(query_token("access_token=+x+").as_deref(), Some("x"), "+ is a space in a query");
         assert_eq!(query_token("other=1"), None);
+    }
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive() {
+        for v in ["Bearer tok", "bearer tok", "BEARER tok", "BeArEr   tok  ", "  Bearer\ttok"] {
+            assert_eq!(bearer(v), Some("tok"), "{v:?}");
+        }
+        for v in ["Basic tok", "Bearertok", "tok", "Bearer", "Bearer  ", ""] {
+            assert_eq!(bearer(v), None, "{v:?}");
+        }
     }
 
     #[test]

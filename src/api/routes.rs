@@ -299,7 +299,7 @@ pub async fn looks(State(core): S, RawQuery(query): RawQuery) -> Result<Json<Loo
 }
 
 /// Whether a token is needed, and whether the one sent (if any) is right: a client can
-/// check a token before it relies on it, whatever `server.protect_reads` says.
+/// check a token before it relies on it, whatever `server.public_reads` says.
 #[utoipa::path(get, path = "/auth", tag = "state",
     responses(
         (status = 200, description = "No token needed, none sent, or the right one", body = AuthResponse),
@@ -320,11 +320,7 @@ pub async fn auth(
             return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong"));
         }
     };
-    Ok(Json(AuthResponse {
-        token_required,
-        protect_reads: token_required && core.cfg.server.protect_reads,
-        authorized,
-    }))
+    Ok(Json(AuthResponse { token_required, protect_reads: core.cfg.server.reads_need_token(), authorized }))
 }
 
 /// Resets p to 0 (empty body) or to a training trial's p_k.

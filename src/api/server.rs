@@ -1,15 +1,21 @@
 //! The HTTP/1.1 server loop under the router, bounded so that no client can exhaust it:
 //!
 //! - at most `server.max_connections` open connections, and `server.max_connections_per_client`
-//!   from one IP address; a connection beyond either is answered `503 too_many_connections`
-//!   and closed at once, so the listener keeps accepting and file descriptors stay free;
+//!   (by default an eighth of them) from one IP address; a connection beyond either is
+//!   answered `503 too_many_connections` and closed at once, so the listener keeps
+//!   accepting and file descriptors stay free;
 //! - a request head must arrive within `server.header_read_timeout_s` of the connection
 //!   opening or of the previous response ending (hyper's header timer, which is not reset
-//!   by each byte): slow, partial and idle keep-alive connections are closed;
+//!   by each byte): slow, partial and idle keep-alive connections are closed; a head of
+//!   more than [`MAX_HEAD_BYTES`], request line included, is answered 431 and closed (its
+//!   body's deadline is `guard::edge_layer`'s);
 //! - a response whose client reads nothing for `server.write_timeout_s` (a stalled stream,
 //!   a WebSocket nobody reads) ends with its connection;
 //! - a connection's count is held by its socket, so it lasts as long as the socket does,
-//!   a WebSocket after its upgrade included.
+//!   a WebSocket after its upgrade included;
+//! - a connection the server closes while the client may still be sending (a response sent
+//!   before its body was read) lingers briefly, reading out what comes, so that the client
+//!   reads the response and a clean close rather than a reset.
 //!
 //! HTTP/2 is not served: no browser speaks it over plain HTTP, and HTTP/1.1 keeps one
 //! request per connection at a time.
@@ -38,9 +44,10 @@ use tower::ServiceExt;
 use super::guard::ConnInfo;
 use crate::config::ServerConfig;
 
-/// Largest request head (and read buffer) of a connection. Generous for cookies that other
-/// `localhost` apps may have set; bounds the memory one connection can hold.
-const MAX_HEAD_BYTES: usize = 64 * 1024;
+/// Largest request head, its request line included: beyond it, 431. Generous for cookies
+/// that other `localhost` apps may have set; with the read buffer (twice this) it bounds the
+/// memory one connection can hold.
+pub const MAX_HEAD_BYTES: usize = 64 * 1024;
 
 /// How many refused connections may linger at once to read out the client's request, so
 /// that the client sees the 503 rather than a reset. Beyond that they are closed at once.
@@ -82,7 +89,7 @@ impl Connections {
     pub fn new(cfg: &ServerConfig) -> Connections {
         Connections {
             max: cfg.max_connections,
-            per_client: cfg.max_connections_per_client,
+            per_client: cfg.per_client_connections(),
             counts: Mutex::default(),
             accepted: AtomicU64::new(0),
             refused_total: AtomicU64::new(0),
@@ -175,12 +182,56 @@ impl Drop for ConnSlot {
 }
 
 /// A socket that carries its connection's count and ends writes that make no progress
-/// for the write timeout.
+/// for the write timeout. Shut down by the server (hyper closing it), it lingers when
+/// dropped (see [`linger`]).
 struct GuardedIo {
-    io: TcpStream,
-    _slot: ConnSlot,
+    /// Always `Some` until dropped.
+    io: Option<TcpStream>,
+    slot: Option<ConnSlot>,
     write_timeout: Duration,
     stalled: Option<Pin<Box<Sleep>>>,
+    shut_down: bool,
+    lingering: Arc<Semaphore>,
+}
+
+impl GuardedIo {
+    fn tcp(&mut self) -> Pin<&mut TcpStream> {
+        Pin::new(self.io.as_mut().expect("the socket until dropped"))
+    }
+}
+
+impl Drop for GuardedIo {
+    fn drop(&mut self) {
+        let (Some(tcp), Some(slot)) = (self.io.take(), self.slot.take()) else { return };
+        if !self.shut_down {
+            return;
+        }
+        // Whatever the client sent and nobody read makes the kernel answer the close with a
+        // reset, which can destroy the response before the client reads it. Read it out
+        // now; if more may come, for a while in the background (holding the count).
+        let mut sink = [0u8; 4096];
+        loop {
+            match tcp.try_read(&mut sink) {
+                Ok(0) => return,
+                Ok(_) => continue,
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
+                Err(_) => return,
+            }
+        }
+        if let Ok(permit) = self.lingering.clone().try_acquire_owned() {
+            if let Ok(handle) = tokio::runtime::Handle::try_current() {
+                handle.spawn(linger(tcp, slot, permit));
+            }
+        }
+    }
+}
+
+/// Reads out a closed connection's remaining input until the client closes its end too,
+/// for at most [`LINGER`].
+async fn linger(mut tcp: TcpStream, _slot: ConnSlot, _permit: tokio::sync::OwnedSemaphorePermit) {
+    use tokio::io::AsyncReadExt;
+    let mut sink = [0u8; 4096];
+    let _ = tokio::time::timeout(LINGER, async { while tcp.read(&mut sink).await.is_ok_and(|n| n > 0) {} }).await;
 }
 
 impl GuardedIo {
@@ -208,13 +259,13 @@ impl GuardedIo {
 
 impl AsyncRead for GuardedIo {
     fn poll_read(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.io).poll_read(cx, buf)
+        self.tcp().poll_read(cx, buf)
     }
 }
 
 impl AsyncWrite for GuardedIo {
     fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
-        let r = Pin::new(&mut self.io).poll_write(cx, buf);
+        let r = self.tcp().poll_write(cx, buf);
         self.stall(cx, r)
     }
     fn poll_write_vectored(
@@ -222,18 +273,22 @@ impl AsyncWrite for GuardedIo {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        let r = Pin::new(&mut self.io).poll_write_vectored(cx, bufs);
+        let r = self.tcp().poll_write_vectored(cx, bufs);
         self.stall(cx, r)
     }
     fn is_write_vectored(&self) -> bool {
-        self.io.is_write_vectored()
+        self.io.as_ref().is_some_and(|t| t.is_write_vectored())
     }
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        let r = Pin::new(&mut self.io).poll_flush(cx);
+        let r = self.tcp().poll_flush(cx);
         self.stall(cx, r)
     }
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.io).poll_shutdown(cx)
+        let r = self.tcp().poll_shutdown(cx);
+        if r.is_ready() {
+            self.shut_down = true;
+        }
+        r
     }
 }
 
@@ -247,7 +302,7 @@ fn refusal_response(why: Refusal, cfg: &ServerConfig) -> Vec<u8> {
         ),
         Refusal::PerClient => format!(
             "{} connections are open from your address (server.max_connections_per_client); close idle ones or retry shortly",
-            cfg.max_connections_per_client
+            cfg.per_client_connections()
         ),
     };
     let body = serde_json::json!({ "error": { "code": "too_many_connections", "message": message } }).to_string();
@@ -330,7 +385,10 @@ pub async fn run(
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new())
         .header_read_timeout(Duration::from_secs_f64(cfg.header_read_timeout_s))
-        .max_buf_size(MAX_HEAD_BYTES)
+        // The head's limit exactly (hyper answers 431 and closes); the read buffer, which
+        // hyper lets grow somewhat past its own limit, twice that.
+        .max_header_size(MAX_HEAD_BYTES)
+        .max_buf_size(2 * MAX_HEAD_BYTES)
         .keep_alive(true);
     let write_timeout = Duration::from_secs_f64(cfg.write_timeout_s);
     let lingering = Arc::new(Semaphore::new(LINGERING_REFUSALS));
@@ -364,7 +422,14 @@ pub async fn run(
         };
         let _ = tcp.set_nodelay(true);
         let info = ConnInfo { local: tcp.local_addr().unwrap_or(local), peer };
-        let io = TokioIo::new(GuardedIo { io: tcp, _slot: slot, write_timeout, stalled: None });
+        let io = TokioIo::new(GuardedIo {
+            io: Some(tcp),
+            slot: Some(slot),
+            write_timeout,
+            stalled: None,
+            shut_down: false,
+            lingering: lingering.clone(),
+        });
         let svc = TowerToHyperService::new(app.clone().map_request(move |mut req: Request<Incoming>| {
             req.extensions_mut().insert(info);
             req.extensions_mut().insert(ConnectInfo(peer));

@@ -1,13 +1,18 @@
 //! Long-lived responses: the MJPEG stream and the WebSocket. Both are bounded in number,
-//! rate-limited, and end when the service shuts down.
+//! in all and from one address, rate-limited, and end when the service shuts down. A
+//! WebSocket client is pinged and dropped when nothing (a pong, any frame) came from it
+//! for `server.ws_liveness_s`; a stream client whose socket takes nothing for
+//! `server.write_timeout_s` is dropped with its connection (`server`'s write timer).
 
+use std::collections::HashMap;
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
+use axum::extract::{Extension, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
@@ -15,13 +20,14 @@ use tokio::sync::broadcast::error::RecvError;
 use tokio::time::MissedTickBehavior;
 
 use super::error::{ApiError, ErrorBody};
+use super::guard::ConnInfo;
 use super::routes::state_of;
 use super::types::StateResponse;
 use crate::service::events::Event;
 use crate::service::Core;
 
 /// Which bounded kind of long-lived client a slot is for.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum SlotKind {
     WebSocket,
     Stream,
@@ -36,37 +42,87 @@ impl SlotKind {
     }
 }
 
+/// The stream and WebSocket clients of each address (the totals are the service's, in
+/// [`Core`]). One per router.
+#[derive(Debug, Default)]
+pub struct Slots {
+    by_client: Mutex<HashMap<(SlotKind, IpAddr), usize>>,
+}
+
 /// A taken client slot, given back when dropped, however the client ends: the stream or
 /// the session finishing, the response dropped unsent, or an upgrade that never completes
 /// (the handshake reset before the 101: the upgrade callback is dropped without running).
 struct ClientSlot {
     core: Arc<Core>,
     kind: SlotKind,
+    /// The address's count, when the request came with one.
+    client: Option<(Arc<Slots>, IpAddr)>,
+    /// Whether the total (`Core`'s counter) was taken.
+    counted: bool,
 }
 
 impl ClientSlot {
-    /// Takes a slot if fewer than the configured maximum are taken.
-    fn take(core: &Arc<Core>, kind: SlotKind) -> Result<ClientSlot, ApiError> {
-        let (max, what) = match kind {
-            SlotKind::WebSocket => (core.cfg.server.max_ws_clients, "WebSocket"),
-            SlotKind::Stream => (core.cfg.server.max_stream_clients, "stream"),
+    /// Takes a slot if fewer than the configured maxima are taken, in all and from `ip`.
+    fn take(core: &Arc<Core>, slots: &Arc<Slots>, ip: Option<IpAddr>, kind: SlotKind) -> Result<ClientSlot, ApiError> {
+        let s = &core.cfg.server;
+        let (max, per_client, what, key) = match kind {
+            SlotKind::WebSocket => {
+                (s.max_ws_clients, s.max_ws_clients_per_client, "WebSocket", "server.max_ws_clients_per_client")
+            }
+            SlotKind::Stream => (
+                s.max_stream_clients,
+                s.max_stream_clients_per_client,
+                "stream",
+                "server.max_stream_clients_per_client",
+            ),
         };
-        kind.counter(core)
-            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
-            .map(|_| ClientSlot { core: core.clone(), kind })
-            .map_err(|_| {
-                ApiError::new(
-                    StatusCode::TOO_MANY_REQUESTS,
-                    "too_many_clients",
-                    format!("{max} {what} clients are connected already (the limit); close one and retry"),
-                )
-            })
+        let client = match ip {
+            Some(ip) => {
+                let ip = ip.to_canonical();
+                let mut by = slots.by_client.lock().expect("client slots");
+                if by.get(&(kind, ip)).copied().unwrap_or(0) >= per_client {
+                    return Err(ApiError::new(
+                        StatusCode::TOO_MANY_REQUESTS,
+                        "too_many_clients",
+                        format!(
+                            "{per_client} {what} clients are connected from your address ({key}); close one and retry"
+                        ),
+                    ));
+                }
+                *by.entry((kind, ip)).or_default() += 1;
+                Some((slots.clone(), ip))
+            }
+            None => None,
+        };
+        // From here on, dropping the slot gives the address's count back.
+        let mut slot = ClientSlot { core: core.clone(), kind, client, counted: false };
+        if kind.counter(core).fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1)).is_err()
+        {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too_many_clients",
+                format!("{max} {what} clients are connected already (the limit); close one and retry"),
+            ));
+        }
+        slot.counted = true;
+        Ok(slot)
     }
 }
 
 impl Drop for ClientSlot {
     fn drop(&mut self) {
-        self.kind.counter(&self.core).fetch_sub(1, Ordering::SeqCst);
+        if self.counted {
+            self.kind.counter(&self.core).fetch_sub(1, Ordering::SeqCst);
+        }
+        if let Some((slots, ip)) = &self.client {
+            let mut by = slots.by_client.lock().expect("client slots");
+            if let Some(n) = by.get_mut(&(self.kind, *ip)) {
+                *n -= 1;
+                if *n == 0 {
+                    by.remove(&(self.kind, *ip));
+                }
+            }
+        }
     }
 }
 
@@ -80,8 +136,12 @@ const BOUNDARY: &str = "gazeframe";
             content_type = "multipart/x-mixed-replace", body = Vec<u8>),
         (status = 429, description = "Too many stream clients", body = ErrorBody),
     ))]
-pub async fn mjpeg(State(core): State<Arc<Core>>) -> Result<Response, ApiError> {
-    let slot = ClientSlot::take(&core, SlotKind::Stream)?;
+pub async fn mjpeg(
+    State(core): State<Arc<Core>>,
+    Extension(slots): Extension<Arc<Slots>>,
+    conn: Option<Extension<ConnInfo>>,
+) -> Result<Response, ApiError> {
+    let slot = ClientSlot::take(&core, &slots, conn.map(|c| c.peer.ip()), SlotKind::Stream)?;
     let period = Duration::from_secs_f64(1.0 / core.cfg.server.stream_fps);
     let frames = core.camera.watch();
     let shutdown = core.shutdown.clone();
@@ -157,12 +217,14 @@ pub enum WsMessage {
     ))]
 pub async fn ws(
     State(core): State<Arc<Core>>,
+    Extension(slots): Extension<Arc<Slots>>,
+    conn: Option<Extension<ConnInfo>>,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let upgrade = upgrade.map_err(|e| {
         ApiError::new(StatusCode::BAD_REQUEST, "websocket_required", format!("connect with a WebSocket client: {e}"))
     })?;
-    let slot = ClientSlot::take(&core, SlotKind::WebSocket)?;
+    let slot = ClientSlot::take(&core, &slots, conn.map(|c| c.peer.ip()), SlotKind::WebSocket)?;
     // The slot moves into the callback: if the upgrade fails, axum drops the callback
     // unrun, and the slot with it.
     Ok(upgrade.max_message_size(64 * 1024).on_upgrade(move |socket| async move {
@@ -171,11 +233,16 @@ pub async fn ws(
     }))
 }
 
-async fn send(socket: &mut WebSocket, m: &WsMessage) -> bool {
+/// Sends `m`, giving up at `deadline` (a client that takes nothing is not alive).
+async fn send(socket: &mut WebSocket, m: &WsMessage, deadline: tokio::time::Instant) -> bool {
     match serde_json::to_string(m) {
-        Ok(text) => socket.send(Message::Text(text.into())).await.is_ok(),
+        Ok(text) => send_message(socket, Message::Text(text.into()), deadline).await,
         Err(_) => true,
     }
+}
+
+async fn send_message(socket: &mut WebSocket, m: Message, deadline: tokio::time::Instant) -> bool {
+    matches!(tokio::time::timeout_at(deadline, socket.send(m)).await, Ok(Ok(())))
 }
 
 async fn session(core: Arc<Core>, mut socket: WebSocket) {
@@ -183,19 +250,37 @@ async fn session(core: Arc<Core>, mut socket: WebSocket) {
     let mut shutdown = core.shutdown.clone();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / core.cfg.server.ws_state_hz));
     tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    // Liveness: a ping at a third of the deadline; anything from the client (browsers answer
+    // pings by themselves) moves the deadline on.
+    let liveness = Duration::from_secs_f64(core.cfg.server.ws_liveness_s);
+    let mut ping = tokio::time::interval(liveness / 3);
+    ping.set_missed_tick_behavior(MissedTickBehavior::Delay);
+    ping.reset();
+    let mut alive_until = tokio::time::Instant::now() + liveness;
     loop {
         let ok = tokio::select! {
-            _ = tick.tick() => send(&mut socket, &WsMessage::State { state: Box::new(state_of(&core)) }).await,
+            _ = tick.tick() => {
+                send(&mut socket, &WsMessage::State { state: Box::new(state_of(&core)) }, alive_until).await
+            }
             e = events.recv() => match e {
-                Ok(event) => send(&mut socket, &WsMessage::Event { event }).await,
-                Err(RecvError::Lagged(missed)) => send(&mut socket, &WsMessage::Lagged { missed }).await,
+                Ok(event) => send(&mut socket, &WsMessage::Event { event }, alive_until).await,
+                Err(RecvError::Lagged(missed)) => send(&mut socket, &WsMessage::Lagged { missed }, alive_until).await,
                 Err(RecvError::Closed) => false,
             },
+            _ = ping.tick() => send_message(&mut socket, Message::Ping(Bytes::new()), alive_until).await,
             m = socket.recv() => match m {
-                // Clients only listen; anything they send other than a close is ignored.
+                // Clients only listen; anything they send other than a close is ignored, but
+                // shows they are there.
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => false,
-                Some(Ok(_)) => true,
+                Some(Ok(_)) => {
+                    alive_until = tokio::time::Instant::now() + liveness;
+                    true
+                }
             },
+            _ = tokio::time::sleep_until(alive_until) => {
+                tracing::debug!("dropping a WebSocket client silent for {} s", liveness.as_secs_f64());
+                false
+            }
             _ = crate::service::stopped(&mut shutdown) => {
                 let _ = socket.send(Message::Close(None)).await;
                 false

@@ -412,9 +412,9 @@ fn the_control_page_keeps_working() {
 
 #[test]
 fn the_control_page_keeps_working_with_protected_reads() {
+    // A token protects the reads too (no `public_reads`).
     let mut opts = Options::default();
     opts.cfg.server.token = Some("a+b/c==token".into());
-    opts.cfg.server.protect_reads = true;
     let app = spawn_with(opts);
     use_the_control_page(&app, Some("a+b/c==token"));
     // Everything the page read went with the token (the browser's own /favicon.ico, an

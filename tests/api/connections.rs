@@ -104,7 +104,7 @@ fn request_from(app: &App, source: &str) -> RawReply {
 fn connections_over_the_cap_get_503_and_the_count_comes_back() {
     let mut opts = Options::default();
     opts.cfg.server.max_connections = 6;
-    opts.cfg.server.max_connections_per_client = 4;
+    opts.cfg.server.max_connections_per_client = Some(4);
     let app = spawn_with(opts);
     // One client may hold 4; the fifth from it is refused, but another client gets in.
     let mine: Vec<TcpStream> = (0..4).map(|_| held(&app, "127.0.0.1")).collect();
@@ -213,4 +213,135 @@ fn invented_methods_do_not_grow_the_metrics() {
     assert_eq!(others, 40.0, "counted under one label");
     // Two more series (request count and latency) at most, whatever the methods were.
     assert!(text.len() < before + 4096, "metrics grew from {before} to {} bytes", text.len());
+}
+
+#[test]
+fn by_default_one_address_gets_an_eighth_of_the_connections() {
+    let mut opts = Options::default();
+    opts.cfg.server.max_connections = 16;
+    let app = spawn_with(opts);
+    // 16 / 8 = 2 from one address: two addresses cannot hold them all.
+    let mine: Vec<TcpStream> = (0..2).map(|_| held(&app, "127.0.0.2")).collect();
+    let theirs: Vec<TcpStream> = (0..2).map(|_| held(&app, "127.0.0.3")).collect();
+    for from in ["127.0.0.2", "127.0.0.3"] {
+        let r = request_from(&app, from);
+        assert_eq!((r.status, r.code().as_str()), (503, "too_many_connections"), "{from}");
+        assert!(r.json()["error"]["message"].as_str().unwrap().starts_with("2 connections"), "{:?}", r.json());
+    }
+    assert_eq!(request_from(&app, "127.0.0.4").status, 200, "a third address is served");
+    drop((mine, theirs));
+}
+
+/// A WebSocket handshake from `source`: the raw reply (101 or a refusal) and the socket.
+fn ws_from(app: &App, source: &str) -> (RawReply, TcpStream) {
+    let mut s = connect_from(source, app.addr);
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        s,
+        "GET /api/v1/ws HTTP/1.1\r\nHost: {}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n",
+        app.addr
+    )
+    .unwrap();
+    (read_reply(&mut s).unwrap(), s)
+}
+
+/// A stream request from `source`: the status line's code and the socket.
+fn stream_from(app: &App, source: &str) -> (u16, TcpStream) {
+    let mut s = connect_from(source, app.addr);
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();
+    let mut head = [0u8; 12];
+    s.read_exact(&mut head).unwrap();
+    (String::from_utf8_lossy(&head[9..12]).parse().unwrap(), s)
+}
+
+#[test]
+fn websocket_and_stream_slots_are_capped_per_address() {
+    let mut opts = Options::default();
+    opts.cfg.server.max_ws_clients = 16;
+    opts.cfg.server.max_ws_clients_per_client = 3;
+    opts.cfg.server.max_stream_clients = 8;
+    opts.cfg.server.max_stream_clients_per_client = 2;
+    let app = spawn_with(opts);
+    let mut held_ws = vec![];
+    for _ in 0..3 {
+        let (r, s) = ws_from(&app, "127.0.0.2");
+        assert_eq!(r.status, 101);
+        held_ws.push(s);
+    }
+    let (r, _) = ws_from(&app, "127.0.0.2");
+    assert_eq!((r.status, r.code().as_str()), (429, "too_many_clients"));
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("max_ws_clients_per_client"));
+    // Another address still gets in: the owner's page keeps its live state.
+    let (r, _other) = ws_from(&app, "127.0.0.3");
+    assert_eq!(r.status, 101);
+    assert_eq!(app.core.ws_clients.load(Ordering::SeqCst), 4);
+
+    let streams: Vec<TcpStream> = (0..2)
+        .map(|_| {
+            let (code, s) = stream_from(&app, "127.0.0.2");
+            assert_eq!(code, 200);
+            s
+        })
+        .collect();
+    assert_eq!(stream_from(&app, "127.0.0.2").0, 429);
+    assert_eq!(stream_from(&app, "127.0.0.3").0, 200);
+    // Leaving gives the address's slots back.
+    drop(held_ws);
+    drop(streams);
+    app.wait_until("the address's WebSocket slots to come back", Duration::from_secs(10), || {
+        ws_from(&app, "127.0.0.2").0.status == 101
+    });
+    app.wait_until("the address's stream slots to come back", Duration::from_secs(10), || {
+        stream_from(&app, "127.0.0.2").0 == 200
+    });
+}
+
+#[test]
+fn a_websocket_client_that_answers_nothing_is_dropped() {
+    let mut opts = Options::default();
+    opts.cfg.server.ws_liveness_s = 1.0;
+    let app = spawn_with(opts);
+    // Reads nothing, so it answers no ping (its socket buffers would take minutes to fill).
+    let (r, _silent) = ws_from(&app, "127.0.0.2");
+    assert_eq!(r.status, 101);
+    // A client that reads (tungstenite answers pings as it reads) stays.
+    let (mut live, _) = tungstenite::connect(format!("ws://{}/api/v1/ws", app.addr)).unwrap();
+    assert_eq!(app.core.ws_clients.load(Ordering::SeqCst), 2);
+    let mut pings = 0;
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(4) {
+        match live.read().expect("the reading client stays connected") {
+            tungstenite::Message::Ping(_) => pings += 1,
+            tungstenite::Message::Close(_) => panic!("the reading client was closed"),
+            _ => {}
+        }
+    }
+    assert!(pings >= 2, "pinged at a third of the deadline: {pings}");
+    app.wait_until("the silent client to be dropped", Duration::from_secs(10), || {
+        app.core.ws_clients.load(Ordering::SeqCst) == 1
+    });
+    assert!(matches!(live.read(), Ok(_)), "the reading one is still served");
+}
+
+#[test]
+fn a_stream_client_that_takes_nothing_is_dropped_after_the_write_timeout() {
+    let mut opts = Options::default();
+    opts.cfg.server.write_timeout_s = 1.0;
+    opts.cfg.server.stream_fps = 60.0;
+    opts.cfg.service.camera_fps = 60.0;
+    let app = spawn_with(opts);
+    // A small receive window, and nothing read: the server's writes stall.
+    let s = Socket::new(Domain::IPV4, Type::STREAM, None).unwrap();
+    s.set_recv_buffer_size(4096).unwrap();
+    s.connect(&app.addr.into()).unwrap();
+    let mut s: TcpStream = s.into();
+    write!(s, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();
+    app.wait_until("the stream to start", Duration::from_secs(10), || {
+        app.core.stream_clients.load(Ordering::SeqCst) == 1
+    });
+    app.wait_until("the stalled stream to be dropped", Duration::from_secs(90), || {
+        app.core.stream_clients.load(Ordering::SeqCst) == 0
+    });
+    drop(s);
 }

@@ -146,18 +146,33 @@ fn a_token_guards_every_state_change() {
     );
     assert_error(&app.post("/api/v1/pb/reset", &json!({})), 401, "unauthorized");
     assert_eq!(app.post_raw("/api/v1/look", j, &body, &[("authorization", "Bearer s3cret-token")]).status, 200);
-    // Reads stay open unless protect_reads.
-    assert_eq!(app.get("/api/v1/state").status, 200);
-    assert_eq!(app.get("/api/v1/healthz").status, 200);
-
-    let mut opts = Options::default();
-    opts.cfg.server.token = Some("s3cret-token".into());
-    opts.cfg.server.protect_reads = true;
-    let app = spawn_with(opts);
-    assert_error(&app.get("/api/v1/state"), 401, "unauthorized");
+    // With a token, reads need it too: the camera is not public.
+    for read in ["/api/v1/state", "/api/v1/snapshot.jpg", "/api/v1/stream.mjpg", "/api/v1/metrics", "/api/v1/looks"] {
+        assert_error(&app.get(read), 401, "unauthorized");
+    }
     assert_eq!(app.get_with("/api/v1/state", &[("authorization", "Bearer s3cret-token")]).status, 200);
     assert_eq!(app.get("/api/v1/snapshot.jpg?access_token=s3cret-token").status, 200);
     assert_eq!(app.get("/api/v1/healthz").status, 200, "health stays open");
+    assert_eq!(app.get("/api/v1/auth").status, 200, "and /auth");
+    assert_eq!(app.get("/").status, 200, "and the page");
+    assert_eq!(app.get("/static/app.js").status, 200, "and its files");
+
+    // The old key: `protect_reads = false` no longer opens them.
+    let mut opts = Options::default();
+    opts.cfg.server.token = Some("s3cret-token".into());
+    opts.cfg.server.protect_reads = Some(false);
+    let app = spawn_with(opts);
+    assert_error(&app.get("/api/v1/state"), 401, "unauthorized");
+    assert!(app.core.cfg.server.warnings().iter().any(|w| w.contains("public_reads")));
+
+    // Only the explicit opt-out does.
+    let mut opts = Options::default();
+    opts.cfg.server.token = Some("s3cret-token".into());
+    opts.cfg.server.public_reads = true;
+    let app = spawn_with(opts);
+    assert_eq!(app.get("/api/v1/state").status, 200);
+    assert_eq!(app.get("/api/v1/snapshot.jpg").status, 200);
+    assert_error(&app.post("/api/v1/look", &look), 401, "unauthorized");
 }
 
 #[test]

@@ -83,7 +83,6 @@ fn auth_says_whether_a_token_is_needed_and_whether_it_is_right() {
 
     let mut opts = Options::default();
     opts.cfg.server.token = Some("s3cret".into());
-    opts.cfg.server.protect_reads = true;
     let app = spawn_with(opts);
     assert_eq!(
         app.get("/api/v1/auth").json(),

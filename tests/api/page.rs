@@ -223,8 +223,8 @@ fn the_page_on_a_laptop_and_a_phone() {
 #[test]
 fn the_page_asks_for_the_token_and_refuses_a_wrong_one() {
     let mut opts = Options::default();
+    // Reads need the token as well (no `public_reads`).
     opts.cfg.server.token = Some("s3cret-token".into());
-    opts.cfg.server.protect_reads = true;
     let app = app_with_rooms(opts);
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = Browser::start(&[]);

@@ -34,7 +34,10 @@ fn requests_from_other_origins_are_refused() {
     }
     // Sandboxed frames and file pages send `null`; a page on the daemon's own port but
     // another host is another origin.
-    for origin in ["null", "http://127.0.0.1:1", "https://evil.example", "http://localhost.evil.example"] {
+    // An https page on the daemon's own host and port is another origin: the daemon serves
+    // plain HTTP (only `public_url` can say https).
+    let https_own = format!("https://{h}");
+    for origin in ["null", "http://127.0.0.1:1", "https://evil.example", "http://localhost.evil.example", &https_own] {
         let r =
             app.raw(&post(&h, "/api/v1/pose", &format!("Origin: {origin}\r\n{json_type}"), r#"{"joints":[10,0,0,0]}"#));
         assert_eq!(r.status, 403, "{origin}");
@@ -174,17 +177,177 @@ fn a_declared_body_over_the_limit_is_413_at_once() {
 fn query_tokens_are_url_decoded() {
     let mut opts = Options::default();
     opts.cfg.server.token = Some("a+b/c==xyz1".into());
-    opts.cfg.server.protect_reads = true;
     let app = spawn_with(opts);
     // As the control page sends it: encodeURIComponent("a+b/c==xyz1").
     assert_eq!(app.get("/api/v1/state?access_token=a%2Bb%2Fc%3D%3Dxyz1").status, 200);
     assert_eq!(app.get("/api/v1/snapshot.jpg?x=1&access_token=a%2Bb%2Fc%3D%3Dxyz1").status, 200);
     assert_eq!(app.get("/api/v1/state?access_token=a%2Bb%2Fc%3D%3Dxyz").status, 401);
     assert_eq!(app.get("/api/v1/state?access_token=").status, 401);
+    // Trimmed as the header is.
+    assert_eq!(app.get("/api/v1/state?access_token=%20a%2Bb%2Fc%3D%3Dxyz1%20").status, 200);
+    let header = |v: &str| app.get_with("/api/v1/state", &[("authorization", v)]).status;
+    assert_eq!(header("Bearer  a+b/c==xyz1 "), 200);
+    // The scheme's name is case-insensitive (RFC 7235).
+    for scheme in ["bearer", "BEARER", "BeArEr"] {
+        assert_eq!(header(&format!("{scheme} a+b/c==xyz1")), 200, "{scheme}");
+    }
+    assert_eq!(header("Basic a+b/c==xyz1"), 401);
     // The browser's WebSocket cannot send a header: the query token opens it.
     let h = app.host();
     let ws = "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n";
     assert_eq!(app.raw(&format!("GET /api/v1/ws HTTP/1.1\r\nHost: {h}\r\n{ws}\r\n")).status, 401);
     let r = app.raw(&format!("GET /api/v1/ws?access_token=a%2Bb%2Fc%3D%3Dxyz1 HTTP/1.1\r\nHost: {h}\r\n{ws}\r\n"));
     assert_eq!(r.status, 101);
+}
+
+#[test]
+fn two_host_headers_are_a_bad_request() {
+    let app = spawn_app();
+    let h = app.host();
+    let r = app.raw(&format!("GET /api/v1/state HTTP/1.1\r\nHost: {h}\r\nHost: {h}\r\nConnection: close\r\n\r\n"));
+    assert_eq!((r.status, r.code().as_str()), (400, "bad_host"));
+    // Even when the second would be refused on its own, or the first.
+    let r = app.raw(&format!(
+        "GET /api/v1/state HTTP/1.1\r\nHost: {h}\r\nHost: attacker.example\r\nConnection: close\r\n\r\n"
+    ));
+    assert_eq!(r.status, 400);
+    assert_eq!(r.header("connection"), Some("close"));
+}
+
+#[test]
+fn an_undecodable_path_segment_gets_the_json_error_shape() {
+    let app = spawn_app();
+    let h = app.host();
+    for path in [
+        "/api/v1/presets/%FF/thumbnail.jpg",
+        "/api/v1/jobs/%C3%28",
+        "/api/v1/patrols/a%80/snapshots",
+        "/api/v1/looks/%e2%82/snapshot.jpg",
+    ] {
+        let r = app.raw(&get(&h, path, ""));
+        assert_eq!(r.status, 400, "{path}: {}", String::from_utf8_lossy(&r.body));
+        assert!(r.header("content-type").unwrap_or("").starts_with("application/json"), "{path}: {:?}", r.headers);
+        assert_eq!(r.code(), "bad_path", "{path}");
+    }
+    // A state change too, before its body is read.
+    let r = app.raw(&post(&h, "/api/v1/presets/%FF/go", "Content-Type: application/json\r\n", "{}"));
+    assert_eq!((r.status, r.code().as_str()), (400, "bad_path"));
+    // Decodable ones go on to their handler.
+    assert_eq!(app.raw(&get(&h, "/api/v1/presets/caf%C3%A9/thumbnail.jpg", "")).code(), "not_found");
+}
+
+/// A GET whose head is exactly `size` bytes long, request line and final CRLF included.
+fn head_of(h: &str, size: usize) -> String {
+    let start = format!("GET /api/v1/healthz HTTP/1.1\r\nHost: {h}\r\nConnection: close\r\nX-Pad: ");
+    let end = "\r\n\r\n";
+    let pad = size - start.len() - end.len();
+    format!("{start}{}{end}", "a".repeat(pad))
+}
+
+#[test]
+fn the_request_head_limit_is_64_kib() {
+    let app = spawn_app();
+    let h = app.host();
+    let limit = gaze::api::server::MAX_HEAD_BYTES;
+    assert_eq!(limit, 64 * 1024, "the stated limit (README, docs)");
+    assert_eq!(app.raw(&head_of(&h, limit)).status, 200, "a head of exactly the limit");
+    assert_eq!(app.raw(&head_of(&h, limit - 1000)).status, 200);
+    for size in [limit + 1, limit + 2000, 114 * 1024] {
+        let mut s = std::net::TcpStream::connect(app.addr).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+        // The server may close while the rest of the head is still being sent.
+        let _ = std::io::Write::write_all(&mut s, head_of(&h, size).as_bytes());
+        let r = read_reply(&mut s).unwrap_or_else(|e| panic!("{size}: no reply: {e}"));
+        assert_eq!(r.status, 431, "a head of {size} bytes");
+    }
+}
+
+/// Reads a reply on a keep-alive connection, then whether the server closed it cleanly
+/// (EOF, not a reset) without another request being sent.
+fn reply_then_clean_close(s: &mut std::net::TcpStream) -> (RawReply, bool) {
+    use std::io::Read;
+    let r = read_reply(s).expect("a reply");
+    let mut rest = [0u8; 64];
+    let closed = matches!(s.read(&mut rest), Ok(0));
+    (r, closed)
+}
+
+#[test]
+fn early_answers_say_connection_close_and_close_cleanly() {
+    let mut opts = Options::default();
+    opts.cfg.server.token = Some("s3cret-token".into());
+    let app = spawn_with(opts);
+    let h = app.host();
+    let auth = "Authorization: Bearer s3cret-token\r\n";
+    let json_type = "Content-Type: application/json\r\n";
+    // Keep-alive requests whose bodies are not (all) sent yet: each answer comes before
+    // the body is read.
+    let cases = [
+        ("413", format!("POST /api/v1/look HTTP/1.1\r\nHost: {h}\r\n{auth}{json_type}Content-Length: 100000\r\n\r\n{{\"in")),
+        ("415", format!("POST /api/v1/look HTTP/1.1\r\nHost: {h}\r\n{auth}Content-Type: text/plain\r\nContent-Length: 40\r\n\r\n")),
+        ("401", format!("POST /api/v1/look HTTP/1.1\r\nHost: {h}\r\n{json_type}Content-Length: 40\r\n\r\n{{")),
+        ("404", format!("POST /api/v1/nowhere HTTP/1.1\r\nHost: {h}\r\n{auth}{json_type}Content-Length: 40\r\n\r\n")),
+    ];
+    for (status, req) in cases {
+        let mut s = std::net::TcpStream::connect(app.addr).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+        std::io::Write::write_all(&mut s, req.as_bytes()).unwrap();
+        let (r, closed) = reply_then_clean_close(&mut s);
+        assert_eq!(r.status.to_string(), status, "{req:?}");
+        assert_eq!(r.header("connection"), Some("close"), "{status}: the client is told before it sends again");
+        assert!(closed, "{status}: the connection ends with a clean close");
+    }
+    // A request whose body was read keeps its connection.
+    let mut s = std::net::TcpStream::connect(app.addr).unwrap();
+    s.set_read_timeout(Some(std::time::Duration::from_secs(10))).unwrap();
+    for _ in 0..2 {
+        std::io::Write::write_all(
+            &mut s,
+            format!("POST /api/v1/pb/reset HTTP/1.1\r\nHost: {h}\r\n{auth}{json_type}Content-Length: 2\r\n\r\n{{}}")
+                .as_bytes(),
+        )
+        .unwrap();
+        let r = read_reply(&mut s).unwrap();
+        assert_eq!(r.status, 200);
+        assert_ne!(r.header("connection"), Some("close"));
+    }
+}
+
+#[test]
+fn a_body_that_does_not_arrive_in_time_is_408_and_closed() {
+    let mut opts = Options::default();
+    opts.cfg.server.body_read_timeout_s = 1.0;
+    let app = spawn_with(opts);
+    let h = app.host();
+    // Half a body, then nothing; and a body trickled a byte at a time (each byte well
+    // within any idle timeout, the whole far beyond the deadline).
+    for trickle in [false, true] {
+        let mut s = std::net::TcpStream::connect(app.addr).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_millis(300))).unwrap();
+        std::io::Write::write_all(
+            &mut s,
+            format!("POST /api/v1/look HTTP/1.1\r\nHost: {h}\r\nContent-Type: application/json\r\nContent-Length: 400\r\n\r\n{{\"instruction\":").as_bytes(),
+        )
+        .unwrap();
+        let start = std::time::Instant::now();
+        let mut got = Vec::new();
+        let mut buf = [0u8; 1024];
+        let closed = loop {
+            assert!(start.elapsed() < std::time::Duration::from_secs(20), "still open after 20 s: {got:?}");
+            if trickle && std::io::Write::write_all(&mut s, b" ").is_err() {
+                break true;
+            }
+            match std::io::Read::read(&mut s, &mut buf) {
+                Ok(0) => break true,
+                Ok(n) => got.extend_from_slice(&buf[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => break true,
+                Err(_) => {}
+            }
+        };
+        assert!(closed);
+        let text = String::from_utf8_lossy(&got).to_ascii_lowercase();
+        assert!(text.starts_with("http/1.1 408"), "trickle {trickle}: {text}");
+        assert!(text.contains("connection: close") && text.contains("body_timeout"), "{text}");
+    }
+    assert!(!app.arm_commanded());
 }

@@ -71,6 +71,9 @@ pub struct Gaze {
     pub base: String,
     output: Arc<Mutex<String>>,
     http: ureq::Agent,
+    /// The daemon's token (`GAZE_SERVER__TOKEN`), sent with every read: a token protects
+    /// reads too.
+    token: Option<String>,
 }
 
 fn agent() -> ureq::Agent {
@@ -125,7 +128,8 @@ impl Gaze {
                 panic!("gaze serve did not start:\n{}", output.lock().unwrap());
             }
         };
-        let g = Gaze { child: Some(child), base, output, http: agent() };
+        let token = env.iter().find(|(k, _)| *k == "GAZE_SERVER__TOKEN").map(|(_, v)| v.to_string());
+        let g = Gaze { child: Some(child), base, output, http: agent(), token };
         wait_for("an active model", Duration::from_secs(60), || g.get("/api/v1/models")["active"].is_string());
         g
     }
@@ -140,7 +144,11 @@ impl Gaze {
     }
 
     pub fn get_text(&self, path: &str) -> (u16, String) {
-        let mut r = self.http.get(&format!("{}{path}", self.base)).call().unwrap();
+        let mut req = self.http.get(&format!("{}{path}", self.base));
+        if let Some(t) = &self.token {
+            req = req.header("authorization", format!("Bearer {t}"));
+        }
+        let mut r = req.call().unwrap();
         (r.status().as_u16(), r.body_mut().read_to_string().unwrap_or_default())
     }
 

@@ -217,7 +217,7 @@ pub async fn hook(State(core): State<Arc<Core>>, headers: HeaderMap, body: Bytes
 async fn deliver(core: &Arc<Core>, c: &SlashCommand, r: &Reply) {
     let cfg = &core.cfg.slack;
     let http = Http::new(Duration::from_secs(30), cfg.secrets());
-    let public = core.cfg.server.public_url.as_deref().filter(|_| !core.cfg.server.protect_reads);
+    let public = core.cfg.server.public_url.as_deref().filter(|_| !core.cfg.server.reads_need_token());
     let mut message = json!({ "response_type": "in_channel", "text": r.text });
     match (&r.jpeg, r.look_id, public, &cfg.bot_token) {
         (Some(_), Some(id), Some(base), _) => {
