@@ -63,21 +63,30 @@ fn a_token_a_header_cannot_carry_is_refused_at_start() {
         ("pässwort-geheim", "printable ASCII"),
         ("tokenwith\u{7f}del", "printable ASCII"),
         ("line\nbreak-token", "printable ASCII"),
+        ("short", "at least 8"),
+    ] {
+        std::env::set_var("GAZE_SERVER__TOKEN", token);
+        let err = Config::load(None).map(|_| ()).unwrap_err().to_string();
+        std::env::remove_var("GAZE_SERVER__TOKEN");
+        assert!(err.contains("server.token") && err.contains(says), "{token:?}: {err}");
+    }
+    // The server refuses them as well, for a configuration built in code (or a file: the
+    // environment's values come trimmed, a file's spaces do not).
+    for (token, says) in [
+        ("pässwort-geheim", "printable ASCII"),
         (" leading-space-token", "space"),
         ("trailing-space-token ", "space"),
         ("short", "at least 8"),
     ] {
-        std::env::set_var("GAZE_SERVER__TOKEN", token);
-        let err = Config::load(None).unwrap_err().to_string();
-        assert!(err.contains("server.token") && err.contains(says), "{token:?}: {err}");
-        // And the server refuses it as well, for a configuration built in code.
         let mut cfg = Config::default();
         cfg.server.token = Some(token.into());
-        assert!(gaze::api::checked_bind(&cfg.server).is_err(), "{token:?}");
+        let err = gaze::api::checked_bind(&cfg.server).unwrap_err().to_string();
+        assert!(err.contains("server.token") && err.contains(says), "{token:?}: {err}");
     }
     std::env::set_var("GAZE_SERVER__TOKEN", "inner spaces are fine");
-    assert!(Config::load(None).is_ok());
+    let ok = Config::load(None).map(|c| c.server.token);
     std::env::remove_var("GAZE_SERVER__TOKEN");
+    assert_eq!(ok.unwrap().as_deref(), Some("inner spaces are fine"));
 }
 
 #[test]

@@ -82,7 +82,8 @@ fn auth_says_whether_a_token_is_needed_and_whether_it_is_right() {
     drop(app);
 
     let mut opts = Options::default();
-    opts.cfg.server.token = Some("s3cret".into());
+    // (A token of at least 8 printable characters: the server refuses others at start.)
+    opts.cfg.server.token = Some("s3cret-token".into());
     let app = spawn_with(opts);
     assert_eq!(
         app.get("/api/v1/auth").json(),
@@ -91,10 +92,10 @@ fn auth_says_whether_a_token_is_needed_and_whether_it_is_right() {
     let wrong = app.get_with("/api/v1/auth", &[("authorization", "Bearer nope")]);
     assert_eq!(wrong.status, 401);
     assert_eq!(wrong.code(), "unauthorized");
-    let right = app.get_with("/api/v1/auth", &[("authorization", "Bearer s3cret")]);
+    let right = app.get_with("/api/v1/auth", &[("authorization", "Bearer s3cret-token")]);
     assert_eq!(right.json()["authorized"], true);
-    assert_eq!(app.get("/api/v1/auth?access_token=s3cret").json()["authorized"], true);
-    assert_eq!(app.get("/api/v1/auth?access_token=s3cre").status, 401);
+    assert_eq!(app.get("/api/v1/auth?access_token=s3cret-token").json()["authorized"], true);
+    assert_eq!(app.get("/api/v1/auth?access_token=s3cret-toke").status, 401);
     // The page's files need no token (the page asks for it); the API behind does.
     for path in ["/", "/static/app.js", "/static/api.js", "/static/pbmap.js", "/static/style.css"] {
         assert_eq!(app.get(path).status, 200, "{path}");

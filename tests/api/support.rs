@@ -685,9 +685,12 @@ impl App {
         self.addr.to_string()
     }
 
-    /// The value of one series of `/metrics`, 0 when it is not there yet.
+    /// The value of one series of `/metrics`, 0 when it is not there yet (with the daemon's
+    /// token, if it has one: a token protects reads).
     pub fn metric(&self, series: &str) -> f64 {
-        let t = String::from_utf8(self.get("/api/v1/metrics").body).unwrap();
+        let auth = self.core.cfg.server.token.as_ref().map(|t| format!("Bearer {t}"));
+        let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("authorization", a.as_str())).collect();
+        let t = String::from_utf8(self.get_with("/api/v1/metrics", &headers).body).unwrap();
         t.lines().find_map(|l| l.strip_prefix(series).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
     }
 
