@@ -27,7 +27,7 @@ port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); pr
 models=$(mktemp -d)
 log=${TMPDIR:-/tmp}/gaze-flood.log
 GAZE_MODEL__TRAIN_ON_START=false GAZE_MODEL__DIR="$models" RUST_LOG=${RUST_LOG:-warn} \
-  GAZE_SLACK__SIGNING_SECRET=flood-signing-secret-not-a-real-one \
+  GAZE_SLACK__SIGNING_SECRET=flood-signing-secret-not-a-real-one GAZE_SLACK__ALLOWED_USERS='["U1"]' \
   bash -c 'ulimit -Sn "$1"; shift; exec "$@"' _ "$nofile" "$FLOOD_BIN" serve --bind "127.0.0.1:$port" >"$log" 2>&1 &
 pid=$!
 trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$models"' EXIT
