@@ -321,7 +321,7 @@ fn a_websocket_client_that_answers_nothing_is_dropped() {
     app.wait_until("the silent client to be dropped", Duration::from_secs(10), || {
         app.core.ws_clients.load(Ordering::SeqCst) == 1
     });
-    assert!(matches!(live.read(), Ok(_)), "the reading one is still served");
+    assert!(live.read().is_ok(), "the reading one is still served");
 }
 
 #[test]
