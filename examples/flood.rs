@@ -328,25 +328,7 @@ async fn flood_one(
 
 /// Opens a new connection every 100 ms for `length` and counts what each one got.
 async fn probe_new_connections(addr: SocketAddr, length: Duration) -> BTreeMap<String, u64> {
-    let end = Instant::now() + length;
-    let mut seen = BTreeMap::new();
-    let mut buf = Vec::new();
-    while Instant::now() < end {
-        let outcome = async {
-            let mut s =
-                connect_from(addr, Ipv4Addr::new(127, 0, 3, 1)).await.map_err(|_| "connect failed".to_string())?;
-            let (status, _) =
-                get_state(&mut s, &addr.to_string(), &mut buf).await.map_err(|_| "no reply".to_string())?;
-            Ok::<_, String>(format!("{status}"))
-        };
-        let k = match tokio::time::timeout(Duration::from_secs(5), outcome).await {
-            Ok(Ok(k)) | Ok(Err(k)) => k,
-            Err(_) => "timed out".into(),
-        };
-        *seen.entry(k).or_default() += 1;
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    seen
+    probe(addr, Ipv4Addr::new(127, 0, 3, 1), "/api/v1/state", length).await
 }
 
 /// What became of the slow-body or WebSocket connections.

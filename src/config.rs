@@ -495,7 +495,7 @@ impl Config {
         // Environment values are parsed as TOML-like values (`1234567890` is a number), but a
         // token or a password is a string whatever it looks like, so they are taken verbatim.
         // Only `GAZE_<TABLE>__<KEY>` variables are configuration (every key is in a table);
-        // the others (GAZE_CONFIG, GAZE_URL, GAZE_CLIP_ENDPOINT, GAZE_NO_AMX, …) belong to
+        // the others (GAZE_CONFIG, GAZE_URL, GAZE_CLIP_ENDPOINT, GAZE_NO_AMX, GAZE_SPNPB_BACKEND, …) belong to
         // commands and scripts, and must not fail the load as unknown keys.
         let mut ignored: Vec<&str> = VERBATIM_ENV_KEYS.iter().map(|(v, _)| *v).collect();
         ignored.push(TOKEN_FILE_ENV_KEY);
