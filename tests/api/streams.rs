@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use crate::support::*;
 
 /// Reads `n` JPEG parts of the MJPEG stream over a raw socket, as a browser would.
-fn read_mjpeg_parts(app: &App, n: usize) -> (String, Vec<Vec<u8>>) {
+pub(crate) fn read_mjpeg_parts(app: &App, n: usize) -> (String, Vec<Vec<u8>>) {
     let mut s = TcpStream::connect(app.addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
     write!(s, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();

@@ -273,44 +273,6 @@ fn mean_level(jpeg: &[u8]) -> f64 {
         / (img.width() * img.height()) as f64
 }
 
-/// The first JPEG of the MJPEG stream, read over a raw socket.
-fn first_stream_frame(app: &App) -> Vec<u8> {
-    use std::io::{BufRead, BufReader, Read, Write};
-    let mut s = std::net::TcpStream::connect(app.addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    write!(s, "GET /api/v1/stream.mjpg HTTP/1.1\r\nHost: {}\r\n\r\n", app.addr).unwrap();
-    let mut r = BufReader::new(s);
-    let mut line = String::new();
-    r.read_line(&mut line).unwrap();
-    assert!(line.starts_with("HTTP/1.1 200"), "{line}");
-    loop {
-        line.clear();
-        assert!(r.read_line(&mut line).unwrap() > 0, "the stream ended in its head");
-        if line.trim().is_empty() {
-            break;
-        }
-    }
-    // De-chunk until one whole part (its head and `content-length` bytes) is there.
-    let mut data = Vec::new();
-    loop {
-        line.clear();
-        r.read_line(&mut line).unwrap();
-        let mut chunk = vec![0; usize::from_str_radix(line.trim(), 16).unwrap() + 2];
-        r.read_exact(&mut chunk).unwrap();
-        data.extend_from_slice(&chunk[..chunk.len() - 2]);
-        let text = String::from_utf8_lossy(&data).to_string();
-        let Some(end) = text.find("\r\n\r\n") else { continue };
-        let len: usize = text[..end]
-            .lines()
-            .find_map(|l| l.to_ascii_lowercase().strip_prefix("content-length: ").map(|v| v.trim().parse().unwrap()))
-            .expect("a part's length");
-        // The head is ASCII: its byte length is its text length.
-        if data.len() >= end + 4 + len {
-            return data[end + 4..end + 4 + len].to_vec();
-        }
-    }
-}
-
 /// Covering the camera never depends on the disk: with `privacy.json`'s path blocked (a
 /// directory in its place) privacy mode goes on anyway — 200 with `on: true` and a
 /// warning, a `privacy_store_failed` event, `GET /privacy` on, the snapshot and the stream
@@ -351,7 +313,7 @@ fn privacy_goes_on_with_its_file_blocked_and_withholds_the_frames_stored_before(
     let snapshot = app.get("/api/v1/snapshot.jpg");
     assert_eq!(snapshot.status, 200);
     assert!(mean_level(&snapshot.body) < 50.0, "the snapshot is the privacy frame");
-    assert!(mean_level(&first_stream_frame(&app)) < 50.0, "the stream shows the privacy frame");
+    assert!(mean_level(&crate::streams::read_mjpeg_parts(&app, 1).1[0]) < 50.0, "the stream shows the privacy frame");
     let r = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
     assert_eq!((r.status, r.code().as_str()), (423, "privacy_mode"));
     for path in [gallery.as_str(), thumbnail] {
