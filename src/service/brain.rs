@@ -352,6 +352,11 @@ pub struct GateFigures {
     /// The candidate's trained p_k that explains the newest live trial's held-out part
     /// best: the room as it is now, where p goes when the candidate is promoted.
     pub room_now: Option<String>,
+    /// Standard error of the live ranking error's gain (active − candidate), from the
+    /// held-out live samples' paired differences; `None` when it could not be measured
+    /// (cards written before it was).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_gain_se: Option<f64>,
 }
 
 /// A candidate trained and measured; its checkpoint waits beside the models until it is

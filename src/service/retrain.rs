@@ -89,6 +89,10 @@ pub struct RetrainConfig {
     /// How much lower the candidate's held-out live ranking error must be (`spnpb::gate`;
     /// 0 best, 0.5 chance). Default 0.05.
     pub margin: f64,
+    /// How many standard errors of the paired difference (active − candidate, over the
+    /// held-out live samples ranked) the gain must also reach. Default 2: with the few
+    /// dozen samples a room yields, a gain over the margin alone happens by chance.
+    pub significance: f64,
     /// How much higher its recorded trials' held-out ranking error may be. Default 0.03.
     pub tolerance: f64,
     /// Share of its skill on the recorded trials (0.5 − ranking error) it must show on the
@@ -116,6 +120,7 @@ impl Default for RetrainConfig {
             min_trial_samples: 40,
             min_holdout: 30,
             margin: 0.05,
+            significance: 2.0,
             tolerance: 0.03,
             skill_ratio: 0.5,
             keep_versions: 5,
@@ -139,6 +144,7 @@ impl RetrainConfig {
         share("explore_s", self.explore_s, 0.0, 3600.0)?;
         share("holdout_fraction", self.holdout_fraction, 0.05, 0.5)?;
         share("margin", self.margin, 0.0, 0.5)?;
+        share("significance", self.significance, 0.0, 10.0)?;
         share("tolerance", self.tolerance, 0.0, 0.5)?;
         share("skill_ratio", self.skill_ratio, 0.0, 1.0)?;
         if !(1..=1_000_000).contains(&self.min_new_samples) {
@@ -189,12 +195,23 @@ pub fn decide(f: &GateFigures, cfg: &RetrainConfig) -> (bool, Vec<String>) {
         lc.samples >= cfg.min_holdout,
         format!("{} held-out live samples (at least {} needed)", lc.samples, cfg.min_holdout),
     );
+    // The gain must clear the margin and stand out of the held-out samples' noise: a few
+    // dozen ranked samples give a gain of 0.05 by chance alone in an unchanged room.
+    let gain = la.rank_error - lc.rank_error;
+    let noise = f.live_gain_se.map(|se| cfg.significance * se);
     check(
-        lc.rank_error <= la.rank_error - cfg.margin,
-        format!(
-            "held-out live ranking error {:.3} against the active model's {:.3} (at least {:.2} lower needed)",
-            lc.rank_error, la.rank_error, cfg.margin
-        ),
+        gain >= cfg.margin && noise.is_none_or(|n| gain >= n),
+        match noise {
+            Some(n) => format!(
+                "held-out live ranking error {:.3} against the active model's {:.3} (at least {:.2} lower needed, \
+                 and {:.1} standard errors of the paired difference: {:.3})",
+                lc.rank_error, la.rank_error, cfg.margin, cfg.significance, n
+            ),
+            None => format!(
+                "held-out live ranking error {:.3} against the active model's {:.3} (at least {:.2} lower needed)",
+                lc.rank_error, la.rank_error, cfg.margin
+            ),
+        },
     );
     check(
         ra.samples == 0 || rc.rank_error <= ra.rank_error + cfg.tolerance,
@@ -599,6 +616,7 @@ mod tests {
             live_trials: vec!["live-1".into()],
             live_trained: 4 * n,
             room_now: Some("live-1".into()),
+            live_gain_se: None,
         }
     }
 
@@ -621,6 +639,14 @@ mod tests {
         // Too few held-out samples.
         let (ok, why) = decide(&figures(0.40, 0.20, 0.15, 0.15, 10), &cfg);
         assert!(!ok && why[0].starts_with('✗'), "{why:?}");
+        // A gain over the margin that the held-out samples' noise explains: rejected (the
+        // unchanged room of a CI run: 0.252 → 0.199 on 15 ranked samples).
+        let noisy = GateFigures { live_gain_se: Some(0.045), ..figures(0.252, 0.199, 0.28, 0.27, 45) };
+        let (ok, why) = decide(&noisy, &cfg);
+        assert!(!ok && why[1].starts_with('✗') && why[1].contains("standard errors"), "{why:?}");
+        let clear = GateFigures { live_gain_se: Some(0.03), ..figures(0.367, 0.158, 0.27, 0.21, 155) };
+        let (ok, why) = decide(&clear, &cfg);
+        assert!(ok, "{why:?}");
         // NaN figures (nothing measured) never promote.
         let (ok, _) = decide(&figures(f64::NAN, f64::NAN, 0.15, 0.15, 40), &cfg);
         assert!(!ok);

@@ -419,7 +419,7 @@ fn gate_figures(
     held: &[(String, Vec<store::Sample>)],
     val_fraction: f64,
 ) -> Result<GateFigures, SpnpbError> {
-    use spnpb::gate::{best_errors, trained_ps, Errors};
+    use spnpb::gate::{best_errors, paired_gain, trained_ps, Errors};
     let mut current_ps = trained_ps(current);
     current_ps.push(("online".into(), online_p.to_vec()));
     let candidate_ps = trained_ps(candidate);
@@ -449,8 +449,10 @@ fn gate_figures(
         ra.add(best_errors(current, h, &own(current, &t.name, &current_trained))?.1);
         rc.add(best_errors(candidate, h, &own(candidate, &t.name, &candidate_ps))?.1);
     }
+    let live_gain_se = paired_gain(&la, &lc).map(|(_, se)| se);
     Ok(GateFigures {
         active: current_name.to_string(),
+        live_gain_se,
         live_active: HeldOutFit::of(&la),
         live_candidate: HeldOutFit::of(&lc),
         recorded_active: HeldOutFit::of(&ra),

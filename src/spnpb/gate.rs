@@ -20,7 +20,7 @@ use super::{Spnpb, SpnpbError};
 use crate::store::Sample;
 
 /// Squared errors of the predicted mean v̂ over a set of samples.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Errors {
     /// Σ over samples and dimensions of (v − v̂)².
     pub sse: f64,
@@ -30,6 +30,9 @@ pub struct Errors {
     /// Σ over ranked samples of their ranking error, and how many were ranked.
     pub rank_sum: f64,
     pub ranked: usize,
+    /// Each ranked sample's ranking error, in an order fixed by the views seen alone, so
+    /// two models' errors on one set pair up sample by sample ([`paired_gain`]).
+    pub ranks: Vec<f64>,
 }
 
 impl Errors {
@@ -67,6 +70,7 @@ impl Errors {
         self.n += o.n;
         self.rank_sum += o.rank_sum;
         self.ranked += o.ranked;
+        self.ranks.extend(o.ranks);
     }
 }
 
@@ -96,9 +100,9 @@ pub fn errors_at(model: &Spnpb, samples: &[Sample], p: &[f32]) -> Result<Errors,
         }
     }
     let seen: Vec<&[f32]> = samples.iter().map(|s| s.v.as_slice()).collect();
-    let (sum, n) = ranking(&predicted, &seen);
-    e.rank_sum = sum;
-    e.ranked = n;
+    e.ranks = ranking_each(&predicted, &seen);
+    e.rank_sum = e.ranks.iter().sum();
+    e.ranked = e.ranks.len();
     Ok(e)
 }
 
@@ -108,9 +112,29 @@ const MAX_RANKED: usize = 400;
 /// The ranking errors of predictions `pred` against the views `seen` (see the module
 /// docs): their sum and how many samples were ranked (none below 3 samples).
 pub fn ranking(pred: &[Vec<f32>], seen: &[&[f32]]) -> (f64, usize) {
+    let each = ranking_each(pred, seen);
+    (each.iter().sum(), each.len())
+}
+
+/// How much lower `candidate`'s ranking error is than `active`'s on the same samples, and
+/// the standard error of that gain from the samples' paired differences: `(gain, se)`.
+/// `None` when the two were not ranked on one set (different lengths) or on fewer than 2.
+pub fn paired_gain(active: &Errors, candidate: &Errors) -> Option<(f64, f64)> {
+    let n = active.ranks.len();
+    if n < 2 || candidate.ranks.len() != n {
+        return None;
+    }
+    let d: Vec<f64> = active.ranks.iter().zip(&candidate.ranks).map(|(a, c)| a - c).collect();
+    let mean = d.iter().sum::<f64>() / n as f64;
+    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    Some((mean, (var / n as f64).sqrt()))
+}
+
+/// Each ranked sample's ranking error (see [`ranking`]), the most distinctive view first.
+pub fn ranking_each(pred: &[Vec<f32>], seen: &[&[f32]]) -> Vec<f64> {
     let n = pred.len().min(seen.len());
     if n < 3 {
-        return (0.0, 0);
+        return vec![];
     }
     let pick: Vec<usize> =
         if n > MAX_RANKED { (0..MAX_RANKED).map(|k| k * n / MAX_RANKED).collect() } else { (0..n).collect() };
@@ -129,7 +153,7 @@ pub fn ranking(pred: &[Vec<f32>], seen: &[&[f32]]) -> (f64, usize) {
         (0..m).map(|i| (s[i].iter().zip(&mean).map(|(x, y)| (x - y).powi(2)).sum::<f32>(), i)).collect();
     by_distance.sort_by(|a, b| b.0.total_cmp(&a.0));
     let ranked: Vec<usize> = by_distance.iter().take((m / 3).max(3)).map(|x| x.1).collect();
-    let mut sum = 0.0;
+    let mut each = Vec::with_capacity(ranked.len());
     for &i in &ranked {
         let own = dot(&p[i], &s[i]);
         // Ties count half: a model that predicts one view everywhere ranks at chance.
@@ -144,9 +168,9 @@ pub fn ranking(pred: &[Vec<f32>], seen: &[&[f32]]) -> (f64, usize) {
                 0.0
             };
         }
-        sum += better / (m - 1) as f64;
+        each.push(better / (m - 1) as f64);
     }
-    (sum, ranked.len())
+    each
 }
 
 /// The lowest errors over the PB values `ps` (name, p): which one, and its errors. A model
@@ -198,11 +222,25 @@ mod tests {
     }
 
     #[test]
+    fn the_paired_gain_and_its_standard_error() {
+        let a = Errors { ranks: vec![0.4, 0.3, 0.5, 0.2], ..Default::default() };
+        let c = Errors { ranks: vec![0.3, 0.2, 0.4, 0.1], ..Default::default() };
+        let (g, se) = paired_gain(&a, &c).unwrap();
+        assert!((g - 0.1).abs() < 1e-12 && se < 1e-12, "the same gain everywhere: {g} ± {se}");
+        let c = Errors { ranks: vec![0.1, 0.3, 0.5, 0.1], ..Default::default() };
+        let (g, se) = paired_gain(&a, &c).unwrap();
+        // Differences 0.3, 0, 0, 0.1: mean 0.1, SD 0.1414, SE 0.0707.
+        assert!((g - 0.1).abs() < 1e-12 && (se - 0.070_710_678).abs() < 1e-6, "{g} ± {se}");
+        assert_eq!(paired_gain(&a, &Errors { ranks: vec![0.1], ..Default::default() }), None, "not one set");
+        assert_eq!(paired_gain(&Errors::default(), &Errors::default()), None);
+    }
+
+    #[test]
     fn errors_add_up_and_explained_is_one_minus_the_ratio() {
         let mut a = Errors { sse: 1.0, sst: 4.0, n: 2, ..Default::default() };
         assert_eq!(a.mse(), 0.5);
         assert_eq!(a.explained(), 0.75);
-        a.add(Errors { sse: 3.0, sst: 4.0, n: 2, rank_sum: 1.0, ranked: 4 });
+        a.add(Errors { sse: 3.0, sst: 4.0, n: 2, rank_sum: 1.0, ranked: 4, ranks: vec![0.25; 4] });
         assert_eq!(a.rank_error(), 0.25);
         assert_eq!(a.mse(), 1.0);
         assert_eq!(a.explained(), 0.5);
