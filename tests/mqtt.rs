@@ -152,7 +152,8 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     assert_eq!(s, 200, "{b}");
     ha.wait("privacy off in the state", mark, "gaze/gaze/state", LONG, |m| m.json()["privacy"] == false);
 
-    // Malformed commands: an error event each, no move, no look, no crash.
+    // Malformed commands: an error event each (a refused instruction: `operation.refused`,
+    // as every interface's refusal is), no move, no look, no crash.
     std::thread::sleep(Duration::from_millis(300));
     let before = g.get("/api/v1/state")["arm"]["commanded"].clone();
     let looks_before = g.get("/api/v1/looks")["total"].clone();
@@ -168,16 +169,24 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     for (topic, payload) in bad {
         ha.publish(topic, payload, false);
     }
-    wait_for("six error events", LONG, || {
-        ha.since(mark, "gaze/gaze/event").iter().filter(|m| m.json()["event"] == "error").count() >= 6
-    });
+    let refusal = |m: &Message| m.json()["event"] == "error" || m.json()["event"] == "operation.refused";
+    wait_for("six error events", LONG, || ha.since(mark, "gaze/gaze/event").iter().filter(|m| refusal(m)).count() >= 6);
     let errors: Vec<Value> = ha.since(mark, "gaze/gaze/event").iter().map(Message::json).collect();
     let codes: Vec<&str> = errors.iter().filter_map(|e| e["data"]["code"].as_str()).collect();
     eprintln!("error events: {codes:?}");
     for code in ["malformed_payload", "unknown_topic", "unknown_concept"] {
         assert!(codes.contains(&code), "no {code} in {errors:?}");
     }
-    assert!(errors.iter().all(|e| e["event"] == "error"), "something else happened: {errors:?}");
+    assert!(
+        errors.iter().all(|e| e["event"] == "error" || e["event"] == "operation.refused"),
+        "something else happened: {errors:?}"
+    );
+    let refused = errors.iter().find(|e| e["event"] == "operation.refused").expect("the unicorn's refusal");
+    assert_eq!(
+        (&refused["data"]["operation"], &refused["data"]["via"], &refused["data"]["code"]),
+        (&json!("look"), &json!("mqtt"), &json!("unknown_concept")),
+        "{refused}"
+    );
     assert_eq!(g.get("/api/v1/state")["arm"]["commanded"], before);
     assert_eq!(g.get("/api/v1/looks")["total"], looks_before);
     assert_eq!(g.get("/api/v1/healthz")["status"], "ok");

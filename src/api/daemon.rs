@@ -44,11 +44,7 @@ impl Daemon {
         let service = Service::start(cfg, parts);
         let core = service.core();
         let _ = core.public_base.set(public_base(&core.cfg.server, addr));
-        let mqtt = core
-            .cfg
-            .mqtt
-            .enabled()
-            .then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), super::router(core.clone()))));
+        let mqtt = core.cfg.mqtt.enabled().then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone())));
         let chat = crate::integrations::chat::spawn(&core);
         tokio::spawn(async move {
             if let Err(e) = crate::service::bootstrap::ensure_model(core).await {

@@ -76,9 +76,13 @@ impl IntoResponse for ApiError {
 impl From<ServiceError> for ApiError {
     fn from(e: ServiceError) -> ApiError {
         let status = match &e {
-            ServiceError::Invalid(_) | ServiceError::Limit(_) | ServiceError::UnknownConcept(_) => {
-                StatusCode::UNPROCESSABLE_ENTITY
-            }
+            ServiceError::Invalid(_)
+            | ServiceError::InvalidInstruction(_)
+            | ServiceError::InvalidName(_)
+            | ServiceError::InvalidField(_)
+            | ServiceError::OutOfRange(_)
+            | ServiceError::Limit(_)
+            | ServiceError::UnknownConcept(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ServiceError::NotFound(_) => StatusCode::NOT_FOUND,
             ServiceError::Busy(_) | ServiceError::Conflict(_) => StatusCode::CONFLICT,
             ServiceError::TooMany(_) => StatusCode::TOO_MANY_REQUESTS,

@@ -8,16 +8,15 @@ use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use tokio::sync::oneshot;
 
 use super::error::{ApiError, AppJson, ErrorBody, OptionalJson};
 use super::types::*;
 use crate::arm::ArmStatus;
 use crate::camera::CameraStatus;
-use crate::service::brain::{PbReset, TrainRequest, TrialSpec};
-use crate::service::events::Event;
+use crate::service::brain::TrainRequest;
 use crate::service::jobs::{Job, JobKind};
-use crate::service::motion::{LookResult, MotionJob, PoseResult};
+use crate::service::motion::{LookResult, PoseResult};
+use crate::service::ops::{self, Pending, Via, Waited};
 use crate::service::{Core, ServiceError};
 
 type S = State<Arc<Core>>;
@@ -26,38 +25,22 @@ fn device(online: bool, detail: Option<String>) -> DeviceStatus {
     DeviceStatus { online, detail }
 }
 
-fn arm_ready(core: &Core) -> Result<(), ApiError> {
-    match core.arm.snapshot().status {
-        ArmStatus::Online => Ok(()),
-        ArmStatus::Offline(d) => Err(ServiceError::ArmOffline(d).into()),
-    }
-}
-
-fn camera_ready(core: &Core) -> Result<(), ApiError> {
-    match core.camera.status().0 {
-        CameraStatus::Online => Ok(()),
-        CameraStatus::Offline(d) => Err(ServiceError::CameraOffline(d).into()),
-    }
-}
-
 /// How long a waiting request waits before it hands the client a job to follow instead
 /// (a little under the request timeout, so the client gets an answer, not a timeout).
 fn wait_budget(core: &Core) -> Duration {
     Duration::from_secs_f64((core.cfg.server.request_timeout_s - 1.0).max(0.5))
 }
 
-async fn wait_or_accept<T: serde::Serialize>(
-    core: &Core,
-    id: u64,
-    kind: JobKind,
-    position: usize,
-    rx: oneshot::Receiver<Result<T, ServiceError>>,
-) -> Result<Response, ApiError> {
-    match tokio::time::timeout(wait_budget(core), rx).await {
-        Ok(Ok(Ok(r))) => Ok(Json(r).into_response()),
-        Ok(Ok(Err(e))) => Err(e.into()),
-        Ok(Err(_)) => Err(ServiceError::ShuttingDown.into()),
-        Err(_) => Ok((
+/// A queued motion's reply: at once with its job (`wait` false), or its result when it
+/// ends within the wait budget, else its job to follow.
+async fn answer<T: serde::Serialize>(core: &Core, pending: Pending<T>, wait: bool) -> Result<Response, ApiError> {
+    let (id, kind, position) = (pending.id, pending.kind, pending.position);
+    if !wait {
+        return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, kind, Some(position), "queued"))).into_response());
+    }
+    match pending.wait(Some(wait_budget(core))).await? {
+        Waited::Done(r) => Ok(Json(r).into_response()),
+        Waited::Running { id, kind, position } => Ok((
             StatusCode::ACCEPTED,
             Json(JobAccepted::new(id, kind, Some(position), "still running; follow the job at status_url")),
         )
@@ -82,23 +65,16 @@ async fn wait_or_accept<T: serde::Serialize>(
         (status = 503, description = "Arm or camera offline", body = ErrorBody),
     ))]
 pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<Response, ApiError> {
-    use crate::service::motion::{submit_instruction, Submitted, SubmittedLook};
-    let instruction = check_instruction(&req.instruction, core.cfg.service.max_instruction_chars)?;
-    let SubmittedLook { id, position, result: rx } =
-        match submit_instruction(&core, instruction, req.inline_jpeg).await? {
-            Submitted::Look(s) => s,
-            Submitted::Saved { preset, replaced } => return Ok(saved(preset, replaced)),
-            Submitted::Watching(watch) => {
-                let started = WatchStarted { resolved_as: "watch".into(), watch };
-                return Ok((StatusCode::CREATED, Json(started)).into_response());
-            }
-        };
-    if !req.wait {
-        return Ok(
-            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
-        );
-    }
-    wait_or_accept(&core, id, JobKind::Look, position, rx).await
+    use crate::service::ops::{instruct, Instructed};
+    let pending = match instruct(&core, Via::Http, &req.instruction, req.inline_jpeg).await? {
+        Instructed::Look(p) => p,
+        Instructed::Saved { preset, replaced } => return Ok(saved(preset, replaced)),
+        Instructed::Watching(watch) => {
+            let started = WatchStarted { resolved_as: "watch".into(), watch };
+            return Ok((StatusCode::CREATED, Json(started)).into_response());
+        }
+    };
+    answer(&core, pending, req.wait).await
 }
 
 /// Moves the arm to joint angles.
@@ -115,22 +91,8 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
 pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<Response, ApiError> {
-    core.arm.limits().check(&req.joints).map_err(ServiceError::from)?;
-    arm_ready(&core)?;
-    core.views.touch_direct();
-    let id = core.jobs.create(JobKind::Pose, format!("pose {:?}", req.joints));
-    let (tx, rx) = oneshot::channel();
-    let submitted = tokio::time::Instant::now();
-    let position = core
-        .motion
-        .submit(|position| MotionJob::Pose { id, u: req.joints, submitted, position, reply: Some(tx) })
-        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
-    if !req.wait {
-        return Ok(
-            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Pose, Some(position), "queued"))).into_response()
-        );
-    }
-    wait_or_accept(&core, id, JobKind::Pose, position, rx).await
+    let pending = ops::pose(&core, Via::Http, req.joints)?;
+    answer(&core, pending, req.wait).await
 }
 
 /// Moves at random for a while; the samples feed the PB updater.
@@ -144,17 +106,7 @@ pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
 pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> Result<Response, ApiError> {
-    check_seconds(req.seconds, core.cfg.service.max_explore_s)?;
-    arm_ready(&core)?;
-    let id = core.jobs.create(JobKind::Explore, format!("explore for {} s", req.seconds));
-    core.motion
-        .submit_long(
-            id,
-            JobKind::Explore,
-            req.seconds,
-            MotionJob::Explore { id, seconds: req.seconds, trial: None, max_targets: None },
-        )
-        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    let id = ops::explore(&core, Via::Http, req.seconds)?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Explore, None, "exploring"))).into_response())
 }
 
@@ -165,10 +117,8 @@ pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> R
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
 pub async fn stop(State(core): S) -> Result<Json<StopResponse>, ApiError> {
-    let ended = core.motion.cancel_long();
-    core.arm.stop().await.map_err(ServiceError::from)?;
-    core.events.send(Event::MotionStopped);
-    Ok(Json(StopResponse { ended_exploration: ended }))
+    let s = ops::stop(&core, Via::Http).await?;
+    Ok(Json(StopResponse { ended_exploration: s.ended_exploration }))
 }
 
 /// Joints, arm and camera status, current p, buffer fill, model name.
@@ -239,9 +189,7 @@ fn jpeg(bytes: axum::body::Bytes) -> Response {
         (status = 503, description = "No frame: camera offline", body = ErrorBody),
     ))]
 pub async fn snapshot(State(core): S) -> Result<Response, ApiError> {
-    camera_ready(&core)?;
-    let shot = core.camera.latest().ok_or_else(|| ServiceError::CameraOffline("no frame yet".into()))?;
-    Ok(jpeg(shot.jpeg.clone()))
+    Ok(jpeg(ops::camera_frame(&core)?))
 }
 
 /// The frame a look took after the arm settled.
@@ -336,12 +284,7 @@ pub async fn pb_reset(
     State(core): S,
     OptionalJson(req): OptionalJson<PbResetRequest>,
 ) -> Result<Json<PbResetResponse>, ApiError> {
-    let to = match req.trial {
-        Some(t) => PbReset::Trial(t),
-        None => PbReset::Zero,
-    };
-    let p = core.brain.call(move |b| b.reset_pb(&to)).await.map_err(ServiceError::from)?.map_err(ServiceError::from)?;
-    core.events.send(Event::PbReset { p: p.clone() });
+    let p = ops::reset_pb(&core, Via::Http, req.trial).await?;
     Ok(Json(PbResetResponse { p }))
 }
 
@@ -362,24 +305,7 @@ pub async fn pb(State(core): S) -> Json<PbResponse> {
         (status = 503, description = "Arm or camera offline", body = ErrorBody),
     ))]
 pub async fn start_trial(State(core): S, AppJson(req): AppJson<TrialRequest>) -> Result<Response, ApiError> {
-    check_name("trial", &req.name)?;
-    check_labels(&req.labels)?;
-    check_seconds(req.seconds, core.cfg.service.max_explore_s)?;
-    arm_ready(&core)?;
-    camera_ready(&core)?;
-    if core.brain.view().trials.iter().any(|t| t.name == req.name) {
-        return Err(ServiceError::Brain(crate::service::brain::BrainError::TrialExists(req.name)).into());
-    }
-    let id = core.jobs.create(JobKind::Trial, format!("trial {}", req.name));
-    let spec = TrialSpec { name: req.name, labels: req.labels, seconds: req.seconds, hz: core.cfg.service.collect_hz };
-    core.motion
-        .submit_long(
-            id,
-            JobKind::Trial,
-            req.seconds,
-            MotionJob::Explore { id, seconds: req.seconds, trial: Some(spec), max_targets: None },
-        )
-        .inspect_err(|e| core.jobs.failed(id, e.code(), e.to_string()))?;
+    let id = ops::record_trial(&core, Via::Http, req.name, req.labels, req.seconds)?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Trial, None, "recording"))).into_response())
 }
 
@@ -399,38 +325,8 @@ pub async fn trials(State(core): S) -> Json<TrialsResponse> {
         (status = 422, description = "Invalid name or epochs", body = ErrorBody),
     ))]
 pub async fn train(State(core): S, AppJson(req): AppJson<TrainBody>) -> Result<Response, ApiError> {
-    check_name("model", &req.name)?;
-    for t in &req.trials {
-        check_name("trial", t)?;
-    }
-    if req.trials.len() > 10_000 {
-        return Err(ApiError::invalid("invalid_field", "at most 10000 trials per training run"));
-    }
-    if req.epochs.is_some_and(|e| !(1..=100_000).contains(&e)) {
-        return Err(ApiError::invalid("out_of_range", "epochs must be within 1–100000"));
-    }
-    let view = core.brain.view();
-    let known: Vec<&str> = view.trials.iter().filter(|t| !t.recording).map(|t| t.name.as_str()).collect();
-    if let Some(missing) = req.trials.iter().find(|t| !known.contains(&t.as_str())) {
-        return Err(ServiceError::Brain(crate::service::brain::BrainError::UnknownTrial {
-            name: missing.clone(),
-            known: if known.is_empty() {
-                "none (record one with POST /api/v1/trials)".into()
-            } else {
-                known.join(", ")
-            },
-        })
-        .into());
-    }
-    if known.is_empty() {
-        return Err(ServiceError::Brain(crate::service::brain::BrainError::NoTrial).into());
-    }
-    if core.brain.is_training() {
-        return Err(ServiceError::Busy("a model is being trained already; wait for its job to finish".into()).into());
-    }
-    let id = crate::service::training::create_job(&core, format!("train {}", req.name));
     let request = TrainRequest { name: req.name, trials: req.trials, epochs: req.epochs };
-    crate::service::training::spawn(core.clone(), id, request);
+    let id = ops::train(&core, Via::Http, request)?;
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Train, None, "training"))).into_response())
 }
 
@@ -502,8 +398,7 @@ pub async fn models(State(core): S) -> Json<ModelsResponse> {
         (status = 409, description = "Training", body = ErrorBody),
     ))]
 pub async fn activate(State(core): S, Path(name): Path<String>) -> Result<Json<ActivateResponse>, ApiError> {
-    check_name("model", &name).map_err(|e| ApiError::not_found(e.message))?;
-    crate::service::models::activate(&core, &name, "asked (POST /models/{name}/activate)").await?;
+    ops::activate(&core, Via::Http, &name, "asked (POST /models/{name}/activate)").await?;
     Ok(Json(ActivateResponse { model: name }))
 }
 
@@ -515,12 +410,7 @@ pub async fn activate(State(core): S, Path(name): Path<String>) -> Result<Json<A
         (status = 409, description = "Training", body = ErrorBody),
     ))]
 pub async fn rollback(State(core): S) -> Result<Json<ActivateResponse>, ApiError> {
-    let v = core.brain.view();
-    let name =
-        crate::service::models::previous(&core.cfg.model.dir, v.model.as_deref(), &v.models).ok_or_else(|| {
-            ApiError::not_found("there is no earlier model to go back to (GET /api/v1/models lists the activations)")
-        })?;
-    crate::service::models::activate(&core, &name, "rollback (POST /models/rollback)").await?;
+    let name = ops::rollback(&core, Via::Http, "rollback (POST /models/rollback)").await?;
     Ok(Json(ActivateResponse { model: name }))
 }
 
@@ -533,7 +423,7 @@ pub async fn rollback(State(core): S) -> Result<Json<ActivateResponse>, ApiError
         (status = 409, description = "A training runs already", body = ErrorBody),
     ))]
 pub async fn retrain(State(core): S) -> Result<Response, ApiError> {
-    let id = crate::service::retrain::start(&core, "asked (POST /models/retrain)".into())?;
+    let id = ops::retrain(&core, Via::Http, "asked (POST /models/retrain)")?;
     Ok((StatusCode::ACCEPTED, Json(RetrainAccepted { job: id })).into_response())
 }
 
@@ -644,7 +534,7 @@ pub async fn presets(State(core): S) -> Json<PresetsResponse> {
         (status = 503, description = "Arm or camera offline", body = ErrorBody),
     ))]
 pub async fn save_preset(State(core): S, AppJson(req): AppJson<PresetRequest>) -> Result<Response, ApiError> {
-    let (preset, replaced) = crate::service::motion::save_preset(&core, &req.name).await?;
+    let (preset, replaced) = ops::save_preset(&core, Via::Http, &req.name).await?;
     Ok(saved(preset, replaced))
 }
 
@@ -666,19 +556,8 @@ pub async fn go_preset(
     Path(name): Path<String>,
     OptionalJson(req): OptionalJson<PresetGo>,
 ) -> Result<Response, ApiError> {
-    use crate::service::motion::{submit_view, SubmittedLook, ViewTarget};
-    core.privacy.refuse()?;
-    core.views.touch_direct();
-    let p = core.presets.get(&name)?;
-    let instruction = format!("look at {}", p.name);
-    let SubmittedLook { id, position, result: rx } =
-        submit_view(&core, instruction, ViewTarget::Preset(p.name), req.inline_jpeg)?;
-    if req.wait == Some(false) {
-        return Ok(
-            (StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Look, Some(position), "queued"))).into_response()
-        );
-    }
-    wait_or_accept(&core, id, JobKind::Look, position, rx).await
+    let pending = ops::go_preset(&core, Via::Http, &name, req.inline_jpeg)?;
+    answer(&core, pending, req.wait != Some(false)).await
 }
 
 /// Renames a preset.
@@ -696,12 +575,7 @@ pub async fn rename_preset(
     Path(name): Path<String>,
     AppJson(req): AppJson<PresetRename>,
 ) -> Result<Json<crate::service::views::Preset>, ApiError> {
-    let to =
-        crate::service::instruction::check_preset_name(&req.name).map_err(|e| ServiceError::Invalid(e.to_string()))?;
-    let old = core.presets.get(&name)?;
-    let p = core.presets.rename(&name, &to)?;
-    core.events.send(Event::PresetRenamed { from: old.name, to: p.name.clone() });
-    Ok(Json(p))
+    Ok(Json(ops::rename_preset(&core, Via::Http, &name, &req.name)?))
 }
 
 /// Deletes a preset.
@@ -715,9 +589,7 @@ pub async fn delete_preset(
     State(core): S,
     Path(name): Path<String>,
 ) -> Result<Json<crate::service::views::Preset>, ApiError> {
-    let p = core.presets.delete(&name)?;
-    core.events.send(Event::PresetDeleted { name: p.name.clone() });
-    Ok(Json(p))
+    Ok(Json(ops::delete_preset(&core, Via::Http, &name)?))
 }
 
 /// The view a preset was saved with.
@@ -750,7 +622,7 @@ pub async fn set_privacy(
     State(core): S,
     AppJson(req): AppJson<PrivacyRequest>,
 ) -> Result<Json<crate::service::views::PrivacyReply>, ApiError> {
-    Ok(Json(crate::service::views::switch_privacy(&core, req.on).await?))
+    Ok(Json(ops::set_privacy(&core, Via::Http, req.on).await?))
 }
 
 /// The watches ("tell me when …"), active and recently ended.
@@ -774,7 +646,7 @@ pub async fn add_watch(
     State(core): S,
     AppJson(spec): AppJson<crate::service::watches::WatchSpec>,
 ) -> Result<Response, ApiError> {
-    let w = crate::service::watches::start(&core, spec)?;
+    let w = ops::add_watch(&core, Via::Http, spec)?;
     Ok((StatusCode::CREATED, Json(w)).into_response())
 }
 
@@ -794,9 +666,7 @@ pub async fn cancel_watch(
     Path(id): Path<String>,
 ) -> Result<Json<crate::service::watches::Watch>, ApiError> {
     let id = watch_id(&id)?;
-    let w = core.watches.cancel(id)?;
-    core.events.send(Event::WatchEnded { id, reason: "cancelled".into() });
-    Ok(Json(w))
+    Ok(Json(ops::cancel_watch(&core, Via::Http, id)?))
 }
 
 /// The frame of a watch's last firing.
@@ -836,7 +706,7 @@ pub async fn add_patrol(
     State(core): S,
     AppJson(spec): AppJson<crate::service::patrols::PatrolSpec>,
 ) -> Result<Response, ApiError> {
-    let p = crate::service::patrols::create(&core, spec)?;
+    let p = ops::add_patrol(&core, Via::Http, spec)?;
     Ok((StatusCode::CREATED, Json(p)).into_response())
 }
 
@@ -866,9 +736,7 @@ pub async fn delete_patrol(
     State(core): S,
     Path(name): Path<String>,
 ) -> Result<Json<crate::service::patrols::Patrol>, ApiError> {
-    let p = core.patrols.delete(&name)?;
-    core.events.send(Event::PatrolDeleted { name: p.spec.name.clone() });
-    Ok(Json(p))
+    Ok(Json(ops::delete_patrol(&core, Via::Http, &name)?))
 }
 
 /// Runs a patrol now (after the one running, if any).
@@ -881,8 +749,7 @@ pub async fn delete_patrol(
         (status = 423, description = "Privacy mode is on", body = ErrorBody),
     ))]
 pub async fn run_patrol(State(core): S, Path(name): Path<String>) -> Result<Response, ApiError> {
-    core.privacy.refuse()?;
-    let p = core.patrols.request_run(&name)?;
+    let p = ops::run_patrol(&core, Via::Http, &name)?;
     Ok((StatusCode::ACCEPTED, Json(p)).into_response())
 }
 
@@ -947,9 +814,5 @@ pub async fn set_live(
     State(core): S,
     AppJson(req): AppJson<LiveRequest>,
 ) -> Result<Json<crate::service::live::LiveStatus>, ApiError> {
-    if core.live.set_keep(req.keep)? {
-        tracing::info!("live data: keeping {}", if req.keep { "on" } else { "off" });
-        core.events.send(Event::LiveKeeping { keep: req.keep });
-    }
-    Ok(Json(core.live.status()))
+    Ok(Json(ops::set_live(&core, Via::Http, req.keep)?))
 }

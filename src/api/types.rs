@@ -6,7 +6,6 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::error::ApiError;
 use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::service::brain::{PbState, TrainedPb, TrialInfo};
 use crate::service::jobs::JobKind;
@@ -53,15 +52,6 @@ fn four_joints<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; N_CONTROL
             if v.len() > N_CONTROLLED { "; joints 5 and 6 are held by the daemon (arm.limits.hold)" } else { "" }
         ))
     })
-}
-
-/// A number for a message: short whatever its size (`1e308`, not 309 digits).
-pub fn short_number(x: f64) -> String {
-    if x.is_finite() && x != 0.0 && !(1e-4..1e9).contains(&x.abs()) {
-        format!("{x:e}")
-    } else {
-        format!("{x}")
-    }
 }
 
 /// `POST /explore`.
@@ -292,78 +282,6 @@ pub struct Health {
     pub camera_online: bool,
     pub model: Option<String>,
     pub version: String,
-}
-
-/// A name the store can use as a file name: 1–64 of `[A-Za-z0-9._-]`, not starting with '.'.
-pub fn check_name(what: &str, name: &str) -> Result<(), ApiError> {
-    let ok = !name.is_empty()
-        && name.len() <= 64
-        && !name.starts_with('.')
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
-    if ok {
-        Ok(())
-    } else {
-        Err(ApiError::invalid(
-            "invalid_name",
-            format!("{what} name \"{name}\" is not allowed: use 1–64 letters, digits, '.', '_' or '-' (not starting with '.')"),
-        ))
-    }
-}
-
-/// A duration in seconds within (0, max].
-pub fn check_seconds(seconds: f64, max: f64) -> Result<(), ApiError> {
-    if seconds.is_finite() && seconds > 0.0 && seconds <= max {
-        Ok(())
-    } else {
-        Err(ApiError::invalid(
-            "out_of_range",
-            format!("seconds {} must be a number in (0, {max}]", short_number(seconds)),
-        ))
-    }
-}
-
-/// Labels: at most 16, keys and values 1–64 characters.
-pub fn check_labels(labels: &BTreeMap<String, String>) -> Result<(), ApiError> {
-    if labels.len() > 16 {
-        return Err(ApiError::invalid(
-            "invalid_field",
-            format!("{} labels given; at most 16 are allowed", labels.len()),
-        ));
-    }
-    for (k, v) in labels {
-        if k.is_empty() || k.chars().count() > 64 || v.chars().count() > 64 {
-            return Err(ApiError::invalid(
-                "invalid_field",
-                format!("label \"{k}\": keys must be 1–64 characters and values at most 64"),
-            ));
-        }
-    }
-    Ok(())
-}
-
-/// A trimmed instruction of 1..=max characters.
-pub fn check_instruction(text: &str, max: usize) -> Result<String, ApiError> {
-    let t = text.trim();
-    let n = t.chars().count();
-    if n == 0 {
-        return Err(ApiError::invalid(
-            "invalid_instruction",
-            format!("the instruction is empty; say what to look at, e.g. \"find the mug\" (1–{max} characters)"),
-        ));
-    }
-    if n > max {
-        return Err(ApiError::invalid(
-            "invalid_instruction",
-            format!("the instruction has {n} characters; at most {max} are allowed"),
-        ));
-    }
-    if crate::service::instruction::has_control(t) {
-        return Err(ApiError::invalid(
-            "invalid_instruction",
-            "the instruction contains control characters; send plain text",
-        ));
-    }
-    Ok(t.to_string())
 }
 
 /// `GET /looks`: a page of the recent looks.

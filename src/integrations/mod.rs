@@ -1,9 +1,10 @@
 //! Home automation: Home Assistant over MQTT discovery (`mqtt`) and signed outbound
 //! webhooks with a durable outbox (`webhooks`).
 //!
-//! Neither moves the arm on its own: an MQTT command is an in-process request to the same
-//! API handler a client would call (`POST /api/v1/look`, `/pose`, `/explore`, `/stop`,
-//! `/pb/reset`), so it passes the same validation, queue, limits and errors. What they
+//! Neither moves the arm on its own: an MQTT command calls the same operation an HTTP
+//! client's request does (`service::ops`: `instruct`, `pose`, `explore`, `stop`,
+//! `reset_pb`, `set_privacy`), so it passes the same validation, queue, limits and
+//! refusals, and a refusal is an `operation.refused` event. What they
 //! report comes from the service's events; here is the one naming of those events
 //! (`look.done`, `arm.offline`, …) that the webhooks' filters, their bodies and the MQTT
 //! event topic share.
@@ -85,6 +86,7 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::LookStarted { .. } => "look.started",
         Event::LookDone { .. } => "look.done",
         Event::LookFailed { .. } => "look.failed",
+        Event::OperationRefused { .. } => "operation.refused",
         Event::PoseDone { .. } => "pose.done",
         Event::ExploreStarted { .. } => "explore.started",
         Event::ExploreDone { .. } => "explore.done",

@@ -4,11 +4,12 @@
 //! Two tasks: the client's event loop (connects, reconnects with a capped, jittered
 //! backoff, hands every incoming packet over a channel) and the handler (publishes and
 //! executes). Publishing never waits (`try_publish`): a full request queue drops a state
-//! update, never holds anything up. A command becomes an in-process request to the
-//! API's own handler (`POST /api/v1/look` with `"wait": false`, `/pose`, `/explore`,
-//! `/stop`, `/pb/reset`), with the daemon's token: the same validation, queue, limits and
-//! errors as over HTTP. A command that fails, a malformed payload or a command on an
-//! unknown topic is logged and published as an `error` event on `gaze/<node>/event`.
+//! update, never holds anything up. A command calls the operations layer ([`execute`]:
+//! `service::ops::instruct` without waiting, `pose`, `explore`, `stop`, `reset_pb`,
+//! `set_privacy`): the same validation, queue, limits and refusals as over HTTP. A refused
+//! command is an `operation.refused` event (with its code and what to do) on
+//! `gaze/<node>/event`, as every event is; a malformed payload or a command on an unknown
+//! topic, which never reaches an operation, is logged and published as an `error` event.
 //!
 //! Topics (`<base>` = `gaze/<node_id>`): `<base>/availability` (`online`, and the last
 //! will `offline`), `<base>/state` (JSON), `<base>/instruction` and
@@ -36,7 +37,8 @@ use tokio::time::Instant;
 use super::Secret;
 use crate::config::{ArmKind, Config};
 use crate::service::events::Event;
-use crate::service::Core;
+use crate::service::ops::{self, Via};
+use crate::service::{Core, ServiceError};
 
 /// `[mqtt]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -558,48 +560,39 @@ fn short(s: &str) -> String {
     }
 }
 
-/// The request a command makes to the API: method, path, body.
-pub fn api_request(cfg: &MqttConfig, c: &Command) -> Option<(axum::http::Method, &'static str, Option<Value>)> {
-    use axum::http::Method;
-    Some(match c {
-        Command::Look(text) => (Method::POST, "/api/v1/look", Some(json!({ "instruction": text, "wait": false }))),
-        Command::Privacy(on) => (Method::POST, "/api/v1/privacy", Some(json!({ "on": on }))),
-        Command::Button("home") => {
-            (Method::POST, "/api/v1/pose", Some(json!({ "joints": cfg.home_joints, "wait": false })))
+/// Runs a command through the operations layer (`service::ops`), as HTTP and chat do. A
+/// refusal is an `operation.refused` event (the one event stream publishes it on the event
+/// topic, and to webhooks and the page); the look, pose or exploration itself reports on
+/// the state and event topics as it goes.
+pub async fn execute(core: &Arc<Core>, cfg: &MqttConfig, c: Command) -> Result<Option<&'static str>, ServiceError> {
+    let v = Via::Mqtt;
+    Ok(Some(match c {
+        Command::Look(text) => {
+            ops::instruct(core, v, &text, false).await?;
+            "look"
         }
-        Command::Button("stop") => (Method::POST, "/api/v1/stop", None),
-        Command::Button("explore") => (Method::POST, "/api/v1/explore", Some(json!({ "seconds": cfg.explore_s }))),
-        Command::Button("reset_pb") => (Method::POST, "/api/v1/pb/reset", None),
-        Command::Button(_) | Command::HaOnline | Command::Ignore => return None,
-    })
-}
-
-/// Sends a request through the API's router in process: (status, JSON body).
-async fn call_api(
-    app: &axum::Router,
-    token: Option<&str>,
-    method: axum::http::Method,
-    path: &str,
-    body: Option<Value>,
-) -> (u16, Value) {
-    use axum::http::header;
-    use tower::ServiceExt;
-    let mut b = axum::http::Request::builder().method(method).uri(path);
-    if let Some(t) = token {
-        b = b.header(header::AUTHORIZATION, format!("Bearer {t}"));
-    }
-    let req = match body {
-        Some(v) => b.header(header::CONTENT_TYPE, "application/json").body(axum::body::Body::from(v.to_string())),
-        None => b.body(axum::body::Body::empty()),
-    };
-    let Ok(req) = req else { return (500, json!({ "error": { "code": "internal", "message": "bad request" } })) };
-    let resp = match app.clone().oneshot(req).await {
-        Ok(r) => r,
-        Err(never) => match never {},
-    };
-    let status = resp.status().as_u16();
-    let bytes = axum::body::to_bytes(resp.into_body(), 1 << 20).await.unwrap_or_default();
-    (status, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
+        Command::Privacy(on) => {
+            ops::set_privacy(core, v, on).await?;
+            "privacy"
+        }
+        Command::Button("home") => {
+            ops::pose(core, v, cfg.home_joints)?;
+            "pose"
+        }
+        Command::Button("stop") => {
+            ops::stop(core, v).await?;
+            "stop"
+        }
+        Command::Button("explore") => {
+            ops::explore(core, v, cfg.explore_s)?;
+            "explore"
+        }
+        Command::Button("reset_pb") => {
+            ops::reset_pb(core, v, None).await?;
+            "reset_pb"
+        }
+        Command::Button(_) | Command::HaOnline | Command::Ignore => return Ok(None),
+    }))
 }
 
 /// The options of the connection, the last will included.
@@ -728,7 +721,7 @@ fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
 
 /// The MQTT side of the daemon, started by [`crate::api::daemon::Daemon`] once it
 /// listens; ends at shutdown after publishing `offline`.
-pub async fn run(core: Arc<Core>, app: axum::Router) {
+pub async fn run(core: Arc<Core>) {
     let cfg = core.cfg.mqtt.clone();
     let broker = match cfg.broker() {
         Ok(Some(b)) => b,
@@ -749,7 +742,6 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
     let el_task = tokio::spawn(run_event_loop(el, tx, stop.clone(), cfg.reconnect_max_s));
     let dev = DeviceInfo::of(&core.cfg, core.public_base.get().map(|b| format!("{}/", b.trim_end_matches('/'))));
     let docs = discovery(&cfg, &dev);
-    let token = core.cfg.server.token.clone();
     let mut events = core.events.subscribe();
     let mut shutdown = core.shutdown.clone();
     let mut state_tick = tokio::time::interval(Duration::from_secs_f64(cfg.state_interval_s));
@@ -838,22 +830,14 @@ pub async fn run(core: Arc<Core>, app: axum::Router) {
                         }
                         Ok(Command::Ignore) => {}
                         Ok(c) => {
-                            let Some((method, path, body)) = api_request(&cfg, &c) else { continue };
-                            let (app, token, client, event_topic) = (app.clone(), token.clone(), client.clone(), t.event.clone());
+                            let (core, cfg) = (core.clone(), cfg.clone());
                             tokio::spawn(async move {
-                                let (status, reply) = call_api(&app, token.as_deref(), method, path, body).await;
-                                if !(200..300).contains(&status) {
-                                    let code = reply["error"]["code"].as_str().unwrap_or("failed").to_string();
-                                    let message = reply["error"]["message"].as_str().unwrap_or("the request failed").to_string();
-                                    tracing::warn!("MQTT command on {topic}: {path} answered {status}: {message} ({code})");
-                                    let body = json!({
-                                        "event": "error",
-                                        "time": super::rfc3339(crate::service::jobs::unix_now()),
-                                        "data": { "topic": topic, "status": status, "code": code, "message": message },
-                                    });
-                                    let _ = client.try_publish(event_topic, QoS::AtLeastOnce, false, body.to_string());
-                                } else {
-                                    tracing::info!("MQTT command on {topic}: {path} answered {status}");
+                                match execute(&core, &cfg, c).await {
+                                    Ok(Some(op)) => tracing::info!("MQTT command on {topic}: {op} began"),
+                                    Ok(None) => {}
+                                    // Refused: the operations layer logged it and sent
+                                    // `operation.refused`.
+                                    Err(_) => {}
                                 }
                             });
                         }
@@ -1062,8 +1046,5 @@ mod tests {
             parse_command(&t, "gaze/gaze/button/stop/press", b"PRESS", true).unwrap_err().code,
             "retained_command"
         );
-        let c = MqttConfig::default();
-        let (_, path, body) = api_request(&c, &Command::Look("x".into())).unwrap();
-        assert_eq!((path, body.unwrap()["wait"].clone()), ("/api/v1/look", json!(false)));
     }
 }

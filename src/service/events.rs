@@ -39,6 +39,15 @@ pub enum Event {
         code: String,
         message: String,
     },
+    /// An operation was refused before it began (`service::ops`): which one, from which
+    /// interface, the refusal's code and message, and what the user can do.
+    OperationRefused {
+        operation: String,
+        via: super::ops::Via,
+        code: String,
+        message: String,
+        hint: Option<String>,
+    },
     PoseDone {
         id: u64,
         joints: [f64; 4],

@@ -19,6 +19,7 @@ pub mod looks;
 pub mod metrics;
 pub mod models;
 pub mod motion;
+pub mod ops;
 pub mod patrols;
 pub mod retrain;
 pub mod room;
@@ -61,6 +62,18 @@ use vlm::{EmbedError, VlmHandle};
 pub enum ServiceError {
     #[error("{0}")]
     Invalid(String),
+    /// The instruction is empty, too long or not plain text (`ops::Instruction::parse`).
+    #[error("{0}")]
+    InvalidInstruction(String),
+    /// A trial's or model's name the store cannot use.
+    #[error("{0}")]
+    InvalidName(String),
+    /// A field's value is not allowed (labels, the trials of a training run).
+    #[error("{0}")]
+    InvalidField(String),
+    /// A number out of its range (seconds, epochs).
+    #[error("{0}")]
+    OutOfRange(String),
     #[error(transparent)]
     Limit(#[from] LimitError),
     #[error("{0}")]
@@ -101,6 +114,10 @@ impl ServiceError {
     pub fn code(&self) -> &'static str {
         match self {
             ServiceError::Invalid(_) => "invalid_request",
+            ServiceError::InvalidInstruction(_) => "invalid_instruction",
+            ServiceError::InvalidName(_) => "invalid_name",
+            ServiceError::InvalidField(_) => "invalid_field",
+            ServiceError::OutOfRange(_) => "out_of_range",
             ServiceError::Limit(_) => "out_of_range",
             ServiceError::UnknownConcept(_) => "unknown_concept",
             ServiceError::NotFound(_) => "not_found",

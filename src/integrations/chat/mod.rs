@@ -3,11 +3,12 @@
 //!
 //! One command path for the three platforms: a message becomes a [`Command`] (look,
 //! snapshot, home, stop, status, help), [`Chat::accept`] checks the per-user rate limit and
-//! writes the audit line and the `chat.command` event, and [`execute`] sends the command
-//! in-process through the API's own router with the daemon's token (as MQTT does):
-//! `POST /look`, `GET /snapshot.jpg`, `POST /pose`, `POST /stop`, `GET /state`. So a chat look
-//! passes the same instruction checks, motion queue, limits and errors as HTTP, and the
-//! reply to a refused one is the API's own message. Nothing here calls the arm.
+//! writes the audit line and the `chat.command` event, and [`execute`] runs the command
+//! through the operations layer (`service::ops`: `instruct`, `pose`, `stop`,
+//! `set_privacy`, the camera's frame), as HTTP and MQTT do. So a chat look passes the same
+//! instruction checks, motion queue, limits and refusals as HTTP, the reply is written
+//! from the typed outcome, and a refusal is an `operation.refused` event too. Nothing here
+//! calls the arm.
 //!
 //! Each platform adapter is only transport: receive, verify, check its allow-list,
 //! acknowledge, reply (`telegram`, `slack`, `discord`). Outbound HTTP runs on short-lived
@@ -22,14 +23,16 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use axum::http::Method;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio::time::Instant;
 
 use crate::service::events::Event;
+use crate::service::motion::{LookResult, ResolvedAs};
+use crate::service::ops::{self, Instructed, Refusal, Via};
 use crate::service::watches::ChatTarget;
 use crate::service::Core;
+use crate::service::ServiceError;
 
 /// `[chat]`: what the three platforms share.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -344,130 +347,97 @@ pub fn short(s: &str, n: usize) -> String {
     }
 }
 
-/// A request through the API's router in process, with the daemon's token: status and
-/// body bytes.
-async fn call(core: &Arc<Core>, method: Method, path: &str, body: Option<Value>) -> (u16, Vec<u8>) {
-    use axum::http::header;
-    use tower::ServiceExt;
-    let mut b = axum::http::Request::builder().method(method).uri(path);
-    if let Some(t) = core.cfg.server.token.as_deref() {
-        b = b.header(header::AUTHORIZATION, format!("Bearer {t}"));
+impl Platform {
+    /// The interface an operation from this platform comes through.
+    pub fn via(self) -> Via {
+        match self {
+            Platform::Telegram => Via::Telegram,
+            Platform::Slack => Via::Slack,
+            Platform::Discord => Via::Discord,
+        }
     }
-    let req = match body {
-        Some(v) => b.header(header::CONTENT_TYPE, "application/json").body(axum::body::Body::from(v.to_string())),
-        None => b.body(axum::body::Body::empty()),
-    };
-    let Ok(req) = req else { return (500, b"{}".to_vec()) };
-    // A router of its own per command (chat commands are few; the daemon's router is
-    // not reachable from here without a reference cycle through `Core`).
-    let app = crate::api::router(core.clone());
-    let resp = match app.oneshot(req).await {
-        Ok(r) => r,
-        Err(never) => match never {},
-    };
-    let status = resp.status().as_u16();
-    let bytes = axum::body::to_bytes(resp.into_body(), 16 << 20).await.unwrap_or_default();
-    (status, bytes.to_vec())
-}
 
-/// The API's message of an error body.
-fn api_message(status: u16, body: &[u8]) -> String {
-    let v: Value = serde_json::from_slice(body).unwrap_or(Value::Null);
-    v["error"]["message"].as_str().map(str::to_string).unwrap_or_else(|| format!("the request failed (HTTP {status})"))
-}
-
-async fn call_json(core: &Arc<Core>, method: Method, path: &str, body: Option<Value>) -> Result<(u16, Value), String> {
-    let (status, bytes) = call(core, method, path, body).await;
-    if (200..300).contains(&status) {
-        Ok((status, serde_json::from_slice(&bytes).unwrap_or(Value::Null)))
-    } else {
-        Err(api_message(status, &bytes))
+    fn of(name: &str) -> Option<Platform> {
+        match name {
+            "telegram" => Some(Platform::Telegram),
+            "slack" => Some(Platform::Slack),
+            "discord" => Some(Platform::Discord),
+            _ => None,
+        }
     }
 }
 
-/// Runs an accepted command through the API and shapes the reply.
-/// `here`: the chat it came from, told of the firings of a watch it starts.
+/// A refusal as a chat reply: the message, and what the user can do.
+pub fn refusal_text(e: &ServiceError) -> String {
+    match Refusal::hint(e) {
+        Some(h) => format!("{e} ({}) — {h}", e.code()),
+        None => format!("{e} ({})", e.code()),
+    }
+}
+
+/// Runs an accepted command through the operations layer (`service::ops`) and shapes the
+/// reply from its typed outcome. `here`: the chat it came from, told of the firings of a
+/// watch it starts.
 pub async fn execute(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Reply {
     match run(core, cmd, here).await {
         Ok(r) => r,
-        Err(message) => Reply::text(message),
+        Err(e) => Reply::text(refusal_text(&e)),
     }
 }
 
-async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply, String> {
-    let v1 = crate::api::PREFIX;
+async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply, ServiceError> {
+    let via = Platform::of(&here.platform).map_or(Via::Daemon, Platform::via);
     match cmd {
-        Command::Look(text) => {
-            let body = json!({ "instruction": text, "wait": true });
-            let (status, mut result) = call_json(core, Method::POST, &format!("{v1}/look"), Some(body)).await?;
-            if status == 201 && result["resolved_as"] == "watch" {
-                let w = &result["watch"];
-                let told = match (w["id"].as_u64(), can_notify(core, here)) {
-                    (Some(id), Ok(())) => match core.watches.set_notify(id, here.clone()) {
+        Command::Look(text) => match ops::instruct(core, via, text, false).await? {
+            Instructed::Watching(w) => {
+                let told = match can_notify(core, here) {
+                    Ok(()) => match core.watches.set_notify(w.id, here.clone()) {
                         Ok(()) => "I tell you here, with the photo".to_string(),
                         Err(e) => format!("I cannot tell you here ({e})"),
                     },
-                    (_, Err(why)) => format!("I cannot tell you here ({why})"),
-                    (None, _) => "I cannot tell you here (the watch has no id)".to_string(),
+                    Err(why) => format!("I cannot tell you here ({why})"),
                 };
-                return Ok(Reply::text(format!(
+                Ok(Reply::text(format!(
                     "Watching (watch {}): I check every {} s whether the view shows “{}”; when it does, {told}, and \
                      a watch.fired event goes out (webhooks, MQTT, the page's events).",
-                    w["id"],
-                    w["every_s"],
-                    w["condition"].as_str().unwrap_or_default()
-                )));
+                    w.id, w.spec.every_s, w.spec.condition
+                )))
             }
-            if status == 201 {
-                // "Save this view as …".
-                let name = result["preset"]["name"].as_str().unwrap_or_default().to_string();
-                let url = result["preset"]["thumbnail_url"].as_str().unwrap_or_default().to_string();
-                let (s, jpeg) = call(core, Method::GET, &url, None).await;
-                let again = if result["replaced"].as_bool() == Some(true) { " (it replaces the old one)" } else { "" };
-                return Ok(Reply {
+            Instructed::Saved { preset, replaced } => {
+                let again = if replaced { " (it replaces the old one)" } else { "" };
+                let name = preset.name;
+                Ok(Reply {
                     text: format!("Saved this view as “{name}”{again}; say “{name}” to come back to it."),
-                    jpeg: (s == 200).then_some(jpeg),
+                    jpeg: core.preset_thumbnail(&name).ok().map(|b| b.to_vec()),
                     look_id: None,
-                });
+                })
             }
-            if status == 202 {
-                result = follow_job(core, result["id"].as_u64().unwrap_or(0)).await?;
+            Instructed::Look(pending) => {
+                let r = pending.result().await?;
+                let jpeg = core.look_jpeg(r.id).ok().flatten().map(|b| b.to_vec());
+                Ok(Reply { text: caption(&r), jpeg, look_id: Some(r.id) })
             }
-            let id = result["id"].as_u64().ok_or("the look answered without an id")?;
-            let (s, jpeg) = call(core, Method::GET, &format!("{v1}/looks/{id}/snapshot.jpg"), None).await;
-            Ok(Reply { text: caption(&result), jpeg: (s == 200).then_some(jpeg), look_id: Some(id) })
-        }
+        },
         Command::Snapshot => {
-            let (s, jpeg) = call(core, Method::GET, &format!("{v1}/snapshot.jpg"), None).await;
-            if s != 200 {
-                return Err(api_message(s, &jpeg));
-            }
-            Ok(Reply { text: "The camera's view now.".into(), jpeg: Some(jpeg), look_id: None })
+            let jpeg = ops::camera_frame(core)?;
+            Ok(Reply { text: "The camera's view now.".into(), jpeg: Some(jpeg.to_vec()), look_id: None })
         }
         Command::Home => {
-            let body = json!({ "joints": core.cfg.chat.home_joints, "wait": true });
-            call_json(core, Method::POST, &format!("{v1}/pose"), Some(body)).await?;
+            ops::pose(core, via, core.cfg.chat.home_joints)?.result().await?;
             Ok(Reply::text("Back at the home pose."))
         }
         Command::Stop => {
-            let (_, r) = call_json(core, Method::POST, &format!("{v1}/stop"), None).await?;
-            Ok(Reply::text(if r["ended_exploration"].as_bool() == Some(true) {
-                "Stopped (the exploration ended)."
-            } else {
-                "Stopped."
-            }))
+            let s = ops::stop(core, via).await?;
+            Ok(Reply::text(if s.ended_exploration { "Stopped (the exploration ended)." } else { "Stopped." }))
         }
-        Command::Status => {
-            let (_, s) = call_json(core, Method::GET, &format!("{v1}/state"), None).await?;
-            Ok(Reply::text(status_text(&s)))
-        }
+        Command::Status => Ok(Reply::text(status_text(core))),
         Command::Help => Ok(Reply::text(HELP)),
         Command::Privacy(on) => {
-            let r = match on {
-                Some(on) => call_json(core, Method::POST, &format!("{v1}/privacy"), Some(json!({ "on": on }))).await?.1,
-                None => call_json(core, Method::GET, &format!("{v1}/privacy"), None).await?.1,
+            let on = match on {
+                Some(on) => ops::set_privacy(core, via, *on).await?.on,
+                None => core.privacy.state().on,
             };
-            Ok(Reply::text(if r["on"].as_bool() == Some(true) {
+            Ok(Reply::text(if on {
                 "Privacy mode is on: the arm is parked and the camera covered. /privacy off to end it."
             } else {
                 "Privacy mode is off."
@@ -477,65 +447,45 @@ async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply
     }
 }
 
-/// A look that outlived the request's wait: its job, until it ends.
-async fn follow_job(core: &Arc<Core>, id: u64) -> Result<Value, String> {
-    let path = format!("{}/jobs/{id}", crate::api::PREFIX);
-    loop {
-        tokio::time::sleep(Duration::from_millis(500)).await;
-        let (_, job) = call_json(core, Method::GET, &path, None).await?;
-        match job["status"].as_str() {
-            Some("done") => return Ok(job["result"].clone()),
-            Some("failed") | Some("cancelled") => {
-                return Err(job["error"]["message"].as_str().unwrap_or("the look failed").to_string())
-            }
-            _ => {}
-        }
+/// A look's caption from its typed result: the instruction, found or not (or what was
+/// done, for a preset, a relative move or back, which no VLM judged), the joints, the score
+/// and σ, the time.
+pub fn caption(r: &LookResult) -> String {
+    let joints: Vec<String> = r.joints.commanded.iter().map(|j| format!("{j:.1}°")).collect();
+    let secs = r.timings.total_ms / 1000.0;
+    if r.resolved_as != ResolvedAs::Vlm {
+        let action = r.action.as_deref().unwrap_or("done");
+        return format!("“{}”: {action}\njoints {} · {secs:.1} s", r.instruction, joints.join(", "));
     }
-}
-
-/// A look's caption: the instruction, found or not, the joints, the score and σ, the time.
-pub fn caption(r: &Value) -> String {
-    let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
-    let joints: Vec<String> = r["joints"]["commanded"]
-        .as_array()
-        .map(|a| a.iter().map(|j| format!("{:.1}°", f(j))).collect())
-        .unwrap_or_default();
-    if let Some(action) = r["action"].as_str() {
-        // A preset, a relative move or back: no VLM judged the view.
-        return format!(
-            "“{}”: {action}\njoints {} · {:.1} s",
-            r["instruction"].as_str().unwrap_or(""),
-            joints.join(", "),
-            f(&r["timings"]["total_ms"]) / 1000.0,
-        );
-    }
-    let found = if r["found"].as_bool() == Some(true) { "found" } else { "not sure it is in view" };
+    let found = if r.found { "found" } else { "not sure it is in view" };
     format!(
-        "“{}”: {found} (confidence {:.2})\njoints {}\nscore {:.3}, σ {:.3} · {:.1} s",
-        r["instruction"].as_str().unwrap_or(""),
-        f(&r["confidence"]),
+        "“{}”: {found} (confidence {:.2}, {} view(s) tried)\njoints {}\nscore {:.3}, σ {:.3} · {secs:.1} s",
+        r.instruction,
+        r.confidence,
+        r.attempts.len(),
         joints.join(", "),
-        f(&r["predicted"]["score"]),
-        f(&r["predicted"]["sigma"]),
-        f(&r["timings"]["total_ms"]) / 1000.0,
+        r.predicted.score,
+        r.predicted.sigma,
     )
 }
 
-fn status_text(s: &Value) -> String {
-    let online = |v: &Value| if v["status"]["online"].as_bool() == Some(true) { "online" } else { "offline" };
-    let joints = s["arm"]["commanded"]
-        .as_array()
-        .map(|a| a.iter().map(|j| format!("{:.1}°", j.as_f64().unwrap_or(0.0))).collect::<Vec<_>>().join(", "))
+fn status_text(core: &Core) -> String {
+    let arm = core.arm.snapshot();
+    let joints = arm
+        .commanded
+        .map(|c| c.iter().map(|j| format!("{j:.1}°")).collect::<Vec<_>>().join(", "))
         .unwrap_or_else(|| "unknown".into());
+    let camera = matches!(core.camera.status().0, crate::camera::CameraStatus::Online);
+    let brain = core.brain.view();
+    let (waiting, capacity) = (core.motion.waiting(), core.motion.capacity());
     format!(
-        "arm {}{}, joints {joints}\ncamera {}\nmodel {}{}\nqueue {} waiting of {}",
-        online(&s["arm"]),
-        if s["arm"]["moving"].as_bool() == Some(true) { " (moving)" } else { "" },
-        online(&s["camera"]),
-        s["brain"]["model"].as_str().unwrap_or("none"),
-        if s["brain"]["training"].as_bool() == Some(true) { " (training)" } else { "" },
-        s["motion"]["waiting"],
-        s["motion"]["capacity"],
+        "arm {}{}, joints {joints}\ncamera {}\nmodel {}{}\nqueue {waiting} waiting of {capacity}{}",
+        if arm.online() { "online" } else { "offline" },
+        if arm.moving { " (moving)" } else { "" },
+        if camera { "online" } else { "offline" },
+        brain.model.as_deref().unwrap_or("none"),
+        if core.brain.is_training() { " (training)" } else { "" },
+        if core.privacy.state().on { "\nprivacy mode on" } else { "" },
     )
 }
 
@@ -894,17 +844,48 @@ mod tests {
         );
     }
 
+    fn look(resolved_as: ResolvedAs, action: Option<&str>) -> LookResult {
+        use crate::service::motion::*;
+        LookResult {
+            id: 7,
+            instruction: "find the mug".into(),
+            resolved_as,
+            action: action.map(str::to_string),
+            found: true,
+            confidence: 0.93,
+            attempts: vec![],
+            chosen: 0,
+            joints: Joints { commanded: [10.0, -20.5, 30.0, 5.0], measured: [0.0; 6] },
+            predicted: Predicted { score: 0.312, sigma: 0.05, loss: 0.0 },
+            pb: vec![],
+            model: Some("m".into()),
+            method: "fast".into(),
+            snapshot_url: String::new(),
+            jpeg_base64: None,
+            queue: QueueInfo { policy: "fifo".into(), position: 0, capacity: 8, waited_ms: 0.0 },
+            timings: LookTimings { total_ms: 1834.0, ..Default::default() },
+            motion: MotionWindow { started_s: 0.0, finished_s: 1.0 },
+        }
+    }
+
     #[test]
     fn the_caption_has_instruction_joints_score_sigma_and_time() {
-        let r = json!({
-            "instruction": "find the mug", "found": true, "confidence": 0.93,
-            "joints": { "commanded": [10.0, -20.5, 30.0, 5.0] },
-            "predicted": { "score": 0.312, "sigma": 0.05 },
-            "timings": { "total_ms": 1834.0 },
-        });
-        let c = caption(&r);
+        let c = caption(&look(ResolvedAs::Vlm, None));
         for part in ["find the mug", "found", "10.0°, -20.5°, 30.0°, 5.0°", "score 0.312", "σ 0.050", "1.8 s"] {
             assert!(c.contains(part), "{part} in {c}");
         }
+    }
+
+    #[test]
+    fn a_view_the_instruction_layer_resolved_is_captioned_by_what_was_done() {
+        let c = caption(&look(ResolvedAs::Relative, Some("turned the view 10° left; joint 4 stopped at its limit")));
+        assert!(c.contains("joint 4 stopped at its limit") && c.contains("10.0°"), "{c}");
+        assert!(!c.contains("score") && !c.contains("confidence"), "no VLM judged it: {c}");
+    }
+
+    #[test]
+    fn a_refusal_says_its_code_and_what_to_do() {
+        let t = refusal_text(&ServiceError::Privacy("privacy mode is on".into()));
+        assert!(t.contains("privacy_mode") && t.contains("/privacy off"), "{t}");
     }
 }
