@@ -11,8 +11,8 @@ services:
       GAZE_SERVER__TOKEN_FILE: /run/secrets/gaze_token
       # The home-automation integration (docs/home-assistant.md), through the broker below.
       GAZE_MQTT__URL: mqtt://mosquitto:1883
-      # A real arm and webcam instead of the simulator (README, "A real MyCobot 280 with a
-      # webcam"; edit a copy of config/mycobot.toml and mount it for other ports):
+      # A real arm and webcam instead of the simulator (docs/guide/install.md, "In a
+      # container"; edit a copy of config/mycobot.toml and mount it for other ports):
       # GAZE_CONFIG: /usr/share/gaze/config/mycobot.toml
     secrets:
       - gaze_token

@@ -44,7 +44,7 @@ elif command -v cargo >/dev/null; then
 elif command -v gaze >/dev/null; then
   gaze=gaze
 else
-  echo "error: no gaze binary: install Rust (see README) or set GAZE_BIN" >&2
+  echo "error: no gaze binary: install Rust (see docs/guide/install.md) or set GAZE_BIN" >&2
   exit 1
 fi
 

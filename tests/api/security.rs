@@ -249,7 +249,7 @@ fn the_request_head_limit_is_64_kib() {
     let app = spawn_app();
     let h = app.host();
     let limit = gaze::api::server::MAX_HEAD_BYTES;
-    assert_eq!(limit, 64 * 1024, "the stated limit (README, docs)");
+    assert_eq!(limit, 64 * 1024, "the stated limit (docs/guide/security.md)");
     assert_eq!(app.raw(&head_of(&h, limit)).status, 200, "a head of exactly the limit");
     assert_eq!(app.raw(&head_of(&h, limit - 1000)).status, 200);
     for size in [limit + 1, limit + 2000, 114 * 1024] {
