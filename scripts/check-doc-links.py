@@ -2,8 +2,10 @@
 """Checks the relative links of the project's Markdown: every [text](path) and
 ![alt](path) that is not a URL must name a file or folder that exists, and a `#fragment`
 must name a heading of the target (GitHub's anchors: lower case, punctuation dropped,
-spaces as hyphens). Usage: scripts/check-doc-links.py [FILE.md ...] (default: README.md
-and docs/**/*.md). Exits 1 and lists the broken links when there are any."""
+spaces as hyphens). Also checks the table of curl examples at the end of
+docs/guide/api.md: each `file:line` in its first column must be a line with a curl
+command. Usage: scripts/check-doc-links.py [FILE.md ...] (default: README.md and
+docs/**/*.md). Exits 1 and lists what is broken when anything is."""
 import pathlib
 import re
 import sys
@@ -61,12 +63,54 @@ def check(path: pathlib.Path) -> list:
     return bad
 
 
+def check_curl_table() -> list:
+    """The first column of the curl table: `README.md:42, looking.md:17`, `learning.md:56, 82`,
+    `learning.md:50–51`; guides are in docs/guide/, README.md at the root."""
+    api = ROOT / "docs/guide/api.md"
+    text = api.read_text(encoding="utf-8")
+    if "## The curl examples and their tests" not in text:
+        return [f"{api.relative_to(ROOT)}: no curl table"]
+    bad, rows = [], 0
+    for line in text.split("## The curl examples and their tests", 1)[1].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not line.startswith("|") or cells[0] in ("where", "") or set(cells[0]) <= set("-"):
+            continue
+        rows += 1
+        file = None
+        for item in cells[0].split(","):
+            m = re.fullmatch(r"\s*(?:([\w.-]+\.md):)?(\d+)(?:[–-](\d+))?\s*", item)
+            if not m or not (m.group(1) or file):
+                bad.append(f"{api.relative_to(ROOT)}: cannot read {item!r} in {cells[0]!r}")
+                continue
+            file = m.group(1) or file
+            path = ROOT / file if file == "README.md" else ROOT / "docs/guide" / file
+            lines = path.read_text(encoding="utf-8").splitlines() if path.exists() else []
+            a, b = int(m.group(2)), int(m.group(3) or m.group(2))
+            if not any("curl" in l for l in lines[a - 1 : b]):
+                bad.append(f"{api.relative_to(ROOT)}: {file} line {a}: not a curl example")
+    # Every curl command of the README and the guides is in the table.
+    listed = set()
+    for line in text.split("## The curl examples and their tests", 1)[1].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        file = None
+        for item in cells[0].split(",") if line.startswith("|") else []:
+            m = re.fullmatch(r"\s*(?:([\w.-]+\.md):)?(\d+)(?:[–-](\d+))?\s*", item)
+            if m and (m.group(1) or file):
+                file = m.group(1) or file
+                listed.update((file, n) for n in range(int(m.group(2)), int(m.group(3) or m.group(2)) + 1))
+    for path in [ROOT / "README.md", *sorted((ROOT / "docs/guide").glob("*.md"))]:
+        for no, l in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if re.search(r"(^|`|; )curl -", l) and (path.name, no) not in listed:
+                bad.append(f"{path.relative_to(ROOT)}:{no}: a curl example missing from the table in docs/guide/api.md")
+    return bad if rows else bad + [f"{api.relative_to(ROOT)}: the curl table has no rows"]
+
+
 def main() -> int:
     files = [pathlib.Path(a).resolve() for a in sys.argv[1:]] or [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
-    bad = [b for f in files for b in check(f)]
+    bad = [b for f in files for b in check(f)] + (check_curl_table() if len(sys.argv) == 1 else [])
     for b in bad:
         print(b)
-    print(f"{len(files)} files, {len(bad)} broken links", file=sys.stderr)
+    print(f"{len(files)} files, {len(bad)} broken", file=sys.stderr)
     return 1 if bad else 0
 
 
