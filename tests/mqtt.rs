@@ -66,10 +66,10 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     ha.publish("gaze/gaze/button/explore/press", b"", true);
 
     ha.wait("availability online", 0, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("22 discovery documents", LONG, || discovery_docs(&ha, 0).len() >= 22);
+    wait_for("23 discovery documents", LONG, || discovery_docs(&ha, 0).len() >= 23);
     let docs = discovery_docs(&ha, 0);
     eprintln!("FIGURE discovery entities: {}", docs.len());
-    assert_eq!(docs.len(), 22, "{:?}", docs.iter().map(|(t, _)| t).collect::<Vec<_>>());
+    assert_eq!(docs.len(), 23, "{:?}", docs.iter().map(|(t, _)| t).collect::<Vec<_>>());
     let mut ids = BTreeSet::new();
     for (topic, d) in &docs {
         let parts: Vec<&str> = topic.split('/').collect();
@@ -269,12 +269,12 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let models = models_dir(dir.path());
     let mut g = Gaze::start(dir.path(), &config_toml(&models, &mqtt_section(&broker, "")), &[]);
     ha.wait("availability online", 0, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 22);
+    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 23);
 
     // Home Assistant restarts: its birth message brings the discovery documents again.
     let mark = ha.mark();
     ha.publish("homeassistant/status", b"online", false);
-    wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, mark).len() >= 22);
+    wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, mark).len() >= 23);
 
     // The broker restarts and forgets every retained message: the daemon reconnects and
     // publishes availability, discovery and state again.
@@ -285,7 +285,7 @@ fn the_device_comes_back_after_restarts_and_goes_offline_when_killed() {
     let restarted = Instant::now();
     let online =
         ha.wait("online after the broker restart", mark, "gaze/gaze/availability", LONG, |m| m.text() == "online");
-    wait_for("discovery after the broker restart", LONG, || discovery_docs(&ha, mark).len() >= 22);
+    wait_for("discovery after the broker restart", LONG, || discovery_docs(&ha, mark).len() >= 23);
     eprintln!(
         "FIGURE reconnect: availability online {:.2} s after the broker came back (broker down 2 s, reconnect_max_s 2)",
         online.at.saturating_duration_since(restarted).as_secs_f64()

@@ -152,7 +152,12 @@ function onEvent(e) {
       loadLooks();
       break;
     case "look_failed":
-      $("ask-status").textContent = "";
+      $("ask-status").textContent = `look ${e.id} failed: ${e.message} (${e.code})`;
+      break;
+    case "operation_refused":
+      // The page's own requests show their refusal where they were made; this is one
+      // from another interface (chat, MQTT, a script).
+      if (e.via !== "http") $("ask-status").textContent = `${e.operation} from ${e.via} refused: ${e.message} (${e.code})`;
       break;
     case "pb_updated": case "pb_jumped": case "pb_reset": case "model_activated":
       loadPbSoon();

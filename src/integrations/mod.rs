@@ -41,6 +41,7 @@ pub const EVENT_NAMES: &[&str] = &[
     "look.started",
     "look.done",
     "look.failed",
+    "operation.refused",
     "pose.done",
     "explore.started",
     "explore.done",

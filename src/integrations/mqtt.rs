@@ -442,6 +442,23 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         }
         entities.push(("binary_sensor", k.into(), name, b));
     }
+    // Every event on the event topic, refusals among them (`operation.refused`, with its
+    // code and message as attributes), as one Home Assistant event entity.
+    let mut types: Vec<&str> = super::EVENT_NAMES.to_vec();
+    types.push("error");
+    entities.push((
+        "event",
+        "activity".into(),
+        "Activity",
+        json!({
+            "state_topic": t.event,
+            "event_types": types,
+            "value_template": "{{ {'event_type': value_json.event, 'code': value_json.data.get('code'), \
+                               'message': value_json.data.get('message'), 'operation': value_json.data.get('operation')} \
+                               | tojson }}",
+            "icon": "mdi:bell-ring",
+        }),
+    ));
     entities
         .into_iter()
         .map(|(component, object, name, mut doc)| {
@@ -998,7 +1015,7 @@ mod tests {
             max_instruction: 200,
         };
         let docs = discovery(&c, &dev);
-        assert_eq!(docs.len(), 22);
+        assert_eq!(docs.len(), 23);
         let mut ids = std::collections::BTreeSet::new();
         for (topic, d) in &docs {
             assert!(ids.insert(d["unique_id"].as_str().unwrap().to_string()), "{topic}");

@@ -33,6 +33,10 @@ pub struct Errors {
     /// Each ranked sample's ranking error, in an order fixed by the views seen alone, so
     /// two models' errors on one set pair up sample by sample ([`paired_gain`]).
     pub ranks: Vec<f64>,
+    /// Each ranked sample's pose (its commanded joints' bits): the samples of one pose are
+    /// taken while the arm holds it, a fraction of a second apart, and are not
+    /// independent; [`paired_gain`]'s standard error counts a pose once.
+    pub poses: Vec<[u32; crate::store::N_U]>,
 }
 
 impl Errors {
@@ -71,6 +75,7 @@ impl Errors {
         self.rank_sum += o.rank_sum;
         self.ranked += o.ranked;
         self.ranks.extend(o.ranks);
+        self.poses.extend(o.poses);
     }
 }
 
@@ -100,7 +105,10 @@ pub fn errors_at(model: &Spnpb, samples: &[Sample], p: &[f32]) -> Result<Errors,
         }
     }
     let seen: Vec<&[f32]> = samples.iter().map(|s| s.v.as_slice()).collect();
-    e.ranks = ranking_each(&predicted, &seen);
+    for (i, r) in ranking_indexed(&predicted, &seen) {
+        e.ranks.push(r);
+        e.poses.push(samples[i].u.map(f32::to_bits));
+    }
     e.rank_sum = e.ranks.iter().sum();
     e.ranked = e.ranks.len();
     Ok(e)
@@ -118,7 +126,10 @@ pub fn ranking(pred: &[Vec<f32>], seen: &[&[f32]]) -> (f64, usize) {
 
 /// How much lower `candidate`'s ranking error is than `active`'s on the same samples, and
 /// the standard error of that gain from the samples' paired differences: `(gain, se)`.
-/// `None` when the two were not ranked on one set (different lengths) or on fewer than 2.
+/// The standard error is cluster-robust by pose (the samples of one pose are one cluster:
+/// Var = Σ_pose (Σ_{i∈pose} (d_i − d̄))² / (n² · G/(G−1)) for G poses), so three samples at
+/// one pose do not count as three independent measurements. `None` when the two were not
+/// ranked on one set (different lengths) or on fewer than 2 poses.
 pub fn paired_gain(active: &Errors, candidate: &Errors) -> Option<(f64, f64)> {
     let n = active.ranks.len();
     if n < 2 || candidate.ranks.len() != n {
@@ -126,12 +137,27 @@ pub fn paired_gain(active: &Errors, candidate: &Errors) -> Option<(f64, f64)> {
     }
     let d: Vec<f64> = active.ranks.iter().zip(&candidate.ranks).map(|(a, c)| a - c).collect();
     let mean = d.iter().sum::<f64>() / n as f64;
-    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    Some((mean, (var / n as f64).sqrt()))
+    // Without poses (sets made by hand), every sample is its own cluster.
+    let key = |i: usize| active.poses.get(i).map_or([i as u32, u32::MAX, 0, 0], |p| *p);
+    let mut sums: std::collections::HashMap<[u32; crate::store::N_U], f64> = std::collections::HashMap::new();
+    for (i, x) in d.iter().enumerate() {
+        *sums.entry(key(i)).or_default() += x - mean;
+    }
+    let g = sums.len();
+    if g < 2 {
+        return None;
+    }
+    let var = sums.values().map(|s| s * s).sum::<f64>() / (n as f64).powi(2) * (g as f64 / (g - 1) as f64);
+    Some((mean, var.sqrt()))
 }
 
 /// Each ranked sample's ranking error (see [`ranking`]), the most distinctive view first.
 pub fn ranking_each(pred: &[Vec<f32>], seen: &[&[f32]]) -> Vec<f64> {
+    ranking_indexed(pred, seen).into_iter().map(|(_, r)| r).collect()
+}
+
+/// [`ranking_each`] with each ranked sample's index in `pred`/`seen`.
+pub fn ranking_indexed(pred: &[Vec<f32>], seen: &[&[f32]]) -> Vec<(usize, f64)> {
     let n = pred.len().min(seen.len());
     if n < 3 {
         return vec![];
@@ -168,7 +194,7 @@ pub fn ranking_each(pred: &[Vec<f32>], seen: &[&[f32]]) -> Vec<f64> {
                 0.0
             };
         }
-        each.push(better / (m - 1) as f64);
+        each.push((pick[i], better / (m - 1) as f64));
     }
     each
 }
@@ -232,6 +258,15 @@ mod tests {
         // Differences 0.3, 0, 0, 0.1: mean 0.1, SD 0.1414, SE 0.0707.
         assert!((g - 0.1).abs() < 1e-12 && (se - 0.070_710_678).abs() < 1e-6, "{g} ± {se}");
         assert_eq!(paired_gain(&a, &Errors { ranks: vec![0.1], ..Default::default() }), None, "not one set");
+        // The same differences, but two samples at each of two poses: deviations from the
+        // mean 0.2, −0.1 | −0.1, 0 sum to 0.1 and −0.1 per pose: Var = (0.01 + 0.01) / 16 · 2
+        // = 0.0025, SE 0.05 (against 0.0707 as four independent samples).
+        let pose = |k: u32| [k, 0, 0, 0];
+        let a2 = Errors { poses: vec![pose(1), pose(1), pose(2), pose(2)], ..a.clone() };
+        let (g, se) = paired_gain(&a2, &c).unwrap();
+        assert!((g - 0.1).abs() < 1e-12 && (se - 0.05).abs() < 1e-9, "{g} ± {se}");
+        let one_pose = Errors { poses: vec![pose(1); 4], ..a.clone() };
+        assert_eq!(paired_gain(&one_pose, &c), None, "one pose is no spread");
         assert_eq!(paired_gain(&Errors::default(), &Errors::default()), None);
     }
 
@@ -240,7 +275,7 @@ mod tests {
         let mut a = Errors { sse: 1.0, sst: 4.0, n: 2, ..Default::default() };
         assert_eq!(a.mse(), 0.5);
         assert_eq!(a.explained(), 0.75);
-        a.add(Errors { sse: 3.0, sst: 4.0, n: 2, rank_sum: 1.0, ranked: 4, ranks: vec![0.25; 4] });
+        a.add(Errors { sse: 3.0, sst: 4.0, n: 2, rank_sum: 1.0, ranked: 4, ranks: vec![0.25; 4], poses: vec![] });
         assert_eq!(a.rank_error(), 0.25);
         assert_eq!(a.mse(), 1.0);
         assert_eq!(a.explained(), 0.5);
