@@ -34,7 +34,7 @@ use crate::service::Core;
 use error::ApiError;
 
 /// The API's version prefix.
-pub const PREFIX: &str = "/api/v1";
+pub const PREFIX: &str = crate::service::API_PREFIX;
 
 #[derive(OpenApi)]
 #[openapi(

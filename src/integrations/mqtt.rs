@@ -736,7 +736,7 @@ fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
     })
 }
 
-/// The MQTT side of the daemon, started by [`crate::api::daemon::Daemon`] once it
+/// The MQTT side of the daemon, started by the daemon (`api::daemon::Daemon`) once it
 /// listens; ends at shutdown after publishing `offline`.
 pub async fn run(core: Arc<Core>) {
     let cfg = core.cfg.mqtt.clone();

@@ -56,6 +56,10 @@ use motion::MotionQueue;
 use timing::Timing;
 use vlm::{EmbedError, VlmHandle};
 
+/// Where the HTTP API is mounted: the URLs the service writes into its results (a look's
+/// snapshot) and the API's routes share it.
+pub const API_PREFIX: &str = "/api/v1";
+
 /// Errors of service operations; each has a stable code the API reports.
 #[derive(Debug, Clone, thiserror::Error)]
 #[non_exhaustive]

@@ -691,3 +691,86 @@ fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
     assert_eq!(told.part("photo").unwrap(), frame.body.to_vec(), "the frame of the firing");
     app.stop().unwrap();
 }
+
+/// One operations layer: an instruction refused over HTTP and one refused from a chat are
+/// both `operation_refused` events on the one event stream (with the interface, the code
+/// and what to do), the chat's reply says the code and what to do, and a relative move
+/// asked in a chat is captioned by what was done (its clamp included), not by a VLM score.
+#[test]
+fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_outcomes() {
+    use crate::chat_support::{json_resp, Fake};
+    const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
+    let fake = Fake::start(|r, _| {
+        if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
+            json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } }))
+        } else {
+            json_resp(404, json!({ "ok": false }))
+        }
+    });
+    let mut cfg = test_config();
+    cfg.telegram.token = Some(gaze::integrations::Secret(TOKEN.into()));
+    cfg.telegram.allowed_chats = vec![42];
+    cfg.telegram.api_url = fake.url();
+    cfg.telegram.mode = gaze::integrations::chat::telegram::TelegramMode::Webhook;
+    cfg.telegram.webhook_secret = Some(gaze::integrations::Secret("hook-secret".into()));
+    let app = spawn_with(Options { cfg, ..Options::default() });
+    let (mut ws, _) = tungstenite::connect(format!("ws://{}/api/v1/ws", app.addr)).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+    let mut refusals = move |n: usize| -> Vec<Value> {
+        let mut seen = vec![];
+        let deadline = std::time::Instant::now() + Duration::from_secs(20);
+        while seen.len() < n {
+            assert!(std::time::Instant::now() < deadline, "only {seen:?}");
+            if let Ok(tungstenite::Message::Text(t)) = ws.read() {
+                let m: Value = serde_json::from_str(&t).unwrap();
+                if m["type"] == "event" && m["event"]["type"] == "operation_refused" {
+                    seen.push(m["event"].clone());
+                }
+            }
+        }
+        seen
+    };
+    let telegram = |update_id: u64, text: &str| {
+        let update = json!({ "update_id": update_id, "message": {
+            "message_id": update_id, "date": 0, "chat": { "id": 42, "type": "private" },
+            "from": { "id": 42, "is_bot": false, "first_name": "t" }, "text": text } });
+        let r = app.post_raw(
+            "/api/v1/hooks/telegram",
+            "application/json",
+            update.to_string().as_bytes(),
+            &[("x-telegram-bot-api-secret-token", "hook-secret")],
+        );
+        assert_eq!(r.status, 200);
+    };
+    let sent = |method: &str| -> Vec<crate::chat_support::Req> {
+        fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
+    };
+
+    // Over HTTP: 422, and the event.
+    let r = app.post("/api/v1/look", &json!({ "instruction": "find the unicorn" }));
+    assert_eq!((r.status, r.code()), (422, "unknown_concept".to_string()), "{}", r.json());
+    let e = &refusals(1)[0];
+    assert_eq!((&e["operation"], &e["via"], &e["code"]), (&json!("look"), &json!("http"), &json!("unknown_concept")), "{e}");
+    assert!(e["hint"].as_str().unwrap().contains("other words"), "{e}");
+
+    // From Telegram, in privacy mode: the reply says so and what to do; the same event.
+    assert_eq!(app.post("/api/v1/privacy", &json!({ "on": true })).status, 200);
+    telegram(1, "find the clock");
+    let e = &refusals(1)[0];
+    assert_eq!((&e["via"], &e["code"]), (&json!("telegram"), &json!("privacy_mode")), "{e}");
+    app.wait_until("the reply", Duration::from_secs(20), || !sent("/sendMessage").is_empty());
+    let text = sent("/sendMessage")[0].json()["text"].as_str().unwrap().to_string();
+    assert!(text.contains("privacy_mode") && text.contains("/privacy off"), "{text}");
+    assert_eq!(app.post("/api/v1/privacy", &json!({ "on": false })).status, 200);
+
+    // A relative move from Telegram: captioned by what was done.
+    look(&app, "find the clock");
+    telegram(2, "a little more to the left");
+    app.wait_until("the photo", Duration::from_secs(30), || !sent("/sendPhoto").is_empty());
+    let caption = sent("/sendPhoto")[0].part_text("caption").unwrap();
+    assert!(caption.contains("a little more to the left") && caption.contains("turned"), "{caption}");
+    assert!(!caption.contains("score") && !caption.contains("confidence"), "no VLM judged it: {caption}");
+    app.stop().unwrap();
+}

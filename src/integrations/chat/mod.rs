@@ -677,18 +677,22 @@ pub fn same_bytes(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// A hook's error in the API's one shape, `{"error": {"code", "message"}}` (the hooks are
+/// HTTP routes the API mounts; `integrations` sits below `api` and does not reach into it).
+pub fn error_response(status: axum::http::StatusCode, code: &str, message: &str) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    (status, axum::Json(serde_json::json!({ "error": { "code": code, "message": message } }))).into_response()
+}
+
 /// The `401` of a hook whose request does not verify (the one error shape).
 pub fn unauthorized(message: &str) -> axum::response::Response {
-    use axum::response::IntoResponse;
-    crate::api::error::ApiError::new(axum::http::StatusCode::UNAUTHORIZED, "bad_signature", message.to_string())
-        .into_response()
+    error_response(axum::http::StatusCode::UNAUTHORIZED, "bad_signature", message)
 }
 
 /// The `409` of a signed request that was already run (a replay): nothing runs again.
 pub fn replayed(message: &str) -> axum::response::Response {
-    use axum::response::IntoResponse;
     tracing::warn!("chat: refused a replayed request: {message}");
-    crate::api::error::ApiError::new(axum::http::StatusCode::CONFLICT, "replayed", message.to_string()).into_response()
+    error_response(axum::http::StatusCode::CONFLICT, "replayed", message)
 }
 
 /// A hook's body, read only once its headers have passed (the platform is on, its
@@ -697,18 +701,12 @@ pub fn replayed(message: &str) -> axum::response::Response {
 pub async fn body(req: axum::extract::Request) -> Result<axum::body::Bytes, axum::response::Response> {
     use axum::extract::FromRequest;
     use axum::http::StatusCode;
-    use axum::response::IntoResponse;
     axum::body::Bytes::from_request(req, &()).await.map_err(|r| {
         if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            crate::api::error::ApiError::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "body_too_large",
-                "the request body is over the limit",
-            )
+            error_response(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", "the request body is over the limit")
         } else {
-            crate::api::error::ApiError::new(StatusCode::BAD_REQUEST, "bad_body", r.body_text())
+            error_response(StatusCode::BAD_REQUEST, "bad_body", &r.body_text())
         }
-        .into_response()
     })
 }
 

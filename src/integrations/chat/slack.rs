@@ -177,7 +177,7 @@ fn ephemeral(text: &str) -> Response {
 pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.slack;
     let Some(secret) = &cfg.signing_secret else {
-        return crate::api::error::ApiError::not_found("Slack is off: set slack.signing_secret").into_response();
+        return super::error_response(axum::http::StatusCode::NOT_FOUND, "not_found", "Slack is off: set slack.signing_secret");
     };
     let now = super::unix_s();
     let (ts, t, sig) = match signed_headers(req.headers(), now) {
@@ -253,7 +253,7 @@ async fn deliver(core: &Arc<Core>, c: &SlashCommand, r: &Reply) {
     let mut message = json!({ "response_type": "in_channel", "text": r.text });
     match (&r.jpeg, r.look_id, public, &cfg.bot_token) {
         (Some(_), Some(id), Some(base), _) => {
-            let url = format!("{}{}/looks/{id}/snapshot.jpg", base.trim_end_matches('/'), crate::api::PREFIX);
+            let url = format!("{}{}/looks/{id}/snapshot.jpg", base.trim_end_matches('/'), crate::service::API_PREFIX);
             message["blocks"] = json!([
                 { "type": "section", "text": { "type": "plain_text", "text": super::short(&r.text, 2900) } },
                 { "type": "image", "image_url": url, "alt_text": "the camera's view" },
