@@ -224,7 +224,7 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     assert_eq!((method.as_str(), chat), ("sendMessage", 99));
     assert!(text.starts_with("Sorry") && text.contains("99"), "{text}");
 
-    // An empty and an over-long instruction: the REST API's own message.
+    // An empty and an over-long instruction: the REST API's own message (then its code).
     let rest = |instruction: &str| {
         let (s, v) = g.post("/api/v1/look", json!({ "instruction": instruction }));
         assert_eq!(s, 422);
@@ -233,8 +233,9 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     let long = "x".repeat(201);
     let m3 = bot.lock().unwrap().send(42, 42, "/look");
     let m4 = bot.lock().unwrap().send(42, 42, &format!("/look {long}"));
-    assert_eq!(reply_to(&f, m3).3, rest(""));
-    assert_eq!(reply_to(&f, m4).3, rest(&long));
+    let (r3, r4) = (reply_to(&f, m3).3, reply_to(&f, m4).3);
+    assert!(r3.starts_with(&rest("")) && r3.contains("(invalid_instruction)"), "{r3}");
+    assert!(r4.starts_with(&rest(&long)) && r4.contains("(invalid_instruction)"), "{r4}");
     assert_eq!(looks(&g), before, "no look for the refused ones");
     assert_eq!(g.get("/api/v1/state")["arm"]["commanded"], joints, "the arm did not move");
 

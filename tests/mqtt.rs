@@ -27,6 +27,7 @@ fn required(component: &str) -> &'static [&'static str] {
         "switch" => &["command_topic", "state_topic"],
         "image" => &["image_topic", "content_type"],
         "sensor" | "binary_sensor" => &["state_topic"],
+        "event" => &["state_topic", "event_types"],
         other => panic!("unexpected component {other}"),
     }
 }
