@@ -8,6 +8,10 @@
 //! would pair u with a view from somewhere else on the way). A trial ends when it holds
 //! `seconds × hz` samples: the paper's count (1000 for 100 s at 10 Hz), taken over more
 //! simulated time than that, since the arm spends most of it moving.
+//!
+//! Used by `gaze eval` (the paper's experiments) and by the daemon's first start in the
+//! simulator (`service::bootstrap`, trials in a simulated copy of the room on a manual
+//! clock): it sits below both, beside the store whose samples it makes.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -21,6 +25,19 @@ use crate::sim::clock::ManualClock;
 use crate::sim::SharedWorld;
 use crate::store::Sample;
 use crate::vlm::VisionLanguage;
+
+/// Why a trial could not be collected.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error(transparent)]
+    Limit(#[from] crate::arm::LimitError),
+    #[error(transparent)]
+    Arm(#[from] crate::arm::ArmError),
+    #[error(transparent)]
+    Camera(#[from] crate::camera::CameraError),
+    #[error(transparent)]
+    Vlm(#[from] crate::vlm::VlmError),
+}
 
 /// How to collect one trial.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,7 +78,7 @@ pub fn collect_random_motion(
     vlm: &mut dyn VisionLanguage,
     limits: &JointLimits,
     cfg: &CollectConfig,
-) -> anyhow::Result<Vec<Sample>> {
+) -> Result<Vec<Sample>, CollectError> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut arm = SimArm::new(world.clone(), limits.clone());
     let mut cam = SimCamera::new(world.clone());
@@ -134,7 +151,7 @@ fn embed_pending(
     vlm: &mut dyn VisionLanguage,
     frames: &mut Vec<crate::camera::Frame>,
     samples: &mut [Sample],
-) -> anyhow::Result<()> {
+) -> Result<(), CollectError> {
     if frames.is_empty() {
         return Ok(());
     }

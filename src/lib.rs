@@ -9,6 +9,7 @@ pub mod api;
 pub mod arm;
 pub mod camera;
 pub mod cli;
+pub mod collect;
 pub mod config;
 pub mod cpu;
 pub mod doctor;

@@ -40,7 +40,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
 use super::error::ApiError;
-use crate::config::ServerConfig;
+use super::server::ServerConfig;
 
 /// The two ends of the TCP connection a request came on (set by the server loop).
 #[derive(Debug, Clone, Copy)]

@@ -41,8 +41,219 @@ use tokio::sync::{watch, Semaphore};
 use tokio::time::Sleep;
 use tower::ServiceExt;
 
+use serde::{Deserialize, Serialize};
+
 use super::guard::ConnInfo;
-use crate::config::ServerConfig;
+
+/// `[server]`: where the daemon listens and what it lets a request do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Address to listen on. Anything beyond loopback needs `token`.
+    pub bind: String,
+    /// Bearer token required by every endpoint that moves the arm or changes state
+    /// (set it with `GAZE_SERVER__TOKEN` rather than in a committed file). Always a string,
+    /// whatever it looks like: the environment variable is taken verbatim.
+    pub token: Option<String>,
+    /// With a token set, reads (state, snapshots, the stream, the WebSocket, metrics) need
+    /// it as well, unless this is `true`: an explicit opt-out that opens every read to
+    /// anyone who can reach the daemon. `/healthz`, `/auth` and the control page's own files
+    /// never need the token. Without a token (loopback only) reads are open anyway.
+    pub public_reads: bool,
+    /// Replaced by `public_reads`; still accepted so that old files load. `protect_reads =
+    /// false` no longer opens reads (see [`ServerConfig::warnings`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub protect_reads: Option<bool>,
+    /// The URL the daemon is reached at when that is not its own address, e.g. behind a
+    /// reverse proxy (`https://gaze.home.example`): its host is an allowed `Host`, its
+    /// origin an allowed `Origin`.
+    pub public_url: Option<String>,
+    /// Further names the daemon may be reached by (`Host` header), besides IP addresses it
+    /// listens on, `localhost` and the host of `public_url`; e.g. `["gaze.lan"]`.
+    pub allowed_hosts: Vec<String>,
+    /// Web origins other than the daemon's own whose pages may call the API (answered with
+    /// CORS headers), e.g. `["http://homeassistant.local:8123"]`. Requests from any other
+    /// origin are refused with 403.
+    pub allowed_origins: Vec<String>,
+    /// Serve the control page's files from this folder (read at each request) rather
+    /// than the copy built into the binary: for working on `web/` without rebuilding.
+    pub web_dir: Option<std::path::PathBuf>,
+    /// Largest request body accepted, bytes.
+    pub body_limit_bytes: usize,
+    /// Time limit of one request (streams and the WebSocket excepted), seconds.
+    pub request_timeout_s: f64,
+    /// Time a request's body has to arrive in full, counted from the end of its head, on
+    /// every route (the chat hooks included); a body still incomplete then is answered
+    /// `408 body_timeout` and its connection closed, seconds.
+    pub body_read_timeout_s: f64,
+    /// Time a connection has to send a complete request head, counted from its opening or
+    /// from the end of its previous response; so it is also the keep-alive idle timeout.
+    pub header_read_timeout_s: f64,
+    /// Time a response (a stream or WebSocket included) may wait for a client that reads
+    /// nothing before its connection is closed, seconds.
+    pub write_timeout_s: f64,
+    /// Most open connections; beyond it a new one is answered 503 and closed.
+    pub max_connections: usize,
+    /// Most open connections from one client IP address; unset: an eighth of
+    /// `max_connections` (at least 1), so that a few addresses cannot take them all.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_connections_per_client: Option<usize>,
+    /// Rate of the state messages on the WebSocket, Hz.
+    pub ws_state_hz: f64,
+    /// Most WebSocket clients at once.
+    pub max_ws_clients: usize,
+    /// Most WebSocket clients from one IP address.
+    pub max_ws_clients_per_client: usize,
+    /// A WebSocket client from which nothing (a pong, any frame) came for this long is
+    /// dropped; the daemon pings it at a third of this, seconds.
+    pub ws_liveness_s: f64,
+    /// Most MJPEG stream clients at once.
+    pub max_stream_clients: usize,
+    /// Most MJPEG stream clients from one IP address.
+    pub max_stream_clients_per_client: usize,
+    /// Frame rate of the MJPEG stream, Hz.
+    pub stream_fps: f64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            bind: "127.0.0.1:8080".into(),
+            token: None,
+            public_reads: false,
+            protect_reads: None,
+            public_url: None,
+            allowed_hosts: vec![],
+            allowed_origins: vec![],
+            web_dir: None,
+            body_limit_bytes: 16 * 1024,
+            request_timeout_s: 60.0,
+            body_read_timeout_s: 10.0,
+            header_read_timeout_s: 10.0,
+            write_timeout_s: 30.0,
+            max_connections: 512,
+            max_connections_per_client: None,
+            ws_state_hz: 5.0,
+            max_ws_clients: 16,
+            max_ws_clients_per_client: 4,
+            ws_liveness_s: 30.0,
+            max_stream_clients: 8,
+            max_stream_clients_per_client: 4,
+            stream_fps: 10.0,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Checks `[server]`: an address to listen on, a token a header can carry, the request
+    /// policy's names and origins (`guard::Policy`), and limits a daemon can run with.
+    pub fn validate(&self) -> Result<(), String> {
+        let s = self;
+        if s.bind.parse::<std::net::SocketAddr>().is_err() {
+            return Err(format!("server.bind \"{}\" is not an address like 127.0.0.1:8080", s.bind));
+        }
+        s.check_token()?;
+        super::guard::Policy::from_config(s)?;
+        if !(256..=16 * 1024 * 1024).contains(&s.body_limit_bytes) {
+            return Err(format!("server.body_limit_bytes {} must be within 256–16777216", s.body_limit_bytes));
+        }
+        for (name, v, lo, hi) in [
+            ("server.request_timeout_s", s.request_timeout_s, 1.0, 3600.0),
+            ("server.body_read_timeout_s", s.body_read_timeout_s, 0.1, 3600.0),
+            ("server.ws_liveness_s", s.ws_liveness_s, 0.3, 3600.0),
+            ("server.header_read_timeout_s", s.header_read_timeout_s, 0.1, 3600.0),
+            ("server.write_timeout_s", s.write_timeout_s, 0.1, 3600.0),
+            ("server.ws_state_hz", s.ws_state_hz, 0.1, 50.0),
+            ("server.stream_fps", s.stream_fps, 0.1, 60.0),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(format!("{name} {v} must be within {lo}–{hi}"));
+            }
+        }
+        for (name, v, lo, hi) in [
+            ("server.max_ws_clients", s.max_ws_clients, 1, 1024),
+            ("server.max_stream_clients", s.max_stream_clients, 1, 1024),
+            ("server.max_connections", s.max_connections, 1, 1_000_000),
+            ("server.max_connections_per_client", s.per_client_connections(), 1, 1_000_000),
+            ("server.max_ws_clients_per_client", s.max_ws_clients_per_client, 1, 1024),
+            ("server.max_stream_clients_per_client", s.max_stream_clients_per_client, 1, 1024),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(format!("{name} {v} must be within {lo}–{hi}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether reads need the token: whenever one is set, unless `public_reads`.
+    pub fn reads_need_token(&self) -> bool {
+        self.token.is_some() && !self.public_reads
+    }
+
+    /// Most connections from one address (`max_connections_per_client`, else an eighth of
+    /// `max_connections`).
+    pub fn per_client_connections(&self) -> usize {
+        self.max_connections_per_client.unwrap_or((self.max_connections / 8).max(1))
+    }
+
+    /// Refuses a token that is too short or that a header could not carry: at least 8
+    /// characters, printable ASCII (letters, digits, punctuation, inner spaces), no space at
+    /// either end (a header's value is trimmed, so such a token could never match).
+    pub fn check_token(&self) -> Result<(), String> {
+        let Some(t) = self.token.as_deref() else { return Ok(()) };
+        if let Some(c) = t.chars().find(|c| !(' '..='~').contains(c)) {
+            return Err(format!(
+                "server.token holds {c:?} ({}): a token must be printable ASCII (letters, digits, punctuation), \
+                 which is all an Authorization header can carry",
+                c.escape_unicode()
+            ));
+        }
+        if t.trim() != t {
+            return Err("server.token must not begin or end with a space: a header's value is trimmed".into());
+        }
+        if t.len() < 8 {
+            return Err("server.token must be at least 8 characters".into());
+        }
+        Ok(())
+    }
+
+    /// What in `[server]` is worth a warning at start: the replaced `protect_reads`, reads
+    /// opened beyond loopback, a per-address share that lets two addresses take every
+    /// connection.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = vec![];
+        match self.protect_reads {
+            Some(false) if !self.public_reads => w.push(
+                "server.protect_reads is replaced by server.public_reads: `protect_reads = false` no longer opens \
+                 reads, which need the token whenever one is set; set public_reads = true to open them (not advised)"
+                    .to_string(),
+            ),
+            Some(_) => w.push(
+                "server.protect_reads is replaced by server.public_reads (reads need the token unless \
+                 public_reads = true); remove protect_reads"
+                    .to_string(),
+            ),
+            None => {}
+        }
+        let beyond_loopback = self.bind.parse::<std::net::SocketAddr>().is_ok_and(|a| !a.ip().is_loopback());
+        if self.public_reads && self.token.is_some() && beyond_loopback {
+            w.push(format!(
+                "server.public_reads = true: the stream, snapshots, the WebSocket and metrics answer anyone who reaches {} \
+                 without the token",
+                self.bind
+            ));
+        }
+        let share = self.per_client_connections();
+        if share * 2 >= self.max_connections && self.max_connections > 2 {
+            w.push(format!(
+                "server.max_connections_per_client = {share} lets two addresses hold all {} connections \
+                 (server.max_connections); leave it unset for an eighth",
+                self.max_connections
+            ));
+        }
+        w
+    }
+}
 
 /// Largest request head, its request line included: beyond it, 431. Generous for cookies
 /// that other `localhost` apps may have set; with the read buffer (twice this) it bounds the

@@ -1,7 +1,6 @@
 //! Experiments in the simulator: data collection, and the paper's evaluations
 //! (`gaze eval basic|advanced`).
 
-pub mod collect;
 pub mod drift;
 pub mod experiment;
 pub mod live;

@@ -1,6 +1,6 @@
 //! `gaze eval`: one experiment end to end in the simulator, seeded and reproducible.
 //!
-//! 1. One trial of random motion per training state ([`super::collect`]).
+//! 1. One trial of random motion per training state ([`crate::collect`]).
 //! 2. The four variants PB+ST, ST, PB, None trained on the same data with the same seed.
 //! 3. PCA of the PB+ST model's p_k (the PB map).
 //! 4. Online PB update (p from 0, W frozen) on fresh random motion in the online states,
@@ -27,7 +27,7 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::collect::{collect_random_motion, random_u, CollectConfig};
+use crate::collect::{collect_random_motion, random_u, CollectConfig};
 use super::experiment::{Experiment, Instruction, State};
 use super::plot;
 use super::results::{

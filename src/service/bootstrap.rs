@@ -209,7 +209,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         .flatten()
         .unzip();
     tracing::info!("no model yet: recording {} trial(s) of {seconds} s, then training", todo.len());
-    let fast = core.sim.is_some() && core.cfg.vlm.kind == crate::config::VlmKind::Oracle;
+    let fast = core.sim.is_some() && core.cfg.vlm.kind == crate::vlm::VlmKind::Oracle;
     let now = Instant::now();
     *core.first_start.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(Progress {
         trials: todo.len(),
@@ -232,8 +232,9 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         let id = core.jobs.create(JobKind::Trial, format!("bootstrap trial {name}"));
         core.jobs.running(id, "recording in a simulated copy of the room");
         let samples = {
-            let (cfg, name, env, body) = (core.cfg.clone(), name.clone(), env.clone(), body.clone());
-            let r = tokio::task::spawn_blocking(move || fast_trial(&cfg, &name, env, body, seconds, k as u64))
+            let room = FastRoom::of(&core);
+            let (name, env, body) = (name.clone(), env.clone(), body.clone());
+            let r = tokio::task::spawn_blocking(move || fast_trial(&room, &name, env, body, seconds, k as u64))
                 .await
                 .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))
                 .and_then(|r| r);
@@ -404,11 +405,33 @@ async fn explore_for_estimate(core: &Arc<Core>, poses: usize) -> bool {
     true
 }
 
+/// What a first-start trial in a simulated copy of the room needs of the configuration:
+/// the sections it reads, not the whole of it.
+struct FastRoom {
+    sim: crate::sim::SimConfig,
+    oracle: crate::vlm::oracle::OracleConfig,
+    limits: crate::arm::JointLimits,
+    speed: u8,
+    collect_hz: f64,
+}
+
+impl FastRoom {
+    fn of(core: &Core) -> FastRoom {
+        FastRoom {
+            sim: core.cfg.sim.clone(),
+            oracle: core.cfg.vlm.oracle.clone(),
+            limits: core.cfg.arm.limits.clone(),
+            speed: core.cfg.arm.speed,
+            collect_hz: core.cfg.service.collect_hz,
+        }
+    }
+}
+
 /// Records one bootstrap trial of random motion in a simulated copy of the room on a
 /// manual clock (the same physics, scene and oracle as the live simulator, but not tied
 /// to the wall clock), so that a first start needs seconds, not minutes.
 fn fast_trial(
-    cfg: &crate::config::Config,
+    cfg: &FastRoom,
     name: &str,
     env: Option<String>,
     body: Option<String>,
@@ -425,17 +448,17 @@ fn fast_trial(
     sim.seed = sim.seed.wrapping_add(1000 + k);
     let clock = Arc::new(crate::sim::clock::ManualClock::new());
     let world = crate::sim::SimWorld::new(&sim, clock.clone()).map_err(|e| ServiceError::Internal(e.to_string()))?;
-    let mut vlm = crate::vlm::oracle::OracleVlm::new(&world.scene, cfg.vlm.oracle.clone())
+    let mut vlm = crate::vlm::oracle::OracleVlm::new(&world.scene, cfg.oracle.clone())
         .map_err(|e| ServiceError::Internal(e.to_string()))?;
     let shared = world.shared();
-    let collect = crate::eval::collect::CollectConfig {
+    let collect = crate::collect::CollectConfig {
         seconds,
-        hz: cfg.service.collect_hz,
-        speed: cfg.arm.speed,
+        hz: cfg.collect_hz,
+        speed: cfg.speed,
         seed: sim.seed,
         ..Default::default()
     };
-    let samples = crate::eval::collect::collect_random_motion(&shared, &clock, &mut vlm, &cfg.arm.limits, &collect)
+    let samples = crate::collect::collect_random_motion(&shared, &clock, &mut vlm, &cfg.limits, &collect)
         .map_err(|e| ServiceError::Internal(format!("bootstrap trial {name}: {e}")))?;
     Ok(samples
         .into_iter()

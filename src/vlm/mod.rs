@@ -6,7 +6,44 @@ pub mod oracle;
 
 use std::collections::HashMap;
 
+use serde::{Deserialize, Serialize};
+
 use crate::camera::Frame;
+use oracle::OracleConfig;
+
+/// Which vision-language model embeds frames and instructions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum VlmKind {
+    /// The simulator's oracle (reads the renderer's object map; simulator only).
+    #[default]
+    Oracle,
+    /// CLIP ViT-B/32 through tch.
+    Clip,
+}
+
+/// `[vlm]`: the vision-language model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VlmConfig {
+    pub kind: VlmKind,
+    /// Instructions whose text embedding is kept.
+    pub text_cache: usize,
+    pub oracle: OracleConfig,
+    /// Folder with CLIP's `model.safetensors` and `config.json` (`scripts/fetch-clip.sh`).
+    pub clip_dir: std::path::PathBuf,
+}
+
+impl Default for VlmConfig {
+    fn default() -> Self {
+        VlmConfig {
+            kind: VlmKind::Oracle,
+            text_cache: 1024,
+            oracle: OracleConfig::default(),
+            clip_dir: "models/clip-vit-base-patch32".into(),
+        }
+    }
+}
 
 /// Errors a vision-language model reports.
 #[derive(Debug, thiserror::Error)]
