@@ -36,10 +36,14 @@ test-aarch64:
 install: deps
 	$(CARGO) install --path . --locked
 
+# The layering rule of docs/ARCHITECTURE.md ("Layers"): no cycle among the top-level
+# modules of src/, no edge up the layers; the self-test shows it failing on a back edge.
 lint: deps
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
 	bash scripts/lint-dockerfile.sh
+	python3 scripts/check-layers.py --self-test
+	python3 scripts/check-layers.py
 
 bench: deps
 	$(CARGO) bench

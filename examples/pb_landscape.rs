@@ -34,8 +34,7 @@ fn main() {
         ocfg.noise_seed += 777 + k as u64;
         let mut vlm = gaze::vlm::oracle::OracleVlm::new(&world.scene, ocfg).unwrap();
         let w = world.shared();
-        let c =
-            gaze::collect::CollectConfig { seconds: 60.0, seed: 777 + k as u64, speed: 60, ..Default::default() };
+        let c = gaze::collect::CollectConfig { seconds: 60.0, seed: 777 + k as u64, speed: 60, ..Default::default() };
         let fresh = gaze::collect::collect_random_motion(&w, &clock, &mut vlm, &cfg.arm.limits, &c).unwrap();
         let buf: Vec<&Sample> = fresh.iter().rev().take(200).collect();
         println!("fresh {} buffer → {}", t.name, nll_row(&m, &buf));

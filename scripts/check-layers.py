@@ -461,7 +461,8 @@ def check(src, doc, out, with_tests=True, graph=False):
     if not any("a cycle" in f for f in failures):
         for comp in sccs(mods, set(refs)):
             cyc = a_cycle(comp, set(refs))
-            warnings.append([f"a cycle closed only by pending edges: {' → '.join(cyc)}"])
+            warnings.append([f"a cycle closed only by pending edges: {' → '.join(cyc)}"
+                             + (f" (all of {', '.join(comp)} are in one cycle)" if len(comp) > len(cyc) - 1 else "")])
 
     for w in warnings:
         print("warning: " + w[0], file=out)
@@ -505,7 +506,9 @@ def self_test():
         buf = io.StringIO()
         n = check(copy, doc, buf)
         text = buf.getvalue()
-        print("".join("  | " + line + "\n" for line in text.splitlines()))
+        # The errors (the pending edges' warnings are the tree's own, printed by the check).
+        errors = text[text.index("error:"):] if "error:" in text else text
+        print("".join("  | " + line + "\n" for line in errors.splitlines()))
         back = f"{low} → {target}"
         if n == 0:
             print("self-test: FAILED: the checker passed a tree with a back edge")

@@ -12,7 +12,7 @@ pub mod cli;
 pub mod collect;
 pub mod config;
 pub mod cpu;
-pub mod doctor;
+pub mod daemon;
 pub mod eval;
 pub mod integrations;
 pub mod kinematics;

@@ -433,8 +433,8 @@ fn the_script_fetches_through_the_endpoint_it_is_given() {
 
 mod doctor {
     use super::*;
+    use gaze::cli::doctor::{run, Check};
     use gaze::config::{Config, VlmKind};
-    use gaze::doctor::{run, Check};
 
     fn find(checks: &[Check], what: &str) -> Check {
         checks.iter().find(|c| c.what == what).cloned().unwrap_or_else(|| panic!("no {what} check in {checks:?}"))

@@ -8,8 +8,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gaze::api::daemon::Daemon;
 use gaze::config::Config;
+use gaze::daemon::Daemon;
 use gaze::spnpb::synthetic::SyntheticWorld;
 use gaze::spnpb::{self, TrainConfig};
 use gaze::store::quarantine::{self, QUARANTINE_DIR};

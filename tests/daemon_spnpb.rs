@@ -6,8 +6,8 @@
 
 use std::time::{Duration, Instant};
 
-use gaze::api::daemon::Daemon;
 use gaze::config::Config;
+use gaze::daemon::Daemon;
 use serde_json::{json, Value};
 
 /// An object this close to the camera's line of sight is in the middle of the picture

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use gaze::arm::mycobot::{codec, Emulator, EmulatorOptions, MyCobotConfig, MyCobotDriver};
 use gaze::arm::ArmStatus;
+use gaze::cli::doctor::{run_with, Check, DoctorOptions};
 use gaze::config::{ArmKind, CameraKind, Config, VlmKind};
-use gaze::doctor::{run_with, Check, DoctorOptions};
 
 fn mycobot_config(port: &std::path::Path, models: &std::path::Path) -> Config {
     let mut cfg = Config::default();
@@ -87,7 +87,7 @@ fn a_port_held_by_the_daemon_is_asked_about_through_the_daemon() {
         sim: None,
     };
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let daemon = rt.block_on(gaze::api::daemon::Daemon::start(dcfg, parts)).unwrap();
+    let daemon = rt.block_on(gaze::daemon::Daemon::start(dcfg, parts)).unwrap();
     let core = daemon.core();
     let t = std::time::Instant::now();
     while core.arm.snapshot().measured.is_none() || core.camera.latest().is_none() {

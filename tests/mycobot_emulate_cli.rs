@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use gaze::arm::mycobot::codec::{cmd, decode_all, Command, Reply};
-use gaze::arm::mycobot::{run_emulator_cli, EmulateArgs};
+use gaze::cli::emulate::{run_emulator_cli, EmulateArgs};
 
 #[derive(Parser)]
 struct Cli {

@@ -14,8 +14,8 @@
 
 use std::time::{Duration, Instant};
 
-use gaze::api::daemon::Daemon;
 use gaze::config::Config;
+use gaze::daemon::Daemon;
 use serde_json::{json, Value};
 
 /// Every event of the daemon from now on, read on a thread of its own.

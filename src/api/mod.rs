@@ -7,7 +7,6 @@
 //! HTTP/1.1 loop under it all.
 
 pub mod client;
-pub mod daemon;
 pub mod error;
 pub mod guard;
 pub mod integrations;

@@ -27,7 +27,6 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::collect::{collect_random_motion, random_u, CollectConfig};
 use super::experiment::{Experiment, Instruction, State};
 use super::plot;
 use super::results::{
@@ -36,6 +35,7 @@ use super::results::{
 };
 use crate::arm::{Arm, JointLimits};
 use crate::camera::Camera;
+use crate::collect::{collect_random_motion, random_u, CollectConfig};
 use crate::config::Config;
 use crate::sim::arm::SimArm;
 use crate::sim::camera::SimCamera;

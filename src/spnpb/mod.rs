@@ -16,7 +16,6 @@
 //! units (degrees, embedding space, N·m).
 
 mod checkpoint;
-mod cli;
 mod control;
 mod fast;
 pub mod gate;
@@ -32,7 +31,6 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Kind, Tensor};
 
 pub use checkpoint::MODEL_VERSION;
-pub use cli::{train_cli, TrainArgs};
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
 pub use fast::{amx_available, Backend};
 pub use net::{gaussian_nll, LN_2PI};

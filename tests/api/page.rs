@@ -353,7 +353,7 @@ fn the_pb_map_moves_the_online_point_when_the_room_changes() {
 struct RealDaemon {
     base: String,
     rt: tokio::runtime::Runtime,
-    daemon: Option<gaze::api::daemon::Daemon>,
+    daemon: Option<gaze::daemon::Daemon>,
     _dir: tempfile::TempDir,
 }
 
@@ -369,7 +369,7 @@ impl RealDaemon {
         cfg.server.ws_state_hz = 10.0;
         let parts = gaze::service::build_parts(&cfg).expect("the default configuration builds");
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-        let daemon = rt.block_on(gaze::api::daemon::Daemon::start(cfg, parts)).expect("daemon starts");
+        let daemon = rt.block_on(gaze::daemon::Daemon::start(cfg, parts)).expect("daemon starts");
         RealDaemon { base: daemon.url(), rt, daemon: Some(daemon), _dir: dir }
     }
 

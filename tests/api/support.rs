@@ -6,10 +6,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use gaze::api::daemon::Daemon;
 use gaze::arm::{Arm, ArmError, ArmStatus, JointTarget};
 use gaze::camera::{Camera, CameraError, CameraStatus, Frame};
 use gaze::config::Config;
+use gaze::daemon::Daemon;
 use gaze::kinematics::ArmModel;
 use gaze::service::brain::*;
 use gaze::service::{Core, ServiceParts};

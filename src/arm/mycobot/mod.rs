@@ -12,4 +12,4 @@ pub mod emulator;
 
 pub use config::{BackoffConfig, LedConfig, MyCobotConfig, Variant};
 pub use driver::{probe, MyCobotDriver, MyCobotHandle, ProbeReport};
-pub use emulator::{run_emulator_cli, EmulateArgs, Emulator, EmulatorControl, EmulatorOptions};
+pub use emulator::{Emulator, EmulatorControl, EmulatorOptions};

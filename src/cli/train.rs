@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::{train, TrainConfig};
+use crate::spnpb::{train, TrainConfig};
 use crate::store::Store;
 
 /// Arguments of `gaze train`.

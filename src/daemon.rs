@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tokio::sync::oneshot;
 
-use super::{bind, serve, ServeError};
+use crate::api::{bind, serve, ServeError};
 use crate::config::Config;
 use crate::service::{Core, Service, ServiceParts};
 
@@ -48,7 +48,7 @@ impl Daemon {
             .cfg
             .mqtt
             .enabled()
-            .then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), super::router(core.clone()))));
+            .then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), crate::api::router(core.clone()))));
         let chat = crate::integrations::chat::spawn(&core);
         tokio::spawn(async move {
             if let Err(e) = crate::service::bootstrap::ensure_model(core).await {

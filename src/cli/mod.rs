@@ -1,4 +1,11 @@
-//! The `gaze` command line.
+//! The `gaze` command line: what `src/main.rs` runs. Its subcommands' own code is here too
+//! (`clip`, `doctor`, `emulate`, `train`; `gaze eval` is `crate::eval`'s), and so is
+//! `anyhow`: the library below reports typed errors.
+
+pub mod clip;
+pub mod doctor;
+pub mod emulate;
+pub mod train;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -9,6 +16,43 @@ use clap::{Args, Parser, Subcommand};
 use crate::config::Config;
 use crate::sim::clock::ManualClock;
 use crate::sim::SimWorld;
+
+/// The `gaze` binary: the process's environment for libtorch, logging, the command line,
+/// then [`run`]. An error is printed as `Error: …` with its causes, exit status 1.
+pub fn main() -> std::process::ExitCode {
+    // libgomp's default busy-waiting makes torch's threads fight other processes for a
+    // small machine's cores (measured: 20× slower on a shared 2-core machine); it must be
+    // set before libtorch starts its thread pool.
+    if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+        std::env::set_var("OMP_WAIT_POLICY", "PASSIVE");
+    }
+    // RUST_BACKTRACE=1 is for panics: a user's error (a missing file, a bad flag) is a
+    // message, not a 20-frame backtrace. RUST_LIB_BACKTRACE=1 still gets them.
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        std::env::set_var("RUST_LIB_BACKTRACE", "0");
+    }
+    // The HTTP and MQTT clients log URLs (a Home Assistant webhook's path is its secret,
+    // a camera URL may carry a password) and raw bytes at debug and trace: they stay at
+    // info whatever RUST_LOG says.
+    let filter = ["ureq=info", "ureq_proto=info", "rumqttc=info"]
+        .iter()
+        .fold(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()), |f, d| {
+            f.add_directive(d.parse().expect("a valid directive"))
+        });
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let cli = Cli::parse();
+    if cli.command.is_one_shot() {
+        quit_quietly_on_closed_stdout();
+    }
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // As `fn main() -> anyhow::Result<()>` reports it.
+            eprintln!("Error: {e:?}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -30,14 +74,14 @@ pub enum Command {
     #[command(subcommand)]
     Sim(SimCommand),
     /// Trains an SPNPB model from recorded trials.
-    Train(crate::spnpb::TrainArgs),
+    Train(train::TrainArgs),
     /// Checks the configuration against this machine (arm port and angles, camera, CLIP
     /// weights, model folder, what was moved to quarantine) without moving the arm.
     Doctor(DoctorArgs),
     /// CLIP weights: fetch them from the Hugging Face hub or a mirror, convert a PyTorch
     /// checkpoint.
     #[command(subcommand)]
-    Clip(crate::vlm::clip::fetch::ClipCommand),
+    Clip(clip::ClipCommand),
     /// Firmware emulators, for trying the drivers without hardware.
     #[command(subcommand)]
     Emulate(EmulateCommand),
@@ -149,7 +193,7 @@ pub struct LookArgs {
 #[derive(Debug, Subcommand)]
 pub enum EmulateCommand {
     /// Emulates a MyCobot 280's firmware on a pseudo-terminal and prints its device path.
-    Mycobot(crate::arm::mycobot::EmulateArgs),
+    Mycobot(emulate::EmulateArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -197,11 +241,11 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => serve(load_config(cli.config.as_ref())?, args),
         Command::Look(args) => look(args),
         Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
-        Command::Train(args) => crate::spnpb::train_cli(args),
+        Command::Train(args) => train::train_cli(args),
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
         Command::Healthcheck(args) => healthcheck(&load_config(cli.config.as_ref())?, args),
-        Command::Clip(cmd) => crate::vlm::clip::fetch::clip_cli(&load_config(cli.config.as_ref())?, cmd),
-        Command::Emulate(EmulateCommand::Mycobot(args)) => crate::arm::mycobot::run_emulator_cli(args),
+        Command::Clip(cmd) => clip::clip_cli(&load_config(cli.config.as_ref())?.vlm.clip_dir, cmd),
+        Command::Emulate(EmulateCommand::Mycobot(args)) => emulate::run_emulator_cli(args),
         Command::Mqtt(MqttCommand::Remove) => mqtt_remove(load_config(cli.config.as_ref())?),
         Command::Chat(ChatCommand::Discord(DiscordCommand::Register)) => {
             discord_register(load_config(cli.config.as_ref())?)
@@ -236,14 +280,14 @@ fn serve(mut cfg: Config, args: ServeArgs) -> Result<()> {
     let parts = crate::service::build_parts(&cfg).context("setting up the daemon")?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the runtime")?;
     rt.block_on(async move {
-        let daemon = crate::api::daemon::Daemon::start(cfg, parts).await?;
+        let daemon = crate::daemon::Daemon::start(cfg, parts).await?;
         println!(
             "gaze is listening on {}  (API: {}/api/v1, OpenAPI: {}/api/v1/openapi.json)",
             daemon.url(),
             daemon.url(),
             daemon.url()
         );
-        crate::api::daemon::termination().await;
+        crate::daemon::termination().await;
         tracing::info!("stopping: motion, streams, brain");
         daemon.stop().await?;
         anyhow::Ok(())
@@ -332,7 +376,7 @@ fn look(args: LookArgs) -> Result<()> {
 }
 
 fn doctor(cfg: Config, args: DoctorArgs) -> Result<()> {
-    let checks = crate::doctor::run_with(&cfg, &crate::doctor::DoctorOptions { url: args.url });
+    let checks = doctor::run_with(&cfg, &doctor::DoctorOptions { url: args.url });
     for c in &checks {
         let mark = match (c.ok, c.warn) {
             (false, _) => "FAIL",
