@@ -570,8 +570,41 @@ def self_test():
         if set(refs) != {("x", "a")}:
             print(f"self-test: FAILED: --no-tests kept {sorted(refs)}")
             ok = False
-    # The tree as it is passes.
+    # The table's rules on a small tree: low uses high (up the layers) and high uses low.
     import io
+    with tempfile.TemporaryDirectory(prefix="check-layers-") as tmp:
+        src_t = os.path.join(tmp, "src")
+        os.makedirs(src_t)
+        with open(os.path.join(src_t, "low.rs"), "w") as f:
+            f.write("use crate::high::X;\n")
+        with open(os.path.join(src_t, "high.rs"), "w") as f:
+            f.write("use crate::low::Y;\n")
+        open(os.path.join(src_t, "mid.rs"), "w").close()
+
+        def run(table):
+            doc_t = os.path.join(tmp, "doc.md")
+            with open(doc_t, "w") as f:
+                f.write("```layers\nlayer a: low mid\nlayer b: high\n" + table + "```\n")
+            buf = io.StringIO()
+            return check(src_t, doc_t, buf), buf.getvalue()
+
+        n, text = run("")
+        if n == 0 or "low (a) uses high (b)" not in text or "src/low.rs:1" not in text:
+            print("self-test: FAILED: an edge up the layers passed:\n" + text)
+            ok = False
+        n, text = run("pending: low -> high  # being removed\n")
+        if n != 0 or "warning: pending edge low (a) → high (b)" not in text or "src/low.rs:1" not in text:
+            print("self-test: FAILED: a pending edge is not a warning with its references:\n" + text)
+            ok = False
+        n, text = run("pending: low -> high  # being removed\npending: mid -> high  # gone\n")
+        if n == 0 or "the pending edge mid → high no longer exists" not in text:
+            print("self-test: FAILED: a pending edge that no longer exists passed:\n" + text)
+            ok = False
+        n, text = run("pending: high -> low  # allowed anyway\npending: low -> high  # being removed\n")
+        if n == 0 or "is allowed by the layers anyway" not in text:
+            print("self-test: FAILED: a pending edge the layers allow passed:\n" + text)
+            ok = False
+    # The tree as it is passes.
     buf = io.StringIO()
     if check(src, doc, buf):
         print("self-test: FAILED: the tree as it is does not pass:\n" + buf.getvalue())

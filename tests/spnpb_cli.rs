@@ -1,7 +1,8 @@
 //! `gaze train` end to end on a small store: checkpoint written, loadable, PB per trial.
 
+use gaze::cli::train::{train_cli, TrainArgs};
 use gaze::spnpb::synthetic::SyntheticWorld;
-use gaze::spnpb::{train_cli, Spnpb, TrainArgs};
+use gaze::spnpb::Spnpb;
 use gaze::store::Store;
 
 fn args(data: &std::path::Path, out: &std::path::Path) -> TrainArgs {
