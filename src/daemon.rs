@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tokio::sync::oneshot;
 
-use super::{bind, serve, ServeError};
+use crate::api::{bind, serve, ServeError};
 use crate::config::Config;
 use crate::service::{Core, Service, ServiceParts};
 
