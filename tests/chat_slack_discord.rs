@@ -176,7 +176,10 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
     wait_for("the answer on response_url", LONG, || !f.to("/respond/1").is_empty());
     let (_, rest) = g.post("/api/v1/look", json!({ "instruction": "" }));
     let text = f.to("/respond/1")[0].json()["text"].as_str().unwrap().to_string();
-    assert!(text.starts_with(rest["error"]["message"].as_str().unwrap()) && text.contains("(invalid_instruction)"), "{text}");
+    assert!(
+        text.starts_with(rest["error"]["message"].as_str().unwrap()) && text.contains("(invalid_instruction)"),
+        "{text}"
+    );
 
     let out = g.output();
     assert!(!out.contains(SIGNING_SECRET) && !out.contains(BOT_TOKEN), "a Slack secret in the log");

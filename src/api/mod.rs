@@ -307,7 +307,7 @@ pub enum ServeError {
 
 /// The address to bind, refusing a non-loopback address without a token and an invalid
 /// request policy.
-pub fn checked_bind(cfg: &crate::config::ServerConfig) -> Result<SocketAddr, ServeError> {
+pub fn checked_bind(cfg: &server::ServerConfig) -> Result<SocketAddr, ServeError> {
     let addr: SocketAddr = cfg.bind.parse().map_err(|_| ServeError::BadAddress(cfg.bind.clone()))?;
     guard::Policy::from_config(cfg).map_err(ServeError::Config)?;
     cfg.check_token().map_err(ServeError::Config)?;
@@ -318,7 +318,7 @@ pub fn checked_bind(cfg: &crate::config::ServerConfig) -> Result<SocketAddr, Ser
 }
 
 /// Binds the configured address (after [`checked_bind`]).
-pub async fn bind(cfg: &crate::config::ServerConfig) -> Result<tokio::net::TcpListener, ServeError> {
+pub async fn bind(cfg: &server::ServerConfig) -> Result<tokio::net::TcpListener, ServeError> {
     let addr = checked_bind(cfg)?;
     tokio::net::TcpListener::bind(addr).await.map_err(|source| ServeError::Bind { addr, source })
 }

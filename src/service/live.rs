@@ -200,8 +200,7 @@ impl LiveWriter {
     }
 
     fn begin(&mut self, s: &LiveSample, n_v: usize) -> Result<(), StoreError> {
-        let stamp: String =
-            crate::integrations::rfc3339(s.unix_t).chars().filter(|c| c.is_ascii_digit()).take(14).collect();
+        let stamp: String = super::jobs::rfc3339(s.unix_t).chars().filter(|c| c.is_ascii_digit()).take(14).collect();
         let store = self.store_for(n_v)?;
         let base = format!("live-{}T{}", &stamp[..8.min(stamp.len())], &stamp[8.min(stamp.len())..]);
         let mut name = base.clone();
@@ -212,7 +211,7 @@ impl LiveWriter {
         }
         let labels = vec![
             "live".to_string(),
-            format!("started={}", crate::integrations::rfc3339(s.unix_t)),
+            format!("started={}", super::jobs::rfc3339(s.unix_t)),
             format!("near={}", s.near.as_deref().unwrap_or("unknown")),
         ];
         // Complete from the start: appended to until the period ends, and read back up

@@ -752,7 +752,11 @@ fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_out
     let r = app.post("/api/v1/look", &json!({ "instruction": "find the unicorn" }));
     assert_eq!((r.status, r.code()), (422, "unknown_concept".to_string()), "{}", r.json());
     let e = &refusals(1)[0];
-    assert_eq!((&e["operation"], &e["via"], &e["code"]), (&json!("look"), &json!("http"), &json!("unknown_concept")), "{e}");
+    assert_eq!(
+        (&e["operation"], &e["via"], &e["code"]),
+        (&json!("look"), &json!("http"), &json!("unknown_concept")),
+        "{e}"
+    );
     assert!(e["hint"].as_str().unwrap().contains("other words"), "{e}");
 
     // From Telegram, in privacy mode: the reply says so and what to do; the same event.

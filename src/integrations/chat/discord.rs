@@ -171,7 +171,11 @@ fn message(text: &str) -> Response {
 pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.discord;
     let Some(key) = cfg.public_key.as_deref().and_then(|k| super::unhex(k.trim())) else {
-        return super::error_response(axum::http::StatusCode::NOT_FOUND, "not_found", "Discord is off: set discord.public_key");
+        return super::error_response(
+            axum::http::StatusCode::NOT_FOUND,
+            "not_found",
+            "Discord is off: set discord.public_key",
+        );
     };
     let now = super::unix_s();
     let (ts, t, sig) = match signed_headers(req.headers(), now) {
@@ -190,7 +194,11 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
         return super::unauthorized(why);
     }
     let Ok(i) = serde_json::from_slice::<Value>(&body) else {
-        return super::error_response(axum::http::StatusCode::UNPROCESSABLE_ENTITY, "malformed_interaction", "the body is not an interaction");
+        return super::error_response(
+            axum::http::StatusCode::UNPROCESSABLE_ENTITY,
+            "malformed_interaction",
+            "the body is not an interaction",
+        );
     };
     // A PING runs nothing and is answered the same each time; anything else runs once.
     if i["type"].as_u64() != Some(1) {
@@ -200,7 +208,11 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
             _ => String::new(),
         };
         if id.is_empty() {
-            return super::error_response(axum::http::StatusCode::UNPROCESSABLE_ENTITY, "malformed_interaction", "the interaction has no id");
+            return super::error_response(
+                axum::http::StatusCode::UNPROCESSABLE_ENTITY,
+                "malformed_interaction",
+                "the interaction has no id",
+            );
         }
         if !core.chat.discord_seen.first_time(&id, t + MAX_SKEW_S, now) {
             return super::replayed(&format!(

@@ -177,7 +177,11 @@ fn ephemeral(text: &str) -> Response {
 pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let cfg = &core.cfg.slack;
     let Some(secret) = &cfg.signing_secret else {
-        return super::error_response(axum::http::StatusCode::NOT_FOUND, "not_found", "Slack is off: set slack.signing_secret");
+        return super::error_response(
+            axum::http::StatusCode::NOT_FOUND,
+            "not_found",
+            "Slack is off: set slack.signing_secret",
+        );
     };
     let now = super::unix_s();
     let (ts, t, sig) = match signed_headers(req.headers(), now) {

@@ -353,7 +353,11 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let expected = match (&cfg.token, cfg.mode, &cfg.webhook_secret) {
         (Some(_), TelegramMode::Webhook, Some(s)) => s.expose(),
         _ => {
-            return super::error_response(axum::http::StatusCode::NOT_FOUND, "not_found", "Telegram's webhook is off: set telegram.mode = \"webhook\" and telegram.webhook_secret")
+            return super::error_response(
+                axum::http::StatusCode::NOT_FOUND,
+                "not_found",
+                "Telegram's webhook is off: set telegram.mode = \"webhook\" and telegram.webhook_secret",
+            )
         }
     };
     let given = req.headers().get("x-telegram-bot-api-secret-token").map(|v| v.as_bytes()).unwrap_or_default();
@@ -366,7 +370,11 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
         Err(r) => return r,
     };
     let Ok(update) = serde_json::from_slice::<Value>(&body) else {
-        return super::error_response(axum::http::StatusCode::UNPROCESSABLE_ENTITY, "malformed_update", "the body is not a Telegram update");
+        return super::error_response(
+            axum::http::StatusCode::UNPROCESSABLE_ENTITY,
+            "malformed_update",
+            "the body is not a Telegram update",
+        );
     };
     let now = super::unix_s();
     if let Some(id) = update["update_id"].as_i64() {
