@@ -17,10 +17,10 @@ run: deps
 	$(CARGO) build --release
 	bash scripts/run-sim.sh
 
-# The Python environment with pymycobot for tests/mycobot_pymycobot.rs. Without network
+# The Python environment with pymycobot for tests/hardware/mycobot_pymycobot.rs. Without network
 # the test says SKIPPED (and fails on CI, where it must run).
 test-deps: debian-deps
-	bash scripts/pymycobot-venv.sh || echo "warning: no pymycobot environment; tests/mycobot_pymycobot.rs will be skipped" >&2
+	bash scripts/pymycobot-venv.sh || echo "warning: no pymycobot environment; tests/hardware/mycobot_pymycobot.rs will be skipped" >&2
 
 test: deps test-deps
 	$(CARGO) test --no-fail-fast

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
-#[path = "../tests/integrations_support/mod.rs"]
+#[path = "../tests/common/mod.rs"]
 mod support;
 
 const LOOKS: usize = 8;

@@ -4,14 +4,16 @@
 # libtorch, and runs a subset under qemu-user.
 #
 # What runs: the library's unit tests (kinematics, codec, driver, store, camera, eval,
-# simulator, SPNPB, CLIP) and tests/mycobot_codec.rs; under qemu without the few SPNPB tests
+# simulator, SPNPB, CLIP) and the codec's tests (tests/hardware/mycobot_codec.rs, the
+# `mycobot_codec::` tests of the `hardware` test binary); under qemu without the few SPNPB tests
 # that take minutes there (GAZE_AARCH64_SKIP below). qemu-user must be 8 or newer: Debian 12's
 # own 7.2 runs libtorch's aarch64 build into SIGSEGV at its first tensor operation, so
 # scripts/install-debian-deps.sh installs 10.0 from bookworm-backports. With an older qemu
 # the SPNPB and CLIP tests are built but skipped, and the script says so.
 #
 # Environment: LIBTORCH_AARCH64 (default: <repo>/.libtorch/libtorch-aarch64),
-#              GAZE_AARCH64_TESTS (cargo test targets, default "--lib --test mycobot_codec"),
+#              GAZE_AARCH64_TESTS (cargo test targets, default "--lib"; the codec's tests
+#              run after them),
 #              GAZE_AARCH64_SKIP (test name filters skipped under qemu; default: the slow
 #              tests below).
 set -euo pipefail
@@ -60,7 +62,7 @@ export OMP_NUM_THREADS=1
 # otherwise, so the tests run on the smallest instruction set gaze is built for.
 [[ $native == 0 ]] && export QEMU_CPU=${QEMU_CPU:-cortex-a72}
 
-read -r -a tests <<<"${GAZE_AARCH64_TESTS:---lib --test mycobot_codec}"
+read -r -a tests <<<"${GAZE_AARCH64_TESTS:---lib}"
 # Under qemu every libtorch kernel is emulated instruction by instruction: these five run
 # hundreds of PB updates or lane passes and take 2-20 minutes each there (3 s natively);
 # they run natively on an aarch64 machine.
@@ -82,9 +84,12 @@ fi
 start=$(date +%s)
 cargo build --profile cross --target "$target" --lib --bins
 # Every test target builds (and links against the aarch64 libtorch); the subset runs.
-cargo test --profile cross --target "$target" --no-run --lib --test spnpb_core --test mycobot_codec
+cargo test --profile cross --target "$target" --no-run --lib --test model --test hardware
 built=$(date +%s)
-cargo test --profile cross --target "$target" --no-fail-fast "${tests[@]}" -- "${skip[@]}"
+status=0
+cargo test --profile cross --target "$target" --no-fail-fast "${tests[@]}" -- "${skip[@]}" || status=$?
+cargo test --profile cross --target "$target" --test hardware -- mycobot_codec:: "${skip[@]}" || status=$?
 end=$(date +%s)
 echo "test-aarch64: build $((built - start)) s, tests under qemu $((end - built)) s;" \
   "target/$target: $(du -sh "target/$target" | cut -f1)"
+exit "$status"

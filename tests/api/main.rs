@@ -1,10 +1,10 @@
-//! The daemon over real HTTP on a free loopback port, the simulator behind it and a brain
-//! test double (see `support::DoubleBrain`) in place of SPNPB.
+//! The HTTP API: the daemon over real HTTP on a free loopback port, the simulator behind it
+//! and a brain test double (see `support::DoubleBrain`) in place of SPNPB; the `[server]`
+//! settings from the environment (`server_config`) and the per-address connection shares
+//! against the real `gaze serve` binary (`slow_body`).
 
-#[path = "../chat_support/mod.rs"]
-mod chat_support;
-#[path = "../integrations_support/mod.rs"]
-mod integrations_support;
+#[path = "../common/mod.rs"]
+mod common;
 
 mod browser;
 mod connections;
@@ -15,6 +15,8 @@ mod looks;
 mod mycobot;
 mod page;
 mod security;
+mod server_config;
+mod slow_body;
 mod streams;
 mod support;
 mod training;

@@ -621,7 +621,7 @@ fn patrols_run_pause_for_a_look_keep_a_bounded_history_and_follow_their_schedule
 /// (a local fake of the Bot API; the update comes by the webhook route).
 #[test]
 fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
-    use crate::chat_support::{json_resp, Fake};
+    use crate::common::chat::{json_resp, Fake};
     const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
     let fake = Fake::start(|r, _| {
         if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
@@ -666,7 +666,7 @@ fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
         &[("x-telegram-bot-api-secret-token", "hook-secret")],
     );
     assert_eq!(r.status, 200);
-    let sent = |method: &str| -> Vec<crate::chat_support::Req> {
+    let sent = |method: &str| -> Vec<crate::common::chat::Req> {
         fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
     };
     app.wait_until("the reply", Duration::from_secs(30), || !sent("/sendMessage").is_empty());

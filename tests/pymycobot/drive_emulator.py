@@ -1,7 +1,7 @@
 """Drives a MyCobot 280 (here: `gaze emulate mycobot`) with pymycobot 4.0.7, the vendor's
 client, and prints what each call returned and how long it took, as JSON lines.
 
-Run by tests/mycobot_pymycobot.rs:  python drive_emulator.py PORT
+Run by tests/hardware/mycobot_pymycobot.rs:  python drive_emulator.py PORT
 """
 import json
 import sys

@@ -10,7 +10,7 @@
 //! 30°, never trained) 1.388 / 1.418 — not told apart from a trained state. The buffer's mean NLL over the 516 sensor dimensions barely
 //! moves with the body, so only the trained-state half is asserted: a trained room must
 //! not count as new. Ignored by default (about 6 minutes); run it with
-//! `cargo test --test room_novelty -- --ignored --nocapture`.
+//! `cargo test --test daemon room_novelty -- --ignored --nocapture`.
 
 use std::time::{Duration, Instant};
 

@@ -50,7 +50,8 @@ fn crash_child_writer() {
 /// Runs the child writer on `dir` until `n` samples are durable, then SIGKILLs it.
 fn kill_child_after(dir: &Path, n: usize, trial: &str, create: bool) -> usize {
     let mut cmd = Command::new(std::env::current_exe().unwrap());
-    cmd.args(["--exact", "crash_child_writer", "--ignored", "--nocapture", "--test-threads=1"])
+    cmd.args(["--exact", &crate::common::test_path(module_path!(), "crash_child_writer")])
+        .args(["--ignored", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, dir)
         .env("GAZE_STORE_CRASH_TRIAL", trial)
         .stdout(Stdio::piped())

@@ -3,13 +3,11 @@
 //! lost at a `kill -9`, a receiver that hangs holding nothing up; and a bad configuration
 //! that stops the start naming its key.
 
-mod integrations_support;
-
 use std::collections::BTreeSet;
 use std::process::Command;
 use std::time::Duration;
 
-use integrations_support::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 const LONG: Duration = Duration::from_secs(60);

@@ -10,7 +10,7 @@ use gaze::config::Config;
 use gaze::integrations::mqtt::{discovery, entity_id, DeviceInfo};
 use serde_yaml::Value as Yaml;
 
-const DOC: &str = include_str!("../docs/home-assistant.md");
+const DOC: &str = include_str!("../../docs/home-assistant.md");
 const GAZE: &str = "http://gaze.local:8080";
 
 /// The fenced blocks of a language.

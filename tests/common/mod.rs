@@ -1,8 +1,10 @@
-//! Support of the home-automation tests (`tests/mqtt.rs`, `tests/webhooks.rs`): the real
-//! `gaze serve` binary as a child process (simulator, oracle, SPNPB with a small trained
-//! checkpoint), a real Mosquitto broker on a free loopback port with a generated
-//! configuration, an MQTT client that listens as Home Assistant would, and a local HTTP
-//! receiver for webhooks.
+//! Support shared by every test binary (`tests/<subject>/main.rs` includes it as
+//! `mod common`): the real `gaze serve` binary as a child process ([`Gaze`]: simulator,
+//! oracle, SPNPB with a small trained checkpoint), a real Mosquitto broker on a free
+//! loopback port with a generated configuration, an MQTT client that listens as Home
+//! Assistant would, a local HTTP receiver for webhooks, local fakes of the chat platforms
+//! ([`chat`]), and the means to run a test in a process of its own ([`alone`],
+//! [`test_path`]).
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader, Write};
@@ -13,6 +15,48 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+
+pub mod chat;
+
+/// The name libtest knows a test by, for `--exact`: `module` is the caller's
+/// `module_path!()` (`daemon::store_crash`), whose first part is the binary's crate.
+pub fn test_path(module: &str, test: &str) -> String {
+    match module.split_once("::") {
+        Some((_, inner)) => format!("{inner}::{test}"),
+        None => test.to_string(),
+    }
+}
+
+/// The variable that tells a test binary started by [`alone`] which test it runs.
+const ALONE: &str = "GAZE_TESTS_ALONE";
+
+/// Whether this process runs the calling test's body. A test that changes what the whole
+/// process shares — environment variables, signal handlers — and so may not run beside
+/// the other tests of its binary starts with
+/// `if !alone(module_path!(), "its_name") { return; }`: the first call runs this test
+/// binary again, filtered to that one test, checks that the child ran exactly it and that
+/// it passed (its output is in the failure's message), and returns false; in the child it
+/// returns true. `module` is the caller's `module_path!()`, `test` its function's name.
+pub fn alone(module: &str, test: &str) -> bool {
+    let name = test_path(module, test);
+    if std::env::var(ALONE).is_ok_and(|n| n == name) {
+        return true;
+    }
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args([name.as_str(), "--exact", "--nocapture", "--test-threads=1"])
+        .env(ALONE, &name)
+        .stdin(Stdio::null())
+        .output()
+        .expect("the test binary runs again");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stdout.contains("test result: ok. 1 passed"),
+        "{name} in a process of its own: {}\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
+        out.status
+    );
+    false
+}
 
 /// Waits for `cond`, failing with `what` after `limit` (a deadline for a test that would
 /// otherwise hang, not a timing assertion).

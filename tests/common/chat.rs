@@ -1,7 +1,7 @@
-//! Support of the chat-bot tests (`tests/chat_*.rs`): a local HTTP/1.1 server that stands
-//! in for the part of a platform's API gaze calls (the test says what it answers), and a
-//! multipart reader. The daemon itself is `integrations_support::Gaze`.
-#![allow(dead_code)]
+//! Support of the chat-bot tests (`tests/integrations/chat_*.rs`, `tests/api/views.rs`): a
+//! local HTTP/1.1 server that stands in for the part of a platform's API gaze calls (the
+//! test says what it answers), and a multipart reader. The daemon itself is
+//! [`super::Gaze`].
 
 use std::io::{BufReader, Write};
 use std::net::{TcpListener, TcpStream};
@@ -115,7 +115,7 @@ fn serve(stream: TcpStream, got: Arc<Mutex<Vec<Req>>>, handler: Arc<impl Fn(&Req
     let mut reader = BufReader::new(stream.try_clone().unwrap());
     let mut stream = stream;
     loop {
-        let Some((line, headers, body)) = super::integrations_support::read_request(&mut reader) else { return };
+        let Some((line, headers, body)) = super::read_request(&mut reader) else { return };
         let mut it = line.split_whitespace();
         let (method, target) = (it.next().unwrap_or("").to_string(), it.next().unwrap_or("").to_string());
         let req = Req { method, target, headers, body };

@@ -112,7 +112,8 @@ fn retrain_crash_child() {
 
 fn child(mode: &str, dir: &Path) -> std::process::Child {
     Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "retrain_crash_child", "--ignored", "--nocapture", "--test-threads=1"])
+        .args(["--exact", &crate::common::test_path(module_path!(), "retrain_crash_child")])
+        .args(["--ignored", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, format!("{mode}:{}", dir.display()))
         .env("OMP_WAIT_POLICY", "PASSIVE")
         .stdout(Stdio::piped())

@@ -9,15 +9,12 @@
 //! The fake keeps every update, confirmed or not (Telegram forgets confirmed ones), so a
 //! daemon that lost its offset would answer old messages again and fail here.
 
-mod chat_support;
-mod integrations_support;
-
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use chat_support::*;
-use integrations_support::{config_toml, models_dir, wait_for, Gaze};
+use crate::common::chat::*;
+use crate::common::{config_toml, models_dir, wait_for, Gaze};
 use serde_json::{json, Value};
 
 const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";

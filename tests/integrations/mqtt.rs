@@ -2,12 +2,10 @@
 //! port, the `gaze serve` binary (simulator, SPNPB), and a client that subscribes as Home
 //! Assistant does. Without Mosquitto the tests say SKIPPED (and fail on CI).
 
-mod integrations_support;
-
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
-use integrations_support::*;
+use crate::common::*;
 use serde_json::{json, Value};
 
 const LONG: Duration = Duration::from_secs(60);

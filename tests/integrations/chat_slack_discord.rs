@@ -6,14 +6,11 @@
 //! the body is read; a replay within the window answered 409 and run once; users not on
 //! the allow-lists refused; nothing moves for any of them; the secrets nowhere in the logs.
 
-mod chat_support;
-mod integrations_support;
-
 use std::time::Duration;
 
-use chat_support::*;
+use crate::common::chat::*;
+use crate::common::{config_toml, models_dir, wait_for, Gaze};
 use hmac::Mac;
-use integrations_support::{config_toml, models_dir, wait_for, Gaze};
 use ring::signature::KeyPair;
 use serde_json::{json, Value};
 

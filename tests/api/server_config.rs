@@ -1,14 +1,16 @@
-//! `[server]` from the environment, in a binary of its own: it sets process environment
-//! variables, which no other test may read meanwhile.
+//! `[server]` from the environment. Each test runs in a process of its own
+//! ([`alone`]): it sets process environment variables, which no other test may read
+//! meanwhile (nor a daemon that another test starts inherit).
 
 use gaze::config::Config;
 
-/// The tests of this binary take turns: each sets variables the others read.
-static ENV: std::sync::Mutex<()> = std::sync::Mutex::new(());
+use crate::common::alone;
 
 #[test]
 fn a_token_from_the_environment_is_a_string_whatever_it_looks_like() {
-    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    if !alone(module_path!(), "a_token_from_the_environment_is_a_string_whatever_it_looks_like") {
+        return;
+    }
     for token in ["1234567890", "0012345678", "1.500000000", "true-ish-token", "[not, toml]"] {
         std::env::set_var("GAZE_SERVER__TOKEN", token);
         let cfg = Config::load(None).unwrap_or_else(|e| panic!("{token}: {e}"));
@@ -32,7 +34,9 @@ fn a_token_from_the_environment_is_a_string_whatever_it_looks_like() {
 
 #[test]
 fn a_token_file_and_the_config_variable() {
-    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    if !alone(module_path!(), "a_token_file_and_the_config_variable") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     // GAZE_CONFIG names the file (`--config`); it is not a setting.
     std::env::set_var("GAZE_CONFIG", "/nowhere/default.toml");
@@ -58,7 +62,9 @@ fn a_token_file_and_the_config_variable() {
 
 #[test]
 fn a_token_a_header_cannot_carry_is_refused_at_start() {
-    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    if !alone(module_path!(), "a_token_a_header_cannot_carry_is_refused_at_start") {
+        return;
+    }
     for (token, says) in [
         ("pässwort-geheim", "printable ASCII"),
         ("tokenwith\u{7f}del", "printable ASCII"),
@@ -91,7 +97,9 @@ fn a_token_a_header_cannot_carry_is_refused_at_start() {
 
 #[test]
 fn public_reads_replaces_protect_reads() {
-    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    if !alone(module_path!(), "public_reads_replaces_protect_reads") {
+        return;
+    }
     std::env::set_var("GAZE_SERVER__TOKEN", "a-long-enough-token");
     let cfg = Config::load(None).unwrap();
     assert!(cfg.server.reads_need_token(), "a token protects reads by default");
@@ -116,7 +124,9 @@ fn public_reads_replaces_protect_reads() {
 
 #[test]
 fn the_per_address_share_defaults_to_an_eighth_and_the_body_deadline_is_checked() {
-    let _turn = ENV.lock().unwrap_or_else(|e| e.into_inner());
+    if !alone(module_path!(), "the_per_address_share_defaults_to_an_eighth_and_the_body_deadline_is_checked") {
+        return;
+    }
     let cfg = Config::load(None).unwrap();
     assert_eq!(cfg.server.max_connections, 512);
     assert_eq!(cfg.server.per_client_connections(), 64);

@@ -1,6 +1,7 @@
 //! `gaze emulate mycobot` as the integrator wires it: flags parse, the device path appears
 //! and answers with the flags' settings, SIGTERM stops it and removes the path.
-//! Its own test binary because it installs process-wide signal handlers.
+//! The test that raises SIGTERM runs in a process of its own ([`alone`]): the emulator
+//! installs process-wide signal handlers, and SIGTERM goes to the whole process.
 
 use std::io::{Read, Write};
 use std::thread;
@@ -10,6 +11,8 @@ use clap::Parser;
 use gaze::arm::mycobot::codec::{cmd, decode_all, Command, Reply};
 use gaze::arm::mycobot::{run_emulator_cli, EmulateArgs};
 
+use crate::common::alone;
+
 #[derive(Parser)]
 struct Cli {
     #[command(flatten)]
@@ -18,6 +21,9 @@ struct Cli {
 
 #[test]
 fn emulate_cli_serves_until_terminated() {
+    if !alone(module_path!(), "emulate_cli_serves_until_terminated") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let link = dir.path().join("ttyCLI");
     let cli = Cli::parse_from(["emulate", "--link", link.to_str().unwrap(), "--firmware", "4.2", "--late-ms", "5"]);

@@ -5,15 +5,13 @@
 //! only its share of `server.max_connections`), and the slow connections must end with the
 //! body deadline (`408`, closed) rather than last for as long as their senders like.
 
-mod integrations_support;
-
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use integrations_support::{config_toml, models_dir, Gaze};
+use crate::common::{config_toml, models_dir, Gaze};
 use socket2::{Domain, Socket, Type};
 
 /// Slow connections from each of the two addresses: together more than `MAX_CONNECTIONS`

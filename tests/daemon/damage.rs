@@ -229,7 +229,8 @@ fn a_full_disk_ends_the_recording_and_the_daemon_keeps_serving() {
     let dir = tempfile::tempdir().unwrap();
     let models = dir.path().join("models");
     let exe = std::env::current_exe().unwrap();
-    let child_args = ["--exact", "full_disk_child", "--ignored", "--nocapture", "--test-threads=1"];
+    let name = crate::common::test_path(module_path!(), "full_disk_child");
+    let child_args = ["--exact", name.as_str(), "--ignored", "--nocapture", "--test-threads=1"];
     let tmpfs = can_unshare();
     let mut cmd = if tmpfs {
         // A 40 KiB disk: store.json fits, a trial of 512-d samples (about 2 KiB each, one to

@@ -51,7 +51,8 @@ fn kill_9_while_keeping_live_data() {
         let dir = tempfile::tempdir().unwrap();
         let live = dir.path().join("live");
         let mut child = Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "live_crash_child", "--ignored", "--nocapture", "--test-threads=1"])
+            .args(["--exact", &crate::common::test_path(module_path!(), "live_crash_child")])
+            .args(["--ignored", "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, &live)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())

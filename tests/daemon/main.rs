@@ -1,0 +1,20 @@
+//! The product's own parts running as the daemon, and the binary's commands: the daemon
+//! with simulator, oracle and SPNPB brain (`spnpb`), restarts over what crashes and broken
+//! disks leave (`damage`), continual learning and live data under `kill -9`
+//! (`retrain_crash`, `live_crash`), the CI-sized experiments `gaze eval basic|live|drift
+//! --quick` (`eval_*`), room novelty (a measurement, ignored by default), the `gaze` binary
+//! as a user meets it (`cli`) and the container's file set (`container`).
+
+#[path = "../common/mod.rs"]
+mod common;
+
+mod cli;
+mod container;
+mod damage;
+mod eval_drift_quick;
+mod eval_live_quick;
+mod eval_quick;
+mod live_crash;
+mod retrain_crash;
+mod room_novelty;
+mod spnpb;
