@@ -19,8 +19,10 @@ pub struct Daemon {
     server: tokio::task::JoinHandle<Result<(), ServeError>>,
     /// The MQTT task (`[mqtt]`): ends at shutdown after publishing `offline`.
     mqtt: Option<tokio::task::JoinHandle<()>>,
-    /// The chat bots' own tasks (Telegram's long polling): end at shutdown.
-    chat: Vec<tokio::task::JoinHandle<()>>,
+    /// The webhooks' outbox and the chat bots' state (`Integrations`), and their tasks
+    /// (delivery, Telegram's long polling, watch notices): end at shutdown.
+    integrations: Arc<crate::integrations::Integrations>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
 }
 
 /// The daemon's base URL: `server.public_url`, else its address (the host name where it
@@ -41,11 +43,14 @@ impl Daemon {
         let addr = listener.local_addr()?;
         // A webhook outbox that cannot be written would lose events: refuse to start.
         crate::integrations::webhooks::Outbox::preflight(&cfg).map_err(|e| ServeError::Config(e.to_string()))?;
-        let service = Service::start(cfg, parts);
+        // The outbox taps the events before the service can send one.
+        let events = crate::service::events::Events::new();
+        let integrations = Arc::new(crate::integrations::Integrations::open(&cfg, &events));
+        let service = Service::start_with_events(cfg, parts, crate::service::timing::Timing::Real, events);
         let core = service.core();
         let _ = core.public_base.set(public_base(&core.cfg.server, addr));
+        let tasks = integrations.start(&core);
         let mqtt = core.cfg.mqtt.enabled().then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone())));
-        let chat = crate::integrations::chat::spawn(&core);
         tokio::spawn(async move {
             if let Err(e) = crate::service::bootstrap::ensure_model(core).await {
                 tracing::error!("could not get a model ready: {e}");
@@ -53,12 +58,12 @@ impl Daemon {
         });
         let trigger = service.shutdown_trigger();
         let (stop_tx, stop_rx) = oneshot::channel::<()>();
-        let server = tokio::spawn(serve(listener, service.core(), async move {
+        let server = tokio::spawn(serve(listener, service.core(), integrations.clone(), async move {
             let _ = stop_rx.await;
             // Streams and WebSockets end on the service's signal, so the server can drain.
             trigger();
         }));
-        Ok(Daemon { addr, service, stop_tx, server, mqtt, chat })
+        Ok(Daemon { addr, service, stop_tx, server, mqtt, integrations, tasks })
     }
 
     /// The service's handles.
@@ -81,10 +86,13 @@ impl Daemon {
         if let Some(m) = self.mqtt {
             let _ = m.await;
         }
-        for c in self.chat {
-            let _ = c.await;
-        }
         self.service.shutdown().await;
+        // Delivery and the chat tasks end on the service's shutdown signal; then the outbox
+        // writes the service's last events (the actors' own among them) and ends.
+        for t in self.tasks {
+            let _ = t.await;
+        }
+        self.integrations.shutdown().await;
         served
     }
 }

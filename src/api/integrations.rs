@@ -2,19 +2,20 @@
 
 use std::sync::Arc;
 
-use axum::extract::{Path, State};
+use axum::extract::Path;
+use axum::Extension;
 use axum::Json;
 use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::error::{ApiError, ErrorBody};
 use crate::integrations::webhooks::WebhooksResponse;
-use crate::service::Core;
+use crate::integrations::Integrations;
 
 /// Every configured webhook: events pending, delivered and given up on, the last error.
 #[utoipa::path(get, path = "/webhooks", tag = "integrations", responses((status = 200, body = WebhooksResponse)))]
-pub async fn webhooks(State(core): State<Arc<Core>>) -> Json<WebhooksResponse> {
-    Json(core.webhooks.as_ref().map(|o| o.status()).unwrap_or(WebhooksResponse { hooks: vec![] }))
+pub async fn webhooks(Extension(ints): Extension<Arc<Integrations>>) -> Json<WebhooksResponse> {
+    Json(ints.webhooks.as_ref().map(|o| o.status()).unwrap_or(WebhooksResponse { hooks: vec![] }))
 }
 
 /// `POST /webhooks/{name}/retry`.
@@ -31,8 +32,11 @@ pub struct RetryResponse {
         (status = 200, body = RetryResponse),
         (status = 404, description = "No such webhook", body = ErrorBody),
     ))]
-pub async fn retry(State(core): State<Arc<Core>>, Path(name): Path<String>) -> Result<Json<RetryResponse>, ApiError> {
-    let names = core.webhooks.as_ref().map(|o| o.names()).unwrap_or_default();
+pub async fn retry(
+    Extension(ints): Extension<Arc<Integrations>>,
+    Path(name): Path<String>,
+) -> Result<Json<RetryResponse>, ApiError> {
+    let names = ints.webhooks.as_ref().map(|o| o.names()).unwrap_or_default();
     let unknown = || {
         ApiError::not_found(if names.is_empty() {
             "no webhooks are configured ([[webhooks]] in the configuration)".to_string()
@@ -44,7 +48,7 @@ pub async fn retry(State(core): State<Arc<Core>>, Path(name): Path<String>) -> R
             )
         })
     };
-    let outbox = core.webhooks.as_ref().ok_or_else(unknown)?;
+    let outbox = ints.webhooks.as_ref().ok_or_else(unknown)?;
     match outbox.retry(&name) {
         None => Err(unknown()),
         Some(Ok(requeued)) => Ok(Json(RetryResponse { requeued })),

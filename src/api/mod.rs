@@ -125,13 +125,19 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 
 /// The whole app: `/api/v1/…`, the OpenAPI document, and the control page at `/`.
 pub fn router(core: Arc<Core>) -> Router {
-    router_with(core, None)
+    let ints = Arc::new(crate::integrations::Integrations::none(&core.cfg));
+    router_with(core, ints, None)
 }
 
 /// The app, with the server's connection counts for `/metrics` when it has them. Panics on
 /// an invalid request policy (`server.public_url`, `allowed_hosts`, `allowed_origins`), which
 /// `Config::validate` and [`checked_bind`] refuse first.
-pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>>) -> Router {
+/// `integrations`: the webhooks' and chat bots' state their routes read.
+pub fn router_with(
+    core: Arc<Core>,
+    integrations: Arc<crate::integrations::Integrations>,
+    connections: Option<Arc<server::Connections>>,
+) -> Router {
     let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
     let policy = Arc::new(guard::Policy::from_config(&core.cfg.server).expect("server config was validated"));
     let edge = guard::Edge::from_config(&core.cfg.server);
@@ -156,7 +162,8 @@ pub fn router_with(core: Arc<Core>, connections: Option<Arc<server::Connections>
         .layer(middleware::from_fn_with_state(policy, guard::guard_layer))
         .layer(middleware::from_fn_with_state(edge, guard::edge_layer))
         .layer(middleware::from_fn_with_state(core.clone(), metrics_layer))
-        .layer(axum::Extension(Arc::new(stream::Slots::default())));
+        .layer(axum::Extension(Arc::new(stream::Slots::default())))
+        .layer(axum::Extension(integrations));
     if let Some(c) = connections {
         app = app.layer(axum::Extension(c));
     }
@@ -329,13 +336,14 @@ pub async fn bind(cfg: &server::ServerConfig) -> Result<tokio::net::TcpListener,
 pub async fn serve(
     listener: tokio::net::TcpListener,
     core: Arc<Core>,
+    integrations: Arc<crate::integrations::Integrations>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     for w in core.cfg.server.warnings() {
         tracing::warn!("{w}");
     }
     let conns = Arc::new(server::Connections::new(&core.cfg.server));
-    let app = router_with(core.clone(), Some(conns.clone()));
+    let app = router_with(core.clone(), integrations, Some(conns.clone()));
     server::run(listener, app, conns, &core.cfg.server, shutdown).await?;
     Ok(())
 }

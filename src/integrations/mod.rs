@@ -143,6 +143,74 @@ pub fn event_data(e: &Event, base: Option<&str>) -> serde_json::Value {
     v
 }
 
+/// What the integrations own, beside the service (not in its `Core`): the webhooks'
+/// outbox with its recorder thread and delivery tasks, and the chat bots' shared state
+/// (rate limit, replay memory). The daemon opens it before the service starts — the outbox
+/// taps the events before any task can send one — starts it once the service runs, and
+/// shuts it down after the service (the outbox writes the service's last events).
+pub struct Integrations {
+    pub webhooks: Option<std::sync::Arc<webhooks::Outbox>>,
+    pub chat: std::sync::Arc<chat::Chat>,
+    tap: std::sync::Mutex<Option<std::sync::mpsc::Receiver<crate::service::events::Event>>>,
+    recorder: std::sync::Mutex<Option<std::thread::JoinHandle<()>>>,
+}
+
+impl Integrations {
+    /// Opens the outbox (`[[webhooks]]`; off with an error line when it cannot be
+    /// opened) and taps `events`.
+    pub fn open(cfg: &crate::config::Config, events: &crate::service::events::Events) -> Integrations {
+        let webhooks = match webhooks::Outbox::open(cfg) {
+            Ok(o) => o.map(std::sync::Arc::new),
+            Err(e) => {
+                tracing::error!("webhooks are off: {e}");
+                None
+            }
+        };
+        let tap = webhooks.as_ref().map(|_| events.tap());
+        Integrations {
+            webhooks,
+            chat: std::sync::Arc::new(chat::Chat::new(&cfg.chat)),
+            tap: std::sync::Mutex::new(tap),
+            recorder: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// Without webhooks (a service run on its own, in tests and `gaze eval`).
+    pub fn none(cfg: &crate::config::Config) -> Integrations {
+        Integrations {
+            webhooks: None,
+            chat: std::sync::Arc::new(chat::Chat::new(&cfg.chat)),
+            tap: std::sync::Mutex::new(None),
+            recorder: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// Starts the outbox's recorder and delivery (they end with the service's shutdown
+    /// signal) and the chat bots' tasks; their handles, for the daemon to await.
+    pub fn start(&self, core: &std::sync::Arc<crate::service::Core>) -> Vec<tokio::task::JoinHandle<()>> {
+        let mut tasks = vec![];
+        if let (Some(outbox), Some(tap)) = (&self.webhooks, self.tap.lock().expect("tap").take()) {
+            let t = outbox.start_recorder(tap, webhooks::RecordContext::of(core));
+            *self.recorder.lock().expect("recorder") = Some(t);
+            tasks.extend(outbox.spawn_delivery(core.shutdown.clone(), core.privacy.flag()));
+        }
+        tasks.extend(chat::spawn(core, &self.chat));
+        tasks
+    }
+
+    /// Writes the last events and joins the recorder (after the service's shutdown).
+    pub async fn shutdown(&self) {
+        if let Some(o) = &self.webhooks {
+            o.stop_recording();
+        }
+        if let Some(t) = self.recorder.lock().expect("recorder").take() {
+            if let Err(e) = tokio::task::spawn_blocking(move || t.join()).await.map(|r| r.is_ok()) {
+                tracing::error!("joining the outbox thread: {e}");
+            }
+        }
+    }
+}
+
 /// Checks `[mqtt]`, the chat bots and `[[webhooks]]`; the message names the key at fault.
 pub fn validate(cfg: &crate::config::Config) -> Result<(), String> {
     cfg.mqtt.validate()?;

@@ -344,15 +344,11 @@ pub struct Core {
     pub sim: Option<crate::sim::SharedWorld>,
     /// How far the first start's recording and training are (`bootstrap`).
     pub first_start: bootstrap::FirstStart,
-    /// The webhooks' outbox, when `[[webhooks]]` are configured.
-    pub webhooks: Option<Arc<crate::integrations::webhooks::Outbox>>,
     /// The room sensor (`room`).
     pub room: watch::Receiver<room::RoomState>,
     /// The daemon's base URL once it listens (`server.public_url`, else its address): for
     /// absolute snapshot URLs in webhooks and Home Assistant's link to the control page.
     pub public_base: Arc<std::sync::OnceLock<String>>,
-    /// The chat bots' shared command layer (its per-user rate limit).
-    pub chat: crate::integrations::chat::Chat,
     /// Named views (`views`).
     pub presets: views::Presets,
     /// The views the arm was left at, for "back" and "again".
@@ -460,15 +456,12 @@ impl Service {
     /// Starts every task on the given clock ([`Timing::Virtual`] needs a current-thread
     /// runtime with its clock paused, and simulated parts).
     pub fn start_with(cfg: Config, parts: ServiceParts, timing: Timing) -> Service {
-        let events = Events::new();
-        // The outbox taps the events before any task can send one.
-        let webhooks = match crate::integrations::webhooks::Outbox::open(&cfg) {
-            Ok(o) => o.map(|o| (Arc::new(o), events.tap())),
-            Err(e) => {
-                tracing::error!("webhooks are off: {e}");
-                None
-            }
-        };
+        Service::start_with_events(cfg, parts, timing, Events::new())
+    }
+
+    /// [`Service::start_with`] on `events`, which may be tapped already (the webhooks'
+    /// outbox taps them before any task can send one).
+    pub fn start_with_events(cfg: Config, parts: ServiceParts, timing: Timing, events: Events) -> Service {
         let room_events = events.subscribe();
         let (room_tx, room_rx) = watch::channel(room::RoomState { familiar: true, ..Default::default() });
         let (shutdown_tx, shutdown) = watch::channel(false);
@@ -488,7 +481,6 @@ impl Service {
         let (brain, brain_thread) = BrainHandle::spawn(parts.brain, timing);
         let (motion, motion_rx) = MotionQueue::new(cfg.service.motion_queue);
         motion.set_privacy_flag(privacy.flag());
-        let cfg_chat = cfg.chat.clone();
         let presets_dir = cfg.model.dir.join("presets");
         let (watches_dir, max_watches) = (cfg.model.dir.join("watches"), cfg.service.max_watches);
         let looks = looks::LookHistory::open(&cfg.looks_dir(), cfg.service.keep_looks);
@@ -519,10 +511,8 @@ impl Service {
             stream_clients: AtomicUsize::new(0),
             sim: parts.sim,
             first_start: bootstrap::FirstStart::default(),
-            webhooks: webhooks.as_ref().map(|(o, _)| o.clone()),
             room: room_rx,
             public_base: Arc::default(),
-            chat: crate::integrations::chat::Chat::new(&cfg_chat),
             presets: views::Presets::open(&presets_dir),
             views: views::ViewHistory::default(),
             privacy,
@@ -531,7 +521,7 @@ impl Service {
             retrain: retrain::Retrainer::default(),
             live,
         });
-        let mut tasks = vec![
+        let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
             tokio::spawn(collector::run(core.clone())),
             tokio::spawn(signals::run(core.clone())),
@@ -543,12 +533,7 @@ impl Service {
             tokio::spawn(views::run_privacy_hours(core.clone())),
             tokio::spawn(views::run_privacy_store(core.clone())),
         ];
-        let mut threads = vec![("brain", brain_thread)];
-        if let Some((outbox, tap)) = webhooks {
-            threads
-                .push(("outbox", outbox.start_recorder(tap, crate::integrations::webhooks::RecordContext::of(&core))));
-            tasks.extend(outbox.spawn_delivery(core.shutdown.clone(), core.privacy.flag()));
-        }
+        let threads = vec![("brain", brain_thread)];
         Service {
             core,
             shutdown_tx: Arc::new(shutdown_tx),
@@ -595,10 +580,6 @@ impl Service {
             if !a.join().await {
                 tracing::error!("the {name} actor panicked");
             }
-        }
-        // The outbox writes the last events (the actors' own among them) and ends.
-        if let Some(o) = &self.core.webhooks {
-            o.stop_recording();
         }
         let threads = self.threads;
         let joined = tokio::task::spawn_blocking(move || {

@@ -698,7 +698,7 @@ fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
 /// asked in a chat is captioned by what was done (its clamp included), not by a VLM score.
 #[test]
 fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_outcomes() {
-    use crate::chat_support::{json_resp, Fake};
+    use crate::common::chat::{json_resp, Fake};
     const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
     let fake = Fake::start(|r, _| {
         if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
@@ -744,7 +744,7 @@ fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_out
         );
         assert_eq!(r.status, 200);
     };
-    let sent = |method: &str| -> Vec<crate::chat_support::Req> {
+    let sent = |method: &str| -> Vec<crate::common::chat::Req> {
         fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
     };
 

@@ -168,7 +168,11 @@ fn message(text: &str) -> Response {
 /// → 404, the signature headers missing or the timestamp more than 5 minutes from now →
 /// 401, all before the body is read; then the body (within the body limit), its signature
 /// (401), and an interaction id already run within the window → 409, nothing run again.
-pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
+pub async fn hook(
+    State(core): State<Arc<Core>>,
+    axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
+    req: Request,
+) -> Response {
     let cfg = &core.cfg.discord;
     let Some(key) = cfg.public_key.as_deref().and_then(|k| super::unhex(k.trim())) else {
         return super::error_response(
@@ -214,7 +218,7 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
                 "the interaction has no id",
             );
         }
-        if !core.chat.discord_seen.first_time(&id, t + MAX_SKEW_S, now) {
+        if !ints.chat.discord_seen.first_time(&id, t + MAX_SKEW_S, now) {
             return super::replayed(&format!(
                 "interaction {} was already received; it is not run again",
                 super::short(&id, 24)
@@ -237,9 +241,9 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     let ok = (cfg.allowed_users.is_empty() || cfg.allowed_users.contains(&user))
         && (cfg.allowed_guilds.is_empty() || cfg.allowed_guilds.contains(&guild));
     if !ok {
-        return message(&core.chat.refuse(&who, "discord.allowed_users / allowed_guilds").text);
+        return message(&ints.chat.refuse(&who, "discord.allowed_users / allowed_guilds").text);
     }
-    let cmd = match core.chat.accept(&core, &who, command_of(&i["data"])) {
+    let cmd = match ints.chat.accept(&core, &who, command_of(&i["data"])) {
         Ok(c) => c,
         Err(r) => return message(&r.text),
     };

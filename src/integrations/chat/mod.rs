@@ -717,10 +717,10 @@ pub fn unix_s() -> i64 {
 
 /// Starts the tasks of the configured platforms that run on their own (Telegram's long
 /// polling, and the watch notifier); the hooks are routes of the API.
-pub fn spawn(core: &Arc<Core>) -> Vec<tokio::task::JoinHandle<()>> {
+pub fn spawn(core: &Arc<Core>, chat: &Arc<Chat>) -> Vec<tokio::task::JoinHandle<()>> {
     let mut tasks = vec![];
     if core.cfg.telegram.polling() {
-        tasks.push(tokio::spawn(telegram::run(core.clone())));
+        tasks.push(tokio::spawn(telegram::run(core.clone(), chat.clone())));
     }
     if core.cfg.telegram.enabled() || core.cfg.slack.enabled() || core.cfg.discord.enabled() {
         tasks.push(tokio::spawn(notify_watches(core.clone())));

@@ -174,7 +174,11 @@ fn ephemeral(text: &str) -> Response {
 /// headers missing or the timestamp stale → 401, all before the body is read; then the
 /// body (within the body limit), its signature (401), and a signature already run within
 /// the window → 409, nothing run again.
-pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
+pub async fn hook(
+    State(core): State<Arc<Core>>,
+    axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
+    req: Request,
+) -> Response {
     let cfg = &core.cfg.slack;
     let Some(secret) = &cfg.signing_secret else {
         return super::error_response(
@@ -202,7 +206,7 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     }
     // The signature covers the timestamp and the body: the same one again within the
     // window is the same request again.
-    if !core.chat.slack_seen.first_time(&sig, t + MAX_SKEW_S, now) {
+    if !ints.chat.slack_seen.first_time(&sig, t + MAX_SKEW_S, now) {
         return super::replayed(
             "this Slack request was already received (the same X-Slack-Signature within 5 minutes); it is not run again",
         );
@@ -223,14 +227,14 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
         && allowed(&cfg.allowed_channels, &c.channel_id)
         && allowed(&cfg.allowed_teams, &c.team_id);
     if !ok {
-        return ephemeral(&core.chat.refuse(&who, "slack.allowed_users / allowed_channels / allowed_teams").text);
+        return ephemeral(&ints.chat.refuse(&who, "slack.allowed_users / allowed_channels / allowed_teams").text);
     }
     let name = c.command.trim_start_matches('/');
     let cmd = match super::command(name, &c.text) {
         super::Command::Unknown(_) => super::parse_words(&c.text),
         cmd => cmd,
     };
-    let cmd = match core.chat.accept(&core, &who, cmd) {
+    let cmd = match ints.chat.accept(&core, &who, cmd) {
         Ok(cmd) => cmd,
         Err(r) => return ephemeral(&r.text),
     };

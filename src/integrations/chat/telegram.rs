@@ -195,6 +195,9 @@ struct Bot {
     http: Http,
 }
 
+/// The chat layer's state the commands pass (`Integrations::chat`).
+type ChatState = Arc<super::Chat>;
+
 impl Bot {
     fn new(cfg: &TelegramConfig, timeout: Duration) -> Bot {
         Bot { http: Http::new(timeout, cfg.secrets()), cfg: cfg.clone() }
@@ -202,14 +205,14 @@ impl Bot {
 
     /// Checks the allow-list and the rate limit, and starts the command; the reply is
     /// sent by a task of its own.
-    fn accept(&self, core: &Arc<Core>, m: &Message) {
+    fn accept(&self, core: &Arc<Core>, chat_state: &ChatState, m: &Message) {
         let Some(text) = &m.text else { return };
         let who = Sender { platform: Platform::Telegram, user: m.from.to_string(), place: format!("chat {}", m.chat) };
         let cmd = super::parse(text);
         let accepted = if self.cfg.allowed_chats.contains(&m.chat) {
-            core.chat.accept(core, &who, cmd)
+            chat_state.accept(core, &who, cmd)
         } else {
-            Err(core.chat.refuse(&who, "telegram.allowed_chats"))
+            Err(chat_state.refuse(&who, "telegram.allowed_chats"))
         };
         let (bot, core, chat, reply_to) = (self.clone(), core.clone(), m.chat, m.message_id);
         tokio::spawn(async move {
@@ -263,7 +266,7 @@ pub async fn notify(cfg: &TelegramConfig, chat: i64, r: &Reply) {
 
 /// Long polling, until shutdown: `getUpdates` from the kept offset; a failed call (no
 /// answer, 5xx, 429) is tried again after a capped, jittered backoff.
-pub async fn run(core: Arc<Core>) {
+pub async fn run(core: Arc<Core>, chat_state: ChatState) {
     let cfg = core.cfg.telegram.clone();
     let bot = Bot::new(&cfg, Duration::from_secs(cfg.poll_timeout_s + 10));
     let path = offset_path(&core.cfg);
@@ -313,7 +316,7 @@ pub async fn run(core: Arc<Core>) {
                 let last = updates.iter().filter_map(|u| u["update_id"].as_i64()).max();
                 for m in messages(&updates) {
                     if m.update_id >= offset {
-                        bot.accept(&core, &m);
+                        bot.accept(&core, &chat_state, &m);
                     }
                 }
                 if let Some(last) = last {
@@ -348,7 +351,11 @@ pub const SEEN_FOR_S: i64 = 86_400;
 /// polling. Telegram gets 200 at once. An `update_id` already run (Telegram delivers an
 /// update again when it did not get the 200 in time, and a captured request may be sent
 /// again) gets 200 too, so Telegram stops, but runs nothing.
-pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
+pub async fn hook(
+    State(core): State<Arc<Core>>,
+    axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
+    req: Request,
+) -> Response {
     let cfg = &core.cfg.telegram;
     let expected = match (&cfg.token, cfg.mode, &cfg.webhook_secret) {
         (Some(_), TelegramMode::Webhook, Some(s)) => s.expose(),
@@ -378,14 +385,14 @@ pub async fn hook(State(core): State<Arc<Core>>, req: Request) -> Response {
     };
     let now = super::unix_s();
     if let Some(id) = update["update_id"].as_i64() {
-        if !core.chat.telegram_seen.first_time(&id.to_string(), now + SEEN_FOR_S, now) {
+        if !ints.chat.telegram_seen.first_time(&id.to_string(), now + SEEN_FOR_S, now) {
             tracing::warn!("telegram: update {id} came again; it is not run again");
             return axum::Json(json!({ "ok": true, "duplicate": true })).into_response();
         }
     }
     let bot = Bot::new(cfg, Duration::from_secs(30));
     for m in messages(std::slice::from_ref(&update)) {
-        bot.accept(&core, &m);
+        bot.accept(&core, &ints.chat, &m);
     }
     axum::Json(json!({ "ok": true })).into_response()
 }
