@@ -44,6 +44,7 @@ lint: deps
 	bash scripts/lint-dockerfile.sh
 	python3 scripts/check-layers.py --self-test
 	python3 scripts/check-layers.py
+	python3 scripts/check-doc-links.py
 
 bench: deps
 	$(CARGO) bench
