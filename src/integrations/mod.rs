@@ -203,7 +203,8 @@ impl Integrations {
         if let Some(o) = &self.webhooks {
             o.stop_recording();
         }
-        if let Some(t) = self.recorder.lock().expect("recorder").take() {
+        let recorder = self.recorder.lock().expect("recorder").take();
+        if let Some(t) = recorder {
             if let Err(e) = tokio::task::spawn_blocking(move || t.join()).await.map(|r| r.is_ok()) {
                 tracing::error!("joining the outbox thread: {e}");
             }

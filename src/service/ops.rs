@@ -576,8 +576,8 @@ pub fn set_live(core: &Arc<Core>, via: Via, keep: bool) -> Result<super::live::L
     refused(core, via, "live", r)
 }
 
-/// The operations, by name, and the interfaces that expose each (kept beside the code so
-/// `docs/ARCHITECTURE.md`'s table can be checked against it: `tests` in this module).
+/// The operations, by the name their refusals carry, and the interfaces that expose each
+/// (`docs/ARCHITECTURE.md`'s table; a test here checks every one is in it).
 pub const EXPOSED: &[(&str, &[Via])] = &[
     ("look", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),
     ("go_preset", &[Via::Http]),
@@ -622,6 +622,23 @@ mod tests {
         assert!(r.hint.unwrap().contains("privacy"));
         assert_eq!(Refusal::of("look", &ServiceError::QueueFull { waiting: 8, capacity: 8 }).code, "queue_full");
         assert!(Refusal::of("train", &ServiceError::Internal("x".into())).hint.is_none());
+    }
+
+    #[test]
+    fn every_operation_is_in_the_architecture_table() {
+        let doc = include_str!("../../docs/ARCHITECTURE.md");
+        let start = doc.find("## Operations").expect("the Operations section");
+        let section = &doc[start..start + doc[start..].find("\n## ").unwrap_or(doc.len() - start)];
+        for (name, _) in EXPOSED {
+            // The refusals' names for the functions `instruct`, `set_privacy` and `set_live`.
+            let op = match *name {
+                "look" => "instruct",
+                "privacy" => "set_privacy",
+                "live" => "set_live",
+                other => other,
+            };
+            assert!(section.contains(&format!("`{op}`")), "{op} is not in docs/ARCHITECTURE.md's operations table");
+        }
     }
 
     #[test]
