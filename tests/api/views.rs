@@ -617,28 +617,38 @@ fn patrols_run_pause_for_a_look_keep_a_bounded_history_and_follow_their_schedule
     app.stop().unwrap();
 }
 
-/// "Tell me when …" from Telegram: the chat is told, with the photo, when the watch fires
-/// (a local fake of the Bot API; the update comes by the webhook route).
-#[test]
-fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
+/// A local fake of Telegram's Bot API that accepts every message and photo.
+fn telegram_fake() -> crate::common::chat::Fake {
     use crate::common::chat::{json_resp, Fake};
-    const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
-    let fake = Fake::start(|r, _| {
+    Fake::start(|r, _| {
         if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
             json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } }))
         } else {
             json_resp(404, json!({ "ok": false }))
         }
-    });
-    let mut cfg = test_config();
-    cfg.sim.scene = "advanced".into();
-    cfg.sim.env = "E0".into();
-    cfg.service.watch_pause_s = 1.0;
+    })
+}
+
+/// Telegram on `fake`, in webhook mode (secret `hook-secret`), chat 42 allowed.
+fn telegram_webhook(cfg: &mut gaze::config::Config, fake: &crate::common::chat::Fake) {
+    const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
     cfg.telegram.token = Some(gaze::integrations::Secret(TOKEN.into()));
     cfg.telegram.allowed_chats = vec![42];
     cfg.telegram.api_url = fake.url();
     cfg.telegram.mode = gaze::integrations::chat::telegram::TelegramMode::Webhook;
     cfg.telegram.webhook_secret = Some(gaze::integrations::Secret("hook-secret".into()));
+}
+
+/// "Tell me when …" from Telegram: the chat is told, with the photo, when the watch fires
+/// (a local fake of the Bot API; the update comes by the webhook route).
+#[test]
+fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
+    let fake = telegram_fake();
+    let mut cfg = test_config();
+    cfg.sim.scene = "advanced".into();
+    cfg.sim.env = "E0".into();
+    cfg.service.watch_pause_s = 1.0;
+    telegram_webhook(&mut cfg, &fake);
     // The kinematic double plans for objects in the room only; this one keeps its last
     // plan for a person who left (as a learned model would still point at the seat).
     let brain: MakeBrain = Box::new(|world, cfg| {
@@ -698,21 +708,9 @@ fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
 /// asked in a chat is captioned by what was done (its clamp included), not by a VLM score.
 #[test]
 fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_outcomes() {
-    use crate::common::chat::{json_resp, Fake};
-    const TOKEN: &str = "123456789:AAtest-Token_0123456789abcdef";
-    let fake = Fake::start(|r, _| {
-        if r.path().ends_with("/sendPhoto") || r.path().ends_with("/sendMessage") {
-            json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } }))
-        } else {
-            json_resp(404, json!({ "ok": false }))
-        }
-    });
+    let fake = telegram_fake();
     let mut cfg = test_config();
-    cfg.telegram.token = Some(gaze::integrations::Secret(TOKEN.into()));
-    cfg.telegram.allowed_chats = vec![42];
-    cfg.telegram.api_url = fake.url();
-    cfg.telegram.mode = gaze::integrations::chat::telegram::TelegramMode::Webhook;
-    cfg.telegram.webhook_secret = Some(gaze::integrations::Secret("hook-secret".into()));
+    telegram_webhook(&mut cfg, &fake);
     let app = spawn_with(Options { cfg, ..Options::default() });
     let (mut ws, _) = tungstenite::connect(format!("ws://{}/api/v1/ws", app.addr)).unwrap();
     if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
