@@ -338,34 +338,7 @@ fn look(args: LookArgs) -> Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
-        let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.2}")).unwrap_or_else(|| "?".into());
-        let joints = r["joints"]["commanded"]
-            .as_array()
-            .map(|a| a.iter().map(f).collect::<Vec<_>>().join(", "))
-            .unwrap_or_default();
-        println!("looking at \"{}\": joints [{joints}]°", r["instruction"].as_str().unwrap_or(&args.instruction));
-        let attempts = r["attempts"].as_array().map(Vec::len).unwrap_or(0);
-        println!(
-            "{} (confidence {}, {attempts} view(s) tried)",
-            if r["found"] == true { "found it" } else { "not found: the best view seen is shown" },
-            f(&r["confidence"])
-        );
-        println!(
-            "predicted score {} ± {}, model {}, p {}",
-            f(&r["predicted"]["score"]),
-            f(&r["predicted"]["sigma"]),
-            r["model"].as_str().unwrap_or("?"),
-            r["pb"]
-        );
-        let t = &r["timings"];
-        println!(
-            "took {} ms (text {} ms, optimization {} ms, motion {} ms, capture {} ms)",
-            f(&t["total_ms"]),
-            f(&t["text_embedding_ms"]),
-            f(&t["optimization_ms"]),
-            f(&t["motion_ms"]),
-            f(&t["capture_ms"])
-        );
+        print!("{}", render_look(&r, &args.instruction));
     }
     if let Some(url) = r["snapshot_url"].as_str() {
         let jpeg = client.get_bytes(url)?;
@@ -373,6 +346,62 @@ fn look(args: LookArgs) -> Result<()> {
         println!("snapshot saved to {}", args.output.display());
     }
     Ok(())
+}
+
+/// What `gaze look` prints for each kind of reply `POST /look` gives: a look the VLM
+/// judged, a view the instruction layer resolved (a preset, a relative move, back: what
+/// was done), a preset saved, a watch started.
+pub fn render_look(r: &serde_json::Value, asked: &str) -> String {
+    let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.2}")).unwrap_or_else(|| "?".into());
+    let joints =
+        r["joints"]["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default();
+    let instruction = r["instruction"].as_str().unwrap_or(asked);
+    match r["resolved_as"].as_str() {
+        Some("save_preset") => {
+            let p = &r["preset"];
+            let joints =
+                p["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default();
+            format!(
+                "saved this view as preset \"{}\"{} at joints [{joints}]°; say its name to come back to it\n",
+                p["name"].as_str().unwrap_or("?"),
+                if r["replaced"] == true { " (it replaces the old one)" } else { "" }
+            )
+        }
+        Some("watch") => {
+            let w = &r["watch"];
+            format!(
+                "watching (watch {}): every {} s, whether the view shows \"{}\"; GET /api/v1/watches follows it\n",
+                w["id"],
+                w["every_s"],
+                w["condition"].as_str().unwrap_or("?")
+            )
+        }
+        Some(kind @ ("preset" | "relative" | "back")) => format!(
+            "\"{instruction}\" ({kind}): {}\njoints [{joints}]°, took {} ms\n",
+            r["action"].as_str().unwrap_or("done"),
+            f(&r["timings"]["total_ms"])
+        ),
+        _ => {
+            let attempts = r["attempts"].as_array().map(Vec::len).unwrap_or(0);
+            let t = &r["timings"];
+            format!(
+                "looking at \"{instruction}\": joints [{joints}]°\n{} (confidence {}, {attempts} view(s) tried)\n\
+                 predicted score {} ± {}, model {}, p {}\n\
+                 took {} ms (text {} ms, optimization {} ms, motion {} ms, capture {} ms)\n",
+                if r["found"] == true { "found it" } else { "not found: the best view seen is shown" },
+                f(&r["confidence"]),
+                f(&r["predicted"]["score"]),
+                f(&r["predicted"]["sigma"]),
+                r["model"].as_str().unwrap_or("?"),
+                r["pb"],
+                f(&t["total_ms"]),
+                f(&t["text_embedding_ms"]),
+                f(&t["optimization_ms"]),
+                f(&t["motion_ms"]),
+                f(&t["capture_ms"])
+            )
+        }
+    }
 }
 
 fn doctor(cfg: Config, args: DoctorArgs) -> Result<()> {
@@ -466,4 +495,35 @@ fn sim_render(mut cfg: Config, args: RenderArgs) -> Result<()> {
         bail!("empty image");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::render_look;
+    use serde_json::json;
+
+    #[test]
+    fn gaze_look_prints_each_kind_of_reply_as_what_it_is() {
+        let saved = json!({ "resolved_as": "save_preset", "replaced": false,
+            "preset": { "name": "desk", "commanded": [1.0, 2.0, 3.0, 4.0] } });
+        let t = render_look(&saved, "save this view as desk");
+        assert!(
+            t.contains("preset \"desk\"") && t.contains("1.00, 2.00, 3.00, 4.00") && !t.contains("confidence"),
+            "{t}"
+        );
+        let watch = json!({ "resolved_as": "watch", "watch": { "id": 3, "every_s": 5.0, "condition": "someone is at the desk" } });
+        let t = render_look(&watch, "tell me when someone is at the desk");
+        assert!(t.contains("watch 3") && t.contains("someone is at the desk") && !t.contains("joints"), "{t}");
+        let moved = json!({ "resolved_as": "relative", "instruction": "a little more to the left",
+            "action": "turned the view 5° left; joint 1 stopped at its limit",
+            "joints": { "commanded": [90.0, 0.0, 0.0, 0.0] }, "timings": { "total_ms": 812.0 } });
+        let t = render_look(&moved, "a little more to the left");
+        assert!(t.contains("joint 1 stopped at its limit") && t.contains("(relative)") && !t.contains("score"), "{t}");
+        let look = json!({ "resolved_as": "vlm", "instruction": "find the mug", "found": true, "confidence": 0.91,
+            "attempts": [{}, {}], "joints": { "commanded": [1.0, 2.0, 3.0, 4.0] },
+            "predicted": { "score": 0.3, "sigma": 0.05 }, "model": "m", "pb": [0.1, 0.2],
+            "timings": { "total_ms": 1000.0 } });
+        let t = render_look(&look, "find the mug");
+        assert!(t.contains("found it (confidence 0.91, 2 view(s) tried)") && t.contains("model m"), "{t}");
+    }
 }
