@@ -226,7 +226,7 @@ function setOverlay(look) {
   page.lastLook = look;
   $("overlay").hidden = false;
   $("ov-instruction").textContent = look.instruction + (look.found === false ? " (not seen)" : "");
-  $("ov-score").textContent = `score ${num(look.score)} · σ ${num(look.sigma)}`;
+  $("ov-score").textContent = look.action ? look.action : `score ${num(look.score)} · σ ${num(look.sigma)}`;
 }
 
 async function takeSnapshot() {
@@ -315,13 +315,44 @@ async function followJob(id, onProgress) {
 
 function showResult(v, ms) {
   $("result").hidden = false;
-  $("result-img").src = withToken(v.snapshot_url);
-  $("r-instruction").textContent = v.instruction;
-  $("r-found").textContent = (v.found ? "yes" : "not sure") + ` (confidence ${num(v.confidence, 2)}, ${v.attempts.length} view${v.attempts.length > 1 ? "s" : ""})`;
-  $("r-joints").textContent = v.joints.commanded.map((x) => deg(x)).join("  ");
-  $("r-score").textContent = `${num(v.predicted.score)} ± ${num(v.predicted.sigma)}`;
   $("r-time").textContent = `${(ms / 1000).toFixed(1)} s`;
+  const img = $("result-img");
+  if (v.resolved_as === "save_preset") {
+    // "Save this view as …": the preset, not a look.
+    img.src = withToken(v.preset.thumbnail_url);
+    $("r-instruction").textContent = `save this view as “${v.preset.name}”`;
+    $("r-found").textContent = v.replaced ? "saved (it replaces the old one)" : "saved";
+    $("r-joints").textContent = v.preset.commanded.map((x) => deg(x)).join("  ");
+    $("r-score").textContent = "—";
+    delete $("result").dataset.look;
+    return;
+  }
+  if (v.resolved_as === "watch") {
+    // "Tell me when …": a watch started; its firings come as events.
+    img.removeAttribute("src");
+    img.hidden = true;
+    $("r-instruction").textContent = v.watch.instruction;
+    $("r-found").textContent = `watching (watch ${v.watch.id}) every ${v.watch.every_s} s for “${v.watch.condition}”`;
+    $("r-joints").textContent = "—";
+    $("r-score").textContent = "—";
+    delete $("result").dataset.look;
+    return;
+  }
+  img.hidden = false;
+  img.src = withToken(v.snapshot_url);
+  $("r-instruction").textContent = v.instruction;
+  $("r-joints").textContent = v.joints.commanded.map((x) => deg(x)).join("  ");
   $("result").dataset.look = String(v.id);
+  if (v.resolved_as !== "vlm") {
+    // A preset, a relative move or back: what was done (its clamp included); no VLM judged it.
+    $("r-found").textContent = v.action || "done";
+    $("r-score").textContent = "— (not judged: " + v.resolved_as + ")";
+    setOverlay({ instruction: v.instruction, action: v.action });
+    return;
+  }
+  const n = v.attempts.length;
+  $("r-found").textContent = (v.found ? "yes" : "not sure") + ` (confidence ${num(v.confidence, 2)}, ${n} view${n > 1 ? "s" : ""})`;
+  $("r-score").textContent = `${num(v.predicted.score)} ± ${num(v.predicted.sigma)}`;
   setOverlay({ instruction: v.instruction, score: v.predicted.score, sigma: v.predicted.sigma, found: v.found });
 }
 

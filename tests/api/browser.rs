@@ -403,6 +403,22 @@ fn use_the_control_page(app: &App, token: Option<&str>) {
     );
     b.wait_for("the live stream", "document.getElementById('live').naturalWidth > 0", Duration::from_secs(20));
     assert!(app.arm_commanded(), "the page's look moved the arm");
+    // Replies that are not a VLM look render as what they are (they broke the page before:
+    // "Cannot read properties of undefined (reading 'length')").
+    let found = |what: &str, expect: &str| {
+        let js = format!(
+            "(f => f.includes({expect:?}) ? f : (e => e.hidden ? false : 'error: ' + e.textContent)\
+             (document.getElementById('ask-error')))(document.getElementById('r-found').textContent)"
+        );
+        let got = b.wait_for(what, &js, Duration::from_secs(30));
+        assert!(!got.as_str().unwrap_or("").starts_with("error"), "{what}: {got}");
+    };
+    b.clear("#instruction");
+    b.type_into("#instruction", "save this view as door\u{E007}");
+    found("the preset saved", "saved");
+    b.clear("#instruction");
+    b.type_into("#instruction", "a little more to the left\u{E007}");
+    found("the relative move", "turned");
 }
 
 #[test]
