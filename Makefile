@@ -22,8 +22,11 @@ run: deps
 test-deps: debian-deps
 	bash scripts/pymycobot-venv.sh || echo "warning: no pymycobot environment; tests/hardware/mycobot_pymycobot.rs will be skipped" >&2
 
+# The whole suite (scripts/test.sh): every test target built, then two lanes at once: the
+# binaries that compute (unit tests, tests/daemon, tests/model) and those that mostly wait
+# (tests/api, tests/integrations, tests/hardware, on more test threads).
 test: deps test-deps
-	$(CARGO) test --no-fail-fast
+	CARGO="$(CARGO)" bash scripts/test.sh
 
 # Cross-builds for aarch64 (Raspberry Pi 4/5, Jetson) and runs the library's unit tests
 # and the SPNPB and codec tests under qemu-user (scripts/test-aarch64.sh).

@@ -1,7 +1,7 @@
 //! The product's own parts running as the daemon, and the binary's commands: the daemon
 //! with simulator, oracle and SPNPB brain (`spnpb`), restarts over what crashes and broken
 //! disks leave (`damage`), continual learning and live data under `kill -9`
-//! (`retrain_crash`, `live_crash`), the CI-sized experiments `gaze eval basic|live|drift
+//! (`retrain_crash`, `live_crash`), the daemon's CI-sized experiments `gaze eval live|drift
 //! --quick` (`eval_*`), room novelty (a measurement, ignored by default), the `gaze` binary
 //! as a user meets it (`cli`) and the container's file set (`container`).
 
@@ -13,7 +13,6 @@ mod container;
 mod damage;
 mod eval_drift_quick;
 mod eval_live_quick;
-mod eval_quick;
 mod live_crash;
 mod retrain_crash;
 mod room_novelty;

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# `make test`: builds every test target, then runs the suite in two lanes at once.
+#
+#   computing  the library's and the binary's unit tests and every test binary not named
+#              below (tests/daemon, tests/model, and any added later), on this terminal,
+#              at a lower priority (nice), so that it takes the cores the other lane leaves;
+#   waiting    tests/api, tests/integrations and tests/hardware, whose tests mostly wait
+#              (on sockets, timers, a browser, child processes: about a third of their wall
+#              time is CPU), with more test threads, into target/test-waiting.log, printed
+#              when both lanes are done.
+#
+# Cargo runs test binaries one after another, each on as many test threads as cores; a
+# 2-core machine spent most of the suite's 23 minutes waiting. The lanes let the waiting
+# tests overlap the computing ones (see docs/ARCHITECTURE.md, "Tests").
+#
+# Environment: CARGO (default cargo), GAZE_TEST_THREADS (the computing lane's test threads,
+# default: libtest's, one per core), GAZE_TEST_WAITING_THREADS (default 8); arguments are
+# passed to every test binary (e.g. `scripts/test.sh --include-ignored`).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+cargo=${CARGO:-cargo}
+
+waiting=(api integrations hardware)
+computing=()
+for t in tests/*.rs tests/*/main.rs; do
+  [[ -e $t ]] || continue
+  name=${t#tests/}
+  name=${name%/main.rs}
+  name=${name%.rs}
+  [[ " ${waiting[*]} " == *" $name "* ]] || computing+=(--test "$name")
+done
+for name in "${waiting[@]}"; do
+  [[ -e tests/$name/main.rs || -e tests/$name.rs ]] || {
+    echo "error: scripts/test.sh names tests/$name, which is gone" >&2
+    exit 1
+  }
+done
+
+$cargo test --no-run || exit 1
+
+start=$(date +%s)
+mkdir -p target
+log=target/test-waiting.log
+wargs=()
+for name in "${waiting[@]}"; do wargs+=(--test "$name"); done
+$cargo test --no-fail-fast "${wargs[@]}" -- --test-threads="${GAZE_TEST_WAITING_THREADS:-8}" "$@" >"$log" 2>&1 &
+wpid=$!
+
+threads=()
+[[ -n ${GAZE_TEST_THREADS:-} ]] && threads=(--test-threads="$GAZE_TEST_THREADS")
+status=0
+nice -n 10 $cargo test --no-fail-fast --lib --bins "${computing[@]}" -- "${threads[@]}" "$@" || status=1
+nice -n 10 $cargo test --no-fail-fast --doc -- "$@" || status=1
+computed=$(date +%s)
+
+wait "$wpid" || status=1
+end=$(date +%s)
+echo
+echo "===== the waiting lane (${waiting[*]}), from $log ====="
+cat "$log"
+echo
+echo "make test: computing lane $((computed - start)) s, waiting lane and all $((end - start)) s;" \
+  "$(if [[ $status == 0 ]]; then echo passed; else echo FAILED; fi)"
+exit "$status"
