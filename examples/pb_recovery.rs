@@ -1,5 +1,5 @@
 //! Diagnostic for the PB update's precision (not part of the daemon): the two-condition
-//! synthetic model of `tests/spnpb_core.rs`, trained on each backend, and the paper's
+//! synthetic model of `tests/model/spnpb_core.rs`, trained on each backend, and the paper's
 //! online update from p = 0 on each backend, for a range of training seeds. Prints how far
 //! p ends from the right p_k (as a fraction of the two p_k's distance), and the fp32 loss
 //! of the buffer at the end, at the right p_k and at the wrong one, so a miss can be told

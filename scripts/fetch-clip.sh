@@ -20,7 +20,7 @@
 # Usage: scripts/fetch-clip.sh [--force] [other `gaze clip fetch` options]
 # Environment:
 #   GAZE_CLIP_ENDPOINT  the hub's base URL (default https://huggingface.co): a mirror, or a
-#                       local copy of the hub's protocol (as tests/clip_fetch.rs uses)
+#                       local copy of the hub's protocol (as tests/model/clip_fetch.rs uses)
 #   GAZE_CLIP_REVISION  branch, tag or commit id (default: the lock's commit, else main)
 #   GAZE_CLIP_REPO      another repository (default openai/clip-vit-base-patch32; others are
 #                       checked against their own config.json)

@@ -7,7 +7,7 @@ set -euo pipefail
 # Chromium over WebDriver. Both come from the same Debian source package, so apt installs
 # matching versions; a fixed version is not pinned because Debian's security archive keeps
 # only the latest build of a browser.
-# mosquitto: the MQTT broker that tests/mqtt.rs starts on a free loopback port (with
+# mosquitto: the MQTT broker that tests/integrations/mqtt.rs starts on a free loopback port (with
 # mosquitto_passwd for its password test); Home Assistant's own broker is the same program.
 packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver mosquitto)
 # `make test-aarch64` on an x86_64 machine: g++-aarch64-linux-gnu (the cross compiler,

@@ -4,7 +4,7 @@ model.safetensors as a PyTorch zip checkpoint, the layout of a Hugging Face repo
 has no model.safetensors (run once by a developer; the output is committed).
 
 `gaze clip fetch` falls back to a repository's pytorch_model.bin and converts it to
-safetensors with its own reader (src/vlm/clip/torch_zip.rs); tests/clip_fetch.rs serves
+safetensors with its own reader (src/vlm/clip/torch_zip.rs); tests/model/clip_fetch.rs serves
 this file from a local copy of the hub's protocol and checks that the conversion gives back
 model.safetensors byte for byte.
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Creates (once) a Python virtual environment with pymycobot 4.0.7, the vendor's client of
 # the MyCobot 280, for the test that drives `gaze emulate mycobot` with it
-# (tests/mycobot_pymycobot.rs). Idempotent: does nothing when it is there already.
+# (tests/hardware/mycobot_pymycobot.rs). Idempotent: does nothing when it is there already.
 #   scripts/pymycobot-venv.sh [DIR]   (default: target/pymycobot-venv)
 # Needs python3 with the venv module (Debian: python3-venv) and access to PyPI.
 set -euo pipefail

@@ -1030,8 +1030,8 @@ mod tests {
         let switch = &docs.iter().find(|(t, _)| t == "homeassistant/switch/gaze/privacy/config").unwrap().1;
         assert_eq!(switch["command_topic"], "gaze/gaze/privacy/set");
         assert_eq!(switch["default_entity_id"], "switch.gaze_privacy");
-        assert_eq!(discovery(&live, &dev).len(), 23);
-        assert_eq!(all_discovery_topics(&c).len(), 23);
+        assert_eq!(discovery(&live, &dev).len(), 24);
+        assert_eq!(all_discovery_topics(&c).len(), 24);
     }
 
     #[test]

@@ -46,7 +46,7 @@ pub struct PbConfig {
     /// Largest gradient norm a step uses (a longer gradient is scaled down to it). Not in
     /// the paper: the NLL's gradient in p grows as the learned variances shrink, and on a
     /// model that fits its data tightly the first steps from p = 0 overshoot into a wrong
-    /// basin (measured on the two-trial synthetic model of `tests/spnpb_core.rs`: without
+    /// basin (measured on the two-trial synthetic model of `tests/model/spnpb_core.rs`: without
     /// the clip p ended 0.84 from its trial's p_k, with it 0.04). Default 1; `inf`
     /// disables it.
     pub max_grad_norm: f64,

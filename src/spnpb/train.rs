@@ -207,7 +207,7 @@ fn input(cfg: &NetConfig, u: &Tensor, pb: Option<&Tensor>, trial: &Tensor) -> Te
 /// Why: the paper starts the online update at p = 0 ("the initial value of p is 0"), and
 /// training starts every p_k at 0 too, but the p_k move off together while the weights
 /// learn, so after training 0 can lie outside the region they span. There the network only
-/// extrapolates: on the two-condition model of `tests/spnpb_core.rs` trained in bf16 both
+/// extrapolates: on the two-condition model of `tests/model/spnpb_core.rs` trained in bf16 both
 /// p_k have p₀ > 0.37, p = 0 lies 0.15 beyond the update's bound, the gradient at it points
 /// to a basin of the extrapolation at p₀ < 0 (without the bound all 20 updates of
 /// `examples/pb_recovery.rs` ended there), and the bounded update slid along the bound's

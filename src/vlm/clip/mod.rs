@@ -3,7 +3,7 @@
 //! those of `openai/clip-vit-base-patch32` (fetch them with `scripts/fetch-clip.sh`);
 //! ViT-B/16 and ViT-L/14 load the same way.
 //!
-//! Outputs are L2-normalized. On the reference fixture (`tests/clip_reference.rs`) the
+//! Outputs are L2-normalized. On the reference fixture (`tests/model/clip_reference.rs`) the
 //! embeddings match `transformers` to about 1e-6 and the token ids OpenAI's exactly.
 //!
 //! Text is run only up to each batch's last end-of-text token: with the causal mask, later
