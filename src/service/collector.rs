@@ -1,5 +1,5 @@
 //! The collector: at `service.collect_hz` (the paper's 10 Hz) it samples the arm while it
-//! holds a target, settled, as the training collection does (`eval::collect`): u is the
+//! holds a target, settled, as the training collection does (`crate::collect`): u is the
 //! commanded target, θ the measured angles, τ the nominal geometric model's at θ, v the
 //! VLM's embedding of a frame whose capture began after the arm settled. A sample taken
 //! in transit would pair u with a view from somewhere on the way (measured on the first

@@ -1097,7 +1097,7 @@ pub fn random_target(limits: &crate::arm::JointLimits, rng: &mut impl Rng) -> [f
 }
 
 /// Hold time at each exploration target after it settled, seconds (uniform in this
-/// range): as the training collection (`eval::collect`), one to three samples per pose at
+/// range): as the training collection (`crate::collect`), one to three samples per pose at
 /// 10 Hz, so that every sample pairs u with the view u produced.
 const EXPLORE_HOLD_S: [f64; 2] = [0.1, 0.3];
 
