@@ -66,33 +66,29 @@ pub struct Refusal {
 
 impl Refusal {
     pub fn of(operation: &str, e: &ServiceError) -> Refusal {
-        Refusal { operation: operation.into(), code: e.code().into(), message: e.to_string(), hint: hint(e) }
+        Refusal { operation: operation.into(), code: e.code().into(), message: e.to_string(), hint: Refusal::hint(e) }
     }
 
     /// What the user can do about a refusal, in words every interface can show.
     pub fn hint(e: &ServiceError) -> Option<String> {
-        hint(e)
+        let s = match e {
+            ServiceError::Privacy(_) => {
+                "turn privacy mode off: /privacy off in a chat, Home Assistant's privacy switch, or \
+                 POST /api/v1/privacy {\"on\": false}"
+            }
+            ServiceError::QueueFull { .. } => "wait for the arm to finish what it is doing, then ask again",
+            ServiceError::Busy(_) => "wait for the running job to finish (or stop it), then ask again",
+            ServiceError::ArmOffline(_) => "check the arm's cable and power; the daemon reconnects by itself",
+            ServiceError::CameraOffline(_) => "check the camera; the daemon reconnects by itself",
+            ServiceError::UnknownConcept(_) => "say it with other words, or name an object the camera can see",
+            ServiceError::Limit(_) => "ask for angles within the joints' limits (GET /api/v1/state lists them)",
+            ServiceError::Brain(BrainError::NoModel | BrainError::NotReady(_)) => {
+                "wait for the first start to finish training, or train a model (POST /api/v1/train)"
+            }
+            _ => return None,
+        };
+        Some(s.to_string())
     }
-}
-
-fn hint(e: &ServiceError) -> Option<String> {
-    let s = match e {
-        ServiceError::Privacy(_) => {
-            "turn privacy mode off: the page's privacy switch, /privacy off in a chat, Home Assistant's privacy \
-             switch, or POST /api/v1/privacy {\"on\": false}"
-        }
-        ServiceError::QueueFull { .. } => "wait for the arm to finish what it is doing, then ask again",
-        ServiceError::Busy(_) => "wait for the running job to finish (or stop it), then ask again",
-        ServiceError::ArmOffline(_) => "check the arm's cable and power; the daemon reconnects by itself",
-        ServiceError::CameraOffline(_) => "check the camera; the daemon reconnects by itself",
-        ServiceError::UnknownConcept(_) => "say it with other words, or name an object the camera can see",
-        ServiceError::Limit(_) => "ask for angles within the joints' limits (GET /api/v1/state lists them)",
-        ServiceError::Brain(BrainError::NoModel | BrainError::NotReady(_)) => {
-            "wait for the first start to finish training, or train a model (POST /api/v1/train)"
-        }
-        _ => return None,
-    };
-    Some(s.to_string())
 }
 
 /// An instruction checked once, at the edge: trimmed, 1 to `max` characters, no control

@@ -639,6 +639,25 @@ fn telegram_webhook(cfg: &mut gaze::config::Config, fake: &crate::common::chat::
     cfg.telegram.webhook_secret = Some(gaze::integrations::Secret("hook-secret".into()));
 }
 
+/// A message from chat 42 by Telegram's webhook route (secret `hook-secret`).
+fn telegram_update(app: &App, update_id: u64, text: &str) {
+    let update = json!({ "update_id": update_id, "message": {
+        "message_id": update_id, "date": 0, "chat": { "id": 42, "type": "private" },
+        "from": { "id": 42, "is_bot": false, "first_name": "t" }, "text": text } });
+    let r = app.post_raw(
+        "/api/v1/hooks/telegram",
+        "application/json",
+        update.to_string().as_bytes(),
+        &[("x-telegram-bot-api-secret-token", "hook-secret")],
+    );
+    assert_eq!(r.status, 200);
+}
+
+/// The requests the fake got for a Bot API method (`/sendMessage`, `/sendPhoto`).
+fn sent_to(fake: &crate::common::chat::Fake, method: &str) -> Vec<crate::common::chat::Req> {
+    fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
+}
+
 /// "Tell me when …" from Telegram: the chat is told, with the photo, when the watch fires
 /// (a local fake of the Bot API; the update comes by the webhook route).
 #[test]
@@ -665,20 +684,8 @@ fn a_watch_started_in_telegram_tells_that_chat_when_it_fires() {
     let app = spawn_with(Options { cfg, brain: Some(brain), ..Options::default() });
     look(&app, "find the person");
     assert_eq!(app.post("/api/v1/sim/state", &json!({ "env": "E1" })).status, 200); // they leave
-    let update = json!({ "update_id": 1, "message": {
-        "message_id": 7, "date": 0, "chat": { "id": 42, "type": "private" },
-        "from": { "id": 42, "is_bot": false, "first_name": "t" },
-        "text": "tell me when someone is at the desk" } });
-    let r = app.post_raw(
-        "/api/v1/hooks/telegram",
-        "application/json",
-        update.to_string().as_bytes(),
-        &[("x-telegram-bot-api-secret-token", "hook-secret")],
-    );
-    assert_eq!(r.status, 200);
-    let sent = |method: &str| -> Vec<crate::common::chat::Req> {
-        fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
-    };
+    telegram_update(&app, 1, "tell me when someone is at the desk");
+    let sent = |method: &str| sent_to(&fake, method);
     app.wait_until("the reply", Duration::from_secs(30), || !sent("/sendMessage").is_empty());
     let reply = sent("/sendMessage")[0].json();
     assert_eq!(reply["chat_id"], 42);
@@ -730,21 +737,8 @@ fn refusals_from_every_interface_are_events_and_chat_replies_come_from_typed_out
         }
         seen
     };
-    let telegram = |update_id: u64, text: &str| {
-        let update = json!({ "update_id": update_id, "message": {
-            "message_id": update_id, "date": 0, "chat": { "id": 42, "type": "private" },
-            "from": { "id": 42, "is_bot": false, "first_name": "t" }, "text": text } });
-        let r = app.post_raw(
-            "/api/v1/hooks/telegram",
-            "application/json",
-            update.to_string().as_bytes(),
-            &[("x-telegram-bot-api-secret-token", "hook-secret")],
-        );
-        assert_eq!(r.status, 200);
-    };
-    let sent = |method: &str| -> Vec<crate::common::chat::Req> {
-        fake.requests().into_iter().filter(|r| r.path().ends_with(method)).collect()
-    };
+    let telegram = |update_id: u64, text: &str| telegram_update(&app, update_id, text);
+    let sent = |method: &str| sent_to(&fake, method);
 
     // Over HTTP: 422, and the event.
     let r = app.post("/api/v1/look", &json!({ "instruction": "find the unicorn" }));
