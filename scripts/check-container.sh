@@ -80,7 +80,10 @@ chown "$user" "$root/run/secrets/gaze_token"; chmod 0400 "$root/run/secrets/gaze
 image_env+=("GAZE_SERVER__TOKEN_FILE=/run/secrets/gaze_token")
 touch "$root/.before"
 log=$(mktemp)
-run_as "${cmd[@]/#gaze//usr/local/bin/gaze}" >"$log" 2>&1 &
+# `exec` all the way down (subshell → env → chroot → gaze), so that $! is gaze itself: the
+# SIGTERM below, and the clean-up's kill, reach gaze, not a shell that would leave it behind.
+(exec env -i "${image_env[@]}" "$chroot_bin" --userspec="$user" "$root" "${cmd[@]/#gaze//usr/local/bin/gaze}") \
+  >"$log" 2>&1 &
 pid=$!
 ok=0
 for _ in $(seq 1 120); do
@@ -90,6 +93,8 @@ for _ in $(seq 1 120); do
 done
 [[ $ok == 1 ]] || { tail -20 "$log" >&2; fail "the health check never passed: $hc"; }
 echo "check-container: healthy: $hc"
+[[ $(readlink "/proc/$pid/exe") == */usr/local/bin/gaze* ]] \
+  || fail "process $pid is $(readlink "/proc/$pid/exe"), not gaze: the stop below would not reach it"
 for _ in $(seq 1 60); do [[ -e $root/var/lib/gaze/models/dataset/store.json ]] && break; sleep 0.5; done
 [[ -e $root/var/lib/gaze/models/dataset/store.json ]] || fail "no dataset store in the volume"
 owner=$(stat -c %u:%g "$root/var/lib/gaze/models/dataset/store.json")

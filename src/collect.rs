@@ -17,6 +17,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use crate::arm::{Arm, JointLimits};
 use crate::camera::Camera;
 use crate::sim::arm::SimArm;
@@ -37,6 +39,9 @@ pub enum CollectError {
     Camera(#[from] crate::camera::CameraError),
     #[error(transparent)]
     Vlm(#[from] crate::vlm::VlmError),
+    /// Stopped from outside (`collect_random_motion_until`'s flag) before the trial was full.
+    #[error("stopped before the trial was recorded")]
+    Stopped,
 }
 
 /// How to collect one trial.
@@ -79,6 +84,19 @@ pub fn collect_random_motion(
     limits: &JointLimits,
     cfg: &CollectConfig,
 ) -> Result<Vec<Sample>, CollectError> {
+    collect_random_motion_until(world, clock, vlm, limits, cfg, &AtomicBool::new(false))
+}
+
+/// [`collect_random_motion`], ending with [`CollectError::Stopped`] as soon as `stop` turns
+/// true (a daemon that stops during its first start's recording).
+pub fn collect_random_motion_until(
+    world: &SharedWorld,
+    clock: &ManualClock,
+    vlm: &mut dyn VisionLanguage,
+    limits: &JointLimits,
+    cfg: &CollectConfig,
+    stop: &AtomicBool,
+) -> Result<Vec<Sample>, CollectError> {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut arm = SimArm::new(world.clone(), limits.clone());
     let mut cam = SimCamera::new(world.clone());
@@ -96,6 +114,9 @@ pub fn collect_random_motion(
     for _ in 0..max_steps {
         if samples.len() >= n {
             break;
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Err(CollectError::Stopped);
         }
         clock.advance(dt);
         let now = world.lock().expect("sim world poisoned").now();

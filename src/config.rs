@@ -7,47 +7,14 @@ use figment::providers::{Env, Format, Serialized, Toml};
 use figment::Figment;
 use serde::{Deserialize, Serialize};
 
-use crate::arm::JointLimits;
-use crate::sim::SimConfig;
 // The sections whose owners define them, under their old names here too.
 pub use crate::api::server::ServerConfig;
+pub use crate::arm::{ArmConfig, ArmKind};
+pub use crate::camera::{CameraConfig, CameraKind};
+pub use crate::service::settings::{ModelConfig, ServiceConfig, Settings, PRIVACY_JOINTS};
+pub use crate::sim::SimConfig;
+pub use crate::spnpb::SpnpbConfig;
 pub use crate::vlm::{VlmConfig, VlmKind};
-
-/// Which arm backend drives the camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ArmKind {
-    /// The simulated low-rigidity arm (the embedded default).
-    #[default]
-    Sim,
-    /// A MyCobot 280 on a serial port.
-    Mycobot,
-}
-
-/// `[arm]`: the backend and the limits every motion passes through.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ArmConfig {
-    pub kind: ArmKind,
-    /// Limits of every motion; the MyCobot driver enforces the same limits again.
-    pub limits: JointLimits,
-    /// Speed of motions, 1–100.
-    pub speed: u8,
-    /// The serial driver (`kind = "mycobot"`); its own `limits` key is replaced by
-    /// `arm.limits`, so there is one place to set them.
-    pub mycobot: crate::arm::mycobot::MyCobotConfig,
-}
-
-impl Default for ArmConfig {
-    fn default() -> Self {
-        ArmConfig {
-            kind: ArmKind::Sim,
-            limits: JointLimits::default(),
-            speed: 60,
-            mycobot: crate::arm::mycobot::MyCobotConfig::default(),
-        }
-    }
-}
 
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -79,173 +46,6 @@ pub struct Config {
     pub discord: crate::integrations::chat::discord::DiscordConfig,
 }
 
-/// Which camera the daemon uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum CameraKind {
-    /// The simulated camera (needs `arm.kind = "sim"`).
-    #[default]
-    Sim,
-    /// A V4L2 webcam (`[camera.v4l]`; build with `--features v4l`).
-    V4l,
-    /// A still-image or MJPEG URL (`[camera.http]`).
-    Http,
-}
-
-/// `[camera]`: the camera backend.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct CameraConfig {
-    pub kind: CameraKind,
-    pub v4l: crate::camera::v4l::V4lConfig,
-    pub http: Option<crate::camera::http::HttpCameraConfig>,
-}
-
-/// `[spnpb]`: training, the online PB updater and the view controller.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SpnpbConfig {
-    pub train: crate::spnpb::TrainConfig,
-    pub pb: crate::spnpb::PbConfig,
-    pub control: crate::spnpb::ControlConfig,
-    /// Torch threads of the brain thread (1 is best on a shared 2-core machine).
-    pub threads: i32,
-}
-
-impl Default for SpnpbConfig {
-    fn default() -> Self {
-        SpnpbConfig { train: Default::default(), pb: Default::default(), control: Default::default(), threads: 1 }
-    }
-}
-
-/// `[model]`: where SPNPB models live and which one the daemon starts with.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ModelConfig {
-    /// Folder of trained models and the dataset.
-    pub dir: std::path::PathBuf,
-    /// Model to activate at start; the most recent one when unset.
-    pub name: Option<String>,
-    /// On a first start with no model: record trials (in the simulator, one per
-    /// environment × body state) and train a model named `bootstrap_name`.
-    pub train_on_start: bool,
-    /// Length of each bootstrap trial, seconds. Default 100, the paper's (see
-    /// `docs/results.md`, "The daemon itself", for what shorter trials cost).
-    pub bootstrap_trial_s: f64,
-    /// Name of the model the bootstrap trains.
-    pub bootstrap_name: String,
-    /// Most epochs of the bootstrap training (early stopping usually ends it sooner).
-    pub bootstrap_epochs: u32,
-    /// At a start with no p stored for the active model, the arm explores this many random
-    /// poses so that p can be estimated from what the camera sees (the PB updater's evidence
-    /// rule). Default 8 (the evidence window's 24 samples at 3 per pose); 0: p starts at 0.
-    pub estimate_poses: usize,
-}
-
-impl Default for ModelConfig {
-    fn default() -> Self {
-        ModelConfig {
-            dir: "models".into(),
-            name: None,
-            train_on_start: true,
-            bootstrap_trial_s: 100.0,
-            bootstrap_name: "bootstrap".into(),
-            bootstrap_epochs: 400,
-            estimate_poses: 8,
-        }
-    }
-}
-
-/// `[service]`: timing and bounds of the daemon's tasks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ServiceConfig {
-    /// Wait after the arm reports it stopped, before a frame counts as settled, ms
-    /// (the low-rigidity links ring for a while after the servos stop).
-    pub settle_ms: u64,
-    /// Longest a single motion may take before it counts as failed, seconds.
-    pub move_timeout_s: f64,
-    /// Motion requests (`/look`, `/pose`) that may wait behind the running one; one more
-    /// answers 429.
-    pub motion_queue: usize,
-    /// Rate of the collector, Hz (the paper's 10 Hz). It samples only while the arm holds a
-    /// target, settled (`service::collector`).
-    pub collect_hz: f64,
-    /// Samples the collector takes at most per target the arm holds. Default 3, as the
-    /// training collection's one to three per pose.
-    pub samples_per_pose: usize,
-    /// Rate the camera task captures at, Hz.
-    pub camera_fps: f64,
-    /// Rate the arm actor reads the joints at, Hz.
-    pub arm_poll_hz: f64,
-    /// JPEG quality of snapshots and the stream, 1–100.
-    pub jpeg_quality: u8,
-    /// Longest instruction accepted, characters.
-    pub max_instruction_chars: usize,
-    /// Longest exploration or trial one request may ask for, seconds.
-    pub max_explore_s: f64,
-    /// Snapshots of recent looks kept for their snapshot URLs.
-    pub keep_snapshots: usize,
-    /// Finished jobs kept for `GET /jobs/{id}`.
-    pub keep_jobs: usize,
-    /// Recent looks kept for `GET /looks` (record and snapshot), across restarts.
-    pub keep_looks: usize,
-    /// Folder of the kept looks; `<model.dir>/looks` when unset.
-    pub looks_dir: Option<std::path::PathBuf>,
-    /// Folder of the webhooks' outbox; `<model.dir>/webhooks` when unset.
-    pub webhooks_dir: Option<std::path::PathBuf>,
-    /// Where privacy mode parks the arm, joints 1–4, deg. Default [0, −45, −22.5, −22.5]:
-    /// the camera faces the desk straight down (nominal kinematics), away from the room.
-    pub privacy_joints: [f64; 4],
-    /// Watches put their checks off, and patrols pause, for this long after a direct
-    /// request (a look, a pose, a preset), seconds.
-    pub watch_pause_s: f64,
-    /// Most active watches; one more answers 429.
-    pub max_watches: usize,
-    /// Most patrols; one more answers 429.
-    pub max_patrols: usize,
-    /// Patrol snapshots kept (all patrols together); the oldest go first.
-    pub patrol_snapshots: usize,
-    /// Disk the patrol snapshots may take, MiB; the oldest go first.
-    pub patrol_snapshots_mb: u64,
-    /// Privacy hours, local time of the daemon (its `TZ`), e.g. `["22:00-07:00"]`: privacy
-    /// mode turns on as each window begins and off as it ends, unless someone turned it
-    /// off meanwhile (then it stays off until the next window). Default none.
-    pub privacy_hours: Vec<String>,
-}
-
-impl Default for ServiceConfig {
-    fn default() -> Self {
-        ServiceConfig {
-            settle_ms: 600,
-            move_timeout_s: 20.0,
-            motion_queue: 4,
-            collect_hz: 10.0,
-            samples_per_pose: 3,
-            camera_fps: 15.0,
-            arm_poll_hz: 50.0,
-            jpeg_quality: 85,
-            max_instruction_chars: 200,
-            max_explore_s: 600.0,
-            keep_snapshots: 32,
-            keep_jobs: 256,
-            keep_looks: 64,
-            looks_dir: None,
-            webhooks_dir: None,
-            privacy_joints: PRIVACY_JOINTS,
-            watch_pause_s: 30.0,
-            max_watches: 8,
-            max_patrols: 8,
-            patrol_snapshots: 500,
-            patrol_snapshots_mb: 200,
-            privacy_hours: vec![],
-        }
-    }
-}
-
-/// The default privacy pose (see `ServiceConfig::privacy_joints`).
-pub const PRIVACY_JOINTS: [f64; 4] = [0.0, -45.0, -22.5, -22.5];
-
 /// Errors reading the configuration.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -270,10 +70,63 @@ const VERBATIM_ENV_KEYS: [(&str, &str); 8] = [
 /// `GAZE_SERVER__TOKEN_FILE`: a file whose first line is the token (a Docker secret).
 const TOKEN_FILE_ENV_KEY: &str = "SERVER__TOKEN_FILE";
 
+impl From<&Config> for Settings {
+    fn from(c: &Config) -> Settings {
+        Settings {
+            arm: c.arm.clone(),
+            sim: c.sim.clone(),
+            camera: c.camera.clone(),
+            vlm: c.vlm.clone(),
+            model: c.model.clone(),
+            service: c.service.clone(),
+            spnpb: c.spnpb.clone(),
+            room: c.room.clone(),
+            live: c.live.clone(),
+            retrain: c.retrain.clone(),
+        }
+    }
+}
+
+impl From<Config> for Settings {
+    fn from(c: Config) -> Settings {
+        Settings::from(&c)
+    }
+}
+
 impl Config {
+    /// The service's sections (`service::Settings`).
+    pub fn settings(&self) -> Settings {
+        Settings::from(self)
+    }
+
+    /// The integrations' sections (`integrations::IntegrationsConfig`), with what they
+    /// need of the others: the outbox's folder, Telegram's offset file, whether Slack may
+    /// link snapshots by the public URL, the longest instruction.
+    pub fn integrations(&self) -> crate::integrations::IntegrationsConfig {
+        use crate::integrations::chat::ChatSettings;
+        crate::integrations::IntegrationsConfig {
+            mqtt: self.mqtt.clone(),
+            webhooks: self.webhooks.clone(),
+            webhooks_dir: self.webhooks_dir(),
+            chat: ChatSettings {
+                chat: self.chat.clone(),
+                telegram: self.telegram.clone(),
+                slack: self.slack.clone(),
+                discord: self.discord.clone(),
+                telegram_offset: self
+                    .telegram
+                    .offset_file
+                    .clone()
+                    .unwrap_or_else(|| self.model.dir.join("telegram-offset.json")),
+                public_snapshots: self.server.public_url.clone().filter(|_| !self.server.reads_need_token()),
+                max_instruction_chars: self.service.max_instruction_chars,
+            },
+        }
+    }
+
     /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
     pub fn looks_dir(&self) -> std::path::PathBuf {
-        self.service.looks_dir.clone().unwrap_or_else(|| self.model.dir.join("looks"))
+        self.settings().looks_dir()
     }
 
     /// The folder of the webhooks' outbox (`service.webhooks_dir`, else `<model.dir>/webhooks`).
@@ -362,7 +215,7 @@ impl Config {
                 )));
             }
         }
-        crate::integrations::validate(self).map_err(ConfigError::Invalid)?;
+        crate::integrations::validate(&self.integrations()).map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }
@@ -417,5 +270,18 @@ impl Config {
             return bad(format!("service.settle_ms {} must be at most 60000", sv.settle_ms));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_privacy_window_stops_the_start_and_names_the_key() {
+        let mut cfg = Config::default();
+        cfg.service.privacy_hours = vec!["22-7".into()];
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("service.privacy_hours") && err.contains("22-7"), "{err}");
     }
 }

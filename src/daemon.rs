@@ -42,23 +42,32 @@ impl Daemon {
         let listener = bind(&cfg.server).await?;
         let addr = listener.local_addr()?;
         // A webhook outbox that cannot be written would lose events: refuse to start.
-        crate::integrations::webhooks::Outbox::preflight(&cfg).map_err(|e| ServeError::Config(e.to_string()))?;
+        let ints_cfg = cfg.integrations();
+        crate::integrations::webhooks::Outbox::preflight(&ints_cfg).map_err(|e| ServeError::Config(e.to_string()))?;
         // The outbox taps the events before the service can send one.
         let events = crate::service::events::Events::new();
-        let integrations = Arc::new(crate::integrations::Integrations::open(&cfg, &events));
-        let service = Service::start_with_events(cfg, parts, crate::service::timing::Timing::Real, events);
+        let integrations = Arc::new(crate::integrations::Integrations::open(ints_cfg, &events));
+        let service = Service::start_with_events(&cfg, parts, crate::service::timing::Timing::Real, events);
         let core = service.core();
-        let _ = core.public_base.set(public_base(&core.cfg.server, addr));
+        let _ = core.public_base.set(public_base(&cfg.server, addr));
         let tasks = integrations.start(&core);
-        let mqtt = core.cfg.mqtt.enabled().then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone())));
+        let mqtt_cfg = &integrations.cfg.mqtt;
+        let mqtt =
+            mqtt_cfg.enabled().then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), mqtt_cfg.clone())));
         tokio::spawn(async move {
-            if let Err(e) = crate::service::bootstrap::ensure_model(core).await {
-                tracing::error!("could not get a model ready: {e}");
+            match crate::service::bootstrap::ensure_model(core).await {
+                Ok(_) => {}
+                Err(crate::service::ServiceError::ShuttingDown) => {
+                    tracing::info!(
+                        "the first start's recording or training ends with the daemon; it goes on at the next start"
+                    )
+                }
+                Err(e) => tracing::error!("could not get a model ready: {e}"),
             }
         });
         let trigger = service.shutdown_trigger();
         let (stop_tx, stop_rx) = oneshot::channel::<()>();
-        let server = tokio::spawn(serve(listener, service.core(), integrations.clone(), async move {
+        let server = tokio::spawn(serve(listener, service.core(), cfg.server, integrations.clone(), async move {
             let _ = stop_rx.await;
             // Streams and WebSockets end on the service's signal, so the server can drain.
             trigger();

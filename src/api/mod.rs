@@ -123,24 +123,19 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
     doc
 }
 
-/// The whole app: `/api/v1/…`, the OpenAPI document, and the control page at `/`.
-pub fn router(core: Arc<Core>) -> Router {
-    let ints = Arc::new(crate::integrations::Integrations::none(&core.cfg));
-    router_with(core, ints, None)
-}
-
 /// The app, with the server's connection counts for `/metrics` when it has them. Panics on
 /// an invalid request policy (`server.public_url`, `allowed_hosts`, `allowed_origins`), which
 /// `Config::validate` and [`checked_bind`] refuse first.
 /// `integrations`: the webhooks' and chat bots' state their routes read.
-pub fn router_with(
+pub fn router(
     core: Arc<Core>,
+    server: Arc<server::ServerConfig>,
     integrations: Arc<crate::integrations::Integrations>,
     connections: Option<Arc<server::Connections>>,
 ) -> Router {
-    let timeout = Duration::from_secs_f64(core.cfg.server.request_timeout_s);
-    let policy = Arc::new(guard::Policy::from_config(&core.cfg.server).expect("server config was validated"));
-    let edge = guard::Edge::from_config(&core.cfg.server);
+    let timeout = Duration::from_secs_f64(server.request_timeout_s);
+    let policy = Arc::new(guard::Policy::from_config(&server).expect("server config was validated"));
+    let edge = guard::Edge::from_config(&server);
     let bounded = bounded_routes().layer(middleware::from_fn_with_state(timeout, timeout_layer));
     let (api, doc) =
         OpenApiRouter::with_openapi(ApiDoc::openapi()).nest(PREFIX, bounded.merge(stream_routes())).split_for_parts();
@@ -157,13 +152,14 @@ pub fn router_with(
         .route(&format!("{}{{name}}", web::STATIC), axum::routing::get(web::asset))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(middleware::from_fn_with_state(core.clone(), auth_layer))
-        .layer(DefaultBodyLimit::max(core.cfg.server.body_limit_bytes))
+        .layer(middleware::from_fn_with_state(server.clone(), auth_layer))
+        .layer(DefaultBodyLimit::max(server.body_limit_bytes))
         .layer(middleware::from_fn_with_state(policy, guard::guard_layer))
         .layer(middleware::from_fn_with_state(edge, guard::edge_layer))
         .layer(middleware::from_fn_with_state(core.clone(), metrics_layer))
         .layer(axum::Extension(Arc::new(stream::Slots::default())))
-        .layer(axum::Extension(integrations));
+        .layer(axum::Extension(integrations))
+        .layer(axum::Extension(server));
     if let Some(c) = connections {
         app = app.layer(axum::Extension(c));
     }
@@ -265,8 +261,8 @@ fn request_token(headers: &axum::http::HeaderMap, query: Option<&str>, read: boo
 /// and the page's files never do. GET requests may pass it as `?access_token=` for clients
 /// that cannot set headers (an `<img>` tag, a browser's WebSocket, Home Assistant's MJPEG
 /// camera).
-async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> Response {
-    let Some(token) = core.cfg.server.token.as_deref() else { return next.run(req).await };
+async fn auth_layer(State(server): State<Arc<server::ServerConfig>>, req: Request, next: Next) -> Response {
+    let Some(token) = server.token.as_deref() else { return next.run(req).await };
     let path = req.uri().path();
     let read = matches!(*req.method(), Method::GET | Method::HEAD);
     // The chat hooks verify their platform's signature themselves (`integrations::chat`).
@@ -274,7 +270,7 @@ async fn auth_layer(State(core): State<Arc<Core>>, req: Request, next: Next) -> 
         || path == format!("{PREFIX}/auth")
         || web::is_page(path)
         || is_chat_hook(path);
-    if public || (read && !core.cfg.server.reads_need_token()) {
+    if public || (read && !server.reads_need_token()) {
         return next.run(req).await;
     }
     match request_token(req.headers(), req.uri().query(), read) {
@@ -336,15 +332,17 @@ pub async fn bind(cfg: &server::ServerConfig) -> Result<tokio::net::TcpListener,
 pub async fn serve(
     listener: tokio::net::TcpListener,
     core: Arc<Core>,
+    server: server::ServerConfig,
     integrations: Arc<crate::integrations::Integrations>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
-    for w in core.cfg.server.warnings() {
+    for w in server.warnings() {
         tracing::warn!("{w}");
     }
-    let conns = Arc::new(server::Connections::new(&core.cfg.server));
-    let app = router_with(core.clone(), integrations, Some(conns.clone()));
-    server::run(listener, app, conns, &core.cfg.server, shutdown).await?;
+    let conns = Arc::new(server::Connections::new(&server));
+    let server = Arc::new(server);
+    let app = router(core, server.clone(), integrations, Some(conns.clone()));
+    server::run(listener, app, conns, &server, shutdown).await?;
     Ok(())
 }
 

@@ -4,12 +4,13 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::{Path, RawQuery, State};
+use axum::extract::{Extension, Path, RawQuery, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
 use super::error::{ApiError, AppJson, ErrorBody, OptionalJson};
+use super::server::ServerConfig;
 use super::types::*;
 use crate::arm::ArmStatus;
 use crate::camera::CameraStatus;
@@ -27,18 +28,25 @@ fn device(online: bool, detail: Option<String>) -> DeviceStatus {
 
 /// How long a waiting request waits before it hands the client a job to follow instead
 /// (a little under the request timeout, so the client gets an answer, not a timeout).
-fn wait_budget(core: &Core) -> Duration {
-    Duration::from_secs_f64((core.cfg.server.request_timeout_s - 1.0).max(0.5))
+fn wait_budget(server: &ServerConfig) -> Duration {
+    Duration::from_secs_f64((server.request_timeout_s - 1.0).max(0.5))
 }
+
+/// The `[server]` section, as the router hands it to the handlers that read it.
+type Server = Extension<Arc<ServerConfig>>;
 
 /// A queued motion's reply: at once with its job (`wait` false), or its result when it
 /// ends within the wait budget, else its job to follow.
-async fn answer<T: serde::Serialize>(core: &Core, pending: Pending<T>, wait: bool) -> Result<Response, ApiError> {
+async fn answer<T: serde::Serialize>(
+    server: &ServerConfig,
+    pending: Pending<T>,
+    wait: bool,
+) -> Result<Response, ApiError> {
     let (id, kind, position) = (pending.id, pending.kind, pending.position);
     if !wait {
         return Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, kind, Some(position), "queued"))).into_response());
     }
-    match pending.wait(Some(wait_budget(core))).await? {
+    match pending.wait(Some(wait_budget(server))).await? {
         Waited::Done(r) => Ok(Json(r).into_response()),
         Waited::Running { id, kind, position } => Ok((
             StatusCode::ACCEPTED,
@@ -64,7 +72,11 @@ async fn answer<T: serde::Serialize>(core: &Core, pending: Pending<T>, wait: boo
         (status = 429, description = "The motion queue is full, or the most presets are saved", body = ErrorBody),
         (status = 503, description = "Arm or camera offline", body = ErrorBody),
     ))]
-pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<Response, ApiError> {
+pub async fn look(
+    State(core): S,
+    Extension(server): Server,
+    AppJson(req): AppJson<LookRequest>,
+) -> Result<Response, ApiError> {
     use crate::service::ops::{instruct, Instructed};
     let pending = match instruct(&core, Via::Http, &req.instruction, req.inline_jpeg).await? {
         Instructed::Look(p) => p,
@@ -74,7 +86,7 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
             return Ok((StatusCode::CREATED, Json(started)).into_response());
         }
     };
-    answer(&core, pending, req.wait).await
+    answer(&server, pending, req.wait).await
 }
 
 /// Moves the arm to joint angles.
@@ -90,9 +102,13 @@ pub async fn look(State(core): S, AppJson(req): AppJson<LookRequest>) -> Result<
         (status = 429, description = "The motion queue is full", body = ErrorBody),
         (status = 503, description = "Arm offline", body = ErrorBody),
     ))]
-pub async fn pose(State(core): S, AppJson(req): AppJson<PoseRequest>) -> Result<Response, ApiError> {
+pub async fn pose(
+    State(core): S,
+    Extension(server): Server,
+    AppJson(req): AppJson<PoseRequest>,
+) -> Result<Response, ApiError> {
     let pending = ops::pose(&core, Via::Http, req.joints)?;
-    answer(&core, pending, req.wait).await
+    answer(&server, pending, req.wait).await
 }
 
 /// Moves at random for a while; the samples feed the PB updater.
@@ -255,13 +271,13 @@ pub async fn looks(State(core): S, RawQuery(query): RawQuery) -> Result<Json<Loo
         (status = 401, description = "The token sent is wrong", body = ErrorBody),
     ))]
 pub async fn auth(
-    State(core): S,
+    Extension(server): Server,
     headers: axum::http::HeaderMap,
     RawQuery(query): RawQuery,
 ) -> Result<Json<AuthResponse>, ApiError> {
-    let token_required = core.cfg.server.token.is_some();
+    let token_required = server.token.is_some();
     let given = super::request_token(&headers, query.as_deref(), true);
-    let authorized = match (core.cfg.server.token.as_deref(), given) {
+    let authorized = match (server.token.as_deref(), given) {
         (None, _) => true,
         (Some(_), None) => false,
         (Some(expected), Some(t)) if super::same_secret(&t, expected) => true,
@@ -269,7 +285,7 @@ pub async fn auth(
             return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "the bearer token is wrong"));
         }
     };
-    Ok(Json(AuthResponse { token_required, protect_reads: core.cfg.server.reads_need_token(), authorized }))
+    Ok(Json(AuthResponse { token_required, protect_reads: server.reads_need_token(), authorized }))
 }
 
 /// Resets p to 0 (empty body) or to a training trial's p_k.
@@ -553,11 +569,12 @@ pub async fn save_preset(State(core): S, AppJson(req): AppJson<PresetRequest>) -
     ))]
 pub async fn go_preset(
     State(core): S,
+    Extension(server): Server,
     Path(name): Path<String>,
     OptionalJson(req): OptionalJson<PresetGo>,
 ) -> Result<Response, ApiError> {
     let pending = ops::go_preset(&core, Via::Http, &name, req.inline_jpeg)?;
-    answer(&core, pending, req.wait != Some(false)).await
+    answer(&server, pending, req.wait != Some(false)).await
 }
 
 /// Renames a preset.

@@ -22,6 +22,7 @@ use tokio::time::MissedTickBehavior;
 use super::error::{ApiError, ErrorBody};
 use super::guard::ConnInfo;
 use super::routes::state_of;
+use super::server::ServerConfig;
 use super::types::StateResponse;
 use crate::service::events::Event;
 use crate::service::Core;
@@ -63,8 +64,13 @@ struct ClientSlot {
 
 impl ClientSlot {
     /// Takes a slot if fewer than the configured maxima are taken, in all and from `ip`.
-    fn take(core: &Arc<Core>, slots: &Arc<Slots>, ip: Option<IpAddr>, kind: SlotKind) -> Result<ClientSlot, ApiError> {
-        let s = &core.cfg.server;
+    fn take(
+        core: &Arc<Core>,
+        s: &ServerConfig,
+        slots: &Arc<Slots>,
+        ip: Option<IpAddr>,
+        kind: SlotKind,
+    ) -> Result<ClientSlot, ApiError> {
         let (max, per_client, what, key) = match kind {
             SlotKind::WebSocket => {
                 (s.max_ws_clients, s.max_ws_clients_per_client, "WebSocket", "server.max_ws_clients_per_client")
@@ -138,11 +144,12 @@ const BOUNDARY: &str = "gazeframe";
     ))]
 pub async fn mjpeg(
     State(core): State<Arc<Core>>,
+    Extension(server): Extension<Arc<ServerConfig>>,
     Extension(slots): Extension<Arc<Slots>>,
     conn: Option<Extension<ConnInfo>>,
 ) -> Result<Response, ApiError> {
-    let slot = ClientSlot::take(&core, &slots, conn.map(|c| c.peer.ip()), SlotKind::Stream)?;
-    let period = Duration::from_secs_f64(1.0 / core.cfg.server.stream_fps);
+    let slot = ClientSlot::take(&core, &server, &slots, conn.map(|c| c.peer.ip()), SlotKind::Stream)?;
+    let period = Duration::from_secs_f64(1.0 / server.stream_fps);
     let frames = core.camera.watch();
     let shutdown = core.shutdown.clone();
     struct St {
@@ -217,6 +224,7 @@ pub enum WsMessage {
     ))]
 pub async fn ws(
     State(core): State<Arc<Core>>,
+    Extension(server): Extension<Arc<ServerConfig>>,
     Extension(slots): Extension<Arc<Slots>>,
     conn: Option<Extension<ConnInfo>>,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
@@ -224,12 +232,12 @@ pub async fn ws(
     let upgrade = upgrade.map_err(|e| {
         ApiError::new(StatusCode::BAD_REQUEST, "websocket_required", format!("connect with a WebSocket client: {e}"))
     })?;
-    let slot = ClientSlot::take(&core, &slots, conn.map(|c| c.peer.ip()), SlotKind::WebSocket)?;
+    let slot = ClientSlot::take(&core, &server, &slots, conn.map(|c| c.peer.ip()), SlotKind::WebSocket)?;
     // The slot moves into the callback: if the upgrade fails, axum drops the callback
     // unrun, and the slot with it.
     Ok(upgrade.max_message_size(64 * 1024).on_upgrade(move |socket| async move {
         let _slot = slot;
-        session(core, socket).await;
+        session(core, &server, socket).await;
     }))
 }
 
@@ -245,14 +253,14 @@ async fn send_message(socket: &mut WebSocket, m: Message, deadline: tokio::time:
     matches!(tokio::time::timeout_at(deadline, socket.send(m)).await, Ok(Ok(())))
 }
 
-async fn session(core: Arc<Core>, mut socket: WebSocket) {
+async fn session(core: Arc<Core>, server: &ServerConfig, mut socket: WebSocket) {
     let mut events = core.events.subscribe();
     let mut shutdown = core.shutdown.clone();
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / core.cfg.server.ws_state_hz));
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / server.ws_state_hz));
     tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
     // Liveness: a ping at a third of the deadline; anything from the client (browsers answer
     // pings by themselves) moves the deadline on.
-    let liveness = Duration::from_secs_f64(core.cfg.server.ws_liveness_s);
+    let liveness = Duration::from_secs_f64(server.ws_liveness_s);
     let mut ping = tokio::time::interval(liveness / 3);
     ping.set_missed_tick_behavior(MissedTickBehavior::Delay);
     ping.reset();

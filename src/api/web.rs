@@ -5,12 +5,12 @@
 
 use std::sync::Arc;
 
-use axum::extract::{Path, State};
+use axum::extract::{Extension, Path};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 
 use super::error::ApiError;
-use crate::service::Core;
+use super::server::ServerConfig;
 
 /// The page's files: name, content type, content.
 const FILES: &[(&str, &str, &str)] = &[
@@ -30,12 +30,12 @@ const CSP: &str = "default-src 'self'; img-src 'self' blob: data:; media-src 'se
 /// The URL path prefix of the page's files besides `index.html`.
 pub const STATIC: &str = "/static/";
 
-fn file(core: &Core, name: &str) -> Result<Response, ApiError> {
+fn file(server: &ServerConfig, name: &str) -> Result<Response, ApiError> {
     let (_, content_type, embedded) = FILES
         .iter()
         .find(|(n, _, _)| *n == name)
         .ok_or_else(|| ApiError::not_found(format!("the control page has no file {name}")))?;
-    let body = match &core.cfg.server.web_dir {
+    let body = match &server.web_dir {
         Some(dir) => std::fs::read(dir.join(name))
             .map_err(|e| ApiError::not_found(format!("{name} in server.web_dir {}: {e}", dir.display())))?,
         None => embedded.as_bytes().to_vec(),
@@ -54,13 +54,16 @@ fn file(core: &Core, name: &str) -> Result<Response, ApiError> {
 }
 
 /// `/` and `/index.html`.
-pub async fn index(State(core): State<Arc<Core>>) -> Result<Response, ApiError> {
-    file(&core, "index.html")
+pub async fn index(Extension(server): Extension<Arc<ServerConfig>>) -> Result<Response, ApiError> {
+    file(&server, "index.html")
 }
 
 /// `/static/{name}`.
-pub async fn asset(State(core): State<Arc<Core>>, Path(name): Path<String>) -> Result<Response, ApiError> {
-    file(&core, &name)
+pub async fn asset(
+    Extension(server): Extension<Arc<ServerConfig>>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiError> {
+    file(&server, &name)
 }
 
 /// Whether `path` is one of the page's files (served to anyone: the page asks for the

@@ -216,3 +216,39 @@ pub trait Arm: Send {
         0
     }
 }
+
+/// Which arm backend drives the camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ArmKind {
+    /// The simulated low-rigidity arm (the embedded default).
+    #[default]
+    Sim,
+    /// A MyCobot 280 on a serial port.
+    Mycobot,
+}
+
+/// `[arm]`: the backend and the limits every motion passes through.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ArmConfig {
+    pub kind: ArmKind,
+    /// Limits of every motion; the MyCobot driver enforces the same limits again.
+    pub limits: JointLimits,
+    /// Speed of motions, 1–100.
+    pub speed: u8,
+    /// The serial driver (`kind = "mycobot"`); its own `limits` key is replaced by
+    /// `arm.limits`, so there is one place to set them.
+    pub mycobot: mycobot::MyCobotConfig,
+}
+
+impl Default for ArmConfig {
+    fn default() -> Self {
+        ArmConfig {
+            kind: ArmKind::Sim,
+            limits: JointLimits::default(),
+            speed: 60,
+            mycobot: mycobot::MyCobotConfig::default(),
+        }
+    }
+}

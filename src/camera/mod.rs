@@ -84,3 +84,25 @@ pub trait Camera: Send {
     fn capture(&mut self) -> Result<Frame, CameraError>;
     fn status(&self) -> CameraStatus;
 }
+
+/// Which camera the daemon uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraKind {
+    /// The simulated camera (needs `arm.kind = "sim"`).
+    #[default]
+    Sim,
+    /// A V4L2 webcam (`[camera.v4l]`; build with `--features v4l`).
+    V4l,
+    /// A still-image or MJPEG URL (`[camera.http]`).
+    Http,
+}
+
+/// `[camera]`: the camera backend.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub kind: CameraKind,
+    pub v4l: v4l::V4lConfig,
+    pub http: Option<http::HttpCameraConfig>,
+}

@@ -255,7 +255,7 @@ pub fn run(cli: Cli) -> Result<()> {
 
 fn discord_register(cfg: Config) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the runtime")?;
-    let names = rt.block_on(crate::integrations::chat::discord::register(&cfg))?;
+    let names = rt.block_on(crate::integrations::chat::discord::register(&cfg.integrations().chat))?;
     println!("registered {} commands: /{}", names.len(), names.join(", /"));
     Ok(())
 }

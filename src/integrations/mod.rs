@@ -149,6 +149,8 @@ pub fn event_data(e: &Event, base: Option<&str>) -> serde_json::Value {
 /// taps the events before any task can send one — starts it once the service runs, and
 /// shuts it down after the service (the outbox writes the service's last events).
 pub struct Integrations {
+    /// Their sections of the configuration.
+    pub cfg: IntegrationsConfig,
     pub webhooks: Option<std::sync::Arc<webhooks::Outbox>>,
     pub chat: std::sync::Arc<chat::Chat>,
     tap: std::sync::Mutex<Option<std::sync::mpsc::Receiver<crate::service::events::Event>>>,
@@ -158,8 +160,8 @@ pub struct Integrations {
 impl Integrations {
     /// Opens the outbox (`[[webhooks]]`; off with an error line when it cannot be
     /// opened) and taps `events`.
-    pub fn open(cfg: &crate::config::Config, events: &crate::service::events::Events) -> Integrations {
-        let webhooks = match webhooks::Outbox::open(cfg) {
+    pub fn open(cfg: IntegrationsConfig, events: &crate::service::events::Events) -> Integrations {
+        let webhooks = match webhooks::Outbox::open(&cfg) {
             Ok(o) => o.map(std::sync::Arc::new),
             Err(e) => {
                 tracing::error!("webhooks are off: {e}");
@@ -169,17 +171,19 @@ impl Integrations {
         let tap = webhooks.as_ref().map(|_| events.tap());
         Integrations {
             webhooks,
-            chat: std::sync::Arc::new(chat::Chat::new(&cfg.chat)),
+            chat: std::sync::Arc::new(chat::Chat::new(cfg.chat.clone())),
+            cfg,
             tap: std::sync::Mutex::new(tap),
             recorder: std::sync::Mutex::new(None),
         }
     }
 
     /// Without webhooks (a service run on its own, in tests and `gaze eval`).
-    pub fn none(cfg: &crate::config::Config) -> Integrations {
+    pub fn none(cfg: IntegrationsConfig) -> Integrations {
         Integrations {
             webhooks: None,
-            chat: std::sync::Arc::new(chat::Chat::new(&cfg.chat)),
+            chat: std::sync::Arc::new(chat::Chat::new(cfg.chat.clone())),
+            cfg,
             tap: std::sync::Mutex::new(None),
             recorder: std::sync::Mutex::new(None),
         }
@@ -190,7 +194,7 @@ impl Integrations {
     pub fn start(&self, core: &std::sync::Arc<crate::service::Core>) -> Vec<tokio::task::JoinHandle<()>> {
         let mut tasks = vec![];
         if let (Some(outbox), Some(tap)) = (&self.webhooks, self.tap.lock().expect("tap").take()) {
-            let t = outbox.start_recorder(tap, webhooks::RecordContext::of(core));
+            let t = outbox.start_recorder(tap, webhooks::RecordContext::of(core, self.cfg.mqtt.node()));
             *self.recorder.lock().expect("recorder") = Some(t);
             tasks.extend(outbox.spawn_delivery(core.shutdown.clone(), core.privacy.flag()));
         }
@@ -212,10 +216,24 @@ impl Integrations {
     }
 }
 
+/// The integrations' sections of the configuration (`crate::config::Config::integrations`
+/// hands them over), and what they need of the others.
+#[derive(Debug, Clone, Default)]
+pub struct IntegrationsConfig {
+    /// `[mqtt]`: Home Assistant over MQTT.
+    pub mqtt: mqtt::MqttConfig,
+    /// `[[webhooks]]`.
+    pub webhooks: Vec<webhooks::WebhookConfig>,
+    /// The webhooks' outbox (`service.webhooks_dir`, else `<model.dir>/webhooks`).
+    pub webhooks_dir: std::path::PathBuf,
+    /// `[chat]` and the three platforms.
+    pub chat: chat::ChatSettings,
+}
+
 /// Checks `[mqtt]`, the chat bots and `[[webhooks]]`; the message names the key at fault.
-pub fn validate(cfg: &crate::config::Config) -> Result<(), String> {
+pub fn validate(cfg: &IntegrationsConfig) -> Result<(), String> {
     cfg.mqtt.validate()?;
-    chat::validate(cfg)?;
+    chat::validate(&cfg.chat)?;
     webhooks::validate_all(&cfg.webhooks)
 }
 

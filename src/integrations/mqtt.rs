@@ -35,10 +35,10 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use super::Secret;
-use crate::config::{ArmKind, Config};
+use crate::arm::ArmKind;
 use crate::service::events::Event;
 use crate::service::ops::{self, Via};
-use crate::service::{Core, ServiceError};
+use crate::service::{Core, ServiceError, Settings};
 
 /// `[mqtt]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -278,7 +278,7 @@ pub struct DeviceInfo {
 }
 
 impl DeviceInfo {
-    pub fn of(cfg: &Config, configuration_url: Option<String>) -> DeviceInfo {
+    pub fn of(cfg: &Settings, configuration_url: Option<String>) -> DeviceInfo {
         let (model, manufacturer) = match cfg.arm.kind {
             ArmKind::Sim => ("simulator", "gaze"),
             ArmKind::Mycobot => ("MyCobot 280", "Elephant Robotics"),
@@ -738,8 +738,7 @@ fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
 
 /// The MQTT side of the daemon, started by the daemon (`api::daemon::Daemon`) once it
 /// listens; ends at shutdown after publishing `offline`.
-pub async fn run(core: Arc<Core>) {
-    let cfg = core.cfg.mqtt.clone();
+pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
     let broker = match cfg.broker() {
         Ok(Some(b)) => b,
         _ => return,

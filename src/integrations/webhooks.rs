@@ -542,11 +542,11 @@ pub struct Outbox {
 
 impl Outbox {
     /// Opens (creating) the outbox folders of the configured hooks; `None` without hooks.
-    pub fn open(cfg: &crate::config::Config) -> Result<Option<Outbox>, OutboxError> {
+    pub fn open(cfg: &super::IntegrationsConfig) -> Result<Option<Outbox>, OutboxError> {
         if cfg.webhooks.is_empty() {
             return Ok(None);
         }
-        let root = cfg.webhooks_dir();
+        let root = cfg.webhooks_dir.clone();
         let hooks =
             cfg.webhooks.iter().map(|h| Hook::open(h.clone(), &root).map(Arc::new)).collect::<Result<Vec<_>, _>>()?;
         Ok(Some(Outbox { hooks, stop: Arc::new(AtomicBool::new(false)) }))
@@ -554,9 +554,9 @@ impl Outbox {
 
     /// Creates the outbox folders of the configured hooks and checks that a file can be
     /// written there (what a start checks before it serves).
-    pub fn preflight(cfg: &crate::config::Config) -> Result<(), OutboxError> {
+    pub fn preflight(cfg: &super::IntegrationsConfig) -> Result<(), OutboxError> {
         for h in &cfg.webhooks {
-            let dir = cfg.webhooks_dir().join(h.key());
+            let dir = cfg.webhooks_dir.join(h.key());
             let err = |source| OutboxError { dir: dir.display().to_string(), source };
             for sub in ["pending", "dead"] {
                 std::fs::create_dir_all(dir.join(sub)).map_err(err)?;
@@ -642,13 +642,9 @@ pub struct RecordContext {
 
 impl RecordContext {
     /// The context of a running service.
-    pub fn of(core: &Arc<crate::service::Core>) -> RecordContext {
+    pub fn of(core: &Arc<crate::service::Core>, node: String) -> RecordContext {
         let c = core.clone();
-        RecordContext {
-            base: core.public_base.clone(),
-            snapshot: Box::new(move |id| c.look_jpeg(id)),
-            node: core.cfg.mqtt.node(),
-        }
+        RecordContext { base: core.public_base.clone(), snapshot: Box::new(move |id| c.look_jpeg(id)), node }
     }
 }
 

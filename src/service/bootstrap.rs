@@ -234,10 +234,23 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         let samples = {
             let room = FastRoom::of(&core);
             let (name, env, body) = (name.clone(), env.clone(), body.clone());
-            let r = tokio::task::spawn_blocking(move || fast_trial(&room, &name, env, body, seconds, k as u64))
-                .await
-                .map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}")))
-                .and_then(|r| r);
+            // A stop ends the recording at once: the blocking task checks the flag at every
+            // step (the runtime's exit waits for blocking tasks; `docker stop` waits 10 s).
+            let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let flag = stop.clone();
+            let mut task =
+                tokio::task::spawn_blocking(move || fast_trial(&room, &name, env, body, seconds, k as u64, &flag));
+            let mut shutdown = core.shutdown.clone();
+            let joined = tokio::select! {
+                r = &mut task => r,
+                _ = super::stopped(&mut shutdown) => {
+                    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                    let _ = task.await;
+                    core.jobs.failed(id, "shutting_down", "the daemon stopped while recording");
+                    return Err(ServiceError::ShuttingDown);
+                }
+            };
+            let r = joined.map_err(|e| ServiceError::Internal(format!("bootstrap trial task: {e}"))).and_then(|r| r);
             match r {
                 Ok(s) => s,
                 Err(e) => {
@@ -437,6 +450,7 @@ fn fast_trial(
     body: Option<String>,
     seconds: f64,
     k: u64,
+    stop: &std::sync::atomic::AtomicBool,
 ) -> Result<Vec<super::brain::CollectedSample>, ServiceError> {
     let mut sim = cfg.sim.clone();
     if let Some(e) = env {
@@ -458,8 +472,11 @@ fn fast_trial(
         seed: sim.seed,
         ..Default::default()
     };
-    let samples = crate::collect::collect_random_motion(&shared, &clock, &mut vlm, &cfg.limits, &collect)
-        .map_err(|e| ServiceError::Internal(format!("bootstrap trial {name}: {e}")))?;
+    let samples = crate::collect::collect_random_motion_until(&shared, &clock, &mut vlm, &cfg.limits, &collect, stop)
+        .map_err(|e| match e {
+        crate::collect::CollectError::Stopped => ServiceError::ShuttingDown,
+        e => ServiceError::Internal(format!("bootstrap trial {name}: {e}")),
+    })?;
     Ok(samples
         .into_iter()
         .map(|s| super::brain::CollectedSample {

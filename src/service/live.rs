@@ -68,7 +68,7 @@ impl LiveConfig {
 }
 
 /// The live store's folder: `live.dir`, else `<model.dir>/live`.
-pub fn live_dir(cfg: &crate::config::Config) -> PathBuf {
+pub fn live_dir(cfg: &super::Settings) -> PathBuf {
     cfg.live.dir.clone().unwrap_or_else(|| cfg.model.dir.join("live"))
 }
 
@@ -308,7 +308,7 @@ impl std::fmt::Debug for LiveKeeper {
 impl LiveKeeper {
     /// Starts the writer thread on `cfg.live` (the switch as stored in
     /// `<model.dir>/live.json`, else `live.keep`).
-    pub fn start(cfg: &crate::config::Config) -> LiveKeeper {
+    pub fn start(cfg: &super::Settings) -> LiveKeeper {
         let lc = &cfg.live;
         let dir = live_dir(cfg);
         let switch_file = cfg.model.dir.join("live.json");

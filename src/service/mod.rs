@@ -23,6 +23,7 @@ pub mod ops;
 pub mod patrols;
 pub mod retrain;
 pub mod room;
+pub mod settings;
 pub mod signals;
 pub mod spnpb_brain;
 pub mod timing;
@@ -41,10 +42,12 @@ use tokio::time::Instant;
 use axum::body::Bytes;
 use tokio::sync::watch;
 
+use crate::arm::ArmKind;
 use crate::arm::{Arm, ArmStatus, LimitError};
+use crate::camera::CameraKind;
 use crate::camera::{Camera, CameraStatus};
-use crate::config::{ArmKind, CameraKind, Config, VlmKind};
 use crate::kinematics::ArmModel;
+use crate::vlm::VlmKind;
 use crate::vlm::{VisionLanguage, VlmError};
 use arm::{ActorRun, ArmCommandError, ArmHandle};
 use brain::{Brain, BrainCallError, BrainError, BrainHandle};
@@ -53,6 +56,7 @@ use events::Events;
 use jobs::Jobs;
 use metrics::{Gauges, Metrics};
 use motion::MotionQueue;
+pub use settings::Settings;
 use timing::Timing;
 use vlm::{EmbedError, VlmHandle};
 
@@ -230,13 +234,17 @@ pub enum SetupError {
 
 /// Builds the parts the configuration names: the simulator's arm and camera on the wall
 /// clock, the oracle VLM, and the SPNPB brain with its dataset store under `model.dir`.
-pub fn build_parts(cfg: &Config) -> Result<ServiceParts, SetupError> {
+pub fn build_parts(cfg: impl Into<Settings>) -> Result<ServiceParts, SetupError> {
     build_parts_on(cfg, Arc::new(crate::sim::clock::WallClock::new()))
 }
 
 /// [`build_parts`] with the simulator on `clock` (`gaze eval live` runs it on the service's
 /// virtual clock, [`timing::TokioClock`]); real hardware ignores it.
-pub fn build_parts_on(cfg: &Config, clock: Arc<dyn crate::sim::clock::Clock>) -> Result<ServiceParts, SetupError> {
+pub fn build_parts_on(
+    cfg: impl Into<Settings>,
+    clock: Arc<dyn crate::sim::clock::Clock>,
+) -> Result<ServiceParts, SetupError> {
+    let cfg = &cfg.into();
     let sim;
     let (arm, camera, scene): (Box<dyn Arm>, Box<dyn Camera>, _) = match cfg.arm.kind {
         ArmKind::Sim => {
@@ -318,7 +326,8 @@ impl Snapshots {
 
 /// Everything the API reaches: the handles of every task and the shared tables.
 pub struct Core {
-    pub cfg: Config,
+    /// The service's sections of the configuration.
+    pub cfg: Settings,
     pub arm: ArmHandle,
     pub camera: CameraHandle,
     pub vlm: VlmHandle,
@@ -449,19 +458,20 @@ pub struct Service {
 
 impl Service {
     /// Starts every task on the wall clock. Must be called inside a tokio runtime.
-    pub fn start(cfg: Config, parts: ServiceParts) -> Service {
+    pub fn start(cfg: impl Into<Settings>, parts: ServiceParts) -> Service {
         Service::start_with(cfg, parts, Timing::Real)
     }
 
     /// Starts every task on the given clock ([`Timing::Virtual`] needs a current-thread
     /// runtime with its clock paused, and simulated parts).
-    pub fn start_with(cfg: Config, parts: ServiceParts, timing: Timing) -> Service {
+    pub fn start_with(cfg: impl Into<Settings>, parts: ServiceParts, timing: Timing) -> Service {
         Service::start_with_events(cfg, parts, timing, Events::new())
     }
 
     /// [`Service::start_with`] on `events`, which may be tapped already (the webhooks'
     /// outbox taps them before any task can send one).
-    pub fn start_with_events(cfg: Config, parts: ServiceParts, timing: Timing, events: Events) -> Service {
+    pub fn start_with_events(cfg: impl Into<Settings>, parts: ServiceParts, timing: Timing, events: Events) -> Service {
+        let cfg: Settings = cfg.into();
         let room_events = events.subscribe();
         let (room_tx, room_rx) = watch::channel(room::RoomState { familiar: true, ..Default::default() });
         let (shutdown_tx, shutdown) = watch::channel(false);

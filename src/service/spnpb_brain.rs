@@ -23,7 +23,7 @@ use super::brain::{
     TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
 use crate::arm::{JointLimits, N_CONTROLLED};
-use crate::config::SpnpbConfig;
+use crate::spnpb::SpnpbConfig;
 use crate::spnpb::{self, Spnpb, SpnpbError};
 use crate::store::quarantine::{self, Quarantined};
 use crate::store::{self, Store, StoreError};

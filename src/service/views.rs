@@ -877,11 +877,6 @@ mod tests {
             assert!(PrivacyHours::parse(&[bad.to_string()]).is_err(), "{bad}");
         }
         assert!(PrivacyHours::parse(&[]).unwrap().is_empty());
-        // A bad entry stops the start and names the key.
-        let mut cfg = crate::config::Config::default();
-        cfg.service.privacy_hours = vec!["22-7".into()];
-        let err = cfg.validate().unwrap_err().to_string();
-        assert!(err.contains("service.privacy_hours") && err.contains("22-7"), "{err}");
     }
 
     #[test]
@@ -930,7 +925,7 @@ mod tests {
             .map(|c| std::array::from_fn(|j| if c >> j & 1 == 1 { lim[j].max } else { lim[j].min }))
             .collect();
         let best = corners.iter().map(|u| down(*u)).fold(f64::INFINITY, f64::min);
-        let ours = down(crate::config::PRIVACY_JOINTS);
+        let ours = down(crate::service::settings::PRIVACY_JOINTS);
         assert!(ours <= best + 1e-9, "privacy pose forward.z {ours:.3}, lowest corner {best:.3}");
         assert!(ours < -0.99, "the camera faces the desk straight down: forward.z {ours:.3}");
         eprintln!("privacy pose: optical axis {:.0}° below the horizon", (-ours).asin().to_degrees());

@@ -403,3 +403,20 @@ impl Spnpb {
             .collect())
     }
 }
+
+/// `[spnpb]`: training, the online PB updater and the view controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SpnpbConfig {
+    pub train: TrainConfig,
+    pub pb: PbConfig,
+    pub control: ControlConfig,
+    /// Torch threads of the brain thread (1 is best on a shared 2-core machine).
+    pub threads: i32,
+}
+
+impl Default for SpnpbConfig {
+    fn default() -> Self {
+        SpnpbConfig { train: Default::default(), pb: Default::default(), control: Default::default(), threads: 1 }
+    }
+}

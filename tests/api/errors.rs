@@ -163,7 +163,7 @@ fn a_token_guards_every_state_change() {
     opts.cfg.server.protect_reads = Some(false);
     let app = spawn_with(opts);
     assert_error(&app.get("/api/v1/state"), 401, "unauthorized");
-    assert!(app.core.cfg.server.warnings().iter().any(|w| w.contains("public_reads")));
+    assert!(app.cfg.server.warnings().iter().any(|w| w.contains("public_reads")));
 
     // Only the explicit opt-out does.
     let mut opts = Options::default();

@@ -433,6 +433,9 @@ pub struct App {
     pub addr: std::net::SocketAddr,
     pub world: SharedWorld,
     pub core: Arc<Core>,
+    /// The whole configuration the daemon started with (`core.cfg` holds the service's
+    /// sections only).
+    pub cfg: Config,
     pub arm_offline: Arc<AtomicBool>,
     pub camera_offline: Arc<AtomicBool>,
     pub flushed: Arc<AtomicBool>,
@@ -479,7 +482,7 @@ pub fn spawn_with(opts: Options) -> App {
         sim: Some(world.clone()),
     };
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let daemon = rt.block_on(Daemon::start(cfg, parts)).expect("daemon starts");
+    let daemon = rt.block_on(Daemon::start(cfg.clone(), parts)).expect("daemon starts");
     let core = daemon.core();
     let http = ureq::Agent::config_builder()
         .http_status_as_error(false)
@@ -491,6 +494,7 @@ pub fn spawn_with(opts: Options) -> App {
         addr: daemon.addr,
         world,
         core,
+        cfg,
         arm_offline,
         camera_offline,
         flushed,
@@ -688,7 +692,7 @@ impl App {
     /// The value of one series of `/metrics`, 0 when it is not there yet (with the daemon's
     /// token, if it has one: a token protects reads).
     pub fn metric(&self, series: &str) -> f64 {
-        let auth = self.core.cfg.server.token.as_ref().map(|t| format!("Bearer {t}"));
+        let auth = self.cfg.server.token.as_ref().map(|t| format!("Bearer {t}"));
         let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("authorization", a.as_str())).collect();
         let t = String::from_utf8(self.get_with("/api/v1/metrics", &headers).body).unwrap();
         t.lines().find_map(|l| l.strip_prefix(series).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)

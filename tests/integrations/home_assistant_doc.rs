@@ -68,7 +68,7 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
 
     // What the discovery documents of that configuration publish.
     let cfg = Config { mqtt: mqtt.clone(), ..Config::default() };
-    let docs = discovery(&mqtt, &DeviceInfo::of(&cfg, None));
+    let docs = discovery(&mqtt, &DeviceInfo::of(&cfg.settings(), None));
     let mut entities = BTreeSet::new();
     let mut command_topics = BTreeSet::new();
     for (topic, d) in &docs {
@@ -82,7 +82,7 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
     }
     let mut live = mqtt.clone();
     live.live_interval_s = 1.0;
-    for (topic, _) in discovery(&live, &DeviceInfo::of(&cfg, None)) {
+    for (topic, _) in discovery(&live, &DeviceInfo::of(&cfg.settings(), None)) {
         let parts: Vec<&str> = topic.split('/').collect();
         entities.insert(entity_id(&mqtt.node(), parts[1], parts[3]));
     }

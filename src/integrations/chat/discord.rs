@@ -173,7 +173,7 @@ pub async fn hook(
     axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
     req: Request,
 ) -> Response {
-    let cfg = &core.cfg.discord;
+    let cfg = &ints.chat.cfg.discord;
     let Some(key) = cfg.public_key.as_deref().and_then(|k| super::unhex(k.trim())) else {
         return super::error_response(
             axum::http::StatusCode::NOT_FOUND,
@@ -252,11 +252,11 @@ pub async fn hook(
     let (Some(app), false) = (app.filter(|a| is_snowflake(a)), token.is_empty()) else {
         return message("the interaction has no application id or token to answer on");
     };
-    let core2 = core.clone();
+    let (core2, chat) = (core.clone(), ints.chat.clone());
     let here = crate::service::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
     tokio::spawn(async move {
-        let reply = super::execute(&core2, &cmd, &here).await;
-        follow_up(&core2.cfg.discord, &app, &token, &reply).await;
+        let reply = super::execute(&core2, &chat, &cmd, &here).await;
+        follow_up(&chat.cfg.discord, &app, &token, &reply).await;
     });
     // 5: deferred; the follow-up brings the answer.
     axum::Json(json!({ "type": 5 })).into_response()
@@ -340,13 +340,13 @@ pub enum RegisterError {
 
 /// `gaze chat discord register`: overwrites the application's global commands with
 /// [`commands`]; returns their names.
-pub async fn register(cfg: &crate::config::Config) -> Result<Vec<String>, RegisterError> {
+pub async fn register(cfg: &super::ChatSettings) -> Result<Vec<String>, RegisterError> {
     let d = &cfg.discord;
     let app = d.application_id.as_deref().ok_or(RegisterError::Missing("discord.application_id"))?;
     let token = d.bot_token.as_ref().ok_or(RegisterError::Missing("discord.bot_token"))?;
     let http = Http::new(Duration::from_secs(30), d.secrets());
     let url = format!("{}/applications/{app}/commands", d.api_url.trim_end_matches('/'));
-    let out = Out::json("PUT", url, &commands(cfg.service.max_instruction_chars))
+    let out = Out::json("PUT", url, &commands(cfg.max_instruction_chars))
         .header("authorization", format!("Bot {}", token.expose()));
     match http.send_retrying(out, 3).await {
         Ok((200..=299, b)) => {

@@ -64,8 +64,25 @@ impl ChatConfig {
     }
 }
 
+/// The chat bots' sections of the configuration, and what they need of the others.
+#[derive(Debug, Clone, Default)]
+pub struct ChatSettings {
+    pub chat: ChatConfig,
+    pub telegram: telegram::TelegramConfig,
+    pub slack: slack::SlackConfig,
+    pub discord: discord::DiscordConfig,
+    /// Where Telegram's long polling keeps its offset (`telegram.offset_file`, else
+    /// `<model.dir>/telegram-offset.json`).
+    pub telegram_offset: std::path::PathBuf,
+    /// The daemon's public URL (`server.public_url`) when anyone may read its snapshots:
+    /// Slack then shows a look's photo by its link instead of an upload.
+    pub public_snapshots: Option<String>,
+    /// Longest instruction (`service.max_instruction_chars`): Discord's option length.
+    pub max_instruction_chars: usize,
+}
+
 /// Checks `[chat]`, `[telegram]`, `[slack]` and `[discord]`; the message names the key.
-pub fn validate(cfg: &crate::config::Config) -> Result<(), String> {
+pub fn validate(cfg: &ChatSettings) -> Result<(), String> {
     cfg.chat.validate()?;
     cfg.telegram.validate()?;
     cfg.slack.validate()?;
@@ -199,6 +216,8 @@ pub struct Sender {
 /// a replayed request runs nothing).
 #[derive(Debug)]
 pub struct Chat {
+    /// The platforms' sections.
+    pub cfg: ChatSettings,
     per_minute: usize,
     recent: Mutex<HashMap<(Platform, String), VecDeque<Instant>>>,
     /// Slack: the signatures of the requests run, until their timestamp is too old.
@@ -265,9 +284,10 @@ pub const HELP: &str = "Tell me what to look at and I send the photo:\n\
     Also: \"more to the left\", \"a little up\", \"back\", \"again\", \"save this view as door\", \"door\"";
 
 impl Chat {
-    pub fn new(cfg: &ChatConfig) -> Chat {
+    pub fn new(cfg: ChatSettings) -> Chat {
         Chat {
-            per_minute: cfg.per_user_per_minute as usize,
+            per_minute: cfg.chat.per_user_per_minute as usize,
+            cfg,
             recent: Mutex::default(),
             slack_seen: Seen::new(SEEN_CAP),
             discord_seen: Seen::new(SEEN_CAP),
@@ -378,19 +398,19 @@ pub fn refusal_text(e: &ServiceError) -> String {
 /// Runs an accepted command through the operations layer (`service::ops`) and shapes the
 /// reply from its typed outcome. `here`: the chat it came from, told of the firings of a
 /// watch it starts.
-pub async fn execute(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Reply {
-    match run(core, cmd, here).await {
+pub async fn execute(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) -> Reply {
+    match run(core, chat, cmd, here).await {
         Ok(r) => r,
         Err(e) => Reply::text(refusal_text(&e)),
     }
 }
 
-async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply, ServiceError> {
+async fn run(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) -> Result<Reply, ServiceError> {
     let via = Platform::of(&here.platform).map_or(Via::Daemon, Platform::via);
     match cmd {
         Command::Look(text) => match ops::instruct(core, via, text, false).await? {
             Instructed::Watching(w) => {
-                let told = match can_notify(core, here) {
+                let told = match can_notify(&chat.cfg, here) {
                     Ok(()) => match core.watches.set_notify(w.id, here.clone()) {
                         Ok(()) => "I tell you here, with the photo".to_string(),
                         Err(e) => format!("I cannot tell you here ({e})"),
@@ -423,7 +443,7 @@ async fn run(core: &Arc<Core>, cmd: &Command, here: &ChatTarget) -> Result<Reply
             Ok(Reply { text: "The camera's view now.".into(), jpeg: Some(jpeg.to_vec()), look_id: None })
         }
         Command::Home => {
-            ops::pose(core, via, core.cfg.chat.home_joints)?.result().await?;
+            ops::pose(core, via, chat.cfg.chat.home_joints)?.result().await?;
             Ok(Reply::text("Back at the home pose."))
         }
         Command::Stop => {
@@ -719,23 +739,24 @@ pub fn unix_s() -> i64 {
 /// polling, and the watch notifier); the hooks are routes of the API.
 pub fn spawn(core: &Arc<Core>, chat: &Arc<Chat>) -> Vec<tokio::task::JoinHandle<()>> {
     let mut tasks = vec![];
-    if core.cfg.telegram.polling() {
+    let cfg = &chat.cfg;
+    if cfg.telegram.polling() {
         tasks.push(tokio::spawn(telegram::run(core.clone(), chat.clone())));
     }
-    if core.cfg.telegram.enabled() || core.cfg.slack.enabled() || core.cfg.discord.enabled() {
-        tasks.push(tokio::spawn(notify_watches(core.clone())));
+    if cfg.telegram.enabled() || cfg.slack.enabled() || cfg.discord.enabled() {
+        tasks.push(tokio::spawn(notify_watches(core.clone(), chat.clone())));
     }
     tasks
 }
 
 /// Whether a firing can be told to `to` (Slack and Discord need their bot token to post
 /// unasked).
-pub fn can_notify(core: &Core, to: &ChatTarget) -> Result<(), String> {
+pub fn can_notify(cfg: &ChatSettings, to: &ChatTarget) -> Result<(), String> {
     match to.platform.as_str() {
-        "telegram" if core.cfg.telegram.enabled() => Ok(()),
-        "slack" if core.cfg.slack.bot_token.is_some() => Ok(()),
+        "telegram" if cfg.telegram.enabled() => Ok(()),
+        "slack" if cfg.slack.bot_token.is_some() => Ok(()),
         "slack" => Err("set slack.bot_token to be told in Slack".into()),
-        "discord" if core.cfg.discord.bot_token.is_some() => Ok(()),
+        "discord" if cfg.discord.bot_token.is_some() => Ok(()),
         "discord" => Err("set discord.bot_token to be told in Discord".into()),
         other => Err(format!("{other} is not configured")),
     }
@@ -751,7 +772,7 @@ pub fn fired_text(id: u64, condition: &str, fires: u32, score: f64, threshold: f
 
 /// Tells each watch's firing, with its frame, to the chat that started the watch, until
 /// shutdown.
-async fn notify_watches(core: Arc<Core>) {
+async fn notify_watches(core: Arc<Core>, chat: Arc<Chat>) {
     let mut events = core.events.subscribe();
     let mut shutdown = core.shutdown.clone();
     loop {
@@ -772,15 +793,16 @@ async fn notify_watches(core: Arc<Core>) {
         };
         let Some(to) = core.watches.get(id).ok().and_then(|w| w.notify) else { continue };
         let reply = Reply { text, jpeg: core.watch_snapshot(id).ok().map(|b| b.to_vec()), look_id: None };
-        let core = core.clone();
+        let chat = chat.clone();
         tokio::spawn(async move {
+            let cfg = &chat.cfg;
             match to.platform.as_str() {
                 "telegram" => match to.to.parse() {
-                    Ok(chat) => telegram::notify(&core.cfg.telegram, chat, &reply).await,
+                    Ok(id) => telegram::notify(&cfg.telegram, id, &reply).await,
                     Err(_) => tracing::warn!("chat: watch {id}: \"{}\" is not a Telegram chat id", to.to),
                 },
-                "slack" => slack::notify(&core.cfg.slack, &to.to, &reply).await,
-                "discord" => discord::notify(&core.cfg.discord, &to.to, &reply).await,
+                "slack" => slack::notify(&cfg.slack, &to.to, &reply).await,
+                "discord" => discord::notify(&cfg.discord, &to.to, &reply).await,
                 other => tracing::warn!("chat: watch {id}: unknown platform {other}"),
             }
         });

@@ -179,7 +179,7 @@ pub async fn hook(
     axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
     req: Request,
 ) -> Response {
-    let cfg = &core.cfg.slack;
+    let cfg = &ints.chat.cfg.slack;
     let Some(secret) = &cfg.signing_secret else {
         return super::error_response(
             axum::http::StatusCode::NOT_FOUND,
@@ -243,21 +243,21 @@ pub async fn hook(
         super::Command::Snapshot => "Taking a photo…".into(),
         _ => "On it…".into(),
     };
-    let core2 = core.clone();
+    let (core2, chat) = (core.clone(), ints.chat.clone());
     tokio::spawn(async move {
         let here = crate::service::watches::ChatTarget { platform: "slack".into(), to: c.channel_id.clone() };
-        let reply = super::execute(&core2, &cmd, &here).await;
-        deliver(&core2, &c, &reply).await;
+        let reply = super::execute(&core2, &chat, &cmd, &here).await;
+        deliver(&chat.cfg, &c, &reply).await;
     });
     ephemeral(&ack)
 }
 
 /// Posts a reply: the photo by upload (bot token) or image block (public URL), the text to
 /// `response_url`.
-async fn deliver(core: &Arc<Core>, c: &SlashCommand, r: &Reply) {
-    let cfg = &core.cfg.slack;
+async fn deliver(settings: &super::ChatSettings, c: &SlashCommand, r: &Reply) {
+    let cfg = &settings.slack;
     let http = Http::new(Duration::from_secs(30), cfg.secrets());
-    let public = core.cfg.server.public_url.as_deref().filter(|_| !core.cfg.server.reads_need_token());
+    let public = settings.public_snapshots.as_deref();
     let mut message = json!({ "response_type": "in_channel", "text": r.text });
     match (&r.jpeg, r.look_id, public, &cfg.bot_token) {
         (Some(_), Some(id), Some(base), _) => {

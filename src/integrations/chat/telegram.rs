@@ -132,11 +132,6 @@ impl TelegramConfig {
     }
 }
 
-/// The offset file of a configuration.
-pub fn offset_path(cfg: &crate::config::Config) -> PathBuf {
-    cfg.telegram.offset_file.clone().unwrap_or_else(|| cfg.model.dir.join("telegram-offset.json"))
-}
-
 fn load_offset(path: &std::path::Path) -> i64 {
     match std::fs::read(path) {
         Ok(b) => serde_json::from_slice::<Value>(&b).ok().and_then(|v| v["offset"].as_i64()).unwrap_or_else(|| {
@@ -215,10 +210,11 @@ impl Bot {
             Err(chat_state.refuse(&who, "telegram.allowed_chats"))
         };
         let (bot, core, chat, reply_to) = (self.clone(), core.clone(), m.chat, m.message_id);
+        let chat_state = chat_state.clone();
         tokio::spawn(async move {
             let here = crate::service::watches::ChatTarget { platform: "telegram".into(), to: chat.to_string() };
             let reply = match accepted {
-                Ok(cmd) => super::execute(&core, &cmd, &here).await,
+                Ok(cmd) => super::execute(&core, &chat_state, &cmd, &here).await,
                 Err(r) => r,
             };
             bot.reply(chat, Some(reply_to), &reply).await;
@@ -267,9 +263,9 @@ pub async fn notify(cfg: &TelegramConfig, chat: i64, r: &Reply) {
 /// Long polling, until shutdown: `getUpdates` from the kept offset; a failed call (no
 /// answer, 5xx, 429) is tried again after a capped, jittered backoff.
 pub async fn run(core: Arc<Core>, chat_state: ChatState) {
-    let cfg = core.cfg.telegram.clone();
+    let cfg = chat_state.cfg.telegram.clone();
     let bot = Bot::new(&cfg, Duration::from_secs(cfg.poll_timeout_s + 10));
-    let path = offset_path(&core.cfg);
+    let path = chat_state.cfg.telegram_offset.clone();
     let mut offset = load_offset(&path);
     let mut shutdown = core.shutdown.clone();
     let mut delay = 0.5f64;
@@ -356,7 +352,7 @@ pub async fn hook(
     axum::Extension(ints): axum::Extension<Arc<crate::integrations::Integrations>>,
     req: Request,
 ) -> Response {
-    let cfg = &core.cfg.telegram;
+    let cfg = &ints.chat.cfg.telegram;
     let expected = match (&cfg.token, cfg.mode, &cfg.webhook_secret) {
         (Some(_), TelegramMode::Webhook, Some(s)) => s.expose(),
         _ => {
