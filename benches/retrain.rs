@@ -1,7 +1,7 @@
 //! `/look` while a guarded retraining runs (`cargo bench --bench retrain`): the daemon's
 //! own parts on the wall clock (simulated arm and camera, oracle, SPNPB brain), looks
 //! through the motion queue as `POST /look` makes them, first with nothing else running,
-//! then while `service::retrain` trains a candidate beside the active model (its own
+//! then while `service::brain::retrain` trains a candidate beside the active model (its own
 //! thread, nice +10, `retrain.threads` torch threads). Reports the looks' latency and
 //! their planning compute, median and 90th percentile, and the ratios.
 //!
@@ -12,7 +12,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gaze::config::Config;
-use gaze::service::live::{LiveSample, LiveWriter};
+use gaze::service::brain::live::{LiveSample, LiveWriter};
 use gaze::service::timing::{Timing, TokioClock};
 use gaze::service::Service;
 use gaze::store::Store;
@@ -42,7 +42,7 @@ fn bootstrap(cfg: &Config) {
     rt.block_on(async {
         let parts = gaze::service::build_parts_on(cfg, Arc::new(TokioClock::new())).unwrap();
         let s = Service::start_with(cfg.clone(), parts, Timing::Virtual);
-        gaze::service::bootstrap::ensure_model(s.core()).await.unwrap();
+        gaze::service::brain::bootstrap::ensure_model(s.core()).await.unwrap();
         s.shutdown().await;
     });
 }
@@ -84,7 +84,7 @@ fn main() {
         let parts = gaze::service::build_parts(&cfg).unwrap();
         let s = Service::start(cfg.clone(), parts);
         let core = s.core();
-        gaze::service::bootstrap::ensure_model(core.clone()).await.unwrap();
+        gaze::service::brain::bootstrap::ensure_model(core.clone()).await.unwrap();
         let look = |k: usize| {
             let core = core.clone();
             async move {
@@ -98,7 +98,7 @@ fn main() {
         for k in 0..10 {
             idle.push(look(k).await);
         }
-        gaze::service::retrain::start(&core, "cargo bench --bench retrain".into()).unwrap();
+        gaze::service::brain::retrain::start(&core, "cargo bench --bench retrain".into()).unwrap();
         tokio::time::sleep(Duration::from_millis(200)).await;
         let mut busy = Vec::new();
         let mut k = 0;

@@ -10,7 +10,7 @@
 //! simulated time than that, since the arm spends most of it moving.
 //!
 //! Used by `gaze eval` (the paper's experiments) and by the daemon's first start in the
-//! simulator (`service::bootstrap`, trials in a simulated copy of the room on a manual
+//! simulator (`service::brain::bootstrap`, trials in a simulated copy of the room on a manual
 //! clock): it sits below both, beside the store whose samples it makes.
 
 use rand::{Rng, SeedableRng};

@@ -33,11 +33,11 @@ pub struct Config {
     /// Outbound webhooks (`[[webhooks]]`).
     pub webhooks: Vec<crate::integrations::webhooks::WebhookConfig>,
     /// The PB as a room-state sensor (`room.changed`).
-    pub room: crate::service::room::RoomConfig,
-    /// Keeping the samples of normal use for continual learning (`service::live`).
-    pub live: crate::service::live::LiveConfig,
-    /// Continual learning: guarded retraining on the live data (`service::retrain`).
-    pub retrain: crate::service::retrain::RetrainConfig,
+    pub room: crate::service::brain::room::RoomConfig,
+    /// Keeping the samples of normal use for continual learning (`service::brain::live`).
+    pub live: crate::service::brain::live::LiveConfig,
+    /// Continual learning: guarded retraining on the live data (`service::brain::retrain`).
+    pub retrain: crate::service::brain::retrain::RetrainConfig,
     /// What the chat bots share (rate limit, home pose).
     pub chat: crate::integrations::chat::ChatConfig,
     /// Chat bots (each off unless its token, signing secret or public key is set).

@@ -55,7 +55,7 @@ impl Daemon {
         let mqtt =
             mqtt_cfg.enabled().then(|| tokio::spawn(crate::integrations::mqtt::run(core.clone(), mqtt_cfg.clone())));
         tokio::spawn(async move {
-            match crate::service::bootstrap::ensure_model(core).await {
+            match crate::service::brain::bootstrap::ensure_model(core).await {
                 Ok(_) => {}
                 Err(crate::service::ServiceError::ShuttingDown) => {
                     tracing::info!(

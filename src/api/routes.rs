@@ -401,7 +401,7 @@ pub async fn cancel_job(State(core): S, Path(id): Path<String>) -> Result<Respon
 #[utoipa::path(get, path = "/models", tag = "training", responses((status = 200, body = ModelsResponse)))]
 pub async fn models(State(core): S) -> Json<ModelsResponse> {
     let v = core.brain.view();
-    let versions = crate::service::models::versions(&core.cfg.model.dir, v.model.as_deref(), &v.models);
+    let versions = crate::service::brain::models::versions(&core.cfg.model.dir, v.model.as_deref(), &v.models);
     Json(ModelsResponse { active: v.model, models: v.models, versions, retrain: core.retrain.status(&core) })
 }
 
@@ -652,16 +652,16 @@ pub async fn watches(State(core): S) -> Json<WatchesResponse> {
 /// Starts a watch: look where `instruction` says, then check every `every_s` seconds
 /// whether the view shows `condition`; a `watch_fired` event when it comes true.
 #[utoipa::path(post, path = "/watches", tag = "views",
-    request_body = crate::service::watches::WatchSpec,
+    request_body = crate::service::schedule::watches::WatchSpec,
     responses(
-        (status = 201, description = "Watching", body = crate::service::watches::Watch),
+        (status = 201, description = "Watching", body = crate::service::schedule::watches::Watch),
         (status = 422, description = "Invalid fields (every_s below 2 s, …)", body = ErrorBody),
         (status = 423, description = "Privacy mode is on", body = ErrorBody),
         (status = 429, description = "The most watches are active", body = ErrorBody),
     ))]
 pub async fn add_watch(
     State(core): S,
-    AppJson(spec): AppJson<crate::service::watches::WatchSpec>,
+    AppJson(spec): AppJson<crate::service::schedule::watches::WatchSpec>,
 ) -> Result<Response, ApiError> {
     let w = ops::add_watch(&core, Via::Http, spec)?;
     Ok((StatusCode::CREATED, Json(w)).into_response())
@@ -675,13 +675,13 @@ fn watch_id(id: &str) -> Result<u64, ServiceError> {
 #[utoipa::path(delete, path = "/watches/{id}", tag = "views",
     params(("id" = u64, Path, description = "The watch's id")),
     responses(
-        (status = 200, description = "Cancelled; the watch as it was", body = crate::service::watches::Watch),
+        (status = 200, description = "Cancelled; the watch as it was", body = crate::service::schedule::watches::Watch),
         (status = 404, description = "No such watch", body = ErrorBody),
     ))]
 pub async fn cancel_watch(
     State(core): S,
     Path(id): Path<String>,
-) -> Result<Json<crate::service::watches::Watch>, ApiError> {
+) -> Result<Json<crate::service::schedule::watches::Watch>, ApiError> {
     let id = watch_id(&id)?;
     Ok(Json(ops::cancel_watch(&core, Via::Http, id)?))
 }
@@ -711,9 +711,9 @@ pub async fn patrols(State(core): S) -> Json<PatrolsResponse> {
 /// and photographed, run every `every_min` minutes and/or at the local times `at` (or only
 /// when asked: `POST /patrols/{name}/run`).
 #[utoipa::path(post, path = "/patrols", tag = "views",
-    request_body = crate::service::patrols::PatrolSpec,
+    request_body = crate::service::schedule::patrols::PatrolSpec,
     responses(
-        (status = 201, description = "Made", body = crate::service::patrols::Patrol),
+        (status = 201, description = "Made", body = crate::service::schedule::patrols::Patrol),
         (status = 409, description = "A patrol of that name exists", body = ErrorBody),
         (status = 422, description = "Invalid fields (every_min below 1, a stop that is not a view, …)", body = ErrorBody),
         (status = 423, description = "Privacy mode is on", body = ErrorBody),
@@ -721,7 +721,7 @@ pub async fn patrols(State(core): S) -> Json<PatrolsResponse> {
     ))]
 pub async fn add_patrol(
     State(core): S,
-    AppJson(spec): AppJson<crate::service::patrols::PatrolSpec>,
+    AppJson(spec): AppJson<crate::service::schedule::patrols::PatrolSpec>,
 ) -> Result<Response, ApiError> {
     let p = ops::add_patrol(&core, Via::Http, spec)?;
     Ok((StatusCode::CREATED, Json(p)).into_response())
@@ -731,13 +731,13 @@ pub async fn add_patrol(
 #[utoipa::path(get, path = "/patrols/{name}", tag = "views",
     params(("name" = String, Path, description = "The patrol's name")),
     responses(
-        (status = 200, description = "The patrol", body = crate::service::patrols::Patrol),
+        (status = 200, description = "The patrol", body = crate::service::schedule::patrols::Patrol),
         (status = 404, description = "No such patrol (the message names the known ones)", body = ErrorBody),
     ))]
 pub async fn patrol(
     State(core): S,
     Path(name): Path<String>,
-) -> Result<Json<crate::service::patrols::Patrol>, ApiError> {
+) -> Result<Json<crate::service::schedule::patrols::Patrol>, ApiError> {
     Ok(Json(core.patrols.get(&name)?))
 }
 
@@ -746,13 +746,13 @@ pub async fn patrol(
 #[utoipa::path(delete, path = "/patrols/{name}", tag = "views",
     params(("name" = String, Path, description = "The patrol's name")),
     responses(
-        (status = 200, description = "Deleted; the patrol as it was", body = crate::service::patrols::Patrol),
+        (status = 200, description = "Deleted; the patrol as it was", body = crate::service::schedule::patrols::Patrol),
         (status = 404, description = "No such patrol", body = ErrorBody),
     ))]
 pub async fn delete_patrol(
     State(core): S,
     Path(name): Path<String>,
-) -> Result<Json<crate::service::patrols::Patrol>, ApiError> {
+) -> Result<Json<crate::service::schedule::patrols::Patrol>, ApiError> {
     Ok(Json(ops::delete_patrol(&core, Via::Http, &name)?))
 }
 
@@ -760,7 +760,7 @@ pub async fn delete_patrol(
 #[utoipa::path(post, path = "/patrols/{name}/run", tag = "views",
     params(("name" = String, Path, description = "The patrol's name")),
     responses(
-        (status = 202, description = "Queued: `patrol_started`, `patrol_snapshot` and `patrol_finished` events follow", body = crate::service::patrols::Patrol),
+        (status = 202, description = "Queued: `patrol_started`, `patrol_snapshot` and `patrol_finished` events follow", body = crate::service::schedule::patrols::Patrol),
         (status = 404, description = "No such patrol", body = ErrorBody),
         (status = 409, description = "It is running or queued already", body = ErrorBody),
         (status = 423, description = "Privacy mode is on", body = ErrorBody),
@@ -815,8 +815,8 @@ pub async fn patrol_snapshot(State(core): S, Path((name, id)): Path<(String, Str
 
 /// The live data: the samples of normal use kept for continual learning, by trial.
 #[utoipa::path(get, path = "/live", tag = "training",
-    responses((status = 200, description = "What is kept", body = crate::service::live::LiveStatus)))]
-pub async fn live(State(core): S) -> Json<crate::service::live::LiveStatus> {
+    responses((status = 200, description = "What is kept", body = crate::service::brain::live::LiveStatus)))]
+pub async fn live(State(core): S) -> Json<crate::service::brain::live::LiveStatus> {
     Json(core.live.status())
 }
 
@@ -824,12 +824,12 @@ pub async fn live(State(core): S) -> Json<crate::service::live::LiveStatus> {
 #[utoipa::path(post, path = "/live", tag = "training",
     request_body = LiveRequest,
     responses(
-        (status = 200, description = "Done", body = crate::service::live::LiveStatus),
+        (status = 200, description = "Done", body = crate::service::brain::live::LiveStatus),
         (status = 422, description = "Invalid body", body = ErrorBody),
     ))]
 pub async fn set_live(
     State(core): S,
     AppJson(req): AppJson<LiveRequest>,
-) -> Result<Json<crate::service::live::LiveStatus>, ApiError> {
+) -> Result<Json<crate::service::brain::live::LiveStatus>, ApiError> {
     Ok(Json(ops::set_live(&core, Via::Http, req.keep)?))
 }

@@ -153,7 +153,7 @@ pub async fn mjpeg(
     let frames = core.camera.watch();
     let shutdown = core.shutdown.clone();
     struct St {
-        frames: tokio::sync::watch::Receiver<crate::service::camera::CameraState>,
+        frames: tokio::sync::watch::Receiver<crate::service::actors::camera::CameraState>,
         shutdown: tokio::sync::watch::Receiver<bool>,
         tick: tokio::time::Interval,
         last_seq: Option<u64>,

@@ -198,7 +198,7 @@ pub struct BrainStateOut {
     pub vlm: String,
     /// The room sensor: nearest trained state, familiarity, the best trained p_k's fit,
     /// the threshold, and whether the room counts as familiar.
-    pub room: crate::service::room::RoomState,
+    pub room: crate::service::brain::room::RoomState,
 }
 
 /// The motion queue's part of `GET /state`.
@@ -249,9 +249,9 @@ pub struct ModelsResponse {
     pub active: Option<String>,
     pub models: Vec<String>,
     /// Each model with what it was trained on and when and why it was made active.
-    pub versions: Vec<crate::service::models::ModelVersion>,
+    pub versions: Vec<crate::service::brain::models::ModelVersion>,
     /// Continual learning: whether a guarded retraining runs or waits, and the last decision.
-    pub retrain: crate::service::retrain::RetrainStatus,
+    pub retrain: crate::service::brain::retrain::RetrainStatus,
 }
 
 /// `POST /models/retrain`.
@@ -288,7 +288,7 @@ pub struct Health {
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct LooksResponse {
     /// Newest first.
-    pub looks: Vec<crate::service::looks::LookRecord>,
+    pub looks: Vec<crate::service::motion::looks::LookRecord>,
     /// Pass as `before` for the next (older) page; none on the last page.
     pub next_before: Option<u64>,
     /// Looks kept now.
@@ -370,13 +370,13 @@ pub struct LiveRequest {
 /// `GET /watches`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct WatchesResponse {
-    pub watches: Vec<crate::service::watches::Watch>,
+    pub watches: Vec<crate::service::schedule::watches::Watch>,
 }
 
 /// `GET /patrols`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PatrolsResponse {
-    pub patrols: Vec<crate::service::patrols::Patrol>,
+    pub patrols: Vec<crate::service::schedule::patrols::Patrol>,
     /// Snapshots in the history (all patrols) and their bytes on disk.
     pub snapshots: usize,
     pub snapshot_bytes: u64,
@@ -385,7 +385,7 @@ pub struct PatrolsResponse {
 /// `GET /patrols/{name}/snapshots`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct PatrolSnapshotsResponse {
-    pub snapshots: Vec<crate::service::patrols::PatrolSnapshot>,
+    pub snapshots: Vec<crate::service::schedule::patrols::PatrolSnapshot>,
 }
 
 /// "Tell me when …" sent to `/look`: the watch it started.
@@ -393,5 +393,5 @@ pub struct PatrolSnapshotsResponse {
 pub struct WatchStarted {
     /// Always "watch".
     pub resolved_as: String,
-    pub watch: crate::service::watches::Watch,
+    pub watch: crate::service::schedule::watches::Watch,
 }

@@ -1,6 +1,6 @@
 //! `gaze eval drift`: the room changes to states the daemon was never trained on, and the
-//! daemon's own continual learning (`service::live`, the room sensor's novelty,
-//! `service::retrain`) has to notice, learn and prove it — on tokio's paused clock, with
+//! daemon's own continual learning (`service::brain::live`, the room sensor's novelty,
+//! `service::brain::retrain`) has to notice, learn and prove it — on tokio's paused clock, with
 //! the daemon's own parts, as `gaze eval live` runs them.
 //!
 //! The script of one seed:
@@ -35,8 +35,8 @@ use super::experiment::{Experiment, Instruction};
 use super::live::{self, LiveSettings, LookRecord, Running, SampleBase};
 use super::plot;
 use crate::config::Config;
+use crate::service::brain::retrain::{RetrainConfig, RetrainRecord};
 use crate::service::events::Event;
-use crate::service::retrain::{RetrainConfig, RetrainRecord};
 use crate::store::Store;
 
 /// How a drift run is set up.
@@ -312,7 +312,7 @@ async fn idle_until_decision(r: &Running, sh: &Shared, out: &mut SeedOut, max_s:
 
 async fn forced(r: &Running, sh: &Shared, kind: &str, state: &str) -> Decision {
     let (t, wall) = (tokio::time::Instant::now(), Instant::now());
-    let res = crate::service::retrain::retrain(&r.core, format!("gaze eval drift: {kind}")).await;
+    let res = crate::service::brain::retrain::retrain(&r.core, format!("gaze eval drift: {kind}")).await;
     Decision {
         seed: sh.seed,
         state: state.into(),
@@ -362,7 +362,7 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
     let mut running = live::start(&cfg, pb_log.clone(), &base_n)?;
     let mut listener = listen(&running, &sh);
     log(&format!("seed {seed}: cold start in E0-B0 (bootstrap on E0-B0 and E1-B0)"));
-    crate::service::bootstrap::ensure_model(running.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    crate::service::brain::bootstrap::ensure_model(running.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
 
     // E0: trained, unchanged. Looks, an exploration (as an owner might ask for, and as
     // every phase has one), idle time in which the policy may run; if it did not, a forced
@@ -426,14 +426,14 @@ async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log:
 
     // Sabotage: the live data corrupted while the daemon was stopped.
     let active_before = running.core.brain.view().model.unwrap_or_default();
-    let live_dir = crate::service::live::live_dir(&running.core.cfg);
+    let live_dir = crate::service::brain::live::live_dir(&running.core.cfg);
     listener.abort();
     running.stop(&base_n).await;
     let n = sabotage(&live_dir, seed)?;
     log(&format!("seed {seed}: sabotage: {n} live embeddings shuffled; restarting"));
     running = live::start(&cfg, pb_log, &base_n)?;
     listener = listen(&running, &sh);
-    crate::service::bootstrap::ensure_model(running.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    crate::service::brain::bootstrap::ensure_model(running.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut d = forced(&running, &sh, "sabotage", "E3").await;
     let active_after = running.core.brain.view().model.unwrap_or_default();
     if active_after != active_before {

@@ -346,7 +346,7 @@ fn samples_now(core: &Core, base: &Arc<Mutex<SampleBase>>) -> u64 {
 /// Gets the daemon ready as `gaze serve` does (activate or bootstrap, estimate p).
 async fn ready(r: &Running, seed: u64, kind: &str, state: &str) -> Result<StartRecord> {
     let (wall, sim) = (Instant::now(), tokio::time::Instant::now());
-    crate::service::bootstrap::ensure_model(r.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    crate::service::brain::bootstrap::ensure_model(r.core.clone()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let pb = r.core.brain.view().pb;
     let pk = state_pk(&r.core, state).context("the bootstrap model has no p_k for this state")?;
     Ok(StartRecord {

@@ -108,7 +108,7 @@ pub enum Event {
     ModelActivated {
         model: String,
     },
-    /// A guarded retraining began (`service::retrain`): `reason` says what set it off.
+    /// A guarded retraining began (`service::brain::retrain`): `reason` says what set it off.
     RetrainStarted {
         job: u64,
         model: String,
@@ -144,7 +144,7 @@ pub enum Event {
     /// The room looks like another trained state than before (`trial`: the trained state
     /// the online p settled nearest), or like none of them (`familiar` false: the mean NLL
     /// of the ring buffer, `familiarity`, crossed `room.unfamiliar_nll`). See
-    /// `service::room`.
+    /// `service::brain::room`.
     RoomChanged {
         previous: Option<String>,
         trial: Option<String>,
@@ -153,7 +153,7 @@ pub enum Event {
         reason: String,
     },
     /// The room has looked like no trained state for `room.novel_after_s`: even the best
-    /// trained p_k explains the buffer worse than the threshold (`service::room`).
+    /// trained p_k explains the buffer worse than the threshold (`service::brain::room`).
     RoomNovel {
         familiarity: f64,
         best_trained: Option<String>,
@@ -230,7 +230,7 @@ pub enum Event {
         stops: usize,
         result: String,
     },
-    /// Keeping the samples of normal use (`service::live`) was turned on or off.
+    /// Keeping the samples of normal use (`service::brain::live`) was turned on or off.
     LiveKeeping {
         keep: bool,
     },

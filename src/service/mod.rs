@@ -6,31 +6,18 @@
 //! Nothing here blocks the async runtime: the arm, the camera, the VLM and the brain each
 //! own a dedicated thread and are reached through bounded channels.
 
-pub mod arm;
-pub mod bootstrap;
+pub mod actors;
 pub mod brain;
-pub mod camera;
-pub mod collector;
 pub mod events;
-pub mod instruction;
 pub mod jobs;
-pub mod live;
-pub mod looks;
 pub mod metrics;
-pub mod models;
 pub mod motion;
 pub mod ops;
-pub mod patrols;
-pub mod retrain;
-pub mod room;
+pub mod schedule;
 pub mod settings;
 pub mod signals;
-pub mod spnpb_brain;
 pub mod timing;
-pub mod training;
 pub mod views;
-pub mod vlm;
-pub mod watches;
 
 use std::collections::VecDeque;
 use std::sync::atomic::AtomicUsize;
@@ -49,16 +36,19 @@ use crate::camera::{Camera, CameraStatus};
 use crate::kinematics::ArmModel;
 use crate::vlm::VlmKind;
 use crate::vlm::{VisionLanguage, VlmError};
-use arm::{ActorRun, ArmCommandError, ArmHandle};
+use actors::arm::{ActorRun, ArmCommandError, ArmHandle};
+use actors::camera::{CameraHandle, CaptureError};
+use actors::vlm::{EmbedError, VlmHandle};
+use brain::{bootstrap, live, retrain, room};
 use brain::{Brain, BrainCallError, BrainError, BrainHandle};
-use camera::{CameraHandle, CaptureError};
 use events::Events;
 use jobs::Jobs;
 use metrics::{Gauges, Metrics};
 use motion::MotionQueue;
+use motion::{collector, looks};
+use schedule::{patrols, watches};
 pub use settings::Settings;
 use timing::Timing;
-use vlm::{EmbedError, VlmHandle};
 
 /// Where the HTTP API is mounted: the URLs the service writes into its results (a look's
 /// snapshot) and the API's routes share it.
@@ -295,7 +285,7 @@ pub fn build_parts_on(
     // tch's thread pool is process-wide; the brain is its main user.
     tch::set_num_threads(cfg.spnpb.threads);
     let brain: Box<dyn Brain> = Box::new(
-        spnpb_brain::SpnpbBrain::open(&cfg.model.dir, vlm.dim(), cfg.spnpb.clone(), cfg.arm.limits.clone())?
+        brain::spnpb::SpnpbBrain::open(&cfg.model.dir, vlm.dim(), cfg.spnpb.clone(), cfg.arm.limits.clone())?
             .with_live_dir(live::live_dir(cfg)),
     );
     Ok(ServiceParts { arm, camera, vlm, brain, arm_model: ArmModel::default(), sim })

@@ -110,7 +110,7 @@ impl Instruction {
                 "the instruction has {n} characters; at most {max} are allowed"
             )));
         }
-        if super::instruction::has_control(t) {
+        if super::motion::instruction::has_control(t) {
             return Err(ServiceError::InvalidInstruction(
                 "the instruction contains control characters; send plain text".into(),
             ));
@@ -185,7 +185,7 @@ pub enum Instructed {
     /// "Save this view as …": saved at once (`replaced`: a preset of that name was there).
     Saved { preset: super::views::Preset, replaced: bool },
     /// "Tell me when …": a watch started.
-    Watching(super::watches::Watch),
+    Watching(super::schedule::watches::Watch),
 }
 
 /// A refusal made visible: an [`Event::OperationRefused`] and a log line, then the error
@@ -397,7 +397,7 @@ pub async fn save_preset(core: &Arc<Core>, via: Via, name: &str) -> Result<(supe
 /// Renames a preset.
 pub fn rename_preset(core: &Arc<Core>, via: Via, name: &str, to: &str) -> Result<super::views::Preset, ServiceError> {
     let r = (|| {
-        let to = super::instruction::check_preset_name(to).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+        let to = super::motion::instruction::check_preset_name(to).map_err(|e| ServiceError::Invalid(e.to_string()))?;
         let old = core.presets.get(name)?;
         let p = core.presets.rename(name, &to)?;
         core.events.send(Event::PresetRenamed { from: old.name, to: p.name.clone() });
@@ -422,14 +422,14 @@ pub async fn set_privacy(core: &Arc<Core>, via: Via, on: bool) -> Result<super::
 pub fn add_watch(
     core: &Arc<Core>,
     via: Via,
-    spec: super::watches::WatchSpec,
-) -> Result<super::watches::Watch, ServiceError> {
-    let r = super::watches::start(core, spec);
+    spec: super::schedule::watches::WatchSpec,
+) -> Result<super::schedule::watches::Watch, ServiceError> {
+    let r = super::schedule::watches::start(core, spec);
     refused(core, via, "add_watch", r)
 }
 
 /// Cancels a watch; the watch as it was.
-pub fn cancel_watch(core: &Arc<Core>, via: Via, id: u64) -> Result<super::watches::Watch, ServiceError> {
+pub fn cancel_watch(core: &Arc<Core>, via: Via, id: u64) -> Result<super::schedule::watches::Watch, ServiceError> {
     let r = core.watches.cancel(id).inspect(|_| core.events.send(Event::WatchEnded { id, reason: "cancelled".into() }));
     refused(core, via, "cancel_watch", r)
 }
@@ -438,20 +438,20 @@ pub fn cancel_watch(core: &Arc<Core>, via: Via, id: u64) -> Result<super::watche
 pub fn add_patrol(
     core: &Arc<Core>,
     via: Via,
-    spec: super::patrols::PatrolSpec,
-) -> Result<super::patrols::Patrol, ServiceError> {
-    let r = super::patrols::create(core, spec);
+    spec: super::schedule::patrols::PatrolSpec,
+) -> Result<super::schedule::patrols::Patrol, ServiceError> {
+    let r = super::schedule::patrols::create(core, spec);
     refused(core, via, "add_patrol", r)
 }
 
 /// Deletes a patrol; the patrol as it was.
-pub fn delete_patrol(core: &Arc<Core>, via: Via, name: &str) -> Result<super::patrols::Patrol, ServiceError> {
+pub fn delete_patrol(core: &Arc<Core>, via: Via, name: &str) -> Result<super::schedule::patrols::Patrol, ServiceError> {
     let r = core.patrols.delete(name).inspect(|p| core.events.send(Event::PatrolDeleted { name: p.spec.name.clone() }));
     refused(core, via, "delete_patrol", r)
 }
 
 /// Runs a patrol now (after the one running, if any).
-pub fn run_patrol(core: &Arc<Core>, via: Via, name: &str) -> Result<super::patrols::Patrol, ServiceError> {
+pub fn run_patrol(core: &Arc<Core>, via: Via, name: &str) -> Result<super::schedule::patrols::Patrol, ServiceError> {
     let r = core.privacy.refuse().and_then(|()| core.patrols.request_run(name));
     refused(core, via, "run_patrol", r)
 }
@@ -521,8 +521,8 @@ pub fn train(core: &Arc<Core>, via: Via, request: TrainRequest) -> Result<u64, S
         if core.brain.is_training() {
             return Err(ServiceError::Busy("a model is being trained already; wait for its job to finish".into()));
         }
-        let id = super::training::create_job(core, format!("train {}", request.name));
-        super::training::spawn(core.clone(), id, request);
+        let id = super::brain::training::create_job(core, format!("train {}", request.name));
+        super::brain::training::spawn(core.clone(), id, request);
         Ok(id)
     })();
     refused(core, via, "train", r)
@@ -530,7 +530,7 @@ pub fn train(core: &Arc<Core>, via: Via, request: TrainRequest) -> Result<u64, S
 
 /// Starts a guarded retraining now. The job's id.
 pub fn retrain(core: &Arc<Core>, via: Via, reason: &str) -> Result<u64, ServiceError> {
-    let r = super::retrain::start(core, reason.into());
+    let r = super::brain::retrain::start(core, reason.into());
     refused(core, via, "retrain", r)
 }
 
@@ -538,7 +538,7 @@ pub fn retrain(core: &Arc<Core>, via: Via, reason: &str) -> Result<u64, ServiceE
 pub async fn activate(core: &Arc<Core>, via: Via, name: &str, reason: &str) -> Result<(), ServiceError> {
     let r = async {
         check_name("model", name).map_err(|e| ServiceError::NotFound(e.to_string()))?;
-        super::models::activate(core, name, reason).await
+        super::brain::models::activate(core, name, reason).await
     }
     .await;
     refused(core, via, "activate", r)
@@ -548,12 +548,13 @@ pub async fn activate(core: &Arc<Core>, via: Via, name: &str, reason: &str) -> R
 pub async fn rollback(core: &Arc<Core>, via: Via, reason: &str) -> Result<String, ServiceError> {
     let r = async {
         let v = core.brain.view();
-        let name = super::models::previous(&core.cfg.model.dir, v.model.as_deref(), &v.models).ok_or_else(|| {
-            ServiceError::NotFound(
-                "there is no earlier model to go back to (GET /api/v1/models lists the activations)".into(),
-            )
-        })?;
-        super::models::activate(core, &name, reason).await?;
+        let name =
+            super::brain::models::previous(&core.cfg.model.dir, v.model.as_deref(), &v.models).ok_or_else(|| {
+                ServiceError::NotFound(
+                    "there is no earlier model to go back to (GET /api/v1/models lists the activations)".into(),
+                )
+            })?;
+        super::brain::models::activate(core, &name, reason).await?;
         Ok(name)
     }
     .await;
@@ -561,7 +562,7 @@ pub async fn rollback(core: &Arc<Core>, via: Via, reason: &str) -> Result<String
 }
 
 /// Turns keeping the samples of normal use on or off (stored; what is kept stays).
-pub fn set_live(core: &Arc<Core>, via: Via, keep: bool) -> Result<super::live::LiveStatus, ServiceError> {
+pub fn set_live(core: &Arc<Core>, via: Via, keep: bool) -> Result<super::brain::live::LiveStatus, ServiceError> {
     let r = core.live.set_keep(keep).map(|changed| {
         if changed {
             tracing::info!("live data: keeping {}", if keep { "on" } else { "off" });

@@ -23,11 +23,11 @@ pub struct Settings {
     pub service: ServiceConfig,
     pub spnpb: SpnpbConfig,
     /// The PB as a room-state sensor (`room.changed`).
-    pub room: super::room::RoomConfig,
-    /// Keeping the samples of normal use (`service::live`).
-    pub live: super::live::LiveConfig,
-    /// Guarded retraining on the live data (`service::retrain`).
-    pub retrain: super::retrain::RetrainConfig,
+    pub room: super::brain::room::RoomConfig,
+    /// Keeping the samples of normal use (`service::brain::live`).
+    pub live: super::brain::live::LiveConfig,
+    /// Guarded retraining on the live data (`service::brain::retrain`).
+    pub retrain: super::brain::retrain::RetrainConfig,
 }
 
 impl Settings {
@@ -94,7 +94,7 @@ pub struct ServiceConfig {
     /// answers 429.
     pub motion_queue: usize,
     /// Rate of the collector, Hz (the paper's 10 Hz). It samples only while the arm holds a
-    /// target, settled (`service::collector`).
+    /// target, settled (`service::motion::collector`).
     pub collect_hz: f64,
     /// Samples the collector takes at most per target the arm holds. Default 3, as the
     /// training collection's one to three per pose.

@@ -2,7 +2,7 @@
 //! an event for each damaged file the brain moved to quarantine.
 //!
 //! The LED shows privacy mode over everything else, learning while a model trains or a trial is recorded, the error colour
-//! while the camera is offline, idle otherwise; the arm actor (`service::arm`) shows the
+//! while the camera is offline, idle otherwise; the arm actor (`service::actors::arm`) shows the
 //! moving colour over idle and the error colour while the joints cannot be read.
 
 use std::sync::Arc;

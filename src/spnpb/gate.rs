@@ -1,5 +1,5 @@
 //! How well a model explains samples it was not trained on: the figures continual
-//! learning's gate compares (`service::retrain`).
+//! learning's gate compares (`service::brain::retrain`).
 //!
 //! Only the image embedding counts (what view control uses; the torques follow from the
 //! joint angles whatever the room). Two figures:

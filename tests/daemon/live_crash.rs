@@ -1,5 +1,5 @@
 //! The live store survives `kill -9`: a child process keeps samples through
-//! `service::live::LiveWriter` (new trials at gaps, the oldest deleted for a small disk
+//! `service::brain::live::LiveWriter` (new trials at gaps, the oldest deleted for a small disk
 //! budget) and is killed mid-append or mid-deletion; the reopened store loads whole,
 //! with nothing quarantined, every durable sample of the newest trial kept, and within
 //! its budget after the next append.
@@ -7,7 +7,7 @@
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 
-use gaze::service::live::{LiveSample, LiveWriter};
+use gaze::service::brain::live::{LiveSample, LiveWriter};
 use gaze::store::{Sample, Store};
 
 const CHILD_ENV: &str = "GAZE_LIVE_CRASH_CHILD_DIR";

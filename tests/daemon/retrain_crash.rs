@@ -1,5 +1,5 @@
 //! Continual learning survives `kill -9`: a child process runs the daemon's own parts
-//! (simulator, oracle, SPNPB brain, live store, `service::retrain`) and retrains in a
+//! (simulator, oracle, SPNPB brain, live store, `service::brain::retrain`) and retrains in a
 //! loop — candidates promoted and rejected — and is killed while training, as a
 //! candidate is adopted and activated, and between runs. After every kill: the dataset
 //! and live stores open whole, every checkpoint loads (nothing quarantined), no
@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gaze::config::Config;
+use gaze::service::brain::live::{LiveSample, LiveWriter};
 use gaze::service::events::Event;
-use gaze::service::live::{LiveSample, LiveWriter};
 use gaze::service::timing::{Timing, TokioClock};
 use gaze::service::{Core, Service};
 use gaze::store::Store;
@@ -40,7 +40,7 @@ async fn start(cfg: &Config) -> (Service, Arc<Core>) {
     let parts = gaze::service::build_parts_on(cfg, Arc::new(TokioClock::new())).unwrap();
     let service = Service::start_with(cfg.clone(), parts, Timing::Virtual);
     let core = service.core();
-    gaze::service::bootstrap::ensure_model(core.clone()).await.unwrap();
+    gaze::service::brain::bootstrap::ensure_model(core.clone()).await.unwrap();
     (service, core)
 }
 
@@ -102,7 +102,7 @@ fn retrain_crash_child() {
             }
         });
         loop {
-            match gaze::service::retrain::retrain(&core, "crash test".into()).await {
+            match gaze::service::brain::retrain::retrain(&core, "crash test".into()).await {
                 Ok(r) => say(&format!("decided {}", if r.promoted { "promoted" } else { "rejected" })),
                 Err(e) => say(&format!("failed {e}")),
             }
@@ -133,7 +133,7 @@ fn check_intact(models: &Path, round: &str) -> Vec<String> {
     assert!(report.skipped.is_empty() && report.quarantined.is_empty(), "{round}: dataset {:?}", report.findings());
     let (_, report) = Store::open(models.join("live")).unwrap();
     assert!(report.skipped.is_empty() && report.quarantined.is_empty(), "{round}: live {:?}", report.findings());
-    let brain = gaze::service::spnpb_brain::SpnpbBrain::open(
+    let brain = gaze::service::brain::spnpb::SpnpbBrain::open(
         models,
         gaze::vlm::oracle::ORACLE_DIM,
         Config::default().spnpb,
@@ -152,9 +152,9 @@ fn check_intact(models: &Path, round: &str) -> Vec<String> {
         .unwrap()
         .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".model.json"))
         .count();
-    assert_eq!(gaze::service::models::cards(models).len(), card_files, "{round}: a card does not read");
+    assert_eq!(gaze::service::brain::models::cards(models).len(), card_files, "{round}: a card does not read");
     let known = brain.models();
-    let last = gaze::service::models::activations(models).last().map(|a| a.model.clone());
+    let last = gaze::service::brain::models::activations(models).last().map(|a| a.model.clone());
     assert!(last.as_ref().is_some_and(|m| known.contains(m)), "{round}: last active {last:?} not among {known:?}");
     known
 }
@@ -202,7 +202,7 @@ fn kill_9_while_retraining() {
         hit.push((round, seen.last().cloned().unwrap_or_default()));
     }
     // A start after the last kill activates the model last recorded as active.
-    let last = gaze::service::models::activations(&models).last().unwrap().model.clone();
+    let last = gaze::service::brain::models::activations(&models).last().unwrap().model.clone();
     let mut c = child("loop", dir.path());
     let first = said(c.stdout.take().unwrap()).next().unwrap();
     c.kill().unwrap();

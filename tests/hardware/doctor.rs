@@ -70,7 +70,7 @@ fn a_port_held_by_the_daemon_is_asked_about_through_the_daemon() {
     let world = world.shared();
     let vlm = gaze::vlm::oracle::OracleVlm::new(&scene, dcfg.vlm.oracle.clone()).unwrap();
     let brain = Box::new(
-        gaze::service::spnpb_brain::SpnpbBrain::open(
+        gaze::service::brain::spnpb::SpnpbBrain::open(
             &dcfg.model.dir,
             dcfg.vlm.oracle.dim,
             dcfg.spnpb.clone(),

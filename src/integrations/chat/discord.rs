@@ -253,7 +253,7 @@ pub async fn hook(
         return message("the interaction has no application id or token to answer on");
     };
     let (core2, chat) = (core.clone(), ints.chat.clone());
-    let here = crate::service::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
+    let here = crate::service::schedule::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
     tokio::spawn(async move {
         let reply = super::execute(&core2, &chat, &cmd, &here).await;
         follow_up(&chat.cfg.discord, &app, &token, &reply).await;

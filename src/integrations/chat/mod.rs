@@ -30,7 +30,7 @@ use tokio::time::Instant;
 use crate::service::events::Event;
 use crate::service::motion::{LookResult, ResolvedAs};
 use crate::service::ops::{self, Instructed, Refusal, Via};
-use crate::service::watches::ChatTarget;
+use crate::service::schedule::watches::ChatTarget;
 use crate::service::Core;
 use crate::service::ServiceError;
 

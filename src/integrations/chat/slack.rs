@@ -245,7 +245,7 @@ pub async fn hook(
     };
     let (core2, chat) = (core.clone(), ints.chat.clone());
     tokio::spawn(async move {
-        let here = crate::service::watches::ChatTarget { platform: "slack".into(), to: c.channel_id.clone() };
+        let here = crate::service::schedule::watches::ChatTarget { platform: "slack".into(), to: c.channel_id.clone() };
         let reply = super::execute(&core2, &chat, &cmd, &here).await;
         deliver(&chat.cfg, &c, &reply).await;
     });

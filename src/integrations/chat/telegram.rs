@@ -212,7 +212,8 @@ impl Bot {
         let (bot, core, chat, reply_to) = (self.clone(), core.clone(), m.chat, m.message_id);
         let chat_state = chat_state.clone();
         tokio::spawn(async move {
-            let here = crate::service::watches::ChatTarget { platform: "telegram".into(), to: chat.to_string() };
+            let here =
+                crate::service::schedule::watches::ChatTarget { platform: "telegram".into(), to: chat.to_string() };
             let reply = match accepted {
                 Ok(cmd) => super::execute(&core, &chat_state, &cmd, &here).await,
                 Err(r) => r,

@@ -5,10 +5,10 @@
 
 use std::sync::Arc;
 
-use super::brain::{TrainOutcome, TrainProgress, TrainRequest};
-use super::events::Event;
-use super::jobs::JobKind;
-use super::{Core, ServiceError};
+use crate::service::brain::{TrainOutcome, TrainProgress, TrainRequest};
+use crate::service::events::Event;
+use crate::service::jobs::JobKind;
+use crate::service::{Core, ServiceError};
 
 /// Creates the job of a training run; `what` names it in the table ("train x",
 /// "train x (bootstrap)").
@@ -54,7 +54,7 @@ pub async fn run(
     match &r {
         Ok(m) => {
             tracing::info!("model {} trained on {} trial(s) in {:.1} s", m.name, m.trials.len(), m.duration_s);
-            super::models::write_card(&core.cfg.model.dir, m);
+            crate::service::brain::models::write_card(&core.cfg.model.dir, m);
             core.events.send(Event::TrainingDone { job: id, model: m.name.clone(), final_loss: m.final_loss });
             core.jobs.done(id, serde_json::to_value(m).unwrap_or_default());
         }

@@ -1,4 +1,4 @@
-//! Continual learning, guarded: when enough new live samples are kept (`service::live`) —
+//! Continual learning, guarded: when enough new live samples are kept (`service::brain::live`) —
 //! or, with `when = "novel"`, enough since the room was noticed as new (`room.novel`) — a
 //! candidate model is trained on every recorded trial and the live trials, beside the
 //! active model, at low priority; it becomes active only if it passes the gate.
@@ -45,10 +45,10 @@ use serde::{Deserialize, Serialize};
 use tokio::time::Instant;
 use utoipa::ToSchema;
 
-use super::brain::{CandidateRequest, GateFigures, PbReset};
-use super::events::Event;
-use super::jobs::JobKind;
-use super::{Core, ServiceError};
+use crate::service::brain::{CandidateRequest, GateFigures, PbReset};
+use crate::service::events::Event;
+use crate::service::jobs::JobKind;
+use crate::service::{Core, ServiceError};
 
 /// What sets a retraining off.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
@@ -132,7 +132,8 @@ impl Default for RetrainConfig {
 
 impl RetrainConfig {
     pub fn validate(&self) -> Result<(), String> {
-        super::views::PrivacyHours::parse(&self.quiet_hours).map_err(|e| format!("retrain.quiet_hours: {e}"))?;
+        crate::service::views::PrivacyHours::parse(&self.quiet_hours)
+            .map_err(|e| format!("retrain.quiet_hours: {e}"))?;
         let share = |name: &str, v: f64, lo: f64, hi: f64| {
             if v.is_finite() && (lo..=hi).contains(&v) {
                 Ok(())
@@ -300,7 +301,7 @@ const TICK: Duration = Duration::from_secs(5);
 /// The policy: watches `room.novel`, the arm's use and the clock, and starts runs.
 pub async fn run_policy(core: Arc<Core>) {
     let cfg = core.cfg.retrain.clone();
-    let quiet = super::views::PrivacyHours::parse(&cfg.quiet_hours).unwrap_or_default();
+    let quiet = crate::service::views::PrivacyHours::parse(&cfg.quiet_hours).unwrap_or_default();
     let mut events = core.events.subscribe();
     let mut shutdown = core.shutdown.clone();
     let mut last_active = Instant::now();
@@ -308,7 +309,7 @@ pub async fn run_policy(core: Arc<Core>) {
     let mut tick = tokio::time::interval(TICK);
     loop {
         tokio::select! {
-            _ = super::stopped(&mut shutdown) => return,
+            _ = crate::service::stopped(&mut shutdown) => return,
             e = events.recv() => {
                 match e {
                     Ok(Event::RoomNovel { .. }) => {
@@ -364,7 +365,7 @@ pub async fn run_policy(core: Arc<Core>) {
             wait(format!("the arm was in use {idle_for:.0} s ago (retrain.idle_s {})", cfg.idle_s));
             continue;
         }
-        if !quiet.is_empty() && !quiet.contains(super::views::local_time().0) {
+        if !quiet.is_empty() && !quiet.contains(crate::service::views::local_time().0) {
             wait("outside retrain.quiet_hours".into());
             continue;
         }
@@ -394,7 +395,7 @@ pub async fn run_policy(core: Arc<Core>) {
 /// A short exploration of a room noticed as new (yields to looks).
 async fn explore_new_room(core: &Arc<Core>, seconds: f64) {
     let id = core.jobs.create(JobKind::Explore, format!("explore the new room for {seconds} s"));
-    let job = super::motion::MotionJob::Explore { id, seconds, trial: None, max_targets: None };
+    let job = crate::service::motion::MotionJob::Explore { id, seconds, trial: None, max_targets: None };
     if let Err(e) = core.motion.submit_yielding(id, seconds, job) {
         tracing::info!("retraining: could not explore the new room: {e}");
         core.jobs.failed(id, e.code(), e.to_string());
@@ -410,9 +411,9 @@ async fn explore_new_room(core: &Arc<Core>, seconds: f64) {
 }
 
 fn candidate_name(core: &Core) -> String {
-    let t = super::jobs::unix_now() as i64;
+    let t = crate::service::jobs::unix_now() as i64;
     let known = core.brain.view().models;
-    let cards = super::models::cards(&core.cfg.model.dir);
+    let cards = crate::service::brain::models::cards(&core.cfg.model.dir);
     let base = format!("retrained-{t}");
     let taken = |n: &str| known.iter().any(|k| k == n) || cards.iter().any(|c| c.name == n);
     (0..).map(|k| if k == 0 { base.clone() } else { format!("{base}-{k}") }).find(|n| !taken(n)).expect("a free name")
@@ -476,7 +477,7 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
     tracing::info!("retraining: candidate {name} ({reason})");
     let req = CandidateRequest {
         name: name.clone(),
-        live_dir: super::live::live_dir(&core.cfg),
+        live_dir: crate::service::brain::live::live_dir(&core.cfg),
         holdout_fraction: cfg.holdout_fraction,
         min_trial_samples: cfg.min_trial_samples,
         epochs: cfg.epochs,
@@ -514,13 +515,13 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
         figures: out.gate.clone(),
         promoted: false,
         decision,
-        decided_at: super::jobs::unix_now(),
+        decided_at: crate::service::jobs::unix_now(),
         retired_at: None,
     };
     let dir = &core.cfg.model.dir;
-    let card = |rec: &RetrainRecord| super::models::ModelCard {
+    let card = |rec: &RetrainRecord| crate::service::brain::models::ModelCard {
         name: name.clone(),
-        trained_at: super::jobs::unix_now(),
+        trained_at: crate::service::jobs::unix_now(),
         trials: out.train.trials.clone(),
         final_loss: out.train.final_loss,
         duration_s: out.train.duration_s,
@@ -530,14 +531,14 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
     if promote {
         record.promoted = true;
         // The card first: a crash after the rename leaves a model whose card says why.
-        super::models::save_card(dir, &card(&record));
+        crate::service::brain::models::save_card(dir, &card(&record));
         let n = name.clone();
         core.brain.call(move |b| b.adopt_candidate(&n)).await??;
         let why = format!(
             "retrained ({reason}): held-out live ranking error {:.3} against {:.3}",
             out.gate.live_candidate.rank_error, out.gate.live_active.rank_error
         );
-        super::models::activate(core, &name, &why).await?;
+        crate::service::brain::models::activate(core, &name, &why).await?;
         // The room now: the p_k that explains the newest live trial's held-out part best.
         if let Some(newest) = out.gate.room_now.clone() {
             let r = core.brain.call(move |b| b.reset_pb(&PbReset::Trial(newest))).await?;
@@ -558,7 +559,7 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
         if let Err(e) = core.brain.call(move |b| b.delete_model(&n)).await? {
             tracing::warn!("retraining: the rejected candidate {name} stays on disk: {e}");
         }
-        super::models::save_card(dir, &card(&record));
+        crate::service::brain::models::save_card(dir, &card(&record));
         tracing::info!("retraining: {name} rejected; {}", record.decision.join("; "));
         core.events.send(Event::CandidateRejected {
             job: id,
@@ -576,8 +577,8 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
 async fn retire_old(core: &Arc<Core>) {
     let dir = &core.cfg.model.dir;
     let v = core.brain.view();
-    let keep_back = super::models::previous(dir, v.model.as_deref(), &v.models);
-    let mut promoted: Vec<super::models::ModelCard> = super::models::cards(dir)
+    let keep_back = crate::service::brain::models::previous(dir, v.model.as_deref(), &v.models);
+    let mut promoted: Vec<crate::service::brain::models::ModelCard> = crate::service::brain::models::cards(dir)
         .into_iter()
         .filter(|c| c.retrain.as_ref().is_some_and(|r| r.promoted && r.retired_at.is_none()))
         .filter(|c| v.models.contains(&c.name))
@@ -589,9 +590,9 @@ async fn retire_old(core: &Arc<Core>) {
         match core.brain.call(move |b| b.delete_model(&n)).await {
             Ok(Ok(())) => {
                 if let Some(r) = c.retrain.as_mut() {
-                    r.retired_at = Some(super::jobs::unix_now());
+                    r.retired_at = Some(crate::service::jobs::unix_now());
                 }
-                super::models::save_card(dir, &c);
+                crate::service::brain::models::save_card(dir, &c);
                 tracing::info!("retraining: retired {} (retrain.keep_versions)", c.name);
             }
             Ok(Err(e)) => tracing::warn!("retraining: cannot retire {}: {e}", c.name),
@@ -602,8 +603,8 @@ async fn retire_old(core: &Arc<Core>) {
 
 #[cfg(test)]
 mod tests {
-    use super::super::brain::HeldOutFit;
     use super::*;
+    use crate::service::brain::HeldOutFit;
 
     fn figures(la: f64, lc: f64, ra: f64, rc: f64, n: usize) -> GateFigures {
         let f = |rank_error, samples| HeldOutFit { rank_error, mse: 0.04, explained: 0.0, samples };

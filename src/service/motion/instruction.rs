@@ -11,7 +11,7 @@
 //! | again | "again", "look again", "repeat" | the last instruction once more |
 //! | save a preset | "save this view as door", "remember this view as desk", "save as door" | store the current view under that name |
 //! | a preset | "door", "look at door", "go to the door", "show me door" | the stored view, when the name is exactly a preset's |
-//! | a watch | "tell me when someone is at the desk", "let me know when the door opens" | a watch (`service::watches`) looking for what follows "when" |
+//! | a watch | "tell me when someone is at the desk", "let me know when the door opens" | a watch (`service::schedule::watches`) looking for what follows "when" |
 //!
 //! Anything else goes to the VLM unchanged. A relative word inside a longer sentence ("the
 //! left speaker", "look up at the clock") is not a relative move: the grammar must match

@@ -15,9 +15,9 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, watch};
 use utoipa::ToSchema;
 
-use super::brain::TrainedPb;
-use super::events::Event;
-use super::Core;
+use crate::service::brain::TrainedPb;
+use crate::service::events::Event;
+use crate::service::Core;
 
 /// `[room]`: when the room counts as changed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -237,7 +237,7 @@ pub async fn run(core: Arc<Core>, mut events: broadcast::Receiver<Event>, state:
                 }
                 continue;
             }
-            _ = super::stopped(&mut shutdown) => return,
+            _ = crate::service::stopped(&mut shutdown) => return,
         };
         let e = match e {
             Ok(e) => e,

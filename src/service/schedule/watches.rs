@@ -22,9 +22,9 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::events::Event;
-use super::{Core, ServiceError};
 use crate::arm::N_CONTROLLED;
+use crate::service::events::Event;
+use crate::service::{Core, ServiceError};
 
 /// Checks that set a watch's baseline.
 pub const CALIBRATION: usize = 3;
@@ -123,7 +123,7 @@ impl Watch {
         if self.armed && score >= on {
             self.armed = false;
             self.fires += 1;
-            self.last_fired_at = Some(super::jobs::unix_now());
+            self.last_fired_at = Some(crate::service::jobs::unix_now());
             self.snapshot_url = Some(format!("/api/v1/watches/{}/snapshot.jpg", self.id));
             if self.spec.max_fires.is_some_and(|m| self.fires >= m) {
                 self.status = "ended".into();
@@ -187,7 +187,7 @@ impl Watches {
                 "{active} watches are active, the most allowed (service.max_watches); cancel one first"
             )));
         }
-        let now = super::jobs::unix_now();
+        let now = crate::service::jobs::unix_now();
         f.next_id += 1;
         let w = Watch {
             id: f.next_id,
@@ -280,7 +280,7 @@ fn check_fields(spec: &WatchSpec, max: usize) -> Result<(), ServiceError> {
         if n == 0 || n > max {
             return Err(ServiceError::Invalid(format!("the watch's {what} must have 1–{max} characters, not {n}")));
         }
-        if super::instruction::has_control(t.trim()) {
+        if crate::service::motion::instruction::has_control(t.trim()) {
             return Err(ServiceError::Invalid(format!(
                 "the watch's {what} contains control characters; send plain text"
             )));
@@ -330,13 +330,13 @@ pub async fn run(core: Arc<Core>) {
     loop {
         tokio::select! {
             _ = tokio::time::sleep(Duration::from_millis(250)) => {}
-            _ = super::stopped(&mut shutdown) => return,
+            _ = crate::service::stopped(&mut shutdown) => return,
         }
         let now = tokio::time::Instant::now();
         let watches = core.watches.list();
         next_check.retain(|id, _| watches.iter().any(|w| w.id == *id));
         for w in watches.into_iter().filter(|w| w.status == "active") {
-            if w.until.is_some_and(|u| super::jobs::unix_now() > u) {
+            if w.until.is_some_and(|u| crate::service::jobs::unix_now() > u) {
                 core.watches.update(w.id, |w| ((), std::mem::replace(&mut w.status, "ended".into()) != "ended"));
                 core.events.send(Event::WatchEnded { id: w.id, reason: "its time is up".into() });
                 continue;
@@ -370,19 +370,23 @@ async fn check(core: &Arc<Core>, w: &Watch) -> Result<(), ServiceError> {
         Some(u) => {
             let at = core.arm.snapshot().commanded;
             if at.is_none_or(|c| c.iter().zip(&u).any(|(a, b)| (a - b).abs() > 0.05)) {
-                let s = super::motion::submit_view(
+                let s = crate::service::motion::submit_view(
                     core,
                     format!("watch {}: {}", w.id, w.spec.instruction),
-                    super::motion::ViewTarget::Joints(u),
+                    crate::service::motion::ViewTarget::Joints(u),
                     false,
                 )?;
                 s.result.await.map_err(|_| ServiceError::ShuttingDown)??;
             }
         }
         None => {
-            let r = match super::motion::submit_instruction_as(core, w.spec.instruction.clone(), false, false).await? {
-                super::motion::Submitted::Look(s) => s.result.await.map_err(|_| ServiceError::ShuttingDown)??,
-                super::motion::Submitted::Saved { .. } | super::motion::Submitted::Watching(_) => {
+            let r = match crate::service::motion::submit_instruction_as(core, w.spec.instruction.clone(), false, false)
+                .await?
+            {
+                crate::service::motion::Submitted::Look(s) => {
+                    s.result.await.map_err(|_| ServiceError::ShuttingDown)??
+                }
+                crate::service::motion::Submitted::Saved { .. } | crate::service::motion::Submitted::Watching(_) => {
                     return Err(ServiceError::Invalid(
                         "a watch's instruction must say where to look, not save a preset or start a watch".into(),
                     ))
@@ -484,8 +488,8 @@ mod tests {
 
     #[test]
     fn every_store_clears_stale_temporaries_when_it_opens() {
-        use crate::service::looks::LookHistory;
-        use crate::service::patrols::Patrols;
+        use crate::service::motion::looks::LookHistory;
+        use crate::service::schedule::patrols::Patrols;
         use crate::service::views::Presets;
         let root = tempfile::tempdir().unwrap();
         // What a `kill -9` during each store's saves leaves: `store::write_atomic`'s

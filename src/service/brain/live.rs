@@ -31,8 +31,8 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::brain::CollectedSample;
-use super::ServiceError;
+use crate::service::brain::CollectedSample;
+use crate::service::ServiceError;
 use crate::store::{Sample, Store, StoreError};
 
 /// `[live]`: keeping the samples of normal use.
@@ -68,7 +68,7 @@ impl LiveConfig {
 }
 
 /// The live store's folder: `live.dir`, else `<model.dir>/live`.
-pub fn live_dir(cfg: &super::Settings) -> PathBuf {
+pub fn live_dir(cfg: &crate::service::Settings) -> PathBuf {
     cfg.live.dir.clone().unwrap_or_else(|| cfg.model.dir.join("live"))
 }
 
@@ -160,7 +160,7 @@ impl LiveWriter {
                 "{}.{}d-{}",
                 self.dir.file_name().and_then(|n| n.to_str()).unwrap_or("live"),
                 self.store.as_ref().map(Store::n_v).unwrap_or(0),
-                super::jobs::unix_now() as u64
+                crate::service::jobs::unix_now() as u64
             ));
             tracing::warn!(
                 "live store {} holds other embeddings than the VLM's {n_v}-d ones; moved to {}",
@@ -200,7 +200,8 @@ impl LiveWriter {
     }
 
     fn begin(&mut self, s: &LiveSample, n_v: usize) -> Result<(), StoreError> {
-        let stamp: String = super::jobs::rfc3339(s.unix_t).chars().filter(|c| c.is_ascii_digit()).take(14).collect();
+        let stamp: String =
+            crate::service::jobs::rfc3339(s.unix_t).chars().filter(|c| c.is_ascii_digit()).take(14).collect();
         let store = self.store_for(n_v)?;
         let base = format!("live-{}T{}", &stamp[..8.min(stamp.len())], &stamp[8.min(stamp.len())..]);
         let mut name = base.clone();
@@ -211,7 +212,7 @@ impl LiveWriter {
         }
         let labels = vec![
             "live".to_string(),
-            format!("started={}", super::jobs::rfc3339(s.unix_t)),
+            format!("started={}", crate::service::jobs::rfc3339(s.unix_t)),
             format!("near={}", s.near.as_deref().unwrap_or("unknown")),
         ];
         // Complete from the start: appended to until the period ends, and read back up
@@ -308,7 +309,7 @@ impl std::fmt::Debug for LiveKeeper {
 impl LiveKeeper {
     /// Starts the writer thread on `cfg.live` (the switch as stored in
     /// `<model.dir>/live.json`, else `live.keep`).
-    pub fn start(cfg: &super::Settings) -> LiveKeeper {
+    pub fn start(cfg: &crate::service::Settings) -> LiveKeeper {
         let lc = &cfg.live;
         let dir = live_dir(cfg);
         let switch_file = cfg.model.dir.join("live.json");
@@ -341,7 +342,7 @@ impl LiveKeeper {
             thread: Mutex::new(Some(thread)),
             hold: cfg.arm.limits.hold,
             period: AtomicU64::new(0),
-            t0: (super::jobs::unix_now(), tokio::time::Instant::now()),
+            t0: (crate::service::jobs::unix_now(), tokio::time::Instant::now()),
         }
     }
 

@@ -21,10 +21,10 @@ use axum::body::Bytes;
 use image::codecs::jpeg::JpegEncoder;
 use tokio::sync::watch;
 
-use super::arm::ActorRun;
-use super::events::{Event, Events};
-use super::timing::Timing;
 use crate::camera::{Camera, CameraStatus, Frame};
+use crate::service::actors::arm::ActorRun;
+use crate::service::events::{Event, Events};
+use crate::service::timing::Timing;
 
 /// A captured frame and its JPEG.
 #[derive(Debug, Clone)]
@@ -85,7 +85,7 @@ impl PrivacyFrame {
         let mut cached = self.cached.lock().expect("privacy frame");
         // `privacy_image` is at least 16×16.
         if cached.as_ref().is_none_or(|(f, _)| f.image.dimensions() != (w.max(16), h.max(16))) {
-            let img = super::views::privacy_image(w, h);
+            let img = crate::service::views::privacy_image(w, h);
             let jpeg = encode_jpeg(&img, self.quality).unwrap_or_default();
             *cached = Some((Frame { image: Arc::new(img), timestamp: 0.0, seq: 0, sim: None }, jpeg));
         }

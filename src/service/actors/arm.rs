@@ -12,10 +12,10 @@ use std::time::Duration;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::time::Instant;
 
-use super::timing::Timing;
+use crate::service::timing::Timing;
 
-use super::events::{Event, Events};
 use crate::arm::{Arm, ArmError, ArmStatus, JointLimits, LedState, LimitError, N_CONTROLLED};
+use crate::service::events::{Event, Events};
 
 /// What the arm actor last saw.
 #[derive(Debug, Clone, PartialEq)]

@@ -14,8 +14,8 @@ use std::time::Duration;
 
 use tokio::time::{Instant, MissedTickBehavior};
 
-use super::brain::CollectedSample;
-use super::Core;
+use crate::service::brain::CollectedSample;
+use crate::service::Core;
 
 /// A frame older than this is not paired with the present joints.
 const MAX_FRAME_AGE: Duration = Duration::from_millis(500);
@@ -98,7 +98,7 @@ pub async fn run(core: Arc<Core>) {
                     tracing::warn!("recording a trial sample: {e}");
                 }
                 match step {
-                    Ok(step) => super::motion::report_pb_step(&core, &step),
+                    Ok(step) => crate::service::motion::report_pb_step(&core, &step),
                     Err(e) => tracing::debug!("PB update: {e}"),
                 }
             }

@@ -8,11 +8,11 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::brain::{BrainError, TrainRequest, TrialSpec};
-use super::events::Event;
-use super::jobs::{JobKind, JobStatus};
-use super::motion::MotionJob;
-use super::{Core, ServiceError};
+use crate::service::brain::{BrainError, TrainRequest, TrialSpec};
+use crate::service::events::Event;
+use crate::service::jobs::{JobKind, JobStatus};
+use crate::service::motion::MotionJob;
+use crate::service::{Core, ServiceError};
 
 /// How far the first start is, for the answer `/look` gives meanwhile.
 #[derive(Debug, Default)]
@@ -112,7 +112,7 @@ async fn wait_job(core: &Core, id: u64) -> Result<(), ServiceError> {
         }
         tokio::select! {
             _ = tokio::time::sleep(Duration::from_millis(100)) => {}
-            _ = super::stopped(&mut shutdown) => return Err(ServiceError::ShuttingDown),
+            _ = crate::service::stopped(&mut shutdown) => return Err(ServiceError::ShuttingDown),
         }
     }
 }
@@ -154,7 +154,7 @@ fn set_condition(core: &Core, env: &Option<String>, body: &Option<String>) -> Re
 pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceError> {
     let view = core.brain.view();
     if let Some(m) = view.model {
-        super::models::note_active(&core.cfg.model.dir, &m, "at start: it was active");
+        crate::service::brain::models::note_active(&core.cfg.model.dir, &m, "at start: it was active");
         return Ok(Some(m));
     }
     // The configured model if it is intact, else the newest intact one (damaged checkpoints
@@ -168,15 +168,19 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
     }
     // Else the model last made active (a rollback or a promotion survives a restart), else
     // the newest intact one.
-    let last_active = super::models::activations(&core.cfg.model.dir)
+    let last_active = crate::service::brain::models::activations(&core.cfg.model.dir)
         .into_iter()
         .rev()
         .map(|a| a.model)
         .find(|m| view.models.contains(m));
     let pick = configured.filter(|n| view.models.contains(n)).or(last_active).or_else(|| view.models.last().cloned());
     if let Some(name) = pick {
-        super::models::activate(&core, &name, "at start: the configured model, else the last active, else the newest")
-            .await?;
+        crate::service::brain::models::activate(
+            &core,
+            &name,
+            "at start: the configured model, else the last active, else the newest",
+        )
+        .await?;
         estimate_p(&core).await;
         return Ok(Some(name));
     }
@@ -243,7 +247,7 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
             let mut shutdown = core.shutdown.clone();
             let joined = tokio::select! {
                 r = &mut task => r,
-                _ = super::stopped(&mut shutdown) => {
+                _ = crate::service::stopped(&mut shutdown) => {
                     stop.store(true, std::sync::atomic::Ordering::Relaxed);
                     let _ = task.await;
                     core.jobs.failed(id, "shutting_down", "the daemon stopped while recording");
@@ -324,17 +328,17 @@ pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceErro
         p.done = p.trials;
         p.training_started = Some(Instant::now());
     });
-    let id = super::training::create_job(&core, format!("train {name} (bootstrap)"));
+    let id = crate::service::brain::training::create_job(&core, format!("train {name} (bootstrap)"));
     let req = TrainRequest { name: name.clone(), trials: vec![], epochs: Some(core.cfg.model.bootstrap_epochs) };
     let progress_core = core.clone();
-    let trained = super::training::run(&core, id, req, move |p| {
+    let trained = crate::service::brain::training::run(&core, id, req, move |p| {
         progress_core.first_start.update(|f| {
             f.epoch = p.epoch;
             f.epochs = p.epochs;
         });
     })
     .await?;
-    super::models::activate(&core, &trained.name, "first start: the bootstrap trained it").await?;
+    crate::service::brain::models::activate(&core, &trained.name, "first start: the bootstrap trained it").await?;
     tracing::info!("model {} trained on {} trial(s) and active", trained.name, trained.trials.len());
     // Nothing here reads the simulator's room to set p: p is found from what the camera
     // sees, as on a real arm.
@@ -451,7 +455,7 @@ fn fast_trial(
     seconds: f64,
     k: u64,
     stop: &std::sync::atomic::AtomicBool,
-) -> Result<Vec<super::brain::CollectedSample>, ServiceError> {
+) -> Result<Vec<crate::service::brain::CollectedSample>, ServiceError> {
     let mut sim = cfg.sim.clone();
     if let Some(e) = env {
         sim.env = e;
@@ -479,7 +483,7 @@ fn fast_trial(
     })?;
     Ok(samples
         .into_iter()
-        .map(|s| super::brain::CollectedSample {
+        .map(|s| crate::service::brain::CollectedSample {
             t: s.t,
             u: s.u.map(f64::from),
             theta: [s.joints[0], s.joints[1], s.joints[2], s.joints[3]].map(f64::from),

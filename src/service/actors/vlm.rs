@@ -47,7 +47,7 @@ pub struct VlmHandle {
     tx: mpsc::SyncSender<VlmJob>,
     name: String,
     dim: usize,
-    timing: super::timing::Timing,
+    timing: crate::service::timing::Timing,
 }
 
 /// Calls waiting for the model beyond this answer busy.
@@ -58,7 +58,7 @@ impl VlmHandle {
     pub fn spawn(
         vlm: Box<dyn VisionLanguage>,
         text_cache: usize,
-        timing: super::timing::Timing,
+        timing: crate::service::timing::Timing,
     ) -> (VlmHandle, JoinHandle<()>) {
         let (name, dim) = (vlm.name(), vlm.dim());
         let (tx, rx) = mpsc::sync_channel::<VlmJob>(VLM_QUEUE);

@@ -6,8 +6,19 @@
 //! names) is republished after every call as a [`BrainView`], so that reads never wait for
 //! a long call such as training.
 //!
-//! The product's brain (`spnpb_brain::SpnpbBrain`) is built in [`super::build_parts_on`];
+//! The product's brain (`spnpb::SpnpbBrain`) is built in [`crate::service::build_parts_on`];
 //! this module does not know it.
+
+// Around the brain: the first start (`bootstrap`), the live data (`live`), the model
+// versions (`models`), guarded retraining (`retrain`), the room sensor (`room`), the
+// product's brain (`spnpb`) and training jobs (`training`).
+pub mod bootstrap;
+pub mod live;
+pub mod models;
+pub mod retrain;
+pub mod room;
+pub mod spnpb;
+pub mod training;
 
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
@@ -148,7 +159,7 @@ pub struct Confirmation {
     /// Similarity q·v of the instruction and the view seen.
     pub score: f64,
     /// Estimated probability that the view shows what was asked for (see
-    /// `spnpb_brain::Calibration`).
+    /// `brain::spnpb::Calibration`).
     pub confidence: f64,
     /// `confidence` ≥ 0.5.
     pub found: bool,
@@ -296,13 +307,13 @@ pub struct TrainOutcome {
     pub duration_s: f64,
 }
 
-/// A guarded retraining run (`service::retrain`): a candidate trained on every recorded
+/// A guarded retraining run (`service::brain::retrain`): a candidate trained on every recorded
 /// trial and the live trials' earlier parts, then measured beside the active model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CandidateRequest {
     /// Name of the candidate model.
     pub name: String,
-    /// The live store (`service::live`).
+    /// The live store (`service::brain::live`).
     pub live_dir: std::path::PathBuf,
     /// Share of every live trial, its last samples in time, held out for the gate.
     pub holdout_fraction: f64,
@@ -498,7 +509,7 @@ pub enum BrainCallError {
 #[derive(Clone)]
 pub struct BrainHandle {
     tx: mpsc::SyncSender<BrainJob>,
-    timing: super::timing::Timing,
+    timing: crate::service::timing::Timing,
     view: watch::Receiver<BrainView>,
     training: Arc<AtomicBool>,
     stop: Arc<AtomicBool>,
@@ -510,7 +521,7 @@ const BRAIN_QUEUE: usize = 32;
 impl BrainHandle {
     /// Starts the brain thread; it ends at [`BrainHandle::shutdown`] or when every handle
     /// is dropped, and flushes the brain on its way out.
-    pub fn spawn(brain: Box<dyn Brain>, timing: super::timing::Timing) -> (BrainHandle, JoinHandle<()>) {
+    pub fn spawn(brain: Box<dyn Brain>, timing: crate::service::timing::Timing) -> (BrainHandle, JoinHandle<()>) {
         let (tx, rx) = mpsc::sync_channel::<BrainJob>(BRAIN_QUEUE);
         let (view_tx, view) = watch::channel(BrainView::of(brain.as_ref()));
         let stop = Arc::new(AtomicBool::new(false));

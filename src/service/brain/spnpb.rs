@@ -17,12 +17,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::brain::{
+use crate::arm::{JointLimits, N_CONTROLLED};
+use crate::service::brain::{
     Brain, BrainError, CandidateOutcome, CandidateRequest, CandidateRun, CollectedSample, Confirmation, GateFigures,
     HeldOutFit, PbJump, PbReset, PbState, PbStep, PbUpdate, PlanTimings, TrainOutcome, TrainProgress, TrainRequest,
     TrainedPb, TrainingRun, TrialInfo, TrialSpec, ViewPlan,
 };
-use crate::arm::{JointLimits, N_CONTROLLED};
 use crate::spnpb::SpnpbConfig;
 use crate::spnpb::{self, Spnpb, SpnpbError};
 use crate::store::quarantine::{self, Quarantined};
@@ -56,8 +56,8 @@ pub struct SpnpbBrain {
     /// The room's fit after the last update: familiarity, and the best trained p_k.
     fit: (Option<f64>, Option<(String, f64)>),
     /// The active model's novelty threshold.
-    novelty: Option<super::brain::Novelty>,
-    /// The live store (`service::live`), where a retrained model's live trials are.
+    novelty: Option<crate::service::brain::Novelty>,
+    /// The live store (`service::brain::live`), where a retrained model's live trials are.
     live_dir: Option<PathBuf>,
 }
 
@@ -307,7 +307,7 @@ impl SpnpbBrain {
 }
 
 /// A store error as the owner should read it, with what to do about a full disk.
-/// The novelty threshold of `model` (see [`super::brain::Novelty`]): each trained trial's
+/// The novelty threshold of `model` (see [`crate::service::brain::Novelty`]): each trained trial's
 /// held-out part (its last `val_fraction` of samples, as training holds out) in windows
 /// of `Novelty::WINDOW`, scored at the trial's p_k.
 fn calibrate_novelty(
@@ -316,8 +316,8 @@ fn calibrate_novelty(
     model: &Spnpb,
     pb: &spnpb::PbConfig,
     val_fraction: f64,
-) -> Option<super::brain::Novelty> {
-    let w = super::brain::Novelty::WINDOW;
+) -> Option<crate::service::brain::Novelty> {
+    let w = crate::service::brain::Novelty::WINDOW;
     let table = model.pb_table();
     let mut values = vec![];
     for (name, pk) in table.names.iter().zip(&table.values) {
@@ -337,7 +337,7 @@ fn calibrate_novelty(
             }
         }
     }
-    super::brain::Novelty::of(&values, pb.n_max)
+    crate::service::brain::Novelty::of(&values, pb.n_max)
 }
 
 /// Trains on `data`, reporting every epoch to `progress` (whose `Break` cancels); the
@@ -345,7 +345,7 @@ fn calibrate_novelty(
 fn train_reporting(
     data: &store::Dataset,
     cfg: &spnpb::TrainConfig,
-    progress: super::brain::Progress<'_>,
+    progress: crate::service::brain::Progress<'_>,
 ) -> Result<(spnpb::TrainedModel, f64), BrainError> {
     let epochs = cfg.max_epochs as u32;
     let mut cancelled = false;
@@ -854,7 +854,7 @@ impl Brain for SpnpbBrain {
         let trials: Vec<String> = names.iter().map(|s| s.to_string()).collect();
         let (name, path) = (req.name.clone(), self.checkpoint(&req.name));
         let threads = self.cfg.threads;
-        Ok(Box::new(move |progress: super::brain::Progress<'_>| {
+        Ok(Box::new(move |progress: crate::service::brain::Progress<'_>| {
             // A new thread starts with libtorch's default thread count.
             tch::set_num_threads(threads);
             let (trained, final_loss) = train_reporting(&data, &cfg, progress)?;
@@ -877,7 +877,7 @@ impl Brain for SpnpbBrain {
             cfg.max_epochs = e as usize;
         }
         let (req, path) = (req.clone(), self.candidate_path(&req.name));
-        Ok(Box::new(move |progress: super::brain::Progress<'_>| {
+        Ok(Box::new(move |progress: crate::service::brain::Progress<'_>| {
             tch::set_num_threads(req.threads.max(1));
             let (live, _) = Store::open(&req.live_dir)
                 .map_err(|e| BrainError::Invalid(format!("no live data to learn from ({e})")))?;

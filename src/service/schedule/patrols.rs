@@ -29,10 +29,10 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::events::Event;
-use super::instruction::{parse, preset_key, Parsed};
-use super::{Core, ServiceError};
 use crate::arm::N_CONTROLLED;
+use crate::service::events::Event;
+use crate::service::motion::instruction::{parse, preset_key, Parsed};
+use crate::service::{Core, ServiceError};
 
 /// The shortest interval of an `every_min` schedule, minutes.
 pub const MIN_EVERY_MIN: f64 = 1.0;
@@ -140,7 +140,7 @@ fn snapshot_file(id: u64) -> String {
 
 /// The URL path of a patrol's snapshot.
 pub fn snapshot_url(patrol: &str, id: u64) -> String {
-    format!("/api/v1/patrols/{}/snapshots/{id}", super::views::url_segment(patrol))
+    format!("/api/v1/patrols/{}/snapshots/{id}", crate::service::views::url_segment(patrol))
 }
 
 impl Patrols {
@@ -226,7 +226,7 @@ impl Patrols {
         }
         let p = Patrol {
             spec,
-            created_at: super::jobs::unix_now(),
+            created_at: crate::service::jobs::unix_now(),
             state: "idle".into(),
             runs: 0,
             last_started_at: None,
@@ -361,7 +361,7 @@ impl Patrols {
             instruction: instruction.to_string(),
             look_id,
             joints,
-            taken_at: super::jobs::unix_now(),
+            taken_at: crate::service::jobs::unix_now(),
             bytes: jpeg.len() as u64,
             url: snapshot_url(patrol, id),
         };
@@ -423,7 +423,7 @@ fn check_fields(mut spec: PatrolSpec, max: usize, names: &[String]) -> Result<Pa
         if n == 0 || n > max {
             return Err(ServiceError::Invalid(format!("stop {i} must have 1–{max} characters, not {n}")));
         }
-        if super::instruction::has_control(s) {
+        if crate::service::motion::instruction::has_control(s) {
             return Err(ServiceError::Invalid(format!("stop {i} contains control characters; send plain text")));
         }
         match parse(s, names.iter().map(String::as_str)).map_err(|e| ServiceError::Invalid(e.to_string()))? {
@@ -482,13 +482,13 @@ pub async fn run(core: Arc<Core>) {
     loop {
         tokio::select! {
             _ = tokio::time::sleep(Duration::from_millis(500)) => {}
-            _ = super::stopped(&mut shutdown) => return,
+            _ = crate::service::stopped(&mut shutdown) => return,
         }
         if core.brain.view().model.is_none() {
             continue;
         }
-        let now = super::jobs::unix_now();
-        let local = super::views::local_time();
+        let now = crate::service::jobs::unix_now();
+        let local = crate::service::views::local_time();
         let requested = core.patrols.next_requested();
         let scheduled = || {
             core.patrols.list().into_iter().find(|p| {
@@ -581,8 +581,8 @@ async fn take_stop(
     dwell: Duration,
 ) -> Result<Option<PatrolSnapshot>, String> {
     let t0 = tokio::time::Instant::now();
-    let s = match super::motion::submit_instruction_as(core, stop.to_string(), false, false).await {
-        Ok(super::motion::Submitted::Look(s)) => s,
+    let s = match crate::service::motion::submit_instruction_as(core, stop.to_string(), false, false).await {
+        Ok(crate::service::motion::Submitted::Look(s)) => s,
         Ok(_) => return Err("not a view".into()),
         Err(e) => return Err(e.to_string()),
     };
@@ -625,7 +625,7 @@ async fn run_patrol(core: &Arc<Core>, name: &str, why: &str) {
     core.patrols.update(&name, true, |p| {
         p.state = "running".into();
         p.runs = run;
-        p.last_started_at = Some(super::jobs::unix_now());
+        p.last_started_at = Some(crate::service::jobs::unix_now());
     });
     tracing::info!("patrol \"{name}\": run {run} ({why}), {} stops", p.spec.stops.len());
     core.events.send(Event::PatrolStarted { name: name.clone(), run, stops: p.spec.stops.len(), reason: why.into() });
@@ -672,7 +672,7 @@ async fn run_patrol(core: &Arc<Core>, name: &str, why: &str) {
     if core.patrols.is_same(&name, created) {
         core.patrols.update(&name, true, |p| {
             p.state = "idle".into();
-            p.last_finished_at = Some(super::jobs::unix_now());
+            p.last_finished_at = Some(crate::service::jobs::unix_now());
             p.last_result = Some(result.clone());
         });
     }

@@ -17,9 +17,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::brain::TrainOutcome;
-use super::events::Event;
-use super::{Core, ServiceError};
+use crate::service::brain::TrainOutcome;
+use crate::service::events::Event;
+use crate::service::{Core, ServiceError};
 
 /// Activations kept.
 pub const KEEP_ACTIVATIONS: usize = 100;
@@ -33,9 +33,9 @@ pub struct ModelCard {
     pub trials: Vec<String>,
     pub final_loss: f64,
     pub duration_s: f64,
-    /// A retraining candidate's gate: figures, decision and why (`service::retrain`).
+    /// A retraining candidate's gate: figures, decision and why (`service::brain::retrain`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub retrain: Option<super::retrain::RetrainRecord>,
+    pub retrain: Option<crate::service::brain::retrain::RetrainRecord>,
 }
 
 /// A model made active.
@@ -74,7 +74,7 @@ pub fn write_card(dir: &Path, m: &TrainOutcome) {
         dir,
         &ModelCard {
             name: m.name.clone(),
-            trained_at: super::jobs::unix_now(),
+            trained_at: crate::service::jobs::unix_now(),
             trials: m.trials.clone(),
             final_loss: m.final_loss,
             duration_s: m.duration_s,
@@ -108,7 +108,7 @@ static RECORDING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn record(dir: &Path, model: &str, reason: &str) {
     let _one_at_a_time = RECORDING.lock().unwrap_or_else(|e| e.into_inner());
     let mut a = activations(dir);
-    a.push(Activation { model: model.into(), at: super::jobs::unix_now(), reason: reason.into() });
+    a.push(Activation { model: model.into(), at: crate::service::jobs::unix_now(), reason: reason.into() });
     let drop = a.len().saturating_sub(KEEP_ACTIVATIONS);
     a.drain(..drop);
     if let Err(e) =

@@ -11,7 +11,7 @@ use axum::body::Bytes;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::motion::{Joints, LookResult};
+use crate::service::motion::{Joints, LookResult};
 
 /// One look as the gallery shows it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -8,6 +8,12 @@
 //! waits) other motion requests answer 409 instead of queueing, and an exploration is
 //! only accepted when the arm is idle. `POST /stop` ends an exploration early.
 
+// Beside the worker: the collector that samples while the arm holds a target
+// (`collector`), the instruction grammar (`instruction`) and the looks kept (`looks`).
+pub mod collector;
+pub mod instruction;
+pub mod looks;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -20,11 +26,11 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
 use utoipa::ToSchema;
 
-use super::brain::{CollectedSample, Confirmation, PbStep, TrialInfo, TrialSpec};
-use super::events::Event;
-use super::jobs::{JobKind, JobStatus};
-use super::{Core, ServiceError};
 use crate::arm::N_CONTROLLED;
+use crate::service::brain::{CollectedSample, Confirmation, PbStep, TrialInfo, TrialSpec};
+use crate::service::events::Event;
+use crate::service::jobs::{JobKind, JobStatus};
+use crate::service::{Core, ServiceError};
 
 /// Largest queue the configuration may ask for (channel capacity).
 const MAX_QUEUE: usize = 64;
@@ -154,7 +160,7 @@ pub struct LookResult {
     pub motion: MotionWindow,
 }
 
-/// How an instruction was understood (`service::instruction`).
+/// How an instruction was understood (`service::motion::instruction`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ResolvedAs {
@@ -162,7 +168,7 @@ pub enum ResolvedAs {
     Preset,
     Relative,
     Back,
-    /// A watch's own view (`service::watches`).
+    /// A watch's own view (`service::schedule::watches`).
     Watch,
 }
 
@@ -170,7 +176,7 @@ pub enum ResolvedAs {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ViewTarget {
     Preset(String),
-    Relative(super::instruction::Direction, super::instruction::Step),
+    Relative(crate::service::motion::instruction::Direction, crate::service::motion::instruction::Step),
     Back,
     /// Joints a watch keeps coming back to.
     Joints([f64; N_CONTROLLED]),
@@ -394,7 +400,7 @@ impl MotionQueue {
     /// itself, around the queue).
     fn refuse_private(&self) -> Result<(), ServiceError> {
         match self.private.get() {
-            Some(p) if p.load(Ordering::SeqCst) => Err(super::views::privacy_error()),
+            Some(p) if p.load(Ordering::SeqCst) => Err(crate::service::views::privacy_error()),
             _ => Ok(()),
         }
     }
@@ -476,7 +482,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.started();
                 core.motion.finished();
             }
-            fail_job(&core, job, super::views::privacy_error());
+            fail_job(&core, job, crate::service::views::privacy_error());
             continue;
         }
         match job {
@@ -610,7 +616,12 @@ pub(crate) fn report_pb_step(core: &Core, step: &PbStep) {
 }
 
 /// The sample of a settled view: u commanded, θ measured, τ of the nominal model at θ.
-fn settled_sample(core: &Core, report: &super::arm::MotionReport, at: Instant, v: Vec<f32>) -> CollectedSample {
+fn settled_sample(
+    core: &Core,
+    report: &crate::service::actors::arm::MotionReport,
+    at: Instant,
+    v: Vec<f32>,
+) -> CollectedSample {
     let m = report.measured;
     let q = m.map(f64::to_radians);
     CollectedSample {
@@ -629,7 +640,10 @@ async fn attempt(
     q: &[f32],
     tried: &[[f64; N_CONTROLLED]],
     hypotheses: Option<Vec<String>>,
-) -> Result<(Attempt, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>), ServiceError> {
+) -> Result<
+    (Attempt, crate::service::actors::arm::MotionReport, std::sync::Arc<crate::service::actors::camera::Captured>),
+    ServiceError,
+> {
     let (qq, ex) = (q.to_vec(), tried.to_vec());
     let plan = core.brain.call(move |b| b.plan_view(&qq, &ex, hypotheses.as_deref())).await??;
     core.metrics.control(plan.timings.optimization_ms / 1e3);
@@ -655,7 +669,10 @@ async fn visit(
     core: &Core,
     q: &[f32],
     u: [f64; N_CONTROLLED],
-) -> Result<(super::arm::MotionReport, std::sync::Arc<super::camera::Captured>, Confirmation), ServiceError> {
+) -> Result<
+    (crate::service::actors::arm::MotionReport, std::sync::Arc<crate::service::actors::camera::Captured>, Confirmation),
+    ServiceError,
+> {
     let report = move_with_service_timing(core, u).await?;
     core.metrics.motion(report.seconds);
     let shot = core.camera.frame_after(report.finished, Duration::from_secs(5)).await?;
@@ -694,7 +711,11 @@ async fn look(
     core.events.send(Event::LookStarted { id, instruction: instruction.to_string() });
     let max = core.cfg.spnpb.control.max_attempts.max(1);
     let mut attempts: Vec<Attempt> = Vec::new();
-    let mut best: Option<(usize, super::arm::MotionReport, std::sync::Arc<super::camera::Captured>)> = None;
+    let mut best: Option<(
+        usize,
+        crate::service::actors::arm::MotionReport,
+        std::sync::Arc<crate::service::actors::camera::Captured>,
+    )> = None;
     let mut tried = Vec::new();
     let mut hypotheses: Vec<String> = Vec::new();
     let since_t = core.uptime(start);
@@ -793,7 +814,8 @@ async fn look(
 fn keep_look(core: &Core, result: &LookResult, jpeg: &axum::body::Bytes) {
     core.snapshots.put(result.id, jpeg.clone());
     core.metrics.looks_done.fetch_add(1, Ordering::Relaxed);
-    core.looks.record(super::looks::LookRecord::of(result, super::jobs::unix_now()), jpeg.clone());
+    core.looks
+        .record(crate::service::motion::looks::LookRecord::of(result, crate::service::jobs::unix_now()), jpeg.clone());
 }
 
 /// Where a view target points, from the arm's present view: joints 1–4 and what it means
@@ -811,7 +833,7 @@ fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED]
             Ok((*u, "went back to the watch's view".into()))
         }
         ViewTarget::Relative(dir, step) => {
-            use super::instruction::Direction;
+            use crate::service::motion::instruction::Direction;
             let arm = core.arm.snapshot();
             let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
             let c = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
@@ -922,13 +944,13 @@ pub enum Submitted {
     /// A look or a view, queued.
     Look(SubmittedLook),
     /// "Save this view as …": saved at once.
-    Saved { preset: super::views::Preset, replaced: bool },
+    Saved { preset: crate::service::views::Preset, replaced: bool },
     /// "Tell me when …": a watch started.
-    Watching(super::watches::Watch),
+    Watching(crate::service::schedule::watches::Watch),
 }
 
 /// The one path of an instruction from every interface: the instruction layer first
-/// (`service::instruction`), then the VLM look for everything it does not recognize.
+/// (`service::motion::instruction`), then the VLM look for everything it does not recognize.
 pub async fn submit_instruction(core: &Core, text: String, inline_jpeg: bool) -> Result<Submitted, ServiceError> {
     submit_instruction_as(core, text, inline_jpeg, true).await
 }
@@ -941,7 +963,7 @@ pub async fn submit_instruction_as(
     inline_jpeg: bool,
     direct: bool,
 ) -> Result<Submitted, ServiceError> {
-    use super::instruction::{parse, Parsed};
+    use crate::service::motion::instruction::{parse, Parsed};
     core.privacy.refuse()?;
     if direct {
         core.views.touch_direct();
@@ -969,14 +991,14 @@ pub async fn submit_instruction_as(
             return Ok(Submitted::Saved { preset, replaced });
         }
         Parsed::Watch(what) => {
-            let spec = super::watches::WatchSpec {
+            let spec = crate::service::schedule::watches::WatchSpec {
                 instruction: what.clone(),
                 condition: what,
                 every_s: 10.0,
                 for_s: None,
                 max_fires: None,
             };
-            return Ok(Submitted::Watching(super::watches::start(core, spec)?));
+            return Ok(Submitted::Watching(crate::service::schedule::watches::start(core, spec)?));
         }
         Parsed::Again => unreachable!("resolved above"),
         Parsed::Preset(name) => ViewTarget::Preset(name),
@@ -1024,21 +1046,22 @@ pub fn submit_view(
 
 /// Saves the present view as a preset: the commanded and measured joints, the PB and
 /// model, and the latest frame as its thumbnail.
-pub async fn save_preset(core: &Core, name: &str) -> Result<(super::views::Preset, bool), ServiceError> {
+pub async fn save_preset(core: &Core, name: &str) -> Result<(crate::service::views::Preset, bool), ServiceError> {
     core.privacy.refuse()?;
-    let name = super::instruction::check_preset_name(name).map_err(|e| ServiceError::Invalid(e.to_string()))?;
+    let name = crate::service::motion::instruction::check_preset_name(name)
+        .map_err(|e| ServiceError::Invalid(e.to_string()))?;
     let arm = core.arm.snapshot();
     let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
     let commanded = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
     let shot = core.camera.latest().ok_or_else(|| ServiceError::CameraOffline("no frame yet".into()))?;
     let view = core.brain.view();
-    let preset = super::views::Preset {
+    let preset = crate::service::views::Preset {
         name,
         commanded,
         measured,
         pb: view.pb.p,
         model: view.model,
-        saved_at: super::jobs::unix_now(),
+        saved_at: crate::service::jobs::unix_now(),
         thumbnail_url: String::new(),
     };
     let (preset, replaced) = core.presets.save(preset, &shot.jpeg)?;
@@ -1050,7 +1073,7 @@ pub async fn save_preset(core: &Core, name: &str) -> Result<(super::views::Prese
 async fn move_with_service_timing(
     core: &Core,
     u: [f64; N_CONTROLLED],
-) -> Result<super::arm::MotionReport, ServiceError> {
+) -> Result<crate::service::actors::arm::MotionReport, ServiceError> {
     let svc = &core.cfg.service;
     Ok(core
         .arm
@@ -1140,7 +1163,7 @@ async fn explore(
                     }
                     match core.arm.wait_stopped(motion, left.min(Duration::from_millis(100))).await {
                         Ok(_) => break Ok(()),
-                        Err(super::arm::ArmCommandError::Timeout(_)) => {}
+                        Err(crate::service::actors::arm::ArmCommandError::Timeout(_)) => {}
                         Err(e) => break Err(e),
                     }
                 };
