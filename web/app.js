@@ -16,7 +16,10 @@ function h(tag, attrs = {}, ...children) {
     else if (k === "dataset") Object.assign(e.dataset, v);
     else e.setAttribute(k, v === true ? "" : v);
   }
-  for (const c of children.flat()) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  for (const c of children.flat()) {
+    if (c === null || c === undefined) continue;
+    e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
   return e;
 }
 
@@ -51,6 +54,13 @@ const page = {
   socket: null,
   jobs: { trial: null, train: null },
   trainStart: 0,
+  privacy: null,        // GET /privacy's answer
+  stateAt: 0,           // when the last state arrived (Date.now())
+  reachable: true,
+  asking: false,        // a look the page asked for is under way (no second one meanwhile)
+  authorized: false,    // the page may call the API (the login dialog stays until then)
+  watchTimer: null,
+  patrolShown: null,    // the patrol whose snapshots are shown
 };
 
 // ---------------------------------------------------------------- status and reconnect
@@ -58,11 +68,14 @@ const page = {
 let healthTimer = null;
 
 link.addEventListener("unreachable", () => {
+  page.reachable = false;
   $("banner").hidden = false;
   setBadge("st-daemon", "daemon unreachable", "bad");
+  checkStale();
   if (!healthTimer) healthTimer = setInterval(probe, 2000);
 });
 link.addEventListener("reachable", () => {
+  page.reachable = true;
   $("banner").hidden = true;
   setBadge("st-daemon", "daemon online", "ok");
   clearInterval(healthTimer);
@@ -72,7 +85,7 @@ link.addEventListener("reachable", () => {
   if (page.socket && !page.socket.open) page.socket.restart();
   refreshAll();
 });
-link.addEventListener("unauthorized", (ev) => askToken(ev.detail.message));
+link.addEventListener("unauthorized", (ev) => { page.authorized = false; askToken(ev.detail.message); });
 
 async function probe() {
   try {
@@ -91,13 +104,16 @@ async function loadHealth() {
 }
 
 function showState(s) {
+  const restarted = page.state && s.uptime_s + 1 < page.state.uptime_s;
   page.state = s;
+  page.stateAt = Date.now();
   const arm = s.arm, cam = s.camera, brain = s.brain, mo = s.motion;
   setBadge("st-arm", arm.status.online ? "arm online" + (arm.moving ? ", moving" : "") : "arm offline",
     arm.status.online ? "ok" : "bad");
   $("st-arm").title = arm.status.detail || arm.name;
-  setBadge("st-camera", cam.status.online ? "camera online" : "camera offline", cam.status.online ? "ok" : "bad");
-  $("st-camera").title = cam.status.detail || cam.name;
+  showCameraBadge();
+  showRoom(brain.room);
+  showGuide(s);
   setBadge("st-vlm", "VLM " + brain.vlm, "ok");
   setBadge("st-model", brain.model ? "model " + brain.model + (brain.training ? " (training)" : "") : "no model",
     brain.model ? (brain.training ? "warn" : "ok") : "warn");
@@ -123,6 +139,54 @@ function showState(s) {
     drawPb();
   }
   if (!arm.moving && mo.waiting === 0 && Date.now() - page.jogAt > 1500) page.jogTarget = null;
+  updateOverlay();
+  checkStale();
+  // A restart of the daemon (its uptime went back): everything is read anew.
+  if (restarted) refreshAll();
+}
+
+/** The camera's badge: online, offline, or covered by privacy mode. */
+function showCameraBadge() {
+  const s = page.state;
+  if (!s) return;
+  const cam = s.camera;
+  if (page.privacy && page.privacy.on) setBadge("st-camera", "camera covered (privacy)", "warn");
+  else setBadge("st-camera", cam.status.online ? "camera online" : "camera offline", cam.status.online ? "ok" : "bad");
+  $("st-camera").title = cam.status.detail || cam.name;
+}
+
+/** When the state is old (no answer, the socket down) or the camera gives no new frame,
+ * the badges say they do not know and the picture is marked stale. */
+const STALE_MS = 4000;
+function checkStale() {
+  const s = page.state;
+  const old = !page.reachable || !page.stateAt || Date.now() - page.stateAt > STALE_MS;
+  const since = page.stateAt ? new Date(page.stateAt).toLocaleTimeString() : "never";
+  let note = null, kind = null;
+  if (old && s) {
+    const why = page.reachable ? "no state from the daemon" : "the daemon does not answer";
+    setBadge("st-arm", "arm unknown", "unknown");
+    $("st-arm").title = `${why} since ${since}`;
+    setBadge("st-camera", "camera unknown", "unknown");
+    $("st-camera").title = `${why} since ${since}`;
+    note = `Stale picture: ${why}; last news at ${since}.`;
+    kind = "stale";
+  } else if (page.privacy && page.privacy.on) {
+    note = "Privacy mode is on: the camera is covered and the arm parked.";
+    kind = "privacy";
+  } else if (s && !s.camera.status.online) {
+    note = `Stale picture: the camera is offline${s.camera.status.detail ? ` (${s.camera.status.detail})` : ""}.`;
+    kind = "stale";
+  } else if (s && s.camera.frame_age_ms !== null && s.camera.frame_age_ms > STALE_MS) {
+    note = `Stale picture: the newest frame is ${Math.round(s.camera.frame_age_ms / 1000)} s old.`;
+    kind = "stale";
+  }
+  const n = $("live-note");
+  n.hidden = !note;
+  n.textContent = note || "";
+  n.dataset.kind = kind || "";
+  $("live-box").dataset.stale = kind === "stale" ? "true" : "false";
+  $("live-box").dataset.privacy = kind === "privacy" ? "true" : "false";
 }
 
 const sameVec = (a, b) => Array.isArray(a) && Array.isArray(b) && a.length === b.length && a.every((x, i) => x === b[i]);
@@ -134,6 +198,7 @@ function onMessage(m) {
 }
 
 function onEvent(e) {
+  feed(e);
   switch (e.type) {
     case "look_started":
       page.instructions.set(e.id, e.instruction);
@@ -144,10 +209,12 @@ function onEvent(e) {
       break;
     case "retrain_started": case "model_promoted": case "candidate_rejected":
       loadModels();
+      // A run that fails ends with no event of its own: read the state again soon.
+      setTimeout(loadModels, 1500);
       break;
     case "look_done":
       setTimeout(loadLive, 1000);
-      setOverlay({ instruction: page.instructions.get(e.id) || `look ${e.id}`, score: e.score, sigma: e.sigma, found: e.found });
+      setOverlay({ instruction: e.instruction || page.instructions.get(e.id) || `look ${e.id}`, score: e.score, sigma: e.sigma, found: e.found, joints: e.joints });
       $("ask-status").textContent = "";
       loadLooks();
       break;
@@ -199,6 +266,25 @@ function onEvent(e) {
     case "training_failed":
       if (e.job === page.jobs.train) { $("train-status").textContent = `training ${e.model} ended: ${e.message}`; trainEnded(); }
       break;
+    case "privacy_changed": case "privacy_store_failed":
+      loadPrivacy();
+      break;
+    case "preset_saved": case "preset_renamed": case "preset_deleted":
+      loadPresets();
+      break;
+    case "watch_fired": case "watch_created": case "watch_ended":
+      loadWatches();
+      break;
+    case "patrol_created": case "patrol_deleted": case "patrol_started": case "patrol_paused": case "patrol_finished":
+      loadPatrols();
+      if (e.type === "patrol_finished" && e.name === page.patrolShown) loadPatrolShots(e.name);
+      break;
+    case "patrol_snapshot":
+      if (e.name === page.patrolShown) loadPatrolShots(e.name);
+      break;
+    case "room_changed": case "room_novel":
+      loadModels();
+      break;
     case "arm_offline": case "arm_online": case "camera_offline": case "camera_online":
       break;
     default:
@@ -208,6 +294,10 @@ function onEvent(e) {
 
 function refreshAll() {
   loadHealth();
+  loadPrivacy();
+  loadPresets();
+  loadWatches();
+  loadPatrols();
   loadPb();
   loadModels();
   loadLive();
@@ -222,11 +312,22 @@ function startStream() {
   img.src = withToken("/api/v1/stream.mjpg?t=" + Date.now());
 }
 
+/** The last look's caption over the picture: `look` has its instruction, joints and score. */
 function setOverlay(look) {
   page.lastLook = look;
-  $("overlay").hidden = false;
   $("ov-instruction").textContent = look.instruction + (look.found === false ? " (not seen)" : "");
   $("ov-score").textContent = look.action ? look.action : `score ${num(look.score)} · σ ${num(look.sigma)}`;
+  updateOverlay();
+}
+
+/** The caption says what the picture shows: only while the arm is still where that look
+ * left it (not after a jog, Home, a restart that homed it, or a park), and never in privacy
+ * mode. */
+function updateOverlay() {
+  const l = page.lastLook, s = page.state;
+  const at = s && s.arm.commanded;
+  const there = l && Array.isArray(l.joints) && Array.isArray(at) && l.joints.every((x, i) => Math.abs(x - at[i]) < 0.5);
+  $("overlay").hidden = !(there && !(page.privacy && page.privacy.on));
 }
 
 async function takeSnapshot() {
@@ -277,27 +378,50 @@ async function loadVocabulary() {
   }
 }
 
-async function ask(instruction) {
+/** Sends an instruction as POST /look and shows its reply. One at a time: while one is
+ * under way, the box, its button, the chips and the arrows do not send another. Resolves
+ * with the reply, or null. */
+async function ask(instruction, { keepBox = false } = {}) {
+  if (page.asking) return null;
   instruction = instruction.trim();
-  $("instruction").value = instruction;
-  showError("ask-error", null);
+  if (!keepBox) $("instruction").value = instruction;
+  askError(null);
   if (!instruction) {
-    showError("ask-error", new Error("say what to look at, e.g. “find the mug”"));
-    return;
+    askError(new Error("say what to look at, e.g. “find the mug”"));
+    return null;
   }
+  setAsking(true);
   $("ask-status").textContent = `looking: ${instruction}`;
   const started = performance.now();
   try {
     let v = await call("POST", "/look", { instruction });
     if (v.status_url) v = await followJob(v.job, (j) => { $("ask-status").textContent = j.detail; });
-    remember(instruction);
+    if (!keepBox) remember(instruction);
     showResult(v, performance.now() - started);
     loadLooks();
+    if (v.resolved_as === "save_preset") loadPresets();
+    if (v.resolved_as === "watch") loadWatches();
+    return v;
   } catch (e) {
-    showError("ask-error", e);
+    askError(e);
+    return null;
   } finally {
     $("ask-status").textContent = "";
+    setAsking(false);
   }
+}
+
+function setAsking(on) {
+  page.asking = on;
+  $("look").disabled = on;
+  $("ask").setAttribute("aria-busy", on ? "true" : "false");
+  for (const id of ["turn-left", "turn-right", "turn-up", "turn-down"]) $(id).disabled = on;
+}
+
+/** A refusal by the box, with a way out where the page has one (privacy mode's switch). */
+function askError(err) {
+  showError("ask-error", err);
+  $("ask-fix").hidden = !(err instanceof ApiError && err.code === "privacy_mode");
 }
 
 /** Polls a job until it ends: resolves with its result, rejects with its error. */
@@ -347,13 +471,13 @@ function showResult(v, ms) {
     // A preset, a relative move or back: what was done (its clamp included); no VLM judged it.
     $("r-found").textContent = v.action || "done";
     $("r-score").textContent = "— (not judged: " + v.resolved_as + ")";
-    setOverlay({ instruction: v.instruction, action: v.action });
+    setOverlay({ instruction: v.instruction, action: v.action, joints: v.joints.commanded });
     return;
   }
   const n = v.attempts.length;
   $("r-found").textContent = (v.found ? "yes" : "not sure") + ` (confidence ${num(v.confidence, 2)}, ${n} view${n > 1 ? "s" : ""})`;
   $("r-score").textContent = `${num(v.predicted.score)} ± ${num(v.predicted.sigma)}`;
-  setOverlay({ instruction: v.instruction, score: v.predicted.score, sigma: v.predicted.sigma, found: v.found });
+  setOverlay({ instruction: v.instruction, score: v.predicted.score, sigma: v.predicted.sigma, found: v.found, joints: v.joints.commanded });
 }
 
 function setupVoice() {
@@ -475,10 +599,17 @@ async function loadModels() {
         : h("button", { type: "button", class: "small", onclick: () => activate(m), "aria-label": `activate ${m}` }, "Activate"),
     )) : [h("li", { class: "muted" }, "No model yet.")]));
     const r = v.retrain || {};
-    const last = r.last ? `last retraining: ${r.last.promoted ? "promoted" : "rejected"}` : "no retraining yet";
-    $("retrain").textContent = !r.enabled ? "Retraining is off."
+    const last = r.last
+      ? `last retraining (${r.last.reason}): ${r.last.promoted ? "promoted" : "rejected"}` +
+        (r.last.decision && r.last.decision.length ? ` — ${r.last.decision.join("; ")}` : "")
+      : "no retraining yet";
+    const retrain = $("retrain");
+    retrain.dataset.state = !r.enabled ? "off" : r.running ? "running" : "idle";
+    retrain.textContent = !r.enabled ? "Retraining is off."
       : r.running ? "Retraining a candidate…"
-      : `${last}; ${r.new_samples} of ${r.min_new_samples} new samples${r.waiting_for ? ` (waiting: ${r.waiting_for})` : ""}`;
+      : `${last}; ${r.new_samples} of ${r.min_new_samples} new samples` +
+        (r.novel_pending ? "; the room was noticed as new" : "") + (r.waiting_for ? ` (waiting: ${r.waiting_for})` : "");
+    $("retrain-error").textContent = r.last_error ? `last error: ${r.last_error}` : "";
   } catch { /* banner or login */ }
 }
 
@@ -491,9 +622,394 @@ async function activate(name) {
   } catch (e) { showError("model-error", e); }
 }
 
+async function retrainNow() {
+  showError("model-error", null);
+  try { await call("POST", "/models/retrain", {}); } catch (e) { showError("model-error", e); }
+  loadModels();
+}
+
 async function resetPb() {
   showError("model-error", null);
   try { await call("POST", "/pb/reset", {}); loadPb(); } catch (e) { showError("model-error", e); }
+}
+
+function showRoom(room) {
+  if (!room) return;
+  $("room-trial").textContent = room.trial || "–";
+  const fit = room.familiarity === null || room.familiarity === undefined ? "–"
+    : `${num(room.familiarity, 2)}` + (room.threshold !== null && room.threshold !== undefined ? ` (new above ${num(room.threshold, 2)})` : "");
+  $("room-fit").textContent = fit + (room.familiarity === null || room.familiarity === undefined ? "" : room.familiar ? ", familiar" : ", new");
+  $("room-best").textContent = room.best_trained ? `${room.best_trained} (${num(room.best_trained_nll, 2)})` : "–";
+  if (room.familiarity === null || room.familiarity === undefined) setBadge("st-room", room.trial ? `room ${room.trial}` : "room ?", "");
+  else if (room.familiar) setBadge("st-room", `room ${room.trial || "familiar"}`, "ok");
+  else setBadge("st-room", "room new", "warn");
+  $("st-room").dataset.familiar = String(room.familiar);
+}
+
+/** The first-run guide, while no model is active. */
+function showGuide(s) {
+  const g = $("guide");
+  g.hidden = !!s.brain.model;
+  if (g.hidden) return;
+  const mo = s.motion;
+  $("guide-job").textContent = mo.recording_trial ? `now recording trial ${mo.recording_trial}.`
+    : s.brain.training ? "now training." : mo.exploring ? "now exploring." : "nothing runs now.";
+}
+
+// ---------------------------------------------------------------- privacy
+
+async function loadPrivacy() {
+  try { showPrivacy(await call("GET", "/privacy")); } catch { /* banner or login */ }
+}
+
+function showPrivacy(p) {
+  page.privacy = p;
+  const t = $("privacy-toggle");
+  t.setAttribute("aria-checked", p.on ? "true" : "false");
+  t.textContent = p.on ? "Privacy mode: on" : "Privacy mode: off";
+  t.classList.toggle("on", p.on);
+  const since = p.since ? new Date(p.since * 1000).toLocaleString() : "";
+  $("privacy-state").textContent = (p.on ? "on" : "off") + (since ? ` since ${since}` : "") +
+    (p.by_schedule ? " (privacy hours)" : "") + (p.warning ? ` — ${p.warning}` : "");
+  setBadge("st-privacy", p.on ? "privacy on" : "privacy off", p.on ? "warn" : "");
+  showCameraBadge();
+  updateOverlay();
+  checkStale();
+  if (!p.on) $("ask-fix").hidden = true;
+}
+
+async function setPrivacy(on) {
+  showError("privacy-error", null);
+  $("privacy-toggle").disabled = true;
+  try {
+    const r = await call("POST", "/privacy", { on });
+    const notes = [r.park_error && `the arm could not be parked: ${r.park_error}`, r.warning].filter(Boolean);
+    if (notes.length) showError("privacy-error", new Error(notes.join("; ")));
+    if (!on) askError(null);
+  } catch (e) {
+    showError("privacy-error", e);
+  } finally {
+    $("privacy-toggle").disabled = false;
+    loadPrivacy();
+  }
+}
+
+// ---------------------------------------------------------------- presets
+
+const enc = encodeURIComponent;
+
+/** An image URL with the token, and a version so that a new image of the same name is fetched. */
+const fresh = (url, v) => withToken(url + (url.includes("?") ? "&" : "?") + "v=" + encodeURIComponent(String(v)));
+
+/** A button that asks once more before it acts ("Delete" → "Delete door?"). */
+function confirmButton(label, confirmLabel, aria, action) {
+  let armed = false;
+  const b = h("button", { type: "button", class: "small", "aria-label": aria, onclick: () => {
+    if (!armed) { armed = true; b.textContent = confirmLabel; b.classList.add("danger"); return; }
+    action();
+  }, onblur: () => { armed = false; b.textContent = label; b.classList.remove("danger"); } }, label);
+  return b;
+}
+
+async function loadPresets() {
+  try {
+    const v = await call("GET", "/presets");
+    $("presets").replaceChildren(...v.presets.map(presetTile));
+    $("presets-empty").hidden = v.presets.length > 0;
+  } catch { /* banner or login */ }
+}
+
+function presetTile(p) {
+  const li = h("li", { class: "tile", dataset: { preset: p.name } });
+  const name = h("span", { class: "name" }, p.name);
+  const rename = () => {
+    const input = h("input", { type: "text", maxlength: "40", value: p.name, "aria-label": `new name for ${p.name}` });
+    const form = h("form", { class: "row rename", onsubmit: async (ev) => {
+      ev.preventDefault();
+      showError("preset-error", null);
+      try { await call("PATCH", `/presets/${enc(p.name)}`, { name: input.value.trim() }); loadPresets(); }
+      catch (e) { showError("preset-error", e); }
+    } }, input, h("button", { type: "submit", class: "small" }, "Rename"),
+      h("button", { type: "button", class: "small", onclick: () => loadPresets() }, "Cancel"));
+    name.replaceWith(form);
+    input.focus();
+    input.select();
+  };
+  li.append(
+    h("img", { src: fresh(p.thumbnail_url, p.saved_at), alt: `the view “${p.name}”`, loading: "lazy" }),
+    name,
+    h("span", { class: "meta" }, p.commanded.map((x) => Math.round(x)).join(" ") + "°"),
+    h("span", { class: "row actions" },
+      h("button", { type: "button", class: "small primary", "aria-label": `go to ${p.name}`, onclick: () => goPreset(p.name) }, "Go"),
+      h("button", { type: "button", class: "small", "aria-label": `rename ${p.name}`, onclick: rename }, "Rename"),
+      confirmButton("Delete", "Delete?", `delete ${p.name}`, () => deletePreset(p.name))),
+  );
+  return li;
+}
+
+async function savePreset(ev) {
+  ev.preventDefault();
+  showError("preset-error", null);
+  const name = $("preset-name").value.trim();
+  try {
+    await call("POST", "/presets", { name });
+    $("preset-name").value = "";
+    loadPresets();
+  } catch (e) { showError("preset-error", e); }
+}
+
+async function goPreset(name) {
+  showError("preset-error", null);
+  if (page.asking) return;
+  setAsking(true);
+  $("ask-status").textContent = `going to ${name}`;
+  const started = performance.now();
+  try {
+    let v = await call("POST", `/presets/${enc(name)}/go`, {});
+    if (v.status_url) v = await followJob(v.job);
+    showResult(v, performance.now() - started);
+    loadLooks();
+  } catch (e) { showError("preset-error", e); }
+  finally { $("ask-status").textContent = ""; setAsking(false); }
+}
+
+async function deletePreset(name) {
+  showError("preset-error", null);
+  try { await call("DELETE", `/presets/${enc(name)}`); } catch (e) { showError("preset-error", e); }
+  loadPresets();
+}
+
+// ---------------------------------------------------------------- watches
+
+async function loadWatches() {
+  try {
+    const v = await call("GET", "/watches");
+    $("watches").replaceChildren(...v.watches.map(watchItem));
+    $("watches-empty").hidden = v.watches.length > 0;
+    // Scores change without events: read them again while one is active.
+    clearTimeout(page.watchTimer);
+    if (v.watches.some((w) => w.status === "active")) page.watchTimer = setTimeout(loadWatches, 5000);
+  } catch { /* banner or login */ }
+}
+
+function watchItem(w) {
+  const cal = w.threshold === null || w.threshold === undefined;
+  const state = w.status !== "active" ? w.status
+    : cal ? `calibrating (${w.calibration.length} checks)` : w.armed ? "watching" : "fired, waiting for it to pass";
+  const score = w.last_score === null || w.last_score === undefined ? "" : ` · score ${num(w.last_score)}` + (cal ? "" : ` / ${num(w.threshold)}`);
+  const fired = w.last_fired_at ? ` · last fired ${new Date(w.last_fired_at * 1000).toLocaleTimeString()}` : "";
+  return h("li", { class: "watch", dataset: { watch: String(w.id), status: w.status } },
+    w.snapshot_url ? h("a", { href: withToken(w.snapshot_url), target: "_blank", rel: "noopener", class: "thumb", "aria-label": `watch ${w.id}'s last firing, full size` },
+      h("img", { src: fresh(w.snapshot_url, w.fires), alt: `what watch ${w.id} saw when it fired` })) : null,
+    h("span", { class: "name" },
+      h("b", {}, w.condition), ` — ${w.instruction}`,
+      h("span", { class: "meta state" }, `${state} · every ${w.every_s} s · fired ${w.fires}×${score}${fired}`)),
+    confirmButton("Delete", "Delete?", `delete watch ${w.id}`, () => deleteWatch(w.id)));
+}
+
+async function addWatch(ev) {
+  ev.preventDefault();
+  showError("watch-error", null);
+  const condition = $("watch-condition").value.trim();
+  const body = { instruction: $("watch-where").value.trim() || condition, condition };
+  if ($("watch-every").value) body.every_s = Number($("watch-every").value);
+  try {
+    await call("POST", "/watches", body);
+    for (const id of ["watch-condition", "watch-where", "watch-every"]) $(id).value = "";
+    loadWatches();
+  } catch (e) { showError("watch-error", e); }
+}
+
+async function deleteWatch(id) {
+  showError("watch-error", null);
+  try { await call("DELETE", `/watches/${id}`); } catch (e) { showError("watch-error", e); }
+  loadWatches();
+}
+
+// ---------------------------------------------------------------- patrols
+
+const list = (text) => text.split(",").map((x) => x.trim()).filter(Boolean);
+
+async function loadPatrols() {
+  try {
+    const v = await call("GET", "/patrols");
+    $("patrols").replaceChildren(...v.patrols.map(patrolItem));
+    $("patrols-empty").hidden = v.patrols.length > 0;
+    if (page.patrolShown && !v.patrols.some((p) => p.name === page.patrolShown)) {
+      page.patrolShown = null;
+      $("patrol-shots-box").hidden = true;
+    }
+  } catch { /* banner or login */ }
+}
+
+function patrolItem(p) {
+  const when = [p.every_min ? `every ${p.every_min} min` : null, p.at && p.at.length ? `at ${p.at.join(", ")}` : null].filter(Boolean).join(", ") || "when asked";
+  const last = p.last_result ? ` · last run: ${p.last_result}` : "";
+  return h("li", { class: "patrol", dataset: { patrol: p.name, state: p.state } },
+    h("span", { class: "name" }, h("b", {}, p.name), ` — ${p.stops.join(" → ")}`,
+      h("span", { class: "meta state" }, `${p.state} · ${when} · dwell ${p.dwell_s} s · ${p.runs} run${p.runs === 1 ? "" : "s"}${last}`)),
+    h("span", { class: "row actions" },
+      h("button", { type: "button", class: "small primary", "aria-label": `run ${p.name} now`, onclick: () => runPatrol(p.name) }, "Run now"),
+      h("button", { type: "button", class: "small", "aria-label": `snapshots of ${p.name}`, onclick: () => loadPatrolShots(p.name) }, "Snapshots"),
+      confirmButton("Delete", "Delete?", `delete patrol ${p.name}`, () => deletePatrol(p.name))));
+}
+
+async function addPatrol(ev) {
+  ev.preventDefault();
+  showError("patrol-error", null);
+  const body = { name: $("patrol-name").value.trim(), stops: list($("patrol-stops").value), at: list($("patrol-at").value) };
+  if ($("patrol-dwell").value) body.dwell_s = Number($("patrol-dwell").value);
+  if ($("patrol-every").value) body.every_min = Number($("patrol-every").value);
+  try {
+    await call("POST", "/patrols", body);
+    for (const id of ["patrol-name", "patrol-stops", "patrol-dwell", "patrol-every", "patrol-at"]) $(id).value = "";
+    loadPatrols();
+  } catch (e) { showError("patrol-error", e); }
+}
+
+async function runPatrol(name) {
+  showError("patrol-error", null);
+  try { await call("POST", `/patrols/${enc(name)}/run`); } catch (e) { showError("patrol-error", e); }
+  loadPatrols();
+}
+
+async function deletePatrol(name) {
+  showError("patrol-error", null);
+  try { await call("DELETE", `/patrols/${enc(name)}`); } catch (e) { showError("patrol-error", e); }
+  loadPatrols();
+}
+
+async function loadPatrolShots(name) {
+  try {
+    const v = await call("GET", `/patrols/${enc(name)}/snapshots`);
+    page.patrolShown = name;
+    $("patrol-shots-box").hidden = false;
+    $("patrol-shots-title").textContent = `Snapshots of ${name}`;
+    $("patrol-shots").replaceChildren(...(v.snapshots.length ? v.snapshots.map((sn) =>
+      h("a", { class: "card", href: withToken(sn.url), target: "_blank", rel: "noopener", dataset: { shot: String(sn.id) },
+        "aria-label": `${name} run ${sn.run}, stop ${sn.stop + 1}: ${sn.instruction}, full size` },
+        h("img", { src: withToken(sn.url), alt: "", loading: "lazy" }),
+        h("span", { class: "ins" }, sn.instruction),
+        h("span", { class: "meta" }, `run ${sn.run} · ${new Date(sn.taken_at * 1000).toLocaleTimeString()}`)))
+      : [h("p", { class: "muted" }, "No snapshots yet.")]));
+  } catch (e) { showError("patrol-error", e); }
+}
+
+// ---------------------------------------------------------------- events feed
+
+/** What an event says, in the daemon's own fields; null for the ones the feed leaves out
+ * (state that other panels show as it changes). */
+function describe(e) {
+  const f = (x, d = 2) => num(x, d);
+  switch (e.type) {
+    case "watch_fired": return `watch ${e.id} fired (${e.fires}×): ${e.condition} — score ${f(e.score, 3)} ≥ ${f(e.threshold, 3)}`;
+    case "watch_created": return `watch ${e.id} started: ${e.condition} (at ${e.instruction})`;
+    case "watch_ended": return `watch ${e.id} ended: ${e.reason}`;
+    case "room_changed": return `room looks like ${e.trial || "none of the trained states"}` +
+      (e.previous ? ` (was ${e.previous})` : "") + `: ${e.reason}`;
+    case "room_novel": return `room noticed as new: familiarity ${f(e.familiarity)} above ${f(e.threshold)} for ${Math.round(e.for_s)} s` +
+      (e.best_trained ? ` (best trained: ${e.best_trained}, ${f(e.best_trained_nll)})` : "");
+    case "retrain_started": return `retraining started (job ${e.job}, ${e.model}): ${e.reason}`;
+    case "model_promoted": return `retrained model ${e.model} promoted, replacing ${e.replaced}`;
+    case "candidate_rejected": return `retrained candidate ${e.model} rejected: ${e.reasons.join("; ")}`;
+    case "operation_refused": return `${e.operation} from ${e.via} refused: ${e.message} (${e.code})` + (e.hint ? ` — ${e.hint}` : "");
+    case "privacy_changed": return `privacy mode ${e.on ? "on" : "off"}`;
+    case "privacy_store_failed": return `privacy mode ${e.on ? "on" : "off"}, not stored: ${e.message}`;
+    case "patrol_created": return `patrol ${e.name} made (${e.stops} stops)`;
+    case "patrol_deleted": return `patrol ${e.name} deleted`;
+    case "patrol_started": return `patrol ${e.name} run ${e.run} started (${e.reason})`;
+    case "patrol_paused": return `patrol ${e.name} run ${e.run} paused: ${e.reason}`;
+    case "patrol_finished": return `patrol ${e.name} run ${e.run}: ${e.result}`;
+    case "preset_saved": return `preset ${e.name} saved` + (e.replaced ? " (replacing the old one)" : "");
+    case "preset_renamed": return `preset ${e.from} renamed ${e.to}`;
+    case "preset_deleted": return `preset ${e.name} deleted`;
+    case "look_failed": return `look ${e.id} failed: ${e.message} (${e.code})`;
+    case "model_activated": return `model ${e.model} active`;
+    case "training_done": return `trained ${e.model}, final loss ${f(e.final_loss, 4)}`;
+    case "training_failed": return `training ${e.model} failed: ${e.message}`;
+    case "arm_offline": return `arm offline: ${e.detail}`;
+    case "arm_online": return "arm online";
+    case "camera_offline": return `camera offline: ${e.detail}`;
+    case "camera_online": return "camera online";
+    case "quarantined": return `moved aside: ${e.entry}`;
+    case "chat_command": return `${e.platform} ${e.user}: ${e.command}${e.instruction ? ` “${e.instruction}”` : ""}`;
+    default: return null;
+  }
+}
+
+const FEED_MAX = 60;
+function feed(e) {
+  const text = describe(e);
+  if (!text) return;
+  const bad = ["operation_refused", "look_failed", "candidate_rejected", "training_failed", "arm_offline", "camera_offline", "privacy_store_failed"].includes(e.type);
+  const li = h("li", { dataset: { type: e.type }, class: bad ? "bad" : "" },
+    h("time", {}, new Date().toLocaleTimeString()), " ", text);
+  if (e.type === "watch_fired" && e.snapshot_url) {
+    li.append(h("a", { href: withToken(e.snapshot_url), target: "_blank", rel: "noopener", class: "thumb", "aria-label": `the frame of watch ${e.id}'s firing` },
+      h("img", { src: fresh(e.snapshot_url, e.fires), alt: "" })));
+  }
+  const ol = $("events");
+  ol.prepend(li);
+  while (ol.children.length > FEED_MAX) ol.lastChild.remove();
+  $("events-empty").hidden = true;
+}
+
+// ---------------------------------------------------------------- moving in the picture
+
+/** The simulator's camera sees 60° across; a real webcam about as much. */
+const HFOV_DEG = 60;
+
+/** The instruction layer's relative moves: 5° ("a little"), 10°, 20° ("a lot"). */
+function relativeStep(deg, dir) {
+  const a = Math.abs(deg);
+  if (a < 2.5) return null;
+  if (a < 7.5) return `${dir} a little`;
+  if (a < 15) return dir;
+  return `${dir} a lot`;
+}
+
+/** A click (tap) on the picture: turns towards that point by the nearest relative moves
+ * the instruction layer knows, first across, then up or down. */
+async function centreOn(ev) {
+  const img = $("live");
+  const r = img.getBoundingClientRect();
+  // The picture is square and contained in the box.
+  const side = Math.min(r.width, r.height);
+  const x0 = r.left + (r.width - side) / 2, y0 = r.top + (r.height - side) / 2;
+  const dx = (ev.clientX - x0) / side - 0.5, dy = (ev.clientY - y0) / side - 0.5;
+  if (Math.abs(dx) > 0.5 || Math.abs(dy) > 0.5) return;
+  const yaw = dx * HFOV_DEG, pitch = dy * HFOV_DEG;
+  const moves = [relativeStep(yaw, yaw < 0 ? "left" : "right"), relativeStep(pitch, pitch < 0 ? "up" : "down")].filter(Boolean);
+  $("move-msg").textContent = moves.length ? `towards the point: ${moves.join(", then ")}` : "that point is the centre already";
+  for (const m of moves) {
+    const v = await ask(m, { keepBox: true });
+    if (!v) break;
+  }
+}
+
+function turn(dir) {
+  return ask(dir, { keepBox: true });
+}
+
+function toggleFullscreen() {
+  const box = $("live-box");
+  if (document.fullscreenElement) document.exitFullscreen().catch(() => {});
+  else if (box.requestFullscreen) box.requestFullscreen().catch((e) => { $("move-msg").textContent = `fullscreen: ${e.message}`; });
+}
+
+function shortcuts(ev) {
+  if (ev.defaultPrevented || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  const t = ev.target;
+  const typing = t && (t.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(t.tagName));
+  if (typing || document.querySelector("dialog[open]")) return;
+  const k = ev.key;
+  if (k === "s" || k === "S" || k === "Escape") { ev.preventDefault(); stop(); }
+  else if (k === "ArrowLeft") { ev.preventDefault(); turn("left"); }
+  else if (k === "ArrowRight") { ev.preventDefault(); turn("right"); }
+  else if (k === "ArrowUp") { ev.preventDefault(); turn("up"); }
+  else if (k === "ArrowDown") { ev.preventDefault(); turn("down"); }
+  else if (k === "f" || k === "F") { ev.preventDefault(); toggleFullscreen(); }
+  else if (k === "/") { ev.preventDefault(); $("instruction").focus(); }
 }
 
 // ---------------------------------------------------------------- looks
@@ -512,6 +1028,7 @@ function card(l) {
     "aria-label": `look ${l.id}: ${l.instruction}, open full size` },
     h("img", { src: withToken(l.snapshot_url), alt: "", loading: "lazy" }),
     h("span", { class: "ins" }, l.instruction),
+    l.found ? null : h("span", { class: "miss" }, "not seen"),
     h("span", { class: "meta" }, when.toLocaleTimeString()),
     h("span", { class: "meta" }, l.joints.commanded.map((x) => Math.round(x)).join(" ") + "°"));
 }
@@ -523,7 +1040,7 @@ async function loadLooks(more = false) {
     const cards = v.looks.map(card);
     if (!page.lastLook && v.looks.length) {
       const l = v.looks[0];
-      setOverlay({ instruction: l.instruction, score: l.score, sigma: l.sigma, found: l.found });
+      setOverlay({ instruction: l.instruction, score: l.score, sigma: l.sigma, found: l.found, joints: l.joints.commanded });
     }
     if (more) $("gallery").append(...cards); else $("gallery").replaceChildren(...cards);
     oldest = more ? (v.next_before ?? oldest) : v.next_before;
@@ -609,6 +1126,7 @@ async function onLogin(ev) {
     const a = await checkToken(t);
     if (!a.authorized) { askToken("the daemon did not accept that token"); return; }
     setToken(t);
+    page.authorized = true;
     $("login").close();
     $("login-token").value = "";
     $("logout").hidden = false;
@@ -625,7 +1143,7 @@ async function authorize() {
     try {
       const a = await checkToken(getToken());
       if (a.token_required) $("logout").hidden = !getToken();
-      if (a.authorized) return;
+      if (a.authorized) { page.authorized = true; return; }
       askToken("");
     } catch (e) {
       if (e.code === "unreachable") { await new Promise((r) => setTimeout(r, 2000)); continue; }
@@ -640,10 +1158,22 @@ async function authorize() {
 
 function wire() {
   $("ask").addEventListener("submit", (ev) => { ev.preventDefault(); ask($("instruction").value); });
+  $("ask-privacy-off").addEventListener("click", () => setPrivacy(false));
+  $("privacy-toggle").addEventListener("click", () => setPrivacy(!(page.privacy && page.privacy.on)));
+  $("preset-form").addEventListener("submit", savePreset);
+  $("watch-form").addEventListener("submit", addWatch);
+  $("patrol-form").addEventListener("submit", addPatrol);
+  for (const d of ["left", "right", "up", "down"]) $("turn-" + d).addEventListener("click", () => turn(d));
+  $("fullscreen").addEventListener("click", toggleFullscreen);
+  document.addEventListener("fullscreenchange", () => $("fullscreen").setAttribute("aria-pressed", document.fullscreenElement ? "true" : "false"));
+  $("live").addEventListener("click", centreOn);
+  document.addEventListener("keydown", shortcuts);
+  setInterval(checkStale, 1000);
   $("snapshot").addEventListener("click", takeSnapshot);
   $("home").addEventListener("click", () => page.limits && pose(page.limits.map((r) => clamp(0, r))));
   $("stop").addEventListener("click", stop);
   $("pb-reset").addEventListener("click", resetPb);
+  $("retrain-now").addEventListener("click", retrainNow);
   $("live-keep").addEventListener("change", (ev) => setLive(ev.target.checked));
   $("gallery-more").addEventListener("click", () => loadLooks(true));
   $("trial-form").addEventListener("submit", recordTrial);
@@ -652,7 +1182,9 @@ function wire() {
   $("train-form").addEventListener("submit", train);
   $("login-form").addEventListener("submit", onLogin);
   // The login cannot be dismissed: without the token the page can do nothing.
+  // (closedby="none" keeps Esc from closing it; a browser that closes it anyway gets it back.)
   $("login").addEventListener("cancel", (ev) => ev.preventDefault());
+  $("login").addEventListener("close", () => { if (!page.authorized) setTimeout(() => askToken($("login-error").textContent), 0); });
   $("logout").addEventListener("click", () => { setToken(""); location.reload(); });
   $("live").addEventListener("error", () => setTimeout(startStream, 2000));
   window.addEventListener("resize", drawPb);

@@ -187,6 +187,41 @@ impl Browser {
         );
     }
 
+    /// Runs a Chrome DevTools Protocol command (chromedriver's `goog/cdp/execute`).
+    pub fn cdp(&self, cmd: &str, params: Value) -> Value {
+        self.call("POST", &self.at("/goog/cdp/execute"), json!({ "cmd": cmd, "params": params }))
+    }
+
+    /// Emulates the system's colour scheme (`"light"` or `"dark"`) for `prefers-color-scheme`.
+    pub fn color_scheme(&self, scheme: &str) {
+        self.cdp(
+            "Emulation.setEmulatedMedia",
+            json!({ "features": [{ "name": "prefers-color-scheme", "value": scheme }] }),
+        );
+    }
+
+    /// Presses and releases `key` (a character, or a WebDriver key such as "\u{E00C}",
+    /// Escape) where the focus is, as a keyboard would.
+    pub fn key(&self, key: &str) {
+        self.call(
+            "POST",
+            &self.at("/actions"),
+            json!({ "actions": [{ "type": "key", "id": "keyboard", "actions": [
+                { "type": "keyDown", "value": key }, { "type": "keyUp", "value": key } ] }] }),
+        );
+    }
+
+    /// Clicks (taps) at `x`, `y` CSS pixels of the viewport, with the pointer's own events.
+    pub fn click_at(&self, x: f64, y: f64) {
+        self.call(
+            "POST",
+            &self.at("/actions"),
+            json!({ "actions": [{ "type": "pointer", "id": "mouse", "parameters": { "pointerType": "mouse" }, "actions": [
+                { "type": "pointerMove", "x": x.round() as i64, "y": y.round() as i64, "origin": "viewport" },
+                { "type": "pointerDown", "button": 0 }, { "type": "pointerUp", "button": 0 } ] }] }),
+        );
+    }
+
     /// A PNG of the viewport.
     pub fn screenshot(&self) -> Vec<u8> {
         use base64::Engine;

@@ -14,6 +14,7 @@ mod look;
 mod looks;
 mod mycobot;
 mod page;
+mod page_features;
 mod security;
 mod server_config;
 mod slow_body;
