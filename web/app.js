@@ -56,6 +56,7 @@ const page = {
   trainStart: 0,
   privacy: null,        // GET /privacy's answer
   stateAt: 0,           // when the last state arrived (Date.now())
+  statePeriod: 0,       // the time between states, smoothed
   reachable: true,
   asking: false,        // a look the page asked for is under way (no second one meanwhile)
   authorized: false,    // the page may call the API (the login dialog stays until then)
@@ -106,7 +107,10 @@ async function loadHealth() {
 function showState(s) {
   const restarted = page.state && s.uptime_s + 1 < page.state.uptime_s;
   page.state = s;
-  page.stateAt = Date.now();
+  const now = Date.now();
+  // The socket's state rate (server.ws_state_hz) as seen: old news is several periods late.
+  if (page.stateAt) page.statePeriod = page.statePeriod ? 0.8 * page.statePeriod + 0.2 * (now - page.stateAt) : now - page.stateAt;
+  page.stateAt = now;
   const arm = s.arm, cam = s.camera, brain = s.brain, mo = s.motion;
   setBadge("st-arm", arm.status.online ? "arm online" + (arm.moving ? ", moving" : "") : "arm offline",
     arm.status.online ? "ok" : "bad");
@@ -160,7 +164,8 @@ function showCameraBadge() {
 const STALE_MS = 4000;
 function checkStale() {
   const s = page.state;
-  const old = !page.reachable || !page.stateAt || Date.now() - page.stateAt > STALE_MS;
+  const late = Math.max(STALE_MS, 3 * (page.statePeriod || 0));
+  const old = !page.reachable || !page.stateAt || Date.now() - page.stateAt > late;
   const since = page.stateAt ? new Date(page.stateAt).toLocaleTimeString() : "never";
   let note = null, kind = null;
   if (old && s) {
@@ -177,7 +182,7 @@ function checkStale() {
   } else if (s && !s.camera.status.online) {
     note = `Stale picture: the camera is offline${s.camera.status.detail ? ` (${s.camera.status.detail})` : ""}.`;
     kind = "stale";
-  } else if (s && s.camera.frame_age_ms !== null && s.camera.frame_age_ms > STALE_MS) {
+  } else if (s && s.camera.frame_age_ms !== null && s.camera.frame_age_ms > 5000) {
     note = `Stale picture: the newest frame is ${Math.round(s.camera.frame_age_ms / 1000)} s old.`;
     kind = "stale";
   }

@@ -211,7 +211,7 @@ fn the_page_on_a_laptop_and_a_phone() {
     let width = b.run("done(document.documentElement.scrollWidth);", Value::Null).as_u64().unwrap();
     assert!(width <= 390, "the page is {width} px wide on a 390 px phone");
     let lefts = b.run(
-        "done([...document.querySelectorAll('main section')].map(s => Math.round(s.getBoundingClientRect().left)));",
+        "done([...document.querySelectorAll('main section')].filter(s => !s.hidden).map(s => Math.round(s.getBoundingClientRect().left)));",
         Value::Null,
     );
     let lefts: Vec<i64> = lefts.as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
