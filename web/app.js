@@ -674,7 +674,7 @@ function showPrivacy(p) {
   t.textContent = p.on ? "Privacy mode: on" : "Privacy mode: off";
   t.classList.toggle("on", p.on);
   const since = p.since ? new Date(p.since * 1000).toLocaleString() : "";
-  $("privacy-state").textContent = (p.on ? "on" : "off") + (since ? ` since ${since}` : "") +
+  $("privacy-state").textContent = (since ? `since ${since}` : "") +
     (p.by_schedule ? " (privacy hours)" : "") + (p.warning ? ` — ${p.warning}` : "");
   setBadge("st-privacy", p.on ? "privacy on" : "privacy off", p.on ? "warn" : "");
   showCameraBadge();

@@ -3,7 +3,8 @@
 //! looks where it is told and shows it, downloads a snapshot, shows the API's own message
 //! for what it cannot do, jogs and stops the arm, draws the PB map and follows p, and asks
 //! for the token where there is one. Screenshots of both sizes go to
-//! `target/tmp/page-screenshots/` (`docs/img/page-*.png` are copies of them).
+//! `target/tmp/page-screenshots/` (the themed ones in `docs/img/` come from
+//! `page_features.rs`).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -25,7 +26,7 @@ fn screenshots() -> PathBuf {
 }
 
 /// Three trained p_k, as a model trained on three rooms would have.
-fn three_rooms() -> Vec<TrainedPb> {
+pub fn three_rooms() -> Vec<TrainedPb> {
     [("E0-B0", [-0.6, -0.3]), ("E1-B0", [0.5, -0.5]), ("E2-B1", [0.1, 0.7])]
         .into_iter()
         .map(|(trial, p)| TrainedPb {

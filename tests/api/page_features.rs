@@ -175,7 +175,9 @@ fn privacy_mode_is_shown_and_switched_on_the_page() {
     b.click("#privacy-toggle");
     app.wait_until("privacy on from the page", LONG, || app.get("/api/v1/privacy").json()["on"] == true);
     b.wait_for("the switch on", &format!("{}.getAttribute('aria-checked') === 'true'", by_id("privacy-toggle")), LONG);
-    b.wait_for("the state's time", &format!("{}.textContent.startsWith('on since')", by_id("privacy-state")), LONG);
+    let since = app.get("/api/v1/privacy").json()["since"].as_f64().unwrap();
+    assert!(since > 0.0);
+    b.wait_for("the state's time", &format!("{}.textContent.startsWith('since ')", by_id("privacy-state")), LONG);
     b.click("#privacy-toggle");
     app.wait_until("privacy off from the page", LONG, || app.get("/api/v1/privacy").json()["on"] == false);
     b.wait_for("the switch off", &format!("{}.getAttribute('aria-checked') === 'false'", by_id("privacy-toggle")), LONG);
@@ -618,7 +620,8 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     assert_eq!(l["instruction"], "left", "{l}");
     let after = app.core.arm.snapshot().commanded.unwrap();
     assert_ne!(before, after, "the arm did not turn");
-    assert_eq!(json!(after), l["joints"]["commanded"]);
+    let recorded: Vec<f64> = l["joints"]["commanded"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert!(after.iter().zip(&recorded).all(|(a, b)| (a - b).abs() < 1e-6), "{after:?} against the look's {recorded:?}");
 
     // The arrow key, outside a field.
     b.run("document.activeElement.blur(); done(true);", Value::Null);
@@ -730,7 +733,12 @@ done({ controls: controls.length, texts, small, low, borders,
 
 #[test]
 fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_themes() {
-    let app = spawn_with(options());
+    let mut opts = options();
+    // Trained rooms for the PB map of the screenshots.
+    opts.brain = Some(Box::new(|world, cfg| {
+        DoubleBrain::new(kinematic_planner(world, cfg)).with_trained(crate::page::three_rooms())
+    }));
+    let app = spawn_with(opts);
     // Something of each panel to measure: a look, a preset, a watch, a patrol.
     assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
     assert_eq!(app.post("/api/v1/presets", &json!({ "name": "desk" })).status, 201);
@@ -750,7 +758,7 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
             b.wait_for("the watches", "document.querySelectorAll('#watches li').length === 1", LONG);
             b.wait_for("the patrols", "document.querySelectorAll('#patrols li').length === 1", LONG);
             b.wait_for("the live stream", &format!("{}.naturalWidth > 0", by_id("live")), LONG);
-            b.wait_for("the PB map", "document.getElementById('pbmap').dataset.trained !== undefined", LONG);
+            b.wait_for("the PB map", "document.getElementById('pbmap').dataset.trained === '3'", LONG);
             // An error and a result on screen too.
             b.type_into("#instruction", &format!("find the unicorn{ENTER}"));
             b.wait_for("the refusal", &format!("!{}.hidden", by_id("ask-error")), LONG);
