@@ -211,12 +211,13 @@ impl Browser {
         );
     }
 
-    /// Clicks (taps) at `x`, `y` CSS pixels of the viewport, with the pointer's own events.
-    pub fn click_at(&self, x: f64, y: f64) {
+    /// Clicks at `x`, `y` CSS pixels of the viewport with `pointer` ("mouse", or "touch" for
+    /// a tap), with the pointer's own events.
+    pub fn click_at(&self, x: f64, y: f64, pointer: &str) {
         self.call(
             "POST",
             &self.at("/actions"),
-            json!({ "actions": [{ "type": "pointer", "id": "mouse", "parameters": { "pointerType": "mouse" }, "actions": [
+            json!({ "actions": [{ "type": "pointer", "id": pointer, "parameters": { "pointerType": pointer }, "actions": [
                 { "type": "pointerMove", "x": x.round() as i64, "y": y.round() as i64, "origin": "viewport" },
                 { "type": "pointerDown", "button": 0 }, { "type": "pointerUp", "button": 0 } ] }] }),
         );
@@ -239,9 +240,14 @@ impl Browser {
             .to_string()
     }
 
-    /// Clicks the element `css` selects, as a person would (WebDriver's pointer).
+    /// Clicks the element `css` selects, as a person would (WebDriver's pointer), once it
+    /// is scrolled to the middle of the viewport (where a sticky header does not cover it).
     pub fn click(&self, css: &str) {
         let e = self.element(css);
+        self.run(
+            "const e = document.querySelector(args); if (e) e.scrollIntoView({ block: 'center', inline: 'nearest' }); done(true);",
+            json!(css),
+        );
         self.call("POST", &self.at(&format!("/element/{e}/click")), json!({}));
     }
 

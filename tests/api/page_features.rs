@@ -180,7 +180,11 @@ fn privacy_mode_is_shown_and_switched_on_the_page() {
     b.wait_for("the state's time", &format!("{}.textContent.startsWith('since ')", by_id("privacy-state")), LONG);
     b.click("#privacy-toggle");
     app.wait_until("privacy off from the page", LONG, || app.get("/api/v1/privacy").json()["on"] == false);
-    b.wait_for("the switch off", &format!("{}.getAttribute('aria-checked') === 'false'", by_id("privacy-toggle")), LONG);
+    b.wait_for(
+        "the switch off",
+        &format!("{}.getAttribute('aria-checked') === 'false'", by_id("privacy-toggle")),
+        LONG,
+    );
     no_console_errors(&b, "switching privacy mode");
 }
 
@@ -316,7 +320,9 @@ fn an_outage_marks_the_status_unknown_and_the_picture_stale() {
 
     // The camera alone offline: the picture is stale too.
     app.camera_offline.store(true, std::sync::atomic::Ordering::SeqCst);
-    app.wait_until("the camera offline", LONG, || app.get("/api/v1/state").json()["camera"]["status"]["online"] == false);
+    app.wait_until("the camera offline", LONG, || {
+        app.get("/api/v1/state").json()["camera"]["status"]["online"] == false
+    });
     b.wait_for("the camera badge", &format!("{}.textContent === 'camera offline'", by_id("st-camera")), LONG);
     b.wait_for("the stale mark", &format!("{}.dataset.kind === 'stale'", by_id("live-note")), LONG);
     app.camera_offline.store(false, std::sync::atomic::Ordering::SeqCst);
@@ -333,7 +339,8 @@ fn presets(app: &App) -> Vec<Value> {
 fn presets_are_saved_used_renamed_and_deleted_on_the_page() {
     let app = spawn_with(options());
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
-    let b = open_page(&app, 1280, 800);
+    // On a phone.
+    let b = open_page(&app, 390, 844);
     b.wait_for("no presets", &format!("!{}.hidden", by_id("presets-empty")), LONG);
     ask(&b, "find the mug");
     wait_idle(&app);
@@ -370,7 +377,9 @@ fn presets_are_saved_used_renamed_and_deleted_on_the_page() {
     b.click("button[aria-label=\"rename desk\"]");
     b.clear("[data-preset=\"desk\"] form.rename input");
     b.type_into("[data-preset=\"desk\"] form.rename input", &format!("front desk{ENTER}"));
-    app.wait_until("the rename", LONG, || presets(&app).iter().map(|p| p["name"].clone()).collect::<Vec<_>>() == ["front desk"]);
+    app.wait_until("the rename", LONG, || {
+        presets(&app).iter().map(|p| p["name"].clone()).collect::<Vec<_>>() == ["front desk"]
+    });
     b.wait_for("the renamed tile", "document.querySelector('[data-preset=\"front desk\"]') !== null", LONG);
 
     // Deleted, after a second click.
@@ -426,7 +435,9 @@ fn watches_are_made_listed_fired_and_deleted_on_the_page() {
     assert!(b.text(&format!("[data-watch=\"{first}\"]")).contains("someone is at the door"));
     b.click(&format!("button[aria-label=\"delete watch {first}\"]"));
     b.click(&format!("button[aria-label=\"delete watch {first}\"]"));
-    app.wait_until("the watch deleted", LONG, || watches(&app).iter().all(|w| w["id"] != first || w["status"] != "active"));
+    app.wait_until("the watch deleted", LONG, || {
+        watches(&app).iter().all(|w| w["id"] != first || w["status"] != "active")
+    });
 
     // From the form: every 2 s at the preset.
     b.type_into("#watch-condition", "a person at the desk");
@@ -440,7 +451,11 @@ fn watches_are_made_listed_fired_and_deleted_on_the_page() {
     let item = format!("[data-watch=\"{id}\"]");
     b.wait_for("the watch listed", &format!("document.querySelector('{item}') !== null"), LONG);
     app.wait_until("the calibration", LONG, || watch()["threshold"].is_number());
-    b.wait_for("the page to show it watching", &format!("document.querySelector('{item} .state').textContent.startsWith('watching')"), LONG);
+    b.wait_for(
+        "the page to show it watching",
+        &format!("document.querySelector('{item} .state').textContent.startsWith('watching')"),
+        LONG,
+    );
 
     set_env("E0"); // someone sits down
     app.wait_until("the watch to fire", LONG, || watch()["fires"] == 1);
@@ -450,13 +465,23 @@ fn watches_are_made_listed_fired_and_deleted_on_the_page() {
         LONG,
     );
     b.wait_for("the count", &format!("document.querySelector('{item} .state').textContent.includes('fired 1×')"), LONG);
-    b.wait_for("the firing in the feed", "document.querySelector('#events li[data-type=\"watch_fired\"]') !== null", LONG);
+    b.wait_for(
+        "the firing in the feed",
+        "document.querySelector('#events li[data-type=\"watch_fired\"]') !== null",
+        LONG,
+    );
     assert!(b.text("#events li[data-type=\"watch_fired\"]").contains("a person at the desk"));
 
     b.click(&format!("button[aria-label=\"delete watch {id}\"]"));
     b.click(&format!("button[aria-label=\"delete watch {id}\"]"));
-    app.wait_until("the watch deleted", LONG, || watches(&app).iter().all(|w| w["id"] != id || w["status"] != "active"));
-    b.wait_for("the watch gone from the page", &format!("(e => !e || e.dataset.status !== 'active')(document.querySelector('{item}'))"), LONG);
+    app.wait_until("the watch deleted", LONG, || {
+        watches(&app).iter().all(|w| w["id"] != id || w["status"] != "active")
+    });
+    b.wait_for(
+        "the watch gone from the page",
+        &format!("(e => !e || e.dataset.status !== 'active')(document.querySelector('{item}'))"),
+        LONG,
+    );
     no_console_errors(&b, "watching");
 }
 
@@ -492,7 +517,10 @@ fn patrols_are_made_run_and_their_snapshots_shown_on_the_page() {
     b.type_into("#patrol-dwell", &format!("1{ENTER}"));
     app.wait_until("the patrol made", LONG, || patrols(&app).len() == 1);
     let p = patrols(&app)[0].clone();
-    assert_eq!((p["name"].clone(), p["stops"].clone(), p["dwell_s"].clone()), (json!("round"), json!(["desk", "shelf"]), json!(1.0)));
+    assert_eq!(
+        (p["name"].clone(), p["stops"].clone(), p["dwell_s"].clone()),
+        (json!("round"), json!(["desk", "shelf"]), json!(1.0))
+    );
     let item = "[data-patrol=\"round\"]";
     b.wait_for("the patrol listed", &format!("document.querySelector('{item}') !== null"), LONG);
     assert!(b.text(item).contains("desk → shelf"), "{}", b.text(item));
@@ -508,7 +536,11 @@ fn patrols_are_made_run_and_their_snapshots_shown_on_the_page() {
         &format!("document.querySelector('{item}').dataset.state === 'idle' && document.querySelector('{item}').textContent.includes({last:?})"),
         LONG,
     );
-    b.wait_for("the run in the feed", "document.querySelector('#events li[data-type=\"patrol_finished\"]') !== null", LONG);
+    b.wait_for(
+        "the run in the feed",
+        "document.querySelector('#events li[data-type=\"patrol_finished\"]') !== null",
+        LONG,
+    );
 
     b.click("button[aria-label=\"snapshots of round\"]");
     let shots = app.get("/api/v1/patrols/round/snapshots").json()["snapshots"].clone();
@@ -559,13 +591,24 @@ fn the_events_feed_the_room_and_the_retraining_follow_the_daemon() {
     let r = app.post("/api/v1/look", &json!({ "instruction": "find the unicorn" }));
     assert_eq!(r.status, 422);
     let code = r.code();
-    b.wait_for("the refusal in the feed", "document.querySelector('#events li[data-type=\"operation_refused\"]') !== null", LONG);
+    b.wait_for(
+        "the refusal in the feed",
+        "document.querySelector('#events li[data-type=\"operation_refused\"]') !== null",
+        LONG,
+    );
     let line = b.text("#events li[data-type=\"operation_refused\"]");
-    assert!(line.contains(&format!("({code})")) && line.contains(r.json()["error"]["message"].as_str().unwrap()), "{line}");
+    assert!(
+        line.contains(&format!("({code})")) && line.contains(r.json()["error"]["message"].as_str().unwrap()),
+        "{line}"
+    );
 
     // Privacy switched by a script.
     assert_eq!(app.post("/api/v1/privacy", &json!({ "on": true })).status, 200);
-    b.wait_for("privacy in the feed", "document.querySelector('#events li[data-type=\"privacy_changed\"]') !== null", LONG);
+    b.wait_for(
+        "privacy in the feed",
+        "document.querySelector('#events li[data-type=\"privacy_changed\"]') !== null",
+        LONG,
+    );
     assert_eq!(app.post("/api/v1/privacy", &json!({ "on": false })).status, 200);
 
     // The room as the daemon sees it, after enough samples for its updates.
@@ -588,10 +631,20 @@ fn the_events_feed_the_room_and_the_retraining_follow_the_daemon() {
     // A retraining from the page: the double cannot train one, and the page says what the
     // daemon says.
     b.click("#retrain-now");
-    app.wait_until("the retraining to fail", LONG, || app.get("/api/v1/models").json()["retrain"]["last_error"].is_string());
+    app.wait_until("the retraining to fail", LONG, || {
+        app.get("/api/v1/models").json()["retrain"]["last_error"].is_string()
+    });
     let err = app.get("/api/v1/models").json()["retrain"]["last_error"].as_str().unwrap().to_string();
-    b.wait_for("the retraining's error", &format!("{}.textContent === {:?}", by_id("retrain-error"), format!("last error: {err}")), LONG);
-    b.wait_for("the retraining in the feed", "document.querySelector('#events li[data-type=\"retrain_started\"]') !== null", LONG);
+    b.wait_for(
+        "the retraining's error",
+        &format!("{}.textContent === {:?}", by_id("retrain-error"), format!("last error: {err}")),
+        LONG,
+    );
+    b.wait_for(
+        "the retraining in the feed",
+        "document.querySelector('#events li[data-type=\"retrain_started\"]') !== null",
+        LONG,
+    );
     assert_eq!(b.run(&format!("done({}.dataset.state);", by_id("retrain")), Value::Null), "idle");
     no_console_errors(&b, "following events");
 }
@@ -606,7 +659,8 @@ fn last_look(app: &App) -> Value {
 fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     let app = spawn_with(options());
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
-    let b = open_page(&app, 1280, 800);
+    // A phone: taps.
+    let b = open_page(&app, 390, 844);
     assert!(!shown(&b, "guide"), "the first-run guide with a model active");
     ask(&b, "find the mug");
     wait_idle(&app);
@@ -621,7 +675,10 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     let after = app.core.arm.snapshot().commanded.unwrap();
     assert_ne!(before, after, "the arm did not turn");
     let recorded: Vec<f64> = l["joints"]["commanded"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    assert!(after.iter().zip(&recorded).all(|(a, b)| (a - b).abs() < 1e-6), "{after:?} against the look's {recorded:?}");
+    assert!(
+        after.iter().zip(&recorded).all(|(a, b)| (a - b).abs() < 1e-6),
+        "{after:?} against the look's {recorded:?}"
+    );
 
     // The arrow key, outside a field.
     b.run("document.activeElement.blur(); done(true);", Value::Null);
@@ -631,11 +688,15 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     assert_eq!(last_look(&app)["instruction"], "right");
 
     // A tap near the picture's left edge turns a lot to the left.
-    let r = b.run(&format!("const r = {}.getBoundingClientRect(); done([r.left, r.top, r.width, r.height]);", by_id("live")), Value::Null);
+    b.run(&format!("{}.scrollIntoView({{ block: 'center' }}); done(true);", by_id("live")), Value::Null);
+    let r = b.run(
+        &format!("const r = {}.getBoundingClientRect(); done([r.left, r.top, r.width, r.height]);", by_id("live")),
+        Value::Null,
+    );
     let r: Vec<f64> = r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     let side = r[2].min(r[3]);
     let (x0, y0) = (r[0] + (r[2] - side) / 2.0, r[1] + (r[3] - side) / 2.0);
-    b.click_at(x0 + 0.08 * side, y0 + 0.5 * side);
+    b.click_at(x0 + 0.08 * side, y0 + 0.5 * side, "touch");
     b.wait_for("the tap's turn", &format!("{}.textContent === 'left a lot'", by_id("r-instruction")), LONG);
     wait_idle(&app);
     assert_eq!(last_look(&app)["instruction"], "left a lot");
@@ -670,7 +731,10 @@ fn the_first_run_guide_shows_while_no_model_is_active() {
     b.wait_for("the guide", &format!("!{}.hidden", by_id("guide")), LONG);
     assert!(b.text("#guide").contains("no model is active"));
     // It comes first on a phone.
-    let top = b.run("done([...document.querySelectorAll('main > section, main .col > section')].filter(s => !s.hidden)[0].id);", Value::Null);
+    let top = b.run(
+        "done([...document.querySelectorAll('main > section, main .col > section')].filter(s => !s.hidden)[0].id);",
+        Value::Null,
+    );
     assert_eq!(top, "guide");
     // A look says why not, in the daemon's words.
     let api = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
@@ -753,7 +817,8 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
             b.viewport(w, h);
             b.goto(&format!("{}/", app.base));
             wait_connected(&b);
-            b.wait_for("the gallery", "document.querySelectorAll('#gallery .card').length === 1", LONG);
+            // (The watch's checks go to its preset, which the gallery lists too.)
+            b.wait_for("the gallery", "document.querySelectorAll('#gallery .card').length >= 1", LONG);
             b.wait_for("the presets", "document.querySelectorAll('#presets .tile').length === 1", LONG);
             b.wait_for("the watches", "document.querySelectorAll('#watches li').length === 1", LONG);
             b.wait_for("the patrols", "document.querySelectorAll('#patrols li').length === 1", LONG);
@@ -766,10 +831,7 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
             std::thread::sleep(Duration::from_millis(300));
             std::fs::write(screenshots().join(format!("page-{size}-{theme}.png")), b.screenshot()).unwrap();
             let m = b.run(MEASURE, Value::Null);
-            eprintln!(
-                "{theme} at {w}×{h}: {} controls, {} texts; body {}",
-                m["controls"], m["texts"], m["body"]
-            );
+            eprintln!("{theme} at {w}×{h}: {} controls, {} texts; body {}", m["controls"], m["texts"], m["body"]);
             assert_eq!(m["light"], light, "prefers-color-scheme is not emulated as {theme}");
             let body: Vec<f64> = m["body"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
             assert_eq!(body[0] > 128.0, light, "the {theme} theme's background is rgb {body:?}");
