@@ -227,7 +227,9 @@ fn a_miss_in_the_gallery_is_marked_in_full() {
             Value::Null,
         );
         let marks = marks.as_array().unwrap();
-        let of = |id: u64| marks.iter().find(|m| m["look"] == id.to_string()).unwrap()["mark"].clone();
+        let of = |id: u64| {
+            marks.iter().find(|m| m["look"].as_str() == Some(id.to_string().as_str())).unwrap()["mark"].clone()
+        };
         assert_eq!(of(hit["id"].as_u64().unwrap()), Value::Null, "a hit marked as a miss at {w}×{h}: {marks:?}");
         let m = of(miss.id);
         assert_eq!(
@@ -616,16 +618,23 @@ fn the_events_feed_the_room_and_the_retraining_follow_the_daemon() {
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let done = app.wait_job(r.json()["job"].as_u64().unwrap(), Duration::from_secs(120));
     assert_eq!(done["status"], "done", "{done}");
-    let room = app.get("/api/v1/state").json()["brain"]["room"].clone();
-    let page_room = b.run(
-        "done(['room-trial', 'room-fit', 'room-best'].map(id => document.getElementById(id).textContent));",
-        Value::Null,
-    );
+    // (Updates may still come in: the page must catch up with the daemon's latest.)
     let f = |v: &Value| v.as_f64().map(|x| format!("{x:.2}"));
-    if let Some(fit) = f(&room["familiarity"]) {
-        assert!(page_room[1].as_str().unwrap().starts_with(&fit), "page {page_room}, daemon {room}");
-    }
-    assert_eq!(page_room[0], room["trial"].as_str().unwrap_or("–"), "page {page_room}, daemon {room}");
+    let start = std::time::Instant::now();
+    let (page_room, room) = loop {
+        let room = app.get("/api/v1/state").json()["brain"]["room"].clone();
+        let page_room = b.run(
+            "done(['room-trial', 'room-fit', 'room-best'].map(id => document.getElementById(id).textContent));",
+            Value::Null,
+        );
+        let fit_ok = f(&room["familiarity"]).is_none_or(|fit| page_room[1].as_str().unwrap().starts_with(&fit));
+        if fit_ok && page_room[0] == room["trial"].as_str().unwrap_or("–") {
+            break (page_room, room);
+        }
+        assert!(start.elapsed() < LONG, "the page shows the room as {page_room}, the daemon as {room}");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(room["familiarity"].is_number(), "the daemon has no familiarity to show: {room}");
     eprintln!("the room: page {page_room}, daemon {room}");
 
     // A retraining from the page: the double cannot train one, and the page says what the
