@@ -676,6 +676,12 @@ function showPrivacy(p) {
   const since = p.since ? new Date(p.since * 1000).toLocaleString() : "";
   $("privacy-state").textContent = (since ? `since ${since}` : "") +
     (p.by_schedule ? " (privacy hours)" : "") + (p.warning ? ` — ${p.warning}` : "");
+  // Only GET /privacy carries the hours; a switch's reply keeps what was shown.
+  if (Array.isArray(p.hours)) {
+    $("privacy-hours").textContent = p.hours.length
+      ? `Privacy hours: ${p.hours.join(", ")} (the daemon's local time)`
+      : "No privacy hours (service.privacy_hours)";
+  }
   setBadge("st-privacy", p.on ? "privacy on" : "privacy off", p.on ? "warn" : "");
   showCameraBadge();
   updateOverlay();

@@ -621,11 +621,18 @@ pub async fn preset_thumbnail(State(core): S, Path(name): Path<String>) -> Resul
     Ok(jpeg(core.preset_thumbnail(&name)?))
 }
 
-/// Whether privacy mode is on.
+/// Whether privacy mode is on, and the privacy hours that switch it.
 #[utoipa::path(get, path = "/privacy", tag = "views",
-    responses((status = 200, description = "The stored state", body = crate::service::views::PrivacyState)))]
-pub async fn privacy(State(core): S) -> Json<crate::service::views::PrivacyState> {
-    Json(core.privacy.state())
+    responses((status = 200, description = "The stored state and the privacy hours", body = PrivacyStatus)))]
+pub async fn privacy(State(core): S) -> Json<PrivacyStatus> {
+    let s = core.privacy.state();
+    Json(PrivacyStatus {
+        on: s.on,
+        since: s.since,
+        by_schedule: s.by_schedule,
+        warning: s.warning,
+        hours: core.cfg.service.privacy_hours.clone(),
+    })
 }
 
 /// Turns privacy mode on (park the arm, cover the camera, refuse looks) or off.

@@ -297,6 +297,23 @@ pub struct LooksResponse {
     pub keep: usize,
 }
 
+/// `GET /privacy`: the state in force, and the privacy hours.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PrivacyStatus {
+    pub on: bool,
+    /// When it last changed, Unix seconds.
+    pub since: f64,
+    /// Whether privacy hours turned it on (their end turns it off).
+    pub by_schedule: bool,
+    /// Set while the state in force could not be stored: why, and what a restart would
+    /// start with.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub warning: Option<String>,
+    /// The privacy hours (`service.privacy_hours`), local time of the daemon, e.g.
+    /// `["22:00-07:00"]`; empty: none.
+    pub hours: Vec<String>,
+}
+
 /// `GET /auth`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct AuthResponse {

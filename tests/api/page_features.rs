@@ -135,7 +135,14 @@ fn the_caption_goes_once_a_restart_homed_the_arm() {
 
 #[test]
 fn privacy_mode_is_shown_and_switched_on_the_page() {
-    let app = spawn_with(options());
+    let mut opts = options();
+    // Hours that never begin during the test (a minute's window twelve hours away).
+    let (now, _) = gaze::service::views::local_time();
+    let (start, end) = ((now + 720) % 1440, (now + 721) % 1440);
+    let window = format!("{:02}:{:02}-{:02}:{:02}", start / 60, start % 60, end / 60, end % 60);
+    opts.cfg.service.privacy_hours = vec![window.clone()];
+    let app = spawn_with(opts);
+    assert_eq!(app.get("/api/v1/privacy").json()["hours"], json!([window]));
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     ask(&b, "find the mug");
@@ -178,6 +185,7 @@ fn privacy_mode_is_shown_and_switched_on_the_page() {
     let since = app.get("/api/v1/privacy").json()["since"].as_f64().unwrap();
     assert!(since > 0.0);
     b.wait_for("the state's time", &format!("{}.textContent.startsWith('since ')", by_id("privacy-state")), LONG);
+    assert_eq!(b.text("#privacy-hours"), format!("Privacy hours: {window} (the daemon's local time)"));
     b.click("#privacy-toggle");
     app.wait_until("privacy off from the page", LONG, || app.get("/api/v1/privacy").json()["on"] == false);
     b.wait_for(
@@ -195,7 +203,7 @@ fn a_miss_in_the_gallery_is_marked_in_full() {
     // The double confirms every view; SPNPB reports misses. A miss as the daemon keeps it:
     // the look's own record, not found, with a long instruction.
     let hit = app.get("/api/v1/looks").json()["looks"][0].clone();
-    let mut miss: gaze::service::looks::LookRecord = serde_json::from_value(hit.clone()).unwrap();
+    let mut miss: gaze::service::motion::looks::LookRecord = serde_json::from_value(hit.clone()).unwrap();
     miss.id += 1;
     miss.found = false;
     miss.confidence = 0.12;
