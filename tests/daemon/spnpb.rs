@@ -48,8 +48,9 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
         if pb["model"].is_string() && pb["trained"].as_array().is_some_and(|t| t.len() == 6) {
             break;
         }
-        // A guard against a first start that never trains, not a speed check: about 60 s on
-        // a quiet 2-core machine, over 240 s when other builds and tests share it.
+        // A guard against a first start that never trains, not a speed check: the model was
+        // ready after about 3.5 min (one minute recording, the rest training) on the 2-core
+        // machine with a build beside it; more when other tests share it too.
         assert!(start.elapsed() < Duration::from_secs(900), "no model after {:?}: {pb}", start.elapsed());
         std::thread::sleep(Duration::from_millis(500));
     }
