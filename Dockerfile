@@ -1,7 +1,12 @@
 # gaze in a container, for x86_64 and aarch64 (a Raspberry Pi 4/5, a Jetson):
 #
-#   docker buildx build --platform linux/amd64,linux/arm64 -t gaze .
-#   docker run -d -p 8080:8080 -e GAZE_SERVER__TOKEN=<a long secret> -v gaze:/var/lib/gaze gaze
+#   docker build -t gaze .
+#   openssl rand -hex 24 > gaze_token          # the API's token: keep it
+#   docker run -d -p 8080:8080 -e GAZE_SERVER__TOKEN="$(cat gaze_token)" -v gaze:/var/lib/gaze gaze
+#
+# Both platforms at once (`docker buildx build --platform linux/amd64,linux/arm64 -t gaze .`)
+# need a buildx builder with the docker-container driver and qemu-user binfmt handlers on an
+# x86_64 host (docs/guide/install.md); not tried here.
 #
 # libtorch comes from scripts/install-libtorch.sh, the installer the README's set-up uses
 # (PyPI wheels, hash-pinned), for the platform being built. The runtime file set is
@@ -26,6 +31,9 @@ RUN cargo build --profile dist --locked --features v4l \
 FROM debian:bookworm-slim
 COPY --from=build /rootfs/ /
 # An unprivileged user; dialout (20) opens the arm's serial port, video (44) the webcam.
+# USER below names the uid alone: Docker then gives the process the user's supplementary
+# groups from /etc/group; `USER 10001:10001` (or `--user 10001:10001`) would drop them and
+# --device /dev/ttyUSB0 (root:dialout 0660) would be refused.
 RUN groupadd --system --gid 10001 gaze \
  && useradd --system --uid 10001 --gid 10001 --groups dialout,video --no-create-home \
       --home-dir /var/lib/gaze --shell /usr/sbin/nologin gaze \
@@ -36,8 +44,14 @@ ENV GAZE_SIM__SCENES_DIR=/usr/share/gaze/config/scenes
 ENV GAZE_MODEL__DIR=/var/lib/gaze/models
 ENV GAZE_VLM__CLIP_DIR=/var/lib/gaze/models/clip-vit-base-patch32
 ENV GAZE_SERVER__BIND=0.0.0.0:8080
+# One Home Assistant device across re-creations: the default node id is the host name,
+# which in a container is its id. (A changed node id clears the old node's documents.)
+ENV GAZE_MQTT__NODE_ID=gaze
+# Tells gaze it runs in this image: its hints name --group-add and the volume, not the host's
+# groups and folders.
+ENV GAZE_CONTAINER=1
 WORKDIR /var/lib/gaze
-USER 10001:10001
+USER 10001
 VOLUME ["/var/lib/gaze"]
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=10s --start-period=30s --retries=3 CMD ["gaze", "healthcheck"]

@@ -67,8 +67,33 @@ const VERBATIM_ENV_KEYS: [(&str, &str); 8] = [
     ("SLACK__BOT_TOKEN", "slack.bot_token"),
     ("DISCORD__BOT_TOKEN", "discord.bot_token"),
 ];
-/// `GAZE_SERVER__TOKEN_FILE`: a file whose first line is the token (a Docker secret).
-const TOKEN_FILE_ENV_KEY: &str = "SERVER__TOKEN_FILE";
+/// `GAZE_SERVER__TOKEN_FILE`, `GAZE_MQTT__PASSWORD_FILE`: a file whose first line is the
+/// secret (a Docker secret), unless the secret itself is set: the variable, the key it
+/// fills, what it holds.
+const SECRET_FILE_ENV_KEYS: [(&str, &str, &str); 2] =
+    [("SERVER__TOKEN", "server.token", "token"), ("MQTT__PASSWORD", "mqtt.password", "password")];
+
+/// Why a secret file cannot be read, and what to do about it: a file the process may not
+/// read is named with its owner and mode and this process's user (uid 10001 in the image).
+fn secret_file_error(var: &str, path: &str, what: &str, e: &std::io::Error) -> String {
+    use std::os::unix::fs::MetadataExt;
+    let mut msg = format!("{var}={path}: cannot read the {what} file: {e}");
+    if e.kind() == std::io::ErrorKind::PermissionDenied {
+        // SAFETY: geteuid and getegid cannot fail.
+        let (uid, gid) = unsafe { (libc::geteuid(), libc::getegid()) };
+        let of = std::fs::metadata(path)
+            .map(|m| format!(" (it belongs to uid {}, gid {}, mode {:04o})", m.uid(), m.gid(), m.mode() & 0o7777))
+            .unwrap_or_default();
+        let name = std::path::Path::new(path).file_name().map(|n| n.to_string_lossy().into_owned());
+        let name = name.unwrap_or_else(|| path.to_string());
+        msg.push_str(&format!(
+            "; gaze runs as uid {uid}, gid {gid} and may not read it{of}. A compose or `docker run -v` secret keeps \
+             the host file's owner and mode: on the host, `sudo chown {uid} {name} && sudo chmod 0400 {name}` \
+             (or scripts/compose-secrets.sh, which makes compose.yaml's secrets so)"
+        ));
+    }
+    msg
+}
 
 impl From<&Config> for Settings {
     fn from(c: &Config) -> Settings {
@@ -149,7 +174,8 @@ impl Config {
         // the others (GAZE_CONFIG, GAZE_URL, GAZE_CLIP_ENDPOINT, GAZE_NO_AMX, GAZE_SPNPB_BACKEND, …) belong to
         // commands and scripts, and must not fail the load as unknown keys.
         let mut ignored: Vec<&str> = VERBATIM_ENV_KEYS.iter().map(|(v, _)| *v).collect();
-        ignored.push(TOKEN_FILE_ENV_KEY);
+        let file_vars: Vec<String> = SECRET_FILE_ENV_KEYS.iter().map(|(v, _, _)| format!("{v}_FILE")).collect();
+        ignored.extend(file_vars.iter().map(String::as_str));
         let env = Env::prefixed("GAZE_").filter(|k| k.as_str().contains("__"));
         fig = fig.merge(env.ignore(&ignored).split("__"));
         for (var, key) in VERBATIM_ENV_KEYS {
@@ -157,16 +183,17 @@ impl Config {
                 fig = fig.merge(Serialized::default(key, value));
             }
         }
-        if let (None, Some(path)) = (Env::var("GAZE_SERVER__TOKEN"), Env::var(&format!("GAZE_{TOKEN_FILE_ENV_KEY}"))) {
-            // A Docker/compose secret (/run/secrets/…): the file's first line is the token.
-            let text = std::fs::read_to_string(&path).map_err(|e| {
-                ConfigError::Invalid(format!("GAZE_{TOKEN_FILE_ENV_KEY}={path}: cannot read the token file: {e}"))
-            })?;
-            let token = text.lines().next().unwrap_or_default().trim().to_string();
-            if token.is_empty() {
-                return Err(ConfigError::Invalid(format!("GAZE_{TOKEN_FILE_ENV_KEY}={path}: the token file is empty")));
+        for (var, key, what) in SECRET_FILE_ENV_KEYS {
+            let file_var = format!("GAZE_{var}_FILE");
+            let (None, Some(path)) = (Env::var(&format!("GAZE_{var}")), Env::var(&file_var)) else { continue };
+            // A Docker/compose secret (/run/secrets/…): the file's first line is the secret.
+            let text = std::fs::read_to_string(&path)
+                .map_err(|e| ConfigError::Invalid(secret_file_error(&file_var, &path, what, &e)))?;
+            let secret = text.lines().next().unwrap_or_default().trim().to_string();
+            if secret.is_empty() {
+                return Err(ConfigError::Invalid(format!("{file_var}={path}: the {what} file is empty")));
             }
-            fig = fig.merge(Serialized::default("server.token", token));
+            fig = fig.merge(Serialized::default(key, secret));
         }
         let cfg: Config = fig.extract().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         cfg.validate()?;

@@ -1,9 +1,12 @@
 //! What a request must look like before any handler sees it, so that a web page the user
 //! happens to visit cannot drive the arm:
 //!
-//! - `Host` must name the daemon: an IP address of the connection's own end, `localhost`, the
-//!   host of `server.public_url` or one of `server.allowed_hosts` (421 otherwise). A DNS
-//!   rebinding page always sends its own name, so it is refused here.
+//! - `Host` must name the daemon: any IP address, `localhost`, the host of
+//!   `server.public_url` or one of `server.allowed_hosts` (421 otherwise). A DNS rebinding
+//!   page always sends its own name, so it is refused here. An IP address cannot be rebound,
+//!   and behind a port mapping (Docker's `-p`, a NAT router) the address a client used is
+//!   not the connection's local one, so every IP literal is accepted; a page at another
+//!   address is another origin, which the `Origin` rule below refuses.
 //! - `Origin`, when a browser sends one, must be the daemon's own origin, that of
 //!   `server.public_url` or one of `server.allowed_origins` (403 otherwise), for HTTP and
 //!   for the WebSocket upgrade. Clients that are not browsers (curl, Home Assistant, `gaze
@@ -112,8 +115,6 @@ pub struct Policy {
     hosts: Vec<String>,
     /// Foreign origins whose pages may call the API.
     origins: Vec<Origin>,
-    /// The bind address, for requests that come without a [`ConnInfo`].
-    bind_ip: Option<IpAddr>,
     body_limit: usize,
 }
 
@@ -129,6 +130,10 @@ impl Policy {
             origins.push(o);
         }
         for h in &cfg.allowed_hosts {
+            if host_ip(h).is_some() {
+                // Every address is accepted anyway (see `host_allowed`).
+                continue;
+            }
             let ok = !h.is_empty()
                 && h.len() <= 253
                 && h.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
@@ -144,27 +149,18 @@ impl Policy {
                 format!("server.allowed_origins: \"{o}\" is not an origin like http://homeassistant.local:8123")
             })?);
         }
-        let bind_ip = cfg.bind.parse::<SocketAddr>().ok().map(|a| a.ip().to_canonical());
-        Ok(Policy { hosts, origins, bind_ip, body_limit: cfg.body_limit_bytes })
+        Ok(Policy { hosts, origins, body_limit: cfg.body_limit_bytes })
     }
 
-    /// Whether `host` (the `Host` header's host part) names this daemon, for a request on
-    /// `conn`.
-    fn host_allowed(&self, host: &str, conn: Option<&ConnInfo>) -> bool {
-        if let Some(ip) = host_ip(host) {
-            // An address cannot be rebound: a browser sends one only when the page itself was
-            // loaded from that address. Accept the address the request came in on (the bind
-            // address, or with a wildcard bind whichever interface it is) and loopback for
-            // loopback connections.
-            let local = conn.map(|c| c.local.ip().to_canonical()).or(self.bind_ip);
-            return match local {
-                Some(l) if l.is_unspecified() => true,
-                Some(l) => ip == l || (ip.is_loopback() && l.is_loopback()),
-                None => ip.is_loopback(),
-            };
-        }
-        let h = normal_host(host);
-        self.hosts.contains(&h)
+    /// Whether `host` (the `Host` header's host part) names this daemon.
+    ///
+    /// Any IP address does: DNS rebinding needs a name, and a browser sends an address only
+    /// for a page loaded from that address, whose requests the `Origin` rule holds to that
+    /// address and port. The connection's local address says nothing here: behind Docker's
+    /// `-p 8080:8080`, a NAT or a proxy, `http://127.0.0.1:8080` or the host's LAN address
+    /// arrives on the container's own address.
+    fn host_allowed(&self, host: &str) -> bool {
+        host_ip(host).is_some() || self.hosts.contains(&normal_host(host))
     }
 
     /// Whether `origin` is the daemon's own (`http`, same host and port as `host`) or
@@ -229,12 +225,12 @@ pub async fn guard_layer(State(policy): State<Arc<Policy>>, req: Request, next: 
         Err(e) => return e.into_response(),
     };
     if let Some(h) = &host {
-        if !policy.host_allowed(h.host(), req.extensions().get::<ConnInfo>()) {
+        if !policy.host_allowed(h.host()) {
             return ApiError::new(
                 StatusCode::MISDIRECTED_REQUEST,
                 "host_not_allowed",
                 format!(
-                    "this daemon does not answer to the name \"{}\"; use its address or localhost, or add the name to server.allowed_hosts",
+                    "this daemon does not answer to the name \"{}\"; use an IP address or localhost, or add the name to server.allowed_hosts",
                     short(h.host())
                 ),
             )
@@ -484,10 +480,6 @@ mod tests {
         Policy::from_config(&cfg).unwrap()
     }
 
-    fn conn(local: &str) -> ConnInfo {
-        ConnInfo { local: local.parse().unwrap(), peer: "127.0.0.1:5000".parse().unwrap() }
-    }
-
     #[test]
     fn origins_parse_to_scheme_host_and_effective_port() {
         let o = Origin::parse("HTTP://LocalHost:8080").unwrap();
@@ -501,23 +493,32 @@ mod tests {
     }
 
     #[test]
-    fn hosts_are_addresses_of_the_connection_localhost_or_configured() {
+    fn hosts_are_ip_addresses_localhost_or_configured() {
         let p = policy(|c| {
             c.public_url = Some("https://gaze.example/ui/".into());
-            c.allowed_hosts = vec!["Gaze.LAN".into()];
+            c.allowed_hosts = vec!["Gaze.LAN".into(), "192.168.1.5".into()];
         });
-        let lo = conn("127.0.0.1:8080");
-        for ok in ["127.0.0.1", "localhost", "LOCALHOST.", "gaze.example", "gaze.lan", "[::1]", "127.0.0.2"] {
-            assert!(p.host_allowed(ok, Some(&lo)), "{ok}");
+        // Any address, whatever the connection's local one is (a port mapping: the Docker
+        // host's 127.0.0.1 or LAN address arrives on the container's).
+        for ok in [
+            "127.0.0.1",
+            "localhost",
+            "LOCALHOST.",
+            "gaze.example",
+            "gaze.lan",
+            "[::1]",
+            "127.0.0.2",
+            "192.168.1.5",
+            "10.0.0.1",
+            "[2001:db8::1]",
+        ] {
+            assert!(p.host_allowed(ok), "{ok}");
         }
-        for bad in ["attacker.example", "localhost.attacker.example", "192.168.1.5", "gaze.example.evil"] {
-            assert!(!p.host_allowed(bad, Some(&lo)), "{bad}");
+        for bad in
+            ["attacker.example", "localhost.attacker.example", "gaze.example.evil", "192.168.1.5.nip.io", "0x7f.1"]
+        {
+            assert!(!p.host_allowed(bad), "{bad}");
         }
-        // Listening on every interface: the address a LAN client used is the connection's.
-        let lan = conn("192.168.1.5:8080");
-        assert!(p.host_allowed("192.168.1.5", Some(&lan)));
-        assert!(!p.host_allowed("10.0.0.1", Some(&lan)));
-        assert!(p.host_allowed("192.168.1.5", Some(&conn("[::ffff:192.168.1.5]:8080"))), "mapped v4");
     }
 
     #[test]

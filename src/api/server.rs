@@ -68,8 +68,9 @@ pub struct ServerConfig {
     /// reverse proxy (`https://gaze.home.example`): its host is an allowed `Host`, its
     /// origin an allowed `Origin`.
     pub public_url: Option<String>,
-    /// Further names the daemon may be reached by (`Host` header), besides IP addresses it
-    /// listens on, `localhost` and the host of `public_url`; e.g. `["gaze.lan"]`.
+    /// Further names the daemon may be reached by (`Host` header), besides IP addresses
+    /// (all are accepted: a port mapping hides the one the client used), `localhost` and
+    /// the host of `public_url`; e.g. `["gaze.lan"]`.
     pub allowed_hosts: Vec<String>,
     /// Web origins other than the daemon's own whose pages may call the API (answered with
     /// CORS headers), e.g. `["http://homeassistant.local:8123"]`. Requests from any other

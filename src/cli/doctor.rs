@@ -140,7 +140,7 @@ fn vlm_checks(cfg: &Config) -> Vec<Check> {
     };
     if !ins.present {
         let none = format!(
-            "none in {} (scripts/fetch-clip.sh fetches {} there; GAZE_CLIP_ENDPOINT names a mirror)",
+            "none in {} (`gaze clip fetch` fetches {} there, scripts/fetch-clip.sh in a checkout; GAZE_CLIP_ENDPOINT names a mirror)",
             dir.display(),
             fetch::VIT_B32_REPO
         );
@@ -177,7 +177,7 @@ fn vlm_checks(cfg: &Config) -> Vec<Check> {
     if !changed.is_empty() {
         out.push(bad(format!(
             "{head}: {} differ(s) from the sha256 recorded in {} at install (changed or damaged since; \
-             scripts/fetch-clip.sh --force fetches them again)",
+             `gaze clip fetch --force` fetches them again)",
             changed.join(", "),
             fetch::SHA256SUMS
         )));

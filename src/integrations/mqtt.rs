@@ -22,7 +22,7 @@
 //! (re)connect or Home Assistant's birth message, and `<base>/live/image` is the privacy
 //! frame). As it goes off the last look's image is published again.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -52,7 +52,9 @@ pub struct MqttConfig {
     /// Default `gaze-<node_id>`.
     pub client_id: Option<String>,
     /// This daemon's name in the topics (`gaze/<node_id>`) and in Home Assistant; letters,
-    /// digits, `_` and `-`. Default: the host name.
+    /// digits, `_` and `-`. Default: the host name (the container image sets `gaze`: a
+    /// container's host name is its id, new at every re-creation). When it changes, the
+    /// daemon clears what the old node left on the broker (see [`NODE_RECORD`]).
     pub node_id: Option<String>,
     /// Home Assistant's discovery prefix.
     pub discovery_prefix: String,
@@ -816,6 +818,10 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
         }
         publish_last_look();
     };
+    // A node this daemon announced before under another id: cleared at the first connection.
+    let model_dir = core.cfg.model.dir.clone();
+    let mut previous = previous_node(&model_dir, &cfg);
+    let mut recorded = false;
     tracing::info!("MQTT: connecting to {}:{} as node {}", broker.host, broker.port, t.node);
     loop {
         tokio::select! {
@@ -830,6 +836,27 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                         None => tracing::info!("MQTT: connected to {}:{}", broker.host, broker.port),
                     }
                     announce(&mut last_state, compute_ms);
+                    if let Some(old) = previous.take() {
+                        let topics = retained_topics(&old);
+                        tracing::info!(
+                            "MQTT: the node id was {} and is now {}: clearing the old node's {} retained topics \
+                             (its Home Assistant device goes away)",
+                            old.node(), t.node, topics.len()
+                        );
+                        for topic in &topics {
+                            publish(topic, Vec::new(), true);
+                        }
+                    }
+                    if !recorded {
+                        match record_node(&model_dir, &cfg) {
+                            Ok(()) => recorded = true,
+                            Err(e) => tracing::warn!(
+                                "MQTT: cannot record the node id in {}: {e} (a later change of id would leave this \
+                                 node's documents behind)",
+                                model_dir.join(NODE_RECORD).display()
+                            ),
+                        }
+                    }
                 }
                 Some(Incoming::Lost(e)) => {
                     if connected || lost_at.is_none() {
@@ -936,6 +963,52 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
     }
 }
 
+/// The node id and discovery prefix the daemon last announced, in `model.dir`: at the next
+/// connection under another id (or prefix) it clears the old node's retained discovery
+/// documents, state, image and availability, so Home Assistant keeps one device (issue 38:
+/// a container's host name changed at every `docker compose up --force-recreate`).
+pub const NODE_RECORD: &str = "mqtt-node.json";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct NodeRecord {
+    node_id: String,
+    discovery_prefix: String,
+}
+
+/// The retained topics a node leaves on the broker: its discovery documents (every one it may
+/// have published), state, instruction, last look image and availability.
+pub fn retained_topics(cfg: &MqttConfig) -> Vec<String> {
+    let t = cfg.topics();
+    let mut topics = all_discovery_topics(cfg);
+    topics.extend([t.state, t.instruction, t.last_look_image, t.availability]);
+    topics
+}
+
+/// The configuration of the node recorded in `dir` when it is not this one (`cfg`'s), if any.
+pub fn previous_node(dir: &Path, cfg: &MqttConfig) -> Option<MqttConfig> {
+    let text = std::fs::read_to_string(dir.join(NODE_RECORD)).ok()?;
+    let rec: NodeRecord = match serde_json::from_str(&text) {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::warn!("MQTT: {} is not a node record ({e}); it is replaced", dir.join(NODE_RECORD).display());
+            return None;
+        }
+    };
+    if !is_node_id(&rec.node_id) || (rec.node_id == cfg.node() && rec.discovery_prefix == cfg.discovery_prefix) {
+        return None;
+    }
+    Some(MqttConfig { node_id: Some(rec.node_id), discovery_prefix: rec.discovery_prefix, ..cfg.clone() })
+}
+
+/// Records `cfg`'s node in `dir` (written whole, then renamed into place).
+pub fn record_node(dir: &Path, cfg: &MqttConfig) -> std::io::Result<()> {
+    let rec = NodeRecord { node_id: cfg.node(), discovery_prefix: cfg.discovery_prefix.clone() };
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!("{NODE_RECORD}.tmp"));
+    std::fs::write(&tmp, serde_json::to_vec(&rec).expect("a record serializes"))?;
+    std::fs::rename(tmp, dir.join(NODE_RECORD))
+}
+
 /// Errors of `gaze mqtt remove`.
 #[derive(Debug, thiserror::Error)]
 pub enum MqttError {
@@ -955,8 +1028,7 @@ pub async fn remove(cfg: &MqttConfig) -> Result<Vec<String>, MqttError> {
     // Its own client id: the daemon's would push a running daemon off the broker.
     let id = format!("{}-remove", cfg.client_id.clone().unwrap_or_else(|| format!("gaze-{}", t.node)));
     let (client, mut el) = AsyncClient::new(options(cfg, &broker, id, false).map_err(MqttError::Config)?, 256);
-    let mut topics = all_discovery_topics(cfg);
-    topics.extend([t.state.clone(), t.instruction.clone(), t.last_look_image.clone(), t.availability.clone()]);
+    let topics = retained_topics(cfg);
     let addr = format!("{}:{}", broker.host, broker.port);
     for topic in &topics {
         client
@@ -1062,5 +1134,26 @@ mod tests {
             parse_command(&t, "gaze/gaze/button/stop/press", b"PRESS", true).unwrap_err().code,
             "retained_command"
         );
+    }
+
+    #[test]
+    fn a_changed_node_id_names_the_old_node_to_clear() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = cfg("mqtt://broker");
+        assert_eq!(previous_node(dir.path(), &old), None, "nothing recorded yet");
+        record_node(dir.path(), &old).unwrap();
+        assert_eq!(previous_node(dir.path(), &old), None, "the same node");
+        let new = MqttConfig { node_id: Some("kitchen".into()), ..old.clone() };
+        let prev = previous_node(dir.path(), &new).expect("the old node");
+        assert_eq!(prev.node(), "gaze");
+        let topics = retained_topics(&prev);
+        assert!(topics.contains(&"homeassistant/text/gaze/instruction/config".to_string()), "{topics:?}");
+        assert!(topics.contains(&"gaze/gaze/availability".to_string()));
+        assert!(topics.iter().all(|t| !t.contains("kitchen")));
+        // Another discovery prefix is another set of documents.
+        let moved = MqttConfig { discovery_prefix: "ha".into(), ..old.clone() };
+        assert_eq!(previous_node(dir.path(), &moved).unwrap().discovery_prefix, "homeassistant");
+        std::fs::write(dir.path().join(NODE_RECORD), "not json").unwrap();
+        assert_eq!(previous_node(dir.path(), &new), None, "a damaged record is replaced, not trusted");
     }
 }

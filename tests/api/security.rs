@@ -132,6 +132,46 @@ fn foreign_host_names_are_misdirected() {
     assert_eq!(app.raw(&get("user@localhost", "/api/v1/state", "")).status, 400);
 }
 
+/// Issue 38: behind a port mapping (`docker run -p 8080:8080`, compose) the connection
+/// arrives on the container's address while the client wrote the Docker host's
+/// `127.0.0.1:8080` or its LAN address. Here the daemon listens on 127.0.0.1 and the
+/// requests name other addresses and ports: the API, the page and the WebSocket answer
+/// them (a name still gets 421; scripts/check-container.sh does the same through a real
+/// port mapping into a network namespace).
+#[test]
+fn ip_addresses_are_the_daemon_whatever_the_connection_arrived_on() {
+    let mut opts = Options::default();
+    // An address listed in allowed_hosts loads (it used to be ignored).
+    opts.cfg.server.allowed_hosts = vec!["192.168.1.20".into(), "::1".into()];
+    let app = spawn_with(opts);
+    let ws = "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n";
+    for host in ["192.168.1.20:8080", "10.0.0.7:8080", "127.0.0.1:8080", "172.17.0.1", "[2001:db8::20]:8080"] {
+        let r = app.raw(&get(host, "/api/v1/state", ""));
+        assert_eq!(r.status, 200, "{host}: {}", String::from_utf8_lossy(&r.body));
+        assert_eq!(app.raw(&get(host, "/", "")).status, 200, "the page by {host}");
+        // The page loaded from that address is its own origin.
+        let own = format!("Origin: http://{host}\r\n");
+        let r = app.raw(&post(host, "/api/v1/look", &format!("{own}Content-Type: application/json\r\n"), LOOK));
+        assert_eq!(r.status, 200, "a look from the page at {host}");
+        let r = app.raw(&format!("GET /api/v1/ws HTTP/1.1\r\nHost: {host}\r\n{ws}{own}\r\n"));
+        assert_eq!(r.status, 101, "the WebSocket at {host}");
+    }
+    // A page at another address (or port) is another origin.
+    let r = app.raw(&post(
+        "192.168.1.20:8080",
+        "/api/v1/stop",
+        "Origin: http://192.168.1.30:8080\r\nContent-Type: application/json\r\n",
+        "{}",
+    ));
+    assert_eq!((r.status, r.code().as_str()), (403, "origin_not_allowed"));
+    let r = app.raw(&post("192.168.1.20:8080", "/api/v1/stop", "Origin: http://192.168.1.20:3000\r\n", ""));
+    assert_eq!(r.status, 403, "another port of the same address");
+    // Names are still held to the list.
+    let r = app.raw(&get("rebind.example:8080", "/api/v1/state", ""));
+    assert_eq!((r.status, r.code().as_str()), (421, "host_not_allowed"));
+    assert!(r.json()["error"]["message"].as_str().unwrap().contains("IP address"));
+}
+
 #[test]
 fn cors_answers_allowed_origins_only() {
     let mut opts = Options::default();

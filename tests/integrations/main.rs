@@ -1,13 +1,14 @@
 //! The integrations against real or faked counterparts and the `gaze serve` binary
 //! (`common::Gaze`): Home Assistant over MQTT with a real Mosquitto (`mqtt`), outbound
 //! webhooks (`webhooks`), the chat bots against local fakes of Telegram, Slack and Discord
-//! (`chat_*`), and the snippets of docs/home-assistant.md (`home_assistant_doc`).
+//! (`chat_*`), the broker and node id the container ships (`container_mqtt`), and the snippets of docs/home-assistant.md (`home_assistant_doc`).
 
 #[path = "../common/mod.rs"]
 mod common;
 
 mod chat_slack_discord;
 mod chat_telegram;
+mod container_mqtt;
 mod home_assistant_doc;
 mod mqtt;
 mod webhooks;

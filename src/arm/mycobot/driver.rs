@@ -509,11 +509,13 @@ impl Link {
                 ));
             }
             let hint = match e.kind() {
-                serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => {
-                    " (no permission: add your user to the `dialout` group and log in again)"
-                }
-                serialport::ErrorKind::NoDevice => " (is another program, e.g. a pymycobot script, using it?)",
-                _ => "",
+                serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => permission_hint(
+                    std::fs::metadata(path).ok().map(|m| std::os::unix::fs::MetadataExt::gid(&m)),
+                    &process_groups(),
+                    in_container(),
+                ),
+                serialport::ErrorKind::NoDevice => " (is another program, e.g. a pymycobot script, using it?)".into(),
+                _ => String::new(),
             };
             ArmError::Offline(format!("cannot open serial port {path}: {e}{hint}"))
         })?;
@@ -1031,8 +1033,69 @@ impl Worker {
     }
 }
 
+/// Whether this process runs in the container image (its `GAZE_CONTAINER=1`) or another
+/// container (Docker's `/.dockerenv`, Podman's `/run/.containerenv`).
+pub fn in_container() -> bool {
+    std::env::var_os("GAZE_CONTAINER").is_some_and(|v| v == "1")
+        || std::path::Path::new("/.dockerenv").exists()
+        || std::path::Path::new("/run/.containerenv").exists()
+}
+
+/// The process's effective gid and supplementary groups.
+fn process_groups() -> Vec<u32> {
+    // SAFETY: getgroups with size 0 returns the count; then it fills at most `n` entries of a
+    // buffer that long.
+    let mut groups = unsafe {
+        let n = libc::getgroups(0, std::ptr::null_mut());
+        let mut g = vec![0 as libc::gid_t; n.max(0) as usize];
+        let got = libc::getgroups(n, g.as_mut_ptr());
+        g.truncate(got.max(0) as usize);
+        g
+    };
+    // SAFETY: getegid cannot fail.
+    groups.push(unsafe { libc::getegid() });
+    groups.sort_unstable();
+    groups.dedup();
+    groups
+}
+
+/// What to do about a serial port this process may not open: on a machine, join the port's
+/// group; in a container, give the container that group (a `--user uid:gid` drops the
+/// image's dialout group, issue 38).
+fn permission_hint(port_gid: Option<u32>, groups: &[u32], container: bool) -> String {
+    let list = groups.iter().map(u32::to_string).collect::<Vec<_>>().join(", ");
+    match (container, port_gid) {
+        (true, Some(gid)) if !groups.contains(&gid) => format!(
+            " (no permission: the port belongs to group {gid} and this container's process has groups {list}; \
+             start the container with `--group-add {gid}` (compose: group_add: [\"{gid}\"]), and without a \
+             `--user`/`user:` that names a group, which drops the image's dialout group)"
+        ),
+        (true, _) => format!(
+            " (no permission, though the process has groups {list}: check the device's mode on the host, \
+             e.g. `ls -l` it; a udev rule may give it 0600)"
+        ),
+        (false, Some(gid)) if !groups.contains(&gid) => format!(
+            " (no permission: the port belongs to group {gid}, which your user is not in; add your user to it \
+             (usually `dialout`: sudo usermod -aG dialout $USER) and log in again)"
+        ),
+        (false, _) => " (no permission: add your user to the `dialout` group and log in again)".into(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_refused_port_says_what_to_do_where_gaze_runs() {
+        // In the container, as `--user 10001:10001` leaves it: only its own group.
+        let h = super::permission_hint(Some(20), &[10001], true);
+        assert!(h.contains("--group-add 20") && h.contains("group_add") && !h.contains("usermod"), "{h}");
+        // On a machine: the group to join.
+        let h = super::permission_hint(Some(20), &[1000], false);
+        assert!(h.contains("dialout") && h.contains("log in again") && !h.contains("--group-add"), "{h}");
+        // In the group and still refused: the device's own mode.
+        assert!(super::permission_hint(Some(20), &[20, 10001], true).contains("mode"));
+    }
+
     use super::*;
 
     #[test]

@@ -40,8 +40,9 @@ pub enum ClipError {
     Io { path: PathBuf, source: std::io::Error },
     #[error(
         "{} has no {file}; a CLIP model directory holds model.safetensors and config.json \
-         (run scripts/fetch-clip.sh to download openai/clip-vit-base-patch32 into \
-         models/clip-vit-base-patch32/)", dir.display()
+         (run `gaze clip fetch` to download openai/clip-vit-base-patch32 into vlm.clip_dir — in the \
+         container: docker run --rm -v gaze:/var/lib/gaze gaze gaze clip fetch; in a checkout: \
+         scripts/fetch-clip.sh)", dir.display()
     )]
     MissingFile { dir: PathBuf, file: &'static str },
     #[error("bad CLIP config: {0}")]
@@ -379,5 +380,6 @@ mod tests {
         let e = Clip::load(&dir).unwrap_err();
         assert!(matches!(e, ClipError::MissingFile { file: "model.safetensors", .. }), "{e}");
         assert!(e.to_string().contains("fetch-clip.sh"), "{e}");
+        assert!(e.to_string().contains("gaze clip fetch"), "the command the container has: {e}");
     }
 }
