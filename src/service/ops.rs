@@ -587,7 +587,7 @@ pub const EXPOSED: &[(&str, &[Via])] = &[
     ("delete_preset", &[Via::Http]),
     ("privacy", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),
     ("add_watch", &[Via::Http]),
-    ("cancel_watch", &[Via::Http]),
+    ("cancel_watch", &[Via::Http, Via::Telegram, Via::Slack, Via::Discord]),
     ("add_patrol", &[Via::Http]),
     ("delete_patrol", &[Via::Http]),
     ("run_patrol", &[Via::Http]),

@@ -6,11 +6,13 @@
 use std::io::{BufReader, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// One request the fake got.
 #[derive(Debug, Clone)]
 pub struct Req {
+    /// When it came in (for waits asked of the client: a lower bound, never a speed).
+    pub at: Instant,
     pub method: String,
     /// Path and query.
     pub target: String,
@@ -76,6 +78,69 @@ pub fn json_resp(status: u16, v: serde_json::Value) -> Resp {
     Some((status, "application/json", v.to_string().into_bytes()))
 }
 
+/// An answer with headers of its own (a 429's `Retry-After`); `None`: hold the connection.
+pub struct Full {
+    pub status: u16,
+    pub headers: Vec<(String, String)>,
+    pub body: Vec<u8>,
+}
+
+/// What [`Fake::start_full`] answers.
+pub type FullResp = Option<Full>;
+
+impl From<(u16, &'static str, Vec<u8>)> for Full {
+    fn from((status, ct, body): (u16, &'static str, Vec<u8>)) -> Full {
+        Full { status, headers: vec![("content-type".into(), ct.into())], body }
+    }
+}
+
+/// A JSON answer with headers.
+pub fn json_with(status: u16, headers: &[(&str, &str)], v: serde_json::Value) -> FullResp {
+    let mut h: Vec<(String, String)> = vec![("content-type".into(), "application/json".into())];
+    h.extend(headers.iter().map(|(k, v)| (k.to_string(), v.to_string())));
+    Some(Full { status, headers: h, body: v.to_string().into_bytes() })
+}
+
+/// Telegram's refusal as the Bot API writes it: HTTP `status`, `ok: false`, `error_code`,
+/// `description`, and for a 429 `parameters.retry_after` (seconds).
+pub fn telegram_error(status: u16, description: &str, retry_after: Option<u64>) -> Resp {
+    let mut v = serde_json::json!({ "ok": false, "error_code": status, "description": description });
+    if let Some(s) = retry_after {
+        v["parameters"] = serde_json::json!({ "retry_after": s });
+    }
+    json_resp(status, v)
+}
+
+/// Slack's rate limit: HTTP 429 with `Retry-After` (seconds) and no body to speak of.
+pub fn slack_429(retry_after_s: u64) -> FullResp {
+    let s = retry_after_s.to_string();
+    json_with(429, &[("retry-after", &s)], serde_json::json!({ "ok": false, "error": "ratelimited" }))
+}
+
+/// Discord's rate limit: HTTP 429, the JSON body's `retry_after` (seconds, a float), the
+/// `Retry-After` header (whole seconds, rounded up) and the `X-RateLimit-*` headers.
+pub fn discord_429(retry_after_s: f64) -> FullResp {
+    let whole = (retry_after_s.ceil() as u64).to_string();
+    let exact = format!("{retry_after_s:.3}");
+    json_with(
+        429,
+        &[
+            ("retry-after", &whole),
+            ("x-ratelimit-limit", "5"),
+            ("x-ratelimit-remaining", "0"),
+            ("x-ratelimit-reset-after", &exact),
+            ("x-ratelimit-scope", "user"),
+        ],
+        serde_json::json!({ "message": "You are being rate limited.", "retry_after": retry_after_s, "global": false }),
+    )
+}
+
+/// Discord's error body (`{"message", "code"}`): 403 Missing Access is code 50001, Missing
+/// Permissions 50013.
+pub fn discord_error(status: u16, code: u64, message: &str) -> Resp {
+    json_resp(status, serde_json::json!({ "message": message, "code": code }))
+}
+
 /// A fake platform API on a free loopback port.
 pub struct Fake {
     pub port: u16,
@@ -84,6 +149,11 @@ pub struct Fake {
 
 impl Fake {
     pub fn start(handler: impl Fn(&Req, usize) -> Resp + Send + Sync + 'static) -> Fake {
+        Fake::start_full(move |r, n| handler(r, n).map(Full::from))
+    }
+
+    /// [`Fake::start`] with answers that carry headers of their own.
+    pub fn start_full(handler: impl Fn(&Req, usize) -> FullResp + Send + Sync + 'static) -> Fake {
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
         let port = listener.local_addr().unwrap().port();
         let got: Arc<Mutex<Vec<Req>>> = Arc::default();
@@ -111,23 +181,26 @@ impl Fake {
     }
 }
 
-fn serve(stream: TcpStream, got: Arc<Mutex<Vec<Req>>>, handler: Arc<impl Fn(&Req, usize) -> Resp + ?Sized>) {
+fn serve(stream: TcpStream, got: Arc<Mutex<Vec<Req>>>, handler: Arc<impl Fn(&Req, usize) -> FullResp + ?Sized>) {
     let mut reader = BufReader::new(stream.try_clone().unwrap());
     let mut stream = stream;
     loop {
         let Some((line, headers, body)) = super::read_request(&mut reader) else { return };
         let mut it = line.split_whitespace();
         let (method, target) = (it.next().unwrap_or("").to_string(), it.next().unwrap_or("").to_string());
-        let req = Req { method, target, headers, body };
+        let req = Req { at: Instant::now(), method, target, headers, body };
         let n = {
             let mut g = got.lock().unwrap();
             g.push(req.clone());
             g.len() - 1
         };
         match handler(&req, n) {
-            Some((status, ct, body)) => {
-                let head =
-                    format!("HTTP/1.1 {status} X\r\ncontent-length: {}\r\ncontent-type: {ct}\r\n\r\n", body.len());
+            Some(Full { status, headers, body }) => {
+                let mut head = format!("HTTP/1.1 {status} X\r\ncontent-length: {}\r\n", body.len());
+                for (k, v) in headers {
+                    head.push_str(&format!("{k}: {v}\r\n"));
+                }
+                head.push_str("\r\n");
                 if stream.write_all(head.as_bytes()).and_then(|_| stream.write_all(&body)).is_err() {
                     return;
                 }

@@ -276,8 +276,12 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let fresh = discord_sign(&key, &ts(), &body);
     let (s, v) = post(&g, hook, js, &fresh, &body);
     assert_eq!((s, v), (200, json!({ "type": 5 })), "deferred");
-    wait_for("the follow-up", LONG, || !f.to("/webhooks/555/interaction-token").is_empty());
-    let fu = &f.to("/webhooks/555/interaction-token")[0];
+    // The "thinking…" response is edited into the answer (PATCH @original), as Discord
+    // documents for a deferred response.
+    wait_for("the answer", LONG, || !f.to("/webhooks/555/interaction-token/messages/@original").is_empty());
+    let fu = &f.to("/webhooks/555/interaction-token/messages/@original")[0];
+    assert_eq!(fu.method, "PATCH");
+    assert!(fu.header("user-agent").unwrap_or_default().starts_with("DiscordBot ("), "{:?}", fu.header("user-agent"));
     jpeg_size(&fu.part("files[0]").expect("files[0]"));
     let payload: Value = serde_json::from_str(&fu.part_text("payload_json").unwrap()).unwrap();
     assert!(payload["content"].as_str().unwrap().contains("find the mug"), "{payload}");
@@ -295,10 +299,11 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let next = interaction("11", "next-token", "77", "find the mug again");
     let (s, _) = post(&g, hook, js, &discord_sign(&key, &ts(), &next), &next);
     assert_eq!(s, 200);
-    wait_for("the next follow-up", LONG, || !f.to("/webhooks/555/next-token").is_empty());
+    wait_for("the next answer", LONG, || !f.to("/webhooks/555/next-token/messages/@original").is_empty());
     assert_eq!(looks(&g), before + 2, "the replays ran no look");
-    assert_eq!(f.to("/webhooks/555/interaction-token").len(), 1, "one follow-up for the one interaction");
-    assert!(f.to("/webhooks/555/old-token").is_empty(), "the old interaction ran nothing");
+    let answers = |token: &str| f.requests().into_iter().filter(|r| r.path().contains(token)).count();
+    assert_eq!(answers("/interaction-token"), 1, "one answer for the one interaction");
+    assert_eq!(answers("/old-token"), 0, "the old interaction ran nothing");
 
     // `gaze chat discord register`.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
@@ -314,6 +319,257 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     assert_eq!(reg.header("authorization").as_deref(), Some(&*format!("Bot {DISCORD_BOT_TOKEN}")));
     let names: Vec<String> =
         reg.json().as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
-    assert_eq!(names, ["look", "snapshot", "home", "stop", "status", "privacy"]);
+    assert_eq!(names, ["look", "snapshot", "home", "stop", "status", "privacy", "watches", "unwatch"]);
     assert!(!g.output().contains(DISCORD_BOT_TOKEN), "the bot token in the log");
+}
+
+fn slack_gaze(user: &str, text: &str, response_url: &str) -> String {
+    slack_form(user, text, response_url).replace("command=%2Flook", "command=%2Fgaze")
+}
+
+/// Slack's rate limit as Slack answers it (HTTP 429, `Retry-After`): the upload is asked
+/// again at least that long after, and the photo still goes up (not "could not be
+/// uploaded"). Every operation the bot offers has its `/gaze` command (privacy, watches),
+/// and the answers name those commands, not the HTTP API.
+#[test]
+fn slack_waits_out_retry_after_keeps_the_photo_and_offers_every_command() {
+    const WAIT: u64 = 3;
+    let asked = std::sync::Arc::new(std::sync::Mutex::new(0usize));
+    let f = Fake::start_full(move |r, _| match r.path() {
+        "/api/files.getUploadURLExternal" => {
+            let n = {
+                let mut a = asked.lock().unwrap();
+                *a += 1;
+                *a
+            };
+            if n == 1 {
+                return slack_429(WAIT);
+            }
+            json_with(
+                200,
+                &[],
+                json!({ "ok": true, "upload_url": format!("http://{}/upload/F1", r.header("host").unwrap()), "file_id": "F1" }),
+            )
+        }
+        "/upload/F1" => Some((200, "text/plain", b"OK - 1234".to_vec()).into()),
+        "/api/files.completeUploadExternal" => json_with(200, &[], json!({ "ok": true, "files": [{ "id": "F1" }] })),
+        _ => Some((200, "text/plain", b"ok".to_vec()).into()),
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let extra = format!(
+        "[chat]\nper_user_per_minute = 20\n\n[slack]\nallowed_users = [\"U1\"]\napi_url = \"{}/api\"\n",
+        f.url()
+    );
+    let env = [("GAZE_SLACK__SIGNING_SECRET", SIGNING_SECRET), ("GAZE_SLACK__BOT_TOKEN", BOT_TOKEN)];
+    let g = Gaze::start(dir.path(), &config_toml(&models, &extra), &env);
+    let form = "application/x-www-form-urlencoded";
+    let hook = "/api/v1/hooks/slack";
+    let mut n = 0;
+    // One command; the text it gets on its own response URL.
+    let mut ask = |text: &str| -> String {
+        n += 1;
+        let respond = format!("{}/respond/{n}", f.url());
+        let body = slack_gaze("U1", text, &respond);
+        let ts = now();
+        let h = vec![("x-slack-request-timestamp", ts.to_string()), ("x-slack-signature", slack_sig(ts, &body))];
+        let (s, v) = post(&g, hook, form, &h, &body);
+        assert_eq!(s, 200, "{text}: {v}");
+        let path = format!("/respond/{n}");
+        wait_for(&format!("the answer to {text}"), LONG, || !f.to(&path).is_empty());
+        f.to(&path)[0].json()["text"].as_str().unwrap_or_default().to_string()
+    };
+
+    // Privacy from Slack: `/gaze privacy on` is privacy, not a look; the refusal of a look
+    // names Slack's own command to end it.
+    let before = looks(&g);
+    let on = ask("privacy on");
+    assert!(on.contains("Privacy mode is on") && on.contains("/gaze privacy off"), "{on}");
+    assert_eq!(g.get("/api/v1/privacy")["on"], true);
+    let refused = ask("find the mug");
+    assert!(refused.contains("privacy_mode") && refused.contains("/gaze privacy off"), "{refused}");
+    assert!(!refused.contains("/api/v1"), "a chat's answer names the chat's way: {refused}");
+    assert!(ask("privacy off").contains("Privacy mode is off"));
+    assert_eq!(g.get("/api/v1/privacy")["on"], false);
+    assert_eq!(looks(&g), before, "no look in privacy mode");
+
+    // Watches: started, listed and ended from Slack.
+    let started = ask("tell me when someone is at the desk");
+    let id = g.get("/api/v1/watches")["watches"][0]["id"].as_u64().expect("a watch");
+    assert!(started.contains(&format!("/gaze unwatch {id}")) && !started.contains("/api/v1"), "{started}");
+    let listed = ask("watches");
+    assert!(listed.contains(&format!("watch {id}")) && listed.contains("someone is at the desk"), "{listed}");
+    let ended = ask(&format!("unwatch {id}"));
+    assert!(ended.contains("ended"), "{ended}");
+    assert_eq!(g.get("/api/v1/watches")["watches"].as_array().map(Vec::len), Some(0), "the watch is gone");
+
+    // A look whose upload is answered 429 Retry-After: asked again at least that long
+    // after, and the photo goes up.
+    let body = slack_form("U1", "find the mug", &format!("{}/respond/look", f.url()));
+    let ts = now();
+    let h = vec![("x-slack-request-timestamp", ts.to_string()), ("x-slack-signature", slack_sig(ts, &body))];
+    assert_eq!(post(&g, hook, form, &h, &body).0, 200);
+    wait_for("the upload to complete", LONG, || !f.to("/files.completeUploadExternal").is_empty());
+    let asks = f.to("/files.getUploadURLExternal");
+    assert!(
+        asks[1].at.duration_since(asks[0].at) >= Duration::from_secs(WAIT),
+        "asked again after {:?}; Slack said Retry-After: {WAIT}",
+        asks[1].at.duration_since(asks[0].at)
+    );
+    jpeg_size(&f.to("/upload/F1")[0].body);
+    assert!(
+        f.to("/respond/look").iter().all(|r| !r.json()["text"].as_str().unwrap_or_default().contains("could not")),
+        "the photo was not dropped"
+    );
+}
+
+/// Discord: a rate-limited answer (429, `retry_after` in the body, `Retry-After`) is sent
+/// again at least that long after; privacy and watches have their own commands.
+#[test]
+fn discord_waits_out_retry_after_and_offers_every_command() {
+    const WAIT: f64 = 2.5;
+    let answered = std::sync::Arc::new(std::sync::Mutex::new(0usize));
+    let f = Fake::start_full(move |r, _| {
+        if r.path().ends_with("/messages/@original") {
+            let n = {
+                let mut a = answered.lock().unwrap();
+                *a += 1;
+                *a
+            };
+            if n == 1 {
+                return discord_429(WAIT);
+            }
+        }
+        json_with(200, &[], json!({ "id": "1" }))
+    });
+    let rng = ring::rand::SystemRandom::new();
+    let key = ring::signature::Ed25519KeyPair::from_pkcs8(
+        ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
+    )
+    .unwrap();
+    let public: String = key.public_key().as_ref().iter().map(|b| format!("{b:02x}")).collect();
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let extra = format!(
+        "[chat]\nper_user_per_minute = 20\n\n[discord]\npublic_key = \"{public}\"\napplication_id = \"555\"\nallowed_users = [\"77\"]\napi_url = \"{}\"\n",
+        f.url()
+    );
+    let g = Gaze::start(dir.path(), &config_toml(&models, &extra), &[("GAZE_DISCORD__BOT_TOKEN", DISCORD_BOT_TOKEN)]);
+    let mut n = 100;
+    // One interaction (`data`); the content of its answer.
+    let mut ask = |data: Value, tries: usize| -> (Req, String) {
+        n += 1;
+        let token = format!("tok{n}");
+        let body = json!({
+            "type": 2, "id": n.to_string(), "application_id": "555", "token": token, "guild_id": "1",
+            "channel_id": "2", "member": { "user": { "id": "77" } }, "data": data.clone(),
+        })
+        .to_string();
+        let (s, v) = post(
+            &g,
+            "/api/v1/hooks/discord",
+            "application/json",
+            &discord_sign(&key, &now().to_string(), &body),
+            &body,
+        );
+        assert_eq!((s, v["type"].as_u64()), (200, Some(5)), "{v}");
+        let path = format!("/webhooks/555/{token}/messages/@original");
+        let mut got = None;
+        wait_for(&format!("the answer to {data}"), LONG, || {
+            let sent: Vec<Req> = f.to(&path).into_iter().filter(|r| r.method == "PATCH").collect();
+            got = sent.last().cloned().filter(|_| sent.len() >= tries);
+            got.is_some()
+        });
+        let r = got.unwrap();
+        let content = match r.part_text("payload_json") {
+            Some(p) => serde_json::from_str::<Value>(&p).unwrap()["content"].as_str().unwrap_or_default().to_string(),
+            None => r.json()["content"].as_str().unwrap_or_default().to_string(),
+        };
+        (r, content)
+    };
+
+    // The first answer is rate limited: sent again at least retry_after later.
+    let (_, content) = ask(json!({ "name": "status" }), 2);
+    assert!(content.contains("arm online"), "{content}");
+    let tries = f.to("/webhooks/555/tok101/messages/@original");
+    assert_eq!(tries.len(), 2, "the 429, then the answer");
+    assert!(
+        tries[1].at.duration_since(tries[0].at) >= Duration::from_secs_f64(WAIT),
+        "sent again after {:?}; Discord said retry_after {WAIT}",
+        tries[1].at.duration_since(tries[0].at)
+    );
+    assert!(tries[1].header("user-agent").unwrap_or_default().starts_with("DiscordBot ("));
+
+    // Privacy and the watches, each by its registered command.
+    let privacy =
+        |state: &str| json!({ "name": "privacy", "options": [{ "name": "state", "type": 3, "value": state }] });
+    let (_, on) = ask(privacy("on"), 1);
+    assert!(on.contains("Privacy mode is on") && on.contains("/privacy state:off"), "{on}");
+    assert_eq!(g.get("/api/v1/privacy")["on"], true);
+    let (_, refused) =
+        ask(json!({ "name": "look", "options": [{ "name": "what", "type": 3, "value": "find the mug" }] }), 1);
+    assert!(refused.contains("/privacy state:off") && !refused.contains("/api/v1"), "{refused}");
+    ask(privacy("off"), 1);
+    assert_eq!(g.get("/api/v1/privacy")["on"], false);
+    let (_, started) = ask(
+        json!({ "name": "look", "options": [{ "name": "what", "type": 3, "value": "tell me when someone is at the desk" }] }),
+        1,
+    );
+    let id = g.get("/api/v1/watches")["watches"][0]["id"].as_u64().expect("a watch");
+    assert!(started.contains(&format!("/unwatch id:{id}")), "{started}");
+    let (_, listed) = ask(json!({ "name": "watches" }), 1);
+    assert!(listed.contains(&format!("watch {id}")), "{listed}");
+    let (_, ended) = ask(json!({ "name": "unwatch", "options": [{ "name": "id", "type": 4, "value": id }] }), 1);
+    assert!(ended.contains("ended"), "{ended}");
+    assert_eq!(g.get("/api/v1/watches")["watches"].as_array().map(Vec::len), Some(0));
+}
+
+/// A watch's firing in a Discord channel the bot may not post in (403 Missing Access,
+/// 50001: installed without the bot scope): sent through the channel's last interaction
+/// while its token lives, and otherwise said in the next answer there, with what to do.
+#[test]
+fn a_discord_firing_the_bot_may_not_post_goes_by_the_interaction_or_is_said_next_time() {
+    use gaze::integrations::chat::{self, Chat, ChatSettings, Reply};
+    use gaze::service::schedule::watches::ChatTarget;
+    let f = Fake::start(|r, _| {
+        if r.path().starts_with("/channels/") {
+            discord_error(403, 50001, "Missing Access")
+        } else {
+            json_resp(200, json!({ "id": "1" }))
+        }
+    });
+    let mut cfg = ChatSettings::default();
+    cfg.discord.public_key = Some("ab".repeat(32));
+    cfg.discord.allowed_users = vec!["77".into()];
+    cfg.discord.application_id = Some("555".into());
+    cfg.discord.bot_token = Some(gaze::integrations::Secret(DISCORD_BOT_TOKEN.into()));
+    cfg.discord.api_url = f.url();
+    let chat = Chat::new(cfg);
+    let to = ChatTarget { platform: "discord".into(), to: "2".into() };
+    let reply = Reply::text(chat::fired_text(chat::Platform::Discord, 8, "someone is at the desk", 1, 0.3, 0.2));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+
+    // No interaction from the channel lately: refused, and kept for the next answer there.
+    rt.block_on(chat::tell(&chat, &to, 8, "someone is at the desk", &reply));
+    let posted = f.to("/channels/2/messages");
+    assert_eq!(posted.len(), 1, "one try: a 403 is not retried");
+    assert_eq!(posted[0].header("authorization").as_deref(), Some(&*format!("Bot {DISCORD_BOT_TOKEN}")));
+    let missed = chat.take_undelivered(&to);
+    assert_eq!(missed.len(), 1, "{missed:?}");
+    assert!(
+        missed[0].contains("watch 8") && missed[0].contains("50001") && missed[0].contains("bot scope"),
+        "{missed:?}"
+    );
+    assert!(!missed[0].contains(DISCORD_BOT_TOKEN));
+
+    // An interaction from the channel a minute ago: the firing goes as its follow-up.
+    chat.discord_tokens
+        .lock()
+        .unwrap()
+        .insert("2".into(), ("555".into(), "live-token".into(), tokio::time::Instant::now()));
+    rt.block_on(chat::tell(&chat, &to, 8, "someone is at the desk", &reply));
+    let fu = f.to("/webhooks/555/live-token");
+    assert_eq!(fu.len(), 1, "told by the interaction's follow-up");
+    assert!(fu[0].json()["content"].as_str().unwrap().contains("Watch 8"), "{:?}", fu[0].json());
+    assert!(chat.take_undelivered(&to).is_empty(), "nothing left to say");
 }

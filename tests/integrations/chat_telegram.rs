@@ -88,6 +88,9 @@ fn fake(bot: Arc<Mutex<Bot>>, faults: bool) -> Fake {
                 json_resp(200, json!({ "ok": true, "result": pending }))
             }
             "sendPhoto" | "sendMessage" => json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } })),
+            "getMe" => {
+                json_resp(200, json!({ "ok": true, "result": { "id": 1, "is_bot": true, "username": "gaze_bot" } }))
+            }
             _ => json_resp(404, json!({ "ok": false, "description": "Not Found" })),
         }
     })
@@ -251,9 +254,16 @@ fn telegram_answers_looks_with_the_photo_refuses_what_rest_refuses_and_survives_
     });
     g.kill9();
     let polls_before = f.to("/getUpdates").len();
-    let m5 = bot.lock().unwrap().send(42, 42, "/status");
+    // A look and a status in the backlog: polling starts before the model is active, and
+    // the look is held until it is, not refused with "no model is active".
+    let m5 = bot.lock().unwrap().send(42, 42, "/look find the clock");
+    let m5b = bot.lock().unwrap().send(42, 42, "/status");
     let g = Gaze::start(dir.path(), &toml(&models, &f.url()), &env);
-    let (_, _, _, status, _) = reply_to(&f, m5);
+    let (method, _, _, caption, photo) = reply_to(&f, m5);
+    assert_eq!(method, "sendPhoto", "the look in the backlog ran: {caption}");
+    assert!(caption.contains("find the clock") && caption.contains("score"), "{caption}");
+    jpeg_size(&photo.unwrap());
+    let (_, _, _, status, _) = reply_to(&f, m5b);
     assert!(status.contains("arm online"), "{status}");
     let first_poll = f.to("/getUpdates")[polls_before].clone();
     assert_eq!(first_poll.query("offset"), Some((last_id + 1).to_string()), "the kept offset");
@@ -358,4 +368,114 @@ fn the_webhook_checks_its_secret_before_the_body_and_runs_each_update_once() {
     let answers: Vec<i64> = replies(&f).into_iter().map(|r| r.2).collect();
     assert_eq!(answers, [m, m2], "each update answered once");
     assert!(f.to("/getUpdates").is_empty(), "webhook mode does not poll");
+}
+
+/// What the Bot API says when a bot is asked too often, cannot post a photo, or is polled by
+/// two at once, answered as Telegram documents it: gaze waits at least `retry_after`
+/// (getUpdates and sendPhoto), keeps the photo until it is sent, falls back to text with
+/// the snapshot's URL when the photo is refused (403 "not enough rights"), explains a 409
+/// (a webhook set, or a second instance); in a group it ignores commands addressed to
+/// another bot and tells a refused group its chat id.
+#[test]
+fn telegram_honours_retry_after_falls_back_to_text_and_explains_a_conflict() {
+    const POLL_WAIT: u64 = 3;
+    const PHOTO_WAIT: u64 = 2;
+    let bot = Arc::new(Mutex::new(Bot::default()));
+    let prefix = format!("/bot{TOKEN}/");
+    let (polls, photos) = (Arc::new(Mutex::new(0usize)), Arc::new(Mutex::new(0usize)));
+    let b = bot.clone();
+    let f = Fake::start(move |r, _| {
+        let method = r.path().strip_prefix(&prefix)?;
+        let count = |c: &Arc<Mutex<usize>>| {
+            let mut n = c.lock().unwrap();
+            *n += 1;
+            *n
+        };
+        match method {
+            "getMe" => {
+                json_resp(200, json!({ "ok": true, "result": { "id": 1, "is_bot": true, "username": "gaze_bot" } }))
+            }
+            "getUpdates" => match count(&polls) {
+                1 => telegram_error(
+                    409,
+                    "Conflict: terminated by other getUpdates request; make sure that only one bot instance is running",
+                    None,
+                ),
+                2 => telegram_error(429, &format!("Too Many Requests: retry after {POLL_WAIT}"), Some(POLL_WAIT)),
+                _ => {
+                    let offset: i64 = r.query("offset").and_then(|o| o.parse().ok()).unwrap_or(0);
+                    let pending: Vec<Value> = b
+                        .lock()
+                        .unwrap()
+                        .updates
+                        .iter()
+                        .filter(|u| u["update_id"].as_i64().unwrap() >= offset)
+                        .cloned()
+                        .collect();
+                    if pending.is_empty() {
+                        std::thread::sleep(Duration::from_millis(200));
+                    }
+                    json_resp(200, json!({ "ok": true, "result": pending }))
+                }
+            },
+            "sendPhoto" => match count(&photos) {
+                1 => telegram_error(429, &format!("Too Many Requests: retry after {PHOTO_WAIT}"), Some(PHOTO_WAIT)),
+                2 => json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } })),
+                _ => telegram_error(400, "Bad Request: not enough rights to send photos", None),
+            },
+            "sendMessage" => json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } })),
+            _ => json_resp(404, json!({ "ok": false, "description": "Not Found" })),
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let g = Gaze::start(dir.path(), &toml(&models, &f.url()), &[("GAZE_TELEGRAM__TOKEN", TOKEN)]);
+
+    // 409: said what it means and how to fix it.
+    wait_for("the conflict explained", LONG, || g.output().contains("deleteWebhook"));
+    assert!(g.output().contains("one instance"), "the 409's explanation");
+    // 429 with retry_after: the next getUpdates at least that long after.
+    wait_for("a poll after the rate limit", LONG, || f.to("/getUpdates").len() >= 3);
+    let p = f.to("/getUpdates");
+    assert!(
+        p[2].at.duration_since(p[1].at) >= Duration::from_secs(POLL_WAIT),
+        "getUpdates again after {:?}, Telegram said {POLL_WAIT} s",
+        p[2].at.duration_since(p[1].at)
+    );
+
+    // sendPhoto answered 429: sent again at least retry_after later, the photo kept.
+    let m1 = bot.lock().unwrap().send(42, 42, "/snapshot");
+    wait_for("the photo sent again", LONG, || f.to("/sendPhoto").len() >= 2);
+    let sp = f.to("/sendPhoto");
+    assert!(
+        sp[1].at.duration_since(sp[0].at) >= Duration::from_secs(PHOTO_WAIT),
+        "sendPhoto again after {:?}, Telegram said {PHOTO_WAIT} s",
+        sp[1].at.duration_since(sp[0].at)
+    );
+    jpeg_size(&sp[1].part("photo").expect("the same photo again"));
+    assert_eq!(sp[0].part("photo"), sp[1].part("photo"));
+    assert_eq!(reply_to(&f, m1).0, "sendPhoto");
+
+    // The photo refused (400 "not enough rights to send photos"): the text, with the URL.
+    let m2 = bot.lock().unwrap().send(42, 42, "/look find the mug");
+    let mut text = String::new();
+    wait_for("the text instead of the photo", LONG, || {
+        text = replies(&f).into_iter().find(|r| r.2 == m2 && r.0 == "sendMessage").map(|r| r.3).unwrap_or_default();
+        !text.is_empty()
+    });
+    let id = g.get("/api/v1/looks?limit=1")["looks"][0]["id"].as_u64().unwrap();
+    assert!(text.contains("find the mug") && text.contains("not enough rights"), "{text}");
+    assert!(text.contains(&format!("{}/api/v1/looks/{id}/snapshot.jpg", g.base)), "the snapshot's URL: {text}");
+
+    // A group: a command for another bot is ignored, one for this bot is answered.
+    let before = looks(&g);
+    let ignored = bot.lock().unwrap().send(-100, 7, "/look@other_bot find the mug");
+    let mine = bot.lock().unwrap().send(-100, 7, "/status@gaze_bot");
+    assert!(reply_to(&f, mine).3.contains("arm online"));
+    assert!(replies(&f).iter().all(|r| r.2 != ignored), "no answer to a command for another bot");
+    assert_eq!(looks(&g), before, "and no look");
+    // A group not on the allow-list: told its chat id (what the list needs), not only the user's.
+    let refused = bot.lock().unwrap().send(-200, 7, "/status");
+    let text = reply_to(&f, refused).3;
+    assert!(text.starts_with("Sorry") && text.contains("chat's id is -200"), "{text}");
 }

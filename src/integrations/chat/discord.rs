@@ -136,7 +136,24 @@ pub fn verify(public_key: &[u8], headers: &HeaderMap, body: &[u8], now: i64) -> 
 
 /// The names of the commands [`commands`] registers: the only ones an interaction can
 /// carry (Discord sends nothing else), so the only ones taken.
-pub const REGISTERED: [&str; 6] = ["look", "snapshot", "home", "stop", "status", "privacy"];
+pub const REGISTERED: [&str; 8] = ["look", "snapshot", "home", "stop", "status", "privacy", "watches", "unwatch"];
+
+/// The `User-Agent` Discord asks a bot for: `DiscordBot ($url, $versionNumber)`.
+pub fn user_agent() -> String {
+    let url = match env!("CARGO_PKG_REPOSITORY") {
+        "" => "https://github.com/gaze",
+        u => u,
+    };
+    format!("DiscordBot ({url}, {})", env!("CARGO_PKG_VERSION"))
+}
+
+fn client(secrets: Vec<String>) -> Http {
+    Http::with_user_agent(Duration::from_secs(30), secrets, user_agent())
+}
+
+/// How long gaze uses an interaction's token for messages after it came: Discord keeps it
+/// for 15 minutes.
+pub const TOKEN_LIFE: Duration = Duration::from_secs(14 * 60);
 
 /// The command of an application-command interaction: its name and its option (`what` of
 /// `/look`, `state` of `/privacy`). A name that is not registered is unknown here, even
@@ -147,14 +164,18 @@ pub fn command_of(data: &Value) -> Command {
         return Command::Unknown(name.chars().take(32).collect());
     }
     let option = |key: &str| {
-        data["options"]
-            .as_array()
-            .and_then(|o| o.iter().find(|o| o["name"] == key))
-            .and_then(|o| o["value"].as_str())
-            .unwrap_or("")
-            .to_string()
+        let v = data["options"].as_array().and_then(|o| o.iter().find(|o| o["name"] == key)).map(|o| &o["value"]);
+        match v {
+            Some(Value::String(s)) => s.clone(),
+            Some(Value::Number(n)) => n.to_string(),
+            _ => String::new(),
+        }
     };
-    let args = if name == "privacy" { option("state") } else { option("what") };
+    let args = match name {
+        "privacy" => option("state"),
+        "unwatch" => option("id"),
+        _ => option("what"),
+    };
     super::command(name, &args)
 }
 
@@ -252,20 +273,26 @@ pub async fn hook(
     let (Some(app), false) = (app.filter(|a| is_snowflake(a)), token.is_empty()) else {
         return message("the interaction has no application id or token to answer on");
     };
+    if is_snowflake(channel) {
+        let mut tokens = ints.chat.discord_tokens.lock().expect("discord tokens");
+        tokens.retain(|_, (_, _, at)| at.elapsed() < TOKEN_LIFE);
+        tokens.insert(channel.to_string(), (app.clone(), token.clone(), tokio::time::Instant::now()));
+    }
     let (core2, chat) = (core.clone(), ints.chat.clone());
     let here = crate::service::schedule::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
     tokio::spawn(async move {
         let reply = super::execute(&core2, &chat, &cmd, &here).await;
-        follow_up(&chat.cfg.discord, &app, &token, &reply).await;
+        finish(&chat.cfg.discord, &app, &token, &reply).await;
     });
     // 5: deferred; the follow-up brings the answer.
     axum::Json(json!({ "type": 5 })).into_response()
 }
 
-/// A message to `url`: the text, with the photo as `files[0]`.
-fn message_out(url: String, r: &Reply) -> Out {
+/// A message to `url` (`method` POST for a new one, PATCH to edit one): the text, with the
+/// photo as `files[0]`.
+fn message_out(method: &'static str, url: String, r: &Reply) -> Out {
     let content = super::short(&r.text, 1900);
-    match &r.jpeg {
+    let mut out = match &r.jpeg {
         Some(jpeg) => {
             let payload = json!({ "content": content, "attachments": [{ "id": 0, "filename": "snapshot.jpg" }] });
             let (ct, body) = Multipart::default()
@@ -275,40 +302,88 @@ fn message_out(url: String, r: &Reply) -> Out {
             Out::post(url, &ct, body)
         }
         None => Out::json("POST", url, &json!({ "content": content })),
-    }
+    };
+    out.method = method;
+    out
 }
 
-/// The follow-up message on the interaction's webhook, with the photo as `files[0]`.
-async fn follow_up(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
+/// Finishes a deferred interaction: edits the "thinking…" response into the answer
+/// (`PATCH /webhooks/{application_id}/{token}/messages/@original`), with the photo as
+/// `files[0]`.
+async fn finish(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
     let mut secrets = cfg.secrets();
     secrets.push(token.to_string());
-    let http = Http::new(Duration::from_secs(30), secrets);
-    let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
-    match http.send_retrying(message_out(url, r), 4).await {
+    let http = client(secrets);
+    let url = format!("{}/webhooks/{app}/{token}/messages/@original", cfg.api_url.trim_end_matches('/'));
+    match http.send_retrying(message_out("PATCH", url, r), 4).await {
         Ok((200..=299, _)) => {}
-        Ok((s, _)) => tracing::warn!("discord: the follow-up was refused: HTTP {s}"),
-        Err(e) => tracing::warn!("discord: the follow-up could not be sent: {e}"),
+        Ok((s, b)) => tracing::warn!(
+            "discord: the answer to the interaction was refused: HTTP {s} {}",
+            http.scrub(&super::short(&String::from_utf8_lossy(&b), 200))
+        ),
+        Err(e) => tracing::warn!("discord: the answer to the interaction could not be sent: {e}"),
     }
 }
 
-/// Tells `channel` something gaze noticed (a watch's firing), as the bot: an
-/// interaction's token lasts 15 minutes, so this needs `discord.bot_token`.
-pub async fn notify(cfg: &DiscordConfig, channel: &str, r: &Reply) {
-    let Some(bot) = &cfg.bot_token else {
-        tracing::warn!("discord: cannot tell channel {channel} of a watch's firing: discord.bot_token is not set");
-        return;
-    };
-    if !is_snowflake(channel) {
-        tracing::warn!("discord: \"{channel}\" is not a channel id");
-        return;
+/// What a Discord refusal means for a bot's message: its JSON `code` in words.
+fn refusal(status: u16, body: &[u8]) -> String {
+    let v: Value = serde_json::from_slice(body).unwrap_or(Value::Null);
+    match v["code"].as_u64() {
+        Some(50001) => format!(
+            "Discord answered HTTP {status} Missing Access (50001): the bot is not in this server or cannot see the \
+             channel; add it with the bot scope (docs/chat.md, Discord step 3)"
+        ),
+        Some(50013) => format!(
+            "Discord answered HTTP {status} Missing Permissions (50013): the bot needs View Channel, Send Messages \
+             and Attach Files in this channel"
+        ),
+        Some(c) => format!("Discord answered HTTP {status} ({c}: {})", v["message"].as_str().unwrap_or("")),
+        None => format!("Discord answered HTTP {status}"),
     }
-    let http = Http::new(Duration::from_secs(30), cfg.secrets());
-    let url = format!("{}/channels/{channel}/messages", cfg.api_url.trim_end_matches('/'));
-    let out = message_out(url, r).header("authorization", format!("Bot {}", bot.expose()));
-    match http.send_retrying(out, 4).await {
-        Ok((200..=299, _)) => {}
-        Ok((s, _)) => tracing::warn!("discord: the message to channel {channel} was refused: HTTP {s}"),
-        Err(e) => tracing::warn!("discord: the message to channel {channel} could not be sent: {e}"),
+}
+
+/// Tells `channel` something gaze noticed (a watch's firing), as the bot (`discord.bot_token`;
+/// the bot must be in the server, with Send Messages and Attach Files). When the bot may not
+/// post there but a command came from the channel within the last 14 minutes, the message
+/// goes as a follow-up of that interaction instead. The error says why it could not be told.
+pub async fn notify(chat: &super::Chat, channel: &str, r: &Reply) -> Result<(), String> {
+    let cfg = &chat.cfg.discord;
+    if !is_snowflake(channel) {
+        return Err(format!("\"{channel}\" is not a channel id"));
+    }
+    let why = match &cfg.bot_token {
+        None => "discord.bot_token is not set".to_string(),
+        Some(bot) => {
+            let http = client(cfg.secrets());
+            let url = format!("{}/channels/{channel}/messages", cfg.api_url.trim_end_matches('/'));
+            let out = message_out("POST", url, r).header("authorization", format!("Bot {}", bot.expose()));
+            match http.send_retrying(out, 4).await {
+                Ok((200..=299, _)) => return Ok(()),
+                Ok((s, b)) => http.scrub(&refusal(s, &b)),
+                Err(e) => e,
+            }
+        }
+    };
+    tracing::warn!("discord: the message to channel {channel} was not posted: {why}");
+    let live = chat
+        .discord_tokens
+        .lock()
+        .expect("discord tokens")
+        .get(channel)
+        .filter(|(_, _, at)| at.elapsed() < TOKEN_LIFE)
+        .map(|(app, token, _)| (app.clone(), token.clone()));
+    let Some((app, token)) = live else { return Err(why) };
+    let mut secrets = cfg.secrets();
+    secrets.push(token.clone());
+    let http = client(secrets);
+    let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
+    match http.send_retrying(message_out("POST", url, r), 4).await {
+        Ok((200..=299, _)) => {
+            tracing::info!("discord: told channel {channel} through its last interaction instead");
+            Ok(())
+        }
+        Ok((s, b)) => Err(format!("{why}; the interaction's follow-up too: {}", http.scrub(&refusal(s, &b)))),
+        Err(e) => Err(format!("{why}; the interaction's follow-up too: {e}")),
     }
 }
 
@@ -326,6 +401,10 @@ pub fn commands(max_instruction: usize) -> Value {
           "options": [{ "type": 3, "name": "state", "description": "on: cover the camera; off: uncover it; \
                         left out: say which", "required": false,
                         "choices": [{ "name": "on", "value": "on" }, { "name": "off", "value": "off" }] }] },
+        { "name": "watches", "type": 1, "description": "The watches running (\"tell me when …\")" },
+        { "name": "unwatch", "type": 1, "description": "End a watch",
+          "options": [{ "type": 4, "name": "id", "description": "The watch's number (/watches lists them)",
+                        "required": true, "min_value": 1 }] },
     ])
 }
 
@@ -344,7 +423,7 @@ pub async fn register(cfg: &super::ChatSettings) -> Result<Vec<String>, Register
     let d = &cfg.discord;
     let app = d.application_id.as_deref().ok_or(RegisterError::Missing("discord.application_id"))?;
     let token = d.bot_token.as_ref().ok_or(RegisterError::Missing("discord.bot_token"))?;
-    let http = Http::new(Duration::from_secs(30), d.secrets());
+    let http = client(d.secrets());
     let url = format!("{}/applications/{app}/commands", d.api_url.trim_end_matches('/'));
     let out = Out::json("PUT", url, &commands(cfg.max_instruction_chars))
         .header("authorization", format!("Bot {}", token.expose()));

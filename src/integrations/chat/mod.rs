@@ -120,6 +120,10 @@ pub enum Command {
     Help,
     /// Privacy mode on (`true`), off, or its state (`None`).
     Privacy(Option<bool>),
+    /// The watches running.
+    Watches,
+    /// Cancel a watch (its id; `None`: the id is missing or not a number).
+    Unwatch(Option<u64>),
     /// A slash command gaze does not know (its name).
     Unknown(String),
 }
@@ -135,6 +139,8 @@ impl Command {
             Command::Status => "status",
             Command::Help => "help",
             Command::Privacy(_) => "privacy",
+            Command::Watches => "watches",
+            Command::Unwatch(_) => "unwatch",
             Command::Unknown(_) => "unknown",
         }
     }
@@ -159,6 +165,8 @@ pub fn command(name: &str, args: &str) -> Command {
             "off" => Some(false),
             _ => None,
         }),
+        "watches" => Command::Watches,
+        "unwatch" => Command::Unwatch(args.trim().trim_start_matches('#').parse().ok()),
         other => Command::Unknown(other.chars().take(32).collect()),
     }
 }
@@ -167,23 +175,41 @@ pub fn command(name: &str, args: &str) -> Command {
 /// in groups), `/snapshot`, `/home`, `/stop`, `/status`, `/help`, or plain text, which is
 /// a look.
 pub fn parse(text: &str) -> Command {
+    parse_for(text, None).unwrap_or(Command::Unknown(String::new()))
+}
+
+/// [`parse`] for the bot named `me` (Telegram's user name, without `@`): a command
+/// addressed to another bot (`/look@other_bot …`, in a group) is `None`, to be ignored.
+/// With `me` unknown, every command is taken.
+pub fn parse_for(text: &str, me: Option<&str>) -> Option<Command> {
     let t = text.trim();
     match t.strip_prefix('/') {
         Some(rest) => {
             let (word, args) = rest.split_once(char::is_whitespace).unwrap_or((rest, ""));
-            let name = word.split('@').next().unwrap_or("");
-            command(name, args)
+            let (name, to) = word.split_once('@').unwrap_or((word, ""));
+            if let Some(me) = me.filter(|_| !to.is_empty()) {
+                if !to.eq_ignore_ascii_case(me.trim_start_matches('@')) {
+                    return None;
+                }
+            }
+            Some(command(name, args))
         }
-        None => Command::Look(t.to_string()),
+        None => Some(Command::Look(t.to_string())),
     }
 }
 
 /// The text of one slash command whose name is the app's own (Slack's `/gaze <text>`):
-/// a single command word (`snapshot`, `stop`, …) is that command, anything else a look.
+/// a command word alone (`snapshot`, `stop`, `watches`, …) is that command, `privacy on|off`
+/// and `unwatch <id>` are theirs, anything else a look ("the stop sign").
 pub fn parse_words(text: &str) -> Command {
     let t = text.trim().trim_start_matches('/');
-    match command(t, "") {
-        Command::Unknown(_) | Command::Look(_) => Command::Look(text.trim().to_string()),
+    let (word, args) = t.split_once(char::is_whitespace).unwrap_or((t, ""));
+    let takes_args = matches!(word.to_ascii_lowercase().as_str(), "privacy" | "unwatch");
+    if !args.trim().is_empty() && !takes_args {
+        return Command::Look(text.trim().to_string());
+    }
+    match command(word, args) {
+        Command::Unknown(_) => Command::Look(text.trim().to_string()),
         c => c,
     }
 }
@@ -195,12 +221,20 @@ pub struct Reply {
     pub jpeg: Option<Vec<u8>>,
     /// The look's id, when the reply is a look's (for a snapshot URL).
     pub look_id: Option<u64>,
+    /// Where the photo can be read on the daemon (`server.public_url` or the bound
+    /// address), for a platform that refuses the photo itself.
+    pub url: Option<String>,
 }
 
 impl Reply {
     pub fn text(t: impl Into<String>) -> Reply {
-        Reply { text: t.into(), jpeg: None, look_id: None }
+        Reply { text: t.into(), jpeg: None, look_id: None, url: None }
     }
+}
+
+/// The daemon's URL of `path` under the API (`/looks/7/snapshot.jpg`), when it is known.
+pub fn api_url(core: &Core, path: &str) -> Option<String> {
+    core.public_base.get().map(|b| format!("{}{}{path}", b.trim_end_matches('/'), crate::service::API_PREFIX))
 }
 
 /// Who sent a command: the platform, the user's id there, and where (a chat, channel or
@@ -226,6 +260,14 @@ pub struct Chat {
     pub discord_seen: Seen,
     /// Telegram's webhook: the `update_id`s run, for a day.
     pub telegram_seen: Seen,
+    /// What could not be told to a chat (a watch's firing the platform refused), by
+    /// platform and chat: said with the next reply there.
+    undelivered: Mutex<HashMap<(String, String), Vec<String>>>,
+    /// Discord: the last interaction's application id and token in each channel, and when
+    /// it came (a token lasts 15 minutes): a firing the bot may not post goes there.
+    pub discord_tokens: Mutex<HashMap<String, (String, String, Instant)>>,
+    /// Telegram: the bot's user name (`getMe`), to ignore commands addressed to other bots.
+    pub telegram_me: std::sync::OnceLock<String>,
 }
 
 /// Keys a hook has run (a Slack signature, a Discord interaction id, a Telegram
@@ -273,15 +315,49 @@ impl Seen {
 /// Most keys each hook's replay guard keeps.
 pub const SEEN_CAP: usize = 4096;
 
-/// The help text every platform shows.
-pub const HELP: &str = "Tell me what to look at and I send the photo:\n\
-    /look where are my headphones? (or just the text)\n\
-    /snapshot: the camera's view now\n\
-    /home: back to the home pose\n\
-    /stop: stop the arm\n\
-    /status: arm, camera and model\n\
-    /privacy on|off: park the arm and cover the camera, or uncover it\n\
-    Also: \"more to the left\", \"a little up\", \"back\", \"again\", \"save this view as door\", \"door\"";
+/// How a command is typed on a platform: `/privacy off` (Telegram), `/gaze privacy off`
+/// (Slack: the app's `/gaze`), `/privacy state:off` (Discord: the option's name).
+pub fn way(platform: Platform, name: &str, arg: &str) -> String {
+    let arg = arg.trim();
+    match platform {
+        Platform::Telegram if arg.is_empty() => format!("/{name}"),
+        Platform::Telegram => format!("/{name} {arg}"),
+        Platform::Slack if arg.is_empty() => format!("/gaze {name}"),
+        Platform::Slack => format!("/gaze {name} {arg}"),
+        Platform::Discord => match (name, arg) {
+            (_, "") => format!("/{name}"),
+            ("privacy", a) => format!("/privacy state:{a}"),
+            ("unwatch", a) => format!("/unwatch id:{a}"),
+            (n, a) => format!("/{n} what:{a}"),
+        },
+    }
+}
+
+/// The help text, in the platform's own spelling of each command.
+pub fn help(platform: Platform) -> String {
+    let w = |n: &str, a: &str| way(platform, n, a);
+    format!(
+        "Tell me what to look at and I send the photo:\n\
+         {} (or just the text)\n\
+         {}: the camera's view now\n\
+         {}: back to the home pose\n\
+         {}: stop the arm\n\
+         {}: arm, camera and model\n\
+         {} | {}: park the arm and cover the camera, or uncover it\n\
+         {}: the watches (\"tell me when …\"); {} ends watch 3\n\
+         Also: \"more to the left\", \"a little up\", \"back\", \"again\", \"save this view as door\", \"door\", \
+         \"tell me when someone is at the desk\"",
+        w("look", "where are my headphones?"),
+        w("snapshot", ""),
+        w("home", ""),
+        w("stop", ""),
+        w("status", ""),
+        w("privacy", "on"),
+        w("privacy", "off"),
+        w("watches", ""),
+        w("unwatch", "3"),
+    )
+}
 
 impl Chat {
     pub fn new(cfg: ChatSettings) -> Chat {
@@ -292,7 +368,28 @@ impl Chat {
             slack_seen: Seen::new(SEEN_CAP),
             discord_seen: Seen::new(SEEN_CAP),
             telegram_seen: Seen::new(SEEN_CAP),
+            undelivered: Mutex::default(),
+            discord_tokens: Mutex::default(),
+            telegram_me: std::sync::OnceLock::new(),
         }
+    }
+
+    /// Notes that `what` could not be told to `to`; the next reply there says it.
+    pub fn undelivered(&self, to: &ChatTarget, what: String) {
+        let mut u = self.undelivered.lock().expect("chat undelivered");
+        let list = u.entry((to.platform.clone(), to.to.clone())).or_default();
+        if list.len() < 5 {
+            list.push(what);
+        }
+    }
+
+    /// What could not be told to `to`, since its last reply.
+    pub fn take_undelivered(&self, to: &ChatTarget) -> Vec<String> {
+        self.undelivered
+            .lock()
+            .expect("chat undelivered")
+            .remove(&(to.platform.clone(), to.to.clone()))
+            .unwrap_or_default()
     }
 
     /// A command from someone on the platform's allow-list: refused (with the reply) when
@@ -346,15 +443,19 @@ impl Chat {
 
     /// The refusal for someone not on the allow-list (logged; nothing moves).
     pub fn refuse(&self, who: &Sender, key: &str) -> Reply {
+        self.refuse_naming(who, key, &format!("Your {} id is {}", who.platform.as_str(), who.user))
+    }
+
+    /// [`Chat::refuse`], naming the id the allow-list needs in `id` ("This chat's id is
+    /// -100…" for a Telegram group).
+    pub fn refuse_naming(&self, who: &Sender, key: &str, id: &str) -> Reply {
         tracing::warn!(
             target: "gaze::audit",
             "chat {} user {} in {}: refused, not in {key}",
             who.platform.as_str(), who.user, who.place
         );
         Reply::text(format!(
-            "Sorry, this gaze answers only the people it was set up for. (Your {} id is {}; the owner can add it to {key}.)",
-            who.platform.as_str(),
-            who.user
+            "Sorry, this gaze answers only the people it was set up for. ({id}; the owner can add it to {key}.)"
         ))
     }
 }
@@ -377,7 +478,7 @@ impl Platform {
         }
     }
 
-    fn of(name: &str) -> Option<Platform> {
+    pub fn of(name: &str) -> Option<Platform> {
         match name {
             "telegram" => Some(Platform::Telegram),
             "slack" => Some(Platform::Slack),
@@ -387,26 +488,84 @@ impl Platform {
     }
 }
 
-/// A refusal as a chat reply: the message, and what the user can do.
-pub fn refusal_text(e: &ServiceError) -> String {
-    match Refusal::hint(e) {
-        Some(h) => format!("{e} ({}) — {h}", e.code()),
-        None => format!("{e} ({})", e.code()),
+/// A refusal as a chat reply: the message, its code, and what the user can do, in the
+/// chat's own words (its commands, not the HTTP API's).
+pub fn refusal_text(e: &ServiceError, platform: Platform) -> String {
+    use crate::service::brain::BrainError;
+    let message = match e {
+        // The brain's own message names the HTTP API (POST /api/v1/train).
+        ServiceError::Brain(BrainError::NoModel) => "no model is active yet".to_string(),
+        e => e.to_string(),
+    };
+    let hint = match e {
+        ServiceError::Privacy(_) => Some(format!("turn privacy mode off with {}", way(platform, "privacy", "off"))),
+        ServiceError::Limit(_) => {
+            Some(format!("ask for angles within the joints' limits ({} shows the joints)", way(platform, "status", "")))
+        }
+        ServiceError::Brain(BrainError::NoModel | BrainError::NotReady(_)) => {
+            Some("wait for the first start to finish training; the owner can train a model on the control page".into())
+        }
+        ServiceError::NotFound(_) => Some(format!("{} lists the watches", way(platform, "watches", ""))),
+        e => Refusal::hint(e),
+    };
+    match hint {
+        Some(h) => format!("{message} ({}) — {h}", e.code()),
+        None => format!("{message} ({})", e.code()),
+    }
+}
+
+/// How long a command that needs the model waits for the start-up to activate it.
+pub const MODEL_WAIT: Duration = Duration::from_secs(120);
+
+/// Waits (at most [`MODEL_WAIT`]) until the model is active, or the start-up has ended
+/// without one, or a first start is recording one (its refusal then says how far it is):
+/// a look that waited at Telegram while gaze was down is run, not refused, when polling
+/// starts the moment before the model is active.
+pub async fn model_ready(core: &Core) {
+    let mut brain = core.brain.watch();
+    let ready =
+        |core: &Core| core.brain.view().model.is_some() || core.first_start.settled() || core.first_start.running();
+    if ready(core) {
+        return;
+    }
+    tracing::info!("chat: a look waits for the model to be active");
+    let until = Instant::now() + MODEL_WAIT;
+    while !ready(core) && Instant::now() < until {
+        tokio::select! {
+            changed = brain.changed() => if changed.is_err() { return },
+            _ = core.first_start.wait_settled() => {}
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+        }
     }
 }
 
 /// Runs an accepted command through the operations layer (`service::ops`) and shapes the
 /// reply from its typed outcome. `here`: the chat it came from, told of the firings of a
-/// watch it starts.
+/// watch it starts (and, first, of any firing that could not be told to it).
 pub async fn execute(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) -> Reply {
-    match run(core, chat, cmd, here).await {
-        Ok(r) => r,
-        Err(e) => Reply::text(refusal_text(&e)),
+    let platform = Platform::of(&here.platform).unwrap_or(Platform::Telegram);
+    if matches!(cmd, Command::Look(_)) {
+        model_ready(core).await;
     }
+    let mut reply = match run(core, chat, cmd, here, platform).await {
+        Ok(r) => r,
+        Err(e) => Reply::text(refusal_text(&e, platform)),
+    };
+    let missed = chat.take_undelivered(here);
+    if !missed.is_empty() {
+        reply.text = format!("{}\n\n{}", missed.join("\n"), reply.text);
+    }
+    reply
 }
 
-async fn run(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) -> Result<Reply, ServiceError> {
-    let via = Platform::of(&here.platform).map_or(Via::Daemon, Platform::via);
+async fn run(
+    core: &Arc<Core>,
+    chat: &Chat,
+    cmd: &Command,
+    here: &ChatTarget,
+    platform: Platform,
+) -> Result<Reply, ServiceError> {
+    let via = platform.via();
     match cmd {
         Command::Look(text) => match ops::instruct(core, via, text, false).await? {
             Instructed::Watching(w) => {
@@ -419,8 +578,11 @@ async fn run(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) ->
                 };
                 Ok(Reply::text(format!(
                     "Watching (watch {}): I check every {} s whether the view shows “{}”; when it does, {told}, and \
-                     a watch.fired event goes out (webhooks, MQTT, the page's events).",
-                    w.id, w.spec.every_s, w.spec.condition
+                     a watch.fired event goes out (webhooks, MQTT, the page's events). {} ends it.",
+                    w.id,
+                    w.spec.every_s,
+                    w.spec.condition,
+                    way(platform, "unwatch", &w.id.to_string())
                 )))
             }
             Instructed::Saved { preset, replaced } => {
@@ -430,17 +592,28 @@ async fn run(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) ->
                     text: format!("Saved this view as “{name}”{again}; say “{name}” to come back to it."),
                     jpeg: core.preset_thumbnail(&name).ok().map(|b| b.to_vec()),
                     look_id: None,
+                    url: api_url(core, &format!("/presets/{name}/thumbnail.jpg")),
                 })
             }
             Instructed::Look(pending) => {
                 let r = pending.result().await?;
                 let jpeg = core.look_jpeg(r.id).ok().flatten().map(|b| b.to_vec());
-                Ok(Reply { text: caption(&r), jpeg, look_id: Some(r.id) })
+                Ok(Reply {
+                    text: caption(&r),
+                    jpeg,
+                    look_id: Some(r.id),
+                    url: api_url(core, &format!("/looks/{}/snapshot.jpg", r.id)),
+                })
             }
         },
         Command::Snapshot => {
             let jpeg = ops::camera_frame(core)?;
-            Ok(Reply { text: "The camera's view now.".into(), jpeg: Some(jpeg.to_vec()), look_id: None })
+            Ok(Reply {
+                text: "The camera's view now.".into(),
+                jpeg: Some(jpeg.to_vec()),
+                look_id: None,
+                url: api_url(core, "/snapshot.jpg"),
+            })
         }
         Command::Home => {
             ops::pose(core, via, chat.cfg.chat.home_joints)?.result().await?;
@@ -451,19 +624,53 @@ async fn run(core: &Arc<Core>, chat: &Chat, cmd: &Command, here: &ChatTarget) ->
             Ok(Reply::text(if s.ended_exploration { "Stopped (the exploration ended)." } else { "Stopped." }))
         }
         Command::Status => Ok(Reply::text(status_text(core))),
-        Command::Help => Ok(Reply::text(HELP)),
+        Command::Help => Ok(Reply::text(help(platform))),
         Command::Privacy(on) => {
             let on = match on {
                 Some(on) => ops::set_privacy(core, via, *on).await?.on,
                 None => core.privacy.state().on,
             };
             Ok(Reply::text(if on {
-                "Privacy mode is on: the arm is parked and the camera covered. /privacy off to end it."
+                format!(
+                    "Privacy mode is on: the arm is parked and the camera covered. {} to end it.",
+                    way(platform, "privacy", "off")
+                )
             } else {
-                "Privacy mode is off."
+                format!("Privacy mode is off. {} covers the camera.", way(platform, "privacy", "on"))
             }))
         }
-        Command::Unknown(name) => Ok(Reply::text(format!("I don't know /{name}.\n{HELP}"))),
+        Command::Watches => {
+            let list = core.watches.list();
+            if list.is_empty() {
+                return Ok(Reply::text("No watch is running. Say “tell me when …” to start one."));
+            }
+            let lines: Vec<String> = list
+                .iter()
+                .map(|w| {
+                    let told = match &w.notify {
+                        Some(t) if t == here => " (told here)",
+                        Some(_) => " (told in another chat)",
+                        None => "",
+                    };
+                    format!("watch {}: “{}”, every {} s{told}", w.id, w.spec.condition, w.spec.every_s)
+                })
+                .collect();
+            Ok(Reply::text(format!(
+                "{}\n{} ends one.",
+                lines.join("\n"),
+                way(platform, "unwatch", &list[0].id.to_string())
+            )))
+        }
+        Command::Unwatch(None) => Ok(Reply::text(format!(
+            "Which watch? {} ends watch 3; {} lists them.",
+            way(platform, "unwatch", "3"),
+            way(platform, "watches", "")
+        ))),
+        Command::Unwatch(Some(id)) => {
+            let w = ops::cancel_watch(core, via, *id)?;
+            Ok(Reply::text(format!("Watch {}: “{}” ended.", w.id, w.spec.condition)))
+        }
+        Command::Unknown(name) => Ok(Reply::text(format!("I don't know /{name}.\n{}", help(platform)))),
     }
 }
 
@@ -545,13 +752,54 @@ pub struct Http {
     secrets: Arc<Vec<String>>,
 }
 
+/// One answer: the status, the body, and the `Retry-After` header in seconds.
+#[derive(Debug, Clone)]
+pub struct Answer {
+    pub status: u16,
+    pub body: Vec<u8>,
+    pub retry_after: Option<f64>,
+}
+
+/// The longest wait a platform may ask for that gaze waits out (longer: it gives up).
+pub const MAX_RATE_WAIT_S: f64 = 900.0;
+
+/// How many rate-limited answers one request waits out, besides its own attempts.
+pub const MAX_RATE_LIMITED: u32 = 8;
+
+/// How long a platform asks to wait before the request again, seconds: a 429's (or 5xx's)
+/// `retry_after` in Telegram's `parameters` or Discord's body, or the `Retry-After` header
+/// (Slack's, Discord's); the longest when several are given.
+pub fn asked_wait(a: &Answer) -> Option<f64> {
+    if a.status != 429 && a.status < 500 {
+        return None;
+    }
+    let v: Value = serde_json::from_slice(&a.body).unwrap_or(Value::Null);
+    [v["parameters"]["retry_after"].as_f64(), v["retry_after"].as_f64(), a.retry_after]
+        .into_iter()
+        .flatten()
+        .filter(|s| s.is_finite() && *s >= 0.0)
+        .reduce(f64::max)
+}
+
+/// The wait for a platform's `after` seconds: at least that, with jitter upwards only (up
+/// to 10 % and 250 ms more), so that gaze never asks again before the platform said.
+pub fn at_least(after: f64) -> Duration {
+    let extra = (after * 0.1).min(2.0) * rand::random::<f64>() + 0.05 + 0.2 * rand::random::<f64>();
+    Duration::from_secs_f64(after.max(0.0) + extra)
+}
+
 impl Http {
     pub fn new(timeout: Duration, secrets: Vec<String>) -> Http {
+        Http::with_user_agent(timeout, secrets, format!("gaze/{}", env!("CARGO_PKG_VERSION")))
+    }
+
+    /// [`Http::new`] with another `User-Agent` (Discord wants `DiscordBot (url, version)`).
+    pub fn with_user_agent(timeout: Duration, secrets: Vec<String>, user_agent: String) -> Http {
         let agent = ureq::Agent::config_builder()
             .timeout_global(Some(timeout))
             .http_status_as_error(false)
             .max_redirects(0)
-            .user_agent(format!("gaze/{}", env!("CARGO_PKG_VERSION")))
+            .user_agent(user_agent)
             .build()
             .into();
         Http { agent, secrets: Arc::new(secrets.into_iter().filter(|s| !s.is_empty()).collect()) }
@@ -564,6 +812,11 @@ impl Http {
 
     /// Sends one request: status and body, or the transport error in words.
     pub async fn send(&self, out: Out) -> Result<(u16, Vec<u8>), String> {
+        self.answer(out).await.map(|a| (a.status, a.body))
+    }
+
+    /// Sends one request: the whole [`Answer`], or the transport error in words.
+    pub async fn answer(&self, out: Out) -> Result<Answer, String> {
         let agent = self.agent.clone();
         let (tx, rx) = tokio::sync::oneshot::channel();
         std::thread::Builder::new()
@@ -575,35 +828,47 @@ impl Http {
         rx.await.unwrap_or_else(|_| Err("the request thread ended".into())).map_err(|e| self.scrub(&e))
     }
 
-    /// [`Http::send`], tried again with a capped, jittered backoff while the answer is a
-    /// transport error, 429 or 5xx (`attempts` in all).
+    /// [`Http::send`], tried again while the answer is a transport error, 429 or 5xx
+    /// (`attempts` in all): after a capped, jittered backoff, or, when the platform says
+    /// how long to wait ([`asked_wait`]), after at least that long; such a wait is not
+    /// one of the attempts (up to [`MAX_RATE_LIMITED`] of them, each at most
+    /// [`MAX_RATE_WAIT_S`]), so what is sent (a photo) is kept until it can be.
     pub async fn send_retrying(&self, out: Out, attempts: u32) -> Result<(u16, Vec<u8>), String> {
         let mut delay = 0.5f64;
-        let mut last = String::new();
-        for i in 0..attempts.max(1) {
-            if i > 0 {
-                let jitter = 0.5 + rand::random::<f64>() * 0.5;
-                tokio::time::sleep(Duration::from_secs_f64(delay * jitter)).await;
-                delay = (delay * 2.0).min(30.0);
-            }
-            match self.send(out.clone()).await {
-                Ok((s, b)) if s == 429 || s >= 500 => {
-                    // Telegram and Discord say how long to wait.
-                    let v: Value = serde_json::from_slice(&b).unwrap_or(Value::Null);
-                    if let Some(after) = v["parameters"]["retry_after"].as_f64().or(v["retry_after"].as_f64()) {
-                        delay = after.clamp(0.0, 60.0);
+        let (mut tried, mut limited) = (0u32, 0u32);
+        loop {
+            let last = match self.answer(out.clone()).await {
+                Ok(a) if a.status == 429 || a.status >= 500 => {
+                    let last = format!("HTTP {}", a.status);
+                    if let Some(after) = asked_wait(&a) {
+                        limited += 1;
+                        if limited > MAX_RATE_LIMITED || after > MAX_RATE_WAIT_S {
+                            return Err(format!("{last} (rate limited: asked to wait {after} s, {limited} times)"));
+                        }
+                        tracing::info!(
+                            "chat: rate limited (HTTP {}); waiting {after} s as the platform asks",
+                            a.status
+                        );
+                        tokio::time::sleep(at_least(after)).await;
+                        continue;
                     }
-                    last = format!("HTTP {s}");
+                    last
                 }
-                Ok(r) => return Ok(r),
-                Err(e) => last = e,
+                Ok(a) => return Ok((a.status, a.body)),
+                Err(e) => e,
+            };
+            tried += 1;
+            if tried >= attempts.max(1) {
+                return Err(last);
             }
+            let jitter = 0.5 + rand::random::<f64>() * 0.5;
+            tokio::time::sleep(Duration::from_secs_f64(delay * jitter)).await;
+            delay = (delay * 2.0).min(30.0);
         }
-        Err(last)
     }
 }
 
-fn send_blocking(agent: &ureq::Agent, out: Out) -> Result<(u16, Vec<u8>), String> {
+fn send_blocking(agent: &ureq::Agent, out: Out) -> Result<Answer, String> {
     let result = match out.method {
         "GET" => {
             let mut r = agent.get(&out.url);
@@ -627,8 +892,13 @@ fn send_blocking(agent: &ureq::Agent, out: Out) -> Result<(u16, Vec<u8>), String
     match result {
         Ok(mut resp) => {
             let status = resp.status().as_u16();
+            let retry_after = resp
+                .headers()
+                .get("retry-after")
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.trim().parse::<f64>().ok());
             let body = resp.body_mut().with_config().limit(16 << 20).read_to_vec().unwrap_or_default();
-            Ok((status, body))
+            Ok(Answer { status, body, retry_after })
         }
         Err(ureq::Error::Timeout(_)) => Err("no answer in time".into()),
         Err(ureq::Error::ConnectionFailed) => Err("could not connect".into()),
@@ -762,16 +1032,18 @@ pub fn can_notify(cfg: &ChatSettings, to: &ChatTarget) -> Result<(), String> {
     }
 }
 
-/// The text of a watch's firing in a chat.
-pub fn fired_text(id: u64, condition: &str, fires: u32, score: f64, threshold: f64) -> String {
+/// The text of a watch's firing in a chat, with the chat's own way to end it.
+pub fn fired_text(platform: Platform, id: u64, condition: &str, fires: u32, score: f64, threshold: f64) -> String {
     format!(
         "Watch {id}: “{condition}” — it is in view now (firing {fires}; score {score:.3}, threshold {threshold:.3}). \
-         Cancel it with DELETE /api/v1/watches/{id}."
+         {} ends it.",
+        way(platform, "unwatch", &id.to_string())
     )
 }
 
 /// Tells each watch's firing, with its frame, to the chat that started the watch, until
-/// shutdown.
+/// shutdown. One the platform refuses is logged with the reason and said in that chat's
+/// next reply.
 async fn notify_watches(core: Arc<Core>, chat: Arc<Chat>) {
     let mut events = core.events.subscribe();
     let mut shutdown = core.shutdown.clone();
@@ -780,9 +1052,9 @@ async fn notify_watches(core: Arc<Core>, chat: Arc<Chat>) {
             e = events.recv() => e,
             _ = crate::service::stopped(&mut shutdown) => return,
         };
-        let (id, text) = match e {
+        let (id, condition, fires, score, threshold) = match e {
             Ok(Event::WatchFired { id, condition, fires, score, threshold, .. }) => {
-                (id, fired_text(id, &condition, fires, score, threshold))
+                (id, condition, fires, score, threshold)
             }
             Ok(_) => continue,
             Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
@@ -792,20 +1064,40 @@ async fn notify_watches(core: Arc<Core>, chat: Arc<Chat>) {
             Err(_) => return,
         };
         let Some(to) = core.watches.get(id).ok().and_then(|w| w.notify) else { continue };
-        let reply = Reply { text, jpeg: core.watch_snapshot(id).ok().map(|b| b.to_vec()), look_id: None };
+        let Some(platform) = Platform::of(&to.platform) else {
+            tracing::warn!("chat: watch {id}: unknown platform {}", to.platform);
+            continue;
+        };
+        let reply = Reply {
+            text: fired_text(platform, id, &condition, fires, score, threshold),
+            jpeg: core.watch_snapshot(id).ok().map(|b| b.to_vec()),
+            look_id: None,
+            url: api_url(&core, &format!("/watches/{id}/snapshot.jpg")),
+        };
         let chat = chat.clone();
-        tokio::spawn(async move {
-            let cfg = &chat.cfg;
-            match to.platform.as_str() {
-                "telegram" => match to.to.parse() {
-                    Ok(id) => telegram::notify(&cfg.telegram, id, &reply).await,
-                    Err(_) => tracing::warn!("chat: watch {id}: \"{}\" is not a Telegram chat id", to.to),
-                },
-                "slack" => slack::notify(&cfg.slack, &to.to, &reply).await,
-                "discord" => discord::notify(&cfg.discord, &to.to, &reply).await,
-                other => tracing::warn!("chat: watch {id}: unknown platform {other}"),
-            }
-        });
+        tokio::spawn(async move { tell(&chat, &to, id, &condition, &reply).await });
+    }
+}
+
+/// Tells watch `id`'s firing (`reply`) to the chat `to`; when the platform refuses, logs
+/// why and keeps it for that chat's next reply ([`Chat::take_undelivered`]).
+pub async fn tell(chat: &Chat, to: &ChatTarget, id: u64, condition: &str, reply: &Reply) {
+    let cfg = &chat.cfg;
+    let told = match Platform::of(&to.platform) {
+        Some(Platform::Telegram) => match to.to.parse() {
+            Ok(chat_id) => telegram::notify(&cfg.telegram, chat_id, reply).await,
+            Err(_) => Err(format!("\"{}\" is not a Telegram chat id", to.to)),
+        },
+        Some(Platform::Slack) => slack::notify(&cfg.slack, &to.to, reply).await,
+        Some(Platform::Discord) => discord::notify(chat, &to.to, reply).await,
+        None => Err(format!("unknown platform {}", to.platform)),
+    };
+    if let Err(why) = told {
+        tracing::warn!("chat: watch {id}'s firing could not be told to {} {}: {why}", to.platform, to.to);
+        chat.undelivered(
+            to,
+            format!("(A firing of watch {id}, “{}”, could not be told here: {why}.)", short(condition, 80)),
+        );
     }
 }
 
@@ -904,8 +1196,70 @@ mod tests {
     }
 
     #[test]
-    fn a_refusal_says_its_code_and_what_to_do() {
-        let t = refusal_text(&ServiceError::Privacy("privacy mode is on".into()));
-        assert!(t.contains("privacy_mode") && t.contains("/privacy off"), "{t}");
+    fn a_refusal_says_its_code_and_the_chats_own_way_out() {
+        let privacy = ServiceError::Privacy("privacy mode is on".into());
+        for (p, way) in [
+            (Platform::Telegram, "/privacy off"),
+            (Platform::Slack, "/gaze privacy off"),
+            (Platform::Discord, "/privacy state:off"),
+        ] {
+            let t = refusal_text(&privacy, p);
+            assert!(t.contains("privacy_mode") && t.contains(way), "{t}");
+            assert!(!t.contains("/api/v1") && !t.contains("POST"), "no HTTP API in a chat: {t}");
+        }
+        let t = refusal_text(&ServiceError::Brain(crate::service::brain::BrainError::NoModel), Platform::Slack);
+        assert!(!t.contains("/api/v1") && t.contains("no_model"), "{t}");
+    }
+
+    #[test]
+    fn every_chat_command_is_typed_as_its_platform_takes_it() {
+        // Slack's one command, /gaze: privacy and unwatch with their argument.
+        assert_eq!(parse_words("privacy on"), Command::Privacy(Some(true)));
+        assert_eq!(parse_words("privacy off"), Command::Privacy(Some(false)));
+        assert_eq!(parse_words("privacy"), Command::Privacy(None));
+        assert_eq!(parse_words("unwatch 8"), Command::Unwatch(Some(8)));
+        assert_eq!(parse_words("watches"), Command::Watches);
+        assert_eq!(parse_words("stop the arm now"), Command::Look("stop the arm now".into()));
+        assert_eq!(parse("/unwatch 8"), Command::Unwatch(Some(8)));
+        assert_eq!(parse("/unwatch"), Command::Unwatch(None));
+        // What help and the firings tell is what each platform's parser takes.
+        for p in [Platform::Telegram, Platform::Slack] {
+            let parsed = |w: String| match p {
+                Platform::Slack => parse_words(w.trim_start_matches("/gaze ")),
+                _ => parse(&w),
+            };
+            assert_eq!(parsed(way(p, "unwatch", "8")), Command::Unwatch(Some(8)), "{p:?}");
+            assert_eq!(parsed(way(p, "privacy", "off")), Command::Privacy(Some(false)), "{p:?}");
+            let h = help(p);
+            assert!(h.contains(&way(p, "unwatch", "3")) && h.contains(&way(p, "privacy", "on")), "{h}");
+        }
+        let fired = fired_text(Platform::Discord, 8, "someone at the desk", 1, 0.3, 0.2);
+        assert!(fired.contains("/unwatch id:8") && !fired.contains("/api/v1"), "{fired}");
+    }
+
+    #[test]
+    fn commands_for_another_bot_are_ignored() {
+        assert_eq!(parse_for("/look@gaze_bot the mug", Some("gaze_bot")), Some(Command::Look("the mug".into())));
+        assert_eq!(parse_for("/look@Gaze_Bot the mug", Some("gaze_bot")), Some(Command::Look("the mug".into())));
+        assert_eq!(parse_for("/look@other_bot the mug", Some("gaze_bot")), None);
+        assert_eq!(parse_for("/stop@other_bot", Some("gaze_bot")), None);
+        assert_eq!(parse_for("/stop", Some("gaze_bot")), Some(Command::Stop));
+    }
+
+    #[test]
+    fn the_wait_a_platform_asks_for_is_read_where_it_says_it_and_never_shortened() {
+        let a = |status, body: &str, header| Answer { status, body: body.as_bytes().to_vec(), retry_after: header };
+        let telegram = r#"{"ok":false,"error_code":429,"description":"Too Many Requests: retry after 8","parameters":{"retry_after":8}}"#;
+        assert_eq!(asked_wait(&a(429, telegram, None)), Some(8.0));
+        let discord = r#"{"message":"You are being rate limited.","retry_after":4.5,"global":false}"#;
+        assert_eq!(asked_wait(&a(429, discord, Some(5.0))), Some(5.0), "the longer of header and body");
+        assert_eq!(asked_wait(&a(429, "", Some(10.0))), Some(10.0), "Slack's Retry-After");
+        assert_eq!(asked_wait(&a(429, "", None)), None);
+        assert_eq!(asked_wait(&a(400, telegram, None)), None, "only a 429 or 5xx asks to wait");
+        for after in [0.0, 4.5, 8.0, 10.0] {
+            for _ in 0..200 {
+                assert!(at_least(after) >= Duration::from_secs_f64(after), "{after}");
+            }
+        }
     }
 }

@@ -285,29 +285,37 @@ async fn deliver(settings: &super::ChatSettings, c: &SlashCommand, r: &Reply) {
 }
 
 /// Tells `channel` something gaze noticed (a watch's firing): the photo by upload, or the
-/// text by `chat.postMessage`; both need `slack.bot_token`.
-pub async fn notify(cfg: &SlackConfig, channel: &str, r: &Reply) {
+/// text by `chat.postMessage`; both need `slack.bot_token`. The error says why it could not.
+pub async fn notify(cfg: &SlackConfig, channel: &str, r: &Reply) -> Result<(), String> {
     let Some(token) = &cfg.bot_token else {
-        tracing::warn!("slack: cannot tell channel {channel} of a watch's firing: slack.bot_token is not set");
-        return;
+        return Err("slack.bot_token is not set".into());
     };
     let http = Http::new(Duration::from_secs(30), cfg.secrets());
+    let mut text = r.text.clone();
     if let Some(jpeg) = &r.jpeg {
         match upload(&http, cfg, token.expose(), channel, &r.text, jpeg).await {
-            Ok(()) => return,
-            Err(e) => tracing::warn!("slack: uploading the photo failed: {e}; sending the text"),
+            Ok(()) => return Ok(()),
+            Err(e) => {
+                tracing::warn!("slack: uploading the photo failed: {e}; sending the text");
+                text = format!("{text}\n(the photo could not be uploaded: {e})");
+            }
         }
     }
     let api = cfg.api_url.trim_end_matches('/');
-    let out = Out::json("POST", format!("{api}/chat.postMessage"), &json!({ "channel": channel, "text": r.text }))
+    let out = Out::json("POST", format!("{api}/chat.postMessage"), &json!({ "channel": channel, "text": text }))
         .header("authorization", format!("Bearer {}", token.expose()));
     match http.send_retrying(out, 4).await {
-        Ok((200, b)) if serde_json::from_slice::<Value>(&b).is_ok_and(|v| v["ok"] == true) => {}
-        Ok((s, b)) => tracing::warn!(
-            "slack: chat.postMessage to {channel} refused: HTTP {s} {}",
-            http.scrub(&super::short(&String::from_utf8_lossy(&b), 200))
-        ),
-        Err(e) => tracing::warn!("slack: chat.postMessage to {channel} failed: {e}"),
+        Ok((200, b)) if serde_json::from_slice::<Value>(&b).is_ok_and(|v| v["ok"] == true) => Ok(()),
+        Ok((s, b)) => {
+            let v: Value = serde_json::from_slice(&b).unwrap_or(Value::Null);
+            let why = match v["error"].as_str() {
+                Some("not_in_channel") => "the bot is not in this channel (/invite @gaze)".to_string(),
+                Some(e) => e.to_string(),
+                None => format!("HTTP {s}"),
+            };
+            Err(format!("Slack refused chat.postMessage: {}", http.scrub(&why)))
+        }
+        Err(e) => Err(format!("chat.postMessage failed: {e}")),
     }
 }
 

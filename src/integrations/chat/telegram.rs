@@ -199,15 +199,25 @@ impl Bot {
     }
 
     /// Checks the allow-list and the rate limit, and starts the command; the reply is
-    /// sent by a task of its own.
+    /// sent by a task of its own. A command addressed to another bot (`/look@other_bot`,
+    /// in a group) is ignored.
     fn accept(&self, core: &Arc<Core>, chat_state: &ChatState, m: &Message) {
         let Some(text) = &m.text else { return };
         let who = Sender { platform: Platform::Telegram, user: m.from.to_string(), place: format!("chat {}", m.chat) };
-        let cmd = super::parse(text);
+        let Some(cmd) = super::parse_for(text, chat_state.telegram_me.get().map(String::as_str)) else {
+            tracing::debug!("telegram: a command in chat {} is for another bot; ignored", m.chat);
+            return;
+        };
         let accepted = if self.cfg.allowed_chats.contains(&m.chat) {
             chat_state.accept(core, &who, cmd)
         } else {
-            Err(chat_state.refuse(&who, "telegram.allowed_chats"))
+            // The allow-list holds chat ids: a group's (negative) is not its users'.
+            let id = if m.chat == m.from {
+                format!("Your chat id is {}", m.chat)
+            } else {
+                format!("This chat's id is {} (your user id is {})", m.chat, m.from)
+            };
+            Err(chat_state.refuse_naming(&who, "telegram.allowed_chats", &id))
         };
         let (bot, core, chat, reply_to) = (self.clone(), core.clone(), m.chat, m.message_id);
         let chat_state = chat_state.clone();
@@ -218,48 +228,98 @@ impl Bot {
                 Ok(cmd) => super::execute(&core, &chat_state, &cmd, &here).await,
                 Err(r) => r,
             };
-            bot.reply(chat, Some(reply_to), &reply).await;
+            if let Err(e) = bot.reply(chat, Some(reply_to), &reply).await {
+                tracing::warn!("telegram: the reply to chat {chat} could not be sent: {e}");
+            }
         });
     }
 
-    /// Sends `r` to `chat`, as a reply to the message `reply_to` when given.
-    async fn reply(&self, chat: i64, reply_to: Option<i64>, r: &Reply) {
+    /// Sends `r` to `chat`, as a reply to the message `reply_to` when given. A photo
+    /// Telegram refuses (400 or 403: "not enough rights to send photos", a photo it cannot
+    /// take) is sent as text, with the photo's URL on the daemon.
+    async fn reply(&self, chat: i64, reply_to: Option<i64>, r: &Reply) -> Result<(), String> {
         let reply_parameters = reply_to.map(|m| json!({ "message_id": m, "allow_sending_without_reply": true }));
-        let out = match &r.jpeg {
-            Some(jpeg) => {
-                // A caption is at most 1024 characters.
-                let mut form = Multipart::default()
-                    .text("chat_id", &chat.to_string())
-                    .text("caption", &super::short(&r.text, 1000));
-                if let Some(rp) = &reply_parameters {
-                    form = form.text("reply_parameters", &rp.to_string());
-                }
-                let (ct, body) = form.file("photo", "snapshot.jpg", "image/jpeg", jpeg).finish();
-                Out::post(self.cfg.method_url("sendPhoto"), &ct, body)
+        if let Some(jpeg) = &r.jpeg {
+            // A caption is at most 1024 characters.
+            let mut form =
+                Multipart::default().text("chat_id", &chat.to_string()).text("caption", &super::short(&r.text, 1000));
+            if let Some(rp) = &reply_parameters {
+                form = form.text("reply_parameters", &rp.to_string());
             }
-            None => {
-                let mut m = json!({ "chat_id": chat, "text": super::short(&r.text, 4000) });
-                if let Some(rp) = reply_parameters {
-                    m["reply_parameters"] = rp;
+            let (ct, body) = form.file("photo", "snapshot.jpg", "image/jpeg", jpeg).finish();
+            let why = match self.http.send_retrying(Out::post(self.cfg.method_url("sendPhoto"), &ct, body), 5).await {
+                Ok((200, _)) => return Ok(()),
+                Ok((s, b)) => format!("HTTP {s} {}", description(&b)),
+                Err(e) => e,
+            };
+            let why = self.http.scrub(&why);
+            tracing::warn!("telegram: the photo to chat {chat} was refused ({why}); sending the text instead");
+            let link = match &r.url {
+                Some(u) => format!("it is at {u}"),
+                None => "ask again with /snapshot".into(),
+            };
+            let text = format!("{}\n\n(Telegram refused the photo: {}; {link}.)", r.text, super::short(&why, 200));
+            return self.send_text(chat, reply_parameters, &text).await;
+        }
+        self.send_text(chat, reply_parameters, &r.text).await
+    }
+
+    async fn send_text(&self, chat: i64, reply_parameters: Option<Value>, text: &str) -> Result<(), String> {
+        let mut m = json!({ "chat_id": chat, "text": super::short(text, 4000) });
+        if let Some(rp) = reply_parameters {
+            m["reply_parameters"] = rp;
+        }
+        match self.http.send_retrying(Out::json("POST", self.cfg.method_url("sendMessage"), &m), 5).await {
+            Ok((200, _)) => Ok(()),
+            Ok((s, b)) => Err(self.http.scrub(&format!("Telegram refused the message: HTTP {s} {}", description(&b)))),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// The bot's user name (`getMe`), kept in `chat.telegram_me`; commands addressed to
+    /// other bots are ignored once it is known.
+    async fn learn_name(&self, chat_state: &ChatState) {
+        if chat_state.telegram_me.get().is_some() {
+            return;
+        }
+        let out = Out { method: "GET", url: self.cfg.method_url("getMe"), headers: vec![], body: vec![] };
+        match self.http.send_retrying(out, 2).await {
+            Ok((200, b)) => {
+                let v: Value = serde_json::from_slice(&b).unwrap_or(Value::Null);
+                if let Some(name) = v["result"]["username"].as_str() {
+                    let _ = chat_state.telegram_me.set(name.to_string());
                 }
-                Out::json("POST", self.cfg.method_url("sendMessage"), &m)
             }
-        };
-        match self.http.send_retrying(out, 5).await {
-            Ok((200, _)) => {}
-            Ok((s, b)) => tracing::warn!(
-                "telegram: the reply to chat {chat} was refused: HTTP {s} {}",
-                self.http.scrub(&super::short(&String::from_utf8_lossy(&b), 200))
-            ),
-            Err(e) => tracing::warn!("telegram: the reply to chat {chat} could not be sent: {e}"),
+            Ok((s, b)) => tracing::warn!("telegram: getMe answered HTTP {s} {}", self.http.scrub(&description(&b))),
+            Err(e) => tracing::warn!("telegram: getMe: {e}"),
+        }
+        if chat_state.telegram_me.get().is_none() {
+            tracing::warn!(
+                "telegram: the bot's user name is unknown: commands addressed to other bots are not told apart"
+            );
         }
     }
 }
 
-/// Tells `chat` something gaze noticed (a watch's firing), not as a reply.
-pub async fn notify(cfg: &TelegramConfig, chat: i64, r: &Reply) {
-    Bot::new(cfg, Duration::from_secs(30)).reply(chat, None, r).await;
+/// The `description` of a Bot API error, or the start of the body.
+fn description(body: &[u8]) -> String {
+    let v: Value = serde_json::from_slice(body).unwrap_or(Value::Null);
+    match v["description"].as_str() {
+        Some(d) => d.to_string(),
+        None => super::short(&String::from_utf8_lossy(body), 200),
+    }
 }
+
+/// Tells `chat` something gaze noticed (a watch's firing), not as a reply.
+pub async fn notify(cfg: &TelegramConfig, chat: i64, r: &Reply) -> Result<(), String> {
+    Bot::new(cfg, Duration::from_secs(30)).reply(chat, None, r).await
+}
+
+/// What a 409 from `getUpdates` means, and what to do.
+pub const CONFLICT: &str = "getUpdates answered HTTP 409 Conflict: Telegram gives the updates of a bot to one \
+    poller only. Either a webhook is set for this bot (delete it: curl \
+    https://api.telegram.org/bot<token>/deleteWebhook, or use telegram.mode = \"webhook\"), or another program \
+    polls with the same token (a second gaze: run one instance per bot, or give each its own bot)";
 
 /// Long polling, until shutdown: `getUpdates` from the kept offset; a failed call (no
 /// answer, 5xx, 429) is tried again after a capped, jittered backoff.
@@ -271,6 +331,9 @@ pub async fn run(core: Arc<Core>, chat_state: ChatState) {
     let mut shutdown = core.shutdown.clone();
     let mut delay = 0.5f64;
     let mut failing = false;
+    let mut waited: Option<f64> = None;
+    let mut last_error = String::new();
+    bot.learn_name(&chat_state).await;
     tracing::info!("telegram: long polling {} from update {offset}", cfg.api_url);
     loop {
         let url = format!(
@@ -294,12 +357,10 @@ pub async fn run(core: Arc<Core>, chat_state: ChatState) {
             Ok((401 | 404, _)) => {
                 Err("getUpdates: the bot token was refused (HTTP 401/404): check telegram.token".into())
             }
+            Ok((409, body)) => Err(format!("{CONFLICT} (Telegram: {})", description(&body))),
             Ok((s, body)) => {
-                let v: Value = serde_json::from_slice(&body).unwrap_or(Value::Null);
-                if let Some(after) = v["parameters"]["retry_after"].as_f64() {
-                    delay = after.clamp(0.5, 60.0);
-                }
-                Err(format!("getUpdates answered HTTP {s}"))
+                waited = super::asked_wait(&super::Answer { status: s, body: body.clone(), retry_after: None });
+                Err(format!("getUpdates answered HTTP {s} {}", description(&body)))
             }
             Err(e) => Err(format!("getUpdates: {e}")),
         };
@@ -322,11 +383,19 @@ pub async fn run(core: Arc<Core>, chat_state: ChatState) {
                 }
             }
             Err(e) => {
-                if !failing {
+                if !failing || e != last_error {
                     tracing::warn!("telegram: {}; trying again with a backoff", bot.http.scrub(&e));
                     failing = true;
+                    last_error = e;
                 }
-                let wait = Duration::from_secs_f64(delay * (0.5 + rand::random::<f64>() * 0.5));
+                // When Telegram says how long to wait (429's retry_after), at least that.
+                let wait = match waited.take() {
+                    Some(after) => {
+                        tracing::info!("telegram: getUpdates is rate limited; waiting {after} s as Telegram asks");
+                        super::at_least(after.min(super::MAX_RATE_WAIT_S))
+                    }
+                    None => Duration::from_secs_f64(delay * (0.5 + rand::random::<f64>() * 0.5)),
+                };
                 delay = (delay * 2.0).min(30.0);
                 tokio::select! {
                     _ = tokio::time::sleep(wait) => {}
@@ -388,6 +457,7 @@ pub async fn hook(
         }
     }
     let bot = Bot::new(cfg, Duration::from_secs(30));
+    bot.learn_name(&ints.chat).await;
     for m in messages(std::slice::from_ref(&update)) {
         bot.accept(&core, &ints.chat, &m);
     }

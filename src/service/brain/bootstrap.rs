@@ -14,9 +14,16 @@ use crate::service::jobs::{JobKind, JobStatus};
 use crate::service::motion::MotionJob;
 use crate::service::{Core, ServiceError};
 
-/// How far the first start is, for the answer `/look` gives meanwhile.
+/// How far the first start is, for the answer `/look` gives meanwhile; and whether the
+/// start-up's [`ensure_model`] has ended (a model active, or none to be had).
 #[derive(Debug, Default)]
-pub struct FirstStart(Mutex<Option<Progress>>);
+pub struct FirstStart(Mutex<Option<Progress>>, Settled);
+
+#[derive(Debug, Default)]
+struct Settled {
+    done: std::sync::atomic::AtomicBool,
+    notify: tokio::sync::Notify,
+}
 
 #[derive(Debug, Clone)]
 struct Progress {
@@ -37,6 +44,27 @@ impl FirstStart {
         if let Some(p) = self.0.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
             f(p);
         }
+    }
+
+    /// Whether [`ensure_model`] has ended, however it ended.
+    pub fn settled(&self) -> bool {
+        self.1.done.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Resolves once [`ensure_model`] has ended.
+    pub async fn wait_settled(&self) {
+        loop {
+            let n = self.1.notify.notified();
+            if self.settled() {
+                return;
+            }
+            n.await;
+        }
+    }
+
+    fn settle(&self) {
+        self.1.done.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.1.notify.notify_waiters();
     }
 
     /// Whether the first start's recording or training is running.
@@ -150,8 +178,18 @@ fn set_condition(core: &Core, env: &Option<String>, body: &Option<String>) -> Re
     Ok(())
 }
 
+/// Marks the start-up settled when [`ensure_model`] ends, however it ends.
+struct SettleOnExit(Arc<Core>);
+
+impl Drop for SettleOnExit {
+    fn drop(&mut self) {
+        self.0.first_start.settle();
+    }
+}
+
 /// Makes sure a model is active (see the module docs). Returns the active model's name.
 pub async fn ensure_model(core: Arc<Core>) -> Result<Option<String>, ServiceError> {
+    let _settle = SettleOnExit(core.clone());
     let view = core.brain.view();
     if let Some(m) = view.model {
         crate::service::brain::models::note_active(&core.cfg.model.dir, &m, "at start: it was active");
