@@ -481,7 +481,8 @@ fn discord_waits_out_retry_after_and_offers_every_command() {
             got.is_some()
         });
         let r = got.unwrap();
-        let content = match r.part_text("payload_json") {
+        let multipart = r.header("content-type").unwrap_or_default().starts_with("multipart/");
+        let content = match multipart.then(|| r.part_text("payload_json")).flatten() {
             Some(p) => serde_json::from_str::<Value>(&p).unwrap()["content"].as_str().unwrap_or_default().to_string(),
             None => r.json()["content"].as_str().unwrap_or_default().to_string(),
         };

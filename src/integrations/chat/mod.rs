@@ -493,8 +493,9 @@ impl Platform {
 pub fn refusal_text(e: &ServiceError, platform: Platform) -> String {
     use crate::service::brain::BrainError;
     let message = match e {
-        // The brain's own message names the HTTP API (POST /api/v1/train).
+        // The service's own messages name the HTTP API (POST /api/v1/train, /privacy).
         ServiceError::Brain(BrainError::NoModel) => "no model is active yet".to_string(),
+        ServiceError::Privacy(_) => "privacy mode is on: the arm is parked and the camera covered".to_string(),
         e => e.to_string(),
     };
     let hint = match e {
