@@ -19,6 +19,9 @@ use std::time::Duration;
 use serde_json::{json, Value};
 
 use crate::browser::{Browser, ONE_BROWSER};
+// Each test takes ONE_BROWSER before it starts its daemon: on the waiting lane's eight
+// threads, daemons started early would render their cameras while waiting for the browser
+// and take the cores from the computing lane.
 use crate::support::*;
 
 const ENTER: &str = "\u{E007}";
@@ -106,9 +109,9 @@ fn the_caption_goes_once_a_restart_homed_the_arm() {
         o.cfg.model.dir = models.path().join("models");
         o
     };
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(opts());
     let addr = app.addr;
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     ask(&b, "find the mug");
     b.wait_for("the caption", &format!("!{}.hidden", by_id("overlay")), LONG);
@@ -141,9 +144,9 @@ fn privacy_mode_is_shown_and_switched_on_the_page() {
     let (start, end) = ((now + 720) % 1440, (now + 721) % 1440);
     let window = format!("{:02}:{:02}-{:02}:{:02}", start / 60, start % 60, end / 60, end % 60);
     opts.cfg.service.privacy_hours = vec![window.clone()];
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(opts);
     assert_eq!(app.get("/api/v1/privacy").json()["hours"], json!([window]));
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     ask(&b, "find the mug");
     b.wait_for("the caption", &format!("!{}.hidden", by_id("overlay")), LONG);
@@ -252,8 +255,8 @@ fn a_miss_in_the_gallery_is_marked_in_full() {
 fn esc_leaves_the_login_dialog_open() {
     let mut opts = options();
     opts.cfg.server.token = Some("s3cret-token".into());
-    let app = spawn_with(opts);
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(opts);
     let b = Browser::start(&[]);
     b.goto(&format!("{}/", app.base));
     b.wait_for("the page to ask for the token", &format!("{}.open", by_id("login")), LONG);
@@ -281,8 +284,8 @@ fn look_requests(app: &App) -> f64 {
 
 #[test]
 fn three_enters_ask_once() {
-    let app = spawn_with(options());
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(options());
     let b = open_page(&app, 1280, 800);
     b.type_into("#instruction", &format!("find the mug{ENTER}{ENTER}{ENTER}"));
     b.wait_for("the result", &format!("{}.textContent === 'find the mug'", by_id("r-instruction")), LONG);
@@ -297,9 +300,9 @@ fn three_enters_ask_once() {
 
 #[test]
 fn an_outage_marks_the_status_unknown_and_the_picture_stale() {
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(options());
     let addr = app.addr;
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     b.wait_for("the live stream", &format!("{}.naturalWidth > 0", by_id("live")), LONG);
     b.wait_for("arm online", &format!("{}.textContent === 'arm online'", by_id("st-arm")), LONG);
@@ -347,8 +350,8 @@ fn presets(app: &App) -> Vec<Value> {
 
 #[test]
 fn presets_are_saved_used_renamed_and_deleted_on_the_page() {
-    let app = spawn_with(options());
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(options());
     // On a phone.
     let b = open_page(&app, 390, 844);
     b.wait_for("no presets", &format!("!{}.hidden", by_id("presets-empty")), LONG);
@@ -418,9 +421,9 @@ fn watches_are_made_listed_fired_and_deleted_on_the_page() {
     opts.cfg.sim.scene = "advanced".into();
     opts.cfg.sim.env = "E0".into();
     opts.cfg.service.watch_pause_s = 2.0;
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(opts);
     let set_env = |env: &str| assert_eq!(app.post("/api/v1/sim/state", &json!({ "env": env })).status, 200);
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     ask(&b, "find the person");
     wait_idle(&app);
@@ -501,12 +504,12 @@ fn patrols(app: &App) -> Vec<Value> {
 
 #[test]
 fn patrols_are_made_run_and_their_snapshots_shown_on_the_page() {
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(options());
     for (look, name) in [("find the mug", "desk"), ("find the clock", "shelf")] {
         assert_eq!(app.post("/api/v1/look", &json!({ "instruction": look })).status, 200);
         assert_eq!(app.post("/api/v1/presets", &json!({ "name": name })).status, 201);
     }
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 1280, 800);
     b.wait_for("no patrols", &format!("!{}.hidden", by_id("patrols-empty")), LONG);
 
@@ -592,8 +595,8 @@ fn the_events_feed_the_room_and_the_retraining_follow_the_daemon() {
         b.update_threshold = 5;
         b
     }));
-    let app = spawn_with(opts);
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(opts);
     let b = open_page(&app, 1280, 800);
     b.wait_for("an empty feed", &format!("!{}.hidden", by_id("events-empty")), LONG);
 
@@ -674,8 +677,8 @@ fn last_look(app: &App) -> Value {
 
 #[test]
 fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
-    let app = spawn_with(options());
     let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(options());
     // A phone: taps.
     let b = open_page(&app, 390, 844);
     assert!(!shown(&b, "guide"), "the first-run guide with a model active");
@@ -741,9 +744,9 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
 fn the_first_run_guide_shows_while_no_model_is_active() {
     let mut opts = options();
     opts.brain = Some(Box::new(|world, cfg| DoubleBrain::new(kinematic_planner(world, cfg)).without_model()));
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(opts);
     assert!(app.get("/api/v1/state").json()["brain"]["model"].is_null());
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = open_page(&app, 390, 844);
     b.wait_for("the guide", &format!("!{}.hidden", by_id("guide")), LONG);
     assert!(b.text("#guide").contains("no model is active"));
@@ -819,6 +822,7 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
     opts.brain = Some(Box::new(|world, cfg| {
         DoubleBrain::new(kinematic_planner(world, cfg)).with_trained(crate::page::three_rooms())
     }));
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let app = spawn_with(opts);
     // Something of each panel to measure: a look, a preset, a watch, a patrol.
     assert_eq!(app.post("/api/v1/look", &json!({ "instruction": "find the mug" })).status, 200);
@@ -826,7 +830,6 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
     let w = app.post("/api/v1/watches", &json!({ "instruction": "desk", "condition": "the mug", "every_s": 30 }));
     assert_eq!(w.status, 201);
     assert_eq!(app.post("/api/v1/patrols", &json!({ "name": "round", "stops": ["desk"] })).status, 201);
-    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let b = Browser::start(&[]);
     for (theme, light) in [("dark", false), ("light", true)] {
         b.color_scheme(theme);

@@ -182,6 +182,17 @@ fn slack_slash_commands_are_verified_acknowledged_and_answered_with_the_upload()
     assert!(!out.contains(SIGNING_SECRET) && !out.contains(BOT_TOKEN), "a Slack secret in the log");
 }
 
+/// A new Ed25519 key pair, as a Discord application has, and its public key in hex.
+fn discord_key() -> (ring::signature::Ed25519KeyPair, String) {
+    let rng = ring::rand::SystemRandom::new();
+    let key = ring::signature::Ed25519KeyPair::from_pkcs8(
+        ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
+    )
+    .unwrap();
+    let public = key.public_key().as_ref().iter().map(|b| format!("{b:02x}")).collect();
+    (key, public)
+}
+
 fn discord_sign(k: &ring::signature::Ed25519KeyPair, ts: &str, body: &str) -> Vec<(&'static str, String)> {
     let sig = k.sign(format!("{ts}{body}").as_bytes());
     vec![
@@ -199,12 +210,7 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
             json_resp(200, json!({ "id": "1" }))
         }
     });
-    let rng = ring::rand::SystemRandom::new();
-    let key = ring::signature::Ed25519KeyPair::from_pkcs8(
-        ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
-    )
-    .unwrap();
-    let public: String = key.public_key().as_ref().iter().map(|b| format!("{b:02x}")).collect();
+    let (key, public) = discord_key();
     let dir = tempfile::tempdir().unwrap();
     let models = models_dir(dir.path());
     let extra = format!(
@@ -250,10 +256,7 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let look = |user: &str, what: &str| interaction("9", "interaction-token", user, what);
     let before = looks(&g);
     let body = look("77", "find the mug");
-    let other_key = ring::signature::Ed25519KeyPair::from_pkcs8(
-        ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
-    )
-    .unwrap();
+    let (other_key, _) = discord_key();
     // Signed with Discord's key 2 days ago (a captured interaction): 401, nothing runs.
     let two_days_ago = (now() - 2 * 86_400).to_string();
     let old = interaction("8", "old-token", "77", "find the mug");
@@ -442,12 +445,7 @@ fn discord_waits_out_retry_after_and_offers_every_command() {
         }
         json_with(200, &[], json!({ "id": "1" }))
     });
-    let rng = ring::rand::SystemRandom::new();
-    let key = ring::signature::Ed25519KeyPair::from_pkcs8(
-        ring::signature::Ed25519KeyPair::generate_pkcs8(&rng).unwrap().as_ref(),
-    )
-    .unwrap();
-    let public: String = key.public_key().as_ref().iter().map(|b| format!("{b:02x}")).collect();
+    let (key, public) = discord_key();
     let dir = tempfile::tempdir().unwrap();
     let models = models_dir(dir.path());
     let extra = format!(

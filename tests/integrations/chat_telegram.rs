@@ -33,6 +33,24 @@ struct Bot {
 }
 
 impl Bot {
+    /// What `getUpdates` with this request's `offset` answers: the updates from the offset
+    /// on, after a short long poll when there are none.
+    fn poll(bot: &Mutex<Bot>, r: &Req) -> Resp {
+        let offset: i64 = r.query("offset").and_then(|o| o.parse().ok()).unwrap_or(0);
+        let pending: Vec<Value> = bot
+            .lock()
+            .unwrap()
+            .updates
+            .iter()
+            .filter(|u| u["update_id"].as_i64().unwrap() >= offset)
+            .cloned()
+            .collect();
+        if pending.is_empty() {
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        json_resp(200, json!({ "ok": true, "result": pending }))
+    }
+
     /// A message from `from` in `chat`; returns its message id.
     fn send(&mut self, chat: i64, from: i64, text: &str) -> i64 {
         self.next_id += 1;
@@ -72,20 +90,7 @@ fn fake(bot: Arc<Mutex<Bot>>, faults: bool) -> Fake {
                 if faults && n == 3 {
                     return None;
                 }
-                let offset: i64 = r.query("offset").and_then(|o| o.parse().ok()).unwrap_or(0);
-                let pending: Vec<Value> = bot
-                    .lock()
-                    .unwrap()
-                    .updates
-                    .iter()
-                    .filter(|u| u["update_id"].as_i64().unwrap() >= offset)
-                    .cloned()
-                    .collect();
-                if pending.is_empty() {
-                    // A short long poll.
-                    std::thread::sleep(Duration::from_millis(200));
-                }
-                json_resp(200, json!({ "ok": true, "result": pending }))
+                Bot::poll(&bot, r)
             }
             "sendPhoto" | "sendMessage" => json_resp(200, json!({ "ok": true, "result": { "message_id": 1 } })),
             "getMe" => {
@@ -402,21 +407,7 @@ fn telegram_honours_retry_after_falls_back_to_text_and_explains_a_conflict() {
                     None,
                 ),
                 2 => telegram_error(429, &format!("Too Many Requests: retry after {POLL_WAIT}"), Some(POLL_WAIT)),
-                _ => {
-                    let offset: i64 = r.query("offset").and_then(|o| o.parse().ok()).unwrap_or(0);
-                    let pending: Vec<Value> = b
-                        .lock()
-                        .unwrap()
-                        .updates
-                        .iter()
-                        .filter(|u| u["update_id"].as_i64().unwrap() >= offset)
-                        .cloned()
-                        .collect();
-                    if pending.is_empty() {
-                        std::thread::sleep(Duration::from_millis(200));
-                    }
-                    json_resp(200, json!({ "ok": true, "result": pending }))
-                }
+                _ => Bot::poll(&b, r),
             },
             "sendPhoto" => match count(&photos) {
                 1 => telegram_error(429, &format!("Too Many Requests: retry after {PHOTO_WAIT}"), Some(PHOTO_WAIT)),
