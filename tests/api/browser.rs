@@ -134,18 +134,26 @@ impl Browser {
         )
     }
 
-    /// Evaluates `expr` every 100 ms until it is truthy; panics after `limit`.
+    /// Evaluates `expr` every 100 ms until it is truthy; panics after `limit`. An `expr`
+    /// that throws (an element not there yet, the page between two renderings) is not
+    /// truthy yet; the last error is in the timeout's message.
     pub fn wait_for(&self, what: &str, expr: &str, limit: Duration) -> Value {
         let start = Instant::now();
+        let mut last_error = String::new();
         loop {
-            let v = self.run(&format!("done({expr});"), Value::Null);
-            if v.as_bool() != Some(false) && !v.is_null() {
-                return v;
+            let v = self.run(
+                &format!("let v; try {{ v = ({expr}); }} catch (e) {{ v = {{ thrown: String(e) }}; }} done(v);"),
+                Value::Null,
+            );
+            match v.get("thrown").and_then(Value::as_str) {
+                Some(e) => last_error = e.to_string(),
+                None if v.as_bool() != Some(false) && !v.is_null() => return v,
+                None => {}
             }
             if start.elapsed() > limit {
                 let page = self.run("done(document.body ? document.body.innerText.slice(0, 2000) : '');", Value::Null);
                 panic!(
-                    "timed out after {limit:?} waiting for {what} ({expr}); the page shows:\n{}",
+                    "timed out after {limit:?} waiting for {what} ({expr}; last error: {last_error}); the page shows:\n{}",
                     page.as_str().unwrap_or("")
                 );
             }
