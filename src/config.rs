@@ -149,11 +149,6 @@ impl Config {
         }
     }
 
-    /// The folder of the kept looks (`service.looks_dir`, else `<model.dir>/looks`).
-    pub fn looks_dir(&self) -> std::path::PathBuf {
-        self.settings().looks_dir()
-    }
-
     /// The folder of the webhooks' outbox (`service.webhooks_dir`, else `<model.dir>/webhooks`).
     pub fn webhooks_dir(&self) -> std::path::PathBuf {
         self.service.webhooks_dir.clone().unwrap_or_else(|| self.model.dir.join("webhooks"))
