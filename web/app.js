@@ -552,7 +552,10 @@ async function stop() {
   try {
     const r = await call("POST", "/stop");
     const at = new Date().toLocaleTimeString();
-    $("arm-msg").textContent = (r.ended_exploration ? "stopped (an exploration or trial was ended)" : "stopped") + ` at ${at}`;
+    const ended = [];
+    if (r.ended_exploration) ended.push("an exploration or trial was ended");
+    if (r.cancelled) ended.push(r.cancelled === 1 ? "1 look or pose cancelled" : `${r.cancelled} looks or poses cancelled`);
+    $("arm-msg").textContent = (ended.length ? `stopped (${ended.join(", ")})` : "stopped") + ` at ${at}`;
   } catch (e) {
     showError("arm-error", e);
   }

@@ -84,7 +84,7 @@ impl From<ServiceError> for ApiError {
             | ServiceError::Limit(_)
             | ServiceError::UnknownConcept(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ServiceError::NotFound(_) => StatusCode::NOT_FOUND,
-            ServiceError::Busy(_) | ServiceError::Conflict(_) => StatusCode::CONFLICT,
+            ServiceError::Busy(_) | ServiceError::Conflict(_) | ServiceError::Stopped(_) => StatusCode::CONFLICT,
             ServiceError::TooMany(_) => StatusCode::TOO_MANY_REQUESTS,
             ServiceError::Privacy(_) => StatusCode::LOCKED,
             ServiceError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,

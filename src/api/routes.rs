@@ -126,7 +126,8 @@ pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> R
     Ok((StatusCode::ACCEPTED, Json(JobAccepted::new(id, JobKind::Explore, None, "exploring"))).into_response())
 }
 
-/// Ends an exploration or trial and stops the arm where it is.
+/// Ends an exploration or trial, cancels the looks and poses running or waiting (each
+/// answers 409 `stopped`), and stops the arm where it is.
 #[utoipa::path(post, path = "/stop", tag = "arm",
     responses(
         (status = 200, description = "Stopped", body = StopResponse),
@@ -134,7 +135,7 @@ pub async fn explore(State(core): S, AppJson(req): AppJson<ExploreRequest>) -> R
     ))]
 pub async fn stop(State(core): S) -> Result<Json<StopResponse>, ApiError> {
     let s = ops::stop(&core, Via::Http).await?;
-    Ok(Json(StopResponse { ended_exploration: s.ended_exploration }))
+    Ok(Json(StopResponse { ended_exploration: s.ended_exploration, cancelled: s.cancelled }))
 }
 
 /// Joints, arm and camera status, current p, buffer fill, model name.

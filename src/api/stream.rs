@@ -180,10 +180,11 @@ pub async fn mjpeg(
                 continue;
             }
             st.last_seq = Some(c.frame.seq);
-            let head = format!("--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n", c.jpeg.len());
-            let mut part = Vec::with_capacity(head.len() + c.jpeg.len() + 2);
+            let jpeg = c.jpeg();
+            let head = format!("--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\n\r\n", jpeg.len());
+            let mut part = Vec::with_capacity(head.len() + jpeg.len() + 2);
             part.extend_from_slice(head.as_bytes());
-            part.extend_from_slice(&c.jpeg);
+            part.extend_from_slice(&jpeg);
             part.extend_from_slice(b"\r\n");
             return Some((Ok::<_, std::io::Error>(Bytes::from(part)), st));
         }

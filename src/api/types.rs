@@ -271,6 +271,9 @@ pub struct ActivateResponse {
 pub struct StopResponse {
     /// Whether an exploration or trial was ended.
     pub ended_exploration: bool,
+    /// Looks and poses cancelled: those waiting in the queue (each answers 409 `stopped`)
+    /// and the one that was running.
+    pub cancelled: usize,
 }
 
 /// `GET /healthz`.

@@ -945,7 +945,7 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                     if core.privacy.is_on() {
                         publish(&t.live_image, core.camera.privacy_jpeg().to_vec(), false);
                     } else if let Some(shot) = core.camera.latest() {
-                        publish(&t.live_image, shot.jpeg.to_vec(), false);
+                        publish(&t.live_image, shot.jpeg().to_vec(), false);
                     }
                 }
             }

@@ -101,6 +101,9 @@ pub enum ServiceError {
     Timeout(String),
     #[error(transparent)]
     Brain(#[from] BrainError),
+    /// `POST /stop` cancelled the look or pose (waiting or running).
+    #[error("{0}")]
+    Stopped(String),
     #[error("the service is shutting down")]
     ShuttingDown,
     #[error("{0}")]
@@ -141,6 +144,7 @@ impl ServiceError {
                 BrainError::Failed(_) => "brain_failed",
                 BrainError::Storage(_) => "storage_failed",
             },
+            ServiceError::Stopped(_) => "stopped",
             ServiceError::ShuttingDown => "shutting_down",
             ServiceError::Internal(_) => "internal",
         }

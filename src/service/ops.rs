@@ -274,7 +274,7 @@ pub fn check_labels(labels: &std::collections::BTreeMap<String, String>) -> Resu
 pub fn camera_frame(core: &Core) -> Result<axum::body::Bytes, ServiceError> {
     camera_ready(core)?;
     let shot = core.camera.latest().ok_or_else(|| ServiceError::CameraOffline("no frame yet".into()))?;
-    Ok(shot.jpeg.clone())
+    Ok(shot.jpeg())
 }
 
 // ---- looking -------------------------------------------------------------------------
@@ -357,15 +357,19 @@ pub fn explore(core: &Arc<Core>, via: Via, seconds: f64) -> Result<u64, ServiceE
 pub struct Stopped {
     /// An exploration or trial was running and ended.
     pub ended_exploration: bool,
+    /// Looks and poses cancelled: those waiting in the queue and the one running.
+    pub cancelled: usize,
 }
 
-/// Ends an exploration or trial and stops the arm where it is.
+/// Ends an exploration or trial, cancels every look and pose running or waiting, and
+/// stops the arm where it is.
 pub async fn stop(core: &Arc<Core>, via: Via) -> Result<Stopped, ServiceError> {
     let r = async {
+        let cancelled = core.motion.cancel_all();
         let ended = core.motion.cancel_long();
         core.arm.stop().await?;
         core.events.send(Event::MotionStopped);
-        Ok(Stopped { ended_exploration: ended })
+        Ok(Stopped { ended_exploration: ended, cancelled })
     }
     .await;
     refused(core, via, "stop", r)

@@ -175,6 +175,43 @@ fn a_full_motion_queue_answers_429() {
     assert_serialized(&mut windows);
 }
 
+/// `POST /stop` ends the look that runs and cancels those that wait: each answers 409
+/// `stopped`, the stop's reply counts them, and the arm is free for the next look.
+#[test]
+fn stop_cancels_the_looks_running_and_waiting() {
+    let app = spawn_app();
+    let replies: Vec<(serde_json::Value, u16)> = std::thread::scope(|s| {
+        let hs: Vec<_> = ["find the mug", "find the clock", "find the bottle"]
+            .iter()
+            .map(|i| {
+                let app = &app;
+                s.spawn(move || {
+                    let r = app.post("/api/v1/look", &json!({ "instruction": i }));
+                    (r.json(), r.status)
+                })
+            })
+            .collect();
+        // Two wait behind the one running, then the stop.
+        let start = std::time::Instant::now();
+        while app.get("/api/v1/state").json()["motion"]["waiting"].as_u64() != Some(2) {
+            assert!(start.elapsed() < std::time::Duration::from_secs(60), "the looks never queued");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let stop = app.post("/api/v1/stop", &json!({}));
+        assert_eq!(stop.status, 200, "{}", stop.json());
+        assert_eq!(stop.json()["cancelled"], 3, "{}", stop.json());
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (v, status) in &replies {
+        assert_eq!(*status, 409, "{v}");
+        assert_eq!(v["error"]["code"], "stopped", "{v}");
+    }
+    let state = app.get("/api/v1/state").json();
+    assert_eq!(state["motion"]["waiting"], 0, "{state}");
+    let r = app.post("/api/v1/look", &json!({ "instruction": "find the mug" }));
+    assert_eq!(r.status, 200, "a look after the stop runs: {}", r.json());
+}
+
 #[test]
 fn gaze_look_cli_prints_the_result_and_saves_the_snapshot() {
     let app = spawn_app();

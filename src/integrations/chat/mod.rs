@@ -622,7 +622,7 @@ async fn run(
         }
         Command::Stop => {
             let s = ops::stop(core, via).await?;
-            Ok(Reply::text(if s.ended_exploration { "Stopped (the exploration ended)." } else { "Stopped." }))
+            Ok(Reply::text(stopped_text(&s)))
         }
         Command::Status => Ok(Reply::text(status_text(core))),
         Command::Help => Ok(Reply::text(help(platform))),
@@ -695,6 +695,24 @@ pub fn caption(r: &LookResult) -> String {
         r.predicted.score,
         r.predicted.sigma,
     )
+}
+
+/// The reply to `/stop`: what it ended.
+fn stopped_text(s: &ops::Stopped) -> String {
+    let mut ended = Vec::new();
+    if s.ended_exploration {
+        ended.push("the exploration ended".to_string());
+    }
+    match s.cancelled {
+        0 => {}
+        1 => ended.push("1 look cancelled".into()),
+        n => ended.push(format!("{n} looks cancelled")),
+    }
+    if ended.is_empty() {
+        "Stopped.".into()
+    } else {
+        format!("Stopped ({}).", ended.join(", "))
+    }
 }
 
 fn status_text(core: &Core) -> String {

@@ -1,6 +1,8 @@
 //! The camera task: one dedicated thread owns the `Box<dyn Camera>`, captures at a steady
-//! rate, encodes each frame to JPEG once (snapshots and the MJPEG stream share it) and
-//! publishes the latest on a `watch`. With [`Timing::Virtual`] it is a task of the
+//! rate and publishes the latest frame on a `watch`. A frame is encoded to JPEG when it is
+//! first asked for, once (snapshots, the MJPEG stream and MQTT share it): frames nobody
+//! looks at — most of them, on a daemon that nobody watches, and in the evaluations — cost
+//! no encoding. With [`Timing::Virtual`] it is a task of the
 //! service's runtime instead (see `timing`).
 //!
 //! Privacy mode: while the `covered` flag is up the camera is not read and the privacy
@@ -12,7 +14,7 @@
 
 use std::io::Cursor;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, Weak};
+use std::sync::{Arc, Mutex, OnceLock, Weak};
 use std::time::Duration;
 
 use tokio::time::Instant;
@@ -26,11 +28,12 @@ use crate::service::actors::arm::ActorRun;
 use crate::service::events::{Event, Events};
 use crate::service::timing::Timing;
 
-/// A captured frame and its JPEG.
+/// A captured frame and its JPEG (encoded on the first [`Captured::jpeg`]).
 #[derive(Debug, Clone)]
 pub struct Captured {
     pub frame: Frame,
-    pub jpeg: Bytes,
+    jpeg: OnceLock<Bytes>,
+    quality: u8,
     /// When the capture began (a frame counts as taken after a motion only if its capture
     /// began after the motion settled).
     pub requested: Instant,
@@ -91,7 +94,27 @@ impl PrivacyFrame {
         }
         let (frame, jpeg) = cached.as_ref().expect("made above");
         let frame = Frame { timestamp: crate::service::jobs::unix_now(), seq, ..frame.clone() };
-        Captured { frame, jpeg: jpeg.clone(), requested, private: true }
+        Captured { frame, jpeg: OnceLock::from(jpeg.clone()), quality: self.quality, requested, private: true }
+    }
+}
+
+impl Captured {
+    /// A camera frame, not yet encoded.
+    fn new(frame: Frame, quality: u8, requested: Instant) -> Captured {
+        Captured { frame, jpeg: OnceLock::new(), quality, requested, private: false }
+    }
+
+    /// The frame as JPEG, encoded on the first call (later calls and other readers share
+    /// it). An image the encoder refuses (over 65,535 pixels a side) gives no bytes.
+    pub fn jpeg(&self) -> Bytes {
+        self.jpeg
+            .get_or_init(|| {
+                encode_jpeg(&self.frame.image, self.quality).unwrap_or_else(|e| {
+                    tracing::warn!("camera: encoding JPEG: {e}");
+                    Bytes::new()
+                })
+            })
+            .clone()
     }
 }
 
@@ -143,7 +166,7 @@ impl CameraHandle {
     /// topics show while privacy mode is on).
     pub fn privacy_jpeg(&self) -> Bytes {
         let latest = self.latest();
-        self.private.capture(latest.as_deref(), 0, Instant::now()).jpeg
+        self.private.capture(latest.as_deref(), 0, Instant::now()).jpeg()
     }
 
     /// The latest frame, if any.
@@ -208,10 +231,7 @@ async fn run(mut camera: Box<dyn Camera>, period: Duration, task: Task) {
             // Privacy mode: the camera is not read at all; everyone gets the privacy frame.
             Ok(private.capture(tx.borrow().latest.as_deref(), seq, requested))
         } else {
-            camera.capture().map_err(|e| e.to_string()).and_then(|frame| {
-                let jpeg = encode_jpeg(&frame.image, quality).map_err(|e| format!("encoding JPEG: {e}"))?;
-                Ok(Captured { frame, jpeg, requested, private: false })
-            })
+            camera.capture().map_err(|e| e.to_string()).map(|frame| Captured::new(frame, quality, requested))
         };
         match result {
             Ok(c) => {
@@ -293,7 +313,7 @@ mod tests {
         cam.cover();
         let now = cam.latest().unwrap();
         assert!(now.private && now.frame.image.dimensions() == (32, 24), "covered at once, as large as the camera's");
-        assert_eq!(cam.privacy_jpeg(), now.jpeg);
+        assert_eq!(cam.privacy_jpeg(), now.jpeg());
         rx.borrow_and_update();
         finish.send(()).unwrap();
         for _ in 0..3 {

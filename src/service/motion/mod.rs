@@ -267,6 +267,10 @@ struct QueueState {
     long: Option<(u64, JobKind, Instant)>,
     /// Whether it gives way to a look or pose (ends early; the request waits for that).
     yields: bool,
+    /// Jobs sent into the channel so far, and how many of the first of them a stop
+    /// cancelled (the worker drops a job whose number is below it instead of running it).
+    sent: u64,
+    cancel_before: u64,
 }
 
 /// The submitting side of the motion queue.
@@ -277,6 +281,8 @@ pub struct MotionQueue {
     cancel: AtomicBool,
     mode_tx: watch::Sender<CollectMode>,
     private: std::sync::OnceLock<Arc<AtomicBool>>,
+    /// Counts the stops: the worker ends the look or pose it runs when it changes.
+    stops: watch::Sender<u64>,
 }
 
 impl MotionQueue {
@@ -292,6 +298,7 @@ impl MotionQueue {
                 cancel: AtomicBool::new(false),
                 mode_tx,
                 private: std::sync::OnceLock::new(),
+                stops: watch::channel(0).0,
             },
             rx,
         )
@@ -345,6 +352,7 @@ impl MotionQueue {
         }
         self.tx.try_send(make(ahead)).map_err(|_| ServiceError::ShuttingDown)?;
         s.waiting += 1;
+        s.sent += 1;
         Ok(ahead)
     }
 
@@ -378,6 +386,7 @@ impl MotionQueue {
             ));
         }
         self.tx.try_send(job).map_err(|_| ServiceError::ShuttingDown)?;
+        s.sent += 1;
         self.cancel.store(false, Ordering::SeqCst);
         s.long = Some((id, kind, Instant::now() + Duration::from_secs_f64(seconds)));
         s.yields = yields;
@@ -388,6 +397,17 @@ impl MotionQueue {
     /// The id of the exploration or trial that holds the arm, if any.
     pub fn long_job(&self) -> Option<u64> {
         self.state.lock().expect("motion queue").long.as_ref().map(|l| l.0)
+    }
+
+    /// `POST /stop` for the queue: every look and pose waiting is cancelled (each answers
+    /// `stopped`), and the one running ends where it is. Returns how many were cancelled,
+    /// the running one included.
+    pub fn cancel_all(&self) -> usize {
+        let mut s = self.state.lock().expect("motion queue");
+        s.cancel_before = s.sent;
+        let n = s.waiting + usize::from(s.running);
+        self.stops.send_modify(|n| *n += 1);
+        n
     }
 
     pub fn cancel_long(&self) -> bool {
@@ -414,6 +434,11 @@ impl MotionQueue {
         let mut s = self.state.lock().expect("motion queue");
         s.waiting = s.waiting.saturating_sub(1);
         s.running = true;
+    }
+
+    /// Whether the `n`-th job sent (0-based) was cancelled by a stop before it ran.
+    fn cancelled(&self, n: u64) -> bool {
+        n < self.state.lock().expect("motion queue").cancel_before
     }
 
     fn finished(&self) {
@@ -471,11 +496,24 @@ pub async fn submit_look(core: &Core, instruction: String, inline_jpeg: bool) ->
 /// The worker: runs motion jobs one after the other until shutdown.
 pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     let mut shutdown = core.shutdown.clone();
+    let mut stops = core.motion.stops.subscribe();
+    let mut taken = 0u64;
     loop {
         let job = tokio::select! {
             j = rx.recv() => match j { Some(j) => j, None => break },
             _ = crate::service::stopped(&mut shutdown) => break,
         };
+        taken += 1;
+        stops.borrow_and_update();
+        // A stop came while it waited.
+        if core.motion.cancelled(taken - 1) {
+            if matches!(job, MotionJob::Look { .. } | MotionJob::View { .. } | MotionJob::Pose { .. }) {
+                core.motion.started();
+                core.motion.finished();
+            }
+            fail_job(&core, job, stopped_error(false));
+            continue;
+        }
         // Privacy mode turned on while it waited.
         if core.privacy.is_on() {
             if matches!(job, MotionJob::Look { .. } | MotionJob::View { .. } | MotionJob::Pose { .. }) {
@@ -490,6 +528,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.started();
                 let r = tokio::select! {
                     r = look(&core, id, &instruction, q, text_embedding_ms, inline_jpeg, submitted, position) => r,
+                    _ = stops.changed() => Err(stopped_error(true)),
                     _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
@@ -499,6 +538,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.started();
                 let r = tokio::select! {
                     r = pose(&core, id, u, submitted, position) => r,
+                    _ = stops.changed() => Err(stopped_error(true)),
                     _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
@@ -508,6 +548,7 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
                 core.motion.started();
                 let r = tokio::select! {
                     r = view(&core, id, &instruction, target, inline_jpeg, submitted, position) => r,
+                    _ = stops.changed() => Err(stopped_error(true)),
                     _ = crate::service::stopped(&mut shutdown) => Err(ServiceError::ShuttingDown),
                 };
                 core.motion.finished();
@@ -530,6 +571,15 @@ pub async fn run_worker(core: Arc<Core>, mut rx: mpsc::Receiver<MotionJob>) {
     while let Ok(job) = rx.try_recv() {
         fail_job(&core, job, ServiceError::ShuttingDown);
     }
+}
+
+/// What a look or pose that a stop ended answers.
+fn stopped_error(running: bool) -> ServiceError {
+    ServiceError::Stopped(if running {
+        "stopped: a stop request ended it before it finished (the arm stays where it stopped)".into()
+    } else {
+        "stopped: a stop request cancelled it before it started".into()
+    })
 }
 
 /// Ends a job that will not run.
@@ -793,7 +843,7 @@ async fn look(
         model,
         method,
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
-        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg())),
         queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms,
@@ -806,7 +856,7 @@ async fn look(
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
         attempts,
     };
-    keep_look(core, &result, &shot.jpeg);
+    keep_look(core, &result, &shot.jpeg());
     Ok(result)
 }
 
@@ -923,7 +973,7 @@ async fn view(
         model: view.model,
         method: "instruction layer".into(),
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
-        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg)),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg())),
         queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms: 0.0,
@@ -935,7 +985,7 @@ async fn view(
         },
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
     };
-    keep_look(core, &result, &shot.jpeg);
+    keep_look(core, &result, &shot.jpeg());
     Ok(result)
 }
 
@@ -1064,7 +1114,7 @@ pub async fn save_preset(core: &Core, name: &str) -> Result<(crate::service::vie
         saved_at: crate::service::jobs::unix_now(),
         thumbnail_url: String::new(),
     };
-    let (preset, replaced) = core.presets.save(preset, &shot.jpeg)?;
+    let (preset, replaced) = core.presets.save(preset, &shot.jpeg())?;
     core.events.send(Event::PresetSaved { name: preset.name.clone(), joints: preset.commanded, replaced });
     Ok((preset, replaced))
 }

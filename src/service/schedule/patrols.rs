@@ -613,7 +613,7 @@ async fn take_stop(
         return Ok(None);
     }
     core.patrols
-        .keep_snapshot(name, run, i, stop, r.id, r.joints.commanded, &shot.jpeg)
+        .keep_snapshot(name, run, i, stop, r.id, r.joints.commanded, &shot.jpeg())
         .map(Some)
         .map_err(|e| e.to_string())
 }

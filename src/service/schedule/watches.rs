@@ -411,7 +411,7 @@ async fn check(core: &Arc<Core>, w: &Watch) -> Result<(), ServiceError> {
         (fired.then(|| x.clone()), persist)
     });
     if let Some(x) = fired.flatten() {
-        let _ = crate::store::write_atomic(&core.watches.snapshot_path(x.id), &shot.jpeg);
+        let _ = crate::store::write_atomic(&core.watches.snapshot_path(x.id), &shot.jpeg());
         tracing::info!(
             "watch {}: \"{}\" (score {score:.3} ≥ {:.3})",
             x.id,
