@@ -217,6 +217,7 @@ impl Config {
                 ))
             }
         }
+        self.camera.validate().map_err(ConfigError::Invalid)?;
         if self.camera.kind == CameraKind::Http && self.camera.http.is_none() {
             return Err(ConfigError::Invalid("camera.kind = \"http\" needs a [camera.http] table with a url".into()));
         }

@@ -236,22 +236,47 @@ impl ArmModel {
     /// found by damped Gauss–Newton on the optical axis, with a light weight on keeping
     /// image-up where the turn puts it (the arm has no roll joint among 1–4). Not clamped.
     pub fn turned_view(&self, joints: &[f64; 6], right_deg: f64, up_deg: f64) -> [f64; 4] {
+        self.aimed_view(joints, right_deg, up_deg, None)
+    }
+
+    /// As [`ArmModel::turned_view`], but aiming the optical axis through the point
+    /// `distance_mm` away along the turned direction as seen from the present camera. The
+    /// joints do not turn about the camera's optical centre, so a near point seen at an
+    /// angle needs less turn than its angle (parallax). The joints stay near where they
+    /// are (a light weight on their change). `None`: a point far away, [`turned_view`].
+    pub fn aimed_view(&self, joints: &[f64; 6], right_deg: f64, up_deg: f64, distance_mm: Option<f64>) -> [f64; 4] {
         let q0 = deg6_to_rad(joints);
         let c0 = self.camera(&q0);
         let yaw = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.up), -right_deg.to_radians());
         let pitch = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.right()), up_deg.to_radians());
         let turn = pitch * yaw;
-        let (f_goal, u_goal) = (turn * c0.forward, turn * c0.up);
+        let (f_turned, u_goal) = (turn * c0.forward, turn * c0.up);
+        let target = distance_mm.filter(|d| d.is_finite() && *d > 0.0).map(|d| c0.position + f_turned * d);
         const UP_WEIGHT: f64 = 0.2;
-        let residual = |q: &[f64; 6]| -> nalgebra::SVector<f64, 6> {
+        // Joint 1 (the base) turns freely; the others are held near where they are.
+        let stay = if target.is_some() { [0.02, 0.3, 0.3, 0.3] } else { [0.0; 4] };
+        let residual = |q: &[f64; 6]| -> nalgebra::SVector<f64, 10> {
             let c = self.camera(q);
+            let f_goal = target.map_or(f_turned, |p| (p - c.position).normalize());
             let (df, du) = (c.forward - f_goal, (c.up - u_goal) * UP_WEIGHT);
-            nalgebra::SVector::<f64, 6>::from_column_slice(&[df.x, df.y, df.z, du.x, du.y, du.z])
+            let dq = |j: usize| (q[j] - q0[j]) * stay[j];
+            nalgebra::SVector::<f64, 10>::from_column_slice(&[
+                df.x,
+                df.y,
+                df.z,
+                du.x,
+                du.y,
+                du.z,
+                dq(0),
+                dq(1),
+                dq(2),
+                dq(3),
+            ])
         };
         let mut q = q0;
         for _ in 0..30 {
             let r = residual(&q);
-            let mut jac = nalgebra::SMatrix::<f64, 6, 4>::zeros();
+            let mut jac = nalgebra::SMatrix::<f64, 10, 4>::zeros();
             const H: f64 = 1e-6;
             for j in 0..4 {
                 let mut qh = q;
@@ -274,6 +299,41 @@ impl ArmModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Aimed at a distance, the new optical axis passes through the point that far along
+    /// the turned direction as the camera saw it (not parallel to it), and the base turns
+    /// less than the angle for a near point.
+    #[test]
+    fn aimed_view_passes_through_the_point_at_its_distance() {
+        for pitch in [0.0, 30.0] {
+            let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..model() };
+            let joints = [20.0, -30.0, -10.0, -10.0, 0.0, 0.0];
+            let c0 = m.camera(&deg6_to_rad(&joints));
+            for (right, up) in [(15.0, 0.0), (-10.0, 5.0), (0.0, -8.0)] {
+                let yaw =
+                    UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.up), -f64::to_radians(right));
+                let tilt =
+                    UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(c0.right()), f64::to_radians(up));
+                let p = c0.position + (tilt * yaw * c0.forward) * 400.0;
+                let u = m.aimed_view(&joints, right, up, Some(400.0));
+                let c = m.camera(&deg6_to_rad(&[u[0], u[1], u[2], u[3], 0.0, 0.0]));
+                let off = (p - c.position) - c.forward * (p - c.position).dot(&c.forward);
+                // Within 10 mm (1.4° at 400 mm): the joints are held near where they were.
+                assert!(
+                    off.norm() < 10.0,
+                    "{pitch}° ({right}, {up}): the axis passes {:.1} mm from the point",
+                    off.norm()
+                );
+                let far = m.turned_view(&joints, right, up);
+                if right != 0.0 {
+                    assert!(
+                        (u[0] - joints[0]).abs() < (far[0] - joints[0]).abs(),
+                        "{pitch}° ({right}, {up}): {u:?} vs {far:?}"
+                    );
+                }
+            }
+        }
+    }
 
     /// A turn to the right moves the optical axis toward the camera's right by the angle
     /// asked, at the home pose and at a bent one, with the camera pitched 30° too.

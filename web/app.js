@@ -386,7 +386,9 @@ async function loadVocabulary() {
 /** Sends an instruction as POST /look and shows its reply. One at a time: while one is
  * under way, the box, its button, the chips and the arrows do not send another. Resolves
  * with the reply, or null. */
-async function ask(instruction, { keepBox = false } = {}) {
+/** Asks the daemon for a view: an instruction to `/look`, or with `turn` the angles of a
+ * tap on the picture to `/turn` (`instruction` is then only what the page says it did). */
+async function ask(instruction, { keepBox = false, turn = null } = {}) {
   if (page.asking) return null;
   instruction = instruction.trim();
   if (!keepBox) $("instruction").value = instruction;
@@ -399,7 +401,7 @@ async function ask(instruction, { keepBox = false } = {}) {
   $("ask-status").textContent = `looking: ${instruction}`;
   const started = performance.now();
   try {
-    let v = await call("POST", "/look", { instruction });
+    let v = await (turn ? call("POST", "/turn", turn) : call("POST", "/look", { instruction }));
     if (v.status_url) v = await followJob(v.job, (j) => { $("ask-status").textContent = j.detail; });
     if (!keepBox) remember(instruction);
     showResult(v, performance.now() - started);
@@ -970,35 +972,41 @@ function feed(e) {
 
 // ---------------------------------------------------------------- moving in the picture
 
-/** The simulator's camera sees 60° across; a real webcam about as much. */
-const HFOV_DEG = 60;
+/** The camera's horizontal field of view when the daemon does not know it (a real camera
+ * without `camera.hfov_deg`): a common webcam's. */
+const DEFAULT_HFOV_DEG = 60;
 
-/** The instruction layer's relative moves: 5° ("a little"), 10°, 20° ("a lot"). */
-function relativeStep(deg, dir) {
-  const a = Math.abs(deg);
-  if (a < 2.5) return null;
-  if (a < 7.5) return `${dir} a little`;
-  if (a < 15) return dir;
-  return `${dir} a lot`;
+/** The turn that brings a point of the picture to its centre, for a pinhole camera of
+ * horizontal field of view `hfovDeg`: (px, py) in the image's pixels of a W×H frame.
+ * The daemon turns about the camera's up axis first, then about its right axis
+ * (`kinematics::turned_view`), so the pitch is atan(−y) and the yaw atan(x / √(1 + y²)). */
+function turnTowards(px, py, W, H, hfovDeg) {
+  const f = W / 2 / Math.tan((hfovDeg * Math.PI) / 360);
+  const x = (px - W / 2) / f, y = (py - H / 2) / f;
+  const deg = (r) => (r * 180) / Math.PI;
+  return { right_deg: deg(Math.atan(x / Math.sqrt(1 + y * y))), up_deg: deg(Math.atan(-y)) };
 }
 
-/** A click (tap) on the picture: turns towards that point by the nearest relative moves
- * the instruction layer knows, first across, then up or down. */
+/** A click (tap) on the picture: turns the view so that the point comes to the centre. */
 async function centreOn(ev) {
   const img = $("live");
   const r = img.getBoundingClientRect();
-  // The picture is square and contained in the box.
-  const side = Math.min(r.width, r.height);
-  const x0 = r.left + (r.width - side) / 2, y0 = r.top + (r.height - side) / 2;
-  const dx = (ev.clientX - x0) / side - 0.5, dy = (ev.clientY - y0) / side - 0.5;
-  if (Math.abs(dx) > 0.5 || Math.abs(dy) > 0.5) return;
-  const yaw = dx * HFOV_DEG, pitch = dy * HFOV_DEG;
-  const moves = [relativeStep(yaw, yaw < 0 ? "left" : "right"), relativeStep(pitch, pitch < 0 ? "up" : "down")].filter(Boolean);
-  $("move-msg").textContent = moves.length ? `towards the point: ${moves.join(", then ")}` : "that point is the centre already";
-  for (const m of moves) {
-    const v = await ask(m, { keepBox: true });
-    if (!v) break;
+  const W = img.naturalWidth || 1, H = img.naturalHeight || 1;
+  // The picture is contained in its box (object-fit: contain).
+  const scale = Math.min(r.width / W, r.height / H);
+  const x0 = r.left + (r.width - W * scale) / 2, y0 = r.top + (r.height - H * scale) / 2;
+  const px = (ev.clientX - x0) / scale, py = (ev.clientY - y0) / scale;
+  if (px < 0 || py < 0 || px > W || py > H) return;
+  const hfov = (page.state && page.state.camera && page.state.camera.hfov_deg) || DEFAULT_HFOV_DEG;
+  const t = turnTowards(px, py, W, H, hfov);
+  if (Math.hypot(t.right_deg, t.up_deg) < 0.5) {
+    $("move-msg").textContent = "that point is the centre already";
+    return;
   }
+  const side = (v, pos, neg) => `${Math.abs(v).toFixed(1)}° ${v < 0 ? neg : pos}`;
+  $("move-msg").textContent = `towards the point: ${side(t.right_deg, "right", "left")}, ${side(t.up_deg, "up", "down")}`;
+  const turn = { right_deg: Math.round(t.right_deg * 10) / 10, up_deg: Math.round(t.up_deg * 10) / 10 };
+  await ask("the point tapped", { keepBox: true, turn });
 }
 
 function turn(dir) {

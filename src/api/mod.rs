@@ -95,6 +95,7 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::sim_state, routes::set_sim_state))
         .routes(routes!(routes::presets, routes::save_preset))
         .routes(routes!(routes::go_preset))
+        .routes(routes!(routes::turn))
         .routes(routes!(routes::rename_preset, routes::delete_preset))
         .routes(routes!(routes::preset_thumbnail))
         .routes(routes!(routes::privacy, routes::set_privacy))

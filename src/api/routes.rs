@@ -174,6 +174,10 @@ pub fn state_of(core: &Core) -> StateResponse {
             status: device(cam_online, cam_detail),
             frame_seq: latest.as_ref().map(|c| c.frame.seq),
             frame_age_ms: latest.as_ref().map(|c| c.requested.elapsed().as_secs_f64() * 1e3),
+            hfov_deg: match core.cfg.camera.kind {
+                crate::camera::CameraKind::Sim => Some(core.cfg.sim.camera.hfov_deg),
+                _ => core.cfg.camera.hfov_deg,
+            },
         },
         brain: BrainStateOut {
             model: view.model,
@@ -575,6 +579,30 @@ pub async fn go_preset(
     OptionalJson(req): OptionalJson<PresetGo>,
 ) -> Result<Response, ApiError> {
     let pending = ops::go_preset(&core, Via::Http, &name, req.inline_jpeg)?;
+    answer(&server, pending, req.wait != Some(false)).await
+}
+
+/// Turns the view by angles through the camera's own axes (the control page's tap on the
+/// picture): as the relative moves ("a little more to the left") turn, clamped to the
+/// working range, and answered like a look (`resolved_as: relative`, the `action` says
+/// what was done and which joint stopped at its limit).
+#[utoipa::path(post, path = "/turn", tag = "arm",
+    request_body = TurnRequest,
+    responses(
+        (status = 200, description = "The arm turned the view", body = LookResult),
+        (status = 202, description = "Accepted: follow the job", body = JobAccepted),
+        (status = 409, description = "The arm is exploring, or a stop cancelled it", body = ErrorBody),
+        (status = 422, description = "An angle out of ±90°", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn turn(
+    State(core): S,
+    Extension(server): Server,
+    AppJson(req): AppJson<TurnRequest>,
+) -> Result<Response, ApiError> {
+    let pending = ops::turn(&core, Via::Http, req.right_deg, req.up_deg, req.inline_jpeg)?;
     answer(&server, pending, req.wait != Some(false)).await
 }
 

@@ -184,6 +184,9 @@ pub struct CameraStateOut {
     pub frame_seq: Option<u64>,
     /// Age of the latest frame, ms.
     pub frame_age_ms: Option<f64>,
+    /// Horizontal field of view, degrees (`[sim.camera]`, or `camera.hfov_deg` for a real
+    /// camera; null when not configured): what a point of the picture is as a turn.
+    pub hfov_deg: Option<f64>,
 }
 
 /// The brain's part of `GET /state`.
@@ -343,6 +346,20 @@ pub struct PresetRequest {
 pub struct PresetRename {
     /// The new name.
     pub name: String,
+}
+
+/// `POST /turn`: a turn through the camera's own axes.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct TurnRequest {
+    /// Degrees to the right (negative: left), within ±90.
+    pub right_deg: f64,
+    /// Degrees up (negative: down), within ±90.
+    pub up_deg: f64,
+    /// Wait for the arm to get there (default); `false` answers 202 with a job.
+    pub wait: Option<bool>,
+    /// Also return the snapshot inline, base64 JPEG.
+    pub inline_jpeg: bool,
 }
 
 /// `POST /presets/{name}/go`.

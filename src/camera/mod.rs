@@ -105,4 +105,18 @@ pub struct CameraConfig {
     pub kind: CameraKind,
     pub v4l: v4l::V4lConfig,
     pub http: Option<http::HttpCameraConfig>,
+    /// The real camera's horizontal field of view, degrees, if known: the control page
+    /// turns a tap on the picture into angles with it (the simulator's camera uses
+    /// `[sim.camera] hfov_deg`).
+    pub hfov_deg: Option<f64>,
+}
+
+impl CameraConfig {
+    /// The field of view, checked: within (5°, 150°) when given.
+    pub fn validate(&self) -> Result<(), String> {
+        match self.hfov_deg {
+            Some(h) if !(h > 5.0 && h < 150.0) => Err(format!("camera.hfov_deg {h} must be within (5, 150)")),
+            _ => Ok(()),
+        }
+    }
 }

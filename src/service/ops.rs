@@ -297,6 +297,40 @@ pub async fn instruct(core: &Arc<Core>, via: Via, text: &str, inline_jpeg: bool)
 }
 
 /// Goes to a preset (like the instruction "look at <name>").
+/// The largest turn `POST /turn` takes, degrees each way (a tap on the picture asks for
+/// at most half the field of view).
+pub const MAX_TURN_DEG: f64 = 90.0;
+
+/// Turns the view by angles through the camera's own axes: `right_deg` to the right
+/// (negative: left), `up_deg` up (negative: down), clamped to the joints' working range as
+/// the relative moves are, aimed through the point `motion::AIM_DISTANCE_MM` away in that
+/// direction (parallax). The control page's tap on the picture.
+pub fn turn(
+    core: &Arc<Core>,
+    via: Via,
+    right_deg: f64,
+    up_deg: f64,
+    inline_jpeg: bool,
+) -> Result<Pending<LookResult>, ServiceError> {
+    let r = (|| {
+        use super::motion::{submit_view, ViewTarget};
+        for (name, v) in [("right_deg", right_deg), ("up_deg", up_deg)] {
+            if !v.is_finite() || v.abs() > MAX_TURN_DEG {
+                return Err(ServiceError::OutOfRange(format!(
+                    "{name} must be a number of degrees within ±{MAX_TURN_DEG:.0} (it is {v})"
+                )));
+            }
+        }
+        core.privacy.refuse()?;
+        core.views.touch_direct();
+        let side = |v: f64, pos: &str, neg: &str| format!("{:.1}° {}", v.abs(), if v < 0.0 { neg } else { pos });
+        let instruction = format!("turn {}, {}", side(right_deg, "right", "left"), side(up_deg, "up", "down"));
+        let s = submit_view(core, instruction, ViewTarget::Turn { right_deg, up_deg }, inline_jpeg)?;
+        Ok(Pending::new(s.id, JobKind::Look, s.position, s.result))
+    })();
+    refused(core, via, "turn", r)
+}
+
 pub fn go_preset(
     core: &Arc<Core>,
     via: Via,
@@ -582,6 +616,7 @@ pub fn set_live(core: &Arc<Core>, via: Via, keep: bool) -> Result<super::brain::
 pub const EXPOSED: &[(&str, &[Via])] = &[
     ("look", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),
     ("go_preset", &[Via::Http]),
+    ("turn", &[Via::Http]),
     ("pose", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),
     ("explore", &[Via::Http, Via::Mqtt]),
     ("stop", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),

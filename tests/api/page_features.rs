@@ -707,20 +707,67 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     wait_idle(&app);
     assert_eq!(last_look(&app)["instruction"], "right");
 
-    // A tap near the picture's left edge turns a lot to the left.
+    // A tap on an object off the centre turns the view so that it comes to the centre: the
+    // point as angles through the camera's field of view (`GET /state`'s `hfov_deg`).
+    let centroids = |app: &App| -> Vec<(String, f64, f64, usize)> {
+        let shot = app.core.camera.latest().expect("a frame");
+        let sim = shot.frame.sim.clone().expect("a simulated frame");
+        let (w, n) = (sim.width as usize, sim.objects.len());
+        let mut acc = vec![(0.0f64, 0.0f64, 0usize); n + 1];
+        for (i, &id) in sim.ids.iter().enumerate() {
+            let a = &mut acc[id as usize];
+            (a.0, a.1, a.2) = (a.0 + (i % w) as f64 + 0.5, a.1 + (i / w) as f64 + 0.5, a.2 + 1);
+        }
+        (0..n)
+            .filter(|&k| acc[k + 1].2 > 0)
+            .map(|k| {
+                let a = acc[k + 1];
+                (sim.objects[k].clone(), a.0 / a.2 as f64, a.1 / a.2 as f64, a.2)
+            })
+            .collect()
+    };
+    let (w, h) = app.core.camera.latest().unwrap().frame.image.dimensions();
+    let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+    let off = |x: f64, y: f64| (x - cx).hypot(y - cy);
+    let seen = centroids(&app);
+    let (name, px, py, _) = seen
+        .iter()
+        .filter(|c| {
+            c.3 >= 100
+                && off(c.1, c.2) > 30.0
+                && c.1 > 10.0
+                && c.1 < w as f64 - 10.0
+                && c.2 > 10.0
+                && c.2 < h as f64 - 10.0
+        })
+        .max_by(|a, b| off(a.1, a.2).total_cmp(&off(b.1, b.2)))
+        .unwrap_or_else(|| panic!("no object off the centre to tap: {seen:?}"))
+        .clone();
+    assert_eq!(app.get("/api/v1/state").json()["camera"]["hfov_deg"], 60.0);
     b.run(&format!("{}.scrollIntoView({{ block: 'center' }}); done(true);", by_id("live")), Value::Null);
     let r = b.run(
         &format!("const r = {}.getBoundingClientRect(); done([r.left, r.top, r.width, r.height]);", by_id("live")),
         Value::Null,
     );
     let r: Vec<f64> = r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-    let side = r[2].min(r[3]);
-    let (x0, y0) = (r[0] + (r[2] - side) / 2.0, r[1] + (r[3] - side) / 2.0);
-    b.click_at(x0 + 0.08 * side, y0 + 0.5 * side, "touch");
-    b.wait_for("the tap's turn", &format!("{}.textContent === 'left a lot'", by_id("r-instruction")), LONG);
+    let scale = (r[2] / w as f64).min(r[3] / h as f64);
+    let (x0, y0) = (r[0] + (r[2] - w as f64 * scale) / 2.0, r[1] + (r[3] - h as f64 * scale) / 2.0);
+    let looks_before = app.get("/api/v1/looks").json()["looks"].as_array().unwrap().len();
+    b.click_at(x0 + px * scale, y0 + py * scale, "touch");
+    b.wait_for("the tap's turn", &format!("{}.textContent.startsWith('turn ')", by_id("r-instruction")), LONG);
     wait_idle(&app);
-    assert_eq!(last_look(&app)["instruction"], "left a lot");
-    assert_eq!(b.text("#move-msg"), "towards the point: left a lot");
+    let l = last_look(&app);
+    assert_eq!(l["resolved_as"], "relative", "{l}");
+    assert!(app.get("/api/v1/looks").json()["looks"].as_array().unwrap().len() > looks_before);
+    assert!(b.text("#move-msg").starts_with("towards the point: "), "{}", b.text("#move-msg"));
+    let after = centroids(&app);
+    let now = after.iter().find(|c| c.0 == name).unwrap_or_else(|| panic!("{name} left the picture: {after:?}"));
+    assert!(
+        off(now.1, now.2) < 0.4 * off(px, py) && off(now.1, now.2) < 20.0,
+        "{name} at ({px:.0}, {py:.0}) before the tap, at ({:.0}, {:.0}) after it ({w}×{h}; {l})",
+        now.1,
+        now.2
+    );
 
     // The Stop key ends an exploration.
     let r = app.post("/api/v1/explore", &json!({ "seconds": 60 }));

@@ -108,6 +108,54 @@ fn more_to_the_left_moves_the_centred_object_right_in_the_picture() {
     }
 }
 
+/// `POST /turn` turns through the camera's own axes by the angles of a point of the picture
+/// (the page's tap) and brings that point to the centre, with the camera level (B0) and
+/// pitched 30° on its mount (B1); angles out of range are refused.
+#[test]
+fn a_turn_by_a_points_angles_brings_it_to_the_centre() {
+    for body in ["B0", "B1"] {
+        let mut cfg = test_config();
+        cfg.sim.body = body.into();
+        let app = spawn_with(Options { cfg, ..Options::default() });
+        look(&app, "find the clock");
+        look(&app, "a lot more to the left");
+        look(&app, "a little more down");
+        let (x0, y0, _) = centroid(&app, "clock").expect("the clock in view");
+        let hfov = app.get("/api/v1/state").json()["camera"]["hfov_deg"].as_f64().unwrap();
+        let (w, h) = {
+            let img = app.world.lock().unwrap().render().image;
+            (img.width() as f64, img.height() as f64)
+        };
+        let (cx, cy) = (w / 2.0, h / 2.0);
+        assert!((x0 - cx).hypot(y0 - cy) > 40.0, "{body}: the clock off the centre first ({x0:.0}, {y0:.0})");
+        // A pinhole camera: the point's ray, as a turn about up, then about right.
+        let f = cx / (hfov.to_radians() / 2.0).tan();
+        let (x, y) = ((x0 + 0.5 - cx) / f, (y0 + 0.5 - cy) / f);
+        let (right, up) = ((x / (1.0 + y * y).sqrt()).atan().to_degrees(), (-y).atan().to_degrees());
+        let r = app.post("/api/v1/turn", &json!({ "right_deg": right, "up_deg": up }));
+        assert_eq!(r.status, 200, "{}", r.json());
+        let v = r.json();
+        assert_eq!(v["resolved_as"], "relative", "{v}");
+        assert!(v["action"].as_str().unwrap().starts_with("turned the view "), "{v}");
+        let (x1, y1, _) = centroid(&app, "clock").expect("the clock still in view");
+        eprintln!("{body}: clock ({x0:.0}, {y0:.0}) → ({x1:.0}, {y1:.0}) after turning {right:.1}° right, {up:.1}° up");
+        // Where the tilt joints stop at their working limit (B1 here: the camera pitched on
+        // its mount cannot look up any more) the action says so, and only the turn across
+        // is whole.
+        let clamped = v["action"].as_str().unwrap().contains("stopped at its limit");
+        let miss = if clamped { (x1 - cx).abs() } else { (x1 - cx).hypot(y1 - cy) };
+        assert!(
+            miss < 12.0 && (clamped || body == "B0"),
+            "{body}: the clock at ({x1:.0}, {y1:.0}), not at the centre ({cx}, {cy}) after the turn ({v})"
+        );
+        for bad in [json!({ "right_deg": 120.0 }), json!({ "up_deg": -91.0 }), json!({ "right_deg": "left" })] {
+            let r = app.post("/api/v1/turn", &bad);
+            assert_eq!(r.status, 422, "{bad}: {}", r.json());
+        }
+        app.stop().unwrap();
+    }
+}
+
 /// Presets: save (REST and "save this view as …"), list, go (REST and by name in an
 /// instruction), rename, delete, thumbnails, the errors, and a restart.
 #[test]

@@ -180,6 +180,12 @@ pub enum ViewTarget {
     Back,
     /// Joints a watch keeps coming back to.
     Joints([f64; N_CONTROLLED]),
+    /// A turn by angles through the camera's own axes (`POST /turn`: a tap on the page's
+    /// picture): degrees to the right and up, as the relative moves turn.
+    Turn {
+        right_deg: f64,
+        up_deg: f64,
+    },
 }
 
 /// The result of a pose (`POST /pose`).
@@ -884,10 +890,6 @@ fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED]
         }
         ViewTarget::Relative(dir, step) => {
             use crate::service::motion::instruction::Direction;
-            let arm = core.arm.snapshot();
-            let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
-            let c = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
-            let joints = [c[0], c[1], c[2], c[3], measured[4], measured[5]];
             let deg = step.degrees();
             let (right, up) = match dir {
                 Direction::Left => (-deg, 0.0),
@@ -895,24 +897,56 @@ fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED]
                 Direction::Up => (0.0, deg),
                 Direction::Down => (0.0, -deg),
             };
-            let wanted = core.arm_model.turned_view(&joints, right, up);
-            let limits = &core.arm.limits().working;
-            let mut u = wanted;
-            let mut clamped = Vec::new();
-            for j in 0..N_CONTROLLED {
-                let r = limits[j];
-                if wanted[j] < r.min || wanted[j] > r.max {
-                    u[j] = wanted[j].clamp(r.min, r.max);
-                    clamped.push(format!("joint {} stopped at its limit of {:.0}°", j + 1, u[j]));
-                }
+            turned(core, right, up, format!("turned the view {deg:.0}° {} ({} step)", dir.as_str(), step.as_str()))
+        }
+        ViewTarget::Turn { right_deg, up_deg } => {
+            let mut parts = Vec::new();
+            if right_deg.abs() >= 0.05 {
+                parts.push(format!("{:.1}° {}", right_deg.abs(), if *right_deg < 0.0 { "left" } else { "right" }));
             }
-            let mut action = format!("turned the view {deg:.0}° {} ({} step)", dir.as_str(), step.as_str());
-            if !clamped.is_empty() {
-                action.push_str(&format!("; {}", clamped.join(", ")));
+            if up_deg.abs() >= 0.05 {
+                parts.push(format!("{:.1}° {}", up_deg.abs(), if *up_deg < 0.0 { "down" } else { "up" }));
             }
-            Ok((u, action))
+            let what = if parts.is_empty() {
+                "did not turn the view (0°)".into()
+            } else {
+                format!("turned the view {}", parts.join(" and "))
+            };
+            turned(core, *right_deg, *up_deg, what)
         }
     }
+}
+
+/// How far what a turn brings to the centre is taken to be, mm: a desk arm's camera frames
+/// things about this far away. The joints do not turn about the camera's optical centre,
+/// so a near point seen at an angle needs less turn than the angle (parallax: aimed as for
+/// a point far away, a tap on an object 30 cm off overshot the centre by as much again in
+/// the simulator).
+pub const AIM_DISTANCE_MM: f64 = 400.0;
+
+/// The joints of the present view turned by `right`° and `up`° through the camera's axes
+/// (aimed through the point [`AIM_DISTANCE_MM`] away in that direction),
+/// clamped to the working range (the action says which joint stopped at its limit).
+fn turned(core: &Core, right: f64, up: f64, mut action: String) -> Result<([f64; N_CONTROLLED], String), ServiceError> {
+    let arm = core.arm.snapshot();
+    let measured = arm.measured.ok_or_else(|| ServiceError::ArmOffline("no joint reading yet".into()))?;
+    let c = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
+    let joints = [c[0], c[1], c[2], c[3], measured[4], measured[5]];
+    let wanted = core.arm_model.aimed_view(&joints, right, up, Some(AIM_DISTANCE_MM));
+    let limits = &core.arm.limits().working;
+    let mut u = wanted;
+    let mut clamped = Vec::new();
+    for j in 0..N_CONTROLLED {
+        let r = limits[j];
+        if wanted[j] < r.min || wanted[j] > r.max {
+            u[j] = wanted[j].clamp(r.min, r.max);
+            clamped.push(format!("joint {} stopped at its limit of {:.0}°", j + 1, u[j]));
+        }
+    }
+    if !clamped.is_empty() {
+        action.push_str(&format!("; {}", clamped.join(", ")));
+    }
+    Ok((u, action))
 }
 
 /// A view the instruction layer resolved: move there, take the settled frame, feed it to
@@ -958,7 +992,7 @@ async fn view(
         instruction: instruction.to_string(),
         resolved_as: match target {
             ViewTarget::Preset(_) => ResolvedAs::Preset,
-            ViewTarget::Relative(..) => ResolvedAs::Relative,
+            ViewTarget::Relative(..) | ViewTarget::Turn { .. } => ResolvedAs::Relative,
             ViewTarget::Back => ResolvedAs::Back,
             ViewTarget::Joints(_) => ResolvedAs::Watch,
         },
