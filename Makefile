@@ -18,9 +18,11 @@ run: deps
 	bash scripts/run-sim.sh
 
 # The Python environment with pymycobot for tests/hardware/mycobot_pymycobot.rs. Without network
-# the test says SKIPPED (and fails on CI, where it must run).
+# the test says SKIPPED (and fails on CI, where it must run). Home Assistant core 2024.3.3 for
+# tests/integrations/home_assistant_real.rs (cached in ~/.cache/gaze; the test fails without it).
 test-deps: debian-deps
 	bash scripts/pymycobot-venv.sh || echo "warning: no pymycobot environment; tests/hardware/mycobot_pymycobot.rs will be skipped" >&2
+	bash scripts/ha-venv.sh || echo "warning: no Home Assistant environment; tests/integrations/home_assistant_real.rs will fail" >&2
 
 # The whole suite (scripts/test.sh): every test target built, then two lanes at once: the
 # binaries that compute (unit tests, tests/daemon, tests/model) and those that mostly wait

@@ -14,8 +14,14 @@
 //! Topics (`<base>` = `gaze/<node_id>`): `<base>/availability` (`online`, and the last
 //! will `offline`), `<base>/state` (JSON), `<base>/instruction` and
 //! `<base>/instruction/set`, `<base>/button/<home|stop|explore|reset_pb>/press`,
-//! `<base>/last_look/image` (JPEG), `<base>/live/image`, `<base>/event`; discovery under
+//! `<base>/last_look/image` (JPEG), `<base>/live/image`, `<base>/event`, `<base>/sync` (a
+//! marker the daemon sends itself after connecting, see [`ImageCheck`]); discovery under
 //! `<discovery_prefix>/<component>/<node_id>/<object>/config`.
+//!
+//! Home Assistant sees a new picture in every message on the image topic, so the retained
+//! last-look image is published on a look, as privacy mode goes on or off, and after a
+//! connection only when the broker does not hold it already: not at a birth message, not
+//! at a restart of gaze.
 //!
 //! Privacy mode: as it goes on, the retained `<base>/last_look/image` becomes the privacy
 //! frame; while it is on no frame of the room is published (not a look's, not at a
@@ -227,6 +233,8 @@ pub struct Topics {
     pub last_look_image: String,
     pub live_image: String,
     pub event: String,
+    /// A marker the daemon sends itself after connecting (see `ImageCheck`).
+    pub sync: String,
     /// Home Assistant's birth and will messages.
     pub ha_status: String,
 }
@@ -248,6 +256,7 @@ impl Topics {
             last_look_image: format!("{base}/last_look/image"),
             live_image: format!("{base}/live/image"),
             event: format!("{base}/event"),
+            sync: format!("{base}/sync"),
             ha_status: format!("{prefix}/status"),
             base,
         }
@@ -336,7 +345,21 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
     if let Some(u) = &dev.configuration_url {
         device["configuration_url"] = json!(u);
     }
-    let state = |key: &str| json!({ "state_topic": t.state, "value_template": format!("{{{{ value_json.{key} }}}}") });
+    // The state document carries only what is known (`state_json`); a key that is not
+    // there renders as Home Assistant's unknown: "None" for a numeric sensor, "unknown"
+    // for a text one (whose "None" would be shown as the word).
+    let numeric = |key: &str| {
+        json!({
+            "state_topic": t.state,
+            "value_template": format!("{{{{ value_json.{key} if value_json.{key} is defined else 'None' }}}}"),
+        })
+    };
+    let text_state = |key: &str| {
+        json!({
+            "state_topic": t.state,
+            "value_template": format!("{{{{ value_json.{key} if value_json.{key} is defined else 'unknown' }}}}"),
+        })
+    };
     let binary = |key: &str| {
         json!({
             "state_topic": t.state,
@@ -362,17 +385,17 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         ("explore", "Explore", "mdi:compass"),
         ("reset_pb", "Reset PB", "mdi:restore"),
     ] {
-        entities.push((
-            "button",
-            b.into(),
-            name,
-            json!({ "command_topic": t.button(b), "payload_press": "PRESS", "icon": icon }),
-        ));
+        let mut doc = json!({ "command_topic": t.button(b), "payload_press": "PRESS", "icon": icon });
+        if matches!(b, "explore" | "reset_pb") {
+            // They tune the model rather than point the camera.
+            doc["entity_category"] = json!("config");
+        }
+        entities.push(("button", b.into(), name, doc));
     }
     entities.push((
         "switch",
         "privacy".into(),
-        "Privacy mode",
+        "Privacy",
         json!({
             "command_topic": t.privacy_set,
             "state_topic": t.state,
@@ -391,46 +414,61 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         json!({ "image_topic": t.last_look_image, "content_type": "image/jpeg" }),
     ));
     if cfg.live_interval_s > 0.0 {
-        entities.push((
-            "image",
-            "live".into(),
-            "Live",
-            json!({ "image_topic": t.live_image, "content_type": "image/jpeg" }),
-        ));
+        // A camera entity, not an image: an image's state is the time of its last
+        // picture, so every frame would be a state change (a logbook row, a recorder row);
+        // a camera's state stays "idle".
+        entities.push(("camera", "live".into(), "Live", json!({ "topic": t.live_image, "icon": "mdi:cctv" })));
     }
     for j in 1..=4 {
-        let mut s = state(&format!("j{j}"));
+        // Diagnostic and disabled by default: the arm's pose is rarely what an automation
+        // wants, and the values have a dead-band (`JointBand`) so an idle arm's jitter
+        // writes no rows.
+        let mut s = numeric(&format!("j{j}"));
         s["unit_of_measurement"] = json!("°");
         s["state_class"] = json!("measurement");
+        s["suggested_display_precision"] = json!(1);
         s["icon"] = json!("mdi:axis-arrow");
-        entities.push(("sensor", format!("j{j}"), ["Joint 1", "Joint 2", "Joint 3", "Joint 4"][j - 1], s));
+        s["entity_category"] = json!("diagnostic");
+        s["enabled_by_default"] = json!(false);
+        entities.push(("sensor", format!("j{j}"), ["J1", "J2", "J3", "J4"][j - 1], s));
     }
     for (k, name) in [("p1", "PB p1"), ("p2", "PB p2")] {
-        let mut s = state(k);
+        let mut s = numeric(k);
         s["state_class"] = json!("measurement");
         s["icon"] = json!("mdi:vector-point");
+        s["entity_category"] = json!("diagnostic");
         entities.push(("sensor", format!("pb_{k}"), name, s));
     }
-    let mut model = state("model");
+    let mut model = text_state("model");
     model["icon"] = json!("mdi:brain");
-    entities.push(("sensor", "model".into(), "Active model", model));
-    let mut fill = state("buffer_fill");
+    entities.push(("sensor", "model".into(), "Model", model));
+    let mut fill = numeric("buffer_fill");
     fill["unit_of_measurement"] = json!("%");
     fill["state_class"] = json!("measurement");
     fill["entity_category"] = json!("diagnostic");
-    entities.push(("sensor", "buffer_fill".into(), "PB buffer fill", fill));
-    let mut compute = state("compute_ms");
+    entities.push(("sensor", "buffer_fill".into(), "Buffer fill", fill));
+    // Milliseconds without the duration class: with it Home Assistant 2024.3 showed
+    // 13 ms as "0.013".
+    let mut compute = numeric("compute_ms");
     compute["unit_of_measurement"] = json!("ms");
-    compute["device_class"] = json!("duration");
+    compute["state_class"] = json!("measurement");
+    compute["suggested_display_precision"] = json!(1);
+    compute["icon"] = json!("mdi:timer-outline");
     compute["entity_category"] = json!("diagnostic");
-    entities.push(("sensor", "compute_time".into(), "Last look compute time", compute));
-    let mut fam = state("familiarity");
+    entities.push(("sensor", "compute_time".into(), "Compute time", compute));
+    let mut fam = numeric("familiarity");
     fam["state_class"] = json!("measurement");
     fam["icon"] = json!("mdi:home-search");
-    entities.push(("sensor", "familiarity".into(), "Room familiarity", fam));
-    let mut room = state("room");
+    fam["entity_category"] = json!("diagnostic");
+    entities.push(("sensor", "familiarity".into(), "Familiarity", fam));
+    // "familiar" or "unfamiliar" (unknown until the first PB update); the trained state p
+    // settled nearest is an attribute, not the state.
+    let mut room = text_state("room");
     room["icon"] = json!("mdi:floor-plan");
-    entities.push(("sensor", "room".into(), "Room state", room));
+    room["json_attributes_topic"] = json!(t.state);
+    room["json_attributes_template"] =
+        json!("{{ {'nearest_trained_state': value_json.get('room_nearest')} | tojson }}");
+    entities.push(("sensor", "room".into(), "Room", room));
     for (k, name, class) in [
         ("moving", "Moving", "moving"),
         ("arm_online", "Arm online", "connectivity"),
@@ -456,7 +494,8 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
             "state_topic": t.event,
             "event_types": types,
             "value_template": "{{ {'event_type': value_json.event, 'code': value_json.data.get('code'), \
-                               'message': value_json.data.get('message'), 'operation': value_json.data.get('operation')} \
+                               'message': value_json.data.get('message'), 'operation': value_json.data.get('operation'), \
+                               'via': value_json.data.get('via'), 'instruction': value_json.data.get('instruction')} \
                                | tojson }}",
             "icon": "mdi:bell-ring",
         }),
@@ -466,6 +505,9 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         .map(|(component, object, name, mut doc)| {
             doc["name"] = json!(name);
             doc["unique_id"] = json!(format!("gaze_{node}_{object}"));
+            // The names slug to the documented entity ids (`entity_id`) on every release
+            // (Home Assistant makes the id from the device's and the entity's names);
+            // `default_entity_id` says the same to 2025.10 and later, which prefer it.
             doc["default_entity_id"] = json!(entity_id(&node, component, &object));
             doc["availability"] = json!([{
                 "topic": t.availability,
@@ -479,7 +521,12 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
         .collect()
 }
 
-/// Every discovery topic gaze may have published (the "Live" image included).
+/// Discovery documents earlier versions published that this one does not: cleared at
+/// every connection, and by `gaze mqtt remove` (the "Live" view was an image entity).
+const LEGACY_DISCOVERY: [(&str, &str); 1] = [("image", "live")];
+
+/// Every discovery topic gaze may have published (the "Live" camera and the documents of
+/// earlier versions included).
 pub fn all_discovery_topics(cfg: &MqttConfig) -> Vec<String> {
     let mut with_live = cfg.clone();
     with_live.live_interval_s = 1.0;
@@ -490,7 +537,10 @@ pub fn all_discovery_topics(cfg: &MqttConfig) -> Vec<String> {
         configuration_url: None,
         max_instruction: 1,
     };
-    discovery(&with_live, &dev).into_iter().map(|(t, _)| t).collect()
+    let t = cfg.topics();
+    let mut topics: Vec<String> = discovery(&with_live, &dev).into_iter().map(|(t, _)| t).collect();
+    topics.extend(LEGACY_DISCOVERY.iter().map(|(c, o)| t.discovery(c, o)));
+    topics
 }
 
 /// A command from Home Assistant, parsed.
@@ -669,6 +719,19 @@ impl Backoff {
     }
 }
 
+/// The check after a connection of what the broker retains on `<base>/last_look/image`:
+/// the image is published only when the broker does not hold it already (a restart of the
+/// broker without persistence), so that a restart of gaze, of the broker or of Home
+/// Assistant is no new picture in Home Assistant.
+struct ImageCheck {
+    /// The marker published on `<base>/sync` after subscribing.
+    nonce: String,
+    /// The retained image the broker delivered, if any.
+    held: Option<Vec<u8>>,
+    /// Whether the image was published since the connection (a look, privacy switched).
+    published: bool,
+}
+
 /// What the event-loop task hands over.
 enum Incoming {
     Connected,
@@ -711,31 +774,83 @@ async fn run_event_loop(
     }
 }
 
-/// The state topic's document.
-fn state_json(core: &Core, compute_ms: Option<f64>) -> Value {
+/// `x` rounded to `step`, never −0 (which Home Assistant would show as "-0.0").
+fn round_to(x: f64, step: f64) -> f64 {
+    (x / step).round() * step + 0.0
+}
+
+/// The joints' dead-band, degrees: a published joint changes only when the arm moved at
+/// least this far from it, so an idle arm's jitter (±0.1°) publishes nothing and writes
+/// no rows in Home Assistant's recorder.
+pub const JOINT_DEAD_BAND: f64 = 0.5;
+
+/// The joint values last published, each moved only past [`JOINT_DEAD_BAND`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JointBand {
+    shown: Option<[f64; 4]>,
+}
+
+impl JointBand {
+    /// The values to publish for the joints read now (`None`: not known).
+    pub fn update(&mut self, now: Option<[f64; 4]>) -> Option<[f64; 4]> {
+        let now = now?;
+        let shown = self.shown.get_or_insert(now.map(|x| round_to(x, 0.1)));
+        for (s, x) in shown.iter_mut().zip(now) {
+            if (x - *s).abs() >= JOINT_DEAD_BAND {
+                *s = round_to(x, 0.1);
+            }
+        }
+        Some(*shown)
+    }
+}
+
+/// The state topic's document: only what is known (a key left out is unknown to Home
+/// Assistant, see `discovery`).
+fn state_json(core: &Core, compute_ms: Option<f64>, band: &mut JointBand) -> Value {
     let arm = core.arm.snapshot();
     let view = core.brain.view();
     let room = core.room.borrow().clone();
-    let joints: Option<[f64; 4]> =
-        arm.measured.map(|m| [m[0], m[1], m[2], m[3]]).or(arm.commanded).map(|j| j.map(|x| (x * 10.0).round() / 10.0));
-    let j = |i: usize| joints.map(|j| json!(j[i])).unwrap_or(Value::Null);
-    let p = |i: usize| view.pb.p.get(i).map(|x| json!((f64::from(*x) * 1e4).round() / 1e4)).unwrap_or(Value::Null);
-    let fill = (view.pb.buffer_capacity > 0)
-        .then(|| (100.0 * view.pb.buffer_len as f64 / view.pb.buffer_capacity as f64).round());
-    json!({
-        "j1": j(0), "j2": j(1), "j3": j(2), "j4": j(3),
-        "p1": p(0), "p2": p(1),
-        "model": view.model,
-        "buffer_fill": fill,
-        "compute_ms": compute_ms.map(|m| (m * 10.0).round() / 10.0),
-        "familiarity": room.familiarity.map(|f| (f * 1e3).round() / 1e3),
-        "room": room.trial,
-        "moving": arm.moving,
-        "arm_online": arm.online(),
-        "camera_online": core.camera.status().0 == crate::camera::CameraStatus::Online,
-        "training": core.brain.is_training(),
-        "privacy": core.privacy.is_on(),
-    })
+    let mut doc = serde_json::Map::new();
+    let mut put = |k: &str, v: Option<Value>| {
+        if let Some(v) = v {
+            doc.insert(k.into(), v);
+        }
+    };
+    let joints = band.update(arm.measured.map(|m| [m[0], m[1], m[2], m[3]]).or(arm.commanded));
+    for i in 0..4 {
+        put(&format!("j{}", i + 1), joints.map(|j| json!(j[i])));
+    }
+    // The PB and the room belong to the active model: unknown without one.
+    let active = view.model.is_some();
+    for i in 0..2 {
+        put(
+            &format!("p{}", i + 1),
+            view.pb.p.get(i).filter(|_| active).map(|x| json!(round_to(f64::from(*x), 1e-4))),
+        );
+    }
+    put("model", view.model.clone().map(Value::from));
+    put(
+        "buffer_fill",
+        (active && view.pb.buffer_capacity > 0)
+            .then(|| json!((100.0 * view.pb.buffer_len as f64 / view.pb.buffer_capacity as f64).round())),
+    );
+    put("compute_ms", compute_ms.map(|m| json!(round_to(m, 0.1))));
+    let familiarity = room.familiarity.filter(|_| active);
+    put("familiarity", familiarity.map(|f| json!(round_to(f, 1e-3))));
+    let room_state = match (active, room.familiar, familiarity) {
+        (false, _, _) => None,
+        (true, false, _) => Some("unfamiliar"),
+        (true, true, Some(_)) => Some("familiar"),
+        (true, true, None) => None,
+    };
+    put("room", room_state.map(Value::from));
+    put("room_nearest", room.trial.clone().filter(|_| active).map(Value::from));
+    put("moving", Some(json!(arm.moving)));
+    put("arm_online", Some(json!(arm.online())));
+    put("camera_online", Some(json!(core.camera.status().0 == crate::camera::CameraStatus::Online)));
+    put("training", Some(json!(core.brain.is_training())));
+    put("privacy", Some(json!(core.privacy.is_on())));
+    Value::Object(doc)
 }
 
 /// The MQTT side of the daemon, started by the daemon (`api::daemon::Daemon`) once it
@@ -766,7 +881,10 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
     let live_every = Duration::from_secs_f64(if cfg.live_interval_s > 0.0 { cfg.live_interval_s } else { 3600.0 });
     let mut live_tick = tokio::time::interval(live_every);
     let (mut connected, mut last_state, mut compute_ms) = (false, String::new(), None::<f64>);
+    let mut band = JointBand::default();
     let mut lost_at: Option<Instant> = None;
+    // The check of the retained image after a connection (`ImageCheck`).
+    let mut check: Option<ImageCheck> = None;
     let publish = |topic: &str, payload: Vec<u8>, retain: bool| {
         if let Err(e) = client.try_publish(topic, QoS::AtLeastOnce, retain, payload) {
             tracing::debug!("MQTT: not published on {topic}: {e}");
@@ -783,18 +901,22 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
             tracing::debug!("MQTT: error event not published: {e}");
         }
     };
-    // The last look's image, or while privacy mode is on the privacy frame: no frame of
-    // the room is published then, at a (re)connect and a birth message neither.
-    let publish_last_look = || {
+    // What the retained image should be: the last look's, or while privacy mode is on the
+    // privacy frame (no frame of the room is published then).
+    let wanted_image = || -> Option<Vec<u8>> {
         if core.privacy.is_on() {
-            publish(&t.last_look_image, core.camera.privacy_jpeg().to_vec(), true);
-        } else if let Some(last) = core.looks.page(None, 1).0.first() {
-            if let Ok(Some(jpeg)) = core.look_jpeg(last.id) {
-                publish(&t.last_look_image, jpeg.to_vec(), true);
-            }
+            Some(core.camera.privacy_jpeg().to_vec())
+        } else {
+            let last = core.looks.page(None, 1).0.into_iter().next()?;
+            core.look_jpeg(last.id).ok().flatten().map(|j| j.to_vec())
         }
     };
-    let announce = |last_state: &mut String, compute_ms: Option<f64>| {
+    let publish_last_look = || {
+        if let Some(jpeg) = wanted_image() {
+            publish(&t.last_look_image, jpeg, true);
+        }
+    };
+    let announce = |last_state: &mut String, compute_ms: Option<f64>, band: &mut JointBand| {
         for topic in t.subscriptions() {
             if let Err(e) = client.try_subscribe(topic.clone(), QoS::AtLeastOnce) {
                 tracing::warn!("MQTT: subscribing to {topic}: {e}");
@@ -804,19 +926,35 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
             let payload = if cfg.discovery { doc.to_string().into_bytes() } else { Vec::new() };
             publish(topic, payload, true);
         }
-        if !cfg.discovery {
-            for topic in all_discovery_topics(&cfg) {
+        let current: Vec<&String> = docs.iter().map(|(t, _)| t).collect();
+        for topic in all_discovery_topics(&cfg) {
+            if !cfg.discovery || !current.contains(&&topic) {
                 publish(&topic, Vec::new(), true);
             }
         }
         publish(&t.availability, b"online".to_vec(), true);
-        let s = state_json(&core, compute_ms).to_string();
+        let s = state_json(&core, compute_ms, band).to_string();
         publish(&t.state, s.clone().into_bytes(), true);
         *last_state = s;
         if let Some(last) = core.looks.page(None, 1).0.first() {
             publish(&t.instruction, last.instruction.clone().into_bytes(), true);
         }
-        publish_last_look();
+        // Not the image: the broker keeps it retained, and Home Assistant takes every
+        // image message for a new picture. A connection checks what the broker holds
+        // (`ImageCheck`); a birth message needs nothing.
+    };
+    // After a connection: subscribe to the image topic to see what the broker retains,
+    // then to a marker of our own; the broker delivers the retained image (if any) before
+    // the marker, so at the marker we know whether it holds the image already.
+    let start_check = || -> ImageCheck {
+        let nonce = format!("{:016x}", rand::random::<u64>());
+        for topic in [&t.last_look_image, &t.sync] {
+            if let Err(e) = client.try_subscribe(topic.clone(), QoS::AtLeastOnce) {
+                tracing::warn!("MQTT: subscribing to {topic}: {e}");
+            }
+        }
+        publish(&t.sync, nonce.clone().into_bytes(), false);
+        ImageCheck { nonce, held: None, published: false }
     };
     // A node this daemon announced before under another id: cleared at the first connection.
     let model_dir = core.cfg.model.dir.clone();
@@ -835,7 +973,8 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                         ),
                         None => tracing::info!("MQTT: connected to {}:{}", broker.host, broker.port),
                     }
-                    announce(&mut last_state, compute_ms);
+                    announce(&mut last_state, compute_ms, &mut band);
+                    check = Some(start_check());
                     if let Some(old) = previous.take() {
                         let topics = retained_topics(&old);
                         tracing::info!(
@@ -859,17 +998,41 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                     }
                 }
                 Some(Incoming::Lost(e)) => {
+                    check = None;
                     if connected || lost_at.is_none() {
                         tracing::warn!("MQTT: connection to {}:{} lost or refused: {e}; retrying", broker.host, broker.port);
                         lost_at = Some(Instant::now());
                     }
                     connected = false;
                 }
+                Some(Incoming::Publish { topic, payload, retain }) if topic == t.last_look_image || topic == t.sync => {
+                    let Some(c) = check.as_mut() else { continue };
+                    if topic == t.last_look_image {
+                        if retain {
+                            c.held = Some(payload);
+                        }
+                        continue;
+                    }
+                    if payload != c.nonce.as_bytes() {
+                        continue;
+                    }
+                    let c = check.take().expect("checked above");
+                    let wanted = wanted_image();
+                    if !c.published && wanted.is_some() && c.held != wanted {
+                        tracing::info!("MQTT: the broker does not hold the last look's image; publishing it");
+                        publish_last_look();
+                    } else if wanted.is_some() {
+                        tracing::info!("MQTT: the broker holds the last look's image; not published again");
+                    }
+                    for topic in [&t.last_look_image, &t.sync] {
+                        let _ = client.try_unsubscribe(topic.clone());
+                    }
+                }
                 Some(Incoming::Publish { topic, payload, retain }) => {
                     match parse_command(&t, &topic, &payload, retain) {
                         Ok(Command::HaOnline) => {
                             tracing::info!("MQTT: Home Assistant is online; publishing discovery again");
-                            announce(&mut last_state, compute_ms);
+                            announce(&mut last_state, compute_ms, &mut band);
                         }
                         Ok(Command::Ignore) => {}
                         Ok(c) => {
@@ -907,7 +1070,10 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                         // As privacy mode is now, whatever the event said (another switch
                         // may have followed it).
                         publish_last_look();
-                        let s = state_json(&core, compute_ms).to_string();
+                        if let Some(c) = check.as_mut() {
+                            c.published = true;
+                        }
+                        let s = state_json(&core, compute_ms, &mut band).to_string();
                         publish(&t.state, s.clone().into_bytes(), true);
                         last_state = s;
                     }
@@ -915,8 +1081,11 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
                         // Withheld while privacy mode is on (the privacy frame stays).
                         if let Ok(Some(jpeg)) = core.look_jpeg(*id) {
                             publish(&t.last_look_image, jpeg.to_vec(), true);
+                            if let Some(c) = check.as_mut() {
+                                c.published = true;
+                            }
                         }
-                        let s = state_json(&core, compute_ms).to_string();
+                        let s = state_json(&core, compute_ms, &mut band).to_string();
                         publish(&t.state, s.clone().into_bytes(), true);
                         last_state = s;
                     }
@@ -933,7 +1102,7 @@ pub async fn run(core: Arc<Core>, cfg: MqttConfig) {
             }
             _ = state_tick.tick() => {
                 if connected {
-                    let s = state_json(&core, compute_ms).to_string();
+                    let s = state_json(&core, compute_ms, &mut band).to_string();
                     if s != last_state {
                         publish(&t.state, s.clone().into_bytes(), true);
                         last_state = s;
@@ -1102,7 +1271,50 @@ mod tests {
         assert_eq!(switch["command_topic"], "gaze/gaze/privacy/set");
         assert_eq!(switch["default_entity_id"], "switch.gaze_privacy");
         assert_eq!(discovery(&live, &dev).len(), 24);
-        assert_eq!(all_discovery_topics(&c).len(), 24);
+        assert_eq!(all_discovery_topics(&c).len(), 25, "with the Live image of earlier versions, to clear");
+        assert!(all_discovery_topics(&c).contains(&"homeassistant/image/gaze/live/config".to_string()));
+        let cam = &discovery(&live, &dev).into_iter().find(|(t, _)| t == "homeassistant/camera/gaze/live/config");
+        assert_eq!(cam.as_ref().expect("the Live camera").1["topic"], "gaze/gaze/live/image");
+    }
+
+    /// Home Assistant before 2025.10 ignores `default_entity_id` and makes the entity id
+    /// from the device's name and the entity's (`slugify("gaze Privacy")`): the names
+    /// must slug to the documented ids on their own.
+    #[test]
+    fn the_names_slug_to_the_documented_entity_ids() {
+        let dev = DeviceInfo {
+            model: "simulator".into(),
+            manufacturer: "gaze".into(),
+            sw_version: "0".into(),
+            configuration_url: None,
+            max_instruction: 200,
+        };
+        for node in ["gaze", "kitchen"] {
+            let c = MqttConfig { node_id: Some(node.into()), live_interval_s: 1.0, ..cfg("mqtt://b") };
+            for (topic, d) in discovery(&c, &dev) {
+                let component = topic.split('/').nth(1).unwrap();
+                let from_names = format!(
+                    "{component}.{}",
+                    slug(&format!("{} {}", d["device"]["name"].as_str().unwrap(), d["name"].as_str().unwrap()))
+                );
+                assert_eq!(from_names, d["default_entity_id"].as_str().unwrap(), "{topic}");
+            }
+        }
+    }
+
+    #[test]
+    fn joints_move_only_past_the_dead_band_and_are_never_minus_zero() {
+        let mut band = JointBand::default();
+        assert_eq!(band.update(None), None);
+        assert_eq!(band.update(Some([10.04, -0.04, 0.0, -20.0])), Some([10.0, 0.0, 0.0, -20.0]));
+        assert!(band.update(Some([10.04, -0.04, 0.0, -20.0])).unwrap()[1].is_sign_positive(), "-0.0 shown");
+        // Jitter of ±0.3°: nothing changes.
+        for jitter in [0.3, -0.3, 0.1, -0.2] {
+            assert_eq!(band.update(Some([10.0 + jitter, jitter, -jitter, -20.0 + jitter])), Some([10.0, 0.0, 0.0, -20.0]));
+        }
+        // A real move.
+        assert_eq!(band.update(Some([12.26, 0.2, 0.0, -20.0])), Some([12.3, 0.0, 0.0, -20.0]));
+        assert_eq!(round_to(-0.04, 0.1).to_string(), "0");
     }
 
     #[test]

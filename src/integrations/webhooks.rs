@@ -75,6 +75,12 @@ pub struct WebhookConfig {
     pub backoff_initial_s: f64,
     #[serde(default = "default_backoff_max_s")]
     pub backoff_max_s: f64,
+    /// How long a receiver may answer 404 before an event goes to the dead letters,
+    /// seconds: Home Assistant answers 404 for its webhook URLs for a moment while it
+    /// starts, so a 404 is retried (with the backoff) until the receiver has answered
+    /// nothing but 404 for this long; 0: a 404 is given up on at once, as other 4xx are.
+    #[serde(default = "default_not_found_retry_s")]
+    pub not_found_retry_s: f64,
 }
 
 fn default_timeout_s() -> f64 {
@@ -88,6 +94,9 @@ fn default_backoff_initial_s() -> f64 {
 }
 fn default_backoff_max_s() -> f64 {
     600.0
+}
+fn default_not_found_retry_s() -> f64 {
+    300.0
 }
 
 impl WebhookConfig {
@@ -141,6 +150,7 @@ impl WebhookConfig {
             ("timeout_s", self.timeout_s, 0.1, 300.0),
             ("backoff_initial_s", self.backoff_initial_s, 0.001, 3600.0),
             ("backoff_max_s", self.backoff_max_s, 0.001, 86_400.0),
+            ("not_found_retry_s", self.not_found_retry_s, 0.0, 86_400.0),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return Err(format!("{} {v} must be within {lo}–{hi}", key(name)));
@@ -274,6 +284,8 @@ struct HookState {
     last_error: Option<(String, f64)>,
     next_attempt: Option<Instant>,
     next_seq: u64,
+    /// Since when the receiver has answered nothing but 404 (reset by any other outcome).
+    not_found_since: Option<Instant>,
 }
 
 /// One hook: its configuration, its outbox folder and what is in it.
@@ -453,6 +465,11 @@ impl Hook {
         let now = unix_now();
         let mut s = self.state.lock().expect("hook state");
         let Some(pos) = s.pending.iter().position(|(q, _)| *q == seq) else { return };
+        if outcome.as_ref().is_err_and(|f| f.not_found) {
+            s.not_found_since.get_or_insert_with(Instant::now);
+        } else {
+            s.not_found_since = None;
+        }
         match outcome {
             Ok(()) => {
                 let _ = s.pending.remove(pos);
@@ -475,7 +492,12 @@ impl Hook {
                     e.last_error = Some(f.message.clone());
                     e.attempts
                 };
-                if f.permanent || attempts >= self.cfg.max_attempts {
+                // A 404 is permanent once the receiver has answered 404 for
+                // `not_found_retry_s` (Home Assistant starting answers 404 for a moment).
+                let gone = f.not_found
+                    && s.not_found_since
+                        .is_some_and(|t| t.elapsed().as_secs_f64() >= self.cfg.not_found_retry_s);
+                if f.permanent || gone || attempts >= self.cfg.max_attempts {
                     let (_, mut e) = s.pending.remove(pos).expect("found above");
                     e.failed_at = Some(now);
                     tracing::warn!(
@@ -528,6 +550,8 @@ impl Hook {
 #[derive(Debug, Clone)]
 struct Failure {
     permanent: bool,
+    /// A 404: permanent only after `not_found_retry_s` of nothing but 404s.
+    not_found: bool,
     message: String,
 }
 
@@ -744,7 +768,7 @@ async fn deliver(hook: Arc<Hook>, mut shutdown: watch::Receiver<bool>, private: 
         };
         let attempt = tokio::task::spawn_blocking(move || post(&a, &h.cfg, &stored, &body));
         let outcome = tokio::select! {
-            r = attempt => r.unwrap_or_else(|e| Err(Failure { permanent: false, message: format!("attempt panicked: {e}") })),
+            r = attempt => r.unwrap_or_else(|e| Err(Failure { permanent: false, not_found: false, message: format!("attempt panicked: {e}") })),
             _ = crate::service::stopped(&mut shutdown) => return,
         };
         hook.settle(seq, outcome, &mut rng);
@@ -776,13 +800,17 @@ fn post(agent: &ureq::Agent, cfg: &WebhookConfig, stored: &Stored, body: &str) -
             } else {
                 let why = format!("HTTP {code} {}", status.canonical_reason().unwrap_or(""));
                 let message = why.trim_end().to_string();
-                // A redirect is not followed, and a client error other than 408 and 429 will
-                // not go away by trying again: both go to the dead letters at once.
-                let permanent = status.is_redirection() || (status.is_client_error() && !matches!(code, 408 | 429));
-                Err(Failure { permanent, message })
+                // A redirect is not followed, and a client error other than 404, 408 and 429
+                // will not go away by trying again: both go to the dead letters at once. A
+                // 404 is retried for a while (`settle`): Home Assistant answers 404 while it
+                // starts.
+                let not_found = code == 404;
+                let permanent =
+                    status.is_redirection() || (status.is_client_error() && !matches!(code, 404 | 408 | 429));
+                Err(Failure { permanent, not_found, message })
             }
         }
-        Err(e) => Err(Failure { permanent: false, message: describe(&e, cfg) }),
+        Err(e) => Err(Failure { permanent: false, not_found: false, message: describe(&e, cfg) }),
     }
 }
 
@@ -818,6 +846,7 @@ mod tests {
             max_attempts: 3,
             backoff_initial_s: 1.0,
             backoff_max_s: 8.0,
+            not_found_retry_s: 300.0,
         }
     }
 
@@ -905,11 +934,11 @@ mod tests {
             let (seq, _, _) = h.head().unwrap();
             h.settle(seq, Ok(()), &mut rng);
             let (seq, _, _) = h.head().unwrap();
-            h.settle(seq, Err(Failure { permanent: false, message: "HTTP 500".into() }), &mut rng);
+            h.settle(seq, Err(Failure { permanent: false, not_found: false, message: "HTTP 500".into() }), &mut rng);
             let (seq2, e, due) = h.head().unwrap();
             assert_eq!((seq2, e.attempts, e.id.as_str()), (seq, 1, "b"));
             assert!(due.is_some());
-            h.settle(seq, Err(Failure { permanent: true, message: "HTTP 404".into() }), &mut rng);
+            h.settle(seq, Err(Failure { permanent: true, not_found: false, message: "HTTP 410".into() }), &mut rng);
         }
         // A write cut short by a crash leaves a temporary file, which goes.
         let pending = dir.path().join(cfg.key()).join("pending");
@@ -919,9 +948,39 @@ mod tests {
         assert_eq!(st.pending_events.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), ["c", "d"]);
         assert_eq!((st.delivered, st.failed), (1, 1));
         assert_eq!(st.dead_letters[0].id, "b");
-        assert_eq!(st.dead_letters[0].last_error.as_deref(), Some("HTTP 404"));
+        assert_eq!(st.dead_letters[0].last_error.as_deref(), Some("HTTP 410"));
         assert!(!pending.join(".000.json.tmp").exists());
         assert_eq!(h.retry_dead().unwrap(), 1);
         assert_eq!(h.head().unwrap().1.id, "b", "a retried letter keeps its place");
+    }
+
+    /// Home Assistant answers 404 for its webhook URLs while it starts: a 404 is retried
+    /// until the receiver has answered nothing but 404 for `not_found_retry_s`.
+    #[test]
+    fn a_404_is_retried_for_a_while_before_it_is_given_up_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let not_found = || Err(Failure { permanent: false, not_found: true, message: "HTTP 404 Not Found".into() });
+        let cfg = WebhookConfig { max_attempts: 100, ..hook("http://x/y", &["*"]) };
+        let h = Hook::open(cfg.clone(), dir.path()).unwrap();
+        h.enqueue(stored("a")).unwrap();
+        for _ in 0..3 {
+            let (seq, _, _) = h.head().unwrap();
+            h.settle(seq, not_found(), &mut rng);
+        }
+        let st = h.status();
+        assert_eq!((st.pending, st.failed), (1, 0), "three 404s within the window: still pending");
+        let (seq, _, _) = h.head().unwrap();
+        h.settle(seq, Ok(()), &mut rng);
+        assert_eq!(h.status().delivered, 1);
+
+        // With no window a 404 is given up on at once, as before.
+        let cfg = WebhookConfig { name: Some("strict".into()), not_found_retry_s: 0.0, ..cfg };
+        let h = Hook::open(cfg, dir.path()).unwrap();
+        h.enqueue(stored("b")).unwrap();
+        let (seq, _, _) = h.head().unwrap();
+        h.settle(seq, not_found(), &mut rng);
+        let st = h.status();
+        assert_eq!((st.pending, st.failed), (0, 1));
     }
 }

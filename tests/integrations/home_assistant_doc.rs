@@ -14,7 +14,7 @@ const DOC: &str = include_str!("../../docs/home-assistant.md");
 const GAZE: &str = "http://gaze.local:8080";
 
 /// The fenced blocks of a language.
-fn blocks(lang: &str) -> Vec<String> {
+pub fn blocks(lang: &str) -> Vec<String> {
     let mut out = Vec::new();
     let mut rest = DOC;
     let fence = format!("```{lang}\n");
@@ -25,6 +25,29 @@ fn blocks(lang: &str) -> Vec<String> {
         rest = &body[end + 3..];
     }
     out
+}
+
+/// An automation as Home Assistant before 2024.10 spells it: the replacements the doc's
+/// footnote names (`triggers:` → `trigger:`, `- trigger: <type>` → `- platform: <type>`,
+/// `conditions:` → `condition:`, `actions:` → `action:`, `- action: <service>` →
+/// `- service: <service>`), line by line.
+pub fn to_2024_3(yaml: &str) -> String {
+    yaml.lines()
+        .map(|line| {
+            let body = line.trim_start();
+            let indent = &line[..line.len() - body.len()];
+            let swapped = [
+                ("triggers:", "trigger:"),
+                ("- trigger: ", "- platform: "),
+                ("conditions:", "condition:"),
+                ("actions:", "action:"),
+                ("- action: ", "- service: "),
+            ]
+            .iter()
+            .find_map(|(old, new)| body.strip_prefix(old).map(|rest| format!("{indent}{new}{rest}")));
+            swapped.unwrap_or_else(|| line.to_string()) + "\n"
+        })
+        .collect()
 }
 
 /// Every string in a YAML value (tags such as `!secret` are looked through), with the
@@ -125,7 +148,9 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
             }
             for word in s.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_' || c == '.')) {
                 let domain = word.split('.').next().unwrap_or("");
-                if ["text", "image", "button", "sensor", "binary_sensor"].contains(&domain) && word.contains(".gaze_") {
+                if ["text", "image", "button", "sensor", "binary_sensor", "switch", "event", "camera"].contains(&domain)
+                    && word.contains(".gaze_")
+                {
                     assert!(entities.contains(word), "{word} is not an entity gaze publishes ({key}: {s})");
                 }
             }
@@ -151,9 +176,18 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
             assert_eq!(look["content_type"].as_str(), Some("application/json"));
             let auth = &look["headers"]["authorization"];
             assert!(matches!(auth, Yaml::Tagged(t) if t.tag == "!secret"), "the token comes from secrets.yaml");
-            let payload = look["payload"].as_str().unwrap().replace("{{ instruction }}", "look at the desk");
-            let req: gaze::api::types::LookRequest = serde_json::from_str(&payload).expect("a valid POST /look body");
-            assert!(!req.wait, "rest_command must not wait for the arm");
+            // `to_json` quotes the instruction: one with quotes and a backslash stays one
+            // valid JSON string (a bare `"{{ instruction }}"` broke on them).
+            let template = look["payload"].as_str().unwrap();
+            assert!(template.contains("{{ instruction | to_json }}"), "the instruction is not quoted: {template}");
+            for instruction in ["look at the desk", r#"find the "tissue box""#, r"a back\slash"] {
+                let payload =
+                    template.replace("{{ instruction | to_json }}", &serde_json::to_string(instruction).unwrap());
+                let req: gaze::api::types::LookRequest =
+                    serde_json::from_str(&payload).unwrap_or_else(|e| panic!("{payload}: not a POST /look body: {e}"));
+                assert!(!req.wait, "rest_command must not wait for the arm");
+                assert_eq!(req.instruction, instruction);
+            }
             looked = true;
         }
         if let Some(secret) = y.get("gaze_bearer") {
@@ -164,6 +198,16 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
     assert!(gaze_urls >= 3, "the rest_command and both camera URLs");
     // The automations call the rest_command the doc defines.
     assert!(DOC.contains("action: rest_command.gaze_look"));
+    // The footnote for Home Assistant before 2024.10 names every key that changed (the
+    // suite's check against 2024.3.3 makes exactly these replacements), and bursts.
+    for key in ["`triggers:`", "`trigger: <type>`", "`conditions:`", "`actions:`", "`condition:`", "`platform: <type>`", "`service:`"] {
+        assert!(DOC.contains(key), "the footnote does not name {key}");
+    }
+    assert!(DOC.contains("mode: queued"), "bursts need mode: queued");
+    // The door automation waits for the look's outcome, refusals included, not the image.
+    let door = yamls.iter().find(|b| b.contains("look at the door")).expect("the door automation");
+    assert!(door.contains("entity_id: event.gaze_activity") && door.contains("operation.refused"), "{door}");
+    assert!(!door.contains("entity_id: image.gaze_last_look\n"), "waits for the image: {door}");
 
     // Shell snippets that publish by hand use a command topic.
     for sh in blocks("sh") {

@@ -24,6 +24,7 @@ fn required(component: &str) -> &'static [&'static str] {
         "text" | "button" => &["command_topic"],
         "switch" => &["command_topic", "state_topic"],
         "image" => &["image_topic", "content_type"],
+        "camera" => &["topic"],
         "sensor" | "binary_sensor" => &["state_topic"],
         "event" => &["state_topic", "event_types"],
         other => panic!("unexpected component {other}"),
@@ -96,6 +97,14 @@ fn home_assistant_discovers_the_device_and_drives_the_arm_through_it() {
     }
     // The state topic carries every sensor's value.
     let state = ha.wait("a state", 0, "gaze/gaze/state", LONG, |m| m.json()["model"] == "small").json();
+    // Only what is known (an unknown is left out, never null: Home Assistant 2024.3 showed
+    // a text sensor's null as "None"), and no "-0.0".
+    for m in ha.since(0, "gaze/gaze/state") {
+        let doc = m.json();
+        assert!(doc.as_object().unwrap().values().all(|v| !v.is_null()), "a null in the state: {doc}");
+        assert!(!m.text().contains("-0.0"), "-0.0 in the state: {doc}");
+    }
+    assert!(state.get("compute_ms").is_none(), "no look yet, no compute time: {state}");
     assert_eq!((state["arm_online"].clone(), state["camera_online"].clone()), (json!(true), json!(true)), "{state}");
 
     // Home: the arm goes from where the API put it to the home pose.
@@ -233,8 +242,13 @@ fn privacy_mode_replaces_the_retained_image_and_no_real_frame_is_published_while
     let birth = ha.mark();
     ha.publish("homeassistant/status", b"online", false);
     wait_for("discovery again after HA's birth message", LONG, || discovery_docs(&ha, birth).len() >= 23);
-    ha.wait("the image again after the birth message", birth, IMAGE, LONG, |_| true);
-    ha.wait("a live image after the birth message", birth, "gaze/gaze/live/image", LONG, |_| true);
+    // The broker retains the image: a birth message republishes none (Home Assistant
+    // would take it for a new picture). The instruction is the last thing announced, and
+    // a live frame comes after it.
+    ha.wait("the instruction after the birth message", birth, "gaze/gaze/instruction", LONG, |_| true);
+    let after = ha.mark();
+    ha.wait("a live image after the birth message", after, "gaze/gaze/live/image", LONG, |_| true);
+    assert!(ha.since(birth, IMAGE).is_empty(), "the image republished at a birth message");
     std::thread::sleep(Duration::from_millis(500));
     for topic in [IMAGE, "gaze/gaze/live/image"] {
         let sent = ha.since(mark, topic);
@@ -378,4 +392,56 @@ fn secrets_never_show_in_logs_state_metrics_or_errors() {
     // The path of a Home Assistant webhook is its secret.
     assert!(!seen.contains("hook-id"), "the webhook's path in a response:\n{}", lines_with(&seen, "hook-id"));
     assert!(!logs.contains("hook-id"), "the webhook's path in the logs:\n{}", lines_with(&logs, "hook-id"));
+}
+
+/// The retained last-look image is published once per look: not again at Home
+/// Assistant's birth message or at a restart of gaze (the broker holds it, and Home
+/// Assistant takes every image message for a new picture), only after a restart of a
+/// broker that forgot it.
+#[test]
+fn the_last_look_image_is_published_once_per_look_not_at_every_connection() {
+    let Some(mut broker) = broker_or_skip("the_last_look_image_is_published_once_per_look_not_at_every_connection", &[])
+    else {
+        return;
+    };
+    const IMAGE: &str = "gaze/gaze/last_look/image";
+    const LIVE: &str = "gaze/gaze/live/image";
+    let ha = Listener::connect(broker.port, &["homeassistant/#", "gaze/#"], None);
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let toml = config_toml(&models, &mqtt_section(&broker, "live_interval_s = 0.2\n"));
+    let mut g = Gaze::start(dir.path(), &toml, &[]);
+    wait_for("discovery", LONG, || discovery_docs(&ha, 0).len() >= 23);
+    let mark = ha.mark();
+    let (s, b) = g.post("/api/v1/look", json!({ "instruction": "find the mug" }));
+    assert_eq!(s, 200, "{b}");
+    let image = ha.wait("the look's image", mark, IMAGE, LONG, |m| m.payload.len() > 1000).payload;
+
+    // Home Assistant restarts.
+    let birth = ha.mark();
+    ha.publish("homeassistant/status", b"online", false);
+    ha.wait("the instruction after the birth message", birth, "gaze/gaze/instruction", LONG, |_| true);
+    let after = ha.mark();
+    ha.wait("a live image after it", after, LIVE, LONG, |_| true);
+    assert!(ha.since(birth, IMAGE).is_empty(), "the image republished at a birth message");
+
+    // gaze restarts: the broker holds the image, so it is not published again.
+    g.stop();
+    let restart = ha.mark();
+    let g = Gaze::start(dir.path(), &toml, &[]);
+    ha.wait("online again", restart, "gaze/gaze/availability", LONG, |m| m.text() == "online");
+    wait_for("the check of the retained image", LONG, || g.output().contains("the broker holds the last look's image"));
+    let after = ha.mark();
+    ha.wait("a live image after the check", after, LIVE, LONG, |_| true);
+    assert!(ha.since(restart, IMAGE).is_empty(), "the image republished at a restart of gaze");
+
+    // The broker restarts and forgets it: published again, the same bytes, once.
+    broker.stop();
+    let back = ha.mark();
+    broker.restart();
+    let again = ha.wait("the image after the broker restart", back, IMAGE, LONG, |_| true);
+    assert_eq!(again.payload, image, "the last look's own image");
+    let after = ha.mark();
+    ha.wait("a live image after it", after, LIVE, LONG, |_| true);
+    assert_eq!(ha.since(back, IMAGE).len(), 1, "the image published more than once after the broker restart");
 }
