@@ -230,3 +230,35 @@ fn a_bad_configuration_stops_the_start_and_names_the_key() {
         eprintln!("{key}: {}", stderr.lines().last().unwrap_or(""));
     }
 }
+
+/// Home Assistant answers 404 for its webhook URLs for a moment while it starts: a 404 is
+/// retried (the same event, the same id) and delivered once the receiver accepts, not
+/// dead-lettered at once; a refused instruction is a webhook event too.
+#[test]
+fn a_receiver_answering_404_while_it_starts_gets_the_event_and_refusals_are_events() {
+    // 404 twice, then 200.
+    let receiver = Receiver::start(0, Box::new(|n| Some(if n < 2 { 404 } else { 200 })));
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let extra = hook(
+        &receiver.url("/api/webhook/gaze-test"),
+        "[\"operation.refused\"]",
+        "backoff_initial_s = 0.05\nbackoff_max_s = 0.2",
+    );
+    let g = Gaze::start(dir.path(), &config_toml(&models, &extra), &[]);
+    let (s, b) = g.post("/api/v1/look", json!({ "instruction": "find the unicorn" }));
+    assert_eq!(s, 422, "{b}");
+    wait_for("the delivery", LONG, || status(&g)["delivered"] == 1 || status(&g)["failed"] == 1);
+    let st = status(&g);
+    assert_eq!((st["delivered"].clone(), st["failed"].clone()), (json!(1), json!(0)), "{st}");
+    let got = receiver.received();
+    assert_eq!(got.len(), 3, "{got:?}");
+    assert!(got.iter().all(|r| r.body == got[0].body), "the same event each attempt");
+    let refused = got[2].json();
+    assert_eq!(refused["event"], "operation.refused");
+    assert_eq!(
+        (&refused["data"]["operation"], &refused["data"]["via"], &refused["data"]["code"]),
+        (&json!("look"), &json!("http"), &json!("unknown_concept")),
+        "{refused}"
+    );
+}
