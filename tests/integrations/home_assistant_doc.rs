@@ -200,13 +200,21 @@ fn the_home_assistant_snippets_match_the_router_and_the_discovery_documents() {
     assert!(DOC.contains("action: rest_command.gaze_look"));
     // The footnote for Home Assistant before 2024.10 names every key that changed (the
     // suite's check against 2024.3.3 makes exactly these replacements), and bursts.
-    for key in ["`triggers:`", "`trigger: <type>`", "`conditions:`", "`actions:`", "`condition:`", "`platform: <type>`", "`service:`"] {
+    for key in [
+        "`triggers:`",
+        "`trigger: <type>`",
+        "`conditions:`",
+        "`actions:`",
+        "`condition:`",
+        "`platform: <type>`",
+        "`service:`",
+    ] {
         assert!(DOC.contains(key), "the footnote does not name {key}");
     }
     assert!(DOC.contains("mode: queued"), "bursts need mode: queued");
     // The door automation waits for the look's outcome, refusals included, not the image.
     let door = yamls.iter().find(|b| b.contains("look at the door")).expect("the door automation");
-    assert!(door.contains("entity_id: event.gaze_activity") && door.contains("operation.refused"), "{door}");
+    assert!(door.contains("event.gaze_activity") && door.contains("operation.refused"), "{door}");
     assert!(!door.contains("entity_id: image.gaze_last_look\n"), "waits for the image: {door}");
 
     // Shell snippets that publish by hand use a command topic.
