@@ -823,10 +823,7 @@ fn state_json(core: &Core, compute_ms: Option<f64>, band: &mut JointBand) -> Val
     // The PB and the room belong to the active model: unknown without one.
     let active = view.model.is_some();
     for i in 0..2 {
-        put(
-            &format!("p{}", i + 1),
-            view.pb.p.get(i).filter(|_| active).map(|x| json!(round_to(f64::from(*x), 1e-4))),
-        );
+        put(&format!("p{}", i + 1), view.pb.p.get(i).filter(|_| active).map(|x| json!(round_to(f64::from(*x), 1e-4))));
     }
     put("model", view.model.clone().map(Value::from));
     put(
@@ -1310,7 +1307,10 @@ mod tests {
         assert!(band.update(Some([10.04, -0.04, 0.0, -20.0])).unwrap()[1].is_sign_positive(), "-0.0 shown");
         // Jitter of ±0.3°: nothing changes.
         for jitter in [0.3, -0.3, 0.1, -0.2] {
-            assert_eq!(band.update(Some([10.0 + jitter, jitter, -jitter, -20.0 + jitter])), Some([10.0, 0.0, 0.0, -20.0]));
+            assert_eq!(
+                band.update(Some([10.0 + jitter, jitter, -jitter, -20.0 + jitter])),
+                Some([10.0, 0.0, 0.0, -20.0])
+            );
         }
         // A real move.
         assert_eq!(band.update(Some([12.26, 0.2, 0.0, -20.0])), Some([12.3, 0.0, 0.0, -20.0]));

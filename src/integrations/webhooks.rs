@@ -495,8 +495,7 @@ impl Hook {
                 // A 404 is permanent once the receiver has answered 404 for
                 // `not_found_retry_s` (Home Assistant starting answers 404 for a moment).
                 let gone = f.not_found
-                    && s.not_found_since
-                        .is_some_and(|t| t.elapsed().as_secs_f64() >= self.cfg.not_found_retry_s);
+                    && s.not_found_since.is_some_and(|t| t.elapsed().as_secs_f64() >= self.cfg.not_found_retry_s);
                 if f.permanent || gone || attempts >= self.cfg.max_attempts {
                     let (_, mut e) = s.pending.remove(pos).expect("found above");
                     e.failed_at = Some(now);

@@ -277,7 +277,28 @@ fn write_config(dir: &Path, port: u16) {
         message: "{{{{ trigger.json.node }}}}"
 "#
     );
-    std::fs::write(dir.join("automations.yaml"), format!("{webhook}{}", tested_door_automation())).unwrap();
+    // Every event of the event entity as a persistent notification, so the test sees each
+    // one (the entity's state shows only the latest).
+    let events = r#"- id: gaze_events
+  alias: "gaze: every event"
+  mode: queued
+  max: 100
+  trigger:
+    - platform: state
+      entity_id: event.gaze_activity
+  condition:
+    - condition: template
+      value_template: >-
+        {{ trigger.from_state is not none and trigger.from_state.state != 'unavailable'
+           and trigger.to_state.state not in ['unavailable', 'unknown'] }}
+  action:
+    - service: persistent_notification.create
+      data:
+        notification_id: "gaze-event-{{ trigger.to_state.state }}"
+        title: "{{ trigger.to_state.attributes.event_type }}"
+        message: "{{ trigger.to_state.attributes | tojson }}"
+"#;
+    std::fs::write(dir.join("automations.yaml"), format!("{webhook}{events}{}", tested_door_automation())).unwrap();
     // Only what the test needs: no default_config (cloud, analytics, zeroconf, …).
     std::fs::write(
         dir.join("configuration.yaml"),
@@ -329,17 +350,27 @@ fn published_ids(live: bool) -> Vec<String> {
         .collect()
 }
 
-/// Waits until Home Assistant has handled what gaze published before `barrier` returns:
-/// `barrier` makes gaze send an event (after what it published), and the event entity shows
-/// it; Mosquitto keeps the order of one client's messages to one subscriber.
-fn barrier(ha: &Hass, what: &str, event: &str, act: impl FnOnce()) {
-    let before = ha.state("event.gaze_activity").map(|s| s["state"].clone());
+/// The events of `event.gaze_activity` of one type Home Assistant has seen (their
+/// attributes), oldest first.
+fn events(ha: &Hass, event_type: &str) -> Vec<Value> {
+    let mut n: Vec<Value> = ha
+        .notifications()
+        .into_iter()
+        .filter(|n| n["notification_id"].as_str().is_some_and(|i| i.starts_with("gaze-event-")))
+        .filter(|n| n["title"] == event_type)
+        .collect();
+    n.sort_by_key(|n| n["notification_id"].as_str().unwrap().to_string());
+    n.iter().map(|n| serde_json::from_str(n["message"].as_str().unwrap()).unwrap()).collect()
+}
+
+/// Waits until Home Assistant has handled what gaze published before `act` returns: `act`
+/// makes gaze send a `pb.reset` event (after what it published), and Home Assistant's event
+/// entity shows one more; Mosquitto keeps the order of one client's messages to one
+/// subscriber.
+fn barrier(ha: &Hass, what: &str, act: impl FnOnce()) {
+    let before = events(ha, "pb.reset").len();
     act();
-    wait_for(what, LONG, || {
-        ha.state("event.gaze_activity").is_some_and(|s| {
-            Some(s["state"].clone()) != before && s["attributes"]["event_type"] == event
-        })
-    });
+    wait_for(what, LONG, || events(ha, "pb.reset").len() > before);
 }
 
 #[test]
@@ -358,6 +389,14 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     let first_start = ha.start();
     ha.onboard();
     ha.add_mqtt(broker.port);
+    // Nothing set up that reaches beyond the machine (default_config's cloud and
+    // discovery, the onboarding's weather, radio and TTS).
+    let components = ha.get("/api/config").1["components"].clone();
+    for outside in
+        ["cloud", "met", "radio_browser", "google_translate", "zeroconf", "ssdp", "dhcp", "bluetooth", "mobile_app"]
+    {
+        assert!(!components.as_array().unwrap().iter().any(|c| c == outside), "{outside} is set up: {components}");
+    }
     eprintln!("FIGURE Home Assistant 2024.3.3 first start: {:.1} s", first_start.as_secs_f64());
 
     // gaze, with the live camera and a webhook into Home Assistant's automation.
@@ -398,7 +437,10 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     let entry = |id: &str| entries.iter().find(|e| e["entity_id"] == id).unwrap().clone();
     for j in 1..=4 {
         let e = entry(&format!("sensor.gaze_j{j}"));
-        assert_eq!((e["entity_category"].as_str(), e["disabled_by"].as_str()), (Some("diagnostic"), Some("integration")));
+        assert_eq!(
+            (e["entity_category"].as_str(), e["disabled_by"].as_str()),
+            (Some("diagnostic"), Some("integration"))
+        );
     }
     for id in ["sensor.gaze_pb_p1", "sensor.gaze_familiarity", "sensor.gaze_compute_time"] {
         assert_eq!(entry(id)["entity_category"], "diagnostic", "{id}");
@@ -415,8 +457,12 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
 
     // 2. No "None": what is not known is unknown.
     let states = ha.get("/api/states").1;
-    let ours: Vec<&Value> =
-        states.as_array().unwrap().iter().filter(|s| want.contains(&s["entity_id"].as_str().unwrap().to_string())).collect();
+    let ours: Vec<&Value> = states
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| want.contains(&s["entity_id"].as_str().unwrap().to_string()))
+        .collect();
     for s in &ours {
         assert_ne!(s["state"], "None", "{s}");
     }
@@ -442,7 +488,7 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     };
     assert_eq!(jpeg, gaze_jpeg, "the last look's JPEG through Home Assistant's image proxy");
     wait_for("look.done on the event entity", LONG, || {
-        ha.state("event.gaze_activity").is_some_and(|s| s["attributes"]["event_type"] == "look.done")
+        events(&ha, "look.done").iter().any(|e| e["instruction"] == "find the mug")
     });
     wait_for("the compute time", LONG, || {
         ha.state("sensor.gaze_compute_time").is_some_and(|s| s["state"].as_str().unwrap().parse::<f64>().is_ok())
@@ -453,12 +499,10 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     // 4. A refusal, visible as an event in Home Assistant.
     ha.call("text.set_value", json!({ "entity_id": "text.gaze_instruction", "value": "find the unicorn" }));
     wait_for("the refusal on the event entity", LONG, || {
-        ha.state("event.gaze_activity").is_some_and(|s| {
-            s["attributes"]["event_type"] == "operation.refused" && s["attributes"]["code"] == "unknown_concept"
-        })
+        events(&ha, "operation.refused").iter().any(|e| e["code"] == "unknown_concept")
     });
-    let refused = ha.state("event.gaze_activity").unwrap();
-    assert_eq!((refused["attributes"]["operation"].as_str(), refused["attributes"]["via"].as_str()), (Some("look"), Some("mqtt")));
+    let refused = events(&ha, "operation.refused").into_iter().find(|e| e["code"] == "unknown_concept").unwrap();
+    assert_eq!((refused["operation"].as_str(), refused["via"].as_str()), (Some("look"), Some("mqtt")), "{refused}");
     assert_eq!(g.get("/api/v1/looks")["total"].as_u64().unwrap(), looks + 1, "no look");
 
     // 5. The image changes only on a new look: not at Home Assistant's birth message, not
@@ -467,7 +511,7 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     let mark = mqtt.mark();
     mqtt.publish("homeassistant/status", b"online", false);
     mqtt.wait("discovery again", mark, "gaze/gaze/availability", LONG, |_| true);
-    barrier(&ha, "the PB reset after the birth message", "pb.reset", || {
+    barrier(&ha, "the PB reset after the birth message", || {
         assert_eq!(g.post("/api/v1/pb/reset", json!({})).0, 200);
     });
     assert_eq!(ha.state("image.gaze_last_look").unwrap()["state"], image, "a birth message changed the image");
@@ -476,11 +520,18 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
         ha.state("text.gaze_instruction").is_some_and(|s| s["state"] == "unavailable")
     });
     let mut g = Gaze::start(&gaze_dir, &toml, &[]);
-    wait_for("gaze's check of the retained image", LONG, || g.output().contains("the broker holds the last look's image"));
-    barrier(&ha, "the PB reset after gaze's restart", "pb.reset", || {
+    wait_for("gaze's check of the retained image", LONG, || {
+        g.output().contains("the broker holds the last look's image")
+    });
+    barrier(&ha, "the PB reset after gaze's restart", || {
         assert_eq!(g.post("/api/v1/pb/reset", json!({})).0, 200);
     });
     assert_eq!(ha.state("image.gaze_last_look").unwrap()["state"], image, "a restart of gaze changed the image");
+
+    // The live camera's state does not change with its frames (an image's would, at
+    // every frame: a logbook row each).
+    let live = ha.state("camera.gaze_live").unwrap();
+    assert_eq!(live["state"], "idle", "{live}");
 
     // 6. The privacy switch both ways.
     ha.call("switch.turn_on", json!({ "entity_id": "switch.gaze_privacy" }));
@@ -491,7 +542,8 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     wait_for("the door automation's refusal notice", LONG, || {
         ha.notifications().iter().any(|n| n["message"].as_str().is_some_and(|m| m.contains("gaze did not look")))
     });
-    let notice = ha.notifications().into_iter().find(|n| n["message"].as_str().unwrap().contains("did not look")).unwrap();
+    let notice =
+        ha.notifications().into_iter().find(|n| n["message"].as_str().unwrap().contains("did not look")).unwrap();
     assert!(notice["message"].as_str().unwrap().to_lowercase().contains("privacy"), "{notice}");
     ha.call("switch.turn_off", json!({ "entity_id": "switch.gaze_privacy" }));
     wait_for("privacy off in gaze", LONG, || g.get("/api/v1/privacy")["on"] == false);
@@ -503,6 +555,9 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
         ha.notifications().iter().any(|n| n["message"] == "The front door opened.")
     });
     assert_eq!(g.get("/api/v1/looks")["total"].as_u64().unwrap(), looks + 1, "the automation's look");
+
+    let later = ha.state("camera.gaze_live").unwrap();
+    assert_eq!(later["last_changed"], live["last_changed"], "the Live camera's state changed: {later}");
 
     // 8. Webhooks into an automation, across a restart of Home Assistant and a kill -9
     // of gaze: an event while Home Assistant is down waits in gaze's outbox, survives the
@@ -556,11 +611,8 @@ fn the_docs_yaml_passes_home_assistants_check_config() {
         ),
     )
     .unwrap();
-    let out = Command::new(venv.join("bin/hass"))
-        .args(["--script", "check_config", "-c"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out =
+        Command::new(venv.join("bin/hass")).args(["--script", "check_config", "-c"]).arg(dir.path()).output().unwrap();
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     // check_config exits 0 even when it disables an automation: its log says so.
     let bad = ["ERROR", "Invalid config", "Failed config", "could not be validated"];

@@ -400,7 +400,8 @@ fn secrets_never_show_in_logs_state_metrics_or_errors() {
 /// broker that forgot it.
 #[test]
 fn the_last_look_image_is_published_once_per_look_not_at_every_connection() {
-    let Some(mut broker) = broker_or_skip("the_last_look_image_is_published_once_per_look_not_at_every_connection", &[])
+    let Some(mut broker) =
+        broker_or_skip("the_last_look_image_is_published_once_per_look_not_at_every_connection", &[])
     else {
         return;
     };
