@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Creates (once) a Python 3.11 virtual environment with Home Assistant core 2024.3.3 and the
 # requirements of the integrations that tests/integrations/home_assistant_real.rs sets up
-# (MQTT, webhook, automation, image, recorder and what they depend on), so that the test can
+# (MQTT, webhook, automation, image, camera, the frontend, the recorder and what they depend
+# on; about 700 MB, 3–4 minutes with a fast link), so that the test can
 # run `hass -c DIR --skip-pip` without reaching PyPI at run time. Idempotent: does nothing
 # when the environment is there already.
 #   scripts/ha-venv.sh [DIR]   (default: ~/.cache/gaze/ha-2024.3.3, kept across runs;
@@ -22,6 +23,12 @@ if ! "$python" -c "import venv, ensurepip, sys; assert sys.version_info[:2] == (
   exit 1
 fi
 mkdir -p "$(dirname "$dir")"
+# What an interrupted run left (a venv without .complete) is made again; anything else there
+# is not ours to remove.
+if [[ -e $dir && ! -f $dir/pyvenv.cfg && -n $(ls -A "$dir") ]]; then
+  echo "error: $dir exists and is not a Python environment; remove it or name another DIR" >&2
+  exit 1
+fi
 rm -rf "$dir"
 "$python" -m venv "$dir"
 pip=("$dir/bin/python" -m pip install --quiet --disable-pip-version-check --prefer-binary)
@@ -40,7 +47,8 @@ PY
 # `--skip-pip` makes HA import the integrations' requirements without installing them: install
 # them here, at the versions HA 2024.3.3 pins in the integrations' manifests, under the
 # constraints of its package_constraints.txt. The list: the integrations that the test's
-# configuration.yaml and the MQTT config entry set up, with their dependencies.
+# configuration.yaml and the MQTT config entry set up (the frontend among them: without it
+# Home Assistant starts in recovery mode) and the recorder, with their dependencies.
 "$dir/bin/python" - "$dir/requirements.txt" <<'PY'
 import json, pathlib, sys
 import homeassistant.components as comps
@@ -55,7 +63,6 @@ while todo:
         continue
     seen.add(name)
     manifest = json.loads((root / name / "manifest.json").read_text())
-    # The frontend too: without it Home Assistant starts in recovery mode.
     reqs += manifest.get("requirements", [])
     todo += manifest.get("dependencies", [])
 # `hass --script check_config` would install its own at run time.

@@ -583,8 +583,16 @@ fn a_real_home_assistant_discovers_drives_and_hears_from_gaze() {
     wait_for("the event in Home Assistant's automation", LONG, || {
         ha.notifications().iter().any(|n| n["notification_id"] == id.as_str())
     });
+    // Home Assistant took every document, state and event as sent: no warning or error
+    // of its MQTT integration, its templates or its automations.
     let log = ha.log();
-    assert!(!log.contains("Invalid config"), "{log}");
+    assert!(log.contains("Skipping pip installation"), "Home Assistant's log is not captured: {log}");
+    let problems: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains(" WARNING ") || l.contains(" ERROR "))
+        .filter(|l| ["mqtt", "template", "automation", "Invalid config"].iter().any(|w| l.contains(w)))
+        .collect();
+    assert!(problems.is_empty(), "Home Assistant complained:\n{}", problems.join("\n"));
     drop(g);
     eprintln!("FIGURE the real Home Assistant scenario: {:.1} s", t0.elapsed().as_secs_f64());
 }
