@@ -25,8 +25,8 @@ test-deps: debian-deps
 	bash scripts/ha-venv.sh || echo "warning: no Home Assistant environment; tests/integrations/home_assistant_real.rs will fail" >&2
 
 # The whole suite (scripts/test.sh): every test target built, then two lanes at once: the
-# binaries that compute (unit tests, tests/daemon, tests/model) and those that mostly wait
-# (tests/api, tests/integrations, tests/hardware, on more test threads).
+# binaries that compute (unit tests, tests/daemon) and those that mostly wait (tests/api,
+# tests/integrations, tests/hardware, on more test threads), followed by tests/model.
 test: deps test-deps
 	CARGO="$(CARGO)" bash scripts/test.sh
 

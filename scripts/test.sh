@@ -2,12 +2,15 @@
 # `make test`: builds every test target, then runs the suite in two lanes at once.
 #
 #   computing  the library's and the binary's unit tests and every test binary not named
-#              below (tests/daemon, tests/model, and any added later), on this terminal,
-#              at a lower priority (nice), so that it takes the cores the other lane leaves;
+#              below (tests/daemon, and any added later), on this terminal, at a lower
+#              priority (nice), so that it takes the cores the other lane leaves;
 #   waiting    tests/api, tests/integrations and tests/hardware, whose tests mostly wait
 #              (on sockets, timers, a browser, child processes: about a third of their wall
-#              time is CPU), with more test threads, into target/test-waiting.log, printed
-#              when both lanes are done.
+#              time is CPU), with more test threads, then the computing binaries named in
+#              `later` (tests/model) at the computing lane's priority: the waiting binaries
+#              end in about 5 of the computing lane's 9 minutes, and tests/model fills the
+#              rest beside tests/daemon instead of after it. Into target/test-waiting.log,
+#              printed when both lanes are done.
 #
 # Cargo runs test binaries one after another, each on as many test threads as cores; a
 # 2-core machine spent most of the suite's 23 minutes waiting. The lanes let the waiting
@@ -21,15 +24,16 @@ cd "$(dirname "$0")/.."
 cargo=${CARGO:-cargo}
 
 waiting=(api integrations hardware)
+later=(model)
 computing=()
 for t in tests/*.rs tests/*/main.rs; do
   [[ -e $t ]] || continue
   name=${t#tests/}
   name=${name%/main.rs}
   name=${name%.rs}
-  [[ " ${waiting[*]} " == *" $name "* ]] || computing+=(--test "$name")
+  [[ " ${waiting[*]} ${later[*]} " == *" $name "* ]] || computing+=(--test "$name")
 done
-for name in "${waiting[@]}"; do
+for name in "${waiting[@]}" "${later[@]}"; do
   [[ -e tests/$name/main.rs || -e tests/$name.rs ]] || {
     echo "error: scripts/test.sh names tests/$name, which is gone" >&2
     exit 1
@@ -43,11 +47,18 @@ mkdir -p target
 log=target/test-waiting.log
 wargs=()
 for name in "${waiting[@]}"; do wargs+=(--test "$name"); done
-$cargo test --no-fail-fast "${wargs[@]}" -- --test-threads="${GAZE_TEST_WAITING_THREADS:-8}" "$@" >"$log" 2>&1 &
-wpid=$!
-
+largs=()
+for name in "${later[@]}"; do largs+=(--test "$name"); done
 threads=()
 [[ -n ${GAZE_TEST_THREADS:-} ]] && threads=(--test-threads="$GAZE_TEST_THREADS")
+(
+  wstatus=0
+  $cargo test --no-fail-fast "${wargs[@]}" -- --test-threads="${GAZE_TEST_WAITING_THREADS:-8}" "$@" || wstatus=1
+  nice -n 10 $cargo test --no-fail-fast "${largs[@]}" -- "${threads[@]}" "$@" || wstatus=1
+  exit "$wstatus"
+) >"$log" 2>&1 &
+wpid=$!
+
 status=0
 nice -n 10 $cargo test --no-fail-fast --lib --bins "${computing[@]}" -- "${threads[@]}" "$@" || status=1
 nice -n 10 $cargo test --no-fail-fast --doc -- "$@" || status=1
@@ -56,7 +67,7 @@ computed=$(date +%s)
 wait "$wpid" || status=1
 end=$(date +%s)
 echo
-echo "===== the waiting lane (${waiting[*]}), from $log ====="
+echo "===== the waiting lane (${waiting[*]}, then ${later[*]}), from $log ====="
 cat "$log"
 echo
 echo "make test: computing lane $((computed - start)) s, waiting lane and all $((end - start)) s;" \

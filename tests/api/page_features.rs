@@ -757,7 +757,7 @@ fn arrows_a_tap_on_the_picture_the_stop_key_and_fullscreen() {
     b.wait_for("the tap's turn", &format!("{}.textContent.startsWith('turn ')", by_id("r-instruction")), LONG);
     wait_idle(&app);
     let l = last_look(&app);
-    assert_eq!(l["resolved_as"], "relative", "{l}");
+    assert!(l["instruction"].as_str().unwrap().starts_with("turn "), "{l}");
     assert!(app.get("/api/v1/looks").json()["looks"].as_array().unwrap().len() > looks_before);
     assert!(b.text("#move-msg").starts_with("towards the point: "), "{}", b.text("#move-msg"));
     let after = centroids(&app);

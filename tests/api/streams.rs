@@ -259,6 +259,7 @@ fn openapi_document_covers_every_route() {
         ("post", "/api/v1/models/retrain"),
         ("get", "/api/v1/live"),
         ("post", "/api/v1/live"),
+        ("post", "/api/v1/turn"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];

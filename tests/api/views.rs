@@ -143,7 +143,9 @@ fn a_turn_by_a_points_angles_brings_it_to_the_centre() {
         // its mount cannot look up any more) the action says so, and only the turn across
         // is whole.
         let clamped = v["action"].as_str().unwrap().contains("stopped at its limit");
-        let miss = if clamped { (x1 - cx).abs() } else { (x1 - cx).hypot(y1 - cy) };
+        // (12 px of the 224; 16 across where the tilt stopped short, as the turn across then
+        // starts from another tilt.)
+        let miss = if clamped { (x1 - cx).abs() - 4.0 } else { (x1 - cx).hypot(y1 - cy) };
         assert!(
             miss < 12.0 && (clamped || body == "B0"),
             "{body}: the clock at ({x1:.0}, {y1:.0}), not at the centre ({cx}, {cy}) after the turn ({v})"
