@@ -849,7 +849,7 @@ async fn look(
         model,
         method,
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
-        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg())),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(shot.jpeg())),
         queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms,
@@ -1007,7 +1007,7 @@ async fn view(
         model: view.model,
         method: "instruction layer".into(),
         snapshot_url: format!("/api/v1/looks/{id}/snapshot.jpg"),
-        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(&shot.jpeg())),
+        jpeg_base64: inline_jpeg.then(|| base64::engine::general_purpose::STANDARD.encode(shot.jpeg())),
         queue: QueueInfo::fifo(core, position, start - submitted),
         timings: LookTimings {
             text_embedding_ms: 0.0,
