@@ -1124,6 +1124,15 @@ pub async fn tell(chat: &Chat, to: &ChatTarget, id: u64, condition: &str, reply:
 mod tests {
     use super::*;
 
+    /// `/stop` says what it ended: the exploration and the looks it cancelled.
+    #[test]
+    fn stop_says_what_it_ended() {
+        let s = |ended_exploration, cancelled| stopped_text(&ops::Stopped { ended_exploration, cancelled });
+        assert_eq!(s(false, 0), "Stopped.");
+        assert_eq!(s(false, 1), "Stopped (1 look cancelled).");
+        assert_eq!(s(true, 3), "Stopped (the exploration ended, 3 looks cancelled).");
+    }
+
     #[test]
     fn messages_become_commands() {
         assert_eq!(parse("/look where are my headphones?"), Command::Look("where are my headphones?".into()));
