@@ -525,18 +525,26 @@ fn patrols_are_made_run_and_their_snapshots_shown_on_the_page() {
         b.clear(f);
     }
 
+    // With a schedule: every 30 minutes and at two times of day.
     b.type_into("#patrol-name", "round");
     b.type_into("#patrol-stops", "desk, shelf");
+    b.type_into("#patrol-every", "30");
+    b.type_into("#patrol-at", "08:00, 18:30");
     b.type_into("#patrol-dwell", &format!("1{ENTER}"));
     app.wait_until("the patrol made", LONG, || patrols(&app).len() == 1);
     let p = patrols(&app)[0].clone();
     assert_eq!(
-        (p["name"].clone(), p["stops"].clone(), p["dwell_s"].clone()),
-        (json!("round"), json!(["desk", "shelf"]), json!(1.0))
+        (p["name"].clone(), p["stops"].clone(), p["dwell_s"].clone(), p["every_min"].clone(), p["at"].clone()),
+        (json!("round"), json!(["desk", "shelf"]), json!(1.0), json!(30.0), json!(["08:00", "18:30"])),
+        "{p}"
     );
     let item = "[data-patrol=\"round\"]";
     b.wait_for("the patrol listed", &format!("document.querySelector('{item}') !== null"), LONG);
-    assert!(b.text(item).contains("desk → shelf"), "{}", b.text(item));
+    let listed = b.text(item);
+    assert!(
+        listed.contains("desk → shelf") && listed.contains("every 30 min") && listed.contains("at 08:00, 18:30"),
+        "{listed}"
+    );
 
     b.click("button[aria-label=\"run round now\"]");
     app.wait_until("the run", LONG, || {
