@@ -4,6 +4,8 @@
 #   computing  the library's and the binary's unit tests and every test binary not named
 #              below (tests/daemon, and any added later), on this terminal, at a lower
 #              priority (nice), so that it takes the cores the other lane leaves;
+#              tests/daemon's two longest tests in a process of their own beside it
+#              (`daemon_long`, into target/test-daemon-long.log);
 #   waiting    tests/api, tests/integrations and tests/hardware, whose tests mostly wait
 #              (on sockets, timers, a browser, child processes: about a third of their wall
 #              time is CPU), with more test threads, then the computing binaries named in
@@ -59,13 +61,41 @@ threads=()
 ) >"$log" 2>&1 &
 wpid=$!
 
+# tests/daemon's two longest tests (`gaze eval drift --quick`, about 420 s, and the kill -9
+# of retraining, about 125 s) run in a process of their own beside the rest of that binary
+# (about 490 s, one test at a time): in one process libtest started the first start
+# (about 270 s) last, alone, with a core idle. A filter that matches nothing leaves its
+# tests to the second process (`--skip`), so none is lost if a name changes.
+daemon_long=(eval_drift_quick:: retrain_crash::)
+dlog=target/test-daemon-long.log
+skips=()
+for f in "${daemon_long[@]}"; do skips+=(--skip "$f"); done
+have_daemon=0 computing_rest=()
+for ((i = 0; i < ${#computing[@]}; i += 2)); do
+  if [[ ${computing[i + 1]} == daemon ]]; then have_daemon=1; else computing_rest+=(--test "${computing[i + 1]}"); fi
+done
+dpid=
+if [[ $have_daemon == 1 ]]; then
+  nice -n 10 $cargo test --no-fail-fast --test daemon -- --test-threads=1 "${daemon_long[@]}" "$@" >"$dlog" 2>&1 &
+  dpid=$!
+fi
+
 status=0
-nice -n 10 $cargo test --no-fail-fast --lib --bins "${computing[@]}" -- "${threads[@]}" "$@" || status=1
+nice -n 10 $cargo test --no-fail-fast --lib --bins "${computing_rest[@]}" -- "${threads[@]}" "$@" || status=1
+if [[ $have_daemon == 1 ]]; then
+  nice -n 10 $cargo test --no-fail-fast --test daemon -- --test-threads=1 "${skips[@]}" "$@" || status=1
+fi
 nice -n 10 $cargo test --no-fail-fast --doc -- "$@" || status=1
+[[ -n $dpid ]] && { wait "$dpid" || status=1; }
 computed=$(date +%s)
 
 wait "$wpid" || status=1
 end=$(date +%s)
+if [[ -n $dpid ]]; then
+  echo
+  echo "===== tests/daemon's long tests (${daemon_long[*]}), from $dlog ====="
+  cat "$dlog"
+fi
 echo
 echo "===== the waiting lane (${waiting[*]}, then ${later[*]}), from $log ====="
 cat "$log"
