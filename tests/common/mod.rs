@@ -69,6 +69,16 @@ pub fn wait_for(what: &str, limit: Duration, mut cond: impl FnMut() -> bool) {
 }
 
 /// A free loopback port (bound and released).
+/// Appends every line a child writes to `stream` (its stderr, taken) to `log`, on a thread
+/// of its own, until the child closes it.
+pub fn collect_lines(stream: impl std::io::Read + Send + 'static, log: Arc<Mutex<String>>) {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines().map_while(Result::ok) {
+            log.lock().unwrap().push_str(&format!("{line}\n"));
+        }
+    });
+}
+
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
@@ -158,13 +168,7 @@ impl Gaze {
                 o.lock().unwrap().push_str(&format!("{line}\n"));
             }
         });
-        let err = child.stderr.take().unwrap();
-        let o = output.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                o.lock().unwrap().push_str(&format!("{line}\n"));
-            }
-        });
+        collect_lines(child.stderr.take().unwrap(), output.clone());
         let base = match rx.recv_timeout(Duration::from_secs(120)) {
             Ok(b) => b,
             Err(_) => {
@@ -309,13 +313,7 @@ impl Broker {
             .stderr(Stdio::piped())
             .spawn()
             .expect("mosquitto starts");
-        let err = child.stderr.take().unwrap();
-        let log = self.log.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                log.lock().unwrap().push_str(&format!("{line}\n"));
-            }
-        });
+        collect_lines(child.stderr.take().unwrap(), self.log.clone());
         self.child = Some(child);
         let port = self.port;
         wait_for("mosquitto to listen", Duration::from_secs(10), || TcpStream::connect(("127.0.0.1", port)).is_ok());

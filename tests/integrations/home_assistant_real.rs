@@ -14,7 +14,6 @@
 //! Without the environment the test fails, naming the script; without Mosquitto it says
 //! SKIPPED (and fails on CI), as the other MQTT tests do.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -92,13 +91,7 @@ impl Hass {
             .stderr(Stdio::piped())
             .spawn()
             .expect("hass starts");
-        let err = child.stderr.take().unwrap();
-        let log = self.log.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                log.lock().unwrap().push_str(&format!("{line}\n"));
-            }
-        });
+        collect_lines(child.stderr.take().unwrap(), self.log.clone());
         self.child = Some(child);
         let started = |h: &Hass| {
             if h.token.is_empty() {
