@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::spnpb::{train, TrainConfig};
+use crate::spnpb::{train, StochasticLoss, TrainConfig};
 use crate::store::Store;
 
 /// Arguments of `gaze train`.
@@ -30,6 +30,13 @@ pub struct TrainArgs {
     /// Ablation variant: pb+st (SPNPB), st, pb or none.
     #[arg(long)]
     pub variant: Option<String>,
+    /// Loss of the stochastic variants: faithful (the default), beta-nll, or nll (the
+    /// paper's). See docs/guide/learning.md.
+    #[arg(long)]
+    pub loss: Option<String>,
+    /// β of `--loss beta-nll`, in [0, 1] (default 0.5).
+    #[arg(long)]
+    pub beta: Option<f64>,
     /// Upper bound on epochs.
     #[arg(long)]
     pub epochs: Option<usize>,
@@ -64,6 +71,20 @@ pub fn config_from_args(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
         };
         cfg.net.parametric_bias = pbias;
         cfg.net.stochastic = st;
+    }
+    if let Some(l) = &args.loss {
+        cfg.loss = match l.to_ascii_lowercase().replace('_', "-").as_str() {
+            "nll" | "paper" => StochasticLoss::Nll,
+            "beta-nll" | "β-nll" => StochasticLoss::BetaNll,
+            "faithful" => StochasticLoss::Faithful,
+            other => anyhow::bail!("unknown loss {other:?}; use faithful, beta-nll or nll (the paper's)"),
+        };
+    }
+    if let Some(b) = args.beta {
+        if cfg.loss != StochasticLoss::BetaNll {
+            anyhow::bail!("--beta is β of the beta-nll loss; add --loss beta-nll");
+        }
+        cfg.beta = b;
     }
     if let Some(e) = args.epochs {
         cfg.max_epochs = e;
@@ -120,8 +141,9 @@ pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
     let data = load_data(&args)?;
     if !args.quiet {
         println!(
-            "training {} on {} samples in {} trials (N_v = {}), up to {} epochs",
+            "training {}{} on {} samples in {} trials (N_v = {}), up to {} epochs",
             cfg.net.variant(),
+            if cfg.net.stochastic { format!(" ({} loss)", cfg.loss.label()) } else { String::new() },
             data.len(),
             data.trials.len(),
             data.n_v,
@@ -155,6 +177,16 @@ pub fn train_cli(args: TrainArgs) -> anyhow::Result<()> {
             trained.best_epoch,
             if trained.stopped_early { " (early stop)" } else { "" }
         );
+        if let Some(h) = &trained.held_out {
+            let c = h.calibration.map_or(String::new(), |c| {
+                format!(
+                    ", {:.1} % of residuals within 1σ̂ and {:.1} % within 2σ̂ (a Gaussian: 68.3 / 95.4)",
+                    100.0 * c.within_1sigma,
+                    100.0 * c.within_2sigma
+                )
+            });
+            println!("held out: error of the mean {:.5}{c}", h.mean_error);
+        }
         if m.n_p() > 0 {
             println!("learned parametric bias per trial:");
             for (name, p) in m.pb_table().names.iter().zip(&m.pb_table().values) {

@@ -33,17 +33,15 @@ pub fn markdown(r: &EvalReport) -> String {
         s,
         "Training: at most {} epochs, batch {}, Adam lr {} (p_k: {}), {:.0} % held out for early stopping \
          (patience {}, on the held-out {}). Online update: N_max {}, N_thre {}, {} epochs per update, momentum SGD lr {} μ {}. \
-         Controller: N_init {}, {} rates up to {}, {} epochs, C_τ {}.\n",
+         Controller: N_init {}, {} rates up to {}, {} epochs, C_τ {}. The paper's four variants train on its loss (the \
+         NLL with ST); {} is PB+ST as the daemon trains it ({} loss{}, early stopping on the held-out {}).\n",
         st.train.max_epochs,
         st.train.batch_size,
         st.train.learning_rate,
         st.train.pb_learning_rate,
         st.train.val_fraction * 100.0,
         st.train.patience,
-        match st.train.stop_on {
-            crate::spnpb::StopOn::MeanError => "error of the mean",
-            crate::spnpb::StopOn::Loss => "loss",
-        },
+        stop_name(st.train.stop_on),
         st.pb.n_max,
         st.pb.n_thre,
         st.pb.epochs,
@@ -53,22 +51,39 @@ pub fn markdown(r: &EvalReport) -> String {
         st.control.n_rates,
         st.control.gamma_max,
         st.control.n_epoch,
-        st.control.c_tau
+        st.control.c_tau,
+        format_args!("{}{}", super::results::FIX_PREFIX, st.fix.loss.label()),
+        st.fix.loss.label(),
+        if st.fix.loss == crate::spnpb::StochasticLoss::BetaNll { format!(", β = {}", st.fix.beta) } else { String::new() },
+        stop_name(st.fix.stop_on),
     );
 
-    let _ =
-        writeln!(s, "## Training\n\n| variant | epochs (kept) | early stop | train loss | held-out loss | time [s] |");
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "## Training\n\nHeld out: the last {:.0} % of each training trial. Error of the mean and NLL in normalized \
+         units; within 1σ̂ / 2σ̂: share of the held-out residuals inside the predicted spread (a Gaussian: 68.3 % / \
+         95.4 %).\n\n| variant | epochs (kept) | early stop | train loss | held-out loss | held-out error of the mean | \
+         held-out NLL | within 1σ̂ / 2σ̂ | time [s] |",
+        st.train.val_fraction * 100.0
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let dash = || "–".to_string();
     for t in &r.training {
+        let h = t.held_out.as_ref();
         let _ = writeln!(
             s,
-            "| {} | {} ({}) | {} | {:.4} | {} | {:.1} |",
+            "| {} | {} ({}) | {} | {:.4} | {} | {} | {} | {} | {:.1} |",
             t.variant,
             t.epochs,
             t.best_epoch,
             if t.stopped_early { "yes" } else { "no" },
             t.train_loss,
-            t.val_loss.map(|v| format!("{v:.4}")).unwrap_or_else(|| "–".into()),
+            t.val_loss.map(|v| format!("{v:.4}")).unwrap_or_else(dash),
+            h.map(|h| format!("{:.4}", h.mean_error)).unwrap_or_else(dash),
+            h.and_then(|h| h.nll).map(|v| format!("{v:.4}")).unwrap_or_else(dash),
+            h.and_then(|h| h.calibration)
+                .map(|c| format!("{:.1} % / {:.1} %", 100.0 * c.within_1sigma, 100.0 * c.within_2sigma))
+                .unwrap_or_else(dash),
             t.seconds
         );
     }
@@ -161,4 +176,11 @@ pub fn markdown(r: &EvalReport) -> String {
         let _ = writeln!(s, "- {k}: {v:.1}");
     }
     s
+}
+
+fn stop_name(s: crate::spnpb::StopOn) -> &'static str {
+    match s {
+        crate::spnpb::StopOn::MeanError => "error of the mean",
+        crate::spnpb::StopOn::Loss => "loss",
+    }
 }

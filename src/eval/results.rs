@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use super::experiment::Experiment;
 use crate::config::Config;
-use crate::spnpb::{ControlConfig, PbConfig, TrainConfig};
+use crate::spnpb::{ControlConfig, HeldOut, PbConfig, TrainConfig};
 
 /// Name of the chance reference: uniformly random joint targets.
 pub const RANDOM: &str = "random u";
@@ -15,6 +15,9 @@ pub const RANDOM: &str = "random u";
 pub const RIGID_IK: &str = "rigid IK";
 /// Name of the diagnostic run of PB+ST with the state's trained p_k (trained states only).
 pub const TRAINED_PK: &str = "PB+ST at trained p_k";
+/// Prefix of the PB+ST trained the daemon's way ([`EvalSettings::fix`]): "PB+ST/" and the
+/// loss's label, e.g. "PB+ST/faithful".
+pub const FIX_PREFIX: &str = "PB+ST/";
 
 /// How one run is sized. [`EvalSettings::full`] is the paper's; [`EvalSettings::quick`]
 /// is the reduced run for CI.
@@ -36,6 +39,9 @@ pub struct EvalSettings {
     /// Torch threads.
     pub threads: i32,
     pub train: TrainConfig,
+    /// The fifth variant's training: PB+ST as the daemon trains it (its loss and stopping
+    /// rule from `[spnpb.train]`, the eval's sizes and seed), beside the paper's four.
+    pub fix: TrainConfig,
     pub pb: PbConfig,
     pub control: ControlConfig,
 }
@@ -54,6 +60,7 @@ impl EvalSettings {
             threads: 1,
             // The paper's training: early stopping on the held-out NLL (`TrainConfig::paper`).
             train: TrainConfig { seed, ..cfg.spnpb.train.clone().paper() },
+            fix: TrainConfig { seed, ..cfg.spnpb.train.clone() },
             // The paper's update: the daemon's guards for a resting arm stay off here.
             pb: cfg.spnpb.pb.clone().paper(),
             control: ControlConfig { seed, ..cfg.spnpb.control.clone() },
@@ -67,6 +74,7 @@ impl EvalSettings {
         s.trial_s = 60.0;
         s.online_s = 40.0;
         s.train.max_epochs = s.train.max_epochs.min(150);
+        s.fix.max_epochs = s.fix.max_epochs.min(150);
         s
     }
 }
@@ -137,6 +145,9 @@ pub struct TrainingInfo {
     pub seconds: f64,
     /// The learned p_k per trial (empty without PB).
     pub pb: Vec<(String, Vec<f32>)>,
+    /// The kept weights on the training trials' held-out parts: the mean's error and, for
+    /// the stochastic variants, the NLL and the calibration of σ̂.
+    pub held_out: Option<HeldOut>,
 }
 
 /// The PCA of the PB+ST model's p_k.

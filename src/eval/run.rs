@@ -31,7 +31,7 @@ use super::experiment::{Experiment, Instruction, State};
 use super::plot;
 use super::results::{
     Check, ControlRun, ControlSummary, EvalReport, EvalSettings, Machine, OnlineInfo, PbMap, RecordedTrial,
-    TrainingInfo, RANDOM, RIGID_IK, TRAINED_PK,
+    TrainingInfo, FIX_PREFIX, RANDOM, RIGID_IK, TRAINED_PK,
 };
 use crate::arm::{Arm, JointLimits};
 use crate::camera::Camera;
@@ -320,30 +320,12 @@ fn summarize(runs: &[ControlRun]) -> Vec<ControlSummary> {
 }
 
 fn slug(variant: &str) -> String {
-    variant.to_lowercase().replace(['+', ' '], "-")
+    variant.to_lowercase().replace(['+', ' ', '/'], "-").replace('β', "beta")
 }
 
-/// Runs `exp` with `st`, writing everything under `out`; `log` gets progress lines.
-pub fn run(
-    cfg: &Config,
-    exp: &Experiment,
-    st: &EvalSettings,
-    out: &Path,
-    mut log: impl FnMut(&str),
-) -> Result<EvalReport> {
-    let start = Instant::now();
-    let mut timings = BTreeMap::new();
-    std::fs::create_dir_all(out.join("models")).with_context(|| format!("creating {}", out.display()))?;
-    tch::set_num_threads(st.threads);
-    check_experiment(cfg, exp)?;
-    st.train.validate()?;
-    st.pb.validate()?;
-    st.control.validate()?;
-    let mut files = Vec::new();
-
-    // 1. Data.
-    let t = Instant::now();
-    log(&format!("recording {} trials of {} s random motion at {} Hz", exp.train.len(), st.trial_s, st.hz));
+/// Step 1 of [`run`]: one trial of random motion per training state of `exp`, seeded by
+/// `st.seed` (also for tools that study training on the experiment's data).
+pub fn training_data(cfg: &Config, exp: &Experiment, st: &EvalSettings) -> Result<(Dataset, Vec<RecordedTrial>)> {
     let collected = collect_all(cfg, exp, st, &exp.train, 1, st.trial_s)?;
     let n_v = collected.iter().flatten().map(|s| s.v.len()).next().context("no samples recorded")?;
     let mut data = Dataset::new(n_v);
@@ -362,6 +344,32 @@ pub fn run(
             samples,
         });
     }
+    Ok((data, trials))
+}
+
+/// Runs `exp` with `st`, writing everything under `out`; `log` gets progress lines.
+pub fn run(
+    cfg: &Config,
+    exp: &Experiment,
+    st: &EvalSettings,
+    out: &Path,
+    mut log: impl FnMut(&str),
+) -> Result<EvalReport> {
+    let start = Instant::now();
+    let mut timings = BTreeMap::new();
+    std::fs::create_dir_all(out.join("models")).with_context(|| format!("creating {}", out.display()))?;
+    tch::set_num_threads(st.threads);
+    check_experiment(cfg, exp)?;
+    st.train.validate()?;
+    st.fix.validate()?;
+    st.pb.validate()?;
+    st.control.validate()?;
+    let mut files = Vec::new();
+
+    // 1. Data.
+    let t = Instant::now();
+    log(&format!("recording {} trials of {} s random motion at {} Hz", exp.train.len(), st.trial_s, st.hz));
+    let (data, trials) = training_data(cfg, exp, st)?;
     data.write_safetensors(out.join("dataset.safetensors"))?;
     files.push("dataset.safetensors".to_string());
     timings.insert("collect_s".into(), t.elapsed().as_secs_f64());
@@ -371,11 +379,15 @@ pub fn run(
     let mut models: Vec<(String, Spnpb)> = Vec::new();
     let mut training = Vec::new();
     let t = Instant::now();
-    for (pb, stoch) in VARIANTS {
+    let fix = std::iter::once((st.fix.clone(), format!("{FIX_PREFIX}{}", st.fix.loss.label())));
+    let paper = VARIANTS.into_iter().map(|(pb, stoch)| {
         let mut tc = st.train.clone();
         tc.net.parametric_bias = pb;
         tc.net.stochastic = stoch;
-        let variant = tc.net.variant().to_string();
+        let name = tc.net.variant().to_string();
+        (tc, name)
+    });
+    for (tc, variant) in paper.chain(fix) {
         let tv = Instant::now();
         let m = train(&data, &tc, |r| {
             if r.epoch % 50 == 0 {
@@ -402,6 +414,7 @@ pub fn run(
             val_loss: last.best_val_loss,
             seconds: tv.elapsed().as_secs_f64(),
             pb: table.names.iter().cloned().zip(table.values.iter().cloned()).collect(),
+            held_out: m.held_out,
         });
         log(&format!(
             "trained {variant}: {} epochs (kept {}), {:.1} s",

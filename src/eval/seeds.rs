@@ -101,16 +101,17 @@ pub struct Cell {
     pub per_seed: Vec<(u64, f64)>,
 }
 
-/// PB+ST against another variant in one state ("all" = every state): the other's error
-/// minus PB+ST's, per (seed, object).
+/// `variant` (PB+ST, or the daemon's PB+ST) against another in one state ("all" = every
+/// state): the other's error minus `variant`'s, per (seed, object).
 #[derive(Debug, Clone, Serialize)]
 pub struct Paired {
     pub state: String,
+    pub variant: String,
     pub against: String,
     pub difference_mm: Interval,
-    /// Units where PB+ST's error was lower, of `difference_mm.n`.
+    /// Units where `variant`'s error was lower, of `difference_mm.n`.
     pub wins: usize,
-    /// Seeds at which the other's mean error exceeded PB+ST's, and twice PB+ST's, of `seeds`.
+    /// Seeds at which the other's mean error exceeded `variant`'s, and twice it, of `seeds`.
     pub seeds_above: usize,
     pub seeds_above_twice: usize,
     pub seeds: usize,
@@ -181,6 +182,9 @@ pub struct SeedEntry {
 pub struct MultiReport {
     pub experiment: String,
     pub quick: bool,
+    /// The variants found in the seeds' reports: the paper's four, then the daemon's PB+ST
+    /// (`results::FIX_PREFIX`) where the reports have it.
+    pub variants: Vec<String>,
     pub seeds: Vec<SeedEntry>,
     pub machine: results::Machine,
     pub jobs: usize,
@@ -191,7 +195,23 @@ pub struct MultiReport {
     /// The map by condition, where the experiment names conditions (advanced).
     pub condition_maps: Vec<ConditionArrangement>,
     pub online: Vec<OnlineAcross>,
+    /// Per stochastic variant: the calibration of σ̂ on the training trials' held-out parts,
+    /// over the seeds.
+    pub calibration: Vec<CalibrationAcross>,
     pub files: Vec<String>,
+}
+
+/// The share of held-out residuals within 1σ̂ and 2σ̂ of one variant, over the seeds, with
+/// the held-out error of the mean beside it.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationAcross {
+    pub variant: String,
+    pub seeds: usize,
+    /// Mean, lowest and highest over the seeds.
+    pub within_1sigma: [f64; 3],
+    pub within_2sigma: [f64; 3],
+    /// Mean over the seeds (normalized units).
+    pub mean_error: f64,
 }
 
 /// Runs `exp` at every seed (reusing finished seeds) and aggregates.
@@ -308,11 +328,27 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
     let mut maps = Vec::new();
     let mut condition_maps = Vec::new();
     let mut online: BTreeMap<Key, Vec<OnlineEnd>> = BTreeMap::new();
+    let mut variants: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
+    // variant -> per seed (within 1σ̂, within 2σ̂, error of the mean)
+    let mut calib: BTreeMap<String, Vec<(f64, f64, f64)>> = BTreeMap::new();
+    for (_, v, _) in runs {
+        for t in v.get("training").and_then(Value::as_array).into_iter().flatten() {
+            let variant = str_of(t, "variant");
+            if variant.starts_with(results::FIX_PREFIX) && !variants.iter().any(|x| x == variant) {
+                variants.push(variant.to_string());
+            }
+            let c = |k: &str| t.pointer(&format!("/held_out/calibration/{k}")).and_then(Value::as_f64);
+            if let (Some(c1), Some(c2)) = (c("within_1sigma"), c("within_2sigma")) {
+                let me = t.pointer("/held_out/mean_error").and_then(Value::as_f64).unwrap_or(f64::NAN);
+                calib.entry(variant.to_string()).or_default().push((c1, c2, me));
+            }
+        }
+    }
     for (seed, v, reused) in runs {
         let control = v.get("control").and_then(Value::as_array).context("results.json without control runs")?;
         for c in control {
             let variant = str_of(c, "variant");
-            if !VARIANTS.contains(&variant) {
+            if !variants.iter().any(|x| x == variant) {
                 continue;
             }
             let Some(e) = f64_of(c, "error_mm") else { continue };
@@ -368,7 +404,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
     let states: Vec<String> = exp.control.iter().map(|s| s.name.clone()).collect();
     let mut cells = Vec::new();
     for (si, state) in states.iter().enumerate() {
-        for (vi, variant) in VARIANTS.iter().enumerate() {
+        for (vi, variant) in variants.iter().enumerate() {
             let Some(u) = units.get(&(state.clone(), variant.to_string())) else { continue };
             let vals: Vec<f64> = u.values().copied().collect();
             let mut per_object: BTreeMap<String, Vec<f64>> = BTreeMap::new();
@@ -392,13 +428,20 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
         }
     }
     let mut paired = Vec::new();
+    // PB+ST against the other three (the paper's claim), and the daemon's PB+ST against all
+    // four.
+    let pairs: Vec<(String, String)> = VARIANTS[1..]
+        .iter()
+        .map(|a| (VARIANTS[0].to_string(), a.to_string()))
+        .chain(variants[VARIANTS.len()..].iter().flat_map(|f| VARIANTS.iter().map(move |a| (f.clone(), a.to_string()))))
+        .collect();
     if exp.ablation {
-        for (ai, against) in VARIANTS[1..].iter().enumerate() {
+        for (ai, (of, against)) in pairs.iter().enumerate() {
             let mut all = Vec::new();
             let (mut all_above, mut all_twice, mut all_seeds) = (0, 0, 0);
             for (si, state) in states.iter().enumerate() {
                 let (Some(a), Some(b)) =
-                    (units.get(&(state.clone(), "PB+ST".into())), units.get(&(state.clone(), against.to_string())))
+                    (units.get(&(state.clone(), of.clone())), units.get(&(state.clone(), against.clone())))
                 else {
                     continue;
                 };
@@ -415,6 +458,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
                 all_seeds += seed_list.len();
                 paired.push(Paired {
                     state: state.clone(),
+                    variant: of.clone(),
                     against: against.to_string(),
                     wins: diffs.iter().filter(|d| **d > 0.0).count(),
                     difference_mm: bootstrap(&diffs, 2000 + (ai * 10 + si) as u64),
@@ -427,6 +471,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
             if !all.is_empty() {
                 paired.push(Paired {
                     state: "all".into(),
+                    variant: of.clone(),
                     against: against.to_string(),
                     wins: all.iter().filter(|d| **d > 0.0).count(),
                     difference_mm: bootstrap(&all, 3000 + ai as u64),
@@ -439,7 +484,7 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
     }
     let online = online
         .into_iter()
-        .filter(|((_, variant), _)| variant == "PB+ST" || variant == "PB")
+        .filter(|((_, variant), _)| variant == "PB+ST" || variant == "PB" || variant.starts_with(results::FIX_PREFIX))
         .map(|((state, variant), v)| {
             let mut d: Vec<f64> = v.iter().filter_map(|x| x.2).collect();
             let lo = d.iter().copied().fold(f64::INFINITY, f64::min);
@@ -454,9 +499,28 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
             }
         })
         .collect();
+    let calibration = calib
+        .into_iter()
+        .map(|(variant, v)| {
+            let across = |f: fn(&(f64, f64, f64)) -> f64| {
+                let x: Vec<f64> = v.iter().map(f).collect();
+                let mean = x.iter().sum::<f64>() / x.len() as f64;
+                [mean, x.iter().copied().fold(f64::INFINITY, f64::min), x.iter().copied().fold(f64::NEG_INFINITY, f64::max)]
+            };
+            CalibrationAcross {
+                seeds: v.len(),
+                within_1sigma: across(|x| x.0),
+                within_2sigma: across(|x| x.1),
+                mean_error: across(|x| x.2)[0],
+                variant,
+            }
+        })
+        .collect();
     Ok(MultiReport {
         experiment: exp.name.clone(),
         quick,
+        variants,
+        calibration,
         seeds,
         machine: results::Machine::this(),
         jobs,
@@ -572,13 +636,13 @@ fn write(r: &MultiReport, out: &Path) -> Result<Vec<String>> {
         s.dedup();
         s
     };
-    let series: Vec<String> = VARIANTS.iter().map(|v| v.to_string()).collect();
+    let series: Vec<String> = r.variants.clone();
     let bars: Vec<Vec<plot::IntervalBar>> = states
         .iter()
         .map(|st| {
-            VARIANTS
+            r.variants
                 .iter()
-                .map(|v| match r.cells.iter().find(|c| &c.state == st && c.variant == *v) {
+                .map(|v| match r.cells.iter().find(|c| &c.state == st && &c.variant == v) {
                     Some(c) => plot::IntervalBar {
                         mean: c.error_mm.mean,
                         lo: c.error_mm.lo,
@@ -635,14 +699,15 @@ pub fn markdown(r: &MultiReport) -> String {
             .find(|c| &c.state == st)
             .map(|c| c.per_object.iter().map(|o| o.0.clone()).collect())
             .unwrap_or_default();
-        let _ = writeln!(s, "| {st} | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+        let _ = writeln!(s, "| {st} | {} |\n|---|{}", r.variants.join(" | "), "---|".repeat(r.variants.len()));
         for o in &objects {
-            let row: Vec<String> = VARIANTS
+            let row: Vec<String> = r
+                .variants
                 .iter()
                 .map(|v| {
                     r.cells
                         .iter()
-                        .find(|c| &c.state == st && c.variant == *v)
+                        .find(|c| &c.state == st && &c.variant == v)
                         .and_then(|c| c.per_object.iter().find(|x| &x.0 == o))
                         .map(|x| format!("{:.0}", x.1))
                         .unwrap_or_default()
@@ -655,19 +720,21 @@ pub fn markdown(r: &MultiReport) -> String {
     if !r.paired.is_empty() {
         let _ = writeln!(
             s,
-            "## PB+ST against each variant\n\nDifference = the other's error − PB+ST's (positive: PB+ST better), per \
-             (seed, object); wins = units where PB+ST was better; seeds above = seeds whose mean error exceeded \
-             PB+ST's (and twice it).\n"
+            "## Paired comparisons\n\nDifference = the other's error − the variant's (positive: the variant better), \
+             per (seed, object); wins = units where the variant was better; seeds above = seeds whose mean error \
+             exceeded the variant's (and twice it).\n"
         );
         let _ = writeln!(
             s,
-            "| state | against | difference, mm [95 %] | wins | seeds above | seeds above twice |\n|---|---|---|---|---|---|"
+            "| state | variant | against | difference, mm [95 %] | wins | seeds above | seeds above twice |\n\
+             |---|---|---|---|---|---|---|"
         );
         for p in &r.paired {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {}/{} | {}/{} | {}/{} |",
+                "| {} | {} | {} | {} | {}/{} | {}/{} | {}/{} |",
                 p.state,
+                p.variant,
                 p.against,
                 iv(&p.difference_mm),
                 p.wins,
@@ -676,6 +743,28 @@ pub fn markdown(r: &MultiReport) -> String {
                 p.seeds,
                 p.seeds_above_twice,
                 p.seeds
+            );
+        }
+        let _ = writeln!(s);
+    }
+    if !r.calibration.is_empty() {
+        let _ = writeln!(
+            s,
+            "## Calibration of σ̂ (training trials' held-out parts)\n\nShare of held-out residuals within 1σ̂ and 2σ̂ over \
+             every sample and sensor dimension (a Gaussian: 68.3 % / 95.4 %): mean over the seeds [lowest, highest]; \
+             the held-out error of the mean in normalized units.\n\n| variant | seeds | within 1σ̂ | within 2σ̂ | error \
+             of the mean |\n|---|---|---|---|---|"
+        );
+        for c in &r.calibration {
+            let pc = |x: [f64; 3]| format!("{:.1} % [{:.1}, {:.1}]", 100.0 * x[0], 100.0 * x[1], 100.0 * x[2]);
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {:.4} |",
+                c.variant,
+                c.seeds,
+                pc(c.within_1sigma),
+                pc(c.within_2sigma),
+                c.mean_error
             );
         }
         let _ = writeln!(s);
@@ -793,11 +882,12 @@ fn map_table(
 /// A table of one figure per state (rows) and variant (columns).
 fn variant_table(s: &mut String, r: &MultiReport, states: &[String], figure: impl Fn(&Cell) -> String) {
     use std::fmt::Write;
-    let _ = writeln!(s, "| state | {} |\n|---|{}", VARIANTS.join(" | "), "---|".repeat(VARIANTS.len()));
+    let _ = writeln!(s, "| state | {} |\n|---|{}", r.variants.join(" | "), "---|".repeat(r.variants.len()));
     for st in states {
-        let row: Vec<String> = VARIANTS
+        let row: Vec<String> = r
+            .variants
             .iter()
-            .map(|v| r.cells.iter().find(|c| &c.state == st && c.variant == *v).map(&figure).unwrap_or_default())
+            .map(|v| r.cells.iter().find(|c| &c.state == st && &c.variant == v).map(&figure).unwrap_or_default())
             .collect();
         let _ = writeln!(s, "| {st} | {} |", row.join(" | "));
     }
@@ -929,6 +1019,53 @@ mod tests {
         let none = r.paired.iter().find(|p| p.state == "all" && p.against == "None").unwrap();
         assert_eq!((none.wins, none.seeds_above_twice, none.seeds), (4, 2, 2));
         assert_eq!(r.seeds[1].failed_checks, ["x"]);
-        assert!(markdown(&r).contains("| E0-B1 | ST |"));
+        assert!(markdown(&r).contains("| E0-B1 | PB+ST | ST |"));
+        assert_eq!(r.variants, VARIANTS, "no fifth variant in these reports");
+    }
+
+    /// The daemon's PB+ST (a fifth variant in newer reports) is compared with all four, and
+    /// the stochastic variants' calibration is gathered over the seeds.
+    #[test]
+    fn the_daemons_pbst_is_paired_with_every_paper_variant() {
+        let exp = Experiment::basic();
+        let fix = format!("{}faithful", results::FIX_PREFIX);
+        let runs: Vec<(u64, Value, bool)> = (0..2)
+            .map(|seed| {
+                let mut e = Vec::new();
+                for o in ["mug", "clock"] {
+                    e.push(("E0-B1", "PB+ST", o, 40.0));
+                    e.push(("E0-B1", "ST", o, 90.0));
+                    e.push(("E0-B1", "PB", o, 20.0 + seed as f64));
+                    e.push(("E0-B1", "None", o, 95.0));
+                    e.push(("E0-B1", fix.as_str(), o, 21.0));
+                    e.push(("E0-B1", results::TRAINED_PK, o, 1.0));
+                }
+                let mut v = run_value(seed, &e);
+                let cal = |c1: f64| serde_json::json!({"calibration": {"within_1sigma": c1, "within_2sigma": 0.95, "n": 10}, "mean_error": 0.5});
+                v["training"] = serde_json::json!([
+                    {"variant": "PB+ST", "held_out": cal(0.60 + 0.02 * seed as f64)},
+                    {"variant": "PB", "held_out": {"mean_error": 0.4, "nll": null, "calibration": null}},
+                    {"variant": fix, "held_out": cal(0.70)},
+                ]);
+                (seed, v, false)
+            })
+            .collect();
+        let r = aggregate(&exp, true, &runs, 1).unwrap();
+        assert_eq!(r.variants.last(), Some(&fix));
+        assert!(!r.variants.iter().any(|v| v == results::TRAINED_PK));
+        let against: Vec<&str> =
+            r.paired.iter().filter(|p| p.variant == fix && p.state == "all").map(|p| p.against.as_str()).collect();
+        assert_eq!(against, VARIANTS);
+        let pb = r.paired.iter().find(|p| p.variant == fix && p.state == "all" && p.against == "PB").unwrap();
+        // PB 20 and 21 against 21: the fix is 0.5 mm worse on average, better at no unit.
+        assert_eq!((pb.difference_mm.mean, pb.wins, pb.seeds_above), (-0.5, 0, 0));
+        let st = r.paired.iter().find(|p| p.variant == fix && p.state == "all" && p.against == "ST").unwrap();
+        assert_eq!(st.seeds_above_twice, 2);
+        let c = r.calibration.iter().find(|c| c.variant == "PB+ST").unwrap();
+        assert_eq!(c.seeds, 2);
+        assert!((c.within_1sigma[0] - 0.61).abs() < 1e-9 && c.within_1sigma[1] == 0.60 && c.within_1sigma[2] == 0.62);
+        assert!(r.calibration.iter().all(|c| c.variant != "PB"), "no σ̂ without ST");
+        let md = markdown(&r);
+        assert!(md.contains(&format!("| all | {fix} | PB |")) && md.contains("## Calibration of σ̂"), "{md}");
     }
 }

@@ -92,8 +92,14 @@ impl Spnpb {
             )));
         }
         let n_v: usize = get("n_v")?.parse().map_err(|_| err("n_v is not a number".into()))?;
-        let cfg: TrainConfig = serde_json::from_str(get("config")?)
+        let mut raw: serde_json::Value = serde_json::from_str(get("config")?)
             .map_err(|e| err(format!("training configuration does not parse: {e}")))?;
+        // Checkpoints from before the loss was a setting were all trained on the paper's NLL.
+        if let Some(o) = raw.as_object_mut() {
+            o.entry("loss").or_insert_with(|| serde_json::json!("nll"));
+        }
+        let cfg: TrainConfig =
+            serde_json::from_value(raw).map_err(|e| err(format!("training configuration does not parse: {e}")))?;
         cfg.validate().map_err(|e| err(e.to_string()))?;
         let names: Vec<String> =
             serde_json::from_str(get("trials")?).map_err(|e| err(format!("trial list does not parse: {e}")))?;

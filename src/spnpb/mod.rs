@@ -33,10 +33,10 @@ use tch::{nn, Kind, Tensor};
 pub use checkpoint::MODEL_VERSION;
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
 pub use fast::{amx_available, Backend};
-pub use net::{gaussian_nll, LN_2PI};
+pub use net::{gaussian_nll, Calibration, StochasticLoss, LN_2PI};
 pub use online::OnlineModel;
 pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};
-pub use train::{train, train_on, EpochReport, StopOn, TrainConfig, TrainedModel};
+pub use train::{train, train_on, EpochReport, HeldOut, StopOn, TrainConfig, TrainedModel};
 
 use crate::store::{N_TAU, N_U};
 

@@ -4,6 +4,7 @@
 //! [`Frozen`], detached copies laid out for hand-written forward/backward passes (the PB
 //! updater and the view controller), which never build an autograd graph over W.
 
+use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Kind, Tensor};
 
 use super::NetConfig;
@@ -56,15 +57,77 @@ impl Net {
         let last = self.layers.len() - 1;
         let mut h = x.shallow_clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = h.to_kind(kind).mm(&l.ws.to_kind(kind).tr()).to_kind(Kind::Float);
-            if let Some(b) = &l.bs {
-                h += b;
-            }
+            h = mixed_linear(l, &h, kind);
             if i < last {
                 h = h.tanh();
             }
         }
         h
+    }
+
+    /// The training forward pass for `loss`: [`Net::forward_mixed`], except that under
+    /// [`StochasticLoss::Faithful`] the log-variance columns are computed from the last hidden
+    /// layer with its gradient stopped, so the shared layers learn from the mean's loss only
+    /// (Stirn et al. 2023).
+    pub fn forward_train(&self, x: &Tensor, kind: Kind, loss: StochasticLoss, n_s: i64) -> Tensor {
+        if loss != StochasticLoss::Faithful {
+            return self.forward_mixed(x, kind);
+        }
+        let last = self.layers.len() - 1;
+        let mut h = x.shallow_clone();
+        for l in &self.layers[..last] {
+            h = mixed_linear(l, &h, kind).tanh();
+        }
+        let out = &self.layers[last];
+        let mean = mixed_linear(out, &h, kind).narrow(1, 0, n_s);
+        let lv = mixed_linear(out, &h.detach(), kind).narrow(1, n_s, n_s);
+        Tensor::cat(&[mean, lv], 1)
+    }
+}
+
+/// One linear layer with its product in `kind` (see [`Net::forward_mixed`]).
+fn mixed_linear(l: &nn::Linear, h: &Tensor, kind: Kind) -> Tensor {
+    if kind == Kind::Float {
+        return l.forward(h);
+    }
+    let mut y = h.to_kind(kind).mm(&l.ws.to_kind(kind).tr()).to_kind(Kind::Float);
+    if let Some(b) = &l.bs {
+        y += b;
+    }
+    y
+}
+
+/// The loss the stochastic variants train on (the variants without ST always train on the
+/// squared error).
+///
+/// The paper's Gaussian NLL scales each residual's gradient on the mean by 1/σ̂: where the
+/// predicted variance is large the mean learns slowly and under-fits (Seitzer et al., "On
+/// the Pitfalls of Heteroscedastic Uncertainty Estimation with Probabilistic Neural
+/// Networks", ICLR 2022). The other two keep the variance head and remove that scaling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StochasticLoss {
+    /// The paper's loss: `½·ln(2π σ̂) + (ŝ − s)² / (2 σ̂)`.
+    Nll,
+    /// β-NLL (Seitzer et al. 2022): each element's NLL weighted by `σ̂^β` with the weight's
+    /// gradient stopped. β = 0 is the NLL; β = 1 gives the mean the squared error's
+    /// gradient (halved); the authors recommend β = 0.5.
+    BetaNll,
+    /// The mean fitted by the squared error and the variance by the NLL of the stopped mean,
+    /// the variance head reading the last hidden layer with its gradient stopped (Stirn et
+    /// al., "Faithful Heteroscedastic Regression with Neural Networks", AISTATS 2023): the
+    /// mean is what the squared error alone would fit.
+    Faithful,
+}
+
+impl StochasticLoss {
+    /// A short name for reports and variant labels.
+    pub fn label(self) -> &'static str {
+        match self {
+            StochasticLoss::Nll => "NLL",
+            StochasticLoss::BetaNll => "β-NLL",
+            StochasticLoss::Faithful => "faithful",
+        }
     }
 }
 
@@ -95,6 +158,47 @@ pub fn loss(cfg: &NetConfig, out: &Tensor, target: &Tensor) -> Tensor {
         (mean, Some(lv)) => gaussian_nll(&mean, &lv, target).mean(Kind::Float),
         (mean, None) => (mean - target).square().mean(Kind::Float),
     }
+}
+
+/// The loss training minimizes, as a mean over samples and sensor dimensions: the
+/// squared error without ST, else `loss` (β for [`StochasticLoss::BetaNll`]). For
+/// [`StochasticLoss::Faithful`], `out` comes from [`Net::forward_train`] (elsewhere the
+/// stopped gradients change nothing).
+pub fn objective(cfg: &NetConfig, loss: StochasticLoss, beta: f64, out: &Tensor, target: &Tensor) -> Tensor {
+    let n_s = target.size()[1];
+    match (split_output(cfg, out, n_s), loss) {
+        ((mean, None), _) => (mean - target).square().mean(Kind::Float),
+        ((mean, Some(lv)), StochasticLoss::Nll) => gaussian_nll(&mean, &lv, target).mean(Kind::Float),
+        ((mean, Some(lv)), StochasticLoss::BetaNll) => {
+            let w = (&lv * beta).exp().detach();
+            (gaussian_nll(&mean, &lv, target) * w).mean(Kind::Float)
+        }
+        ((mean, Some(lv)), StochasticLoss::Faithful) => {
+            let mse = (&mean - target).square().mean(Kind::Float);
+            mse + gaussian_nll(&mean.detach(), &lv, target).mean(Kind::Float)
+        }
+    }
+}
+
+/// Calibration of the predicted variance: the share of residuals `|ŝ − s|` within one and
+/// within two predicted standard deviations, over every sample and sensor dimension (a
+/// Gaussian gives 68.3 % and 95.4 %).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    pub within_1sigma: f64,
+    pub within_2sigma: f64,
+    /// Residuals counted (samples × sensor dimensions).
+    pub n: usize,
+}
+
+/// [`Calibration`] of a stochastic output against targets (`None` without ST).
+pub fn calibration(cfg: &NetConfig, out: &Tensor, target: &Tensor) -> Option<Calibration> {
+    let n_s = target.size()[1];
+    let (mean, lv) = split_output(cfg, out, n_s);
+    let lv = lv?;
+    let z = (mean - target).abs() * (lv * -0.5).exp();
+    let share = |k: f64| z.le(k).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    Some(Calibration { within_1sigma: share(1.0), within_2sigma: share(2.0), n: z.numel() })
 }
 
 /// Detached weight copies, as `[in, out]` matrices for `x @ W`, with the first layer
@@ -152,5 +256,111 @@ impl Frozen {
             Some(w) => &self.b1 + p.matmul(w),
             None => self.b1.shallow_clone(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn setup() -> (nn::VarStore, Net, NetConfig, Tensor, Tensor) {
+        tch::manual_seed(11);
+        let cfg = NetConfig { hidden: vec![8, 6], n_p: 0, parametric_bias: false, ..NetConfig::default() };
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Net::new(&(vs.root() / "net"), 4, &cfg.hidden, 2 * 3);
+        let x = Tensor::randn([16, 4], (Kind::Float, Device::Cpu));
+        let s = Tensor::randn([16, 3], (Kind::Float, Device::Cpu));
+        (vs, net, cfg, x, s)
+    }
+
+    /// Gradients of every weight after `loss` on the batch, by name.
+    fn grads(vs: &nn::VarStore, loss: Tensor) -> Vec<(String, Tensor)> {
+        for (_, mut v) in vs.variables() {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+            let _ = v.requires_grad_(true);
+        }
+        loss.backward();
+        let mut out: Vec<(String, Tensor)> = vs.variables().into_iter().map(|(k, v)| (k, v.grad().copy())).collect();
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn beta_nll_at_beta_0_is_the_paper_nll() {
+        let (vs, net, cfg, x, s) = setup();
+        let out = net.forward(&x);
+        let a = objective(&cfg, StochasticLoss::BetaNll, 0.0, &out, &s);
+        let b = objective(&cfg, StochasticLoss::Nll, 0.0, &out, &s);
+        assert!((a.double_value(&[]) - b.double_value(&[])).abs() < 1e-7);
+        let ga = grads(&vs, objective(&cfg, StochasticLoss::BetaNll, 0.0, &net.forward(&x), &s));
+        let gb = grads(&vs, objective(&cfg, StochasticLoss::Nll, 0.0, &net.forward(&x), &s));
+        for ((k, a), (_, b)) in ga.iter().zip(&gb) {
+            assert!(max_diff(a, b) < 1e-6, "{k}: gradients differ by {}", max_diff(a, b));
+        }
+    }
+
+    /// β = 1 takes the variance out of the mean's gradient: on the mean it is half the
+    /// squared error's, whatever σ̂ is; the NLL's is scaled by 1/σ̂.
+    #[test]
+    fn beta_nll_at_beta_1_gives_the_mean_the_squared_errors_gradient() {
+        let (_vs, _net, cfg, _x, s) = setup();
+        let mean = Tensor::randn([16, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let lv = (Tensor::randn([16, 3], (Kind::Float, Device::Cpu)) * 2.0).set_requires_grad(true);
+        let out = Tensor::cat(&[&mean, &lv], 1);
+        objective(&cfg, StochasticLoss::BetaNll, 1.0, &out, &s).backward();
+        let g_beta = mean.grad().copy();
+        let mean2 = mean.detach().set_requires_grad(true);
+        (&mean2 - &s).square().mean(Kind::Float).backward();
+        assert!(max_diff(&(g_beta * 2.0), &mean2.grad()) < 1e-6);
+        let mean3 = mean.detach().set_requires_grad(true);
+        objective(&cfg, StochasticLoss::Nll, 0.0, &Tensor::cat(&[&mean3, &lv.detach()], 1), &s).backward();
+        let expect = (&mean.detach() - &s) * (-lv.detach()).exp() / 48.0;
+        assert!(max_diff(&mean3.grad(), &expect) < 1e-6, "the NLL's mean gradient is scaled by 1/σ̂");
+    }
+
+    /// The faithful split: the shared layers (and the mean's columns) learn from the squared
+    /// error alone; only the variance's columns of the last layer see the NLL.
+    #[test]
+    fn faithful_trains_the_shared_layers_on_the_mean_error_only() {
+        let (vs, net, cfg, x, s) = setup();
+        let out = net.forward_train(&x, Kind::Float, StochasticLoss::Faithful, 3);
+        let plain = net.forward(&x);
+        assert!(max_diff(&out, &plain) < 1e-6, "the split changes gradients, not values");
+        let gf = grads(&vs, objective(&cfg, StochasticLoss::Faithful, 0.0, &out, &s));
+        let gm = grads(&vs, (net.forward(&x).narrow(1, 0, 3) - &s).square().mean(Kind::Float));
+        for ((k, a), (_, b)) in gf.iter().zip(&gm) {
+            if k.starts_with("net.l2.") {
+                let (a, b) = (a.narrow(0, 0, 3), b.narrow(0, 0, 3));
+                assert!(max_diff(&a, &b) < 1e-6, "{k}: mean columns differ by {}", max_diff(&a, &b));
+            } else {
+                assert!(max_diff(a, b) < 1e-6, "{k}: differs by {}", max_diff(a, b));
+            }
+        }
+        let lv_rows = gf.iter().find(|(k, _)| k == "net.l2.weight").unwrap().1.narrow(0, 3, 3);
+        assert!(lv_rows.abs().max().double_value(&[]) > 1e-6, "the variance head learns");
+    }
+
+    #[test]
+    fn calibration_of_a_true_gaussian_is_68_and_95_percent() {
+        let cfg = NetConfig { n_p: 0, parametric_bias: false, ..NetConfig::default() };
+        tch::manual_seed(5);
+        let s = Tensor::randn([20000, 4], (Kind::Float, Device::Cpu)) * 3.0;
+        let out = Tensor::cat(&[Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)), Tensor::full([20000, 4], 9f64.ln(), (Kind::Float, Device::Cpu))], 1);
+        let c = calibration(&cfg, &out, &s).unwrap();
+        assert!((c.within_1sigma - 0.683).abs() < 0.01, "{c:?}");
+        assert!((c.within_2sigma - 0.954).abs() < 0.01, "{c:?}");
+        assert_eq!(c.n, 80000);
+        let narrow = Tensor::cat(&[Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)), Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu))], 1);
+        assert!(calibration(&cfg, &narrow, &s).unwrap().within_1sigma < 0.3, "an overconfident σ̂ covers less");
+        let det = NetConfig { stochastic: false, ..cfg };
+        assert!(calibration(&det, &out, &s).is_none());
     }
 }

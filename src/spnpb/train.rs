@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
+use super::net::{Calibration, StochasticLoss};
 use super::{net, NetConfig, Normalization, PbTable, Spnpb, SpnpbError};
 use crate::store::{Dataset, N_TAU, N_U};
 
@@ -53,6 +54,12 @@ pub struct TrainConfig {
     /// AVX2-only x86_64, aarch64) training runs in fp32 whatever this says, unless a
     /// backend is forced ([`train_on`], `GAZE_SPNPB_BACKEND`).
     pub precision: super::PbPrecision,
+    /// The loss of the stochastic variants (PB+ST, ST). Default `faithful`; `nll` is the
+    /// paper's and what [`TrainConfig::paper`] sets. See [`StochasticLoss`] and
+    /// docs/results.md ("The stochastic model's loss") for how the default was chosen.
+    pub loss: StochasticLoss,
+    /// β of [`StochasticLoss::BetaNll`], in [0, 1]. Default 0.5 (Seitzer et al. 2022).
+    pub beta: f64,
 }
 
 impl Default for TrainConfig {
@@ -69,14 +76,17 @@ impl Default for TrainConfig {
             min_delta: 1e-4,
             seed: 0,
             precision: super::PbPrecision::Bf16,
+            loss: StochasticLoss::Faithful,
+            beta: 0.5,
         }
     }
 }
 
 impl TrainConfig {
-    /// The paper's pipeline as `gaze eval` runs it: early stopping on the held-out loss.
+    /// The paper's pipeline as `gaze eval` runs it: the Gaussian NLL, early stopping on
+    /// the held-out loss.
     pub fn paper(self) -> TrainConfig {
-        TrainConfig { stop_on: StopOn::Loss, ..self }
+        TrainConfig { stop_on: StopOn::Loss, loss: StochasticLoss::Nll, ..self }
     }
 
     /// Checks the values.
@@ -94,6 +104,9 @@ impl TrainConfig {
         }
         if !(0.0..0.9).contains(&self.val_fraction) {
             return bad("val_fraction must be in [0, 0.9)");
+        }
+        if !(0.0..=1.0).contains(&self.beta) {
+            return bad("beta must be in [0, 1] (0 is the paper's NLL)");
         }
         Ok(())
     }
@@ -116,8 +129,8 @@ impl TrainConfig {
 pub enum StopOn {
     /// The held-out squared error of the predicted mean ŝ (the default: the daemon's).
     MeanError,
-    /// The held-out training loss (NLL with ST): the paper's pipeline, `gaze eval`'s
-    /// ([`TrainConfig::paper`]).
+    /// The held-out training loss (what `loss` minimizes; the NLL with ST in the paper's
+    /// pipeline, `gaze eval`'s, [`TrainConfig::paper`]).
     Loss,
 }
 
@@ -158,6 +171,20 @@ pub struct TrainedModel {
     /// Whether training stopped before `max_epochs`.
     pub stopped_early: bool,
     pub elapsed: Duration,
+    /// The kept epoch on the held-out split (`None` without one).
+    pub held_out: Option<HeldOut>,
+}
+
+/// How the kept weights do on the held-out split (normalized units, means per sensor
+/// dimension).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HeldOut {
+    /// Squared error of the predicted mean ŝ.
+    pub mean_error: f64,
+    /// Gaussian NLL (stochastic variants only).
+    pub nll: Option<f64>,
+    /// Share of residuals within 1σ̂ and 2σ̂ (stochastic variants only).
+    pub calibration: Option<Calibration>,
 }
 
 /// A fresh network (VarStore holding only the weights, under `net`).
@@ -323,7 +350,8 @@ pub fn train_on(
             let len = cfg.batch_size.min(n_train - b0) as i64;
             let idx = perm.narrow(0, b0 as i64, len);
             let x = input(&cfg.net, &tr.u.index_select(0, &idx), pb.as_ref(), &tr.trial.index_select(0, &idx));
-            let loss = net::loss(&cfg.net, &net.forward_mixed(&x, kind), &tr.s.index_select(0, &idx));
+            let out = net.forward_train(&x, kind, cfg.loss, n_s as i64);
+            let loss = net::objective(&cfg.net, cfg.loss, cfg.beta, &out, &tr.s.index_select(0, &idx));
             opt.backward_step(&loss);
             sum += loss.double_value(&[]);
             batches += 1;
@@ -340,7 +368,7 @@ pub fn train_on(
             let out = net.forward(&x);
             let (mean, _) = net::split_output(&cfg.net, &out, va.s.size()[1]);
             let mean_error = (mean - &va.s).square().mean(Kind::Float).double_value(&[]);
-            (net::loss(&cfg.net, &out, &va.s).double_value(&[]), mean_error)
+            (net::objective(&cfg.net, cfg.loss, cfg.beta, &out, &va.s).double_value(&[]), mean_error)
         });
         let val_loss = held_out.map(|h| h.0);
         let mut stop = false;
@@ -383,6 +411,16 @@ pub fn train_on(
         }
         None => history.len(),
     };
+    let held_out = va.as_ref().map(|va| {
+        let _g = tch::no_grad_guard();
+        let out = net.forward(&input(&cfg.net, &va.u, pb.as_ref(), &va.trial));
+        let (mean, lv) = net::split_output(&cfg.net, &out, va.s.size()[1]);
+        HeldOut {
+            mean_error: (&mean - &va.s).square().mean(Kind::Float).double_value(&[]),
+            nll: lv.map(|lv| net::gaussian_nll(&mean, &lv, &va.s).mean(Kind::Float).double_value(&[])),
+            calibration: net::calibration(&cfg.net, &out, &va.s),
+        }
+    });
 
     let mut values: Vec<Vec<f32>> = match &pb {
         Some(pb) => {
@@ -406,7 +444,7 @@ pub fn train_on(
     }
     let table = PbTable { names: data.trials.iter().map(|t| t.name.clone()).collect(), values };
     let model = Spnpb::assemble(data.n_v, cfg.net.clone(), cfg.clone(), vs2, net2, table, norm);
-    Ok(TrainedModel { model, history, best_epoch, stopped_early, elapsed: start.elapsed() })
+    Ok(TrainedModel { model, history, best_epoch, stopped_early, elapsed: start.elapsed(), held_out })
 }
 
 #[cfg(test)]

@@ -34,17 +34,31 @@ fn eval_basic_quick_runs_and_passes_its_checks() {
         assert!(p.metadata().map(|m| m.len() > 0).unwrap_or(false), "missing or empty: {}", p.display());
     }
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
-    // The paper's shape: 6 trials, 4 variants, 3 states × 25 instructions per variant.
+    // The paper's shape: 6 trials, 4 variants, 3 states × 25 instructions per variant; and
+    // a fifth, PB+ST trained the daemon's way (its loss in the name).
     assert_eq!(r["trials"].as_array().unwrap().len(), 6);
-    let variants: Vec<&str> =
-        r["training"].as_array().unwrap().iter().map(|t| t["variant"].as_str().unwrap()).collect();
-    assert_eq!(variants, ["PB+ST", "ST", "PB", "None"]);
+    let training = r["training"].as_array().unwrap();
+    let variants: Vec<&str> = training.iter().map(|t| t["variant"].as_str().unwrap()).collect();
+    let fix = format!("PB+ST/{}", gaze::spnpb::TrainConfig::default().loss.label());
+    assert_eq!(variants, ["PB+ST", "ST", "PB", "None", fix.as_str()]);
+    // σ̂'s calibration on the held-out parts for the stochastic variants only.
+    for t in training {
+        let c = &t["held_out"]["calibration"];
+        let stochastic = ["PB+ST", "ST"].contains(&t["variant"].as_str().unwrap()) || t["variant"] == fix.as_str();
+        assert_eq!(c.is_object(), stochastic, "{t}");
+        if stochastic {
+            let (c1, c2) = (c["within_1sigma"].as_f64().unwrap(), c["within_2sigma"].as_f64().unwrap());
+            assert!(0.0 < c1 && c1 < c2 && c2 <= 1.0, "{c}");
+        }
+    }
+    let results_md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(results_md.contains("within 1σ̂ / 2σ̂") && results_md.contains(&fix), "{results_md}");
     let summary = r["summary"].as_array().unwrap();
     for s in summary {
         assert_eq!(s["n"], 25, "{s}");
         assert!(s["mean_mm"].as_f64().unwrap().is_finite());
     }
-    assert_eq!(summary.len(), 3 * 7, "3 states × (4 variants + PB+ST at trained p_k + 2 references)");
+    assert_eq!(summary.len(), 3 * 8, "3 states × (5 variants + PB+ST at trained p_k + 2 references)");
     assert_eq!(r["sequence"].as_array().unwrap().len(), 5);
     assert_eq!(r["reading"], "a");
     let checks = r["checks"].as_array().unwrap();

@@ -12,6 +12,8 @@ fn args(data: &std::path::Path, out: &std::path::Path) -> TrainArgs {
         trials: vec![],
         config: None,
         variant: None,
+        loss: None,
+        beta: None,
         epochs: Some(3),
         seed: None,
         threads: 1,
@@ -30,6 +32,19 @@ fn train_cli_writes_a_loadable_checkpoint() {
     let m = Spnpb::load(&out).unwrap();
     assert_eq!(m.pb_table().names, ["E0-B0", "E1-B0", "E2-B1"]);
     assert_eq!(m.net_config().variant(), "PB+ST");
+    assert_eq!(m.train_config().loss, gaze::spnpb::StochasticLoss::Faithful, "the default loss");
+
+    // The paper's loss by name, kept in the checkpoint.
+    let mut a = args(&dir.path().join("data"), &dir.path().join("paper.safetensors"));
+    a.loss = Some("nll".into());
+    train_cli(a).unwrap();
+    let m = Spnpb::load(dir.path().join("paper.safetensors")).unwrap();
+    assert_eq!(m.train_config().loss, gaze::spnpb::StochasticLoss::Nll);
+    let mut a = args(&dir.path().join("data"), &dir.path().join("beta.safetensors"));
+    (a.loss, a.beta) = (Some("beta-nll".into()), Some(0.7));
+    train_cli(a).unwrap();
+    let m = Spnpb::load(dir.path().join("beta.safetensors")).unwrap();
+    assert_eq!((m.train_config().loss, m.train_config().beta), (gaze::spnpb::StochasticLoss::BetaNll, 0.7));
 
     let mut a = args(&dir.path().join("data"), &dir.path().join("st.safetensors"));
     a.variant = Some("st".into());
@@ -65,6 +80,16 @@ fn train_cli_user_errors() {
     let mut a = args(&dir.path().join("empty"), &out);
     a.variant = Some("bogus".into());
     assert!(format!("{:#}", train_cli(a).unwrap_err()).contains("unknown variant"));
+    let mut a = args(&dir.path().join("empty"), &out);
+    a.loss = Some("huber".into());
+    let err = format!("{:#}", train_cli(a).unwrap_err());
+    assert!(err.contains("unknown loss \"huber\"") && err.contains("faithful, beta-nll or nll"), "{err}");
+    let mut a = args(&dir.path().join("empty"), &out);
+    a.beta = Some(0.5);
+    assert!(format!("{:#}", train_cli(a).unwrap_err()).contains("add --loss beta-nll"));
+    let mut a = args(&dir.path().join("empty"), &out);
+    (a.loss, a.beta) = (Some("beta-nll".into()), Some(1.5));
+    assert!(format!("{:#}", train_cli(a).unwrap_err()).contains("beta must be in [0, 1]"));
 
     let cfg = dir.path().join("train.toml");
     std::fs::write(&cfg, "max_epochs = 5\nlearning_rat = 0.1\n").unwrap();

@@ -226,6 +226,14 @@ fn checkpoint_round_trip_and_clear_errors() {
     let err = Spnpb::load(write_with_header(dir.path(), "ver", &bytes, &wrong_version)).unwrap_err().to_string();
     assert!(err.contains("model version 7") && err.contains("retrain"), "{err}");
 
+    // A checkpoint from before the loss was a setting (no "loss" in its configuration) was
+    // trained on the paper's NLL and says so when loaded.
+    let loss = serde_json::to_string(&m.train_config().loss).unwrap();
+    let older = text.replace(&format!(",\\\"loss\\\":\\\"{}\\\"", loss.trim_matches('"')), "");
+    assert_ne!(older, text, "test needs the loss in the header");
+    let l = Spnpb::load(write_with_header(dir.path(), "older", &bytes, &older)).unwrap();
+    assert_eq!(l.train_config().loss, gaze::spnpb::StochasticLoss::Nll);
+
     std::fs::write(dir.path().join("junk"), b"not a model").unwrap();
     assert!(Spnpb::load(dir.path().join("junk")).is_err());
 }
