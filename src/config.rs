@@ -145,6 +145,7 @@ impl Config {
                     .unwrap_or_else(|| self.model.dir.join("telegram-offset.json")),
                 public_snapshots: self.server.public_url.clone().filter(|_| !self.server.reads_need_token()),
                 max_instruction_chars: self.service.max_instruction_chars,
+                public_url: self.server.public_url.clone(),
             },
         }
     }

@@ -24,6 +24,8 @@ const NO_BODY: Duration = Duration::from_secs(15);
 const SIGNING_SECRET: &str = "slack-signing-secret-made-in-the-test";
 const BOT_TOKEN: &str = "xoxb-test-bot-token-0123";
 const DISCORD_BOT_TOKEN: &str = "discord-bot-token-made-in-the-test";
+/// `discord.bot_url`: the bot's page in Discord's `User-Agent`.
+const BOT_URL: &str = "https://github.com/someone/their-gaze";
 
 fn now() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs() as i64
@@ -214,7 +216,7 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     let dir = tempfile::tempdir().unwrap();
     let models = models_dir(dir.path());
     let extra = format!(
-        "[discord]\npublic_key = \"{public}\"\napplication_id = \"555\"\nallowed_users = [\"77\"]\napi_url = \"{}\"\n",
+        "[discord]\npublic_key = \"{public}\"\napplication_id = \"555\"\nallowed_users = [\"77\"]\napi_url = \"{}\"\nbot_url = \"{BOT_URL}\"\n",
         f.url()
     );
     let env = [("GAZE_DISCORD__BOT_TOKEN", DISCORD_BOT_TOKEN)];
@@ -284,7 +286,9 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     wait_for("the answer", LONG, || !f.to("/webhooks/555/interaction-token/messages/@original").is_empty());
     let fu = &f.to("/webhooks/555/interaction-token/messages/@original")[0];
     assert_eq!(fu.method, "PATCH");
-    assert!(fu.header("user-agent").unwrap_or_default().starts_with("DiscordBot ("), "{:?}", fu.header("user-agent"));
+    // The User-Agent Discord asks of bots, with the page discord.bot_url names.
+    let agent = format!("DiscordBot ({BOT_URL}, {})", env!("CARGO_PKG_VERSION"));
+    assert_eq!(fu.header("user-agent").as_deref(), Some(&*agent));
     jpeg_size(&fu.part("files[0]").expect("files[0]"));
     let payload: Value = serde_json::from_str(&fu.part_text("payload_json").unwrap()).unwrap();
     assert!(payload["content"].as_str().unwrap().contains("find the mug"), "{payload}");
@@ -319,6 +323,7 @@ fn discord_interactions_are_verified_deferred_and_followed_up_with_the_photo() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let reg = &f.to("/applications/555/commands")[0];
     assert_eq!(reg.method, "PUT");
+    assert_eq!(reg.header("user-agent").as_deref(), Some(&*agent), "register's User-Agent");
     assert_eq!(reg.header("authorization").as_deref(), Some(&*format!("Bot {DISCORD_BOT_TOKEN}")));
     let names: Vec<String> =
         reg.json().as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
@@ -497,7 +502,13 @@ fn discord_waits_out_retry_after_and_offers_every_command() {
         "sent again after {:?}; Discord said retry_after {WAIT}",
         tries[1].at.duration_since(tries[0].at)
     );
-    assert!(tries[1].header("user-agent").unwrap_or_default().starts_with("DiscordBot ("));
+    // No discord.bot_url and no server.public_url: a URL that claims no one's page.
+    let agent = format!("DiscordBot (https://bot-url-not-set.invalid, {})", env!("CARGO_PKG_VERSION"));
+    assert!(
+        tries.iter().all(|t| t.header("user-agent").as_deref() == Some(&*agent)),
+        "{:?}",
+        tries[1].header("user-agent")
+    );
 
     // Privacy and the watches, each by its registered command.
     let privacy =
@@ -571,4 +582,28 @@ fn a_discord_firing_the_bot_may_not_post_goes_by_the_interaction_or_is_said_next
     assert_eq!(fu.len(), 1, "told by the interaction's follow-up");
     assert!(fu[0].json()["content"].as_str().unwrap().contains("Watch 8"), "{:?}", fu[0].json());
     assert!(chat.take_undelivered(&to).is_empty(), "nothing left to say");
+}
+
+/// `discord.bot_url` that is not an http(s) URL (or would break the `User-Agent`) stops the
+/// start with a message naming the key.
+#[test]
+fn a_bad_discord_bot_url_stops_the_start_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let cfg = dir.path().join("gaze.toml");
+    for url in ["github.com/someone/their-gaze", "ftp://gaze.example/bot", "https://gaze.example/a, b"] {
+        let extra =
+            format!("[discord]\npublic_key = \"{}\"\nallowed_users = [\"77\"]\nbot_url = \"{url}\"\n", "ab".repeat(32));
+        std::fs::write(&cfg, config_toml(&models, &extra)).unwrap();
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_gaze"))
+            .arg("--config")
+            .arg(&cfg)
+            .arg("serve")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{url}");
+        assert!(err.contains("discord.bot_url") && err.contains(url), "{url}: {err}");
+    }
 }

@@ -45,7 +45,16 @@ pub struct DiscordConfig {
     pub allowed_guilds: Vec<String>,
     /// Discord's API (for tests).
     pub api_url: String,
+    /// The page about this bot, sent to Discord in every request's `User-Agent`
+    /// (`DiscordBot (<bot_url>, <version>)`, as Discord asks of bots): set it to your own
+    /// page (a repository, a README). Unset: `server.public_url`, the bot's own address,
+    /// and without that [`NO_BOT_URL`], which says that no page was given.
+    pub bot_url: Option<String>,
 }
+
+/// The `User-Agent`'s URL when neither `discord.bot_url` nor `server.public_url` is set: a
+/// reserved name that can never resolve (RFC 2606), so it claims no one's page.
+pub const NO_BOT_URL: &str = "https://bot-url-not-set.invalid";
 
 impl Default for DiscordConfig {
     fn default() -> Self {
@@ -56,6 +65,7 @@ impl Default for DiscordConfig {
             allowed_users: vec![],
             allowed_guilds: vec![],
             api_url: DEFAULT_API_URL.into(),
+            bot_url: None,
         }
     }
 }
@@ -70,6 +80,9 @@ impl DiscordConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(url) = &self.bot_url {
+            check_bot_url(url)?;
+        }
         let Some(key) = &self.public_key else { return Ok(()) };
         if super::unhex(key.trim()).is_none_or(|k| k.len() != 32) {
             return Err("discord.public_key must be the application's public key: 64 hex digits".into());
@@ -138,17 +151,40 @@ pub fn verify(public_key: &[u8], headers: &HeaderMap, body: &[u8], now: i64) -> 
 /// carry (Discord sends nothing else), so the only ones taken.
 pub const REGISTERED: [&str; 8] = ["look", "snapshot", "home", "stop", "status", "privacy", "watches", "unwatch"];
 
-/// The `User-Agent` Discord asks a bot for: `DiscordBot ($url, $versionNumber)`.
-pub fn user_agent() -> String {
-    let url = match env!("CARGO_PKG_REPOSITORY") {
-        "" => "https://github.com/gaze",
-        u => u,
+/// Checks `discord.bot_url`: an absolute http(s) URL with a host, and none of the
+/// characters that would break the `User-Agent`'s `(url, version)` (`,` `(` `)`, spaces).
+pub fn check_bot_url(url: &str) -> Result<(), String> {
+    let bad = |why: &str| {
+        Err(format!(
+            "discord.bot_url \"{}\" {why}: it is the page about your bot, sent to Discord in the User-Agent \
+             (DiscordBot (<bot_url>, <version>)), e.g. https://github.com/you/your-gaze",
+            super::short(url, 200)
+        ))
     };
+    if url.chars().any(|c| c.is_whitespace() || c.is_control() || matches!(c, ',' | '(' | ')')) {
+        return bad("must not hold spaces, commas or parentheses");
+    }
+    match url::Url::parse(url) {
+        Ok(u) if matches!(u.scheme(), "http" | "https") && u.host_str().is_some_and(|h| !h.is_empty()) => Ok(()),
+        Ok(_) => bad("must be an http:// or https:// URL with a host"),
+        Err(e) => bad(&format!("is not a URL ({e})")),
+    }
+}
+
+/// The `User-Agent` Discord asks a bot for, `DiscordBot ($url, $versionNumber)`: the URL
+/// is `discord.bot_url`, else `server.public_url`, else [`NO_BOT_URL`].
+pub fn user_agent(cfg: &super::ChatSettings) -> String {
+    let url = cfg
+        .discord
+        .bot_url
+        .as_deref()
+        .or(cfg.public_url.as_deref().filter(|u| check_bot_url(u).is_ok()))
+        .unwrap_or(NO_BOT_URL);
     format!("DiscordBot ({url}, {})", env!("CARGO_PKG_VERSION"))
 }
 
-fn client(secrets: Vec<String>) -> Http {
-    Http::with_user_agent(Duration::from_secs(30), secrets, user_agent())
+fn client(cfg: &super::ChatSettings, secrets: Vec<String>) -> Http {
+    Http::with_user_agent(Duration::from_secs(30), secrets, user_agent(cfg))
 }
 
 /// How long gaze uses an interaction's token for messages after it came: Discord keeps it
@@ -282,7 +318,7 @@ pub async fn hook(
     let here = crate::service::schedule::watches::ChatTarget { platform: "discord".into(), to: channel.to_string() };
     tokio::spawn(async move {
         let reply = super::execute(&core2, &chat, &cmd, &here).await;
-        finish(&chat.cfg.discord, &app, &token, &reply).await;
+        finish(&chat.cfg, &app, &token, &reply).await;
     });
     // 5: deferred; the follow-up brings the answer.
     axum::Json(json!({ "type": 5 })).into_response()
@@ -310,10 +346,11 @@ fn message_out(method: &'static str, url: String, r: &Reply) -> Out {
 /// Finishes a deferred interaction: edits the "thinking…" response into the answer
 /// (`PATCH /webhooks/{application_id}/{token}/messages/@original`), with the photo as
 /// `files[0]`.
-async fn finish(cfg: &DiscordConfig, app: &str, token: &str, r: &Reply) {
+async fn finish(settings: &super::ChatSettings, app: &str, token: &str, r: &Reply) {
+    let cfg = &settings.discord;
     let mut secrets = cfg.secrets();
     secrets.push(token.to_string());
-    let http = client(secrets);
+    let http = client(settings, secrets);
     let url = format!("{}/webhooks/{app}/{token}/messages/@original", cfg.api_url.trim_end_matches('/'));
     match http.send_retrying(message_out("PATCH", url, r), 4).await {
         Ok((200..=299, _)) => {}
@@ -354,7 +391,7 @@ pub async fn notify(chat: &super::Chat, channel: &str, r: &Reply) -> Result<(), 
     let why = match &cfg.bot_token {
         None => "discord.bot_token is not set".to_string(),
         Some(bot) => {
-            let http = client(cfg.secrets());
+            let http = client(&chat.cfg, cfg.secrets());
             let url = format!("{}/channels/{channel}/messages", cfg.api_url.trim_end_matches('/'));
             let out = message_out("POST", url, r).header("authorization", format!("Bot {}", bot.expose()));
             match http.send_retrying(out, 4).await {
@@ -375,7 +412,7 @@ pub async fn notify(chat: &super::Chat, channel: &str, r: &Reply) -> Result<(), 
     let Some((app, token)) = live else { return Err(why) };
     let mut secrets = cfg.secrets();
     secrets.push(token.clone());
-    let http = client(secrets);
+    let http = client(&chat.cfg, secrets);
     let url = format!("{}/webhooks/{app}/{token}", cfg.api_url.trim_end_matches('/'));
     match http.send_retrying(message_out("POST", url, r), 4).await {
         Ok((200..=299, _)) => {
@@ -423,7 +460,7 @@ pub async fn register(cfg: &super::ChatSettings) -> Result<Vec<String>, Register
     let d = &cfg.discord;
     let app = d.application_id.as_deref().ok_or(RegisterError::Missing("discord.application_id"))?;
     let token = d.bot_token.as_ref().ok_or(RegisterError::Missing("discord.bot_token"))?;
-    let http = client(d.secrets());
+    let http = client(cfg, d.secrets());
     let url = format!("{}/applications/{app}/commands", d.api_url.trim_end_matches('/'));
     let out = Out::json("PUT", url, &commands(cfg.max_instruction_chars))
         .header("authorization", format!("Bot {}", token.expose()));
@@ -532,9 +569,34 @@ mod tests {
             .starts_with("discord.public_key"));
         let ok = DiscordConfig { allowed_guilds: vec!["123".into()], ..on };
         assert!(ok.validate().is_ok());
-        assert!(DiscordConfig { application_id: Some("app".into()), ..ok }
+        assert!(DiscordConfig { application_id: Some("app".into()), ..ok.clone() }
             .validate()
             .unwrap_err()
             .starts_with("discord.application_id"));
+        // bot_url: an http(s) URL with a host, checked whether Discord is on or not.
+        let with_url = |u: &str, c: &DiscordConfig| DiscordConfig { bot_url: Some(u.into()), ..c.clone() }.validate();
+        for good in ["https://github.com/me/gaze", "http://gaze.example:8080/about"] {
+            assert_eq!(with_url(good, &ok), Ok(()), "{good}");
+        }
+        for bad in ["", "github.com/me/gaze", "ftp://gaze.example", "https://", "mailto:me@gaze.example"] {
+            let e = with_url(bad, &ok).unwrap_err();
+            assert!(e.starts_with("discord.bot_url") && e.contains("http"), "{bad}: {e}");
+        }
+        for bad in ["https://gaze.example/a,b", "https://gaze.example/(x)", "https://gaze.example/a b"] {
+            let e = with_url(bad, &DiscordConfig::default()).unwrap_err();
+            assert!(e.starts_with("discord.bot_url") && e.contains("commas"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_user_agent_names_the_configured_page_else_the_public_url_else_none() {
+        let version = env!("CARGO_PKG_VERSION");
+        let mut cfg = crate::integrations::chat::ChatSettings::default();
+        assert_eq!(user_agent(&cfg), format!("DiscordBot ({NO_BOT_URL}, {version})"));
+        cfg.public_url = Some("https://gaze.example".into());
+        assert_eq!(user_agent(&cfg), format!("DiscordBot (https://gaze.example, {version})"));
+        cfg.discord.bot_url = Some("https://github.com/me/gaze".into());
+        assert_eq!(user_agent(&cfg), format!("DiscordBot (https://github.com/me/gaze, {version})"));
+        assert!(url::Url::parse(NO_BOT_URL).unwrap().host_str().unwrap().ends_with(".invalid"));
     }
 }

@@ -79,6 +79,9 @@ pub struct ChatSettings {
     pub public_snapshots: Option<String>,
     /// Longest instruction (`service.max_instruction_chars`): Discord's option length.
     pub max_instruction_chars: usize,
+    /// The daemon's public URL (`server.public_url`): the bot's own address, Discord's
+    /// `User-Agent` URL when `discord.bot_url` is not set.
+    pub public_url: Option<String>,
 }
 
 /// Checks `[chat]`, `[telegram]`, `[slack]` and `[discord]`; the message names the key.
