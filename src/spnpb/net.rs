@@ -68,19 +68,22 @@ impl Net {
     /// The training forward pass for `loss`: [`Net::forward_mixed`], except that under
     /// [`StochasticLoss::Faithful`] the log-variance columns are computed from the last hidden
     /// layer with its gradient stopped, so the shared layers learn from the mean's loss only
-    /// (Stirn et al. 2023).
+    /// (Stirn et al. 2023). Without a variance head (output width `n_s`) it is the plain pass.
     pub fn forward_train(&self, x: &Tensor, kind: Kind, loss: StochasticLoss, n_s: i64) -> Tensor {
-        if loss != StochasticLoss::Faithful {
+        let last = self.layers.len() - 1;
+        if loss != StochasticLoss::Faithful || self.layers[last].ws.size()[0] != 2 * n_s {
             return self.forward_mixed(x, kind);
         }
-        let last = self.layers.len() - 1;
         let mut h = x.shallow_clone();
         for l in &self.layers[..last] {
             h = mixed_linear(l, &h, kind).tanh();
         }
+        // The output layer in two halves (rows of W): each half's product once, so the split
+        // costs no more than the plain layer.
         let out = &self.layers[last];
-        let mean = mixed_linear(out, &h, kind).narrow(1, 0, n_s);
-        let lv = mixed_linear(out, &h.detach(), kind).narrow(1, n_s, n_s);
+        let b = out.bs.as_ref().expect("linear has a bias");
+        let mean = mixed_product(&h, &out.ws.narrow(0, 0, n_s), Some(&b.narrow(0, 0, n_s)), kind);
+        let lv = mixed_product(&h.detach(), &out.ws.narrow(0, n_s, n_s), Some(&b.narrow(0, n_s, n_s)), kind);
         Tensor::cat(&[mean, lv], 1)
     }
 }
@@ -90,11 +93,20 @@ fn mixed_linear(l: &nn::Linear, h: &Tensor, kind: Kind) -> Tensor {
     if kind == Kind::Float {
         return l.forward(h);
     }
-    let mut y = h.to_kind(kind).mm(&l.ws.to_kind(kind).tr()).to_kind(Kind::Float);
-    if let Some(b) = &l.bs {
-        y += b;
+    mixed_product(h, &l.ws, l.bs.as_ref(), kind)
+}
+
+/// `h · wᵀ + b` with the product in `kind` (fp32 in and out).
+fn mixed_product(h: &Tensor, w: &Tensor, b: Option<&Tensor>, kind: Kind) -> Tensor {
+    let y = if kind == Kind::Float {
+        h.matmul(&w.tr())
+    } else {
+        h.to_kind(kind).mm(&w.to_kind(kind).tr()).to_kind(Kind::Float)
+    };
+    match b {
+        Some(b) => y + b,
+        None => y,
     }
-    y
 }
 
 /// The loss the stochastic variants train on (the variants without ST always train on the
@@ -346,6 +358,20 @@ mod tests {
         }
         let lv_rows = gf.iter().find(|(k, _)| k == "net.l2.weight").unwrap().1.narrow(0, 3, 3);
         assert!(lv_rows.abs().max().double_value(&[]) > 1e-6, "the variance head learns");
+    }
+
+    /// The variants without ST (PB, None) train on the squared error whatever `loss` says.
+    #[test]
+    fn faithful_without_a_variance_head_is_the_plain_pass() {
+        let (_vs, _net, _cfg, x, s) = setup();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let det = Net::new(&(vs.root() / "net"), 4, &[8, 6], 3);
+        let cfg = NetConfig { stochastic: false, parametric_bias: false, n_p: 0, hidden: vec![8, 6], ..NetConfig::default() };
+        let out = det.forward_train(&x, Kind::Float, StochasticLoss::Faithful, 3);
+        assert!(max_diff(&out, &det.forward(&x)) < 1e-7);
+        let mse = (det.forward(&x) - &s).square().mean(Kind::Float).double_value(&[]);
+        let l = objective(&cfg, StochasticLoss::Faithful, 0.5, &out, &s).double_value(&[]);
+        assert!((l - mse).abs() < 1e-7);
     }
 
     #[test]
