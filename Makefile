@@ -43,9 +43,12 @@ install: deps
 
 # The layering rule of docs/ARCHITECTURE.md ("Layers"): no cycle among the top-level
 # modules of src/, no edge up the layers; the self-test shows it failing on a back edge.
+# The second clippy run builds the Docker image's feature set (`v4l`, which needs libclang).
 lint: deps
+	bash scripts/install-debian-deps.sh lint
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
+	$(CARGO) clippy --features v4l --all-targets -- -D warnings
 	bash scripts/lint-dockerfile.sh
 	python3 scripts/check-layers.py --self-test
 	python3 scripts/check-layers.py

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the build and the tests need, if any are missing.
 # Idempotent; does nothing when everything is there. With the argument `cross` (what
-# `make test-aarch64` passes), also what cross-building and emulating aarch64 needs.
+# `make test-aarch64` passes), also what cross-building and emulating aarch64 needs; with
+# `lint` (what `make lint` passes), also what the lints build.
 set -euo pipefail
 # chromium and chromium-driver: the browser tests (tests/api/browser.rs) drive a headless
 # Chromium over WebDriver. Both come from the same Debian source package, so apt installs
@@ -10,6 +11,11 @@ set -euo pipefail
 # mosquitto: the MQTT broker that tests/integrations/mqtt.rs starts on a free loopback port (with
 # mosquitto_passwd for its password test); Home Assistant's own broker is the same program.
 packages=(gcc g++ make python3 python3-pip python3-venv pkg-config chromium chromium-driver mosquitto)
+# `make lint`: libclang-dev, for the clippy run with `--features v4l` (the Docker image's
+# feature set: the v4l crate's bindgen loads libclang).
+if [[ ${1:-} == lint ]]; then
+  packages+=(libclang-dev)
+fi
 # `make test-aarch64` on an x86_64 machine: g++-aarch64-linux-gnu (the cross compiler,
 # linker and aarch64 C library) and qemu-user 8 or newer (runs its test binaries). Debian
 # 12's own qemu-user 7.2 runs libtorch's aarch64 build into SIGSEGV at its first tensor

@@ -23,7 +23,7 @@ use super::http::FrameSlot;
 use super::http::RetryConfig;
 use super::CameraError;
 #[cfg(feature = "v4l")]
-use super::{Camera, CameraStatus, Frame};
+use super::{CameraStatus, Frame};
 
 /// Pixel format to ask the webcam for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
