@@ -1,7 +1,7 @@
 # gaze in a container, for x86_64 and aarch64 (a Raspberry Pi 4/5, a Jetson):
 #
 #   docker build -t gaze .
-#   openssl rand -hex 24 > gaze_token          # the API's token: keep it
+#   (umask 077 && openssl rand -hex 24 > gaze_token)   # the API's token: yours alone; keep it
 #   docker run -d -p 8080:8080 -e GAZE_SERVER__TOKEN="$(cat gaze_token)" -v gaze:/var/lib/gaze gaze
 #
 # Both platforms at once (`docker buildx build --platform linux/amd64,linux/arm64 -t gaze .`)
