@@ -6,13 +6,16 @@
 #
 # Both platforms at once (`docker buildx build --platform linux/amd64,linux/arm64 -t gaze .`)
 # need a buildx builder with the docker-container driver and qemu-user binfmt handlers on an
-# x86_64 host (docs/guide/install.md); not tried here.
+# x86_64 host, and `--push` (or one platform with `--load`); the arm64 half compiles under
+# emulation for hours (docs/guide/install.md; not tried here). On an arm64 board the plain
+# `docker build` builds natively.
 #
 # libtorch comes from scripts/install-libtorch.sh, the installer the README's set-up uses
 # (PyPI wheels, hash-pinned), for the platform being built. The runtime file set is
 # scripts/runtime-root.sh's, which scripts/check-container.sh also builds and starts (with
 # this file's ENV, USER and CMD) on machines without a Docker engine. The image itself is
-# not built in this project's CI: its machines have no Docker engine.
+# not built in this project's CI (no engine there); docs/guide/install.md ("What was
+# checked, and how") says how it was built and run in a real engine by hand.
 FROM rust:1.95-bookworm AS build
 # python3-pip: the libtorch installer; libclang-dev: bindgen for the v4l feature (webcams).
 # hadolint ignore=DL3008
