@@ -505,7 +505,11 @@ pub fn aggregate(exp: &Experiment, quick: bool, runs: &[(u64, Value, bool)], job
             let across = |f: fn(&(f64, f64, f64)) -> f64| {
                 let x: Vec<f64> = v.iter().map(f).collect();
                 let mean = x.iter().sum::<f64>() / x.len() as f64;
-                [mean, x.iter().copied().fold(f64::INFINITY, f64::min), x.iter().copied().fold(f64::NEG_INFINITY, f64::max)]
+                [
+                    mean,
+                    x.iter().copied().fold(f64::INFINITY, f64::min),
+                    x.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                ]
             };
             CalibrationAcross {
                 seeds: v.len(),

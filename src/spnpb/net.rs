@@ -366,7 +366,8 @@ mod tests {
         let (_vs, _net, _cfg, x, s) = setup();
         let vs = nn::VarStore::new(Device::Cpu);
         let det = Net::new(&(vs.root() / "net"), 4, &[8, 6], 3);
-        let cfg = NetConfig { stochastic: false, parametric_bias: false, n_p: 0, hidden: vec![8, 6], ..NetConfig::default() };
+        let cfg =
+            NetConfig { stochastic: false, parametric_bias: false, n_p: 0, hidden: vec![8, 6], ..NetConfig::default() };
         let out = det.forward_train(&x, Kind::Float, StochasticLoss::Faithful, 3);
         assert!(max_diff(&out, &det.forward(&x)) < 1e-7);
         let mse = (det.forward(&x) - &s).square().mean(Kind::Float).double_value(&[]);
@@ -379,12 +380,24 @@ mod tests {
         let cfg = NetConfig { n_p: 0, parametric_bias: false, ..NetConfig::default() };
         tch::manual_seed(5);
         let s = Tensor::randn([20000, 4], (Kind::Float, Device::Cpu)) * 3.0;
-        let out = Tensor::cat(&[Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)), Tensor::full([20000, 4], 9f64.ln(), (Kind::Float, Device::Cpu))], 1);
+        let out = Tensor::cat(
+            &[
+                Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)),
+                Tensor::full([20000, 4], 9f64.ln(), (Kind::Float, Device::Cpu)),
+            ],
+            1,
+        );
         let c = calibration(&cfg, &out, &s).unwrap();
         assert!((c.within_1sigma - 0.683).abs() < 0.01, "{c:?}");
         assert!((c.within_2sigma - 0.954).abs() < 0.01, "{c:?}");
         assert_eq!(c.n, 80000);
-        let narrow = Tensor::cat(&[Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)), Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu))], 1);
+        let narrow = Tensor::cat(
+            &[
+                Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)),
+                Tensor::zeros([20000, 4], (Kind::Float, Device::Cpu)),
+            ],
+            1,
+        );
         assert!(calibration(&cfg, &narrow, &s).unwrap().within_1sigma < 0.3, "an overconfident σ̂ covers less");
         let det = NetConfig { stochastic: false, ..cfg };
         assert!(calibration(&det, &out, &s).is_none());
