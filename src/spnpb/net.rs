@@ -161,15 +161,12 @@ pub fn split_output(cfg: &NetConfig, out: &Tensor, n_s: i64) -> (Tensor, Option<
     }
 }
 
-/// The training loss: mean over samples and sensor dimensions of the Gaussian NLL
-/// (stochastic) or of the squared error (not stochastic). The paper sums; the mean only
-/// rescales the learning rate and keeps it independent of batch size and N_s.
+/// The paper's loss ([`objective`] with [`StochasticLoss::Nll`]): mean over samples and
+/// sensor dimensions of the Gaussian NLL (stochastic) or of the squared error (not
+/// stochastic). The paper sums; the mean only rescales the learning rate and keeps it
+/// independent of batch size and N_s.
 pub fn loss(cfg: &NetConfig, out: &Tensor, target: &Tensor) -> Tensor {
-    let n_s = target.size()[1];
-    match split_output(cfg, out, n_s) {
-        (mean, Some(lv)) => gaussian_nll(&mean, &lv, target).mean(Kind::Float),
-        (mean, None) => (mean - target).square().mean(Kind::Float),
-    }
+    objective(cfg, StochasticLoss::Nll, 0.0, out, target)
 }
 
 /// The loss training minimizes, as a mean over samples and sensor dimensions: the
