@@ -17,8 +17,8 @@ use criterion::{black_box, Criterion};
 use gaze::arm::JointLimits;
 use gaze::spnpb::synthetic::SyntheticWorld;
 use gaze::spnpb::{
-    train, ControlConfig, ControlMethod, PbConfig, PbPrecision, PbUpdater, Spnpb, TrainConfig, TrainedModel,
-    ViewController,
+    train, Backend, ControlConfig, ControlMethod, PbConfig, PbPrecision, PbUpdater, ScreenPrecision, Spnpb,
+    TrainConfig, TrainedModel, ViewController,
 };
 use gaze::store::Dataset;
 use rand::SeedableRng;
@@ -116,10 +116,19 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
     let mut fused: Vec<PbUpdater> =
         [1, 2].iter().map(|&threads| PbUpdater::new(m, PbConfig { threads, ..cfg.clone() }).unwrap()).collect();
     let mut up32 = PbUpdater::new(m, PbConfig { precision: PbPrecision::F32, ..cfg.clone() }).unwrap();
-    println!("PB update passes: bf16 {}, f32 {}", fused[0].implementation(), up32.implementation());
+    // Today's fp32 baseline beside it: the hand-written pass on libtorch's products.
+    let mut torch32 =
+        PbUpdater::with_backend(m, PbConfig { precision: PbPrecision::F32, ..cfg.clone() }, Backend::Portable).unwrap();
+    println!(
+        "PB update passes: bf16 {}, f32 {}, libtorch f32 {}",
+        fused[0].implementation(),
+        up32.implementation(),
+        torch32.implementation()
+    );
     for s in &samples {
         fused.iter_mut().for_each(|up| up.push(m, s).unwrap());
         up32.push(m, s).unwrap();
+        torch32.push(m, s).unwrap();
     }
     let u: Vec<f32> = samples.iter().flat_map(|s| s.u).collect();
     let sv: Vec<f32> = samples.iter().flat_map(|s| s.v.iter().chain(&s.tau).copied()).collect();
@@ -136,6 +145,9 @@ fn bench_pb(c: &mut Criterion, m: &Spnpb) {
         g.bench_function(format!("fused_bf16/{threads}t"), |b| b.iter(|| black_box(up.update(m).unwrap())));
         tch::set_num_threads(threads as i32);
         g.bench_function(format!("hand_written_f32/{threads}t"), |b| b.iter(|| black_box(up32.update(m).unwrap())));
+        g.bench_function(format!("hand_written_f32_libtorch/{threads}t"), |b| {
+            b.iter(|| black_box(torch32.update(m).unwrap()))
+        });
         g.bench_function(format!("plain_autograd_f32/{threads}t"), |b| {
             b.iter(|| plain.cycle(m, cfg.learning_rate, cfg.momentum))
         });
@@ -198,6 +210,8 @@ fn bench_control(c: &mut Criterion, m: &Spnpb) {
     let mut i = 0usize;
     for threads in [1, 2] {
         tch::set_num_threads(threads);
+        // The fp32 candidate cache's threads (all cores unless limited).
+        gaze::spnpb::set_large_pass_threads(Some(threads as usize));
         let mut plain = mk(ControlMethod::Plain);
         g.bench_function(format!("plain/{threads}t"), |b| {
             b.iter(|| {
@@ -216,6 +230,22 @@ fn bench_control(c: &mut Criterion, m: &Spnpb) {
                 black_box(r)
             })
         });
+        // Today's fp32 baseline: the candidate cache on libtorch's products.
+        let mut torch = ViewController::with_backend(
+            ControlConfig { screen: ScreenPrecision::F32, ..ControlConfig::default() },
+            limits.clone(),
+            Backend::Portable,
+        )
+        .unwrap();
+        g.bench_function(format!("fast_first_after_p_change_libtorch_f32/{threads}t"), |b| {
+            b.iter(|| {
+                flip = !flip;
+                i += 1;
+                let r = torch.look(m, &qs[i % qs.len()], if flip { &p0 } else { &p1 }).unwrap();
+                assert!(!r.cache_hit);
+                black_box(r)
+            })
+        });
         let _ = fast.look(m, &qs[0], &p0).unwrap();
         g.bench_function(format!("fast_same_p/{threads}t"), |b| {
             b.iter(|| {
@@ -227,6 +257,7 @@ fn bench_control(c: &mut Criterion, m: &Spnpb) {
         });
     }
     tch::set_num_threads(2);
+    gaze::spnpb::set_large_pass_threads(None);
     g.finish();
 }
 

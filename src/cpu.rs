@@ -15,3 +15,37 @@ pub fn native_bf16() -> bool {
         false
     }
 }
+
+/// The CPU's model, core count and the features that decide gaze's paths, in one line (for
+/// `gaze bench` and the logs): e.g. `AMD EPYC, 2 cores, x86_64 avx2 fma`.
+pub fn description() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            matches!(k.trim(), "model name" | "Model" | "Hardware").then(|| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut features: Vec<&str> = vec![std::env::consts::ARCH];
+    #[cfg(target_arch = "x86_64")]
+    {
+        for (name, on) in [
+            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+            ("fma", std::arch::is_x86_feature_detected!("fma")),
+            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+            ("avx512bf16", std::arch::is_x86_feature_detected!("avx512bf16")),
+        ] {
+            if on {
+                features.push(name);
+            }
+        }
+        if crate::spnpb::amx_available() {
+            features.push("amx");
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    features.push("neon");
+    format!("{model}, {cores} core{}, {}", if cores == 1 { "" } else { "s" }, features.join(" "))
+}

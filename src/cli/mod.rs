@@ -2,6 +2,7 @@
 //! (`clip`, `doctor`, `emulate`, `train`; `gaze eval` is `crate::eval`'s), and so is
 //! `anyhow`: the library below reports typed errors.
 
+pub mod bench;
 pub mod clip;
 pub mod doctor;
 pub mod emulate;
@@ -104,6 +105,10 @@ pub enum Command {
     /// Chat bots (Telegram, Slack, Discord; docs/chat.md).
     #[command(subcommand)]
     Chat(ChatCommand),
+    /// Measures this CPU's fp32 peak and gaze's hot paths against it (view control, the PB
+    /// update, a training epoch, CLIP), at 1 thread and every core; `--peer` compares plain
+    /// PyTorch in the same sitting.
+    Bench(bench::BenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -244,6 +249,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Look(args) => look(args),
         Command::Eval(args) => crate::eval::eval_cli(&load_config(cli.config.as_ref())?, args),
         Command::Train(args) => train::train_cli(args),
+        Command::Bench(args) => bench::bench_cli(args),
         Command::Doctor(args) => doctor(load_config(cli.config.as_ref())?, args),
         Command::Healthcheck(args) => healthcheck(&load_config(cli.config.as_ref())?, args),
         Command::Clip(cmd) => clip::clip_cli(&load_config(cli.config.as_ref())?.vlm.clip_dir, cmd),

@@ -32,7 +32,8 @@ use tch::{nn, Kind, Tensor};
 
 pub use checkpoint::MODEL_VERSION;
 pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
-pub use fast::{amx_available, Backend};
+pub use fast::gemm::fma_peak;
+pub use fast::{amx_available, set_large_pass_threads, Backend};
 pub use net::{gaussian_nll, Calibration, StochasticLoss, LN_2PI};
 pub use online::OnlineModel;
 pub use pb::{EvidenceReport, Observed, PbConfig, PbEvent, PbPoint, PbPrecision, PbUpdater, UpdateReport};

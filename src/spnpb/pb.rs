@@ -242,7 +242,7 @@ pub struct PbUpdater {
     last_t: f64,
     trajectory: std::collections::VecDeque<PbPoint>,
     /// The fp32 reference pass: the losses the acceptance and evidence rules compare.
-    exact: fast::TorchPass,
+    exact: Box<dyn fast::PbPass>,
     /// The pass the update steps with (the reference itself for `precision = f32`).
     pass: Box<dyn fast::PbPass>,
     /// Per dimension of p, the box of `bound_margin`.
@@ -264,7 +264,9 @@ impl PbUpdater {
         }
         let n_s = model.n_s();
         let n_p = model.n_p() as i64;
-        let exact = fast::TorchPass::new(model);
+        // The fp32 pass that judges losses: on the kernels where this CPU has them (then the
+        // same arithmetic as an fp32 update's own pass), libtorch's products elsewhere.
+        let exact = fast::pb_pass(model, PbPrecision::F32, cfg.n_max, cfg.threads, backend);
         let pass = fast::pb_pass(model, cfg.precision, cfg.n_max, cfg.threads, backend);
         let table = &model.pb_table().values;
         let bounds = (0..n_p as usize)
@@ -428,7 +430,7 @@ impl PbUpdater {
         let _g = tch::no_grad_guard();
         let idx = Tensor::from_slice(&rows.iter().map(|&r| r as i64).collect::<Vec<_>>());
         let (u, s) = (self.u_buf.index_select(0, &idx), self.s_buf.index_select(0, &idx));
-        self.exact.loss(model, &u, &s, p)
+        self.exact.fp32_loss(model, &u, &s, p).expect("an fp32 pass")
     }
 
     /// Mean NLL (or MSE) of the whole buffer at `p`, in fp32 (the loss the update lowers).
@@ -653,11 +655,14 @@ impl PbUpdater {
         }
         let (mut accepted, mut loss_after) = (true, f64::NAN);
         if self.cfg.accept_only_lower {
-            // Judged on the fp32 reference's losses, whatever the pass: the bf16 pass's
-            // loss is off by up to ~1e-2 near a minimum (examples/pb_recovery.rs), as
-            // much as a converged update's gain, so the decision would depend on the CPU.
-            first = self.exact.loss(model, &u, &s, &before);
-            loss_after = self.exact.loss(model, &u, &s, &self.p);
+            // Judged on fp32 losses, whatever the pass: the bf16 pass's loss is off by up to
+            // ~1e-2 near a minimum (examples/pb_recovery.rs), as much as a converged
+            // update's gain, so the decision would depend on the CPU. Where the update's pass
+            // is the judging pass itself, its first loss is the one at `before`.
+            if self.pass.name() != self.exact.name() {
+                first = self.exact.fp32_loss(model, &u, &s, &before).expect("an fp32 pass");
+            }
+            loss_after = self.exact.fp32_loss(model, &u, &s, &self.p).expect("an fp32 pass");
             if loss_after.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
                 accepted = false;
                 loss_after = first;

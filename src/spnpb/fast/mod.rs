@@ -27,10 +27,13 @@ pub(crate) mod adam;
 mod candidates;
 #[cfg(target_arch = "x86_64")]
 mod candidates_amx;
+mod candidates_f32;
 mod exact;
+pub(crate) mod gemm;
 pub(crate) mod kernels;
 #[cfg(target_arch = "x86_64")]
 mod pb_amx;
+mod pb_f32;
 mod pb_lanes;
 mod pool;
 mod reference;
@@ -166,6 +169,9 @@ pub(crate) trait PbPass: Send {
     /// The mean NLL (or mean squared error) of the rows `(u, s)` (normalized, fp32,
     /// contiguous) at `p`, and its gradient with respect to p.
     fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>);
+    /// The loss alone (a forward pass), where this pass computes in fp32 ([`PbPass::fp32`]);
+    /// `None` from a reduced-precision pass, whose losses are not the reference's.
+    fn fp32_loss(&self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> Option<f64>;
     /// Which implementation this is (benchmarks, logs).
     fn name(&self) -> &'static str;
 }
@@ -181,7 +187,15 @@ pub(crate) fn pb_pass(
     backend: Backend,
 ) -> Box<dyn PbPass> {
     match (precision, backend) {
-        (PbPrecision::F32, _) | (_, Backend::Reference) => Box::new(TorchPass::new(model)),
+        (PbPrecision::F32, _) | (_, Backend::Reference) => {
+            // fp32 on a CPU without native bf16: the blocked kernels where it has them. CPUs
+            // with bf16 have AVX-512, where libtorch's fp32 products are the faster.
+            if backend == Backend::Reference && gemm::available() && model.net_config().parametric_bias {
+                Box::new(pb_f32::GemmPass::new(model, threads))
+            } else {
+                Box::new(TorchPass::new(model))
+            }
+        }
         (PbPrecision::Bf16, _) => Box::new(pb_lanes::LanePass::new(model, n_max, threads, backend == Backend::Amx)),
     }
 }
@@ -204,11 +218,17 @@ pub(crate) trait CandidateCache: Send {
 /// reference; bf16 and the byte-coded int8 run libtorch's bf16 products, int8 on AMX tiles
 /// with [`Backend::Amx`].
 pub(crate) fn candidate_cache(model: &Spnpb, precision: ScreenPrecision, backend: Backend) -> Box<dyn CandidateCache> {
-    if backend == Backend::Reference {
-        return Box::new(TorchCandidates::new());
+    if backend == Backend::Reference || precision == ScreenPrecision::F32 {
+        // fp32 on a CPU without native bf16: the blocked kernels where it has them (as for
+        // the PB pass, libtorch's products on the AVX-512 CPUs that have bf16).
+        return if backend == Backend::Reference && gemm::available() {
+            Box::new(candidates_f32::F32Blocked::new(model))
+        } else {
+            Box::new(TorchCandidates::new())
+        };
     }
     match precision {
-        ScreenPrecision::F32 => Box::new(TorchCandidates::new()),
+        ScreenPrecision::F32 => unreachable!("handled above"),
         ScreenPrecision::Bf16 => Box::new(candidates::TorchBf16::new(model, false)),
         ScreenPrecision::Int8 => {
             #[cfg(target_arch = "x86_64")]
@@ -236,6 +256,27 @@ pub(crate) fn pass_threads() -> usize {
     static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     (tch::get_num_threads().max(1) as usize).max(cores.min(2))
+}
+
+/// 0: every core; else the limit [`set_large_pass_threads`] set.
+static LARGE_PASS_THREADS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Threads for the passes large enough to pay for spawning threads (the fp32 candidate
+/// cache's 30000 rows through the network, ~5 G multiply-adds): every core this process may
+/// use, unless [`set_large_pass_threads`] set a limit.
+pub fn large_pass_threads() -> usize {
+    static CORES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let cores = *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    match LARGE_PASS_THREADS.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => cores,
+        n => n,
+    }
+}
+
+/// Limits [`large_pass_threads`] (`None`: every core again): benchmarks compare 1 thread
+/// with 2.
+pub fn set_large_pass_threads(n: Option<usize>) {
+    LARGE_PASS_THREADS.store(n.unwrap_or(0), std::sync::atomic::Ordering::Relaxed);
 }
 
 /// Wakes the helper thread ahead of an instruction's passes, where they will split over it:

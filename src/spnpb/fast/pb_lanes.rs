@@ -339,6 +339,9 @@ impl PbPass for LanePass {
     fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
         LanePass::loss_and_grad(self, model, u, s, p)
     }
+    fn fp32_loss(&self, _: &Spnpb, _: &Tensor, _: &Tensor, _: &[f32]) -> Option<f64> {
+        None
+    }
     fn name(&self) -> &'static str {
         if self.on_amx() {
             "lanes_bf16_amx"

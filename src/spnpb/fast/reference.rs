@@ -28,9 +28,9 @@ impl TorchPass {
         loss_and_grad_p(model, &self.weights, u, s, &Tensor::from_slice(p))
     }
 
-    /// The loss alone (see [`TorchPass::loss_and_grad_tensor`]).
+    /// The loss alone (see [`TorchPass::loss_and_grad_tensor`]): the forward pass only.
     pub(crate) fn loss(&self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> f64 {
-        self.loss_and_grad_tensor(model, u, s, p).0
+        forward_loss(model, &self.weights, u, s, &Tensor::from_slice(p))
     }
 }
 
@@ -38,6 +38,9 @@ impl PbPass for TorchPass {
     fn loss_and_grad(&mut self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> (f64, Vec<f32>) {
         let (loss, g) = self.loss_and_grad_tensor(model, u, s, p);
         (loss, Vec::try_from(&g).expect("float gradient"))
+    }
+    fn fp32_loss(&self, model: &Spnpb, u: &Tensor, s: &Tensor, p: &[f32]) -> Option<f64> {
+        Some(self.loss(model, u, s, p))
     }
     fn name(&self) -> &'static str {
         "torch_f32"
@@ -126,6 +129,29 @@ fn loss_and_grad_p(model: &Spnpb, pw: &PassWeights, u: &Tensor, s: &Tensor, p: &
     // z1 = u·W1u + b1 + p·W1p for every row, so dL/dp = (Σ_rows g1)·W1pᵀ.
     let gp = g.sum_dim_intlist(0, false, Kind::Float).unsqueeze(0).mm(&w1p.tr()).squeeze_dim(0);
     (loss, gp)
+}
+
+/// The loss of [`loss_and_grad_p`] without its backward pass.
+fn forward_loss(model: &Spnpb, pw: &PassWeights, u: &Tensor, s: &Tensor, p: &Tensor) -> f64 {
+    let fz = model.frozen();
+    let cfg = model.net_config();
+    let mut h = fz.bias1(p).addmm(u, &fz.w1u).tanh_();
+    for (w, b) in &pw.hidden {
+        h = (pw.mm(&h, w) + b).tanh_();
+    }
+    let out = pw.mm(&h, &pw.w_out) + &pw.b_out;
+    let n_s = s.size()[1];
+    let count = (s.size()[0] * n_s) as f64;
+    if cfg.stochastic {
+        let mean = out.narrow(1, 0, n_s);
+        let lv = out.narrow(1, n_s, n_s).clamp(cfg.log_var_min, cfg.log_var_max);
+        let r = &mean - s;
+        let r2i = &r * &r * (-&lv).exp();
+        ((&lv + LN_2PI).sum(Kind::Float) + r2i.sum(Kind::Float)).double_value(&[]) * 0.5 / count
+    } else {
+        let r = &out - s;
+        (&r * &r).sum(Kind::Float).double_value(&[]) / count
+    }
 }
 
 /// The view controller's candidate cache in fp32 through libtorch's products: the

@@ -49,6 +49,41 @@ fn reference_pass_matches_autograd() {
     }
 }
 
+/// The fp32 pass on the blocked kernels gives the reference's loss and gradient to fp32's
+/// precision (the rational tanh, the polynomial exp and the order of sums differ), for both
+/// losses, on 1 and 2 threads, with row counts that do not fill the register blocks.
+#[test]
+fn gemm_f32_pass_matches_the_reference() {
+    if !super::gemm::available() {
+        report_skipped("gemm_f32_pass_matches_the_reference", "no fp32 kernels for this CPU");
+        return;
+    }
+    tch::set_num_threads(1);
+    let data = SyntheticWorld::new(64).dataset(&[("a", -1.0), ("b", 1.0)], 300, 4);
+    for stochastic in [true, false] {
+        let mut cfg = TrainConfig { max_epochs: 20, val_fraction: 0.0, ..TrainConfig::default() };
+        cfg.net.stochastic = stochastic;
+        for rows in [1, 13, 200] {
+            let (m, u, s) = model_and_rows(&data, &cfg, 0, rows);
+            let _g = tch::no_grad_guard();
+            for threads in [1, 2] {
+                let mut pass = pb_pass(&m, PbPrecision::F32, 200, threads, Backend::Reference);
+                assert_eq!(pass.name(), "gemm_f32");
+                for p in [[0.0f32, 0.0], [0.5, 0.2], [-1.0, 2.0]] {
+                    let (lr, a) = TorchPass::new(&m).loss_and_grad(&m, &u, &s, &p);
+                    let (lg, b) = pass.loss_and_grad(&m, &u, &s, &p);
+                    let ctx = format!("stochastic {stochastic}, {rows} rows, {threads} threads, p {p:?}");
+                    assert!((lr - lg).abs() < 1e-5 * lr.abs().max(1.0), "{ctx}: loss {lr} vs {lg}");
+                    let scale = norm(&a).max(1e-6);
+                    for (x, y) in a.iter().zip(&b) {
+                        assert!((x - y).abs() < 1e-3 * scale, "{ctx}: gradient {a:?} vs {b:?}");
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// The fused bf16 lanes (libtorch's products, and AMX tiles where the CPU has them) give
 /// nearly the fp32 reference's loss and gradient, for both losses, on a model of the
 /// paper's size trained until its variances are small.
@@ -135,20 +170,37 @@ fn max_rel(got: &[f32], want: &[f32], floor: f32) -> f32 {
     got.iter().zip(want).map(|(x, y)| (x - y).abs() / y.abs().max(floor)).fold(0f32, f32::max)
 }
 
-/// The bf16 and byte-coded libtorch caches screen like the fp32 reference: the same ‖τ̂‖
-/// and scores to their precision.
+/// The fp32 blocked, bf16 and byte-coded caches screen like the fp32 reference (libtorch's
+/// products): the same ‖τ̂‖ and scores to their precision.
 #[test]
-fn bf16_and_int8_caches_are_close_to_the_reference() {
+fn every_cache_is_close_to_the_reference() {
     let (m, u0) = candidates_setup();
     let _g = tch::no_grad_guard();
     let w_q: Vec<f32> = (0..500).map(|j| ((j as f32) * 0.37).sin() * 0.1).collect();
     for p in [[0.1f32, -0.2], [0.6, 0.4]] {
         let pt = Tensor::from_slice(&p);
-        let mut reference = candidate_cache(&m, ScreenPrecision::F32, Backend::Portable);
+        let mut reference = TorchCandidates::new();
         reference.build(&m, &u0, &pt);
         let mut want = vec![0f32; 1000];
         reference.scores(&w_q, &mut want);
         let scale = want.iter().fold(0f32, |a, x| a.max(x.abs()));
+        // The fp32 blocked kernels (where this CPU has them) to fp32's precision: the
+        // rational tanh and the order of the sums are all that differ.
+        if super::gemm::available() {
+            for threads in [1, 2] {
+                super::set_large_pass_threads(Some(threads));
+                let mut c = candidate_cache(&m, ScreenPrecision::F32, Backend::Reference);
+                assert_eq!(c.name(), "f32_blocked");
+                c.build(&m, &u0, &pt);
+                let mut got = vec![0f32; 1000];
+                c.scores(&w_q, &mut got);
+                let err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                assert!(err < 1e-4 * scale, "f32 blocked, {threads} threads: scores differ by {err} (scale {scale})");
+                let e = max_rel(c.tau_norm(), reference.tau_norm(), 1e-3);
+                assert!(e < 1e-4, "f32 blocked: ‖τ̂‖ relative error {e}");
+            }
+            super::set_large_pass_threads(None);
+        }
         for precision in [ScreenPrecision::Bf16, ScreenPrecision::Int8] {
             let mut c = candidate_cache(&m, precision, Backend::Portable);
             c.build(&m, &u0, &pt);

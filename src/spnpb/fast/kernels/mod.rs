@@ -19,6 +19,10 @@ pub(crate) mod amx;
 pub(crate) mod avx512;
 
 const CLAMP: f32 = 7.905_311;
+/// `fast_tanh`'s clamp and coefficients, for the vector kernels elsewhere (`gemm`).
+pub(crate) const TANH_CLAMP: f32 = CLAMP;
+pub(crate) const TANH_A: [f32; 7] = A;
+pub(crate) const TANH_B: [f32; 4] = B;
 const A: [f32; 7] =
     [4.893_524_6e-3, 6.372_619_3e-4, 1.485_722_4e-5, 5.122_297e-8, -8.604_672e-11, 2.000_188e-13, -2.760_768_5e-16];
 const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
