@@ -63,9 +63,10 @@ fn gemm_f32_pass_matches_the_reference() {
     for stochastic in [true, false] {
         let mut cfg = TrainConfig { max_epochs: 20, val_fraction: 0.0, ..TrainConfig::default() };
         cfg.net.stochastic = stochastic;
+        let (m, u_all, s_all) = model_and_rows(&data, &cfg, 0, 200);
         for rows in [1, 13, 200] {
-            let (m, u, s) = model_and_rows(&data, &cfg, 0, rows);
             let _g = tch::no_grad_guard();
+            let (u, s) = (u_all.narrow(0, 0, rows).contiguous(), s_all.narrow(0, 0, rows).contiguous());
             for threads in [1, 2] {
                 let mut pass = pb_pass(&m, PbPrecision::F32, 200, threads, Backend::Reference);
                 assert_eq!(pass.name(), "gemm_f32");
