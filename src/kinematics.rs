@@ -296,6 +296,103 @@ impl ArmModel {
     }
 }
 
+/// One view of a coverage set ([`ArmModel::coverage_views`]): joints 1–4 and where the
+/// optical axis points, degrees (azimuth about the base's z from +x, elevation above the
+/// horizontal).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoverageView {
+    pub u: [f64; 4],
+    pub azimuth_deg: f64,
+    pub elevation_deg: f64,
+}
+
+/// The angle between two optical axes given as azimuth and elevation, degrees.
+pub fn axis_angle_deg(a: (f64, f64), b: (f64, f64)) -> f64 {
+    let v = |(az, el): (f64, f64)| {
+        let (az, el) = (az.to_radians(), el.to_radians());
+        Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin())
+    };
+    v(a).dot(&v(b)).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+impl ArmModel {
+    /// Azimuth and elevation of the optical axis at joints 1–4 (`hold`: joints 5 and 6),
+    /// degrees.
+    pub fn axis_direction(&self, u: &[f64; 4], hold: [f64; 2]) -> (f64, f64) {
+        let c = self.camera(&deg6_to_rad(&[u[0], u[1], u[2], u[3], hold[0], hold[1]]));
+        (c.forward.y.atan2(c.forward.x).to_degrees(), c.forward.z.clamp(-1.0, 1.0).asin().to_degrees())
+    }
+
+    /// A set of views that covers what the camera can see within the working `ranges` of
+    /// joints 1–4 (min, max; degrees), with joints 5 and 6 at `hold`, for a camera whose
+    /// field of view is `fov_deg` (horizontal, vertical), neighbouring views overlapping
+    /// by the share `overlap` of it. Rows of elevation span the elevations the optical
+    /// axis reaches (joints 2–4 searched on a grid, joint 1 at 0: the row's joints are
+    /// the grid point nearest its elevation, the least bent of equals); along each row,
+    /// joint 1 steps across its range by the horizontal field of view, wider where the
+    /// row looks up or down (a view's azimuth span grows as 1/cos(elevation)). Rows from
+    /// the lowest up, each from joint 1's minimum.
+    pub fn coverage_views(
+        &self,
+        ranges: &[(f64, f64); 4],
+        hold: [f64; 2],
+        fov_deg: [f64; 2],
+        overlap: f64,
+    ) -> Vec<CoverageView> {
+        let keep = (1.0 - overlap).clamp(0.1, 1.0);
+        let grid = |(lo, hi): (f64, f64), n: usize| -> Vec<f64> {
+            if hi - lo <= 1e-9 {
+                vec![lo]
+            } else {
+                (0..n).map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64).collect()
+            }
+        };
+        // Joints 2–4 on a grid, joint 1 at 0 (or the nearest it may be).
+        let j1 = 0.0f64.clamp(ranges[0].0, ranges[0].1);
+        let mut poses: Vec<([f64; 3], f64, f64)> = Vec::new();
+        for a in grid(ranges[1], 19) {
+            for b in grid(ranges[2], 7) {
+                for c in grid(ranges[3], 7) {
+                    let (az, el) = self.axis_direction(&[j1, a, b, c], hold);
+                    poses.push(([a, b, c], az - j1, el));
+                }
+            }
+        }
+        let (lo, hi) = poses.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.2), h.max(p.2)));
+        let step = fov_deg[1] * keep;
+        let rows = if hi - lo <= 1e-6 { 1 } else { ((hi - lo) / step).ceil() as usize + 1 };
+        let mut out = Vec::new();
+        for r in 0..rows {
+            let el = if rows == 1 { (lo + hi) / 2.0 } else { lo + (hi - lo) * r as f64 / (rows - 1) as f64 };
+            let bend = |p: &[f64; 3]| p.iter().map(|x| x.abs()).sum::<f64>();
+            let best = poses
+                .iter()
+                .min_by(|x, y| {
+                    let (dx, dy) = ((x.2 - el).abs(), (y.2 - el).abs());
+                    if (dx - dy).abs() > 1e-6 {
+                        dx.total_cmp(&dy)
+                    } else {
+                        bend(&x.0).total_cmp(&bend(&y.0))
+                    }
+                })
+                .expect("a grid point");
+            let widen = best.2.to_radians().cos().max(0.25);
+            let az_step = (fov_deg[0] * keep / widen).min(360.0);
+            let (a0, a1) = ranges[0];
+            let n = if a1 - a0 <= 1e-6 { 1 } else { ((a1 - a0) / az_step).ceil() as usize + 1 };
+            // A full turn needs no view at both ends when they look the same way.
+            let n = if a1 - a0 >= 360.0 - 1e-6 { (n - 1).max(1) } else { n };
+            for k in 0..n {
+                let a = if n == 1 { (a0 + a1) / 2.0 } else { a0 + (a1 - a0) * k as f64 / (n - 1) as f64 };
+                let u = [a, best.0[0], best.0[1], best.0[2]];
+                let (azimuth_deg, elevation_deg) = self.axis_direction(&u, hold);
+                out.push(CoverageView { u, azimuth_deg, elevation_deg });
+            }
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -356,6 +453,47 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The coverage set of the default working range spans joint 1's range in each row,
+    /// stays within the ranges, and leaves no direction the arm can point the camera at
+    /// farther than half a field of view (less the overlap) from its nearest view.
+    #[test]
+    fn coverage_views_cover_every_reachable_direction() {
+        let ranges = [(-165.0, 165.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
+        for pitch in [0.0, 30.0] {
+            let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..model() };
+            let views = m.coverage_views(&ranges, [0.0, 0.0], [60.0, 60.0], 0.25);
+            eprintln!("{pitch}: {views:?}");
+            assert!(views.len() >= 8 && views.len() <= 40, "{pitch}°: {} views", views.len());
+            for v in &views {
+                for (j, (lo, hi)) in ranges.iter().enumerate() {
+                    assert!(v.u[j] >= lo - 1e-9 && v.u[j] <= hi + 1e-9, "{v:?}");
+                }
+            }
+            // Directions the arm reaches, on a grid finer than the coverage's own.
+            let mut worst: f64 = 0.0;
+            for j1 in (-165..=165).step_by(15) {
+                for j2 in (-45..=45).step_by(15) {
+                    for j3 in [-22.5, -11.0, 0.0] {
+                        for j4 in [-22.5, -11.0, 0.0] {
+                            let d = m.axis_direction(&[f64::from(j1), f64::from(j2), j3, j4], [0.0, 0.0]);
+                            let near = views
+                                .iter()
+                                .map(|v| axis_angle_deg(d, (v.azimuth_deg, v.elevation_deg)))
+                                .fold(f64::INFINITY, f64::min);
+                            worst = worst.max(near);
+                        }
+                    }
+                }
+            }
+            // Half the diagonal of a view at 25 % overlap: 0.75·√(30² + 30²) ≈ 32°.
+            assert!(worst <= 32.0, "{pitch}°: a reachable direction {worst:.1}° from every view");
+        }
+        // A joint 1 that cannot turn gives one view per row; none outside the range.
+        let fixed = [(10.0, 10.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
+        let views = model().coverage_views(&fixed, [0.0, 0.0], [60.0, 60.0], 0.25);
+        assert!(views.iter().all(|v| v.u[0] == 10.0));
     }
 
     fn model() -> ArmModel {

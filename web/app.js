@@ -226,6 +226,11 @@ function onEvent(e) {
     case "look_failed":
       $("ask-status").textContent = `look ${e.id} failed: ${e.message} (${e.code})`;
       break;
+    case "search_started": case "search_view":
+      $("ask-status").textContent = e.type === "search_started"
+        ? `not in the learned views: searching (${e.views} views)`
+        : `searching: view ${e.n} of ${e.of}`;
+      break;
     case "operation_refused":
       // The page's own requests show their refusal where they were made; this is one
       // from another interface (chat, MQTT, a script).
@@ -940,6 +945,10 @@ function describe(e) {
     case "preset_renamed": return `preset ${e.from} renamed ${e.to}`;
     case "preset_deleted": return `preset ${e.name} deleted`;
     case "look_failed": return `look ${e.id} failed: ${e.message} (${e.code})`;
+    case "search_started": return `look ${e.id} missed: searching ${e.views} views` + (e.from_memory ? ` (${e.from_memory} where last seen)` : "") + ` for “${e.instruction}”`;
+    case "search_view": return `look ${e.id} search: view ${e.n} of ${e.of}` + (e.found ? " shows it" : "");
+    case "search_found": return `look ${e.id} search: found at view ${e.n} of ${e.of} (confidence ${f(e.confidence)}, ${f(e.seconds, 1)} s)`;
+    case "search_not_found": return `look ${e.id} search: not found after ${e.views} of ${e.of} views (${e.reason})`;
     case "model_activated": return `model ${e.model} active`;
     case "training_done": return `trained ${e.model}, final loss ${f(e.final_loss, 4)}`;
     case "training_failed": return `training ${e.model} failed: ${e.message}`;

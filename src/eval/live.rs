@@ -218,7 +218,7 @@ pub(super) struct FrameLog {
 }
 
 impl FrameLog {
-    fn at(&self, t: f64) -> Option<Arc<SimView>> {
+    pub(super) fn at(&self, t: f64) -> Option<Arc<SimView>> {
         self.frames.iter().find(|(ft, _)| *ft >= t - 1e-9).map(|(_, v)| v.clone())
     }
 }
@@ -275,7 +275,7 @@ pub(super) fn config(base: &Config, st: &LiveSettings, seed: u64, dir: &Path, st
 pub(super) struct Running {
     service: Service,
     pub(super) core: Arc<Core>,
-    frames: Arc<Mutex<FrameLog>>,
+    pub(super) frames: Arc<Mutex<FrameLog>>,
     pb: Arc<Mutex<PbLog>>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }

@@ -8,6 +8,7 @@ pub mod plot;
 pub mod report;
 pub mod results;
 pub mod run;
+pub mod search;
 pub mod seeds;
 
 use std::path::PathBuf;
@@ -23,7 +24,9 @@ pub use run::run;
 pub struct EvalArgs {
     /// `basic` (five objects, E0–E2 × B0/B1), `advanced` (the cluttered desk, E0–E9), or
     /// `live` (the daemon itself through a script of sessions, `eval::live`), or `drift`
-    /// (rooms never trained on, and the daemon's continual learning, `eval::drift`).
+    /// (rooms never trained on, and the daemon's continual learning, `eval::drift`), or
+    /// `search` (objects moved where no trained state had them, the search off and on,
+    /// `eval::search`).
     pub experiment: String,
     /// The reduced run for CI: 60 s trials, at most 150 epochs, 40 s online updates.
     #[arg(long)]
@@ -60,8 +63,11 @@ pub fn eval_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
     if args.experiment == "drift" {
         return drift_cli(cfg, args);
     }
+    if args.experiment == "search" {
+        return search_cli(cfg, args);
+    }
     let Some(exp) = Experiment::by_name(&args.experiment) else {
-        bail!("unknown experiment {:?}: use basic, advanced, live or drift", args.experiment);
+        bail!("unknown experiment {:?}: use basic, advanced, live, drift or search", args.experiment);
     };
     if let Some(spec) = &args.seeds {
         return seeds_cli(cfg, &exp, live::parse_seeds(spec)?, args);
@@ -160,6 +166,28 @@ fn drift_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
         eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
     })?;
     println!("{}", drift::markdown(&report));
+    println!("wrote {} files to {}", report.files.len(), out.display());
+    fail_on(&report.checks)
+}
+
+fn search_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
+    if args.jobs.is_some() {
+        bail!("--jobs is for basic and advanced with --seeds; `gaze eval search` runs its seeds in turn");
+    }
+    let seeds = match &args.seeds {
+        Some(s) => live::parse_seeds(s)?,
+        None => vec![args.seed],
+    };
+    let mut st = if args.quick { search::SearchSettings::quick(seeds) } else { search::SearchSettings::full(seeds) };
+    st.threads = args.threads;
+    // The search under test is the configuration's (`[spnpb.control.search]`), on.
+    st.search = crate::spnpb::SearchConfig { enabled: true, ..cfg.spnpb.control.search.clone() };
+    let out = args.out.unwrap_or_else(|| search::default_out(args.quick));
+    let started = std::time::Instant::now();
+    let report = search::run(cfg, &st, &out, |line| {
+        eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
+    })?;
+    println!("{}", search::markdown(&report));
     println!("wrote {} files to {}", report.files.len(), out.display());
     fail_on(&report.checks)
 }

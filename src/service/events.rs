@@ -39,6 +39,44 @@ pub enum Event {
         code: String,
         message: String,
     },
+    /// Every attempt of look `id` missed: the search scans `views` views (`from_memory` of
+    /// them where the memory last saw it), for at most `max_s` seconds
+    /// (`service::motion::search`).
+    SearchStarted {
+        id: u64,
+        instruction: String,
+        views: usize,
+        from_memory: usize,
+        max_s: f64,
+    },
+    /// The search of look `id` saw its `n`-th view of `of` (at `joints`): whether it showed
+    /// what was asked for.
+    SearchView {
+        id: u64,
+        n: usize,
+        of: usize,
+        joints: [f64; 4],
+        found: bool,
+        confidence: f64,
+    },
+    /// The search's `n`-th view of `of` showed it: the camera stays there.
+    SearchFound {
+        id: u64,
+        n: usize,
+        of: usize,
+        joints: [f64; 4],
+        confidence: f64,
+        seconds: f64,
+    },
+    /// The search ended without finding it (`reason`: its budget, the coverage seen, a new
+    /// request it gave way to, privacy mode, a stop), after `views` of `of` views.
+    SearchNotFound {
+        id: u64,
+        views: usize,
+        of: usize,
+        seconds: f64,
+        reason: String,
+    },
     /// An operation was refused before it began (`service::ops`): which one, from which
     /// interface, the refusal's code and message, and what the user can do.
     OperationRefused {

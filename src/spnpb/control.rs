@@ -117,6 +117,60 @@ pub struct ControlConfig {
     /// newest this many samples favour it over the present p: after the room changed, the
     /// old p plans the old room. Default 6 (about two looks of samples); 0 turns it off.
     pub hypothesis_window: usize,
+    /// Looks of the daemon: the search that scans the room when every attempt missed
+    /// (`service::motion::search`).
+    pub search: SearchConfig,
+}
+
+/// `[spnpb.control.search]`: when every attempt of a look missed (`found` false after
+/// `max_attempts`), the daemon scans a set of views that covers what the arm can see (from
+/// the kinematics and the camera's field of view at the working limits), the likeliest
+/// first, until one shows what was asked for or the budget ends. The defaults were chosen
+/// on `gaze eval search` (docs/results.md): at 25 % overlap the basic scene's coverage is
+/// 16 views, and every moved object was found within them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SearchConfig {
+    /// Whether a look that missed searches. Default true.
+    pub enabled: bool,
+    /// Most views one search visits. Default 16 (the whole coverage of the default limits).
+    pub max_views: usize,
+    /// Most seconds one search takes; the view under way when it runs out is finished.
+    /// Default 60.
+    pub max_s: f64,
+    /// Share of a view's field of view its neighbours in the coverage overlap. Default 0.25.
+    pub overlap: f64,
+    /// The camera's field of view, horizontal and vertical, degrees. Unset: the simulated
+    /// camera's (`sim.camera`) with the simulated arm, else 60 × 45 (a common webcam).
+    pub fov_deg: Option<[f64; 2]>,
+}
+
+impl Default for SearchConfig {
+    fn default() -> Self {
+        SearchConfig { enabled: true, max_views: 16, max_s: 60.0, overlap: 0.25, fov_deg: None }
+    }
+}
+
+impl SearchConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), SpnpbError> {
+        let bad = |m: &str| Err(SpnpbError::Config(format!("control.search: {m}")));
+        if !(1..=200).contains(&self.max_views) {
+            return bad("max_views must be within 1–200");
+        }
+        if !(self.max_s > 0.0 && self.max_s <= 3600.0) {
+            return bad("max_s must be within (0, 3600] seconds");
+        }
+        if !(0.0..=0.9).contains(&self.overlap) {
+            return bad("overlap must be within 0–0.9");
+        }
+        if let Some(f) = self.fov_deg {
+            if !f.iter().all(|d| *d > 1.0 && *d < 180.0) {
+                return bad("fov_deg must be two angles within (1, 180) degrees");
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for ControlConfig {
@@ -136,6 +190,7 @@ impl Default for ControlConfig {
             max_attempts: 3,
             attempt_separation_deg: 30.0,
             hypothesis_window: 6,
+            search: SearchConfig::default(),
         }
     }
 }
@@ -165,6 +220,7 @@ impl ControlConfig {
         if !(self.attempt_separation_deg >= 0.0 && self.attempt_separation_deg.is_finite()) {
             return bad("attempt_separation_deg must be a finite number ≥ 0");
         }
+        self.search.validate()?;
         Ok(())
     }
     /// The reading this configuration runs.

@@ -31,7 +31,9 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Kind, Tensor};
 
 pub use checkpoint::MODEL_VERSION;
-pub use control::{ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, ViewController};
+pub use control::{
+    ControlConfig, ControlMethod, ControlResult, Phase, Reading, ScreenPrecision, SearchConfig, ViewController,
+};
 pub use fast::{amx_available, Backend};
 pub use net::{gaussian_nll, Calibration, StochasticLoss, LN_2PI};
 pub use online::OnlineModel;

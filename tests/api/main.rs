@@ -15,6 +15,7 @@ mod looks;
 mod mycobot;
 mod page;
 mod page_features;
+mod search;
 mod security;
 mod server_config;
 mod slow_body;

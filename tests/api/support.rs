@@ -49,7 +49,12 @@ pub struct DoubleBrain {
     pending: BTreeMap<String, Vec<TrainedPb>>,
     /// With [`DoubleBrain::with_view_pb`]: the text embedding whose bearing p follows.
     view_pb: Option<Vec<f32>>,
+    /// With [`DoubleBrain::with_confirm`]: what `confirm` answers instead of "found".
+    confirmer: Option<Box<Confirmer>>,
 }
+
+/// Decides whether a view (image embedding v) shows the instruction (text embedding q).
+pub type Confirmer = dyn FnMut(&[f32], &[f32]) -> bool + Send;
 
 /// Maps a text embedding q to joints 1–4.
 pub type Planner = dyn FnMut(&[f32]) -> Result<[f64; 4], BrainError> + Send;
@@ -77,6 +82,7 @@ impl DoubleBrain {
             flushed: Arc::new(AtomicBool::new(false)),
             pending: BTreeMap::new(),
             view_pb: None,
+            confirmer: None,
         }
     }
 
@@ -86,6 +92,13 @@ impl DoubleBrain {
     /// views change and p moves. Still not SPNPB.
     pub fn with_view_pb(mut self, concept: Vec<f32>) -> DoubleBrain {
         self.view_pb = Some(concept);
+        self
+    }
+
+    /// `confirm` says found where `found(q, v)` holds (e.g. by the simulator's truth), not
+    /// for every view: the look's attempts can miss and its search run.
+    pub fn with_confirm(mut self, found: impl FnMut(&[f32], &[f32]) -> bool + Send + 'static) -> DoubleBrain {
+        self.confirmer = Some(Box::new(found));
         self
     }
 
@@ -189,6 +202,11 @@ impl Brain for DoubleBrain {
     /// The double aims by kinematics, so its views show what was asked for: it confirms
     /// every view.
     fn confirm(&mut self, q: &[f32], v: &[f32]) -> Result<Confirmation, BrainError> {
+        if let Some(c) = self.confirmer.as_mut() {
+            let found = c(q, v);
+            let confidence = if found { 0.99 } else { 0.02 };
+            return Ok(Confirmation { score: f64::from(dot(q, v)), confidence, found, z: 0.0, views: 0 });
+        }
         Ok(Confirmation { score: f64::from(dot(q, v)), confidence: 0.99, found: true, z: 10.0, views: 0 })
     }
     fn pb(&self) -> PbState {

@@ -199,7 +199,7 @@ fn camera_renders_from_the_actual_pose_and_reports_visible_objects() {
 #[test]
 fn scenes_have_the_papers_states() {
     let (w, _) = world("basic", "E0", "B0");
-    assert_eq!(w.scene.env_names(), ["E0", "E1", "E2", "E3"]);
+    assert_eq!(w.scene.env_names(), ["E0", "E1", "E2", "E3", "E4", "E5", "E6", "E7", "E8"]);
     // The paper's three are recorded at a first start; E3 (for `gaze eval drift`) is not.
     assert_eq!(w.scene.bootstrap_env_names(), ["E0", "E1", "E2"]);
     // E3 has every object where no other state has one.
@@ -212,6 +212,21 @@ fn scenes_have_the_papers_states() {
                 "object {} in E3 vs {e}",
                 a.index
             );
+        }
+    }
+    // E4–E8 (for `gaze eval search`) move one to three objects each to where no trained
+    // state has any object; the others stay where E0 has them.
+    let e0 = w.scene.env("E0").unwrap();
+    for e in ["E4", "E5", "E6", "E7", "E8"] {
+        let s = w.scene.env(e).unwrap();
+        let moved: Vec<_> =
+            s.objects.iter().zip(&e0.objects).filter(|(a, b)| (a.center - b.center).norm() > 1.0).collect();
+        assert!((1..=3).contains(&moved.len()), "{e}: {} moved", moved.len());
+        for (a, _) in moved {
+            for t in ["E0", "E1", "E2"] {
+                let other = w.scene.env(t).unwrap();
+                assert!(other.objects.iter().all(|b| (a.center - b.center).norm() > 100.0), "{e}: {}", a.index);
+            }
         }
     }
     // Every object moves one place along from E0 to E1.

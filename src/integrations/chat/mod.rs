@@ -689,8 +689,14 @@ pub fn caption(r: &LookResult) -> String {
         return format!("“{}”: {action}\njoints {} · {secs:.1} s", r.instruction, joints.join(", "));
     }
     let found = if r.found { "found" } else { "not sure it is in view" };
+    // The search after the attempts missed (`service::motion::search`).
+    let searched = match &r.search {
+        Some(s) if s.found_at.is_some() => format!("\nsearched the room: found at view {} of {}", s.views, s.planned),
+        Some(s) => format!("\nsearched the room: {} of {} view(s), not found", s.views, s.planned),
+        None => String::new(),
+    };
     format!(
-        "“{}”: {found} (confidence {:.2}, {} view(s) tried)\njoints {}\nscore {:.3}, σ {:.3} · {secs:.1} s",
+        "“{}”: {found} (confidence {:.2}, {} view(s) tried){searched}\njoints {}\nscore {:.3}, σ {:.3} · {secs:.1} s",
         r.instruction,
         r.confidence,
         r.attempts.len(),
@@ -1197,6 +1203,7 @@ mod tests {
             found: true,
             confidence: 0.93,
             attempts: vec![],
+            search: None,
             chosen: 0,
             joints: Joints { commanded: [10.0, -20.5, 30.0, 5.0], measured: [0.0; 6] },
             predicted: Predicted { score: 0.312, sigma: 0.05, loss: 0.0 },

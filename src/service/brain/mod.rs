@@ -414,6 +414,12 @@ pub trait Brain: Send {
     fn estimate_pb(&mut self) -> Result<Option<PbJump>, BrainError>;
     /// Scores the image embedding `v` of a view seen against the instruction `q`.
     fn confirm(&mut self, q: &[f32], v: &[f32]) -> Result<Confirmation, BrainError>;
+    /// The score q·v̂ the model predicts at each of the views `u` (joints 1–4) with the
+    /// current p: how the search orders its views (`service::motion::search`). Empty: no
+    /// prediction (the search keeps the coverage's order).
+    fn score_views(&mut self, _q: &[f32], _u: &[[f64; N_CONTROLLED]]) -> Result<Vec<f64>, BrainError> {
+        Ok(Vec::new())
+    }
     /// The current p, its trajectory and the buffer's fill.
     fn pb(&self) -> PbState;
     /// Resets p (and empties the buffer); returns the new p.

@@ -693,6 +693,14 @@ impl Brain for SpnpbBrain {
         Ok(self.calibration.as_mut().expect("just built").confirm(q, v))
     }
 
+    fn score_views(&mut self, q: &[f32], u: &[[f64; N_CONTROLLED]]) -> Result<Vec<f64>, BrainError> {
+        let b = self.brain()?;
+        let p = b.p();
+        let us: Vec<[f32; N_CONTROLLED]> = u.iter().map(|x| x.map(|v| v as f32)).collect();
+        let pred = b.model().predict(&us, &p).map_err(model_err)?;
+        Ok(pred.iter().map(|pr| pr.v.iter().zip(q).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum()).collect())
+    }
+
     fn pb(&self) -> PbState {
         let Some((_, b)) = &self.active else { return PbState::default() };
         match b.updater() {

@@ -13,6 +13,7 @@
 pub mod collector;
 pub mod instruction;
 pub mod looks;
+pub mod search;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -118,6 +119,9 @@ pub struct Attempt {
     pub cached: bool,
     /// Moving and settling, ms.
     pub motion_ms: f64,
+    /// Whether this was a view of the search that follows when every attempt missed
+    /// (`service::motion::search`), not one the view controller planned.
+    pub search: bool,
 }
 
 /// The result of a look (`POST /look`).
@@ -139,9 +143,12 @@ pub struct LookResult {
     /// Estimated probability that it does.
     pub confidence: f64,
     /// Every view tried, in order: the first is the open-loop plan; further ones (up to
-    /// `spnpb.control.max_attempts`) follow when a view did not show it. The camera is
-    /// left at the best one seen.
+    /// `spnpb.control.max_attempts`) follow when a view did not show it, then the search's
+    /// views (`search` true) when none did. The camera is left at the best one seen.
     pub attempts: Vec<Attempt>,
+    /// What the search did when every attempt missed (`spnpb.control.search`); absent
+    /// when an attempt found it, the search is off, or the look is not a `vlm` one.
+    pub search: Option<search::SearchReport>,
     /// Which attempt the camera was left at (0-based).
     pub chosen: usize,
     pub joints: Joints,
@@ -289,6 +296,11 @@ pub struct MotionQueue {
     private: std::sync::OnceLock<Arc<AtomicBool>>,
     /// Counts the stops: the worker ends the look or pose it runs when it changes.
     stops: watch::Sender<u64>,
+    /// Counts what a running search gives way to: requests queued, privacy mode's end of
+    /// the long jobs (`search::run` watches it).
+    give_way: watch::Sender<u64>,
+    /// Where a search looks first (the visual memory's "last seen at"), when one is set.
+    prior: Mutex<Option<Arc<dyn search::SearchPrior>>>,
 }
 
 impl MotionQueue {
@@ -305,9 +317,27 @@ impl MotionQueue {
                 mode_tx,
                 private: std::sync::OnceLock::new(),
                 stops: watch::channel(0).0,
+                give_way: watch::channel(0).0,
+                prior: Mutex::new(None),
             },
             rx,
         )
+    }
+
+    /// Sets where a look's search looks first (the visual memory: where the named thing
+    /// was last seen); replaces the one set before.
+    pub fn set_search_prior(&self, prior: Arc<dyn search::SearchPrior>) {
+        *self.prior.lock().expect("search prior") = Some(prior);
+    }
+
+    /// The search's prior, if one is set.
+    pub fn search_prior(&self) -> Option<Arc<dyn search::SearchPrior>> {
+        self.prior.lock().expect("search prior").clone()
+    }
+
+    /// Changes whenever a running search should give way (a request queued, privacy mode).
+    pub fn give_way_watch(&self) -> watch::Receiver<u64> {
+        self.give_way.subscribe()
     }
 
     /// Places in the queue.
@@ -359,6 +389,8 @@ impl MotionQueue {
         self.tx.try_send(make(ahead)).map_err(|_| ServiceError::ShuttingDown)?;
         s.waiting += 1;
         s.sent += 1;
+        // A search under way gives way to it.
+        self.give_way.send_modify(|n| *n += 1);
         Ok(ahead)
     }
 
@@ -419,6 +451,7 @@ impl MotionQueue {
     pub fn cancel_long(&self) -> bool {
         let running = self.state.lock().expect("motion queue").long.is_some();
         self.cancel.store(true, Ordering::SeqCst);
+        self.give_way.send_modify(|n| *n += 1);
         running
     }
 
@@ -715,6 +748,7 @@ async fn attempt(
         method: plan.method,
         cached: plan.cached,
         motion_ms: report.seconds * 1e3,
+        search: false,
     };
     Ok((a, report, shot))
 }
@@ -822,9 +856,32 @@ async fn look(
             break;
         }
     }
+    // Every attempt missed: the search scans the room.
+    let search_cfg = &core.cfg.spnpb.control.search;
+    let mut searched = None;
+    if !attempts.iter().any(|a| a.seen.found) && search_cfg.enabled {
+        let first = attempts.len();
+        let out = search::run(core, id, instruction, &q, &tried, search_cfg).await?;
+        for (a, report, shot) in out.visited {
+            motion_ms += a.motion_ms;
+            optimization_ms += a.optimization_ms;
+            let k = attempts.len();
+            let better = best.as_ref().is_none_or(|(b, _, _)| a.seen.score > attempts[*b].seen.score);
+            // A view that showed it is where the camera stays, whatever the scores.
+            if better || a.seen.found {
+                best = Some((k, report, shot));
+            }
+            attempts.push(a);
+        }
+        let mut report = out.report;
+        report.found_at = report.found_at.map(|k| k + first);
+        searched = Some(report);
+    }
+    let gave_way = searched.as_ref().is_some_and(|s| s.ended == search::SearchEnd::GaveWay);
     let (chosen, mut report, mut shot) = best.expect("one attempt at least");
     let mut seen = attempts[chosen].seen;
-    if chosen + 1 != attempts.len() {
+    // Giving way, the arm is left for the next request: the best view is reported as seen.
+    if chosen + 1 != attempts.len() && !gave_way {
         // The camera goes back to the best view it saw.
         core.jobs.running(id, "returning to the best view seen");
         let (r, s, c) = visit(core, &q, attempts[chosen].commanded).await?;
@@ -861,6 +918,7 @@ async fn look(
         },
         motion: MotionWindow { started_s: core.uptime(start), finished_s: core.uptime(report.finished) },
         attempts,
+        search: searched,
     };
     keep_look(core, &result, &shot.jpeg());
     Ok(result)
@@ -1000,6 +1058,7 @@ async fn view(
         found: true,
         confidence: 1.0,
         attempts: vec![],
+        search: None,
         chosen: 0,
         joints: Joints { commanded: report.commanded, measured: report.measured },
         predicted: Predicted { score: 0.0, sigma: 0.0, loss: 0.0 },

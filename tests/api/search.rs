@@ -1,0 +1,284 @@
+//! The search of a look whose attempts missed (`service::motion::search`): it finds an
+//! object moved where the plans do not look, lists its views like attempts, reports its
+//! progress as events, and gives way at once to a new look, a stop and privacy mode.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use gaze::service::events::Event;
+use gaze::sim::aim::aim_at;
+use gaze::vlm::oracle::OracleVlm;
+use gaze::vlm::VisionLanguage;
+use serde_json::{json, Value};
+
+use crate::support::*;
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// A brain double whose plans aim where each object stands in E0 (the trained room),
+/// whatever the room is now, and whose `confirm` says found only when the named object is
+/// within 250 mm of the camera's line of sight (the simulator's truth); never, with
+/// `never`.
+fn stale_planner(never: bool) -> MakeBrain {
+    Box::new(move |world, cfg| {
+        let scene = world.lock().unwrap().scene.clone();
+        let mut vlm = OracleVlm::new(&scene, cfg.vlm.oracle.clone()).unwrap();
+        let names = scene.object_names();
+        let refs: Vec<&str> = names.iter().map(String::as_str).collect();
+        let emb = Arc::new(vlm.embed_texts(&refs).unwrap());
+        let named = {
+            let (emb, names) = (emb.clone(), names.clone());
+            move |q: &[f32]| {
+                let k = (0..names.len()).max_by(|&a, &b| dot(q, &emb[a]).total_cmp(&dot(q, &emb[b]))).unwrap();
+                names[k].clone()
+            }
+        };
+        let e0 = scene.env("E0").unwrap();
+        let limits = cfg.arm.limits.clone();
+        let (w, n2) = (world.clone(), named.clone());
+        let planner = move |q: &[f32]| {
+            let name = n2(q);
+            let k = names.iter().position(|n| *n == name).unwrap();
+            let at = e0.objects.iter().find(|o| o.index == k).unwrap().center;
+            Ok(aim_at(&w.lock().unwrap().model, &limits, &at).0)
+        };
+        DoubleBrain::new(planner).with_confirm(move |q, _v| {
+            if never {
+                return false;
+            }
+            let name = named(q);
+            world.lock().unwrap().sight_distances().iter().any(|(n, d)| *n == name && *d < 250.0)
+        })
+    })
+}
+
+fn app_with(never: bool, env: &str, tune: impl FnOnce(&mut gaze::config::Config)) -> App {
+    let mut cfg = test_config();
+    cfg.sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
+    tune(&mut cfg);
+    let app = spawn_with(Options { cfg, brain: Some(stale_planner(never)), arm: None });
+    if env != "E0" {
+        let mut w = app.world.lock().unwrap();
+        w.set_env(env).unwrap();
+        w.sync();
+    }
+    app
+}
+
+/// Every event the receiver holds now.
+fn drain(rx: &mut tokio::sync::broadcast::Receiver<Event>, into: &mut Vec<Event>) {
+    while let Ok(e) = rx.try_recv() {
+        into.push(e);
+    }
+}
+
+/// Waits until an event matching `cond` came (keeping every event seen in `seen`).
+fn wait_event(
+    rx: &mut tokio::sync::broadcast::Receiver<Event>,
+    seen: &mut Vec<Event>,
+    what: &str,
+    cond: impl Fn(&Event) -> bool,
+) {
+    let start = Instant::now();
+    loop {
+        drain(rx, seen);
+        if seen.iter().any(&cond) {
+            return;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "no {what}; saw {seen:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Posts a look on a thread of its own; its reply arrives on the handle.
+fn look_in_background(app: &App, instruction: &str) -> std::thread::JoinHandle<(u16, Value)> {
+    let (http, url) = (app.http.clone(), app.url("/api/v1/look"));
+    let body = json!({ "instruction": instruction });
+    std::thread::spawn(move || {
+        let mut r = http.post(&url).header("content-type", "application/json").send_json(body).unwrap();
+        let status = r.status().as_u16();
+        (status, r.body_mut().read_json().unwrap())
+    })
+}
+
+#[test]
+fn a_look_whose_attempts_miss_searches_and_finds_the_moved_object() {
+    // E4: the mug stands at azimuth 105°, where no trained state had it.
+    let app = app_with(false, "E4", |_| {});
+    let mut rx = app.core.events.subscribe();
+    let r = app.post("/api/v1/look", &json!({"instruction": "find the mug"}));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let body = r.json();
+    let attempts = body["attempts"].as_array().unwrap();
+    let max = app.cfg.spnpb.control.max_attempts;
+    assert!(attempts.len() > max, "the search added views: {body}");
+    assert!(attempts[..max].iter().all(|a| a["search"] == false && a["seen"]["found"] == false), "{body}");
+    assert!(attempts[max..].iter().all(|a| a["search"] == true), "{body}");
+    assert_eq!(body["found"], true, "{body}");
+    let search = &body["search"];
+    let at = search["found_at"].as_u64().expect("the search found it") as usize;
+    assert_eq!(at, attempts.len() - 1, "{search}");
+    assert_eq!(body["chosen"], at, "the camera stays at the view that showed it");
+    assert_eq!(search["ended"], "found");
+    assert_eq!(search["views"].as_u64().unwrap() as usize, attempts.len() - max);
+    assert_eq!(body["joints"]["commanded"], attempts[at]["commanded"]);
+    // The simulator's truth: the mug is in view now.
+    let d = app.sight_distances();
+    assert!(d.iter().any(|(n, x)| n == "mug" && *x < 250.0), "{d:?}");
+    // Progress on the event stream: started, view 1..n of m, found.
+    let mut seen = Vec::new();
+    wait_event(&mut rx, &mut seen, "look_done", |e| matches!(e, Event::LookDone { .. }));
+    let id = body["id"].as_u64().unwrap();
+    let of = search["planned"].as_u64().unwrap() as usize;
+    assert!(seen.iter().any(|e| matches!(e, Event::SearchStarted { id: i, views, .. } if *i == id && *views == of)));
+    let ns: Vec<usize> = seen
+        .iter()
+        .filter_map(|e| if let Event::SearchView { n, of: o, .. } = e { Some((*n, *o)) } else { None })
+        .map(|(n, o)| {
+            assert_eq!(o, of);
+            n
+        })
+        .collect();
+    assert_eq!(ns, (1..=attempts.len() - max).collect::<Vec<_>>());
+    assert!(seen.iter().any(|e| matches!(e, Event::SearchFound { n, .. } if *n == attempts.len() - max)));
+    assert!(!seen.iter().any(|e| matches!(e, Event::SearchNotFound { .. })));
+    // Every view fed the PB buffer, as the attempts do.
+    let pb = app.get("/api/v1/pb").json();
+    assert!(pb["buffer_len"].as_u64().unwrap() as usize >= attempts.len(), "{pb}");
+}
+
+#[test]
+fn an_object_where_the_plan_looks_is_found_without_a_search() {
+    let app = app_with(false, "E0", |_| {});
+    let body = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(body["found"], true, "{body}");
+    assert_eq!(body["attempts"].as_array().unwrap().len(), 1, "{body}");
+    assert!(body["search"].is_null(), "{body}");
+}
+
+#[test]
+fn with_the_search_off_a_miss_ends_after_the_attempts() {
+    let app = app_with(false, "E4", |c| c.spnpb.control.search.enabled = false);
+    let body = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(body["found"], false, "{body}");
+    assert_eq!(body["attempts"].as_array().unwrap().len(), app.cfg.spnpb.control.max_attempts, "{body}");
+    assert!(body["search"].is_null(), "{body}");
+}
+
+#[test]
+fn the_budget_bounds_the_search() {
+    let app = app_with(true, "E0", |c| c.spnpb.control.search.max_views = 3);
+    let body = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(body["found"], false, "{body}");
+    assert_eq!(body["search"]["views"], 3, "{body}");
+    assert_eq!(body["search"]["ended"], "max_views", "{body}");
+    let searched = body["attempts"].as_array().unwrap().iter().filter(|a| a["search"] == true).count();
+    assert_eq!(searched, 3);
+}
+
+#[test]
+fn a_search_gives_way_to_a_new_look_at_once() {
+    let app = app_with(true, "E0", |_| {});
+    let mut rx = app.core.events.subscribe();
+    let first = look_in_background(&app, "find the mug");
+    let mut seen = Vec::new();
+    wait_event(&mut rx, &mut seen, "the search's first view", |e| matches!(e, Event::SearchView { n: 1, .. }));
+    let second = look_in_background(&app, "find the clock");
+    let (status, body) = first.join().unwrap();
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["found"], false, "{body}");
+    assert_eq!(body["search"]["ended"], "gave_way", "{body}");
+    let (views, planned) = (body["search"]["views"].as_u64().unwrap(), body["search"]["planned"].as_u64().unwrap());
+    assert!(views < planned, "it gave way before seeing every view: {views} of {planned}");
+    wait_event(
+        &mut rx,
+        &mut seen,
+        "search_not_found",
+        |e| matches!(e, Event::SearchNotFound { reason, .. } if reason.contains("gave way")),
+    );
+    // The new look ran after it (and searched in turn: this double never confirms).
+    let (status, body) = second.join().unwrap();
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["instruction"], "find the clock");
+}
+
+#[test]
+fn a_stop_ends_a_search_at_once() {
+    let app = app_with(true, "E0", |_| {});
+    let mut rx = app.core.events.subscribe();
+    let look = look_in_background(&app, "find the mug");
+    let mut seen = Vec::new();
+    wait_event(&mut rx, &mut seen, "the search's first view", |e| matches!(e, Event::SearchView { n: 1, .. }));
+    assert_eq!(app.post("/api/v1/stop", &json!({})).status, 200);
+    let (status, body) = look.join().unwrap();
+    assert_eq!(status, 409, "{body}");
+    assert_eq!(body["error"]["code"], "stopped", "{body}");
+    wait_event(
+        &mut rx,
+        &mut seen,
+        "search_not_found",
+        |e| matches!(e, Event::SearchNotFound { reason, .. } if reason.contains("stop")),
+    );
+    let Some(Event::SearchNotFound { views, of, .. }) =
+        seen.iter().find(|e| matches!(e, Event::SearchNotFound { .. })).cloned()
+    else {
+        unreachable!()
+    };
+    assert!(views < of, "stopped before seeing every view: {views} of {of}");
+}
+
+#[test]
+fn privacy_mode_ends_a_search_at_once() {
+    let app = app_with(true, "E0", |_| {});
+    let mut rx = app.core.events.subscribe();
+    let look = look_in_background(&app, "find the mug");
+    let mut seen = Vec::new();
+    wait_event(&mut rx, &mut seen, "the search's first view", |e| matches!(e, Event::SearchView { n: 1, .. }));
+    let r = app.post("/api/v1/privacy", &json!({"on": true}));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let (status, body) = look.join().unwrap();
+    assert_eq!(status, 423, "{body}");
+    assert_eq!(body["error"]["code"], "privacy_mode", "{body}");
+    wait_event(
+        &mut rx,
+        &mut seen,
+        "search_not_found",
+        |e| matches!(e, Event::SearchNotFound { reason, .. } if reason.contains("privacy")),
+    );
+    let views = seen.iter().filter(|e| matches!(e, Event::SearchView { .. })).count();
+    let Some(Event::SearchStarted { views: of, .. }) =
+        seen.iter().find(|e| matches!(e, Event::SearchStarted { .. })).cloned()
+    else {
+        unreachable!()
+    };
+    assert!(views < of, "privacy ended it before every view: {views} of {of}");
+}
+
+/// The memory's hook: views it names are searched first.
+#[test]
+fn the_search_tries_where_the_memory_last_saw_it_first() {
+    let app = app_with(false, "E4", |_| {});
+    // Where the mug stands in E4, aimed at by kinematics.
+    let u = {
+        let w = app.world.lock().unwrap();
+        aim_at(&w.model, &app.cfg.arm.limits, &w.object_center("mug").unwrap()).0
+    };
+    let asked: Arc<Mutex<Vec<String>>> = Arc::default();
+    struct Memory(Arc<Mutex<Vec<String>>>, [f64; 4]);
+    impl gaze::service::motion::search::SearchPrior for Memory {
+        fn last_seen(&self, instruction: &str, _q: &[f32]) -> Vec<[f64; 4]> {
+            self.0.lock().unwrap().push(instruction.to_string());
+            vec![self.1]
+        }
+    }
+    app.core.motion.set_search_prior(Arc::new(Memory(asked.clone(), u)));
+    let body = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(body["found"], true, "{body}");
+    let max = app.cfg.spnpb.control.max_attempts;
+    assert_eq!(body["attempts"].as_array().unwrap().len(), max + 1, "found at the first search view: {body}");
+    assert_eq!(body["search"]["from_memory"], 1, "{body}");
+    assert_eq!(body["attempts"][max]["method"], "search: last seen here", "{body}");
+    assert_eq!(*asked.lock().unwrap(), ["find the mug"]);
+}
