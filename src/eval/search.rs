@@ -170,6 +170,8 @@ pub struct SearchEvalReport {
     pub settings: SearchSettings,
     pub machine: super::results::Machine,
     pub phases: Vec<PhaseFigures>,
+    /// Views of the coverage the search draws from (the default limits, B0).
+    pub coverage_views: usize,
     /// Unmoved objects' looks that the attempts found in both phases: mean views and
     /// simulated seconds, off and on (the search must not change them).
     pub unmoved_found_by_attempts: [(f64, f64); 2],
@@ -260,7 +262,7 @@ async fn run_seed(
     seed: u64,
     dir: &Path,
     log: &dyn Fn(&str),
-) -> Result<Vec<SearchLook>> {
+) -> Result<(Vec<SearchLook>, usize)> {
     let models = dir.join("models");
     let _ = std::fs::remove_dir_all(&models);
     let mut rng = ChaCha8Rng::seed_from_u64(super::run::seed_of(seed, 31, 0));
@@ -288,6 +290,7 @@ async fn run_seed(
     let pb_log: Arc<Mutex<PbLog>> = Arc::default();
     let base_n: Arc<Mutex<SampleBase>> = Arc::new(Mutex::new(SampleBase(0)));
     let mut out = Vec::new();
+    let mut coverage = 0;
     for (phase, on) in [("off", false), ("on", true)] {
         let cfg = config(base, st, seed, &models, on);
         let running = live::start(&cfg, pb_log.clone(), &base_n)?;
@@ -295,7 +298,8 @@ async fn run_seed(
         crate::service::brain::bootstrap::ensure_model(running.core.clone())
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        log(&format!("seed {seed}: search {phase}: the daemon is ready"));
+        coverage = crate::service::motion::search::coverage(&running.core).len();
+        log(&format!("seed {seed}: search {phase}: the daemon is ready; the coverage has {coverage} views"));
         for (state, looks) in &script {
             live::set_state(&running.core, state, "B0")?;
             let first = out.len();
@@ -315,7 +319,7 @@ async fn run_seed(
         }
         running.stop(&base_n).await;
     }
-    Ok(out)
+    Ok((out, coverage))
 }
 
 /// Runs the search experiment for every seed and writes its report to `out`.
@@ -326,10 +330,12 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str)) -
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     tch::set_num_threads(st.threads);
     let t0 = Instant::now();
-    let mut looks = Vec::new();
+    let (mut looks, mut coverage_views) = (Vec::new(), 0);
     for &seed in &st.seeds {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
-        looks.extend(rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))?);
+        let (l, c) = rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))?;
+        looks.extend(l);
+        coverage_views = c;
     }
     let phases: Vec<PhaseFigures> = ["off", "on"]
         .iter()
@@ -352,6 +358,7 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str)) -
         settings: st.clone(),
         machine: super::results::Machine::this(),
         phases,
+        coverage_views,
         unmoved_found_by_attempts,
         looks,
         checks: Vec::new(),
@@ -399,7 +406,7 @@ pub fn markdown(r: &SearchEvalReport) -> String {
     let mut s = String::new();
     s.push_str(&format!(
         "# gaze eval search{}\n\nSeeds {:?}; states {:?}; {} look(s) per moved object and {} for unmoved objects per state; \
-         search: at most {} views, {} s, overlap {}.\n\n",
+         search: at most {} views, {} s, overlap {} (a coverage of {} views).\n\n",
         if r.settings.quick { " (quick)" } else { "" },
         r.settings.seeds,
         r.settings.states,
@@ -407,7 +414,8 @@ pub fn markdown(r: &SearchEvalReport) -> String {
         r.settings.unmoved_looks,
         r.settings.search.max_views,
         r.settings.search.max_s,
-        r.settings.search.overlap
+        r.settings.search.overlap,
+        r.coverage_views
     ));
     s.push_str("| search | objects | looks | found | found right | shows it | searched | views (mean, most) | seconds (mean, median, most) |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|\n");

@@ -218,8 +218,11 @@ async fn interrupted(core: &Core, give_way: &mut tokio::sync::watch::Receiver<u6
         if core.motion.waiting() > 0 {
             return Interrupt::GaveWay;
         }
-        // A change wakes it at once; the poll catches a flag set without one.
-        let _ = tokio::time::timeout(Duration::from_millis(50), give_way.changed()).await;
+        // A change wakes it at once; the poll catches a flag set without one (and goes on
+        // should the counter's sender be gone).
+        if let Ok(Err(_)) = tokio::time::timeout(Duration::from_millis(50), give_way.changed()).await {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
 }
 
@@ -270,7 +273,6 @@ pub(super) async fn run(
     let mut guard = Unfinished { core, id, of, views: 0, start, done: false };
     let mut visited: Vec<Visited> = Vec::new();
     let mut ended = SearchEnd::Covered;
-    let p = core.brain.view().pb.p;
     for (n, view) in planned.iter().enumerate() {
         if start.elapsed().as_secs_f64() >= cfg.max_s {
             ended = SearchEnd::MaxSeconds;
@@ -302,7 +304,8 @@ pub(super) async fn run(
             commanded: view.u,
             predicted: Predicted { score: view.score, sigma: f64::NAN, loss: f64::NAN },
             seen,
-            pb: p.clone(),
+            // p as the view was scored (its sample may have moved it).
+            pb: core.brain.view().pb.p,
             hypothesis: None,
             seen_at_s: core.uptime(shot.requested),
             optimization_ms: if n == 0 { order_ms } else { 0.0 },
