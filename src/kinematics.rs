@@ -455,47 +455,6 @@ mod tests {
         }
     }
 
-    /// The coverage set of the default working range spans joint 1's range in each row,
-    /// stays within the ranges, and leaves no direction the arm can point the camera at
-    /// farther than half a field of view (less the overlap) from its nearest view.
-    #[test]
-    fn coverage_views_cover_every_reachable_direction() {
-        let ranges = [(-165.0, 165.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
-        for pitch in [0.0, 30.0] {
-            let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..model() };
-            let views = m.coverage_views(&ranges, [0.0, 0.0], [60.0, 60.0], 0.25);
-            eprintln!("{pitch}: {views:?}");
-            assert!(views.len() >= 8 && views.len() <= 40, "{pitch}°: {} views", views.len());
-            for v in &views {
-                for (j, (lo, hi)) in ranges.iter().enumerate() {
-                    assert!(v.u[j] >= lo - 1e-9 && v.u[j] <= hi + 1e-9, "{v:?}");
-                }
-            }
-            // Directions the arm reaches, on a grid finer than the coverage's own.
-            let mut worst: f64 = 0.0;
-            for j1 in (-165..=165).step_by(15) {
-                for j2 in (-45..=45).step_by(15) {
-                    for j3 in [-22.5, -11.0, 0.0] {
-                        for j4 in [-22.5, -11.0, 0.0] {
-                            let d = m.axis_direction(&[f64::from(j1), f64::from(j2), j3, j4], [0.0, 0.0]);
-                            let near = views
-                                .iter()
-                                .map(|v| axis_angle_deg(d, (v.azimuth_deg, v.elevation_deg)))
-                                .fold(f64::INFINITY, f64::min);
-                            worst = worst.max(near);
-                        }
-                    }
-                }
-            }
-            // Half the diagonal of a view at 25 % overlap: 0.75·√(30² + 30²) ≈ 32°.
-            assert!(worst <= 32.0, "{pitch}°: a reachable direction {worst:.1}° from every view");
-        }
-        // A joint 1 that cannot turn gives one view per row; none outside the range.
-        let fixed = [(10.0, 10.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
-        let views = model().coverage_views(&fixed, [0.0, 0.0], [60.0, 60.0], 0.25);
-        assert!(views.iter().all(|v| v.u[0] == 10.0));
-    }
-
     fn model() -> ArmModel {
         ArmModel::default()
     }

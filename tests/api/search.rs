@@ -12,6 +12,8 @@ use gaze::vlm::VisionLanguage;
 use serde_json::{json, Value};
 
 use crate::support::*;
+use gaze::arm::JointLimits;
+use gaze::kinematics::{ArmModel, CameraMount};
 
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
@@ -281,4 +283,74 @@ fn the_search_tries_where_the_memory_last_saw_it_first() {
     assert_eq!(body["search"]["from_memory"], 1, "{body}");
     assert_eq!(body["attempts"][max]["method"], "search: last seen here", "{body}");
     assert_eq!(*asked.lock().unwrap(), ["find the mug"]);
+}
+
+/// The coverage set of the default working range spans joint 1's range in each row,
+/// stays within the ranges, and leaves no direction the arm can point the camera at
+/// farther than half a field of view (less the overlap) from its nearest view.
+#[test]
+fn coverage_views_cover_every_reachable_direction() {
+    let ranges = [(-165.0, 165.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
+    for pitch in [0.0, 30.0] {
+        let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..ArmModel::default() };
+        let views = m.coverage_views(&ranges, [0.0, 0.0], [60.0, 60.0], 0.25);
+        eprintln!("{pitch}°: {} coverage views: {views:?}", views.len());
+        assert!(views.len() >= 8 && views.len() <= 40, "{pitch}°: {} views", views.len());
+        for v in &views {
+            for (j, (lo, hi)) in ranges.iter().enumerate() {
+                assert!(v.u[j] >= lo - 1e-9 && v.u[j] <= hi + 1e-9, "{v:?}");
+            }
+        }
+        // Directions the arm reaches, on a grid finer than the coverage's own.
+        let mut worst: f64 = 0.0;
+        for j1 in (-165..=165).step_by(15) {
+            for j2 in (-45..=45).step_by(15) {
+                for j3 in [-22.5, -11.0, 0.0] {
+                    for j4 in [-22.5, -11.0, 0.0] {
+                        let d = m.axis_direction(&[f64::from(j1), f64::from(j2), j3, j4], [0.0, 0.0]);
+                        let near = views
+                            .iter()
+                            .map(|v| gaze::kinematics::axis_angle_deg(d, (v.azimuth_deg, v.elevation_deg)))
+                            .fold(f64::INFINITY, f64::min);
+                        worst = worst.max(near);
+                    }
+                }
+            }
+        }
+        // Half the diagonal of a view at 25 % overlap: 0.75·√(30² + 30²) ≈ 32°.
+        assert!(worst <= 32.0, "{pitch}°: a reachable direction {worst:.1}° from every view");
+    }
+    // A joint 1 that cannot turn gives one view per row; none outside the range.
+    let fixed = [(10.0, 10.0), (-45.0, 45.0), (-22.5, 0.0), (-22.5, 0.0)];
+    let views = ArmModel::default().coverage_views(&fixed, [0.0, 0.0], [60.0, 60.0], 0.25);
+    assert!(views.iter().all(|v| v.u[0] == 10.0));
+}
+
+fn coverage_of(m: &ArmModel, l: &JointLimits) -> Vec<gaze::kinematics::CoverageView> {
+    let ranges = std::array::from_fn(|j| (l.working[j].min, l.working[j].max));
+    m.coverage_views(&ranges, l.hold, [60.0, 60.0], 0.25)
+}
+
+/// The memory's views come first, in its order (one outside the limits left out); the
+/// coverage follows by the model's scores, without the views the attempts or the
+/// memory already looked along; the budget cuts the list.
+#[test]
+fn the_plan_puts_the_memory_first_then_the_likeliest_views_away_from_those_tried() {
+    let (m, l) = (ArmModel::default(), JointLimits::default());
+    let views = coverage_of(&m, &l);
+    assert!(views.len() > 6);
+    let scores: Vec<f64> = (0..views.len()).map(|k| k as f64).collect();
+    let tried = [views[views.len() - 1].u];
+    let prior = [[10.0, -20.0, -5.0, -5.0], [500.0, 0.0, 0.0, 0.0], views[views.len() - 2].u];
+    let p = gaze::service::motion::search::plan(&m, &l, [60.0, 60.0], &prior, &views, &scores, &tried, usize::MAX);
+    assert!(p[0].from_memory && p[0].u == prior[0] && p[1].from_memory && p[1].u == prior[2], "{p:?}");
+    assert_eq!(p.iter().filter(|v| v.from_memory).count(), 2);
+    // The two highest-scored coverage views were tried or remembered: not again.
+    let rest: Vec<&gaze::service::motion::search::PlannedView> = p.iter().filter(|v| !v.from_memory).collect();
+    assert!(rest.iter().all(|v| v.u != views[views.len() - 1].u && v.u != views[views.len() - 2].u));
+    assert!(rest.windows(2).all(|w| w[0].score >= w[1].score), "by score, highest first");
+    assert!(rest.len() >= views.len() - 4, "only the views near those seen go: {} of {}", rest.len(), views.len());
+    // Without scores, the coverage's order; the budget is a bound.
+    let p = gaze::service::motion::search::plan(&m, &l, [60.0, 60.0], &[], &views, &[], &[], 5);
+    assert_eq!(p.iter().map(|v| v.u).collect::<Vec<_>>(), views[..5].iter().map(|v| v.u).collect::<Vec<_>>());
 }

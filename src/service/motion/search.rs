@@ -355,39 +355,3 @@ pub(super) async fn run(
     let report = SearchReport { views: visited.len(), planned: of, from_memory, found_at, ended, seconds };
     Ok(Outcome { visited, report })
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::arm::JointLimits;
-    use crate::kinematics::ArmModel;
-
-    fn coverage_of(m: &ArmModel, l: &JointLimits) -> Vec<crate::kinematics::CoverageView> {
-        let ranges = std::array::from_fn(|j| (l.working[j].min, l.working[j].max));
-        m.coverage_views(&ranges, l.hold, [60.0, 60.0], 0.25)
-    }
-
-    /// The memory's views come first, in its order (one outside the limits left out); the
-    /// coverage follows by the model's scores, without the views the attempts or the
-    /// memory already looked along; the budget cuts the list.
-    #[test]
-    fn the_plan_puts_the_memory_first_then_the_likeliest_views_away_from_those_tried() {
-        let (m, l) = (ArmModel::default(), JointLimits::default());
-        let views = coverage_of(&m, &l);
-        assert!(views.len() > 6);
-        let scores: Vec<f64> = (0..views.len()).map(|k| k as f64).collect();
-        let tried = [views[views.len() - 1].u];
-        let prior = [[10.0, -20.0, -5.0, -5.0], [500.0, 0.0, 0.0, 0.0], views[views.len() - 2].u];
-        let p = plan(&m, &l, [60.0, 60.0], &prior, &views, &scores, &tried, usize::MAX);
-        assert!(p[0].from_memory && p[0].u == prior[0] && p[1].from_memory && p[1].u == prior[2], "{p:?}");
-        assert_eq!(p.iter().filter(|v| v.from_memory).count(), 2);
-        // The two highest-scored coverage views were tried or remembered: not again.
-        let rest: Vec<&PlannedView> = p.iter().filter(|v| !v.from_memory).collect();
-        assert!(rest.iter().all(|v| v.u != views[views.len() - 1].u && v.u != views[views.len() - 2].u));
-        assert!(rest.windows(2).all(|w| w[0].score >= w[1].score), "by score, highest first");
-        assert!(rest.len() >= views.len() - 4, "only the views near those seen go: {} of {}", rest.len(), views.len());
-        // Without scores, the coverage's order; the budget is a bound.
-        let p = plan(&m, &l, [60.0, 60.0], &[], &views, &[], &[], 5);
-        assert_eq!(p.iter().map(|v| v.u).collect::<Vec<_>>(), views[..5].iter().map(|v| v.u).collect::<Vec<_>>());
-    }
-}
