@@ -19,9 +19,14 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// Within this of the camera's line of sight, an object is in the picture (the basic
+/// scene's objects stand 400–600 mm from the camera; the frame's half-width there is
+/// 230–350 mm): the double's "found".
+const IN_VIEW_MM: f64 = 300.0;
+
 /// A brain double whose plans aim where each object stands in E0 (the trained room),
 /// whatever the room is now, and whose `confirm` says found only when the named object is
-/// within 250 mm of the camera's line of sight (the simulator's truth); never, with
+/// within [`IN_VIEW_MM`] of the camera's line of sight (the simulator's truth); never, with
 /// `never`.
 fn stale_planner(never: bool) -> MakeBrain {
     Box::new(move |world, cfg| {
@@ -51,7 +56,7 @@ fn stale_planner(never: bool) -> MakeBrain {
                 return false;
             }
             let name = named(q);
-            world.lock().unwrap().sight_distances().iter().any(|(n, d)| *n == name && *d < 250.0)
+            world.lock().unwrap().sight_distances().iter().any(|(n, d)| *n == name && *d < IN_VIEW_MM)
         })
     })
 }
@@ -128,7 +133,7 @@ fn a_look_whose_attempts_miss_searches_and_finds_the_moved_object() {
     assert_eq!(body["joints"]["commanded"], attempts[at]["commanded"]);
     // The simulator's truth: the mug is in view now.
     let d = app.sight_distances();
-    assert!(d.iter().any(|(n, x)| n == "mug" && *x < 250.0), "{d:?}");
+    assert!(d.iter().any(|(n, x)| n == "mug" && *x < IN_VIEW_MM), "{d:?}");
     // Progress on the event stream: started, view 1..n of m, found.
     let mut seen = Vec::new();
     wait_event(&mut rx, &mut seen, "look_done", |e| matches!(e, Event::LookDone { .. }));
