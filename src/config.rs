@@ -38,6 +38,8 @@ pub struct Config {
     pub live: crate::service::brain::live::LiveConfig,
     /// Continual learning: guarded retraining on the live data (`service::brain::retrain`).
     pub retrain: crate::service::brain::retrain::RetrainConfig,
+    /// The visual memory (`service::memory`).
+    pub memory: crate::service::memory::MemoryConfig,
     /// What the chat bots share (rate limit, home pose).
     pub chat: crate::integrations::chat::ChatConfig,
     /// Chat bots (each off unless its token, signing secret or public key is set).
@@ -108,6 +110,7 @@ impl From<&Config> for Settings {
             room: c.room.clone(),
             live: c.live.clone(),
             retrain: c.retrain.clone(),
+            memory: c.memory.clone(),
         }
     }
 }
@@ -229,6 +232,7 @@ impl Config {
         self.room.validate().map_err(ConfigError::Invalid)?;
         self.live.validate().map_err(ConfigError::Invalid)?;
         self.retrain.validate().map_err(ConfigError::Invalid)?;
+        self.memory.validate().map_err(ConfigError::Invalid)?;
         if let Some(d) = &self.live.dir {
             let dataset = self.model.dir.join("dataset");
             if d.starts_with(&dataset) || *d == self.model.dir {

@@ -408,6 +408,7 @@ async function ask(instruction, { keepBox = false, turn = null } = {}) {
     loadLooks();
     if (v.resolved_as === "save_preset") loadPresets();
     if (v.resolved_as === "watch") loadWatches();
+    if (v.resolved_as === "memory") showMemory(v);
     return v;
   } catch (e) {
     askError(e);
@@ -455,6 +456,18 @@ function showResult(v, ms) {
     $("r-found").textContent = v.replaced ? "saved (it replaces the old one)" : "saved";
     $("r-joints").textContent = v.preset.commanded.map((x) => deg(x)).join("  ");
     $("r-score").textContent = "—";
+    delete $("result").dataset.look;
+    return;
+  }
+  if (v.resolved_as === "memory") {
+    // "Where did you last see …?": the memory's answer; the arm did not move.
+    const best = v.last_seen || v.frames[0];
+    img.hidden = !best;
+    if (best) img.src = withToken(best.thumbnail_url); else img.removeAttribute("src");
+    $("r-instruction").textContent = v.query;
+    $("r-found").textContent = v.last_seen ? `last seen ${ago(v.last_seen.age_s)} (frame ${v.last_seen.id})` : "not seen";
+    $("r-joints").textContent = best ? best.joints.commanded.map((x) => deg(x)).join("  ") : "—";
+    $("r-score").textContent = best ? `confidence ${num(best.confidence, 2)}` : "—";
     delete $("result").dataset.look;
     return;
   }
@@ -795,6 +808,56 @@ async function deletePreset(name) {
   loadPresets();
 }
 
+// ---------------------------------------------------------------- the visual memory
+
+const ago = (s) => s < 10 ? "just now" : s < 90 ? `${Math.round(s)} s ago` : s < 5400 ? `${Math.round(s / 60)} min ago` : s < 129600 ? `${(s / 3600).toFixed(1)} h ago` : `${(s / 86400).toFixed(1)} days ago`;
+
+/** Shows a memory answer (`GET /memory?query=` or a memory question to `/look`). */
+function showMemory(a) {
+  const best = a.last_seen;
+  $("memory-answer").textContent = best
+    ? `Last seen ${ago(best.age_s)} (${new Date(best.t * 1000).toLocaleString()}), confidence ${num(best.confidence, 2)}.`
+    : a.remembered === 0 ? "The memory is empty." : `Not seen in the ${a.remembered} frames remembered; the closest matches:`;
+  $("memory-frames").replaceChildren(...a.frames.map(memoryTile));
+}
+
+function memoryTile(m) {
+  const li = h("li", { class: "tile", dataset: { frame: String(m.id), seen: m.seen ? "yes" : "no" } });
+  li.append(
+    h("img", { src: withToken(m.thumbnail_url), alt: `remembered frame ${m.id}`, loading: "lazy" }),
+    h("span", { class: "name" }, (m.seen ? "seen " : "maybe, ") + ago(m.age_s)),
+    h("span", { class: "meta" }, `confidence ${num(m.confidence, 2)} · ` + m.joints.commanded.map((x) => Math.round(x)).join(" ") + "°"),
+    h("span", { class: "row actions" },
+      h("button", { type: "button", class: "small primary", "aria-label": `go to remembered frame ${m.id}`, onclick: () => goMemory(m.id) }, "Go there")),
+  );
+  return li;
+}
+
+async function searchMemory(ev) {
+  if (ev) ev.preventDefault();
+  showError("memory-error", null);
+  const q = $("memory-query").value.trim();
+  if (!q) return;
+  try {
+    showMemory(await call("GET", `/memory?query=${enc(q)}&limit=8`));
+  } catch (e) { showError("memory-error", e); }
+}
+
+async function goMemory(id) {
+  showError("memory-error", null);
+  if (page.asking) return;
+  setAsking(true);
+  $("ask-status").textContent = `going to remembered frame ${id}`;
+  const started = performance.now();
+  try {
+    let v = await call("POST", `/memory/${id}/go`, {});
+    if (v.status_url) v = await followJob(v.job);
+    showResult(v, performance.now() - started);
+    loadLooks();
+  } catch (e) { showError("memory-error", e); }
+  finally { $("ask-status").textContent = ""; setAsking(false); }
+}
+
 // ---------------------------------------------------------------- watches
 
 async function loadWatches() {
@@ -939,6 +1002,8 @@ function describe(e) {
     case "preset_saved": return `preset ${e.name} saved` + (e.replaced ? " (replacing the old one)" : "");
     case "preset_renamed": return `preset ${e.from} renamed ${e.to}`;
     case "preset_deleted": return `preset ${e.name} deleted`;
+    case "memory_answered": return `memory (${e.via}): ${e.text}`;
+    case "memory_forgotten": return `memory: forgot ${e.forgotten} frame${e.forgotten === 1 ? "" : "s"}`;
     case "look_failed": return `look ${e.id} failed: ${e.message} (${e.code})`;
     case "model_activated": return `model ${e.model} active`;
     case "training_done": return `trained ${e.model}, final loss ${f(e.final_loss, 4)}`;
@@ -1183,6 +1248,7 @@ function wire() {
   $("ask-privacy-off").addEventListener("click", () => setPrivacy(false));
   $("privacy-toggle").addEventListener("click", () => setPrivacy(!(page.privacy && page.privacy.on)));
   $("preset-form").addEventListener("submit", savePreset);
+  $("memory-form").addEventListener("submit", searchMemory);
   $("watch-form").addEventListener("submit", addWatch);
   $("patrol-form").addEventListener("submit", addPatrol);
   for (const d of ["left", "right", "up", "down"]) $("turn-" + d).addEventListener("click", () => turn(d));

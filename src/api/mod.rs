@@ -51,6 +51,7 @@ pub const PREFIX: &str = crate::service::API_PREFIX;
         (name = "state", description = "State, health, metrics, events"),
         (name = "simulator", description = "Only when the arm is simulated"),
         (name = "integrations", description = "Outbound webhooks"),
+        (name = "memory", description = "The visual memory: where and when things were seen"),
     )
 )]
 struct ApiDoc;
@@ -108,6 +109,10 @@ fn bounded_routes() -> OpenApiRouter<Arc<Core>> {
         .routes(routes!(routes::patrol_snapshots))
         .routes(routes!(routes::patrol_snapshot))
         .routes(routes!(routes::live, routes::set_live))
+        .routes(routes!(routes::memory, routes::forget_memory))
+        .routes(routes!(routes::memory_status))
+        .routes(routes!(routes::memory_thumbnail))
+        .routes(routes!(routes::memory_go))
         .routes(routes!(integrations::webhooks))
         .routes(routes!(integrations::retry))
 }

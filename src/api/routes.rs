@@ -60,7 +60,7 @@ async fn answer<T: serde::Serialize>(
 #[utoipa::path(post, path = "/look", tag = "view",
     request_body = LookRequest,
     responses(
-        (status = 200, description = "The arm looks there now (`resolved_as`: the VLM, a preset, a relative move or back)", body = LookResult),
+        (status = 200, description = "The arm looks there now (`resolved_as`: the VLM, a preset, a relative move or back); a memory question (\"where did you last see …?\"): the memory's answer (`MemoryRecalled`, `resolved_as` \"memory\"), the arm does not move", body = LookResult),
         (status = 201, description = "\"Save this view as …\": the view was saved as a preset (`PresetSaved`); \"tell me when …\": a watch started (`WatchStarted`)", body = PresetSaved),
         (status = 202, description = "Accepted (wait = false, or still running): follow the job", body = JobAccepted),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
@@ -84,6 +84,9 @@ pub async fn look(
         Instructed::Watching(watch) => {
             let started = WatchStarted { resolved_as: "watch".into(), watch };
             return Ok((StatusCode::CREATED, Json(started)).into_response());
+        }
+        Instructed::Recalled(answer) => {
+            return Ok(Json(MemoryRecalled { resolved_as: "memory".into(), answer }).into_response());
         }
     };
     answer(&server, pending, req.wait).await
@@ -868,4 +871,120 @@ pub async fn set_live(
     AppJson(req): AppJson<LiveRequest>,
 ) -> Result<Json<crate::service::brain::live::LiveStatus>, ApiError> {
     Ok(Json(ops::set_live(&core, Via::Http, req.keep)?))
+}
+
+// ---- the visual memory ---------------------------------------------------------------
+
+/// Asks the visual memory: the remembered frames that best match `query` (the frames that
+/// count as having seen it, newest first; then the rest by score).
+#[utoipa::path(get, path = "/memory", tag = "memory",
+    params(
+        ("query" = String, Query, description = "What to look for, in words (\"my keys\", \"the mug on the desk\")"),
+        ("limit" = Option<usize>, Query, description = "Frames in the answer, 1–100 (default 10)"),
+    ),
+    responses(
+        (status = 200, description = "The best-matching frames", body = crate::service::memory::MemoryAnswer),
+        (status = 409, description = "The memory is off (`memory.enabled`)", body = ErrorBody),
+        (status = 422, description = "No query, or limit out of range, or a query the VLM cannot embed", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: remembered frames are withheld", body = ErrorBody),
+    ))]
+pub async fn memory(
+    State(core): S,
+    RawQuery(query): RawQuery,
+) -> Result<Json<crate::service::memory::MemoryAnswer>, ApiError> {
+    let (mut text, mut limit) = (None, 10usize);
+    for (k, v) in form_urlencoded::parse(query.unwrap_or_default().as_bytes()) {
+        match k.as_ref() {
+            "query" | "q" => text = Some(v.into_owned()),
+            "limit" => {
+                limit = v.parse().ok().filter(|n| (1..=ops::MAX_RECALL_LIMIT).contains(n)).ok_or_else(|| {
+                    ApiError::invalid(
+                        "out_of_range",
+                        format!("limit \"{v}\" must be a whole number within 1–{}", ops::MAX_RECALL_LIMIT),
+                    )
+                })?
+            }
+            _ => {}
+        }
+    }
+    let text = text.ok_or_else(|| {
+        ApiError::invalid("invalid_field", "say what to look for: GET /api/v1/memory?query=my+keys (GET /api/v1/memory/status says what the memory holds)")
+    })?;
+    Ok(Json(ops::recall(&core, Via::Http, &text, limit).await?))
+}
+
+/// What the visual memory holds: frames, bytes, the file's size, its bounds.
+#[utoipa::path(get, path = "/memory/status", tag = "memory",
+    responses((status = 200, description = "The memory's counts and bounds", body = crate::service::memory::MemoryStatus)))]
+pub async fn memory_status(State(core): S) -> Json<crate::service::memory::MemoryStatus> {
+    Json(core.memory.status())
+}
+
+/// Forgets remembered frames: all of them, or (`before`) those seen before a time.
+#[utoipa::path(delete, path = "/memory", tag = "memory",
+    params(("before" = Option<String>, Query, description = "Only frames seen before this time: Unix seconds or RFC 3339 (2026-12-24T18:00:00Z)")),
+    responses(
+        (status = 200, description = "Forgotten", body = crate::service::ops::Forgotten),
+        (status = 409, description = "The memory is off", body = ErrorBody),
+        (status = 422, description = "before is not a time", body = ErrorBody),
+    ))]
+pub async fn forget_memory(
+    State(core): S,
+    RawQuery(query): RawQuery,
+) -> Result<Json<crate::service::ops::Forgotten>, ApiError> {
+    let mut before = None;
+    for (k, v) in form_urlencoded::parse(query.unwrap_or_default().as_bytes()) {
+        if k == "before" {
+            before = Some(crate::service::memory::parse_time(&v).map_err(|e| ApiError::invalid("invalid_field", format!("before: {e}")))?);
+        }
+    }
+    Ok(Json(ops::forget_memory(&core, Via::Http, before)?))
+}
+
+fn memory_id(id: &str) -> Result<i64, ApiError> {
+    id.parse().map_err(|_| ApiError::not_found(format!("remembered frame id \"{id}\" is not a number")))
+}
+
+/// A remembered frame's thumbnail.
+#[utoipa::path(get, path = "/memory/{id}/thumbnail.jpg", tag = "memory",
+    params(("id" = i64, Path, description = "The frame's id")),
+    responses(
+        (status = 200, description = "JPEG", content_type = "image/jpeg", body = Vec<u8>),
+        (status = 404, description = "No such frame (forgotten, or never seen)", body = ErrorBody),
+        (status = 409, description = "The memory is off", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on: remembered frames are withheld", body = ErrorBody),
+    ))]
+pub async fn memory_thumbnail(State(core): S, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let n = memory_id(&id)?;
+    core.privacy.refuse_stored()?;
+    let db = core.memory.db()?;
+    let t = db
+        .thumbnail(n)
+        .map_err(|e| ServiceError::Internal(e.to_string()))?
+        .ok_or_else(|| ApiError::not_found(format!("there is no remembered frame {n} (forgotten, or never seen)")))?;
+    Ok(jpeg(t.into()))
+}
+
+/// "Go there": moves the arm to a remembered frame's joints (through the motion queue).
+#[utoipa::path(post, path = "/memory/{id}/go", tag = "memory",
+    params(("id" = i64, Path, description = "The frame's id")),
+    request_body(content = PresetGo, description = "Optional"),
+    responses(
+        (status = 200, description = "The arm is at the frame's view (`resolved_as` \"memory\")", body = LookResult),
+        (status = 202, description = "Accepted: follow the job", body = JobAccepted),
+        (status = 404, description = "No such frame", body = ErrorBody),
+        (status = 409, description = "The arm is exploring, or the memory is off", body = ErrorBody),
+        (status = 422, description = "The frame's joints are outside the arm's limits now", body = ErrorBody),
+        (status = 423, description = "Privacy mode is on", body = ErrorBody),
+        (status = 429, description = "The motion queue is full", body = ErrorBody),
+        (status = 503, description = "Arm offline", body = ErrorBody),
+    ))]
+pub async fn memory_go(
+    State(core): S,
+    Extension(server): Server,
+    Path(id): Path<String>,
+    OptionalJson(req): OptionalJson<PresetGo>,
+) -> Result<Response, ApiError> {
+    let pending = ops::memory_go(&core, Via::Http, memory_id(&id)?, req.inline_jpeg)?;
+    answer(&server, pending, req.wait != Some(false)).await
 }

@@ -432,3 +432,13 @@ pub struct WatchStarted {
     pub resolved_as: String,
     pub watch: crate::service::schedule::watches::Watch,
 }
+
+/// `POST /look` with a memory question ("where did you last see my keys?"): the visual
+/// memory's answer; the arm does not move.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct MemoryRecalled {
+    /// Always "memory".
+    pub resolved_as: String,
+    #[serde(flatten)]
+    pub answer: crate::service::memory::MemoryAnswer,
+}

@@ -78,6 +78,8 @@ pub const EVENT_NAMES: &[&str] = &[
     "model.retrain_started",
     "model.promoted",
     "model.rejected",
+    "memory.answered",
+    "memory.forgotten",
 ];
 
 /// The name of an event for webhooks and the MQTT event topic; `None` for the progress
@@ -124,6 +126,8 @@ pub fn event_name(e: &Event) -> Option<&'static str> {
         Event::PatrolSnapshot { .. } => "patrol.snapshot",
         Event::PatrolFinished { .. } => "patrol.finished",
         Event::LiveKeeping { .. } => "live.keeping",
+        Event::MemoryAnswered { .. } => "memory.answered",
+        Event::MemoryForgotten { .. } => "memory.forgotten",
         Event::PbUpdated { .. } | Event::TrialProgress { .. } | Event::TrainingProgress { .. } => return None,
     })
 }

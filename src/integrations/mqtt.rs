@@ -495,7 +495,9 @@ pub fn discovery(cfg: &MqttConfig, dev: &DeviceInfo) -> Vec<(String, Value)> {
             "event_types": types,
             "value_template": "{{ {'event_type': value_json.event, 'code': value_json.data.get('code'), \
                                'message': value_json.data.get('message'), 'operation': value_json.data.get('operation'), \
-                               'via': value_json.data.get('via'), 'instruction': value_json.data.get('instruction')} \
+                               'via': value_json.data.get('via'), 'instruction': value_json.data.get('instruction'), \
+                               'query': value_json.data.get('query'), 'text': value_json.data.get('text'), \
+                               'at': value_json.data.get('at'), 'frame': value_json.data.get('frame')} \
                                | tojson }}",
             "icon": "mdi:bell-ring",
         }),
@@ -636,10 +638,11 @@ fn short(s: &str) -> String {
 pub async fn execute(core: &Arc<Core>, cfg: &MqttConfig, c: Command) -> Result<Option<&'static str>, ServiceError> {
     let v = Via::Mqtt;
     Ok(Some(match c {
-        Command::Look(text) => {
-            ops::instruct(core, v, &text, false).await?;
-            "look"
-        }
+        Command::Look(text) => match ops::instruct(core, v, &text, false).await? {
+            // The answer is the `memory.answered` event (Home Assistant's activity entity).
+            ops::Instructed::Recalled(_) => "recall",
+            _ => "look",
+        },
         Command::Privacy(on) => {
             ops::set_privacy(core, v, on).await?;
             "privacy"

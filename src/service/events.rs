@@ -234,6 +234,27 @@ pub enum Event {
     LiveKeeping {
         keep: bool,
     },
+    /// A question to the visual memory was answered (`service::memory`): `seen` whether a
+    /// remembered frame counts as showing it; the newest such frame's id, time (Unix
+    /// seconds and RFC 3339), joints, confidence and thumbnail; `text` the answer in words.
+    MemoryAnswered {
+        query: String,
+        via: super::ops::Via,
+        seen: bool,
+        frame: Option<i64>,
+        t: Option<f64>,
+        at: Option<String>,
+        joints: Option<[f64; 4]>,
+        confidence: Option<f64>,
+        thumbnail_url: Option<String>,
+        text: String,
+    },
+    /// Remembered frames were forgotten (`before`: those seen before that Unix time; none:
+    /// all).
+    MemoryForgotten {
+        forgotten: usize,
+        before: Option<f64>,
+    },
     /// Privacy mode turned on (the arm parked, the camera covered) or off.
     PrivacyChanged {
         on: bool,

@@ -72,6 +72,12 @@ pub struct Gauges {
     pub stream_clients: usize,
     pub live_samples: usize,
     pub live_bytes: u64,
+    /// The visual memory: frames kept, the file's bytes, frames written and dropped
+    /// (the writer behind) since the start.
+    pub memory_frames: usize,
+    pub memory_file_bytes: u64,
+    pub memory_written: u64,
+    pub memory_dropped: u64,
     /// Room familiarity (mean NLL of the PB buffer at the online p), the best trained
     /// p_k's, and the threshold above which the room counts as new.
     pub room_familiarity: Option<f64>,
@@ -129,6 +135,8 @@ impl Metrics {
                 self.samples_dropped.load(Ordering::Relaxed),
             ),
             ("gaze_pb_updates_total", "Online PB updates since the last reset.", g.pb_updates),
+            ("gaze_memory_written_total", "Frames the visual memory wrote.", g.memory_written),
+            ("gaze_memory_dropped_total", "Frames the visual memory dropped (its writer behind).", g.memory_dropped),
         ];
         for (name, help, v) in counters {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
@@ -144,6 +152,8 @@ impl Metrics {
             ("gaze_stream_clients", "Connected MJPEG stream clients.", g.stream_clients as u64),
             ("gaze_live_samples", "Samples of normal use kept in the live store.", g.live_samples as u64),
             ("gaze_live_bytes", "Bytes the live store's trials take.", g.live_bytes),
+            ("gaze_memory_frames", "Frames the visual memory holds.", g.memory_frames as u64),
+            ("gaze_memory_file_bytes", "Bytes of the visual memory's database on disk.", g.memory_file_bytes),
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");

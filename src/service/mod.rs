@@ -10,6 +10,7 @@ pub mod actors;
 pub mod brain;
 pub mod events;
 pub mod jobs;
+pub mod memory;
 pub mod metrics;
 pub mod motion;
 pub mod ops;
@@ -366,6 +367,8 @@ pub struct Core {
     pub live: live::LiveKeeper,
     /// Guarded retraining (`retrain`).
     pub retrain: retrain::Retrainer,
+    /// The visual memory (`memory`).
+    pub memory: memory::Memory,
 }
 
 impl Core {
@@ -422,6 +425,7 @@ impl Core {
         let view = self.brain.view();
         let live = self.live.status();
         let room = self.room.borrow().clone();
+        let memory = self.memory.status();
         Gauges {
             arm_up: arm.status == ArmStatus::Online,
             camera_up: self.camera.status().0 == CameraStatus::Online,
@@ -434,6 +438,10 @@ impl Core {
             stream_clients: self.stream_clients.load(std::sync::atomic::Ordering::Relaxed),
             live_samples: live.samples,
             live_bytes: live.bytes,
+            memory_frames: memory.frames,
+            memory_file_bytes: memory.file_bytes,
+            memory_written: memory.written,
+            memory_dropped: memory.dropped,
             room_familiarity: room.familiarity,
             room_best_nll: room.best_trained_nll,
             room_threshold: room.threshold,
@@ -495,6 +503,7 @@ impl Service {
             cfg.service.patrol_snapshots_mb.saturating_mul(1 << 20),
         );
         let live = live::LiveKeeper::start(&cfg);
+        let memory = memory::Memory::start(&cfg, privacy.flag());
         let core = Arc::new(Core {
             jobs: Jobs::open(cfg.service.keep_jobs, &cfg.model.dir.join("jobs.json"), looks.last_id()),
             looks,
@@ -524,6 +533,7 @@ impl Service {
             patrols,
             retrain: retrain::Retrainer::default(),
             live,
+            memory,
         });
         let tasks = vec![
             tokio::spawn(motion::run_worker(core.clone(), motion_rx)),
@@ -580,6 +590,7 @@ impl Service {
         self.core.camera.shutdown();
         self.core.brain.shutdown();
         self.core.live.shutdown();
+        self.core.memory.shutdown();
         for (name, a) in self.actors {
             if !a.join().await {
                 tracing::error!("the {name} actor panicked");

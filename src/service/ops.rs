@@ -186,6 +186,8 @@ pub enum Instructed {
     Saved { preset: super::views::Preset, replaced: bool },
     /// "Tell me when …": a watch started.
     Watching(super::schedule::watches::Watch),
+    /// "Where did you last see …?": the visual memory's answer.
+    Recalled(super::memory::MemoryAnswer),
 }
 
 /// A refusal made visible: an [`Event::OperationRefused`] and a log line, then the error
@@ -285,6 +287,9 @@ pub fn camera_frame(core: &Core) -> Result<axum::body::Bytes, ServiceError> {
 pub async fn instruct(core: &Arc<Core>, via: Via, text: &str, inline_jpeg: bool) -> Result<Instructed, ServiceError> {
     let r = async {
         let instruction = Instruction::parse(text, core.cfg.service.max_instruction_chars)?;
+        if let Some(what) = super::motion::instruction::memory_question(instruction.as_str()) {
+            return Ok(Instructed::Recalled(recall_answer(core, via, &what, RECALL_LIMIT).await?));
+        }
         use super::motion::{submit_instruction, Submitted};
         Ok(match submit_instruction(core, instruction.into_string(), inline_jpeg).await? {
             Submitted::Look(s) => Instructed::Look(Pending::new(s.id, JobKind::Look, s.position, s.result)),
@@ -611,6 +616,101 @@ pub fn set_live(core: &Arc<Core>, via: Via, keep: bool) -> Result<super::brain::
     refused(core, via, "live", r)
 }
 
+// ---- the visual memory ---------------------------------------------------------------
+
+/// Frames a memory question in words answers with ("where did you last see …?").
+pub const RECALL_LIMIT: usize = 5;
+
+/// Most frames `GET /memory?query=` answers with.
+pub const MAX_RECALL_LIMIT: usize = 100;
+
+/// Asks the visual memory where and when something was seen: the best-matching
+/// remembered frames (`service::memory::query`: the frames that count as seen newest
+/// first, then the rest by score), and a `memory.answered` event with the answer.
+pub async fn recall(
+    core: &Arc<Core>,
+    via: Via,
+    query: &str,
+    limit: usize,
+) -> Result<super::memory::MemoryAnswer, ServiceError> {
+    let r = async {
+        let q = Instruction::parse(query, core.cfg.service.max_instruction_chars)?;
+        recall_answer(core, via, q.as_str(), limit).await
+    }
+    .await;
+    refused(core, via, "recall", r)
+}
+
+async fn recall_answer(
+    core: &Arc<Core>,
+    via: Via,
+    query: &str,
+    limit: usize,
+) -> Result<super::memory::MemoryAnswer, ServiceError> {
+    if limit == 0 || limit > MAX_RECALL_LIMIT {
+        return Err(ServiceError::OutOfRange(format!("limit {limit} must be within 1–{MAX_RECALL_LIMIT}")));
+    }
+    core.privacy.refuse_stored()?;
+    core.memory.db()?;
+    let t0 = std::time::Instant::now();
+    let q = core.vlm.embed_text(query).await?;
+    let text_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let a = super::memory::query(core, query, q, limit, text_ms).await?;
+    let best = a.last_seen.as_ref();
+    core.events.send(Event::MemoryAnswered {
+        query: a.query.clone(),
+        via,
+        seen: best.is_some(),
+        frame: best.map(|m| m.id),
+        t: best.map(|m| m.t),
+        at: best.map(|m| m.at.clone()),
+        joints: best.map(|m| m.joints.commanded),
+        confidence: best.map(|m| m.confidence),
+        thumbnail_url: best.map(|m| m.thumbnail_url.clone()),
+        text: a.sentence(),
+    });
+    Ok(a)
+}
+
+/// "Go there": moves to a remembered frame's joints (through the motion queue, as a
+/// preset; the arm's limits are checked).
+pub fn memory_go(core: &Arc<Core>, via: Via, id: i64, inline_jpeg: bool) -> Result<Pending<LookResult>, ServiceError> {
+    let r = (|| {
+        use super::motion::{submit_view, ViewTarget};
+        core.privacy.refuse()?;
+        let db = core.memory.db()?;
+        let f = db
+            .frame(id)
+            .map_err(|e| ServiceError::Internal(e.to_string()))?
+            .ok_or_else(|| ServiceError::NotFound(format!("there is no remembered frame {id} (forgotten, or never seen)")))?;
+        core.arm.limits().check(&f.commanded)?;
+        core.views.touch_direct();
+        let s = submit_view(core, format!("go to remembered frame {id}"), ViewTarget::Remembered { id, joints: f.commanded }, inline_jpeg)?;
+        Ok(Pending::new(s.id, JobKind::Look, s.position, s.result))
+    })();
+    refused(core, via, "memory_go", r)
+}
+
+/// What forgetting did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, ToSchema)]
+pub struct Forgotten {
+    /// Frames deleted.
+    pub forgotten: usize,
+    /// Those seen before this Unix time (none: all of them).
+    pub before: Option<f64>,
+}
+
+/// Forgets remembered frames: all, or those seen before `before` (Unix seconds). Works in
+/// privacy mode too.
+pub fn forget_memory(core: &Arc<Core>, via: Via, before: Option<f64>) -> Result<Forgotten, ServiceError> {
+    let r = core.memory.forget(core, before).map(|forgotten| {
+        tracing::info!("visual memory: forgot {forgotten} frame(s){}", before.map(|b| format!(" seen before {}", super::memory::rfc3339(b))).unwrap_or_default());
+        core.events.send(Event::MemoryForgotten { forgotten, before });
+        Forgotten { forgotten, before }
+    });
+    refused(core, via, "forget_memory", r)
+}
+
 /// The operations, by the name their refusals carry, and the interfaces that expose each
 /// (`docs/ARCHITECTURE.md`'s table; a test here checks every one is in it).
 pub const EXPOSED: &[(&str, &[Via])] = &[
@@ -636,6 +736,9 @@ pub const EXPOSED: &[(&str, &[Via])] = &[
     ("activate", &[Via::Http]),
     ("rollback", &[Via::Http]),
     ("live", &[Via::Http]),
+    ("recall", &[Via::Http, Via::Mqtt, Via::Telegram, Via::Slack, Via::Discord]),
+    ("memory_go", &[Via::Http]),
+    ("forget_memory", &[Via::Http]),
 ];
 
 #[cfg(test)]

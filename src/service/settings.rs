@@ -28,6 +28,8 @@ pub struct Settings {
     pub live: super::brain::live::LiveConfig,
     /// Guarded retraining on the live data (`service::brain::retrain`).
     pub retrain: super::brain::retrain::RetrainConfig,
+    /// The visual memory (`service::memory`).
+    pub memory: super::memory::MemoryConfig,
 }
 
 impl Settings {

@@ -25,6 +25,7 @@
 
 mod atomic;
 mod export;
+pub mod memory;
 pub mod quarantine;
 mod record;
 

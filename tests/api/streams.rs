@@ -260,6 +260,11 @@ fn openapi_document_covers_every_route() {
         ("get", "/api/v1/live"),
         ("post", "/api/v1/live"),
         ("post", "/api/v1/turn"),
+        ("get", "/api/v1/memory"),
+        ("delete", "/api/v1/memory"),
+        ("get", "/api/v1/memory/status"),
+        ("get", "/api/v1/memory/{id}/thumbnail.jpg"),
+        ("post", "/api/v1/memory/{id}/go"),
     ];
     for (method, path) in expected {
         let op = &doc["paths"][path][method];

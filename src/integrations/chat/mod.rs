@@ -599,6 +599,26 @@ async fn run(
                     url: api_url(core, &format!("/presets/{name}/thumbnail.jpg")),
                 })
             }
+            Instructed::Recalled(a) => {
+                // The newest frame that counts as seen, else the best match, as the photo.
+                let best = a.last_seen.as_ref().or(a.frames.first());
+                let jpeg = match best {
+                    Some(m) => core.memory.db().ok().and_then(|db| db.thumbnail(m.id).ok().flatten()),
+                    None => None,
+                };
+                let text = match best {
+                    Some(m) if !m.seen => {
+                        format!("{} The closest frame (seen {}) is below.", a.sentence(), crate::service::memory::ago(m.age_s))
+                    }
+                    _ => a.sentence(),
+                };
+                Ok(Reply {
+                    text,
+                    jpeg,
+                    look_id: None,
+                    url: best.and_then(|m| api_url(core, &format!("/memory/{}/thumbnail.jpg", m.id))),
+                })
+            }
             Instructed::Look(pending) => {
                 let r = pending.result().await?;
                 let jpeg = core.look_jpeg(r.id).ok().flatten().map(|b| b.to_vec());

@@ -12,6 +12,7 @@
 //! | save a preset | "save this view as door", "remember this view as desk", "save as door" | store the current view under that name |
 //! | a preset | "door", "look at door", "go to the door", "show me door" | the stored view, when the name is exactly a preset's |
 //! | a watch | "tell me when someone is at the desk", "let me know when the door opens" | a watch (`service::schedule::watches`) looking for what follows "when" |
+//! | a memory question | "where did you last see my keys?", "when did you last see the mug", "when was the mug last on the desk?", "where was the remote last seen" | a query of the visual memory ([`memory_question`], `service::memory`): when and where it was last seen |
 //!
 //! Anything else goes to the VLM unchanged. A relative word inside a longer sentence ("the
 //! left speaker", "look up at the clock") is not a relative move: the grammar must match
@@ -231,6 +232,55 @@ fn typed_tail(text: &str, skip: usize, take: usize) -> String {
         .to_string()
 }
 
+/// The question's subject when `text` asks the visual memory when or where something was
+/// last seen ("where did you last see my keys?" → "my keys", "when was the mug last on the
+/// desk?" → "the mug on the desk"); `None` for any other text. `service::ops::instruct`
+/// asks this before [`parse`].
+pub fn memory_question(text: &str) -> Option<String> {
+    let w = words(text);
+    let n = w.len();
+    let tail = |skip: usize| -> Option<String> {
+        let mut take = n.checked_sub(skip)?;
+        // "where did you see my keys last"
+        if take > 0 && w[n - 1] == "last" {
+            take -= 1;
+        }
+        let t = typed_tail(text, skip, take);
+        (!t.is_empty()).then_some(t)
+    };
+    for p in [
+        &["where", "did", "you", "last", "see"][..],
+        &["when", "did", "you", "last", "see"][..],
+        &["where", "have", "you", "last", "seen"][..],
+        &["when", "have", "you", "last", "seen"][..],
+        &["where", "did", "you", "see"][..],
+        &["when", "did", "you", "see"][..],
+        &["when", "was", "the", "last", "time", "you", "saw"][..],
+        &["when", "did", "you", "last", "spot"][..],
+        &["where", "did", "you", "last", "spot"][..],
+        &["have", "you", "seen"][..],
+    ] {
+        if strip(&w, p).is_some() {
+            return tail(p.len());
+        }
+    }
+    // "when was the mug last on the desk", "where was the remote last seen"
+    if matches!(w.first().map(String::as_str), Some("where" | "when"))
+        && matches!(w.get(1).map(String::as_str), Some("was" | "were" | "is" | "are"))
+    {
+        let i = w.iter().skip(3).position(|x| x == "last")? + 3;
+        let subject = typed_tail(text, 2, i - 2);
+        let mut rest_from = i + 1;
+        if w.get(rest_from).is_some_and(|x| x == "seen") {
+            rest_from += 1;
+        }
+        let rest = typed_tail(text, rest_from, n.saturating_sub(rest_from));
+        let q = if rest.is_empty() { subject } else { format!("{subject} {rest}") };
+        return (!q.is_empty()).then_some(q);
+    }
+    None
+}
+
 /// What `text` asks for, given the names of the stored presets.
 pub fn parse<'a>(text: &str, presets: impl IntoIterator<Item = &'a str>) -> Result<Parsed, ParseError> {
     let w = words(text);
@@ -373,6 +423,30 @@ mod tests {
         ];
         for (text, want) in cases {
             assert_eq!(&parse(text, presets), want, "{text:?}");
+        }
+    }
+
+    #[test]
+    fn memory_questions() {
+        let cases: &[(&str, Option<&str>)] = &[
+            ("where did you last see my keys?", Some("my keys")),
+            ("Where did you last see my Keys", Some("my Keys")),
+            ("when did you last see the mug", Some("the mug")),
+            ("When was the mug last on the desk?", Some("the mug on the desk")),
+            ("where was the remote last seen?", Some("the remote")),
+            ("where did you see my headphones last?", Some("my headphones")),
+            ("when was the last time you saw the cat", Some("the cat")),
+            ("please, have you seen my glasses?", Some("my glasses")),
+            ("where were my keys last seen", Some("my keys")),
+            // Not memory questions: looks (or nothing to ask about).
+            ("where are my headphones?", None),
+            ("find the mug", None),
+            ("where did you last see", None),
+            ("when was the mug on the desk", None),
+            ("look at the last mug", None),
+        ];
+        for (text, want) in cases {
+            assert_eq!(memory_question(text).as_deref(), *want, "{text:?}");
         }
     }
 

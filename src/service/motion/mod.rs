@@ -170,6 +170,8 @@ pub enum ResolvedAs {
     Back,
     /// A watch's own view (`service::schedule::watches`).
     Watch,
+    /// A remembered frame's view (`service::memory`).
+    Memory,
 }
 
 /// A view the instruction layer resolved without the VLM.
@@ -180,6 +182,8 @@ pub enum ViewTarget {
     Back,
     /// Joints a watch keeps coming back to.
     Joints([f64; N_CONTROLLED]),
+    /// A remembered frame's joints ("go there": `ops::memory_go`).
+    Remembered { id: i64, joints: [f64; N_CONTROLLED] },
     /// A turn by angles through the camera's own axes (`POST /turn`: a tap on the page's
     /// picture): degrees to the right and up, as the relative moves turn.
     Turn {
@@ -743,6 +747,8 @@ async fn visit(
     let sample = settled_sample(core, &report, shot.requested, v.clone());
     core.live.offer(&sample, core.room.borrow().trial.clone());
     core.metrics.samples.fetch_add(1, Ordering::Relaxed);
+    let joints = Joints { commanded: report.commanded, measured: report.measured };
+    crate::service::memory::remember(core, crate::service::memory::Source::Look, &shot, &v, joints, None);
     let qq = q.to_vec();
     let (step, seen) = core.brain.call(move |b| (b.push_sample(&sample), b.confirm(&qq, &v))).await?;
     match step {
@@ -888,6 +894,10 @@ fn resolve_view(core: &Core, target: &ViewTarget) -> Result<([f64; N_CONTROLLED]
             core.arm.limits().check(u)?;
             Ok((*u, "went back to the watch's view".into()))
         }
+        ViewTarget::Remembered { id, joints } => {
+            core.arm.limits().check(joints)?;
+            Ok((*joints, format!("went to the view of remembered frame {id}")))
+        }
         ViewTarget::Relative(dir, step) => {
             use crate::service::motion::instruction::Direction;
             let deg = step.degrees();
@@ -975,6 +985,8 @@ async fn view(
     }
     if core.brain.view().model.is_some() {
         let v = core.vlm.embed_frame(shot.frame.clone()).await?;
+        let joints = Joints { commanded: report.commanded, measured: report.measured };
+        crate::service::memory::remember(core, crate::service::memory::Source::View, &shot, &v, joints, None);
         let sample = settled_sample(core, &report, shot.requested, v);
         core.metrics.samples.fetch_add(1, Ordering::Relaxed);
         match core.brain.call(move |b| b.push_sample(&sample)).await? {
@@ -995,6 +1007,7 @@ async fn view(
             ViewTarget::Relative(..) | ViewTarget::Turn { .. } => ResolvedAs::Relative,
             ViewTarget::Back => ResolvedAs::Back,
             ViewTarget::Joints(_) => ResolvedAs::Watch,
+            ViewTarget::Remembered { .. } => ResolvedAs::Memory,
         },
         action: Some(action),
         found: true,

@@ -403,6 +403,12 @@ async fn check(core: &Arc<Core>, w: &Watch) -> Result<(), ServiceError> {
     let q = core.vlm.embed_text(&w.spec.condition).await?;
     let v = core.vlm.embed_frame(shot.frame.clone()).await?;
     let score = cosine(&q, &v);
+    let arm = core.arm.snapshot();
+    if let Some(measured) = arm.measured {
+        let commanded = arm.commanded.unwrap_or([measured[0], measured[1], measured[2], measured[3]]);
+        let joints = crate::service::motion::Joints { commanded, measured };
+        crate::service::memory::remember(core, crate::service::memory::Source::Watch, &shot, &v, joints, None);
+    }
     let fired = core.watches.update(w.id, |x| {
         let (calibrating, was_armed) = (x.calibration.len() < CALIBRATION, x.armed);
         let fired = x.observe(score);
