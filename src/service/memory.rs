@@ -703,6 +703,66 @@ mod tests {
         assert!(MemoryConfig { thumbnail_quality: 0, ..Default::default() }.validate().is_err());
     }
 
+    fn queued(t: f64) -> Queued {
+        Queued::Frame {
+            frame: NewFrame {
+                t,
+                source: "look".into(),
+                instruction: None,
+                commanded: [0.0; 4],
+                measured: [0.0; 6],
+                p: vec![],
+                model: None,
+                room: None,
+                score: None,
+                confidence: None,
+                embedding: vec![1.0, 0.0],
+                thumbnail: Vec::new(),
+            },
+            image: Arc::new(image::RgbImage::new(64, 48)),
+        }
+    }
+
+    /// The writer's own checks: a frame queued before privacy mode went on, or seen before
+    /// a forgetting's time, is not written when its turn comes.
+    #[test]
+    fn the_writer_drops_what_privacy_mode_or_a_forgetting_overtook() {
+        let dir = tempfile::tempdir().unwrap();
+        let limits = MemoryLimits { max_frames: 100, max_bytes: u64::MAX };
+        let db = Arc::new(MemoryDb::open(&dir.path().join("m.sqlite"), limits).unwrap());
+        let privacy = Arc::new(AtomicBool::new(false));
+        let forgotten = Arc::new(AtomicU64::new(0f64.to_bits()));
+        let writer = || Writer {
+            db: db.clone(),
+            privacy: privacy.clone(),
+            forgotten_before: forgotten.clone(),
+            written: Arc::default(),
+            failed: Arc::default(),
+            px: 32,
+            quality: 50,
+        };
+        let (tx, rx) = mpsc::sync_channel(8);
+        tx.send(queued(1.0)).unwrap();
+        tx.send(queued(2.0)).unwrap();
+        privacy.store(true, Ordering::SeqCst);
+        drop(tx);
+        writer().run(rx);
+        assert_eq!(db.stats().frames, 0, "written in privacy mode");
+
+        privacy.store(false, Ordering::SeqCst);
+        forgotten.store(5f64.to_bits(), Ordering::SeqCst);
+        let (tx, rx) = mpsc::sync_channel(8);
+        for t in [3.0, 6.0] {
+            tx.send(queued(t)).unwrap();
+        }
+        drop(tx);
+        writer().run(rx);
+        let s = db.stats();
+        assert_eq!((s.frames, s.oldest), (1, Some(6.0)), "a frame seen before the forgetting was written");
+        let thumb = db.thumbnail(db.recent(1).unwrap()[0].id).unwrap().unwrap();
+        assert_eq!(image::load_from_memory(&thumb).unwrap().width(), 32);
+    }
+
     #[test]
     fn a_thumbnail_is_a_small_jpeg() {
         let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 128]));

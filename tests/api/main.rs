@@ -12,6 +12,7 @@ mod errors;
 mod live;
 mod look;
 mod looks;
+mod memory;
 mod mycobot;
 mod page;
 mod page_features;

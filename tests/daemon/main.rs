@@ -14,6 +14,8 @@ mod damage;
 mod eval_drift_quick;
 mod eval_live_quick;
 mod live_crash;
+mod memory_crash;
+mod memory_recall;
 mod retrain_crash;
 mod room_novelty;
 mod spnpb;

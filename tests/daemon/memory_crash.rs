@@ -1,0 +1,104 @@
+//! The visual memory's database survives `kill -9`: a child process writes frames through
+//! `store::memory::MemoryDb` in batches (one transaction each) with a small bound, so the
+//! oldest are deleted as it goes, and is killed mid-write; the reopened database passes
+//! `PRAGMA integrity_check`, holds every batch the child reported committed (those the
+//! bound did not age out), each frame exactly as written, with no gap, and takes the next
+//! write. `memory_daemon::*` kills the `gaze` daemon itself while it remembers.
+
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+
+use gaze::store::memory::{MemoryDb, MemoryLimits, NewFrame};
+
+const CHILD_ENV: &str = "GAZE_MEMORY_CRASH_CHILD_DB";
+const BOUND: usize = 300;
+const BATCH: usize = 7;
+
+/// Frame `i`, all of it a function of `i`.
+fn frame(i: usize) -> NewFrame {
+    NewFrame {
+        t: 1_800_000_000.0 + i as f64,
+        source: "look".into(),
+        instruction: (i % 3 == 0).then(|| format!("thing {i}")),
+        commanded: [i as f64, 1.0, 2.0, 3.0],
+        measured: [i as f64, 1.0, 2.0, 3.0, 4.0, 5.0],
+        p: vec![i as f32, -(i as f32)],
+        model: Some("m".into()),
+        room: Some("E0-B0".into()),
+        score: Some(i as f64 / 1000.0),
+        confidence: None,
+        embedding: (0..64).map(|d| ((d * 7 + i) as f32).sin()).collect(),
+        thumbnail: (0..2048 + i % 500).map(|k| (k * 31 + i) as u8).collect(),
+    }
+}
+
+fn limits() -> MemoryLimits {
+    MemoryLimits { max_frames: BOUND, max_bytes: u64::MAX }
+}
+
+/// Not a test on its own: the child of `kill_9_while_remembering`.
+#[test]
+#[ignore = "child process of the kill -9 test"]
+fn memory_crash_child() {
+    let Ok(path) = std::env::var(CHILD_ENV) else { panic!("run only as the child ({CHILD_ENV} unset)") };
+    let db = MemoryDb::open(std::path::Path::new(&path), limits()).unwrap();
+    let mut out = std::io::stdout();
+    for i in (0..).step_by(BATCH) {
+        let batch: Vec<NewFrame> = (i..i + BATCH).map(frame).collect();
+        db.insert(&batch).unwrap();
+        writeln!(out, "{}", i + BATCH).unwrap();
+        out.flush().unwrap();
+    }
+}
+
+#[test]
+fn kill_9_while_remembering() {
+    for (round, kill_after) in [(0, 140usize), (1, 700), (2, 2100)] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("memory.sqlite");
+        let mut child = Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", &crate::common::test_path(module_path!(), "memory_crash_child")])
+            .args(["--ignored", "--nocapture", "--test-threads=1"])
+            .env(CHILD_ENV, &path)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let mut durable = 0usize;
+        while durable < kill_after {
+            let Some(line) = lines.next() else { panic!("the child exited after {durable} frames") };
+            if let Ok(k) = line.unwrap().trim().parse::<usize>() {
+                durable = k;
+            }
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+
+        let db = MemoryDb::open(&path, limits()).unwrap();
+        assert_eq!(db.integrity_check().unwrap(), "ok", "round {round}");
+        let metas = db.recent(10 * BOUND).unwrap();
+        assert!(!metas.is_empty() && metas.len() <= BOUND, "round {round}: {} frames", metas.len());
+        let idx: Vec<usize> = metas.iter().rev().map(|m| (m.t - 1_800_000_000.0).round() as usize).collect();
+        let (first, last) = (idx[0], *idx.last().unwrap());
+        assert!(last + 1 >= durable, "round {round}: committed frame {} lost (newest kept {last})", durable - 1);
+        assert_eq!(idx, (first..=last).collect::<Vec<_>>(), "round {round}: a gap");
+        let ids: Vec<i64> = metas.iter().map(|m| m.id).collect();
+        for (m, e) in db.frames(&ids).unwrap() {
+            let i = (m.t - 1_800_000_000.0).round() as usize;
+            let want = frame(i);
+            assert_eq!(
+                (m.commanded, m.measured, m.p.clone(), m.instruction.clone(), m.score, e),
+                (want.commanded, want.measured, want.p.clone(), want.instruction.clone(), want.score, want.embedding.clone()),
+                "round {round}: frame {i} changed"
+            );
+            assert_eq!(db.thumbnail(m.id).unwrap().unwrap(), want.thumbnail, "round {round}: thumbnail {i}");
+        }
+        // The search sees exactly what is there, and the next write goes in.
+        let probe = frame(last);
+        assert!(ids.contains(&db.nearest(&probe.embedding, 1)[0].0));
+        db.insert(&[frame(last + 1)]).unwrap();
+        assert_eq!(db.integrity_check().unwrap(), "ok");
+        eprintln!("round {round}: killed after {durable}; {} frames kept ({first}–{last})", metas.len());
+    }
+}
