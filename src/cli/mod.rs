@@ -378,6 +378,18 @@ pub fn render_look(r: &serde_json::Value, asked: &str) -> String {
                 w["condition"].as_str().unwrap_or("?")
             )
         }
+        Some("memory") => match r["last_seen"].as_object() {
+            Some(m) => format!(
+                "last saw \"{}\" at {} ({} s ago), joints [{}]°, confidence {}; POST /api/v1/memory/{}/go goes there\n",
+                r["query"].as_str().unwrap_or(asked),
+                m["at"].as_str().unwrap_or("?"),
+                f(&m["age_s"]),
+                m["joints"]["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default(),
+                f(&m["confidence"]),
+                m["id"]
+            ),
+            None => format!("not seen in the {} frames remembered\n", r["remembered"]),
+        },
         Some(kind @ ("preset" | "relative" | "back")) => format!(
             "\"{instruction}\" ({kind}): {}\njoints [{joints}]°, took {} ms\n",
             r["action"].as_str().unwrap_or("done"),

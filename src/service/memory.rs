@@ -38,7 +38,7 @@ use super::actors::camera::Captured;
 use super::brain::Confirmation;
 use super::motion::Joints;
 use super::{Core, ServiceError};
-use crate::store::memory::{FrameMeta, MemoryDb, MemoryLimits, MemoryStats, NewFrame};
+use crate::store::memory::{FrameMeta, MemoryDb, MemoryLimits, NewFrame};
 
 /// `[memory]`: the visual memory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -241,14 +241,16 @@ impl Memory {
     /// Forgets the frames seen before `before` (Unix seconds; `None`: all of them, up to now).
     pub fn forget(&self, core: &Core, before: Option<f64>) -> Result<usize, ServiceError> {
         let db = self.db()?;
-        let cut = before.unwrap_or_else(|| self.now(core).max(super::jobs::unix_now()) + 1e-3);
+        // Never past now: a forgetting "before tomorrow" must not stop today's frames.
+        let now = self.now(core).max(super::jobs::unix_now()) + 1e-3;
+        let cut = before.unwrap_or(now).min(now);
         self.forgotten_before.fetch_max(cut.to_bits(), Ordering::SeqCst);
         let n = db.forget(before).map_err(|e| ServiceError::Internal(e.to_string()))?;
         Ok(n)
     }
 
     pub fn status(&self) -> MemoryStatus {
-        let s = self.db.as_ref().map(|d| d.stats()).unwrap_or(MemoryStats::default());
+        let s = self.db.as_ref().map(|d| d.stats()).unwrap_or_default();
         let l = self.db.as_ref().map(|d| d.limits());
         MemoryStatus {
             enabled: self.db.is_some(),
@@ -501,23 +503,8 @@ pub fn ago(s: f64) -> String {
     }
 }
 
-/// Unix seconds as RFC 3339, UTC, to the second.
-pub fn rfc3339(t: f64) -> String {
-    let secs = t.floor() as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil from days (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let y = yoe + era * 400;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = if m <= 2 { y + 1 } else { y };
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, (rem % 3600) / 60, rem % 60)
-}
+/// Unix seconds as RFC 3339, UTC, to the millisecond.
+pub use super::jobs::rfc3339;
 
 /// A time as `?before=` takes it: Unix seconds, or RFC 3339 (`2026-12-24T18:00:00Z`, an
 /// offset `+01:00`, fractional seconds).
@@ -664,8 +651,7 @@ mod tests {
         assert_eq!(parse_time("2026-12-24T18:00:00Z").unwrap(), 1_798_135_200.0);
         assert_eq!(parse_time("2026-12-24T19:00:00+01:00").unwrap(), 1_798_135_200.0);
         assert_eq!(parse_time("2026-12-24T18:00:00.5Z").unwrap(), 1_798_135_200.5);
-        assert_eq!(rfc3339(1_798_135_200.7), "2026-12-24T18:00:00Z");
-        assert_eq!(rfc3339(951_782_400.0), "2000-02-29T00:00:00Z");
+        assert_eq!(parse_time(&rfc3339(1_798_135_200.25)).unwrap(), 1_798_135_200.25);
         for bad in ["yesterday", "2026-13-01T00:00:00Z", "2026-12-24", "-5", "2026-12-24T18:00:00"] {
             assert!(parse_time(bad).is_err(), "{bad}");
         }

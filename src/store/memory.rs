@@ -260,7 +260,11 @@ impl MemoryDb {
         let conn = Connection::open(path).map_err(err)?;
         // auto_vacuum takes effect only before the first table exists.
         conn.execute_batch("PRAGMA auto_vacuum = INCREMENTAL;").map_err(err)?;
-        conn.pragma_update(None, "journal_mode", "WAL").map_err(err)?;
+        let mode: String =
+            conn.pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0)).map_err(err)?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            return Err(MemoryError::Invalid(format!("{}: the WAL journal is not available ({mode})", path.display())));
+        }
         conn.pragma_update(None, "synchronous", "NORMAL").map_err(err)?;
         conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(err)?;
         conn.execute_batch(SCHEMA).map_err(err)?;
@@ -409,8 +413,9 @@ impl MemoryDb {
         let qc: Vec<i8> = q.iter().map(|x| (x / qs).round().clamp(-127.0, 127.0) as i8).collect();
         let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
         let mut floor = f32::NEG_INFINITY;
+        let dot = dot_fn();
         for (r, (codes, scale)) in index.codes.chunks_exact(dim).zip(&index.scales).enumerate() {
-            let s = dot_i8(codes, &qc) as f32 * scale * qs;
+            let s = dot(codes, &qc) as f32 * scale * qs;
             if best.len() < k {
                 best.push((s, r));
                 if best.len() == k {
@@ -495,14 +500,15 @@ impl MemoryDb {
     }
 }
 
-/// Σ a·b over bytes, in i32 (the compiler vectorizes the widening products).
+/// Σ a·b over bytes, in i32: the portable version (the compiler may vectorize it in an
+/// optimized build).
 fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
     let mut acc = [0i32; 16];
     let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
-        for i in 0..16 {
-            acc[i] += i32::from(x[i]) * i32::from(y[i]);
+        for ((s, a), b) in acc.iter_mut().zip(x).zip(y) {
+            *s += i32::from(*a) * i32::from(*b);
         }
     }
     let mut s: i32 = acc.iter().sum();
@@ -510,6 +516,55 @@ fn dot_i8(a: &[i8], b: &[i8]) -> i32 {
         s += i32::from(*x) * i32::from(*y);
     }
     s
+}
+
+/// [`dot_i8`] with AVX2: 16 bytes at a time widened to i16, multiplied and summed in
+/// pairs (`vpmaddwd`) into eight i32 lanes. A 512-value row cannot overflow them
+/// (32 steps of at most 2 · 127²).
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn dot_i8_avx2(a: &[i8], b: &[i8]) -> i32 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let mut acc = _mm256_setzero_si256();
+    let mut i = 0;
+    while i + 16 <= n {
+        // SAFETY: i + 16 ≤ n, the length of both slices: 16 bytes are readable at each
+        // pointer; the loads are unaligned ones.
+        let (x, y) = unsafe {
+            (_mm_loadu_si128(a.as_ptr().add(i).cast()), _mm_loadu_si128(b.as_ptr().add(i).cast()))
+        };
+        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_cvtepi8_epi16(x), _mm256_cvtepi8_epi16(y)));
+        i += 16;
+    }
+    let mut lanes = [0i32; 8];
+    // SAFETY: `lanes` is 32 writable bytes; the store is an unaligned one.
+    unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), acc) };
+    let mut s: i32 = lanes.iter().sum();
+    for (x, y) in a[i..n].iter().zip(&b[i..n]) {
+        s += i32::from(*x) * i32::from(*y);
+    }
+    s
+}
+
+#[cfg(target_arch = "x86_64")]
+fn dot_i8_avx2_detected(a: &[i8], b: &[i8]) -> i32 {
+    // SAFETY: `dot_fn` hands this out only where the CPU has AVX2.
+    unsafe { dot_i8_avx2(a, b) }
+}
+
+/// The byte dot product for this CPU (chosen once per scan).
+fn dot_fn() -> fn(&[i8], &[i8]) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return dot_i8_avx2_detected;
+        }
+    }
+    dot_i8
 }
 
 #[cfg(test)]
@@ -584,6 +639,19 @@ mod tests {
             assert_eq!(got[0].0, exact as i64 + 1, "probe {probe}");
             assert!((got[0].1 - 1.0).abs() < 0.02, "{}", got[0].1);
             assert!(got.windows(2).all(|w| w[0].1 >= w[1].1));
+        }
+    }
+
+    #[test]
+    fn the_byte_dot_products_agree() {
+        use rand::{Rng, SeedableRng};
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [0usize, 5, 16, 31, 512, 515] {
+            let a: Vec<i8> = (0..n).map(|_| r.gen_range(-127i8..=127)).collect();
+            let b: Vec<i8> = (0..n).map(|_| r.gen_range(-127i8..=127)).collect();
+            let want: i32 = a.iter().zip(&b).map(|(x, y)| i32::from(*x) * i32::from(*y)).sum();
+            assert_eq!(dot_i8(&a, &b), want, "{n}");
+            assert_eq!(dot_fn()(&a, &b), want, "{n}");
         }
     }
 

@@ -921,3 +921,59 @@ fn on_a_phone_every_control_is_a_thumbs_target_and_every_text_readable_in_both_t
         }
     }
 }
+
+// ------------------------------------------------------------------ the visual memory
+
+#[test]
+fn the_memory_is_searched_shown_and_gone_back_to_on_the_page() {
+    let _one = ONE_BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let app = spawn_with(options());
+    let b = open_page(&app, 1280, 800);
+    ask(&b, "find the mug");
+    wait_idle(&app);
+    let mug = app.core.arm.snapshot().commanded.unwrap();
+    ask(&b, "find the clock");
+    wait_idle(&app);
+    app.wait_until("both looks remembered", LONG, || app.core.memory.status().frames >= 2);
+
+    // The search box: thumbnails, each with "go there".
+    b.type_into("#memory-query", &format!("the mug{ENTER}"));
+    b.wait_for("the memory's frames", "document.querySelectorAll('#memory-frames li').length > 0", LONG);
+    b.wait_for(
+        "a thumbnail",
+        "(i => i && i.complete && i.naturalWidth > 0)(document.querySelector('#memory-frames li img'))",
+        LONG,
+    );
+    let api = app.get("/api/v1/memory?query=the+mug&limit=8").json();
+    let ids: Vec<String> =
+        api["frames"].as_array().unwrap().iter().map(|f| f["id"].as_i64().unwrap().to_string()).collect();
+    let shown_ids = b.run(
+        "done([...document.querySelectorAll('#memory-frames li')].map(li => li.dataset.frame));",
+        Value::Null,
+    );
+    assert_eq!(shown_ids, json!(ids), "the page shows the API's frames in its order");
+    assert!(b.text("#memory-answer").starts_with("Last seen"), "{}", b.text("#memory-answer"));
+
+    // Go there: the mug's frame (the best score among them).
+    let best = api["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .max_by(|x, y| x["score"].as_f64().unwrap().total_cmp(&y["score"].as_f64().unwrap()))
+        .unwrap()
+        .clone();
+    assert_eq!(best["joints"]["commanded"], json!(mug));
+    b.click(&format!("button[aria-label=\"go to remembered frame {}\"]", best["id"]));
+    app.wait_until("the arm at the remembered view", LONG, || app.core.arm.snapshot().commanded == Some(mug));
+    b.wait_for("the result", &format!("{}.textContent.includes('remembered frame')", by_id("r-instruction")), LONG);
+
+    // The question in words, in the main box: the memory answers, the arm stays.
+    wait_idle(&app);
+    let at = app.core.arm.snapshot().commanded;
+    b.clear("#instruction");
+    b.type_into("#instruction", &format!("where did you last see the clock?{ENTER}"));
+    b.wait_for("the memory's answer", &format!("{}.textContent === 'the clock'", by_id("r-instruction")), LONG);
+    assert!(b.text("#r-found").starts_with("last seen"), "{}", b.text("#r-found"));
+    assert_eq!(app.core.arm.snapshot().commanded, at, "a memory question does not move the arm");
+    no_console_errors(&b, "after the memory");
+}

@@ -470,3 +470,36 @@ fn telegram_honours_retry_after_falls_back_to_text_and_explains_a_conflict() {
     let text = reply_to(&f, refused).3;
     assert!(text.starts_with("Sorry") && text.contains("chat's id is -200"), "{text}");
 }
+
+/// A memory question in plain text ("where did you last see …?") is answered from the
+/// visual memory without moving the arm: the remembered frame as the photo, when and where
+/// it was seen as the caption.
+#[test]
+fn telegram_answers_a_memory_question_with_the_remembered_frame() {
+    let bot = Arc::new(Mutex::new(Bot::default()));
+    let f = fake(bot.clone(), false);
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let env = [("GAZE_TELEGRAM__TOKEN", TOKEN)];
+    let g = Gaze::start(dir.path(), &toml(&models, &f.url()), &env);
+    let m1 = bot.lock().unwrap().send(42, 42, "/look find the mug");
+    assert_eq!(reply_to(&f, m1).0, "sendPhoto");
+    wait_for("the look remembered", LONG, || g.get("/api/v1/memory/status")["frames"].as_u64().unwrap_or(0) > 0);
+    let joints = g.get("/api/v1/state")["arm"]["commanded"].clone();
+    let looked = looks(&g);
+
+    let m2 = bot.lock().unwrap().send(42, 42, "Where did you last see the mug?");
+    let (method, chat, _, caption, photo) = reply_to(&f, m2);
+    assert_eq!((method.as_str(), chat), ("sendPhoto", 42), "{caption}");
+    let a = g.get("/api/v1/memory?query=the+mug");
+    let best = if a["last_seen"].is_object() { &a["last_seen"] } else { &a["frames"][0] };
+    let id = best["id"].as_i64().unwrap();
+    assert!(caption.contains("the mug") && caption.contains(&format!("frame {id}")), "{caption}");
+    if best["seen"] == true {
+        assert!(caption.starts_with("I last saw the mug"), "{caption}");
+    }
+    let mut thumb = ureq::get(&format!("{}/api/v1/memory/{id}/thumbnail.jpg", g.base)).call().unwrap();
+    assert_eq!(Some(thumb.body_mut().read_to_vec().unwrap()), photo, "the photo is the remembered frame's");
+    assert_eq!(looks(&g), looked, "a memory question is not a look");
+    assert_eq!(g.get("/api/v1/state")["arm"]["commanded"], joints, "the arm did not move");
+}
