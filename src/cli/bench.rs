@@ -423,3 +423,41 @@ fn run_peer(
     }
     Ok(v)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The multiply-add counts, against a hand count of the paper's shapes: the plan's cache
+    /// is 30000 × (4·100 + 100·300 + 300·500 + 500·4), its screen 30000 × 500; CLIP's image
+    /// tower is 12 layers of 50 tokens at width 768 (MLP 3072) plus the patch embedding.
+    #[test]
+    fn operation_counts_follow_the_shapes() {
+        let world = SyntheticWorld::new(512);
+        let data = world.dataset(&[("a", -0.5), ("b", 0.5)], 20, 1);
+        let model = train(&data, &TrainConfig { max_epochs: 1, ..TrainConfig::default() }, |_| {}).unwrap().model;
+        let ops = Ops::new(&model);
+        let c = ControlConfig::default();
+        let cache = 30000.0 * (4.0 * 100.0 + 100.0 * 300.0 + 300.0 * 500.0 + 500.0 * 4.0);
+        assert_eq!(ops.plan_new_p(&c) - ops.plan_same_p(&c), cache);
+        let row = 6.0 * 100.0 + 100.0 * 300.0 + 300.0 * 500.0 + 5.0 * 500.0;
+        let rows = (c.screen_keep + c.n_epoch * c.top_k * (2 + c.n_rates)) as f64;
+        assert_eq!(ops.plan_same_p(&c), 30000.0 * 500.0 + rows * row);
+        let full = 6.0 * 100.0 + 100.0 * 300.0 + 300.0 * 500.0 + 500.0 * 1032.0;
+        assert_eq!(ops.pb_cycle(200, 3), 600.0 * (2.0 * full - 600.0));
+        let (image, text) = clip_ops(&ClipConfig::vit_b32(), 9);
+        let layer = |t: f64, d: f64, f: f64| t * d * (4.0 * d + 2.0 * f) + 2.0 * t * t * d;
+        let want = 49.0 * 3072.0 * 768.0 + 12.0 * layer(50.0, 768.0, 3072.0) + 768.0 * 512.0;
+        assert_eq!(image, want);
+        assert!((image / 1e9 - 4.41).abs() < 0.01, "{image}");
+        assert_eq!(text, 12.0 * layer(9.0, 512.0, 2048.0) + 512.0 * 512.0);
+    }
+
+    /// The FMA peak comes out as a rate a CPU can have (not 0, NaN or infinite from a
+    /// calibration gone wrong; below any CPU's vector peak).
+    #[test]
+    fn the_fma_peak_is_plausible() {
+        let one = crate::spnpb::fma_peak(1, 0.05);
+        assert!(one > 1.0 && one < 2000.0, "{one} GFLOP/s");
+    }
+}

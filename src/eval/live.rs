@@ -268,6 +268,11 @@ pub(super) fn config(base: &Config, st: &LiveSettings, seed: u64, dir: &Path, st
     cfg.model.train_on_start = true;
     cfg.spnpb.train.seed = seed;
     cfg.spnpb.threads = st.threads;
+    // The benchmark measures the learned views' closed loop (the attempts, their share
+    // framed): without the search a look that misses ends there, as in the figures of
+    // docs/results.md. `gaze eval search` turns it on to measure it; `gaze eval drift`
+    // (which starts from this configuration) measures without it too.
+    cfg.spnpb.control.search.enabled = false;
     cfg
 }
 

@@ -234,9 +234,12 @@ fn first_start_trains_a_model_and_look_finds_the_mug() {
         rt.block_on(d.stop()).unwrap();
     }
 
-    // With one attempt and another room's p, a view that misses is reported as a miss.
+    // With one attempt and another room's p, a view that misses is reported as a miss (the
+    // search after a miss is off: it is tested in tests/api/search.rs and measured by
+    // `gaze eval search`).
     let mut c = cfg.clone();
     c.spnpb.control.max_attempts = 1;
+    c.spnpb.control.search.enabled = false;
     c.model.estimate_poses = 0;
     let parts = gaze::service::build_parts(&c).unwrap();
     let world = parts.sim.clone().unwrap();
