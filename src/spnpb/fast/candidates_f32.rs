@@ -62,6 +62,9 @@ impl F32Blocked {
     }
 }
 
+/// One block's rows of the outputs (activations, ‖τ̂‖), taken once by the thread that runs it.
+type Slot<'a> = std::sync::Mutex<Option<(&'a mut [f32], &'a mut [f32])>>;
+
 /// One block's scratch: packed rows and the activations of the layers before the last.
 #[derive(Default)]
 struct Scratch {
@@ -117,7 +120,7 @@ impl CandidateCache for F32Blocked {
         let blocks = n.div_ceil(gemm::MC);
         let threads = large_pass_threads().min(blocks).max(1);
         // Each block's rows of the outputs, handed out from a counter.
-        let slots: Vec<std::sync::Mutex<Option<(&mut [f32], &mut [f32])>>> = h_last
+        let slots: Vec<Slot<'_>> = h_last
             .chunks_mut(gemm::MC * hl)
             .zip(tau_norm.chunks_mut(gemm::MC))
             .map(|x| std::sync::Mutex::new(Some(x)))
