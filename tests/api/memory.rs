@@ -131,14 +131,14 @@ fn looks_are_remembered_asked_by_text_gone_back_to_and_kept_across_a_restart() {
 #[test]
 fn forgetting_all_or_before_a_time() {
     let app = spawn_app();
-    look(&app, "find the mug");
-    written(&app, 1);
-    let first = frames(&app);
+    let attempts = |v: &Value| v["attempts"].as_array().unwrap().len() as u64;
+    let first = attempts(&look(&app, "find the mug"));
+    written(&app, first);
+    assert_eq!(frames(&app), first);
     let newest_first = app.get("/api/v1/memory/status").json()["newest"].as_f64().unwrap();
     std::thread::sleep(Duration::from_millis(50));
-    look(&app, "find the clock");
-    written(&app, first + 1);
-    let total = frames(&app);
+    let total = first + attempts(&look(&app, "find the clock"));
+    written(&app, total);
 
     let bad = app.delete("/api/v1/memory?before=yesterday");
     assert_eq!((bad.status, bad.code().as_str()), (422, "invalid_field"));
