@@ -408,7 +408,7 @@ async function ask(instruction, { keepBox = false, turn = null } = {}) {
     loadLooks();
     if (v.resolved_as === "save_preset") loadPresets();
     if (v.resolved_as === "watch") loadWatches();
-    if (v.resolved_as === "memory") showMemory(v);
+    if (v.resolved_as === "memory" && v.frames) showMemory(v);
     return v;
   } catch (e) {
     askError(e);
@@ -459,8 +459,9 @@ function showResult(v, ms) {
     delete $("result").dataset.look;
     return;
   }
-  if (v.resolved_as === "memory") {
-    // "Where did you last see …?": the memory's answer; the arm did not move.
+  if (v.resolved_as === "memory" && v.frames) {
+    // "Where did you last see …?": the memory's answer; the arm did not move. (A "go
+    // there" is a look at a remembered frame's joints: `resolved_as` memory, no frames.)
     const best = v.last_seen || v.frames[0];
     img.hidden = !best;
     if (best) img.src = withToken(best.thumbnail_url); else img.removeAttribute("src");

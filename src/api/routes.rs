@@ -935,7 +935,10 @@ pub async fn forget_memory(
     let mut before = None;
     for (k, v) in form_urlencoded::parse(query.unwrap_or_default().as_bytes()) {
         if k == "before" {
-            before = Some(crate::service::memory::parse_time(&v).map_err(|e| ApiError::invalid("invalid_field", format!("before: {e}")))?);
+            before = Some(
+                crate::service::memory::parse_time(&v)
+                    .map_err(|e| ApiError::invalid("invalid_field", format!("before: {e}")))?,
+            );
         }
     }
     Ok(Json(ops::forget_memory(&core, Via::Http, before)?))

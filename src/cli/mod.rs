@@ -384,7 +384,10 @@ pub fn render_look(r: &serde_json::Value, asked: &str) -> String {
                 r["query"].as_str().unwrap_or(asked),
                 m["at"].as_str().unwrap_or("?"),
                 f(&m["age_s"]),
-                m["joints"]["commanded"].as_array().map(|a| a.iter().map(f).collect::<Vec<_>>().join(", ")).unwrap_or_default(),
+                m["joints"]["commanded"]
+                    .as_array()
+                    .map(|a| a.iter().map(f).collect::<Vec<_>>().join(", "))
+                    .unwrap_or_default(),
                 f(&m["confidence"]),
                 m["id"]
             ),

@@ -481,7 +481,10 @@ impl MemoryAnswer {
                 "I have not seen {} in the {} frames I remember{}.",
                 self.query,
                 self.remembered,
-                self.frames.first().map(|m| format!(" (the best match, frame {}, has confidence {:.2})", m.id, m.confidence)).unwrap_or_default()
+                self.frames
+                    .first()
+                    .map(|m| format!(" (the best match, frame {}, has confidence {:.2})", m.id, m.confidence))
+                    .unwrap_or_default()
             ),
         }
     }
@@ -515,7 +518,13 @@ pub fn parse_time(s: &str) -> Result<f64, String> {
     }
     let bad = || format!("\"{s}\" is neither Unix seconds nor an RFC 3339 time such as 2026-12-24T18:00:00Z");
     let b = s.as_bytes();
-    if b.len() < 20 || b[4] != b'-' || b[7] != b'-' || !matches!(b[10], b'T' | b't' | b' ') || b[13] != b':' || b[16] != b':' {
+    if b.len() < 20
+        || b[4] != b'-'
+        || b[7] != b'-'
+        || !matches!(b[10], b'T' | b't' | b' ')
+        || b[13] != b':'
+        || b[16] != b':'
+    {
         return Err(bad());
     }
     let num = |r: std::ops::Range<usize>| s.get(r).and_then(|x| x.parse::<i64>().ok()).ok_or_else(bad);
@@ -677,7 +686,13 @@ mod tests {
 
     #[test]
     fn seen_frames_come_newest_first_then_the_rest_by_score() {
-        let mut v = vec![m(1, 10.0, 0.9, true), m(2, 30.0, 0.6, true), m(3, 40.0, 0.5, false), m(4, 5.0, 0.55, false), m(5, 20.0, 0.7, true)];
+        let mut v = vec![
+            m(1, 10.0, 0.9, true),
+            m(2, 30.0, 0.6, true),
+            m(3, 40.0, 0.5, false),
+            m(4, 5.0, 0.55, false),
+            m(5, 20.0, 0.7, true),
+        ];
         order(&mut v);
         assert_eq!(v.iter().map(|x| x.id).collect::<Vec<_>>(), vec![2, 5, 1, 4, 3]);
     }

@@ -679,13 +679,17 @@ pub fn memory_go(core: &Arc<Core>, via: Via, id: i64, inline_jpeg: bool) -> Resu
         use super::motion::{submit_view, ViewTarget};
         core.privacy.refuse()?;
         let db = core.memory.db()?;
-        let f = db
-            .frame(id)
-            .map_err(|e| ServiceError::Internal(e.to_string()))?
-            .ok_or_else(|| ServiceError::NotFound(format!("there is no remembered frame {id} (forgotten, or never seen)")))?;
+        let f = db.frame(id).map_err(|e| ServiceError::Internal(e.to_string()))?.ok_or_else(|| {
+            ServiceError::NotFound(format!("there is no remembered frame {id} (forgotten, or never seen)"))
+        })?;
         core.arm.limits().check(&f.commanded)?;
         core.views.touch_direct();
-        let s = submit_view(core, format!("go to remembered frame {id}"), ViewTarget::Remembered { id, joints: f.commanded }, inline_jpeg)?;
+        let s = submit_view(
+            core,
+            format!("go to remembered frame {id}"),
+            ViewTarget::Remembered { id, joints: f.commanded },
+            inline_jpeg,
+        )?;
         Ok(Pending::new(s.id, JobKind::Look, s.position, s.result))
     })();
     refused(core, via, "memory_go", r)
@@ -704,7 +708,10 @@ pub struct Forgotten {
 /// privacy mode too.
 pub fn forget_memory(core: &Arc<Core>, via: Via, before: Option<f64>) -> Result<Forgotten, ServiceError> {
     let r = core.memory.forget(core, before).map(|forgotten| {
-        tracing::info!("visual memory: forgot {forgotten} frame(s){}", before.map(|b| format!(" seen before {}", super::memory::rfc3339(b))).unwrap_or_default());
+        tracing::info!(
+            "visual memory: forgot {forgotten} frame(s){}",
+            before.map(|b| format!(" seen before {}", super::memory::rfc3339(b))).unwrap_or_default()
+        );
         core.events.send(Event::MemoryForgotten { forgotten, before });
         Forgotten { forgotten, before }
     });

@@ -260,8 +260,7 @@ impl MemoryDb {
         let conn = Connection::open(path).map_err(err)?;
         // auto_vacuum takes effect only before the first table exists.
         conn.execute_batch("PRAGMA auto_vacuum = INCREMENTAL;").map_err(err)?;
-        let mode: String =
-            conn.pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0)).map_err(err)?;
+        let mode: String = conn.pragma_update_and_check(None, "journal_mode", "WAL", |r| r.get(0)).map_err(err)?;
         if !mode.eq_ignore_ascii_case("wal") {
             return Err(MemoryError::Invalid(format!("{}: the WAL journal is not available ({mode})", path.display())));
         }
@@ -273,7 +272,8 @@ impl MemoryDb {
             let mut st = conn.prepare("SELECT id, t, bytes, embedding FROM frames ORDER BY id").map_err(err)?;
             let mut rows = st.query([]).map_err(err)?;
             while let Some(r) = rows.next().map_err(err)? {
-                let (id, t, bytes): (i64, f64, i64) = (r.get(0).map_err(err)?, r.get(1).map_err(err)?, r.get(2).map_err(err)?);
+                let (id, t, bytes): (i64, f64, i64) =
+                    (r.get(0).map_err(err)?, r.get(1).map_err(err)?, r.get(2).map_err(err)?);
                 let e: Vec<u8> = r.get(3).map_err(err)?;
                 index.push(id, t, bytes.max(0) as u64, &blob_f32(&e));
             }
@@ -534,9 +534,7 @@ unsafe fn dot_i8_avx2(a: &[i8], b: &[i8]) -> i32 {
     while i + 16 <= n {
         // SAFETY: i + 16 ≤ n, the length of both slices: 16 bytes are readable at each
         // pointer; the loads are unaligned ones.
-        let (x, y) = unsafe {
-            (_mm_loadu_si128(a.as_ptr().add(i).cast()), _mm_loadu_si128(b.as_ptr().add(i).cast()))
-        };
+        let (x, y) = unsafe { (_mm_loadu_si128(a.as_ptr().add(i).cast()), _mm_loadu_si128(b.as_ptr().add(i).cast())) };
         acc = _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_cvtepi8_epi16(x), _mm256_cvtepi8_epi16(y)));
         i += 16;
     }
@@ -607,7 +605,10 @@ mod tests {
         let db = MemoryDb::open(&path, limits(100)).unwrap();
         let ids = db.insert(&[frame(10.0, unit(8, 1)), frame(20.0, unit(8, 2))]).unwrap();
         let (m, e) = db.frames(&ids[1..]).unwrap().remove(0);
-        assert_eq!((m.t, m.room.as_deref(), m.commanded, m.p.clone()), (20.0, Some("E0-B0"), [1.0, 2.0, 3.0, 4.0], vec![0.5, -0.5]));
+        assert_eq!(
+            (m.t, m.room.as_deref(), m.commanded, m.p.clone()),
+            (20.0, Some("E0-B0"), [1.0, 2.0, 3.0, 4.0], vec![0.5, -0.5])
+        );
         assert_eq!(e, unit(8, 2));
         assert_eq!(db.thumbnail(ids[0]).unwrap().unwrap(), vec![0xFF, 0xD8, 1, 2, 3]);
         drop(db);
@@ -667,11 +668,8 @@ mod tests {
         assert_eq!(s.newest, Some(249.0));
         assert_eq!(s.oldest, Some(249.0 - s.frames as f64 + 1.0));
         let one = frame(0.0, unit(8, 0)).bytes();
-        let db = MemoryDb::open(
-            &dir.path().join("b.sqlite"),
-            MemoryLimits { max_frames: 1000, max_bytes: one * 20 },
-        )
-        .unwrap();
+        let db = MemoryDb::open(&dir.path().join("b.sqlite"), MemoryLimits { max_frames: 1000, max_bytes: one * 20 })
+            .unwrap();
         for i in 0..50 {
             db.insert(&[frame(i as f64, unit(8, i))]).unwrap();
         }

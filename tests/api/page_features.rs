@@ -947,10 +947,8 @@ fn the_memory_is_searched_shown_and_gone_back_to_on_the_page() {
     let api = app.get("/api/v1/memory?query=the+mug&limit=8").json();
     let ids: Vec<String> =
         api["frames"].as_array().unwrap().iter().map(|f| f["id"].as_i64().unwrap().to_string()).collect();
-    let shown_ids = b.run(
-        "done([...document.querySelectorAll('#memory-frames li')].map(li => li.dataset.frame));",
-        Value::Null,
-    );
+    let shown_ids =
+        b.run("done([...document.querySelectorAll('#memory-frames li')].map(li => li.dataset.frame));", Value::Null);
     assert_eq!(shown_ids, json!(ids), "the page shows the API's frames in its order");
     assert!(b.text("#memory-answer").starts_with("Last seen"), "{}", b.text("#memory-answer"));
 

@@ -89,7 +89,14 @@ fn kill_9_while_remembering() {
             let want = frame(i);
             assert_eq!(
                 (m.commanded, m.measured, m.p.clone(), m.instruction.clone(), m.score, e),
-                (want.commanded, want.measured, want.p.clone(), want.instruction.clone(), want.score, want.embedding.clone()),
+                (
+                    want.commanded,
+                    want.measured,
+                    want.p.clone(),
+                    want.instruction.clone(),
+                    want.score,
+                    want.embedding.clone()
+                ),
                 "round {round}: frame {i} changed"
             );
             assert_eq!(db.thumbnail(m.id).unwrap().unwrap(), want.thumbnail, "round {round}: thumbnail {i}");

@@ -43,7 +43,8 @@ fn memory_top1_after_a_patrol_shows_the_named_object() {
         .timeout_global(Some(Duration::from_secs(120)))
         .build()
         .into();
-    let get = |path: &str| -> Value { http.get(&format!("{base}{path}")).call().unwrap().body_mut().read_json().unwrap() };
+    let get =
+        |path: &str| -> Value { http.get(&format!("{base}{path}")).call().unwrap().body_mut().read_json().unwrap() };
     let post = |path: &str, body: Value| -> (u16, Value) {
         let mut r = http.post(&format!("{base}{path}")).send_json(body).unwrap();
         (r.status().as_u16(), r.body_mut().read_json().unwrap_or(Value::Null))
@@ -69,9 +70,8 @@ fn memory_top1_after_a_patrol_shows_the_named_object() {
             .map(|j| {
                 let (s, v) = post("/api/v1/pose", json!({ "joints": j }));
                 assert_eq!(s, 200, "{v}");
-                let shot = rt
-                    .block_on(core.camera.frame_after(tokio::time::Instant::now(), Duration::from_secs(5)))
-                    .unwrap();
+                let shot =
+                    rt.block_on(core.camera.frame_after(tokio::time::Instant::now(), Duration::from_secs(5))).unwrap();
                 shot.frame.sim.as_ref().unwrap().shares().into_iter().collect()
             })
             .collect()
@@ -120,7 +120,8 @@ fn memory_top1_after_a_patrol_shows_the_named_object() {
         asked += 1;
         let a = get(&format!("/api/v1/memory?query={}&limit=5", o.replace(' ', "+")));
         let top = &a["frames"][0];
-        let commanded: Vec<f64> = top["joints"]["commanded"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let commanded: Vec<f64> =
+            top["joints"]["commanded"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
         let stop = stops.iter().position(|s| s.iter().zip(&commanded).all(|(a, b)| (a - b).abs() < 0.01));
         let t = top["t"].as_f64().unwrap();
         let last = t > first_patrol_end;

@@ -608,7 +608,11 @@ async fn run(
                 };
                 let text = match best {
                     Some(m) if !m.seen => {
-                        format!("{} The closest frame (seen {}) is below.", a.sentence(), crate::service::memory::ago(m.age_s))
+                        format!(
+                            "{} The closest frame (seen {}) is below.",
+                            a.sentence(),
+                            crate::service::memory::ago(m.age_s)
+                        )
                     }
                     _ => a.sentence(),
                 };

@@ -183,7 +183,10 @@ pub enum ViewTarget {
     /// Joints a watch keeps coming back to.
     Joints([f64; N_CONTROLLED]),
     /// A remembered frame's joints ("go there": `ops::memory_go`).
-    Remembered { id: i64, joints: [f64; N_CONTROLLED] },
+    Remembered {
+        id: i64,
+        joints: [f64; N_CONTROLLED],
+    },
     /// A turn by angles through the camera's own axes (`POST /turn`: a tap on the page's
     /// picture): degrees to the right and up, as the relative moves turn.
     Turn {
