@@ -99,7 +99,7 @@ impl MemoryConfig {
 
 /// What the writer is sent: a frame (its thumbnail is made there), or a flush's marker.
 enum Queued {
-    Frame { frame: NewFrame, image: Arc<image::RgbImage> },
+    Frame { frame: Box<NewFrame>, image: Arc<image::RgbImage> },
     Flush(tokio::sync::oneshot::Sender<()>),
 }
 
@@ -320,7 +320,7 @@ impl Writer {
                 match q {
                     Queued::Frame { mut frame, image } => {
                         frame.thumbnail = thumbnail(&image, self.px, self.quality);
-                        frames.push(frame);
+                        frames.push(*frame);
                     }
                     Queued::Flush(tx) => flushes.push(tx),
                 }
@@ -417,7 +417,7 @@ pub fn remember(
         embedding: embedding.to_vec(),
         thumbnail: Vec::new(),
     };
-    core.memory.offer(Queued::Frame { frame, image: shot.frame.image.clone() });
+    core.memory.offer(Queued::Frame { frame: Box::new(frame), image: shot.frame.image.clone() });
 }
 
 /// One remembered frame as a question's answer shows it.
@@ -706,7 +706,7 @@ mod tests {
 
     fn queued(t: f64) -> Queued {
         Queued::Frame {
-            frame: NewFrame {
+            frame: Box::new(NewFrame {
                 t,
                 source: "look".into(),
                 instruction: None,
@@ -719,7 +719,7 @@ mod tests {
                 confidence: None,
                 embedding: vec![1.0, 0.0],
                 thumbnail: Vec::new(),
-            },
+            }),
             image: Arc::new(image::RgbImage::new(64, 48)),
         }
     }

@@ -68,7 +68,7 @@ fn looks_are_remembered_asked_by_text_gone_back_to_and_kept_across_a_restart() {
     let thumb = app.get(best["thumbnail_url"].as_str().unwrap());
     assert_eq!((thumb.status, thumb.content_type.as_str()), (200, "image/jpeg"));
     let img = image::load_from_memory(&thumb.body).unwrap();
-    assert_eq!(img.width(), 160.min(224));
+    assert_eq!(img.width(), 160, "memory.thumbnail_px wide");
 
     // The same question in words, through /look: the memory answers, the arm stays.
     let events = app.core.events.subscribe();

@@ -19,7 +19,7 @@ fn frame(i: usize) -> NewFrame {
     NewFrame {
         t: 1_800_000_000.0 + i as f64,
         source: "look".into(),
-        instruction: (i % 3 == 0).then(|| format!("thing {i}")),
+        instruction: i.is_multiple_of(3).then(|| format!("thing {i}")),
         commanded: [i as f64, 1.0, 2.0, 3.0],
         measured: [i as f64, 1.0, 2.0, 3.0, 4.0, 5.0],
         p: vec![i as f32, -(i as f32)],
