@@ -99,7 +99,7 @@ impl MemoryConfig {
 
 /// What the writer is sent: a frame (its thumbnail is made there), or a flush's marker.
 enum Queued {
-    Frame { frame: NewFrame, image: Arc<image::RgbImage> },
+    Frame { frame: Box<NewFrame>, image: Arc<image::RgbImage> },
     Flush(tokio::sync::oneshot::Sender<()>),
 }
 
@@ -320,7 +320,7 @@ impl Writer {
                 match q {
                     Queued::Frame { mut frame, image } => {
                         frame.thumbnail = thumbnail(&image, self.px, self.quality);
-                        frames.push(frame);
+                        frames.push(*frame);
                     }
                     Queued::Flush(tx) => flushes.push(tx),
                 }
@@ -417,7 +417,7 @@ pub fn remember(
         embedding: embedding.to_vec(),
         thumbnail: Vec::new(),
     };
-    core.memory.offer(Queued::Frame { frame, image: shot.frame.image.clone() });
+    core.memory.offer(Queued::Frame { frame: Box::new(frame), image: shot.frame.image.clone() });
 }
 
 /// One remembered frame as a question's answer shows it.
@@ -481,7 +481,10 @@ impl MemoryAnswer {
                 "I have not seen {} in the {} frames I remember{}.",
                 self.query,
                 self.remembered,
-                self.frames.first().map(|m| format!(" (the best match, frame {}, has confidence {:.2})", m.id, m.confidence)).unwrap_or_default()
+                self.frames
+                    .first()
+                    .map(|m| format!(" (the best match, frame {}, has confidence {:.2})", m.id, m.confidence))
+                    .unwrap_or_default()
             ),
         }
     }
@@ -515,7 +518,13 @@ pub fn parse_time(s: &str) -> Result<f64, String> {
     }
     let bad = || format!("\"{s}\" is neither Unix seconds nor an RFC 3339 time such as 2026-12-24T18:00:00Z");
     let b = s.as_bytes();
-    if b.len() < 20 || b[4] != b'-' || b[7] != b'-' || !matches!(b[10], b'T' | b't' | b' ') || b[13] != b':' || b[16] != b':' {
+    if b.len() < 20
+        || b[4] != b'-'
+        || b[7] != b'-'
+        || !matches!(b[10], b'T' | b't' | b' ')
+        || b[13] != b':'
+        || b[16] != b':'
+    {
         return Err(bad());
     }
     let num = |r: std::ops::Range<usize>| s.get(r).and_then(|x| x.parse::<i64>().ok()).ok_or_else(bad);
@@ -677,7 +686,13 @@ mod tests {
 
     #[test]
     fn seen_frames_come_newest_first_then_the_rest_by_score() {
-        let mut v = vec![m(1, 10.0, 0.9, true), m(2, 30.0, 0.6, true), m(3, 40.0, 0.5, false), m(4, 5.0, 0.55, false), m(5, 20.0, 0.7, true)];
+        let mut v = vec![
+            m(1, 10.0, 0.9, true),
+            m(2, 30.0, 0.6, true),
+            m(3, 40.0, 0.5, false),
+            m(4, 5.0, 0.55, false),
+            m(5, 20.0, 0.7, true),
+        ];
         order(&mut v);
         assert_eq!(v.iter().map(|x| x.id).collect::<Vec<_>>(), vec![2, 5, 1, 4, 3]);
     }
@@ -691,7 +706,7 @@ mod tests {
 
     fn queued(t: f64) -> Queued {
         Queued::Frame {
-            frame: NewFrame {
+            frame: Box::new(NewFrame {
                 t,
                 source: "look".into(),
                 instruction: None,
@@ -704,7 +719,7 @@ mod tests {
                 confidence: None,
                 embedding: vec![1.0, 0.0],
                 thumbnail: Vec::new(),
-            },
+            }),
             image: Arc::new(image::RgbImage::new(64, 48)),
         }
     }

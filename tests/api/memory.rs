@@ -68,7 +68,7 @@ fn looks_are_remembered_asked_by_text_gone_back_to_and_kept_across_a_restart() {
     let thumb = app.get(best["thumbnail_url"].as_str().unwrap());
     assert_eq!((thumb.status, thumb.content_type.as_str()), (200, "image/jpeg"));
     let img = image::load_from_memory(&thumb.body).unwrap();
-    assert_eq!(img.width(), 160.min(224));
+    assert_eq!(img.width(), 160, "memory.thumbnail_px wide");
 
     // The same question in words, through /look: the memory answers, the arm stays.
     let events = app.core.events.subscribe();
@@ -131,14 +131,14 @@ fn looks_are_remembered_asked_by_text_gone_back_to_and_kept_across_a_restart() {
 #[test]
 fn forgetting_all_or_before_a_time() {
     let app = spawn_app();
-    look(&app, "find the mug");
-    written(&app, 1);
-    let first = frames(&app);
+    let attempts = |v: &Value| v["attempts"].as_array().unwrap().len() as u64;
+    let first = attempts(&look(&app, "find the mug"));
+    written(&app, first);
+    assert_eq!(frames(&app), first);
     let newest_first = app.get("/api/v1/memory/status").json()["newest"].as_f64().unwrap();
     std::thread::sleep(Duration::from_millis(50));
-    look(&app, "find the clock");
-    written(&app, first + 1);
-    let total = frames(&app);
+    let total = first + attempts(&look(&app, "find the clock"));
+    written(&app, total);
 
     let bad = app.delete("/api/v1/memory?before=yesterday");
     assert_eq!((bad.status, bad.code().as_str()), (422, "invalid_field"));

@@ -19,7 +19,7 @@ fn frame(i: usize) -> NewFrame {
     NewFrame {
         t: 1_800_000_000.0 + i as f64,
         source: "look".into(),
-        instruction: (i % 3 == 0).then(|| format!("thing {i}")),
+        instruction: i.is_multiple_of(3).then(|| format!("thing {i}")),
         commanded: [i as f64, 1.0, 2.0, 3.0],
         measured: [i as f64, 1.0, 2.0, 3.0, 4.0, 5.0],
         p: vec![i as f32, -(i as f32)],
@@ -89,7 +89,14 @@ fn kill_9_while_remembering() {
             let want = frame(i);
             assert_eq!(
                 (m.commanded, m.measured, m.p.clone(), m.instruction.clone(), m.score, e),
-                (want.commanded, want.measured, want.p.clone(), want.instruction.clone(), want.score, want.embedding.clone()),
+                (
+                    want.commanded,
+                    want.measured,
+                    want.p.clone(),
+                    want.instruction.clone(),
+                    want.score,
+                    want.embedding.clone()
+                ),
                 "round {round}: frame {i} changed"
             );
             assert_eq!(db.thumbnail(m.id).unwrap().unwrap(), want.thumbnail, "round {round}: thumbnail {i}");
