@@ -126,17 +126,20 @@ pub struct ControlConfig {
 /// `max_attempts`), the daemon scans a set of views that covers what the arm can see (from
 /// the kinematics and the camera's field of view at the working limits), the likeliest
 /// first, until one shows what was asked for or the budget ends. The defaults were chosen
-/// on `gaze eval search` (docs/results.md): at 25 % overlap the basic scene's coverage is
-/// 16 views, and every moved object was found within them.
+/// on `gaze eval search` (docs/results.md): the default limits' coverage at 25 % overlap is
+/// 33 views; a budget of 16 views and 60 s found 59 % of the moved objects (seed 0), and
+/// objects near the base were found only late in the coverage, so the default budget
+/// covers all of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SearchConfig {
     /// Whether a look that missed searches. Default true.
     pub enabled: bool,
-    /// Most views one search visits. Default 16 (the whole coverage of the default limits).
+    /// Most views one search visits. Default 40 (more than the default limits' whole
+    /// coverage, 33 views).
     pub max_views: usize,
     /// Most seconds one search takes; the view under way when it runs out is finished.
-    /// Default 60.
+    /// Default 120 (the whole coverage took up to 90 s in the simulator).
     pub max_s: f64,
     /// Share of a view's field of view its neighbours in the coverage overlap. Default 0.25.
     pub overlap: f64,
@@ -147,7 +150,7 @@ pub struct SearchConfig {
 
 impl Default for SearchConfig {
     fn default() -> Self {
-        SearchConfig { enabled: true, max_views: 16, max_s: 60.0, overlap: 0.25, fov_deg: None }
+        SearchConfig { enabled: true, max_views: 40, max_s: 120.0, overlap: 0.25, fov_deg: None }
     }
 }
 
