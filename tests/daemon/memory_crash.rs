@@ -3,7 +3,7 @@
 //! oldest are deleted as it goes, and is killed mid-write; the reopened database passes
 //! `PRAGMA integrity_check`, holds every batch the child reported committed (those the
 //! bound did not age out), each frame exactly as written, with no gap, and takes the next
-//! write. `memory_daemon::*` kills the `gaze` daemon itself while it remembers.
+//! write. (The daemon itself is not killed here: its writer is this `MemoryDb`.)
 
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};

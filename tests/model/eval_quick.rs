@@ -78,5 +78,8 @@ fn eval_rejects_an_unknown_experiment() {
         .expect("run gaze eval");
     assert!(!run.status.success());
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(stderr.contains("unknown experiment") && stderr.contains("basic, advanced, live, drift or search"), "{stderr}");
+    assert!(
+        stderr.contains("unknown experiment") && stderr.contains("basic, advanced, live, drift or search"),
+        "{stderr}"
+    );
 }
