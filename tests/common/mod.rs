@@ -95,7 +95,9 @@ pub fn models_dir(root: &Path) -> PathBuf {
 }
 
 /// The daemon's configuration for the tests: port 0, the models folder, a fast arm, no
-/// start-up exploration; `extra` is appended (e.g. `[mqtt]`, `[[webhooks]]`).
+/// start-up exploration, no search after a look's attempts miss (a look without a model
+/// misses, and the whole coverage takes minutes; tests/api/search.rs tests the search);
+/// `extra` is appended (e.g. `[mqtt]`, `[[webhooks]]`).
 pub fn config_toml(models: &Path, extra: &str) -> String {
     format!(
         r#"[server]
@@ -111,6 +113,9 @@ scenes_dir = "{scenes}"
 
 [service]
 settle_ms = 50
+
+[spnpb.control.search]
+enabled = false
 
 {extra}
 "#,
