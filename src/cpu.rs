@@ -41,7 +41,9 @@ pub fn description() -> String {
                 features.push(name);
             }
         }
-        if crate::spnpb::amx_available() {
+        // AMX as the kernel reports it in /proc/cpuinfo (whether this process may use it is
+        // `spnpb::amx_available`'s question, a layer above).
+        if cpuinfo.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_tile")) {
             features.push("amx");
         }
     }
