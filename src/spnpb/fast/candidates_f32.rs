@@ -34,24 +34,16 @@ pub(crate) struct F32Blocked {
 impl F32Blocked {
     pub(crate) fn new(model: &Spnpb) -> F32Blocked {
         let fz = model.frozen();
-        let v = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().reshape([-1])).expect("float weights");
         let (n_u, h1) = (fz.w1u.size()[0] as usize, fz.w1u.size()[1] as usize);
-        let hidden = fz
-            .hidden
-            .iter()
-            .map(|(w, b)| {
-                let (k, n) = (w.size()[0] as usize, w.size()[1] as usize);
-                (PackedB::new(&v(w), k, n), v(b))
-            })
-            .collect();
+        let hidden = fz.hidden.iter().map(|(w, b)| (PackedB::from_tensor(w), gemm::floats(b))).collect();
         let (w_t, tau0) = model.tau_head();
         F32Blocked {
-            w1u: PackedB::new(&v(&fz.w1u), n_u, h1),
+            w1u: PackedB::from_tensor(&fz.w1u),
             n_u,
             h1,
             hidden,
-            w_tau: PackedB::new(&v(&w_t), w_t.size()[0] as usize, w_t.size()[1] as usize),
-            tau0: v(&tau0),
+            w_tau: PackedB::from_tensor(&w_t),
+            tau0: gemm::floats(&tau0),
             h_last: Vec::new(),
             tau_norm: Vec::new(),
         }

@@ -73,6 +73,12 @@ impl PackedB {
         PackedB { k, n, data }
     }
 
+    /// A weight tensor `[K, N]` (fp32), packed.
+    pub fn from_tensor(w: &tch::Tensor) -> PackedB {
+        let (k, n) = (w.size()[0] as usize, w.size()[1] as usize);
+        PackedB::new(&floats(w), k, n)
+    }
+
     fn panel(&self, j: usize) -> &[f32] {
         &self.data[j * self.k * NR..(j + 1) * self.k * NR]
     }
@@ -80,6 +86,11 @@ impl PackedB {
     fn panels(&self) -> usize {
         self.n.div_ceil(NR)
     }
+}
+
+/// A tensor's values (fp32), row-major: the weights and biases the kernels read.
+pub fn floats(t: &tch::Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.contiguous().reshape([-1])).expect("float weights")
 }
 
 /// What the epilogue applies to `A·W` before the block is stored.

@@ -45,18 +45,14 @@ impl GemmPass {
     pub(crate) fn new(model: &Spnpb, threads: usize) -> GemmPass {
         let fz = model.frozen();
         let cfg = model.net_config();
-        let v = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().reshape([-1])).expect("float weights");
-        let pack = |w: &Tensor| {
-            let (k, n) = (w.size()[0] as usize, w.size()[1] as usize);
-            PackedB::new(&v(w), k, n)
-        };
+        let (v, pack) = (gemm::floats, PackedB::from_tensor);
         let mut fwd: Vec<(PackedB, Vec<f32>)> = fz.hidden.iter().map(|(w, b)| (pack(w), v(b))).collect();
         fwd.push((pack(&fz.w_out), v(&fz.b_out)));
-        let mut bwd: Vec<(PackedB, Vec<f32>)> = fz.hidden_t.iter().map(|w| (pack(w), Vec::new())).collect();
-        bwd.push((pack(&fz.w_out_t), Vec::new()));
-        for (b, z) in bwd.iter_mut() {
-            *z = vec![0.0; b.n];
-        }
+        let zero_bias = |b: PackedB| {
+            let z = vec![0.0; b.n];
+            (b, z)
+        };
+        let bwd = fz.hidden_t.iter().chain(std::iter::once(&fz.w_out_t)).map(|w| zero_bias(pack(w))).collect();
         let w1p = fz.w1p.as_ref().expect("PB model");
         GemmPass {
             n_u: fz.w1u.size()[0] as usize,
