@@ -146,11 +146,14 @@ pub struct SearchConfig {
     /// The camera's field of view, horizontal and vertical, degrees. Unset: the simulated
     /// camera's (`sim.camera`) with the simulated arm, else 60 × 45 (a common webcam).
     pub fov_deg: Option<[f64; 2]>,
+    /// Most views taken from the visual memory before the coverage: where it last saw what
+    /// is asked for (distinct poses, newest first). 0: the memory is not asked. Default 2.
+    pub memory_views: usize,
 }
 
 impl Default for SearchConfig {
     fn default() -> Self {
-        SearchConfig { enabled: true, max_views: 40, max_s: 120.0, overlap: 0.25, fov_deg: None }
+        SearchConfig { enabled: true, max_views: 40, max_s: 120.0, overlap: 0.25, fov_deg: None, memory_views: 2 }
     }
 }
 
@@ -166,6 +169,9 @@ impl SearchConfig {
         }
         if !(0.0..=0.9).contains(&self.overlap) {
             return bad("overlap must be within 0–0.9");
+        }
+        if self.memory_views > 10 {
+            return bad("memory_views must be within 0–10");
         }
         if let Some(f) = self.fov_deg {
             if !f.iter().all(|d| *d > 1.0 && *d < 180.0) {

@@ -26,8 +26,9 @@ const IN_VIEW_MM: f64 = 300.0;
 
 /// A brain double whose plans aim where each object stands in E0 (the trained room),
 /// whatever the room is now, and whose `confirm` says found only when the named object is
-/// within [`IN_VIEW_MM`] of the camera's line of sight (the simulator's truth); never, with
-/// `never`.
+/// within [`IN_VIEW_MM`] of the camera's line of sight (the simulator's truth) as the frame
+/// was first scored (a frame scored again — the memory's answer — keeps its truth); never,
+/// with `never`.
 fn stale_planner(never: bool) -> MakeBrain {
     Box::new(move |world, cfg| {
         let scene = world.lock().unwrap().scene.clone();
@@ -51,12 +52,16 @@ fn stale_planner(never: bool) -> MakeBrain {
             let at = e0.objects.iter().find(|o| o.index == k).unwrap().center;
             Ok(aim_at(&w.lock().unwrap().model, &limits, &at).0)
         };
-        DoubleBrain::new(planner).with_confirm(move |q, _v| {
+        let truth: Mutex<std::collections::HashMap<Vec<u32>, Vec<(String, f64)>>> = Mutex::default();
+        DoubleBrain::new(planner).with_confirm(move |q, v| {
             if never {
                 return false;
             }
             let name = named(q);
-            world.lock().unwrap().sight_distances().iter().any(|(n, d)| *n == name && *d < IN_VIEW_MM)
+            let key: Vec<u32> = v.iter().map(|x| x.to_bits()).collect();
+            let mut t = truth.lock().unwrap();
+            let sight = t.entry(key).or_insert_with(|| world.lock().unwrap().sight_distances());
+            sight.iter().any(|(n, d)| *n == name && *d < IN_VIEW_MM)
         })
     })
 }
@@ -290,6 +295,54 @@ fn the_search_tries_where_the_memory_last_saw_it_first() {
     assert_eq!(*asked.lock().unwrap(), ["find the mug"]);
 }
 
+/// The visual memory is the search's first guess: once a search found the moved mug, the
+/// next look for it (whose attempts miss again, where the model believes it stands)
+/// searches where the memory saw it first, and finds it at that view.
+#[test]
+fn the_next_search_starts_where_the_visual_memory_saw_it() {
+    let app = app_with(false, "E4", |_| {});
+    let max = app.cfg.spnpb.control.max_attempts;
+    let first = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(first["found"], true, "{first}");
+    assert_eq!(first["search"]["from_memory"], 0, "nothing remembered yet: {first}");
+    let n = first["attempts"].as_array().unwrap().len() as u64;
+    assert!(n > max as u64 + 1, "the coverage took more than one view: {first}");
+    app.wait_until("the memory's writer", Duration::from_secs(20), || {
+        app.get("/api/v1/memory/status").json()["frames"].as_u64().unwrap() >= n
+    });
+    // Each view is remembered with the look's instruction and its score.
+    let m = app.get("/api/v1/memory?query=the+mug&limit=1").json();
+    let best = &m["last_seen"];
+    assert_eq!(best["instruction"], "find the mug", "{m}");
+    assert_eq!(best["source"], "search", "{m}");
+    assert_eq!(best["joints"]["commanded"], first["joints"]["commanded"], "{m}");
+
+    let second = app.post("/api/v1/look", &json!({"instruction": "where is my mug?"})).json();
+    assert_eq!(second["found"], true, "{second}");
+    let attempts = second["attempts"].as_array().unwrap();
+    assert!(attempts[..max].iter().all(|a| a["seen"]["found"] == false), "the attempts miss again: {second}");
+    assert_eq!(attempts.len(), max + 1, "found at the search's first view: {second}");
+    assert_eq!(attempts[max]["method"], "search: last seen here", "{second}");
+    assert_eq!(attempts[max]["commanded"], first["joints"]["commanded"], "{second}");
+    assert!(second["search"]["from_memory"].as_u64().unwrap() >= 1, "{second}");
+}
+
+/// With `memory_views = 0` the memory is not asked: the search starts from the coverage.
+#[test]
+fn with_memory_views_zero_the_search_does_not_ask_the_memory() {
+    let app = app_with(false, "E4", |c| c.spnpb.control.search.memory_views = 0);
+    let first = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(first["found"], true, "{first}");
+    let n = first["attempts"].as_array().unwrap().len() as u64;
+    app.wait_until("the memory's writer", Duration::from_secs(20), || {
+        app.get("/api/v1/memory/status").json()["frames"].as_u64().unwrap() >= n
+    });
+    let second = app.post("/api/v1/look", &json!({"instruction": "find the mug"})).json();
+    assert_eq!(second["search"]["from_memory"], 0, "{second}");
+    let max = app.cfg.spnpb.control.max_attempts;
+    assert!(second["attempts"].as_array().unwrap().len() > max + 1, "the coverage again: {second}");
+}
+
 /// The coverage set of the default working range spans joint 1's range in each row,
 /// stays within the ranges, and leaves no direction the arm can point the camera at
 /// farther than half a field of view (less the overlap) from its nearest view.
@@ -336,7 +389,8 @@ fn coverage_of(m: &ArmModel, l: &JointLimits) -> Vec<gaze::kinematics::CoverageV
     m.coverage_views(&ranges, l.hold, [60.0, 60.0], 0.25)
 }
 
-/// The memory's views come first, in its order (one outside the limits left out); the
+/// The memory's views come first, in its order (one outside the limits and one where an
+/// attempt looked left out); the
 /// coverage follows by the model's scores, without the views the attempts or the
 /// memory already looked along; the budget cuts the list.
 #[test]
@@ -346,7 +400,8 @@ fn the_plan_puts_the_memory_first_then_the_likeliest_views_away_from_those_tried
     assert!(views.len() > 6);
     let scores: Vec<f64> = (0..views.len()).map(|k| k as f64).collect();
     let tried = [views[views.len() - 1].u];
-    let prior = [[10.0, -20.0, -5.0, -5.0], [500.0, 0.0, 0.0, 0.0], views[views.len() - 2].u];
+    // The last one is where an attempt just looked: left out.
+    let prior = [[10.0, -20.0, -5.0, -5.0], [500.0, 0.0, 0.0, 0.0], views[views.len() - 2].u, tried[0]];
     let p = gaze::service::motion::search::plan(&m, &l, [60.0, 60.0], &prior, &views, &scores, &tried, usize::MAX);
     assert!(p[0].from_memory && p[0].u == prior[0] && p[1].from_memory && p[1].u == prior[2], "{p:?}");
     assert_eq!(p.iter().filter(|v| v.from_memory).count(), 2);

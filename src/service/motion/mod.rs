@@ -32,6 +32,7 @@ use crate::service::brain::{CollectedSample, Confirmation, PbStep, TrialInfo, Tr
 use crate::service::events::Event;
 use crate::service::jobs::{JobKind, JobStatus};
 use crate::service::{Core, ServiceError};
+use crate::service::memory::Source;
 
 /// Largest queue the configuration may ask for (channel capacity).
 const MAX_QUEUE: usize = 64;
@@ -733,6 +734,7 @@ fn settled_sample(
 /// with what was seen, score it.
 async fn attempt(
     core: &Core,
+    instruction: &str,
     q: &[f32],
     tried: &[[f64; N_CONTROLLED]],
     hypotheses: Option<Vec<String>>,
@@ -743,7 +745,7 @@ async fn attempt(
     let (qq, ex) = (q.to_vec(), tried.to_vec());
     let plan = core.brain.call(move |b| b.plan_view(&qq, &ex, hypotheses.as_deref())).await??;
     core.metrics.control(plan.timings.optimization_ms / 1e3);
-    let (report, shot, seen) = visit(core, q, plan.u).await?;
+    let (report, shot, seen) = visit(core, instruction, Source::Look, q, plan.u).await?;
     let a = Attempt {
         commanded: plan.u,
         predicted: Predicted { score: plan.score, sigma: plan.sigma, loss: plan.loss },
@@ -761,9 +763,12 @@ async fn attempt(
 }
 
 /// Moves to `u`, waits for a frame taken after the arm settled, embeds it, feeds it to the
-/// PB buffer and scores it against `q`.
+/// PB buffer, scores it against `q` (the embedding of `instruction`) and remembers it with
+/// that score (as `source`: a look's attempt or the search's view).
 async fn visit(
     core: &Core,
+    instruction: &str,
+    source: Source,
     q: &[f32],
     u: [f64; N_CONTROLLED],
 ) -> Result<
@@ -785,14 +790,15 @@ async fn visit(
     core.live.offer(&sample, core.room.borrow().trial.clone());
     core.metrics.samples.fetch_add(1, Ordering::Relaxed);
     let joints = Joints { commanded: report.commanded, measured: report.measured };
-    crate::service::memory::remember(core, crate::service::memory::Source::Look, &shot, &v, joints, None);
-    let qq = q.to_vec();
-    let (step, seen) = core.brain.call(move |b| (b.push_sample(&sample), b.confirm(&qq, &v))).await?;
+    let (qq, vv) = (q.to_vec(), v.clone());
+    let (step, seen) = core.brain.call(move |b| (b.push_sample(&sample), b.confirm(&qq, &vv))).await?;
     match step {
         Ok(step) => report_pb_step(core, &step),
         Err(e) => tracing::debug!("PB update: {e}"),
     }
-    Ok((report, shot, seen?))
+    let seen = seen?;
+    crate::service::memory::remember(core, source, &shot, &v, joints, Some((instruction, &seen)));
+    Ok((report, shot, seen))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -826,7 +832,7 @@ async fn look(
         core.jobs.running(id, format!("attempt {}/{max}: planning and moving", k + 1));
         // Further attempts may assume the room has changed (see `Brain::plan_view`).
         let h = (k > 0).then(|| hypotheses.clone());
-        let (a, report, shot) = match attempt(core, &q, &tried, h).await {
+        let (a, report, shot) = match attempt(core, instruction, &q, &tried, h).await {
             Ok(x) => x,
             // No candidate left away from the views tried: keep the best seen.
             Err(ServiceError::Brain(e)) if k > 0 => {
@@ -893,7 +899,7 @@ async fn look(
     if chosen + 1 != attempts.len() && !gave_way {
         // The camera goes back to the best view it saw.
         core.jobs.running(id, "returning to the best view seen");
-        let (r, s, c) = visit(core, &q, attempts[chosen].commanded).await?;
+        let (r, s, c) = visit(core, instruction, Source::Look, &q, attempts[chosen].commanded).await?;
         motion_ms += r.seconds * 1e3;
         (report, shot, seen) = (r, s, c);
     }
@@ -1047,7 +1053,7 @@ async fn view(
     if core.brain.view().model.is_some() {
         let v = core.vlm.embed_frame(shot.frame.clone()).await?;
         let joints = Joints { commanded: report.commanded, measured: report.measured };
-        crate::service::memory::remember(core, crate::service::memory::Source::View, &shot, &v, joints, None);
+        crate::service::memory::remember(core, Source::View, &shot, &v, joints, None);
         let sample = settled_sample(core, &report, shot.requested, v);
         core.metrics.samples.fetch_add(1, Ordering::Relaxed);
         match core.brain.call(move |b| b.push_sample(&sample)).await? {

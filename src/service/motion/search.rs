@@ -125,7 +125,8 @@ pub fn coverage(core: &Core) -> Vec<crate::kinematics::CoverageView> {
     core.arm_model.coverage_views(&ranges, limits.hold, field_of_view(core), core.cfg.spnpb.control.search.overlap)
 }
 
-/// Orders the views of a search: the memory's (`prior`, within the `limits`) first, then
+/// Orders the views of a search: the memory's (`prior`, within the `limits`, away from the
+/// views `tried`) first, then
 /// the coverage views by the model's predicted `scores` (descending; the coverage's order
 /// where there are none), leaving out the coverage views whose optical axis is within a
 /// third of the field of view `fov` of a view already tried or listed; at most `max_views`.
@@ -144,12 +145,18 @@ pub fn plan(
     let hold = limits.hold;
     let mut seen: Vec<(f64, f64)> = tried.iter().map(|u| model.axis_direction(u, hold)).collect();
     let mut out = Vec::new();
+    let tried_axes = seen.clone();
     for u in prior {
-        if limits.check(u).is_err() || out.iter().any(|p: &PlannedView| p.u == *u) {
+        // Left out: outside the limits, listed already, or where an attempt just looked.
+        let d = model.axis_direction(u, hold);
+        if limits.check(u).is_err()
+            || out.iter().any(|p: &PlannedView| p.u == *u)
+            || tried_axes.iter().any(|s| crate::kinematics::axis_angle_deg(*s, d) < near)
+        {
             continue;
         }
         out.push(PlannedView { u: *u, score: f64::NAN, from_memory: true });
-        seen.push(model.axis_direction(u, hold));
+        seen.push(d);
     }
     let mut order: Vec<usize> = (0..views.len()).collect();
     if scores.len() == views.len() {
@@ -232,6 +239,34 @@ fn privacy_error() -> ServiceError {
     )
 }
 
+/// Where the visual memory last saw what `instruction` (embedding `q`) names: the joints of
+/// the newest remembered frames that count as having seen it (the calibration of `found`),
+/// at most `n` distinct poses (a degree apart in some joint). Empty when the memory is off
+/// or empty, or has not seen it.
+async fn last_seen_in_memory(core: &Core, id: u64, instruction: &str, q: &[f32], n: usize) -> Vec<[f64; N_CONTROLLED]> {
+    if core.memory.db().is_err() {
+        return Vec::new();
+    }
+    let answer = match crate::service::memory::query(core, instruction, q.to_vec(), 8 * n, 0.0).await {
+        Ok(a) => a,
+        Err(e) => {
+            tracing::debug!("look {id}: the search does not start from the memory: {e}");
+            return Vec::new();
+        }
+    };
+    let mut out: Vec<[f64; N_CONTROLLED]> = Vec::new();
+    for m in answer.frames.iter().filter(|m| m.seen) {
+        let u = m.joints.commanded;
+        if !out.iter().any(|o| o.iter().zip(&u).all(|(a, b)| (a - b).abs() < 1.0)) {
+            out.push(u);
+        }
+        if out.len() >= n {
+            break;
+        }
+    }
+    out
+}
+
 /// Runs the search of look `id` after its attempts missed (`tried`: their joints).
 pub(super) async fn run(
     core: &Core,
@@ -244,7 +279,10 @@ pub(super) async fn run(
     let start = Instant::now();
     let mut give_way = core.motion.give_way_watch();
     give_way.borrow_and_update();
-    let prior = core.motion.search_prior().map(|p| p.last_seen(instruction, q)).unwrap_or_default();
+    let mut prior = core.motion.search_prior().map(|p| p.last_seen(instruction, q)).unwrap_or_default();
+    if prior.is_empty() && cfg.memory_views > 0 {
+        prior = last_seen_in_memory(core, id, instruction, q, cfg.memory_views).await;
+    }
     let views = coverage(core);
     let us: Vec<[f64; N_CONTROLLED]> = views.iter().map(|v| v.u).collect();
     let qq = q.to_vec();
@@ -280,7 +318,7 @@ pub(super) async fn run(
         }
         core.jobs.running(id, format!("searching: view {}/{of}", n + 1));
         let r = tokio::select! {
-            r = super::visit(core, q, view.u) => r,
+            r = super::visit(core, instruction, crate::service::memory::Source::Search, q, view.u) => r,
             i = interrupted(core, &mut give_way) => match i {
                 Interrupt::Privacy => Err(privacy_error()),
                 Interrupt::GaveWay => { ended = SearchEnd::GaveWay; break; }
