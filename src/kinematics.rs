@@ -328,10 +328,14 @@ impl ArmModel {
     /// field of view is `fov_deg` (horizontal, vertical), neighbouring views overlapping
     /// by the share `overlap` of it. Rows of elevation span the elevations the optical
     /// axis reaches (joints 2–4 searched on a grid, joint 1 at 0: the row's joints are
-    /// the grid point nearest its elevation, the least bent of equals); along each row,
-    /// joint 1 steps across its range by the horizontal field of view, wider where the
-    /// row looks up or down (a view's azimuth span grows as 1/cos(elevation)). Rows from
-    /// the lowest up, each from joint 1's minimum.
+    /// the grid point nearest its elevation, the least bent of equals), at most a vertical
+    /// field of view (less the overlap) apart; along each row, joint 1 steps across its
+    /// range by the horizontal field of view (less the overlap) at every elevation. (The
+    /// camera orbits joint 1's axis, a few hundred millimetres off it: what a view shows of
+    /// the surfaces around the arm spans about one field of view of joint 1's turn whether
+    /// it looks ahead or down. Steps widened as 1/cos(elevation), as on a sphere seen from
+    /// its centre, left things near the base between the views: docs/results.md.) Rows
+    /// from the lowest up, each from joint 1's minimum.
     pub fn coverage_views(
         &self,
         ranges: &[(f64, f64); 4],
@@ -360,7 +364,10 @@ impl ArmModel {
         }
         let (lo, hi) = poses.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.2), h.max(p.2)));
         let step = fov_deg[1] * keep;
-        let rows = if hi - lo <= 1e-6 { 1 } else { ((hi - lo) / step).ceil() as usize + 1 };
+        // Rows less than a step apart: an exact multiple of the step gets one row more
+        // (at the default limits and a 60° camera, 5 rows 34° apart rather than 4 at 45°,
+        // whose gaps left objects on the desk at the frames' edges: docs/results.md).
+        let rows = if hi - lo <= 1e-6 { 1 } else { ((hi - lo) / step + 1e-6).ceil() as usize + 1 };
         let mut out = Vec::new();
         for r in 0..rows {
             let el = if rows == 1 { (lo + hi) / 2.0 } else { lo + (hi - lo) * r as f64 / (rows - 1) as f64 };
@@ -376,8 +383,7 @@ impl ArmModel {
                     }
                 })
                 .expect("a grid point");
-            let widen = best.2.to_radians().cos().max(0.25);
-            let az_step = (fov_deg[0] * keep / widen).min(360.0);
+            let az_step = (fov_deg[0] * keep).min(360.0);
             let (a0, a1) = ranges[0];
             let n = if a1 - a0 <= 1e-6 { 1 } else { ((a1 - a0) / az_step).ceil() as usize + 1 };
             // A full turn needs no view at both ends when they look the same way.

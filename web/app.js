@@ -313,6 +313,7 @@ function refreshAll() {
   loadLive();
   loadLooks();
   loadVocabulary();
+  loadMemoryStatus();
 }
 
 // ---------------------------------------------------------------- live view
@@ -825,6 +826,7 @@ function showMemory(a) {
     ? `Last seen ${ago(best.age_s)} (${new Date(best.t * 1000).toLocaleString()}), confidence ${num(best.confidence, 2)}.`
     : a.remembered === 0 ? "The memory is empty." : `Not seen in the ${a.remembered} frames remembered; the closest matches:`;
   $("memory-frames").replaceChildren(...a.frames.map(memoryTile));
+  loadMemoryStatus();
 }
 
 function memoryTile(m) {
@@ -862,6 +864,39 @@ async function goMemory(id) {
     loadLooks();
   } catch (e) { showError("memory-error", e); }
   finally { $("ask-status").textContent = ""; setAsking(false); }
+}
+
+/** The memory's counts beside the forget control (`GET /memory/status`). */
+async function loadMemoryStatus() {
+  try {
+    const st = await call("GET", "/memory/status");
+    $("memory-status").textContent = st.enabled
+      ? `${st.frames} frame${st.frames === 1 ? "" : "s"} remembered (${(st.file_bytes / 1e6).toFixed(1)} MB)`
+      : `The memory is off: ${st.off}`;
+    $("memory-forget").disabled = !st.enabled;
+  } catch (e) { showError("memory-error", e); }
+}
+
+/** Forgets everything, or what is older than the chosen age (`DELETE /memory[?before=]`);
+ *  the first click asks to be sure, the second forgets. */
+async function forgetMemory(ev) {
+  if (ev) ev.preventDefault();
+  showError("memory-error", null);
+  const btn = $("memory-forget"), age = $("memory-forget-age").value;
+  if (btn.dataset.sure !== "yes") {
+    btn.dataset.sure = "yes";
+    btn.textContent = age === "all" ? "Really forget everything?" : "Really forget them?";
+    return;
+  }
+  delete btn.dataset.sure;
+  btn.textContent = "Forget";
+  const before = age === "all" ? "" : `?before=${enc(String(Date.now() / 1000 - Number(age)))}`;
+  try {
+    const r = await call("DELETE", `/memory${before}`);
+    $("memory-answer").textContent = `Forgot ${r.forgotten} frame${r.forgotten === 1 ? "" : "s"}.`;
+    $("memory-frames").replaceChildren();
+  } catch (e) { showError("memory-error", e); }
+  loadMemoryStatus();
 }
 
 // ---------------------------------------------------------------- watches
@@ -1259,6 +1294,8 @@ function wire() {
   $("privacy-toggle").addEventListener("click", () => setPrivacy(!(page.privacy && page.privacy.on)));
   $("preset-form").addEventListener("submit", savePreset);
   $("memory-form").addEventListener("submit", searchMemory);
+  $("memory-forget-form").addEventListener("submit", forgetMemory);
+  $("memory-forget-age").addEventListener("change", () => { delete $("memory-forget").dataset.sure; $("memory-forget").textContent = "Forget"; });
   $("watch-form").addEventListener("submit", addWatch);
   $("patrol-form").addEventListener("submit", addPatrol);
   for (const d of ["left", "right", "up", "down"]) $("turn-" + d).addEventListener("click", () => turn(d));

@@ -42,8 +42,8 @@ pub struct EvalArgs {
     /// settings), then the aggregate across seeds (`eval::seeds`) into <out>.
     #[arg(long)]
     pub seeds: Option<String>,
-    /// basic and advanced with --seeds: seeds run at a time (default: 2 where there are two
-    /// cores or more; each uses --threads torch threads).
+    /// Seeds run at a time: basic and advanced with --seeds (default: 2 where there are two
+    /// cores or more), and search (default 1); each uses --threads torch threads.
     #[arg(long)]
     pub jobs: Option<usize>,
     /// Torch threads. Default 1: on the 2-core reference machine one thread trains faster
@@ -171,15 +171,13 @@ fn drift_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
 }
 
 fn search_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
-    if args.jobs.is_some() {
-        bail!("--jobs is for basic and advanced with --seeds; `gaze eval search` runs its seeds in turn");
-    }
     let seeds = match &args.seeds {
         Some(s) => live::parse_seeds(s)?,
         None => vec![args.seed],
     };
     let mut st = if args.quick { search::SearchSettings::quick(seeds) } else { search::SearchSettings::full(seeds) };
     st.threads = args.threads;
+    st.jobs = args.jobs.unwrap_or(1);
     // The search under test is the configuration's (`[spnpb.control.search]`), on.
     st.search = crate::spnpb::SearchConfig { enabled: true, ..cfg.spnpb.control.search.clone() };
     let out = args.out.unwrap_or_else(|| search::default_out(args.quick));

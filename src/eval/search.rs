@@ -52,6 +52,8 @@ pub struct SearchSettings {
     /// Least share of the frame the named object must cover to count as shown.
     pub min_share: f32,
     pub threads: i32,
+    /// Seeds run at a time, each on a thread of its own with its own daemon (`--jobs`).
+    pub jobs: usize,
 }
 
 impl SearchSettings {
@@ -67,6 +69,7 @@ impl SearchSettings {
             search: SearchConfig::default(),
             min_share: 0.01,
             threads: 1,
+            jobs: 1,
         }
     }
 
@@ -107,6 +110,19 @@ pub struct SearchLook {
     pub seconds: f64,
     /// Views whose `found` was true but that did not show the target.
     pub wrong_views: usize,
+    /// Every view in turn: whether the search's, its calibrated confidence and z, and the
+    /// share of the frame the target covered (the simulator's truth).
+    pub trace: Vec<ViewTrace>,
+}
+
+/// One view of a look, as `SearchLook::trace` lists it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ViewTrace {
+    pub search: bool,
+    pub method: String,
+    pub confidence: f64,
+    pub z: f64,
+    pub share: f32,
 }
 
 /// Figures over a set of looks.
@@ -223,16 +239,25 @@ async fn look(
     let res = sub.result.await.context("the motion worker stopped")?.map_err(|e| anyhow::anyhow!("{e}"))?;
     let target = ins.targets[0].clone();
     let frames = r.frames.lock().expect("frame log");
-    let shows = |v: &crate::camera::SimView| {
-        v.shares().into_iter().find(|(n, _)| *n == target).is_some_and(|(_, s)| s >= st.min_share)
+    let share = |v: &crate::camera::SimView| {
+        v.shares().into_iter().find(|(n, _)| *n == target).map_or(0.0, |(_, s)| s)
     };
+    let shows = |v: &crate::camera::SimView| share(v) >= st.min_share;
     let end = frames.at(res.motion.finished_s).context("no frame after the look")?;
     let mut wrong_views = 0;
+    let mut trace = Vec::new();
     for a in &res.attempts {
         let v = frames.at(a.seen_at_s).context("no frame of a view")?;
         if a.seen.found && !shows(&v) {
             wrong_views += 1;
         }
+        trace.push(ViewTrace {
+            search: a.search,
+            method: a.method.clone(),
+            confidence: a.seen.confidence,
+            z: a.seen.z,
+            share: share(&v),
+        });
     }
     let (framed, ..) = live::judge(&end, &target, st.min_share);
     let shown = shows(&end);
@@ -253,6 +278,7 @@ async fn look(
         found_by_search: res.search.as_ref().is_some_and(|s| s.found_at.is_some()),
         seconds: res.timings.total_ms / 1e3,
         wrong_views,
+        trace,
     })
 }
 
@@ -323,7 +349,7 @@ async fn run_seed(
 }
 
 /// Runs the search experiment for every seed and writes its report to `out`.
-pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str)) -> Result<SearchEvalReport> {
+pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + Sync) -> Result<SearchEvalReport> {
     if st.seeds.is_empty() {
         bail!("no seeds to run");
     }
@@ -331,9 +357,30 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str)) -
     tch::set_num_threads(st.threads);
     let t0 = Instant::now();
     let (mut looks, mut coverage_views) = (Vec::new(), 0);
-    for &seed in &st.seeds {
+    let one = |seed: u64| -> Result<(Vec<SearchLook>, usize)> {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
-        let (l, c) = rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))?;
+        rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))
+    };
+    // Seeds in turn, or `jobs` at a time (a counter hands them out); the looks in seed order.
+    let jobs = st.jobs.clamp(1, st.seeds.len());
+    let results: Vec<Mutex<Option<Result<(Vec<SearchLook>, usize)>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..jobs {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&seed) = st.seeds.get(k) else { break };
+                tch::set_num_threads(st.threads);
+                *results[k].lock().expect("seed result") = Some(one(seed));
+            });
+        }
+    });
+    for (r, seed) in results.into_iter().zip(&st.seeds) {
+        let (l, c) = r
+            .into_inner()
+            .expect("seed result")
+            .with_context(|| format!("seed {seed} did not run"))?
+            .with_context(|| format!("seed {seed}"))?;
         looks.extend(l);
         coverage_views = c;
     }

@@ -127,19 +127,20 @@ pub struct ControlConfig {
 /// the kinematics and the camera's field of view at the working limits), the likeliest
 /// first, until one shows what was asked for or the budget ends. The defaults were chosen
 /// on `gaze eval search` (docs/results.md): the default limits' coverage at 25 % overlap is
-/// 33 views; a budget of 16 views and 60 s found 59 % of the moved objects (seed 0), and
-/// objects near the base were found only late in the coverage, so the default budget
-/// covers all of it.
+/// 45 views (joint 1 stepped by the field of view in every row: a coverage of 33, whose
+/// steps widened toward the pole, never showed a tissue box 300 mm from the base); the
+/// whole coverage took up to 117 s in the simulator, so the budget covers all of it; with
+/// the memory's views first, 135 of 135 looks for moved objects were found over seeds 0–4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SearchConfig {
     /// Whether a look that missed searches. Default true.
     pub enabled: bool,
-    /// Most views one search visits. Default 40 (more than the default limits' whole
-    /// coverage, 33 views).
+    /// Most views one search visits. Default 50 (more than the default limits' whole
+    /// coverage, 45 views).
     pub max_views: usize,
     /// Most seconds one search takes; the view under way when it runs out is finished.
-    /// Default 120 (the whole coverage took up to 90 s in the simulator).
+    /// Default 150 (the whole coverage took up to 117 s in the simulator).
     pub max_s: f64,
     /// Share of a view's field of view its neighbours in the coverage overlap. Default 0.25.
     pub overlap: f64,
@@ -153,7 +154,7 @@ pub struct SearchConfig {
 
 impl Default for SearchConfig {
     fn default() -> Self {
-        SearchConfig { enabled: true, max_views: 40, max_s: 120.0, overlap: 0.25, fov_deg: None, memory_views: 2 }
+        SearchConfig { enabled: true, max_views: 50, max_s: 150.0, overlap: 0.25, fov_deg: None, memory_views: 2 }
     }
 }
 

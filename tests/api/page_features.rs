@@ -973,5 +973,17 @@ fn the_memory_is_searched_shown_and_gone_back_to_on_the_page() {
     b.wait_for("the memory's answer", &format!("{}.textContent === 'the clock'", by_id("r-instruction")), LONG);
     assert!(b.text("#r-found").starts_with("last seen"), "{}", b.text("#r-found"));
     assert_eq!(app.core.arm.snapshot().commanded, at, "a memory question does not move the arm");
+
+    // Forgetting: the first click asks to be sure, the second forgets everything.
+    wait_idle(&app);
+    assert!(app.core.memory.status().frames > 0);
+    b.click("#memory-forget");
+    b.wait_for("the second step", "document.querySelector('#memory-forget').textContent.startsWith('Really')", LONG);
+    assert!(app.core.memory.status().frames > 0, "one click forgets nothing");
+    b.click("#memory-forget");
+    b.wait_for("the forgetting", "document.querySelector('#memory-answer').textContent.startsWith('Forgot')", LONG);
+    assert_eq!(app.get("/api/v1/memory/status").json()["frames"], 0);
+    b.wait_for("the count", "document.querySelector('#memory-status').textContent.startsWith('0 frames')", LONG);
+    assert_eq!(b.text("#memory-frames"), "", "the tiles of forgotten frames go");
     no_console_errors(&b, "after the memory");
 }

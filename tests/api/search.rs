@@ -353,7 +353,7 @@ fn coverage_views_cover_every_reachable_direction() {
         let m = ArmModel { mount: CameraMount { pitch_deg: pitch, ..CameraMount::default() }, ..ArmModel::default() };
         let views = m.coverage_views(&ranges, [0.0, 0.0], [60.0, 60.0], 0.25);
         eprintln!("{pitch}°: {} coverage views: {views:?}", views.len());
-        assert!(views.len() >= 8 && views.len() <= 40, "{pitch}°: {} views", views.len());
+        assert!(views.len() >= 8 && views.len() <= 60, "{pitch}°: {} views", views.len());
         for v in &views {
             for (j, (lo, hi)) in ranges.iter().enumerate() {
                 assert!(v.u[j] >= lo - 1e-9 && v.u[j] <= hi + 1e-9, "{v:?}");
@@ -391,8 +391,8 @@ fn coverage_of(m: &ArmModel, l: &JointLimits) -> Vec<gaze::kinematics::CoverageV
 
 /// The memory's views come first, in its order (one outside the limits and one where an
 /// attempt looked left out); the
-/// coverage follows by the model's scores, without the views the attempts or the
-/// memory already looked along; the budget cuts the list.
+/// coverage follows by the model's scores, the views along which the attempts or the
+/// memory already looked last; the budget cuts the list.
 #[test]
 fn the_plan_puts_the_memory_first_then_the_likeliest_views_away_from_those_tried() {
     let (m, l) = (ArmModel::default(), JointLimits::default());
@@ -405,12 +405,83 @@ fn the_plan_puts_the_memory_first_then_the_likeliest_views_away_from_those_tried
     let p = gaze::service::motion::search::plan(&m, &l, [60.0, 60.0], &prior, &views, &scores, &tried, usize::MAX);
     assert!(p[0].from_memory && p[0].u == prior[0] && p[1].from_memory && p[1].u == prior[2], "{p:?}");
     assert_eq!(p.iter().filter(|v| v.from_memory).count(), 2);
-    // The two highest-scored coverage views were tried or remembered: not again.
+    // The two highest-scored coverage views were tried or remembered: they, and the views
+    // near them, come last; each part by score, highest first; every view is planned.
     let rest: Vec<&gaze::service::motion::search::PlannedView> = p.iter().filter(|v| !v.from_memory).collect();
-    assert!(rest.iter().all(|v| v.u != views[views.len() - 1].u && v.u != views[views.len() - 2].u));
-    assert!(rest.windows(2).all(|w| w[0].score >= w[1].score), "by score, highest first");
-    assert!(rest.len() >= views.len() - 4, "only the views near those seen go: {} of {}", rest.len(), views.len());
+    assert_eq!(rest.len(), views.len(), "every coverage view is planned");
+    let near = rest.iter().position(|v| v.u == views[views.len() - 1].u || v.u == views[views.len() - 2].u).unwrap();
+    assert!(near >= views.len() - 4, "the views near those seen come last: at {near} of {}", views.len());
+    let (first, last) = rest.split_at(near);
+    assert!(first.windows(2).all(|w| w[0].score >= w[1].score), "by score, highest first");
+    assert!(last.windows(2).all(|w| w[0].score >= w[1].score), "by score, highest first");
+    assert!(first.iter().all(|v| v.u != views[views.len() - 1].u && v.u != views[views.len() - 2].u));
     // Without scores, the coverage's order; the budget is a bound.
     let p = gaze::service::motion::search::plan(&m, &l, [60.0, 60.0], &[], &views, &[], &[], 5);
     assert_eq!(p.iter().map(|v| v.u).collect::<Vec<_>>(), views[..5].iter().map(|v| v.u).collect::<Vec<_>>());
+}
+
+/// Every object the search states E4–E8 moved, and every object where E0 has it, covers at
+/// least 2 % of the frame in some view of the default coverage (the simulator's truth, the
+/// arm settled at each view). Steps of joint 1 widened toward the pole (as 1/cos of the
+/// elevation) left a tissue box 300 mm from the base (E8) under 1 % in every view.
+#[test]
+fn the_default_coverage_shows_every_object_on_the_desk() {
+    let cfg = gaze::config::Config::load(Some(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/default.toml"
+    ))))
+    .unwrap();
+    let mut sim = cfg.sim.clone();
+    sim.scenes_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenes").into();
+    let l = &cfg.arm.limits;
+    let ranges = std::array::from_fn(|j| (l.working[j].min, l.working[j].max));
+    let h = sim.camera.hfov_deg;
+    let v = 2.0 * ((h.to_radians() / 2.0).tan() * sim.camera.height as f64 / sim.camera.width as f64).atan().to_degrees();
+    let views = ArmModel::default().coverage_views(&ranges, l.hold, [h, v], 0.25);
+    let cases = [
+        ("E4", "mug"),
+        ("E5", "headphones"),
+        ("E5", "bottle"),
+        ("E6", "tissue box"),
+        ("E7", "clock"),
+        ("E7", "mug"),
+        ("E8", "bottle"),
+        ("E8", "headphones"),
+        ("E8", "tissue box"),
+        ("E0", "mug"),
+        ("E0", "headphones"),
+        ("E0", "bottle"),
+        ("E0", "tissue box"),
+        ("E0", "clock"),
+    ];
+    let mut worst = (f32::INFINITY, "");
+    for (env, target) in cases {
+        let mut best = 0.0f32;
+        for cv in &views {
+            let mut c = sim.clone();
+            c.env = env.into();
+            c.start_angles = *l.target(&cv.u).unwrap().angles();
+            let clock = Arc::new(gaze::sim::clock::ManualClock::new());
+            let mut w = gaze::sim::SimWorld::new(&c, clock.clone()).unwrap();
+            clock.advance(2.0);
+            let r = w.render();
+            let view = gaze::camera::SimView {
+                width: r.image.width(),
+                height: r.image.height(),
+                ids: r.ids.clone(),
+                objects: w.object_names(),
+                light: 1.0,
+                person: false,
+                sight_mm: Vec::new(),
+            };
+            let s = view.shares().into_iter().find(|(n, _)| n == target).map_or(0.0, |x| x.1);
+            best = best.max(s);
+        }
+        eprintln!("{env} {target}: at most {:.3} of a frame in {} views", best, views.len());
+        if best < worst.0 {
+            worst = (best, target);
+        }
+        assert!(best >= 0.02, "{env}: the {target} covers at most {best:.3} of any coverage view's frame");
+    }
+    eprintln!("worst: {worst:?}");
 }

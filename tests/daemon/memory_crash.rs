@@ -109,3 +109,70 @@ fn kill_9_while_remembering() {
         eprintln!("round {round}: killed after {durable}; {} frames kept ({first}–{last})", metas.len());
     }
 }
+
+/// The daemon itself under `kill -9`: `gaze serve` looks again and again (every view is
+/// remembered) and is killed while its writer is busy; restarted on the same folder, its
+/// memory opens whole, holds every frame its status counted before the kill, answers a
+/// question with thumbnails that load, and remembers the next look's views.
+#[test]
+fn the_daemon_killed_while_remembering_keeps_its_memory() {
+    use crate::common::{config_toml, models_dir, wait_for, Gaze};
+    use std::time::Duration;
+    let dir = tempfile::tempdir().unwrap();
+    let models = models_dir(dir.path());
+    let toml = config_toml(&models, "");
+    let mut g = Gaze::start(dir.path(), &toml, &[]);
+    let frames = |g: &Gaze| g.get("/api/v1/memory/status")["frames"].as_u64().unwrap_or(0);
+    // Looks on a thread of their own until the kill ends them.
+    let (base, stop) = (g.base.clone(), std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)));
+    let looker = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let http: ureq::Agent = ureq::Agent::config_builder()
+                .http_status_as_error(false)
+                .timeout_global(Some(Duration::from_secs(30)))
+                .build()
+                .into();
+            for k in 0.. {
+                if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                let what = ["find the mug", "find the clock", "look at the plant"][k % 3];
+                let r = http
+                    .post(&format!("{base}/api/v1/look"))
+                    .header("content-type", "application/json")
+                    .send(serde_json::json!({ "instruction": what }).to_string());
+                if r.is_err() {
+                    break; // the daemon is gone
+                }
+            }
+        })
+    };
+    wait_for("frames remembered", Duration::from_secs(120), || frames(&g) >= 8);
+    // Kill it in the middle of a look (a view being scored and queued for the writer).
+    let counted = frames(&g);
+    g.kill9();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    looker.join().unwrap();
+    assert!(models.join("memory.sqlite").exists());
+
+    let g = Gaze::start(dir.path(), &toml, &[]);
+    let st = g.get("/api/v1/memory/status");
+    assert_eq!(st["enabled"], true, "{st}\n{}", g.output());
+    let kept = st["frames"].as_u64().unwrap();
+    assert!(kept >= counted, "frames counted before the kill: {counted}, kept: {kept}");
+    let a = g.get("/api/v1/memory?query=the+mug&limit=5");
+    assert_eq!(a["remembered"].as_u64(), Some(kept), "{a}");
+    let listed = a["frames"].as_array().unwrap();
+    assert!(!listed.is_empty(), "{a}");
+    for f in listed {
+        let url = f["thumbnail_url"].as_str().unwrap();
+        let (status, _) = g.get_text(url);
+        assert_eq!(status, 200, "{url}");
+    }
+    // The writer works after the restart.
+    let (status, look) = g.post("/api/v1/look", serde_json::json!({ "instruction": "find the mug" }));
+    assert_eq!(status, 200, "{look}");
+    let n = look["attempts"].as_array().unwrap().len() as u64;
+    wait_for("the next look remembered", Duration::from_secs(20), || frames(&g) >= kept + n);
+}

@@ -126,10 +126,10 @@ pub fn coverage(core: &Core) -> Vec<crate::kinematics::CoverageView> {
 }
 
 /// Orders the views of a search: the memory's (`prior`, within the `limits`, away from the
-/// views `tried`) first, then
-/// the coverage views by the model's predicted `scores` (descending; the coverage's order
-/// where there are none), leaving out the coverage views whose optical axis is within a
-/// third of the field of view `fov` of a view already tried or listed; at most `max_views`.
+/// views `tried`) first, then the coverage views by the model's predicted `scores`
+/// (descending; the coverage's order where there are none), those whose optical axis is
+/// within a third of the field of view `fov` of a view tried or from the memory last (in
+/// the same order); at most `max_views`.
 #[allow(clippy::too_many_arguments)]
 pub fn plan(
     model: &crate::kinematics::ArmModel,
@@ -162,15 +162,21 @@ pub fn plan(
     if scores.len() == views.len() {
         order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
     }
+    // Views along a direction already looked at come last: an attempt that missed there
+    // may have framed the object badly (from another distance, or at the frame's edge).
+    let mut later = Vec::new();
     for k in order {
         let v = &views[k];
         let d = (v.azimuth_deg, v.elevation_deg);
-        if seen.iter().any(|s| crate::kinematics::axis_angle_deg(*s, d) < near) {
-            continue;
-        }
         let score = scores.get(k).copied().unwrap_or(f64::NAN);
-        out.push(PlannedView { u: v.u, score, from_memory: false });
+        let view = PlannedView { u: v.u, score, from_memory: false };
+        if seen.iter().any(|s| crate::kinematics::axis_angle_deg(*s, d) < near) {
+            later.push(view);
+        } else {
+            out.push(view);
+        }
     }
+    out.extend(later);
     out.truncate(max_views);
     out
 }
