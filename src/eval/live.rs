@@ -215,11 +215,20 @@ pub struct LiveReport {
 #[derive(Default)]
 pub(super) struct FrameLog {
     frames: VecDeque<(f64, Arc<SimView>)>,
+    /// Every frame's objects and their shares of it (all of the run: the visual memory's
+    /// answers may be older than the frames kept above).
+    shares: Vec<(f64, Vec<(String, f32)>)>,
 }
 
 impl FrameLog {
     pub(super) fn at(&self, t: f64) -> Option<Arc<SimView>> {
         self.frames.iter().find(|(ft, _)| *ft >= t - 1e-9).map(|(_, v)| v.clone())
+    }
+
+    /// The objects the first frame captured at or after `t` showed, and their shares.
+    pub(super) fn shares_at(&self, t: f64) -> Option<&[(String, f32)]> {
+        let k = self.shares.partition_point(|(ft, _)| *ft < t - 1e-3);
+        self.shares.get(k).map(|(_, s)| s.as_slice())
     }
 }
 
@@ -302,8 +311,13 @@ pub(super) fn start(cfg: &Config, pb_log: Arc<Mutex<PbLog>>, base: &Arc<Mutex<Sa
                 let latest = rx.borrow_and_update().latest.clone();
                 if let Some(c) = latest {
                     if let Some(v) = c.frame.sim.clone() {
+                        let t = core.uptime(c.requested);
+                        let shares = v.shares();
                         let mut f = frames.lock().expect("frame log");
-                        f.frames.push_back((core.uptime(c.requested), v));
+                        if f.shares.last().is_none_or(|(last, _)| *last < t) {
+                            f.shares.push((t, shares));
+                        }
+                        f.frames.push_back((t, v));
                         while f.frames.len() > 400 {
                             f.frames.pop_front();
                         }

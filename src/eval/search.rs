@@ -125,6 +125,61 @@ pub struct ViewTrace {
     pub share: f32,
 }
 
+/// A question to the visual memory after a patrol ("the mug"), and how it went.
+#[derive(Debug, Clone, Serialize)]
+pub struct MemoryQuery {
+    pub seed: u64,
+    pub state: String,
+    pub object: String,
+    /// The top-1 frame shows the object (at least `min_share` of it: the simulator's truth
+    /// for that frame).
+    pub right: bool,
+    /// The top-1 counts as having seen it (the calibration of `found`).
+    pub seen: bool,
+    /// What took the top-1 frame (`view`: a patrol stop; `look`, `search`), and whether it
+    /// is from the patrol just run.
+    pub source: Option<String>,
+    pub from_last_patrol: bool,
+    /// Seconds (simulated) between the top-1 frame and the question.
+    pub age_s: f64,
+    pub remembered: usize,
+    /// The query's wall time, ms (the text's embedding not included).
+    pub ms: f64,
+}
+
+/// The memory's figures: top-1 right, ages, query times.
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct MemoryFigures {
+    pub queries: usize,
+    pub right: usize,
+    pub right_rate: f64,
+    pub from_last_patrol: usize,
+    pub median_age_s: f64,
+    pub median_ms: f64,
+    pub max_ms: f64,
+    pub most_remembered: usize,
+}
+
+impl MemoryFigures {
+    fn of(q: &[MemoryQuery]) -> MemoryFigures {
+        let med = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        let right = q.iter().filter(|x| x.right).count();
+        MemoryFigures {
+            queries: q.len(),
+            right,
+            right_rate: if q.is_empty() { f64::NAN } else { right as f64 / q.len() as f64 },
+            from_last_patrol: q.iter().filter(|x| x.from_last_patrol).count(),
+            median_age_s: med(q.iter().map(|x| x.age_s).collect()),
+            median_ms: med(q.iter().map(|x| x.ms).collect()),
+            max_ms: q.iter().map(|x| x.ms).fold(f64::NAN, f64::max),
+            most_remembered: q.iter().map(|x| x.remembered).max().unwrap_or(0),
+        }
+    }
+}
+
 /// Figures over a set of looks.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct Figures {
@@ -191,6 +246,10 @@ pub struct SearchEvalReport {
     /// Unmoved objects' looks that the attempts found in both phases: mean views and
     /// simulated seconds, off and on (the search must not change them).
     pub unmoved_found_by_attempts: [(f64, f64); 2],
+    /// After each state's looks with the search on: a patrol, then the memory asked for
+    /// every object the patrol showed.
+    pub memory: MemoryFigures,
+    pub memory_queries: Vec<MemoryQuery>,
     pub looks: Vec<SearchLook>,
     pub checks: Vec<super::results::Check>,
     pub files: Vec<String>,
@@ -282,13 +341,68 @@ async fn look(
     })
 }
 
+/// The patrol's stops (those of `tests/daemon/memory_recall.rs`): the base turned all
+/// round, the camera on the desk.
+fn patrol_stops() -> Vec<[f64; 4]> {
+    (0..16).map(|i| [-150.0 + 20.0 * f64::from(i), -15.0, -12.0, -12.0]).collect()
+}
+
+/// A patrol of [`patrol_stops`] (each a view the memory remembers, as a patrol's stops
+/// are), then the memory asked for every object one of its stops showed.
+async fn patrol_and_ask(r: &Running, st: &SearchSettings, seed: u64, state: &str) -> Result<Vec<MemoryQuery>> {
+    let started = r.core.uptime(tokio::time::Instant::now());
+    let mut shown: std::collections::BTreeSet<String> = Default::default();
+    for (i, j) in patrol_stops().into_iter().enumerate() {
+        let sub = crate::service::motion::submit_view(
+            &r.core,
+            format!("patrol stop {}", i + 1),
+            crate::service::motion::ViewTarget::Joints(j),
+            false,
+        )
+        .map_err(|e| anyhow::anyhow!("patrol stop {}: {e}", i + 1))?;
+        let res = sub.result.await.context("the motion worker stopped")?.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let frames = r.frames.lock().expect("frame log");
+        let s = frames.shares_at(res.motion.finished_s).context("no frame of a patrol stop")?;
+        shown.extend(s.iter().filter(|(_, x)| *x >= st.min_share).map(|(n, _)| n.clone()));
+    }
+    r.core.memory.flush(std::time::Duration::from_secs(30)).await;
+    let now = r.core.memory.now(&r.core);
+    let epoch = now - r.core.uptime(tokio::time::Instant::now());
+    let mut out = Vec::new();
+    for name in shown {
+        let text = format!("the {name}");
+        let q = r.core.vlm.embed_text(&text).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let t0 = Instant::now();
+        let a = crate::service::memory::query(&r.core, &text, q, 5, 0.0).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let top = a.frames.first();
+        let frames = r.frames.lock().expect("frame log");
+        let right = top.is_some_and(|m| {
+            frames.shares_at(m.t - epoch).is_some_and(|s| s.iter().any(|(n, x)| *n == name && *x >= st.min_share))
+        });
+        out.push(MemoryQuery {
+            seed,
+            state: state.into(),
+            object: name,
+            right,
+            seen: top.is_some_and(|m| m.seen),
+            source: top.map(|m| m.source.clone()),
+            from_last_patrol: top.is_some_and(|m| m.source == "view" && m.t - epoch >= started - 1e-3),
+            age_s: top.map_or(f64::NAN, |m| now - m.t),
+            remembered: a.remembered,
+            ms,
+        });
+    }
+    Ok(out)
+}
+
 async fn run_seed(
     base: &Config,
     st: &SearchSettings,
     seed: u64,
     dir: &Path,
     log: &dyn Fn(&str),
-) -> Result<(Vec<SearchLook>, usize)> {
+) -> Result<(Vec<SearchLook>, usize, Vec<MemoryQuery>)> {
     let models = dir.join("models");
     let _ = std::fs::remove_dir_all(&models);
     let mut rng = ChaCha8Rng::seed_from_u64(super::run::seed_of(seed, 31, 0));
@@ -316,9 +430,19 @@ async fn run_seed(
     let pb_log: Arc<Mutex<PbLog>> = Arc::default();
     let base_n: Arc<Mutex<SampleBase>> = Arc::new(Mutex::new(SampleBase(0)));
     let mut out = Vec::new();
+    let mut asked = Vec::new();
     let mut coverage = 0;
     for (phase, on) in [("off", false), ("on", true)] {
         let cfg = config(base, st, seed, &models, on);
+        // Each phase starts with an empty visual memory: the memory's times are the wall
+        // clock at the daemon's start plus its (simulated, faster) uptime, so the off
+        // phase's frames would read as newer than the on phase's first ones.
+        let db = crate::service::memory::memory_path(&crate::service::Settings::from(cfg.clone()));
+        for suffix in ["", "-wal", "-shm"] {
+            let mut f = db.clone().into_os_string();
+            f.push(suffix);
+            let _ = std::fs::remove_file(std::path::PathBuf::from(f));
+        }
         let running = live::start(&cfg, pb_log.clone(), &base_n)?;
         live::set_state(&running.core, "E0", "B0")?;
         crate::service::brain::bootstrap::ensure_model(running.core.clone())
@@ -342,10 +466,19 @@ async fn run_seed(
                 moved.iter().map(|x| x.views as f64).sum::<f64>() / moved.len().max(1) as f64,
                 moved.iter().map(|x| x.seconds).sum::<f64>() / moved.len().max(1) as f64,
             ));
+            if on {
+                let q = patrol_and_ask(&running, st, seed, state).await?;
+                log(&format!(
+                    "seed {seed}: {state}: after a patrol, the memory's top-1 showed {}/{} objects",
+                    q.iter().filter(|x| x.right).count(),
+                    q.len()
+                ));
+                asked.extend(q);
+            }
         }
         running.stop(&base_n).await;
     }
-    Ok((out, coverage))
+    Ok((out, coverage, asked))
 }
 
 /// Runs the search experiment for every seed and writes its report to `out`.
@@ -356,14 +489,15 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + 
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     tch::set_num_threads(st.threads);
     let t0 = Instant::now();
-    let (mut looks, mut coverage_views) = (Vec::new(), 0);
-    let one = |seed: u64| -> Result<(Vec<SearchLook>, usize)> {
+    let (mut looks, mut coverage_views, mut memory_queries) = (Vec::new(), 0, Vec::new());
+    type Seed = (Vec<SearchLook>, usize, Vec<MemoryQuery>);
+    let one = |seed: u64| -> Result<Seed> {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
         rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))
     };
     // Seeds in turn, or `jobs` at a time (a counter hands them out); the looks in seed order.
     let jobs = st.jobs.clamp(1, st.seeds.len());
-    let results: Vec<Mutex<Option<Result<(Vec<SearchLook>, usize)>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
+    let results: Vec<Mutex<Option<Result<Seed>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
     let next = std::sync::atomic::AtomicUsize::new(0);
     std::thread::scope(|s| {
         for _ in 0..jobs {
@@ -376,13 +510,14 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + 
         }
     });
     for (r, seed) in results.into_iter().zip(&st.seeds) {
-        let (l, c) = r
+        let (l, c, m) = r
             .into_inner()
             .expect("seed result")
             .with_context(|| format!("seed {seed} did not run"))?
             .with_context(|| format!("seed {seed}"))?;
         looks.extend(l);
         coverage_views = c;
+        memory_queries.extend(m);
     }
     let phases: Vec<PhaseFigures> = ["off", "on"]
         .iter()
@@ -407,6 +542,8 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + 
         phases,
         coverage_views,
         unmoved_found_by_attempts,
+        memory: MemoryFigures::of(&memory_queries),
+        memory_queries,
         looks,
         checks: Vec::new(),
         files: Vec::new(),
@@ -423,6 +560,7 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + 
 fn checks(r: &SearchEvalReport) -> Vec<super::results::Check> {
     let on = &r.phases[1].moved;
     let min_rate = if r.settings.quick { 0.5 } else { 0.95 };
+    let min_memory = if r.settings.quick { 0.6 } else { 0.9 };
     vec![
         super::results::Check {
             name: format!("with the search on, at least {:.0} % of moved-object looks end found", min_rate * 100.0),
@@ -433,6 +571,14 @@ fn checks(r: &SearchEvalReport) -> Vec<super::results::Check> {
             name: "every found: true of a moved-object look with the search on is right".into(),
             passed: on.found_right == on.found,
             detail: format!("{} of {} found looks show the object", on.found_right, on.found),
+        },
+        super::results::Check {
+            name: format!(
+                "after a patrol, the memory's top-1 frame shows the object asked for in at least {:.0} % of questions",
+                min_memory * 100.0
+            ),
+            passed: r.memory.right_rate >= min_memory,
+            detail: format!("{} of {} ({:.1} %)", r.memory.right, r.memory.queries, r.memory.right_rate * 100.0),
         },
         super::results::Check {
             name: "the unmoved objects' looks the attempts found cost the same with the search on".into(),
@@ -491,6 +637,21 @@ pub fn markdown(r: &SearchEvalReport) -> String {
         "\nUnmoved objects' looks the attempts found in both phases: {:.2} views, {:.1} s with the search off; \
          {:.2} views, {:.1} s with it on.\n\n",
         u[0].0, u[0].1, u[1].0, u[1].1
+    ));
+    let m = &r.memory;
+    s.push_str(&format!(
+        "The visual memory, after a patrol of {} stops in each state (search on): asked for each of the {} objects \
+         the patrol showed, its top-1 frame showed it in {} ({:.1} %; {} from the patrol just run); the top-1 was \
+         {:.0} s old (median); a question took {:.1} ms (median), {:.1} ms at most, over at most {} frames.\n\n",
+        patrol_stops().len(),
+        m.queries,
+        m.right,
+        m.right_rate * 100.0,
+        m.from_last_patrol,
+        m.median_age_s,
+        m.median_ms,
+        m.max_ms,
+        m.most_remembered
     ));
     s.push_str("## Checks\n\n");
     for c in &r.checks {
