@@ -298,9 +298,7 @@ async fn look(
     let res = sub.result.await.context("the motion worker stopped")?.map_err(|e| anyhow::anyhow!("{e}"))?;
     let target = ins.targets[0].clone();
     let frames = r.frames.lock().expect("frame log");
-    let share = |v: &crate::camera::SimView| {
-        v.shares().into_iter().find(|(n, _)| *n == target).map_or(0.0, |(_, s)| s)
-    };
+    let share = |v: &crate::camera::SimView| v.shares().into_iter().find(|(n, _)| *n == target).map_or(0.0, |(_, s)| s);
     let shows = |v: &crate::camera::SimView| share(v) >= st.min_share;
     let end = frames.at(res.motion.finished_s).context("no frame after the look")?;
     let mut wrong_views = 0;

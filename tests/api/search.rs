@@ -436,7 +436,8 @@ fn the_default_coverage_shows_every_object_on_the_desk() {
     let l = &cfg.arm.limits;
     let ranges = std::array::from_fn(|j| (l.working[j].min, l.working[j].max));
     let h = sim.camera.hfov_deg;
-    let v = 2.0 * ((h.to_radians() / 2.0).tan() * sim.camera.height as f64 / sim.camera.width as f64).atan().to_degrees();
+    let v =
+        2.0 * ((h.to_radians() / 2.0).tan() * sim.camera.height as f64 / sim.camera.width as f64).atan().to_degrees();
     let views = ArmModel::default().coverage_views(&ranges, l.hold, [h, v], 0.25);
     let cases = [
         ("E4", "mug"),

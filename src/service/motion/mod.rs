@@ -31,8 +31,8 @@ use crate::arm::N_CONTROLLED;
 use crate::service::brain::{CollectedSample, Confirmation, PbStep, TrialInfo, TrialSpec};
 use crate::service::events::Event;
 use crate::service::jobs::{JobKind, JobStatus};
-use crate::service::{Core, ServiceError};
 use crate::service::memory::Source;
+use crate::service::{Core, ServiceError};
 
 /// Largest queue the configuration may ask for (channel capacity).
 const MAX_QUEUE: usize = 64;
