@@ -875,8 +875,9 @@ pub async fn set_live(
 
 // ---- the visual memory ---------------------------------------------------------------
 
-/// Asks the visual memory: the remembered frames that best match `query` (the frames that
-/// count as having seen it, newest first; then the rest by score).
+/// Asks the visual memory: the remembered frames that best match `query` (the sure
+/// sightings newest first, then the other frames that count as having seen it newest
+/// first, then the rest by score).
 #[utoipa::path(get, path = "/memory", tag = "memory",
     params(
         ("query" = String, Query, description = "What to look for, in words (\"my keys\", \"the mug on the desk\")"),

@@ -20,7 +20,8 @@
 //!   force over the one-byte copies, then the best candidates re-scored exactly), each
 //!   candidate's score put through the same calibration that decides a look's `found`
 //!   (`Brain::confirm`). A frame "counts as seen" when that says found. The answer is
-//!   ordered: the frames that count as seen, newest first; then the rest by score. The
+//!   ordered: the sure sightings (confidence ≥ 0.9) newest first, then the other frames
+//!   that count as seen newest first, then the rest by score. The
 //!   candidates are the best `4 × limit` (at least 64) by score, widened fourfold while
 //!   every candidate still counts as seen, so "the last time" is the last among all the
 //!   frames that show it.
@@ -450,7 +451,8 @@ pub struct MemoryMatch {
 #[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct MemoryAnswer {
     pub query: String,
-    /// The frames that count as seen, newest first; then the rest by score.
+    /// The sure sightings (confidence ≥ 0.9) newest first, then the other frames that count
+    /// as seen newest first, then the rest by score.
     pub frames: Vec<MemoryMatch>,
     /// The newest frame that counts as seen, when one does (the first of `frames`).
     pub last_seen: Option<MemoryMatch>,
@@ -638,14 +640,28 @@ pub async fn query(
     })
 }
 
-/// The answer's order: the frames that count as seen, newest first; then the rest by
-/// score, best first.
+/// Confidence at which a remembered frame is a sure sighting. Over hundreds of frames a few
+/// that do not show the thing pass the calibration's 0.5 by chance (0.55–0.75 in
+/// `gaze eval search` and `memory_recall`, where frames that showed it scored 0.9–1.0), so
+/// "last seen" is the newest sure frame where there is one.
+pub const SURE: f64 = 0.9;
+
+/// The answer's order: the sure sightings (seen, confidence ≥ [`SURE`]) newest first, then
+/// the other frames that count as seen newest first, then the rest by score, best first.
 pub fn order(m: &mut [MemoryMatch]) {
-    m.sort_by(|a, b| match (a.seen, b.seen) {
-        (true, true) => b.t.total_cmp(&a.t).then(b.id.cmp(&a.id)),
-        (true, false) => std::cmp::Ordering::Less,
-        (false, true) => std::cmp::Ordering::Greater,
-        (false, false) => b.score.total_cmp(&a.score),
+    let tier = |x: &MemoryMatch| match (x.seen, x.confidence >= SURE) {
+        (true, true) => 0,
+        (true, false) => 1,
+        (false, _) => 2,
+    };
+    m.sort_by(|a, b| {
+        tier(a).cmp(&tier(b)).then_with(|| {
+            if tier(a) == 2 {
+                b.score.total_cmp(&a.score)
+            } else {
+                b.t.total_cmp(&a.t).then(b.id.cmp(&a.id))
+            }
+        })
     });
 }
 
@@ -667,6 +683,10 @@ mod tests {
     }
 
     fn m(id: i64, t: f64, score: f64, seen: bool) -> MemoryMatch {
+        m_at(id, t, score, if seen { 0.9 } else { 0.1 })
+    }
+
+    fn m_at(id: i64, t: f64, score: f64, confidence: f64) -> MemoryMatch {
         MemoryMatch {
             id,
             t,
@@ -678,8 +698,8 @@ mod tests {
             room: None,
             model: None,
             score,
-            confidence: if seen { 0.9 } else { 0.1 },
-            seen,
+            confidence,
+            seen: confidence >= 0.5,
             thumbnail_url: String::new(),
         }
     }
@@ -695,6 +715,15 @@ mod tests {
         ];
         order(&mut v);
         assert_eq!(v.iter().map(|x| x.id).collect::<Vec<_>>(), vec![2, 5, 1, 4, 3]);
+    }
+
+    /// A newer frame that only just passed the calibration comes after an older sure one.
+    #[test]
+    fn sure_sightings_come_before_newer_doubtful_ones() {
+        let mut v =
+            vec![m_at(1, 10.0, 0.8, 1.0), m_at(2, 30.0, 0.6, 0.56), m_at(3, 20.0, 0.7, 0.95), m_at(4, 40.0, 0.5, 0.2)];
+        order(&mut v);
+        assert_eq!(v.iter().map(|x| x.id).collect::<Vec<_>>(), vec![3, 1, 2, 4]);
     }
 
     #[test]

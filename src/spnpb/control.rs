@@ -129,7 +129,7 @@ pub struct ControlConfig {
 /// on `gaze eval search` (docs/results.md): the default limits' coverage at 25 % overlap is
 /// 45 views (joint 1 stepped by the field of view in every row: a coverage of 33, whose
 /// steps widened toward the pole, never showed a tissue box 300 mm from the base); the
-/// whole coverage took up to 117 s in the simulator, so the budget covers all of it; with
+/// whole coverage took up to 121 s in the simulator, so the budget covers all of it; with
 /// the memory's views first, 135 of 135 looks for moved objects were found over seeds 0–4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -140,7 +140,7 @@ pub struct SearchConfig {
     /// coverage, 45 views).
     pub max_views: usize,
     /// Most seconds one search takes; the view under way when it runs out is finished.
-    /// Default 150 (the whole coverage took up to 117 s in the simulator).
+    /// Default 150 (the whole coverage took up to 121 s in the simulator).
     pub max_s: f64,
     /// Share of a view's field of view its neighbours in the coverage overlap. Default 0.25.
     pub overlap: f64,
