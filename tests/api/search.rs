@@ -24,6 +24,9 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// 230–350 mm): the double's "found".
 const IN_VIEW_MM: f64 = 300.0;
 
+/// The objects' distances from the line of sight as a frame was taken (mm).
+type Sight = Vec<(String, f64)>;
+
 /// A brain double whose plans aim where each object stands in E0 (the trained room),
 /// whatever the room is now, and whose `confirm` says found only when the named object is
 /// within [`IN_VIEW_MM`] of the camera's line of sight (the simulator's truth) as the frame
@@ -52,7 +55,7 @@ fn stale_planner(never: bool) -> MakeBrain {
             let at = e0.objects.iter().find(|o| o.index == k).unwrap().center;
             Ok(aim_at(&w.lock().unwrap().model, &limits, &at).0)
         };
-        let truth: Mutex<std::collections::HashMap<Vec<u32>, Vec<(String, f64)>>> = Mutex::default();
+        let truth: Mutex<std::collections::HashMap<Vec<u32>, Sight>> = Mutex::default();
         DoubleBrain::new(planner).with_confirm(move |q, v| {
             if never {
                 return false;
