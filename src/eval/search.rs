@@ -559,6 +559,9 @@ fn checks(r: &SearchEvalReport) -> Vec<super::results::Check> {
     let on = &r.phases[1].moved;
     let min_rate = if r.settings.quick { 0.5 } else { 0.95 };
     let min_memory = if r.settings.quick { 0.6 } else { 0.9 };
+    // Mean views of the unmoved looks the attempts found, off against on (a quick run has
+    // three such looks: one extra attempt in one phase moves the mean by 0.67).
+    let max_cost = if r.settings.quick { 1.0 } else { 0.5 };
     vec![
         super::results::Check {
             name: format!("with the search on, at least {:.0} % of moved-object looks end found", min_rate * 100.0),
@@ -566,8 +569,14 @@ fn checks(r: &SearchEvalReport) -> Vec<super::results::Check> {
             detail: format!("{} of {} ({:.1} %)", on.found, on.looks, on.found_rate * 100.0),
         },
         super::results::Check {
-            name: "every found: true of a moved-object look with the search on is right".into(),
-            passed: on.found_right == on.found,
+            name: if r.settings.quick {
+                "at most one found: true of a moved-object look with the search on is wrong (a handful of looks: \
+                 the attempts' calibration errs about once in a hundred)"
+                    .into()
+            } else {
+                "every found: true of a moved-object look with the search on is right".into()
+            },
+            passed: on.found_right + usize::from(r.settings.quick) >= on.found,
             detail: format!("{} of {} found looks show the object", on.found_right, on.found),
         },
         super::results::Check {
@@ -580,7 +589,7 @@ fn checks(r: &SearchEvalReport) -> Vec<super::results::Check> {
         },
         super::results::Check {
             name: "the unmoved objects' looks the attempts found cost the same with the search on".into(),
-            passed: (r.unmoved_found_by_attempts[0].0 - r.unmoved_found_by_attempts[1].0).abs() < 0.5 + 1e-9,
+            passed: (r.unmoved_found_by_attempts[0].0 - r.unmoved_found_by_attempts[1].0).abs() < max_cost + 1e-9,
             detail: format!(
                 "views {:.2} off, {:.2} on; {:.1} s off, {:.1} s on",
                 r.unmoved_found_by_attempts[0].0,
