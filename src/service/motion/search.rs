@@ -145,13 +145,13 @@ pub fn plan(
     let hold = limits.hold;
     let mut seen: Vec<(f64, f64)> = tried.iter().map(|u| model.axis_direction(u, hold)).collect();
     let mut out = Vec::new();
-    let tried_axes = seen.clone();
+    let n_tried = seen.len();
     for u in prior {
         // Left out: outside the limits, listed already, or where an attempt just looked.
         let d = model.axis_direction(u, hold);
         if limits.check(u).is_err()
             || out.iter().any(|p: &PlannedView| p.u == *u)
-            || tried_axes.iter().any(|s| crate::kinematics::axis_angle_deg(*s, d) < near)
+            || seen[..n_tried].iter().any(|s| crate::kinematics::axis_angle_deg(*s, d) < near)
         {
             continue;
         }
