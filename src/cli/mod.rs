@@ -407,8 +407,29 @@ pub fn render_look(r: &serde_json::Value, asked: &str) -> String {
         _ => {
             let attempts = r["attempts"].as_array().map(Vec::len).unwrap_or(0);
             let t = &r["timings"];
+            // The search's line, as the chat bots caption it, when the attempts missed.
+            let searched = match &r["search"] {
+                serde_json::Value::Object(s) => {
+                    let n = |k: &str| s.get(k).map_or("?".into(), |v| v.to_string());
+                    let found = s.get("found_at").is_some_and(|v| !v.is_null());
+                    format!(
+                        "searched the room: {}{}, {} s\n",
+                        if found {
+                            format!("found at view {} of {}", n("views"), n("planned"))
+                        } else {
+                            format!("not found in {} of {} view(s)", n("views"), n("planned"))
+                        },
+                        match s.get("from_memory").and_then(serde_json::Value::as_u64) {
+                            Some(m) if m > 0 => format!(" ({m} where the memory last saw it)"),
+                            _ => String::new(),
+                        },
+                        s.get("seconds").map_or("?".into(), f)
+                    )
+                }
+                _ => String::new(),
+            };
             format!(
-                "looking at \"{instruction}\": joints [{joints}]°\n{} (confidence {}, {attempts} view(s) tried)\n\
+                "looking at \"{instruction}\": joints [{joints}]°\n{} (confidence {}, {attempts} view(s) tried)\n{searched}\
                  predicted score {} ± {}, model {}, p {}\n\
                  took {} ms (text {} ms, optimization {} ms, motion {} ms, capture {} ms)\n",
                 if r["found"] == true { "found it" } else { "not found: the best view seen is shown" },
@@ -548,5 +569,13 @@ mod tests {
             "timings": { "total_ms": 1000.0 } });
         let t = render_look(&look, "find the mug");
         assert!(t.contains("found it (confidence 0.91, 2 view(s) tried)") && t.contains("model m"), "{t}");
+        assert!(!t.contains("searched"), "{t}");
+        let mut searched = look.clone();
+        searched["search"] =
+            json!({ "views": 2, "planned": 45, "from_memory": 1, "found_at": 4, "ended": "found", "seconds": 5.2 });
+        let t = render_look(&searched, "find the mug");
+        assert!(t.contains("searched the room: found at view 2 of 45 (1 where the memory last saw it)"), "{t}");
+        searched["search"] = json!({ "views": 45, "planned": 45, "from_memory": 0, "found_at": null, "ended": "covered", "seconds": 120.0 });
+        assert!(render_look(&searched, "find the mug").contains("searched the room: not found in 45 of 45 view(s)"));
     }
 }
