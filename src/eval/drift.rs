@@ -62,6 +62,8 @@ pub struct DriftSettings {
     /// Least share of the frame the named object must cover to count as framed.
     pub min_share: f32,
     pub threads: i32,
+    /// Seeds run at a time, each on a thread of its own with its own daemon (`--jobs`).
+    pub jobs: usize,
 }
 
 impl DriftSettings {
@@ -78,6 +80,7 @@ impl DriftSettings {
             explore_s: 300.0,
             min_share: 0.01,
             threads: 1,
+            jobs: 1,
         }
     }
 
@@ -343,7 +346,13 @@ fn sabotage(live_dir: &Path, seed: u64) -> Result<usize> {
     Ok(n)
 }
 
-async fn run_seed(base: &Config, st: &DriftSettings, seed: u64, dir: &Path, log: &dyn Fn(&str)) -> Result<SeedOut> {
+async fn run_seed(
+    base: &Config,
+    st: &DriftSettings,
+    seed: u64,
+    dir: &Path,
+    log: &(dyn Fn(&str) + Sync),
+) -> Result<SeedOut> {
     let mut rng = ChaCha8Rng::seed_from_u64(super::run::seed_of(seed, 13, 0));
     let models = dir.join("models");
     let _ = std::fs::remove_dir_all(&models);
@@ -495,17 +504,39 @@ fn summary(out: &SeedOut, seed: u64, state: &str, novel: Option<f64>) -> PhaseSu
 }
 
 /// Runs the drift experiment for every seed and writes its report to `out`.
-pub fn run(base: &Config, st: &DriftSettings, out: &Path, log: impl Fn(&str)) -> Result<DriftReport> {
+pub fn run(base: &Config, st: &DriftSettings, out: &Path, log: impl Fn(&str) + Sync) -> Result<DriftReport> {
     if st.seeds.is_empty() {
         bail!("no seeds to run");
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     tch::set_num_threads(st.threads);
     let t0 = Instant::now();
-    let mut all = SeedOut::default();
-    for &seed in &st.seeds {
+    let one = |seed: u64| -> Result<SeedOut> {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
-        let o = rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))?;
+        rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))
+    };
+    // Seeds in turn, or `jobs` at a time (a counter hands them out); each seed's run is
+    // the same either way (virtual timing), and the report lists them in seed order.
+    let jobs = st.jobs.clamp(1, st.seeds.len());
+    let results: Vec<Mutex<Option<Result<SeedOut>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..jobs {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&seed) = st.seeds.get(k) else { break };
+                tch::set_num_threads(st.threads);
+                *results[k].lock().expect("seed result") = Some(one(seed));
+            });
+        }
+    });
+    let mut all = SeedOut::default();
+    for (r, seed) in results.into_iter().zip(&st.seeds) {
+        let o = r
+            .into_inner()
+            .expect("seed result")
+            .with_context(|| format!("seed {seed} did not run"))?
+            .with_context(|| format!("seed {seed}"))?;
         all.phases.extend(o.phases);
         all.looks.extend(o.looks);
         all.decisions.extend(o.decisions);

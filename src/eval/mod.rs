@@ -43,7 +43,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub seeds: Option<String>,
     /// Seeds run at a time: basic and advanced with --seeds (default: 2 where there are two
-    /// cores or more), and search (default 1); each uses --threads torch threads.
+    /// cores or more), search and drift (default 1); each uses --threads torch threads.
     #[arg(long)]
     pub jobs: Option<usize>,
     /// Torch threads. Default 1: on the 2-core reference machine one thread trains faster
@@ -151,15 +151,20 @@ fn live_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
 }
 
 fn drift_cli(cfg: &crate::config::Config, args: EvalArgs) -> Result<()> {
-    if args.jobs.is_some() {
-        bail!("--jobs is for basic and advanced with --seeds; `gaze eval drift` runs its seeds in turn");
-    }
     let seeds = match &args.seeds {
         Some(s) => live::parse_seeds(s)?,
         None => vec![args.seed],
     };
     let mut st = if args.quick { drift::DriftSettings::quick(seeds) } else { drift::DriftSettings::full(seeds) };
     st.threads = args.threads;
+    st.jobs = args.jobs.unwrap_or(1);
+    // The policy under test is the configuration's (`[retrain]`), with the script's idle
+    // time and, in the quick run, its epochs.
+    st.retrain = crate::service::brain::retrain::RetrainConfig {
+        idle_s: st.retrain.idle_s,
+        epochs: st.retrain.epochs,
+        ..cfg.retrain.clone()
+    };
     let out = args.out.unwrap_or_else(|| drift::default_out(args.quick));
     let started = std::time::Instant::now();
     let report = drift::run(cfg, &st, &out, |line| {

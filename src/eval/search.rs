@@ -363,7 +363,7 @@ async fn patrol_and_ask(r: &Running, st: &SearchSettings, seed: u64, state: &str
         let s = frames.shares_at(res.motion.finished_s).context("no frame of a patrol stop")?;
         shown.extend(s.iter().filter(|(_, x)| *x >= st.min_share).map(|(n, _)| n.clone()));
     }
-    r.core.memory.flush(std::time::Duration::from_secs(30)).await;
+    r.core.memory.flush(r.core.timing, std::time::Duration::from_secs(30)).await;
     let now = r.core.memory.now(&r.core);
     let epoch = now - r.core.uptime(tokio::time::Instant::now());
     let mut out = Vec::new();

@@ -269,15 +269,20 @@ impl Memory {
         }
     }
 
-    /// Waits until the frames queued so far are written (tests, `gaze eval`), at most `max`.
-    pub async fn flush(&self, max: Duration) {
+    /// Waits until the frames queued so far are written (tests, `gaze eval`), at most `max`
+    /// when serving; with virtual timing until they are (the clock stands still meanwhile).
+    pub async fn flush(&self, timing: super::timing::Timing, max: Duration) {
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let sent = {
             let g = self.tx.lock().expect("memory queue");
             g.as_ref().map(|t| t.send(Queued::Flush(tx)).is_ok()).unwrap_or(false)
         };
-        if sent {
-            let _ = tokio::time::timeout(max, rx).await;
+        if !sent {
+            return;
+        }
+        match timing {
+            super::timing::Timing::Real => drop(tokio::time::timeout(max, rx).await),
+            super::timing::Timing::Virtual => drop(timing.reply(rx).await),
         }
     }
 
@@ -581,18 +586,23 @@ pub async fn query(
 ) -> Result<MemoryAnswer, ServiceError> {
     let db = core.memory.db()?.clone();
     let t0 = std::time::Instant::now();
+    // The frames queued so far are part of the answer (a look that just saw it), and with
+    // virtual timing the answer must not depend on how far the writer got.
+    core.memory.flush(core.timing, Duration::from_secs(1)).await;
     let remembered = db.stats().frames;
     let mut k = first_candidates(limit).min(remembered.max(1));
     let internal = |e: crate::store::memory::MemoryError| ServiceError::Internal(e.to_string());
     let scored: Vec<(FrameMeta, Confirmation)> = loop {
         let (db2, q2) = (db.clone(), q.clone());
-        let frames = tokio::task::spawn_blocking(move || {
-            let ids: Vec<i64> = db2.nearest(&q2, k).into_iter().map(|(id, _)| id).collect();
-            db2.frames(&ids)
-        })
-        .await
-        .map_err(|e| ServiceError::Internal(e.to_string()))?
-        .map_err(internal)?;
+        let frames = core
+            .timing
+            .blocking(move || {
+                let ids: Vec<i64> = db2.nearest(&q2, k).into_iter().map(|(id, _)| id).collect();
+                db2.frames(&ids)
+            })
+            .await
+            .ok_or_else(|| ServiceError::Internal("the memory's read panicked".into()))?
+            .map_err(internal)?;
         let q3 = q.clone();
         let (metas, embeddings): (Vec<FrameMeta>, Vec<Vec<f32>>) = frames.into_iter().unzip();
         let confirmations = core

@@ -5,10 +5,14 @@
 //! With [`Timing::Virtual`] every task of the service runs on one current-thread runtime
 //! whose clock is paused: time moves only when every task waits on a timer, and then jumps
 //! to the next one (tokio's auto-advance). The arm actor and the camera loop run as tasks
-//! of that runtime (their backends are the simulator, which only computes), and a task
-//! that waits for the brain or the vision-language thread waits inside a blocking-pool
-//! task, which holds the clock still while that thread computes. So computing takes no
-//! simulated time, and a run is reproducible from its seeds.
+//! of that runtime (their backends are the simulator, which only computes). A task that
+//! waits for the brain, the vision-language thread or a writer thread blocks the runtime's
+//! one thread until the reply comes ([`Timing::reply`], [`Timing::blocking`]): the clock
+//! stands still while that thread computes, and no other task runs meanwhile. So computing
+//! takes no simulated time, the tasks' steps come in an order that does not depend on how
+//! fast a thread computed, and a run is reproducible from its seeds. (Waiting in a
+//! blocking-pool task held the clock too, but let the other tasks go on in the order the
+//! threads happened to answer: two runs of one seed parted within the first minute.)
 
 use tokio::sync::oneshot;
 
@@ -27,10 +31,25 @@ impl Timing {
     pub(crate) async fn reply<T: Send + 'static>(self, rx: oneshot::Receiver<T>) -> Option<T> {
         match self {
             Timing::Real => rx.await.ok(),
-            // A blocking task in flight keeps the paused clock from advancing.
-            Timing::Virtual => tokio::task::spawn_blocking(move || rx.blocking_recv().ok()).await.ok().flatten(),
+            // The runtime's thread waits: no task runs and the paused clock stands still.
+            Timing::Virtual => wait_here(move || rx.blocking_recv().ok()).flatten(),
         }
     }
+
+    /// Runs blocking work (a database read): on the blocking pool when serving, on this
+    /// thread with virtual timing (see the module docs). `None` when the work panicked.
+    pub(crate) async fn blocking<T: Send + 'static>(self, f: impl FnOnce() -> T + Send + 'static) -> Option<T> {
+        match self {
+            Timing::Real => tokio::task::spawn_blocking(f).await.ok(),
+            Timing::Virtual => wait_here(f),
+        }
+    }
+}
+
+/// Runs `f` on a scoped thread and waits for it on this one. A thread of its own, since
+/// tokio forbids blocking its primitives from inside the runtime's context.
+fn wait_here<T: Send>(f: impl FnOnce() -> T + Send) -> Option<T> {
+    std::thread::scope(|s| std::thread::Builder::new().name("virtual-wait".into()).spawn_scoped(s, f).ok()?.join().ok())
 }
 
 /// The simulator's clock following tokio's (paused or not): seconds since it was made.

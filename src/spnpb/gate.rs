@@ -139,7 +139,8 @@ pub fn paired_gain(active: &Errors, candidate: &Errors) -> Option<(f64, f64)> {
     let mean = d.iter().sum::<f64>() / n as f64;
     // Without poses (sets made by hand), every sample is its own cluster.
     let key = |i: usize| active.poses.get(i).map_or([i as u32, u32::MAX, 0, 0], |p| *p);
-    let mut sums: std::collections::HashMap<[u32; crate::store::N_U], f64> = std::collections::HashMap::new();
+    // Ordered, so that the sum's rounding is the same in every run.
+    let mut sums: std::collections::BTreeMap<[u32; crate::store::N_U], f64> = std::collections::BTreeMap::new();
     for (i, x) in d.iter().enumerate() {
         *sums.entry(key(i)).or_default() += x - mean;
     }

@@ -99,7 +99,7 @@ fn memory_top1_after_a_patrol_shows_the_named_object() {
             assert!(t0.elapsed() < Duration::from_secs(600), "patrol run {n} did not end: {p}");
             std::thread::sleep(Duration::from_millis(300));
         }
-        rt.block_on(core.memory.flush(Duration::from_secs(10)));
+        rt.block_on(core.memory.flush(core.timing, Duration::from_secs(10)));
     };
     run(1);
     let first_patrol_end = core.memory.now(&core);

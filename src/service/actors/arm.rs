@@ -87,7 +87,6 @@ pub struct ArmHandle {
     tx: mpsc::Sender<ArmCommand>,
     state: watch::Receiver<ArmSnapshot>,
     limits: JointLimits,
-    timing: Timing,
     indicator: Arc<AtomicU8>,
 }
 
@@ -176,7 +175,7 @@ impl ArmHandle {
         };
         let period = Duration::from_secs_f64(1.0 / poll_hz);
         let run = ActorRun::start("arm", timing, move || actor.run(rx, period));
-        (ArmHandle { tx, state, limits, timing, indicator }, run)
+        (ArmHandle { tx, state, limits, indicator }, run)
     }
 
     /// What the status LED shows while the arm stands still and nothing is wrong with it:
@@ -215,7 +214,7 @@ impl ArmHandle {
         self.limits.check(&u)?;
         let (reply, rx) = oneshot::channel();
         self.send(ArmCommand::Move { u, speed, reply })?;
-        self.timing.reply(rx).await.ok_or_else(|| ArmCommandError::Offline("the arm actor has stopped".into()))?
+        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
     }
 
     /// Waits until motion `id` has finished (the arm reports it is not moving), bounded by
@@ -272,7 +271,7 @@ impl ArmHandle {
     pub async fn stop(&self) -> Result<(), ArmCommandError> {
         let (reply, rx) = oneshot::channel();
         self.send(ArmCommand::Stop { reply })?;
-        self.timing.reply(rx).await.ok_or_else(|| ArmCommandError::Offline("the arm actor has stopped".into()))?
+        rx.await.map_err(|_| ArmCommandError::Offline("the arm actor has stopped".into()))?
     }
 
     /// Stops the arm and ends the actor (used at shutdown).

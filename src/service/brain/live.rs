@@ -24,7 +24,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -118,6 +118,13 @@ pub struct LiveSample {
     pub near: Option<String>,
     /// The room period ([`LiveKeeper::new_period`]): a new one begins a new trial.
     pub period: u64,
+}
+
+/// What the writer thread is sent.
+enum ToWriter {
+    Sample(LiveSample),
+    /// Write what came before now, then answer.
+    Flush(tokio::sync::oneshot::Sender<()>),
 }
 
 /// The writing side: the live store, its current trial and the budget. Used by the
@@ -287,7 +294,7 @@ pub struct LiveKeeper {
     /// Held while the switch is stored and set, so that disk and memory agree.
     switching: Mutex<()>,
     switch_file: PathBuf,
-    tx: Mutex<Option<SyncSender<LiveSample>>>,
+    tx: Mutex<Option<SyncSender<ToWriter>>>,
     status: Arc<Mutex<LiveStatus>>,
     dropped: Arc<AtomicU64>,
     thread: Mutex<Option<std::thread::JoinHandle<()>>>,
@@ -372,7 +379,7 @@ impl LiveKeeper {
         };
         let ls = LiveSample { unix_t: sample.t, sample, near, period: self.period.load(Ordering::SeqCst) };
         if let Some(tx) = self.tx.lock().expect("live channel").as_ref() {
-            if let Err(TrySendError::Full(_)) = tx.try_send(ls) {
+            if let Err(TrySendError::Full(_)) = tx.try_send(ToWriter::Sample(ls)) {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -398,6 +405,21 @@ impl LiveKeeper {
         s
     }
 
+    /// Waits until the samples offered so far are in the store (a run reads it next). With
+    /// virtual timing the clock stands still meanwhile, so what a run trains on does not
+    /// depend on how far the writer got; when serving, at most `max`.
+    pub async fn flush(&self, timing: crate::service::timing::Timing, max: Duration) {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let sent = self.tx.lock().expect("live channel").as_ref().is_some_and(|t| t.send(ToWriter::Flush(tx)).is_ok());
+        if !sent {
+            return;
+        }
+        match timing {
+            crate::service::timing::Timing::Real => drop(tokio::time::timeout(max, rx).await),
+            crate::service::timing::Timing::Virtual => drop(timing.reply(rx).await),
+        }
+    }
+
     /// Writes what is queued and stops the thread (at shutdown).
     pub fn shutdown(&self) {
         self.tx.lock().expect("live channel").take();
@@ -411,7 +433,7 @@ fn write_loop(
     dir: &Path,
     max_bytes: u64,
     gap_s: f64,
-    rx: Receiver<LiveSample>,
+    rx: Receiver<ToWriter>,
     status: &Mutex<LiveStatus>,
     dropped: &AtomicU64,
 ) {
@@ -421,8 +443,11 @@ fn write_loop(
             tracing::error!("live data is off: the live store {} cannot be opened: {e}", dir.display());
             status.lock().expect("live status").error = Some(e.to_string());
             // Drain, so that senders never block.
-            for _ in rx {
-                dropped.fetch_add(1, Ordering::Relaxed);
+            for m in rx {
+                match m {
+                    ToWriter::Sample(_) => drop(dropped.fetch_add(1, Ordering::Relaxed)),
+                    ToWriter::Flush(tx) => drop(tx.send(())),
+                }
             }
             return;
         }
@@ -441,16 +466,28 @@ fn write_loop(
     publish(&w, None);
     let mut open = true;
     while open {
-        let mut batch = vec![];
-        match rx.recv() {
-            Ok(s) => batch.push(s),
+        let (mut batch, mut flushes) = (vec![], vec![]);
+        let mut next = match rx.recv() {
+            Ok(m) => m,
             Err(_) => break,
-        }
+        };
         let until = std::time::Instant::now() + BATCH_EVERY;
         loop {
-            let left = until.saturating_duration_since(std::time::Instant::now());
-            match rx.recv_timeout(left) {
-                Ok(s) => batch.push(s),
+            match next {
+                ToWriter::Sample(s) => batch.push(s),
+                ToWriter::Flush(tx) => flushes.push(tx),
+            }
+            // Once a flush is asked for, only what is queued already joins the batch.
+            let m = if flushes.is_empty() {
+                rx.recv_timeout(until.saturating_duration_since(std::time::Instant::now()))
+            } else {
+                rx.try_recv().map_err(|e| match e {
+                    TryRecvError::Empty => RecvTimeoutError::Timeout,
+                    TryRecvError::Disconnected => RecvTimeoutError::Disconnected,
+                })
+            };
+            match m {
+                Ok(m) => next = m,
                 Err(RecvTimeoutError::Timeout) => break,
                 Err(RecvTimeoutError::Disconnected) => {
                     open = false;
@@ -466,6 +503,9 @@ fn write_loop(
                 dropped.fetch_add(n, Ordering::Relaxed);
                 publish(&w, Some(e.to_string()));
             }
+        }
+        for tx in flushes {
+            let _ = tx.send(());
         }
     }
 }

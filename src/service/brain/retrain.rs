@@ -475,6 +475,8 @@ async fn run_inner(core: &Arc<Core>, id: u64, reason: &str) -> Result<RetrainRec
     core.jobs.running(id, format!("training candidate {name}"));
     core.events.send(Event::RetrainStarted { job: id, model: name.clone(), reason: reason.to_string() });
     tracing::info!("retraining: candidate {name} ({reason})");
+    // Every sample counted so far is in the store the candidate reads.
+    core.live.flush(core.timing, Duration::from_secs(5)).await;
     let req = CandidateRequest {
         name: name.clone(),
         live_dir: crate::service::brain::live::live_dir(&core.cfg),

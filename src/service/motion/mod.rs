@@ -1309,7 +1309,14 @@ async fn explore(
     let _ = core.motion.mode_tx.send(CollectMode { exploring: true, trial: trial_name.clone() });
     let start = Instant::now();
     let deadline = start + Duration::from_secs_f64(seconds);
-    let mut rng = rand_chacha::ChaCha8Rng::from_entropy();
+    // Drawn afresh when serving; from the simulator's seed and the job with virtual timing
+    // (`gaze eval`), so that a run is reproducible from its seeds.
+    let mut rng = match core.timing {
+        crate::service::timing::Timing::Real => rand_chacha::ChaCha8Rng::from_entropy(),
+        crate::service::timing::Timing::Virtual => {
+            rand_chacha::ChaCha8Rng::seed_from_u64(core.cfg.sim.seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        }
+    };
     let mut targets = 0;
     let mut last_report = start;
     let mut failure = None;
