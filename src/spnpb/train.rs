@@ -14,6 +14,9 @@ use super::net::{Calibration, StochasticLoss};
 use super::{net, NetConfig, Normalization, PbTable, Spnpb, SpnpbError};
 use crate::store::{Dataset, N_TAU, N_U};
 
+/// Held while libtorch's process-wide generator is seeded and drawn from.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Training settings. The paper gives only the network and the loss; every other value
 /// here is our choice, documented at its field.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -318,8 +321,13 @@ pub fn train_on(
     let tr = gather(data, &norm, &train_rows);
     let va = (!val_rows.is_empty()).then(|| gather(data, &norm, &val_rows));
 
-    tch::manual_seed(cfg.seed as i64);
-    let (vs, net) = fresh_net(&cfg.net, n_s);
+    // libtorch's generator is the process's: held while it is seeded and drawn from, so
+    // that runs on other threads (`gaze eval … --jobs`) do not draw from it in between.
+    let (vs, net) = {
+        let _rng = TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        tch::manual_seed(cfg.seed as i64);
+        fresh_net(&cfg.net, n_s)
+    };
     let pb = cfg
         .net
         .parametric_bias
