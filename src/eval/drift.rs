@@ -515,28 +515,8 @@ pub fn run(base: &Config, st: &DriftSettings, out: &Path, log: impl Fn(&str) + S
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
         rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))
     };
-    // Seeds in turn, or `jobs` at a time (a counter hands them out); each seed's run is
-    // the same either way (virtual timing), and the report lists them in seed order.
-    let jobs = st.jobs.clamp(1, st.seeds.len());
-    let results: Vec<Mutex<Option<Result<SeedOut>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| loop {
-                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(&seed) = st.seeds.get(k) else { break };
-                tch::set_num_threads(st.threads);
-                *results[k].lock().expect("seed result") = Some(one(seed));
-            });
-        }
-    });
     let mut all = SeedOut::default();
-    for (r, seed) in results.into_iter().zip(&st.seeds) {
-        let o = r
-            .into_inner()
-            .expect("seed result")
-            .with_context(|| format!("seed {seed} did not run"))?
-            .with_context(|| format!("seed {seed}"))?;
+    for o in live::each_seed(&st.seeds, st.jobs, st.threads, one)? {
         all.phases.extend(o.phases);
         all.looks.extend(o.looks);
         all.decisions.extend(o.decisions);

@@ -833,6 +833,41 @@ fn write(r: &mut LiveReport, out: &Path) -> Result<()> {
 }
 
 /// Parses `--seeds`: `N`, `A..B` (A to B, both included) or a comma list.
+/// Runs `one` for every seed, in turn or `jobs` at a time on threads of their own (a
+/// counter hands the seeds out; each thread with `threads` torch threads), and returns the
+/// results in seed order, each with the seed's context. A seed's run is the same either
+/// way (virtual timing).
+pub(super) fn each_seed<T: Send>(
+    seeds: &[u64],
+    jobs: usize,
+    threads: i32,
+    one: impl Fn(u64) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let jobs = jobs.clamp(1, seeds.len().max(1));
+    let results: Vec<Mutex<Option<Result<T>>>> = seeds.iter().map(|_| Mutex::new(None)).collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..jobs {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&seed) = seeds.get(k) else { break };
+                tch::set_num_threads(threads);
+                *results[k].lock().expect("seed result") = Some(one(seed));
+            });
+        }
+    });
+    results
+        .into_iter()
+        .zip(seeds)
+        .map(|(r, seed)| {
+            r.into_inner()
+                .expect("seed result")
+                .with_context(|| format!("seed {seed} did not run"))?
+                .with_context(|| format!("seed {seed}"))
+        })
+        .collect()
+}
+
 pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
     let s = s.trim();
     if let Some((a, b)) = s.split_once("..") {

@@ -493,26 +493,8 @@ pub fn run(base: &Config, st: &SearchSettings, out: &Path, log: impl Fn(&str) + 
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().start_paused(true).build()?;
         rt.block_on(run_seed(base, st, seed, &out.join(format!("seed-{seed}")), &log))
     };
-    // Seeds in turn, or `jobs` at a time (a counter hands them out); the looks in seed order.
-    let jobs = st.jobs.clamp(1, st.seeds.len());
-    let results: Vec<Mutex<Option<Result<Seed>>>> = st.seeds.iter().map(|_| Mutex::new(None)).collect();
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| loop {
-                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(&seed) = st.seeds.get(k) else { break };
-                tch::set_num_threads(st.threads);
-                *results[k].lock().expect("seed result") = Some(one(seed));
-            });
-        }
-    });
-    for (r, seed) in results.into_iter().zip(&st.seeds) {
-        let (l, c, m) = r
-            .into_inner()
-            .expect("seed result")
-            .with_context(|| format!("seed {seed} did not run"))?
-            .with_context(|| format!("seed {seed}"))?;
+    // Seeds in turn, or `jobs` at a time; the looks in seed order.
+    for (l, c, m) in super::live::each_seed(&st.seeds, st.jobs, st.threads, one)? {
         looks.extend(l);
         coverage_views = c;
         memory_queries.extend(m);
