@@ -90,15 +90,16 @@ fn retrain_crash_child() {
         }
         let (_service, core) = start(&cfg).await;
         say(&format!("active {}", core.brain.view().model.unwrap()));
+        // On a thread of its own: with virtual timing the runtime's thread waits while a
+        // candidate trains, and the markers must come while it does.
         let mut rx = core.events.subscribe();
-        tokio::spawn(async move {
-            while let Ok(e) = rx.recv().await {
-                match e {
-                    Event::RetrainStarted { model, .. } => say(&format!("started {model}")),
-                    Event::TrainingProgress { epoch, .. } => say(&format!("epoch {epoch}")),
-                    Event::ModelActivated { model } => say(&format!("activated {model}")),
-                    _ => {}
-                }
+        std::thread::spawn(move || loop {
+            match rx.blocking_recv() {
+                Ok(Event::RetrainStarted { model, .. }) => say(&format!("started {model}")),
+                Ok(Event::TrainingProgress { epoch, .. }) => say(&format!("epoch {epoch}")),
+                Ok(Event::ModelActivated { model }) => say(&format!("activated {model}")),
+                Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
+                Err(_) => return,
             }
         });
         loop {
