@@ -280,10 +280,7 @@ impl Memory {
         if !sent {
             return;
         }
-        match timing {
-            super::timing::Timing::Real => drop(tokio::time::timeout(max, rx).await),
-            super::timing::Timing::Virtual => drop(timing.reply(rx).await),
-        }
+        let _ = timing.reply_within(rx, max).await;
     }
 
     /// Ends the writer after what is queued (service shutdown).

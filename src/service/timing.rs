@@ -36,6 +36,19 @@ impl Timing {
         }
     }
 
+    /// Waits for a writer thread's answer: when serving at most `max` (`None` after it);
+    /// with virtual timing until it comes, the clock standing still.
+    pub(crate) async fn reply_within<T: Send + 'static>(
+        self,
+        rx: oneshot::Receiver<T>,
+        max: std::time::Duration,
+    ) -> Option<T> {
+        match self {
+            Timing::Real => tokio::time::timeout(max, rx).await.ok().and_then(Result::ok),
+            Timing::Virtual => self.reply(rx).await,
+        }
+    }
+
     /// Runs blocking work (a database read): on the blocking pool when serving, on this
     /// thread with virtual timing (see the module docs). `None` when the work panicked.
     pub(crate) async fn blocking<T: Send + 'static>(self, f: impl FnOnce() -> T + Send + 'static) -> Option<T> {

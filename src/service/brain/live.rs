@@ -414,10 +414,7 @@ impl LiveKeeper {
         if !sent {
             return;
         }
-        match timing {
-            crate::service::timing::Timing::Real => drop(tokio::time::timeout(max, rx).await),
-            crate::service::timing::Timing::Virtual => drop(timing.reply(rx).await),
-        }
+        let _ = timing.reply_within(rx, max).await;
     }
 
     /// Writes what is queued and stops the thread (at shutdown).
